@@ -1,0 +1,1 @@
+"""The heterogeneous environment family: one module per system."""

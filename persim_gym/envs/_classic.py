@@ -1,0 +1,140 @@
+"""What the two classic-control families share: a single env that takes its physics parameters
+from the family record, and a numpy-vectorised twin in which every sub-env has its own agent."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from persim_gym.family import Family
+
+
+def check_discrete_action(action: Any, n: int, shape: tuple[int, ...] = ()) -> np.ndarray:
+    """``action`` as an int array of ``shape`` with values in ``{0, ..., n-1}``, or ValueError."""
+    a = np.asarray(action)
+    ok = a.shape == shape and (a.dtype.kind in "iu" or (a.dtype.kind == "f" and (a == a.round()).all()))
+    if not ok or (a < 0).any() or (a >= n).any():
+        raise ValueError(
+            f"action must be {'an integer' if not shape else f'an integer array of shape {shape}'} "
+            f"in {{0, ..., {n - 1}}}, got {action!r}"
+        )
+    return a.astype(np.int64)
+
+
+class HeteroClassicMixin:
+    """Parameter handling of a single classic-control env: ``params``, reset options, state."""
+
+    family: Family
+    params: dict[str, float]
+    state: Any
+
+    def _apply_params(self, params: dict[str, float]) -> None:
+        raise NotImplementedError
+
+    def _init_params(self, params: dict[str, object]) -> None:
+        self._made_with = self.family.validate(params)
+        self._apply_params(self._made_with)
+
+    def _reset_params(self, options: dict[str, Any] | None) -> None:
+        """``options["params"]`` switches to another agent (missing names: the made-with values)."""
+        if options and options.get("params") is not None:
+            self._apply_params(self.family.validate({**self._made_with, **options["params"]}))
+
+    def get_state(self) -> np.ndarray:
+        """The full simulator state (for these systems: the observation, in float64)."""
+        return np.array(self.state, dtype=np.float64)
+
+    def set_state(self, state: Any) -> None:
+        """Restore a state returned by :meth:`get_state`."""
+        s = np.array(state, dtype=np.float64)
+        if s.shape != self.observation_space.shape:
+            raise ValueError(f"state must have shape {self.observation_space.shape}, got {s.shape}")
+        self.state = s
+
+
+class HeteroClassicVectorEnv(VectorEnv):
+    """A numpy-vectorised family env with per-env parameters (autoreset: next step).
+
+    The state is stored as ``(D, num_envs)`` so that each physical quantity is one contiguous row.
+    Subclasses set ``family``, the single spaces, and implement :meth:`_physics` and
+    :meth:`_initial_state`.
+    """
+
+    metadata: dict[str, Any] = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+    family: Family
+    single_observation_space: spaces.Box
+    single_action_space: spaces.Discrete
+
+    def __init__(self, num_envs: int = 1, max_episode_steps: int | None = None, **params: Any):
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        self.num_envs = int(num_envs)
+        self.max_episode_steps = max_episode_steps or self.family.max_episode_steps
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self._made_with = self.family.validate_batch(params, self.num_envs)
+        self._apply_params(self._made_with)
+        self.state: np.ndarray | None = None
+        self.steps = np.zeros(self.num_envs, dtype=np.int32)
+        self.prev_done = np.zeros(self.num_envs, dtype=np.bool_)
+
+    def _apply_params(self, params: dict[str, np.ndarray]) -> None:
+        self.params = params
+
+    def _physics(self, state: np.ndarray, action: np.ndarray) -> tuple[np.ndarray, ...]:
+        raise NotImplementedError
+
+    def _initial_state(self, n: int) -> np.ndarray:
+        raise NotImplementedError
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Reset every sub-env; ``options["params"]`` (scalars or arrays) switches agents."""
+        super().reset(seed=seed)
+        if options and options.get("params") is not None:
+            self._apply_params(self.family.validate_batch({**self._made_with, **options["params"]},
+                                                          self.num_envs))
+        self.state = self._initial_state(self.num_envs)
+        self.steps[:] = 0
+        self.prev_done[:] = False
+        return self.state.T.astype(np.float32), {}
+
+    def step(self, action: Any):
+        if self.state is None:
+            raise RuntimeError("call reset() before step()")
+        a = check_discrete_action(action, int(self.single_action_space.n), (self.num_envs,))
+        prev = self.state
+        self.state = np.stack(self._physics(prev, a))
+        terminated = np.asarray(self.family.terminated(prev.T, a, self.state.T))
+        reward = np.asarray(self.family.reward(prev.T, a, self.state.T), dtype=np.float32)
+        self.steps += 1
+        truncated = self.steps >= self.max_episode_steps
+        done = self.prev_done
+        if done.any():
+            self.state[:, done] = self._initial_state(int(done.sum()))
+            self.steps[done] = 0
+            reward[done] = 0.0
+            terminated[done] = False
+            truncated[done] = False
+        self.prev_done = terminated | truncated
+        return self.state.T.astype(np.float32), reward, terminated, truncated, {}
+
+    def get_state(self) -> np.ndarray:
+        """States of all sub-envs, shape ``(num_envs, D)``, float64."""
+        return np.array(self.state.T, dtype=np.float64)
+
+    def set_state(self, state: Any) -> None:
+        """Set every sub-env's state (shape ``(num_envs, D)``, or ``(D,)`` broadcast to all);
+        step counters restart from zero."""
+        d = self.single_observation_space.shape[0]
+        s = np.asarray(state, dtype=np.float64)
+        if s.shape == (d,):
+            s = np.broadcast_to(s, (self.num_envs, d))
+        if s.shape != (self.num_envs, d):
+            raise ValueError(f"state must have shape ({self.num_envs}, {d}) or ({d},), got {s.shape}")
+        self.state = np.array(s.T, order="C")
+        self.steps[:] = 0
+        self.prev_done[:] = False

@@ -1,0 +1,143 @@
+"""HeteroCartPole: the classic cart-pole with a different push force and pole length per agent.
+
+Physics, spaces, start state and termination are those of Gymnasium's ``CartPole-v1``
+(Euler integration, tau = 0.02 s); at the default parameters the two agree bit for bit.
+
+## Parameters
+| name       | default | training range | valid range | meaning                       |
+|------------|---------|----------------|-------------|-------------------------------|
+| `force`    | 10.0    | [2, 18]        | [0, 1000]   | magnitude of the push (N)     |
+| `length`   | 0.5     | [0.15, 0.85]   | (0, 100]    | HALF the pole's length (m)    |
+| `masspole` | 0.1     | fixed          | (0, 100]    | pole mass (kg)                |
+| `masscart` | 1.0     | fixed          | (0, 100]    | cart mass (kg)                |
+
+## Action space
+``Discrete(2)``: 0 pushes the cart left, 1 pushes it right.
+
+## Observation space
+``Box(4)``, float32: cart position, cart velocity, pole angle (rad), pole angular velocity.
+
+## Reward and termination
++1 for every step, the terminating one included. The episode terminates when ``|theta| > 12 deg``
+or ``|x| > 2.4``, and is truncated after 200 steps.
+
+## Starting state
+All four quantities uniform in [-0.05, 0.05].
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+
+from persim_gym.envs._classic import HeteroClassicMixin, HeteroClassicVectorEnv, check_discrete_action
+from persim_gym.family import Family, array_namespace, register_family
+from persim_gym.params import Param
+
+GRAVITY = 9.8
+TAU = 0.02
+X_THRESHOLD = 2.4
+THETA_THRESHOLD = 12 * 2 * math.pi / 360
+
+
+def reward(obs: Any, action: Any, next_obs: Any) -> Any:
+    """+1 per step (batched; numpy or torch)."""
+    return array_namespace(next_obs).ones_like(next_obs[..., 0])
+
+
+def terminated(obs: Any, action: Any, next_obs: Any) -> Any:
+    """The pole fell past 12 degrees or the cart left [-2.4, 2.4] (batched; numpy or torch)."""
+    return (abs(next_obs[..., 0]) > X_THRESHOLD) | (abs(next_obs[..., 2]) > THETA_THRESHOLD)
+
+
+FAMILY = register_family(Family(
+    env_id="HeteroCartPole-v0",
+    params=(
+        Param("force", 10.0, 2.0, 18.0, 0.0, 1000.0, "magnitude of the push on the cart (N)"),
+        Param("length", 0.5, 0.15, 0.85, 0.0, 100.0, "half the pole's length (m)", low_exclusive=True),
+        Param("masspole", 0.1, 0.1, 0.1, 0.0, 100.0, "mass of the pole (kg)", low_exclusive=True),
+        Param("masscart", 1.0, 1.0, 1.0, 0.0, 100.0, "mass of the cart (kg)", low_exclusive=True),
+    ),
+    reward=reward,
+    terminated=terminated,
+    test_agents=({"force": 2.0, "length": 0.5}, {"force": 10.0, "length": 0.5},
+                 {"force": 18.0, "length": 0.5}, {"force": 10.0, "length": 0.85},
+                 {"force": 10.0, "length": 0.15}),
+    policy_training_agents=({"force": 6.0, "length": 0.5}, {"force": 14.0, "length": 0.5},
+                            {"force": 10.0, "length": 0.5}, {"force": 10.0, "length": 0.675},
+                            {"force": 10.0, "length": 0.325}),
+    max_episode_steps=200,
+))
+
+
+def physics(state: Any, action: Any, p: dict[str, Any]) -> tuple[Any, Any, Any, Any]:
+    """One Euler step of the cart-pole; ``state`` unpacks into (x, x_dot, theta, theta_dot),
+    each a scalar or an array, and ``p`` holds the parameters (scalars or matching arrays)."""
+    x, x_dot, theta, theta_dot = state
+    total_mass = p["masspole"] + p["masscart"]
+    polemass_length = p["masspole"] * p["length"]
+    force = np.sign(action - 0.5) * p["force"]
+    costheta = np.cos(theta)
+    sintheta = np.sin(theta)
+    temp = (force + polemass_length * np.square(theta_dot) * sintheta) / total_mass
+    thetaacc = (GRAVITY * sintheta - costheta * temp) / (
+        p["length"] * (4.0 / 3.0 - p["masspole"] * np.square(costheta) / total_mass)
+    )
+    xacc = temp - polemass_length * thetaacc * costheta / total_mass
+    return (x + TAU * x_dot, x_dot + TAU * xacc, theta + TAU * theta_dot, theta_dot + TAU * thetaacc)
+
+
+class HeteroCartPoleEnv(HeteroClassicMixin, CartPoleEnv):
+    """Cart-pole of one agent: ``gym.make("HeteroCartPole-v0", force=10.0, length=0.5)``.
+
+    ``env.unwrapped.params`` holds the current parameters; ``reset(options={"params": {...}})``
+    switches to another agent (names left out keep the values the env was made with).
+    """
+
+    family = FAMILY
+
+    def __init__(self, render_mode: str | None = None, **params: float):
+        super().__init__(render_mode=render_mode)
+        self._init_params(params)
+
+    def _apply_params(self, params: dict[str, float]) -> None:
+        self.params = params
+        # Gymnasium's attributes, kept in step for its renderer; the physics reads self.params.
+        self.force_mag, self.length = params["force"], params["length"]
+        self.masspole, self.masscart = params["masspole"], params["masscart"]
+        self.total_mass = self.masspole + self.masscart
+        self.polemass_length = self.masspole * self.length
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        self._reset_params(options)
+        return super().reset(seed=seed, options=options)
+
+    def step(self, action: Any):
+        if self.state is None:
+            raise RuntimeError("call reset() before step()")
+        a = int(check_discrete_action(action, 2))
+        prev = self.state
+        self.state = np.array(physics(prev, a, self.params), dtype=np.float64)
+        done = bool(terminated(prev, a, self.state))
+        r = float(reward(prev, a, self.state))
+        if self.render_mode == "human":
+            self.render()
+        return np.array(self.state, dtype=np.float32), r, done, False, {}
+
+
+class HeteroCartPoleVectorEnv(HeteroClassicVectorEnv):
+    """``gym.make_vec("HeteroCartPole-v0", num_envs=N, force=<N values>, length=<N values>)``:
+    N cart-poles stepped as numpy arrays, each with its own parameters."""
+
+    family = FAMILY
+    single_observation_space = CartPoleEnv().observation_space
+    single_action_space = CartPoleEnv().action_space
+
+    def _physics(self, state: np.ndarray, action: np.ndarray) -> tuple[np.ndarray, ...]:
+        return physics(state, action, self.params)
+
+    def _initial_state(self, n: int) -> np.ndarray:
+        return self.np_random.uniform(low=-0.05, high=0.05, size=(4, n))

@@ -1,0 +1,124 @@
+"""HeteroMountainCar: Gymnasium's mountain car with a different gravity per agent.
+
+At the default gravity (0.0025) the dynamics equal Gymnasium's ``MountainCar-v0`` bit for bit;
+episodes here are cut at 500 steps instead of 200.
+
+## Parameters
+| name      | default | training range   | valid range | meaning                          |
+|-----------|---------|------------------|-------------|----------------------------------|
+| `gravity` | 0.0025  | [0.0001, 0.0035] | [0, 0.1]    | pull of the hills on the car     |
+
+## Action space
+``Discrete(3)``: 0 accelerates left, 1 does nothing, 2 accelerates right (force 0.001).
+
+## Observation space
+``Box(2)``, float32: position in [-1.2, 0.6], velocity in [-0.07, 0.07].
+
+## Dynamics
+``v += (a - 1) * 0.001 - gravity * cos(3 x)``, v clipped to +-0.07; ``x += v``, x clipped to
+[-1.2, 0.6]; at the left wall a negative velocity is set to 0.
+
+## Reward and termination
+-1 for every step, the last included. The episode terminates when ``x >= 0.5`` and ``v >= 0``,
+and is truncated after 500 steps.
+
+## Starting state
+Position uniform in [-0.6, -0.4], velocity 0.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium.envs.classic_control.mountain_car import MountainCarEnv
+
+from persim_gym.envs._classic import HeteroClassicMixin, HeteroClassicVectorEnv, check_discrete_action
+from persim_gym.family import Family, array_namespace, register_family
+from persim_gym.params import Param
+
+FORCE = 0.001
+MIN_POSITION, MAX_POSITION, MAX_SPEED = -1.2, 0.6, 0.07
+GOAL_POSITION, GOAL_VELOCITY = 0.5, 0.0
+
+
+def reward(obs: Any, action: Any, next_obs: Any) -> Any:
+    """-1 per step (batched; numpy or torch)."""
+    return -array_namespace(next_obs).ones_like(next_obs[..., 0])
+
+
+def terminated(obs: Any, action: Any, next_obs: Any) -> Any:
+    """The car reached the flag, ``x >= 0.5`` moving right (batched; numpy or torch)."""
+    return (next_obs[..., 0] >= GOAL_POSITION) & (next_obs[..., 1] >= GOAL_VELOCITY)
+
+
+FAMILY = register_family(Family(
+    env_id="HeteroMountainCar-v0",
+    params=(Param("gravity", 0.0025, 0.0001, 0.0035, 0.0, 0.1, "pull of the hills on the car"),),
+    reward=reward,
+    terminated=terminated,
+    test_agents=tuple({"gravity": g} for g in (0.0001, 0.0005, 0.001, 0.0025, 0.0035)),
+    policy_training_agents=tuple({"gravity": g} for g in (0.0003, 0.00075, 0.00175, 0.0025, 0.003)),
+    max_episode_steps=500,
+))
+
+
+def physics(state: Any, action: Any, p: dict[str, Any]) -> tuple[Any, Any]:
+    """One step of the car; ``state`` unpacks into (position, velocity), scalars or arrays."""
+    position, velocity = state
+    velocity = velocity + ((action - 1) * FORCE + np.cos(3 * position) * (-p["gravity"]))
+    velocity = np.clip(velocity, -MAX_SPEED, MAX_SPEED)
+    position = np.clip(position + velocity, MIN_POSITION, MAX_POSITION)
+    velocity = np.where((position == MIN_POSITION) & (velocity < 0), 0.0, velocity)
+    return position, velocity
+
+
+class HeteroMountainCarEnv(HeteroClassicMixin, MountainCarEnv):
+    """Mountain car of one agent: ``gym.make("HeteroMountainCar-v0", gravity=0.001)``.
+
+    ``env.unwrapped.params`` holds the current parameters; ``reset(options={"params": {...}})``
+    switches to another agent.
+    """
+
+    family = FAMILY
+
+    def __init__(self, render_mode: str | None = None, **params: float):
+        super().__init__(render_mode=render_mode)
+        self._init_params(params)
+
+    def _apply_params(self, params: dict[str, float]) -> None:
+        self.params = params
+        self.gravity = params["gravity"]  # Gymnasium's attribute; the physics reads self.params
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        self._reset_params(options)
+        obs, info = super().reset(seed=seed, options=options)
+        self.state = np.asarray(self.state, dtype=np.float64)
+        return obs, info
+
+    def step(self, action: Any):
+        if self.state is None:
+            raise RuntimeError("call reset() before step()")
+        a = int(check_discrete_action(action, 3))
+        prev = self.state
+        self.state = np.array(physics(prev, a, self.params), dtype=np.float64)
+        done = bool(terminated(prev, a, self.state))
+        r = float(reward(prev, a, self.state))
+        if self.render_mode == "human":
+            self.render()
+        return np.array(self.state, dtype=np.float32), r, done, False, {}
+
+
+class HeteroMountainCarVectorEnv(HeteroClassicVectorEnv):
+    """``gym.make_vec("HeteroMountainCar-v0", num_envs=N, gravity=<N values>)``: N cars stepped as
+    numpy arrays, each with its own gravity."""
+
+    family = FAMILY
+    single_observation_space = MountainCarEnv().observation_space
+    single_action_space = MountainCarEnv().action_space
+
+    def _physics(self, state: np.ndarray, action: np.ndarray) -> tuple[np.ndarray, ...]:
+        return physics(state, action, self.params)
+
+    def _initial_state(self, n: int) -> np.ndarray:
+        return np.stack([self.np_random.uniform(low=-0.6, high=-0.4, size=n), np.zeros(n)])

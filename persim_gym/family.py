@@ -1,0 +1,108 @@
+"""The family record of each heterogeneous environment: its parameters, its known reward and
+termination functions, and its published agents (the appendix's Table 4)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from persim_gym.params import Param, validate, validate_batch
+
+#: ``f(obs, action, next_obs) -> array`` over any leading batch shape, numpy or torch.
+TransitionFn = Callable[[Any, Any, Any], Any]
+
+
+@dataclass(frozen=True)
+class Family:
+    """Everything known about one environment family without simulating it.
+
+    ``reward`` and ``terminated`` are pure batched functions of ``(obs, action, next_obs)`` that
+    accept numpy arrays or torch tensors; the environment's own ``step`` calls them, and so do the
+    planners and the learned simulator.
+    """
+
+    env_id: str
+    params: tuple[Param, ...]
+    reward: TransitionFn
+    terminated: TransitionFn
+    test_agents: tuple[Mapping[str, float], ...]
+    policy_training_agents: tuple[Mapping[str, float], ...]
+    max_episode_steps: int
+
+    @property
+    def covariates(self) -> tuple[str, ...]:
+        """Names of the parameters in which agents differ."""
+        return tuple(p.name for p in self.params if p.varied)
+
+    @property
+    def defaults(self) -> dict[str, float]:
+        return {p.name: p.default for p in self.params}
+
+    def validate(self, values: Mapping[str, object]) -> dict[str, float]:
+        """All parameters of one agent, checked, defaults filled in."""
+        return validate(self.params, values, self.env_id)
+
+    def validate_batch(self, values: Mapping[str, object], num_envs: int) -> dict[str, np.ndarray]:
+        """Per-env parameter arrays of shape ``(num_envs,)``, checked, defaults filled in."""
+        return validate_batch(self.params, values, num_envs, self.env_id)
+
+    def sample_agents(
+        self, n: int, seed: int, include_test_agents: bool = True
+    ) -> list[dict[str, float]]:
+        """``n`` agents as covariate dicts: units 0-4 the test agents (when included), the rest
+        drawn independently and uniformly over the training ranges."""
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+            raise ValueError(f"n must be a non-negative integer, got {n!r}")
+        fixed = [dict(a) for a in self.test_agents] if include_test_agents else []
+        if len(fixed) > n:
+            raise ValueError(
+                f"n={n} agents cannot hold the {len(fixed)} test agents of {self.env_id}; "
+                f"use n >= {len(fixed)} or include_test_agents=False"
+            )
+        rng = np.random.default_rng(seed)
+        varied = [p for p in self.params if p.varied]
+        draws = rng.uniform(
+            [p.train_low for p in varied], [p.train_high for p in varied],
+            size=(n - len(fixed), len(varied)),
+        )
+        return fixed + [{p.name: float(x) for p, x in zip(varied, row)} for row in draws]
+
+    def nearest(self, agent: Mapping[str, float], candidates: tuple[Mapping[str, float], ...]) -> int:
+        """Index of the candidate nearest to ``agent`` in covariates normalised by their ranges."""
+        varied = [p for p in self.params if p.varied]
+        scale = np.array([p.train_high - p.train_low for p in varied])
+        a = np.array([agent[p.name] for p in varied]) / scale
+        c = np.array([[cand[p.name] for p in varied] for cand in candidates]) / scale
+        return int(np.argmin(((c - a) ** 2).sum(axis=1)))
+
+
+_FAMILIES: dict[str, Family] = {}
+
+
+def register_family(fam: Family) -> Family:
+    _FAMILIES[fam.env_id] = fam
+    return fam
+
+
+def family(env_id: str) -> Family:
+    """The :class:`Family` record of ``env_id`` (e.g. ``"HeteroCartPole-v0"``)."""
+    key = env_id.split(":", 1)[-1]
+    if key not in _FAMILIES:
+        raise ValueError(f"unknown environment {env_id!r}; known: {', '.join(_FAMILIES)}")
+    return _FAMILIES[key]
+
+
+def families() -> tuple[Family, ...]:
+    return tuple(_FAMILIES.values())
+
+
+def array_namespace(x: Any) -> Any:
+    """``torch`` for a torch tensor, ``numpy`` otherwise: lets one function serve both."""
+    if type(x).__module__.startswith("torch"):
+        import torch
+
+        return torch
+    return np
