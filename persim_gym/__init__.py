@@ -7,7 +7,7 @@ termination functions and published agents.
 
 from gymnasium.envs.registration import register, registry
 
-from persim_gym.envs import cartpole, half_cheetah, mountain_car
+from persim_gym.envs import mountain_car, cartpole, half_cheetah  # noqa: F401  (registry order)
 from persim_gym.family import Family, families, family
 from persim_gym.params import OutOfTrainingRangeWarning, Param
 
