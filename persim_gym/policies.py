@@ -1,0 +1,252 @@
+"""Behaviour policies of the offline datasets, and the unseen test policies.
+
+``random`` acts uniformly. ``pure`` acts with the stable-baselines3 policy trained on the
+policy-training agent nearest to the unit (covariates normalised by their ranges); ``pure-eps20``
+and ``pure-eps40`` replace its action by a uniform one with probability 0.2 / 0.4. The test policy
+of each family, trained on the default agent, produces the actions of the prediction metric and
+never acts in the datasets.
+
+Trained policies live in ``datasets/policies/<env>/`` (SB3 ``.zip`` plus a JSON card) and are
+retrained with ``persim policies train --env ENV_ID``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+import persim_gym
+from persim_gym.family import family
+
+POLICY_NAMES = ("random", "pure", "pure-eps20", "pure-eps40")
+_EPSILON = {"random": 1.0, "pure": 0.0, "pure-eps20": 0.2, "pure-eps40": 0.4}
+SHORT_NAMES = {"HeteroMountainCar-v0": "mountaincar", "HeteroCartPole-v0": "cartpole",
+               "HeteroHalfCheetah-v0": "halfcheetah"}
+
+
+@dataclass(frozen=True)
+class TrainingPreset:
+    """How the logging and test policies of one family are trained. Training stops at the first
+    evaluation (10 episodes) whose mean return reaches the target, or after ``max_steps``."""
+
+    algo: str
+    max_steps: int
+    pure_target: float
+    test_target: float
+    eval_every: int
+    kwargs: dict[str, Any] = field(default_factory=dict)
+
+
+PRESETS: dict[str, TrainingPreset] = {
+    # DQN settings after rl-baselines3-zoo's tuned MountainCar-v0 / CartPole-v1 entries
+    "HeteroMountainCar-v0": TrainingPreset(
+        "dqn", 200_000, -200.0, -150.0, 10_000,
+        dict(learning_rate=4e-3, batch_size=128, buffer_size=10_000, learning_starts=1_000,
+             gamma=0.98, target_update_interval=600, train_freq=16, gradient_steps=8,
+             exploration_fraction=0.2, exploration_final_eps=0.07,
+             policy_kwargs=dict(net_arch=[256, 256]))),
+    "HeteroCartPole-v0": TrainingPreset(
+        "dqn", 100_000, 120.0, 150.0, 2_500,
+        dict(learning_rate=2.3e-3, batch_size=64, buffer_size=100_000, learning_starts=1_000,
+             gamma=0.99, target_update_interval=10, train_freq=256, gradient_steps=128,
+             exploration_fraction=0.16, exploration_final_eps=0.04,
+             policy_kwargs=dict(net_arch=[256, 256]))),
+    "HeteroHalfCheetah-v0": TrainingPreset(
+        "td3", 120_000, 3000.0, 4000.0, 10_000,
+        dict(learning_rate=1e-3, batch_size=256, buffer_size=200_000, learning_starts=10_000,
+             gamma=0.98, train_freq=1, gradient_steps=1, policy_kwargs=dict(net_arch=[256, 256]))),
+}
+
+
+def policy_dir() -> Path:
+    """Where trained policies live: ``$PERSIM_POLICY_DIR`` or the repository's datasets/policies."""
+    return Path(os.environ.get("PERSIM_POLICY_DIR", Path(__file__).resolve().parents[1]
+                               / "datasets" / "policies"))
+
+
+def policy_path(env_id: str, which: int | str) -> Path:
+    """File of policy-training agent ``which`` (an index) or of the test policy (``"test"``)."""
+    name = "test-policy" if which == "test" else f"train-agent-{int(which)}"
+    return policy_dir() / SHORT_NAMES[family(env_id).env_id] / f"{name}.zip"
+
+
+def load_policy(env_id: str, which: int | str):
+    """The SB3 model of :func:`policy_path`; clear error if it was never trained."""
+    path = policy_path(env_id, which)
+    if not path.exists():
+        raise FileNotFoundError(f"no trained policy at {path}; train it with "
+                                f"`persim policies train --env {env_id}`")
+    algo = json.loads(path.with_suffix(".json").read_text())["algo"]
+    return _algo_class(algo).load(path, device="cpu")
+
+
+def _algo_class(algo: str):
+    import stable_baselines3 as sb3
+
+    classes = {"dqn": sb3.DQN, "td3": sb3.TD3, "sac": sb3.SAC, "ppo": sb3.PPO}
+    if algo not in classes:
+        raise ValueError(f"algo must be one of {', '.join(classes)}, got {algo!r}")
+    return classes[algo]
+
+
+def evaluate(model: Any, env_id: str, agent: Mapping[str, float], episodes: int, seed: int) -> np.ndarray:
+    """Returns of ``episodes`` deterministic episodes of ``model`` on ``agent``."""
+    env = gym.make(env_id, **agent)
+    returns = []
+    for ep in range(episodes):
+        obs, _ = env.reset(seed=seed + ep)
+        total, done = 0.0, False
+        while not done:
+            action, _ = model.predict(obs, deterministic=True)
+            obs, r, term, trunc, _ = env.step(action)
+            total += r
+            done = term or trunc
+        returns.append(total)
+    return np.array(returns)
+
+
+@dataclass
+class PolicyCard:
+    """What a trained policy is and how good it is on its own agent."""
+
+    env_id: str
+    which: str
+    agent: dict[str, float]
+    algo: str
+    steps: int
+    seed: int
+    target: float
+    train_seconds: float
+    eval_episodes: int
+    return_mean: float
+    return_std: float
+    init: str | None
+    hyperparameters: dict[str, Any]
+    package_version: str = persim_gym.__version__
+
+
+def train_policy(env_id: str, which: int | str, seed: int = 0, max_steps: int | None = None,
+                 init: str | Path | None = None, out: str | Path | None = None,
+                 progress: bool = True) -> PolicyCard:
+    """Train the logging policy of policy-training agent ``which`` (or ``"test"``: the unseen test
+    policy on the default agent) until it reaches the preset's target return.
+
+    ``init`` starts from another saved policy (fine-tuning). A checkpoint (model and replay buffer)
+    is kept beside ``out`` while training and resumed if present; the policy and its card are
+    written atomically at the end.
+    """
+    import torch
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    fam = family(env_id)
+    preset = PRESETS[fam.env_id]
+    # distinct seeds per policy: the test policy shares its agent with a logging policy
+    seed = seed + (1000 if which == "test" else int(which))
+    agent = fam.defaults if which == "test" else dict(fam.policy_training_agents[int(which)])
+    agent = {k: v for k, v in agent.items() if k in fam.covariates}
+    target = preset.test_target if which == "test" else preset.pure_target
+    out = Path(out) if out else policy_path(env_id, which)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    ckpt = out.with_name(out.stem + ".ckpt.zip")
+    budget = max_steps or preset.max_steps
+    cls = _algo_class(preset.algo)
+    env = gym.make(env_id, **agent)
+    kwargs = dict(preset.kwargs)
+    if preset.algo == "td3":
+        from stable_baselines3.common.noise import NormalActionNoise
+
+        kwargs["action_noise"] = NormalActionNoise(np.zeros(6), 0.1 * np.ones(6))
+    if ckpt.exists():
+        model = cls.load(ckpt, env=env, device="cpu")
+        if ckpt.with_suffix(".buffer.pkl").exists():
+            model.load_replay_buffer(ckpt.with_suffix(".buffer.pkl"))
+    elif init:
+        model = cls.load(init, env=env, device="cpu", **{k: v for k, v in kwargs.items()
+                                                          if k == "action_noise"})
+        model.set_random_seed(seed)
+        model.num_timesteps = 0  # the budget counts fine-tuning steps; learning_starts applies anew
+    else:
+        model = cls("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **kwargs)
+
+    class StopAtTarget(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.last_eval = 0
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps - self.last_eval < preset.eval_every:
+                return True
+            self.last_eval = self.num_timesteps
+            mean = float(evaluate(self.model, env_id, agent, 10, seed=10_000).mean())
+            if progress:
+                print(f"[{SHORT_NAMES[fam.env_id]} {which}] step {self.num_timesteps}: "
+                      f"return {mean:.1f} (target {target:g})", flush=True)
+            self.model.save(ckpt)
+            if hasattr(self.model, "save_replay_buffer") and preset.algo == "td3":
+                self.model.save_replay_buffer(ckpt.with_suffix(".buffer.pkl"))
+            return mean < target
+
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=max(budget - model.num_timesteps, 1), callback=StopAtTarget(),
+                reset_num_timesteps=False, progress_bar=False)
+    seconds = time.perf_counter() - t0
+    returns = evaluate(model, env_id, agent, 20, seed=20_000)
+    card = PolicyCard(env_id=fam.env_id, which=str(which), agent=agent, algo=preset.algo,
+                      steps=int(model.num_timesteps), seed=seed, target=target,
+                      train_seconds=round(seconds, 1), eval_episodes=20,
+                      return_mean=float(returns.mean()), return_std=float(returns.std()),
+                      init=str(init) if init else None,
+                      hyperparameters={k: v for k, v in preset.kwargs.items()})
+    tmp = out.with_name(out.stem + ".tmp.zip")
+    model.save(tmp)
+    os.replace(tmp, out)
+    tmp_card = out.with_suffix(".json.tmp")
+    tmp_card.write_text(json.dumps(asdict(card), indent=2, default=str) + "\n")
+    os.replace(tmp_card, out.with_suffix(".json"))
+    for f in (ckpt, ckpt.with_suffix(".buffer.pkl")):
+        f.unlink(missing_ok=True)
+    return card
+
+
+class BehaviourPolicy:
+    """Acts for one unit of a dataset: ``policy(obs, rng) -> action``."""
+
+    def __init__(self, env_id: str, name: str, agent: Mapping[str, float],
+                 models: dict[int, Any] | None = None):
+        if name not in POLICY_NAMES:
+            raise ValueError(f"policy must be one of {', '.join(POLICY_NAMES)}, got {name!r}")
+        fam = family(env_id)
+        self.name, self.epsilon = name, _EPSILON[name]
+        self.action_space = gym.make(env_id).action_space
+        self.source: int | None = None
+        self.model = None
+        if name != "random":
+            self.source = fam.nearest(agent, fam.policy_training_agents)
+            models = {} if models is None else models
+            if self.source not in models:
+                models[self.source] = load_policy(env_id, self.source)
+            self.model = models[self.source]
+
+    def __call__(self, obs: np.ndarray, rng: np.random.Generator) -> Any:
+        if self.model is None or rng.random() < self.epsilon:
+            return _uniform_action(self.action_space, rng)
+        action, _ = self.model.predict(obs, deterministic=True)
+        return action
+
+
+def _uniform_action(space: gym.Space, rng: np.random.Generator) -> Any:
+    if isinstance(space, gym.spaces.Discrete):
+        return np.int64(rng.integers(space.n))
+    return rng.uniform(space.low, space.high).astype(space.dtype)
+
+
+PolicyFn = Callable[[np.ndarray, np.random.Generator], Any]
