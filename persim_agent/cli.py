@@ -51,6 +51,88 @@ def _cmd_policies_list(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_data_build(args: argparse.Namespace) -> int:
+    from persim_gym import datasets
+
+    fam = persim_gym.family(args.env)
+    agents = datasets.read_agents_file(args.agents_file, fam) if args.agents_file else args.agents
+    ds = datasets.build(fam.env_id, args.policy, agents, seed=args.seed,
+                        dataset_id=args.dataset_id, force=args.force)
+    print(f"wrote {ds.spec.dataset_id}: {ds.total_episodes} episodes, {ds.total_steps} steps")
+    return 0
+
+
+def _cmd_data_list(args: argparse.Namespace) -> int:
+    import minari
+
+    rows = [[k, m.get("total_episodes"), m.get("total_steps"), m.get("persim", {}).get("policy"),
+             m.get("persim", {}).get("seed")]
+            for k, m in sorted(minari.list_local_datasets().items()) if "persim" in m]
+    print(format_table(["dataset", "episodes", "steps", "policy", "seed"], rows))
+    return 0
+
+
+def _cmd_data_info(args: argparse.Namespace) -> int:
+    from persim_gym import datasets
+
+    st = datasets.statistics(args.dataset_id)
+    print(format_table(["field", "value"], [[k, v] for k, v in st.items()]))
+    return 0
+
+
+def _cmd_data_card(args: argparse.Namespace) -> int:
+    from persim_gym import cards
+
+    for dataset_id in args.dataset_id:
+        print(f"wrote {cards.write_card(dataset_id)}")
+    print(f"wrote {cards.write_index()}")
+    return 0
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from persim_agent.api import train
+
+    sim = train(args.dataset, args.out, model=args.model, rank=args.rank, epochs=args.epochs,
+                ensemble=args.ensemble, batch_size=args.batch_size, seed=args.seed,
+                device=args.device, patience=args.patience, select_rank=args.select_rank)
+    h = sim.history
+    print(f"wrote {args.out}: {sim.kind} simulator of {sim.env_id}, {len(sim.units)} units, "
+          f"rank {sim.preset.rank}, {sim.members} members, {len(h.val_loss)} epochs in "
+          f"{h.seconds:.0f} s, validation MSE (normalised) {h.val_loss[h.best_epoch]:.4g}")
+    return 0
+
+
+def _cmd_eval_predict(args: argparse.Namespace) -> int:
+    import json
+
+    from persim_agent import evaluation
+    from persim_agent.simulator import PersonalizedSimulator
+
+    sim = PersonalizedSimulator.load(args.model, device=args.device)
+    units = [int(u) for u in args.units.split(",")] if args.units else None
+    res = evaluation.evaluate_prediction(sim, units, episodes=args.episodes, horizon=args.horizon,
+                                         seed=args.seed)
+    policy = evaluation.dataset_policy_of(sim)
+    rows = []
+    for r in res:
+        ref = evaluation.paper_prediction(sim.env_id, policy, r.params)
+        rows.append([r.unit, ", ".join(f"{k}={v:g}" for k, v in r.params.items()), f"{r.rmse:.4f}",
+                     f"{r.r2_median:.3f}", f"{ref['rmse']:.3f}" if ref else "-",
+                     f"{ref['r2']:.3f}" if ref else "-"])
+    print(f"{sim.env_id}, {sim.kind} model {args.model}, {args.episodes} episodes x {args.horizon} steps")
+    print(format_table(["unit", "params", "RMSE", "median R2", "paper RMSE", "paper R2"], rows))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"env_id": sim.env_id, "model": str(args.model), "kind": sim.kind,
+                       "dataset_id": sim.dataset_id, "episodes": args.episodes,
+                       "horizon": args.horizon,
+                       "units": [{"unit": r.unit, "params": r.params, "rmse": r.rmse,
+                                  "r2_median": r.r2_median} for r in res]}, f, indent=2)
+    if args.plot and len(res) >= 1:
+        print(f"wrote {evaluation.plot_predictions(res[:2], sim.env_id, args.plot)}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="persim", description=__doc__)
     parser.add_argument("--version", action="version", version=f"persim {persim_gym.__version__}")
@@ -70,14 +152,67 @@ def build_parser() -> argparse.ArgumentParser:
     train.set_defaults(func=_cmd_policies_train)
     lst = pol.add_parser("list", help="the trained policies and their cards")
     lst.set_defaults(func=_cmd_policies_list)
+
+    data = sub.add_parser("data", help="the offline datasets (Minari)").add_subparsers(
+        dest="data_command", required=True)
+    b = data.add_parser("build", help="collect one trajectory per agent into a Minari dataset")
+    b.add_argument("--env", required=True, help="environment id, e.g. HeteroCartPole-v0")
+    b.add_argument("--policy", required=True, help="random, pure, pure-eps20 or pure-eps40")
+    b.add_argument("--agents", type=int, default=500,
+                   help="number of units; units 0-4 are the test agents (default 500)")
+    b.add_argument("--agents-file", help="JSON list of parameter dicts: the whole population")
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--dataset-id", help="default persim/<env>/<policy>-v0")
+    b.add_argument("--force", action="store_true", help="replace an existing dataset")
+    b.set_defaults(func=_cmd_data_build)
+    data.add_parser("list", help="local persim datasets").set_defaults(func=_cmd_data_list)
+    i = data.add_parser("info", help="units, episodes, transitions, return/length statistics")
+    i.add_argument("dataset_id")
+    i.set_defaults(func=_cmd_data_info)
+    c = data.add_parser("card", help="write datasets/cards/<id>.md and refresh datasets/README.md")
+    c.add_argument("dataset_id", nargs="+")
+    c.set_defaults(func=_cmd_data_card)
+
+    t = sub.add_parser("train", help="train a personalized simulator (ensemble) on a dataset")
+    t.add_argument("--dataset", required=True, help="Minari dataset id, e.g. persim/cartpole/random-v0")
+    t.add_argument("--out", required=True, help="output directory (simulator.pt is written there)")
+    t.add_argument("--model", choices=["persim", "pooled"], default="persim",
+                   help="persim: tensor model with agent factors; pooled: same networks, no agent factor")
+    t.add_argument("--rank", type=int, help="tensor rank r (default: the env preset's)")
+    t.add_argument("--epochs", type=int, help="epochs (default: the preset's, 300)")
+    t.add_argument("--ensemble", type=int, help="members M (default 5)")
+    t.add_argument("--batch-size", type=int, help="batch size (default: the preset's)")
+    t.add_argument("--patience", type=int, help="early stopping after this many epochs without "
+                   "validation improvement (default: off)")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--device", default="cpu", help="cpu or cuda")
+    t.add_argument("--select-rank", action="store_true",
+                   help="choose r by validation error over {3, 5, 10, 15, 20, 30}")
+    t.set_defaults(func=_cmd_train)
+
+    ev = sub.add_parser("eval", help="evaluate a simulator").add_subparsers(
+        dest="eval_command", required=True)
+    pr = ev.add_parser("predict", help="long-horizon prediction error (appendix F.1)")
+    pr.add_argument("--model", required=True, help="directory written by persim train")
+    pr.add_argument("--units", help="comma-separated unit ids (default: 0,1,2,3,4, the test agents)")
+    pr.add_argument("--episodes", type=int, default=200)
+    pr.add_argument("--horizon", type=int, default=50)
+    pr.add_argument("--seed", type=int, default=0)
+    pr.add_argument("--device", default="cpu")
+    pr.add_argument("--json", help="write the results to this JSON file")
+    pr.add_argument("--plot", help="PNG of predicted vs true trajectories for the first two units "
+                    "(default: <model>/prediction.png)")
+    pr.set_defaults(func=_cmd_eval_predict)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if getattr(args, "eval_command", None) == "predict" and args.plot is None:
+        args.plot = f"{args.model}/prediction.png"
     try:
         return int(args.func(args) or 0)
-    except (ValueError, TypeError, FileNotFoundError, FileExistsError) as e:
+    except (ValueError, TypeError, FileNotFoundError, FileExistsError, FloatingPointError) as e:
         print(f"persim: error: {e}", file=sys.stderr)
         return 2
 

@@ -35,6 +35,7 @@ from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 
 from persim_gym.envs._classic import HeteroClassicMixin, HeteroClassicVectorEnv, check_discrete_action
 from persim_gym.family import Family, array_namespace, register_family
+from persim_gym import paper
 from persim_gym.params import Param
 
 GRAVITY = 9.8
@@ -63,12 +64,8 @@ FAMILY = register_family(Family(
     ),
     reward=reward,
     terminated=terminated,
-    test_agents=({"force": 2.0, "length": 0.5}, {"force": 10.0, "length": 0.5},
-                 {"force": 18.0, "length": 0.5}, {"force": 10.0, "length": 0.85},
-                 {"force": 10.0, "length": 0.15}),
-    policy_training_agents=({"force": 6.0, "length": 0.5}, {"force": 14.0, "length": 0.5},
-                            {"force": 10.0, "length": 0.5}, {"force": 10.0, "length": 0.675},
-                            {"force": 10.0, "length": 0.325}),
+    test_agents=paper.agents("HeteroCartPole-v0", "test_agents"),
+    policy_training_agents=paper.agents("HeteroCartPole-v0", "policy_training_agents"),
     max_episode_steps=200,
 ))
 

@@ -35,6 +35,7 @@ from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
 from gymnasium.spaces import Box
 
 from persim_gym.family import Family, array_namespace, register_family
+from persim_gym import paper
 from persim_gym.params import Param
 
 CTRL_COST_WEIGHT = 0.1
@@ -59,13 +60,8 @@ FAMILY = register_family(Family(
     ),
     reward=reward,
     terminated=terminated,
-    test_agents=({"mass_scale": 0.3, "damping_scale": 1.7}, {"mass_scale": 1.7, "damping_scale": 0.3},
-                 {"mass_scale": 0.3, "damping_scale": 0.3}, {"mass_scale": 1.7, "damping_scale": 1.7},
-                 {"mass_scale": 1.0, "damping_scale": 1.0}),
-    policy_training_agents=({"mass_scale": 0.6, "damping_scale": 1.4},
-                            {"mass_scale": 1.4, "damping_scale": 0.6},
-                            {"mass_scale": 0.6, "damping_scale": 0.6},
-                            {"mass_scale": 1.4, "damping_scale": 1.4}),
+    test_agents=paper.agents("HeteroHalfCheetah-v0", "test_agents"),
+    policy_training_agents=paper.agents("HeteroHalfCheetah-v0", "policy_training_agents"),
     max_episode_steps=1000,
 ))
 

@@ -35,6 +35,7 @@ from gymnasium.envs.classic_control.mountain_car import MountainCarEnv
 
 from persim_gym.envs._classic import HeteroClassicMixin, HeteroClassicVectorEnv, check_discrete_action
 from persim_gym.family import Family, array_namespace, register_family
+from persim_gym import paper
 from persim_gym.params import Param
 
 FORCE = 0.001
@@ -57,8 +58,8 @@ FAMILY = register_family(Family(
     params=(Param("gravity", 0.0025, 0.0001, 0.0035, 0.0, 0.1, "pull of the hills on the car"),),
     reward=reward,
     terminated=terminated,
-    test_agents=tuple({"gravity": g} for g in (0.0001, 0.0005, 0.001, 0.0025, 0.0035)),
-    policy_training_agents=tuple({"gravity": g} for g in (0.0003, 0.00075, 0.00175, 0.0025, 0.003)),
+    test_agents=paper.agents("HeteroMountainCar-v0", "test_agents"),
+    policy_training_agents=paper.agents("HeteroMountainCar-v0", "policy_training_agents"),
     max_episode_steps=500,
 ))
 

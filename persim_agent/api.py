@@ -1,0 +1,54 @@
+"""One-call Python faces of the CLI's pipeline steps."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+from tqdm.auto import tqdm
+
+from persim_agent.presets import RANK_CHOICES, preset
+from persim_agent.simulator import PersonalizedSimulator
+from persim_agent.training import train_ensemble
+from persim_gym.datasets import Transitions, load_transitions
+
+
+def fit(data: Transitions, kind: str = "persim", seed: int = 0, device: str = "cpu",
+        progress: bool = True, dataset_id: str | None = None, **overrides) -> PersonalizedSimulator:
+    """Train a simulator on loaded transitions; ``overrides`` change preset fields."""
+    if kind not in ("persim", "pooled"):
+        raise ValueError(f"model must be 'persim' or 'pooled', got {kind!r}")
+    space = gym.make(data.env_id).action_space
+    num_actions = int(space.n) if isinstance(space, gym.spaces.Discrete) else None
+    p = preset(data.env_id, **overrides)
+    model, norm, hist = train_ensemble(data, p, pooled=kind == "pooled", seed=seed,
+                                       num_actions=num_actions, device=device, progress=progress)
+    return PersonalizedSimulator(data.env_id, model, norm, data.units, p, kind, dataset_id, hist,
+                                 device)
+
+
+def select_rank(data: Transitions, kind: str = "persim", seed: int = 0, device: str = "cpu",
+                ranks: tuple[int, ...] = RANK_CHOICES, **overrides) -> tuple[int, dict[int, float]]:
+    """The rank with the lowest validation error (mean over members at the best epoch)."""
+    scores = {}
+    for r in tqdm(ranks, desc="select rank", unit="rank"):
+        sim = fit(data, kind, seed, device, progress=False, **{**overrides, "rank": r})
+        scores[r] = float(np.min(sim.history.val_loss))
+    return min(scores, key=scores.get), scores
+
+
+def train(dataset_id: str, out: str | Path, model: str = "persim", seed: int = 0,
+          device: str = "cpu", select_rank_: bool = False, progress: bool = True,
+          **overrides) -> PersonalizedSimulator:
+    """``persim train``: load the dataset, (optionally choose the rank,) train, save to ``out``."""
+    select = overrides.pop("select_rank", select_rank_)
+    data = load_transitions(dataset_id)
+    if select:
+        rank, scores = select_rank(data, model, seed, device, **overrides)
+        print("validation MSE by rank: " + ", ".join(f"r={r}: {v:.4g}" for r, v in scores.items())
+              + f" -> rank {rank}")
+        overrides["rank"] = rank
+    sim = fit(data, model, seed, device, progress, dataset_id, **overrides)
+    sim.save(out)
+    return sim

@@ -1,0 +1,153 @@
+"""Long-horizon prediction (appendix F.1): roll the simulator 50 steps open loop from a state the
+real agent reached after 10 steps of the unseen test policy, given the true actions, and compare
+the ensemble mean with the real trajectory."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from tqdm.auto import tqdm
+
+from persim_agent.simulator import PersonalizedSimulator
+from persim_gym import paper
+from persim_gym.policies import SHORT_NAMES, load_policy
+
+
+@dataclass
+class UnitPrediction:
+    unit: int
+    params: dict[str, float]
+    rmse: float           # mean over episodes of the per-episode RMSE
+    r2_median: float      # median over episodes of the variance-weighted R^2
+    episodes: int
+    true: np.ndarray      # (episodes, horizon, D), NaN after an early termination
+    pred: np.ndarray      # (episodes, horizon, D) ensemble mean
+
+
+def collect_test_trajectories(env_id: str, params: dict[str, float], episodes: int, warmup: int,
+                              horizon: int, seed: int, policy: Any = None
+                              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Real trajectories of the test policy: start states (E, D), actions (E, H, ...) and true
+    states (E, H, D) padded with NaN once the episode terminated. Episodes that end during the
+    warm-up are replaced by further seeds."""
+    policy = policy or load_policy(env_id, "test")
+    env = gym.make(env_id, **params)
+    starts, acts, trues = [], [], []
+    ep = 0
+    while len(starts) < episodes:
+        obs, _ = env.reset(seed=seed + ep)
+        ep += 1
+        ok = True
+        for _ in range(warmup):
+            obs, _, term, trunc, _ = env.step(policy.predict(obs, deterministic=True)[0])
+            if term or trunc:
+                ok = False
+                break
+        if not ok:
+            continue
+        start = obs
+        a_seq, s_seq = [], []
+        done = False
+        for _ in range(horizon):
+            a = policy.predict(obs, deterministic=True)[0] if not done else a_seq[-1]
+            a_seq.append(a)
+            if done:
+                s_seq.append(np.full_like(start, np.nan, dtype=np.float64))
+                continue
+            obs, _, term, trunc, _ = env.step(a)
+            s_seq.append(np.asarray(obs, dtype=np.float64))
+            done = term or trunc
+        starts.append(start)
+        acts.append(np.array(a_seq))
+        trues.append(np.array(s_seq))
+    return np.array(starts), np.array(acts), np.array(trues)
+
+
+def rmse_and_r2(true: np.ndarray, pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-episode RMSE (pooled over dims and steps) and variance-weighted R^2 (time points as
+    samples), ignoring NaN-padded steps. Shapes (E, H, D) -> (E,), (E,)."""
+    valid = ~np.isnan(true).any(-1)                       # (E, H)
+    err = np.where(valid[..., None], pred - true, 0.0) ** 2
+    n = valid.sum(1)
+    rmse = np.sqrt(err.sum((1, 2)) / np.maximum(n * true.shape[-1], 1))
+    mean = np.nansum(np.where(valid[..., None], true, 0.0), 1) / np.maximum(n, 1)[:, None]
+    tot = (np.where(valid[..., None], true - mean[:, None], 0.0) ** 2).sum((1, 2))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r2 = np.where((tot > 0) & (n > 1), 1.0 - err.sum((1, 2)) / tot, np.nan)
+    return rmse, r2
+
+
+def evaluate_prediction(sim: PersonalizedSimulator, units: Sequence[int] | None = None,
+                        episodes: int = 200, horizon: int = 50, warmup: int = 10, seed: int = 0,
+                        progress: bool = True) -> list[UnitPrediction]:
+    """The F.1 protocol for each unit (default: units 0-4, the test agents)."""
+    units = list(range(5)) if units is None else list(units)
+    policy = load_policy(sim.env_id, "test")
+    out = []
+    for u in tqdm(units, desc="predict", unit="unit", disable=not progress):
+        sim._units([u], 1)  # clear error for an unknown unit before any work
+        params = sim.units[u]
+        starts, acts, true = collect_test_trajectories(sim.env_id, params, episodes, warmup,
+                                                       horizon, seed + 100_000 * u, policy)
+        if sim.num_actions is not None:
+            acts = acts.astype(np.int64)
+        pred = sim.rollout(np.full(len(starts), u), starts, acts)[:, :, 1:].mean(0)
+        rmse, r2 = rmse_and_r2(true, pred)
+        out.append(UnitPrediction(u, params, float(np.nanmean(rmse)), float(np.nanmedian(r2)),
+                                  len(starts), true, pred))
+    return out
+
+
+def paper_prediction(env_id: str, dataset_policy: str | None, params: dict[str, float]
+                     ) -> dict[str, float] | None:
+    """The paper's PerSim RMSE / R^2 (Tables 6-8) when ``params`` is a published test agent."""
+    if dataset_policy is None:
+        return None
+    test = paper.tables()["test_agents"][env_id]
+    for i, agent in enumerate(test):
+        if all(abs(params.get(k, np.nan) - v) < 1e-12 for k, v in agent.items()):
+            cell = paper.tables()["prediction"][env_id].get(dataset_policy, {}).get("PerSim")
+            return cell[i] if cell else None
+    return None
+
+
+def plot_predictions(results: Sequence[UnitPrediction], env_id: str, file: str | Path,
+                     episode: int = 0, max_dims: int = 6, title: str = "") -> Path:
+    """Figure-4-style picture: predicted vs true state per dimension for each unit given."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    d = min(results[0].true.shape[-1], max_dims)
+    fig, axes = plt.subplots(len(results), d, figsize=(2.6 * d, 2.2 * len(results)), squeeze=False)
+    for row, res in zip(axes, results):
+        for j, ax in enumerate(row):
+            ax.plot(res.true[episode, :, j], color="black", label="true")
+            ax.plot(res.pred[episode, :, j], color="tab:red", ls="--", label="PerSim")
+            ax.set_title(f"unit {res.unit} · dim {j}", fontsize=8)
+            ax.tick_params(labelsize=7)
+        row[0].set_ylabel(", ".join(f"{k}={v:g}" for k, v in res.params.items()), fontsize=7)
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(title or f"{env_id}: 50-step open-loop prediction vs truth", fontsize=9)
+    fig.supxlabel("steps after the start state", fontsize=8)
+    fig.tight_layout()
+    file = Path(file)
+    file.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(file, dpi=110)
+    plt.close(fig)
+    return file
+
+
+def dataset_policy_of(sim: PersonalizedSimulator) -> str | None:
+    """``random``/``pure``/... when the simulator was trained on a default-named persim dataset."""
+    ds = sim.dataset_id or ""
+    short = SHORT_NAMES.get(sim.env_id)
+    if ds.startswith(f"persim/{short}/") and ds.endswith("-v0"):
+        return ds[len(f"persim/{short}/"):-3]
+    return None

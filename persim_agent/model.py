@@ -1,0 +1,97 @@
+"""The tensor dynamics model: an ensemble of M low-rank models stacked along a member dimension.
+
+For unit n, state s and action a, member m predicts the normalised state change
+
+    delta[d] = sum_r u[n, r] * w[a, r] * v[s, d, r]
+
+with the agent factor u = g_u(n) (an embedding plus a bias), the state factor v = g_v(s) (an MLP
+with D*r outputs) and the action factor w = g_w(a) (a linear layer on the one-hot action, or an
+MLP for continuous actions). The pooled baseline drops the agent factor (u = 1): the same
+networks, one model for all units. Every layer holds all members' weights as one tensor, so a
+forward pass is a handful of batched matmuls whatever M is.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+
+class EnsembleLinear(nn.Module):
+    """``M`` independent linear layers applied as one batched matmul: (M, B, i) -> (M, B, o)."""
+
+    def __init__(self, members: int, in_features: int, out_features: int, generator: torch.Generator):
+        super().__init__()
+        bound = 1.0 / math.sqrt(in_features)  # nn.Linear's default (Kaiming-uniform, a=sqrt(5))
+        self.weight = nn.Parameter(torch.empty(members, in_features, out_features).uniform_(
+            -bound, bound, generator=generator))
+        self.bias = nn.Parameter(torch.empty(members, 1, out_features).uniform_(
+            -bound, bound, generator=generator))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class EnsembleMLP(nn.Module):
+    def __init__(self, members: int, sizes: Sequence[int], generator: torch.Generator):
+        super().__init__()
+        self.layers = nn.ModuleList(EnsembleLinear(members, a, b, generator)
+                                    for a, b in zip(sizes[:-1], sizes[1:]))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for i, layer in enumerate(self.layers):
+            x = layer(x)
+            if i < len(self.layers) - 1:
+                x = torch.relu(x)
+        return x
+
+
+class TensorDynamicsModel(nn.Module):
+    """Ensemble of ``members`` tensor models over ``num_units`` agents.
+
+    ``forward(unit, state, action)`` takes normalised states of shape (M, B, D) (each member its
+    own batch, or the same one repeated), unit ids (M, B) and actions (M, B) for discrete or
+    (M, B, A) for continuous spaces, and returns normalised deltas (M, B, D).
+    """
+
+    def __init__(self, num_units: int, state_dim: int, rank: int, state_hidden: Sequence[int],
+                 num_actions: int | None = None, action_dim: int | None = None,
+                 action_hidden: Sequence[int] = (), members: int = 5, pooled: bool = False,
+                 seed: int = 0):
+        super().__init__()
+        if (num_actions is None) == (action_dim is None):
+            raise ValueError("give exactly one of num_actions (discrete) or action_dim (continuous)")
+        g = torch.Generator().manual_seed(seed)
+        self.num_units, self.state_dim, self.rank, self.members = num_units, state_dim, rank, members
+        self.pooled, self.discrete = pooled, num_actions is not None
+        self.g_v = EnsembleMLP(members, [state_dim, *state_hidden, state_dim * rank], g)
+        if self.discrete:
+            self.action_table = nn.Parameter(torch.randn(members, num_actions, rank, generator=g))
+        else:
+            self.g_w = EnsembleMLP(members, [action_dim, *action_hidden, rank], g)
+        if not pooled:
+            # starts near the pooled model (u ~ 1) and lets each unit move away from it
+            self.unit_table = nn.Parameter(0.1 * torch.randn(members, num_units, rank, generator=g))
+            self.unit_bias = nn.Parameter(torch.ones(members, 1, rank))
+
+    def agent_factor(self, unit: torch.Tensor) -> torch.Tensor:
+        """u for unit ids of shape (M, B) -> (M, B, r)."""
+        idx = unit.unsqueeze(-1).expand(*unit.shape, self.rank)
+        return torch.gather(self.unit_table, 1, idx) + self.unit_bias
+
+    def action_factor(self, action: torch.Tensor) -> torch.Tensor:
+        if self.discrete:
+            idx = action.long().unsqueeze(-1).expand(*action.shape, self.rank)
+            return torch.gather(self.action_table, 1, idx)
+        return self.g_w(action)
+
+    def forward(self, unit: torch.Tensor, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        m, b, d = state.shape
+        v = self.g_v(state).view(m, b, d, self.rank)
+        uw = self.action_factor(action)
+        if not self.pooled:
+            uw = uw * self.agent_factor(unit)
+        return torch.einsum("mbdr,mbr->mbd", v, uw)

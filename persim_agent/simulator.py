@@ -1,0 +1,194 @@
+"""``PersonalizedSimulator``: a trained ensemble with its normalisation, unit table and env id;
+one-step prediction and open-loop rollouts for any units, and checked, atomic checkpoints."""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import persim_gym
+from persim_agent.model import TensorDynamicsModel
+from persim_agent.presets import ModelPreset
+from persim_agent.training import Normaliser, TrainingHistory
+
+FORMAT_VERSION = 1
+CHECKPOINT_NAME = "simulator.pt"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, truncated, corrupt or of another format, env or shape."""
+
+
+class PersonalizedSimulator:
+    """One simulator per unit of the training data, all in one ensemble.
+
+    ``units`` is the unit table (parameter dict per unit id), ``kind`` ``"persim"`` or
+    ``"pooled"``. Arrays in and out are raw (unnormalised) numpy; batched work runs on ``device``.
+    """
+
+    def __init__(self, env_id: str, model: TensorDynamicsModel, normaliser: Normaliser,
+                 units: list[dict[str, float]], preset: ModelPreset, kind: str = "persim",
+                 dataset_id: str | None = None, history: TrainingHistory | None = None,
+                 device: str = "cpu"):
+        self.env_id = persim_gym.family(env_id).env_id
+        self.model, self.normaliser, self.units = model, normaliser, units
+        self.preset, self.kind, self.dataset_id = preset, kind, dataset_id
+        self.history = history or TrainingHistory()
+        space = gym.make(self.env_id).action_space
+        self.num_actions = int(space.n) if isinstance(space, gym.spaces.Discrete) else None
+        self.action_shape = space.shape
+        self.state_dim = model.state_dim
+        self.to(device)
+
+    # ------------------------------------------------------------------ device
+    def to(self, device: str) -> "PersonalizedSimulator":
+        if str(device).startswith("cuda") and not torch.cuda.is_available():
+            raise ValueError(f"device {device!r} asked for but CUDA is not available here; use 'cpu'")
+        self.device = torch.device(device)
+        self.model.to(self.device)
+        self._mean, self._std, self._dstd = self.normaliser.tensors(self.device)
+        return self
+
+    @property
+    def members(self) -> int:
+        return self.model.members
+
+    # ------------------------------------------------------------------ checks
+    def _units(self, units: Any, n: int) -> torch.Tensor:
+        u = np.broadcast_to(np.asarray(units), (n,)) if np.ndim(units) == 0 else np.asarray(units)
+        if u.shape != (n,) or u.dtype.kind not in "iu":
+            raise ValueError(f"units must be an integer or {n} integers, got shape {u.shape}")
+        if (u < 0).any() or (u >= len(self.units)).any():
+            bad = u[(u < 0) | (u >= len(self.units))][0]
+            raise ValueError(f"unknown unit {int(bad)}: this simulator has units 0..{len(self.units) - 1}")
+        return torch.as_tensor(u, dtype=torch.long, device=self.device)
+
+    def _states(self, obs: Any) -> torch.Tensor:
+        s = torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=self.device)
+        if s.ndim != 2 or s.shape[1] != self.state_dim:
+            raise ValueError(f"obs must have shape (batch, {self.state_dim}), got {tuple(s.shape)}")
+        return s
+
+    def _actions(self, actions: Any, lead: tuple[int, ...]) -> torch.Tensor:
+        a = np.asarray(actions)
+        want = lead + tuple(self.action_shape)
+        if a.shape != want:
+            raise ValueError(f"actions must have shape {want}, got {a.shape}")
+        if self.num_actions is not None:
+            if a.dtype.kind not in "iu" or (a < 0).any() or (a >= self.num_actions).any():
+                raise ValueError(f"actions must be integers in 0..{self.num_actions - 1}")
+            return torch.as_tensor(a, dtype=torch.long, device=self.device)
+        return torch.as_tensor(a, dtype=torch.float32, device=self.device)
+
+    # ------------------------------------------------------------------ prediction
+    def step_tensor(self, unit: torch.Tensor, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Raw next states (M, B, D) from raw states (M, B, D): the hot path of planners."""
+        delta = self.model(unit, (state - self._mean) / self._std, action)
+        return state + delta * self._dstd
+
+    @torch.no_grad()
+    def predict(self, units: Any, obs: Any, actions: Any) -> np.ndarray:
+        """One step for each member: next states of shape (M, B, D)."""
+        s = self._states(obs)
+        b = s.shape[0]
+        u, a = self._units(units, b), self._actions(actions, (b,))
+        m = self.members
+        rep = lambda t: t.unsqueeze(0).expand(m, *t.shape)  # noqa: E731
+        return self.step_tensor(rep(u), rep(s), rep(a)).cpu().numpy()
+
+    @torch.no_grad()
+    def rollout(self, units: Any, obs0: Any, actions: Any) -> np.ndarray:
+        """Open-loop rollouts: every member feeds back its own predictions.
+
+        ``obs0`` (B, D), ``actions`` (B, H, ...) -> states (M, B, H + 1, D), including ``obs0``.
+        """
+        s = self._states(obs0)
+        b = s.shape[0]
+        a_np = np.asarray(actions)
+        if a_np.ndim < 2 or a_np.shape[0] != b:
+            raise ValueError(f"actions must have shape ({b}, horizon{', ' + str(self.action_shape[0]) if self.action_shape else ''}), got {a_np.shape}")
+        h = a_np.shape[1]
+        u, a = self._units(units, b), self._actions(a_np, (b, h))
+        m = self.members
+        state = s.unsqueeze(0).expand(m, b, self.state_dim).contiguous()
+        uu = u.unsqueeze(0).expand(m, b)
+        out = [state]
+        for t in range(h):
+            state = self.step_tensor(uu, state, a[:, t].unsqueeze(0).expand(m, *a[:, t].shape))
+            out.append(state)
+        return torch.stack(out, dim=2).cpu().numpy()
+
+    # ------------------------------------------------------------------ files
+    def save(self, path: str | Path) -> Path:
+        """Write ``path/simulator.pt`` (a directory is created) atomically; returns the file."""
+        path = Path(path)
+        file = path / CHECKPOINT_NAME if path.suffix != ".pt" else path
+        file.parent.mkdir(parents=True, exist_ok=True)
+        payload = {
+            "format_version": FORMAT_VERSION, "package_version": persim_gym.__version__,
+            "env_id": self.env_id, "kind": self.kind, "dataset_id": self.dataset_id,
+            "state_dim": self.state_dim, "action_shape": list(self.action_shape),
+            "num_actions": self.num_actions, "units": self.units,
+            "preset": dataclasses.asdict(self.preset),
+            "normaliser": {k: v.tolist() for k, v in dataclasses.asdict(self.normaliser).items()},
+            "history": dataclasses.asdict(self.history),
+            "state_dict": {k: v.cpu() for k, v in self.model.state_dict().items()},
+        }
+        tmp = file.with_name(file.name + ".tmp")
+        torch.save(payload, tmp)
+        os.replace(tmp, file)
+        (file.parent / "simulator.json").write_text(json.dumps(
+            {k: v for k, v in payload.items() if k not in ("state_dict", "history")}, indent=1))
+        return file
+
+    @classmethod
+    def load(cls, path: str | Path, device: str = "cpu", env_id: str | None = None
+             ) -> "PersonalizedSimulator":
+        """Load a checkpoint written by :meth:`save`; refuses a truncated, corrupt or mismatched one
+        with a one-line :class:`CheckpointError`. ``env_id`` (optional) must match the file's."""
+        path = Path(path)
+        file = path / CHECKPOINT_NAME if path.is_dir() else path
+        if not file.exists():
+            raise CheckpointError(f"no simulator checkpoint at {file} (train one with `persim train`)")
+        try:
+            payload = torch.load(io.BytesIO(file.read_bytes()), map_location="cpu", weights_only=True)
+        except Exception as e:  # torch raises several types for damaged files
+            raise CheckpointError(f"{file} is truncated or corrupt ({type(e).__name__}); "
+                                  f"retrain or restore it") from None
+        if not isinstance(payload, dict) or payload.get("format_version") != FORMAT_VERSION:
+            got = payload.get("format_version") if isinstance(payload, dict) else None
+            raise CheckpointError(f"{file} has format version {got!r}; this persim reads version "
+                                  f"{FORMAT_VERSION}")
+        if env_id is not None and persim_gym.family(env_id).env_id != payload["env_id"]:
+            raise CheckpointError(f"{file} is a simulator of {payload['env_id']}, not of {env_id}")
+        probe = gym.make(payload["env_id"])
+        if (probe.observation_space.shape[0] != payload["state_dim"]
+                or list(probe.action_space.shape) != payload["action_shape"]):
+            raise CheckpointError(f"{file}: shapes (state {payload['state_dim']}, action "
+                                  f"{payload['action_shape']}) do not match {payload['env_id']}")
+        p = payload["preset"]
+        preset = ModelPreset(**{**p, "state_hidden": tuple(p["state_hidden"]),
+                                "action_hidden": tuple(p["action_hidden"])})
+        model = TensorDynamicsModel(
+            num_units=len(payload["units"]), state_dim=payload["state_dim"], rank=preset.rank,
+            state_hidden=preset.state_hidden, num_actions=payload["num_actions"],
+            action_dim=None if payload["num_actions"] else payload["action_shape"][0],
+            action_hidden=preset.action_hidden, members=preset.ensemble,
+            pooled=payload["kind"] == "pooled")
+        try:
+            model.load_state_dict(payload["state_dict"])
+        except RuntimeError as e:
+            raise CheckpointError(f"{file}: weights do not match the recorded architecture "
+                                  f"({str(e).splitlines()[0]})") from None
+        model.eval()
+        norm = Normaliser(**{k: np.asarray(v) for k, v in payload["normaliser"].items()})
+        return cls(payload["env_id"], model, norm, payload["units"], preset, payload["kind"],
+                   payload["dataset_id"], TrainingHistory(**payload["history"]), device)

@@ -1,0 +1,154 @@
+"""Training the ensemble (Algorithm 1): all members in one batched model and one optimiser,
+each member with its own initialisation and its own shuffling of the training transitions."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from persim_agent.model import TensorDynamicsModel
+from persim_agent.presets import ModelPreset
+from persim_gym.datasets import Transitions
+
+
+class TrainingDiverged(FloatingPointError):
+    """A loss became NaN or infinite."""
+
+
+@dataclass
+class Normaliser:
+    """z-scores states (and continuous actions are left as they are); deltas are divided by their
+    standard deviation only, so that a low-rank delta stays low-rank."""
+
+    state_mean: np.ndarray
+    state_std: np.ndarray
+    delta_std: np.ndarray
+
+    @classmethod
+    def fit(cls, obs: np.ndarray, next_obs: np.ndarray) -> "Normaliser":
+        floor = lambda s: np.where(s > 1e-8, s, 1.0)  # noqa: E731
+        return cls(obs.mean(0), floor(obs.std(0)), floor((next_obs - obs).std(0)))
+
+    def tensors(self, device: torch.device | str) -> tuple[torch.Tensor, ...]:
+        return tuple(torch.as_tensor(x, dtype=torch.float32, device=device)
+                     for x in (self.state_mean, self.state_std, self.delta_std))
+
+
+@dataclass
+class TrainingHistory:
+    train_loss: list[float] = field(default_factory=list)
+    val_loss: list[float] = field(default_factory=list)       # mean over members
+    val_loss_members: list[list[float]] = field(default_factory=list)
+    best_epoch: int = 0
+    seconds: float = 0.0
+
+
+def split_indices(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """A random ``val_fraction`` of the transitions (drawn across all trajectories) for validation."""
+    perm = np.random.default_rng([seed, 7]).permutation(n)
+    n_val = max(1, int(round(val_fraction * n)))
+    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+
+
+def build_model(data: Transitions, preset: ModelPreset, pooled: bool, seed: int,
+                num_actions: int | None) -> TensorDynamicsModel:
+    return TensorDynamicsModel(
+        num_units=len(data.units), state_dim=data.obs.shape[1], rank=preset.rank,
+        state_hidden=preset.state_hidden, num_actions=num_actions,
+        action_dim=None if num_actions else data.action.shape[1],
+        action_hidden=preset.action_hidden, members=preset.ensemble, pooled=pooled, seed=seed)
+
+
+def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = False, seed: int = 0,
+                   num_actions: int | None = None, device: str = "cpu", progress: bool = True
+                   ) -> tuple[TensorDynamicsModel, Normaliser, TrainingHistory]:
+    """Fit ``preset.ensemble`` members on ``data`` (MSE on normalised deltas, Adam, lr halved every
+    ``preset.lr_halve_every`` epochs); 20 % of transitions held out and scored every epoch. With
+    ``preset.patience`` training stops when validation has not improved for that many epochs and
+    the best epoch's weights are kept."""
+    import time
+
+    t0 = time.perf_counter()
+    torch.manual_seed(seed)
+    dev = torch.device(device)
+    train_idx, val_idx = split_indices(len(data), preset.val_fraction, seed)
+    norm = Normaliser.fit(data.obs[train_idx], data.next_obs[train_idx])
+    mean, std, dstd = norm.tensors(dev)
+    obs = torch.as_tensor(data.obs, dtype=torch.float32, device=dev)
+    x_all = (obs - mean) / std
+    y_all = (torch.as_tensor(data.next_obs, dtype=torch.float32, device=dev) - obs) / dstd
+    a_all = torch.as_tensor(data.action, device=dev)
+    a_all = a_all.long() if num_actions else a_all.float()
+    u_all = torch.as_tensor(data.unit, dtype=torch.long, device=dev)
+
+    model = build_model(data, preset, pooled, seed, num_actions).to(dev)
+    opt = torch.optim.Adam(model.parameters(), lr=preset.lr, foreach=True)
+    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=preset.lr_halve_every, gamma=0.5)
+    m, bs = preset.ensemble, preset.batch_size
+    tr = torch.as_tensor(train_idx, device=dev)
+    va = torch.as_tensor(val_idx, device=dev)
+    n_batches = max(1, math.ceil(len(tr) / bs))
+    gen = torch.Generator(device="cpu").manual_seed(seed + 1)
+    hist = TrainingHistory()
+    best, best_state, since_best = math.inf, None, 0
+
+    bar = tqdm(range(preset.epochs), desc=f"train {'pooled' if pooled else 'persim'}",
+               unit="epoch", disable=not progress)
+    for epoch in bar:
+        model.train()
+        # each member its own permutation of the training transitions
+        order = torch.stack([torch.randperm(len(tr), generator=gen) for _ in range(m)]).to(dev)
+        total = 0.0
+        for b in range(n_batches):
+            idx = tr[order[:, b * bs:(b + 1) * bs]]  # (M, B)
+            pred = model(u_all[idx], x_all[idx], a_all[idx])
+            loss = (pred - y_all[idx]).pow(2).mean()
+            if not torch.isfinite(loss):
+                raise TrainingDiverged(
+                    f"training loss became {loss.item()} at epoch {epoch}, batch {b}; lower the "
+                    f"learning rate (lr={preset.lr:g}) or check the dataset for non-finite values")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += loss.item()
+        sched.step()
+        val = validation_loss(model, u_all[va], x_all[va], a_all[va], y_all[va])
+        if not np.isfinite(val).all():
+            raise TrainingDiverged(f"validation loss became non-finite at epoch {epoch}: {val}")
+        hist.train_loss.append(total / n_batches)
+        hist.val_loss.append(float(val.mean()))
+        hist.val_loss_members.append([float(v) for v in val])
+        bar.set_postfix(train=f"{hist.train_loss[-1]:.4g}", val=f"{hist.val_loss[-1]:.4g}")
+        if hist.val_loss[-1] < best:
+            best, hist.best_epoch, since_best = hist.val_loss[-1], epoch, 0
+            if preset.patience is not None:
+                best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        else:
+            since_best += 1
+            if preset.patience is not None and since_best >= preset.patience:
+                break
+    if best_state is not None:
+        model.load_state_dict(best_state)
+    model.eval()
+    hist.seconds = time.perf_counter() - t0
+    return model, norm, hist
+
+
+@torch.no_grad()
+def validation_loss(model: TensorDynamicsModel, unit: torch.Tensor, x: torch.Tensor,
+                    action: torch.Tensor, y: torch.Tensor, chunk: int = 65536) -> np.ndarray:
+    """Per-member MSE on normalised deltas of the held-out transitions."""
+    model.eval()
+    m = model.members
+    sums = torch.zeros(m, device=x.device)
+    for i in range(0, len(x), chunk):
+        sl = slice(i, i + chunk)
+        rep = lambda t: t[sl].unsqueeze(0).expand(m, *t[sl].shape)  # noqa: E731
+        pred = model(rep(unit), rep(x), rep(action))
+        sums += (pred - rep(y)).pow(2).mean(-1).sum(-1)
+    model.train()
+    return (sums / len(x)).cpu().numpy()

@@ -1,0 +1,75 @@
+"""Dataset cards: ``datasets/cards/<env>-<policy>.md`` (+ ``.json``) per dataset, and the summary
+table of ``datasets/README.md`` beside the appendix's Table 5."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from persim_gym import paper
+from persim_gym.datasets import statistics
+from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
+from persim_gym.tables import format_table
+
+DATASETS_DIR = Path(__file__).resolve().parents[1] / "datasets"
+
+
+def _write(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def write_card(dataset_id: str, out_dir: Path | None = None) -> Path:
+    """Write the card of a local dataset; returns the Markdown file's path."""
+    st = statistics(dataset_id)
+    out_dir = Path(out_dir or DATASETS_DIR / "cards")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stem = f"{SHORT_NAMES[st['env_id']]}-{st['policy']}" if dataset_id.startswith("persim/") \
+        else dataset_id.replace("/", "-")
+    _write(out_dir / f"{stem}.json", json.dumps(st, indent=2) + "\n")
+    ref = paper.tables()["dataset_stats"][st["env_id"]].get(st["policy"])
+    rows = [[k, v] for k, v in st.items() if k != "test_agent_returns"]
+    text = (f"# {dataset_id}\n\n"
+            f"{st['units']} agents of {st['env_id']} (units 0-4: the appendix's test agents, the "
+            f"rest uniform over the training ranges), one trajectory each, behaviour policy "
+            f"`{st['policy']}`.\n\nRebuild: `persim data build --env {st['env_id']} --policy "
+            f"{st['policy']} --agents {st['units']} --seed {st['seed']}`; the same `sha256` proves "
+            f"the same arrays.\n\n" + format_table(["field", "value"], rows) + "\n\n"
+            "Return of the five test agents (units 0-4):\n\n"
+            + format_table(["", "unit 0", "unit 1", "unit 2", "unit 3", "unit 4"],
+                           [["ours"] + st["test_agent_returns"]]
+                           + ([["paper (Table 5)"] + ref["test_agent_return"]] if ref else []))
+            + "\n")
+    _write(out_dir / f"{stem}.md", text)
+    return out_dir / f"{stem}.md"
+
+
+def write_index(out_dir: Path | None = None) -> Path:
+    """Regenerate the statistics table of ``datasets/README.md`` from the cards present."""
+    out_dir = Path(out_dir or DATASETS_DIR)
+    rows = []
+    for env_id, short in SHORT_NAMES.items():
+        for policy in POLICY_NAMES:
+            card = out_dir / "cards" / f"{short}-{policy}.json"
+            ref = paper.tables()["dataset_stats"][env_id][policy]
+            if not card.exists():
+                rows.append([f"persim/{short}/{policy}-v0", "not built", "", "", "",
+                             _fmt(ref["test_agent_return"]), ref["avg_return"], ref["avg_length"]])
+                continue
+            st = json.loads(card.read_text())
+            rows.append([st["dataset_id"], st["units"], _fmt(st["test_agent_returns"]),
+                         round(st["return_mean"], 2), round(st["length_mean"], 2),
+                         _fmt(ref["test_agent_return"]), ref["avg_return"], ref["avg_length"]])
+    table = format_table(["dataset", "units", "test-agent returns (ours)", "avg return (ours)",
+                          "avg length (ours)", "test-agent returns (paper)", "avg return (paper)",
+                          "avg length (paper)"], rows)
+    readme = out_dir / "README.md"
+    head = readme.read_text().split("<!-- stats -->")[0] if readme.exists() else "# Datasets\n\n"
+    _write(readme, head + "<!-- stats -->\n" + table + "\n")
+    return readme
+
+
+def _fmt(xs: list[float]) -> str:
+    return ", ".join(f"{x:g}" for x in xs)

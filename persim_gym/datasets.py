@@ -1,0 +1,261 @@
+"""The offline datasets: one trajectory per agent (unit), published as Minari datasets.
+
+``build(env_id, policy, agents=500, seed=0)`` writes ``persim/<env>/<policy>-v0`` (the CLI's
+``persim data build``); :func:`load_transitions` reads any of them back as flat arrays for
+training. Units 0-4 are the family's test agents, the rest drawn by its sampler (or given
+explicitly). Each episode records its unit id and parameters (episode metadata and per-step
+infos); the dataset metadata holds the unit table, the policy, the seed and the package version.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+import time
+import warnings
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import minari
+import numpy as np
+from minari.data_collector import EpisodeBuffer
+from minari.storage import get_dataset_path
+from tqdm.auto import tqdm
+
+import persim_gym
+from persim_gym.family import Family, family
+from persim_gym.policies import POLICY_NAMES, SHORT_NAMES, BehaviourPolicy
+
+
+def default_dataset_id(env_id: str, policy: str) -> str:
+    return f"persim/{SHORT_NAMES[family(env_id).env_id]}/{policy}-v0"
+
+
+def read_agents_file(path: str | Path, fam: Family) -> list[dict[str, float]]:
+    """A JSON list of parameter dicts (one per unit), each checked against the family."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"agents file {str(path)!r} does not exist") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"agents file {str(path)!r} is not valid JSON: {e}") from None
+    if not isinstance(data, list) or not data or not all(isinstance(a, dict) for a in data):
+        raise ValueError(f"agents file {str(path)!r} must hold a non-empty JSON list of parameter "
+                         f"dicts like {json.dumps(dict(fam.test_agents[0]))}")
+    agents = []
+    for i, a in enumerate(data):
+        try:
+            full = fam.validate(a)
+        except (TypeError, ValueError) as e:
+            raise type(e)(f"agents file {str(path)!r}, unit {i}: {e}") from None
+        agents.append({k: full[k] for k in fam.covariates} | {k: v for k, v in full.items()
+                                                              if k in a and k not in fam.covariates})
+    return agents
+
+
+@contextlib.contextmanager
+def _datasets_root(path: Path) -> Iterator[None]:
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(path)
+    try:
+        yield
+    finally:
+        if old is None:
+            del os.environ["MINARI_DATASETS_PATH"]
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = old
+
+
+def _collect(env_id: str, policy: str, agents: Sequence[Mapping[str, float]], seed: int,
+             progress: bool) -> list[EpisodeBuffer]:
+    env = gym.make(env_id)
+    models: dict[int, Any] = {}
+    buffers = []
+    for unit, agent in enumerate(tqdm(agents, desc=f"{env_id} {policy}", unit="unit",
+                                      disable=not progress)):
+        act = BehaviourPolicy(env_id, policy, agent, models)
+        rng = np.random.default_rng([seed, unit])
+        ep_seed = int(np.random.SeedSequence([seed, unit]).generate_state(1)[0])
+        obs, _ = env.reset(seed=ep_seed, options={"params": dict(agent)})
+        observations, actions, rewards, terms, truncs = [obs], [], [], [], []
+        while True:
+            a = act(obs, rng)
+            obs, r, term, trunc, _ = env.step(a)
+            observations.append(obs)
+            actions.append(a)
+            rewards.append(r)
+            terms.append(term)
+            truncs.append(trunc)
+            if term or trunc:
+                break
+        steps = len(rewards) + 1
+        infos = {"unit": np.full(steps, unit, dtype=np.int64)}
+        infos |= {k: np.full(steps, float(v)) for k, v in agent.items()}
+        buffers.append(EpisodeBuffer(
+            id=unit, seed=ep_seed, options={"params": {k: float(v) for k, v in agent.items()}},
+            observations=np.array(observations), actions=np.array(actions),
+            rewards=list(map(float, rewards)), terminations=list(map(bool, terms)),
+            truncations=list(map(bool, truncs)), infos=infos,
+        ))
+    return buffers
+
+
+def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] = 500, seed: int = 0,
+          dataset_id: str | None = None, force: bool = False, progress: bool = True
+          ) -> minari.MinariDataset:
+    """Collect one trajectory per unit with behaviour ``policy`` and publish a Minari dataset.
+
+    ``agents`` is a number of units (units 0-4 the test agents, the rest sampled with ``seed``) or
+    the explicit list of parameter dicts. The build is atomic: it is written under a temporary
+    root and moved into place only when complete, so a failure leaves nothing behind; an existing
+    id is refused unless ``force``.
+    """
+    fam = family(env_id)
+    if policy not in POLICY_NAMES:
+        raise ValueError(f"policy must be one of {', '.join(POLICY_NAMES)}, got {policy!r}")
+    if isinstance(agents, (int, np.integer)) and not isinstance(agents, bool):
+        units = fam.sample_agents(int(agents), seed)
+    elif isinstance(agents, Sequence) and agents and all(isinstance(a, Mapping) for a in agents):
+        units = [dict(a) for a in agents]
+        for a in units:
+            fam.validate(a)
+    else:
+        raise ValueError(f"agents must be a number of units or a non-empty list of parameter "
+                         f"dicts, got {agents!r}")
+    if not units:
+        raise ValueError("agents must be at least 1")
+    dataset_id = dataset_id or default_dataset_id(fam.env_id, policy)
+    try:
+        minari.dataset.minari_dataset.parse_dataset_id(dataset_id)
+    except ValueError:
+        raise ValueError(f"dataset_id must look like namespace/name-vN (e.g. persim/cartpole/"
+                         f"random-v0), got {dataset_id!r}") from None
+    final = get_dataset_path(dataset_id)
+    if final.exists() and not force:
+        raise FileExistsError(f"dataset {dataset_id!r} already exists at {final}; pass --force "
+                              f"(force=True) to replace it")
+    if policy != "random":  # fail before collecting if a policy file is missing
+        for src in {fam.nearest(a, fam.policy_training_agents) for a in units}:
+            BehaviourPolicy(fam.env_id, policy, fam.policy_training_agents[src])
+
+    root = get_dataset_path()
+    t0 = time.perf_counter()
+    buffers = _collect(fam.env_id, policy, units, seed, progress)
+    with tempfile.TemporaryDirectory(prefix=".persim-build-", dir=root) as tmp:
+        with _datasets_root(Path(tmp)), warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*(author_email|eval_env).*", category=UserWarning)
+            ds = minari.create_dataset_from_buffers(
+                dataset_id=dataset_id, buffer=buffers, env=gym.make(fam.env_id),
+                algorithm_name=f"persim behaviour policy {policy!r}",
+                author={"persim"}, code_permalink="persim_gym.datasets.build",
+                description=f"{fam.env_id}: one trajectory for each of {len(units)} agents with "
+                            f"their own physics, behaviour policy {policy!r}, seed {seed}.",
+                requirements=[f"persim=={persim_gym.__version__}"],
+            )
+            ds.storage.update_metadata({"persim": {
+                "env_id": fam.env_id, "policy": policy, "seed": seed,
+                "units": [{k: float(v) for k, v in a.items()} for a in units],
+                "package_version": persim_gym.__version__,
+                "build_seconds": round(time.perf_counter() - t0, 2),
+            }})
+            built = get_dataset_path(dataset_id)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        if final.exists():
+            trash = Path(tmp) / "replaced"
+            os.replace(final, trash)
+        os.replace(built, final)
+    return minari.load_dataset(dataset_id)
+
+
+@dataclass
+class Transitions:
+    """All transitions of a dataset as flat arrays (row i: one step of unit ``unit[i]``)."""
+
+    env_id: str
+    obs: np.ndarray
+    action: np.ndarray
+    next_obs: np.ndarray
+    reward: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    unit: np.ndarray
+    units: list[dict[str, float]]
+    episode_start: np.ndarray  # index of each unit's first transition
+
+    def __len__(self) -> int:
+        return len(self.reward)
+
+
+def load_dataset(dataset_id: str) -> minari.MinariDataset:
+    """``minari.load_dataset`` with a clear error for an unknown id."""
+    if not get_dataset_path(dataset_id).exists():
+        local = sorted(k for k in minari.list_local_datasets() if k.startswith("persim/"))
+        raise FileNotFoundError(f"no dataset {dataset_id!r} under {get_dataset_path()}; build it "
+                                f"with `persim data build` (local persim datasets: "
+                                f"{', '.join(local) or 'none'})")
+    return minari.load_dataset(dataset_id)
+
+
+def persim_metadata(ds: minari.MinariDataset) -> dict[str, Any]:
+    meta = ds.storage.metadata.get("persim")
+    if meta is None:
+        raise ValueError(f"dataset {ds.spec.dataset_id!r} was not built by persim (no unit table)")
+    return meta
+
+
+def load_transitions(dataset_id: str) -> Transitions:
+    """Read a persim dataset into flat arrays: per-episode reads, no per-step Python loop."""
+    ds = load_dataset(dataset_id)
+    meta = persim_metadata(ds)
+    episodes = list(ds.storage.get_episodes(range(ds.total_episodes)))
+    lengths = np.array([len(ep["rewards"]) for ep in episodes])
+    cat = lambda key, sl=slice(None): np.concatenate([np.asarray(ep[key])[sl] for ep in episodes])  # noqa: E731
+    return Transitions(
+        env_id=meta["env_id"],
+        obs=cat("observations", slice(None, -1)),
+        action=cat("actions"),
+        next_obs=cat("observations", slice(1, None)),
+        reward=cat("rewards"),
+        terminated=cat("terminations"),
+        truncated=cat("truncations"),
+        unit=np.repeat(np.array([int(ep["id"]) for ep in episodes]), lengths),
+        units=meta["units"],
+        episode_start=np.concatenate([[0], np.cumsum(lengths)[:-1]]),
+    )
+
+
+def statistics(dataset_id: str) -> dict[str, Any]:
+    """Units, episodes, transitions, return and length statistics, the test agents' returns,
+    and a content hash (SHA-256 over all arrays in episode order)."""
+    ds = load_dataset(dataset_id)
+    meta = persim_metadata(ds)
+    h = hashlib.sha256()
+    returns, lengths = [], []
+    for ep in ds.storage.get_episodes(range(ds.total_episodes)):
+        for key in ("observations", "actions", "rewards", "terminations", "truncations"):
+            h.update(np.ascontiguousarray(ep[key]).tobytes())
+        returns.append(float(np.sum(ep["rewards"])))
+        lengths.append(len(ep["rewards"]))
+    r, n = np.array(returns), np.array(lengths)
+    return {
+        "dataset_id": dataset_id, "env_id": meta["env_id"], "policy": meta["policy"],
+        "seed": meta["seed"], "package_version": meta["package_version"],
+        "units": len(meta["units"]), "episodes": int(ds.total_episodes),
+        "transitions": int(n.sum()), "return_mean": float(r.mean()), "return_std": float(r.std()),
+        "return_min": float(r.min()), "return_max": float(r.max()),
+        "length_mean": float(n.mean()), "length_min": int(n.min()), "length_max": int(n.max()),
+        "test_agent_returns": [float(x) for x in r[:5]],
+        "build_seconds": meta.get("build_seconds"), "sha256": h.hexdigest(),
+    }
+
+
+def delete(dataset_id: str) -> None:
+    """Remove a local dataset (used by ``--force`` rebuilds and tests)."""
+    shutil.rmtree(get_dataset_path(dataset_id), ignore_errors=True)

@@ -1,0 +1,19 @@
+"""The paper's tables as data (``data/paper_tables.json``, transcribed from the appendix): the
+test and policy-training agents of Table 4, and the "paper" columns of our reports."""
+
+from __future__ import annotations
+
+import json
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+
+@cache
+def tables() -> dict[str, Any]:
+    return json.loads((Path(__file__).parent / "data" / "paper_tables.json").read_text())
+
+
+def agents(env_id: str, kind: str) -> tuple[dict[str, float], ...]:
+    """``kind``: ``"test_agents"`` or ``"policy_training_agents"`` (Table 4)."""
+    return tuple({k: float(v) for k, v in a.items()} for a in tables()[kind][env_id])
