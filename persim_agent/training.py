@@ -73,6 +73,12 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
     import time
 
     t0 = time.perf_counter()
+    for name in ("obs", "next_obs", "action"):
+        arr = np.asarray(getattr(data, name), dtype=np.float64)
+        if not np.isfinite(arr).all():
+            row = int(np.argwhere(~np.isfinite(arr))[0][0])
+            raise ValueError(f"the dataset's {name} holds non-finite values (first at transition "
+                             f"{row}); clean the data before training")
     torch.manual_seed(seed)
     dev = torch.device(device)
     train_idx, val_idx = split_indices(len(data), preset.val_fraction, seed)
@@ -86,7 +92,7 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
     u_all = torch.as_tensor(data.unit, dtype=torch.long, device=dev)
 
     model = build_model(data, preset, pooled, seed, num_actions).to(dev)
-    opt = torch.optim.Adam(model.parameters(), lr=preset.lr, foreach=True)
+    opt = torch.optim.Adam(model.parameters(), lr=preset.lr, fused=True)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=preset.lr_halve_every, gamma=0.5)
     m, bs = preset.ensemble, preset.batch_size
     tr = torch.as_tensor(train_idx, device=dev)

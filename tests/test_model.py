@@ -1,0 +1,206 @@
+"""The tensor dynamics model, its batched ensemble training and the saved simulator."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from persim_agent import api
+from persim_agent.cli import main
+from persim_agent.model import TensorDynamicsModel
+from persim_agent.presets import PRESETS, preset
+from persim_agent.simulator import CheckpointError, PersonalizedSimulator
+from persim_agent.training import TrainingDiverged
+from persim_gym import datasets
+from persim_gym.datasets import Transitions
+
+
+@pytest.fixture
+def minari_root(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    return tmp_path / "minari"
+
+
+@pytest.fixture
+def cartpole_data(minari_root):
+    datasets.build("HeteroCartPole-v0", "random", 60, seed=0, progress=False)
+    return datasets.load_transitions("persim/cartpole/random-v0")
+
+
+def test_presets_follow_the_appendix_and_override_cleanly():
+    assert [PRESETS[e].rank for e in ("HeteroMountainCar-v0", "HeteroCartPole-v0", "HeteroHalfCheetah-v0")] == [3, 5, 15]
+    assert PRESETS["HeteroCartPole-v0"].batch_size == 64 and PRESETS["HeteroMountainCar-v0"].batch_size == 512
+    assert PRESETS["HeteroHalfCheetah-v0"].state_hidden == (256,) * 4
+    assert PRESETS["HeteroHalfCheetah-v0"].action_hidden == (256, 256)
+    assert all(p.epochs == 300 and p.ensemble == 5 and p.lr == 1e-3 and p.lr_halve_every == 150
+               for p in PRESETS.values())
+    p = preset("HeteroCartPole-v0", rank=7, epochs=None)
+    assert p.rank == 7 and p.epochs == 300
+    with pytest.raises(ValueError, match="rank must be a positive integer, got 0"):
+        preset("HeteroCartPole-v0", rank=0)
+    with pytest.raises(ValueError, match=r"unknown preset field\(s\) \['depth'\]"):
+        preset("HeteroCartPole-v0", depth=3)
+
+
+def test_shapes_and_batched_members_equal_separate_members():
+    torch.manual_seed(0)
+    m = TensorDynamicsModel(num_units=7, state_dim=5, rank=4, state_hidden=(16, 16),
+                            action_dim=3, action_hidden=(8,), members=3)
+    u = torch.randint(0, 7, (3, 11))
+    s, a = torch.randn(3, 11, 5), torch.randn(3, 11, 3)
+    out = m(u, s, a)
+    assert out.shape == (3, 11, 5)
+    # member 1 computed by hand from its own slice of every stacked weight
+    k = 1
+    h = s[k]
+    for i, layer in enumerate(m.g_v.layers):
+        h = h @ layer.weight[k] + layer.bias[k]
+        h = torch.relu(h) if i < len(m.g_v.layers) - 1 else h
+    w = a[k]
+    for i, layer in enumerate(m.g_w.layers):
+        w = w @ layer.weight[k] + layer.bias[k]
+        w = torch.relu(w) if i < len(m.g_w.layers) - 1 else w
+    uu = m.unit_table[k][u[k]] + m.unit_bias[k]
+    manual = (h.view(11, 5, 4) * (uu * w)[:, None, :]).sum(-1)
+    torch.testing.assert_close(out[k], manual)
+    # members start different
+    assert not torch.allclose(m.g_v.layers[0].weight[0], m.g_v.layers[0].weight[1])
+    pooled = TensorDynamicsModel(7, 5, 4, (16,), num_actions=2, members=2, pooled=True)
+    assert not hasattr(pooled, "unit_table")
+    assert pooled(u[:2], s[:2], torch.randint(0, 2, (2, 11))).shape == (2, 11, 5)
+
+
+def _proposition_1_system(n_units=30, steps=4000, seed=0):
+    """The appendix's Proposition 1 example: a rank-3 system with agent latent g_n."""
+    rng = np.random.default_rng(seed)
+    g = rng.uniform(0.2, 2.0, n_units)
+    unit = rng.integers(n_units, size=steps)
+    s = rng.uniform([-1.2, -0.5], [0.6, 0.5], size=(steps, 2))
+    a_idx = rng.integers(3, size=steps)
+    a = a_idx - 1.0
+    gn = g[unit]
+    nxt = np.stack([s[:, 0] + s[:, 1] - gn * np.cos(3 * s[:, 0]) / 2 + a / 2,
+                    s[:, 1] - gn * np.cos(3 * s[:, 0]) + a], axis=1)
+    return Transitions(env_id="HeteroMountainCar-v0", obs=s.astype(np.float32), action=a_idx,
+                       next_obs=nxt.astype(np.float32), reward=np.zeros(steps),
+                       terminated=np.zeros(steps, bool), truncated=np.zeros(steps, bool),
+                       unit=unit, units=[{"gravity": 0.001}] * n_units,
+                       episode_start=np.array([0]))
+
+
+def test_synthetic_low_rank_system_is_recovered():
+    data = _proposition_1_system()
+    g = np.random.default_rng(0).uniform(0.2, 2.0, 30)  # the agents' latent, as drawn above
+    persim = api.fit(data, "persim", progress=False, rank=3, epochs=60, ensemble=2, batch_size=128)
+    pooled = api.fit(data, "pooled", progress=False, rank=3, epochs=60, ensemble=2, batch_size=128)
+    v_persim, v_pooled = min(persim.history.val_loss), min(pooled.history.val_loss)
+    assert v_persim < 0.05 and v_pooled > 2.5 * v_persim, (v_persim, v_pooled)
+    # the learned agent factors are an affine image of the true latent g_n (rank-3 structure found)
+    for m in range(2):
+        u = (persim.model.unit_table[m] + persim.model.unit_bias[m]).detach().numpy()
+        x = np.c_[u, np.ones(len(g))]
+        coef, *_ = np.linalg.lstsq(x, g, rcond=None)
+        r2 = 1 - ((x @ coef - g) ** 2).sum() / ((g - g.mean()) ** 2).sum()
+        assert r2 > 0.98, r2
+
+
+def test_persim_beats_pooled_on_heterogeneous_cartpole(cartpole_data):
+    kw = dict(progress=False, epochs=40, ensemble=2)
+    persim, pooled = api.fit(cartpole_data, "persim", **kw), api.fit(cartpole_data, "pooled", **kw)
+    assert min(persim.history.val_loss) < 0.5 * min(pooled.history.val_loss)
+    assert len(persim.history.val_loss) == 40 and len(persim.history.val_loss_members[0]) == 2
+
+
+def test_same_seed_same_model_and_save_load_identical(cartpole_data, tmp_path):
+    kw = dict(progress=False, epochs=3, ensemble=2)
+    a, b = api.fit(cartpole_data, seed=4, **kw), api.fit(cartpole_data, seed=4, **kw)
+    c = api.fit(cartpole_data, seed=5, **kw)
+    for (k, va), vb, vc in zip(a.model.state_dict().items(), b.model.state_dict().values(),
+                               c.model.state_dict().values()):
+        assert torch.equal(va, vb), k
+    assert not torch.equal(a.model.g_v.layers[0].weight, c.model.g_v.layers[0].weight)
+    file = a.save(tmp_path / "sim")
+    assert file.name == "simulator.pt" and not list(file.parent.glob("*.tmp"))
+    back = PersonalizedSimulator.load(tmp_path / "sim")
+    obs, act, unit = cartpole_data.obs[:50], cartpole_data.action[:50], cartpole_data.unit[:50]
+    assert np.array_equal(a.predict(unit, obs, act), back.predict(unit, obs, act))
+    assert back.units == cartpole_data.units and back.env_id == "HeteroCartPole-v0"
+    roll = back.rollout(unit[:4], obs[:4], np.ones((4, 7), dtype=np.int64))
+    assert roll.shape == (2, 4, 8, 4) and np.array_equal(roll[:, :, 0], np.broadcast_to(obs[:4], (2, 4, 4)))
+    # one rollout step equals predict
+    assert np.allclose(roll[:, :, 1], back.predict(unit[:4], obs[:4], np.ones(4, dtype=np.int64)))
+
+
+def test_bad_checkpoints_are_refused_with_one_line(cartpole_data, tmp_path):
+    sim = api.fit(cartpole_data, progress=False, epochs=1, ensemble=1)
+    file = sim.save(tmp_path / "ok")
+    raw = file.read_bytes()
+    (tmp_path / "trunc").mkdir()
+    (tmp_path / "trunc" / "simulator.pt").write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(CheckpointError, match="truncated or corrupt") as e:
+        PersonalizedSimulator.load(tmp_path / "trunc")
+    assert "\n" not in str(e.value)
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint at all")
+    with pytest.raises(CheckpointError, match="truncated or corrupt"):
+        PersonalizedSimulator.load(tmp_path / "junk.pt")
+    with pytest.raises(CheckpointError, match="simulator of HeteroCartPole-v0, not of HeteroMountainCar-v0"):
+        PersonalizedSimulator.load(file, env_id="HeteroMountainCar-v0")
+    with pytest.raises(CheckpointError, match="no simulator checkpoint"):
+        PersonalizedSimulator.load(tmp_path / "nothing-here")
+    payload = torch.load(file, weights_only=True)
+    payload["format_version"] = 99
+    torch.save(payload, tmp_path / "v99.pt")
+    with pytest.raises(CheckpointError, match="format version 99"):
+        PersonalizedSimulator.load(tmp_path / "v99.pt")
+    payload["format_version"] = 1
+    payload["state_dim"] = 5
+    torch.save(payload, tmp_path / "shape.pt")
+    with pytest.raises(CheckpointError, match="do not match HeteroCartPole-v0"):
+        PersonalizedSimulator.load(tmp_path / "shape.pt")
+    assert main(["eval", "predict", "--model", str(tmp_path / "trunc")]) == 2
+
+
+def test_wrong_shapes_and_units_are_clear_errors(cartpole_data):
+    sim = api.fit(cartpole_data, progress=False, epochs=1, ensemble=1)
+    with pytest.raises(ValueError, match=r"obs must have shape \(batch, 4\)"):
+        sim.predict([0], np.zeros((1, 3)), [0])
+    with pytest.raises(ValueError, match="unknown unit 60: this simulator has units 0..59"):
+        sim.predict([60], np.zeros((1, 4)), [0])
+    with pytest.raises(ValueError, match=r"actions must be integers in 0..1"):
+        sim.predict([0], np.zeros((1, 4)), [2])
+    with pytest.raises(ValueError, match=r"actions must have shape \(2, 5\)"):
+        sim.rollout([0, 1], np.zeros((2, 4)), np.zeros((2, 6), dtype=np.int64)[:, :5, None])
+
+
+def test_diverging_training_stops_with_a_clear_error(cartpole_data):
+    with pytest.raises(TrainingDiverged, match=r"training loss became (nan|inf) at epoch \d+, batch \d+; lower the learning rate"):
+        api.fit(cartpole_data, progress=False, epochs=50, ensemble=1, lr=1e12)
+    cartpole_data.next_obs[10, 0] = np.nan
+    with pytest.raises(ValueError, match="next_obs holds non-finite values \\(first at transition 10\\)"):
+        api.fit(cartpole_data, progress=False, epochs=2, ensemble=1)
+
+
+def test_early_stopping_keeps_the_best_epoch(cartpole_data):
+    sim = api.fit(cartpole_data, progress=False, epochs=200, ensemble=1, patience=2, lr=0.05)
+    h = sim.history
+    assert len(h.val_loss) < 200 and h.best_epoch == int(np.argmin(h.val_loss))
+
+
+def test_cli_train_and_eval_predict(cartpole_data, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["train", "--dataset", "persim/cartpole/random-v0", "--out", str(out),
+                 "--epochs", "2", "--ensemble", "2", "--rank", "4"]) == 0
+    assert "rank 4, 2 members" in capsys.readouterr().out
+    js = tmp_path / "pred.json"
+    assert main(["eval", "predict", "--model", str(out), "--units", "0,3", "--episodes", "4",
+                 "--json", str(js)]) == 0
+    text = capsys.readouterr().out
+    assert "paper RMSE" in text and "0.014" in text  # unit 0 of cartpole/random in Table 7
+    res = json.loads(js.read_text())
+    assert res["env_id"] == "HeteroCartPole-v0" and [u["unit"] for u in res["units"]] == [0, 3]
+    assert all(np.isfinite(u["rmse"]) and set(u) == {"unit", "params", "rmse", "r2_median"}
+               for u in res["units"])
+    assert (out / "prediction.png").stat().st_size > 10_000
+    assert main(["train", "--dataset", "persim/cartpole/none-v0", "--out", str(out)]) == 2
+    assert "no dataset 'persim/cartpole/none-v0'" in capsys.readouterr().err
