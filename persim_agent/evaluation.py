@@ -32,40 +32,25 @@ class UnitPrediction:
 def collect_test_trajectories(env_id: str, params: dict[str, float], episodes: int, warmup: int,
                               horizon: int, seed: int, policy: Any = None
                               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Real trajectories of the test policy: start states (E, D), actions (E, H, ...) and true
-    states (E, H, D) padded with NaN once the episode terminated. Episodes that end during the
-    warm-up are replaced by further seeds."""
+    """Real trajectories of the test policy, all episodes stepped as one vector env: start states
+    (E, D) after ``warmup`` steps, actions (E, H, ...) and true states (E, H, D), NaN once an
+    episode has terminated. Episodes that end during the warm-up are dropped."""
     policy = policy or load_policy(env_id, "test")
-    env = gym.make(env_id, **params)
-    starts, acts, trues = [], [], []
-    ep = 0
-    while len(starts) < episodes:
-        obs, _ = env.reset(seed=seed + ep)
-        ep += 1
-        ok = True
-        for _ in range(warmup):
-            obs, _, term, trunc, _ = env.step(policy.predict(obs, deterministic=True)[0])
-            if term or trunc:
-                ok = False
-                break
-        if not ok:
-            continue
-        start = obs
-        a_seq, s_seq = [], []
-        done = False
-        for _ in range(horizon):
-            a = policy.predict(obs, deterministic=True)[0] if not done else a_seq[-1]
-            a_seq.append(a)
-            if done:
-                s_seq.append(np.full_like(start, np.nan, dtype=np.float64))
-                continue
-            obs, _, term, trunc, _ = env.step(a)
-            s_seq.append(np.asarray(obs, dtype=np.float64))
-            done = term or trunc
-        starts.append(start)
-        acts.append(np.array(a_seq))
-        trues.append(np.array(s_seq))
-    return np.array(starts), np.array(acts), np.array(trues)
+    env = gym.make_vec(env_id, num_envs=episodes, **params)
+    obs, _ = env.reset(seed=seed)
+    alive = np.ones(episodes, dtype=bool)
+    states, actions = [], []
+    for t in range(warmup + horizon):
+        a, _ = policy.predict(obs, deterministic=True)
+        obs, _, term, trunc, _ = env.step(a)
+        if t >= warmup:
+            actions.append(a)
+        states.append(np.where(alive[:, None], np.asarray(obs, dtype=np.float64), np.nan))
+        alive &= ~(term | trunc)
+    env.close()
+    states = np.stack(states, 1)  # (E, warmup + H, D); states[:, t] follows action t
+    keep = ~np.isnan(states[:, warmup - 1]).any(-1)
+    return (states[keep, warmup - 1], np.stack(actions, 1)[keep], states[keep, warmup:])
 
 
 def rmse_and_r2(true: np.ndarray, pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
