@@ -75,9 +75,23 @@ def _datasets_root(path: Path) -> Iterator[None]:
 
 def _collect(env_id: str, policy: str, agents: Sequence[Mapping[str, float]], seed: int,
              progress: bool) -> list[EpisodeBuffer]:
+    import torch
+
     env = gym.make(env_id)
     models: dict[int, Any] = {}
     buffers = []
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # one observation at a time: extra threads only cost (10x here)
+    try:
+        _collect_into(buffers, env, env_id, policy, agents, seed, progress, models)
+    finally:
+        torch.set_num_threads(threads)
+    return buffers
+
+
+def _collect_into(buffers: list, env: gym.Env, env_id: str, policy: str,
+                  agents: Sequence[Mapping[str, float]], seed: int, progress: bool,
+                  models: dict[int, Any]) -> None:
     for unit, agent in enumerate(tqdm(agents, desc=f"{env_id} {policy}", unit="unit",
                                       disable=not progress)):
         act = BehaviourPolicy(env_id, policy, agent, models)
@@ -104,7 +118,6 @@ def _collect(env_id: str, policy: str, agents: Sequence[Mapping[str, float]], se
             rewards=list(map(float, rewards)), terminations=list(map(bool, terms)),
             truncations=list(map(bool, truncs)), infos=infos,
         ))
-    return buffers
 
 
 def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] = 500, seed: int = 0,
