@@ -1,1 +1,13 @@
-"""persim_agent: personalized simulators learned from persim_gym's offline datasets."""
+"""persim_agent: personalized simulators learned from persim_gym's offline datasets.
+
+``fit`` / ``train`` learn a :class:`PersonalizedSimulator` (an ensemble of
+:class:`TensorDynamicsModel` members) from a dataset; ``PersonalizedSimulator.load`` reads one back.
+"""
+
+from persim_agent.api import choose_rank, fit, train
+from persim_agent.model import TensorDynamicsModel
+from persim_agent.presets import PRESETS, ModelPreset, preset
+from persim_agent.simulator import CheckpointError, PersonalizedSimulator
+
+__all__ = ["CheckpointError", "ModelPreset", "PRESETS", "PersonalizedSimulator",
+           "TensorDynamicsModel", "choose_rank", "fit", "preset", "train"]

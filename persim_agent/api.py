@@ -9,7 +9,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from persim_agent.presets import RANK_CHOICES, preset
-from persim_agent.simulator import PersonalizedSimulator
+from persim_agent.simulator import PersonalizedSimulator, check_device
 from persim_agent.training import train_ensemble
 from persim_gym.datasets import Transitions, load_transitions
 
@@ -21,6 +21,7 @@ def fit(data: Transitions, kind: str = "persim", seed: int = 0, device: str = "c
         raise ValueError(f"model must be 'persim' or 'pooled', got {kind!r}")
     space = gym.make(data.env_id).action_space
     num_actions = int(space.n) if isinstance(space, gym.spaces.Discrete) else None
+    check_device(device)
     p = preset(data.env_id, **overrides)
     model, norm, hist = train_ensemble(data, p, pooled=kind == "pooled", seed=seed,
                                        num_actions=num_actions, device=device, progress=progress)
@@ -28,7 +29,7 @@ def fit(data: Transitions, kind: str = "persim", seed: int = 0, device: str = "c
                                  device)
 
 
-def select_rank(data: Transitions, kind: str = "persim", seed: int = 0, device: str = "cpu",
+def choose_rank(data: Transitions, kind: str = "persim", seed: int = 0, device: str = "cpu",
                 ranks: tuple[int, ...] = RANK_CHOICES, **overrides) -> tuple[int, dict[int, float]]:
     """The rank with the lowest validation error (mean over members at the best epoch)."""
     scores = {}
@@ -39,13 +40,12 @@ def select_rank(data: Transitions, kind: str = "persim", seed: int = 0, device: 
 
 
 def train(dataset_id: str, out: str | Path, model: str = "persim", seed: int = 0,
-          device: str = "cpu", select_rank_: bool = False, progress: bool = True,
+          device: str = "cpu", select_rank: bool = False, progress: bool = True,
           **overrides) -> PersonalizedSimulator:
     """``persim train``: load the dataset, (optionally choose the rank,) train, save to ``out``."""
-    select = overrides.pop("select_rank", select_rank_)
     data = load_transitions(dataset_id)
-    if select:
-        rank, scores = select_rank(data, model, seed, device, **overrides)
+    if select_rank:
+        rank, scores = choose_rank(data, model, seed, device, **overrides)
         print("validation MSE by rank: " + ", ".join(f"r={r}: {v:.4g}" for r, v in scores.items())
               + f" -> rank {rank}")
         overrides["rank"] = rank

@@ -136,6 +136,8 @@ def _cmd_eval_predict(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="persim", description=__doc__)
     parser.add_argument("--version", action="version", version=f"persim {persim_gym.__version__}")
+    parser.add_argument("--threads", type=int, help="torch CPU threads (on a busy 2-core machine "
+                        "1 is often fastest for the small models here)")
     sub = parser.add_subparsers(dest="command", required=True)
     envs = sub.add_parser("envs", help="list the environments, their parameters and ranges")
     envs.set_defaults(func=_cmd_envs)
@@ -208,6 +210,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
     if getattr(args, "eval_command", None) == "predict" and args.plot is None:
         args.plot = f"{args.model}/prediction.png"
     try:

@@ -27,6 +27,17 @@ class CheckpointError(ValueError):
     """A checkpoint that is missing, truncated, corrupt or of another format, env or shape."""
 
 
+def check_device(device: str) -> torch.device:
+    """``device`` as a torch device, or a clear error when it is unknown or absent here."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"device must be 'cpu' or 'cuda[:N]', got {device!r}") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r} asked for but CUDA is not available here; use 'cpu'")
+    return dev
+
+
 class PersonalizedSimulator:
     """One simulator per unit of the training data, all in one ensemble.
 
@@ -50,9 +61,7 @@ class PersonalizedSimulator:
 
     # ------------------------------------------------------------------ device
     def to(self, device: str) -> "PersonalizedSimulator":
-        if str(device).startswith("cuda") and not torch.cuda.is_available():
-            raise ValueError(f"device {device!r} asked for but CUDA is not available here; use 'cpu'")
-        self.device = torch.device(device)
+        self.device = check_device(device)
         self.model.to(self.device)
         self._mean, self._std, self._dstd = self.normaliser.tensors(self.device)
         return self

@@ -204,3 +204,23 @@ def test_cli_train_and_eval_predict(cartpole_data, tmp_path, capsys):
     assert (out / "prediction.png").stat().st_size > 10_000
     assert main(["train", "--dataset", "persim/cartpole/none-v0", "--out", str(out)]) == 2
     assert "no dataset 'persim/cartpole/none-v0'" in capsys.readouterr().err
+
+
+def test_select_rank_picks_the_lowest_validation_error(cartpole_data, tmp_path, capsys):
+    from persim_agent import choose_rank
+
+    rank, scores = choose_rank(cartpole_data, epochs=2, ensemble=1, ranks=(1, 5))
+    assert set(scores) == {1, 5} and rank == min(scores, key=scores.get)
+    assert main(["train", "--dataset", "persim/cartpole/random-v0", "--out", str(tmp_path / "r"),
+                 "--epochs", "1", "--ensemble", "1", "--select-rank"]) == 0
+    out = capsys.readouterr().out
+    assert "validation MSE by rank: r=3:" in out and "r=30:" in out
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message on a machine without CUDA")
+def test_cuda_without_cuda_is_a_clear_error(cartpole_data):
+    sim = api.fit(cartpole_data, progress=False, epochs=1, ensemble=1)
+    with pytest.raises(ValueError, match="device 'cuda' asked for but CUDA is not available"):
+        sim.to("cuda")
+    with pytest.raises(ValueError, match="device must be 'cpu' or 'cuda"):
+        api.fit(cartpole_data, progress=False, epochs=1, ensemble=1, device="gpu0")

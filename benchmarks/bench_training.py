@@ -1,0 +1,96 @@
+"""Training throughput: the batched 5-member ensemble against 5 members trained one after
+another (the obvious baseline), in the same run, through the real ``train_ensemble``; and the
+time of one HalfCheetah-sized epoch (500 agents x 1000 steps, batch 512).
+
+    python benchmarks/bench_training.py [--json benchmarks/results/training.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+
+from persim_agent.presets import preset
+from persim_agent.training import train_ensemble
+from persim_gym.datasets import Transitions
+from persim_gym.tables import format_table
+
+
+def synthetic(n: int, state_dim: int, action_dim: int | None, units: int, seed: int = 0) -> Transitions:
+    """Random transitions of the right shapes (throughput does not depend on the values)."""
+    rng = np.random.default_rng(seed)
+    obs = rng.standard_normal((n, state_dim)).astype(np.float32)
+    action = rng.integers(2, size=n) if action_dim is None else \
+        rng.uniform(-1, 1, (n, action_dim)).astype(np.float32)
+    return Transitions(env_id="", obs=obs, action=action,
+                       next_obs=obs + 0.1 * rng.standard_normal((n, state_dim)).astype(np.float32),
+                       reward=np.zeros(n), terminated=np.zeros(n, bool), truncated=np.zeros(n, bool),
+                       unit=rng.integers(units, size=n), units=[{}] * units,
+                       episode_start=np.array([0]))
+
+
+def transitions_per_s(data: Transitions, p, num_actions, members: int, separately: bool) -> float:
+    """Member-transitions processed per second over one epoch (M members x train set)."""
+    t0 = time.perf_counter()
+    if separately:
+        for m in range(members):
+            train_ensemble(data, p.override(ensemble=1), seed=m, num_actions=num_actions,
+                           progress=False)
+    else:
+        train_ensemble(data, p.override(ensemble=members), seed=0, num_actions=num_actions,
+                       progress=False)
+    seconds = time.perf_counter() - t0
+    return members * int(len(data) * (1 - p.val_fraction)) * p.epochs / seconds
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", help="write the figures to this JSON file")
+    parser.add_argument("--transitions", type=int, default=20_000)
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=None)
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+
+    cp = preset("HeteroCartPole-v0", epochs=1)
+    data = synthetic(args.transitions, 4, None, 500)
+    train_ensemble(synthetic(256, 4, None, 500), cp, num_actions=2, progress=False)  # warm-up
+    batched, separate = [], []
+    for _ in range(args.rounds):  # interleaved, best of rounds: the machine is noisy
+        batched.append(transitions_per_s(data, cp, 2, 5, separately=False))
+        separate.append(transitions_per_s(data, cp, 2, 5, separately=True))
+
+    hc = preset("HeteroHalfCheetah-v0", epochs=1)
+    hc_data = synthetic(40 * hc.batch_size, 18, 6, 500)  # 32 batches, scaled to a full epoch
+    t0 = time.perf_counter()
+    train_ensemble(hc_data, hc, num_actions=None, progress=False)
+    per_batch = (time.perf_counter() - t0) / np.ceil(len(hc_data) * 0.8 / hc.batch_size)
+    full_epoch_batches = int(np.ceil(500 * 1000 * 0.8 / hc.batch_size))
+    results = {
+        "torch_threads": torch.get_num_threads(),
+        "cartpole_batched_transitions_per_s": max(batched),
+        "cartpole_separate_transitions_per_s": max(separate),
+        "batched_vs_separate_ratio": max(batched) / max(separate),
+        "halfcheetah_seconds_per_batch": per_batch,
+        "halfcheetah_epoch_seconds_500_units": per_batch * full_epoch_batches,
+    }
+    print(format_table(["what", "value"], [
+        ["CartPole-sized, 5 members batched (member-transitions/s)", f"{max(batched):,.0f}"],
+        ["CartPole-sized, 5 members one after another", f"{max(separate):,.0f}"],
+        ["ratio (goal >= 2.5)", f"{results['batched_vs_separate_ratio']:.2f}"],
+        ["HalfCheetah-sized, s per batch of 512 (5 members)", f"{per_batch:.3f}"],
+        ["HalfCheetah-sized, s per epoch (400k training transitions)",
+         f"{results['halfcheetah_epoch_seconds_500_units']:.0f}"],
+        ["torch threads", results["torch_threads"]]]))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
