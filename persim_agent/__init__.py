@@ -9,5 +9,11 @@ from persim_agent.model import TensorDynamicsModel
 from persim_agent.presets import PRESETS, ModelPreset, preset
 from persim_agent.simulator import CheckpointError, PersonalizedSimulator
 
+from gymnasium.envs.registration import register as _register, registry as _registry
+
+if "PersonalizedSim-v0" not in _registry:
+    _register(id="PersonalizedSim-v0", entry_point="persim_agent.sim_env:PersonalizedSimEnv",
+              vector_entry_point="persim_agent.sim_env:PersonalizedSimVectorEnv")
+
 __all__ = ["CheckpointError", "ModelPreset", "PRESETS", "PersonalizedSimulator",
            "TensorDynamicsModel", "choose_rank", "fit", "preset", "train"]
