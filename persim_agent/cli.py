@@ -133,6 +133,48 @@ def _cmd_eval_predict(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_policy_train(args: argparse.Namespace) -> int:
+    from persim_agent.decisions import train_sb3_in_simulator
+
+    res = train_sb3_in_simulator(args.model, args.unit, args.algo, args.steps, args.out,
+                                 seed=args.seed, eval_episodes=args.episodes)
+    print(f"wrote {args.out}: {args.algo} trained {args.steps} steps inside PersonalizedSim-v0 "
+          f"(unit {args.unit}) in {res['train_seconds']} s")
+    print(f"return on the real {res['env_id']} with {res['params']}: "
+          f"{res['real_return_mean']:.1f} ± {res['real_return_std']:.1f} over {args.episodes} episodes")
+    return 0
+
+
+def _cmd_eval_reward(args: argparse.Namespace) -> int:
+    import json
+
+    from persim_agent import decisions, evaluation
+    from persim_agent.simulator import PersonalizedSimulator
+
+    sim = PersonalizedSimulator.load(args.model, device=args.device)
+    units = [int(u) for u in args.units.split(",")] if args.units else None
+    res = decisions.evaluate_reward(sim, args.planner, units, args.episodes, args.seed, args.policy)
+    policy = evaluation.dataset_policy_of(sim)
+    rows = []
+    for r in res:
+        persim, true_mpc = decisions.paper_reward(sim.env_id, policy, r.params)
+        rows.append([r.unit, ", ".join(f"{k}={v:g}" for k, v in r.params.items()),
+                     f"{r.mean:.1f} ± {r.std:.1f}", f"{1000 * r.seconds_per_action:.1f}",
+                     f"{persim['mean']:g} ± {persim['std']:g}" if persim else "-",
+                     f"{true_mpc['mean']:g} ± {true_mpc['std']:g}" if true_mpc else "-"])
+    print(f"{sim.env_id}, planner {args.planner}, model {args.model}, {args.episodes} episodes per unit")
+    print(format_table(["unit", "params", "return", "ms/action", "paper PerSim", "paper true env + MPC"],
+                       rows))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"env_id": sim.env_id, "planner": args.planner, "model": str(args.model),
+                       "units": [{"unit": r.unit, "params": r.params, "mean_return": r.mean,
+                                  "std_return": r.std, "episodes": len(r.returns),
+                                  "seconds_per_action": r.seconds_per_action} for r in res]},
+                      f, indent=2)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="persim", description=__doc__)
     parser.add_argument("--version", action="version", version=f"persim {persim_gym.__version__}")
@@ -205,6 +247,30 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--plot", help="PNG of predicted vs true trajectories for the first two units "
                     "(default: <model>/prediction.png)")
     pr.set_defaults(func=_cmd_eval_predict)
+    rw = ev.add_parser("reward", help="return on the real env (appendix Tables 9-11)")
+    rw.add_argument("--model", required=True, help="directory written by persim train")
+    rw.add_argument("--planner", choices=["mpc", "true-mpc", "sb3"], default="mpc",
+                    help="mpc: plan in the learned simulator; true-mpc: plan with the real env; "
+                    "sb3: a policy from `persim policy train` (--policy)")
+    rw.add_argument("--policy", help="SB3 policy file for --planner sb3")
+    rw.add_argument("--units", help="comma-separated unit ids (default: 0,1,2,3,4)")
+    rw.add_argument("--episodes", type=int, default=20)
+    rw.add_argument("--seed", type=int, default=0)
+    rw.add_argument("--device", default="cpu")
+    rw.add_argument("--json", help="write the results to this JSON file")
+    rw.set_defaults(func=_cmd_eval_reward)
+
+    po = sub.add_parser("policy", help="policies trained inside a learned simulator").add_subparsers(
+        dest="policy_command", required=True)
+    pt = po.add_parser("train", help="train an SB3 agent only inside PersonalizedSim-v0")
+    pt.add_argument("--model", required=True, help="directory written by persim train")
+    pt.add_argument("--unit", type=int, required=True)
+    pt.add_argument("--algo", choices=["ppo", "dqn", "sac"], required=True)
+    pt.add_argument("--steps", type=int, required=True)
+    pt.add_argument("--out", required=True, help="policy file (.zip)")
+    pt.add_argument("--seed", type=int, default=0)
+    pt.add_argument("--episodes", type=int, default=20, help="real-env evaluation episodes")
+    pt.set_defaults(func=_cmd_policy_train)
     return parser
 
 

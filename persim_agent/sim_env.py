@@ -9,7 +9,8 @@ states (``start="dataset"``). Each episode steps with one ensemble member drawn 
 (``member="random"``) or with the ensemble mean (``member="mean"``). ``uncertainty_penalty=lambda``
 subtracts lambda x ensemble disagreement (MOPO-style) from the reward; ``max_disagreement``
 truncates the episode when the disagreement exceeds it. Observations are always finite and
-clipped into the observation space. All randomness comes from ``reset(seed=...)``.
+clipped into the observation space. All randomness comes from ``reset(seed=...)``. ``env_id``
+(optional) must name the model's environment.
 """
 
 from __future__ import annotations
@@ -34,8 +35,11 @@ def _load(model: str | Path | PersonalizedSimulator, device: str) -> Personalize
 class _SimCore:
     """What the single and the vector env share: checked options, starts, one batched step."""
 
-    def __init__(self, model, unit, member, start, uncertainty_penalty, max_disagreement, device):
+    def __init__(self, model, unit, member, start, uncertainty_penalty, max_disagreement, device,
+                 env_id=None):
         self.sim = _load(model, device)
+        if env_id is not None and persim_gym.family(env_id).env_id != self.sim.env_id:
+            raise ValueError(f"model is a simulator of {self.sim.env_id}, not of {env_id}")
         if unit is None:
             raise ValueError("unit is required: the id of the agent whose simulator to run")
         self.sim._units([unit], 1)
@@ -104,8 +108,9 @@ class PersonalizedSimEnv(gym.Env):
 
     def __init__(self, model: str | Path | PersonalizedSimulator, unit: int | None = None,
                  member: str = "random", start: str = "env", uncertainty_penalty: float = 0.0,
-                 max_disagreement: float | None = None, device: str = "cpu"):
-        self.core = _SimCore(model, unit, member, start, uncertainty_penalty, max_disagreement, device)
+                 max_disagreement: float | None = None, device: str = "cpu", env_id: str | None = None):
+        self.core = _SimCore(model, unit, member, start, uncertainty_penalty, max_disagreement, device,
+                             env_id)
         self.observation_space = self.core.observation_space
         self.action_space = self.core.action_space
         self.params = self.core.params
@@ -140,9 +145,10 @@ class PersonalizedSimVectorEnv(VectorEnv):
 
     def __init__(self, num_envs: int, model: str | Path | PersonalizedSimulator, unit: int | None = None,
                  member: str = "random", start: str = "env", uncertainty_penalty: float = 0.0,
-                 max_disagreement: float | None = None, device: str = "cpu",
+                 max_disagreement: float | None = None, device: str = "cpu", env_id: str | None = None,
                  max_episode_steps: int | None = None):
-        self.core = _SimCore(model, unit, member, start, uncertainty_penalty, max_disagreement, device)
+        self.core = _SimCore(model, unit, member, start, uncertainty_penalty, max_disagreement, device,
+                             env_id)
         self.num_envs = int(num_envs)
         self.single_observation_space = self.core.observation_space
         self.single_action_space = self.core.action_space

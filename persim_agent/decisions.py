@@ -1,0 +1,142 @@
+"""Decisions for one agent: MPC in its learned simulator, MPC with its true env, or an SB3 policy
+trained only inside ``PersonalizedSim-v0``; and their return on the real env (Tables 9-11)."""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from tqdm.auto import tqdm
+
+from persim_agent.planning import CEM, MPCAgent, RandomShooting, TrueEnvEvaluator, position_bonus
+from persim_agent.simulator import PersonalizedSimulator
+from persim_gym import paper
+from persim_gym.policies import _algo_class
+
+PLANNERS = ("mpc", "true-mpc", "sb3")
+
+
+def default_shaping(env_id: str) -> Callable | None:
+    """The published planners' shaping: the position bonus for MountainCar, none elsewhere."""
+    return position_bonus(1.0) if env_id == "HeteroMountainCar-v0" else None
+
+
+def make_actor(planner: str, sim: PersonalizedSimulator, unit: int, policy_file: str | None = None,
+               seed: int = 0) -> tuple[Callable[[np.ndarray, np.ndarray], Any], Callable[[], None]]:
+    """``(act(obs, state), reset())`` for one unit with the chosen decision maker."""
+    if planner not in PLANNERS:
+        raise ValueError(f"planner must be one of {', '.join(PLANNERS)}, got {planner!r}")
+    discrete = sim.num_actions is not None
+    plan = RandomShooting(seed=seed) if discrete else CEM(seed=seed)
+    if planner == "sb3":
+        if not policy_file:
+            raise ValueError("planner 'sb3' needs --policy FILE (from `persim policy train`)")
+        if not Path(policy_file).exists():
+            raise FileNotFoundError(f"policy file {policy_file!r} does not exist")
+        model = _load_sb3(policy_file)
+        return (lambda obs, state: model.predict(obs, deterministic=True)[0]), (lambda: None)
+    if planner == "true-mpc":
+        k = plan.num_sequences if discrete else plan.num_candidates
+        agent = MPCAgent(TrueEnvEvaluator(sim.env_id, sim.units[unit], k, default_shaping(sim.env_id)),
+                         planner=plan)
+    else:
+        agent = MPCAgent(sim, unit, plan, shaping=default_shaping(sim.env_id))
+    return agent.act, agent.reset
+
+
+def _load_sb3(path: str | Path):
+    import zipfile
+
+    for algo in ("ppo", "dqn", "sac", "td3"):
+        try:
+            return _algo_class(algo).load(path, device="cpu")
+        except (ValueError, KeyError, RuntimeError, zipfile.BadZipFile, AssertionError):
+            continue
+    raise ValueError(f"{path} is not a stable-baselines3 PPO, DQN, SAC or TD3 policy")
+
+
+@dataclass
+class UnitReward:
+    unit: int
+    params: dict[str, float]
+    returns: list[float]
+    seconds_per_action: float
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.returns))
+
+    @property
+    def std(self) -> float:
+        return float(np.std(self.returns))
+
+
+def evaluate_reward(sim: PersonalizedSimulator, planner: str, units: Sequence[int] | None = None,
+                    episodes: int = 20, seed: int = 0, policy_file: str | None = None,
+                    progress: bool = True) -> list[UnitReward]:
+    """Return of ``episodes`` real episodes per unit (default: units 0-4, the test agents)."""
+    units = list(range(5)) if units is None else list(units)
+    out = []
+    for u in units:
+        sim._units([u], 1)
+        act, reset = make_actor(planner, sim, u, policy_file, seed)
+        env = gym.make(sim.env_id, **sim.units[u])
+        rets, steps, t0 = [], 0, time.perf_counter()
+        for ep in tqdm(range(episodes), desc=f"{planner} unit {u}", unit="ep", disable=not progress):
+            obs, _ = env.reset(seed=seed + 1000 * u + ep)
+            reset()
+            total, done = 0.0, False
+            while not done:
+                obs, r, term, trunc, _ = env.step(act(obs, env.unwrapped.get_state()))
+                total += r
+                steps += 1
+                done = term or trunc
+            rets.append(total)
+        out.append(UnitReward(u, sim.units[u], rets, (time.perf_counter() - t0) / max(steps, 1)))
+    return out
+
+
+def paper_reward(env_id: str, dataset_policy: str | None, params: dict[str, float]
+                 ) -> tuple[dict | None, dict | None]:
+    """(PerSim, True env + MPC) cells of Tables 9-11 when ``params`` is a published test agent."""
+    for i, agent in enumerate(paper.tables()["test_agents"][env_id]):
+        if all(abs(params.get(k, np.nan) - v) < 1e-12 for k, v in agent.items()):
+            persim = paper.tables()["reward"][env_id].get(dataset_policy or "", {}).get("PerSim")
+            return (persim[i] if persim else None), paper.tables()["true_env_mpc"][env_id][i]
+    return None, None
+
+
+def train_sb3_in_simulator(model: str | Path, unit: int, algo: str, steps: int, out: str | Path,
+                           seed: int = 0, eval_episodes: int = 20, **env_kwargs: Any) -> dict:
+    """Train an SB3 agent only inside ``PersonalizedSim-v0`` of ``unit``, save it atomically to
+    ``out`` and evaluate it on the real env with the unit's parameters."""
+    import persim_agent  # noqa: F401  (registers PersonalizedSim-v0)
+    from persim_gym.policies import evaluate
+
+    env = gym.make("PersonalizedSim-v0", model=model, unit=unit, **env_kwargs)
+    discrete = isinstance(env.action_space, gym.spaces.Discrete)
+    allowed = ("ppo", "dqn") if discrete else ("ppo", "sac")
+    if algo not in allowed:
+        raise ValueError(f"algo must be one of {', '.join(allowed)} for this action space, got {algo!r}")
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"steps must be a positive integer, got {steps!r}")
+    agent = _algo_class(algo)("MlpPolicy", env, seed=seed, device="cpu", verbose=0)
+    t0 = time.perf_counter()
+    agent.learn(total_timesteps=steps)
+    seconds = time.perf_counter() - t0
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.stem + ".tmp.zip")
+    agent.save(tmp)
+    os.replace(tmp, out if out.suffix == ".zip" else out.with_suffix(".zip"))
+    sim_env = env.unwrapped
+    rets = evaluate(agent, sim_env.core.sim.env_id, sim_env.params, eval_episodes, seed=10_000)
+    return {"env_id": sim_env.core.sim.env_id, "unit": unit, "params": sim_env.params, "algo": algo,
+            "steps": steps, "train_seconds": round(seconds, 1), "real_return_mean": float(rets.mean()),
+            "real_return_std": float(rets.std()), "eval_episodes": eval_episodes}

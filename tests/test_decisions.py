@@ -1,0 +1,167 @@
+"""Planners, MPC with the true env, PersonalizedSim-v0 and SB3 inside it."""
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from stable_baselines3 import PPO
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import persim_agent  # noqa: F401  (registers PersonalizedSim-v0)
+from persim_agent import api
+from persim_agent.cli import main
+from persim_agent.planning import CEM, MPCAgent, RandomShooting, TrueEnvEvaluator
+from persim_gym import datasets
+
+
+class ToyDiscrete:
+    """Return = number of 1s among the first three actions: the optimum starts with 1."""
+
+    action_space = gym.spaces.Discrete(3)
+
+    def set_start(self, obs, state=None):
+        pass
+
+    def returns(self, actions):
+        return (actions[:, :3] == 1).sum(1) - 0.01 * (actions[:, 3:] == 2).sum(1)
+
+
+class ToyContinuous:
+    """Return = -||a - target||^2 summed over the horizon: the optimum is a = target."""
+
+    action_space = gym.spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+    target = np.array([0.3, -0.6])
+
+    def set_start(self, obs, state=None):
+        pass
+
+    def returns(self, actions):
+        return -((actions - self.target) ** 2).sum((1, 2))
+
+
+def test_planners_find_the_optimum_of_a_toy_problem():
+    rs = RandomShooting(num_sequences=500, horizon=6)
+    assert rs(ToyDiscrete()) == 1
+    assert (rs.plan[:3] == 1).all()
+    cem = CEM(num_candidates=200, horizon=5, num_elites=20, iterations=8)
+    a = cem(ToyContinuous())
+    assert a.shape == (2,) and np.abs(a - ToyContinuous.target).max() < 0.05
+    # warm start: the next plan begins from the shifted mean
+    assert np.abs(cem.mean[:-1] - ToyContinuous.target).max() < 0.1
+
+
+@pytest.mark.parametrize("params", [{}, {"force": 2.0}, {"length": 0.15}])
+def test_mpc_with_the_true_env_balances_cartpole_for_200_steps(params):
+    env = gym.make("HeteroCartPole-v0", **params)
+    agent = MPCAgent(TrueEnvEvaluator("HeteroCartPole-v0", env.unwrapped.params, 1000),
+                     planner=RandomShooting(1000, 50))  # the paper's budget
+    obs, _ = env.reset(seed=0)
+    for t in range(200):
+        obs, r, term, trunc, _ = env.step(agent.act(obs, env.unwrapped.get_state()))
+        assert not term
+    assert trunc
+
+
+@pytest.fixture(scope="module")
+def cartpole_model(tmp_path_factory):
+    root = tmp_path_factory.mktemp("minari")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("MINARI_DATASETS_PATH", str(root))
+    datasets.build("HeteroCartPole-v0", "random", 40, seed=0, progress=False)
+    sim = api.fit(datasets.load_transitions("persim/cartpole/random-v0"), progress=False, epochs=3,
+                  ensemble=3, dataset_id="persim/cartpole/random-v0")
+    path = tmp_path_factory.mktemp("run") / "cartpole"
+    sim.save(path)
+    yield path
+    mp.undo()
+
+
+def test_personalized_sim_env_passes_the_checkers(cartpole_model):
+    env = gym.make("PersonalizedSim-v0", model=str(cartpole_model), unit=3)
+    real = gym.make("HeteroCartPole-v0")
+    assert env.observation_space == real.observation_space and env.action_space == real.action_space
+    assert env.unwrapped.params["length"] == 0.85
+    gym_check_env(env.unwrapped, skip_render_check=True)
+    sb3_check_env(env, warn=True)
+
+
+def test_personalized_sim_env_is_seeded_bounded_and_time_limited(cartpole_model):
+    env = gym.make("PersonalizedSim-v0", model=str(cartpole_model), unit=0, start="dataset",
+                   uncertainty_penalty=0.5)
+    runs = []
+    for _ in range(2):
+        obs, info = env.reset(seed=7)
+        traj = [obs]
+        for t in range(300):
+            obs, r, term, trunc, info = env.step(t % 2)
+            assert env.observation_space.contains(obs) and np.isfinite(r)
+            assert r <= 1.0 and info["disagreement"] >= 0
+            traj.append(obs)
+            if term or trunc:
+                break
+        runs.append(np.array(traj))
+    assert np.array_equal(runs[0], runs[1])
+    assert t < 200  # terminated by the family's rule or cut at the real env's 200-step limit
+    env = gym.make("PersonalizedSim-v0", model=str(cartpole_model), unit=0, max_disagreement=1e-9)
+    env.reset(seed=0)
+    assert env.step(1)[3]  # truncated: the members disagree more than allowed
+
+
+def test_vector_personalized_sim_env_steps_a_batch(cartpole_model):
+    vec = gym.make_vec("PersonalizedSim-v0", num_envs=64, model=str(cartpole_model), unit=2)
+    obs, _ = vec.reset(seed=0)
+    assert obs.shape == (64, 4)
+    done_seen = False
+    for _ in range(100):
+        obs, r, term, trunc, info = vec.step(np.ones(64, dtype=np.int64))
+        assert obs.shape == (64, 4) and r.shape == (64,) and info["disagreement"].shape == (64,)
+        done_seen |= bool((term | trunc).any())
+    assert done_seen  # pushing right always ends an episode
+
+
+def test_sb3_trains_inside_the_learned_simulator(cartpole_model, tmp_path, capsys):
+    env = gym.make("PersonalizedSim-v0", model=str(cartpole_model), unit=1)
+    PPO("MlpPolicy", env, n_steps=128, batch_size=64, seed=0, device="cpu").learn(256)
+    out = tmp_path / "ppo.zip"
+    assert main(["policy", "train", "--model", str(cartpole_model), "--unit", "1", "--algo", "ppo",
+                 "--steps", "256", "--out", str(out), "--episodes", "2"]) == 0
+    assert out.exists() and "return on the real HeteroCartPole-v0" in capsys.readouterr().out
+    js = tmp_path / "r.json"
+    assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "sb3", "--policy",
+                 str(out), "--units", "1", "--episodes", "2", "--json", str(js)]) == 0
+    res = json.loads(js.read_text())
+    assert res["planner"] == "sb3" and res["units"][0]["episodes"] == 2
+    assert set(res["units"][0]) >= {"unit", "params", "mean_return", "std_return", "episodes"}
+
+
+def test_eval_reward_with_mpc_in_the_simulator(cartpole_model, tmp_path, capsys):
+    js = tmp_path / "mpc.json"
+    assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "true-mpc",
+                 "--units", "0", "--episodes", "1", "--json", str(js)]) == 0
+    out = capsys.readouterr().out
+    assert "paper true env + MPC" in out and "197.7" in out  # paper's PerSim cell, unit 0, random
+    assert json.loads(js.read_text())["units"][0]["mean_return"] == 200.0
+    sim = persim_agent.PersonalizedSimulator.load(cartpole_model)
+    agent = MPCAgent(sim, 0, RandomShooting(100, 10))
+    a = agent.act(np.zeros(4, dtype=np.float32))
+    assert a in (0, 1)
+
+
+def test_bad_input_to_decisions(cartpole_model, tmp_path, capsys):
+    with pytest.raises(ValueError, match="unknown unit 40: this simulator has units 0..39"):
+        gym.make("PersonalizedSim-v0", model=str(cartpole_model), unit=40)
+    with pytest.raises(ValueError, match="simulator of HeteroCartPole-v0, not of HeteroMountainCar-v0"):
+        gym.make("PersonalizedSim-v0", model=str(cartpole_model), unit=0, env_id="HeteroMountainCar-v0")
+    with pytest.raises(ValueError, match="member must be 'random' or 'mean'"):
+        gym.make("PersonalizedSim-v0", model=str(cartpole_model), unit=0, member="best")
+    env = gym.make("PersonalizedSim-v0", model=str(cartpole_model), unit=0).unwrapped
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"action must be integers in 0..1"):
+        env.step(2)
+    assert main(["policy", "train", "--model", str(cartpole_model), "--unit", "0", "--algo", "sac",
+                 "--steps", "10", "--out", str(tmp_path / "x.zip")]) == 2
+    assert "algo must be one of ppo, dqn for this action space" in capsys.readouterr().err
+    assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "sb3"]) == 2
+    assert "needs --policy" in capsys.readouterr().err
