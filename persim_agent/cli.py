@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 import persim_gym
 from persim_gym.tables import format_table
@@ -44,10 +45,11 @@ def _cmd_policies_list(args: argparse.Namespace) -> int:
     rows = []
     for card_path in sorted(policies.policy_dir().glob("*/*.json")):
         c = json.loads(card_path.read_text())
-        rows.append([c["env_id"], c["which"], c["agent"], c["algo"], c["steps"], c["train_seconds"],
-                     f"{c['return_mean']:.1f} ± {c['return_std']:.1f}", c["target"]])
-    print(format_table(["environment", "policy", "agent", "algo", "steps", "train s",
-                        "return (20 ep)", "target"], rows))
+        init = Path(c["init"]).stem if c.get("init") else "-"
+        rows.append([c["env_id"], c["which"], c["agent"], c["algo"], c["steps"], init,
+                     c["train_seconds"], f"{c['return_mean']:.1f} ± {c['return_std']:.1f}", c["target"]])
+    print(format_table(["environment", "policy", "agent", "algo", "steps", "fine-tuned from",
+                        "train s", "return (20 ep)", "target"], rows))
     return 0
 
 

@@ -72,4 +72,4 @@ def write_index(out_dir: Path | None = None) -> Path:
 
 
 def _fmt(xs: list[float]) -> str:
-    return ", ".join(f"{x:g}" for x in xs)
+    return ", ".join(f"{x:.4g}" for x in xs)
