@@ -38,8 +38,15 @@ def default_dataset_id(env_id: str, policy: str) -> str:
     return f"persim/{SHORT_NAMES[family(env_id).env_id]}/{policy}-v0"
 
 
+def unit_record(fam: Family, agent: Mapping[str, object]) -> dict[str, float]:
+    """One unit's row of the unit table: its covariates (defaults filled in) plus any fixed
+    parameter it sets explicitly; checked against the family's declarations."""
+    full = fam.validate(agent)
+    return {k: v for k, v in full.items() if k in fam.covariates or k in agent}
+
+
 def read_agents_file(path: str | Path, fam: Family) -> list[dict[str, float]]:
-    """A JSON list of parameter dicts (one per unit), each checked against the family."""
+    """A JSON list of parameter dicts (one per unit, in file order), each checked."""
     try:
         data = json.loads(Path(path).read_text())
     except FileNotFoundError:
@@ -52,11 +59,9 @@ def read_agents_file(path: str | Path, fam: Family) -> list[dict[str, float]]:
     agents = []
     for i, a in enumerate(data):
         try:
-            full = fam.validate(a)
+            agents.append(unit_record(fam, a))
         except (TypeError, ValueError) as e:
             raise type(e)(f"agents file {str(path)!r}, unit {i}: {e}") from None
-        agents.append({k: full[k] for k in fam.covariates} | {k: v for k, v in full.items()
-                                                              if k in a and k not in fam.covariates})
     return agents
 
 
@@ -136,14 +141,12 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
     if isinstance(agents, (int, np.integer)) and not isinstance(agents, bool):
         units = fam.sample_agents(int(agents), seed)
     elif isinstance(agents, Sequence) and agents and all(isinstance(a, Mapping) for a in agents):
-        units = [dict(a) for a in agents]
-        for a in units:
-            fam.validate(a)
+        units = [unit_record(fam, a) for a in agents]
     else:
         raise ValueError(f"agents must be a number of units or a non-empty list of parameter "
                          f"dicts, got {agents!r}")
     if not units:
-        raise ValueError("agents must be at least 1")
+        raise ValueError("agents must be at least 1 unit")
     dataset_id = dataset_id or default_dataset_id(fam.env_id, policy)
     try:
         minari.dataset.minari_dataset.parse_dataset_id(dataset_id)
