@@ -90,6 +90,7 @@ def main() -> None:
     peak_before = matmul_flops()
     hc_ms = ms_per_action(hc_agent, obs, max(1, args.actions // 2))
     peak_after = matmul_flops()
+    hc_bf16_ms = ms_per_action(MPCAgent(hc, 0, CEM(), bf16=True), obs, max(1, args.actions // 2))
     peak = max(peak_before, peak_after)
     rounds = 1 + cem.iterations
     flops = (rollout_flops_per_sample_step(hc.preset, 18, 6) * hc.members * cem.num_candidates
@@ -112,13 +113,14 @@ def main() -> None:
     real_sps = 50 * n / (time.perf_counter() - t0)
 
     res = {"torch_threads": torch.get_num_threads(), "cartpole_ms_per_action": cp_ms,
-           "halfcheetah_ms_per_action": hc_ms, "halfcheetah_rollout_flops_per_s": achieved,
+           "halfcheetah_ms_per_action": hc_ms, "halfcheetah_bf16_ms_per_action": hc_bf16_ms, "halfcheetah_rollout_flops_per_s": achieved,
            "fp32_matmul_flops_per_s": peak, "halfcheetah_fraction_of_matmul_peak": achieved / peak,
            "personalized_sim_vector_steps_per_s": sim_sps, "real_vector_steps_per_s": real_sps}
     print(format_table(["what", "value"], [
         ["CartPole random shooting 1000 x 50, 5 members: ms/action", f"{cp_ms:.1f}"],
         ["HalfCheetah CEM 200 x 30 x 6 rounds, 5 members: ms/action", f"{hc_ms:.0f}"],
-        ["HalfCheetah rollout GFLOP/s", f"{achieved / 1e9:.1f}"],
+        ["  the same with bf16 networks (bf16=True): ms/action", f"{hc_bf16_ms:.0f}"],
+        ["HalfCheetah rollout GFLOP/s (fp32)", f"{achieved / 1e9:.1f}"],
         ["fp32 2048^2 matmul GFLOP/s (same run)", f"{peak / 1e9:.1f}"],
         ["fraction of matmul peak (goal >= 0.3)", f"{achieved / peak:.2f}"],
         ["PersonalizedSim-v0 vector, 1000 envs: steps/s", f"{sim_sps:,.0f}"],

@@ -165,3 +165,16 @@ def test_bad_input_to_decisions(cartpole_model, tmp_path, capsys):
     assert "algo must be one of ppo, dqn for this action space" in capsys.readouterr().err
     assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "sb3"]) == 2
     assert "needs --policy" in capsys.readouterr().err
+
+
+def test_bf16_planning_ranks_like_fp32(cartpole_model):
+    from persim_agent.planning import SimulatorEvaluator
+
+    sim = persim_agent.PersonalizedSimulator.load(cartpole_model)
+    seqs = np.random.default_rng(0).integers(2, size=(200, 20))
+    scores = []
+    for bf16 in (False, True):
+        ev = SimulatorEvaluator(sim, 2, bf16=bf16)
+        ev.set_start(np.array([0.0, 0.1, 0.02, -0.1], dtype=np.float32))
+        scores.append(ev.returns(seqs))
+    assert scores[1].dtype == np.float32 and np.corrcoef(*scores)[0, 1] > 0.95
