@@ -3,6 +3,7 @@ trained only inside ``PersonalizedSim-v0``; and their return on the real env (Ta
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from collections.abc import Callable, Sequence
@@ -51,14 +52,17 @@ def make_actor(planner: str, sim: PersonalizedSimulator, unit: int, policy_file:
 
 
 def _load_sb3(path: str | Path):
-    import zipfile
+    """An SB3 policy written by :func:`train_sb3_in_simulator` (its card names the algorithm)."""
+    import json
 
-    for algo in ("ppo", "dqn", "sac", "td3"):
-        try:
-            return _algo_class(algo).load(path, device="cpu")
-        except (ValueError, KeyError, RuntimeError, zipfile.BadZipFile, AssertionError):
-            continue
-    raise ValueError(f"{path} is not a stable-baselines3 PPO, DQN, SAC or TD3 policy")
+    card = Path(path).with_suffix(".json")
+    if not card.exists():
+        raise ValueError(f"{path} has no card {card.name} naming its algorithm; train it with "
+                         f"`persim policy train`")
+    try:
+        return _algo_class(json.loads(card.read_text())["algo"]).load(path, device="cpu")
+    except Exception as e:
+        raise ValueError(f"{path} is not a loadable stable-baselines3 policy ({type(e).__name__})") from None
 
 
 @dataclass
@@ -130,13 +134,17 @@ def train_sb3_in_simulator(model: str | Path, unit: int, algo: str, steps: int, 
     t0 = time.perf_counter()
     agent.learn(total_timesteps=steps)
     seconds = time.perf_counter() - t0
-    out = Path(out)
+    out = Path(out).with_suffix(".zip")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.stem + ".tmp.zip")
     agent.save(tmp)
-    os.replace(tmp, out if out.suffix == ".zip" else out.with_suffix(".zip"))
+    os.replace(tmp, out)
     sim_env = env.unwrapped
     rets = evaluate(agent, sim_env.core.sim.env_id, sim_env.params, eval_episodes, seed=10_000)
-    return {"env_id": sim_env.core.sim.env_id, "unit": unit, "params": sim_env.params, "algo": algo,
-            "steps": steps, "train_seconds": round(seconds, 1), "real_return_mean": float(rets.mean()),
+    card = {"env_id": sim_env.core.sim.env_id, "model": str(model), "unit": unit,
+            "params": sim_env.params, "algo": algo, "steps": steps, "seed": seed,
+            "train_seconds": round(seconds, 1), "real_return_mean": float(rets.mean()),
             "real_return_std": float(rets.std()), "eval_episodes": eval_episodes}
+    out.with_suffix(".json.tmp").write_text(json.dumps(card, indent=1))
+    os.replace(out.with_suffix(".json.tmp"), out.with_suffix(".json"))
+    return card

@@ -114,7 +114,7 @@ class TrueEnvEvaluator:
     def _clone(self) -> None:
         if hasattr(self.vec, "set_state"):
             self.vec.set_state(self._state)
-        else:  # Sync/Async vector of MuJoCo envs
+        else:  # a SyncVectorEnv of MuJoCo envs
             for env in self.vec.envs:
                 env.unwrapped.set_state(self._state)
 
@@ -130,7 +130,7 @@ class TrueEnvEvaluator:
                 self.vec.step(actions[:, t])
                 nxt = self.vec.get_state()
             else:
-                nxt = np.stack([env.step(a)[0] for env, a in zip(self.vec.envs, actions[:, t])])
+                nxt = np.stack([env.unwrapped.step(a)[0] for env, a in zip(self.vec.envs, actions[:, t])])
             total += alive * self.family.reward(obs, actions[:, t], nxt)
             alive &= ~np.asarray(self.family.terminated(obs, actions[:, t], nxt))
             path.append(nxt)

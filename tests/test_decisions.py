@@ -165,6 +165,10 @@ def test_bad_input_to_decisions(cartpole_model, tmp_path, capsys):
     assert "algo must be one of ppo, dqn for this action space" in capsys.readouterr().err
     assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "sb3"]) == 2
     assert "needs --policy" in capsys.readouterr().err
+    (tmp_path / "stray.zip").write_bytes(b"not a policy")
+    assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "sb3",
+                 "--policy", str(tmp_path / "stray.zip")]) == 2
+    assert "has no card stray.json" in capsys.readouterr().err
 
 
 def test_bf16_planning_ranks_like_fp32(cartpole_model):
