@@ -206,7 +206,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--policy", required=True, help="random, pure, pure-eps20 or pure-eps40")
     b.add_argument("--agents", type=int, default=500,
                    help="number of units; units 0-4 are the test agents (default 500)")
-    b.add_argument("--agents-file", help="JSON list of parameter dicts: the whole population")
+    b.add_argument("--agents-file", help="JSON list of parameter dicts, the whole population in "
+                   "unit order; parameters (training range): " + "; ".join(
+                       f"{f.env_id}: " + ", ".join(f"{p.name} {p.train_range_str()}" for p in f.params
+                                                   if p.varied) for f in persim_gym.families()))
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--dataset-id", help="default persim/<env>/<policy>-v0")
     b.add_argument("--force", action="store_true", help="replace an existing dataset")
