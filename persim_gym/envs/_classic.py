@@ -26,23 +26,43 @@ def check_discrete_action(action: Any, n: int, shape: tuple[int, ...] = ()) -> n
 
 
 class HeteroClassicMixin:
-    """Parameter handling of a single classic-control env: ``params``, reset options, state."""
+    """A Gymnasium classic-control env driven by its family: parameters, reset options, and a
+    ``step`` that applies the module's ``physics`` and the family's reward and termination.
+    Subclasses set ``family`` and ``physics`` and mirror the parameters Gymnasium's renderer reads
+    in ``_apply_params``."""
 
     family: Family
+    physics: Any  # staticmethod(state, action, params) -> next state components
     params: dict[str, float]
     state: Any
 
-    def _apply_params(self, params: dict[str, float]) -> None:
-        raise NotImplementedError
-
-    def _init_params(self, params: dict[str, object]) -> None:
+    def __init__(self, render_mode: str | None = None, **params: float):
+        super().__init__(render_mode=render_mode)
         self._made_with = self.family.validate(params)
         self._apply_params(self._made_with)
 
-    def _reset_params(self, options: dict[str, Any] | None) -> None:
+    def _apply_params(self, params: dict[str, float]) -> None:
+        self.params = params
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """``options["params"]`` switches to another agent (missing names: the made-with values)."""
         if options and options.get("params") is not None:
             self._apply_params(self.family.validate({**self._made_with, **options["params"]}))
+        obs, info = super().reset(seed=seed, options=options)
+        self.state = np.asarray(self.state, dtype=np.float64)
+        return obs, info
+
+    def step(self, action: Any):
+        if self.state is None:
+            raise RuntimeError("call reset() before step()")
+        a = int(check_discrete_action(action, int(self.action_space.n)))
+        prev = self.state
+        self.state = np.array(self.physics(prev, a, self.params), dtype=np.float64)
+        done = bool(self.family.terminated(prev, a, self.state))
+        r = float(self.family.reward(prev, a, self.state))
+        if self.render_mode == "human":
+            self.render()
+        return np.array(self.state, dtype=np.float32), r, done, False, {}
 
     def get_state(self) -> np.ndarray:
         """The full simulator state (for these systems: the observation, in float64)."""
@@ -60,12 +80,13 @@ class HeteroClassicVectorEnv(VectorEnv):
     """A numpy-vectorised family env with per-env parameters (autoreset: next step).
 
     The state is stored as ``(D, num_envs)`` so that each physical quantity is one contiguous row.
-    Subclasses set ``family``, the single spaces, and implement :meth:`_physics` and
+    Subclasses set ``family``, ``physics``, the single spaces, and implement
     :meth:`_initial_state`.
     """
 
     metadata: dict[str, Any] = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
     family: Family
+    physics: Any
     single_observation_space: spaces.Box
     single_action_space: spaces.Discrete
 
@@ -84,9 +105,6 @@ class HeteroClassicVectorEnv(VectorEnv):
 
     def _apply_params(self, params: dict[str, np.ndarray]) -> None:
         self.params = params
-
-    def _physics(self, state: np.ndarray, action: np.ndarray) -> tuple[np.ndarray, ...]:
-        raise NotImplementedError
 
     def _initial_state(self, n: int) -> np.ndarray:
         raise NotImplementedError
@@ -107,7 +125,7 @@ class HeteroClassicVectorEnv(VectorEnv):
             raise RuntimeError("call reset() before step()")
         a = check_discrete_action(action, int(self.single_action_space.n), (self.num_envs,))
         prev = self.state
-        self.state = np.stack(self._physics(prev, a))
+        self.state = np.stack(self.physics(prev, a, self.params))
         terminated = np.asarray(self.family.terminated(prev.T, a, self.state.T))
         reward = np.asarray(self.family.reward(prev.T, a, self.state.T), dtype=np.float32)
         self.steps += 1

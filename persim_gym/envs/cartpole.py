@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 
-from persim_gym.envs._classic import HeteroClassicMixin, HeteroClassicVectorEnv, check_discrete_action
+from persim_gym.envs._classic import HeteroClassicMixin, HeteroClassicVectorEnv
 from persim_gym.family import Family, array_namespace, register_family
 from persim_gym import paper
 from persim_gym.params import Param
@@ -95,34 +95,15 @@ class HeteroCartPoleEnv(HeteroClassicMixin, CartPoleEnv):
     """
 
     family = FAMILY
-
-    def __init__(self, render_mode: str | None = None, **params: float):
-        super().__init__(render_mode=render_mode)
-        self._init_params(params)
+    physics = staticmethod(physics)
 
     def _apply_params(self, params: dict[str, float]) -> None:
         self.params = params
-        # Gymnasium's attributes, kept in step for its renderer; the physics reads self.params.
+        # Gymnasium's attributes, read by its renderer; the physics reads self.params
         self.force_mag, self.length = params["force"], params["length"]
         self.masspole, self.masscart = params["masspole"], params["masscart"]
         self.total_mass = self.masspole + self.masscart
         self.polemass_length = self.masspole * self.length
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        self._reset_params(options)
-        return super().reset(seed=seed, options=options)
-
-    def step(self, action: Any):
-        if self.state is None:
-            raise RuntimeError("call reset() before step()")
-        a = int(check_discrete_action(action, 2))
-        prev = self.state
-        self.state = np.array(physics(prev, a, self.params), dtype=np.float64)
-        done = bool(terminated(prev, a, self.state))
-        r = float(reward(prev, a, self.state))
-        if self.render_mode == "human":
-            self.render()
-        return np.array(self.state, dtype=np.float32), r, done, False, {}
 
 
 class HeteroCartPoleVectorEnv(HeteroClassicVectorEnv):
@@ -130,11 +111,9 @@ class HeteroCartPoleVectorEnv(HeteroClassicVectorEnv):
     N cart-poles stepped as numpy arrays, each with its own parameters."""
 
     family = FAMILY
+    physics = staticmethod(physics)
     single_observation_space = CartPoleEnv().observation_space
     single_action_space = CartPoleEnv().action_space
-
-    def _physics(self, state: np.ndarray, action: np.ndarray) -> tuple[np.ndarray, ...]:
-        return physics(state, action, self.params)
 
     def _initial_state(self, n: int) -> np.ndarray:
         return self.np_random.uniform(low=-0.05, high=0.05, size=(4, n))

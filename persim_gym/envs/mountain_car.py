@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 from gymnasium.envs.classic_control.mountain_car import MountainCarEnv
 
-from persim_gym.envs._classic import HeteroClassicMixin, HeteroClassicVectorEnv, check_discrete_action
+from persim_gym.envs._classic import HeteroClassicMixin, HeteroClassicVectorEnv
 from persim_gym.family import Family, array_namespace, register_family
 from persim_gym import paper
 from persim_gym.params import Param
@@ -82,32 +82,11 @@ class HeteroMountainCarEnv(HeteroClassicMixin, MountainCarEnv):
     """
 
     family = FAMILY
-
-    def __init__(self, render_mode: str | None = None, **params: float):
-        super().__init__(render_mode=render_mode)
-        self._init_params(params)
+    physics = staticmethod(physics)
 
     def _apply_params(self, params: dict[str, float]) -> None:
         self.params = params
         self.gravity = params["gravity"]  # Gymnasium's attribute; the physics reads self.params
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        self._reset_params(options)
-        obs, info = super().reset(seed=seed, options=options)
-        self.state = np.asarray(self.state, dtype=np.float64)
-        return obs, info
-
-    def step(self, action: Any):
-        if self.state is None:
-            raise RuntimeError("call reset() before step()")
-        a = int(check_discrete_action(action, 3))
-        prev = self.state
-        self.state = np.array(physics(prev, a, self.params), dtype=np.float64)
-        done = bool(terminated(prev, a, self.state))
-        r = float(reward(prev, a, self.state))
-        if self.render_mode == "human":
-            self.render()
-        return np.array(self.state, dtype=np.float32), r, done, False, {}
 
 
 class HeteroMountainCarVectorEnv(HeteroClassicVectorEnv):
@@ -115,11 +94,9 @@ class HeteroMountainCarVectorEnv(HeteroClassicVectorEnv):
     numpy arrays, each with its own gravity."""
 
     family = FAMILY
+    physics = staticmethod(physics)
     single_observation_space = MountainCarEnv().observation_space
     single_action_space = MountainCarEnv().action_space
-
-    def _physics(self, state: np.ndarray, action: np.ndarray) -> tuple[np.ndarray, ...]:
-        return physics(state, action, self.params)
 
     def _initial_state(self, n: int) -> np.ndarray:
         return np.stack([self.np_random.uniform(low=-0.6, high=-0.4, size=n), np.zeros(n)])
