@@ -28,7 +28,7 @@ def _cmd_policies_train(args: argparse.Namespace) -> int:
     fam = persim_gym.family(args.env)
     which = args.which or [str(i) for i in range(len(fam.policy_training_agents))] + ["test"]
     for w in which:
-        w = w if w == "test" else int(w)
+        w = int(w) if w.isdigit() else w
         card = policies.train_policy(fam.env_id, w, seed=args.seed, max_steps=args.steps,
                                      init=args.init)
         print(format_table(["policy", "agent", "algo", "steps", "train s", "return (20 ep)"],

@@ -148,6 +148,10 @@ def train_policy(env_id: str, which: int | str, seed: int = 0, max_steps: int | 
 
     fam = family(env_id)
     preset = PRESETS[fam.env_id]
+    n = len(fam.policy_training_agents)
+    if which != "test" and not (str(which).isdigit() and int(which) < n):
+        raise ValueError(f"which must be 'test' or a policy-training agent index 0..{n - 1} of "
+                         f"{fam.env_id}, got {which!r}")
     # distinct seeds per policy: the test policy shares its agent with a logging policy
     seed = seed + (1000 if which == "test" else int(which))
     agent = fam.defaults if which == "test" else dict(fam.policy_training_agents[int(which)])

@@ -203,3 +203,19 @@ def test_failed_build_leaves_nothing_and_blocks_no_id(monkeypatch, minari_root):
 def test_unknown_dataset_is_a_clear_error():
     with pytest.raises(FileNotFoundError, match="no dataset 'persim/cartpole/nope-v0'.*persim data build"):
         datasets.load_transitions("persim/cartpole/nope-v0")
+
+
+def test_policy_training_refuses_unknown_agents(capsys):
+    assert main(["policies", "train", "--env", "HeteroHalfCheetah-v0", "--which", "7"]) == 2
+    assert "index 0..3 of HeteroHalfCheetah-v0, got 7" in capsys.readouterr().err
+
+
+def test_policy_training_reaches_its_target_and_writes_a_card(tmp_path):
+    from persim_gym.policies import train_policy
+
+    out = tmp_path / "cp.zip"
+    card = train_policy("HeteroCartPole-v0", 2, max_steps=30_000, out=out, progress=False)
+    saved = json.loads(out.with_suffix(".json").read_text())
+    assert out.exists() and saved["return_mean"] == card.return_mean and saved["eval_episodes"] == 20
+    assert card.steps <= 30_000 and card.seed == 2 and card.agent == {"force": 10.0, "length": 0.5}
+    assert not list(tmp_path.glob("*.ckpt*")) and not list(tmp_path.glob("*.tmp*"))
