@@ -53,19 +53,21 @@ def _rows(res) -> list[dict]:
              "episodes": len(r.returns), "seconds_per_action": r.seconds_per_action} for r in res]
 
 
-def run(env_id: str, policies: list[str], episodes: int, runs: Path, seed: int) -> None:
+def run(env_id: str, policies: list[str], episodes: int, runs: Path, seed: int, true_env: bool,
+        bf16: bool, budget: dict) -> None:
     for policy in policies:
         sim, _ = simulator(env_id, policy, runs)
-        res = evaluate_reward(sim, "mpc", episodes=episodes, seed=seed)
-        _save(f"{SHORT_NAMES[env_id]}-{policy}", {"env_id": env_id, "planner": "mpc",
-                                                   "dataset": policy, "units": _rows(res)})
+        res = evaluate_reward(sim, "mpc", episodes=episodes, seed=seed, bf16=bf16, **budget)
+        _save(f"{SHORT_NAMES[env_id]}-{policy}", {"env_id": env_id, "planner": "mpc", "dataset": policy,
+                                                   "budget": budget, "units": _rows(res)})
         print(f"{env_id} {policy} mpc: " + ", ".join(f"{r.mean:.1f}" for r in res), flush=True)
         render()
-    sim, _ = simulator(env_id, policies[0], runs)
-    res = evaluate_reward(sim, "true-mpc", episodes=episodes, seed=seed)
-    _save(f"{SHORT_NAMES[env_id]}-true-mpc", {"env_id": env_id, "planner": "true-mpc",
-                                              "units": _rows(res)})
-    render()
+    if true_env:
+        sim, _ = simulator(env_id, policies[0], runs)
+        res = evaluate_reward(sim, "true-mpc", episodes=episodes, seed=seed, **budget)
+        _save(f"{SHORT_NAMES[env_id]}-true-mpc", {"env_id": env_id, "planner": "true-mpc",
+                                                  "budget": budget, "units": _rows(res)})
+        render()
 
 
 def run_sb3(env_id: str, policy: str, steps: int, episodes: int, runs: Path, seed: int) -> None:
@@ -99,6 +101,8 @@ def render() -> Path:
                 f = CELLS / f"{SHORT_NAMES[env_id]}-{policy}{suffix}.json"
                 if f.exists():
                     c = json.loads(f.read_text())
+                    if c.get("budget"):
+                        label += " [" + ", ".join(f"{k}={v}" for k, v in c["budget"].items()) + "]"
                     rows.append([policy, label] + [fmt(u) for u in c["units"]]
                                 + [f"{1000 * np.mean([u['seconds_per_action'] for u in c['units']]):.1f}"])
             ref = paper.tables()["reward"][env_id].get(policy, {}).get("PerSim")
@@ -107,7 +111,9 @@ def render() -> Path:
         f = CELLS / f"{SHORT_NAMES[env_id]}-true-mpc.json"
         if f.exists():
             c = json.loads(f.read_text())
-            rows.append(["-", "true env + MPC (ours)"] + [fmt(u) for u in c["units"]]
+            label = "true env + MPC (ours)" + (" [" + ", ".join(f"{k}={v}" for k, v in c["budget"].items())
+                                               + "]" if c.get("budget") else "")
+            rows.append(["-", label] + [fmt(u) for u in c["units"]]
                         + [f"{1000 * np.mean([u['seconds_per_action'] for u in c['units']]):.1f}"])
             rows.append(["-", "true env + MPC (paper)"] + [f"{c['mean']:g} ± {c['std']:g}"
                                                            for c in paper.tables()["true_env_mpc"][env_id]] + [""])
@@ -128,6 +134,11 @@ def main() -> None:
     parser.add_argument("--threads", type=int)
     parser.add_argument("--sb3", action="store_true", help="train and score SB3 agents in the simulator")
     parser.add_argument("--sb3-steps", type=int, default=30_000)
+    parser.add_argument("--no-true-env", action="store_true", help="skip the true env + MPC row")
+    parser.add_argument("--candidates", type=int, help="planner candidates (default: the paper's)")
+    parser.add_argument("--horizon", type=int, help="planning horizon (default: the paper's)")
+    parser.add_argument("--iterations", type=int, help="CEM rounds after the first (default 5)")
+    parser.add_argument("--bf16", action="store_true", help="bfloat16 networks while planning")
     parser.add_argument("--render-only", action="store_true")
     args = parser.parse_args()
     if args.threads:
@@ -139,7 +150,14 @@ def main() -> None:
                 for policy in args.policies:
                     run_sb3(env_id, policy, args.sb3_steps, args.episodes, Path(args.runs), args.seed)
             else:
-                run(env_id, args.policies, args.episodes, Path(args.runs), args.seed)
+                discrete = env_id != "HeteroHalfCheetah-v0"
+                budget = {"num_sequences" if discrete else "num_candidates": args.candidates,
+                          "horizon": args.horizon}
+                if not discrete:
+                    budget["iterations"] = args.iterations
+                budget = {k: v for k, v in budget.items() if v is not None}
+                run(env_id, args.policies, args.episodes, Path(args.runs), args.seed,
+                    not args.no_true_env, args.bf16, budget)
     print(f"wrote {render()} ({time.perf_counter() - t0:.0f} s)")
 
 

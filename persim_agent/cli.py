@@ -155,7 +155,12 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
 
     sim = PersonalizedSimulator.load(args.model, device=args.device)
     units = [int(u) for u in args.units.split(",")] if args.units else None
-    res = decisions.evaluate_reward(sim, args.planner, units, args.episodes, args.seed, args.policy)
+    budget = {"num_sequences" if sim.num_actions is not None else "num_candidates": args.candidates,
+              "horizon": args.horizon}
+    if sim.num_actions is None:
+        budget["iterations"] = args.iterations
+    res = decisions.evaluate_reward(sim, args.planner, units, args.episodes, args.seed, args.policy,
+                                    bf16=args.bf16, **budget)
     policy = evaluation.dataset_policy_of(sim)
     rows = []
     for r in res:
@@ -263,6 +268,12 @@ def build_parser() -> argparse.ArgumentParser:
     rw.add_argument("--seed", type=int, default=0)
     rw.add_argument("--device", default="cpu")
     rw.add_argument("--json", help="write the results to this JSON file")
+    rw.add_argument("--candidates", type=int, help="planner candidates (default: the paper's, "
+                    "1000 random-shooting sequences or 200 CEM samples)")
+    rw.add_argument("--horizon", type=int, help="planning horizon (default 50, or 30 for CEM)")
+    rw.add_argument("--iterations", type=int, help="CEM refinement rounds after the first (default 5)")
+    rw.add_argument("--bf16", action="store_true", help="run the simulator's networks in bfloat16 "
+                    "while planning (about 3x faster for HalfCheetah on AMX CPUs)")
     rw.set_defaults(func=_cmd_eval_reward)
 
     po = sub.add_parser("policy", help="policies trained inside a learned simulator").add_subparsers(

@@ -28,13 +28,31 @@ def default_shaping(env_id: str) -> Callable | None:
     return position_bonus(1.0) if env_id == "HeteroMountainCar-v0" else None
 
 
+def make_planner(discrete: bool, seed: int = 0, **budget: Any) -> RandomShooting | CEM:
+    """The paper's planner for the action space, with any budget field overridden (``None``
+    values ignored): RandomShooting(num_sequences, horizon) or CEM(num_candidates, horizon,
+    num_elites, iterations, ...)."""
+    cls = RandomShooting if discrete else CEM
+    budget = {k: v for k, v in budget.items() if v is not None}
+    unknown = set(budget) - set(cls.__dataclass_fields__)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} setting(s) {sorted(unknown)}; known: "
+                         f"{', '.join(f for f in cls.__dataclass_fields__ if f != 'seed')}")
+    for k, v in budget.items():
+        if k != "alpha" and k != "init_std" and (not isinstance(v, int) or v < 1):
+            raise ValueError(f"{k} must be a positive integer, got {v!r}")
+    return cls(seed=seed, **budget)
+
+
 def make_actor(planner: str, sim: PersonalizedSimulator, unit: int, policy_file: str | None = None,
-               seed: int = 0) -> tuple[Callable[[np.ndarray, np.ndarray], Any], Callable[[], None]]:
-    """``(act(obs, state), reset())`` for one unit with the chosen decision maker."""
+               seed: int = 0, bf16: bool = False, **budget: Any
+               ) -> tuple[Callable[[np.ndarray, np.ndarray], Any], Callable[[], None]]:
+    """``(act(obs, state), reset())`` for one unit with the chosen decision maker; ``budget``
+    overrides planner settings (see :func:`make_planner`)."""
     if planner not in PLANNERS:
         raise ValueError(f"planner must be one of {', '.join(PLANNERS)}, got {planner!r}")
     discrete = sim.num_actions is not None
-    plan = RandomShooting(seed=seed) if discrete else CEM(seed=seed)
+    plan = make_planner(discrete, seed, **budget)
     if planner == "sb3":
         if not policy_file:
             raise ValueError("planner 'sb3' needs --policy FILE (from `persim policy train`)")
@@ -47,7 +65,7 @@ def make_actor(planner: str, sim: PersonalizedSimulator, unit: int, policy_file:
         agent = MPCAgent(TrueEnvEvaluator(sim.env_id, sim.units[unit], k, default_shaping(sim.env_id)),
                          planner=plan)
     else:
-        agent = MPCAgent(sim, unit, plan, shaping=default_shaping(sim.env_id))
+        agent = MPCAgent(sim, unit, plan, shaping=default_shaping(sim.env_id), bf16=bf16)
     return agent.act, agent.reset
 
 
@@ -83,13 +101,15 @@ class UnitReward:
 
 def evaluate_reward(sim: PersonalizedSimulator, planner: str, units: Sequence[int] | None = None,
                     episodes: int = 20, seed: int = 0, policy_file: str | None = None,
-                    progress: bool = True) -> list[UnitReward]:
+                    progress: bool = True, bf16: bool = False, **budget: Any) -> list[UnitReward]:
     """Return of ``episodes`` real episodes per unit (default: units 0-4, the test agents)."""
     units = list(range(5)) if units is None else list(units)
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     out = []
     for u in units:
         sim._units([u], 1)
-        act, reset = make_actor(planner, sim, u, policy_file, seed)
+        act, reset = make_actor(planner, sim, u, policy_file, seed, bf16, **budget)
         env = gym.make(sim.env_id, **sim.units[u])
         rets, steps, t0 = [], 0, time.perf_counter()
         for ep in tqdm(range(episodes), desc=f"{planner} unit {u}", unit="ep", disable=not progress):

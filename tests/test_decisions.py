@@ -182,3 +182,20 @@ def test_bf16_planning_ranks_like_fp32(cartpole_model):
         ev.set_start(np.array([0.0, 0.1, 0.02, -0.1], dtype=np.float32))
         scores.append(ev.returns(seqs))
     assert scores[1].dtype == np.float32 and np.corrcoef(*scores)[0, 1] > 0.95
+
+
+def test_planner_budgets_are_overridable_and_checked(cartpole_model, tmp_path):
+    from persim_agent.decisions import make_planner
+
+    rs = make_planner(True, num_sequences=64, horizon=8)
+    assert (rs.num_sequences, rs.horizon) == (64, 8)
+    cem = make_planner(False, num_candidates=50, iterations=2)
+    assert (cem.num_candidates, cem.iterations, cem.horizon) == (50, 2, 30)
+    with pytest.raises(ValueError, match=r"unknown RandomShooting setting\(s\) \['iterations'\]"):
+        make_planner(True, iterations=3)
+    with pytest.raises(ValueError, match="horizon must be a positive integer, got 0"):
+        make_planner(True, horizon=0)
+    js = tmp_path / "small.json"
+    assert main(["eval", "reward", "--model", str(cartpole_model), "--units", "2", "--episodes", "1",
+                 "--candidates", "64", "--horizon", "8", "--json", str(js)]) == 0
+    assert json.loads(js.read_text())["units"][0]["episodes"] == 1
