@@ -10,7 +10,9 @@ states (``start="dataset"``). Each episode steps with one ensemble member drawn 
 subtracts lambda x ensemble disagreement (MOPO-style) from the reward; ``max_disagreement``
 truncates the episode when the disagreement exceeds it. Observations are always finite and
 clipped into the observation space. All randomness comes from ``reset(seed=...)``. ``env_id``
-(optional) must name the model's environment.
+(optional) must name the model's environment. ``params={...}`` instead of ``unit`` runs an agent
+that contributed no data, its factor given by the covariate map saved as ``latent.pt`` in the
+model directory (``persim_agent.latent``).
 """
 
 from __future__ import annotations
@@ -36,12 +38,21 @@ class _SimCore:
     """What the single and the vector env share: checked options, starts, one batched step."""
 
     def __init__(self, model, unit, member, start, uncertainty_penalty, max_disagreement, device,
-                 env_id=None):
+                 env_id=None, params=None):
         self.sim = _load(model, device)
         if env_id is not None and persim_gym.family(env_id).env_id != self.sim.env_id:
             raise ValueError(f"model is a simulator of {self.sim.env_id}, not of {env_id}")
-        if unit is None:
-            raise ValueError("unit is required: the id of the agent whose simulator to run")
+        if (unit is None) == (params is None):
+            raise ValueError("give exactly one of unit (a training unit's id) or params (an unseen "
+                             "agent's parameters, mapped to a factor by the model's latent.pt)")
+        if params is not None:
+            from persim_agent.latent import CovariateMap, add_agent
+
+            if isinstance(model, PersonalizedSimulator):
+                raise ValueError("params needs a model directory holding latent.pt, not a simulator object")
+            if start == "dataset":
+                raise ValueError("start='dataset' has no start states for an unseen agent; use start='env'")
+            unit = add_agent(self.sim, params, CovariateMap.load(model)(params))
         self.sim._units([unit], 1)
         if member not in ("random", "mean"):
             raise ValueError(f"member must be 'random' or 'mean', got {member!r}")
@@ -108,9 +119,10 @@ class PersonalizedSimEnv(gym.Env):
 
     def __init__(self, model: str | Path | PersonalizedSimulator, unit: int | None = None,
                  member: str = "random", start: str = "env", uncertainty_penalty: float = 0.0,
-                 max_disagreement: float | None = None, device: str = "cpu", env_id: str | None = None):
+                 max_disagreement: float | None = None, device: str = "cpu", env_id: str | None = None,
+                 params: dict[str, float] | None = None):
         self.core = _SimCore(model, unit, member, start, uncertainty_penalty, max_disagreement, device,
-                             env_id)
+                             env_id, params)
         self.observation_space = self.core.observation_space
         self.action_space = self.core.action_space
         self.params = self.core.params
@@ -146,9 +158,9 @@ class PersonalizedSimVectorEnv(VectorEnv):
     def __init__(self, num_envs: int, model: str | Path | PersonalizedSimulator, unit: int | None = None,
                  member: str = "random", start: str = "env", uncertainty_penalty: float = 0.0,
                  max_disagreement: float | None = None, device: str = "cpu", env_id: str | None = None,
-                 max_episode_steps: int | None = None):
+                 params: dict[str, float] | None = None, max_episode_steps: int | None = None):
         self.core = _SimCore(model, unit, member, start, uncertainty_penalty, max_disagreement, device,
-                             env_id)
+                             env_id, params)
         self.num_envs = int(num_envs)
         self.single_observation_space = self.core.observation_space
         self.single_action_space = self.core.action_space

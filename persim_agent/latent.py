@@ -1,0 +1,161 @@
+"""Agents that contributed no data (appendix F.5): give them an agent factor and the whole
+machinery (predict, rollout, MPC, ``PersonalizedSim-v0``) serves them like a training unit.
+
+Two ways to get the factor:
+
+- :func:`fit_covariate_map`: an MLP (2 x 64) from covariates to agent factors, learned from the
+  factors of a fraction ``p`` of the training units (the paper's experiment);
+- :func:`infer_factors`: from k transitions of the new agent's own experience, fitting only its
+  factor with every encoder frozen (no covariates needed).
+
+:func:`add_agent` appends the factor as a new unit of the simulator and returns its id.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+import persim_gym
+from persim_agent.simulator import PersonalizedSimulator
+
+LATENT_NAME = "latent.pt"
+
+
+def unit_factors(sim: PersonalizedSimulator) -> torch.Tensor:
+    """The learned agent factors of all units, (M, N, r)."""
+    if sim.kind != "persim":
+        raise ValueError(f"a {sim.kind} simulator has no agent factors")
+    return (sim.model.unit_table + sim.model.unit_bias).detach()
+
+
+@dataclass
+class CovariateMap:
+    """Covariates -> agent factors of every member (normalised by the training ranges)."""
+
+    env_id: str
+    covariates: tuple[str, ...]
+    net: nn.Module
+    members: int
+    rank: int
+    fraction: float
+    train_units: list[int]
+
+    def _x(self, params: Mapping[str, float]) -> torch.Tensor:
+        fam = persim_gym.family(self.env_id)
+        full = fam.validate(params)
+        by = {p.name: p for p in fam.params}
+        return torch.tensor([[(full[c] - by[c].train_low) / (by[c].train_high - by[c].train_low)
+                              for c in self.covariates]], dtype=torch.float32)
+
+    @torch.no_grad()
+    def __call__(self, params: Mapping[str, float]) -> torch.Tensor:
+        """Factors (M, r) for one agent's parameters."""
+        return self.net(self._x(params)).view(self.members, self.rank)
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        file = path / LATENT_NAME if path.is_dir() else path
+        tmp = file.with_name(file.name + ".tmp")
+        torch.save({"env_id": self.env_id, "covariates": list(self.covariates),
+                    "members": self.members, "rank": self.rank, "fraction": self.fraction,
+                    "train_units": self.train_units, "state_dict": self.net.state_dict()}, tmp)
+        os.replace(tmp, file)
+        return file
+
+    @classmethod
+    def load(cls, path: str | Path) -> "CovariateMap":
+        path = Path(path)
+        file = path / LATENT_NAME if path.is_dir() else path
+        if not file.exists():
+            raise FileNotFoundError(f"no covariate map at {file}; fit one with "
+                                    f"persim_agent.latent.fit_covariate_map(...).save(model_dir)")
+        d = torch.load(file, map_location="cpu", weights_only=True)
+        net = _mlp(len(d["covariates"]), d["members"] * d["rank"])
+        net.load_state_dict(d["state_dict"])
+        return cls(d["env_id"], tuple(d["covariates"]), net.eval(), d["members"], d["rank"],
+                   d["fraction"], d["train_units"])
+
+
+def _mlp(n_in: int, n_out: int) -> nn.Module:
+    return nn.Sequential(nn.Linear(n_in, 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU(), nn.Linear(64, n_out))
+
+
+def fit_covariate_map(sim: PersonalizedSimulator, fraction: float = 1.0, seed: int = 0,
+                      epochs: int = 2000, lr: float = 1e-3) -> CovariateMap:
+    """Learn covariates -> factors from a random ``fraction`` of the simulator's units."""
+    if not 0 < fraction <= 1:
+        raise ValueError(f"fraction must be in (0, 1], got {fraction!r}")
+    fam = persim_gym.family(sim.env_id)
+    target = unit_factors(sim)                                   # (M, N, r)
+    m, n, r = target.shape
+    rng = np.random.default_rng(seed)
+    train = np.sort(rng.choice(n, size=max(2, int(round(fraction * n))), replace=False))
+    torch.manual_seed(seed)
+    cmap = CovariateMap(fam.env_id, fam.covariates, _mlp(len(fam.covariates), m * r), m, r,
+                        float(fraction), train.tolist())
+    x = torch.cat([cmap._x(sim.units[i]) for i in train])
+    y = target[:, train].permute(1, 0, 2).reshape(len(train), m * r)
+    opt = torch.optim.Adam(cmap.net.parameters(), lr=lr)
+    for _ in range(epochs):
+        loss = (cmap.net(x) - y).pow(2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    cmap.net.eval()
+    return cmap
+
+
+def add_agent(sim: PersonalizedSimulator, params: Mapping[str, float], factors: torch.Tensor) -> int:
+    """Append an agent with ``factors`` (M, r) as a new unit; returns its unit id."""
+    fam = persim_gym.family(sim.env_id)
+    full = fam.validate(params)
+    f = torch.as_tensor(factors, dtype=torch.float32, device=sim.device)
+    if f.shape != (sim.members, sim.model.rank):
+        raise ValueError(f"factors must have shape ({sim.members}, {sim.model.rank}), got {tuple(f.shape)}")
+    row = (f - sim.model.unit_bias[:, 0]).unsqueeze(1)
+    sim.model.unit_table = nn.Parameter(torch.cat([sim.model.unit_table.detach(), row], 1))
+    sim.model.num_units += 1
+    sim.units = [*sim.units, {k: v for k, v in full.items() if k in fam.covariates or k in params}]
+    return len(sim.units) - 1
+
+
+def infer_factors(sim: PersonalizedSimulator, obs: np.ndarray, action: np.ndarray,
+                  next_obs: np.ndarray, steps: int = 300, lr: float = 0.05, seed: int = 0) -> torch.Tensor:
+    """Fit a new agent's factor (M, r) to k of its transitions, every encoder frozen. Starts from
+    the mean factor of the training units."""
+    if len(obs) < 1:
+        raise ValueError("at least one transition is needed")
+    torch.manual_seed(seed)
+    m = sim.members
+    s = sim._states(obs)
+    a = sim._actions(action, (len(s),))
+    y = torch.as_tensor(np.asarray(next_obs), dtype=torch.float32, device=sim.device)
+    u0 = unit_factors(sim).mean(1)                              # (M, r)
+    u = nn.Parameter(u0.clone())
+    opt = torch.optim.Adam([u], lr=lr)
+    xs = ((s - sim._mean) / sim._std).unsqueeze(0).expand(m, *s.shape)
+    aa = a.unsqueeze(0).expand(m, *a.shape)
+    target = ((y - s) / sim._dstd).unsqueeze(0).expand(m, *s.shape)
+    for p in sim.model.parameters():
+        p.requires_grad_(False)
+    try:
+        with torch.no_grad():
+            v = sim.model.g_v(xs).view(m, len(s), sim.state_dim, sim.model.rank)
+            w = sim.model.action_factor(aa)
+        for _ in range(steps):
+            pred = torch.einsum("mbdr,mbr->mbd", v, w * u[:, None, :])
+            loss = (pred - target).pow(2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    finally:
+        for p in sim.model.parameters():
+            p.requires_grad_(True)
+    return u.detach()

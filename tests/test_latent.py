@@ -1,0 +1,68 @@
+"""Unseen agents: agent factors from covariates or from a few steps of experience."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import persim_agent  # noqa: F401  (registers PersonalizedSim-v0)
+from persim_agent import api, latent
+from persim_agent.planning import MPCAgent, RandomShooting
+from persim_gym import datasets
+
+from test_model import _proposition_1_system  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def synthetic_sim():
+    data = _proposition_1_system(n_units=30)
+    g = np.random.default_rng(0).uniform(0.2, 2.0, 30)
+    sim = api.fit(data, "persim", progress=False, rank=3, epochs=60, ensemble=2, batch_size=128)
+    lo, hi = 0.0001, 0.0035  # g mapped onto MountainCar's gravity range as the covariate
+    sim.units = [{"gravity": float(lo + (gi - 0.2) / 1.8 * (hi - lo))} for gi in g]
+    return sim, data
+
+
+def test_covariate_map_predicts_factors_of_held_out_units(synthetic_sim):
+    sim, _ = synthetic_sim
+    cmap = latent.fit_covariate_map(sim, fraction=0.5, seed=0)
+    assert len(cmap.train_units) == 15
+    factors = latent.unit_factors(sim)
+    held = [i for i in range(30) if i not in cmap.train_units]
+    err = np.mean([float((cmap(sim.units[i]) - factors[:, i]).pow(2).mean()) for i in held])
+    assert err < 0.1 * float(factors.var())
+
+
+def test_factors_inferred_from_experience_improve_with_k(synthetic_sim):
+    sim, data = synthetic_sim
+    factors = latent.unit_factors(sim)
+    unit = 7
+    mask = data.unit == unit
+    errs = []
+    for k in (5, 100):
+        u = latent.infer_factors(sim, data.obs[mask][:k], data.action[mask][:k], data.next_obs[mask][:k])
+        errs.append(float((u - factors[:, unit]).pow(2).mean()))
+    assert errs[1] < errs[0] and errs[1] < 0.05 * float(factors.var())
+    assert all(p.requires_grad for p in sim.model.parameters())  # encoders unfrozen afterwards
+
+
+def test_unseen_agent_in_personalized_sim_env_and_mpc(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    datasets.build("HeteroCartPole-v0", "random", 30, seed=0, progress=False)
+    sim = api.fit(datasets.load_transitions("persim/cartpole/random-v0"), progress=False, epochs=2,
+                  ensemble=2)
+    sim.save(tmp_path / "m")
+    latent.fit_covariate_map(sim, fraction=0.5, epochs=50).save(tmp_path / "m")
+    env = gym.make("PersonalizedSim-v0", model=str(tmp_path / "m"), params={"force": 7.5, "length": 0.4})
+    assert env.unwrapped.params["force"] == 7.5
+    obs, _ = env.reset(seed=0)
+    assert env.step(1)[0].shape == (4,)
+    new = latent.add_agent(sim, {"force": 7.5, "length": 0.4}, torch.zeros(2, sim.preset.rank))
+    assert new == 30 and sim.units[30] == {"force": 7.5, "length": 0.4}
+    assert MPCAgent(sim, new, RandomShooting(32, 5)).act(obs) in (0, 1)
+    with pytest.raises(ValueError, match="exactly one of unit"):
+        gym.make("PersonalizedSim-v0", model=str(tmp_path / "m"), unit=0, params={"force": 3.0})
+    with pytest.raises(ValueError, match=r"factors must have shape \(2, 5\)"):
+        latent.add_agent(sim, {"force": 3.0}, torch.zeros(3))
+    with pytest.raises(FileNotFoundError, match="no covariate map"):
+        latent.CovariateMap.load(tmp_path)
