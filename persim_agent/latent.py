@@ -88,15 +88,18 @@ def _mlp(n_in: int, n_out: int) -> nn.Module:
 
 
 def fit_covariate_map(sim: PersonalizedSimulator, fraction: float = 1.0, seed: int = 0,
-                      epochs: int = 2000, lr: float = 1e-3) -> CovariateMap:
-    """Learn covariates -> factors from a random ``fraction`` of the simulator's units."""
+                      epochs: int = 2000, lr: float = 1e-3, exclude: tuple[int, ...] = ()
+                      ) -> CovariateMap:
+    """Learn covariates -> factors from a random ``fraction`` of the simulator's units (never the
+    ``exclude``d ones, e.g. the test agents when they play the unseen agents)."""
     if not 0 < fraction <= 1:
         raise ValueError(f"fraction must be in (0, 1], got {fraction!r}")
     fam = persim_gym.family(sim.env_id)
     target = unit_factors(sim)                                   # (M, N, r)
     m, n, r = target.shape
     rng = np.random.default_rng(seed)
-    train = np.sort(rng.choice(n, size=max(2, int(round(fraction * n))), replace=False))
+    pool = np.setdiff1d(np.arange(n), np.asarray(exclude, dtype=int))
+    train = np.sort(rng.choice(pool, size=max(2, int(round(fraction * len(pool)))), replace=False))
     torch.manual_seed(seed)
     cmap = CovariateMap(fam.env_id, fam.covariates, _mlp(len(fam.covariates), m * r), m, r,
                         float(fraction), train.tolist())
