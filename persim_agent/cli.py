@@ -182,6 +182,15 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    from persim_agent.reproduce import reproduce
+
+    report = reproduce(args.env_id, "full" if args.full else "quick", args.out, seed=args.seed)
+    print(report.read_text().split("![")[0])
+    print(f"wrote {report} and {report.with_suffix('.html')}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="persim", description=__doc__)
     parser.add_argument("--version", action="version", version=f"persim {persim_gym.__version__}")
@@ -190,6 +199,15 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     envs = sub.add_parser("envs", help="list the environments, their parameters and ranges")
     envs.set_defaults(func=_cmd_envs)
+
+    rep = sub.add_parser("reproduce", help="the whole pipeline for one environment, with a report")
+    rep.add_argument("env_id", help="e.g. HeteroCartPole-v0")
+    mode = rep.add_mutually_exclusive_group()
+    mode.add_argument("--quick", action="store_true", help="a CPU budget of minutes (default)")
+    mode.add_argument("--full", action="store_true", help="the paper's protocol (hours on CPU)")
+    rep.add_argument("--out", help="output directory (default runs/reproduce-<env>-<mode>)")
+    rep.add_argument("--seed", type=int, default=0)
+    rep.set_defaults(func=_cmd_reproduce)
 
     pol = sub.add_parser("policies", help="the behaviour and test policies").add_subparsers(
         dest="policies_command", required=True)

@@ -1,0 +1,26 @@
+"""persim reproduce: the whole pipeline end to end on a tiny budget."""
+
+import json
+
+from persim_agent.reproduce import BUDGETS, Budget, reproduce
+
+
+def test_reproduce_writes_a_report_with_tables_and_pictures(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    tiny = Budget(("random",), 2, 4, 1, {"num_sequences": 32, "horizon": 5})
+    report = reproduce("HeteroCartPole-v0", out=tmp_path / "out", progress=False, budget=tiny)
+    text = report.read_text()
+    assert "persim/cartpole/random-v0" in text and "paper PerSim" in text and "0.014" in text
+    res = json.loads((tmp_path / "out" / "results.json").read_text())
+    cell = res["datasets"]["random"]
+    assert set(cell["models"]) == {"persim", "pooled"} and len(cell["true_env_mpc"]) == 5
+    assert all(len(m["units"]) == 5 for m in cell["models"].values())
+    html = (tmp_path / "out" / "report.html").read_text()
+    assert html.count("data:image/png;base64,") == 2 and "<table>" in html
+    assert (tmp_path / "out" / "models" / "random-persim" / "simulator.pt").exists()
+
+
+def test_budgets_cover_every_environment():
+    for mode in ("quick", "full"):
+        assert set(BUDGETS[mode]) == {"HeteroMountainCar-v0", "HeteroCartPole-v0", "HeteroHalfCheetah-v0"}
+    assert BUDGETS["full"]["HeteroCartPole-v0"].epochs is None  # the preset's 300
