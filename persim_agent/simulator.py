@@ -154,8 +154,10 @@ class PersonalizedSimulator:
         tmp = file.with_name(file.name + ".tmp")
         torch.save(payload, tmp)
         os.replace(tmp, file)
-        (file.parent / "simulator.json").write_text(json.dumps(
-            {k: v for k, v in payload.items() if k not in ("state_dict", "history")}, indent=1))
+        summary = file.parent / "simulator.json.tmp"  # a readable summary beside the weights
+        summary.write_text(json.dumps({k: v for k, v in payload.items()
+                                       if k not in ("state_dict", "history")}, indent=1))
+        os.replace(summary, file.parent / "simulator.json")
         return file
 
     @classmethod
