@@ -21,6 +21,7 @@ import torch
 
 from persim_agent import api
 from persim_agent.evaluation import evaluate_prediction, plot_predictions
+from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import datasets, paper
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
 from persim_gym.tables import format_table
@@ -31,7 +32,7 @@ ENVS = ("HeteroMountainCar-v0", "HeteroCartPole-v0", "HeteroHalfCheetah-v0")
 
 
 def run_cell(env_id: str, policy: str, epochs: int | None, episodes: int, seed: int,
-             runs: Path) -> dict:
+             runs: Path, eval_only: bool = False) -> dict:
     dataset_id = datasets.default_dataset_id(env_id, policy)
     if not datasets.get_dataset_path(dataset_id).exists():
         datasets.build(env_id, policy, 500, seed=0)
@@ -39,8 +40,12 @@ def run_cell(env_id: str, policy: str, epochs: int | None, episodes: int, seed: 
     cell = {"env_id": env_id, "policy": policy, "dataset_id": dataset_id,
             "transitions": len(data), "episodes": episodes, "models": {}}
     for kind in ("persim", "pooled"):
-        sim = api.fit(data, kind, seed=seed, dataset_id=dataset_id, epochs=epochs)
-        sim.save(runs / f"{SHORT_NAMES[env_id]}-{policy}-{kind}")
+        path = runs / f"{SHORT_NAMES[env_id]}-{policy}-{kind}"
+        if eval_only:
+            sim = PersonalizedSimulator.load(path)
+        else:
+            sim = api.fit(data, kind, seed=seed, dataset_id=dataset_id, epochs=epochs)
+            sim.save(path)
         t0 = time.perf_counter()
         res = evaluate_prediction(sim, episodes=episodes, seed=seed)
         if kind == "persim":
@@ -141,13 +146,16 @@ def main() -> None:
     parser.add_argument("--threads", type=int, help="torch threads (1 is fastest for small models)")
     parser.add_argument("--runs", default="runs/reproduce", help="where the simulators are saved")
     parser.add_argument("--render-only", action="store_true")
+    parser.add_argument("--eval-only", action="store_true",
+                        help="re-evaluate the simulators already saved under --runs (no training)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     if not args.render_only:
         for env_id in args.envs:
             for policy in args.policies:
-                run_cell(env_id, policy, args.epochs, args.episodes, args.seed, Path(args.runs))
+                run_cell(env_id, policy, args.epochs, args.episodes, args.seed, Path(args.runs),
+                         args.eval_only)
                 render()
     print(f"wrote {render()}")
 

@@ -53,9 +53,11 @@ class PersonalizedSimulator:
         self.model, self.normaliser, self.units = model, normaliser, units
         self.preset, self.kind, self.dataset_id = preset, kind, dataset_id
         self.history = history or TrainingHistory()
-        space = gym.make(self.env_id).action_space
+        probe = gym.make(self.env_id)
+        space = probe.action_space
         self.num_actions = int(space.n) if isinstance(space, gym.spaces.Discrete) else None
         self.action_shape = space.shape
+        self._bounds = (probe.observation_space.low, probe.observation_space.high)
         self.state_dim = model.state_dim
         self.to(device)
 
@@ -64,6 +66,8 @@ class PersonalizedSimulator:
         self.device = check_device(device)
         self.model.to(self.device)
         self._mean, self._std, self._dstd = self.normaliser.tensors(self.device)
+        self._low, self._high = (torch.as_tensor(b, dtype=torch.float32, device=self.device)
+                                 for b in self._bounds)
         return self
 
     @property
@@ -99,9 +103,13 @@ class PersonalizedSimulator:
 
     # ------------------------------------------------------------------ prediction
     def step_tensor(self, unit: torch.Tensor, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """Raw next states (M, B, D) from raw states (M, B, D): the hot path of planners."""
+        """Raw next states (M, B, D) from raw states (M, B, D): the hot path of planners.
+
+        Predictions are clipped into the env's observation space, a known constraint of every
+        agent (MountainCar's position and speed limits, say), so that open-loop rollouts cannot
+        run away to states the system can never reach."""
         delta = self.model(unit, (state - self._mean) / self._std, action)
-        return state + delta * self._dstd
+        return torch.clamp(state + delta * self._dstd, self._low, self._high)
 
     @torch.no_grad()
     def predict(self, units: Any, obs: Any, actions: Any) -> np.ndarray:

@@ -224,3 +224,10 @@ def test_cuda_without_cuda_is_a_clear_error(cartpole_data):
         sim.to("cuda")
     with pytest.raises(ValueError, match="device must be 'cpu' or 'cuda"):
         api.fit(cartpole_data, progress=False, epochs=1, ensemble=1, device="gpu0")
+
+
+def test_predictions_stay_inside_the_observation_space(cartpole_data):
+    sim = api.fit(cartpole_data, progress=False, epochs=1, ensemble=2)
+    far = np.array([[4.7, 50.0, 0.41, -50.0]] * 3, dtype=np.float32)
+    roll = sim.rollout([0, 1, 2], far, np.ones((3, 30), dtype=np.int64))
+    assert (np.abs(roll[..., 0]) <= 4.8).all() and (np.abs(roll[..., 2]) <= 0.42).all()
