@@ -90,7 +90,7 @@ def render() -> Path:
             for kind in ("persim", "pooled"):
                 m = cell["models"][kind]
                 rows.append([policy, "PerSim (ours)" if kind == "persim" else "pooled (ours)"]
-                            + [f"{u['rmse']:.3f} / {u['r2_median']:.3f}" for u in m["units"]])
+                            + [f"{u['rmse']:.4f} / {u['r2_median']:.3f}" for u in m["units"]])
                 budget.append(f"{policy}/{kind}: {m['epochs']} epochs, batch {m['batch_size']}, "
                               f"rank {m['rank']}, {cell['transitions']} transitions, "
                               f"train {m['train_seconds']:.0f} s, val MSE {m['val_mse']:.3g}")
