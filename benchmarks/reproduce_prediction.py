@@ -119,17 +119,22 @@ def _plot(rows) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(rows), figsize=(2.2 * len(rows), 3), squeeze=False, sharey=False)
-    for ax, (env_id, policy, ours, pooled, ref) in zip(axes[0], rows):
+    ncols = len(POLICY_NAMES)
+    nrows = -(-len(rows) // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(3.2 * ncols, 2.6 * nrows), squeeze=False)
+    for ax in axes.flat[len(rows):]:
+        ax.axis("off")
+    for ax, (env_id, policy, ours, pooled, ref) in zip(axes.flat, rows):
         x = np.arange(5)
         ax.bar(x - 0.27, ours, 0.27, label="PerSim (ours)", color="tab:red")
         ax.bar(x, pooled, 0.27, label="pooled (ours)", color="tab:gray")
         ax.bar(x + 0.27, ref, 0.27, label="PerSim (paper)", color="tab:blue")
         ax.set_yscale("log")
-        ax.set_title(f"{SHORT_NAMES[env_id]}\n{policy}", fontsize=8)
+        ax.set_title(f"{SHORT_NAMES[env_id]} / {policy}", fontsize=8)
         ax.set_xticks(x, [f"u{i}" for i in x], fontsize=7)
         ax.tick_params(labelsize=7)
-    axes[0][0].set_ylabel("RMSE (log)")
+    for row in axes:
+        row[0].set_ylabel("RMSE (log)")
     axes[0][0].legend(fontsize=6)
     fig.tight_layout()
     fig.savefig(RESULTS / "prediction.png", dpi=110)
