@@ -34,6 +34,8 @@ def make_planner(discrete: bool, seed: int = 0, **budget: Any) -> RandomShooting
     num_elites, iterations, ...)."""
     cls = RandomShooting if discrete else CEM
     budget = {k: v for k, v in budget.items() if v is not None}
+    if not discrete and "num_candidates" in budget and "num_elites" not in budget:
+        budget["num_elites"] = max(1, budget["num_candidates"] // 4)  # the paper's 50 of 200
     unknown = set(budget) - set(cls.__dataclass_fields__)
     if unknown:
         raise ValueError(f"unknown {cls.__name__} setting(s) {sorted(unknown)}; known: "

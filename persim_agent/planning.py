@@ -181,6 +181,9 @@ class CEM:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        if not 0 < self.num_elites < self.num_candidates:
+            raise ValueError(f"num_elites must be in 1..num_candidates-1 ({self.num_candidates - 1}), "
+                             f"got {self.num_elites}: with every candidate an elite the returns are ignored")
         self.rng = np.random.default_rng(self.seed)
         self.mean: np.ndarray | None = None
 

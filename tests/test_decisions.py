@@ -190,7 +190,9 @@ def test_planner_budgets_are_overridable_and_checked(cartpole_model, tmp_path):
     rs = make_planner(True, num_sequences=64, horizon=8)
     assert (rs.num_sequences, rs.horizon) == (64, 8)
     cem = make_planner(False, num_candidates=50, iterations=2)
-    assert (cem.num_candidates, cem.iterations, cem.horizon) == (50, 2, 30)
+    assert (cem.num_candidates, cem.num_elites, cem.iterations, cem.horizon) == (50, 12, 2, 30)
+    with pytest.raises(ValueError, match="num_elites must be in 1..num_candidates-1"):
+        make_planner(False, num_candidates=50, num_elites=50)
     with pytest.raises(ValueError, match=r"unknown RandomShooting setting\(s\) \['iterations'\]"):
         make_planner(True, iterations=3)
     with pytest.raises(ValueError, match="horizon must be a positive integer, got 0"):
