@@ -35,14 +35,18 @@ class Budget:
     prediction_episodes: int
     reward_episodes: int
     planner: dict[str, int] = field(default_factory=dict)   # overrides of the paper's planner
+    pooled_reward: bool = True    # also plan with the pooled model (prediction is always scored)
 
 
 BUDGETS: dict[str, dict[str, Budget]] = {
     "quick": {
-        "HeteroMountainCar-v0": Budget(("random",), 20, 50, 1, {"num_sequences": 300, "horizon": 50}),
-        "HeteroCartPole-v0": Budget(("random",), 40, 50, 1, {"num_sequences": 300, "horizon": 30}),
+        "HeteroMountainCar-v0": Budget(("random",), 20, 50, 1, {"num_sequences": 300, "horizon": 50},
+                                       pooled_reward=False),
+        "HeteroCartPole-v0": Budget(("random",), 30, 50, 1, {"num_sequences": 200, "horizon": 25},
+                                    pooled_reward=False),
         "HeteroHalfCheetah-v0": Budget(("random",), 1, 20, 1,
-                                       {"num_candidates": 50, "horizon": 10, "iterations": 2}),
+                                       {"num_candidates": 50, "horizon": 10, "iterations": 2},
+                                       pooled_reward=False),
     },
     "full": {e: Budget(POLICY_NAMES, None, 200, 20) for e in SHORT_NAMES},
 }
@@ -77,12 +81,14 @@ def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, s
             sims[kind] = sim
             pred = evaluate_prediction(sim, episodes=budget.prediction_episodes, seed=seed, progress=progress)
             rew = evaluate_reward(sim, "mpc", episodes=budget.reward_episodes, seed=seed,
-                                  progress=progress, **budget.planner)
+                                  progress=progress, **budget.planner) \
+                if kind == "persim" or budget.pooled_reward else [None] * len(pred)
             cell["models"][kind] = {
                 "epochs": len(sim.history.val_loss), "val_mse": float(min(sim.history.val_loss)),
                 "train_seconds": round(sim.history.seconds, 1),
                 "units": [{"unit": p.unit, "params": p.params, "rmse": p.rmse, "r2_median": p.r2_median,
-                           "mean_return": r.mean, "std_return": r.std, "episodes": len(r.returns)}
+                           "mean_return": r.mean if r else None, "std_return": r.std if r else None,
+                           "episodes": len(r.returns) if r else 0}
                           for p, r in zip(pred, rew)]}
             if kind == "persim":
                 pictures.append((f"{policy} data: PerSim prediction vs truth",
@@ -140,7 +146,7 @@ def _write_report(results: dict[str, Any], pictures: list[tuple[str, Path]], out
                 rows.append([u["unit"], _fmt_params(u["params"]), kind,
                              f"{u['rmse']:.4f}", f"{pp['rmse']:.3f}" if pp else "-",
                              f"{u['r2_median']:.3f}", f"{pp['r2']:.3f}" if pp else "-",
-                             f"{u['mean_return']:.1f} ± {u['std_return']:.1f}",
+                             f"{u['mean_return']:.1f} ± {u['std_return']:.1f}" if u["episodes"] else "-",
                              f"{pr['mean']:g}" if pr and kind == "persim" else "-",
                              f"{t['mean_return']:.1f}" if kind == "persim" else "",
                              f"{pt['mean']:g}" if pt and kind == "persim" else ""])
