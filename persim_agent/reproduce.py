@@ -42,7 +42,7 @@ BUDGETS: dict[str, dict[str, Budget]] = {
     "quick": {
         "HeteroMountainCar-v0": Budget(("random",), 20, 50, 1, {"num_sequences": 300, "horizon": 50},
                                        pooled_reward=False),
-        "HeteroCartPole-v0": Budget(("random",), 30, 50, 1, {"num_sequences": 200, "horizon": 25},
+        "HeteroCartPole-v0": Budget(("random",), 60, 50, 1, {"num_sequences": 200, "horizon": 25},
                                     pooled_reward=False),
         "HeteroHalfCheetah-v0": Budget(("random",), 1, 20, 1,
                                        {"num_candidates": 50, "horizon": 10, "iterations": 2},
