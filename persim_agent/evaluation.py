@@ -136,3 +136,45 @@ def dataset_policy_of(sim: PersonalizedSimulator) -> str | None:
     if ds.startswith(f"persim/{short}/") and ds.endswith("-v0"):
         return ds[len(f"persim/{short}/"):-3]
     return None
+
+
+def linear_r2(x: np.ndarray, y: np.ndarray) -> float:
+    """R^2 of the least-squares affine fit of ``y`` on ``x``."""
+    xx = np.c_[x, np.ones(len(x))]
+    coef, *_ = np.linalg.lstsq(xx, y, rcond=None)
+    return float(1 - ((xx @ coef - y) ** 2).sum() / ((y - y.mean()) ** 2).sum())
+
+
+def plot_agent_factors(sim: PersonalizedSimulator, file: str | Path, member: int = 0
+                       ) -> tuple[Path, dict[str, float], float]:
+    """PCA of the learned agent factors coloured by each covariate (appendix F.3). Returns the
+    file, the linear R^2 of each covariate from the factors, and the variance share of 2 PCs."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from persim_agent.latent import unit_factors
+    from persim_gym import family
+
+    u = unit_factors(sim)[member].cpu().numpy()
+    c = u - u.mean(0)
+    _, sv, vt = np.linalg.svd(c, full_matrices=False)
+    xy = c @ vt[:2].T
+    covs = family(sim.env_id).covariates
+    r2 = {name: linear_r2(u, np.array([unit[name] for unit in sim.units])) for name in covs}
+    fig, axes = plt.subplots(1, len(covs), figsize=(4 * len(covs), 3.4), squeeze=False)
+    for ax, name in zip(axes[0], covs):
+        sc = ax.scatter(xy[:, 0], xy[:, 1], c=[unit[name] for unit in sim.units], s=8, cmap="viridis")
+        fig.colorbar(sc, ax=ax, label=name)
+        ax.set_xlabel("PC 1")
+        ax.set_ylabel("PC 2")
+        ax.set_title(f"coloured by {name} (linear R² from factors {r2[name]:.2f})", fontsize=8)
+    fig.suptitle(f"{sim.env_id}: learned agent factors of {len(sim.units)} units "
+                 f"({sim.dataset_id}, rank {sim.preset.rank})", fontsize=9)
+    fig.tight_layout()
+    file = Path(file)
+    file.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(file, dpi=110)
+    plt.close(fig)
+    return file, r2, float((sv[:2] ** 2).sum() / (sv ** 2).sum())

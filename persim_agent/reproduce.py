@@ -15,11 +15,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from persim_agent import api
 from persim_agent.decisions import evaluate_reward, paper_reward
-from persim_agent.evaluation import evaluate_prediction, paper_prediction, plot_predictions
+from persim_agent.evaluation import (evaluate_prediction, paper_prediction, plot_agent_factors,
+                                     plot_predictions)
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import datasets, family
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
@@ -97,38 +96,12 @@ def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, s
                                progress=progress, **budget.planner)
         cell["true_env_mpc"] = [{"unit": r.unit, "mean_return": r.mean, "std_return": r.std} for r in true]
         pictures.append((f"{policy} data: learned agent factors",
-                         _plot_factors(sims["persim"], out / f"agent-factors-{policy}.png")))
+                         plot_agent_factors(sims["persim"], out / f"agent-factors-{policy}.png")[0]))
         results["datasets"][policy] = cell
     results["seconds"] = round(time.perf_counter() - t0, 1)
     (out / "results.json").write_text(json.dumps(results, indent=1))
     report = _write_report(results, pictures, out)
     return report
-
-
-def _plot_factors(sim: PersonalizedSimulator, file: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from persim_agent.latent import unit_factors
-
-    u = unit_factors(sim)[0].cpu().numpy()
-    c = u - u.mean(0)
-    xy = c @ np.linalg.svd(c, full_matrices=False)[2][:2].T
-    covs = family(sim.env_id).covariates
-    fig, axes = plt.subplots(1, len(covs), figsize=(4 * len(covs), 3.3), squeeze=False)
-    for ax, name in zip(axes[0], covs):
-        sc = ax.scatter(xy[:, 0], xy[:, 1], c=[unit[name] for unit in sim.units], s=8, cmap="viridis")
-        fig.colorbar(sc, ax=ax, label=name)
-        ax.set_xlabel("PC 1")
-        ax.set_ylabel("PC 2")
-    fig.suptitle(f"{sim.env_id}: agent factors of {len(sim.units)} units (PCA), coloured by covariate",
-                 fontsize=9)
-    fig.tight_layout()
-    fig.savefig(file, dpi=100)
-    plt.close(fig)
-    return file
 
 
 def _write_report(results: dict[str, Any], pictures: list[tuple[str, Path]], out: Path) -> Path:
