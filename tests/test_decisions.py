@@ -201,3 +201,15 @@ def test_planner_budgets_are_overridable_and_checked(cartpole_model, tmp_path):
     assert main(["eval", "reward", "--model", str(cartpole_model), "--units", "2", "--episodes", "1",
                  "--candidates", "64", "--horizon", "8", "--json", str(js)]) == 0
     assert json.loads(js.read_text())["units"][0]["episodes"] == 1
+
+
+def test_true_env_mpc_drives_the_half_cheetah_forward():
+    env = gym.make("HeteroHalfCheetah-v0")
+    obs, _ = env.reset(seed=0)
+    agent = MPCAgent(TrueEnvEvaluator("HeteroHalfCheetah-v0", env.unwrapped.params, 40),
+                     planner=CEM(num_candidates=40, num_elites=10, horizon=10, iterations=2))
+    total = 0.0
+    for _ in range(30):
+        obs, r, *_ = env.step(agent.act(obs, env.unwrapped.get_state()))
+        total += r
+    assert total > 10.0  # planning with the true MuJoCo model runs forward (measured: 37.3)
