@@ -49,6 +49,16 @@ class Family:
         """Per-env parameter arrays of shape ``(num_envs,)``, checked, defaults filled in."""
         return validate_batch(self.params, values, num_envs, self.env_id)
 
+    def switched(self, made_with: Mapping[str, Any], options: Mapping[str, Any] | None,
+                 num_envs: int | None = None) -> dict[str, Any] | None:
+        """The agent a ``reset(options={"params": {...}})`` switches to (names left out keep the
+        values the env was made with), checked; ``None`` when the options ask for no switch.
+        With ``num_envs`` the values are per-env arrays, as in the vector envs."""
+        if not options or options.get("params") is None:
+            return None
+        merged = {**made_with, **options["params"]}
+        return self.validate(merged) if num_envs is None else self.validate_batch(merged, num_envs)
+
     def sample_agents(
         self, n: int, seed: int, include_test_agents: bool = True
     ) -> list[dict[str, float]]:

@@ -46,8 +46,8 @@ class HeteroClassicMixin:
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """``options["params"]`` switches to another agent (missing names: the made-with values)."""
-        if options and options.get("params") is not None:
-            self._apply_params(self.family.validate({**self._made_with, **options["params"]}))
+        if (agent := self.family.switched(self._made_with, options)) is not None:
+            self._apply_params(agent)
         obs, info = super().reset(seed=seed, options=options)
         self.state = np.asarray(self.state, dtype=np.float64)
         return obs, info
@@ -112,9 +112,8 @@ class HeteroClassicVectorEnv(VectorEnv):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """Reset every sub-env; ``options["params"]`` (scalars or arrays) switches agents."""
         super().reset(seed=seed)
-        if options and options.get("params") is not None:
-            self._apply_params(self.family.validate_batch({**self._made_with, **options["params"]},
-                                                          self.num_envs))
+        if (agent := self.family.switched(self._made_with, options, self.num_envs)) is not None:
+            self._apply_params(agent)
         self.state = self._initial_state(self.num_envs)
         self.steps[:] = 0
         self.prev_done[:] = False

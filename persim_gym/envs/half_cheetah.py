@@ -93,8 +93,8 @@ class HeteroHalfCheetahEnv(HalfCheetahEnv):
         return np.concatenate(([self._forward_velocity], self.data.qpos[1:], self.data.qvel))
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        if options and options.get("params") is not None:
-            self._apply_params(FAMILY.validate({**self._made_with, **options["params"]}))
+        if (agent := FAMILY.switched(self._made_with, options)) is not None:
+            self._apply_params(agent)
         return super().reset(seed=seed, options=options)
 
     def reset_model(self) -> np.ndarray:
