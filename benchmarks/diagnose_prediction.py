@@ -1,0 +1,56 @@
+"""Why a simulator predicts a test agent badly: does the unseen test policy visit states that
+agent's own trajectory never showed? Prints, per unit, the one-step error on test-policy states
+against the one-step error on its own training trajectory, and both state ranges.
+
+    python benchmarks/diagnose_prediction.py runs/reproduce/cartpole-pure-persim --units 1 4
+    python benchmarks/diagnose_prediction.py runs/reproduce/mountaincar-pure-eps20-persim --units 0 1 3
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from persim_agent import PersonalizedSimulator
+from persim_agent.evaluation import collect_test_trajectories
+from persim_gym.datasets import load_transitions
+from persim_gym.tables import format_table
+
+
+def one_step_rmse(sim: PersonalizedSimulator, unit: int, obs, act, nxt) -> float:
+    pred = sim.predict(np.full(len(obs), unit), obs, act).mean(0)
+    return float(np.sqrt(((pred - nxt) ** 2).mean()))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("model")
+    parser.add_argument("--units", nargs="+", type=int, default=[0, 1, 2, 3, 4])
+    parser.add_argument("--episodes", type=int, default=200)
+    args = parser.parse_args()
+    sim = PersonalizedSimulator.load(args.model)
+    data = load_transitions(sim.dataset_id)
+    discrete = sim.num_actions is not None
+    rows = []
+    for u in args.units:
+        start, act, true = collect_test_trajectories(sim.env_id, sim.units[u], args.episodes, 10, 50, 0)
+        obs = np.concatenate([start[:, None], true[:, :-1]], 1).reshape(-1, true.shape[-1])
+        a = act.reshape(len(obs), *act.shape[2:])
+        nxt = true.reshape(-1, true.shape[-1])
+        ok = ~np.isnan(obs).any(1) & ~np.isnan(nxt).any(1)
+        a = a[ok].astype(np.int64) if discrete else a[ok]
+        own = data.unit == u
+        own_a = data.action[own].astype(np.int64) if discrete else data.action[own]
+        fmt = lambda x: "[" + ", ".join(f"{lo:.3g}..{hi:.3g}" for lo, hi in zip(x.min(0), x.max(0))) + "]"  # noqa: E731
+        rows.append([u, ", ".join(f"{k}={v:g}" for k, v in sim.units[u].items()),
+                     f"{one_step_rmse(sim, u, obs[ok], a, nxt[ok]):.2e}",
+                     f"{one_step_rmse(sim, u, data.obs[own], own_a, data.next_obs[own]):.2e}",
+                     int(own.sum()), fmt(nxt[ok]), fmt(data.obs[own])])
+    print(f"{sim.env_id}, {sim.kind} model {args.model} ({sim.dataset_id})")
+    print(format_table(["unit", "params", "1-step RMSE, test-policy states", "1-step RMSE, own data",
+                        "own steps", "test-policy state ranges", "own-data state ranges"], rows))
+
+
+if __name__ == "__main__":
+    main()
