@@ -1,10 +1,16 @@
-"""Data scarcity (appendix F.6, Tables 14-16, prediction part): PerSim and pooled trained on
-N in {25, 50, 100, 250} units (units 0-4 always the test agents), prediction error of the five
-test agents.
+"""Data scarcity (appendix F.6, Tables 14-16): PerSim trained on N in {25, 50, 100, 250} units
+(units 0-4 are always the five test agents), then the test agents' 50-step prediction error and
+their MPC return on the real env, beside the paper's PerSim row and our own N = 500 run.
 
     python benchmarks/reproduce_scarcity.py --env HeteroMountainCar-v0 --policy random
+    python benchmarks/reproduce_scarcity.py --env HeteroCartPole-v0 --policy pure
+    python benchmarks/reproduce_scarcity.py --env HeteroHalfCheetah-v0 --policy random \\
+        --epochs 20 --episodes 1 --num-candidates 50 --iterations 3 --planning-horizon 10 --bf16
 
-Writes benchmarks/results/scarcity-<env>-<policy>.md and .json.
+Simulators go to runs/scarcity/ (reused when present), each finished N to
+benchmarks/results/scarcity/<env>-<policy>-n<N>.json; benchmarks/results/scarcity-<env>-<policy>.md
+is rebuilt from the cells present. The N = 500 row reads the cells of reproduce_prediction.py and
+reproduce_reward.py when they exist.
 """
 
 from __future__ import annotations
@@ -16,12 +22,88 @@ from pathlib import Path
 import torch
 
 from persim_agent import api
+from persim_agent.decisions import evaluate_reward
 from persim_agent.evaluation import evaluate_prediction
-from persim_gym import datasets
+from persim_agent.simulator import PersonalizedSimulator
+from persim_gym import datasets, paper
 from persim_gym.policies import SHORT_NAMES
 from persim_gym.tables import format_table
 
 RESULTS = Path(__file__).parent / "results"
+CELLS = RESULTS / "scarcity"
+
+
+def run_n(env_id: str, policy: str, n: int, runs: Path, args: argparse.Namespace) -> dict:
+    short = SHORT_NAMES[env_id]
+    ds = f"persim/{short}/{policy}-n{n}-v0"
+    if not datasets.get_dataset_path(ds).exists():
+        datasets.build(env_id, policy, n, seed=0, dataset_id=ds)
+    path = runs / f"{short}-{policy}-n{n}-persim"
+    if (path / "simulator.pt").exists():
+        sim = PersonalizedSimulator.load(path)
+    else:
+        sim = api.fit(datasets.load_transitions(ds), "persim", dataset_id=ds, epochs=args.epochs)
+        sim.save(path)
+    pred = evaluate_prediction(sim, episodes=args.prediction_episodes, progress=False)
+    budget = {"num_sequences": args.num_sequences, "num_candidates": args.num_candidates,
+              "horizon": args.planning_horizon, "iterations": args.iterations}
+    budget = {k: v for k, v in budget.items() if v is not None}
+    if sim.num_actions is not None:
+        budget.pop("num_candidates", None), budget.pop("iterations", None)
+    else:
+        budget.pop("num_sequences", None)
+    rew = evaluate_reward(sim, "mpc", episodes=args.episodes, bf16=args.bf16, progress=False, **budget)
+    return {"env_id": env_id, "dataset": policy, "units": n, "transitions": len(datasets.load_transitions(ds)),
+            "epochs": args.epochs, "budget": budget, "reward_episodes": args.episodes,
+            "test_agents": [{"params": p.params, "rmse": p.rmse, "r2_median": p.r2_median,
+                             "mean_return": r.mean, "std_return": r.std, "returns": r.returns,
+                             "seconds_per_action": r.seconds_per_action} for p, r in zip(pred, rew)]}
+
+
+def full_data_cell(env_id: str, policy: str) -> dict | None:
+    """Our N = 500 numbers from the main reproduction, if its cells exist."""
+    short = SHORT_NAMES[env_id]
+    pred_file = RESULTS / "prediction" / f"{short}-{policy}.json"
+    rew_file = RESULTS / "reward" / f"{short}-{policy}.json"
+    if not (pred_file.exists() and rew_file.exists()):
+        return None
+    pred = json.loads(pred_file.read_text())["models"]["persim"]["units"]
+    rew = json.loads(rew_file.read_text())["units"]
+    return {"units": 500, "test_agents": [{"rmse": p["rmse"], "r2_median": p["r2_median"],
+                                          "mean_return": r["mean_return"], "std_return": r["std_return"]}
+                                         for p, r in zip(pred, rew)]}
+
+
+def render(env_id: str, policy: str) -> Path:
+    short = SHORT_NAMES[env_id]
+    cells = sorted((json.loads(f.read_text()) for f in CELLS.glob(f"{short}-{policy}-n*.json")),
+                   key=lambda c: -c["units"])
+    full = full_data_cell(env_id, policy)
+    cells = ([full] if full else []) + cells
+    published = paper.tables()["scarcity_reward"].get(env_id, {}).get(policy, {})
+    head = ["N", "source"] + [", ".join(f"{k}={v:g}" for k, v in a.items())
+                              for a in paper.agents(env_id, "test_agents")]
+    reward_rows, pred_rows = [], []
+    for c in cells:
+        n = c["units"]
+        reward_rows.append([n, "ours"] + [f"{a['mean_return']:.1f} ± {a['std_return']:.1f}" for a in c["test_agents"]])
+        if str(n) in published:
+            reward_rows.append([n, "paper"] + [f"{a['mean']:.1f} ± {a['std']:.1f}" for a in published[str(n)]])
+        pred_rows.append([n] + [f"{a['rmse']:.4f} / {a['r2_median']:.3f}" for a in c["test_agents"]])
+    lines = [f"# Data scarcity: {env_id}, {policy} data (Tables {14 + ['HeteroMountainCar-v0', 'HeteroCartPole-v0', 'HeteroHalfCheetah-v0'].index(env_id)} analogue)",
+             "", "PerSim trained on N units (units 0-4 are the test agents); PerSim + MPC return on the "
+             "real env (mean ± std over our episodes; the paper: 20 episodes x 5 covariate re-draws). "
+             f"Generated by `python benchmarks/reproduce_scarcity.py --env {env_id} --policy {policy}`.", ""]
+    if cells and "budget" in cells[-1]:
+        c = cells[-1]
+        lines += [f"Our budget: {c['epochs'] or 'preset'} epochs, planner {c['budget'] or 'paper'}, "
+                  f"{c['reward_episodes']} episode(s) per agent, one covariate draw (seed 0).", ""]
+    lines += ["## Reward", "", format_table(head, reward_rows), "",
+              "## 50-step prediction, RMSE / median R² (ours; the paper reports none for F.6)", "",
+              format_table(["N"] + head[2:], pred_rows), ""]
+    out = RESULTS / f"scarcity-{short}-{policy}.md"
+    out.write_text("\n".join(lines))
+    return out
 
 
 def main() -> None:
@@ -29,37 +111,32 @@ def main() -> None:
     parser.add_argument("--env", required=True)
     parser.add_argument("--policy", default="random")
     parser.add_argument("--units", nargs="*", type=int, default=[25, 50, 100, 250])
-    parser.add_argument("--epochs", type=int)
-    parser.add_argument("--episodes", type=int, default=200)
+    parser.add_argument("--epochs", type=int, help="training epochs (default: the preset's 300)")
+    parser.add_argument("--episodes", type=int, default=2, help="real episodes per test agent for the reward")
+    parser.add_argument("--prediction-episodes", type=int, default=200)
+    parser.add_argument("--num-sequences", type=int)
+    parser.add_argument("--num-candidates", type=int)
+    parser.add_argument("--iterations", type=int)
+    parser.add_argument("--planning-horizon", type=int)
+    parser.add_argument("--bf16", action="store_true")
+    parser.add_argument("--runs", type=Path, default=Path("runs/scarcity"))
     parser.add_argument("--threads", type=int)
+    parser.add_argument("--render-only", action="store_true")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    short = SHORT_NAMES[args.env]
-    rows, out = [], []
-    for n in args.units:
-        ds = f"persim/{short}/{args.policy}-n{n}-v0"
-        if not datasets.get_dataset_path(ds).exists():
-            datasets.build(args.env, args.policy, n, seed=0, dataset_id=ds)
-        data = datasets.load_transitions(ds)
-        for kind in ("persim", "pooled"):
-            sim = api.fit(data, kind, dataset_id=ds, epochs=args.epochs)
-            res = evaluate_prediction(sim, episodes=args.episodes)
-            rows.append([n, kind, len(data)] + [f"{r.rmse:.4f} / {r.r2_median:.3f}" for r in res])
-            out.append({"units": n, "model": kind, "transitions": len(data), "epochs": len(sim.history.val_loss),
-                        "test_agents": [{"params": r.params, "rmse": r.rmse, "r2_median": r.r2_median} for r in res]})
-            print(n, kind, [round(r.rmse, 4) for r in res], flush=True)
-    head = ["N", "model", "transitions"] + [", ".join(f"{k}={v:g}" for k, v in r["params"].items())
-                                            for r in out[0]["test_agents"]]
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    stem = f"scarcity-{short}-{args.policy}"
-    (RESULTS / f"{stem}.md").write_text(
-        f"# Data scarcity: {args.env}, {args.policy} data\n\nRMSE / median R² of the 50-step "
-        f"prediction for the five test agents, models trained on N units. Generated by "
-        f"`python benchmarks/reproduce_scarcity.py --env {args.env} --policy {args.policy}`.\n\n"
-        + format_table(head, rows) + "\n")
-    (RESULTS / f"{stem}.json").write_text(json.dumps(out, indent=1))
-    print(f"wrote {RESULTS / (stem + '.md')}")
+    env_id = next(e for e in SHORT_NAMES if e == args.env or SHORT_NAMES[e] == args.env)
+    if not args.render_only:
+        for n in args.units:
+            cell = run_n(env_id, args.policy, n, args.runs, args)
+            CELLS.mkdir(parents=True, exist_ok=True)
+            name = CELLS / f"{SHORT_NAMES[env_id]}-{args.policy}-n{n}.json"
+            name.with_suffix(".tmp").write_text(json.dumps(cell, indent=1))
+            name.with_suffix(".tmp").replace(name)
+            print(n, [round(a["mean_return"], 1) for a in cell["test_agents"]],
+                  [round(a["rmse"], 4) for a in cell["test_agents"]], flush=True)
+            render(env_id, args.policy)
+    print(f"wrote {render(env_id, args.policy)}")
 
 
 if __name__ == "__main__":

@@ -1,79 +1,159 @@
-"""Unseen agents (appendix F.5, Tables 12-13, prediction part): the five test agents get their
-agent factor from a covariate map learned on a fraction p of the *other* units, or from k steps
-of their own experience with the encoders frozen; their 50-step prediction error is compared with
-that of their own learned factor.
+"""Unseen agents (appendix F.5, Tables 12-13): agents that contributed no data (the paper's five
+MountainCar gravities, three of them outside the training range) get an agent factor from
 
-    python benchmarks/reproduce_unseen.py --models runs/reproduce/mountaincar-random-persim
+- a covariate map (MLP 2 x 64) fitted on the factors of a fraction p of the 500 training units;
+- k transitions of their own experience (uniformly random actions on the real env), fitting only
+  the factor with every encoder frozen (no covariates needed);
+- two naive references: the mean training factor, and the factor of the nearest training agent;
 
-Writes benchmarks/results/unseen.md and unseen.json.
+and are scored on 50-step prediction (the F.1 protocol) and on PerSim + MPC return on the real env.
+
+    python benchmarks/reproduce_unseen.py --models runs/reproduce/mountaincar-random-persim \\
+        runs/reproduce/mountaincar-pure-persim
+
+Each finished row goes to benchmarks/results/unseen/<model>.json; benchmarks/results/unseen.md is
+rebuilt from all rows present, beside the paper's PerSim rows.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import warnings
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import torch
 
+import persim_gym
 from persim_agent import PersonalizedSimulator, latent
-from persim_agent.evaluation import evaluate_prediction
-from persim_gym.datasets import load_transitions
+from persim_agent.decisions import evaluate_reward
+from persim_agent.evaluation import dataset_policy_of, evaluate_prediction
+from persim_gym import paper
 from persim_gym.tables import format_table
 
 RESULTS = Path(__file__).parent / "results"
-TEST_UNITS = (0, 1, 2, 3, 4)
+CELLS = RESULTS / "unseen"
+
+
+def own_steps(env_id: str, params: dict[str, float], k: int, seed: int):
+    """The first k transitions of one real episode with uniformly random actions (restarting
+    after an episode ends)."""
+    env = gym.make(env_id, **params)
+    env.action_space.seed(seed)
+    obs, _ = env.reset(seed=seed)
+    rows = []
+    while len(rows) < k:
+        a = env.action_space.sample()
+        nxt, _, term, trunc, _ = env.step(a)
+        rows.append((obs, a, nxt))
+        obs = env.reset()[0] if term or trunc else nxt
+    o, a, n = map(np.asarray, zip(*rows))
+    return o, a, n
+
+
+def factor_sources(base: PersonalizedSimulator, agents, args) -> dict[str, tuple[list, bool]]:
+    """label -> (one factor (M, r) per unseen agent, whether the row gets the reward test)."""
+    fam = persim_gym.family(base.env_id)
+    factors = latent.unit_factors(base)                                  # (M, N, r)
+    train = tuple(base.units)
+    out = {}
+    for p in args.fractions:
+        cmap = latent.fit_covariate_map(base, fraction=p, seed=args.seed)
+        out[f"covariate map, p = {p:g}"] = ([cmap(a) for a in agents], True)
+    out["mean training factor"] = ([factors.mean(1)] * len(agents), True)
+    out["nearest training agent"] = ([factors[:, fam.nearest(a, train)] for a in agents], True)
+    for k in args.ks:
+        fs = [latent.infer_factors(base, *own_steps(base.env_id, a, k, args.seed + i))
+              for i, a in enumerate(agents)]
+        out[f"from k = {k} own steps"] = (fs, k in args.reward_ks)
+    return out
+
+
+def run_model(model: str, args) -> None:
+    base = PersonalizedSimulator.load(model)
+    agents = paper.agents(base.env_id, "unseen_agents")
+    file = CELLS / f"{Path(model).name}.json"
+    done = json.loads(file.read_text()) if file.exists() else {"model": model, "env_id": base.env_id,
+                                                                "dataset": dataset_policy_of(base), "rows": {}}
+    for label, (fs, with_reward) in factor_sources(base, agents, args).items():
+        if label in done["rows"]:
+            continue
+        sim = PersonalizedSimulator.load(model)
+        units = [latent.add_agent(sim, a, f) for a, f in zip(agents, fs)]
+        pred = evaluate_prediction(sim, units, episodes=args.episodes, progress=False)
+        row = {"agents": [{"params": a, "rmse": r.rmse, "r2_median": r.r2_median} for a, r in zip(agents, pred)]}
+        if with_reward:
+            rew = evaluate_reward(sim, "mpc", units, episodes=args.reward_episodes, seed=args.seed, progress=False)
+            for cell, r in zip(row["agents"], rew):
+                cell.update(mean_return=r.mean, std_return=r.std, returns=r.returns)
+        done["rows"][label] = row
+        CELLS.mkdir(parents=True, exist_ok=True)
+        file.with_suffix(".tmp").write_text(json.dumps(done, indent=1))
+        file.with_suffix(".tmp").replace(file)
+        print(Path(model).name, label, [round(c["rmse"], 4) for c in row["agents"]],
+              [round(c.get("mean_return", np.nan), 1) for c in row["agents"]], flush=True)
+        render()
+
+
+def render() -> Path:
+    lines = ["# Unseen agents (appendix F.5, Tables 12-13)", "",
+             "Agents that contributed no data get their agent factor from a covariate map fitted on "
+             "a fraction p of the 500 training units, from k transitions of their own experience "
+             "(random actions, encoders frozen), or from two naive references. Prediction: RMSE / "
+             "median R² of the 50-step open-loop prediction (F.1 protocol, 200 episodes). Reward: "
+             "PerSim + MPC (the paper's random shooting 1000 x 50) on the real env, mean ± std over "
+             "our episodes (the paper: 20 episodes x 5 repetitions). Generated by "
+             "`python benchmarks/reproduce_unseen.py`.", ""]
+    for file in sorted(CELLS.glob("*.json")):
+        d = json.loads(file.read_text())
+        published = paper.tables()
+        pp = published["unseen_prediction"].get(d["env_id"], {}).get(d["dataset"], {})
+        pr = published["unseen_reward"].get(d["env_id"], {}).get(d["dataset"], {})
+        agents = paper.agents(d["env_id"], "unseen_agents")
+        head = ["agent factor", "source"] + [", ".join(f"{k}={v:g}" for k, v in a.items()) for a in agents]
+        pred_rows, rew_rows = [], []
+        for label, row in d["rows"].items():
+            pred_rows.append([label, "ours"] + [f"{c['rmse']:.4f} / {c['r2_median']:.3f}" for c in row["agents"]])
+            if "mean_return" in row["agents"][0]:
+                rew_rows.append([label, "ours"] + [f"{c['mean_return']:.1f} ± {c['std_return']:.1f}"
+                                                   for c in row["agents"]])
+            p = label.removeprefix("covariate map, p = ")
+            if p in pp:
+                pred_rows.append(["", "paper"] + [f"{c['rmse']:.3f} / {c['r2']:.2f}" for c in pp[p]])
+            if p in pr and "mean_return" in row["agents"][0]:
+                rew_rows.append(["", "paper"] + [f"{c['mean']:.1f} ± {c['std']:.1f}" for c in pr[p]])
+        n_ep = next((len(c["returns"]) for r in d["rows"].values() for c in r["agents"] if "returns" in c), 0)
+        lines += [f"## {d['env_id']}, {d['dataset']} data (`{d['model']}`)", "",
+                  "### Prediction (Table 12)", "", format_table(head, pred_rows), "",
+                  f"### Reward (Table 13; ours: {n_ep} episode(s) per agent)", "",
+                  format_table(head, rew_rows), ""]
+    out = RESULTS / "unseen.md"
+    out.write_text("\n".join(lines))
+    return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--models", nargs="+", required=True)
     parser.add_argument("--fractions", nargs="*", type=float, default=[1.0, 0.5, 0.25, 0.1])
-    parser.add_argument("--ks", nargs="*", type=int, default=[1, 5, 10, 20, 50])
-    parser.add_argument("--episodes", type=int, default=200)
+    parser.add_argument("--ks", nargs="*", type=int, default=[5, 20, 50, 200])
+    parser.add_argument("--reward-ks", nargs="*", type=int, default=[50],
+                        help="k rows that also get the (slow) reward test")
+    parser.add_argument("--episodes", type=int, default=200, help="prediction episodes per agent")
+    parser.add_argument("--reward-episodes", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int)
+    parser.add_argument("--render-only", action="store_true")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    out, lines = [], ["# Unseen agents: prediction error (Tables 12-13, prediction part)", "",
-                      "RMSE / median R² of the 50-step open-loop prediction for the five test agents "
-                      "when their factor comes from a covariate map fitted on a fraction p of the "
-                      "other 495 units, or from their first k transitions (encoders frozen), against "
-                      "their own learned factor. Generated by `python benchmarks/reproduce_unseen.py`.", ""]
-    for model in args.models:
-        base = PersonalizedSimulator.load(model)
-        data = load_transitions(base.dataset_id)
-        rows = []
-
-        def score(label: str, factors: list[torch.Tensor] | None) -> None:
-            sim = PersonalizedSimulator.load(model)
-            units = list(TEST_UNITS) if factors is None else \
-                [latent.add_agent(sim, sim.units[u], f) for u, f in zip(TEST_UNITS, factors)]
-            res = evaluate_prediction(sim, units, episodes=args.episodes, progress=False)
-            rows.append([label] + [f"{r.rmse:.4f} / {r.r2_median:.3f}" for r in res])
-            out.append({"model": model, "factor": label,
-                        "units": [{"unit": u, "rmse": r.rmse, "r2_median": r.r2_median}
-                                  for u, r in zip(TEST_UNITS, res)]})
-            print(model, label, [round(r.rmse, 4) for r in res], flush=True)
-
-        score("own learned factor", None)
-        for p in args.fractions:
-            cmap = latent.fit_covariate_map(base, fraction=p, exclude=TEST_UNITS)
-            score(f"covariate map, p = {p:g}", [cmap(base.units[u]) for u in TEST_UNITS])
-        for k in args.ks:
-            fs = []
-            for u in TEST_UNITS:
-                m = np.flatnonzero(data.unit == u)[:k]
-                fs.append(latent.infer_factors(base, data.obs[m], data.action[m], data.next_obs[m]))
-            score(f"from k = {k} own steps", fs)
-        head = ["agent factor"] + [", ".join(f"{k}={v:g}" for k, v in base.units[u].items())
-                                   for u in TEST_UNITS]
-        lines += [f"## {base.env_id}, {base.dataset_id}", "", format_table(head, rows), ""]
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "unseen.md").write_text("\n".join(lines))
-    (RESULTS / "unseen.json").write_text(json.dumps(out, indent=1))
-    print(f"wrote {RESULTS / 'unseen.md'}")
+    warnings.simplefilter("once", persim_gym.params.OutOfTrainingRangeWarning)
+    if not args.render_only:
+        for model in args.models:
+            run_model(model, args)
+    print(f"wrote {render()}")
 
 
 if __name__ == "__main__":
