@@ -213,3 +213,30 @@ def test_true_env_mpc_drives_the_half_cheetah_forward():
         obs, r, *_ = env.step(agent.act(obs, env.unwrapped.get_state()))
         total += r
     assert total > 10.0  # planning with the true MuJoCo model runs forward (measured: 37.3)
+
+
+def test_synthetic_episodes_are_mpc_plans_executed_in_the_simulator(cartpole_model):
+    import persim_gym
+    from persim_agent import PersonalizedSimulator
+    from persim_agent.synthetic import synthetic_episodes
+
+    sim = PersonalizedSimulator.load(cartpole_model)
+    budget = dict(num_sequences=100, horizon=10)
+    tr = synthetic_episodes(sim, 2, episodes=3, seed=0, execute=5, progress=False, **budget)
+    again = synthetic_episodes(sim, 2, episodes=3, seed=0, execute=5, progress=False, **budget)
+    assert np.array_equal(tr.obs, again.obs) and np.array_equal(tr.action, again.action)
+    ends = np.r_[tr.episode_start[1:], len(tr)] - 1
+    done = tr.terminated | tr.truncated
+    assert len(tr.episode_start) == 3 and done[ends].all() and done.sum() == 3
+    inner = np.setdiff1d(np.arange(len(tr) - 1), ends)
+    assert np.array_equal(tr.next_obs[inner], tr.obs[inner + 1])
+    # every step is the ensemble-mean prediction, clipped into the observation space
+    space = gym.make("HeteroCartPole-v0").observation_space
+    want = np.clip(sim.predict(np.full(len(tr), 2), tr.obs, tr.action).mean(0), space.low, space.high)
+    assert np.allclose(tr.next_obs, want, atol=1e-5)
+    fam = persim_gym.family("HeteroCartPole-v0")
+    assert np.allclose(tr.reward, fam.reward(tr.obs, tr.action, tr.next_obs))
+    assert (tr.unit == 2).all() and tr.units[2] == sim.units[2]
+    for bad in ({"episodes": 0}, {"execute": 0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            synthetic_episodes(sim, 2, progress=False, **budget, **bad)

@@ -1,0 +1,185 @@
+"""Simulator-augmented offline RL (appendix F.4, Section 5.4): an offline learner (d3rlpy's discrete
+CQL or BCQ) trained on the pooled offline data of all 500 units, on that data plus synthetic
+episodes of one test agent from its personalized simulator (persim_agent.synthetic), and on the
+synthetic episodes alone; each policy's return on the agent's real env.
+
+d3rlpy 2.8.1 pins gymnasium==1.0.0 (we need 1.4) and imports the old ``gym`` package, so it is
+installed beside the project without its pins, best in its own environment:
+
+    python -m venv --system-site-packages .venv-d3rlpy
+    .venv-d3rlpy/bin/pip install --no-deps d3rlpy==2.8.1
+    .venv-d3rlpy/bin/pip install "gym>=0.26" structlog dataclasses-json colorama click scikit-learn
+    .venv-d3rlpy/bin/pip install --no-deps -e .
+    .venv-d3rlpy/bin/python benchmarks/augment_offline.py --model runs/reproduce/cartpole-random-persim
+
+Writes benchmarks/results/augment/<model>-<algo>.json per finished run and rebuilds
+benchmarks/results/augment.md from all of them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from persim_agent import PersonalizedSimulator
+from persim_agent.synthetic import synthetic_episodes
+from persim_gym.datasets import Transitions, load_transitions
+from persim_gym.tables import format_table
+
+RESULTS = Path(__file__).parent / "results"
+CELLS = RESULTS / "augment"
+TEST_UNITS = (0, 1, 2, 3, 4)
+VARIANTS = ("real", "real+sim", "sim")
+
+
+def to_mdp(parts: list[Transitions]):
+    import d3rlpy
+
+    obs = np.concatenate([p.obs for p in parts]).astype(np.float32)
+    act = np.concatenate([p.action for p in parts]).astype(np.int64)
+    rew = np.concatenate([p.reward for p in parts]).astype(np.float32)
+    term = np.concatenate([p.terminated for p in parts]).astype(np.float32)
+    trunc = np.concatenate([p.truncated for p in parts]).astype(np.float32)
+    return d3rlpy.dataset.MDPDataset(obs, act, rew, term, timeouts=trunc,
+                                     action_space=d3rlpy.constants.ActionSpace.DISCRETE)
+
+
+def learner(algo: str, seed: int):
+    import d3rlpy
+
+    d3rlpy.seed(seed)
+    if algo == "cql":  # the paper's discrete CQL: 3 critics, alpha 1, lr 1e-4 (batch 512 there)
+        cfg = d3rlpy.algos.DiscreteCQLConfig(n_critics=3, alpha=1.0, learning_rate=1e-4, batch_size=256)
+    elif algo == "bcq":
+        cfg = d3rlpy.algos.DiscreteBCQConfig(batch_size=256)
+    else:
+        raise ValueError(f"algo must be 'cql' or 'bcq', got {algo!r}")
+    return cfg.create(device="cpu:0")
+
+
+def fit(algo: str, parts: list[Transitions], steps: int, seed: int):
+    import d3rlpy
+
+    model = learner(algo, seed)
+    model.fit(to_mdp(parts), n_steps=steps, n_steps_per_epoch=steps, show_progress=False,
+              save_interval=10**9, logger_adapter=d3rlpy.logging.NoopAdapterFactory())
+    return model
+
+
+def real_returns(model, env_id: str, params: dict, episodes: int, seed: int) -> list[float]:
+    env = gym.make(env_id, **params)
+    out = []
+    for ep in range(episodes):
+        obs, _ = env.reset(seed=seed + ep)
+        total, done = 0.0, False
+        while not done:
+            a = int(model.predict(np.asarray(obs, dtype=np.float32)[None])[0])
+            obs, r, term, trunc, _ = env.step(a)
+            total, done = total + r, term or trunc
+        out.append(total)
+    return out
+
+
+def run(args: argparse.Namespace) -> None:
+    sim = PersonalizedSimulator.load(args.model)
+    real = load_transitions(sim.dataset_id)
+    name = f"{Path(args.model).name}-{args.algo}" + (f"-execute{args.execute}" if args.execute else "")
+    file = CELLS / f"{name}.json"
+    cell = json.loads(file.read_text()) if file.exists() else {
+        "model": args.model, "env_id": sim.env_id, "dataset": sim.dataset_id, "algo": args.algo,
+        "steps": args.steps, "synthetic_episodes": args.synthetic, "execute": args.execute,
+        "eval_episodes": args.eval_episodes, "real_transitions": len(real), "results": {}}
+    res = cell["results"]
+
+    def record(key: str, model, unit: int, extra: dict) -> None:
+        rets = real_returns(model, sim.env_id, sim.units[unit], args.eval_episodes, 10_000 + 100 * unit)
+        res[key] = {"unit": unit, "params": sim.units[unit], "mean": float(np.mean(rets)),
+                    "std": float(np.std(rets)), "returns": rets, **extra}
+        CELLS.mkdir(parents=True, exist_ok=True)
+        file.with_suffix(".tmp").write_text(json.dumps(cell, indent=1))
+        file.with_suffix(".tmp").replace(file)
+        print(name, key, f"{res[key]['mean']:.1f}", flush=True)
+
+    if "real" in args.variants and not all(f"real/{u}" in res for u in TEST_UNITS):
+        t0 = time.perf_counter()
+        model = fit(args.algo, [real], args.steps, args.seed)
+        for u in TEST_UNITS:
+            record(f"real/{u}", model, u, {"train_seconds": time.perf_counter() - t0})
+    for u in TEST_UNITS:
+        todo = [v for v in ("real+sim", "sim") if v in args.variants and f"{v}/{u}" not in res]
+        if not todo:
+            continue
+        syn = synthetic_episodes(sim, u, episodes=args.synthetic, seed=args.seed, execute=args.execute,
+                                 progress=False)
+        ends = np.r_[syn.episode_start[1:], len(syn)]
+        info = {"synthetic_transitions": len(syn),
+                "synthetic_sim_returns": [float(syn.reward[s:e].sum()) for s, e in zip(syn.episode_start, ends)]}
+        for v in todo:
+            t0 = time.perf_counter()
+            model = fit(args.algo, [real, syn] if v == "real+sim" else [syn], args.steps, args.seed)
+            record(f"{v}/{u}", model, u, {**info, "train_seconds": time.perf_counter() - t0})
+
+
+def render() -> Path:
+    lines = ["# Simulator-augmented offline RL (appendix F.4)", "",
+             "Return on the real env (mean ± std over the evaluation episodes) of an offline learner "
+             "trained on the pooled offline data of all 500 units (`real`), on that data plus "
+             "synthetic episodes of the test agent from its PerSim simulator (`real+sim`, one "
+             "policy per agent), and on the synthetic episodes alone (`sim`). Synthetic episodes: "
+             "MPC plans inside the simulator, executing each whole plan (`execute` = horizon, as "
+             "published) or its first `execute` steps. Generated by `benchmarks/augment_offline.py`.", ""]
+    for file in sorted(CELLS.glob("*.json")):
+        c = json.loads(file.read_text())
+        res = c["results"]
+        units = sorted({r["unit"] for r in res.values()})
+        head = ["training data"] + [", ".join(f"{k}={v:g}" for k, v in res[next(k for k in res if res[k]["unit"] == u)]["params"].items())
+                                    for u in units]
+        rows = []
+        for v in VARIANTS:
+            if any(f"{v}/{u}" in res for u in units):
+                rows.append([v] + [f"{res[f'{v}/{u}']['mean']:.1f} ± {res[f'{v}/{u}']['std']:.1f}"
+                                   if f"{v}/{u}" in res else "" for u in units])
+        sim_rows = [res[f"sim/{u}"] if f"sim/{u}" in res else res.get(f"real+sim/{u}") for u in units]
+        rows.append(["(synthetic episodes' return in the simulator)"] +
+                    [" ".join(f"{x:.0f}" for x in r["synthetic_sim_returns"]) if r else "" for r in sim_rows])
+        execute = c["execute"] or "horizon"
+        lines += [f"## {c['env_id']}, {c['dataset']}, {c['algo'].upper()}", "",
+                  f"{c['steps']} gradient steps per policy, {c['synthetic_episodes']} synthetic episodes "
+                  f"per agent (execute = {execute}), {c['eval_episodes']} real evaluation episodes; "
+                  f"{c['real_transitions']} real transitions. "
+                  f"`python benchmarks/augment_offline.py --model {c['model']} --algo {c['algo']} "
+                  f"--steps {c['steps']}" + (f" --execute {c['execute']}" if c["execute"] else "") + "`", "",
+                  format_table(head, rows), ""]
+    out = RESULTS / "augment.md"
+    out.write_text("\n".join(lines))
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", required=True, help="a PerSim simulator directory (discrete actions)")
+    parser.add_argument("--algo", default="cql", choices=("cql", "bcq"))
+    parser.add_argument("--steps", type=int, default=3000, help="gradient steps per policy")
+    parser.add_argument("--synthetic", type=int, default=5, help="synthetic episodes per test agent")
+    parser.add_argument("--execute", type=int, help="plan steps executed before replanning (default: all)")
+    parser.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=VARIANTS)
+    parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int)
+    parser.add_argument("--render-only", action="store_true")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if not args.render_only:
+        run(args)
+    print(f"wrote {render()}")
+
+
+if __name__ == "__main__":
+    main()
