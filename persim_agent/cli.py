@@ -104,6 +104,48 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _parse_params(text: str) -> dict[str, float]:
+    """``"force=2,length=0.3"`` -> dict; a clear error names the argument."""
+    out = {}
+    for item in text.split(","):
+        name, eq, value = item.partition("=")
+        try:
+            out[name.strip()] = float(value)
+        except ValueError:
+            eq = ""
+        if not eq or not name.strip():
+            raise ValueError(f"--params must look like NAME=VALUE[,NAME=VALUE...], got {text!r}")
+    return out
+
+
+def _eval_units(sim, args: argparse.Namespace) -> list[int] | None:
+    """Units given by --units, or unseen agents given by --params (factors from latent.pt)."""
+    if args.units and args.params:
+        raise ValueError("give --units (training units) or --params (unseen agents), not both")
+    if args.params:
+        from persim_agent.latent import CovariateMap, add_agent
+
+        cmap = CovariateMap.load(args.model)
+        return [add_agent(sim, p, cmap(p)) for p in map(_parse_params, args.params)]
+    return [int(u) for u in args.units.split(",")] if args.units else None
+
+
+def _cmd_latent_fit(args: argparse.Namespace) -> int:
+    from persim_agent import latent
+    from persim_agent.simulator import PersonalizedSimulator
+
+    sim = PersonalizedSimulator.load(args.model)
+    cmap = latent.fit_covariate_map(sim, fraction=args.fraction, seed=args.seed)
+    factors = latent.unit_factors(sim)
+    held = [i for i in range(len(sim.units)) if i not in set(cmap.train_units)] or cmap.train_units
+    err = sum(float((cmap(sim.units[i]) - factors[:, i]).pow(2).mean()) for i in held) / len(held)
+    print(f"wrote {cmap.save(args.model)}: covariates {', '.join(cmap.covariates)} -> agent factors, "
+          f"fitted on {len(cmap.train_units)} of {len(sim.units)} units; factor MSE on "
+          f"{'the other' if len(held) < len(sim.units) else 'all'} {len(held)} units {err:.3g} "
+          f"(factor variance {float(factors.var()):.3g})")
+    return 0
+
+
 def _cmd_eval_predict(args: argparse.Namespace) -> int:
     import json
 
@@ -111,7 +153,7 @@ def _cmd_eval_predict(args: argparse.Namespace) -> int:
     from persim_agent.simulator import PersonalizedSimulator
 
     sim = PersonalizedSimulator.load(args.model, device=args.device)
-    units = [int(u) for u in args.units.split(",")] if args.units else None
+    units = _eval_units(sim, args)
     res = evaluation.evaluate_prediction(sim, units, episodes=args.episodes, horizon=args.horizon,
                                          seed=args.seed)
     policy = evaluation.dataset_policy_of(sim)
@@ -154,7 +196,7 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
     from persim_agent.simulator import PersonalizedSimulator
 
     sim = PersonalizedSimulator.load(args.model, device=args.device)
-    units = [int(u) for u in args.units.split(",")] if args.units else None
+    units = _eval_units(sim, args)
     budget = {"num_sequences" if sim.num_actions is not None else "num_candidates": args.candidates,
               "horizon": args.horizon}
     if sim.num_actions is None:
@@ -267,6 +309,7 @@ def build_parser() -> argparse.ArgumentParser:
     pr = ev.add_parser("predict", help="long-horizon prediction error (appendix F.1)")
     pr.add_argument("--model", required=True, help="directory written by persim train")
     pr.add_argument("--units", help="comma-separated unit ids (default: 0,1,2,3,4, the test agents)")
+    pr.add_argument("--params", action="append", help="an agent that contributed no data, e.g. gravity=0.004 (repeatable; its factor comes from the model's latent.pt, see `persim latent fit`)")
     pr.add_argument("--episodes", type=int, default=200)
     pr.add_argument("--horizon", type=int, default=50)
     pr.add_argument("--seed", type=int, default=0)
@@ -282,6 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "sb3: a policy from `persim policy train` (--policy)")
     rw.add_argument("--policy", help="SB3 policy file for --planner sb3")
     rw.add_argument("--units", help="comma-separated unit ids (default: 0,1,2,3,4)")
+    rw.add_argument("--params", action="append", help="an agent that contributed no data, e.g. gravity=0.004 (repeatable; its factor comes from the model's latent.pt, see `persim latent fit`)")
     rw.add_argument("--episodes", type=int, default=20)
     rw.add_argument("--seed", type=int, default=0)
     rw.add_argument("--device", default="cpu")
@@ -293,6 +337,15 @@ def build_parser() -> argparse.ArgumentParser:
     rw.add_argument("--bf16", action="store_true", help="run the simulator's networks in bfloat16 "
                     "while planning (about 3x faster for HalfCheetah on AMX CPUs)")
     rw.set_defaults(func=_cmd_eval_reward)
+
+    la = sub.add_parser("latent", help="agents that contributed no data (appendix F.5)").add_subparsers(
+        dest="latent_command", required=True)
+    lf = la.add_parser("fit", help="learn covariates -> agent factors; writes <model>/latent.pt")
+    lf.add_argument("--model", required=True, help="directory written by persim train (a persim model)")
+    lf.add_argument("--fraction", type=float, default=1.0, help="fraction p of the units whose "
+                    "covariates are used (default 1)")
+    lf.add_argument("--seed", type=int, default=0)
+    lf.set_defaults(func=_cmd_latent_fit)
 
     po = sub.add_parser("policy", help="policies trained inside a learned simulator").add_subparsers(
         dest="policy_command", required=True)

@@ -66,3 +66,31 @@ def test_unseen_agent_in_personalized_sim_env_and_mpc(tmp_path, monkeypatch):
         latent.add_agent(sim, {"force": 3.0}, torch.zeros(3))
     with pytest.raises(FileNotFoundError, match="no covariate map"):
         latent.CovariateMap.load(tmp_path)
+
+
+def test_cli_fits_the_covariate_map_and_evaluates_unseen_agents(tmp_path, monkeypatch, capsys):
+    from persim_agent.cli import main
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    datasets.build("HeteroCartPole-v0", "random", 30, seed=0, progress=False)
+    m = tmp_path / "m"
+    api.train("persim/cartpole/random-v0", m, epochs=2, ensemble=2)
+    assert main(["eval", "predict", "--model", str(m), "--params", "force=7.5"]) == 2
+    assert "no covariate map" in capsys.readouterr().err
+    assert main(["latent", "fit", "--model", str(m), "--fraction", "0.5"]) == 0
+    assert "fitted on 15 of 30 units" in capsys.readouterr().out and (m / "latent.pt").exists()
+    out = tmp_path / "p.json"
+    assert main(["eval", "predict", "--model", str(m), "--params", "force=7.5,length=0.4",
+                 "--params", "force=19", "--episodes", "4", "--json", str(out)]) == 0
+    import json
+
+    units = json.loads(out.read_text())["units"]
+    assert [u["unit"] for u in units] == [30, 31]
+    assert units[0]["params"] == {"force": 7.5, "length": 0.4} and units[1]["params"]["force"] == 19
+    assert all(np.isfinite(u["rmse"]) for u in units)
+    for bad, msg in ((["--params", "force"], "NAME=VALUE"), (["--params", "force=1", "--units", "0"], "not both"),
+                     (["--params", "force=-3"], "force")):
+        assert main(["eval", "predict", "--model", str(m), "--episodes", "2", *bad]) == 2
+        assert msg in capsys.readouterr().err
+    assert main(["latent", "fit", "--model", str(m), "--fraction", "0"]) == 2
+    assert "fraction must be in (0, 1]" in capsys.readouterr().err
