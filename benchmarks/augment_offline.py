@@ -45,7 +45,8 @@ def to_mdp(parts: list[Transitions]):
     act = np.concatenate([p.action for p in parts]).astype(np.int64)
     rew = np.concatenate([p.reward for p in parts]).astype(np.float32)
     term = np.concatenate([p.terminated for p in parts]).astype(np.float32)
-    trunc = np.concatenate([p.truncated for p in parts]).astype(np.float32)
+    # d3rlpy refuses a step that is both: a goal reached on the last allowed step is terminal
+    trunc = np.concatenate([p.truncated & ~p.terminated for p in parts]).astype(np.float32)
     return d3rlpy.dataset.MDPDataset(obs, act, rew, term, timeouts=trunc,
                                      action_space=d3rlpy.constants.ActionSpace.DISCRETE)
 

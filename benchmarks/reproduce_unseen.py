@@ -5,6 +5,7 @@ MountainCar gravities, three of them outside the training range) get an agent fa
 - k transitions of their own experience (uniformly random actions on the real env), fitting only
   the factor with every encoder frozen (no covariates needed);
 - two naive references: the mean training factor, and the factor of the nearest training agent;
+- and the same MPC planning with the agent's real env (the planner's own limit);
 
 and are scored on 50-step prediction (the F.1 protocol) and on PerSim + MPC return on the real env.
 
@@ -35,6 +36,7 @@ from persim_gym.tables import format_table
 
 RESULTS = Path(__file__).parent / "results"
 CELLS = RESULTS / "unseen"
+TRUE_ENV = "true env + MPC (reference)"
 
 
 def own_steps(env_id: str, params: dict[str, float], k: int, seed: int):
@@ -77,22 +79,28 @@ def run_model(model: str, args) -> None:
     file = CELLS / f"{Path(model).name}.json"
     done = json.loads(file.read_text()) if file.exists() else {"model": model, "env_id": base.env_id,
                                                                 "dataset": dataset_policy_of(base), "rows": {}}
-    for label, (fs, with_reward) in factor_sources(base, agents, args).items():
+    sources = factor_sources(base, agents, args)
+    sources[TRUE_ENV] = (sources["mean training factor"][0], True)  # the factor is not used
+    for label, (fs, with_reward) in sources.items():
         if label in done["rows"]:
             continue
         sim = PersonalizedSimulator.load(model)
         units = [latent.add_agent(sim, a, f) for a, f in zip(agents, fs)]
-        pred = evaluate_prediction(sim, units, episodes=args.episodes, progress=False)
-        row = {"agents": [{"params": a, "rmse": r.rmse, "r2_median": r.r2_median} for a, r in zip(agents, pred)]}
+        if label == TRUE_ENV:
+            row = {"agents": [{"params": a} for a in agents]}
+        else:
+            pred = evaluate_prediction(sim, units, episodes=args.episodes, progress=False)
+            row = {"agents": [{"params": a, "rmse": r.rmse, "r2_median": r.r2_median} for a, r in zip(agents, pred)]}
         if with_reward:
-            rew = evaluate_reward(sim, "mpc", units, episodes=args.reward_episodes, seed=args.seed, progress=False)
+            planner = "true-mpc" if label == TRUE_ENV else "mpc"
+            rew = evaluate_reward(sim, planner, units, episodes=args.reward_episodes, seed=args.seed, progress=False)
             for cell, r in zip(row["agents"], rew):
                 cell.update(mean_return=r.mean, std_return=r.std, returns=r.returns)
         done["rows"][label] = row
         CELLS.mkdir(parents=True, exist_ok=True)
         file.with_suffix(".tmp").write_text(json.dumps(done, indent=1))
         file.with_suffix(".tmp").replace(file)
-        print(Path(model).name, label, [round(c["rmse"], 4) for c in row["agents"]],
+        print(Path(model).name, label, [round(c.get("rmse", np.nan), 4) for c in row["agents"]],
               [round(c.get("mean_return", np.nan), 1) for c in row["agents"]], flush=True)
         render()
 
@@ -115,7 +123,8 @@ def render() -> Path:
         head = ["agent factor", "source"] + [", ".join(f"{k}={v:g}" for k, v in a.items()) for a in agents]
         pred_rows, rew_rows = [], []
         for label, row in d["rows"].items():
-            pred_rows.append([label, "ours"] + [f"{c['rmse']:.4f} / {c['r2_median']:.3f}" for c in row["agents"]])
+            if "rmse" in row["agents"][0]:
+                pred_rows.append([label, "ours"] + [f"{c['rmse']:.4f} / {c['r2_median']:.3f}" for c in row["agents"]])
             if "mean_return" in row["agents"][0]:
                 rew_rows.append([label, "ours"] + [f"{c['mean_return']:.1f} ± {c['std_return']:.1f}"
                                                    for c in row["agents"]])
