@@ -149,6 +149,7 @@ def render() -> Path:
         sim_rows = [res[f"sim/{u}"] if f"sim/{u}" in res else res.get(f"real+sim/{u}") for u in units]
         rows.append(["(synthetic episodes' return in the simulator)"] +
                     [" ".join(f"{x:.0f}" for x in r["synthetic_sim_returns"]) if r else "" for r in sim_rows])
+        picture = plot(file.stem, c, head[1:], units)
         execute = c["execute"] or "horizon"
         lines += [f"## {c['env_id']}, {c['dataset']}, {c['algo'].upper()}", "",
                   f"{c['steps']} gradient steps per policy, {c['synthetic_episodes']} synthetic episodes "
@@ -156,9 +157,31 @@ def render() -> Path:
                   f"{c['real_transitions']} real transitions. "
                   f"`python benchmarks/augment_offline.py --model {c['model']} --algo {c['algo']} "
                   f"--steps {c['steps']}" + (f" --execute {c['execute']}" if c["execute"] else "") + "`", "",
-                  format_table(head, rows), ""]
+                  format_table(head, rows), "", f"![offline RL with synthetic data]({picture.name})", ""]
     out = RESULTS / "augment.md"
     out.write_text("\n".join(lines))
+    return out
+
+
+def plot(stem: str, c: dict, agents: list[str], units: list[int]) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from _plot import grouped_bars
+
+    res = c["results"]
+    get = lambda v, key: [res[f"{v}/{u}"][key] if f"{v}/{u}" in res else np.nan for u in units]  # noqa: E731
+    present = [v for v in VARIANTS if any(f"{v}/{u}" in res for u in units)]
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    grouped_bars(ax, agents, {v: get(v, "mean") for v in present}, {v: get(v, "std") for v in present})
+    ax.set_ylabel("return on the real env")
+    ax.set_title(f"{c['env_id']}: {c['algo'].upper()} on real data, real + PerSim synthetic, synthetic only",
+                 fontsize=9)
+    fig.tight_layout()
+    out = RESULTS / f"augment-{stem}.png"
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
     return out
 
 

@@ -101,8 +101,42 @@ def render(env_id: str, policy: str) -> Path:
     lines += ["## Reward", "", format_table(head, reward_rows), "",
               "## 50-step prediction, RMSE / median R² (ours; the paper reports none for F.6)", "",
               format_table(["N"] + head[2:], pred_rows), ""]
+    lines += [f"![reward and prediction against N](scarcity-{short}-{policy}.png)", ""]
+    plot(env_id, policy, cells, published)
     out = RESULTS / f"scarcity-{short}-{policy}.md"
     out.write_text("\n".join(lines))
+    return out
+
+
+def plot(env_id: str, policy: str, cells: list[dict], published: dict) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    agents = paper.agents(env_id, "test_agents")
+    ns = [c["units"] for c in cells]
+    fig, (ax_r, ax_p) = plt.subplots(1, 2, figsize=(10, 3.6))
+    for i, a in enumerate(agents):
+        label = ", ".join(f"{k}={v:g}" for k, v in a.items())
+        line, = ax_r.plot(ns, [c["test_agents"][i]["mean_return"] for c in cells], "o-", label=label)
+        pn = sorted(int(n) for n in published)
+        ax_r.plot(pn, [published[str(n)][i]["mean"] for n in pn], "x--", color=line.get_color(), alpha=0.6)
+        ax_p.plot(ns, [c["test_agents"][i]["rmse"] for c in cells], "o-", color=line.get_color())
+    for ax in (ax_r, ax_p):
+        ax.set_xscale("log")
+        ax.set_xticks(sorted(ns), [str(n) for n in sorted(ns)])
+        ax.minorticks_off()
+        ax.set_xlabel("training units N")
+    ax_r.set_ylabel("return (ours solid, paper dashed)")
+    ax_p.set_ylabel("50-step RMSE")
+    ax_p.set_yscale("log")
+    ax_r.legend(fontsize=7)
+    fig.suptitle(f"{env_id}, {policy} data: PerSim with fewer agents", fontsize=9)
+    fig.tight_layout()
+    out = RESULTS / f"scarcity-{SHORT_NAMES[env_id]}-{policy}.png"
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
     return out
 
 

@@ -134,12 +134,37 @@ def render() -> Path:
             if p in pr and "mean_return" in row["agents"][0]:
                 rew_rows.append(["", "paper"] + [f"{c['mean']:.1f} ± {c['std']:.1f}" for c in pr[p]])
         n_ep = next((len(c["returns"]) for r in d["rows"].values() for c in r["agents"] if "returns" in c), 0)
+        picture = plot(d, head[2:])
         lines += [f"## {d['env_id']}, {d['dataset']} data (`{d['model']}`)", "",
                   "### Prediction (Table 12)", "", format_table(head, pred_rows), "",
                   f"### Reward (Table 13; ours: {n_ep} episode(s) per agent)", "",
-                  format_table(head, rew_rows), ""]
+                  format_table(head, rew_rows), "", f"![unseen agents]({picture.name})", ""]
     out = RESULTS / "unseen.md"
     out.write_text("\n".join(lines))
+    return out
+
+
+def plot(d: dict, agents: list[str]) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from _plot import grouped_bars
+
+    rows = d["rows"]
+    fig, (ax_p, ax_r) = plt.subplots(1, 2, figsize=(12, 3.8))
+    grouped_bars(ax_p, agents, {k: [c["rmse"] for c in r["agents"]] for k, r in rows.items()
+                                if "rmse" in r["agents"][0]}, log=True)
+    ax_p.set_ylabel("50-step RMSE (log)")
+    rew = {k: r["agents"] for k, r in rows.items() if "mean_return" in r["agents"][0]}
+    grouped_bars(ax_r, agents, {k: [c["mean_return"] for c in v] for k, v in rew.items()},
+                 {k: [c["std_return"] for c in v] for k, v in rew.items()})
+    ax_r.set_ylabel("return on the real env")
+    fig.suptitle(f"{d['env_id']}, {d['dataset']} data: agents that contributed no data", fontsize=9)
+    fig.tight_layout()
+    out = RESULTS / f"unseen-{Path(d['model']).name}.png"
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
     return out
 
 

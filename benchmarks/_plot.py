@@ -1,0 +1,22 @@
+"""The one picture helper the benchmark scripts share: grouped bars (one group per agent)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+
+def grouped_bars(ax, groups: Sequence[str], series: Mapping[str, Sequence[float]],
+                 errors: Mapping[str, Sequence[float]] | None = None, log: bool = False) -> None:
+    """One bar per series inside each group; NaN values leave a gap."""
+    width = 0.8 / max(len(series), 1)
+    x = np.arange(len(groups))
+    for i, (label, values) in enumerate(series.items()):
+        err = None if errors is None else errors.get(label)
+        ax.bar(x + (i - (len(series) - 1) / 2) * width, values, width, yerr=err, label=label, capsize=2)
+    ax.set_xticks(x, groups, fontsize=7)
+    if log:
+        ax.set_yscale("log")
+    ax.tick_params(labelsize=7)
+    ax.legend(fontsize=6)
