@@ -51,14 +51,19 @@ def to_mdp(parts: list[Transitions]):
                                      action_space=d3rlpy.constants.ActionSpace.DISCRETE)
 
 
-def learner(algo: str, seed: int):
+def learner(algo: str, seed: int, steps: int):
+    """The paper's discrete CQL (3 critics, alpha 1, lr 1e-4; batch 512 there, 256 here) or
+    d3rlpy's discrete BCQ. The target network is synchronised as often relative to training
+    length as d3rlpy's default (every 8000 of the paper's 5.5e5 steps, i.e. 69 times)."""
     import d3rlpy
 
     d3rlpy.seed(seed)
-    if algo == "cql":  # the paper's discrete CQL: 3 critics, alpha 1, lr 1e-4 (batch 512 there)
-        cfg = d3rlpy.algos.DiscreteCQLConfig(n_critics=3, alpha=1.0, learning_rate=1e-4, batch_size=256)
+    sync = max(1, steps // 69)
+    if algo == "cql":
+        cfg = d3rlpy.algos.DiscreteCQLConfig(n_critics=3, alpha=1.0, learning_rate=1e-4, batch_size=256,
+                                             target_update_interval=sync)
     elif algo == "bcq":
-        cfg = d3rlpy.algos.DiscreteBCQConfig(batch_size=256)
+        cfg = d3rlpy.algos.DiscreteBCQConfig(batch_size=256, target_update_interval=sync)
     else:
         raise ValueError(f"algo must be 'cql' or 'bcq', got {algo!r}")
     return cfg.create(device="cpu:0")
@@ -67,7 +72,7 @@ def learner(algo: str, seed: int):
 def fit(algo: str, parts: list[Transitions], steps: int, seed: int):
     import d3rlpy
 
-    model = learner(algo, seed)
+    model = learner(algo, seed, steps)
     model.fit(to_mdp(parts), n_steps=steps, n_steps_per_epoch=steps, show_progress=False,
               save_interval=10**9, logger_adapter=d3rlpy.logging.NoopAdapterFactory())
     return model
@@ -189,7 +194,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", required=True, help="a PerSim simulator directory (discrete actions)")
     parser.add_argument("--algo", default="cql", choices=("cql", "bcq"))
-    parser.add_argument("--steps", type=int, default=3000, help="gradient steps per policy")
+    parser.add_argument("--steps", type=int, default=6000, help="gradient steps per policy")
     parser.add_argument("--synthetic", type=int, default=5, help="synthetic episodes per test agent")
     parser.add_argument("--execute", type=int, help="plan steps executed before replanning (default: all)")
     parser.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=VARIANTS)
