@@ -29,6 +29,7 @@ import torch
 
 from persim_agent import PersonalizedSimulator
 from persim_agent.synthetic import synthetic_episodes
+from persim_gym import paper
 from persim_gym.datasets import Transitions, load_transitions
 from persim_gym.tables import format_table
 
@@ -151,6 +152,10 @@ def render() -> Path:
             if any(f"{v}/{u}" in res for u in units):
                 rows.append([v] + [f"{res[f'{v}/{u}']['mean']:.1f} ± {res[f'{v}/{u}']['std']:.1f}"
                                    if f"{v}/{u}" in res else "" for u in units])
+        published = paper.tables()["reward"][c["env_id"]].get(c["dataset"].split("/")[-1].rsplit("-v", 1)[0], {})
+        ref = published.get(f"{c['algo'].upper()}-P")
+        if ref:
+            rows.insert(1, [f"real: paper's {c['algo'].upper()}-P"] + [f"{r['mean']:.1f} ± {r['std']:.1f}" for r in ref])
         sim_rows = [res[f"sim/{u}"] if f"sim/{u}" in res else res.get(f"real+sim/{u}") for u in units]
         rows.append(["(synthetic episodes' return in the simulator)"] +
                     [" ".join(f"{x:.0f}" for x in r["synthetic_sim_returns"]) if r else "" for r in sim_rows])
