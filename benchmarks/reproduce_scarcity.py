@@ -4,6 +4,7 @@ their MPC return on the real env, beside the paper's PerSim row and our own N = 
 
     python benchmarks/reproduce_scarcity.py --env HeteroMountainCar-v0 --policy random
     python benchmarks/reproduce_scarcity.py --env HeteroCartPole-v0 --policy pure
+    python benchmarks/reproduce_scarcity.py --env HeteroMountainCar-v0 --policy random --units 25 --match-steps
     python benchmarks/reproduce_scarcity.py --env HeteroHalfCheetah-v0 --policy random \\
         --epochs 20 --episodes 1 --num-candidates 50 --iterations 3 --planning-horizon 10 --bf16
 
@@ -38,11 +39,14 @@ def run_n(env_id: str, policy: str, n: int, runs: Path, args: argparse.Namespace
     ds = f"persim/{short}/{policy}-n{n}-v0"
     if not datasets.get_dataset_path(ds).exists():
         datasets.build(env_id, policy, n, seed=0, dataset_id=ds)
-    path = runs / f"{short}-{policy}-n{n}-persim"
+    scale = 500 / n if args.match_steps else 1.0   # the N = 500 schedule in gradient steps
+    epochs = round(300 * scale) if args.match_steps else args.epochs
+    path = runs / f"{short}-{policy}-n{n}{'-matched' if args.match_steps else ''}-persim"
     if (path / "simulator.pt").exists():
         sim = PersonalizedSimulator.load(path)
     else:
-        sim = api.fit(datasets.load_transitions(ds), "persim", dataset_id=ds, epochs=args.epochs)
+        sim = api.fit(datasets.load_transitions(ds), "persim", dataset_id=ds, epochs=epochs,
+                      lr_halve_every=round(150 * scale) if args.match_steps else None)
         sim.save(path)
     pred = evaluate_prediction(sim, episodes=args.prediction_episodes, progress=False)
     budget = {"num_sequences": args.num_sequences, "num_candidates": args.num_candidates,
@@ -54,7 +58,7 @@ def run_n(env_id: str, policy: str, n: int, runs: Path, args: argparse.Namespace
         budget.pop("num_sequences", None)
     rew = evaluate_reward(sim, "mpc", episodes=args.episodes, bf16=args.bf16, progress=False, **budget)
     return {"env_id": env_id, "dataset": policy, "units": n, "transitions": len(datasets.load_transitions(ds)),
-            "epochs": args.epochs, "budget": budget, "reward_episodes": args.episodes,
+            "epochs": epochs, "matched_steps": bool(args.match_steps), "budget": budget, "reward_episodes": args.episodes,
             "test_agents": [{"params": p.params, "rmse": p.rmse, "r2_median": p.r2_median,
                              "mean_return": r.mean, "std_return": r.std, "returns": r.returns,
                              "seconds_per_action": r.seconds_per_action} for p, r in zip(pred, rew)]}
@@ -76,10 +80,13 @@ def full_data_cell(env_id: str, policy: str) -> dict | None:
 
 def render(env_id: str, policy: str) -> Path:
     short = SHORT_NAMES[env_id]
-    cells = sorted((json.loads(f.read_text()) for f in CELLS.glob(f"{short}-{policy}-n*.json")),
-                   key=lambda c: -c["units"])
+    found = [json.loads(f.read_text()) for f in CELLS.glob(f"{short}-{policy}-n*.json")]
+    matched = sorted((c for c in found if c.get("matched_steps")), key=lambda c: -c["units"])
+    cells = sorted((c for c in found if not c.get("matched_steps")), key=lambda c: -c["units"])
     full = full_data_cell(env_id, policy)
     cells = ([full] if full else []) + cells
+    matched_rows = [[c["units"], c["epochs"]] + [f"{a['rmse']:.4f} / {a['mean_return']:.1f}" for a in c["test_agents"]]
+                    for c in matched]
     published = paper.tables()["scarcity_reward"].get(env_id, {}).get(policy, {})
     head = ["N", "source"] + [", ".join(f"{k}={v:g}" for k, v in a.items())
                               for a in paper.agents(env_id, "test_agents")]
@@ -101,6 +108,11 @@ def render(env_id: str, policy: str) -> Path:
     lines += ["## Reward", "", format_table(head, reward_rows), "",
               "## 50-step prediction, RMSE / median R² (ours; the paper reports none for F.6)", "",
               format_table(["N"] + head[2:], pred_rows), ""]
+    if matched_rows:
+        lines += ["## Data or optimisation? The same N with as many gradient steps as N = 500 gets in 300 epochs",
+                  "", "RMSE / return. `--match-steps` trains for 300 x 500 / N epochs and halves the learning "
+                  "rate every 150 x 500 / N: the N = 500 schedule in gradient steps.", "",
+                  format_table(["N", "epochs"] + head[2:], matched_rows), ""]
     lines += [f"![reward and prediction against N](scarcity-{short}-{policy}.png)", ""]
     plot(env_id, policy, cells, published)
     out = RESULTS / f"scarcity-{short}-{policy}.md"
@@ -155,6 +167,8 @@ def main() -> None:
     parser.add_argument("--bf16", action="store_true")
     parser.add_argument("--runs", type=Path, default=Path("runs/scarcity"))
     parser.add_argument("--threads", type=int)
+    parser.add_argument("--match-steps", action="store_true", help="train each N for 300 x 500 / N "
+                        "epochs (learning rate halved every 150 x 500 / N): N = 500's schedule in steps")
     parser.add_argument("--render-only", action="store_true")
     args = parser.parse_args()
     if args.threads:
@@ -164,7 +178,7 @@ def main() -> None:
         for n in args.units:
             cell = run_n(env_id, args.policy, n, args.runs, args)
             CELLS.mkdir(parents=True, exist_ok=True)
-            name = CELLS / f"{SHORT_NAMES[env_id]}-{args.policy}-n{n}.json"
+            name = CELLS / f"{SHORT_NAMES[env_id]}-{args.policy}-n{n}{'-matched' if args.match_steps else ''}.json"
             name.with_suffix(".tmp").write_text(json.dumps(cell, indent=1))
             name.with_suffix(".tmp").replace(name)
             print(n, [round(a["mean_return"], 1) for a in cell["test_agents"]],
