@@ -1,10 +1,30 @@
-"""The one picture helper the benchmark scripts share: grouped bars (one group per agent)."""
+"""Picture helpers the benchmark scripts share: a headless figure, grouped bars, saving."""
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 
 import numpy as np
+
+
+def figure(cols: int = 1, size: tuple[float, float] = (8, 3.6)):
+    """``(fig, axes)`` on the headless Agg backend; ``axes`` is one Axes when ``cols == 1``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt.subplots(1, cols, figsize=size)
+
+
+def save(fig, out: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
 
 
 def grouped_bars(ax, groups: Sequence[str], series: Mapping[str, Sequence[float]],

@@ -23,7 +23,6 @@ import json
 import time
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import torch
 
@@ -31,6 +30,7 @@ from persim_agent import PersonalizedSimulator
 from persim_agent.synthetic import synthetic_episodes
 from persim_gym import paper
 from persim_gym.datasets import Transitions, load_transitions
+from persim_gym.policies import evaluate
 from persim_gym.tables import format_table
 
 RESULTS = Path(__file__).parent / "results"
@@ -79,18 +79,14 @@ def fit(algo: str, parts: list[Transitions], steps: int, seed: int):
     return model
 
 
-def real_returns(model, env_id: str, params: dict, episodes: int, seed: int) -> list[float]:
-    env = gym.make(env_id, **params)
-    out = []
-    for ep in range(episodes):
-        obs, _ = env.reset(seed=seed + ep)
-        total, done = 0.0, False
-        while not done:
-            a = int(model.predict(np.asarray(obs, dtype=np.float32)[None])[0])
-            obs, r, term, trunc, _ = env.step(a)
-            total, done = total + r, term or trunc
-        out.append(total)
-    return out
+class Greedy:
+    """A d3rlpy policy behind SB3's ``predict`` so that ``persim_gym.policies.evaluate`` runs it."""
+
+    def __init__(self, algo):
+        self.algo = algo
+
+    def predict(self, obs, deterministic: bool = True):
+        return int(self.algo.predict(np.asarray(obs, dtype=np.float32)[None])[0]), None
 
 
 def run(args: argparse.Namespace) -> None:
@@ -105,7 +101,7 @@ def run(args: argparse.Namespace) -> None:
     res = cell["results"]
 
     def record(key: str, model, unit: int, extra: dict) -> None:
-        rets = real_returns(model, sim.env_id, sim.units[unit], args.eval_episodes, 10_000 + 100 * unit)
+        rets = evaluate(Greedy(model), sim.env_id, sim.units[unit], args.eval_episodes, 10_000 + 100 * unit).tolist()
         res[key] = {"unit": unit, "params": sim.units[unit], "mean": float(np.mean(rets)),
                     "std": float(np.std(rets)), "returns": rets, **extra}
         CELLS.mkdir(parents=True, exist_ok=True)
@@ -174,25 +170,17 @@ def render() -> Path:
 
 
 def plot(stem: str, c: dict, agents: list[str], units: list[int]) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from _plot import grouped_bars
+    from _plot import figure, grouped_bars, save
 
     res = c["results"]
     get = lambda v, key: [res[f"{v}/{u}"][key] if f"{v}/{u}" in res else np.nan for u in units]  # noqa: E731
     present = [v for v in VARIANTS if any(f"{v}/{u}" in res for u in units)]
-    fig, ax = plt.subplots(figsize=(8, 3.6))
+    fig, ax = figure()
     grouped_bars(ax, agents, {v: get(v, "mean") for v in present}, {v: get(v, "std") for v in present})
     ax.set_ylabel("return on the real env")
     ax.set_title(f"{c['env_id']}: {c['algo'].upper()} on real data, real + PerSim synthetic, synthetic only",
                  fontsize=9)
-    fig.tight_layout()
-    out = RESULTS / f"augment-{stem}.png"
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save(fig, RESULTS / f"augment-{stem}.png")
 
 
 def main() -> None:

@@ -121,14 +121,11 @@ def render(env_id: str, policy: str) -> Path:
 
 
 def plot(env_id: str, policy: str, cells: list[dict], published: dict) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from _plot import figure, save
 
     agents = paper.agents(env_id, "test_agents")
     ns = [c["units"] for c in cells]
-    fig, (ax_r, ax_p) = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig, (ax_r, ax_p) = figure(2, (10, 3.6))
     for i, a in enumerate(agents):
         label = ", ".join(f"{k}={v:g}" for k, v in a.items())
         line, = ax_r.plot(ns, [c["test_agents"][i]["mean_return"] for c in cells], "o-", label=label)
@@ -145,11 +142,7 @@ def plot(env_id: str, policy: str, cells: list[dict], published: dict) -> Path:
     ax_p.set_yscale("log")
     ax_r.legend(fontsize=7)
     fig.suptitle(f"{env_id}, {policy} data: PerSim with fewer agents", fontsize=9)
-    fig.tight_layout()
-    out = RESULTS / f"scarcity-{SHORT_NAMES[env_id]}-{policy}.png"
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save(fig, RESULTS / f"scarcity-{SHORT_NAMES[env_id]}-{policy}.png")
 
 
 def main() -> None:

@@ -145,14 +145,10 @@ def render() -> Path:
 
 
 def plot(d: dict, agents: list[str]) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from _plot import grouped_bars
+    from _plot import figure, grouped_bars, save
 
     rows = d["rows"]
-    fig, (ax_p, ax_r) = plt.subplots(1, 2, figsize=(12, 3.8))
+    fig, (ax_p, ax_r) = figure(2, (12, 3.8))
     grouped_bars(ax_p, agents, {k: [c["rmse"] for c in r["agents"]] for k, r in rows.items()
                                 if "rmse" in r["agents"][0]}, log=True)
     ax_p.set_ylabel("50-step RMSE (log)")
@@ -161,11 +157,7 @@ def plot(d: dict, agents: list[str]) -> Path:
                  {k: [c["std_return"] for c in v] for k, v in rew.items()})
     ax_r.set_ylabel("return on the real env")
     fig.suptitle(f"{d['env_id']}, {d['dataset']} data: agents that contributed no data", fontsize=9)
-    fig.tight_layout()
-    out = RESULTS / f"unseen-{Path(d['model']).name}.png"
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save(fig, RESULTS / f"unseen-{Path(d['model']).name}.png")
 
 
 def main() -> None:
