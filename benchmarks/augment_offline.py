@@ -31,6 +31,7 @@ from persim_agent.synthetic import synthetic_episodes
 from persim_gym import paper
 from persim_gym.datasets import Transitions, load_transitions
 from persim_gym.policies import evaluate
+from persim_gym.files import write_json_atomic
 from persim_gym.tables import format_table
 
 RESULTS = Path(__file__).parent / "results"
@@ -104,9 +105,7 @@ def run(args: argparse.Namespace) -> None:
         rets = evaluate(Greedy(model), sim.env_id, sim.units[unit], args.eval_episodes, 10_000 + 100 * unit).tolist()
         res[key] = {"unit": unit, "params": sim.units[unit], "mean": float(np.mean(rets)),
                     "std": float(np.std(rets)), "returns": rets, **extra}
-        CELLS.mkdir(parents=True, exist_ok=True)
-        file.with_suffix(".tmp").write_text(json.dumps(cell, indent=1))
-        file.with_suffix(".tmp").replace(file)
+        write_json_atomic(file, cell)
         print(name, key, f"{res[key]['mean']:.1f}", flush=True)
 
     if "real" in args.variants and not all(f"real/{u}" in res for u in TEST_UNITS):

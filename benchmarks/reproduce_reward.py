@@ -24,6 +24,7 @@ from persim_agent.decisions import evaluate_reward, train_sb3_in_simulator
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import datasets, paper
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
+from persim_gym.files import write_json_atomic
 from persim_gym.tables import format_table
 
 RESULTS = Path(__file__).parent / "results"
@@ -42,10 +43,7 @@ def simulator(env_id: str, policy: str, runs: Path) -> tuple[PersonalizedSimulat
 
 
 def _save(name: str, cell: dict) -> None:
-    CELLS.mkdir(parents=True, exist_ok=True)
-    tmp = CELLS / f"{name}.tmp"
-    tmp.write_text(json.dumps(cell, indent=1))
-    tmp.replace(CELLS / f"{name}.json")
+    write_json_atomic(CELLS / f"{name}.json", cell)
 
 
 def _rows(res) -> list[dict]:

@@ -28,6 +28,7 @@ from persim_agent.evaluation import evaluate_prediction
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import datasets, paper
 from persim_gym.policies import SHORT_NAMES
+from persim_gym.files import write_json_atomic
 from persim_gym.tables import format_table
 
 RESULTS = Path(__file__).parent / "results"
@@ -42,10 +43,11 @@ def run_n(env_id: str, policy: str, n: int, runs: Path, args: argparse.Namespace
     scale = 500 / n if args.match_steps else 1.0   # the N = 500 schedule in gradient steps
     epochs = round(300 * scale) if args.match_steps else args.epochs
     path = runs / f"{short}-{policy}-n{n}{'-matched' if args.match_steps else ''}-persim"
+    data = datasets.load_transitions(ds)
     if (path / "simulator.pt").exists():
         sim = PersonalizedSimulator.load(path)
     else:
-        sim = api.fit(datasets.load_transitions(ds), "persim", dataset_id=ds, epochs=epochs,
+        sim = api.fit(data, "persim", dataset_id=ds, epochs=epochs,
                       lr_halve_every=round(150 * scale) if args.match_steps else None)
         sim.save(path)
     pred = evaluate_prediction(sim, episodes=args.prediction_episodes, progress=False)
@@ -57,7 +59,7 @@ def run_n(env_id: str, policy: str, n: int, runs: Path, args: argparse.Namespace
     else:
         budget.pop("num_sequences", None)
     rew = evaluate_reward(sim, "mpc", episodes=args.episodes, bf16=args.bf16, progress=False, **budget)
-    return {"env_id": env_id, "dataset": policy, "units": n, "transitions": len(datasets.load_transitions(ds)),
+    return {"env_id": env_id, "dataset": policy, "units": n, "transitions": len(data),
             "epochs": epochs, "matched_steps": bool(args.match_steps), "budget": budget, "reward_episodes": args.episodes,
             "test_agents": [{"params": p.params, "rmse": p.rmse, "r2_median": p.r2_median,
                              "mean_return": r.mean, "std_return": r.std, "returns": r.returns,
@@ -170,10 +172,8 @@ def main() -> None:
     if not args.render_only:
         for n in args.units:
             cell = run_n(env_id, args.policy, n, args.runs, args)
-            CELLS.mkdir(parents=True, exist_ok=True)
-            name = CELLS / f"{SHORT_NAMES[env_id]}-{args.policy}-n{n}{'-matched' if args.match_steps else ''}.json"
-            name.with_suffix(".tmp").write_text(json.dumps(cell, indent=1))
-            name.with_suffix(".tmp").replace(name)
+            tag = "-matched" if args.match_steps else ""
+            write_json_atomic(CELLS / f"{SHORT_NAMES[env_id]}-{args.policy}-n{n}{tag}.json", cell)
             print(n, [round(a["mean_return"], 1) for a in cell["test_agents"]],
                   [round(a["rmse"], 4) for a in cell["test_agents"]], flush=True)
             render(env_id, args.policy)

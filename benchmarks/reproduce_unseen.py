@@ -32,6 +32,7 @@ from persim_agent import PersonalizedSimulator, latent
 from persim_agent.decisions import evaluate_reward
 from persim_agent.evaluation import dataset_policy_of, evaluate_prediction
 from persim_gym import paper
+from persim_gym.files import write_json_atomic
 from persim_gym.tables import format_table
 
 RESULTS = Path(__file__).parent / "results"
@@ -97,9 +98,7 @@ def run_model(model: str, args) -> None:
             for cell, r in zip(row["agents"], rew):
                 cell.update(mean_return=r.mean, std_return=r.std, returns=r.returns)
         done["rows"][label] = row
-        CELLS.mkdir(parents=True, exist_ok=True)
-        file.with_suffix(".tmp").write_text(json.dumps(done, indent=1))
-        file.with_suffix(".tmp").replace(file)
+        write_json_atomic(file, done)
         print(Path(model).name, label, [round(c.get("rmse", np.nan), 4) for c in row["agents"]],
               [round(c.get("mean_return", np.nan), 1) for c in row["agents"]], flush=True)
         render()

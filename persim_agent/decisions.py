@@ -18,6 +18,7 @@ from tqdm.auto import tqdm
 from persim_agent.planning import CEM, MPCAgent, RandomShooting, TrueEnvEvaluator, position_bonus
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import paper
+from persim_gym.files import write_json_atomic
 from persim_gym.policies import _algo_class
 
 PLANNERS = ("mpc", "true-mpc", "sb3")
@@ -73,8 +74,6 @@ def make_actor(planner: str, sim: PersonalizedSimulator, unit: int, policy_file:
 
 def _load_sb3(path: str | Path):
     """An SB3 policy written by :func:`train_sb3_in_simulator` (its card names the algorithm)."""
-    import json
-
     card = Path(path).with_suffix(".json")
     if not card.exists():
         raise ValueError(f"{path} has no card {card.name} naming its algorithm; train it with "
@@ -167,6 +166,5 @@ def train_sb3_in_simulator(model: str | Path, unit: int, algo: str, steps: int, 
             "params": sim_env.params, "algo": algo, "steps": steps, "seed": seed,
             "train_seconds": round(seconds, 1), "real_return_mean": float(rets.mean()),
             "real_return_std": float(rets.std()), "eval_episodes": eval_episodes}
-    out.with_suffix(".json.tmp").write_text(json.dumps(card, indent=1))
-    os.replace(out.with_suffix(".json.tmp"), out.with_suffix(".json"))
+    write_json_atomic(out.with_suffix(".json"), card)
     return card

@@ -4,21 +4,15 @@ table of ``datasets/README.md`` beside the appendix's Table 5."""
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 from persim_gym import paper
 from persim_gym.datasets import statistics
+from persim_gym.files import write_text_atomic
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
 from persim_gym.tables import format_table
 
 DATASETS_DIR = Path(__file__).resolve().parents[1] / "datasets"
-
-
-def _write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def write_card(dataset_id: str, out_dir: Path | None = None) -> Path:
@@ -28,7 +22,7 @@ def write_card(dataset_id: str, out_dir: Path | None = None) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = f"{SHORT_NAMES[st['env_id']]}-{st['policy']}" if dataset_id.startswith("persim/") \
         else dataset_id.replace("/", "-")
-    _write(out_dir / f"{stem}.json", json.dumps(st, indent=2) + "\n")
+    write_text_atomic(out_dir / f"{stem}.json", json.dumps(st, indent=2) + "\n")
     ref = paper.tables()["dataset_stats"][st["env_id"]].get(st["policy"])
     rows = [[k, v] for k, v in st.items() if k != "test_agent_returns"]
     text = (f"# {dataset_id}\n\n"
@@ -42,7 +36,7 @@ def write_card(dataset_id: str, out_dir: Path | None = None) -> Path:
                            [["ours"] + st["test_agent_returns"]]
                            + ([["paper (Table 5)"] + ref["test_agent_return"]] if ref else []))
             + "\n")
-    _write(out_dir / f"{stem}.md", text)
+    write_text_atomic(out_dir / f"{stem}.md", text)
     return out_dir / f"{stem}.md"
 
 
@@ -67,7 +61,7 @@ def write_index(out_dir: Path | None = None) -> Path:
                           "avg length (paper)"], rows)
     readme = out_dir / "README.md"
     head = readme.read_text().split("<!-- stats -->")[0] if readme.exists() else "# Datasets\n\n"
-    _write(readme, head + "<!-- stats -->\n" + table + "\n")
+    write_text_atomic(readme, head + "<!-- stats -->\n" + table + "\n")
     return readme
 
 

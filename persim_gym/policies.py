@@ -25,6 +25,7 @@ import numpy as np
 
 import persim_gym
 from persim_gym.family import family
+from persim_gym.files import write_json_atomic
 
 POLICY_NAMES = ("random", "pure", "pure-eps20", "pure-eps40")
 _EPSILON = {"random": 1.0, "pure": 0.0, "pure-eps20": 0.2, "pure-eps40": 0.4}
@@ -213,9 +214,7 @@ def train_policy(env_id: str, which: int | str, seed: int = 0, max_steps: int | 
     tmp = out.with_name(out.stem + ".tmp.zip")
     model.save(tmp)
     os.replace(tmp, out)
-    tmp_card = out.with_suffix(".json.tmp")
-    tmp_card.write_text(json.dumps(asdict(card), indent=2, default=str) + "\n")
-    os.replace(tmp_card, out.with_suffix(".json"))
+    write_json_atomic(out.with_suffix(".json"), asdict(card), indent=2)
     for f in (ckpt, ckpt.with_suffix(".buffer.pkl")):
         f.unlink(missing_ok=True)
     return card
