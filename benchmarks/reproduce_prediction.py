@@ -2,7 +2,8 @@
 baseline on every dataset, five test agents, 200 episodes x 50 steps each.
 
     python benchmarks/reproduce_prediction.py                       # all twelve datasets
-    python benchmarks/reproduce_prediction.py --envs HeteroCartPole-v0 --epochs 100
+    python benchmarks/reproduce_prediction.py --envs HeteroCartPole-v0 --steps 10000
+    python benchmarks/reproduce_prediction.py --envs HeteroHalfCheetah-v0 --epochs 4
 
 Each (dataset, model) cell is saved to benchmarks/results/prediction/<env>-<policy>.json as it
 finishes (so separate processes can share the work); benchmarks/results/prediction.md and
@@ -14,15 +15,17 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from persim_agent import api
-from persim_agent.evaluation import evaluate_prediction, plot_predictions
+from persim_agent.evaluation import PROTOCOLS, evaluate_prediction, plot_predictions, protocol
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import datasets, paper
+from persim_gym.files import write_json_atomic, write_text_atomic
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
 from persim_gym.tables import format_table
 
@@ -31,83 +34,104 @@ CELLS = RESULTS / "prediction"
 ENVS = ("HeteroMountainCar-v0", "HeteroCartPole-v0", "HeteroHalfCheetah-v0")
 
 
-def run_cell(env_id: str, policy: str, epochs: int | None, episodes: int, seed: int,
+def run_cell(env_id: str, policy: str, overrides: dict, episodes: int, seed: int,
              runs: Path, eval_only: bool = False) -> dict:
     dataset_id = datasets.default_dataset_id(env_id, policy)
     if not datasets.get_dataset_path(dataset_id).exists():
         datasets.build(env_id, policy, 500, seed=0)
     data = datasets.load_transitions(dataset_id)
-    cell = {"env_id": env_id, "policy": policy, "dataset_id": dataset_id,
-            "transitions": len(data), "episodes": episodes, "models": {}}
+    cell = {"env_id": env_id, "policy": policy, "dataset_id": dataset_id, "seed": seed,
+            "transitions": len(data), "episodes": episodes, "overrides": overrides,
+            "protocols": {p: asdict(protocol(p, env_id)) for p in PROTOCOLS}, "models": {}}
     for kind in ("persim", "pooled"):
         path = runs / f"{SHORT_NAMES[env_id]}-{policy}-{kind}"
         if eval_only:
             sim = PersonalizedSimulator.load(path)
         else:
-            sim = api.fit(data, kind, seed=seed, dataset_id=dataset_id, epochs=epochs)
+            sim = api.fit(data, kind, seed=seed, dataset_id=dataset_id, **overrides)
             sim.save(path)
         t0 = time.perf_counter()
-        res = evaluate_prediction(sim, episodes=episodes, seed=seed)
+        res = {p: evaluate_prediction(sim, episodes=episodes, seed=seed, protocol_=p)
+               for p in PROTOCOLS}
         if kind == "persim":
-            plot_predictions(res[:2], env_id, RESULTS / f"prediction-{SHORT_NAMES[env_id]}-{policy}.png",
-                             title=f"{env_id} / {policy} data: PerSim 50-step open-loop prediction")
+            plot_predictions(res["paper"][:2], env_id,
+                             RESULTS / f"prediction-{SHORT_NAMES[env_id]}-{policy}.png",
+                             title=f"{env_id} / {policy} data: PerSim open-loop prediction "
+                                   "(paper protocol)")
         cell["models"][kind] = {
-            "epochs": len(sim.history.val_loss), "train_seconds": round(sim.history.seconds, 1),
-            "eval_seconds": round(time.perf_counter() - t0, 1),
-            "val_mse": float(sim.history.val_loss[sim.history.best_epoch]),
-            "rank": sim.preset.rank, "batch_size": sim.preset.batch_size,
-            "units": [{"unit": r.unit, "params": r.params, "rmse": r.rmse, "r2_median": r.r2_median}
-                      for r in res]}
-        print(f"{env_id} {policy} {kind}: RMSE " + ", ".join(f"{r.rmse:.4f}" for r in res), flush=True)
-    CELLS.mkdir(parents=True, exist_ok=True)
-    out = CELLS / f"{SHORT_NAMES[env_id]}-{policy}.json"
-    out.with_suffix(".tmp").write_text(json.dumps(cell, indent=1))
-    out.with_suffix(".tmp").replace(out)
+            "training": sim.training_summary(), "eval_seconds": round(time.perf_counter() - t0, 1),
+            "units": [{"unit": r.unit, "params": r.params,
+                       **{p: {"rmse": x.rmse, "r2_median": x.r2_median, "episodes_scored": x.episodes,
+                              "episodes_dropped": x.dropped} for p, x in zip(PROTOCOLS, rows)}}
+                      for r, rows in zip(res["paper"], zip(*res.values()))]}
+        for p in PROTOCOLS:
+            print(f"{env_id} {policy} {kind} ({p}): RMSE "
+                  + ", ".join(f"{r.rmse:.4f}" for r in res[p]), flush=True)
+    write_json_atomic(CELLS / f"{SHORT_NAMES[env_id]}-{policy}.json", cell)
     return cell
 
 
 def render() -> Path:
     """prediction.md (and prediction.png) from every cell file present."""
     lines = ["# Long-horizon prediction: PerSim vs pooled vs the paper (Tables 6-8)", "",
-             "50-step open-loop prediction from step 10 of the unseen test policy's episodes, "
-             "ensemble mean vs truth; RMSE on raw states (mean over episodes) and median "
-             "variance-weighted R². Units 0-4 are the five test agents. Generated by "
-             "`python benchmarks/reproduce_prediction.py`; budgets per cell below.", ""]
-    wins, cells_seen = [], 0
-    fig_rows = []
+             "Open-loop prediction of the unseen test policy's episodes, ensemble mean vs truth; RMSE "
+             "on raw states (mean over episodes) and median variance-weighted R². Units 0-4 are the "
+             "five test agents. Two protocols (`persim_agent/evaluation.py`): **paper** is what the "
+             "published code measured (its MountainCar and CartPole DQN test policies acted "
+             "uniformly at random 90 % of the time; 51 scored states from step 10), compared with "
+             "the paper's values; **clean** is the test policy as trained (50 states from step 10), "
+             "the stricter measure. Generated by `python benchmarks/reproduce_prediction.py`; "
+             "cells in `benchmarks/results/prediction/*.json`, budgets per cell below.", ""]
+    wins, fig_rows = [], []
     for env_id in ENVS:
         tested = paper.tables()["test_agents"][env_id]
         head = ["data", "model"] + [", ".join(f"{k}={v:g}" for k, v in a.items()) for a in tested]
-        rows, budget = [], []
+        tables = {p: [] for p in PROTOCOLS}
+        budget = []
         for policy in POLICY_NAMES:
             f = CELLS / f"{SHORT_NAMES[env_id]}-{policy}.json"
             ref = paper.tables()["prediction"][env_id][policy]["PerSim"]
-            if not f.exists():
-                rows.append([policy, "(not run)"] + [""] * 5)
+            cell = json.loads(f.read_text()) if f.exists() else None
+            if cell is None or "protocols" not in cell:
+                for p in PROTOCOLS:
+                    tables[p].append([policy, "(not run under this protocol)"] + [""] * 5)
                 continue
-            cells_seen += 1
-            cell = json.loads(f.read_text())
             for kind in ("persim", "pooled"):
                 m = cell["models"][kind]
-                rows.append([policy, "PerSim (ours)" if kind == "persim" else "pooled (ours)"]
-                            + [f"{u['rmse']:.4f} / {u['r2_median']:.3f}" for u in m["units"]])
-                budget.append(f"{policy}/{kind}: {m['epochs']} epochs, batch {m['batch_size']}, "
-                              f"rank {m['rank']}, {cell['transitions']} transitions, "
-                              f"train {m['train_seconds']:.0f} s, val MSE {m['val_mse']:.3g}")
-            rows.append([policy, "PerSim (paper)"] + [f"{c['rmse']:.3f} / {c['r2']:.3f}" for c in ref])
-            ours = [u["rmse"] for u in cell["models"]["persim"]["units"]]
-            pooled = [u["rmse"] for u in cell["models"]["pooled"]["units"]]
-            wins.append((env_id, policy, sum(o <= p["rmse"] for o, p in zip(ours, ref)),
-                         sum(o < q for o, q in zip(ours, pooled))))
-            fig_rows.append((env_id, policy, ours, pooled, [c["rmse"] for c in ref]))
-        lines += [f"## {env_id}", "", "RMSE / median R² per test agent:", "",
-                  format_table(head, rows), "", "Budgets: " + "; ".join(budget) + ".", ""]
+                for p in PROTOCOLS:
+                    tables[p].append([policy, "PerSim (ours)" if kind == "persim" else "pooled (ours)"]
+                                     + [f"{u[p]['rmse']:.4f} / {u[p]['r2_median']:.3f}"
+                                        for u in m["units"]])
+                t = m["training"]
+                budget.append(f"{policy}/{kind}: {t['epochs_trained']} epochs = {t['gradient_steps']} "
+                              f"steps of batch {t['batch_size']} (lr {t['lr']:g}, rank {t['rank']}), "
+                              f"{cell['transitions']} transitions, train {t['train_seconds']:.0f} s, "
+                              f"val MSE {t['val_mse']:.3g}")
+            tables["paper"].append([policy, "PerSim (paper)"]
+                                   + [f"{c['rmse']:.3f} / {c['r2']:.3f}" for c in ref])
+            score = {p: [u[p]["rmse"] for u in cell["models"]["persim"]["units"]] for p in PROTOCOLS}
+            pooled = [u["paper"]["rmse"] for u in cell["models"]["pooled"]["units"]]
+            wins.append((env_id, policy,
+                         *(sum(o <= c["rmse"] + 5e-4 for o, c in zip(score[p], ref)) for p in PROTOCOLS),
+                         sum(o < q for o, q in zip(score["paper"], pooled))))
+            fig_rows.append((env_id, policy, score["paper"], pooled, [c["rmse"] for c in ref]))
+        lines += [f"## {env_id}", "", "Paper protocol, RMSE / median R² per test agent:", "",
+                  format_table(head, tables["paper"]), "",
+                  "Clean protocol (test policy as trained), RMSE / median R²:", "",
+                  format_table(head, tables["clean"]), "", "Budgets: " + "; ".join(budget) + ".", ""]
     if wins:
-        lines += ["## Summary", "", format_table(
-            ["env", "data", "test agents at or below the paper's RMSE", "test agents where PerSim beats pooled"],
-            [[e, p, f"{a}/5", f"{b}/5"] for e, p, a, b in wins]), ""]
+        tot = [sum(w[i] for w in wins) for i in (2, 3, 4)]
+        lines += ["## Summary", "",
+                  "A cell counts as meeting the paper when our RMSE is at or below the paper's "
+                  "value, which is printed to 3 decimals (so within 0.0005 of it).", "",
+                  format_table(["env", "data", "paper protocol: at or below the paper's RMSE",
+                                "clean protocol: at or below the paper's RMSE",
+                                "PerSim beats pooled (paper protocol)"],
+                               [[e, p, f"{a}/5", f"{b}/5", f"{c}/5"] for e, p, a, b, c in wins]
+                               + [["all", "", f"{tot[0]}/{5 * len(wins)}", f"{tot[1]}/{5 * len(wins)}",
+                                   f"{tot[2]}/{5 * len(wins)}"]]), ""]
     out = RESULTS / "prediction.md"
-    out.write_text("\n".join(lines))
+    write_text_atomic(out, "\n".join(lines))
     if fig_rows:
         _plot(fig_rows)
     return out
@@ -145,7 +169,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--envs", nargs="*", default=list(ENVS))
     parser.add_argument("--policies", nargs="*", default=list(POLICY_NAMES))
-    parser.add_argument("--epochs", type=int, help="override the presets' 300 epochs")
+    parser.add_argument("--steps", type=int, help="override the presets' gradient-step floor")
+    parser.add_argument("--epochs", type=int, help="override the presets' 300 epochs (alone: exactly)")
     parser.add_argument("--episodes", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, help="torch threads (1 is fastest for small models)")
@@ -156,10 +181,11 @@ def main() -> None:
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    overrides = {k: v for k, v in (("steps", args.steps), ("epochs", args.epochs)) if v is not None}
     if not args.render_only:
         for env_id in args.envs:
             for policy in args.policies:
-                run_cell(env_id, policy, args.epochs, args.episodes, args.seed, Path(args.runs),
+                run_cell(env_id, policy, overrides, args.episodes, args.seed, Path(args.runs),
                          args.eval_only)
                 render()
     print(f"wrote {render()}")

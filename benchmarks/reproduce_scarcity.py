@@ -47,10 +47,10 @@ def run_n(env_id: str, policy: str, n: int, runs: Path, args: argparse.Namespace
     if (path / "simulator.pt").exists():
         sim = PersonalizedSimulator.load(path)
     else:
-        sim = api.fit(data, "persim", dataset_id=ds, epochs=epochs,
-                      lr_halve_every=round(150 * scale) if args.match_steps else None)
+        sim = api.fit(data, "persim", dataset_id=ds, epochs=epochs)  # lr halved at the midpoint
         sim.save(path)
-    pred = evaluate_prediction(sim, episodes=args.prediction_episodes, progress=False)
+    pred = evaluate_prediction(sim, episodes=args.prediction_episodes, progress=False,
+                               protocol_=args.protocol)
     budget = {"num_sequences": args.num_sequences, "num_candidates": args.num_candidates,
               "horizon": args.planning_horizon, "iterations": args.iterations}
     budget = {k: v for k, v in budget.items() if v is not None}
@@ -60,7 +60,9 @@ def run_n(env_id: str, policy: str, n: int, runs: Path, args: argparse.Namespace
         budget.pop("num_sequences", None)
     rew = evaluate_reward(sim, "mpc", episodes=args.episodes, bf16=args.bf16, progress=False, **budget)
     return {"env_id": env_id, "dataset": policy, "units": n, "transitions": len(data),
-            "epochs": epochs, "matched_steps": bool(args.match_steps), "budget": budget, "reward_episodes": args.episodes,
+            "epochs": sim.history.epochs, "training": sim.training_summary(),
+            "protocol": args.protocol, "matched_steps": bool(args.match_steps), "budget": budget,
+            "reward_episodes": args.episodes, "seed": 0,
             "test_agents": [{"params": p.params, "rmse": p.rmse, "r2_median": p.r2_median,
                              "mean_return": r.mean, "std_return": r.std, "returns": r.returns,
                              "seconds_per_action": r.seconds_per_action} for p, r in zip(pred, rew)]}
@@ -152,7 +154,10 @@ def main() -> None:
     parser.add_argument("--env", required=True)
     parser.add_argument("--policy", default="random")
     parser.add_argument("--units", nargs="*", type=int, default=[25, 50, 100, 250])
-    parser.add_argument("--epochs", type=int, help="training epochs (default: the preset's 300)")
+    parser.add_argument("--epochs", type=int, help="fixed training epochs (default: the preset's "
+                        "gradient-step schedule)")
+    parser.add_argument("--protocol", choices=["paper", "clean"], default="paper",
+                        help="prediction protocol (persim_agent.evaluation)")
     parser.add_argument("--episodes", type=int, default=2, help="real episodes per test agent for the reward")
     parser.add_argument("--prediction-episodes", type=int, default=200)
     parser.add_argument("--num-sequences", type=int)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -95,12 +96,16 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from persim_agent.api import train
 
     sim = train(args.dataset, args.out, model=args.model, rank=args.rank, epochs=args.epochs,
-                ensemble=args.ensemble, batch_size=args.batch_size, seed=args.seed,
-                device=args.device, patience=args.patience, select_rank=args.select_rank)
+                steps=args.steps, ensemble=args.ensemble, batch_size=args.batch_size, lr=args.lr,
+                val_fraction=args.val_fraction, seed=args.seed, device=args.device,
+                patience=args.patience, select_rank=args.select_rank)
     h = sim.history
+    kept = (f"best epoch {h.best_epoch + 1} kept, validation MSE (normalised) {h.best_val:.4g}"
+            if h.val_loss else "no hold-out, last weights kept")
     print(f"wrote {args.out}: {sim.kind} simulator of {sim.env_id}, {len(sim.units)} units, "
-          f"rank {sim.preset.rank}, {sim.members} members, {len(h.val_loss)} epochs in "
-          f"{h.seconds:.0f} s, validation MSE (normalised) {h.val_loss[h.best_epoch]:.4g}")
+          f"rank {sim.preset.rank}, {sim.members} members, {h.epochs} of {h.planned_epochs} "
+          f"epochs ({h.steps} gradient steps{', stopped early' if h.stopped_early else ''}) in "
+          f"{h.seconds:.0f} s; {kept}")
     return 0
 
 
@@ -147,31 +152,35 @@ def _cmd_latent_fit(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval_predict(args: argparse.Namespace) -> int:
-    import json
-
     from persim_agent import evaluation
     from persim_agent.simulator import PersonalizedSimulator
+    from persim_gym.files import write_json_atomic
 
     sim = PersonalizedSimulator.load(args.model, device=args.device)
+    proto = evaluation.protocol(args.protocol, sim.env_id, args.test_epsilon, args.horizon)
     units = _eval_units(sim, args)
-    res = evaluation.evaluate_prediction(sim, units, episodes=args.episodes, horizon=args.horizon,
-                                         seed=args.seed)
+    res = evaluation.evaluate_prediction(sim, units, episodes=args.episodes, seed=args.seed,
+                                         protocol_=proto)
     policy = evaluation.dataset_policy_of(sim)
     rows = []
     for r in res:
         ref = evaluation.paper_prediction(sim.env_id, policy, r.params)
         rows.append([r.unit, ", ".join(f"{k}={v:g}" for k, v in r.params.items()), f"{r.rmse:.4f}",
-                     f"{r.r2_median:.3f}", f"{ref['rmse']:.3f}" if ref else "-",
+                     f"{r.r2_median:.3f}", r.episodes, f"{ref['rmse']:.3f}" if ref else "-",
                      f"{ref['r2']:.3f}" if ref else "-"])
-    print(f"{sim.env_id}, {sim.kind} model {args.model}, {args.episodes} episodes x {args.horizon} steps")
-    print(format_table(["unit", "params", "RMSE", "median R2", "paper RMSE", "paper R2"], rows))
+    print(f"{sim.env_id}, {sim.kind} model {args.model}, protocol {proto.name} (test epsilon "
+          f"{proto.test_epsilon:g}, warm-up {proto.warmup}, {proto.horizon} scored steps), "
+          f"{args.episodes} episodes per unit")
+    print(format_table(["unit", "params", "RMSE", "median R2", "episodes scored", "paper RMSE",
+                        "paper R2"], rows))
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"env_id": sim.env_id, "model": str(args.model), "kind": sim.kind,
-                       "dataset_id": sim.dataset_id, "episodes": args.episodes,
-                       "horizon": args.horizon,
-                       "units": [{"unit": r.unit, "params": r.params, "rmse": r.rmse,
-                                  "r2_median": r.r2_median} for r in res]}, f, indent=2)
+        write_json_atomic(args.json, {
+            "env_id": sim.env_id, "model": str(args.model), "kind": sim.kind,
+            "dataset_id": sim.dataset_id, "protocol": dataclasses.asdict(proto),
+            "episodes": args.episodes, "seed": args.seed,
+            "units": [{"unit": r.unit, "params": r.params, "rmse": r.rmse,
+                       "r2_median": r.r2_median, "episodes_scored": r.episodes,
+                       "episodes_dropped": r.dropped} for r in res]})
     if args.plot and len(res) >= 1:
         print(f"wrote {evaluation.plot_predictions(res[:2], sim.env_id, args.plot)}")
     return 0
@@ -293,11 +302,17 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--model", choices=["persim", "pooled"], default="persim",
                    help="persim: tensor model with agent factors; pooled: same networks, no agent factor")
     t.add_argument("--rank", type=int, help="tensor rank r (default: the env preset's)")
-    t.add_argument("--epochs", type=int, help="epochs (default: the preset's, 300)")
+    t.add_argument("--steps", type=int, help="train at least this many gradient steps (default: "
+                   "the preset's, 30,000-40,000, so that small datasets are not under-trained)")
+    t.add_argument("--epochs", type=int, help="epochs (default: the paper's 300, or more to reach "
+                   "--steps); given without --steps, exactly this many")
     t.add_argument("--ensemble", type=int, help="members M (default 5)")
     t.add_argument("--batch-size", type=int, help="batch size (default: the preset's)")
-    t.add_argument("--patience", type=int, help="early stopping after this many epochs without "
-                   "validation improvement (default: off)")
+    t.add_argument("--lr", type=float, help="Adam learning rate (default: the preset's)")
+    t.add_argument("--val-fraction", type=float, help="hold-out fraction for early stopping "
+                   "(default 0.2; 0 trains on everything for the whole schedule)")
+    t.add_argument("--patience", type=int, help="stop after this many epochs without validation "
+                   "improvement (default: never; the best epoch's weights are kept either way)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--device", default="cpu", help="cpu or cuda")
     t.add_argument("--select-rank", action="store_true",
@@ -310,8 +325,14 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--model", required=True, help="directory written by persim train")
     pr.add_argument("--units", help="comma-separated unit ids (default: 0,1,2,3,4, the test agents)")
     pr.add_argument("--params", action="append", help="an agent that contributed no data, e.g. gravity=0.004 (repeatable; its factor comes from the model's latent.pt, see `persim latent fit`)")
+    pr.add_argument("--protocol", choices=["paper", "clean"], default="paper",
+                    help="paper: as the published code measured (its DQN test policies acted at "
+                    "random 90%% of the time; 51 scored steps from step 10); clean: the test policy "
+                    "as trained, 50 steps from step 10 (default paper)")
+    pr.add_argument("--test-epsilon", type=float, help="probability that a test action is replaced "
+                    "by a uniform random one (default: the protocol's)")
     pr.add_argument("--episodes", type=int, default=200)
-    pr.add_argument("--horizon", type=int, default=50)
+    pr.add_argument("--horizon", type=int, help="scored steps (default: the protocol's, 51 or 50)")
     pr.add_argument("--seed", type=int, default=0)
     pr.add_argument("--device", default="cpu")
     pr.add_argument("--json", help="write the results to this JSON file")

@@ -4,7 +4,6 @@ trained only inside ``PersonalizedSim-v0``; and their return on the real env (Ta
 from __future__ import annotations
 
 import json
-import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -18,7 +17,7 @@ from tqdm.auto import tqdm
 from persim_agent.planning import CEM, MPCAgent, RandomShooting, TrueEnvEvaluator, position_bonus
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import paper
-from persim_gym.files import write_json_atomic
+from persim_gym.files import atomic_target, write_json_atomic
 from persim_gym.policies import _algo_class
 
 PLANNERS = ("mpc", "true-mpc", "sb3")
@@ -109,7 +108,7 @@ def evaluate_reward(sim: PersonalizedSimulator, planner: str, units: Sequence[in
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     out = []
     for u in units:
-        sim._units([u], 1)
+        sim.check_units([u])
         act, reset = make_actor(planner, sim, u, policy_file, seed, bf16, **budget)
         env = gym.make(sim.env_id, **sim.units[u])
         rets, steps, t0 = [], 0, time.perf_counter()
@@ -157,9 +156,8 @@ def train_sb3_in_simulator(model: str | Path, unit: int, algo: str, steps: int, 
     seconds = time.perf_counter() - t0
     out = Path(out).with_suffix(".zip")
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.stem + ".tmp.zip")
-    agent.save(tmp)
-    os.replace(tmp, out)
+    with atomic_target(out) as tmp:
+        agent.save(tmp)
     sim_env = env.unwrapped
     rets = evaluate(agent, sim_env.core.sim.env_id, sim_env.params, eval_episodes, seed=10_000)
     card = {"env_id": sim_env.core.sim.env_id, "model": str(model), "unit": unit,

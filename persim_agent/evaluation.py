@@ -1,6 +1,22 @@
-"""Long-horizon prediction (appendix F.1): roll the simulator 50 steps open loop from a state the
-real agent reached after 10 steps of the unseen test policy, given the true actions, and compare
-the ensemble mean with the real trajectory."""
+"""Long-horizon prediction (appendix F.1): roll the simulator open loop from a state the real
+agent reached under the unseen test policy, given the true actions, and compare the ensemble mean
+with the real trajectory.
+
+Two protocols (:func:`protocol`):
+
+- ``paper``: what the published code measured (AbdullahO/PerSim ``run.py``,
+  ``test_simulators_ens``). Its DQN test policies of MountainCar and CartPole acted uniformly at
+  random 90 % of the time (``Family.paper_test_epsilon``); HalfCheetah's TD3 acted
+  deterministically. It scored the 51 states after steps 10..60, the first a one-step prediction
+  from the true state after 9 steps, the rest open loop: here warm-up 9, horizon 51. Episodes
+  that end before the first scored state would have crashed its R² (sklearn on zero samples), so
+  the tables it produced hold none; here they are dropped and counted.
+- ``clean``: the test policy acts as trained (no random actions), warm-up 10, horizon 50: the
+  stricter measure, on states a competent agent visits.
+
+Episodes that terminate inside the scored window are NaN-padded after the terminal state, and the
+metrics ignore the padding (as ``np.nanmean`` did there).
+"""
 
 from __future__ import annotations
 
@@ -14,8 +30,45 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from persim_agent.simulator import PersonalizedSimulator
-from persim_gym import paper
+from persim_gym import family, paper
 from persim_gym.policies import SHORT_NAMES, load_policy
+
+PROTOCOLS = ("paper", "clean")
+
+
+@dataclass(frozen=True)
+class PredictionProtocol:
+    """How prediction is scored: ``warmup`` true steps reach the start state, the model then
+    predicts ``horizon`` states open loop; the test policy's action is replaced by a uniform
+    random one with probability ``test_epsilon``."""
+
+    name: str
+    warmup: int
+    horizon: int
+    test_epsilon: float
+
+    def __post_init__(self) -> None:
+        for k in ("warmup", "horizon"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{k} must be a positive integer, got {v!r}")
+        if not 0.0 <= self.test_epsilon <= 1.0:
+            raise ValueError(f"test_epsilon must be in [0, 1], got {self.test_epsilon!r}")
+
+
+def protocol(name: str, env_id: str, test_epsilon: float | None = None,
+             horizon: int | None = None) -> PredictionProtocol:
+    """The ``paper`` or ``clean`` protocol of ``env_id``; ``test_epsilon`` / ``horizon`` override
+    the protocol's values (a custom protocol keeps the name with ``+custom``)."""
+    if name not in PROTOCOLS:
+        raise ValueError(f"protocol must be one of {', '.join(PROTOCOLS)}, got {name!r}")
+    fam = family(env_id)
+    base = (PredictionProtocol("paper", 9, 51, fam.paper_test_epsilon) if name == "paper"
+            else PredictionProtocol("clean", 10, 50, 0.0))
+    eps = base.test_epsilon if test_epsilon is None else float(test_epsilon)
+    h = base.horizon if horizon is None else horizon
+    custom = eps != base.test_epsilon or h != base.horizon
+    return PredictionProtocol(name + ("+custom" if custom else ""), base.warmup, h, eps)
 
 
 @dataclass
@@ -24,24 +77,37 @@ class UnitPrediction:
     params: dict[str, float]
     rmse: float           # mean over episodes of the per-episode RMSE
     r2_median: float      # median over episodes of the variance-weighted R^2
-    episodes: int
+    episodes: int         # episodes scored
+    dropped: int          # episodes that ended before the first scored state
     true: np.ndarray      # (episodes, horizon, D), NaN after an early termination
     pred: np.ndarray      # (episodes, horizon, D) ensemble mean
 
 
 def collect_test_trajectories(env_id: str, params: dict[str, float], episodes: int, warmup: int,
-                              horizon: int, seed: int, policy: Any = None
+                              horizon: int, seed: int, policy: Any = None, epsilon: float = 0.0
                               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Real trajectories of the test policy, all episodes stepped as one vector env: start states
-    (E, D) after ``warmup`` steps, actions (E, H, ...) and true states (E, H, D), NaN once an
-    episode has terminated. Episodes that end during the warm-up are dropped."""
+    (E, D) after ``warmup`` steps, actions (E, H, ...) and true states (E, H, D), NaN after the
+    terminal state. With probability ``epsilon`` an action is replaced by a uniform random one,
+    drawn from the episode's own generator (seeded by ``(seed, episode)``), at every step.
+    Episodes that end before the first scored state are dropped."""
+    if not 0.0 <= epsilon <= 1.0:
+        raise ValueError(f"epsilon must be in [0, 1], got {epsilon!r}")
     policy = policy or load_policy(env_id, "test")
     env = gym.make_vec(env_id, num_envs=episodes, **params)
+    space = env.single_action_space
+    rngs = [np.random.default_rng([seed, e]) for e in range(episodes)]
     obs, _ = env.reset(seed=seed)
     alive = np.ones(episodes, dtype=bool)
     states, actions = [], []
     for t in range(warmup + horizon):
         a, _ = policy.predict(obs, deterministic=True)
+        if epsilon > 0:
+            a = np.array(a, copy=True)
+            for e, rng in enumerate(rngs):
+                if rng.random() < epsilon:
+                    a[e] = (rng.integers(space.n) if isinstance(space, gym.spaces.Discrete)
+                            else rng.uniform(space.low, space.high).astype(a.dtype))
         obs, _, term, trunc, _ = env.step(a)
         if t >= warmup:
             actions.append(a)
@@ -49,42 +115,53 @@ def collect_test_trajectories(env_id: str, params: dict[str, float], episodes: i
         alive &= ~(term | trunc)
     env.close()
     states = np.stack(states, 1)  # (E, warmup + H, D); states[:, t] follows action t
-    keep = ~np.isnan(states[:, warmup - 1]).any(-1)
+    # the start state must be live (not terminal) so that a first scored state exists
+    keep = ~np.isnan(states[:, warmup]).any(-1)
     return (states[keep, warmup - 1], np.stack(actions, 1)[keep], states[keep, warmup:])
 
 
 def rmse_and_r2(true: np.ndarray, pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per-episode RMSE (pooled over dims and steps) and variance-weighted R^2 (time points as
-    samples), ignoring NaN-padded steps. Shapes (E, H, D) -> (E,), (E,)."""
+    samples, sklearn's ``r2_score(..., multioutput="variance_weighted")``), ignoring NaN-padded
+    steps. Shapes (E, H, D) -> (E,), (E,); RMSE is NaN without a valid step, R^2 with fewer
+    than two."""
     valid = ~np.isnan(true).any(-1)                       # (E, H)
     err = np.where(valid[..., None], pred - true, 0.0) ** 2
     n = valid.sum(1)
-    rmse = np.sqrt(err.sum((1, 2)) / np.maximum(n * true.shape[-1], 1))
-    mean = np.nansum(np.where(valid[..., None], true, 0.0), 1) / np.maximum(n, 1)[:, None]
-    tot = (np.where(valid[..., None], true - mean[:, None], 0.0) ** 2).sum((1, 2))
     with np.errstate(divide="ignore", invalid="ignore"):
+        rmse = np.where(n > 0, np.sqrt(err.sum((1, 2)) / (n * true.shape[-1])), np.nan)
+        mean = np.where(valid[..., None], true, 0.0).sum(1) / n[:, None]
+        tot = (np.where(valid[..., None], true - mean[:, None], 0.0) ** 2).sum((1, 2))
         r2 = np.where((tot > 0) & (n > 1), 1.0 - err.sum((1, 2)) / tot, np.nan)
     return rmse, r2
 
 
 def evaluate_prediction(sim: PersonalizedSimulator, units: Sequence[int] | None = None,
-                        episodes: int = 200, horizon: int = 50, warmup: int = 10, seed: int = 0,
-                        progress: bool = True) -> list[UnitPrediction]:
-    """The F.1 protocol for each unit (default: units 0-4, the test agents)."""
+                        episodes: int = 200, seed: int = 0, progress: bool = True,
+                        protocol_: PredictionProtocol | str = "paper") -> list[UnitPrediction]:
+    """The F.1 protocol for each unit (default: units 0-4, the test agents); ``protocol_`` is a
+    :class:`PredictionProtocol` or the name of one (``paper``, the default, or ``clean``)."""
+    proto = protocol(protocol_, sim.env_id) if isinstance(protocol_, str) else protocol_
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     units = list(range(5)) if units is None else list(units)
+    sim.check_units(units)  # clear error for an unknown unit before any work
     policy = load_policy(sim.env_id, "test")
     out = []
-    for u in tqdm(units, desc="predict", unit="unit", disable=not progress):
-        sim._units([u], 1)  # clear error for an unknown unit before any work
+    for u in tqdm(units, desc=f"predict ({proto.name})", unit="unit", disable=not progress):
         params = sim.units[u]
-        starts, acts, true = collect_test_trajectories(sim.env_id, params, episodes, warmup,
-                                                       horizon, seed + 100_000 * u, policy)
+        starts, acts, true = collect_test_trajectories(
+            sim.env_id, params, episodes, proto.warmup, proto.horizon, seed + 100_000 * u, policy,
+            proto.test_epsilon)
+        if not len(starts):
+            raise ValueError(f"every one of the {episodes} test episodes of unit {u} ended within "
+                             f"the {proto.warmup}-step warm-up; nothing to score")
         if sim.num_actions is not None:
             acts = acts.astype(np.int64)
         pred = sim.rollout(np.full(len(starts), u), starts, acts)[:, :, 1:].mean(0)
         rmse, r2 = rmse_and_r2(true, pred)
         out.append(UnitPrediction(u, params, float(np.nanmean(rmse)), float(np.nanmedian(r2)),
-                                  len(starts), true, pred))
+                                  len(starts), episodes - len(starts), true, pred))
     return out
 
 

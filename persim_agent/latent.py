@@ -13,7 +13,6 @@ Two ways to get the factor:
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +23,7 @@ from torch import nn
 
 import persim_gym
 from persim_agent.simulator import PersonalizedSimulator
+from persim_gym.files import atomic_target
 
 LATENT_NAME = "latent.pt"
 
@@ -62,11 +62,10 @@ class CovariateMap:
     def save(self, path: str | Path) -> Path:
         path = Path(path)
         file = path / LATENT_NAME if path.is_dir() else path
-        tmp = file.with_name(file.name + ".tmp")
-        torch.save({"env_id": self.env_id, "covariates": list(self.covariates),
-                    "members": self.members, "rank": self.rank, "fraction": self.fraction,
-                    "train_units": self.train_units, "state_dict": self.net.state_dict()}, tmp)
-        os.replace(tmp, file)
+        with atomic_target(file) as tmp:
+            torch.save({"env_id": self.env_id, "covariates": list(self.covariates),
+                        "members": self.members, "rank": self.rank, "fraction": self.fraction,
+                        "train_units": self.train_units, "state_dict": self.net.state_dict()}, tmp)
         return file
 
     @classmethod
@@ -137,8 +136,8 @@ def infer_factors(sim: PersonalizedSimulator, obs: np.ndarray, action: np.ndarra
         raise ValueError("at least one transition is needed")
     torch.manual_seed(seed)
     m = sim.members
-    s = sim._states(obs)
-    a = sim._actions(action, (len(s),))
+    s = sim.states_tensor(obs)
+    a = sim.actions_tensor(action, (len(s),))
     y = torch.as_tensor(np.asarray(next_obs), dtype=torch.float32, device=sim.device)
     u0 = unit_factors(sim).mean(1)                              # (M, r)
     u = nn.Parameter(u0.clone())

@@ -55,14 +55,14 @@ class SimulatorEvaluator:
         if propagation not in ("members", "mean"):
             raise ValueError(f"propagation must be 'members' or 'mean', got {propagation!r}")
         self.bf16 = bool(bf16)
-        sim._units([unit], 1)
+        sim.check_units([unit])
         self.sim, self.unit, self.propagation, self.shaping = sim, int(unit), propagation, shaping
         self.family = persim_gym.family(sim.env_id)
         self.action_space = gym.make(sim.env_id).action_space
         self._start: torch.Tensor | None = None
 
     def set_start(self, obs: np.ndarray, state: np.ndarray | None = None) -> None:
-        self._start = self.sim._states(np.asarray(obs)[None])[0]
+        self._start = self.sim.states_tensor(np.asarray(obs)[None])[0]
 
     @torch.no_grad()
     def returns(self, actions: np.ndarray) -> np.ndarray:
@@ -72,7 +72,7 @@ class SimulatorEvaluator:
     def _returns(self, actions: np.ndarray) -> np.ndarray:
         k, h = actions.shape[:2]
         m = self.sim.members
-        a = self.sim._actions(actions, (k, h))
+        a = self.sim.actions_tensor(actions, (k, h))
         s = self._start.expand(m, k, -1)
         unit = torch.full((m, k), self.unit, dtype=torch.long, device=self.sim.device)
         total = torch.zeros(m, k, device=self.sim.device)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -14,47 +15,78 @@ class ModelPreset:
 
     ``state_hidden``: hidden widths of the state factor g_v; ``action_hidden``: of the action
     factor g_w for continuous actions (discrete actions use a linear layer on the one-hot).
+
+    Schedule: the paper's ``epochs`` (300), but never fewer than ``steps`` gradient steps, so
+    that a small dataset (few agents) gets as many updates as a large one; ``epochs`` given alone
+    to :meth:`override` fixes the epoch count (``steps`` becomes 1). The learning rate is halved at the schedule's midpoint (the paper's 150 of
+    300 epochs). Validation runs after every epoch on a ``val_fraction`` hold-out and the best
+    epoch's weights are kept; with ``patience`` training also stops once validation has not
+    improved for that many epochs (default ``None``: never; the hold-out of small datasets is
+    noisy, and rollouts kept improving after it plateaued). ``val_fraction=0`` trains on every
+    transition for the whole schedule and keeps the last weights.
     """
 
     rank: int
     state_hidden: tuple[int, ...]
     action_hidden: tuple[int, ...]
     batch_size: int
-    epochs: int
+    steps: int
+    epochs: int = 300
     ensemble: int = 5
     lr: float = 1e-3
-    lr_halve_every: int = 150
     val_fraction: float = 0.2
     patience: int | None = None
+    bf16: bool = False            # train under bfloat16 autocast (AMX CPUs; validation in fp32)
     extra: dict[str, Any] = field(default_factory=dict)
 
     def override(self, **changes: Any) -> "ModelPreset":
         """A copy with the given fields changed (``None`` values are ignored)."""
         changes = {k: v for k, v in changes.items() if v is not None}
+        if "epochs" in changes and "steps" not in changes:
+            changes["steps"] = 1  # a fixed epoch count
         unknown = set(changes) - set(self.__dataclass_fields__)
         if unknown:
             raise ValueError(f"unknown preset field(s) {sorted(unknown)}; known: "
                              f"{', '.join(self.__dataclass_fields__)}")
         new = replace(self, **changes)
-        for name in ("rank", "batch_size", "epochs", "ensemble"):
+        for name in ("rank", "batch_size", "steps", "ensemble", "epochs"):
             v = getattr(new, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
-        if not 0.0 < new.val_fraction < 1.0:
-            raise ValueError(f"val_fraction must be in (0, 1), got {new.val_fraction!r}")
+        if new.patience is not None and (isinstance(new.patience, bool)
+                                         or not isinstance(new.patience, int) or new.patience < 0):
+            raise ValueError(f"patience must be a non-negative integer (0 or None: never stop "
+                             f"early), got {new.patience!r}")
+        if not 0.0 <= new.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in [0, 1), got {new.val_fraction!r}")
         if not new.lr > 0:
             raise ValueError(f"lr must be positive, got {new.lr!r}")
         return new
 
+    def planned_epochs(self, batches_per_epoch: int) -> int:
+        """Epochs of the schedule for a training set of ``batches_per_epoch`` batches."""
+        return max(self.epochs, math.ceil(self.steps / batches_per_epoch))
+
+    def planned_patience(self, epochs: int) -> int | None:
+        """Epochs without improvement that stop training (``None``: never)."""
+        if self.val_fraction == 0 or not self.patience:
+            return None
+        return self.patience
+
 
 PRESETS: dict[str, ModelPreset] = {
     "HeteroMountainCar-v0": ModelPreset(rank=3, state_hidden=(256,), action_hidden=(),
-                                        batch_size=512, epochs=300),
+                                        batch_size=512, steps=40_000),
+    # batch 256 at lr 2e-3 instead of the paper's 64 at 1e-3: fewer, cheaper steps to a better
+    # fit (benchmarks/results/schedule.md)
     "HeteroCartPole-v0": ModelPreset(rank=5, state_hidden=(256,), action_hidden=(),
-                                     batch_size=64, epochs=300),
+                                     batch_size=256, steps=30_000, lr=2e-3),
     "HeteroHalfCheetah-v0": ModelPreset(rank=15, state_hidden=(256, 256, 256, 256),
-                                        action_hidden=(256, 256), batch_size=512, epochs=300),
+                                        action_hidden=(256, 256), batch_size=512, steps=40_000,
+                                        bf16=True),
 }
+#: the paper's schedule (appendix D.1): ``persim train --epochs 300``, ``preset(..., epochs=300)``
+PAPER_EPOCHS = 300
 
 
 def preset(env_id: str, **overrides: Any) -> ModelPreset:

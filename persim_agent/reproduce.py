@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import base64
 import json
+import re
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -17,37 +18,41 @@ from typing import Any
 
 from persim_agent import api
 from persim_agent.decisions import evaluate_reward, paper_reward
-from persim_agent.evaluation import (evaluate_prediction, paper_prediction, plot_agent_factors,
-                                     plot_predictions)
+from persim_agent.evaluation import (PROTOCOLS, evaluate_prediction, paper_prediction,
+                                     plot_agent_factors, plot_predictions, protocol)
+from persim_agent.presets import PAPER_EPOCHS
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import datasets, family
+from persim_gym.files import write_json_atomic, write_text_atomic
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
 from persim_gym.tables import format_table
 
 
 @dataclass(frozen=True)
 class Budget:
-    """How much of the paper's protocol a run does."""
+    """How much of the paper's protocol a run does. ``steps`` / ``epochs`` override the model
+    preset's schedule (``None``: the preset's gradient-step schedule)."""
 
     policies: tuple[str, ...]
-    epochs: int | None            # None: the preset's 300
+    steps: int | None
     prediction_episodes: int
     reward_episodes: int
     planner: dict[str, int] = field(default_factory=dict)   # overrides of the paper's planner
     pooled_reward: bool = True    # also plan with the pooled model (prediction is always scored)
+    epochs: int | None = None
 
 
 BUDGETS: dict[str, dict[str, Budget]] = {
     "quick": {
-        "HeteroMountainCar-v0": Budget(("random",), 20, 50, 1, {"num_sequences": 300, "horizon": 50},
-                                       pooled_reward=False),
-        "HeteroCartPole-v0": Budget(("random",), 60, 50, 1, {"num_sequences": 200, "horizon": 25},
+        "HeteroMountainCar-v0": Budget(("random",), 4000, 50, 1,
+                                       {"num_sequences": 300, "horizon": 50}, pooled_reward=False),
+        "HeteroCartPole-v0": Budget(("random",), 8000, 50, 1, {"num_sequences": 200, "horizon": 25},
                                     pooled_reward=False),
-        "HeteroHalfCheetah-v0": Budget(("random",), 1, 20, 1,
+        "HeteroHalfCheetah-v0": Budget(("random",), 300, 20, 1,
                                        {"num_candidates": 50, "horizon": 10, "iterations": 2},
                                        pooled_reward=False),
     },
-    "full": {e: Budget(POLICY_NAMES, None, 200, 20) for e in SHORT_NAMES},
+    "full": {e: Budget(POLICY_NAMES, None, 200, 20, epochs=PAPER_EPOCHS) for e in SHORT_NAMES},
 }
 
 
@@ -75,23 +80,29 @@ def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, s
         cell: dict[str, Any] = {"dataset_id": ds_id, "transitions": len(data), "models": {}}
         sims: dict[str, PersonalizedSimulator] = {}
         for kind in ("persim", "pooled"):
-            sim = api.fit(data, kind, seed=seed, dataset_id=ds_id, progress=progress, epochs=budget.epochs)
+            sim = api.fit(data, kind, seed=seed, dataset_id=ds_id, progress=progress,
+                          steps=budget.steps, epochs=budget.epochs)
             sim.save(out / "models" / f"{policy}-{kind}")
             sims[kind] = sim
-            pred = evaluate_prediction(sim, episodes=budget.prediction_episodes, seed=seed, progress=progress)
+            pred = {proto: evaluate_prediction(sim, episodes=budget.prediction_episodes, seed=seed,
+                                               progress=progress, protocol_=proto)
+                    for proto in PROTOCOLS}
             rew = evaluate_reward(sim, "mpc", episodes=budget.reward_episodes, seed=seed,
                                   progress=progress, **budget.planner) \
-                if kind == "persim" or budget.pooled_reward else [None] * len(pred)
+                if kind == "persim" or budget.pooled_reward else [None] * len(pred["paper"])
             cell["models"][kind] = {
-                "epochs": len(sim.history.val_loss), "val_mse": float(min(sim.history.val_loss)),
-                "train_seconds": round(sim.history.seconds, 1),
-                "units": [{"unit": p.unit, "params": p.params, "rmse": p.rmse, "r2_median": p.r2_median,
+                "training": sim.training_summary(),
+                "protocols": {p: asdict(protocol(p, env_id)) for p in PROTOCOLS},
+                "units": [{"unit": p.unit, "params": p.params,
+                           **{f"{proto}_{k}": getattr(r, k) for proto, r in
+                              zip(PROTOCOLS, units) for k in ("rmse", "r2_median")},
                            "mean_return": r.mean if r else None, "std_return": r.std if r else None,
                            "episodes": len(r.returns) if r else 0}
-                          for p, r in zip(pred, rew)]}
+                          for p, r, units in zip(pred["paper"], rew, zip(*pred.values()))]}
             if kind == "persim":
-                pictures.append((f"{policy} data: PerSim prediction vs truth",
-                                 plot_predictions(pred[:2], env_id, out / f"prediction-{policy}.png")))
+                pictures.append((f"{policy} data: PerSim prediction vs truth (paper protocol)",
+                                 plot_predictions(pred["paper"][:2], env_id,
+                                                  out / f"prediction-{policy}.png")))
         true = evaluate_reward(sims["persim"], "true-mpc", episodes=budget.reward_episodes, seed=seed,
                                progress=progress, **budget.planner)
         cell["true_env_mpc"] = [{"unit": r.unit, "mean_return": r.mean, "std_return": r.std} for r in true]
@@ -99,7 +110,7 @@ def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, s
                          plot_agent_factors(sims["persim"], out / f"agent-factors-{policy}.png")[0]))
         results["datasets"][policy] = cell
     results["seconds"] = round(time.perf_counter() - t0, 1)
-    (out / "results.json").write_text(json.dumps(results, indent=1))
+    write_json_atomic(out / "results.json", results)
     report = _write_report(results, pictures, out)
     return report
 
@@ -108,7 +119,12 @@ def _write_report(results: dict[str, Any], pictures: list[tuple[str, Path]], out
     env_id = results["env_id"]
     lines = [f"# persim reproduce {env_id} ({results['mode']})", "",
              f"Finished in {results['seconds']:.0f} s. Budget: `{json.dumps(results['budget'])}` "
-             "(`full` follows the paper: 4 datasets, 300 epochs, 200 prediction and 20 reward episodes).", ""]
+             "(`full` follows the paper: 4 datasets, 300 epochs, 200 prediction and 20 reward "
+             "episodes).", "",
+             "Prediction under two protocols (`persim_agent.evaluation`): **paper**, as the "
+             "published code measured it (its DQN test policies acted at random 90 % of the "
+             "time), beside the paper's values; **clean**, the test policy as trained, the "
+             "stricter measure.", ""]
     for policy, cell in results["datasets"].items():
         rows = []
         for kind in ("persim", "pooled"):
@@ -117,40 +133,61 @@ def _write_report(results: dict[str, Any], pictures: list[tuple[str, Path]], out
                 pp = paper_prediction(env_id, policy, u["params"])
                 pr, pt = paper_reward(env_id, policy, u["params"])
                 rows.append([u["unit"], _fmt_params(u["params"]), kind,
-                             f"{u['rmse']:.4f}", f"{pp['rmse']:.3f}" if pp else "-",
-                             f"{u['r2_median']:.3f}", f"{pp['r2']:.3f}" if pp else "-",
+                             f"{u['paper_rmse']:.4f}", f"{pp['rmse']:.3f}" if pp else "-",
+                             f"{u['paper_r2_median']:.3f}", f"{pp['r2']:.3f}" if pp else "-",
+                             f"{u['clean_rmse']:.4f}", f"{u['clean_r2_median']:.3f}",
                              f"{u['mean_return']:.1f} ± {u['std_return']:.1f}" if u["episodes"] else "-",
                              f"{pr['mean']:g}" if pr and kind == "persim" else "-",
                              f"{t['mean_return']:.1f}" if kind == "persim" else "",
                              f"{pt['mean']:g}" if pt and kind == "persim" else ""])
+        tp, tq = cell["models"]["persim"]["training"], cell["models"]["pooled"]["training"]
         lines += [f"## `{cell['dataset_id']}` ({cell['transitions']} transitions)", "",
-                  "PerSim trained {0} epochs (validation MSE {1:.3g}); pooled {2} epochs ({3:.3g}).".format(
-                      cell["models"]["persim"]["epochs"], cell["models"]["persim"]["val_mse"],
-                      cell["models"]["pooled"]["epochs"], cell["models"]["pooled"]["val_mse"]), "",
-                  format_table(["unit", "params", "model", "RMSE", "paper", "R²", "paper",
-                                "MPC return", "paper PerSim", "true env + MPC", "paper"], rows), ""]
+                  f"PerSim trained {tp['epochs_trained']} epochs ({tp['gradient_steps']} gradient "
+                  f"steps, validation MSE {tp['val_mse']:.3g}); pooled {tq['epochs_trained']} epochs "
+                  f"({tq['gradient_steps']} steps, {tq['val_mse']:.3g}).", "",
+                  format_table(["unit", "params", "model", "RMSE (paper protocol)", "paper", "R²",
+                                "paper", "RMSE (clean)", "R² (clean)", "MPC return",
+                                "paper PerSim", "true env + MPC", "paper"], rows), ""]
     lines += [f"![{title}]({path.name})" for title, path in pictures]
     md = out / "report.md"
     md.write_text("\n".join(lines) + "\n")
+    write_text_atomic(out / "report.html", markdown_to_html(md.read_text(), pictures))
+    return md
+
+
+def markdown_to_html(text: str, pictures: list[tuple[str, Path]]) -> str:
+    """The report's Markdown (headings, paragraphs, pipe tables) as one self-contained HTML page
+    with the pictures embedded."""
+    from html import escape
+
+    def inline(t: str) -> str:
+        t = escape(t)
+        t = re.sub(r"\*\*(.+?)\*\*", r"<b>\1</b>", t)
+        return re.sub(r"`(.+?)`", r"<code>\1</code>", t)
+
     html = ["<!doctype html><meta charset='utf-8'><title>persim report</title>",
-            "<style>body{font-family:sans-serif;max-width:1100px;margin:auto}table{border-collapse:"
+            "<style>body{font-family:sans-serif;max-width:1200px;margin:auto}table{border-collapse:"
             "collapse;font-size:13px}td,th{border:1px solid #ccc;padding:2px 6px}</style>"]
-    for line in lines:
+    table: list[list[str]] = []
+    for line in text.splitlines() + [""]:
         if line.startswith("|"):
-            cells = [c.strip() for c in line.strip("|").split("|")]
-            if set("".join(cells)) <= set("-"):
-                continue
-            html.append("<tr>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
-        elif line.startswith("#"):
-            html.append(f"<h{line.count('#', 0, 3)}>{line.lstrip('# ')}</h{line.count('#', 0, 3)}>")
-        elif line.startswith("!["):
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            if not set("".join(cells)) <= set("-: "):
+                table.append(cells)
             continue
-        elif line:
-            html.append(f"<p>{line}</p>")
-    body = "\n".join(html).replace("</p>\n<tr>", "</p>\n<table><tr>").replace("</tr>\n<h", "</tr></table>\n<h")
-    body = body.replace("</tr>\n<p>", "</tr></table>\n<p>")
+        if table:
+            head, *body = table
+            html.append("<table><tr>" + "".join(f"<th>{inline(c)}</th>" for c in head) + "</tr>"
+                        + "".join("<tr>" + "".join(f"<td>{inline(c)}</td>" for c in r) + "</tr>"
+                                  for r in body) + "</table>")
+            table = []
+        if line.startswith("#"):
+            level = len(line) - len(line.lstrip("#"))
+            html.append(f"<h{level}>{inline(line.lstrip('# '))}</h{level}>")
+        elif line and not line.startswith("!["):
+            html.append(f"<p>{inline(line)}</p>")
     for title, path in pictures:
         data = base64.b64encode(path.read_bytes()).decode()
-        body += f"\n<h3>{title}</h3><img src='data:image/png;base64,{data}' style='max-width:100%'>"
-    (out / "report.html").write_text(body + "\n")
-    return md
+        html.append(f"<h3>{escape(title)}</h3><img src='data:image/png;base64,{data}' "
+                    f"alt='{escape(title)}' style='max-width:100%'>")
+    return "\n".join(html) + "\n"

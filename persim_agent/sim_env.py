@@ -53,7 +53,7 @@ class _SimCore:
             if start == "dataset":
                 raise ValueError("start='dataset' has no start states for an unseen agent; use start='env'")
             unit = add_agent(self.sim, params, CovariateMap.load(model)(params))
-        self.sim._units([unit], 1)
+        self.sim.check_units([unit])
         if member not in ("random", "mean"):
             raise ValueError(f"member must be 'random' or 'mean', got {member!r}")
         if start not in ("env", "dataset"):

@@ -4,9 +4,8 @@ one-step prediction and open-loop rollouts for any units, and checked, atomic ch
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import io
-import json
-import os
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +17,7 @@ import persim_gym
 from persim_agent.model import TensorDynamicsModel
 from persim_agent.presets import ModelPreset
 from persim_agent.training import Normaliser, TrainingHistory
+from persim_gym.files import atomic_target, write_json_atomic
 
 FORMAT_VERSION = 1
 CHECKPOINT_NAME = "simulator.pt"
@@ -75,7 +75,13 @@ class PersonalizedSimulator:
         return self.model.members
 
     # ------------------------------------------------------------------ checks
-    def _units(self, units: Any, n: int) -> torch.Tensor:
+    def check_units(self, units: Any) -> None:
+        """A clear error naming the first unit id this simulator does not have."""
+        u = np.atleast_1d(np.asarray(units))
+        self.units_tensor(u, len(u))
+
+    def units_tensor(self, units: Any, n: int) -> torch.Tensor:
+        """Unit ids (a scalar broadcast to ``n``, or ``n`` integers) as a long tensor, checked."""
         u = np.broadcast_to(np.asarray(units), (n,)) if np.ndim(units) == 0 else np.asarray(units)
         if u.shape != (n,) or u.dtype.kind not in "iu":
             raise ValueError(f"units must be an integer or {n} integers, got shape {u.shape}")
@@ -84,13 +90,15 @@ class PersonalizedSimulator:
             raise ValueError(f"unknown unit {int(bad)}: this simulator has units 0..{len(self.units) - 1}")
         return torch.as_tensor(u, dtype=torch.long, device=self.device)
 
-    def _states(self, obs: Any) -> torch.Tensor:
+    def states_tensor(self, obs: Any) -> torch.Tensor:
+        """Raw states (batch, D) as a float tensor on the device, shape checked."""
         s = torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=self.device)
         if s.ndim != 2 or s.shape[1] != self.state_dim:
             raise ValueError(f"obs must have shape (batch, {self.state_dim}), got {tuple(s.shape)}")
         return s
 
-    def _actions(self, actions: Any, lead: tuple[int, ...]) -> torch.Tensor:
+    def actions_tensor(self, actions: Any, lead: tuple[int, ...]) -> torch.Tensor:
+        """Actions of shape ``lead + action_shape`` as a tensor, checked against the space."""
         a = np.asarray(actions)
         want = lead + tuple(self.action_shape)
         if a.shape != want:
@@ -114,9 +122,9 @@ class PersonalizedSimulator:
     @torch.no_grad()
     def predict(self, units: Any, obs: Any, actions: Any) -> np.ndarray:
         """One step for each member: next states of shape (M, B, D)."""
-        s = self._states(obs)
+        s = self.states_tensor(obs)
         b = s.shape[0]
-        u, a = self._units(units, b), self._actions(actions, (b,))
+        u, a = self.units_tensor(units, b), self.actions_tensor(actions, (b,))
         m = self.members
         rep = lambda t: t.unsqueeze(0).expand(m, *t.shape)  # noqa: E731
         return self.step_tensor(rep(u), rep(s), rep(a)).cpu().numpy()
@@ -127,13 +135,13 @@ class PersonalizedSimulator:
 
         ``obs0`` (B, D), ``actions`` (B, H, ...) -> states (M, B, H + 1, D), including ``obs0``.
         """
-        s = self._states(obs0)
+        s = self.states_tensor(obs0)
         b = s.shape[0]
         a_np = np.asarray(actions)
         if a_np.ndim < 2 or a_np.shape[0] != b:
             raise ValueError(f"actions must have shape ({b}, horizon{', ' + str(self.action_shape[0]) if self.action_shape else ''}), got {a_np.shape}")
         h = a_np.shape[1]
-        u, a = self._units(units, b), self._actions(a_np, (b, h))
+        u, a = self.units_tensor(units, b), self.actions_tensor(a_np, (b, h))
         m = self.members
         state = s.unsqueeze(0).expand(m, b, self.state_dim).contiguous()
         uu = u.unsqueeze(0).expand(m, b)
@@ -142,6 +150,19 @@ class PersonalizedSimulator:
             state = self.step_tensor(uu, state, a[:, t].unsqueeze(0).expand(m, *a[:, t].shape))
             out.append(state)
         return torch.stack(out, dim=2).cpu().numpy()
+
+    def training_summary(self) -> dict[str, Any]:
+        """What training did: schedule planned and run, weights kept, time (for result files)."""
+        h = self.history
+        return {"epochs_trained": h.epochs, "epochs_planned": h.planned_epochs,
+                "gradient_steps": h.steps, "batches_per_epoch": h.batches_per_epoch,
+                "best_epoch": h.best_epoch, "stopped_early": h.stopped_early,
+                "val_mse": h.best_val, "train_seconds": round(h.seconds, 1),
+                "batch_size": self.preset.batch_size, "rank": self.preset.rank,
+                "min_steps": self.preset.steps, "min_epochs": self.preset.epochs,
+                "val_fraction": self.preset.val_fraction, "lr": self.preset.lr,
+                "bf16": self.preset.bf16,
+                "members": self.members}
 
     # ------------------------------------------------------------------ files
     def save(self, path: str | Path) -> Path:
@@ -159,13 +180,15 @@ class PersonalizedSimulator:
             "history": dataclasses.asdict(self.history),
             "state_dict": {k: v.cpu() for k, v in self.model.state_dict().items()},
         }
-        tmp = file.with_name(file.name + ".tmp")
-        torch.save(payload, tmp)
-        os.replace(tmp, file)
-        summary = file.parent / "simulator.json.tmp"  # a readable summary beside the weights
-        summary.write_text(json.dumps({k: v for k, v in payload.items()
-                                       if k not in ("state_dict", "history")}, indent=1))
-        os.replace(summary, file.parent / "simulator.json")
+        # the readable summary records the weights' SHA-256, so a stale pair can be told apart
+        buf = io.BytesIO()
+        torch.save(payload, buf)
+        with atomic_target(file) as tmp:
+            tmp.write_bytes(buf.getvalue())
+        summary = {k: v for k, v in payload.items() if k not in ("state_dict", "history")}
+        summary["training"] = self.training_summary()
+        summary["weights_sha256"] = hashlib.sha256(buf.getvalue()).hexdigest()
+        write_json_atomic(file.parent / "simulator.json", summary)
         return file
 
     @classmethod
@@ -193,7 +216,8 @@ class PersonalizedSimulator:
                 or list(probe.action_space.shape) != payload["action_shape"]):
             raise CheckpointError(f"{file}: shapes (state {payload['state_dim']}, action "
                                   f"{payload['action_shape']}) do not match {payload['env_id']}")
-        p = payload["preset"]
+        p = {k: v for k, v in payload["preset"].items() if k in ModelPreset.__dataclass_fields__}
+        p.setdefault("steps", 1)  # checkpoints older than the gradient-step floor
         preset = ModelPreset(**{**p, "state_hidden": tuple(p["state_hidden"]),
                                 "action_hidden": tuple(p["action_hidden"])})
         model = TensorDynamicsModel(
@@ -210,4 +234,6 @@ class PersonalizedSimulator:
         model.eval()
         norm = Normaliser(**{k: np.asarray(v) for k, v in payload["normaliser"].items()})
         return cls(payload["env_id"], model, norm, payload["units"], preset, payload["kind"],
-                   payload["dataset_id"], TrainingHistory(**payload["history"]), device)
+                   payload["dataset_id"], TrainingHistory(**{
+                       k: v for k, v in payload["history"].items()
+                       if k in TrainingHistory.__dataclass_fields__}), device)

@@ -40,11 +40,27 @@ class Normaliser:
 
 @dataclass
 class TrainingHistory:
+    """Per-epoch losses and what the schedule did (``best_epoch`` holds the weights kept)."""
+
     train_loss: list[float] = field(default_factory=list)
     val_loss: list[float] = field(default_factory=list)       # mean over members
     val_loss_members: list[list[float]] = field(default_factory=list)
     best_epoch: int = 0
     seconds: float = 0.0
+    planned_epochs: int = 0
+    batches_per_epoch: int = 0
+    steps: int = 0                # gradient steps taken (per member)
+    stopped_early: bool = False
+
+    @property
+    def epochs(self) -> int:
+        """Epochs actually trained."""
+        return len(self.train_loss)
+
+    @property
+    def best_val(self) -> float:
+        """Validation MSE (normalised) of the weights kept; NaN without a hold-out."""
+        return self.val_loss[self.best_epoch] if self.val_loss else float("nan")
 
 
 def split_indices(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -66,10 +82,9 @@ def build_model(data: Transitions, preset: ModelPreset, pooled: bool, seed: int,
 def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = False, seed: int = 0,
                    num_actions: int | None = None, device: str = "cpu", progress: bool = True
                    ) -> tuple[TensorDynamicsModel, Normaliser, TrainingHistory]:
-    """Fit ``preset.ensemble`` members on ``data`` (MSE on normalised deltas, Adam, lr halved every
-    ``preset.lr_halve_every`` epochs); 20 % of transitions held out and scored every epoch. With
-    ``preset.patience`` training stops when validation has not improved for that many epochs and
-    the best epoch's weights are kept."""
+    """Fit ``preset.ensemble`` members on ``data``: MSE on normalised deltas, Adam, the schedule
+    of :class:`ModelPreset` (gradient steps or fixed epochs, lr halved at the midpoint, early
+    stopping on the hold-out with the best weights restored)."""
     import time
 
     t0 = time.perf_counter()
@@ -81,7 +96,10 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
                              f"{row}); clean the data before training")
     torch.manual_seed(seed)
     dev = torch.device(device)
-    train_idx, val_idx = split_indices(len(data), preset.val_fraction, seed)
+    if preset.val_fraction > 0:
+        train_idx, val_idx = split_indices(len(data), preset.val_fraction, seed)
+    else:
+        train_idx, val_idx = np.arange(len(data)), np.arange(0)
     norm = Normaliser.fit(data.obs[train_idx], data.next_obs[train_idx])
     mean, std, dstd = norm.tensors(dev)
     obs = torch.as_tensor(data.obs, dtype=torch.float32, device=dev)
@@ -92,17 +110,21 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
     u_all = torch.as_tensor(data.unit, dtype=torch.long, device=dev)
 
     model = build_model(data, preset, pooled, seed, num_actions).to(dev)
-    opt = torch.optim.Adam(model.parameters(), lr=preset.lr, fused=True)
-    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=preset.lr_halve_every, gamma=0.5)
     m, bs = preset.ensemble, preset.batch_size
     tr = torch.as_tensor(train_idx, device=dev)
     va = torch.as_tensor(val_idx, device=dev)
     n_batches = max(1, math.ceil(len(tr) / bs))
+    epochs = preset.planned_epochs(n_batches)
+    patience = preset.planned_patience(epochs)
+    total_steps = epochs * n_batches
+    opt = torch.optim.Adam(model.parameters(), lr=preset.lr, fused=True)
+    sched = torch.optim.lr_scheduler.LambdaLR(  # halved at the schedule's midpoint
+        opt, lambda step: 1.0 if step < total_steps // 2 else 0.5)
     gen = torch.Generator(device="cpu").manual_seed(seed + 1)
-    hist = TrainingHistory()
+    hist = TrainingHistory(planned_epochs=epochs, batches_per_epoch=n_batches)
     best, best_state, since_best = math.inf, None, 0
 
-    bar = tqdm(range(preset.epochs), desc=f"train {'pooled' if pooled else 'persim'}",
+    bar = tqdm(range(epochs), desc=f"train {'pooled' if pooled else 'persim'}",
                unit="epoch", disable=not progress)
     for epoch in bar:
         model.train()
@@ -111,8 +133,9 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
         total = 0.0
         for b in range(n_batches):
             idx = tr[order[:, b * bs:(b + 1) * bs]]  # (M, B)
-            pred = model(u_all[idx], x_all[idx], a_all[idx])
-            loss = (pred - y_all[idx]).pow(2).mean()
+            with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=preset.bf16):
+                pred = model(u_all[idx], x_all[idx], a_all[idx])
+            loss = (pred.float() - y_all[idx]).pow(2).mean()
             if not torch.isfinite(loss):
                 raise TrainingDiverged(
                     f"training loss became {loss.item()} at epoch {epoch}, batch {b}; lower the "
@@ -120,22 +143,27 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+            sched.step()
             total += loss.item()
-        sched.step()
+        hist.train_loss.append(total / n_batches)
+        hist.steps = (epoch + 1) * n_batches
+        if not len(va):
+            hist.best_epoch = epoch
+            bar.set_postfix(train=f"{hist.train_loss[-1]:.4g}")
+            continue
         val = validation_loss(model, u_all[va], x_all[va], a_all[va], y_all[va])
         if not np.isfinite(val).all():
             raise TrainingDiverged(f"validation loss became non-finite at epoch {epoch}: {val}")
-        hist.train_loss.append(total / n_batches)
         hist.val_loss.append(float(val.mean()))
         hist.val_loss_members.append([float(v) for v in val])
         bar.set_postfix(train=f"{hist.train_loss[-1]:.4g}", val=f"{hist.val_loss[-1]:.4g}")
         if hist.val_loss[-1] < best:
             best, hist.best_epoch, since_best = hist.val_loss[-1], epoch, 0
-            if preset.patience is not None:
-                best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
         else:
             since_best += 1
-            if preset.patience is not None and since_best >= preset.patience:
+            if patience is not None and since_best >= patience:
+                hist.stopped_early = True
                 break
     if best_state is not None:
         model.load_state_dict(best_state)

@@ -31,6 +31,9 @@ class Family:
     test_agents: tuple[Mapping[str, float], ...]
     policy_training_agents: tuple[Mapping[str, float], ...]
     max_episode_steps: int
+    #: probability with which the published code's test policy acted uniformly at random while
+    #: scoring prediction (its DQN test agents were called without ``eval=True``: 0.9)
+    paper_test_epsilon: float = 0.0
 
     @property
     def covariates(self) -> tuple[str, ...]:

@@ -25,7 +25,7 @@ import numpy as np
 
 import persim_gym
 from persim_gym.family import family
-from persim_gym.files import write_json_atomic
+from persim_gym.files import atomic_target, write_json_atomic
 
 POLICY_NAMES = ("random", "pure", "pure-eps20", "pure-eps40")
 _EPSILON = {"random": 1.0, "pure": 0.0, "pure-eps20": 0.2, "pure-eps40": 0.4}
@@ -211,9 +211,8 @@ def train_policy(env_id: str, which: int | str, seed: int = 0, max_steps: int | 
                       return_mean=float(returns.mean()), return_std=float(returns.std()),
                       init=str(init) if init else None,
                       hyperparameters={k: v for k, v in preset.kwargs.items()})
-    tmp = out.with_name(out.stem + ".tmp.zip")
-    model.save(tmp)
-    os.replace(tmp, out)
+    with atomic_target(out) as tmp:
+        model.save(tmp)
     write_json_atomic(out.with_suffix(".json"), asdict(card), indent=2)
     for f in (ckpt, ckpt.with_suffix(".buffer.pkl")):
         f.unlink(missing_ok=True)

@@ -218,4 +218,6 @@ def test_policy_training_reaches_its_target_and_writes_a_card(tmp_path):
     saved = json.loads(out.with_suffix(".json").read_text())
     assert out.exists() and saved["return_mean"] == card.return_mean and saved["eval_episodes"] == 20
     assert card.steps <= 30_000 and card.seed == 2 and card.agent == {"force": 10.0, "length": 0.5}
+    # it stopped because an evaluation reached the target, and holds it over 20 fresh episodes
+    assert card.steps < 30_000 and card.return_mean >= card.target == 120.0
     assert not list(tmp_path.glob("*.ckpt*")) and not list(tmp_path.glob("*.tmp*"))

@@ -136,17 +136,14 @@ def test_sb3_trains_inside_the_learned_simulator(cartpole_model, tmp_path, capsy
     assert set(res["units"][0]) >= {"unit", "params", "mean_return", "std_return", "episodes"}
 
 
-def test_eval_reward_with_mpc_in_the_simulator(cartpole_model, tmp_path, capsys):
+def test_eval_reward_cli_with_true_env_mpc(cartpole_model, tmp_path, capsys):
     js = tmp_path / "mpc.json"
     assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "true-mpc",
                  "--units", "0", "--episodes", "1", "--json", str(js)]) == 0
     out = capsys.readouterr().out
     assert "paper true env + MPC" in out and "197.7" in out  # paper's PerSim cell, unit 0, random
     assert json.loads(js.read_text())["units"][0]["mean_return"] == 200.0
-    sim = persim_agent.PersonalizedSimulator.load(cartpole_model)
-    agent = MPCAgent(sim, 0, RandomShooting(100, 10))
-    a = agent.act(np.zeros(4, dtype=np.float32))
-    assert a in (0, 1)
+    # (MPC inside a trained simulator: tests/test_evaluation.py)
 
 
 def test_bad_input_to_decisions(cartpole_model, tmp_path, capsys):

@@ -30,17 +30,26 @@ def cartpole_data(minari_root):
 
 def test_presets_follow_the_appendix_and_override_cleanly():
     assert [PRESETS[e].rank for e in ("HeteroMountainCar-v0", "HeteroCartPole-v0", "HeteroHalfCheetah-v0")] == [3, 5, 15]
-    assert PRESETS["HeteroCartPole-v0"].batch_size == 64 and PRESETS["HeteroMountainCar-v0"].batch_size == 512
+    assert PRESETS["HeteroMountainCar-v0"].batch_size == 512
     assert PRESETS["HeteroHalfCheetah-v0"].state_hidden == (256,) * 4
     assert PRESETS["HeteroHalfCheetah-v0"].action_hidden == (256, 256)
-    assert all(p.epochs == 300 and p.ensemble == 5 and p.lr == 1e-3 and p.lr_halve_every == 150
-               for p in PRESETS.values())
+    assert all(p.epochs == 300 and p.ensemble == 5 for p in PRESETS.values())
     p = preset("HeteroCartPole-v0", rank=7, epochs=None)
-    assert p.rank == 7 and p.epochs == 300
+    assert p.rank == 7 and p.epochs == 300 and p.steps == PRESETS["HeteroCartPole-v0"].steps
     with pytest.raises(ValueError, match="rank must be a positive integer, got 0"):
         preset("HeteroCartPole-v0", rank=0)
     with pytest.raises(ValueError, match=r"unknown preset field\(s\) \['depth'\]"):
         preset("HeteroCartPole-v0", depth=3)
+    with pytest.raises(ValueError, match="patience must be a non-negative integer"):
+        preset("HeteroCartPole-v0", patience=-1)
+
+
+def test_schedule_is_300_epochs_or_the_gradient_step_floor_whichever_is_longer():
+    p = preset("HeteroCartPole-v0", steps=10_000, batch_size=100)
+    assert p.planned_epochs(batches_per_epoch=10) == 1000     # small data: the step floor
+    assert p.planned_epochs(batches_per_epoch=100) == 300     # large data: the paper's epochs
+    fixed = preset("HeteroCartPole-v0", epochs=7)             # epochs alone: exactly that
+    assert fixed.planned_epochs(10) == 7 and fixed.planned_epochs(10_000) == 7
 
 
 def test_shapes_and_batched_members_equal_separate_members():
@@ -106,7 +115,7 @@ def test_synthetic_low_rank_system_is_recovered():
 
 
 def test_persim_beats_pooled_on_heterogeneous_cartpole(cartpole_data):
-    kw = dict(progress=False, epochs=40, ensemble=2)
+    kw = dict(progress=False, epochs=40, ensemble=2, batch_size=64, lr=1e-3)
     persim, pooled = api.fit(cartpole_data, "persim", **kw), api.fit(cartpole_data, "pooled", **kw)
     assert min(persim.history.val_loss) < 0.5 * min(pooled.history.val_loss)
     assert len(persim.history.val_loss) == 40 and len(persim.history.val_loss_members[0]) == 2
@@ -181,10 +190,30 @@ def test_diverging_training_stops_with_a_clear_error(cartpole_data):
         api.fit(cartpole_data, progress=False, epochs=2, ensemble=1)
 
 
-def test_early_stopping_keeps_the_best_epoch(cartpole_data):
-    sim = api.fit(cartpole_data, progress=False, epochs=200, ensemble=1, patience=2, lr=0.05)
+def test_early_stopping_restores_the_weights_of_the_best_validation_epoch(cartpole_data):
+    from persim_agent.training import split_indices, validation_loss
+
+    sim = api.fit(cartpole_data, progress=False, epochs=200, ensemble=2, patience=3, lr=0.05)
     h = sim.history
-    assert len(h.val_loss) < 200 and h.best_epoch == int(np.argmin(h.val_loss))
+    assert h.stopped_early and h.epochs < 200 and h.best_epoch == int(np.argmin(h.val_loss))
+    assert h.best_epoch < h.epochs - 1          # later epochs were worse, and were discarded
+    # the weights kept score exactly the best epoch's validation loss, not the last epoch's
+    _, va = split_indices(len(cartpole_data), sim.preset.val_fraction, 0)
+    mean, std, dstd = sim.normaliser.tensors("cpu")
+    obs = torch.as_tensor(cartpole_data.obs[va])
+    x = (obs - mean) / std
+    y = (torch.as_tensor(cartpole_data.next_obs[va]) - obs) / dstd
+    val = validation_loss(sim.model, torch.as_tensor(cartpole_data.unit[va]), x,
+                          torch.as_tensor(cartpole_data.action[va]).long(), y)
+    assert float(val.mean()) == pytest.approx(min(h.val_loss), rel=1e-5)
+    assert float(val.mean()) < h.val_loss[-1]
+
+
+def test_training_on_every_transition_keeps_the_last_weights(cartpole_data):
+    sim = api.fit(cartpole_data, progress=False, epochs=3, ensemble=1, val_fraction=0.0)
+    h = sim.history
+    assert h.epochs == 3 and h.val_loss == [] and h.best_epoch == 2
+    assert sim.training_summary()["val_fraction"] == 0.0
 
 
 def test_cli_train_and_eval_predict(cartpole_data, tmp_path, capsys):
@@ -197,10 +226,16 @@ def test_cli_train_and_eval_predict(cartpole_data, tmp_path, capsys):
                  "--json", str(js)]) == 0
     text = capsys.readouterr().out
     assert "paper RMSE" in text and "0.014" in text  # unit 0 of cartpole/random in Table 7
+    assert "protocol paper (test epsilon 0.9, warm-up 9, 51 scored steps)" in text
     res = json.loads(js.read_text())
     assert res["env_id"] == "HeteroCartPole-v0" and [u["unit"] for u in res["units"]] == [0, 3]
-    assert all(np.isfinite(u["rmse"]) and set(u) == {"unit", "params", "rmse", "r2_median"}
+    assert res["protocol"] == {"name": "paper", "warmup": 9, "horizon": 51, "test_epsilon": 0.9}
+    assert all(np.isfinite(u["rmse"]) and u["episodes_scored"] + u["episodes_dropped"] == 4
                for u in res["units"])
+    assert main(["eval", "predict", "--model", str(out), "--units", "0", "--episodes", "3",
+                 "--protocol", "clean", "--json", str(js)]) == 0
+    assert json.loads(js.read_text())["protocol"]["test_epsilon"] == 0.0
+    capsys.readouterr()
     assert (out / "prediction.png").stat().st_size > 10_000
     assert main(["train", "--dataset", "persim/cartpole/none-v0", "--out", str(out)]) == 2
     assert "no dataset 'persim/cartpole/none-v0'" in capsys.readouterr().err
