@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from persim_agent import api
-from persim_agent.decisions import evaluate_reward, train_sb3_in_simulator
+from persim_agent.decisions import evaluate_reward, planner_settings, train_sb3_in_simulator
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import datasets, paper
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
@@ -56,15 +56,18 @@ def run(env_id: str, policies: list[str], episodes: int, runs: Path, seed: int, 
     for policy in policies:
         sim, _ = simulator(env_id, policy, runs)
         res = evaluate_reward(sim, "mpc", episodes=episodes, seed=seed, bf16=bf16, **budget)
-        _save(f"{SHORT_NAMES[env_id]}-{policy}", {"env_id": env_id, "planner": "mpc", "dataset": policy,
-                                                   "budget": budget, "units": _rows(res)})
+        _save(f"{SHORT_NAMES[env_id]}-{policy}", {
+            "env_id": env_id, "planner": "mpc", "dataset": policy, "budget": budget,
+            "settings": planner_settings(sim, "mpc", seed, bf16, **budget),
+            "training": sim.training_summary(), "episodes": episodes, "units": _rows(res)})
         print(f"{env_id} {policy} mpc: " + ", ".join(f"{r.mean:.1f}" for r in res), flush=True)
         render()
     if true_env:
         sim, _ = simulator(env_id, policies[0], runs)
         res = evaluate_reward(sim, "true-mpc", episodes=episodes, seed=seed, **budget)
-        _save(f"{SHORT_NAMES[env_id]}-true-mpc", {"env_id": env_id, "planner": "true-mpc",
-                                                  "budget": budget, "units": _rows(res)})
+        _save(f"{SHORT_NAMES[env_id]}-true-mpc", {
+            "env_id": env_id, "planner": "true-mpc", "budget": budget, "episodes": episodes,
+            "settings": planner_settings(sim, "true-mpc", seed, False, **budget), "units": _rows(res)})
         render()
 
 

@@ -199,8 +199,6 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval_reward(args: argparse.Namespace) -> int:
-    import json
-
     from persim_agent import decisions, evaluation
     from persim_agent.simulator import PersonalizedSimulator
 
@@ -224,12 +222,16 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
     print(format_table(["unit", "params", "return", "ms/action", "paper PerSim", "paper true env + MPC"],
                        rows))
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"env_id": sim.env_id, "planner": args.planner, "model": str(args.model),
-                       "units": [{"unit": r.unit, "params": r.params, "mean_return": r.mean,
-                                  "std_return": r.std, "episodes": len(r.returns),
-                                  "seconds_per_action": r.seconds_per_action} for r in res]},
-                      f, indent=2)
+        from persim_gym.files import write_json_atomic
+
+        write_json_atomic(args.json, {
+            "env_id": sim.env_id, "planner": args.planner, "model": str(args.model),
+            "settings": decisions.planner_settings(sim, args.planner, args.seed, args.bf16, **budget)
+            if args.planner != "sb3" else {"planner": "sb3", "policy": args.policy},
+            "training": sim.training_summary(), "episodes": args.episodes,
+            "units": [{"unit": r.unit, "params": r.params, "mean_return": r.mean,
+                       "std_return": r.std, "returns": r.returns, "episodes": len(r.returns),
+                       "seconds_per_action": r.seconds_per_action} for r in res]})
     return 0
 
 

@@ -46,6 +46,17 @@ def make_planner(discrete: bool, seed: int = 0, **budget: Any) -> RandomShooting
     return cls(seed=seed, **budget)
 
 
+def planner_settings(sim: PersonalizedSimulator, planner: str, seed: int = 0, bf16: bool = False,
+                     **budget: Any) -> dict[str, Any]:
+    """Every setting of the planner a run used (for result files): its class, all its fields
+    (candidates, horizon, elites, rounds, smoothing, ...), bf16 and the seed."""
+    import dataclasses
+
+    plan = make_planner(sim.num_actions is not None, seed, **budget)
+    return {"planner": planner, "optimizer": type(plan).__name__, **dataclasses.asdict(plan),
+            "bf16": bool(bf16 and planner == "mpc"), "seed": seed}
+
+
 def make_actor(planner: str, sim: PersonalizedSimulator, unit: int, policy_file: str | None = None,
                seed: int = 0, bf16: bool = False, **budget: Any
                ) -> tuple[Callable[[np.ndarray, np.ndarray], Any], Callable[[], None]]:

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from persim_agent import api
-from persim_agent.decisions import evaluate_reward, paper_reward
+from persim_agent.decisions import evaluate_reward, paper_reward, planner_settings
 from persim_agent.evaluation import (PROTOCOLS, evaluate_prediction, paper_prediction,
                                      plot_agent_factors, plot_predictions, protocol)
 from persim_agent.presets import PAPER_EPOCHS
@@ -43,14 +43,15 @@ class Budget:
 
 
 BUDGETS: dict[str, dict[str, Budget]] = {
-    "quick": {
+    "quick": {   # steps alone set the schedule (epochs=1: no 300-epoch floor)
         "HeteroMountainCar-v0": Budget(("random",), 4000, 50, 1,
-                                       {"num_sequences": 300, "horizon": 50}, pooled_reward=False),
+                                       {"num_sequences": 300, "horizon": 50}, pooled_reward=False,
+                                       epochs=1),
         "HeteroCartPole-v0": Budget(("random",), 8000, 50, 1, {"num_sequences": 200, "horizon": 25},
-                                    pooled_reward=False),
+                                    pooled_reward=False, epochs=1),
         "HeteroHalfCheetah-v0": Budget(("random",), 300, 20, 1,
                                        {"num_candidates": 50, "horizon": 10, "iterations": 2},
-                                       pooled_reward=False),
+                                       pooled_reward=False, epochs=1),
     },
     "full": {e: Budget(POLICY_NAMES, None, 200, 20, epochs=PAPER_EPOCHS) for e in SHORT_NAMES},
 }
@@ -105,6 +106,7 @@ def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, s
                                                   out / f"prediction-{policy}.png")))
         true = evaluate_reward(sims["persim"], "true-mpc", episodes=budget.reward_episodes, seed=seed,
                                progress=progress, **budget.planner)
+        cell["planner"] = planner_settings(sims["persim"], "mpc", seed, **budget.planner)
         cell["true_env_mpc"] = [{"unit": r.unit, "mean_return": r.mean, "std_return": r.std} for r in true]
         pictures.append((f"{policy} data: learned agent factors",
                          plot_agent_factors(sims["persim"], out / f"agent-factors-{policy}.png")[0]))

@@ -48,7 +48,8 @@ def test_test_epsilon_replaces_that_share_of_the_policy_actions_reproducibly():
     assert len(starts) == 60      # the trained policy balances: no episode ends in the warm-up
     runs = [collect_test_trajectories("HeteroCartPole-v0", agent, 60, 9, 10, 3, policy, 0.9)
             for _ in range(2)]
-    assert all(np.array_equal(x, y, equal_nan=True) for x, y in zip(*runs))     # the same seed, the same actions
+    # the same seed, the same actions
+    assert all(np.array_equal(x, y, equal_nan=True) for x, y in zip(*runs))
     s, eps_actions, true = runs[0]
     # states diverge from the clean run and episodes terminate inside the window (NaN padding)
     assert not np.array_equal(s, starts[:len(s)])
