@@ -204,10 +204,16 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
 
     sim = PersonalizedSimulator.load(args.model, device=args.device)
     units = _eval_units(sim, args)
-    budget = {"num_sequences" if sim.num_actions is not None else "num_candidates": args.candidates,
-              "horizon": args.horizon}
-    if sim.num_actions is None:
-        budget["iterations"] = args.iterations
+    discrete = sim.num_actions is not None
+    budget = {"num_sequences" if discrete else "num_candidates": args.candidates,
+              "horizon": args.horizon, "iterations": args.iterations, "num_elites": args.elites,
+              "optimizer": args.optimizer}
+    if not discrete and args.optimizer == "icem":
+        budget.update(beta=args.beta, decay=args.decay)
+    elif args.beta is not None or args.decay is not None:
+        raise ValueError("--beta and --decay are iCEM settings: give them with --optimizer icem")
+    if discrete and args.elites is not None:
+        raise ValueError("--elites applies to CEM/iCEM (box actions), not random shooting")
     res = decisions.evaluate_reward(sim, args.planner, units, args.episodes, args.seed, args.policy,
                                     bf16=args.bf16, **budget)
     policy = evaluation.dataset_policy_of(sim)
@@ -354,9 +360,15 @@ def build_parser() -> argparse.ArgumentParser:
     rw.add_argument("--device", default="cpu")
     rw.add_argument("--json", help="write the results to this JSON file")
     rw.add_argument("--candidates", type=int, help="planner candidates (default: the paper's, "
-                    "1000 random-shooting sequences or 200 CEM samples)")
+                    "1000 random-shooting sequences or 200 CEM samples; iCEM: 40 in its first round)")
     rw.add_argument("--horizon", type=int, help="planning horizon (default 50, or 30 for CEM)")
-    rw.add_argument("--iterations", type=int, help="CEM refinement rounds after the first (default 5)")
+    rw.add_argument("--optimizer", choices=["cem", "icem"], help="box actions: the paper's CEM "
+                    "(default) or iCEM (Pinneri et al. 2020; ~100 instead of 1,200 sequences per step)")
+    rw.add_argument("--iterations", type=int, help="CEM refinement rounds after the first (default "
+                    "5); iCEM rounds (default 3)")
+    rw.add_argument("--elites", type=int, help="CEM/iCEM elites (default 50 / 10)")
+    rw.add_argument("--beta", type=float, help="iCEM colored-noise exponent (default 0.25)")
+    rw.add_argument("--decay", type=float, help="iCEM population decay per round (default 1.25)")
     rw.add_argument("--bf16", action="store_true", help="run the simulator's networks in bfloat16 "
                     "while planning (about 3x faster for HalfCheetah on AMX CPUs)")
     rw.set_defaults(func=_cmd_eval_reward)

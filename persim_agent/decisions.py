@@ -14,7 +14,7 @@ import gymnasium as gym
 import numpy as np
 from tqdm.auto import tqdm
 
-from persim_agent.planning import CEM, MPCAgent, RandomShooting, TrueEnvEvaluator, position_bonus
+from persim_agent.planning import CEM, ICEM, MPCAgent, RandomShooting, TrueEnvEvaluator, position_bonus
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import paper
 from persim_gym.files import atomic_target, write_json_atomic
@@ -28,20 +28,38 @@ def default_shaping(env_id: str) -> Callable | None:
     return position_bonus(1.0) if env_id == "HeteroMountainCar-v0" else None
 
 
-def make_planner(discrete: bool, seed: int = 0, **budget: Any) -> RandomShooting | CEM:
-    """The paper's planner for the action space, with any budget field overridden (``None``
-    values ignored): RandomShooting(num_sequences, horizon) or CEM(num_candidates, horizon,
-    num_elites, iterations, ...)."""
-    cls = RandomShooting if discrete else CEM
+OPTIMIZERS = {"random-shooting": RandomShooting, "cem": CEM, "icem": ICEM}
+
+
+def make_planner(discrete: bool, seed: int = 0, optimizer: str | None = None,
+                 **budget: Any) -> RandomShooting | CEM | ICEM:
+    """The planner for the action space, with any budget field overridden (``None`` values
+    ignored): discrete actions get RandomShooting(num_sequences, horizon); box actions
+    ``optimizer`` ``"cem"`` (default: the paper's CEM(num_candidates, horizon, num_elites,
+    iterations, ...)) or ``"icem"`` (:class:`ICEM`, its authors' HalfCheetah settings)."""
+    if discrete:
+        if optimizer not in (None, "random-shooting"):
+            raise ValueError(f"discrete actions are planned by random shooting; --optimizer "
+                             f"{optimizer!r} applies to box actions only")
+        cls = RandomShooting
+    else:
+        optimizer = optimizer or "cem"
+        if optimizer not in ("cem", "icem"):
+            raise ValueError(f"optimizer must be 'cem' or 'icem' for box actions, got {optimizer!r}")
+        cls = OPTIMIZERS[optimizer]
     budget = {k: v for k, v in budget.items() if v is not None}
-    if not discrete and "num_candidates" in budget and "num_elites" not in budget:
+    if cls is CEM and "num_candidates" in budget and "num_elites" not in budget:
         budget["num_elites"] = max(1, budget["num_candidates"] // 4)  # the paper's 50 of 200
+    if discrete and "iterations" in budget:
+        raise ValueError("--iterations applies to CEM/iCEM (box actions); random shooting has "
+                         "a single round")
     unknown = set(budget) - set(cls.__dataclass_fields__)
     if unknown:
         raise ValueError(f"unknown {cls.__name__} setting(s) {sorted(unknown)}; known: "
                          f"{', '.join(f for f in cls.__dataclass_fields__ if f != 'seed')}")
     for k, v in budget.items():
-        if k != "alpha" and k != "init_std" and (not isinstance(v, int) or v < 1):
+        if k in ("num_sequences", "num_candidates", "horizon", "num_elites", "iterations") and (
+                isinstance(v, bool) or not isinstance(v, int) or v < 1):
             raise ValueError(f"{k} must be a positive integer, got {v!r}")
     return cls(seed=seed, **budget)
 
@@ -53,8 +71,18 @@ def planner_settings(sim: PersonalizedSimulator, planner: str, seed: int = 0, bf
     import dataclasses
 
     plan = make_planner(sim.num_actions is not None, seed, **budget)
-    return {"planner": planner, "optimizer": type(plan).__name__, **dataclasses.asdict(plan),
+    return {"planner": planner, "sequences_per_step": planned_sequences(plan), "optimizer": type(plan).__name__, **dataclasses.asdict(plan),
             "bf16": bool(bf16 and planner == "mpc"), "seed": seed}
+
+
+def planned_sequences(plan: RandomShooting | CEM | ICEM) -> int:
+    """Action sequences one decision scores (candidates over all rounds)."""
+    if isinstance(plan, RandomShooting):
+        return plan.num_sequences
+    if isinstance(plan, CEM):
+        return plan.num_candidates * (1 + plan.iterations)
+    keep = int(np.ceil(plan.keep_elites * plan.num_elites))
+    return sum(plan.population(i) for i in range(plan.iterations)) + keep * plan.iterations + 1
 
 
 def make_actor(planner: str, sim: PersonalizedSimulator, unit: int, policy_file: str | None = None,
@@ -74,7 +102,8 @@ def make_actor(planner: str, sim: PersonalizedSimulator, unit: int, policy_file:
         model = _load_sb3(policy_file)
         return (lambda obs, state: model.predict(obs, deterministic=True)[0]), (lambda: None)
     if planner == "true-mpc":
-        k = plan.num_sequences if discrete else plan.num_candidates
+        k = plan.max_sequences if isinstance(plan, ICEM) else (
+            plan.num_sequences if discrete else plan.num_candidates)
         agent = MPCAgent(TrueEnvEvaluator(sim.env_id, sim.units[unit], k, default_shaping(sim.env_id)),
                          planner=plan)
     else:

@@ -114,23 +114,24 @@ class TrueEnvEvaluator:
     def _clone(self) -> None:
         if hasattr(self.vec, "set_state"):
             self.vec.set_state(self._state)
-        else:  # a SyncVectorEnv of MuJoCo envs
+        else:  # a SyncVectorEnv of MuJoCo envs (only those used are stepped, see returns)
             for env in self.vec.envs:
                 env.unwrapped.set_state(self._state)
 
     def returns(self, actions: np.ndarray) -> np.ndarray:
         k, h = actions.shape[:2]
-        if k != self.k:
-            raise ValueError(f"this evaluator holds {self.k} candidates, got {k} sequences")
+        if not 0 < k <= self.k:
+            raise ValueError(f"this evaluator holds up to {self.k} candidates, got {k} sequences")
         self._clone()
         obs = np.broadcast_to(self._obs, (k, self._obs.shape[0]))
         total, alive, path = np.zeros(k), np.ones(k, dtype=bool), []
+        pad = np.zeros((self.k - k, *actions.shape[2:]), dtype=actions.dtype)
         for t in range(h):
-            if hasattr(self.vec, "get_state"):
-                self.vec.step(actions[:, t])
-                nxt = self.vec.get_state()
+            if hasattr(self.vec, "get_state"):  # a numpy vector env steps all of its sub-envs
+                self.vec.step(np.concatenate([actions[:, t], pad]))
+                nxt = self.vec.get_state()[:k]
             else:
-                nxt = np.stack([env.unwrapped.step(a)[0] for env, a in zip(self.vec.envs, actions[:, t])])
+                nxt = np.stack([env.unwrapped.step(a)[0] for env, a in zip(self.vec.envs[:k], actions[:, t])])
             total += alive * self.family.reward(obs, actions[:, t], nxt)
             alive &= ~np.asarray(self.family.terminated(obs, actions[:, t], nxt))
             path.append(nxt)
@@ -217,6 +218,113 @@ class CEM:
         return elites[:, 0].mean(0).astype(space.dtype)
 
 
+def colored_noise(beta: float, shape: tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
+    """Gaussian noise of unit variance whose power spectrum along the last axis falls as
+    ``1 / f**beta`` (0: white, 1: pink, 2: red/Brownian): random amplitudes shaped in the
+    frequency domain, back by an inverse real FFT, scaled by the expected standard deviation."""
+    n = shape[-1]
+    f = np.fft.rfftfreq(n)
+    f[0] = f[1] if n > 1 else 1.0                       # no infinite power at frequency 0
+    scale = f ** (-beta / 2.0)
+    coef = rng.standard_normal((*shape[:-1], len(f), 2)) * scale[:, None]
+    coef[..., 0, 1] = 0.0                               # the mean term is real
+    coef[..., 0, 0] *= np.sqrt(2.0)
+    if n % 2 == 0:                                      # so is the Nyquist term
+        coef[..., -1, 1] = 0.0
+        coef[..., -1, 0] *= np.sqrt(2.0)
+    x = np.fft.irfft(coef[..., 0] + 1j * coef[..., 1], n=n)
+    # variance of each x_t: (2 s_0^2 + 4 sum of the paired terms' s_k^2 + 2 s_nyquist^2) / n^2
+    paired = scale[1:-1] if n % 2 == 0 else scale[1:]
+    var = 2 * scale[0] ** 2 + 4 * (paired ** 2).sum() + (2 * scale[-1] ** 2 if n % 2 == 0 else 0.0)
+    return x / (np.sqrt(var) / n)
+
+
+@dataclass
+class ICEM:
+    """Improved cross-entropy method (Pinneri et al. 2020, "Sample-efficient Cross-Entropy
+    Method for Real-time Planning"), defaults of its authors' HalfCheetah settings.
+
+    Every step: ``iterations`` rounds; round i samples ``max(2 * num_elites, num_candidates /
+    decay**i)`` sequences of colored noise (exponent ``beta``: smoother action sequences than
+    white noise) around the mean, clipped to the bounds; a ``keep_elites`` fraction of the last
+    round's elites joins the next round, and at the next step joins its first round shifted by
+    one step; the last round also scores the mean itself. Mean and std are refit to the
+    ``num_elites`` best with smoothing ``alpha``; the first action of the last round's best
+    sequence is taken (as its authors' controller does). With the defaults about 100 sequences per step (the paper's CEM: 1,200).
+    """
+
+    num_candidates: int = 40
+    horizon: int = 30
+    num_elites: int = 10
+    iterations: int = 3
+    decay: float = 1.25
+    keep_elites: float = 0.3
+    beta: float = 0.25
+    alpha: float = 0.1
+    init_std: float = 0.5
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0 < self.num_elites < self.num_candidates:
+            raise ValueError(f"num_elites must be in 1..num_candidates-1 ({self.num_candidates - 1}), "
+                             f"got {self.num_elites}")
+        if not self.decay >= 1.0:
+            raise ValueError(f"decay must be >= 1 (the population never grows), got {self.decay!r}")
+        if not 0.0 <= self.keep_elites <= 1.0:
+            raise ValueError(f"keep_elites must be in [0, 1], got {self.keep_elites!r}")
+        if not 0.0 <= self.alpha < 1.0:
+            raise ValueError(f"alpha must be in [0, 1), got {self.alpha!r}")
+        self.rng = np.random.default_rng(self.seed)
+        self.reset()
+
+    def reset(self) -> None:
+        self.mean: np.ndarray | None = None
+        self._kept: np.ndarray | None = None
+
+    def population(self, i: int) -> int:
+        """Sampled sequences in round ``i`` (kept elites and the mean come on top)."""
+        return max(2 * self.num_elites, int(self.num_candidates / self.decay ** i))
+
+    @property
+    def max_sequences(self) -> int:
+        """The most sequences one round asks an evaluator to score."""
+        return self.num_candidates + int(np.ceil(self.keep_elites * self.num_elites)) + 1
+
+    def __call__(self, evaluator: Evaluator) -> np.ndarray:
+        space = evaluator.action_space
+        low, high = space.low.astype(np.float64), space.high.astype(np.float64)
+        shape = (self.horizon, *space.shape)
+        if self.mean is None:
+            mean = np.broadcast_to((low + high) / 2, shape).copy()
+        else:
+            mean = np.concatenate([self.mean[1:], self.mean[-1:]])
+        std = np.full(shape, self.init_std)
+        kept = None
+        if self._kept is not None:  # last step's elites, shifted, last action from the sampler
+            tail = np.clip(mean[-1] + std[-1] * self.rng.standard_normal((len(self._kept), 1, *space.shape)),
+                           low, high)
+            kept = np.concatenate([self._kept[:, 1:], tail], 1)
+        n_keep = int(np.ceil(self.keep_elites * self.num_elites))
+        for i in range(self.iterations):
+            n = self.population(i)
+            # noise along time (axis 1): sample (n, *action_shape, horizon), then move time forward
+            noise = np.moveaxis(colored_noise(self.beta, (n, *space.shape, self.horizon), self.rng), -1, 1)
+            seqs = [np.clip(mean + std * noise, low, high)]
+            if kept is not None and n_keep:
+                seqs.append(kept[:n_keep])
+            if i == self.iterations - 1:
+                seqs.append(mean[None])
+            seqs = np.concatenate(seqs)
+            ret = evaluator.returns(seqs.astype(space.dtype))
+            order = np.argsort(ret)[::-1]
+            elites = seqs[order[:self.num_elites]]
+            mean = self.alpha * mean + (1 - self.alpha) * elites.mean(0)
+            std = self.alpha * std + (1 - self.alpha) * elites.std(0)
+            kept = elites
+        self.mean, self._kept = mean, kept[:n_keep] if n_keep else None
+        return elites[0, 0].astype(space.dtype)   # the best sequence of the last round
+
+
 class MPCAgent:
     """Plans at every step and acts with the first action of the plan.
 
@@ -225,7 +333,7 @@ class MPCAgent:
     """
 
     def __init__(self, simulator: PersonalizedSimulator | Evaluator, unit: int | None = None,
-                 planner: RandomShooting | CEM | None = None, **evaluator_kwargs: Any):
+                 planner: RandomShooting | CEM | ICEM | None = None, **evaluator_kwargs: Any):
         if isinstance(simulator, PersonalizedSimulator):
             if unit is None:
                 raise ValueError("unit is required when planning in a PersonalizedSimulator")

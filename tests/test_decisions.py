@@ -12,7 +12,7 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 import persim_agent  # noqa: F401  (registers PersonalizedSim-v0)
 from persim_agent import api
 from persim_agent.cli import main
-from persim_agent.planning import CEM, MPCAgent, RandomShooting, TrueEnvEvaluator
+from persim_agent.planning import CEM, ICEM, MPCAgent, RandomShooting, TrueEnvEvaluator
 from persim_gym import datasets
 
 
@@ -50,6 +50,46 @@ def test_planners_find_the_optimum_of_a_toy_problem():
     assert a.shape == (2,) and np.abs(a - ToyContinuous.target).max() < 0.05
     # warm start: the next plan begins from the shifted mean
     assert np.abs(cem.mean[:-1] - ToyContinuous.target).max() < 0.1
+    icem = ICEM(num_candidates=200, horizon=5, num_elites=20, iterations=6)
+    a = icem(ToyContinuous())
+    assert a.shape == (2,) and np.abs(a - ToyContinuous.target).max() < 0.1
+    assert icem._kept.shape == (6, 5, 2)  # 30 % of the elites carried to the next step
+    assert [icem.population(i) for i in range(4)] == [200, 160, 128, 102]
+
+
+class Counting(ToyContinuous):
+    """Records the population sizes it was asked to score."""
+
+    def __init__(self):
+        self.sizes = []
+
+    def returns(self, actions):
+        self.sizes.append(len(actions))
+        return super().returns(actions)
+
+
+def test_icem_shrinks_its_population_and_reuses_elites():
+    from persim_agent.decisions import planned_sequences
+
+    icem, toy = ICEM(), Counting()            # the iCEM authors' HalfCheetah settings
+    icem(toy)
+    assert toy.sizes == [40, 32 + 3, 25 + 3 + 1]   # decay 1.25, 3 kept elites, the mean last
+    toy.sizes.clear()
+    icem(toy)
+    assert toy.sizes == [40 + 3, 32 + 3, 25 + 3 + 1]  # last step's elites, shifted, join round 1
+    assert planned_sequences(icem) == 107 and icem.max_sequences == 44
+    icem.reset()
+    assert icem._kept is None and icem.mean is None
+
+
+def test_colored_noise_has_unit_variance_and_the_asked_correlation():
+    from persim_agent.planning import colored_noise
+
+    rng = np.random.default_rng(0)
+    for beta, lag1 in ((0.0, 0.0), (2.0, 0.88)):
+        x = colored_noise(beta, (20_000, 30), rng)
+        corr = (x[:, 1:] * x[:, :-1]).mean() / (x * x).mean()
+        assert abs(x.std() - 1) < 0.02 and abs(corr - lag1) < 0.03
 
 
 @pytest.mark.parametrize("params", [{}, {"force": 2.0}, {"length": 0.15}])
@@ -190,8 +230,14 @@ def test_planner_budgets_are_overridable_and_checked(cartpole_model, tmp_path):
     assert (cem.num_candidates, cem.num_elites, cem.iterations, cem.horizon) == (50, 12, 2, 30)
     with pytest.raises(ValueError, match="num_elites must be in 1..num_candidates-1"):
         make_planner(False, num_candidates=50, num_elites=50)
-    with pytest.raises(ValueError, match=r"unknown RandomShooting setting\(s\) \['iterations'\]"):
+    with pytest.raises(ValueError, match=r"--iterations applies to CEM/iCEM"):
         make_planner(True, iterations=3)
+    icem = make_planner(False, optimizer="icem", num_candidates=60)
+    assert (icem.num_candidates, icem.num_elites, icem.iterations, icem.beta) == (60, 10, 3, 0.25)
+    with pytest.raises(ValueError, match="optimizer must be 'cem' or 'icem' for box actions"):
+        make_planner(False, optimizer="mppi")
+    with pytest.raises(ValueError, match="applies to box actions only"):
+        make_planner(True, optimizer="icem")
     with pytest.raises(ValueError, match="horizon must be a positive integer, got 0"):
         make_planner(True, horizon=0)
     js = tmp_path / "small.json"
@@ -210,6 +256,15 @@ def test_true_env_mpc_drives_the_half_cheetah_forward():
         obs, r, *_ = env.step(agent.act(obs, env.unwrapped.get_state()))
         total += r
     assert total > 10.0  # planning with the true MuJoCo model runs forward (measured: 37.3)
+    icem = ICEM(num_candidates=30, num_elites=6, horizon=10, iterations=2)
+    agent = MPCAgent(TrueEnvEvaluator("HeteroHalfCheetah-v0", env.unwrapped.params,
+                                      icem.max_sequences), planner=icem)
+    obs, _ = env.reset(seed=0)
+    total = 0.0
+    for _ in range(30):
+        obs, r, *_ = env.step(agent.act(obs, env.unwrapped.get_state()))
+        total += r
+    assert total > 10.0  # iCEM's shrinking populations fit the evaluator's 33 sub-envs
 
 
 def test_synthetic_episodes_are_mpc_plans_executed_in_the_simulator(cartpole_model):
