@@ -35,7 +35,7 @@ ENVS = ("HeteroMountainCar-v0", "HeteroCartPole-v0", "HeteroHalfCheetah-v0")
 
 
 def run_cell(env_id: str, policy: str, overrides: dict, episodes: int, seed: int,
-             runs: Path, eval_only: bool = False) -> dict:
+             runs: Path, eval_only: bool = False, reuse: bool = False) -> dict:
     dataset_id = datasets.default_dataset_id(env_id, policy)
     if not datasets.get_dataset_path(dataset_id).exists():
         datasets.build(env_id, policy, 500, seed=0)
@@ -45,7 +45,7 @@ def run_cell(env_id: str, policy: str, overrides: dict, episodes: int, seed: int
             "protocols": {p: asdict(protocol(p, env_id)) for p in PROTOCOLS}, "models": {}}
     for kind in ("persim", "pooled"):
         path = runs / f"{SHORT_NAMES[env_id]}-{policy}-{kind}"
-        if eval_only:
+        if eval_only or (reuse and (path / "simulator.pt").exists()):
             sim = PersonalizedSimulator.load(path)
         else:
             sim = api.fit(data, kind, seed=seed, dataset_id=dataset_id, **overrides)
@@ -171,6 +171,10 @@ def main() -> None:
     parser.add_argument("--policies", nargs="*", default=list(POLICY_NAMES))
     parser.add_argument("--steps", type=int, help="override the presets' gradient-step floor")
     parser.add_argument("--epochs", type=int, help="override the presets' 300 epochs (alone: exactly)")
+    parser.add_argument("--val-fraction", type=float, default=0.0,
+                        help="hold-out for best-epoch selection (default 0: the final models train on "
+                        "every transition for the whole schedule, as the appendix's did; the split "
+                        "selected hyper-parameters only)")
     parser.add_argument("--episodes", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, help="torch threads (1 is fastest for small models)")
@@ -178,15 +182,18 @@ def main() -> None:
     parser.add_argument("--render-only", action="store_true")
     parser.add_argument("--eval-only", action="store_true",
                         help="re-evaluate the simulators already saved under --runs (no training)")
+    parser.add_argument("--reuse", action="store_true",
+                        help="load a simulator already saved under --runs, train the missing ones")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    overrides = {k: v for k, v in (("steps", args.steps), ("epochs", args.epochs)) if v is not None}
+    overrides = {k: v for k, v in (("steps", args.steps), ("epochs", args.epochs),
+                                   ("val_fraction", args.val_fraction)) if v is not None}
     if not args.render_only:
         for env_id in args.envs:
             for policy in args.policies:
                 run_cell(env_id, policy, overrides, args.episodes, args.seed, Path(args.runs),
-                         args.eval_only)
+                         args.eval_only, args.reuse)
                 render()
     print(f"wrote {render()}")
 

@@ -215,7 +215,7 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
     if discrete and args.elites is not None:
         raise ValueError("--elites applies to CEM/iCEM (box actions), not random shooting")
     res = decisions.evaluate_reward(sim, args.planner, units, args.episodes, args.seed, args.policy,
-                                    bf16=args.bf16, **budget)
+                                    bf16=args.bf16, trust_policy_file=args.trust_policy_file, **budget)
     policy = evaluation.dataset_policy_of(sim)
     rows = []
     for r in res:
@@ -352,7 +352,10 @@ def build_parser() -> argparse.ArgumentParser:
     rw.add_argument("--planner", choices=["mpc", "true-mpc", "sb3"], default="mpc",
                     help="mpc: plan in the learned simulator; true-mpc: plan with the real env; "
                     "sb3: a policy from `persim policy train` (--policy)")
-    rw.add_argument("--policy", help="SB3 policy file for --planner sb3")
+    rw.add_argument("--policy", help="SB3 policy file for --planner sb3 (with its card from `persim "
+                    "policy train`, only the weights are read)")
+    rw.add_argument("--trust-policy-file", action="store_true", help="let stable-baselines3 load a "
+                    "policy zip without a card; its loader unpickles the file and can run code in it")
     rw.add_argument("--units", help="comma-separated unit ids (default: 0,1,2,3,4)")
     rw.add_argument("--params", action="append", help="an agent that contributed no data, e.g. gravity=0.004 (repeatable; its factor comes from the model's latent.pt, see `persim latent fit`)")
     rw.add_argument("--episodes", type=int, default=20)

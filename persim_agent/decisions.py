@@ -86,7 +86,7 @@ def planned_sequences(plan: RandomShooting | CEM | ICEM) -> int:
 
 
 def make_actor(planner: str, sim: PersonalizedSimulator, unit: int, policy_file: str | None = None,
-               seed: int = 0, bf16: bool = False, **budget: Any
+               seed: int = 0, bf16: bool = False, trust_policy_file: bool = False, **budget: Any
                ) -> tuple[Callable[[np.ndarray, np.ndarray], Any], Callable[[], None]]:
     """``(act(obs, state), reset())`` for one unit with the chosen decision maker; ``budget``
     overrides planner settings (see :func:`make_planner`)."""
@@ -99,7 +99,7 @@ def make_actor(planner: str, sim: PersonalizedSimulator, unit: int, policy_file:
             raise ValueError("planner 'sb3' needs --policy FILE (from `persim policy train`)")
         if not Path(policy_file).exists():
             raise FileNotFoundError(f"policy file {policy_file!r} does not exist")
-        model = _load_sb3(policy_file)
+        model = _load_sb3(policy_file, sim.env_id, trust_policy_file)
         return (lambda obs, state: model.predict(obs, deterministic=True)[0]), (lambda: None)
     if planner == "true-mpc":
         k = plan.max_sequences if isinstance(plan, ICEM) else (
@@ -111,14 +111,37 @@ def make_actor(planner: str, sim: PersonalizedSimulator, unit: int, policy_file:
     return agent.act, agent.reset
 
 
-def _load_sb3(path: str | Path):
-    """An SB3 policy written by :func:`train_sb3_in_simulator` (its card names the algorithm)."""
+def _load_sb3(path: str | Path, env_id: str, trust: bool = False):
+    """An SB3 policy file for ``env_id``. With a card beside it (written by
+    :func:`train_sb3_in_simulator`, naming the algorithm) only its weights are read
+    (:func:`persim_gym.policies.load_weights`: nothing in the file is executed). A bare SB3 zip
+    is loaded by SB3 itself, which unpickles its ``data`` entry and so can run code: only with
+    ``trust=True`` (``--trust-policy-file``), and with a warning."""
+    import warnings
+
+    from persim_gym.policies import load_weights
+
     card = Path(path).with_suffix(".json")
-    if not card.exists():
-        raise ValueError(f"{path} has no card {card.name} naming its algorithm; train it with "
-                         f"`persim policy train`")
+    if card.exists():
+        try:
+            c = json.loads(card.read_text())
+            algo = c["algo"]
+        except (json.JSONDecodeError, KeyError, TypeError):
+            raise ValueError(f"{card} is not a policy card naming an algorithm ('algo')") from None
+        return load_weights(path, env_id, algo, c.get("policy_kwargs"))
+    if not trust:
+        raise ValueError(f"{path} has no card {card.name} naming its algorithm, so only SB3's own "
+                         f"loader could read it, and that unpickles the file's 'data' entry, which "
+                         f"can run code; pass --trust-policy-file to load it anyway, only if you "
+                         f"trust where it came from")
+    from stable_baselines3.common.save_util import load_from_zip_file
+
+    warnings.warn(f"loading {path} with stable-baselines3, which runs any code its pickled 'data' "
+                  f"holds (--trust-policy-file)", stacklevel=2)
     try:
-        return _algo_class(json.loads(card.read_text())["algo"]).load(path, device="cpu")
+        data, _, _ = load_from_zip_file(path, device="cpu")
+        algo = data["policy_class"].__module__.split(".")[1]   # stable_baselines3.<algo>.policies
+        return _algo_class(algo).load(path, device="cpu")
     except Exception as e:
         raise ValueError(f"{path} is not a loadable stable-baselines3 policy ({type(e).__name__})") from None
 
@@ -141,15 +164,17 @@ class UnitReward:
 
 def evaluate_reward(sim: PersonalizedSimulator, planner: str, units: Sequence[int] | None = None,
                     episodes: int = 20, seed: int = 0, policy_file: str | None = None,
-                    progress: bool = True, bf16: bool = False, **budget: Any) -> list[UnitReward]:
-    """Return of ``episodes`` real episodes per unit (default: units 0-4, the test agents)."""
+                    progress: bool = True, bf16: bool = False, trust_policy_file: bool = False,
+                    **budget: Any) -> list[UnitReward]:
+    """Return of ``episodes`` real episodes per unit (default: units 0-4, the test agents);
+    ``trust_policy_file`` lets SB3 load a bare policy zip (see :func:`_load_sb3`)."""
     units = list(range(5)) if units is None else list(units)
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     out = []
     for u in units:
         sim.check_units([u])
-        act, reset = make_actor(planner, sim, u, policy_file, seed, bf16, **budget)
+        act, reset = make_actor(planner, sim, u, policy_file, seed, bf16, trust_policy_file, **budget)
         env = gym.make(sim.env_id, **sim.units[u])
         rets, steps, t0 = [], 0, time.perf_counter()
         for ep in tqdm(range(episodes), desc=f"{planner} unit {u}", unit="ep", disable=not progress):

@@ -80,13 +80,42 @@ def policy_path(env_id: str, which: int | str) -> Path:
 
 
 def load_policy(env_id: str, which: int | str):
-    """The SB3 model of :func:`policy_path`; clear error if it was never trained."""
+    """The SB3 model of :func:`policy_path`, rebuilt from its card without executing anything in
+    the file (:func:`load_weights`); clear error if it was never trained."""
     path = policy_path(env_id, which)
     if not path.exists():
         raise FileNotFoundError(f"no trained policy at {path}; train it with "
                                 f"`persim policies train --env {env_id}`")
-    algo = json.loads(path.with_suffix(".json").read_text())["algo"]
-    return _algo_class(algo).load(path, device="cpu")
+    card = json.loads(path.with_suffix(".json").read_text())
+    return load_weights(path, family(env_id).env_id, card["algo"],
+                        card.get("hyperparameters", {}).get("policy_kwargs"))
+
+
+def load_weights(path: str | Path, env_id: str, algo: str, policy_kwargs: dict | None = None,
+                 **model_kwargs: Any):
+    """An SB3 ``MlpPolicy`` model of ``algo`` for ``env_id``'s spaces, built from the
+    architecture given here, with the weights of the zip's ``policy.pth`` read by
+    ``torch.load(weights_only=True)``. Unlike SB3's ``load`` it never unpickles the zip's
+    ``data`` entry, so a crafted file cannot run code; a file whose weights do not fit the
+    architecture is refused."""
+    import io
+    import zipfile
+
+    import torch
+
+    cls = _algo_class(algo)
+    if algo in ("dqn", "td3", "sac"):
+        model_kwargs.setdefault("buffer_size", 1)  # acting needs no replay buffer
+    model = cls("MlpPolicy", gym.make(env_id), policy_kwargs=policy_kwargs or None, device="cpu",
+                verbose=0, **model_kwargs)
+    try:
+        with zipfile.ZipFile(path) as z:
+            state = torch.load(io.BytesIO(z.read("policy.pth")), map_location="cpu", weights_only=True)
+        model.policy.load_state_dict(state)
+    except Exception as e:  # zipfile, torch and load_state_dict raise several types
+        raise ValueError(f"{path} holds no {algo} MlpPolicy weights for {env_id} "
+                         f"({type(e).__name__}: {str(e).splitlines()[0][:120] if str(e) else ''})") from None
+    return model
 
 
 def _algo_class(algo: str):
@@ -149,6 +178,8 @@ def train_policy(env_id: str, which: int | str, seed: int = 0, max_steps: int | 
 
     fam = family(env_id)
     preset = PRESETS[fam.env_id]
+    if init is not None and not Path(init).is_file():
+        raise FileNotFoundError(f"--init {init}: no such policy file")
     n = len(fam.policy_training_agents)
     if which != "test" and not (str(which).isdigit() and int(which) < n):
         raise ValueError(f"which must be 'test' or a policy-training agent index 0..{n - 1} of "
@@ -173,11 +204,10 @@ def train_policy(env_id: str, which: int | str, seed: int = 0, max_steps: int | 
         model = cls.load(ckpt, env=env, device="cpu")
         if ckpt.with_suffix(".buffer.pkl").exists():
             model.load_replay_buffer(ckpt.with_suffix(".buffer.pkl"))
-    elif init:
-        model = cls.load(init, env=env, device="cpu", **{k: v for k, v in kwargs.items()
-                                                          if k == "action_noise"})
-        model.set_random_seed(seed)
-        model.num_timesteps = 0  # the budget counts fine-tuning steps; learning_starts applies anew
+    elif init:  # fine-tuning: the same architecture and training settings, the init's weights
+        model = load_weights(init, fam.env_id, preset.algo, kwargs.get("policy_kwargs"),
+                             **{k: v for k, v in kwargs.items() if k != "policy_kwargs"}, seed=seed)
+        model.set_env(env)
     else:
         model = cls("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **kwargs)
 
