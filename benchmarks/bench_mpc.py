@@ -3,7 +3,10 @@
 - ms per action: CartPole random shooting (1000 x 50, 5 members), HalfCheetah CEM (200 x 30,
   1 + 5 rounds, 5 members);
 - the HalfCheetah rollout's achieved FLOP/s as a fraction of a dense fp32 2048^2 matmul's;
-- PersonalizedSim-v0 vectorised (1000 envs) steps/s against the real vector env's.
+- HalfCheetah iCEM ms per action (fp32, bf16) and an SB3 SAC policy's;
+- PersonalizedSim-v0 vectorised (1000 envs) steps/s against the real vector env's (CartPole),
+  and for HalfCheetah with every member against each env's own member (fp32, bf16), beside one
+  real MuJoCo env.
 
     python benchmarks/bench_mpc.py [--json benchmarks/results/mpc.json] [--threads N]
 
@@ -14,7 +17,6 @@ weights), so the benchmark needs no dataset.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import gymnasium as gym
@@ -23,11 +25,12 @@ import torch
 
 import persim_gym
 from persim_agent.model import TensorDynamicsModel
-from persim_agent.planning import CEM, MPCAgent, RandomShooting
+from persim_agent.planning import CEM, ICEM, MPCAgent, RandomShooting
 from persim_agent.presets import preset
 from persim_agent.sim_env import PersonalizedSimVectorEnv
 from persim_agent.simulator import PersonalizedSimulator
 from persim_agent.training import Normaliser
+from persim_gym.files import write_json_atomic
 from persim_gym.tables import format_table
 
 
@@ -112,7 +115,43 @@ def main() -> None:
         real.step(a)
     real_sps = 50 * n / (time.perf_counter() - t0)
 
+    # iCEM (its authors' HalfCheetah settings, ~107 sequences per step) in the same simulator
+    icem_ms = ms_per_action(MPCAgent(hc, 0, ICEM()), obs, args.actions)
+    icem_bf16_ms = ms_per_action(MPCAgent(hc, 0, ICEM(), bf16=True), obs, args.actions)
+    # a policy trained in the simulator decides with one forward of its actor
+    from stable_baselines3 import SAC
+
+    sac = SAC("MlpPolicy", gym.make("HeteroHalfCheetah-v0"), buffer_size=1, device="cpu")
+    sac.predict(obs.astype(np.float32), deterministic=True)
+    t0 = time.perf_counter()
+    for _ in range(200):
+        sac.predict(obs.astype(np.float32), deterministic=True)
+    sac_ms = 1000 * (time.perf_counter() - t0) / 200
+
+    # the learned HalfCheetah simulator as a vector env: every member (a penalty asks for the
+    # disagreement) against each env's own member, fp32 and bf16; the real MuJoCo env beside it
+    hc_rates = {}
+    hc_actions = np.random.default_rng(0).uniform(-1, 1, (20, n, 6))
+    for name, kw in (("all members", {"uncertainty_penalty": 1e-6}), ("own member", {}),
+                     ("own member, bf16", {"bf16": True})):
+        v = PersonalizedSimVectorEnv(n, hc, unit=0, **kw)
+        v.reset(seed=0)
+        v.step(hc_actions[0])
+        t0 = time.perf_counter()
+        for a in hc_actions:
+            v.step(a)
+        hc_rates[name] = len(hc_actions) * n / (time.perf_counter() - t0)
+    mj = gym.make("HeteroHalfCheetah-v0")
+    mj.reset(seed=0)
+    t0 = time.perf_counter()
+    for a in hc_actions[:, 0].repeat(50, 0)[:1000]:
+        mj.step(a)
+    mujoco_sps = 1000 / (time.perf_counter() - t0)
+
     res = {"torch_threads": torch.get_num_threads(), "cartpole_ms_per_action": cp_ms,
+           "halfcheetah_icem_ms_per_action": icem_ms, "halfcheetah_icem_bf16_ms_per_action": icem_bf16_ms,
+           "halfcheetah_sac_policy_ms_per_action": sac_ms,
+           "halfcheetah_sim_vector_steps_per_s": hc_rates, "halfcheetah_mujoco_single_env_steps_per_s": mujoco_sps,
            "halfcheetah_ms_per_action": hc_ms, "halfcheetah_bf16_ms_per_action": hc_bf16_ms, "halfcheetah_rollout_flops_per_s": achieved,
            "fp32_matmul_flops_per_s": peak, "halfcheetah_fraction_of_matmul_peak": achieved / peak,
            "personalized_sim_vector_steps_per_s": sim_sps, "real_vector_steps_per_s": real_sps}
@@ -123,12 +162,17 @@ def main() -> None:
         ["HalfCheetah rollout GFLOP/s (fp32)", f"{achieved / 1e9:.1f}"],
         ["fp32 2048^2 matmul GFLOP/s (same run)", f"{peak / 1e9:.1f}"],
         ["fraction of matmul peak (goal >= 0.3)", f"{achieved / peak:.2f}"],
-        ["PersonalizedSim-v0 vector, 1000 envs: steps/s", f"{sim_sps:,.0f}"],
+        ["HalfCheetah iCEM (40 -> 32 -> 25, 3 rounds, 30 steps): ms/action", f"{icem_ms:.0f}"],
+        ["  the same with bf16 networks: ms/action", f"{icem_bf16_ms:.0f}"],
+        ["HalfCheetah SAC policy (256 x 256 actor): ms/action", f"{sac_ms:.2f}"],
+        ["PersonalizedSim-v0 vector (CartPole), 1000 envs: steps/s", f"{sim_sps:,.0f}"],
         ["HeteroCartPole-v0 vector, 1000 envs: steps/s", f"{real_sps:,.0f}"],
+        *[[f"PersonalizedSim-v0 vector (HalfCheetah, {k}), 1000 envs: steps/s", f"{v:,.0f}"]
+          for k, v in hc_rates.items()],
+        ["HeteroHalfCheetah-v0 (MuJoCo) single env: steps/s", f"{mujoco_sps:,.0f}"],
         ["torch threads", res["torch_threads"]]]))
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(res, f, indent=2)
+        write_json_atomic(args.json, res)
 
 
 if __name__ == "__main__":

@@ -8,7 +8,9 @@ from the real env's initial-state distribution (``start="env"``) or from the dat
 states (``start="dataset"``). Each episode steps with one ensemble member drawn at reset
 (``member="random"``) or with the ensemble mean (``member="mean"``). ``uncertainty_penalty=lambda``
 subtracts lambda x ensemble disagreement (MOPO-style) from the reward; ``max_disagreement``
-truncates the episode when the disagreement exceeds it. Observations are always finite and
+truncates the episode when the disagreement exceeds it; only then (or with ``member="mean"``) does
+a step run every member and report ``info["disagreement"]``, otherwise it runs just the episode's
+own member (``bf16=True``: under bfloat16 autocast). Observations are always finite and
 clipped into the observation space. All randomness comes from ``reset(seed=...)``. ``env_id``
 (optional) must name the model's environment. ``params={...}`` instead of ``unit`` runs an agent
 that contributed no data, its factor given by the covariate map saved as ``latent.pt`` in the
@@ -38,8 +40,9 @@ class _SimCore:
     """What the single and the vector env share: checked options, starts, one batched step."""
 
     def __init__(self, model, unit, member, start, uncertainty_penalty, max_disagreement, device,
-                 env_id=None, params=None):
+                 env_id=None, params=None, bf16=False):
         self.sim = _load(model, device)
+        self.bf16 = bool(bf16)
         if env_id is not None and persim_gym.family(env_id).env_id != self.sim.env_id:
             raise ValueError(f"model is a simulator of {self.sim.env_id}, not of {env_id}")
         if (unit is None) == (params is None):
@@ -96,9 +99,18 @@ class _SimCore:
             raise ValueError(f"action must be {allowed} of shape {want[1:] if n == 1 else want}, got {actions!r}")
         return a
 
+    @property
+    def needs_all_members(self) -> bool:
+        """Whether a step must run every member: the ensemble mean, a penalty or halting."""
+        return self.member == "mean" or self.penalty > 0 or self.max_disagreement is not None
+
     @torch.no_grad()
     def step(self, obs: np.ndarray, actions: np.ndarray, members: np.ndarray):
-        """One batched step: obs (N, D), actions (N, ...), members (N,) with -1 meaning the mean."""
+        """One batched step: obs (N, D), actions (N, ...), members (N,) with -1 meaning the mean.
+        Without a need for all members (:attr:`needs_all_members`) only each env's own member
+        runs and the disagreement is not computed (``None``)."""
+        if not self.needs_all_members:
+            return self._step_own_members(obs, actions, members)
         preds = self.sim.predict(np.full(len(obs), self.unit), obs, actions)  # (M, N, D)
         mean = preds.mean(0)
         chosen = np.where((members < 0)[:, None], mean, preds[np.maximum(members, 0), np.arange(len(obs))])
@@ -111,6 +123,18 @@ class _SimCore:
         too_uncertain = (disagreement > self.max_disagreement) if self.max_disagreement else np.zeros(len(obs), bool)
         return nxt, reward, terminated, too_uncertain, disagreement
 
+    def _step_own_members(self, obs: np.ndarray, actions: np.ndarray, members: np.ndarray):
+        sim = self.sim
+        s = torch.as_tensor(obs, dtype=torch.float32, device=sim.device)
+        a = sim.actions_tensor(actions, (len(obs),))
+        unit = torch.full((len(obs),), self.unit, dtype=torch.long, device=sim.device)
+        with torch.autocast(sim.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+            nxt = sim.step_members_tensor(torch.as_tensor(members, device=sim.device), unit, s, a)
+        nxt = torch.nan_to_num(nxt.float(), nan=0.0, posinf=0.0, neginf=0.0)
+        reward = self.family.reward(s, a, nxt).double().cpu().numpy()
+        terminated = self.family.terminated(s, a, nxt).cpu().numpy().astype(bool)
+        return nxt.double().cpu().numpy(), reward, terminated, np.zeros(len(obs), bool), None
+
 
 class PersonalizedSimEnv(gym.Env):
     """The learned simulator of one unit as a Gymnasium env (see the module docstring)."""
@@ -120,9 +144,9 @@ class PersonalizedSimEnv(gym.Env):
     def __init__(self, model: str | Path | PersonalizedSimulator, unit: int | None = None,
                  member: str = "random", start: str = "env", uncertainty_penalty: float = 0.0,
                  max_disagreement: float | None = None, device: str = "cpu", env_id: str | None = None,
-                 params: dict[str, float] | None = None):
+                 params: dict[str, float] | None = None, bf16: bool = False):
         self.core = _SimCore(model, unit, member, start, uncertainty_penalty, max_disagreement, device,
-                             env_id, params)
+                             env_id, params, bf16)
         self.observation_space = self.core.observation_space
         self.action_space = self.core.action_space
         self.params = self.core.params
@@ -145,8 +169,8 @@ class PersonalizedSimEnv(gym.Env):
         self._obs = nxt[0]
         self._t += 1
         truncated = bool(unsure[0]) or self._t >= self.core.max_episode_steps
-        return (self._obs.astype(self.observation_space.dtype), float(r[0]), bool(term[0]), truncated,
-                {"disagreement": float(dis[0])})
+        info = {} if dis is None else {"disagreement": float(dis[0])}
+        return (self._obs.astype(self.observation_space.dtype), float(r[0]), bool(term[0]), truncated, info)
 
 
 class PersonalizedSimVectorEnv(VectorEnv):
@@ -158,9 +182,10 @@ class PersonalizedSimVectorEnv(VectorEnv):
     def __init__(self, num_envs: int, model: str | Path | PersonalizedSimulator, unit: int | None = None,
                  member: str = "random", start: str = "env", uncertainty_penalty: float = 0.0,
                  max_disagreement: float | None = None, device: str = "cpu", env_id: str | None = None,
-                 params: dict[str, float] | None = None, max_episode_steps: int | None = None):
+                 params: dict[str, float] | None = None, max_episode_steps: int | None = None,
+                 bf16: bool = False):
         self.core = _SimCore(model, unit, member, start, uncertainty_penalty, max_disagreement, device,
-                             env_id, params)
+                             env_id, params, bf16)
         self.num_envs = int(num_envs)
         self.single_observation_space = self.core.observation_space
         self.single_action_space = self.core.action_space
@@ -196,4 +221,4 @@ class PersonalizedSimVectorEnv(VectorEnv):
             r[idx], term[idx], trunc[idx] = 0.0, False, False
         self._done = term | trunc
         return (self._obs.astype(self.single_observation_space.dtype), r, term, trunc,
-                {"disagreement": dis})
+                {} if dis is None else {"disagreement": dis})

@@ -119,6 +119,18 @@ class PersonalizedSimulator:
         delta = self.model(unit, (state - self._mean) / self._std, action)
         return torch.clamp(state + delta * self._dstd, self._low, self._high)
 
+    def step_members_tensor(self, members: torch.Tensor, unit: torch.Tensor, state: torch.Tensor,
+                            action: torch.Tensor) -> torch.Tensor:
+        """Raw next states (B, D) where row i is predicted by member ``members[i]`` only (one
+        dense forward per member present): what a policy stepping one sampled member needs,
+        at 1/M of the full ensemble's cost. Clipped like :meth:`step_tensor`."""
+        out = torch.empty_like(state)
+        x = (state - self._mean) / self._std
+        for m in torch.unique(members).tolist():
+            rows = (members == m).nonzero().squeeze(1)
+            out[rows] = self.model.forward_member(m, unit[rows], x[rows], action[rows]).to(out.dtype)
+        return torch.clamp(state + out * self._dstd, self._low, self._high)
+
     @torch.no_grad()
     def predict(self, units: Any, obs: Any, actions: Any) -> np.ndarray:
         """One step for each member: next states of shape (M, B, D)."""

@@ -156,9 +156,20 @@ def test_vector_personalized_sim_env_steps_a_batch(cartpole_model):
     done_seen = False
     for _ in range(100):
         obs, r, term, trunc, info = vec.step(np.ones(64, dtype=np.int64))
-        assert obs.shape == (64, 4) and r.shape == (64,) and info["disagreement"].shape == (64,)
+        assert obs.shape == (64, 4) and r.shape == (64,) and "disagreement" not in info
         done_seen |= bool((term | trunc).any())
     assert done_seen  # pushing right always ends an episode
+    # stepping each env's own member alone gives what the full ensemble gives for that member
+    core, rng = vec.unwrapped.core, np.random.default_rng(0)
+    o = rng.uniform(-0.1, 0.1, (64, 4))
+    a, members = rng.integers(2, size=64), rng.integers(core.sim.members, size=64)
+    fast = core.step(o, a, members)
+    full = core.sim.predict(np.full(64, 2), o, a)[members, np.arange(64)]
+    assert np.allclose(fast[0], full, atol=1e-6) and fast[4] is None
+    penalised = gym.make_vec("PersonalizedSim-v0", num_envs=8, model=str(cartpole_model), unit=2,
+                             uncertainty_penalty=0.1)
+    penalised.reset(seed=0)
+    assert penalised.step(np.ones(8, dtype=np.int64))[4]["disagreement"].shape == (8,)
 
 
 def test_sb3_trains_inside_the_learned_simulator(cartpole_model, tmp_path, capsys):
