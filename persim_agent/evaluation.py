@@ -187,12 +187,13 @@ def plot_predictions(results: Sequence[UnitPrediction], env_id: str, file: str |
     import matplotlib.pyplot as plt
 
     d = min(results[0].true.shape[-1], max_dims)
+    names = family(env_id).state_names
     fig, axes = plt.subplots(len(results), d, figsize=(2.6 * d, 2.2 * len(results)), squeeze=False)
     for row, res in zip(axes, results):
         for j, ax in enumerate(row):
             ax.plot(res.true[episode, :, j], color="black", label="true")
             ax.plot(res.pred[episode, :, j], color="tab:red", ls="--", label="PerSim")
-            ax.set_title(f"unit {res.unit} · dim {j}", fontsize=8)
+            ax.set_title(f"unit {res.unit} · {names[j] if j < len(names) else f'dim {j}'}", fontsize=8)
             ax.tick_params(labelsize=7)
         row[0].set_ylabel(", ".join(f"{k}={v:g}" for k, v in res.params.items()), fontsize=7)
     axes[0][0].legend(fontsize=7)

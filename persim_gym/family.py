@@ -34,6 +34,8 @@ class Family:
     #: probability with which the published code's test policy acted uniformly at random while
     #: scoring prediction (its DQN test agents were called without ``eval=True``: 0.9)
     paper_test_epsilon: float = 0.0
+    #: a short name per observation dimension (for tables and pictures)
+    state_names: tuple[str, ...] = ()
 
     @property
     def covariates(self) -> tuple[str, ...]:

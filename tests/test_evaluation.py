@@ -94,3 +94,13 @@ def test_mpc_inside_a_trained_simulator_balances_cartpole(tmp_path, monkeypatch)
             total, done = total + r, term or trunc
         returns.append(total)
     assert min(returns) >= 150, returns     # a random policy averages ~22
+
+
+def test_every_family_names_each_observation_dimension():
+    import gymnasium as gym
+
+    import persim_gym
+
+    for fam in persim_gym.families():
+        dims = gym.make(fam.env_id).observation_space.shape[0]
+        assert len(fam.state_names) == dims == len(set(fam.state_names)), fam.env_id

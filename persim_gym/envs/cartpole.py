@@ -67,6 +67,7 @@ FAMILY = register_family(Family(
     test_agents=paper.agents("HeteroCartPole-v0", "test_agents"),
     policy_training_agents=paper.agents("HeteroCartPole-v0", "policy_training_agents"),
     max_episode_steps=200,
+    state_names=("cart position", "cart velocity", "pole angle", "pole angular velocity"),
     paper_test_epsilon=0.9,
 ))
 

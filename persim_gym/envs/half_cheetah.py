@@ -63,6 +63,10 @@ FAMILY = register_family(Family(
     test_agents=paper.agents("HeteroHalfCheetah-v0", "test_agents"),
     policy_training_agents=paper.agents("HeteroHalfCheetah-v0", "policy_training_agents"),
     max_episode_steps=1000,
+    state_names=("forward velocity", "root z", "root angle", "back thigh", "back shin", "back foot",
+                 "front thigh", "front shin", "front foot", "root x vel", "root z vel", "root angle vel",
+                 "back thigh vel", "back shin vel", "back foot vel", "front thigh vel", "front shin vel",
+                 "front foot vel"),
 ))
 
 

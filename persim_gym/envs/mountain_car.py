@@ -61,6 +61,7 @@ FAMILY = register_family(Family(
     test_agents=paper.agents("HeteroMountainCar-v0", "test_agents"),
     policy_training_agents=paper.agents("HeteroMountainCar-v0", "policy_training_agents"),
     max_episode_steps=500,
+    state_names=("position", "velocity"),
     paper_test_epsilon=0.9,
 ))
 
