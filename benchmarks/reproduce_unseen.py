@@ -19,6 +19,7 @@ rebuilt from all rows present, beside the paper's PerSim rows.
 from __future__ import annotations
 
 import argparse
+from dataclasses import asdict
 import json
 import warnings
 from pathlib import Path
@@ -29,8 +30,8 @@ import torch
 
 import persim_gym
 from persim_agent import PersonalizedSimulator, latent
-from persim_agent.decisions import evaluate_reward
-from persim_agent.evaluation import dataset_policy_of, evaluate_prediction
+from persim_agent.decisions import evaluate_reward, planner_settings
+from persim_agent.evaluation import dataset_policy_of, evaluate_prediction, protocol
 from persim_gym import paper
 from persim_gym.files import write_json_atomic
 from persim_gym.tables import format_table
@@ -78,8 +79,11 @@ def run_model(model: str, args) -> None:
     base = PersonalizedSimulator.load(model)
     agents = paper.agents(base.env_id, "unseen_agents")
     file = CELLS / f"{Path(model).name}.json"
-    done = json.loads(file.read_text()) if file.exists() else {"model": model, "env_id": base.env_id,
-                                                                "dataset": dataset_policy_of(base), "rows": {}}
+    done = json.loads(file.read_text()) if file.exists() else {
+        "model": model, "env_id": base.env_id, "dataset": dataset_policy_of(base), "rows": {},
+        "protocol": asdict(protocol(args.protocol, base.env_id)), "seed": args.seed,
+        "training": base.training_summary(), "reward_episodes": args.reward_episodes,
+        "planner": planner_settings(base, "mpc", args.seed)}
     sources = factor_sources(base, agents, args)
     sources[TRUE_ENV] = (sources["mean training factor"][0], True)  # the factor is not used
     for label, (fs, with_reward) in sources.items():
@@ -90,7 +94,8 @@ def run_model(model: str, args) -> None:
         if label == TRUE_ENV:
             row = {"agents": [{"params": a} for a in agents]}
         else:
-            pred = evaluate_prediction(sim, units, episodes=args.episodes, progress=False)
+            pred = evaluate_prediction(sim, units, episodes=args.episodes, progress=False,
+                                       protocol_=args.protocol)
             row = {"agents": [{"params": a, "rmse": r.rmse, "r2_median": r.r2_median} for a, r in zip(agents, pred)]}
         if with_reward:
             planner = "true-mpc" if label == TRUE_ENV else "mpc"
@@ -167,6 +172,8 @@ def main() -> None:
     parser.add_argument("--reward-ks", nargs="*", type=int, default=[50],
                         help="k rows that also get the (slow) reward test")
     parser.add_argument("--episodes", type=int, default=200, help="prediction episodes per agent")
+    parser.add_argument("--protocol", choices=["paper", "clean"], default="paper",
+                        help="prediction protocol (persim_agent.evaluation)")
     parser.add_argument("--reward-episodes", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int)

@@ -107,10 +107,17 @@ class TensorDynamicsModel(nn.Module):
             uw = uw * (self.unit_table[member][unit] + self.unit_bias[member, 0])
         return torch.einsum("bdr,br->bd", v, uw)
 
-    def forward(self, unit: torch.Tensor, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    def factors(self, unit: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The product u * w of agent and action factors, (M, B) ids and actions -> (M, B, r):
+        independent of the state, so a planner can compute it for a whole horizon at once."""
+        uw = self.action_factor(action)
+        return uw if self.pooled else uw * self.agent_factor(unit)
+
+    def combine(self, state: torch.Tensor, uw: torch.Tensor) -> torch.Tensor:
+        """Normalised deltas (M, B, D) from states (M, B, D) and :meth:`factors` (M, B, r)."""
         m, b, d = state.shape
         v = self.g_v(state).view(m, b, d, self.rank)
-        uw = self.action_factor(action)
-        if not self.pooled:
-            uw = uw * self.agent_factor(unit)
         return torch.einsum("mbdr,mbr->mbd", v, uw)
+
+    def forward(self, unit: torch.Tensor, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.combine(state, self.factors(unit, action))

@@ -78,9 +78,13 @@ class SimulatorEvaluator:
         total = torch.zeros(m, k, device=self.sim.device)
         alive = torch.ones(m, k, device=self.sim.device)
         path = []
+        # the agent x action factors of every step in one batch; only the state factor is sequential
+        a_all = a.unsqueeze(0).expand(m, *a.shape)                        # (M, K, H, ...)
+        uw = self.sim.model.factors(unit.repeat_interleave(h, 1),
+                                    a_all.reshape(m, k * h, *a.shape[2:])).view(m, k, h, -1)
         for t in range(h):
-            at = a[:, t].unsqueeze(0).expand(m, *a[:, t].shape)
-            nxt = self.sim.step_tensor(unit, s, at)
+            at = a_all[:, :, t]
+            nxt = self.sim.step_factors_tensor(s, uw[:, :, t])
             if self.propagation == "mean":
                 nxt = nxt.mean(0, keepdim=True).expand_as(nxt)
             total += alive * self.family.reward(s, at, nxt)

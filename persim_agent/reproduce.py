@@ -47,7 +47,7 @@ BUDGETS: dict[str, dict[str, Budget]] = {
         "HeteroMountainCar-v0": Budget(("random",), 4000, 50, 1,
                                        {"num_sequences": 300, "horizon": 50}, pooled_reward=False,
                                        epochs=1),
-        "HeteroCartPole-v0": Budget(("random",), 8000, 50, 1, {"num_sequences": 200, "horizon": 25},
+        "HeteroCartPole-v0": Budget(("random",), 12000, 50, 1, {"num_sequences": 200, "horizon": 25},
                                     pooled_reward=False, epochs=1),
         "HeteroHalfCheetah-v0": Budget(("random",), 300, 20, 1,
                                        {"num_candidates": 50, "horizon": 10, "iterations": 2},

@@ -116,7 +116,12 @@ class PersonalizedSimulator:
         Predictions are clipped into the env's observation space, a known constraint of every
         agent (MountainCar's position and speed limits, say), so that open-loop rollouts cannot
         run away to states the system can never reach."""
-        delta = self.model(unit, (state - self._mean) / self._std, action)
+        return self.step_factors_tensor(state, self.model.factors(unit, action))
+
+    def step_factors_tensor(self, state: torch.Tensor, uw: torch.Tensor) -> torch.Tensor:
+        """:meth:`step_tensor` with the agent x action factors already computed
+        (``model.factors``), e.g. for every step of a planning horizon in one batch."""
+        delta = self.model.combine((state - self._mean) / self._std, uw)
         return torch.clamp(state + delta * self._dstd, self._low, self._high)
 
     def step_members_tensor(self, members: torch.Tensor, unit: torch.Tensor, state: torch.Tensor,
