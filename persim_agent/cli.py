@@ -12,6 +12,33 @@ import persim_gym
 from persim_gym.tables import format_table
 
 
+def _int_at_least(low: int):
+    """An argparse type: an integer >= ``low``, with a message naming what is allowed."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < low:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {low}, got {text!r}")
+        return value
+    return parse
+
+
+POSITIVE, NON_NEGATIVE = _int_at_least(1), _int_at_least(0)
+
+
+def _units_list(text: str) -> list[int]:
+    """``"0,3,4"`` -> [0, 3, 4] for ``--units``."""
+    try:
+        units = [int(u) for u in text.split(",")]
+    except ValueError:
+        units = None
+    if not units or min(units) < 0:
+        raise argparse.ArgumentTypeError(f"must be comma-separated unit ids >= 0 such as 0,3,4, got {text!r}")
+    return units
+
+
 def _cmd_envs(args: argparse.Namespace) -> int:
     rows = []
     for fam in persim_gym.families():
@@ -95,6 +122,12 @@ def _cmd_data_card(args: argparse.Namespace) -> int:
 def _cmd_train(args: argparse.Namespace) -> int:
     from persim_agent.api import train
 
+    out = Path(args.out)
+    if (out / "simulator.pt").exists() and not args.force:
+        raise FileExistsError(f"--out {out} already holds a simulator; pass --force to replace it")
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"--out {out} is a file; give a directory")
+
     sim = train(args.dataset, args.out, model=args.model, rank=args.rank, epochs=args.epochs,
                 steps=args.steps, ensemble=args.ensemble, batch_size=args.batch_size, lr=args.lr,
                 val_fraction=args.val_fraction, seed=args.seed, device=args.device,
@@ -132,7 +165,7 @@ def _eval_units(sim, args: argparse.Namespace) -> list[int] | None:
 
         cmap = CovariateMap.load(args.model)
         return [add_agent(sim, p, cmap(p)) for p in map(_parse_params, args.params)]
-    return [int(u) for u in args.units.split(",")] if args.units else None
+    return args.units
 
 
 def _cmd_latent_fit(args: argparse.Namespace) -> int:
@@ -253,7 +286,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="persim", description=__doc__)
     parser.add_argument("--version", action="version", version=f"persim {persim_gym.__version__}")
-    parser.add_argument("--threads", type=int, help="torch CPU threads (on a busy 2-core machine "
+    parser.add_argument("--threads", type=POSITIVE, help="torch CPU threads (on a busy 2-core machine "
                         "1 is often fastest for the small models here)")
     sub = parser.add_subparsers(dest="command", required=True)
     envs = sub.add_parser("envs", help="list the environments, their parameters and ranges")
@@ -265,7 +298,7 @@ def build_parser() -> argparse.ArgumentParser:
     mode.add_argument("--quick", action="store_true", help="a CPU budget of minutes (default)")
     mode.add_argument("--full", action="store_true", help="the paper's protocol (hours on CPU)")
     rep.add_argument("--out", help="output directory (default runs/reproduce-<env>-<mode>)")
-    rep.add_argument("--seed", type=int, default=0)
+    rep.add_argument("--seed", type=NON_NEGATIVE, default=0)
     rep.set_defaults(func=_cmd_reproduce)
 
     pol = sub.add_parser("policies", help="the behaviour and test policies").add_subparsers(
@@ -274,8 +307,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--env", required=True, help="environment id, e.g. HeteroCartPole-v0")
     train.add_argument("--which", nargs="*", help="policy-training agent indices and/or 'test' "
                        "(default: all of them and the test policy)")
-    train.add_argument("--steps", type=int, help="step budget (default: the preset's)")
-    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--steps", type=POSITIVE, help="step budget (default: the preset's)")
+    train.add_argument("--seed", type=NON_NEGATIVE, default=0)
     train.add_argument("--init", help="start from this saved policy (fine-tuning)")
     train.set_defaults(func=_cmd_policies_train)
     lst = pol.add_parser("list", help="the trained policies and their cards")
@@ -286,13 +319,13 @@ def build_parser() -> argparse.ArgumentParser:
     b = data.add_parser("build", help="collect one trajectory per agent into a Minari dataset")
     b.add_argument("--env", required=True, help="environment id, e.g. HeteroCartPole-v0")
     b.add_argument("--policy", required=True, help="random, pure, pure-eps20 or pure-eps40")
-    b.add_argument("--agents", type=int, default=500,
+    b.add_argument("--agents", type=POSITIVE, default=500,
                    help="number of units; units 0-4 are the test agents (default 500)")
     b.add_argument("--agents-file", help="JSON list of parameter dicts, the whole population in "
                    "unit order; parameters (training range): " + "; ".join(
                        f"{f.env_id}: " + ", ".join(f"{p.name} {p.train_range_str()}" for p in f.params
                                                    if p.varied) for f in persim_gym.families()))
-    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--seed", type=NON_NEGATIVE, default=0)
     b.add_argument("--dataset-id", help="default persim/<env>/<policy>-v0")
     b.add_argument("--force", action="store_true", help="replace an existing dataset")
     b.set_defaults(func=_cmd_data_build)
@@ -309,20 +342,21 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", required=True, help="output directory (simulator.pt is written there)")
     t.add_argument("--model", choices=["persim", "pooled"], default="persim",
                    help="persim: tensor model with agent factors; pooled: same networks, no agent factor")
-    t.add_argument("--rank", type=int, help="tensor rank r (default: the env preset's)")
-    t.add_argument("--steps", type=int, help="train at least this many gradient steps (default: "
+    t.add_argument("--rank", type=POSITIVE, help="tensor rank r (default: the env preset's)")
+    t.add_argument("--steps", type=POSITIVE, help="train at least this many gradient steps (default: "
                    "the preset's, 30,000-40,000, so that small datasets are not under-trained)")
-    t.add_argument("--epochs", type=int, help="epochs (default: the paper's 300, or more to reach "
+    t.add_argument("--epochs", type=POSITIVE, help="epochs (default: the paper's 300, or more to reach "
                    "--steps); given without --steps, exactly this many")
-    t.add_argument("--ensemble", type=int, help="members M (default 5)")
-    t.add_argument("--batch-size", type=int, help="batch size (default: the preset's)")
+    t.add_argument("--ensemble", type=POSITIVE, help="members M (default 5)")
+    t.add_argument("--batch-size", type=POSITIVE, help="batch size (default: the preset's)")
     t.add_argument("--lr", type=float, help="Adam learning rate (default: the preset's)")
     t.add_argument("--val-fraction", type=float, help="hold-out fraction for early stopping "
                    "(default 0.2; 0 trains on everything for the whole schedule)")
-    t.add_argument("--patience", type=int, help="stop after this many epochs without validation "
+    t.add_argument("--patience", type=NON_NEGATIVE, help="stop after this many epochs without validation "
                    "improvement (default: never; the best epoch's weights are kept either way)")
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--seed", type=NON_NEGATIVE, default=0)
     t.add_argument("--device", default="cpu", help="cpu or cuda")
+    t.add_argument("--force", action="store_true", help="replace a simulator already in --out")
     t.add_argument("--select-rank", action="store_true",
                    help="choose r by validation error over {3, 5, 10, 15, 20, 30}")
     t.set_defaults(func=_cmd_train)
@@ -331,7 +365,7 @@ def build_parser() -> argparse.ArgumentParser:
         dest="eval_command", required=True)
     pr = ev.add_parser("predict", help="long-horizon prediction error (appendix F.1)")
     pr.add_argument("--model", required=True, help="directory written by persim train")
-    pr.add_argument("--units", help="comma-separated unit ids (default: 0,1,2,3,4, the test agents)")
+    pr.add_argument("--units", type=_units_list, help="comma-separated unit ids (default: 0,1,2,3,4, the test agents)")
     pr.add_argument("--params", action="append", help="an agent that contributed no data, e.g. gravity=0.004 (repeatable; its factor comes from the model's latent.pt, see `persim latent fit`)")
     pr.add_argument("--protocol", choices=["paper", "clean"], default="paper",
                     help="paper: as the published code measured (its DQN test policies acted at "
@@ -339,9 +373,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "as trained, 50 steps from step 10 (default paper)")
     pr.add_argument("--test-epsilon", type=float, help="probability that a test action is replaced "
                     "by a uniform random one (default: the protocol's)")
-    pr.add_argument("--episodes", type=int, default=200)
-    pr.add_argument("--horizon", type=int, help="scored steps (default: the protocol's, 51 or 50)")
-    pr.add_argument("--seed", type=int, default=0)
+    pr.add_argument("--episodes", type=POSITIVE, default=200)
+    pr.add_argument("--horizon", type=POSITIVE, help="scored steps (default: the protocol's, 51 or 50)")
+    pr.add_argument("--seed", type=NON_NEGATIVE, default=0)
     pr.add_argument("--device", default="cpu")
     pr.add_argument("--json", help="write the results to this JSON file")
     pr.add_argument("--plot", help="PNG of predicted vs true trajectories for the first two units "
@@ -356,20 +390,20 @@ def build_parser() -> argparse.ArgumentParser:
                     "policy train`, only the weights are read)")
     rw.add_argument("--trust-policy-file", action="store_true", help="let stable-baselines3 load a "
                     "policy zip without a card; its loader unpickles the file and can run code in it")
-    rw.add_argument("--units", help="comma-separated unit ids (default: 0,1,2,3,4)")
+    rw.add_argument("--units", type=_units_list, help="comma-separated unit ids (default: 0,1,2,3,4)")
     rw.add_argument("--params", action="append", help="an agent that contributed no data, e.g. gravity=0.004 (repeatable; its factor comes from the model's latent.pt, see `persim latent fit`)")
-    rw.add_argument("--episodes", type=int, default=20)
-    rw.add_argument("--seed", type=int, default=0)
+    rw.add_argument("--episodes", type=POSITIVE, default=20)
+    rw.add_argument("--seed", type=NON_NEGATIVE, default=0)
     rw.add_argument("--device", default="cpu")
     rw.add_argument("--json", help="write the results to this JSON file")
-    rw.add_argument("--candidates", type=int, help="planner candidates (default: the paper's, "
+    rw.add_argument("--candidates", type=POSITIVE, help="planner candidates (default: the paper's, "
                     "1000 random-shooting sequences or 200 CEM samples; iCEM: 40 in its first round)")
-    rw.add_argument("--horizon", type=int, help="planning horizon (default 50, or 30 for CEM)")
+    rw.add_argument("--horizon", type=POSITIVE, help="planning horizon (default 50, or 30 for CEM)")
     rw.add_argument("--optimizer", choices=["cem", "icem"], help="box actions: the paper's CEM "
                     "(default) or iCEM (Pinneri et al. 2020; ~100 instead of 1,200 sequences per step)")
-    rw.add_argument("--iterations", type=int, help="CEM refinement rounds after the first (default "
+    rw.add_argument("--iterations", type=POSITIVE, help="CEM refinement rounds after the first (default "
                     "5); iCEM rounds (default 3)")
-    rw.add_argument("--elites", type=int, help="CEM/iCEM elites (default 50 / 10)")
+    rw.add_argument("--elites", type=POSITIVE, help="CEM/iCEM elites (default 50 / 10)")
     rw.add_argument("--beta", type=float, help="iCEM colored-noise exponent (default 0.25)")
     rw.add_argument("--decay", type=float, help="iCEM population decay per round (default 1.25)")
     rw.add_argument("--bf16", action="store_true", help="run the simulator's networks in bfloat16 "
@@ -382,19 +416,19 @@ def build_parser() -> argparse.ArgumentParser:
     lf.add_argument("--model", required=True, help="directory written by persim train (a persim model)")
     lf.add_argument("--fraction", type=float, default=1.0, help="fraction p of the units whose "
                     "covariates are used (default 1)")
-    lf.add_argument("--seed", type=int, default=0)
+    lf.add_argument("--seed", type=NON_NEGATIVE, default=0)
     lf.set_defaults(func=_cmd_latent_fit)
 
     po = sub.add_parser("policy", help="policies trained inside a learned simulator").add_subparsers(
         dest="policy_command", required=True)
     pt = po.add_parser("train", help="train an SB3 agent only inside PersonalizedSim-v0")
     pt.add_argument("--model", required=True, help="directory written by persim train")
-    pt.add_argument("--unit", type=int, required=True)
+    pt.add_argument("--unit", type=NON_NEGATIVE, required=True)
     pt.add_argument("--algo", choices=["ppo", "dqn", "sac"], required=True)
-    pt.add_argument("--steps", type=int, required=True)
+    pt.add_argument("--steps", type=POSITIVE, required=True)
     pt.add_argument("--out", required=True, help="policy file (.zip)")
-    pt.add_argument("--seed", type=int, default=0)
-    pt.add_argument("--episodes", type=int, default=20, help="real-env evaluation episodes")
+    pt.add_argument("--seed", type=NON_NEGATIVE, default=0)
+    pt.add_argument("--episodes", type=POSITIVE, default=20, help="real-env evaluation episodes")
     pt.set_defaults(func=_cmd_policy_train)
     return parser
 

@@ -237,7 +237,7 @@ def test_cli_train_and_eval_predict(cartpole_data, tmp_path, capsys):
     assert json.loads(js.read_text())["protocol"]["test_epsilon"] == 0.0
     capsys.readouterr()
     assert (out / "prediction.png").stat().st_size > 10_000
-    assert main(["train", "--dataset", "persim/cartpole/none-v0", "--out", str(out)]) == 2
+    assert main(["train", "--dataset", "persim/cartpole/none-v0", "--out", str(tmp_path / "new")]) == 2
     assert "no dataset 'persim/cartpole/none-v0'" in capsys.readouterr().err
 
 
