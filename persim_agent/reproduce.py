@@ -40,6 +40,7 @@ class Budget:
     planner: dict[str, int] = field(default_factory=dict)   # overrides of the paper's planner
     pooled_reward: bool = True    # also plan with the pooled model (prediction is always scored)
     epochs: int | None = None
+    val_fraction: float = 0.0     # final models see every transition, as the appendix's did
 
 
 BUDGETS: dict[str, dict[str, Budget]] = {
@@ -82,7 +83,8 @@ def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, s
         sims: dict[str, PersonalizedSimulator] = {}
         for kind in ("persim", "pooled"):
             sim = api.fit(data, kind, seed=seed, dataset_id=ds_id, progress=progress,
-                          steps=budget.steps, epochs=budget.epochs)
+                          steps=budget.steps, epochs=budget.epochs,
+                          val_fraction=budget.val_fraction)
             sim.save(out / "models" / f"{policy}-{kind}")
             sims[kind] = sim
             pred = {proto: evaluate_prediction(sim, episodes=budget.prediction_episodes, seed=seed,
@@ -145,8 +147,8 @@ def _write_report(results: dict[str, Any], pictures: list[tuple[str, Path]], out
         tp, tq = cell["models"]["persim"]["training"], cell["models"]["pooled"]["training"]
         lines += [f"## `{cell['dataset_id']}` ({cell['transitions']} transitions)", "",
                   f"PerSim trained {tp['epochs_trained']} epochs ({tp['gradient_steps']} gradient "
-                  f"steps, validation MSE {tp['val_mse']:.3g}); pooled {tq['epochs_trained']} epochs "
-                  f"({tq['gradient_steps']} steps, {tq['val_mse']:.3g}).", "",
+                  f"steps of batch {tp['batch_size']}), pooled {tq['epochs_trained']} epochs "
+                  f"({tq['gradient_steps']} steps), on {_share(tp['val_fraction'])}.", "",
                   format_table(["unit", "params", "model", "RMSE (paper protocol)", "paper", "R²",
                                 "paper", "RMSE (clean)", "R² (clean)", "MPC return",
                                 "paper PerSim", "true env + MPC", "paper"], rows), ""]
@@ -155,6 +157,10 @@ def _write_report(results: dict[str, Any], pictures: list[tuple[str, Path]], out
     md.write_text("\n".join(lines) + "\n")
     write_text_atomic(out / "report.html", markdown_to_html(md.read_text(), pictures))
     return md
+
+
+def _share(val_fraction: float) -> str:
+    return "every transition" if not val_fraction else f"{1 - val_fraction:.0%} of the transitions"
 
 
 def markdown_to_html(text: str, pictures: list[tuple[str, Path]]) -> str:
