@@ -222,10 +222,14 @@ def _cmd_eval_predict(args: argparse.Namespace) -> int:
 def _cmd_policy_train(args: argparse.Namespace) -> int:
     from persim_agent.decisions import train_sb3_in_simulator
 
+    options = {"start": args.start, "horizon": args.rollout_horizon,
+               "max_disagreement": args.max_disagreement,
+               "uncertainty_penalty": args.uncertainty_penalty, "bf16": args.bf16}
     res = train_sb3_in_simulator(args.model, args.unit, args.algo, args.steps, args.out,
-                                 seed=args.seed, eval_episodes=args.episodes)
+                                 seed=args.seed, eval_episodes=args.episodes, progress=True,
+                                 **{k: v for k, v in options.items() if v is not None})
     print(f"wrote {args.out}: {args.algo} trained {args.steps} steps inside PersonalizedSim-v0 "
-          f"(unit {args.unit}) in {res['train_seconds']} s")
+          f"(unit {args.unit}) in {res['train_seconds']} s; {res['ms_per_action']} ms per action")
     print(f"return on the real {res['env_id']} with {res['params']}: "
           f"{res['real_return_mean']:.1f} ± {res['real_return_std']:.1f} over {args.episodes} episodes")
     return 0
@@ -424,7 +428,18 @@ def build_parser() -> argparse.ArgumentParser:
     pt = po.add_parser("train", help="train an SB3 agent only inside PersonalizedSim-v0")
     pt.add_argument("--model", required=True, help="directory written by persim train")
     pt.add_argument("--unit", type=NON_NEGATIVE, required=True)
-    pt.add_argument("--algo", choices=["ppo", "dqn", "sac"], required=True)
+    pt.add_argument("--algo", choices=["ppo", "dqn", "sac", "td3"], required=True)
+    pt.add_argument("--start", choices=["env", "dataset", "unit", "all"], default="env",
+                    help="episode starts: the real env's initial states (default), the dataset's "
+                    "episode starts, any state of this unit's trajectory, or of the whole dataset")
+    pt.add_argument("--rollout-horizon", type=POSITIVE, help="cut simulated episodes after this many "
+                    "steps (MBPO-style short rollouts; 5-20 with --start unit or all; default: the "
+                    "real env's limit)")
+    pt.add_argument("--max-disagreement", type=float, help="halt an episode once the members disagree "
+                    "by more than this (MOReL-style)")
+    pt.add_argument("--uncertainty-penalty", type=float, help="subtract this x disagreement from the "
+                    "reward (MOPO-style)")
+    pt.add_argument("--bf16", action="store_true", help="simulate under bfloat16 autocast")
     pt.add_argument("--steps", type=POSITIVE, required=True)
     pt.add_argument("--out", required=True, help="policy file (.zip)")
     pt.add_argument("--seed", type=NON_NEGATIVE, default=0)

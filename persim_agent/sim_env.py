@@ -4,9 +4,11 @@ that any Gymnasium algorithm can train inside it.
     env = gym.make("PersonalizedSim-v0", model="runs/cartpole-random", unit=3)
 
 Spaces, reward, termination and time limit are those of the real env; the start state is drawn
-from the real env's initial-state distribution (``start="env"``) or from the dataset's start
-states (``start="dataset"``). Each episode steps with one ensemble member drawn at reset
-(``member="random"``) or with the ensemble mean (``member="mean"``). ``uncertainty_penalty=lambda``
+from the real env's initial-state distribution (``start="env"``), from the dataset's episode starts
+(``start="dataset"``), or, for short MBPO-style rollouts branched from real data, from any state
+of this unit's own trajectory (``"unit"``) or of the whole dataset (``"all"``); ``horizon`` cuts
+episodes after that many steps (default: the real env's limit). Each episode steps with one
+ensemble member drawn at reset (``member="random"``) or with the ensemble mean (``member="mean"``). ``uncertainty_penalty=lambda``
 subtracts lambda x ensemble disagreement (MOPO-style) from the reward; ``max_disagreement``
 truncates the episode when the disagreement exceeds it; only then (or with ``member="mean"``) does
 a step run every member and report ``info["disagreement"]``, otherwise it runs just the episode's
@@ -36,11 +38,16 @@ def _load(model: str | Path | PersonalizedSimulator, device: str) -> Personalize
     return model if isinstance(model, PersonalizedSimulator) else PersonalizedSimulator.load(model, device)
 
 
+#: where episodes start: the real env's initial states, the dataset's episode starts, any state
+#: of this unit's own trajectory, or any state of the dataset (the last two: MBPO-style branching)
+START_MODES = ("env", "dataset", "unit", "all")
+
+
 class _SimCore:
     """What the single and the vector env share: checked options, starts, one batched step."""
 
     def __init__(self, model, unit, member, start, uncertainty_penalty, max_disagreement, device,
-                 env_id=None, params=None, bf16=False):
+                 env_id=None, params=None, bf16=False, horizon=None):
         self.sim = _load(model, device)
         self.bf16 = bool(bf16)
         if env_id is not None and persim_gym.family(env_id).env_id != self.sim.env_id:
@@ -53,14 +60,16 @@ class _SimCore:
 
             if isinstance(model, PersonalizedSimulator):
                 raise ValueError("params needs a model directory holding latent.pt, not a simulator object")
-            if start == "dataset":
-                raise ValueError("start='dataset' has no start states for an unseen agent; use start='env'")
             unit = add_agent(self.sim, params, CovariateMap.load(model)(params))
         self.sim.check_units([unit])
         if member not in ("random", "mean"):
             raise ValueError(f"member must be 'random' or 'mean', got {member!r}")
-        if start not in ("env", "dataset"):
-            raise ValueError(f"start must be 'env' or 'dataset', got {start!r}")
+        if start not in START_MODES:
+            raise ValueError(f"start must be one of {', '.join(START_MODES)}, got {start!r}")
+        if params is not None and start != "env":
+            raise ValueError(f"start={start!r} needs dataset states; an unseen agent has none, use start='env'")
+        if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1):
+            raise ValueError(f"horizon must be a positive integer or None, got {horizon!r}")
         if not (isinstance(uncertainty_penalty, (int, float)) and uncertainty_penalty >= 0):
             raise ValueError(f"uncertainty_penalty must be a number >= 0, got {uncertainty_penalty!r}")
         if max_disagreement is not None and not max_disagreement > 0:
@@ -72,16 +81,18 @@ class _SimCore:
         self.real = gym.make(self.sim.env_id, **self.params)
         self.observation_space = self.real.observation_space
         self.action_space = self.real.action_space
-        self.max_episode_steps = self.family.max_episode_steps
+        self.max_episode_steps = horizon or self.family.max_episode_steps
         self._starts: np.ndarray | None = None
 
     def initial_states(self, rng: np.random.Generator, n: int) -> np.ndarray:
-        if self.start == "dataset":
+        if self.start != "env":
             if self._starts is None:
                 from persim_gym.datasets import load_transitions
 
                 data = load_transitions(self.sim.dataset_id)
-                self._starts = data.obs[data.episode_start]
+                pick = {"dataset": data.episode_start, "unit": data.unit == self.unit,
+                        "all": np.ones(len(data), bool)}[self.start]
+                self._starts = data.obs[pick]
             return self._starts[rng.integers(len(self._starts), size=n)].astype(np.float64)
         return np.stack([self.real.reset(seed=int(rng.integers(2**31)))[0] for _ in range(n)])
 
@@ -144,9 +155,9 @@ class PersonalizedSimEnv(gym.Env):
     def __init__(self, model: str | Path | PersonalizedSimulator, unit: int | None = None,
                  member: str = "random", start: str = "env", uncertainty_penalty: float = 0.0,
                  max_disagreement: float | None = None, device: str = "cpu", env_id: str | None = None,
-                 params: dict[str, float] | None = None, bf16: bool = False):
+                 params: dict[str, float] | None = None, bf16: bool = False, horizon: int | None = None):
         self.core = _SimCore(model, unit, member, start, uncertainty_penalty, max_disagreement, device,
-                             env_id, params, bf16)
+                             env_id, params, bf16, horizon)
         self.observation_space = self.core.observation_space
         self.action_space = self.core.action_space
         self.params = self.core.params
@@ -183,15 +194,15 @@ class PersonalizedSimVectorEnv(VectorEnv):
                  member: str = "random", start: str = "env", uncertainty_penalty: float = 0.0,
                  max_disagreement: float | None = None, device: str = "cpu", env_id: str | None = None,
                  params: dict[str, float] | None = None, max_episode_steps: int | None = None,
-                 bf16: bool = False):
+                 bf16: bool = False, horizon: int | None = None):
         self.core = _SimCore(model, unit, member, start, uncertainty_penalty, max_disagreement, device,
-                             env_id, params, bf16)
+                             env_id, params, bf16, horizon or max_episode_steps)
         self.num_envs = int(num_envs)
         self.single_observation_space = self.core.observation_space
         self.single_action_space = self.core.action_space
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self.max_episode_steps = max_episode_steps or self.core.max_episode_steps
+        self.max_episode_steps = self.core.max_episode_steps
         self._obs = np.zeros((self.num_envs, self.single_observation_space.shape[0]))
         self._members = np.full(self.num_envs, -1)
         self._t = np.zeros(self.num_envs, dtype=np.int64)

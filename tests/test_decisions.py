@@ -303,3 +303,27 @@ def test_synthetic_episodes_are_mpc_plans_executed_in_the_simulator(cartpole_mod
     for bad in ({"episodes": 0}, {"execute": 0}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             synthetic_episodes(sim, 2, progress=False, **budget, **bad)
+
+
+def test_sac_trains_in_short_rollouts_branched_from_the_units_own_states(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    datasets.build("HeteroHalfCheetah-v0", "random", 6, seed=0, progress=False)
+    sim = api.fit(datasets.load_transitions("persim/halfcheetah/random-v0"), progress=False,
+                  epochs=1, ensemble=2, dataset_id="persim/halfcheetah/random-v0")
+    sim.save(tmp_path / "hc")
+    env = gym.make("PersonalizedSim-v0", model=str(tmp_path / "hc"), unit=2, start="unit", horizon=10)
+    own = datasets.load_transitions("persim/halfcheetah/random-v0")
+    own = own.obs[own.unit == 2]
+    obs, _ = env.reset(seed=0)
+    assert np.isclose(own, obs, atol=1e-6).all(1).any()   # a state of unit 2's own trajectory
+    for t in range(10):
+        *_, trunc, _ = env.step(env.action_space.sample())
+    assert trunc                                            # the rollout horizon cut it
+    out = tmp_path / "sac.zip"
+    assert main(["policy", "train", "--model", str(tmp_path / "hc"), "--unit", "2", "--algo", "sac",
+                 "--steps", "300", "--start", "unit", "--rollout-horizon", "10", "--out", str(out),
+                 "--episodes", "1"]) == 0
+    card = json.loads(out.with_suffix(".json").read_text())
+    assert card["simulator_options"]["start"] == "unit" and card["simulator_options"]["horizon"] == 10
+    assert card["ms_per_action"] > 0 and np.isfinite(card["real_return_mean"])
+    assert "ms per action" in capsys.readouterr().out
