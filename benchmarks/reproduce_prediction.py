@@ -103,10 +103,12 @@ def render() -> Path:
                                      + [f"{u[p]['rmse']:.4f} / {u[p]['r2_median']:.3f}"
                                         for u in m["units"]])
                 t = m["training"]
+                fit = ("trained on every transition" if not t["val_fraction"] else
+                       f"{t['val_fraction']:.0%} held out, val MSE {t['val_mse']:.3g}")
                 budget.append(f"{policy}/{kind}: {t['epochs_trained']} epochs = {t['gradient_steps']} "
-                              f"steps of batch {t['batch_size']} (lr {t['lr']:g}, rank {t['rank']}), "
-                              f"{cell['transitions']} transitions, train {t['train_seconds']:.0f} s, "
-                              f"val MSE {t['val_mse']:.3g}")
+                              f"steps of batch {t['batch_size']} (lr {t['lr']:g}, rank {t['rank']}"
+                              f"{', bf16' if t.get('bf16') else ''}), {cell['transitions']} transitions, "
+                              f"{fit}, train {t['train_seconds']:.0f} s")
             tables["paper"].append([policy, "PerSim (paper)"]
                                    + [f"{c['rmse']:.3f} / {c['r2']:.3f}" for c in ref])
             score = {p: [u[p]["rmse"] for u in cell["models"]["persim"]["units"]] for p in PROTOCOLS}

@@ -37,6 +37,7 @@ class ModelPreset:
     val_fraction: float = 0.2
     patience: int | None = None
     bf16: bool = False            # train under bfloat16 autocast (AMX CPUs; validation in fp32)
+    known_constraints: bool = True  # the family's known rule: kept out of training, applied to predictions
     extra: dict[str, Any] = field(default_factory=dict)
 
     def override(self, **changes: Any) -> "ModelPreset":

@@ -115,14 +115,20 @@ class PersonalizedSimulator:
 
         Predictions are clipped into the env's observation space, a known constraint of every
         agent (MountainCar's position and speed limits, say), so that open-loop rollouts cannot
-        run away to states the system can never reach."""
+        run away to states the system can never reach, and the family's ``known_constraint``
+        is applied (``preset.known_constraints``)."""
         return self.step_factors_tensor(state, self.model.factors(unit, action))
 
     def step_factors_tensor(self, state: torch.Tensor, uw: torch.Tensor) -> torch.Tensor:
         """:meth:`step_tensor` with the agent x action factors already computed
         (``model.factors``), e.g. for every step of a planning horizon in one batch."""
         delta = self.model.combine((state - self._mean) / self._std, uw)
-        return torch.clamp(state + delta * self._dstd, self._low, self._high)
+        return self._constrain(torch.clamp(state + delta * self._dstd, self._low, self._high))
+
+    def _constrain(self, nxt: torch.Tensor) -> torch.Tensor:
+        """The family's known rule (e.g. MountainCar's wall), when this simulator uses it."""
+        rule = persim_gym.family(self.env_id).known_constraint
+        return rule(nxt) if rule is not None and self.preset.known_constraints else nxt
 
     def step_members_tensor(self, members: torch.Tensor, unit: torch.Tensor, state: torch.Tensor,
                             action: torch.Tensor) -> torch.Tensor:
@@ -134,7 +140,7 @@ class PersonalizedSimulator:
         for m in torch.unique(members).tolist():
             rows = (members == m).nonzero().squeeze(1)
             out[rows] = self.model.forward_member(m, unit[rows], x[rows], action[rows]).to(out.dtype)
-        return torch.clamp(state + out * self._dstd, self._low, self._high)
+        return self._constrain(torch.clamp(state + out * self._dstd, self._low, self._high))
 
     @torch.no_grad()
     def predict(self, units: Any, obs: Any, actions: Any) -> np.ndarray:
@@ -178,7 +184,8 @@ class PersonalizedSimulator:
                 "batch_size": self.preset.batch_size, "rank": self.preset.rank,
                 "min_steps": self.preset.steps, "min_epochs": self.preset.epochs,
                 "val_fraction": self.preset.val_fraction, "lr": self.preset.lr,
-                "bf16": self.preset.bf16,
+                "bf16": self.preset.bf16, "known_constraints": self.preset.known_constraints,
+                "excluded_by_known_constraint": h.excluded,
                 "members": self.members}
 
     # ------------------------------------------------------------------ files
@@ -235,6 +242,7 @@ class PersonalizedSimulator:
                                   f"{payload['action_shape']}) do not match {payload['env_id']}")
         p = {k: v for k, v in payload["preset"].items() if k in ModelPreset.__dataclass_fields__}
         p.setdefault("steps", 1)  # checkpoints older than the gradient-step floor
+        p.setdefault("known_constraints", False)  # ... and than the known-constraint rule
         preset = ModelPreset(**{**p, "state_hidden": tuple(p["state_hidden"]),
                                 "action_hidden": tuple(p["action_hidden"])})
         model = TensorDynamicsModel(

@@ -12,6 +12,7 @@ from tqdm.auto import tqdm
 
 from persim_agent.model import TensorDynamicsModel
 from persim_agent.presets import ModelPreset
+from persim_gym import family
 from persim_gym.datasets import Transitions
 
 
@@ -51,6 +52,7 @@ class TrainingHistory:
     batches_per_epoch: int = 0
     steps: int = 0                # gradient steps taken (per member)
     stopped_early: bool = False
+    excluded: int = 0             # transitions left out as shaped by the family's known rule
 
     @property
     def epochs(self) -> int:
@@ -100,6 +102,13 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
         train_idx, val_idx = split_indices(len(data), preset.val_fraction, seed)
     else:
         train_idx, val_idx = np.arange(len(data)), np.arange(0)
+    hit = family(data.env_id).constraint_hit
+    if preset.known_constraints and hit is not None:  # transitions a known rule shaped
+        shaped = np.asarray(hit(data.obs, data.next_obs), dtype=bool)
+        train_idx, val_idx = train_idx[~shaped[train_idx]], val_idx[~shaped[val_idx]]
+        excluded = int(shaped.sum())
+    else:
+        excluded = 0
     norm = Normaliser.fit(data.obs[train_idx], data.next_obs[train_idx])
     mean, std, dstd = norm.tensors(dev)
     obs = torch.as_tensor(data.obs, dtype=torch.float32, device=dev)
@@ -121,7 +130,7 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
     sched = torch.optim.lr_scheduler.LambdaLR(  # halved at the schedule's midpoint
         opt, lambda step: 1.0 if step < total_steps // 2 else 0.5)
     gen = torch.Generator(device="cpu").manual_seed(seed + 1)
-    hist = TrainingHistory(planned_epochs=epochs, batches_per_epoch=n_batches)
+    hist = TrainingHistory(planned_epochs=epochs, batches_per_epoch=n_batches, excluded=excluded)
     best, best_state, since_best = math.inf, None, 0
 
     bar = tqdm(range(epochs), desc=f"train {'pooled' if pooled else 'persim'}",

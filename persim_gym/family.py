@@ -36,6 +36,12 @@ class Family:
     paper_test_epsilon: float = 0.0
     #: a short name per observation dimension (for tables and pictures)
     state_names: tuple[str, ...] = ()
+    #: a rule every agent's next state obeys, ``next_obs -> next_obs`` (numpy or torch): the
+    #: learned simulator applies it to each prediction (MountainCar: the left wall stops the car)
+    known_constraint: Callable[[Any], Any] | None = None
+    #: ``(obs, next_obs) -> mask`` of the transitions that rule shaped; training leaves them out,
+    #: since they tell nothing about an agent's physics that the rule does not
+    constraint_hit: Callable[[Any, Any], Any] | None = None
 
     @property
     def covariates(self) -> tuple[str, ...]:

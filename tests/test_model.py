@@ -266,3 +266,21 @@ def test_predictions_stay_inside_the_observation_space(cartpole_data):
     far = np.array([[4.7, 50.0, 0.41, -50.0]] * 3, dtype=np.float32)
     roll = sim.rollout([0, 1, 2], far, np.ones((3, 30), dtype=np.int64))
     assert (np.abs(roll[..., 0]) <= 4.8).all() and (np.abs(roll[..., 2]) <= 0.42).all()
+
+
+def test_mountaincar_wall_is_a_known_rule_left_out_of_training_and_applied_to_predictions(minari_root):
+    from persim_gym import family
+
+    datasets.build("HeteroMountainCar-v0", "pure", 20, seed=0, progress=False)
+    data = datasets.load_transitions("persim/mountaincar/pure-v0")
+    fam = family("HeteroMountainCar-v0")
+    hits = fam.constraint_hit(data.obs, data.next_obs)
+    assert hits.sum() > 0 and (data.next_obs[hits] == np.float32([-1.2, 0.0])).all()
+    # the rule reproduces the env: unconstrained wall arrivals with leftward speed are stopped
+    assert (fam.known_constraint(np.array([[-1.2, -0.03], [-1.2, 0.02]])) == [[-1.2, 0], [-1.2, 0.02]]).all()
+    sim = api.fit(data, progress=False, epochs=2, ensemble=1)
+    assert sim.history.excluded == int(hits.sum()) and sim.training_summary()["known_constraints"]
+    nxt = sim.predict([0, 0], np.array([[-1.19, -0.05], [-1.19, -0.05]]), np.array([0, 0]))
+    assert (nxt[..., 0] == np.float32(-1.2)).all() and (nxt[..., 1] == 0).all()
+    off = api.fit(data, progress=False, epochs=2, ensemble=1, known_constraints=False)
+    assert off.history.excluded == 0

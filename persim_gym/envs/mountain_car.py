@@ -53,6 +53,19 @@ def terminated(obs: Any, action: Any, next_obs: Any) -> Any:
     return (next_obs[..., 0] >= GOAL_POSITION) & (next_obs[..., 1] >= GOAL_VELOCITY)
 
 
+def wall(next_obs: Any) -> Any:
+    """The left wall, a rule every agent obeys: a car at x = -1.2 moving left stops (batched;
+    numpy or torch; positions are already inside the observation space)."""
+    xp = array_namespace(next_obs)
+    stop = (next_obs[..., 0] <= MIN_POSITION) & (next_obs[..., 1] < 0)
+    return xp.stack([next_obs[..., 0], xp.where(stop, xp.zeros_like(next_obs[..., 1]), next_obs[..., 1])], -1)
+
+
+def hit_wall(obs: Any, next_obs: Any) -> Any:
+    """Transitions that :func:`wall` shaped: moving left, the car ended at the wall, stopped."""
+    return (next_obs[..., 0] <= MIN_POSITION + 1e-6) & (next_obs[..., 1] == 0) & (obs[..., 1] < 0)
+
+
 FAMILY = register_family(Family(
     env_id="HeteroMountainCar-v0",
     params=(Param("gravity", 0.0025, 0.0001, 0.0035, 0.0, 0.1, "pull of the hills on the car"),),
@@ -63,6 +76,8 @@ FAMILY = register_family(Family(
     max_episode_steps=500,
     state_names=("position", "velocity"),
     paper_test_epsilon=0.9,
+    known_constraint=wall,
+    constraint_hit=hit_wall,
 ))
 
 
