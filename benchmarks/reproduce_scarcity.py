@@ -75,7 +75,10 @@ def full_data_cell(env_id: str, policy: str) -> dict | None:
     rew_file = RESULTS / "reward" / f"{short}-{policy}.json"
     if not (pred_file.exists() and rew_file.exists()):
         return None
-    pred = json.loads(pred_file.read_text())["models"]["persim"]["units"]
+    # cells of reproduce_prediction.py hold both protocols; scarcity cells name theirs (older: clean)
+    proto = next((c.get("protocol", "clean") for c in map(json.loads, map(Path.read_text, CELLS.glob(
+        f"{short}-{policy}-n*.json")))), "paper")
+    pred = [u.get(proto, u) for u in json.loads(pred_file.read_text())["models"]["persim"]["units"]]
     rew = json.loads(rew_file.read_text())["units"]
     return {"units": 500, "test_agents": [{"rmse": p["rmse"], "r2_median": p["r2_median"],
                                           "mean_return": r["mean_return"], "std_return": r["std_return"]}

@@ -85,3 +85,19 @@ def test_shipped_policies_load_from_weights_and_act_as_saved():
     theirs = sb3.DQN.load(path, device="cpu")  # our own file: SB3's loader as the reference
     obs = np.random.default_rng(0).uniform(-0.2, 0.2, (500, 4)).astype(np.float32)
     assert np.array_equal(ours.predict(obs, deterministic=True)[0], theirs.predict(obs, deterministic=True)[0])
+
+
+def test_atomic_writes_leave_no_temporary_and_the_usual_permissions(tmp_path):
+    import os
+
+    from persim_gym.files import atomic_target, write_json_atomic
+
+    out = write_json_atomic(tmp_path / "a.json", {"x": 1})
+    umask = os.umask(0)
+    os.umask(umask)
+    assert json.loads(out.read_text()) == {"x": 1} and (out.stat().st_mode & 0o777) == 0o666 & ~umask
+    with pytest.raises(RuntimeError):
+        with atomic_target(tmp_path / "b.bin") as tmp:
+            tmp.write_bytes(b"half")
+            raise RuntimeError("killed mid-write")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json"]
