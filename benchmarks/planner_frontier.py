@@ -135,6 +135,7 @@ def main() -> None:
             cell = run_config(name, where, sim, args.steps, args.seed, args.bf16)
             if sim is not None and where != "true env":
                 cell["model"] = args.model
+            cells = json.loads(file.read_text()) if file.exists() else {}  # other runs' cells too
             cells[f"{where}: {name}"] = cell
             write_json_atomic(file, cells)
             render(cells)

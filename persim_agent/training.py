@@ -85,8 +85,9 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
                    num_actions: int | None = None, device: str = "cpu", progress: bool = True
                    ) -> tuple[TensorDynamicsModel, Normaliser, TrainingHistory]:
     """Fit ``preset.ensemble`` members on ``data``: MSE on normalised deltas, Adam, the schedule
-    of :class:`ModelPreset` (gradient steps or fixed epochs, lr halved at the midpoint, early
-    stopping on the hold-out with the best weights restored)."""
+    of :class:`ModelPreset` (300 epochs or a gradient-step floor, lr halved at the midpoint, the
+    hold-out's best epoch kept, optional early stopping); transitions shaped by the family's known
+    rule are left out."""
     import time
 
     t0 = time.perf_counter()
