@@ -185,6 +185,12 @@ def test_sb3_trains_inside_the_learned_simulator(cartpole_model, tmp_path, capsy
     res = json.loads(js.read_text())
     assert res["planner"] == "sb3" and res["units"][0]["episodes"] == 2
     assert set(res["units"][0]) >= {"unit", "params", "mean_return", "std_return", "episodes"}
+    # read from its weights only, the policy acts exactly as SB3's own loader restores it
+    from persim_agent.decisions import _load_sb3
+
+    obs = np.random.default_rng(0).uniform(-0.1, 0.1, (300, 4)).astype(np.float32)
+    ours, sb3s = _load_sb3(out, "HeteroCartPole-v0"), PPO.load(out, device="cpu")
+    assert np.array_equal(ours.predict(obs, deterministic=True)[0], sb3s.predict(obs, deterministic=True)[0])
 
 
 def test_eval_reward_cli_with_true_env_mpc(cartpole_model, tmp_path, capsys):
