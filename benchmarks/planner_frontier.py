@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from persim_agent.decisions import make_planner, planned_sequences
+from persim_agent.decisions import make_planner
 from persim_agent.planning import MPCAgent, TrueEnvEvaluator
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import family
@@ -50,7 +50,7 @@ def run_config(name: str, where: str, sim: PersonalizedSimulator | None, steps: 
     for unit, agent in enumerate(tqdm(agents, desc=f"{where}: {name}", unit="agent")):
         plan = make_planner(False, seed, **budget)
         if where == "true env":
-            k = getattr(plan, "max_sequences", getattr(plan, "num_candidates", 0))
+            k = getattr(plan, "max_sequences", plan.num_candidates)
             agent_ = MPCAgent(TrueEnvEvaluator(ENV_ID, dict(agent), k), planner=plan)
         else:
             agent_ = MPCAgent(sim, unit, plan, bf16=bf16)
@@ -64,7 +64,7 @@ def run_config(name: str, where: str, sim: PersonalizedSimulator | None, steps: 
                 break
         seconds.append((time.perf_counter() - t0) / steps)
         returns.append(total)
-    seqs = planned_sequences(plan)
+    seqs = plan.sequences_per_step
     return {"config": name, "where": where, "budget": budget, "planner": type(plan).__name__,
             "horizon": plan.horizon, "sequences_per_action": seqs, "members": members,
             "compute_per_action": seqs * plan.horizon * members, "bf16": bf16 and where != "true env",

@@ -411,7 +411,7 @@ def build_parser() -> argparse.ArgumentParser:
     rw.add_argument("--beta", type=float, help="iCEM colored-noise exponent (default 0.25)")
     rw.add_argument("--decay", type=float, help="iCEM population decay per round (default 1.25)")
     rw.add_argument("--bf16", action="store_true", help="run the simulator's networks in bfloat16 "
-                    "while planning (about 3x faster for HalfCheetah on AMX CPUs)")
+                    "while planning (about 2x faster for HalfCheetah's CEM on AMX CPUs)")
     rw.set_defaults(func=_cmd_eval_reward)
 
     la = sub.add_parser("latent", help="agents that contributed no data (appendix F.5)").add_subparsers(

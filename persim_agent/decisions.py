@@ -71,18 +71,8 @@ def planner_settings(sim: PersonalizedSimulator, planner: str, seed: int = 0, bf
     import dataclasses
 
     plan = make_planner(sim.num_actions is not None, seed, **budget)
-    return {"planner": planner, "sequences_per_step": planned_sequences(plan), "optimizer": type(plan).__name__, **dataclasses.asdict(plan),
+    return {"planner": planner, "sequences_per_step": plan.sequences_per_step, "optimizer": type(plan).__name__, **dataclasses.asdict(plan),
             "bf16": bool(bf16 and planner == "mpc"), "seed": seed}
-
-
-def planned_sequences(plan: RandomShooting | CEM | ICEM) -> int:
-    """Action sequences one decision scores (candidates over all rounds)."""
-    if isinstance(plan, RandomShooting):
-        return plan.num_sequences
-    if isinstance(plan, CEM):
-        return plan.num_candidates * (1 + plan.iterations)
-    keep = int(np.ceil(plan.keep_elites * plan.num_elites))
-    return sum(plan.population(i) for i in range(plan.iterations)) + keep * plan.iterations + 1
 
 
 def make_actor(planner: str, sim: PersonalizedSimulator, unit: int, policy_file: str | None = None,

@@ -46,8 +46,9 @@ class SimulatorEvaluator:
     ``propagation="members"``: each member rolls its own predictions forward;
     ``"mean"``: every member steps from the ensemble-mean state (the published CEM setting).
     ``shaping(states)`` (states of shape (M, K, H, D)) is added to the score if given.
-    ``bf16=True`` runs the networks in bfloat16 (states and returns stay float32): about 3x faster
-    for HalfCheetah-sized models on CPUs with AMX, slower for the tiny CartPole networks.
+    ``bf16=True`` runs the networks in bfloat16 (states and returns stay float32): about 2x faster
+    for HalfCheetah-sized CEM on CPUs with AMX (``benchmarks/results/mpc.json``), no faster for
+    small populations (iCEM) or the tiny CartPole networks.
     """
 
     def __init__(self, sim: PersonalizedSimulator, unit: int, propagation: str = "members",
@@ -160,6 +161,10 @@ class RandomShooting:
     def reset(self) -> None:
         self.plan = None
 
+    @property
+    def sequences_per_step(self) -> int:
+        return self.num_sequences
+
     def __call__(self, evaluator: Evaluator) -> Any:
         n = int(evaluator.action_space.n)
         seqs = self.rng.integers(n, size=(self.num_sequences, self.horizon))
@@ -168,6 +173,31 @@ class RandomShooting:
         best = int(np.argmax(evaluator.returns(seqs)))
         self.plan = seqs[best]
         return self.plan[0]
+
+
+def _check_elites(num_elites: int, num_candidates: int) -> None:
+    if not 0 < num_elites < num_candidates:
+        raise ValueError(f"num_elites must be in 1..num_candidates-1 ({num_candidates - 1}), got "
+                         f"{num_elites}: with every candidate an elite the returns are ignored")
+
+
+def _start(previous_mean: np.ndarray | None, space: gym.spaces.Box, horizon: int, init_std: float
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Bounds, and the sampling mean (the previous plan shifted by one step, or mid-range) and
+    std of a CEM-style planner's first round: ``(low, high, mean, std)``."""
+    low, high = space.low.astype(np.float64), space.high.astype(np.float64)
+    shape = (horizon, *space.shape)
+    if previous_mean is None:
+        mean = np.broadcast_to((low + high) / 2, shape).copy()
+    else:
+        mean = np.concatenate([previous_mean[1:], previous_mean[-1:]])
+    return low, high, mean, np.full(shape, init_std)
+
+
+def _refit(mean: np.ndarray, std: np.ndarray, elites: np.ndarray, alpha: float
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std moved to the elites' with smoothing ``alpha`` (the weight kept on the old)."""
+    return (alpha * mean + (1 - alpha) * elites.mean(0), alpha * std + (1 - alpha) * elites.std(0))
 
 
 @dataclass
@@ -186,14 +216,17 @@ class CEM:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if not 0 < self.num_elites < self.num_candidates:
-            raise ValueError(f"num_elites must be in 1..num_candidates-1 ({self.num_candidates - 1}), "
-                             f"got {self.num_elites}: with every candidate an elite the returns are ignored")
+        _check_elites(self.num_elites, self.num_candidates)
         self.rng = np.random.default_rng(self.seed)
         self.mean: np.ndarray | None = None
 
     def reset(self) -> None:
         self.mean = None
+
+    @property
+    def sequences_per_step(self) -> int:
+        """Action sequences one decision scores (all rounds)."""
+        return self.num_candidates * (1 + self.iterations)
 
     def _sample(self, mean: np.ndarray, std: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
         x = mean + std * self.rng.standard_normal((self.num_candidates, *mean.shape))
@@ -206,18 +239,11 @@ class CEM:
 
     def __call__(self, evaluator: Evaluator) -> np.ndarray:
         space = evaluator.action_space
-        low, high = space.low.astype(np.float64), space.high.astype(np.float64)
-        shape = (self.horizon, *space.shape)
-        if self.mean is None:
-            mean = np.broadcast_to((low + high) / 2, shape).copy()
-        else:
-            mean = np.concatenate([self.mean[1:], self.mean[-1:]])
-        std = np.full(shape, self.init_std)
+        low, high, mean, std = _start(self.mean, space, self.horizon, self.init_std)
         for _ in range(1 + self.iterations):
             seqs = self._sample(mean, std, low, high)
             elites = seqs[np.argsort(evaluator.returns(seqs.astype(space.dtype)))[-self.num_elites:]]
-            mean = self.alpha * mean + (1 - self.alpha) * elites.mean(0)
-            std = self.alpha * std + (1 - self.alpha) * elites.std(0)
+            mean, std = _refit(mean, std, elites, self.alpha)
         self.mean = mean
         return elites[:, 0].mean(0).astype(space.dtype)
 
@@ -254,7 +280,8 @@ class ICEM:
     round's elites joins the next round, and at the next step joins its first round shifted by
     one step; the last round also scores the mean itself. Mean and std are refit to the
     ``num_elites`` best with smoothing ``alpha``; the first action of the last round's best
-    sequence is taken (as its authors' controller does). With the defaults about 100 sequences per step (the paper's CEM: 1,200).
+    sequence is taken (as its authors' controller does). With the defaults 107 sequences per step
+    (the paper's CEM: 1,200).
     """
 
     num_candidates: int = 40
@@ -269,9 +296,7 @@ class ICEM:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if not 0 < self.num_elites < self.num_candidates:
-            raise ValueError(f"num_elites must be in 1..num_candidates-1 ({self.num_candidates - 1}), "
-                             f"got {self.num_elites}")
+        _check_elites(self.num_elites, self.num_candidates)
         if not self.decay >= 1.0:
             raise ValueError(f"decay must be >= 1 (the population never grows), got {self.decay!r}")
         if not 0.0 <= self.keep_elites <= 1.0:
@@ -290,25 +315,29 @@ class ICEM:
         return max(2 * self.num_elites, int(self.num_candidates / self.decay ** i))
 
     @property
+    def kept(self) -> int:
+        """Elites carried into the next round (and, shifted, into the next step)."""
+        return int(np.ceil(self.keep_elites * self.num_elites))
+
+    @property
     def max_sequences(self) -> int:
         """The most sequences one round asks an evaluator to score."""
-        return self.num_candidates + int(np.ceil(self.keep_elites * self.num_elites)) + 1
+        return self.num_candidates + self.kept + 1
+
+    @property
+    def sequences_per_step(self) -> int:
+        """Action sequences one decision scores (all rounds, kept elites and the mean included)."""
+        return sum(self.population(i) for i in range(self.iterations)) + self.kept * self.iterations + 1
 
     def __call__(self, evaluator: Evaluator) -> np.ndarray:
         space = evaluator.action_space
-        low, high = space.low.astype(np.float64), space.high.astype(np.float64)
-        shape = (self.horizon, *space.shape)
-        if self.mean is None:
-            mean = np.broadcast_to((low + high) / 2, shape).copy()
-        else:
-            mean = np.concatenate([self.mean[1:], self.mean[-1:]])
-        std = np.full(shape, self.init_std)
+        low, high, mean, std = _start(self.mean, space, self.horizon, self.init_std)
         kept = None
         if self._kept is not None:  # last step's elites, shifted, last action from the sampler
             tail = np.clip(mean[-1] + std[-1] * self.rng.standard_normal((len(self._kept), 1, *space.shape)),
                            low, high)
             kept = np.concatenate([self._kept[:, 1:], tail], 1)
-        n_keep = int(np.ceil(self.keep_elites * self.num_elites))
+        n_keep = self.kept
         for i in range(self.iterations):
             n = self.population(i)
             # noise along time (axis 1): sample (n, *action_shape, horizon), then move time forward
@@ -322,8 +351,7 @@ class ICEM:
             ret = evaluator.returns(seqs.astype(space.dtype))
             order = np.argsort(ret)[::-1]
             elites = seqs[order[:self.num_elites]]
-            mean = self.alpha * mean + (1 - self.alpha) * elites.mean(0)
-            std = self.alpha * std + (1 - self.alpha) * elites.std(0)
+            mean, std = _refit(mean, std, elites, self.alpha)
             kept = elites
         self.mean, self._kept = mean, kept[:n_keep] if n_keep else None
         return elites[0, 0].astype(space.dtype)   # the best sequence of the last round

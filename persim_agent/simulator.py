@@ -59,6 +59,8 @@ class PersonalizedSimulator:
         self.action_shape = space.shape
         self._bounds = (probe.observation_space.low, probe.observation_space.high)
         self.state_dim = model.state_dim
+        rule = persim_gym.family(self.env_id).known_constraint
+        self._rule = rule if preset.known_constraints else None
         self.to(device)
 
     # ------------------------------------------------------------------ device
@@ -127,8 +129,7 @@ class PersonalizedSimulator:
 
     def _constrain(self, nxt: torch.Tensor) -> torch.Tensor:
         """The family's known rule (e.g. MountainCar's wall), when this simulator uses it."""
-        rule = persim_gym.family(self.env_id).known_constraint
-        return rule(nxt) if rule is not None and self.preset.known_constraints else nxt
+        return nxt if self._rule is None else self._rule(nxt)
 
     def step_members_tensor(self, members: torch.Tensor, unit: torch.Tensor, state: torch.Tensor,
                             action: torch.Tensor) -> torch.Tensor:

@@ -69,15 +69,14 @@ class Counting(ToyContinuous):
 
 
 def test_icem_shrinks_its_population_and_reuses_elites():
-    from persim_agent.decisions import planned_sequences
-
     icem, toy = ICEM(), Counting()            # the iCEM authors' HalfCheetah settings
     icem(toy)
     assert toy.sizes == [40, 32 + 3, 25 + 3 + 1]   # decay 1.25, 3 kept elites, the mean last
     toy.sizes.clear()
     icem(toy)
     assert toy.sizes == [40 + 3, 32 + 3, 25 + 3 + 1]  # last step's elites, shifted, join round 1
-    assert planned_sequences(icem) == 107 and icem.max_sequences == 44
+    assert icem.sequences_per_step == 107 and icem.max_sequences == 44
+    assert CEM().sequences_per_step == 1200 and RandomShooting().sequences_per_step == 1000
     icem.reset()
     assert icem._kept is None and icem.mean is None
 
