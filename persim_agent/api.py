@@ -14,9 +14,14 @@ from persim_agent.training import train_ensemble
 from persim_gym.datasets import Transitions, load_transitions
 
 
+TRAINING_CHECKPOINT = "training-checkpoint.pt"
+
+
 def fit(data: Transitions, kind: str = "persim", seed: int = 0, device: str = "cpu",
-        progress: bool = True, dataset_id: str | None = None, **overrides) -> PersonalizedSimulator:
-    """Train a simulator on loaded transitions; ``overrides`` change preset fields."""
+        progress: bool = True, dataset_id: str | None = None, checkpoint: str | Path | None = None,
+        resume: bool = False, **overrides) -> PersonalizedSimulator:
+    """Train a simulator on loaded transitions; ``overrides`` change preset fields;
+    ``checkpoint``/``resume`` as in :func:`~persim_agent.training.train_ensemble`."""
     if kind not in ("persim", "pooled"):
         raise ValueError(f"model must be 'persim' or 'pooled', got {kind!r}")
     space = gym.make(data.env_id).action_space
@@ -24,7 +29,8 @@ def fit(data: Transitions, kind: str = "persim", seed: int = 0, device: str = "c
     check_device(device)
     p = preset(data.env_id, **overrides)
     model, norm, hist = train_ensemble(data, p, pooled=kind == "pooled", seed=seed,
-                                       num_actions=num_actions, device=device, progress=progress)
+                                       num_actions=num_actions, device=device, progress=progress,
+                                       checkpoint=checkpoint, resume=resume)
     return PersonalizedSimulator(data.env_id, model, norm, data.units, p, kind, dataset_id, hist,
                                  device)
 
@@ -41,14 +47,20 @@ def choose_rank(data: Transitions, kind: str = "persim", seed: int = 0, device: 
 
 def train(dataset_id: str, out: str | Path, model: str = "persim", seed: int = 0,
           device: str = "cpu", select_rank: bool = False, progress: bool = True,
-          **overrides) -> PersonalizedSimulator:
-    """``persim train``: load the dataset, (optionally choose the rank,) train, save to ``out``."""
+          resume: bool = False, **overrides) -> PersonalizedSimulator:
+    """``persim train``: load the dataset, (optionally choose the rank,) train, save to ``out``.
+    The training state is kept in ``out/training-checkpoint.pt`` after every epoch until the
+    simulator is saved; ``resume=True`` continues an interrupted run from it."""
+    if resume and select_rank:
+        raise ValueError("--resume continues one interrupted training; give it without --select-rank")
+    checkpoint = Path(out) / TRAINING_CHECKPOINT
     data = load_transitions(dataset_id)
     if select_rank:
         rank, scores = choose_rank(data, model, seed, device, **overrides)
         print("validation MSE by rank: " + ", ".join(f"r={r}: {v:.4g}" for r, v in scores.items())
               + f" -> rank {rank}")
         overrides["rank"] = rank
-    sim = fit(data, model, seed, device, progress, dataset_id, **overrides)
+    sim = fit(data, model, seed, device, progress, dataset_id, checkpoint, resume, **overrides)
     sim.save(out)
+    checkpoint.unlink(missing_ok=True)
     return sim

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
+import signal
 import sys
+import threading
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -122,16 +125,22 @@ def _cmd_data_card(args: argparse.Namespace) -> int:
 def _cmd_train(args: argparse.Namespace) -> int:
     from persim_agent.api import train
 
+    from persim_agent.api import TRAINING_CHECKPOINT
+
     out = Path(args.out)
-    if (out / "simulator.pt").exists() and not args.force:
-        raise FileExistsError(f"--out {out} already holds a simulator; pass --force to replace it")
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"--out {out} is a file; give a directory")
+    if (out / "simulator.pt").exists() and not args.force:
+        raise FileExistsError(f"--out {out} already holds a simulator; pass --force to replace it")
+    if (out / TRAINING_CHECKPOINT).exists() and not (args.resume or args.force):
+        raise FileExistsError(f"--out {out} holds an interrupted training ({TRAINING_CHECKPOINT}); "
+                              f"pass --resume to continue it or --force to start over")
+    _check_writable("--out", out)
 
     sim = train(args.dataset, args.out, model=args.model, rank=args.rank, epochs=args.epochs,
                 steps=args.steps, ensemble=args.ensemble, batch_size=args.batch_size, lr=args.lr,
                 val_fraction=args.val_fraction, seed=args.seed, device=args.device,
-                patience=args.patience, select_rank=args.select_rank)
+                patience=args.patience, select_rank=args.select_rank, resume=args.resume)
     h = sim.history
     kept = (f"best epoch {h.best_epoch + 1} kept, validation MSE (normalised) {h.best_val:.4g}"
             if h.val_loss else "no hold-out, last weights kept")
@@ -163,7 +172,7 @@ def _eval_units(sim, args: argparse.Namespace) -> list[int] | None:
     if args.params:
         from persim_agent.latent import CovariateMap, add_agent
 
-        cmap = CovariateMap.load(args.model)
+        cmap = CovariateMap.load(args.model, sim)
         return [add_agent(sim, p, cmap(p)) for p in map(_parse_params, args.params)]
     return args.units
 
@@ -361,6 +370,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=NON_NEGATIVE, default=0)
     t.add_argument("--device", default="cpu", help="cpu or cuda")
     t.add_argument("--force", action="store_true", help="replace a simulator already in --out")
+    t.add_argument("--resume", action="store_true", help="continue a training that was interrupted "
+                   "(Ctrl-C, SIGTERM or a crash) from --out's training-checkpoint.pt, with the same "
+                   "arguments; the result equals an uninterrupted run's")
     t.add_argument("--select-rank", action="store_true",
                    help="choose r by validation error over {3, 5, 10, 15, 20, 30}")
     t.set_defaults(func=_cmd_train)
@@ -456,11 +468,30 @@ def main(argv: Sequence[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     if getattr(args, "eval_command", None) == "predict" and args.plot is None:
         args.plot = f"{args.model}/prediction.png"
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _terminated) if main_thread else None
     try:
         return int(args.func(args) or 0)
     except (ValueError, TypeError, FileNotFoundError, FileExistsError, FloatingPointError) as e:
         print(f"persim: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as e:
+        print(f"persim: {e or 'interrupted'}", file=sys.stderr)
+        return 130
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _terminated(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt  # SIGTERM ends a command as Ctrl-C does: checkpoints saved, no traceback
+
+
+def _check_writable(flag: str, path: Path) -> None:
+    """Refuse an output path that cannot be written before any work is done."""
+    parent = next((p for p in (path, *path.parents) if p.exists()), Path("."))
+    if not parent.is_dir() or not os.access(parent, os.W_OK):
+        raise ValueError(f"{flag} {path}: {parent} is not a writable directory")
 
 
 if __name__ == "__main__":

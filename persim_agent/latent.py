@@ -69,17 +69,30 @@ class CovariateMap:
         return file
 
     @classmethod
-    def load(cls, path: str | Path) -> "CovariateMap":
+    def load(cls, path: str | Path, sim: PersonalizedSimulator | None = None) -> "CovariateMap":
+        """Read :meth:`save`'s file; a damaged one, or one fitted for another simulator than
+        ``sim`` (env, members, rank), is a one-line ``ValueError``."""
         path = Path(path)
         file = path / LATENT_NAME if path.is_dir() else path
         if not file.exists():
-            raise FileNotFoundError(f"no covariate map at {file}; fit one with "
-                                    f"persim_agent.latent.fit_covariate_map(...).save(model_dir)")
-        d = torch.load(file, map_location="cpu", weights_only=True)
-        net = _mlp(len(d["covariates"]), d["members"] * d["rank"])
-        net.load_state_dict(d["state_dict"])
-        return cls(d["env_id"], tuple(d["covariates"]), net.eval(), d["members"], d["rank"],
-                   d["fraction"], d["train_units"])
+            raise FileNotFoundError(f"no covariate map at {file}; fit one with `persim latent fit "
+                                    f"--model {path}`")
+        try:
+            d = torch.load(file, map_location="cpu", weights_only=True)
+            net = _mlp(len(d["covariates"]), d["members"] * d["rank"])
+            net.load_state_dict(d["state_dict"])
+            cmap = cls(d["env_id"], tuple(d["covariates"]), net.eval(), d["members"], d["rank"],
+                       d["fraction"], d["train_units"])
+        except Exception as e:  # torch, pickle and load_state_dict raise several types
+            raise ValueError(f"{file} is damaged or not a persim covariate map ({type(e).__name__}); "
+                             f"refit it with `persim latent fit`") from None
+        if sim is not None:
+            want = (sim.env_id, sim.members, sim.preset.rank)
+            if (cmap.env_id, cmap.members, cmap.rank) != want:
+                raise ValueError(f"{file} was fitted for another simulator ({cmap.env_id}, "
+                                 f"{cmap.members} members, rank {cmap.rank}; this one: {want[0]}, "
+                                 f"{want[1]} members, rank {want[2]}); refit it with `persim latent fit`")
+        return cmap
 
 
 def _mlp(n_in: int, n_out: int) -> nn.Module:

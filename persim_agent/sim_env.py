@@ -60,7 +60,7 @@ class _SimCore:
 
             if isinstance(model, PersonalizedSimulator):
                 raise ValueError("params needs a model directory holding latent.pt, not a simulator object")
-            unit = add_agent(self.sim, params, CovariateMap.load(model)(params))
+            unit = add_agent(self.sim, params, CovariateMap.load(model, self.sim)(params))
         self.sim.check_units([unit])
         if member not in ("random", "mean"):
             raise ValueError(f"member must be 'random' or 'mean', got {member!r}")

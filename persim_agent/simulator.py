@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import io
+import json
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +22,9 @@ from persim_gym.files import atomic_target, write_json_atomic
 
 FORMAT_VERSION = 1
 CHECKPOINT_NAME = "simulator.pt"
+SUMMARY_NAME = "simulator.json"
+_KEYS = ("env_id", "kind", "dataset_id", "state_dim", "action_shape", "num_actions", "units",
+         "preset", "normaliser", "history", "state_dict")
 
 
 class CheckpointError(ValueError):
@@ -195,26 +199,29 @@ class PersonalizedSimulator:
         path = Path(path)
         file = path / CHECKPOINT_NAME if path.suffix != ".pt" else path
         file.parent.mkdir(parents=True, exist_ok=True)
-        payload = {
+        payload = {**self._header(), "history": dataclasses.asdict(self.history),
+                   "state_dict": {k: v.cpu() for k, v in self.model.state_dict().items()}}
+        # simulator.pt is the record; simulator.json its readable summary with the weights'
+        # SHA-256, rewritten by load() whenever a kill between the two writes left it stale
+        buf = io.BytesIO()
+        torch.save(payload, buf)
+        with atomic_target(file) as tmp:
+            tmp.write_bytes(buf.getvalue())
+        self._write_summary(file, hashlib.sha256(buf.getvalue()).hexdigest())
+        return file
+
+    def _header(self) -> dict[str, Any]:
+        return {
             "format_version": FORMAT_VERSION, "package_version": persim_gym.__version__,
             "env_id": self.env_id, "kind": self.kind, "dataset_id": self.dataset_id,
             "state_dim": self.state_dim, "action_shape": list(self.action_shape),
             "num_actions": self.num_actions, "units": self.units,
             "preset": dataclasses.asdict(self.preset),
-            "normaliser": {k: v.tolist() for k, v in dataclasses.asdict(self.normaliser).items()},
-            "history": dataclasses.asdict(self.history),
-            "state_dict": {k: v.cpu() for k, v in self.model.state_dict().items()},
-        }
-        # the readable summary records the weights' SHA-256, so a stale pair can be told apart
-        buf = io.BytesIO()
-        torch.save(payload, buf)
-        with atomic_target(file) as tmp:
-            tmp.write_bytes(buf.getvalue())
-        summary = {k: v for k, v in payload.items() if k not in ("state_dict", "history")}
-        summary["training"] = self.training_summary()
-        summary["weights_sha256"] = hashlib.sha256(buf.getvalue()).hexdigest()
-        write_json_atomic(file.parent / "simulator.json", summary)
-        return file
+            "normaliser": {k: v.tolist() for k, v in dataclasses.asdict(self.normaliser).items()}}
+
+    def _write_summary(self, file: Path, sha256: str) -> None:
+        write_json_atomic(file.parent / SUMMARY_NAME, {
+            **self._header(), "training": self.training_summary(), "weights_sha256": sha256})
 
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu", env_id: str | None = None
@@ -225,8 +232,9 @@ class PersonalizedSimulator:
         file = path / CHECKPOINT_NAME if path.is_dir() else path
         if not file.exists():
             raise CheckpointError(f"no simulator checkpoint at {file} (train one with `persim train`)")
+        data = file.read_bytes()
         try:
-            payload = torch.load(io.BytesIO(file.read_bytes()), map_location="cpu", weights_only=True)
+            payload = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
         except Exception as e:  # torch raises several types for damaged files
             raise CheckpointError(f"{file} is truncated or corrupt ({type(e).__name__}); "
                                   f"retrain or restore it") from None
@@ -234,6 +242,15 @@ class PersonalizedSimulator:
             got = payload.get("format_version") if isinstance(payload, dict) else None
             raise CheckpointError(f"{file} has format version {got!r}; this persim reads version "
                                   f"{FORMAT_VERSION}")
+        missing = [k for k in _KEYS if k not in payload]
+        if missing:
+            raise CheckpointError(f"{file} lacks {', '.join(missing)}; it was not written by "
+                                  f"PersonalizedSimulator.save")
+        try:
+            persim_gym.family(payload["env_id"])
+        except ValueError:
+            raise CheckpointError(f"{file} is a simulator of {payload['env_id']!r}, an environment "
+                                  f"this persim does not know") from None
         if env_id is not None and persim_gym.family(env_id).env_id != payload["env_id"]:
             raise CheckpointError(f"{file} is a simulator of {payload['env_id']}, not of {env_id}")
         probe = gym.make(payload["env_id"])
@@ -241,6 +258,7 @@ class PersonalizedSimulator:
                 or list(probe.action_space.shape) != payload["action_shape"]):
             raise CheckpointError(f"{file}: shapes (state {payload['state_dim']}, action "
                                   f"{payload['action_shape']}) do not match {payload['env_id']}")
+        _check_finite(file, payload)
         p = {k: v for k, v in payload["preset"].items() if k in ModelPreset.__dataclass_fields__}
         p.setdefault("steps", 1)  # checkpoints older than the gradient-step floor
         p.setdefault("known_constraints", False)  # ... and than the known-constraint rule
@@ -259,7 +277,30 @@ class PersonalizedSimulator:
                                   f"({str(e).splitlines()[0]})") from None
         model.eval()
         norm = Normaliser(**{k: np.asarray(v) for k, v in payload["normaliser"].items()})
-        return cls(payload["env_id"], model, norm, payload["units"], preset, payload["kind"],
-                   payload["dataset_id"], TrainingHistory(**{
-                       k: v for k, v in payload["history"].items()
-                       if k in TrainingHistory.__dataclass_fields__}), device)
+        sim = cls(payload["env_id"], model, norm, payload["units"], preset, payload["kind"],
+                  payload["dataset_id"], TrainingHistory(**{
+                      k: v for k, v in payload["history"].items()
+                      if k in TrainingHistory.__dataclass_fields__}), device)
+        sha = hashlib.sha256(data).hexdigest()
+        try:
+            stale = json.loads((file.parent / SUMMARY_NAME).read_text()).get("weights_sha256") != sha
+        except (OSError, ValueError):
+            stale = True
+        if stale:  # missing, damaged or of the weights before the last save
+            sim._write_summary(file, sha)
+        return sim
+
+
+def _check_finite(file: Path, payload: dict[str, Any]) -> None:
+    """Refuse weights or a normaliser that would poison every prediction."""
+    for key, value in payload["state_dict"].items():
+        if not torch.is_tensor(value) or not torch.isfinite(value).all():
+            raise CheckpointError(f"{file}: weight {key} holds non-finite values (NaN or inf); "
+                                  f"retrain the simulator")
+    norm = payload["normaliser"]
+    for key in ("state_mean", "state_std", "delta_std"):
+        v = np.asarray(norm.get(key, []), dtype=float)
+        if v.shape != (payload["state_dim"],) or not np.isfinite(v).all() or (
+                key != "state_mean" and (v <= 0).any()):
+            raise CheckpointError(f"{file}: normaliser {key} must be {payload['state_dim']} finite "
+                                  f"values{' > 0' if key != 'state_mean' else ''}, got {v.tolist()}")

@@ -3,8 +3,12 @@ each member with its own initialisation and its own shuffling of the training tr
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import math
+import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -14,10 +18,21 @@ from persim_agent.model import TensorDynamicsModel
 from persim_agent.presets import ModelPreset
 from persim_gym import family
 from persim_gym.datasets import Transitions
+from persim_gym.files import atomic_target
 
 
 class TrainingDiverged(FloatingPointError):
     """A loss became NaN or infinite."""
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Ctrl-C or SIGTERM during training; the last finished epoch is saved in ``checkpoint``."""
+
+    def __init__(self, epoch: int, checkpoint: Path | None):
+        self.epoch, self.checkpoint = epoch, checkpoint
+        super().__init__(f"training interrupted in epoch {epoch + 1}" + (
+            f"; epochs 1-{epoch} are saved in {checkpoint}: run the same command with --resume"
+            if checkpoint and epoch else ""))
 
 
 @dataclass
@@ -82,14 +97,18 @@ def build_model(data: Transitions, preset: ModelPreset, pooled: bool, seed: int,
 
 
 def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = False, seed: int = 0,
-                   num_actions: int | None = None, device: str = "cpu", progress: bool = True
+                   num_actions: int | None = None, device: str = "cpu", progress: bool = True,
+                   checkpoint: str | Path | None = None, resume: bool = False
                    ) -> tuple[TensorDynamicsModel, Normaliser, TrainingHistory]:
     """Fit ``preset.ensemble`` members on ``data``: MSE on normalised deltas, Adam, the schedule
     of :class:`ModelPreset` (300 epochs or a gradient-step floor, lr halved at the midpoint, the
     hold-out's best epoch kept, optional early stopping); transitions shaped by the family's known
-    rule are left out."""
-    import time
+    rule are left out.
 
+    With ``checkpoint`` the whole training state (weights, optimiser, schedule, shuffling
+    generator, best weights so far) is written there atomically after every epoch; Ctrl-C or
+    SIGTERM then raises :class:`TrainingInterrupted`, and ``resume=True`` continues from the file
+    to the same weights an uninterrupted run gives (same data, settings and threads)."""
     t0 = time.perf_counter()
     for name in ("obs", "next_obs", "action"):
         arr = np.asarray(getattr(data, name), dtype=np.float64)
@@ -134,52 +153,106 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
     hist = TrainingHistory(planned_epochs=epochs, batches_per_epoch=n_batches, excluded=excluded)
     best, best_state, since_best = math.inf, None, 0
 
-    bar = tqdm(range(epochs), desc=f"train {'pooled' if pooled else 'persim'}",
-               unit="epoch", disable=not progress)
-    for epoch in bar:
-        model.train()
-        # each member its own permutation of the training transitions
-        order = torch.stack([torch.randperm(len(tr), generator=gen) for _ in range(m)]).to(dev)
-        total = 0.0
-        for b in range(n_batches):
-            idx = tr[order[:, b * bs:(b + 1) * bs]]  # (M, B)
-            with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=preset.bf16):
-                pred = model(u_all[idx], x_all[idx], a_all[idx])
-            loss = (pred.float() - y_all[idx]).pow(2).mean()
-            if not torch.isfinite(loss):
-                raise TrainingDiverged(
-                    f"training loss became {loss.item()} at epoch {epoch}, batch {b}; lower the "
-                    f"learning rate (lr={preset.lr:g}) or check the dataset for non-finite values")
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            sched.step()
-            total += loss.item()
-        hist.train_loss.append(total / n_batches)
-        hist.steps = (epoch + 1) * n_batches
-        if not len(va):
-            hist.best_epoch = epoch
-            bar.set_postfix(train=f"{hist.train_loss[-1]:.4g}")
-            continue
-        val = validation_loss(model, u_all[va], x_all[va], a_all[va], y_all[va])
-        if not np.isfinite(val).all():
-            raise TrainingDiverged(f"validation loss became non-finite at epoch {epoch}: {val}")
-        hist.val_loss.append(float(val.mean()))
-        hist.val_loss_members.append([float(v) for v in val])
-        bar.set_postfix(train=f"{hist.train_loss[-1]:.4g}", val=f"{hist.val_loss[-1]:.4g}")
-        if hist.val_loss[-1] < best:
-            best, hist.best_epoch, since_best = hist.val_loss[-1], epoch, 0
-            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-        else:
-            since_best += 1
+    checkpoint = Path(checkpoint) if checkpoint is not None else None
+    fingerprint = _fingerprint(data, preset, pooled, seed) if checkpoint is not None else ""
+    start = 0
+    if resume:
+        start, best, best_state, since_best, seconds = _restore(
+            checkpoint, fingerprint, model, opt, sched, gen, hist)
+        t0 -= seconds
+    bar = tqdm(range(start, epochs), desc=f"train {'pooled' if pooled else 'persim'}",
+               unit="epoch", disable=not progress, initial=start, total=epochs)
+    epoch = start
+    try:
+        for epoch in bar:
+            model.train()
+            # each member its own permutation of the training transitions
+            order = torch.stack([torch.randperm(len(tr), generator=gen) for _ in range(m)]).to(dev)
+            total = 0.0
+            for b in range(n_batches):
+                idx = tr[order[:, b * bs:(b + 1) * bs]]  # (M, B)
+                with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=preset.bf16):
+                    pred = model(u_all[idx], x_all[idx], a_all[idx])
+                loss = (pred.float() - y_all[idx]).pow(2).mean()
+                if not torch.isfinite(loss):
+                    raise TrainingDiverged(
+                        f"training loss became {loss.item()} at epoch {epoch}, batch {b}; lower the "
+                        f"learning rate (lr={preset.lr:g}) or check the dataset for non-finite values")
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                sched.step()
+                total += loss.item()
+            hist.train_loss.append(total / n_batches)
+            hist.steps = (epoch + 1) * n_batches
+            if not len(va):
+                hist.best_epoch = epoch
+                bar.set_postfix(train=f"{hist.train_loss[-1]:.4g}")
+            else:
+                val = validation_loss(model, u_all[va], x_all[va], a_all[va], y_all[va])
+                if not np.isfinite(val).all():
+                    raise TrainingDiverged(f"validation loss became non-finite at epoch {epoch}: {val}")
+                hist.val_loss.append(float(val.mean()))
+                hist.val_loss_members.append([float(v) for v in val])
+                bar.set_postfix(train=f"{hist.train_loss[-1]:.4g}", val=f"{hist.val_loss[-1]:.4g}")
+                if hist.val_loss[-1] < best:
+                    best, hist.best_epoch, since_best = hist.val_loss[-1], epoch, 0
+                    best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+                else:
+                    since_best += 1
+            if checkpoint is not None:
+                _save_state(checkpoint, fingerprint, epoch + 1, model, opt, sched, gen, hist, best,
+                            best_state, since_best, time.perf_counter() - t0)
             if patience is not None and since_best >= patience:
                 hist.stopped_early = True
                 break
+    except KeyboardInterrupt:
+        raise TrainingInterrupted(epoch, checkpoint) from None
     if best_state is not None:
         model.load_state_dict(best_state)
     model.eval()
     hist.seconds = time.perf_counter() - t0
     return model, norm, hist
+
+
+def _fingerprint(data: Transitions, preset: ModelPreset, pooled: bool, seed: int) -> str:
+    """What a checkpoint must have been trained on to be resumed: data, settings, seed."""
+    h = hashlib.sha256(repr((dataclasses.asdict(preset), pooled, seed, data.env_id)).encode())
+    for arr in (data.obs, data.action, data.next_obs, data.unit):
+        h.update(np.ascontiguousarray(arr).tobytes())
+    return h.hexdigest()
+
+
+def _save_state(file: Path, fingerprint: str, epochs_done: int, model, opt, sched, gen, hist,
+                best, best_state, since_best, seconds) -> None:
+    with atomic_target(file) as tmp:
+        torch.save({"fingerprint": fingerprint, "epochs_done": epochs_done,
+                    "model": model.state_dict(), "optimizer": opt.state_dict(),
+                    "scheduler": sched.state_dict(), "generator": gen.get_state(),
+                    "history": dataclasses.asdict(hist), "best": best, "best_state": best_state,
+                    "since_best": since_best, "seconds": seconds}, tmp)
+
+
+def _restore(file: Path | None, fingerprint: str, model, opt, sched, gen, hist):
+    if file is None or not file.exists():
+        raise FileNotFoundError(f"--resume: no training checkpoint at {file}; train without --resume")
+    try:
+        st = torch.load(file, map_location="cpu", weights_only=True)
+        if st["fingerprint"] != fingerprint:
+            raise ValueError(f"--resume: {file} was written for other data or settings; train "
+                             f"without --resume (or with the settings of the interrupted run)")
+        model.load_state_dict(st["model"])
+        opt.load_state_dict(st["optimizer"])
+        sched.load_state_dict(st["scheduler"])
+        gen.set_state(st["generator"])
+    except ValueError:
+        raise
+    except Exception as e:  # torch raises several types for damaged files
+        raise ValueError(f"--resume: {file} is damaged ({type(e).__name__}); train without "
+                         f"--resume") from None
+    for k, v in st["history"].items():
+        setattr(hist, k, v)
+    return st["epochs_done"], st["best"], st["best_state"], st["since_best"], st["seconds"]
 
 
 @torch.no_grad()

@@ -10,6 +10,7 @@ infos); the dataset metadata holds the unit table, the policy, the seed and the 
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 import os
@@ -31,7 +32,12 @@ from tqdm.auto import tqdm
 
 import persim_gym
 from persim_gym.family import Family, family
+from persim_gym.files import exclusive_lock
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES, BehaviourPolicy
+
+REFERENCE_EPISODES = 5
+_BUILD_PREFIX = ".persim-build-"  # + the dataset id with '/' as '~' + '.' + a random suffix
+_REPLACED = "replaced"  # inside a build directory: the dataset a --force rebuild replaces
 
 
 def default_dataset_id(env_id: str, policy: str) -> str:
@@ -125,6 +131,94 @@ def _collect_into(buffers: list, env: gym.Env, env_id: str, policy: str,
         ))
 
 
+@functools.lru_cache(maxsize=1)
+def code_permalink() -> str:
+    """Where the code that built a dataset lives: the git remote and commit of this checkout
+    (``+dirty`` with uncommitted changes), else the installed package version."""
+    import subprocess
+
+    here = Path(__file__).resolve().parent
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(here), *args], capture_output=True, text=True,
+                              timeout=10).stdout.strip()
+    try:
+        commit = git("rev-parse", "HEAD")
+        remote = git("remote", "get-url", "origin")
+        dirty = "+dirty" if git("status", "--porcelain", "--untracked-files=no") else ""
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    if not commit:
+        return f"persim=={persim_gym.__version__} persim_gym/datasets.py"
+    return f"{remote or 'git'}@{commit}{dirty}#persim_gym/datasets.py"
+
+
+def _safe(dataset_id: str) -> str:
+    return dataset_id.replace("/", "~")
+
+
+def _lock_path(dataset_id: str) -> Path:
+    return get_dataset_path() / f".persim-lock-{_safe(dataset_id)}"
+
+
+def recover_interrupted_builds() -> list[str]:
+    """Clean up after builds that were killed: remove their build directories and, where a killed
+    ``--force`` rebuild had already moved the old dataset aside, put the old dataset back. Builds
+    still running (their dataset's lock is held) are left alone. Returns the ids restored."""
+    restored = []
+    root = get_dataset_path()
+    for tmp in sorted(root.glob(f"{_BUILD_PREFIX}*")):
+        dataset_id = tmp.name[len(_BUILD_PREFIX):].rsplit(".", 1)[0].replace("~", "/")
+        try:
+            with exclusive_lock(_lock_path(dataset_id), dataset_id):
+                old, final = tmp / _REPLACED, get_dataset_path(dataset_id)
+                if old.is_dir() and not final.exists():
+                    os.replace(old, final)
+                    restored.append(dataset_id)
+                    warnings.warn(f"restored dataset {dataset_id!r}, which an interrupted --force "
+                                  f"rebuild had moved aside", stacklevel=2)
+                shutil.rmtree(tmp, ignore_errors=True)
+        except FileExistsError:  # its build is still running
+            continue
+    return restored
+
+
+@functools.lru_cache(maxsize=None)
+def reference_returns(env_id: str, episodes: int = REFERENCE_EPISODES, seed: int = 0
+                      ) -> tuple[dict[str, float], ...]:
+    """Mean return of uniform random actions and of the family's test policy on each test agent
+    (``episodes`` seeded episodes each): the reference scores of every dataset of the family.
+    Empty when the test policy was never trained."""
+    from persim_gym import policies
+
+    fam = family(env_id)
+    try:
+        test = policies.load_policy(fam.env_id, "test")
+    except FileNotFoundError:
+        return ()
+    return tuple({"unit": unit, **{k: float(v) for k, v in agent.items()},
+                  "random": float(policies.evaluate(None, fam.env_id, agent, episodes, seed).mean()),
+                  "test_policy": float(policies.evaluate(test, fam.env_id, agent, episodes, seed).mean())}
+                 for unit, agent in enumerate(fam.test_agents))
+
+
+def eval_unit(env_id: str) -> int:
+    """The test agent that is the datasets' eval env: the one with the family's default
+    (standard Gymnasium) physics."""
+    fam = family(env_id)
+    return fam.nearest(fam.defaults, fam.test_agents)
+
+
+def reference_scores(env_id: str) -> dict[str, float]:
+    """Minari's ``ref_min_score`` / ``ref_max_score`` (for ``minari.get_normalized_score``):
+    random and test-policy returns on the eval env (:func:`eval_unit`)."""
+    ref = reference_returns(family(env_id).env_id)
+    if not ref:
+        return {}
+    row = ref[eval_unit(env_id)]
+    return {"ref_min_score": row["random"], "ref_max_score": row["test_policy"]}
+
+
 def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] = 500, seed: int = 0,
           dataset_id: str | None = None, force: bool = False, progress: bool = True
           ) -> minari.MinariDataset:
@@ -153,40 +247,48 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
     except ValueError:
         raise ValueError(f"dataset_id must look like namespace/name-vN (e.g. persim/cartpole/"
                          f"random-v0), got {dataset_id!r}") from None
-    final = get_dataset_path(dataset_id)
-    if final.exists() and not force:
-        raise FileExistsError(f"dataset {dataset_id!r} already exists at {final}; pass --force "
-                              f"(force=True) to replace it")
-    if policy != "random":  # fail before collecting if a policy file is missing
-        for src in {fam.nearest(a, fam.policy_training_agents) for a in units}:
-            BehaviourPolicy(fam.env_id, policy, fam.policy_training_agents[src])
-
     root = get_dataset_path()
-    t0 = time.perf_counter()
-    buffers = _collect(fam.env_id, policy, units, seed, progress)
-    with tempfile.TemporaryDirectory(prefix=".persim-build-", dir=root) as tmp:
-        with _datasets_root(Path(tmp)), warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message=".*(author_email|eval_env).*", category=UserWarning)
-            ds = minari.create_dataset_from_buffers(
-                dataset_id=dataset_id, buffer=buffers, env=gym.make(fam.env_id),
-                algorithm_name=f"persim behaviour policy {policy!r}",
-                author={"persim"}, code_permalink="persim_gym.datasets.build",
-                description=f"{fam.env_id}: one trajectory for each of {len(units)} agents with "
-                            f"their own physics, behaviour policy {policy!r}, seed {seed}.",
-                requirements=[f"persim=={persim_gym.__version__}"],
-            )
-            ds.storage.update_metadata({"persim": {
-                "env_id": fam.env_id, "policy": policy, "seed": seed,
-                "units": [{k: float(v) for k, v in a.items()} for a in units],
-                "package_version": persim_gym.__version__,
-                "build_seconds": round(time.perf_counter() - t0, 2),
-            }})
-            built = get_dataset_path(dataset_id)
-        final.parent.mkdir(parents=True, exist_ok=True)
-        if final.exists():
-            trash = Path(tmp) / "replaced"
-            os.replace(final, trash)
-        os.replace(built, final)
+    final = get_dataset_path(dataset_id)
+    recover_interrupted_builds()
+    with exclusive_lock(_lock_path(dataset_id), f"dataset {dataset_id!r}"):
+        if final.exists() and not force:
+            raise FileExistsError(f"dataset {dataset_id!r} already exists at {final}; pass --force "
+                                  f"(force=True) to replace it")
+        if policy != "random":  # fail before collecting if a policy file is missing
+            for src in {fam.nearest(a, fam.policy_training_agents) for a in units}:
+                BehaviourPolicy(fam.env_id, policy, fam.policy_training_agents[src])
+        # the build directory exists for the whole build: a killed build leaves it for
+        # recover_interrupted_builds, which knows its dataset from its name
+        tmp = Path(tempfile.mkdtemp(prefix=f"{_BUILD_PREFIX}{_safe(dataset_id)}.", dir=root))
+        try:
+            t0 = time.perf_counter()
+            buffers = _collect(fam.env_id, policy, units, seed, progress)
+            with _datasets_root(tmp), warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message=".*author_email.*", category=UserWarning)
+                ds = minari.create_dataset_from_buffers(
+                    dataset_id=dataset_id, buffer=buffers, env=gym.make(fam.env_id),
+                    eval_env=gym.make(fam.env_id, **fam.test_agents[eval_unit(fam.env_id)]),
+                    algorithm_name=f"persim behaviour policy {policy!r}",
+                    author={"persim developers"}, code_permalink=code_permalink(),
+                    description=f"{fam.env_id}: one trajectory for each of {len(units)} agents with "
+                                f"their own physics, behaviour policy {policy!r}, seed {seed}.",
+                    requirements=[f"persim=={persim_gym.__version__}"],
+                    **reference_scores(fam.env_id),
+                )
+                ds.storage.update_metadata({"persim": {
+                    "env_id": fam.env_id, "policy": policy, "seed": seed,
+                    "units": [{k: float(v) for k, v in a.items()} for a in units],
+                    "package_version": persim_gym.__version__,
+                    "reference_returns": list(reference_returns(fam.env_id)),
+                    "build_seconds": round(time.perf_counter() - t0, 2),
+                }})
+                built = get_dataset_path(dataset_id)
+            final.parent.mkdir(parents=True, exist_ok=True)
+            if final.exists():  # --force: the old dataset waits inside the build directory ...
+                os.replace(final, tmp / _REPLACED)
+            os.replace(built, final)  # ... until the new one is in place
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
     return minari.load_dataset(dataset_id)
 
 
@@ -210,27 +312,68 @@ class Transitions:
 
 
 def load_dataset(dataset_id: str) -> minari.MinariDataset:
-    """``minari.load_dataset`` with a clear error for an unknown id."""
-    if not get_dataset_path(dataset_id).exists():
+    """``minari.load_dataset`` with one-line errors for an unknown id and for a damaged
+    ``metadata.json`` or data file (first recovering a dataset an interrupted rebuild moved aside)."""
+    path = get_dataset_path(dataset_id)
+    if not path.exists():
+        recover_interrupted_builds()
+    if not path.exists():
         local = sorted(k for k in minari.list_local_datasets() if k.startswith("persim/"))
         raise FileNotFoundError(f"no dataset {dataset_id!r} under {get_dataset_path()}; build it "
                                 f"with `persim data build` (local persim datasets: "
                                 f"{', '.join(local) or 'none'})")
-    return minari.load_dataset(dataset_id)
+    meta = path / "data" / "metadata.json"
+    try:
+        json.loads(meta.read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"dataset {dataset_id!r}: {meta} is missing or malformed "
+                         f"({type(e).__name__}); rebuild it with `persim data build ... --force`") from None
+    try:
+        ds = minari.load_dataset(dataset_id)
+        ds.storage.get_episodes([0])  # opens the data file
+    except Exception as e:  # h5py, minari and json raise several types for damaged files
+        raise ValueError(f"dataset {dataset_id!r}: its data under {path / 'data'} is truncated or "
+                         f"corrupt ({type(e).__name__}: {str(e)[:100]}); rebuild it with "
+                         f"`persim data build ... --force`") from None
+    return ds
+
+
+def _episodes(ds: minari.MinariDataset) -> list[dict[str, Any]]:
+    """Every episode of ``ds``; a file damaged past its first episode is a one-line error."""
+    try:
+        return list(ds.storage.get_episodes(range(ds.total_episodes)))
+    except Exception as e:
+        raise ValueError(f"dataset {ds.spec.dataset_id!r}: its data under "
+                         f"{get_dataset_path(ds.spec.dataset_id) / 'data'} is truncated or corrupt "
+                         f"({type(e).__name__}: {str(e)[:100]}); rebuild it with "
+                         f"`persim data build ... --force`") from None
 
 
 def persim_metadata(ds: minari.MinariDataset) -> dict[str, Any]:
-    meta = ds.storage.metadata.get("persim")
-    if meta is None:
+    """The unit table and build facts of a persim dataset. A ``minari.combine_datasets`` of
+    persim datasets has none of its own: its unit table is read from the episodes' infos, one
+    unit per episode, so units of different source datasets keep different ids."""
+    meta = ds.storage.metadata
+    if "persim" in meta:
+        return meta["persim"]
+    spec = json.loads(meta["env_spec"]) if meta.get("env_spec") else {}
+    try:
+        fam = family(spec.get("id", ""))
+    except ValueError:
+        fam = None
+    if fam is None or not meta.get("combined_datasets"):
         raise ValueError(f"dataset {ds.spec.dataset_id!r} was not built by persim (no unit table)")
-    return meta
+    units = [{p.name: float(np.asarray(ep["infos"][p.name])[0]) for p in fam.params
+              if p.name in ep["infos"]} for ep in _episodes(ds)]
+    return {"env_id": fam.env_id, "policy": "+".join(meta["combined_datasets"]), "seed": None,
+            "units": units, "package_version": None, "combined_from": list(meta["combined_datasets"])}
 
 
 def load_transitions(dataset_id: str) -> Transitions:
     """Read a persim dataset into flat arrays: per-episode reads, no per-step Python loop."""
     ds = load_dataset(dataset_id)
     meta = persim_metadata(ds)
-    episodes = list(ds.storage.get_episodes(range(ds.total_episodes)))
+    episodes = _episodes(ds)
     lengths = np.array([len(ep["rewards"]) for ep in episodes])
     cat = lambda key, sl=slice(None): np.concatenate([np.asarray(ep[key])[sl] for ep in episodes])  # noqa: E731
     return Transitions(
@@ -254,7 +397,7 @@ def statistics(dataset_id: str) -> dict[str, Any]:
     meta = persim_metadata(ds)
     h = hashlib.sha256()
     returns, lengths = [], []
-    for ep in ds.storage.get_episodes(range(ds.total_episodes)):
+    for ep in _episodes(ds):
         for key in ("observations", "actions", "rewards", "terminations", "truncations"):
             h.update(np.ascontiguousarray(ep[key]).tobytes())
         returns.append(float(np.sum(ep["rewards"])))

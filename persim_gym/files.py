@@ -39,3 +39,40 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
 def write_json_atomic(path: str | Path, obj: Any, indent: int = 1) -> Path:
     """:func:`write_text_atomic` of ``obj`` as JSON (non-JSON values via ``str``)."""
     return write_text_atomic(path, json.dumps(obj, indent=indent, default=str) + "\n")
+
+
+class LockedError(FileExistsError):
+    """Another live process holds the lock."""
+
+
+@contextmanager
+def exclusive_lock(path: str | Path, what: str) -> Iterator[None]:
+    """Hold an advisory lock on ``path`` (created, with the holder's pid) for the block, or raise
+    :class:`LockedError` naming ``what`` when another process holds it. The operating system drops
+    the lock when its holder dies, so a killed process never leaves a stale lock (POSIX only)."""
+    import fcntl
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            raise LockedError(f"{what} is in use by another process (pid {holder}); wait for it to "
+                              f"finish") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # closing releases the lock
+
+
+def is_locked(path: str | Path) -> bool:
+    """Whether a live process holds :func:`exclusive_lock` on ``path``."""
+    try:
+        with exclusive_lock(path, str(path)):
+            return False
+    except LockedError:
+        return True

@@ -128,14 +128,17 @@ def _algo_class(algo: str):
 
 
 def evaluate(model: Any, env_id: str, agent: Mapping[str, float], episodes: int, seed: int) -> np.ndarray:
-    """Returns of ``episodes`` deterministic episodes of ``model`` on ``agent``."""
+    """Returns of ``episodes`` deterministic episodes of ``model`` on ``agent`` (``model=None``:
+    uniform random actions)."""
     env = gym.make(env_id, **agent)
     returns = []
     for ep in range(episodes):
         obs, _ = env.reset(seed=seed + ep)
+        rng = np.random.default_rng([seed, ep])
         total, done = 0.0, False
         while not done:
-            action, _ = model.predict(obs, deterministic=True)
+            action = (_uniform_action(env.action_space, rng) if model is None
+                      else model.predict(obs, deterministic=True)[0])
             obs, r, term, trunc, _ = env.step(action)
             total += r
             done = term or trunc
