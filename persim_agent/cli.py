@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 import signal
 import sys
 import threading
@@ -88,7 +87,10 @@ def _cmd_data_build(args: argparse.Namespace) -> int:
     from persim_gym import datasets
 
     fam = persim_gym.family(args.env)
-    agents = datasets.read_agents_file(args.agents_file, fam) if args.agents_file else args.agents
+    if args.agents_file and args.agents is not None:
+        raise ValueError("give --agents (a number of sampled units) or --agents-file (the units "
+                         "themselves), not both")
+    agents = datasets.read_agents_file(args.agents_file, fam) if args.agents_file else args.agents or 500
     ds = datasets.build(fam.env_id, args.policy, agents, seed=args.seed,
                         dataset_id=args.dataset_id, force=args.force)
     print(f"wrote {ds.spec.dataset_id}: {ds.total_episodes} episodes, {ds.total_steps} steps")
@@ -198,6 +200,7 @@ def _cmd_eval_predict(args: argparse.Namespace) -> int:
     from persim_agent.simulator import PersonalizedSimulator
     from persim_gym.files import write_json_atomic
 
+    _check_writable("--json", args.json, directory=False)
     sim = PersonalizedSimulator.load(args.model, device=args.device)
     proto = evaluation.protocol(args.protocol, sim.env_id, args.test_epsilon, args.horizon)
     units = _eval_units(sim, args)
@@ -231,6 +234,7 @@ def _cmd_eval_predict(args: argparse.Namespace) -> int:
 def _cmd_policy_train(args: argparse.Namespace) -> int:
     from persim_agent.decisions import train_sb3_in_simulator
 
+    _check_writable("--out", args.out, directory=False)
     options = {"start": args.start, "horizon": args.rollout_horizon,
                "max_disagreement": args.max_disagreement,
                "uncertainty_penalty": args.uncertainty_penalty, "bf16": args.bf16}
@@ -248,6 +252,7 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
     from persim_agent import decisions, evaluation
     from persim_agent.simulator import PersonalizedSimulator
 
+    _check_writable("--json", args.json, directory=False)
     sim = PersonalizedSimulator.load(args.model, device=args.device)
     units = _eval_units(sim, args)
     discrete = sim.num_actions is not None
@@ -290,6 +295,7 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from persim_agent.reproduce import reproduce
 
+    _check_writable("--out", args.out)
     report = reproduce(args.env_id, "full" if args.full else "quick", args.out, seed=args.seed)
     print(report.read_text().split("![")[0])
     print(f"wrote {report} and {report.with_suffix('.html')}")
@@ -332,7 +338,7 @@ def build_parser() -> argparse.ArgumentParser:
     b = data.add_parser("build", help="collect one trajectory per agent into a Minari dataset")
     b.add_argument("--env", required=True, help="environment id, e.g. HeteroCartPole-v0")
     b.add_argument("--policy", required=True, help="random, pure, pure-eps20 or pure-eps40")
-    b.add_argument("--agents", type=POSITIVE, default=500,
+    b.add_argument("--agents", type=POSITIVE,
                    help="number of units; units 0-4 are the test agents (default 500)")
     b.add_argument("--agents-file", help="JSON list of parameter dicts, the whole population in "
                    "unit order; parameters (training range): " + "; ".join(
@@ -417,8 +423,8 @@ def build_parser() -> argparse.ArgumentParser:
     rw.add_argument("--horizon", type=POSITIVE, help="planning horizon (default 50, or 30 for CEM)")
     rw.add_argument("--optimizer", choices=["cem", "icem"], help="box actions: the paper's CEM "
                     "(default) or iCEM (Pinneri et al. 2020; ~100 instead of 1,200 sequences per step)")
-    rw.add_argument("--iterations", type=POSITIVE, help="CEM refinement rounds after the first (default "
-                    "5); iCEM rounds (default 3)")
+    rw.add_argument("--iterations", type=NON_NEGATIVE, help="CEM refinement rounds after the first "
+                    "(default 5, 0 allowed); iCEM rounds (default 3, at least 1)")
     rw.add_argument("--elites", type=POSITIVE, help="CEM/iCEM elites (default 50 / 10)")
     rw.add_argument("--beta", type=float, help="iCEM colored-noise exponent (default 0.25)")
     rw.add_argument("--decay", type=float, help="iCEM population decay per round (default 1.25)")
@@ -476,7 +482,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"persim: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:
-        print(f"persim: {e or 'interrupted'}", file=sys.stderr)
+        print(f"persim: {str(e) or 'interrupted'}", file=sys.stderr)
         return 130
     finally:
         if main_thread:
@@ -487,11 +493,23 @@ def _terminated(signum: int, frame: object) -> None:
     raise KeyboardInterrupt  # SIGTERM ends a command as Ctrl-C does: checkpoints saved, no traceback
 
 
-def _check_writable(flag: str, path: Path) -> None:
-    """Refuse an output path that cannot be written before any work is done."""
-    parent = next((p for p in (path, *path.parents) if p.exists()), Path("."))
-    if not parent.is_dir() or not os.access(parent, os.W_OK):
-        raise ValueError(f"{flag} {path}: {parent} is not a writable directory")
+def _check_writable(flag: str, path: str | Path | None, directory: bool = True) -> None:
+    """Refuse an output path that cannot be written, before any work is done: ``path`` (a
+    directory, or with ``directory=False`` a file) or its nearest existing parent must take a file."""
+    import tempfile
+
+    if path is None:
+        return
+    path = Path(path)
+    if not directory and path.is_dir():
+        raise ValueError(f"{flag} {path} is a directory; give a file name")
+    start = path if directory else path.parent
+    parent = next((p for p in (start, *start.parents) if p.exists()), Path("."))
+    try:
+        with tempfile.TemporaryFile(dir=parent):
+            pass
+    except OSError as e:
+        raise ValueError(f"{flag} {path}: cannot write under {parent} ({e.strerror})") from None
 
 
 if __name__ == "__main__":

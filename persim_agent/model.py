@@ -19,6 +19,8 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from persim_gym.files import check_memory
+
 
 class EnsembleLinear(nn.Module):
     """``M`` independent linear layers applied as one batched matmul: (M, B, i) -> (M, B, o)."""
@@ -69,6 +71,13 @@ class TensorDynamicsModel(nn.Module):
         super().__init__()
         if (num_actions is None) == (action_dim is None):
             raise ValueError("give exactly one of num_actions (discrete) or action_dim (continuous)")
+        sizes = [state_dim, *state_hidden, state_dim * rank]
+        params = sum(a * b for a, b in zip(sizes, sizes[1:])) + (num_units + (num_actions or 0)) * rank
+        if action_dim:
+            params += sum(a * b for a, b in zip([action_dim, *action_hidden, rank],
+                                                [*action_hidden, rank]))
+        # weights, gradients and Adam's two moments
+        check_memory("rank", f"{rank} ({members} members, {num_units} units)", 16 * members * params)
         g = torch.Generator().manual_seed(seed)
         self.num_units, self.state_dim, self.rank, self.members = num_units, state_dim, rank, members
         self.pooled, self.discrete = pooled, num_actions is not None

@@ -217,6 +217,9 @@ class CEM:
 
     def __post_init__(self) -> None:
         _check_elites(self.num_elites, self.num_candidates)
+        if not self.iterations >= 0:
+            raise ValueError(f"iterations (refinement rounds after the first) must be >= 0, got "
+                             f"{self.iterations!r}")
         self.rng = np.random.default_rng(self.seed)
         self.mean: np.ndarray | None = None
 
@@ -297,6 +300,8 @@ class ICEM:
 
     def __post_init__(self) -> None:
         _check_elites(self.num_elites, self.num_candidates)
+        if not self.iterations >= 1:
+            raise ValueError(f"iterations (iCEM rounds) must be >= 1, got {self.iterations!r}")
         if not self.decay >= 1.0:
             raise ValueError(f"decay must be >= 1 (the population never grows), got {self.decay!r}")
         if not 0.0 <= self.keep_elites <= 1.0:

@@ -32,7 +32,7 @@ from tqdm.auto import tqdm
 
 import persim_gym
 from persim_gym.family import Family, family
-from persim_gym.files import exclusive_lock
+from persim_gym.files import check_memory, exclusive_lock
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES, BehaviourPolicy
 
 REFERENCE_EPISODES = 5
@@ -57,6 +57,8 @@ def read_agents_file(path: str | Path, fam: Family) -> list[dict[str, float]]:
         data = json.loads(Path(path).read_text())
     except FileNotFoundError:
         raise FileNotFoundError(f"agents file {str(path)!r} does not exist") from None
+    except IsADirectoryError:
+        raise ValueError(f"agents file {str(path)!r} is a directory; give a JSON file") from None
     except json.JSONDecodeError as e:
         raise ValueError(f"agents file {str(path)!r} is not valid JSON: {e}") from None
     if not isinstance(data, list) or not data or not all(isinstance(a, dict) for a in data):
@@ -153,6 +155,13 @@ def code_permalink() -> str:
     return f"{remote or 'git'}@{commit}{dirty}#persim_gym/datasets.py"
 
 
+def _bytes_per_episode(env_id: str) -> int:
+    """An upper bound of one trajectory's memory while a dataset is built (buffers, HDF5 copy)."""
+    env = gym.make(env_id)
+    width = env.observation_space.shape[0] + int(np.prod(env.action_space.shape or (1,))) + 8
+    return 3 * 8 * width * (env.spec.max_episode_steps or 1000)
+
+
 def _safe(dataset_id: str) -> str:
     return dataset_id.replace("/", "~")
 
@@ -233,18 +242,20 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
     if policy not in POLICY_NAMES:
         raise ValueError(f"policy must be one of {', '.join(POLICY_NAMES)}, got {policy!r}")
     if isinstance(agents, (int, np.integer)) and not isinstance(agents, bool):
+        check_memory("agents", int(agents), int(agents) * _bytes_per_episode(fam.env_id))
         units = fam.sample_agents(int(agents), seed)
     elif isinstance(agents, Sequence) and agents and all(isinstance(a, Mapping) for a in agents):
         units = [unit_record(fam, a) for a in agents]
     else:
         raise ValueError(f"agents must be a number of units or a non-empty list of parameter "
                          f"dicts, got {agents!r}")
+    check_memory("agents", len(units), len(units) * _bytes_per_episode(fam.env_id))
     if not units:
         raise ValueError("agents must be at least 1 unit")
-    dataset_id = dataset_id or default_dataset_id(fam.env_id, policy)
+    dataset_id = default_dataset_id(fam.env_id, policy) if dataset_id is None else dataset_id
     try:
         minari.dataset.minari_dataset.parse_dataset_id(dataset_id)
-    except ValueError:
+    except (ValueError, TypeError):  # minari raises TypeError when the version is missing
         raise ValueError(f"dataset_id must look like namespace/name-vN (e.g. persim/cartpole/"
                          f"random-v0), got {dataset_id!r}") from None
     root = get_dataset_path()

@@ -76,3 +76,15 @@ def is_locked(path: str | Path) -> bool:
             return False
     except LockedError:
         return True
+
+
+def check_memory(name: str, value: object, needed_bytes: float, share: float = 0.5) -> None:
+    """Refuse ``name=value`` before allocating when it would need more than ``share`` of this
+    machine's memory (``needed_bytes`` is the caller's estimate)."""
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return  # unknown here: no check
+    if needed_bytes > share * total:
+        raise ValueError(f"{name}={value} would need about {needed_bytes / 2**30:.1f} GiB, more than "
+                         f"{share:.0%} of this machine's {total / 2**30:.1f} GiB; use a smaller value")

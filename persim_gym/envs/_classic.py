@@ -25,6 +25,22 @@ def check_discrete_action(action: Any, n: int, shape: tuple[int, ...] = ()) -> n
     return a.astype(np.int64)
 
 
+def check_state(state: Any, space: spaces.Box, names: tuple[str, ...], lead: tuple[int, ...] = ()
+                ) -> np.ndarray:
+    """``state`` as a float64 array of shape ``lead + space.shape``, finite and inside the
+    observation space's bounds, or a ValueError naming the first bad entry."""
+    s = np.asarray(state, dtype=np.float64)
+    if s.shape != lead + space.shape:
+        raise ValueError(f"state must have shape {lead + space.shape}, got {s.shape}")
+    bad = ~np.isfinite(s) | (s < space.low) | (s > space.high)
+    if bad.any():
+        *row, i = np.argwhere(bad)[0]
+        at = f"state[{', '.join(map(str, [*row, i]))}]"
+        raise ValueError(f"{at} ({names[i]}) = {s[tuple([*row, i])]!r} is impossible: it must be "
+                         f"finite and in [{space.low[i]:g}, {space.high[i]:g}]")
+    return s
+
+
 class HeteroClassicMixin:
     """A Gymnasium classic-control env driven by its family: parameters, reset options, and a
     ``step`` that applies the module's ``physics`` and the family's reward and termination.
@@ -69,11 +85,8 @@ class HeteroClassicMixin:
         return np.array(self.state, dtype=np.float64)
 
     def set_state(self, state: Any) -> None:
-        """Restore a state returned by :meth:`get_state`."""
-        s = np.array(state, dtype=np.float64)
-        if s.shape != self.observation_space.shape:
-            raise ValueError(f"state must have shape {self.observation_space.shape}, got {s.shape}")
-        self.state = s
+        """Restore a state returned by :meth:`get_state` (finite, inside the observation space)."""
+        self.state = check_state(state, self.observation_space, self.family.state_names).copy()
 
 
 class HeteroClassicVectorEnv(VectorEnv):
@@ -150,8 +163,7 @@ class HeteroClassicVectorEnv(VectorEnv):
         s = np.asarray(state, dtype=np.float64)
         if s.shape == (d,):
             s = np.broadcast_to(s, (self.num_envs, d))
-        if s.shape != (self.num_envs, d):
-            raise ValueError(f"state must have shape ({self.num_envs}, {d}) or ({d},), got {s.shape}")
+        s = check_state(s, self.single_observation_space, self.family.state_names, (self.num_envs,))
         self.state = np.array(s.T, order="C")
         self.steps[:] = 0
         self.prev_done[:] = False

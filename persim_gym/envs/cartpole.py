@@ -50,8 +50,10 @@ def reward(obs: Any, action: Any, next_obs: Any) -> Any:
 
 
 def terminated(obs: Any, action: Any, next_obs: Any) -> Any:
-    """The pole fell past 12 degrees or the cart left [-2.4, 2.4] (batched; numpy or torch)."""
-    return (abs(next_obs[..., 0]) > X_THRESHOLD) | (abs(next_obs[..., 2]) > THETA_THRESHOLD)
+    """The pole fell past 12 degrees, the cart left [-2.4, 2.4], or the state overflowed (extreme
+    masses and lengths inside the valid ranges can do that in one step) (batched; numpy or torch)."""
+    upright = (abs(next_obs[..., 0]) <= X_THRESHOLD) & (abs(next_obs[..., 2]) <= THETA_THRESHOLD)
+    return ~(upright & array_namespace(next_obs).isfinite(next_obs).all(-1))
 
 
 FAMILY = register_family(Family(

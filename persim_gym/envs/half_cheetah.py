@@ -136,12 +136,17 @@ class HeteroHalfCheetahEnv(HalfCheetahEnv):
         """Restore a state from :meth:`get_state`. (Called with ``(qpos, qvel)`` it is MuJoCo-env's
         ``set_state``, which Gymnasium's reset uses.)"""
         if qvel is not None:
+            if not (np.isfinite(state).all() and np.isfinite(qvel).all()):
+                raise ValueError("qpos and qvel must be finite")
             super().set_state(state, qvel)
             return
         size = mujoco.mj_stateSize(self.model, _STATE_SPEC)
         s = np.asarray(state, dtype=np.float64)
         if s.shape != (size + 1,):
             raise ValueError(f"state must have shape ({size + 1},) as from get_state(), got {s.shape}")
+        if not np.isfinite(s).all():
+            i = int(np.argwhere(~np.isfinite(s))[0][0])
+            raise ValueError(f"state[{i}] = {s[i]!r} is impossible: every entry must be finite")
         mujoco.mj_setState(self.model, self.data, s[:size], _STATE_SPEC)
         mujoco.mj_forward(self.model, self.data)
         self._forward_velocity = float(s[size])
