@@ -12,6 +12,7 @@ import base64
 import json
 import re
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -62,6 +63,21 @@ def _fmt_params(p: dict[str, float]) -> str:
     return ", ".join(f"{k}={v:g}" for k, v in p.items())
 
 
+def _check_protocol_dataset(dataset_id: str, meta: dict[str, Any]) -> bool:
+    """Whether the local dataset is the paper's protocol dataset (500 units, test agents first,
+    seed 0, as `persim data build` makes it by default); warns when it is not."""
+    fam = family(meta["env_id"])
+    units, first = meta["units"], [dict(a) for a in fam.test_agents]
+    ok = (len(units) == 500 and meta.get("seed") == 0
+          and [{k: u[k] for k in a} for u, a in zip(units, first)] == first)
+    if not ok:
+        warnings.warn(f"{dataset_id} holds {len(units)} units (seed {meta.get('seed')}), not the "
+                      f"500-agent protocol dataset (seed 0, test agents first): results are not "
+                      f"comparable with the paper's; rebuild it with `persim data build --env "
+                      f"{fam.env_id} --policy {meta['policy']} --force`", stacklevel=3)
+    return ok
+
+
 def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, seed: int = 0,
               progress: bool = True, budget: Budget | None = None) -> Path:
     """Run the pipeline (``budget`` replaces the mode's); returns the report's path."""
@@ -79,7 +95,9 @@ def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, s
         if not datasets.get_dataset_path(ds_id).exists():
             datasets.build(env_id, policy, 500, seed=0, progress=progress)
         data = datasets.load_transitions(ds_id)
-        cell: dict[str, Any] = {"dataset_id": ds_id, "transitions": len(data), "models": {}}
+        standard = _check_protocol_dataset(ds_id, datasets.persim_metadata(datasets.load_dataset(ds_id)))
+        cell: dict[str, Any] = {"dataset_id": ds_id, "transitions": len(data), "units": len(data.units),
+                                "protocol_dataset": standard, "models": {}}
         sims: dict[str, PersonalizedSimulator] = {}
         for kind in ("persim", "pooled"):
             sim = api.fit(data, kind, seed=seed, dataset_id=ds_id, progress=progress,
@@ -145,7 +163,9 @@ def _write_report(results: dict[str, Any], pictures: list[tuple[str, Path]], out
                              f"{t['mean_return']:.1f}" if kind == "persim" else "",
                              f"{pt['mean']:g}" if pt and kind == "persim" else ""])
         tp, tq = cell["models"]["persim"]["training"], cell["models"]["pooled"]["training"]
-        lines += [f"## `{cell['dataset_id']}` ({cell['transitions']} transitions)", "",
+        units = cell.get("units")
+        note = "" if cell.get("protocol_dataset", True) else "; **not the 500-agent protocol dataset**"
+        lines += [f"## `{cell['dataset_id']}` ({units} units, {cell['transitions']} transitions{note})", "",
                   f"PerSim trained {tp['epochs_trained']} epochs ({tp['gradient_steps']} gradient "
                   f"steps of batch {tp['batch_size']}), pooled {tq['epochs_trained']} epochs "
                   f"({tq['gradient_steps']} steps), on {_share(tp['val_fraction'])}.", "",

@@ -16,13 +16,30 @@ own member (``bf16=True``: under bfloat16 autocast). Observations are always fin
 clipped into the observation space. All randomness comes from ``reset(seed=...)``. ``env_id``
 (optional) must name the model's environment. ``params={...}`` instead of ``unit`` runs an agent
 that contributed no data, its factor given by the covariate map saved as ``latent.pt`` in the
-model directory (``persim_agent.latent``).
+model directory (``persim_agent.latent``); ``reset(options={"params": {...}})`` switches to such
+an agent the same way (and is refused without ``latent.pt``).
+
+As a Gymnasium citizen: ``env.spec.max_episode_steps`` is the episode limit (``horizon``, default
+the real env's), so ``TimeAwareObservation`` works; a ``max_episode_steps`` given to
+``gym.make`` adds Gymnasium's ``TimeLimit`` as usual, which can shorten episodes but not lengthen
+them past ``horizon``. Actions are what the real env takes: integral floats for a discrete space;
+for a box, any finite action, clipped into the bounds for the dynamics (as MuJoCo clips its
+controls) while the reward's control cost sees the action as given. ``render_mode="rgb_array"``
+draws each predicted state with the real env's renderer (HalfCheetah's x position, absent from
+its observation, integrated from the predicted forward velocity). Torch runs with ``threads``
+threads (default 1) while the env steps, restored afterwards: one thread is many times faster for
+these small batches on a busy machine.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Any
+
+import contextlib
+import dataclasses
+import math
+from collections.abc import Iterator
 
 import gymnasium as gym
 import numpy as np
@@ -32,6 +49,12 @@ from gymnasium.vector.utils import batch_space
 
 import persim_gym
 from persim_agent.simulator import PersonalizedSimulator
+from persim_gym.envs._classic import check_discrete_action
+
+#: ensemble disagreement is capped here (state units) so that a diverging member cannot overflow
+#: a penalised reward; penalties are at most MAX_PENALTY
+DISAGREEMENT_CAP = 1e6
+MAX_PENALTY = 1e6
 
 
 def _load(model: str | Path | PersonalizedSimulator, device: str) -> PersonalizedSimulator:
@@ -43,11 +66,25 @@ def _load(model: str | Path | PersonalizedSimulator, device: str) -> Personalize
 START_MODES = ("env", "dataset", "unit", "all")
 
 
+@contextlib.contextmanager
+def _torch_threads(n: int | None) -> Iterator[None]:
+    old = torch.get_num_threads()
+    if n is None or n == old:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
 class _SimCore:
     """What the single and the vector env share: checked options, starts, one batched step."""
 
     def __init__(self, model, unit, member, start, uncertainty_penalty, max_disagreement, device,
-                 env_id=None, params=None, bf16=False, horizon=None):
+                 env_id=None, params=None, bf16=False, horizon=None, render_mode=None, threads=1):
+        self.model = model
         self.sim = _load(model, device)
         self.bf16 = bool(bf16)
         if env_id is not None and persim_gym.family(env_id).env_id != self.sim.env_id:
@@ -56,11 +93,7 @@ class _SimCore:
             raise ValueError("give exactly one of unit (a training unit's id) or params (an unseen "
                              "agent's parameters, mapped to a factor by the model's latent.pt)")
         if params is not None:
-            from persim_agent.latent import CovariateMap, add_agent
-
-            if isinstance(model, PersonalizedSimulator):
-                raise ValueError("params needs a model directory holding latent.pt, not a simulator object")
-            unit = add_agent(self.sim, params, CovariateMap.load(model, self.sim)(params))
+            unit = self._unseen_unit(params)
         self.sim.check_units([unit])
         if member not in ("random", "mean"):
             raise ValueError(f"member must be 'random' or 'mean', got {member!r}")
@@ -70,19 +103,53 @@ class _SimCore:
             raise ValueError(f"start={start!r} needs dataset states; an unseen agent has none, use start='env'")
         if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1):
             raise ValueError(f"horizon must be a positive integer or None, got {horizon!r}")
-        if not (isinstance(uncertainty_penalty, (int, float)) and uncertainty_penalty >= 0):
-            raise ValueError(f"uncertainty_penalty must be a number >= 0, got {uncertainty_penalty!r}")
-        if max_disagreement is not None and not max_disagreement > 0:
-            raise ValueError(f"max_disagreement must be > 0 or None, got {max_disagreement!r}")
-        self.unit, self.member, self.start = int(unit), member, start
+        if not (isinstance(uncertainty_penalty, (int, float)) and not isinstance(uncertainty_penalty, bool)
+                and 0 <= uncertainty_penalty <= MAX_PENALTY):
+            raise ValueError(f"uncertainty_penalty must be a number in [0, {MAX_PENALTY:g}], got "
+                             f"{uncertainty_penalty!r}")
+        if max_disagreement is not None and not (isinstance(max_disagreement, (int, float))
+                                                 and 0 < max_disagreement < math.inf):
+            raise ValueError(f"max_disagreement must be a finite number > 0 or None, got {max_disagreement!r}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+            raise ValueError(f"threads must be a positive integer or None (torch's setting), got {threads!r}")
+        self.member, self.start = member, start
         self.penalty, self.max_disagreement = float(uncertainty_penalty), max_disagreement
+        self.render_mode, self.threads = render_mode, threads
         self.family = persim_gym.family(self.sim.env_id)
-        self.params = self.family.validate(self.sim.units[self.unit])
-        self.real = gym.make(self.sim.env_id, **self.params)
-        self.observation_space = self.real.observation_space
-        self.action_space = self.real.action_space
         self.max_episode_steps = horizon or self.family.max_episode_steps
         self._starts: np.ndarray | None = None
+        self.use_unit(unit)
+
+    def use_unit(self, unit: int) -> None:
+        """Simulate ``unit`` from now on (its real env gives spaces, starts and the renderer)."""
+        self.unit = int(unit)
+        self.params = self.family.validate(self.sim.units[self.unit])
+        self.real = gym.make(self.sim.env_id, render_mode=self.render_mode, **self.params)
+        self.observation_space = self.real.observation_space
+        self.action_space = self.real.action_space
+        self._starts = None
+
+    def _unseen_unit(self, params: dict[str, float]) -> int:
+        """A new unit for an agent that contributed no data, its factor from ``latent.pt``."""
+        from persim_agent.latent import CovariateMap, add_agent
+
+        if isinstance(self.model, PersonalizedSimulator):
+            raise ValueError("params needs a model directory holding latent.pt, not a simulator object")
+        return add_agent(self.sim, params, CovariateMap.load(self.model, self.sim)(params))
+
+    def switch(self, options: dict[str, Any] | None) -> None:
+        """``reset(options={"params": {...}})``: switch to that agent (see the module docstring)."""
+        if not options:
+            return
+        unknown = set(options) - {"params"}
+        if unknown:
+            raise ValueError(f"reset options may hold 'params' only, got {sorted(unknown)}")
+        if self.start != "env":
+            raise ValueError(f"options['params'] runs an agent without data: it needs start='env', "
+                             f"not {self.start!r}")
+        self.use_unit(self._unseen_unit(dict(options["params"])))
 
     def initial_states(self, rng: np.random.Generator, n: int) -> np.ndarray:
         if self.start != "env":
@@ -96,19 +163,19 @@ class _SimCore:
             return self._starts[rng.integers(len(self._starts), size=n)].astype(np.float64)
         return np.stack([self.real.reset(seed=int(rng.integers(2**31)))[0] for _ in range(n)])
 
-    def check_actions(self, actions: Any, n: int) -> np.ndarray:
-        a = np.asarray(actions)
-        want = (n, *self.action_space.shape)
-        if isinstance(self.action_space, gym.spaces.Discrete):
-            ok = a.shape == want[:1] and a.dtype.kind in "iu" and ((a >= 0) & (a < self.action_space.n)).all()
-            allowed = f"integers in 0..{self.action_space.n - 1}"
-        else:
-            ok = a.shape == want and np.isfinite(a).all() and \
-                ((a >= self.action_space.low) & (a <= self.action_space.high)).all()
-            allowed = f"arrays in [{self.action_space.low.min():g}, {self.action_space.high.max():g}]"
-        if not ok:
-            raise ValueError(f"action must be {allowed} of shape {want[1:] if n == 1 else want}, got {actions!r}")
-        return a
+    def check_actions(self, actions: Any, lead: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """Actions as the real env takes them, of shape ``lead`` + the space's (``lead`` is ``()``
+        for the single env, ``(N,)`` for the vector env) -> batched (for the dynamics, for the
+        reward)."""
+        space = self.action_space
+        if isinstance(space, gym.spaces.Discrete):
+            a = check_discrete_action(actions, int(space.n), lead).reshape(-1)
+            return a, a
+        a = np.asarray(actions, dtype=np.float64)
+        if a.shape != lead + space.shape or not np.isfinite(a).all():
+            raise ValueError(f"action must be a finite array of shape {lead + space.shape}, got {actions!r}")
+        a = a.reshape(-1, *space.shape)
+        return np.clip(a, space.low, space.high).astype(np.float32), a
 
     @property
     def needs_all_members(self) -> bool:
@@ -116,88 +183,130 @@ class _SimCore:
         return self.member == "mean" or self.penalty > 0 or self.max_disagreement is not None
 
     @torch.no_grad()
-    def step(self, obs: np.ndarray, actions: np.ndarray, members: np.ndarray):
-        """One batched step: obs (N, D), actions (N, ...), members (N,) with -1 meaning the mean.
-        Without a need for all members (:attr:`needs_all_members`) only each env's own member
-        runs and the disagreement is not computed (``None``)."""
-        if not self.needs_all_members:
-            return self._step_own_members(obs, actions, members)
-        preds = self.sim.predict(np.full(len(obs), self.unit), obs, actions)  # (M, N, D)
-        mean = preds.mean(0)
-        chosen = np.where((members < 0)[:, None], mean, preds[np.maximum(members, 0), np.arange(len(obs))])
-        nxt = np.nan_to_num(chosen.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    def step(self, obs: np.ndarray, actions: Any, members: np.ndarray, lead: tuple[int, ...]):
+        """One batched step: obs (N, D), actions as given to the env (see :meth:`check_actions`),
+        members (N,) with -1 meaning the mean. Without a need for all members (:attr:`needs_all_members`) only each
+        env's own member runs and the disagreement is not computed (``None``)."""
+        act, given = self.check_actions(actions, lead)
+        with _torch_threads(self.threads):
+            if not self.needs_all_members:
+                nxt, dis = self._step_own_members(obs, act, members), None
+            else:
+                preds = self.sim.predict(np.full(len(obs), self.unit), obs, act)  # (M, N, D)
+                preds = np.nan_to_num(preds.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+                mean = preds.mean(0)
+                nxt = np.where((members < 0)[:, None], mean, preds[np.maximum(members, 0), np.arange(len(obs))])
+                dis = (np.minimum(np.linalg.norm(preds - mean, axis=-1).max(0), DISAGREEMENT_CAP)
+                       if self.sim.members > 1 else np.zeros(len(obs)))
         nxt = np.clip(nxt, self.observation_space.low, self.observation_space.high)
-        reward = np.asarray(self.family.reward(obs, actions, nxt), dtype=np.float64)
-        terminated = np.asarray(self.family.terminated(obs, actions, nxt), dtype=bool)
-        disagreement = np.linalg.norm(preds - mean, axis=-1).max(0) if self.sim.members > 1 else np.zeros(len(obs))
-        reward = reward - self.penalty * disagreement
-        too_uncertain = (disagreement > self.max_disagreement) if self.max_disagreement else np.zeros(len(obs), bool)
-        return nxt, reward, terminated, too_uncertain, disagreement
+        reward = np.asarray(self.family.reward(obs, given, nxt), dtype=np.float64)
+        terminated = np.asarray(self.family.terminated(obs, given, nxt), dtype=bool)
+        if dis is None:
+            return nxt, reward, terminated, np.zeros(len(obs), bool), None
+        too_uncertain = (dis > self.max_disagreement) if self.max_disagreement else np.zeros(len(obs), bool)
+        return nxt, reward - self.penalty * dis, terminated, too_uncertain, dis
 
-    def _step_own_members(self, obs: np.ndarray, actions: np.ndarray, members: np.ndarray):
+    def _step_own_members(self, obs: np.ndarray, actions: np.ndarray, members: np.ndarray) -> np.ndarray:
         sim = self.sim
         s = torch.as_tensor(obs, dtype=torch.float32, device=sim.device)
         a = sim.actions_tensor(actions, (len(obs),))
         unit = torch.full((len(obs),), self.unit, dtype=torch.long, device=sim.device)
         with torch.autocast(sim.device.type, dtype=torch.bfloat16, enabled=self.bf16):
             nxt = sim.step_members_tensor(torch.as_tensor(members, device=sim.device), unit, s, a)
-        nxt = torch.nan_to_num(nxt.float(), nan=0.0, posinf=0.0, neginf=0.0)
-        reward = self.family.reward(s, a, nxt).double().cpu().numpy()
-        terminated = self.family.terminated(s, a, nxt).cpu().numpy().astype(bool)
-        return nxt.double().cpu().numpy(), reward, terminated, np.zeros(len(obs), bool), None
+        return torch.nan_to_num(nxt.float(), nan=0.0, posinf=0.0, neginf=0.0).double().cpu().numpy()
+
+
+def _with_limit(spec: gym.envs.registration.EnvSpec | None, limit: int):
+    """``spec`` reporting the env's own episode limit where ``gym.make`` left it unset."""
+    if spec is None or spec.max_episode_steps is not None:
+        return spec
+    return dataclasses.replace(spec, max_episode_steps=limit)
 
 
 class PersonalizedSimEnv(gym.Env):
     """The learned simulator of one unit as a Gymnasium env (see the module docstring)."""
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["rgb_array"]}
 
     def __init__(self, model: str | Path | PersonalizedSimulator, unit: int | None = None,
                  member: str = "random", start: str = "env", uncertainty_penalty: float = 0.0,
                  max_disagreement: float | None = None, device: str = "cpu", env_id: str | None = None,
-                 params: dict[str, float] | None = None, bf16: bool = False, horizon: int | None = None):
+                 params: dict[str, float] | None = None, bf16: bool = False, horizon: int | None = None,
+                 render_mode: str | None = None, threads: int | None = 1):
         self.core = _SimCore(model, unit, member, start, uncertainty_penalty, max_disagreement, device,
-                             env_id, params, bf16, horizon)
+                             env_id, params, bf16, horizon, render_mode, threads)
+        self.render_mode = render_mode
+        self.metadata = {**self.metadata, "render_fps": self.core.real.metadata.get("render_fps", 30)}
         self.observation_space = self.core.observation_space
         self.action_space = self.core.action_space
-        self.params = self.core.params
         self._obs: np.ndarray | None = None
         self._member = -1
         self._t = 0
 
+    @property
+    def params(self) -> dict[str, float]:
+        """The simulated agent's parameters."""
+        return self.core.params
+
+    @property
+    def spec(self):
+        return _with_limit(self._spec, self.core.max_episode_steps)
+
+    @spec.setter
+    def spec(self, value) -> None:
+        self._spec = value
+
+    _spec = None
+
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
+        self.core.switch(options)
         self._obs = self.core.initial_states(self.np_random, 1)[0]
         self._member = -1 if self.core.member == "mean" else int(self.np_random.integers(self.core.sim.members))
         self._t = 0
+        self._show(first=True)
         return self._obs.astype(self.observation_space.dtype), {"member": self._member}
 
     def step(self, action: Any):
         if self._obs is None:
             raise RuntimeError("call reset() before step()")
-        a = self.core.check_actions(np.asarray(action)[None], 1)
-        nxt, r, term, unsure, dis = self.core.step(self._obs[None], a, np.array([self._member]))
+        nxt, r, term, unsure, dis = self.core.step(self._obs[None], action, np.array([self._member]), ())
         self._obs = nxt[0]
         self._t += 1
+        self._show()
         truncated = bool(unsure[0]) or self._t >= self.core.max_episode_steps
         info = {} if dis is None else {"disagreement": float(dis[0])}
         return (self._obs.astype(self.observation_space.dtype), float(r[0]), bool(term[0]), truncated, info)
 
+    def _show(self, first: bool = False) -> None:
+        if self.render_mode is not None:
+            self.core.real.unwrapped.show_observation(self._obs, first)
+
+    def render(self) -> np.ndarray | None:
+        """The current predicted state drawn by the real env (``render_mode="rgb_array"``)."""
+        return None if self.render_mode is None else self.core.real.render()
+
+    def close(self) -> None:
+        self.core.real.close()
+
 
 class PersonalizedSimVectorEnv(VectorEnv):
     """``gym.make_vec("PersonalizedSim-v0", num_envs=N, model=..., unit=...)``: N episodes of the
-    same unit's simulator stepped as one batch (autoreset: next step)."""
+    same unit's simulator stepped as one batch (autoreset: next step). ``render()`` gives one
+    frame per sub-env."""
 
-    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+    metadata = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(self, num_envs: int, model: str | Path | PersonalizedSimulator, unit: int | None = None,
                  member: str = "random", start: str = "env", uncertainty_penalty: float = 0.0,
                  max_disagreement: float | None = None, device: str = "cpu", env_id: str | None = None,
                  params: dict[str, float] | None = None, max_episode_steps: int | None = None,
-                 bf16: bool = False, horizon: int | None = None):
+                 bf16: bool = False, horizon: int | None = None, render_mode: str | None = None,
+                 threads: int | None = 1):
         self.core = _SimCore(model, unit, member, start, uncertainty_penalty, max_disagreement, device,
-                             env_id, params, bf16, horizon or max_episode_steps)
+                             env_id, params, bf16, horizon or max_episode_steps, render_mode, threads)
         self.num_envs = int(num_envs)
+        self.render_mode = render_mode
         self.single_observation_space = self.core.observation_space
         self.single_action_space = self.core.action_space
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
@@ -207,6 +316,8 @@ class PersonalizedSimVectorEnv(VectorEnv):
         self._members = np.full(self.num_envs, -1)
         self._t = np.zeros(self.num_envs, dtype=np.int64)
         self._done = np.zeros(self.num_envs, dtype=bool)
+        self._renderers = ([gym.make(self.core.sim.env_id, render_mode=render_mode, **self.core.params).unwrapped
+                            for _ in range(self.num_envs)] if render_mode else [])
 
     def _new_episodes(self, idx: np.ndarray) -> None:
         self._obs[idx] = self.core.initial_states(self.np_random, len(idx))
@@ -216,20 +327,36 @@ class PersonalizedSimVectorEnv(VectorEnv):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
+        if options:
+            raise ValueError("the vector env simulates one agent; make one per agent instead of "
+                             "switching with reset options")
         self._new_episodes(np.arange(self.num_envs))
         self._done[:] = False
+        self._show(np.ones(self.num_envs, bool))
         return self._obs.astype(self.single_observation_space.dtype), {}
 
     def step(self, actions: Any):
-        a = self.core.check_actions(actions, self.num_envs)
-        nxt, r, term, unsure, dis = self.core.step(self._obs, a, self._members)
+        nxt, r, term, unsure, dis = self.core.step(self._obs, actions, self._members, (self.num_envs,))
         self._obs = nxt
         self._t += 1
         trunc = unsure | (self._t >= self.max_episode_steps)
+        first = self._done.copy()
         if self._done.any():
             idx = np.flatnonzero(self._done)
             self._new_episodes(idx)
             r[idx], term[idx], trunc[idx] = 0.0, False, False
         self._done = term | trunc
+        self._show(first)
         return (self._obs.astype(self.single_observation_space.dtype), r, term, trunc,
                 {} if dis is None else {"disagreement": dis})
+
+    def _show(self, first: np.ndarray) -> None:
+        for env, obs, f in zip(self._renderers, self._obs, first):
+            env.show_observation(obs, bool(f))
+
+    def render(self) -> tuple[np.ndarray, ...] | None:
+        return tuple(env.render() for env in self._renderers) if self._renderers else None
+
+    def close_extras(self, **kwargs: Any) -> None:
+        for env in self._renderers:
+            env.close()

@@ -162,7 +162,7 @@ def test_vector_personalized_sim_env_steps_a_batch(cartpole_model):
     core, rng = vec.unwrapped.core, np.random.default_rng(0)
     o = rng.uniform(-0.1, 0.1, (64, 4))
     a, members = rng.integers(2, size=64), rng.integers(core.sim.members, size=64)
-    fast = core.step(o, a, members)
+    fast = core.step(o, a, members, (64,))
     full = core.sim.predict(np.full(64, 2), o, a)[members, np.arange(64)]
     assert np.allclose(fast[0], full, atol=1e-6) and fast[4] is None
     penalised = gym.make_vec("PersonalizedSim-v0", num_envs=8, model=str(cartpole_model), unit=2,
@@ -211,7 +211,7 @@ def test_bad_input_to_decisions(cartpole_model, tmp_path, capsys):
         gym.make("PersonalizedSim-v0", model=str(cartpole_model), unit=0, member="best")
     env = gym.make("PersonalizedSim-v0", model=str(cartpole_model), unit=0).unwrapped
     env.reset(seed=0)
-    with pytest.raises(ValueError, match=r"action must be integers in 0..1"):
+    with pytest.raises(ValueError, match=r"action must be an integer in \{0, ..., 1\}"):
         env.step(2)
     assert main(["policy", "train", "--model", str(cartpole_model), "--unit", "0", "--algo", "sac",
                  "--steps", "10", "--out", str(tmp_path / "x.zip")]) == 2

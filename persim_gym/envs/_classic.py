@@ -36,7 +36,7 @@ def check_state(state: Any, space: spaces.Box, names: tuple[str, ...], lead: tup
     if bad.any():
         *row, i = np.argwhere(bad)[0]
         at = f"state[{', '.join(map(str, [*row, i]))}]"
-        raise ValueError(f"{at} ({names[i]}) = {s[tuple([*row, i])]!r} is impossible: it must be "
+        raise ValueError(f"{at} ({names[i]}) = {float(s[tuple([*row, i])])!r} is impossible: it must be "
                          f"finite and in [{space.low[i]:g}, {space.high[i]:g}]")
     return s
 
@@ -79,6 +79,11 @@ class HeteroClassicMixin:
         if self.render_mode == "human":
             self.render()
         return np.array(self.state, dtype=np.float32), r, done, False, {}
+
+    def show_observation(self, obs: Any, first: bool = False) -> None:
+        """Put the system in the state observation ``obs`` describes, for :meth:`render` (the
+        observation is the whole state here, so ``first`` changes nothing)."""
+        self.set_state(obs)
 
     def get_state(self) -> np.ndarray:
         """The full simulator state (for these systems: the observation, in float64)."""

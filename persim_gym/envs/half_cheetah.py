@@ -123,6 +123,15 @@ class HeteroHalfCheetahEnv(HalfCheetahEnv):
             self.render()
         return next_obs, float(reward(obs, a, next_obs)), False, False, info
 
+    def show_observation(self, obs: Any, first: bool = False) -> None:
+        """Pose the model as observation ``obs`` describes, for :meth:`render` (a learned
+        simulator's prediction, say). The observation holds no x position: it is integrated from
+        the forward velocity over the calls since the last one with ``first=True``."""
+        o = np.asarray(obs, dtype=np.float64)
+        x = 0.0 if first else float(self.data.qpos[0]) + self.dt * float(o[0])
+        self.set_state(np.concatenate(([x], o[1:9])), o[9:18])
+        self._forward_velocity = float(o[0])
+
     def get_state(self) -> np.ndarray:
         """Everything that restores the simulation exactly: MuJoCo's integration state (time,
         qpos, qvel, actuation, warm start, ...) followed by the last forward velocity."""
@@ -146,7 +155,7 @@ class HeteroHalfCheetahEnv(HalfCheetahEnv):
             raise ValueError(f"state must have shape ({size + 1},) as from get_state(), got {s.shape}")
         if not np.isfinite(s).all():
             i = int(np.argwhere(~np.isfinite(s))[0][0])
-            raise ValueError(f"state[{i}] = {s[i]!r} is impossible: every entry must be finite")
+            raise ValueError(f"state[{i}] = {float(s[i])!r} is impossible: every entry must be finite")
         mujoco.mj_setState(self.model, self.data, s[:size], _STATE_SPEC)
         mujoco.mj_forward(self.model, self.data)
         self._forward_velocity = float(s[size])

@@ -1,0 +1,421 @@
+"""Reliability: nothing is lost when a process is killed, two builds of one id never race, bad or
+poisoned inputs are refused in one line, and PersonalizedSim-v0 behaves as a Gymnasium env.
+Kills and signals are real (subprocesses), as are the datasets, checkpoints and envs."""
+
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import warnings
+
+import gymnasium as gym
+import minari
+import numpy as np
+import pytest
+import torch
+from gymnasium.wrappers import RecordVideo, TimeAwareObservation
+
+from persim_agent import api, latent
+from persim_agent.cli import main
+from persim_agent.model import TensorDynamicsModel
+from persim_agent.reproduce import _check_protocol_dataset
+from persim_agent.simulator import PersonalizedSimulator
+from persim_gym import datasets
+from persim_gym.files import LockedError, exclusive_lock
+
+DS = "persim/cartpole/random-v0"
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    """A Minari root holding a 40-unit CartPole dataset, and a small model with its latent.pt."""
+    path = tmp_path_factory.mktemp("minari")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("MINARI_DATASETS_PATH", str(path))
+    datasets.build("HeteroCartPole-v0", "random", 40, seed=0, progress=False)
+    sim = api.fit(datasets.load_transitions(DS), progress=False, epochs=3, ensemble=2, dataset_id=DS)
+    model = tmp_path_factory.mktemp("run") / "cartpole"
+    sim.save(model)
+    latent.fit_covariate_map(sim, epochs=100).save(model)
+    yield path, model
+    mp.undo()
+
+
+def _env(root_path):
+    return {**os.environ, "MINARI_DATASETS_PATH": str(root_path)}
+
+
+def _persim(args, root_path, **kw):
+    return subprocess.Popen([sys.executable, "-m", "persim_agent.cli", *args], env=_env(root_path),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+def _wait_for(predicate, timeout=120.0):
+    t0 = time.monotonic()
+    while not predicate():
+        if time.monotonic() - t0 > timeout:
+            raise TimeoutError("condition not reached")
+        time.sleep(0.05)
+
+
+# --------------------------------------------------------------------------- concurrency and kills
+def test_a_second_build_of_the_same_id_is_refused(root):
+    path, _ = root
+    with exclusive_lock(datasets._lock_path("rel/locked-v0"), "dataset 'rel/locked-v0'"):
+        p = _persim(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents",
+                     "6", "--dataset-id", "rel/locked-v0"], path)
+        out, err = p.communicate(timeout=300)
+        assert p.returncode == 2
+        assert f"dataset 'rel/locked-v0' is in use by another process (pid {os.getpid()})" in err
+        with pytest.raises(LockedError):
+            datasets.build("HeteroCartPole-v0", "random", 6, dataset_id="rel/locked-v0", progress=False)
+    assert not (path / "rel" / "locked-v0").exists()
+    assert datasets.build("HeteroCartPole-v0", "random", 6, dataset_id="rel/locked-v0",
+                          progress=False).total_episodes == 6
+
+
+def test_a_build_killed_midway_leaves_no_dataset_and_its_directory_is_cleaned(root):
+    path, _ = root
+    p = _persim(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents",
+                 "3000", "--dataset-id", "rel/killed-v0"], path)
+    _wait_for(lambda: list(path.glob(".persim-build-rel~killed-v0.*")))
+    p.send_signal(signal.SIGKILL)
+    p.wait(timeout=60)
+    assert not (path / "rel" / "killed-v0").exists()
+    # a live build's directory is left alone; the dead one's is removed
+    live = path / ".persim-build-rel~live-v0.abc"
+    live.mkdir()
+    with exclusive_lock(datasets._lock_path("rel/live-v0"), "live"):
+        datasets.recover_interrupted_builds()
+        assert live.exists()
+    assert not list(path.glob(".persim-build-rel~killed-v0.*"))
+    datasets.recover_interrupted_builds()
+    assert not live.exists()
+
+
+def test_a_force_rebuild_killed_between_its_renames_gives_the_old_dataset_back(root):
+    path, _ = root
+    datasets.build("HeteroCartPole-v0", "random", 6, seed=0, dataset_id="rel/force-v0", progress=False)
+    before = datasets.statistics("rel/force-v0")["sha256"]
+    script = (
+        "import os\n"
+        "from persim_gym import datasets\n"
+        "real = os.replace\n"
+        "def replace(src, dst):\n"
+        "    real(src, dst)\n"
+        "    if str(dst).endswith('replaced'):\n"
+        "        os._exit(9)  # killed with the old dataset moved aside, the new one not in place\n"
+        "datasets.os.replace = replace\n"
+        "datasets.build('HeteroCartPole-v0', 'random', 6, seed=1, dataset_id='rel/force-v0', "
+        "force=True, progress=False)\n")
+    p = subprocess.run([sys.executable, "-c", script], env=_env(path), capture_output=True, timeout=300)
+    assert p.returncode == 9
+    assert not (path / "rel" / "force-v0").exists()
+    with pytest.warns(UserWarning, match="restored dataset 'rel/force-v0'"):
+        assert datasets.statistics("rel/force-v0")["sha256"] == before
+    assert not list(path.glob(".persim-build-*"))
+
+
+def test_a_stale_summary_is_rewritten_from_the_checkpoint(root, tmp_path):
+    _, model = root
+    a, b = tmp_path / "a", tmp_path / "b"
+    shutil.copytree(model, a)
+    other = api.fit(datasets.load_transitions(DS), seed=1, progress=False, epochs=1, ensemble=2)
+    other.save(b)
+    shutil.copy(b / "simulator.pt", a / "simulator.pt")  # what a kill between the two writes leaves
+    PersonalizedSimulator.load(a)
+    summary = json.loads((a / "simulator.json").read_text())
+    assert summary["weights_sha256"] == hashlib.sha256((b / "simulator.pt").read_bytes()).hexdigest()
+
+
+def test_sigterm_during_training_saves_a_checkpoint_and_resume_gives_the_same_weights(root, tmp_path):
+    path, _ = root
+    args = ["--threads", "1", "train", "--dataset", DS, "--epochs", "400", "--ensemble", "2"]
+    whole = _persim([*args, "--out", str(tmp_path / "whole")], path)
+    cut = _persim([*args, "--out", str(tmp_path / "cut")], path)
+    _wait_for(lambda: (tmp_path / "cut" / "training-checkpoint.pt").exists())
+    time.sleep(0.5)
+    cut.send_signal(signal.SIGTERM)
+    _, err = cut.communicate(timeout=120)
+    assert cut.returncode == 130 and "run the same command with --resume" in err
+    assert not (tmp_path / "cut" / "simulator.pt").exists()
+    again = _persim([*args, "--out", str(tmp_path / "cut")], path)
+    assert again.wait(timeout=120) == 2 and "pass --resume to continue it" in again.stderr.read()
+    resumed = _persim([*args, "--out", str(tmp_path / "cut"), "--resume"], path)
+    assert resumed.wait(timeout=600) == 0 and whole.wait(timeout=600) == 0
+    assert not (tmp_path / "cut" / "training-checkpoint.pt").exists()
+    w1 = torch.load(tmp_path / "whole" / "simulator.pt", weights_only=True)["state_dict"]
+    w2 = torch.load(tmp_path / "cut" / "simulator.pt", weights_only=True)["state_dict"]
+    assert all(torch.equal(w1[k], w2[k]) for k in w1)
+    wrong = _persim([*args[:-1], "3", "--out", str(tmp_path / "cut2"), "--resume"], path)
+    assert wrong.wait(timeout=120) == 2 and "no training checkpoint" in wrong.stderr.read()
+
+
+# --------------------------------------------------------------------------- one-line refusals
+def _damaged(root_path, tmp, what):
+    """A damaged copy of the dataset or model, named for the case; returns the CLI arguments."""
+    src_ds, model = root_path
+    if what.startswith("dataset"):
+        ds = src_ds / "rel" / f"{what}-v0"
+        shutil.copytree(src_ds / "persim" / "cartpole" / "random-v0", ds)
+        meta = ds / "data" / "metadata.json"
+        meta.write_text(meta.read_text().replace(DS, f"rel/{what}-v0"))
+        data = ds / "data" / "main_data.hdf5"
+        if what == "dataset-truncated":
+            data.write_bytes(data.read_bytes()[:3000])
+        elif what == "dataset-empty":
+            data.write_bytes(b"")
+        elif what == "dataset-metadata":
+            meta.write_text("{not json")
+        return ["data", "info", f"rel/{what}-v0"]
+    m = tmp / what
+    shutil.copytree(model, m)
+    payload = torch.load(m / "simulator.pt", weights_only=True)
+    if what == "ckpt-missing-keys":
+        del payload["normaliser"], payload["units"]
+    elif what == "ckpt-unknown-env":
+        payload["env_id"] = "Pong-v9"
+    elif what == "ckpt-nan-weights":
+        key = next(iter(payload["state_dict"]))
+        payload["state_dict"][key] = payload["state_dict"][key] * float("nan")
+    elif what == "ckpt-zero-normaliser":
+        payload["normaliser"]["delta_std"] = [0.0] * payload["state_dim"]
+    elif what == "latent-damaged":
+        (m / "latent.pt").write_bytes(b"\x80garbage")
+    elif what == "latent-foreign":
+        d = torch.load(m / "latent.pt", weights_only=True)
+        d["env_id"] = "HeteroMountainCar-v0"
+        torch.save(d, m / "latent.pt")
+    torch.save(payload, m / "simulator.pt")
+    if what.startswith("latent"):
+        return ["eval", "predict", "--model", str(m), "--params", "force=5", "--episodes", "1"]
+    return ["eval", "predict", "--model", str(m), "--episodes", "1"]
+
+
+DAMAGED = [
+    ("dataset-truncated", "is truncated or corrupt"),
+    ("dataset-empty", "is truncated or corrupt"),
+    ("dataset-metadata", "metadata.json is missing or malformed"),
+    ("ckpt-missing-keys", "lacks units, normaliser"),
+    ("ckpt-unknown-env", "'Pong-v9', an environment this persim does not know"),
+    ("ckpt-nan-weights", "holds non-finite values (NaN or inf)"),
+    ("ckpt-zero-normaliser", "normaliser delta_std must be 4 finite values > 0"),
+    ("latent-damaged", "is damaged or not a persim covariate map"),
+    ("latent-foreign", "was fitted for another simulator (HeteroMountainCar-v0"),
+]
+
+
+@pytest.mark.parametrize("what, message", DAMAGED, ids=[w for w, _ in DAMAGED])
+def test_damaged_files_are_one_line_errors(root, tmp_path, capsys, what, message):
+    argv = _damaged(root, tmp_path, what)
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1 and err.startswith("persim: error:")
+
+
+RUNTIME = [
+    (["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents-file", "{tmp}"],
+     "is a directory; give a JSON file"),
+    (["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--dataset-id", "persim/x"],
+     "dataset_id must look like namespace/name-vN"),
+    (["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--dataset-id", ""],
+     "dataset_id must look like namespace/name-vN"),
+    (["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "3",
+      "--agents-file", "{tmp}/a.json"], "give --agents (a number of sampled units) or --agents-file"),
+    (["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "1000000000"],
+     "agents=1000000000 would need about"),
+    (["train", "--dataset", DS, "--out", "{tmp}/m", "--rank", "1000000"], "rank=1000000 (5 members, 40 units) would need"),
+    (["train", "--dataset", DS, "--out", "/proc/persim-model"], "--out /proc/persim-model: cannot write under /proc"),
+    (["eval", "predict", "--model", "{model}", "--json", "/proc/x/p.json"], "--json /proc/x/p.json: cannot write"),
+    (["eval", "reward", "--model", "{model}", "--iterations", "2"], "--iterations applies to CEM/iCEM"),
+    (["policy", "train", "--model", "{model}", "--unit", "0", "--algo", "ppo", "--steps", "8", "--out", "{tmp}"],
+     "is a directory; give a file name"),
+    (["policies", "train", "--env", "HeteroCartPole-v0", "--which", "0", "--init", "missing.zip"],
+     "--init missing.zip: no such policy file"),
+]
+
+
+@pytest.mark.parametrize("argv, message", RUNTIME, ids=[" ".join(a[:2]) + " " + a[-2] for a, _ in RUNTIME])
+def test_bad_runs_get_one_line_before_any_work(root, tmp_path, capsys, argv, message):
+    _, model = root
+    argv = [a.format(tmp=tmp_path, model=model) for a in argv]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1, err
+
+
+def test_sizes_are_checked_before_allocating():
+    with pytest.raises(ValueError, match="rank=1000000 .* would need about"):
+        TensorDynamicsModel(num_units=500, state_dim=18, rank=1_000_000, state_hidden=(256,) * 4,
+                            action_dim=6, action_hidden=(256, 256))
+    with pytest.raises(ValueError, match="agents=1000000000 would need about"):
+        datasets.build("HeteroHalfCheetah-v0", "random", 1_000_000_000, progress=False)
+
+
+# --------------------------------------------------------------------------- poisoned values
+@pytest.mark.parametrize("env_id, state, message", [
+    ("HeteroCartPole-v0", [0.0, np.nan, 0.0, 0.0], r"state\[1\] \(cart velocity\) = nan is impossible"),
+    ("HeteroCartPole-v0", [9.0, 0.0, 0.0, 0.0], r"state\[0\] \(cart position\) = 9.0 is impossible"),
+    ("HeteroMountainCar-v0", [-0.5, 0.5], r"state\[1\] \(velocity\) = 0.5 is impossible"),
+    ("HeteroMountainCar-v0", [np.inf, 0.0], r"state\[0\] \(position\) = inf is impossible"),
+])
+def test_set_state_refuses_impossible_states(env_id, state, message):
+    env = gym.make(env_id).unwrapped
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=message):
+        env.set_state(state)
+    vec = gym.make_vec(env_id, num_envs=3)
+    vec.reset(seed=0)
+    batch = np.tile(vec.unwrapped.state.T[0], (3, 1))
+    batch[2] = state
+    with pytest.raises(ValueError, match=message.replace(r"state\[", r"state\[2, ")):
+        vec.unwrapped.set_state(batch)
+
+
+def test_half_cheetah_set_state_refuses_non_finite_states():
+    env = gym.make("HeteroHalfCheetah-v0").unwrapped
+    env.reset(seed=0)
+    s = env.get_state()
+    s[3] = np.nan
+    with pytest.raises(ValueError, match=r"state\[3\] = nan is impossible"):
+        env.set_state(s)
+
+
+def test_cartpole_extremes_inside_the_valid_range_terminate_instead_of_overflowing():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = gym.make("HeteroCartPole-v0", force=1000, length=1e-300, masspole=1e-300, masscart=1e-300)
+        env.reset(seed=0)
+        for _ in range(200):
+            with np.errstate(all="ignore"):
+                obs, _, term, trunc, _ = env.step(1)
+            assert np.isfinite(obs).all() or term
+            if term or trunc:
+                break
+    assert term
+
+
+@pytest.mark.parametrize("option, value, message", [
+    ("uncertainty_penalty", float("inf"), r"uncertainty_penalty must be a number in \[0, 1e\+06\]"),
+    ("uncertainty_penalty", 1e300, r"uncertainty_penalty must be a number in \[0, 1e\+06\]"),
+    ("max_disagreement", float("inf"), "max_disagreement must be a finite number > 0"),
+    ("threads", 0, "threads must be a positive integer"),
+    ("render_mode", "ansi", "render_mode must be None or 'rgb_array'"),
+])
+def test_personalized_sim_refuses_poisoning_options(root, option, value, message):
+    _, model = root
+    with pytest.raises(ValueError, match=message):
+        gym.make("PersonalizedSim-v0", model=str(model), unit=0, **{option: value})
+
+
+# --------------------------------------------------------------------------- PersonalizedSim-v0
+def test_personalized_sim_is_a_gymnasium_citizen(root, tmp_path):
+    _, model = root
+    env = gym.make("PersonalizedSim-v0", model=str(model), unit=3)
+    assert env.spec.max_episode_steps == 200  # the real env's limit, visible in the spec
+    obs, _ = TimeAwareObservation(env).reset(seed=0)
+    assert obs.shape == (5,)
+    short = gym.make("PersonalizedSim-v0", model=str(model), unit=3, max_episode_steps=3)
+    assert short.spec.max_episode_steps == 3
+    short.reset(seed=0)
+    for t in range(1, 10):
+        _, _, term, trunc, _ = short.step(t % 2)
+        if term or trunc:
+            break
+    assert t <= 3 and (term or t == 3)  # cut at 3 steps by gym.make's TimeLimit unless it fell first
+    env.reset(seed=0)
+    assert env.step(1.0)[0].shape == (4,)  # an integral float is an action, as for the real env
+    with pytest.raises(ValueError, match=r"action must be an integer in \{0, ..., 1\}"):
+        env.step(0.5)
+    threads = torch.get_num_threads()
+    env.step(0)
+    assert torch.get_num_threads() == threads  # one thread while stepping, the caller's after
+
+
+def test_reset_params_switches_the_agent_or_is_refused(root, tmp_path):
+    _, model = root
+    env = gym.make("PersonalizedSim-v0", model=str(model), unit=3)
+    env.reset(seed=0, options={"params": {"force": 5.0, "length": 0.3}})
+    assert env.unwrapped.params["force"] == 5.0 and env.unwrapped.params["length"] == 0.3
+    assert env.unwrapped.core.unit == 40  # a new unit after the 40 of the data
+    with pytest.raises(ValueError, match="reset options may hold 'params' only"):
+        env.reset(options={"gravity": 1})
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    shutil.copy(model / "simulator.pt", bare / "simulator.pt")
+    with pytest.raises(FileNotFoundError, match="no covariate map"):
+        gym.make("PersonalizedSim-v0", model=str(bare), unit=3).reset(options={"params": {"force": 5.0}})
+
+
+def test_render_draws_the_prediction_and_record_video_films_it(root, tmp_path):
+    _, model = root
+    env = gym.make("PersonalizedSim-v0", model=str(model), unit=3, render_mode="rgb_array")
+    env.reset(seed=0)
+    obs = env.step(1)[0]
+    frame = env.render()
+    real = gym.make("HeteroCartPole-v0", render_mode="rgb_array", **env.unwrapped.params)
+    real.reset(seed=0)
+    real.unwrapped.set_state(obs)
+    assert frame.shape == (400, 600, 3) and np.array_equal(frame, real.render())
+    video = RecordVideo(gym.make("PersonalizedSim-v0", model=str(model), unit=3, render_mode="rgb_array"),
+                        str(tmp_path / "video"), disable_logger=True)
+    video.reset(seed=0)
+    for _ in range(10):
+        if any(video.step(1)[2:4]):
+            break
+    video.close()
+    assert [f.stat().st_size > 0 for f in (tmp_path / "video").glob("*.mp4")] == [True]
+    vec = gym.make_vec("PersonalizedSim-v0", num_envs=3, model=str(model), unit=3, render_mode="rgb_array")
+    vec.reset(seed=0)
+    frames = vec.render()
+    assert len(frames) == 3 and frames[0].shape == (400, 600, 3)
+
+
+def test_box_actions_are_clipped_for_the_dynamics_and_charged_as_given(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    datasets.build("HeteroHalfCheetah-v0", "random", 6, seed=0, progress=False)
+    sim = api.fit(datasets.load_transitions("persim/halfcheetah/random-v0"), progress=False, epochs=1,
+                  ensemble=1, dataset_id="persim/halfcheetah/random-v0")
+    env = gym.make("PersonalizedSim-v0", model=sim, unit=4)
+    obs, _ = env.reset(seed=0)
+    inside, r_in = env.step(np.ones(6))[:2]
+    env.reset(seed=0)
+    outside, r_out = env.step(np.full(6, 3.0))[:2]
+    assert np.array_equal(inside, outside)  # the dynamics saw the clipped action
+    assert r_in - r_out == pytest.approx(0.1 * 6 * (9 - 1))  # the control cost the given one
+    with pytest.raises(ValueError, match="action must be a finite array of shape"):
+        env.step(np.full(6, np.nan))
+
+
+# --------------------------------------------------------------------------- Minari metadata
+def test_datasets_carry_an_eval_env_reference_scores_and_a_permalink(root):
+    path, _ = root
+    ds = minari.load_dataset(DS)
+    meta = ds.storage.metadata
+    assert ds.recover_environment(eval_env=True).unwrapped.params == {
+        "force": 10.0, "length": 0.5, "masspole": 0.1, "masscart": 1.0}  # default physics
+    lo, hi = meta["ref_min_score"], meta["ref_max_score"]
+    assert lo < hi and minari.get_normalized_score(ds, np.array([lo, hi])).tolist() == [0.0, 1.0]
+    refs = meta["persim"]["reference_returns"]
+    assert len(refs) == 5 and refs[1]["random"] == lo and refs[1]["test_policy"] == hi
+    assert "persim_gym/datasets.py" in meta["code_permalink"] and meta["author"] == {"persim developers"}
+
+
+def test_combined_datasets_keep_their_units_apart(root):
+    a = datasets.build("HeteroCartPole-v0", "random", 7, seed=1, dataset_id="rel/a-v0", progress=False)
+    b = datasets.build("HeteroCartPole-v0", "random", 6, seed=2, dataset_id="rel/b-v0", progress=False)
+    minari.combine_datasets([a, b], "rel/ab-v0")
+    ab, ta, tb = (datasets.load_transitions(f"rel/{n}-v0") for n in ("ab", "a", "b"))
+    assert len(ab.units) == 13 and sorted(set(ab.unit.tolist())) == list(range(13))
+    assert ab.units[5] == ta.units[5] and ab.units[7 + 5] == tb.units[5] and ta.units[5] != tb.units[5]
+    assert np.array_equal(ab.obs[ab.unit == 12], tb.obs[tb.unit == 5])
+
+
+def test_reproduce_warns_about_a_dataset_that_is_not_the_protocol_one(root):
+    meta = datasets.persim_metadata(datasets.load_dataset(DS))
+    with pytest.warns(UserWarning, match="holds 40 units .* not the 500-agent protocol dataset"):
+        assert not _check_protocol_dataset(DS, meta)
