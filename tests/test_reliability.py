@@ -419,3 +419,11 @@ def test_reproduce_warns_about_a_dataset_that_is_not_the_protocol_one(root):
     meta = datasets.persim_metadata(datasets.load_dataset(DS))
     with pytest.warns(UserWarning, match="holds 40 units .* not the 500-agent protocol dataset"):
         assert not _check_protocol_dataset(DS, meta)
+
+
+def test_cem_allows_zero_refinement_rounds_and_icem_needs_one():
+    from persim_agent.planning import CEM, ICEM
+
+    assert CEM(iterations=0).sequences_per_step == 200
+    with pytest.raises(ValueError, match=r"iterations \(iCEM rounds\) must be >= 1, got 0"):
+        ICEM(iterations=0)
