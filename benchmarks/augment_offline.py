@@ -102,7 +102,8 @@ def run(args: argparse.Namespace) -> None:
     res = cell["results"]
 
     def record(key: str, model, unit: int, extra: dict) -> None:
-        rets = evaluate(Greedy(model), sim.env_id, sim.units[unit], args.eval_episodes, 10_000 + 100 * unit).tolist()
+        rets = evaluate(Greedy(model), sim.env_id, sim.units[unit], args.eval_episodes,
+                        10_000 + 100 * unit).tolist()
         res[key] = {"unit": unit, "params": sim.units[unit], "mean": float(np.mean(rets)),
                     "std": float(np.std(rets)), "returns": rets, **extra}
         write_json_atomic(file, cell)
@@ -121,7 +122,8 @@ def run(args: argparse.Namespace) -> None:
                                  progress=False)
         ends = np.r_[syn.episode_start[1:], len(syn)]
         info = {"synthetic_transitions": len(syn),
-                "synthetic_sim_returns": [float(syn.reward[s:e].sum()) for s, e in zip(syn.episode_start, ends)]}
+                "synthetic_sim_returns": [float(syn.reward[s:e].sum())
+                                          for s, e in zip(syn.episode_start, ends)]}
         for v in todo:
             t0 = time.perf_counter()
             model = fit(args.algo, [real, syn] if v == "real+sim" else [syn], args.steps, args.seed)
@@ -140,17 +142,21 @@ def render() -> Path:
         c = json.loads(file.read_text())
         res = c["results"]
         units = sorted({r["unit"] for r in res.values()})
-        head = ["training data"] + [", ".join(f"{k}={v:g}" for k, v in res[next(k for k in res if res[k]["unit"] == u)]["params"].items())
-                                    for u in units]
+        head = ["training data"] + [
+            ", ".join(f"{k}={v:g}"
+                      for k, v in res[next(k for k in res if res[k]["unit"] == u)]["params"].items())
+            for u in units]
         rows = []
         for v in VARIANTS:
             if any(f"{v}/{u}" in res for u in units):
                 rows.append([v] + [f"{res[f'{v}/{u}']['mean']:.1f} ± {res[f'{v}/{u}']['std']:.1f}"
                                    if f"{v}/{u}" in res else "" for u in units])
-        published = paper.tables()["reward"][c["env_id"]].get(c["dataset"].split("/")[-1].rsplit("-v", 1)[0], {})
+        published = paper.tables()["reward"][c["env_id"]].get(
+            c["dataset"].split("/")[-1].rsplit("-v", 1)[0], {})
         ref = published.get(f"{c['algo'].upper()}-P")
         if ref:
-            rows.insert(1, [f"real: paper's {c['algo'].upper()}-P"] + [f"{r['mean']:.1f} ± {r['std']:.1f}" for r in ref])
+            rows.insert(1, [f"real: paper's {c['algo'].upper()}-P"]
+                        + [f"{r['mean']:.1f} ± {r['std']:.1f}" for r in ref])
         sim_rows = [res[f"sim/{u}"] if f"sim/{u}" in res else res.get(f"real+sim/{u}") for u in units]
         rows.append(["(synthetic episodes' return in the simulator)"] +
                     [" ".join(f"{x:.0f}" for x in r["synthetic_sim_returns"]) if r else "" for r in sim_rows])

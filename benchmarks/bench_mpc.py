@@ -151,8 +151,10 @@ def main() -> None:
     res = {"torch_threads": torch.get_num_threads(), "cartpole_ms_per_action": cp_ms,
            "halfcheetah_icem_ms_per_action": icem_ms, "halfcheetah_icem_bf16_ms_per_action": icem_bf16_ms,
            "halfcheetah_sac_policy_ms_per_action": sac_ms,
-           "halfcheetah_sim_vector_steps_per_s": hc_rates, "halfcheetah_mujoco_single_env_steps_per_s": mujoco_sps,
-           "halfcheetah_ms_per_action": hc_ms, "halfcheetah_bf16_ms_per_action": hc_bf16_ms, "halfcheetah_rollout_flops_per_s": achieved,
+           "halfcheetah_sim_vector_steps_per_s": hc_rates,
+           "halfcheetah_mujoco_single_env_steps_per_s": mujoco_sps,
+           "halfcheetah_ms_per_action": hc_ms, "halfcheetah_bf16_ms_per_action": hc_bf16_ms,
+           "halfcheetah_rollout_flops_per_s": achieved,
            "fp32_matmul_flops_per_s": peak, "halfcheetah_fraction_of_matmul_peak": achieved / peak,
            "personalized_sim_vector_steps_per_s": sim_sps, "real_vector_steps_per_s": real_sps}
     print(format_table(["what", "value"], [

@@ -52,7 +52,8 @@ def main() -> None:
         a = a[ok].astype(np.int64) if discrete else a[ok]
         own = data.unit == u
         own_a = data.action[own].astype(np.int64) if discrete else data.action[own]
-        fmt = lambda x: "[" + ", ".join(f"{lo:.3g}..{hi:.3g}" for lo, hi in zip(x.min(0), x.max(0))) + "]"  # noqa: E731
+        fmt = lambda x: "[" + ", ".join(f"{lo:.3g}..{hi:.3g}"  # noqa: E731
+                                        for lo, hi in zip(x.min(0), x.max(0))) + "]"
         test_err = one_step_rmse(sim, u, obs[ok], a, nxt[ok])
         own_err = one_step_rmse(sim, u, data.obs[own], own_a, data.next_obs[own])
         rows.append([u, ", ".join(f"{k}={v:g}" for k, v in sim.units[u].items()), f"{test_err:.2e}",

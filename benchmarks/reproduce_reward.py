@@ -108,7 +108,8 @@ def render() -> Path:
                                 + [f"{1000 * np.mean([u['seconds_per_action'] for u in c['units']]):.1f}"])
             ref = paper.tables()["reward"][env_id].get(policy, {}).get("PerSim")
             if ref and any(r[0] == policy for r in rows):
-                rows.append([policy, "PerSim (paper)"] + [f"{c['mean']:g} ± {c['std']:g}" for c in ref] + [""])
+                rows.append([policy, "PerSim (paper)"] + [f"{c['mean']:g} ± {c['std']:g}" for c in ref]
+                            + [""])
         f = CELLS / f"{SHORT_NAMES[env_id]}-true-mpc.json"
         if f.exists():
             c = json.loads(f.read_text())
@@ -116,8 +117,9 @@ def render() -> Path:
                                                + "]" if c.get("budget") else "")
             rows.append(["-", label] + [fmt(u) for u in c["units"]]
                         + [f"{1000 * np.mean([u['seconds_per_action'] for u in c['units']]):.1f}"])
-            rows.append(["-", "true env + MPC (paper)"] + [f"{c['mean']:g} ± {c['std']:g}"
-                                                           for c in paper.tables()["true_env_mpc"][env_id]] + [""])
+            rows.append(["-", "true env + MPC (paper)"]
+                        + [f"{c['mean']:g} ± {c['std']:g}" for c in paper.tables()["true_env_mpc"][env_id]]
+                        + [""])
         if rows:
             lines += [f"## {env_id}", "", format_table(head, rows), ""]
     out = RESULTS / "reward.md"

@@ -96,10 +96,12 @@ def run_model(model: str, args) -> None:
         else:
             pred = evaluate_prediction(sim, units, episodes=args.episodes, progress=False,
                                        protocol_=args.protocol)
-            row = {"agents": [{"params": a, "rmse": r.rmse, "r2_median": r.r2_median} for a, r in zip(agents, pred)]}
+            row = {"agents": [{"params": a, "rmse": r.rmse, "r2_median": r.r2_median}
+                              for a, r in zip(agents, pred)]}
         if with_reward:
             planner = "true-mpc" if label == TRUE_ENV else "mpc"
-            rew = evaluate_reward(sim, planner, units, episodes=args.reward_episodes, seed=args.seed, progress=False)
+            rew = evaluate_reward(sim, planner, units, episodes=args.reward_episodes, seed=args.seed,
+                                  progress=False)
             for cell, r in zip(row["agents"], rew):
                 cell.update(mean_return=r.mean, std_return=r.std, returns=r.returns)
         done["rows"][label] = row
@@ -128,7 +130,8 @@ def render() -> Path:
         pred_rows, rew_rows = [], []
         for label, row in d["rows"].items():
             if "rmse" in row["agents"][0]:
-                pred_rows.append([label, "ours"] + [f"{c['rmse']:.4f} / {c['r2_median']:.3f}" for c in row["agents"]])
+                pred_rows.append([label, "ours"] + [f"{c['rmse']:.4f} / {c['r2_median']:.3f}"
+                                                    for c in row["agents"]])
             if "mean_return" in row["agents"][0]:
                 rew_rows.append([label, "ours"] + [f"{c['mean_return']:.1f} ± {c['std_return']:.1f}"
                                                    for c in row["agents"]])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import signal
 import sys
 import threading
@@ -28,6 +29,8 @@ def _int_at_least(low: int):
 
 
 POSITIVE, NON_NEGATIVE = _int_at_least(1), _int_at_least(0)
+PARAMS_HELP = ("an agent that contributed no data, e.g. gravity=0.004 (repeatable; its factor comes "
+               "from the model's latent.pt, see `persim latent fit`)")
 
 
 def _units_list(text: str) -> list[int]:
@@ -56,11 +59,16 @@ def _cmd_policies_train(args: argparse.Namespace) -> int:
     from persim_gym import policies
 
     fam = persim_gym.family(args.env)
+    out = args.out or os.environ.get("PERSIM_POLICY_DIR")
+    if not out:
+        raise ValueError("give --out DIR for the trained policies (then PERSIM_POLICY_DIR=DIR makes "
+                         "persim use them; the shipped ones stay as they are)")
+    _check_writable("--out", Path(out))
     which = args.which or [str(i) for i in range(len(fam.policy_training_agents))] + ["test"]
     for w in which:
         w = int(w) if w.isdigit() else w
         card = policies.train_policy(fam.env_id, w, seed=args.seed, max_steps=args.steps,
-                                     init=args.init)
+                                     init=args.init, out=policies.policy_path(fam.env_id, w, out))
         print(format_table(["policy", "agent", "algo", "steps", "train s", "return (20 ep)"],
                            [[card.which, card.agent, card.algo, card.steps, card.train_seconds,
                              f"{card.return_mean:.1f} ± {card.return_std:.1f}"]]))
@@ -73,7 +81,8 @@ def _cmd_policies_list(args: argparse.Namespace) -> int:
     from persim_gym import policies
 
     rows = []
-    for card_path in sorted(policies.policy_dir().glob("*/*.json")):
+    dirs = dict.fromkeys([policies.policy_dir(), policies.SHIPPED_POLICIES])
+    for card_path in sorted(p for d in dirs for p in d.glob("*/*.json")):
         c = json.loads(card_path.read_text())
         init = Path(c["init"]).stem if c.get("init") else "-"
         rows.append([c["env_id"], c["which"], c["agent"], c["algo"], c["steps"], init,
@@ -119,8 +128,8 @@ def _cmd_data_card(args: argparse.Namespace) -> int:
     from persim_gym import cards
 
     for dataset_id in args.dataset_id:
-        print(f"wrote {cards.write_card(dataset_id)}")
-    print(f"wrote {cards.write_index()}")
+        print(f"wrote {cards.write_card(dataset_id, Path(args.out) / 'cards')}")
+    print(f"wrote {cards.write_index(Path(args.out))}")
     return 0
 
 
@@ -139,7 +148,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                               f"pass --resume to continue it or --force to start over")
     _check_writable("--out", out)
 
-    sim = train(args.dataset, args.out, model=args.model, rank=args.rank, epochs=args.epochs,
+    sim = train(args.dataset, args.out, model=args.kind, rank=args.rank, epochs=args.epochs,
                 steps=args.steps, ensemble=args.ensemble, batch_size=args.batch_size, lr=args.lr,
                 val_fraction=args.val_fraction, seed=args.seed, device=args.device,
                 patience=args.patience, select_rank=args.select_rank, resume=args.resume)
@@ -329,6 +338,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--steps", type=POSITIVE, help="step budget (default: the preset's)")
     train.add_argument("--seed", type=NON_NEGATIVE, default=0)
     train.add_argument("--init", help="start from this saved policy (fine-tuning)")
+    train.add_argument("--out", help="directory for the policies (default $PERSIM_POLICY_DIR; the "
+                       "shipped ones in the package are never written)")
     train.set_defaults(func=_cmd_policies_train)
     lst = pol.add_parser("list", help="the trained policies and their cards")
     lst.set_defaults(func=_cmd_policies_list)
@@ -354,13 +365,16 @@ def build_parser() -> argparse.ArgumentParser:
     i.set_defaults(func=_cmd_data_info)
     c = data.add_parser("card", help="write datasets/cards/<id>.md and refresh datasets/README.md")
     c.add_argument("dataset_id", nargs="+")
+    c.add_argument("--out", default="datasets", help="directory of the cards and README.md "
+                   "(default ./datasets, the repository's)")
     c.set_defaults(func=_cmd_data_card)
 
     t = sub.add_parser("train", help="train a personalized simulator (ensemble) on a dataset")
     t.add_argument("--dataset", required=True, help="Minari dataset id, e.g. persim/cartpole/random-v0")
     t.add_argument("--out", required=True, help="output directory (simulator.pt is written there)")
-    t.add_argument("--model", choices=["persim", "pooled"], default="persim",
-                   help="persim: tensor model with agent factors; pooled: same networks, no agent factor")
+    t.add_argument("--kind", choices=["persim", "pooled"], default="persim",
+                   help="persim: tensor model with agent factors; pooled: same networks, no agent factor "
+                   "(elsewhere --model names a trained model's directory)")
     t.add_argument("--rank", type=POSITIVE, help="tensor rank r (default: the env preset's)")
     t.add_argument("--steps", type=POSITIVE, help="train at least this many gradient steps (default: "
                    "the preset's, 30,000-40,000, so that small datasets are not under-trained)")
@@ -387,8 +401,9 @@ def build_parser() -> argparse.ArgumentParser:
         dest="eval_command", required=True)
     pr = ev.add_parser("predict", help="long-horizon prediction error (appendix F.1)")
     pr.add_argument("--model", required=True, help="directory written by persim train")
-    pr.add_argument("--units", type=_units_list, help="comma-separated unit ids (default: 0,1,2,3,4, the test agents)")
-    pr.add_argument("--params", action="append", help="an agent that contributed no data, e.g. gravity=0.004 (repeatable; its factor comes from the model's latent.pt, see `persim latent fit`)")
+    pr.add_argument("--units", type=_units_list,
+                    help="comma-separated unit ids (default: 0,1,2,3,4, the test agents)")
+    pr.add_argument("--params", action="append", help=PARAMS_HELP)
     pr.add_argument("--protocol", choices=["paper", "clean"], default="paper",
                     help="paper: as the published code measured (its DQN test policies acted at "
                     "random 90%% of the time; 51 scored steps from step 10); clean: the test policy "
@@ -413,7 +428,7 @@ def build_parser() -> argparse.ArgumentParser:
     rw.add_argument("--trust-policy-file", action="store_true", help="let stable-baselines3 load a "
                     "policy zip without a card; its loader unpickles the file and can run code in it")
     rw.add_argument("--units", type=_units_list, help="comma-separated unit ids (default: 0,1,2,3,4)")
-    rw.add_argument("--params", action="append", help="an agent that contributed no data, e.g. gravity=0.004 (repeatable; its factor comes from the model's latent.pt, see `persim latent fit`)")
+    rw.add_argument("--params", action="append", help=PARAMS_HELP)
     rw.add_argument("--episodes", type=POSITIVE, default=20)
     rw.add_argument("--seed", type=NON_NEGATIVE, default=0)
     rw.add_argument("--device", default="cpu")

@@ -71,7 +71,8 @@ def planner_settings(sim: PersonalizedSimulator, planner: str, seed: int = 0, bf
     import dataclasses
 
     plan = make_planner(sim.num_actions is not None, seed, **budget)
-    return {"planner": planner, "sequences_per_step": plan.sequences_per_step, "optimizer": type(plan).__name__, **dataclasses.asdict(plan),
+    return {"planner": planner, "sequences_per_step": plan.sequences_per_step,
+            "optimizer": type(plan).__name__, **dataclasses.asdict(plan),
             "bf16": bool(bf16 and planner == "mpc"), "seed": seed}
 
 

@@ -380,7 +380,8 @@ class MPCAgent:
         else:
             self.evaluator = simulator
         if planner is None:
-            planner = RandomShooting() if isinstance(self.evaluator.action_space, gym.spaces.Discrete) else CEM()
+            discrete = isinstance(self.evaluator.action_space, gym.spaces.Discrete)
+            planner = RandomShooting() if discrete else CEM()
         self.planner = planner
 
     def reset(self) -> None:

@@ -19,11 +19,11 @@ class ModelPreset:
     Schedule: the paper's ``epochs`` (300), but never fewer than ``steps`` gradient steps, so
     that a small dataset (few agents) gets as many updates as a large one; ``epochs`` given alone
     to :meth:`override` fixes the epoch count (``steps`` becomes 1). The learning rate is halved
-    at the schedule's midpoint (the paper's 150 of 300 epochs). Validation runs after every epoch on a ``val_fraction`` hold-out and the best
-    epoch's weights are kept; with ``patience`` training also stops once validation has not
-    improved for that many epochs (default ``None``: never; the hold-out of small datasets is
-    noisy, and rollouts kept improving after it plateaued). ``val_fraction=0`` trains on every
-    transition for the whole schedule and keeps the last weights.
+    at the schedule's midpoint (the paper's 150 of 300 epochs). Validation runs after every epoch on
+    a ``val_fraction`` hold-out and the best epoch's weights are kept; with ``patience`` training
+    also stops once validation has not improved for that many epochs (default ``None``: never; the
+    hold-out of small datasets is noisy, and rollouts kept improving after it plateaued).
+    ``val_fraction=0`` trains on every transition for the whole schedule and keeps the last weights.
     """
 
     rank: int

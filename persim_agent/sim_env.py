@@ -7,16 +7,16 @@ Spaces, reward, termination and time limit are those of the real env; the start 
 from the real env's initial-state distribution (``start="env"``), from the dataset's episode starts
 (``start="dataset"``), or, for short MBPO-style rollouts branched from real data, from any state
 of this unit's own trajectory (``"unit"``) or of the whole dataset (``"all"``); ``horizon`` cuts
-episodes after that many steps (default: the real env's limit). Each episode steps with one
-ensemble member drawn at reset (``member="random"``) or with the ensemble mean (``member="mean"``). ``uncertainty_penalty=lambda``
-subtracts lambda x ensemble disagreement (MOPO-style) from the reward; ``max_disagreement``
-truncates the episode when the disagreement exceeds it; only then (or with ``member="mean"``) does
-a step run every member and report ``info["disagreement"]``, otherwise it runs just the episode's
-own member (``bf16=True``: under bfloat16 autocast). Observations are always finite and
-clipped into the observation space. All randomness comes from ``reset(seed=...)``. ``env_id``
-(optional) must name the model's environment. ``params={...}`` instead of ``unit`` runs an agent
-that contributed no data, its factor given by the covariate map saved as ``latent.pt`` in the
-model directory (``persim_agent.latent``); ``reset(options={"params": {...}})`` switches to such
+episodes after that many steps (default: the real env's limit). Each episode steps with one ensemble
+member drawn at reset (``member="random"``) or with the ensemble mean (``member="mean"``).
+``uncertainty_penalty=lambda`` subtracts lambda x ensemble disagreement (MOPO-style) from the
+reward; ``max_disagreement`` truncates the episode when the disagreement exceeds it; only then (or
+with ``member="mean"``) does a step run every member and report ``info["disagreement"]``, otherwise
+it runs just the episode's own member (``bf16=True``: under bfloat16 autocast). Observations are
+always finite and clipped into the observation space. All randomness comes from ``reset(seed=...)``.
+``env_id`` (optional) must name the model's environment. ``params={...}`` instead of ``unit`` runs
+an agent that contributed no data, its factor given by the covariate map saved as ``latent.pt`` in
+the model directory (``persim_agent.latent``); ``reset(options={"params": {...}})`` switches to such
 an agent the same way (and is refused without ``latent.pt``).
 
 As a Gymnasium citizen: ``env.spec.max_episode_steps`` is the episode limit (``horizon``, default
@@ -100,7 +100,8 @@ class _SimCore:
         if start not in START_MODES:
             raise ValueError(f"start must be one of {', '.join(START_MODES)}, got {start!r}")
         if params is not None and start != "env":
-            raise ValueError(f"start={start!r} needs dataset states; an unseen agent has none, use start='env'")
+            raise ValueError(f"start={start!r} needs dataset states; an unseen agent has none, "
+                             f"use start='env'")
         if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1):
             raise ValueError(f"horizon must be a positive integer or None, got {horizon!r}")
         if not (isinstance(uncertainty_penalty, (int, float)) and not isinstance(uncertainty_penalty, bool)
@@ -109,7 +110,8 @@ class _SimCore:
                              f"{uncertainty_penalty!r}")
         if max_disagreement is not None and not (isinstance(max_disagreement, (int, float))
                                                  and 0 < max_disagreement < math.inf):
-            raise ValueError(f"max_disagreement must be a finite number > 0 or None, got {max_disagreement!r}")
+            raise ValueError(f"max_disagreement must be a finite number > 0 or None, got "
+                             f"{max_disagreement!r}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
@@ -185,8 +187,9 @@ class _SimCore:
     @torch.no_grad()
     def step(self, obs: np.ndarray, actions: Any, members: np.ndarray, lead: tuple[int, ...]):
         """One batched step: obs (N, D), actions as given to the env (see :meth:`check_actions`),
-        members (N,) with -1 meaning the mean. Without a need for all members (:attr:`needs_all_members`) only each
-        env's own member runs and the disagreement is not computed (``None``)."""
+        members (N,) with -1 meaning the mean. Without a need for all members
+        (:attr:`needs_all_members`) only each env's own member runs and the disagreement is not
+        computed (``None``)."""
         act, given = self.check_actions(actions, lead)
         with _torch_threads(self.threads):
             if not self.needs_all_members:
@@ -195,7 +198,8 @@ class _SimCore:
                 preds = self.sim.predict(np.full(len(obs), self.unit), obs, act)  # (M, N, D)
                 preds = np.nan_to_num(preds.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)
                 mean = preds.mean(0)
-                nxt = np.where((members < 0)[:, None], mean, preds[np.maximum(members, 0), np.arange(len(obs))])
+                own = preds[np.maximum(members, 0), np.arange(len(obs))]
+                nxt = np.where((members < 0)[:, None], mean, own)
                 dis = (np.minimum(np.linalg.norm(preds - mean, axis=-1).max(0), DISAGREEMENT_CAP)
                        if self.sim.members > 1 else np.zeros(len(obs)))
         nxt = np.clip(nxt, self.observation_space.low, self.observation_space.high)
@@ -262,7 +266,8 @@ class PersonalizedSimEnv(gym.Env):
         super().reset(seed=seed)
         self.core.switch(options)
         self._obs = self.core.initial_states(self.np_random, 1)[0]
-        self._member = -1 if self.core.member == "mean" else int(self.np_random.integers(self.core.sim.members))
+        members = self.core.sim.members
+        self._member = -1 if self.core.member == "mean" else int(self.np_random.integers(members))
         self._t = 0
         self._show(first=True)
         return self._obs.astype(self.observation_space.dtype), {"member": self._member}
@@ -316,8 +321,9 @@ class PersonalizedSimVectorEnv(VectorEnv):
         self._members = np.full(self.num_envs, -1)
         self._t = np.zeros(self.num_envs, dtype=np.int64)
         self._done = np.zeros(self.num_envs, dtype=bool)
-        self._renderers = ([gym.make(self.core.sim.env_id, render_mode=render_mode, **self.core.params).unwrapped
-                            for _ in range(self.num_envs)] if render_mode else [])
+        self._renderers = [gym.make(self.core.sim.env_id, render_mode=render_mode,
+                                    **self.core.params).unwrapped
+                           for _ in range(self.num_envs if render_mode else 0)]
 
     def _new_episodes(self, idx: np.ndarray) -> None:
         self._obs[idx] = self.core.initial_states(self.np_random, len(idx))

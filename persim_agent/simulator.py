@@ -167,7 +167,8 @@ class PersonalizedSimulator:
         b = s.shape[0]
         a_np = np.asarray(actions)
         if a_np.ndim < 2 or a_np.shape[0] != b:
-            raise ValueError(f"actions must have shape ({b}, horizon{', ' + str(self.action_shape[0]) if self.action_shape else ''}), got {a_np.shape}")
+            tail = f", {self.action_shape[0]}" if self.action_shape else ""
+            raise ValueError(f"actions must have shape ({b}, horizon{tail}), got {a_np.shape}")
         h = a_np.shape[1]
         u, a = self.units_tensor(units, b), self.actions_tensor(a_np, (b, h))
         m = self.members

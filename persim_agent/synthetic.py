@@ -3,10 +3,10 @@ learners that have too little data of that agent.
 
 Each episode starts from the real env's initial-state distribution; MPC plans a whole action
 sequence inside the simulator (the paper's random shooting or CEM), the simulator executes all of
-it (or its first ``execute`` steps), and planning starts afresh where it stopped, until the episode terminates or reaches
-the env's time limit. Rewards and terminations are the env family's own functions; MountainCar's
-planner ranks plans with the position bonus (:func:`~persim_agent.decisions.default_shaping`)
-but the recorded reward is the true -1 per step.
+it (or its first ``execute`` steps), and planning starts afresh where it stopped, until the episode
+terminates or reaches the env's time limit. Rewards and terminations are the env family's own
+functions; MountainCar's planner ranks plans with the position bonus
+(:func:`~persim_agent.decisions.default_shaping`) but the recorded reward is the true -1 per step.
 """
 
 from __future__ import annotations
@@ -42,7 +42,8 @@ def synthetic_episodes(sim: PersonalizedSimulator, unit: int, episodes: int = 5,
     evaluator = SimulatorEvaluator(sim, unit, propagation="mean" if member == "mean" else "members",
                                    shaping=default_shaping(sim.env_id))
     space = env.action_space
-    rows: dict[str, list] = {k: [] for k in ("obs", "action", "next_obs", "reward", "terminated", "truncated")}
+    rows: dict[str, list] = {k: [] for k in ("obs", "action", "next_obs", "reward", "terminated",
+                                             "truncated")}
     starts = []
     for ep in tqdm(range(episodes), desc=f"synthetic unit {unit}", unit="ep", disable=not progress):
         obs, _ = env.reset(seed=seed + ep)
@@ -52,7 +53,8 @@ def synthetic_episodes(sim: PersonalizedSimulator, unit: int, episodes: int = 5,
             planner.reset()
             evaluator.set_start(obs)
             planner(evaluator)
-            plan = planner.plan if discrete else np.clip(planner.mean, space.low, space.high).astype(space.dtype)
+            plan = (planner.plan if discrete
+                    else np.clip(planner.mean, space.low, space.high).astype(space.dtype))
             for a in plan[:execute]:
                 nxt, r, term, trunc, _ = env.step(a)
                 for key, v in zip(rows, (obs, a, nxt, r, term, trunc)):

@@ -5,11 +5,19 @@
 termination functions and published agents.
 """
 
-from gymnasium.envs.registration import register, registry
+import gymnasium
 
-from persim_gym.envs import mountain_car, cartpole, half_cheetah  # noqa: F401  (registry order)
-from persim_gym.family import Family, families, family
-from persim_gym.params import OutOfTrainingRangeWarning, Param
+try:  # the newest Gymnasium API persim uses (1.1): refuse older ones in one line
+    from gymnasium.vector import AutoresetMode  # noqa: F401
+except ImportError:
+    raise ImportError(f"persim needs gymnasium >= 1.1, found {gymnasium.__version__}; "
+                      f"pip install -U 'gymnasium[mujoco]>=1.1'") from None
+
+from gymnasium.envs.registration import register, registry  # noqa: E402
+
+from persim_gym.envs import mountain_car, cartpole, half_cheetah  # noqa: F401,E402  (registry order)
+from persim_gym.family import Family, families, family  # noqa: E402
+from persim_gym.params import OutOfTrainingRangeWarning, Param  # noqa: E402
 
 __version__ = "0.1.0"
 __all__ = ["Family", "OutOfTrainingRangeWarning", "Param", "families", "family", "__version__"]

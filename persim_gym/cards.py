@@ -12,7 +12,7 @@ from persim_gym.files import write_text_atomic
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
 from persim_gym.tables import format_table
 
-DATASETS_DIR = Path(__file__).resolve().parents[1] / "datasets"
+DATASETS_DIR = Path("datasets")  # the repository's, relative to where the command runs
 
 
 def write_card(dataset_id: str, out_dir: Path | None = None) -> Path:

@@ -386,7 +386,9 @@ def load_transitions(dataset_id: str) -> Transitions:
     meta = persim_metadata(ds)
     episodes = _episodes(ds)
     lengths = np.array([len(ep["rewards"]) for ep in episodes])
-    cat = lambda key, sl=slice(None): np.concatenate([np.asarray(ep[key])[sl] for ep in episodes])  # noqa: E731
+
+    def cat(key: str, sl: slice = slice(None)) -> np.ndarray:
+        return np.concatenate([np.asarray(ep[key])[sl] for ep in episodes])
     return Transitions(
         env_id=meta["env_id"],
         obs=cat("observations", slice(None, -1)),

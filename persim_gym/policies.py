@@ -6,8 +6,9 @@ and ``pure-eps40`` replace its action by a uniform one with probability 0.2 / 0.
 of each family, trained on the default agent, produces the actions of the prediction metric and
 never acts in the datasets.
 
-Trained policies live in ``datasets/policies/<env>/`` (SB3 ``.zip`` plus a JSON card) and are
-retrained with ``persim policies train --env ENV_ID``.
+The trained policies ship with the package in ``persim_gym/data/policies/<env>/`` (SB3 ``.zip``
+plus a JSON card). ``persim policies train --env ENV_ID --out DIR`` retrains them into ``DIR``;
+``PERSIM_POLICY_DIR=DIR`` makes persim use the policies found there before the shipped ones.
 """
 
 from __future__ import annotations
@@ -67,16 +68,24 @@ PRESETS: dict[str, TrainingPreset] = {
 }
 
 
+SHIPPED_POLICIES = Path(__file__).resolve().parent / "data" / "policies"
+
+
 def policy_dir() -> Path:
-    """Where trained policies live: ``$PERSIM_POLICY_DIR`` or the repository's datasets/policies."""
-    return Path(os.environ.get("PERSIM_POLICY_DIR", Path(__file__).resolve().parents[1]
-                               / "datasets" / "policies"))
+    """Where policies are looked up first: ``$PERSIM_POLICY_DIR``, else the shipped ones."""
+    return Path(os.environ.get("PERSIM_POLICY_DIR") or SHIPPED_POLICIES)
 
 
-def policy_path(env_id: str, which: int | str) -> Path:
-    """File of policy-training agent ``which`` (an index) or of the test policy (``"test"``)."""
+def policy_path(env_id: str, which: int | str, root: str | Path | None = None) -> Path:
+    """File of policy-training agent ``which`` (an index) or of the test policy (``"test"``):
+    under ``root`` if given, else the first of :func:`policy_dir` and the shipped policies that
+    holds it."""
     name = "test-policy" if which == "test" else f"train-agent-{int(which)}"
-    return policy_dir() / SHORT_NAMES[family(env_id).env_id] / f"{name}.zip"
+    rel = Path(SHORT_NAMES[family(env_id).env_id]) / f"{name}.zip"
+    if root is not None:
+        return Path(root) / rel
+    return next((d / rel for d in (policy_dir(), SHIPPED_POLICIES) if (d / rel).exists()),
+                policy_dir() / rel)
 
 
 def load_policy(env_id: str, which: int | str):
@@ -166,12 +175,13 @@ class PolicyCard:
     package_version: str = persim_gym.__version__
 
 
-def train_policy(env_id: str, which: int | str, seed: int = 0, max_steps: int | None = None,
-                 init: str | Path | None = None, out: str | Path | None = None,
+def train_policy(env_id: str, which: int | str, out: str | Path, seed: int = 0,
+                 max_steps: int | None = None, init: str | Path | None = None,
                  progress: bool = True) -> PolicyCard:
     """Train the logging policy of policy-training agent ``which`` (or ``"test"``: the unseen test
     policy on the default agent) until it reaches the preset's target return.
 
+    ``out`` is the policy file to write (:func:`policy_path` with a ``root`` names the usual one);
     ``init`` starts from another saved policy (fine-tuning). A checkpoint (model and replay buffer)
     is kept beside ``out`` while training and resumed if present; the policy and its card are
     written atomically at the end.
@@ -192,7 +202,7 @@ def train_policy(env_id: str, which: int | str, seed: int = 0, max_steps: int | 
     agent = fam.defaults if which == "test" else dict(fam.policy_training_agents[int(which)])
     agent = {k: v for k, v in agent.items() if k in fam.covariates}
     target = preset.test_target if which == "test" else preset.pure_target
-    out = Path(out) if out else policy_path(env_id, which)
+    out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     ckpt = out.with_name(out.stem + ".ckpt.zip")
     budget = max_steps or preset.max_steps

@@ -5,20 +5,28 @@ import pytest
 from persim_agent.cli import main
 
 CASES = [
-    (["eval", "predict", "--model", "m", "--episodes", "0"], "argument --episodes: must be an integer >= 1, got '0'"),
-    (["eval", "predict", "--model", "m", "--horizon", "-3"], "argument --horizon: must be an integer >= 1, got '-3'"),
-    (["eval", "reward", "--model", "m", "--seed", "-1"], "argument --seed: must be an integer >= 0, got '-1'"),
+    (["eval", "predict", "--model", "m", "--episodes", "0"],
+     "argument --episodes: must be an integer >= 1, got '0'"),
+    (["eval", "predict", "--model", "m", "--horizon", "-3"],
+     "argument --horizon: must be an integer >= 1, got '-3'"),
+    (["eval", "reward", "--model", "m", "--seed", "-1"],
+     "argument --seed: must be an integer >= 0, got '-1'"),
     (["--threads", "0", "envs"], "argument --threads: must be an integer >= 1, got '0'"),
-    (["eval", "reward", "--model", "m", "--units", "a,b"], "argument --units: must be comma-separated unit ids"),
-    (["train", "--dataset", "d", "--out", "o", "--patience", "-2"], "argument --patience: must be an integer >= 0"),
+    (["eval", "reward", "--model", "m", "--units", "a,b"],
+     "argument --units: must be comma-separated unit ids"),
+    (["train", "--dataset", "d", "--out", "o", "--patience", "-2"],
+     "argument --patience: must be an integer >= 0"),
     (["train", "--dataset", "d", "--out", "o", "--steps", "0"], "argument --steps: must be an integer >= 1"),
     (["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "0"],
      "argument --agents: must be an integer >= 1"),
-    (["eval", "predict", "--model", "m", "--protocol", "strict"], "argument --protocol: invalid choice: 'strict'"),
+    (["eval", "predict", "--model", "m", "--protocol", "strict"],
+     "argument --protocol: invalid choice: 'strict'"),
     (["policy", "train", "--model", "m", "--unit", "0", "--algo", "ppo", "--steps", "8", "--out", "o.zip",
       "--episodes", "0"], "argument --episodes: must be an integer >= 1, got '0'"),
-    (["policies", "train", "--env", "HeteroCartPole-v0", "--steps", "-5"], "argument --steps: must be an integer >= 1"),
-    (["eval", "reward", "--model", "m", "--iterations", "-1"], "argument --iterations: must be an integer >= 0"),
+    (["policies", "train", "--env", "HeteroCartPole-v0", "--steps", "-5"],
+     "argument --steps: must be an integer >= 1"),
+    (["eval", "reward", "--model", "m", "--iterations", "-1"],
+     "argument --iterations: must be an integer >= 0"),
 ]
 
 

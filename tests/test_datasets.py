@@ -85,7 +85,8 @@ def test_load_transitions_arrays():
     datasets.build("HeteroMountainCar-v0", "random", 6, seed=0, progress=False)
     tr = datasets.load_transitions("persim/mountaincar/random-v0")
     n = len(tr)
-    lengths = [len(ep.rewards) for ep in minari.load_dataset("persim/mountaincar/random-v0").iterate_episodes()]
+    lengths = [len(ep.rewards)
+               for ep in minari.load_dataset("persim/mountaincar/random-v0").iterate_episodes()]
     assert n == sum(lengths)
     assert tr.obs.shape == tr.next_obs.shape == (n, 2) and tr.action.shape == (n,)
     assert tr.unit.dtype.kind == "i" and list(np.unique(tr.unit)) == list(range(6))
@@ -167,10 +168,12 @@ def test_force_replaces_and_without_it_an_existing_id_is_refused(capsys, minari_
 @pytest.mark.parametrize("extra,message", [
     (["--env", "Pendulum-v1", "--policy", "random"], "unknown environment 'Pendulum-v1'"),
     (["--env", "HeteroCartPole-v0", "--policy", "expert"], "policy must be one of random, pure"),
-    (["--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "3"], "n=3 agents cannot hold the 5 test agents"),
+    (["--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "3"],
+     "n=3 agents cannot hold the 5 test agents"),
     (["--env", "HeteroCartPole-v0", "--policy", "random", "--agents-file", "BAD"], "is not valid JSON"),
     (["--env", "HeteroCartPole-v0", "--policy", "random", "--agents-file", "LIST"], "non-empty JSON list"),
-    (["--env", "HeteroCartPole-v0", "--policy", "random", "--agents-file", "RANGE"], "unit 1: parameter 'length'"),
+    (["--env", "HeteroCartPole-v0", "--policy", "random", "--agents-file", "RANGE"],
+     "unit 1: parameter 'length'"),
     (["--env", "HeteroCartPole-v0", "--policy", "random", "--agents-file", "MISSING"], "does not exist"),
 ])
 def test_bad_input_exits_nonzero_and_writes_nothing(extra, message, tmp_path, capsys, minari_root):
@@ -206,9 +209,14 @@ def test_unknown_dataset_is_a_clear_error():
         datasets.load_transitions("persim/cartpole/nope-v0")
 
 
-def test_policy_training_refuses_unknown_agents(capsys):
-    assert main(["policies", "train", "--env", "HeteroHalfCheetah-v0", "--which", "7"]) == 2
+def test_policy_training_refuses_unknown_agents_and_never_writes_the_shipped_policies(capsys, tmp_path,
+                                                                                      monkeypatch):
+    assert main(["policies", "train", "--env", "HeteroHalfCheetah-v0", "--which", "7", "--out",
+                 str(tmp_path)]) == 2
     assert "index 0..3 of HeteroHalfCheetah-v0, got 7" in capsys.readouterr().err
+    monkeypatch.delenv("PERSIM_POLICY_DIR", raising=False)
+    assert main(["policies", "train", "--env", "HeteroCartPole-v0", "--which", "0"]) == 2
+    assert "give --out DIR for the trained policies" in capsys.readouterr().err
 
 
 def test_policy_training_reaches_its_target_and_writes_a_card(tmp_path):

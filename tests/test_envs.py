@@ -357,7 +357,8 @@ def test_string_entry_points_and_json_kwargs():
 # ---------------------------------------------------------------- bad input
 
 @pytest.mark.parametrize("env_id,kwargs,exc,pattern", [
-    ("HeteroCartPole-v0", {"forc": 10.0}, ValueError, r"unknown parameter 'forc'.*known parameters: force, length"),
+    ("HeteroCartPole-v0", {"forc": 10.0}, ValueError,
+     r"unknown parameter 'forc'.*known parameters: force, length"),
     ("HeteroCartPole-v0", {"force": "strong"}, TypeError, r"'force'.*real number.*\[0, 1000\].*'strong'"),
     ("HeteroCartPole-v0", {"force": True}, TypeError, r"'force'.*True"),
     ("HeteroCartPole-v0", {"length": 0.0}, ValueError, r"'length'.*\(0, 100\].*0\.0"),

@@ -88,7 +88,8 @@ def test_cli_fits_the_covariate_map_and_evaluates_unseen_agents(tmp_path, monkey
     assert [u["unit"] for u in units] == [30, 31]
     assert units[0]["params"] == {"force": 7.5, "length": 0.4} and units[1]["params"]["force"] == 19
     assert all(np.isfinite(u["rmse"]) for u in units)
-    for bad, msg in ((["--params", "force"], "NAME=VALUE"), (["--params", "force=1", "--units", "0"], "not both"),
+    for bad, msg in ((["--params", "force"], "NAME=VALUE"),
+                     (["--params", "force=1", "--units", "0"], "not both"),
                      (["--params", "force=-3"], "force")):
         assert main(["eval", "predict", "--model", str(m), "--episodes", "2", *bad]) == 2
         assert msg in capsys.readouterr().err

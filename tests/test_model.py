@@ -29,7 +29,8 @@ def cartpole_data(minari_root):
 
 
 def test_presets_follow_the_appendix_and_override_cleanly():
-    assert [PRESETS[e].rank for e in ("HeteroMountainCar-v0", "HeteroCartPole-v0", "HeteroHalfCheetah-v0")] == [3, 5, 15]
+    assert [PRESETS[e].rank
+            for e in ("HeteroMountainCar-v0", "HeteroCartPole-v0", "HeteroHalfCheetah-v0")] == [3, 5, 15]
     assert PRESETS["HeteroMountainCar-v0"].batch_size == 512
     assert PRESETS["HeteroHalfCheetah-v0"].state_hidden == (256,) * 4
     assert PRESETS["HeteroHalfCheetah-v0"].action_hidden == (256, 256)
@@ -183,7 +184,8 @@ def test_wrong_shapes_and_units_are_clear_errors(cartpole_data):
 
 
 def test_diverging_training_stops_with_a_clear_error(cartpole_data):
-    with pytest.raises(TrainingDiverged, match=r"training loss became (nan|inf) at epoch \d+, batch \d+; lower the learning rate"):
+    with pytest.raises(TrainingDiverged, match=r"training loss became (nan|inf) at epoch \d+, batch \d+; "
+                                               r"lower the learning rate"):
         api.fit(cartpole_data, progress=False, epochs=50, ensemble=1, lr=1e12)
     cartpole_data.next_obs[10, 0] = np.nan
     with pytest.raises(ValueError, match="next_obs holds non-finite values \\(first at transition 10\\)"):

@@ -228,14 +228,18 @@ RUNTIME = [
       "--agents-file", "{tmp}/a.json"], "give --agents (a number of sampled units) or --agents-file"),
     (["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "1000000000"],
      "agents=1000000000 would need about"),
-    (["train", "--dataset", DS, "--out", "{tmp}/m", "--rank", "1000000"], "rank=1000000 (5 members, 40 units) would need"),
-    (["train", "--dataset", DS, "--out", "/proc/persim-model"], "--out /proc/persim-model: cannot write under /proc"),
-    (["eval", "predict", "--model", "{model}", "--json", "/proc/x/p.json"], "--json /proc/x/p.json: cannot write"),
+    (["train", "--dataset", DS, "--out", "{tmp}/m", "--rank", "1000000"],
+     "rank=1000000 (5 members, 40 units) would need"),
+    (["train", "--dataset", DS, "--out", "/proc/persim-model"],
+     "--out /proc/persim-model: cannot write under /proc"),
+    (["eval", "predict", "--model", "{model}", "--json", "/proc/x/p.json"],
+     "--json /proc/x/p.json: cannot write"),
     (["eval", "reward", "--model", "{model}", "--iterations", "2"], "--iterations applies to CEM/iCEM"),
-    (["policy", "train", "--model", "{model}", "--unit", "0", "--algo", "ppo", "--steps", "8", "--out", "{tmp}"],
+    (["policy", "train", "--model", "{model}", "--unit", "0", "--algo", "ppo", "--steps", "8",
+      "--out", "{tmp}"],
      "is a directory; give a file name"),
-    (["policies", "train", "--env", "HeteroCartPole-v0", "--which", "0", "--init", "missing.zip"],
-     "--init missing.zip: no such policy file"),
+    (["policies", "train", "--env", "HeteroCartPole-v0", "--which", "0", "--init", "missing.zip",
+      "--out", "{tmp}"], "--init missing.zip: no such policy file"),
 ]
 
 
@@ -427,3 +431,13 @@ def test_cem_allows_zero_refinement_rounds_and_icem_needs_one():
     assert CEM(iterations=0).sequences_per_step == 200
     with pytest.raises(ValueError, match=r"iterations \(iCEM rounds\) must be >= 1, got 0"):
         ICEM(iterations=0)
+
+
+def test_half_cheetah_pickles_and_copies_with_its_parameters():
+    import copy
+    import pickle
+
+    env = gym.make("HeteroHalfCheetah-v0", mass_scale=1.4, damping_scale=0.5).unwrapped
+    for clone in (pickle.loads(pickle.dumps(env)), copy.deepcopy(env)):
+        assert clone.params == env.params
+        assert np.array_equal(clone.model.body_mass, env.model.body_mass)

@@ -72,7 +72,7 @@ def test_persim_never_runs_code_from_a_policy_file(tmp_path, cartpole_model, cap
     with pytest.raises(ValueError, match="holds no dqn MlpPolicy weights"):
         load_weights(evil, "HeteroCartPole-v0", "dqn")
     assert main(["policies", "train", "--env", "HeteroCartPole-v0", "--which", "0", "--init",
-                 str(tmp_path / "missing.zip")]) == 2
+                 str(tmp_path / "missing.zip"), "--out", str(tmp_path)]) == 2
     assert "--init " + str(tmp_path / "missing.zip") + ": no such policy file" in capsys.readouterr().err
     assert not marker.exists()
 
@@ -84,7 +84,8 @@ def test_shipped_policies_load_from_weights_and_act_as_saved():
     ours = load_policy("HeteroCartPole-v0", "test")
     theirs = sb3.DQN.load(path, device="cpu")  # our own file: SB3's loader as the reference
     obs = np.random.default_rng(0).uniform(-0.2, 0.2, (500, 4)).astype(np.float32)
-    assert np.array_equal(ours.predict(obs, deterministic=True)[0], theirs.predict(obs, deterministic=True)[0])
+    assert np.array_equal(ours.predict(obs, deterministic=True)[0],
+                          theirs.predict(obs, deterministic=True)[0])
 
 
 def test_atomic_writes_leave_no_temporary_and_the_usual_permissions(tmp_path):

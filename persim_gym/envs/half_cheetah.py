@@ -83,6 +83,8 @@ class HeteroHalfCheetahEnv(HalfCheetahEnv):
         self._made_with = FAMILY.validate(params)
         self._forward_velocity = 0.0
         super().__init__(ctrl_cost_weight=CTRL_COST_WEIGHT, render_mode=render_mode)
+        # pickling and deepcopy re-make the env from these (HalfCheetahEnv recorded its own)
+        gym.utils.EzPickle.__init__(self, render_mode=render_mode, **params)
         self.observation_space = Box(-np.inf, np.inf, shape=(18,), dtype=np.float64)
         self._body_mass0 = self.model.body_mass.copy()
         self._dof_damping0 = self.model.dof_damping.copy()
