@@ -101,7 +101,8 @@ def _cmd_data_build(args: argparse.Namespace) -> int:
                          "themselves), not both")
     agents = datasets.read_agents_file(args.agents_file, fam) if args.agents_file else args.agents or 500
     ds = datasets.build(fam.env_id, args.policy, agents, seed=args.seed,
-                        dataset_id=args.dataset_id, force=args.force)
+                        dataset_id=args.dataset_id, force=args.force, backend=args.backend,
+                        address=args.address)
     print(f"wrote {ds.spec.dataset_id}: {ds.total_episodes} episodes, {ds.total_steps} steps")
     return 0
 
@@ -275,7 +276,8 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
     if discrete and args.elites is not None:
         raise ValueError("--elites applies to CEM/iCEM (box actions), not random shooting")
     res = decisions.evaluate_reward(sim, args.planner, units, args.episodes, args.seed, args.policy,
-                                    bf16=args.bf16, trust_policy_file=args.trust_policy_file, **budget)
+                                    bf16=args.bf16, trust_policy_file=args.trust_policy_file,
+                                    backend=args.backend, address=args.address, **budget)
     policy = evaluation.dataset_policy_of(sim)
     rows = []
     for r in res:
@@ -309,6 +311,15 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     print(report.read_text().split("![")[0])
     print(f"wrote {report} and {report.with_suffix('.html')}")
     return 0
+
+
+def _add_backend(p: argparse.ArgumentParser) -> None:
+    from persim_gym.backend import BACKENDS
+
+    p.add_argument("--backend", choices=BACKENDS, default="serial", help="serial (this process, "
+                   "default) or ray (tasks on a Ray cluster; same results; needs persim[ray])")
+    p.add_argument("--address", help="Ray cluster to join, e.g. HEAD:6379 or auto (default with "
+                   "--backend ray: start a local one on this machine's cores)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -358,6 +369,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seed", type=NON_NEGATIVE, default=0)
     b.add_argument("--dataset-id", help="default persim/<env>/<policy>-v0")
     b.add_argument("--force", action="store_true", help="replace an existing dataset")
+    _add_backend(b)
     b.set_defaults(func=_cmd_data_build)
     data.add_parser("list", help="local persim datasets").set_defaults(func=_cmd_data_list)
     i = data.add_parser("info", help="units, episodes, transitions, return/length statistics")
@@ -445,6 +457,7 @@ def build_parser() -> argparse.ArgumentParser:
     rw.add_argument("--decay", type=float, help="iCEM population decay per round (default 1.25)")
     rw.add_argument("--bf16", action="store_true", help="run the simulator's networks in bfloat16 "
                     "while planning (about 2x faster for HalfCheetah's CEM on AMX CPUs)")
+    _add_backend(rw)
     rw.set_defaults(func=_cmd_eval_reward)
 
     la = sub.add_parser("latent", help="agents that contributed no data (appendix F.5)").add_subparsers(

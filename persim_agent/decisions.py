@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import time
+import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,11 +13,11 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from tqdm.auto import tqdm
 
 from persim_agent.planning import CEM, ICEM, MPCAgent, RandomShooting, TrueEnvEvaluator, position_bonus
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import paper
+from persim_gym.backend import check_backend, forget, run_tasks, worker_cached
 from persim_gym.files import atomic_target, write_json_atomic
 from persim_gym.policies import _algo_class
 
@@ -91,7 +92,7 @@ def make_actor(planner: str, sim: PersonalizedSimulator, unit: int, policy_file:
         if not Path(policy_file).exists():
             raise FileNotFoundError(f"policy file {policy_file!r} does not exist")
         model = _load_sb3(policy_file, sim.env_id, trust_policy_file)
-        return (lambda obs, state: model.predict(obs, deterministic=True)[0]), (lambda: None)
+        return (lambda obs, state: model.predict(obs, deterministic=True)[0]), (lambda seed=None: None)
     if planner == "true-mpc":
         k = plan.max_sequences if isinstance(plan, ICEM) else (
             plan.num_sequences if discrete else plan.num_candidates)
@@ -156,30 +157,62 @@ class UnitReward:
 def evaluate_reward(sim: PersonalizedSimulator, planner: str, units: Sequence[int] | None = None,
                     episodes: int = 20, seed: int = 0, policy_file: str | None = None,
                     progress: bool = True, bf16: bool = False, trust_policy_file: bool = False,
+                    backend: str = "serial", address: str | None = None,
                     **budget: Any) -> list[UnitReward]:
     """Return of ``episodes`` real episodes per unit (default: units 0-4, the test agents);
-    ``trust_policy_file`` lets SB3 load a bare policy zip (see :func:`_load_sb3`)."""
+    ``trust_policy_file`` lets SB3 load a bare policy zip (see :func:`_load_sb3`). Every
+    episode is one task seeded by (seed, unit, episode) alone, so ``backend="ray"`` (episodes
+    spread over a Ray cluster, :mod:`persim_gym.backend`) gives the same returns as serial."""
     units = list(range(5)) if units is None else list(units)
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    sim.check_units(units)
+    check_backend(backend, address)
+    shared = {"sim": sim if backend == "serial" else sim.to_bytes(), "token": uuid.uuid4().hex,
+              "planner": planner, "policy_file": policy_file, "seed": seed, "bf16": bf16,
+              "trust": trust_policy_file, "budget": budget}
+    _actor(shared, sim, units[0])  # bad settings fail here, before any task starts
+    tasks = [(u, ep) for u in units for ep in range(episodes)]
+    try:
+        res = run_tasks(_reward_episode, tasks, shared, backend, address, desc=f"{planner} episodes",
+                        progress=progress)
+    finally:
+        forget(shared["token"])
     out = []
     for u in units:
-        sim.check_units([u])
-        act, reset = make_actor(planner, sim, u, policy_file, seed, bf16, trust_policy_file, **budget)
-        env = gym.make(sim.env_id, **sim.units[u])
-        rets, steps, t0 = [], 0, time.perf_counter()
-        for ep in tqdm(range(episodes), desc=f"{planner} unit {u}", unit="ep", disable=not progress):
-            obs, _ = env.reset(seed=seed + 1000 * u + ep)
-            reset()
-            total, done = 0.0, False
-            while not done:
-                obs, r, term, trunc, _ = env.step(act(obs, env.unwrapped.get_state()))
-                total += r
-                steps += 1
-                done = term or trunc
-            rets.append(total)
-        out.append(UnitReward(u, sim.units[u], rets, (time.perf_counter() - t0) / max(steps, 1)))
+        mine = [r for (tu, _), r in zip(tasks, res) if tu == u]
+        steps = sum(r[1] for r in mine)
+        out.append(UnitReward(u, sim.units[u], [r[0] for r in mine],
+                              sum(r[2] for r in mine) / max(steps, 1)))
     return out
+
+
+def _actor(shared: dict[str, Any], sim: PersonalizedSimulator, unit: int):
+    return worker_cached(("actor", shared["token"], unit), lambda: make_actor(
+        shared["planner"], sim, unit, shared["policy_file"], shared["seed"], shared["bf16"],
+        shared["trust"], **shared["budget"]))
+
+
+def _reward_episode(shared: dict[str, Any], unit: int, episode: int) -> tuple[float, int, float]:
+    """One real episode of ``unit`` -> (return, steps, seconds); the actor (planner, its
+    simulator or policy) is built once per worker and re-seeded from (seed, unit, episode)."""
+    sim = shared["sim"]
+    if not isinstance(sim, PersonalizedSimulator):  # bytes on a Ray worker
+        sim = worker_cached(("sim", shared["token"]),
+                            lambda: PersonalizedSimulator.from_bytes(shared["sim"]))
+    seed = shared["seed"]
+    act, reset = _actor(shared, sim, unit)
+    env = worker_cached(("env", shared["token"], unit), lambda: gym.make(sim.env_id, **sim.units[unit]))
+    t0 = time.perf_counter()
+    obs, _ = env.reset(seed=seed + 1000 * unit + episode)
+    reset([seed, unit, episode])
+    total, steps, done = 0.0, 0, False
+    while not done:
+        obs, r, term, trunc, _ = env.step(act(obs, env.unwrapped.get_state()))
+        total += r
+        steps += 1
+        done = term or trunc
+    return total, steps, time.perf_counter() - t0
 
 
 def paper_reward(env_id: str, dataset_policy: str | None, params: dict[str, float]

@@ -384,8 +384,12 @@ class MPCAgent:
             planner = RandomShooting() if discrete else CEM()
         self.planner = planner
 
-    def reset(self) -> None:
+    def reset(self, seed: Any = None) -> None:
+        """A new episode: the planner forgets its warm start and, given ``seed`` (anything
+        ``np.random.default_rng`` takes), restarts its random stream from it."""
         self.planner.reset()
+        if seed is not None:
+            self.planner.rng = np.random.default_rng(seed)
 
     def act(self, obs: np.ndarray, state: np.ndarray | None = None) -> Any:
         self.evaluator.set_start(obs, state)

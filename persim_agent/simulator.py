@@ -200,16 +200,21 @@ class PersonalizedSimulator:
         path = Path(path)
         file = path / CHECKPOINT_NAME if path.suffix != ".pt" else path
         file.parent.mkdir(parents=True, exist_ok=True)
-        payload = {**self._header(), "history": dataclasses.asdict(self.history),
-                   "state_dict": {k: v.cpu() for k, v in self.model.state_dict().items()}}
         # simulator.pt is the record; simulator.json its readable summary with the weights'
         # SHA-256, rewritten by load() whenever a kill between the two writes left it stale
+        data = self.to_bytes()
+        with atomic_target(file) as tmp:
+            tmp.write_bytes(data)
+        self._write_summary(file, hashlib.sha256(data).hexdigest())
+        return file
+
+    def to_bytes(self) -> bytes:
+        """The checkpoint :meth:`save` writes, as bytes (what a Ray worker receives)."""
+        payload = {**self._header(), "history": dataclasses.asdict(self.history),
+                   "state_dict": {k: v.cpu() for k, v in self.model.state_dict().items()}}
         buf = io.BytesIO()
         torch.save(payload, buf)
-        with atomic_target(file) as tmp:
-            tmp.write_bytes(buf.getvalue())
-        self._write_summary(file, hashlib.sha256(buf.getvalue()).hexdigest())
-        return file
+        return buf.getvalue()
 
     def _header(self) -> dict[str, Any]:
         return {
@@ -234,6 +239,21 @@ class PersonalizedSimulator:
         if not file.exists():
             raise CheckpointError(f"no simulator checkpoint at {file} (train one with `persim train`)")
         data = file.read_bytes()
+        sim = cls.from_bytes(data, device, env_id, origin=file)
+        sha = hashlib.sha256(data).hexdigest()
+        try:
+            stale = json.loads((file.parent / SUMMARY_NAME).read_text()).get("weights_sha256") != sha
+        except (OSError, ValueError):
+            stale = True
+        if stale:  # missing, damaged or of the weights before the last save
+            sim._write_summary(file, sha)
+        return sim
+
+    @classmethod
+    def from_bytes(cls, data: bytes, device: str = "cpu", env_id: str | None = None,
+                   origin: str | Path = "checkpoint") -> "PersonalizedSimulator":
+        """:meth:`load` from a checkpoint's bytes (``origin`` names it in errors)."""
+        file = origin
         try:
             payload = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
         except Exception as e:  # torch raises several types for damaged files
@@ -278,18 +298,10 @@ class PersonalizedSimulator:
                                   f"({str(e).splitlines()[0]})") from None
         model.eval()
         norm = Normaliser(**{k: np.asarray(v) for k, v in payload["normaliser"].items()})
-        sim = cls(payload["env_id"], model, norm, payload["units"], preset, payload["kind"],
-                  payload["dataset_id"], TrainingHistory(**{
-                      k: v for k, v in payload["history"].items()
-                      if k in TrainingHistory.__dataclass_fields__}), device)
-        sha = hashlib.sha256(data).hexdigest()
-        try:
-            stale = json.loads((file.parent / SUMMARY_NAME).read_text()).get("weights_sha256") != sha
-        except (OSError, ValueError):
-            stale = True
-        if stale:  # missing, damaged or of the weights before the last save
-            sim._write_summary(file, sha)
-        return sim
+        return cls(payload["env_id"], model, norm, payload["units"], preset, payload["kind"],
+                   payload["dataset_id"], TrainingHistory(**{
+                       k: v for k, v in payload["history"].items()
+                       if k in TrainingHistory.__dataclass_fields__}), device)
 
 
 def _check_finite(file: Path, payload: dict[str, Any]) -> None:

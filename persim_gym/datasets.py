@@ -28,10 +28,10 @@ import minari
 import numpy as np
 from minari.data_collector import EpisodeBuffer
 from minari.storage import get_dataset_path
-from tqdm.auto import tqdm
 
 import persim_gym
 from persim_gym.family import Family, family
+from persim_gym.backend import check_backend, run_tasks, worker_cached
 from persim_gym.files import check_memory, exclusive_lock
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES, BehaviourPolicy
 
@@ -86,51 +86,61 @@ def _datasets_root(path: Path) -> Iterator[None]:
             os.environ["MINARI_DATASETS_PATH"] = old
 
 
+#: units per collection task: enough to amortise loading the behaviour policies
+CHUNK_UNITS = 25
+
+
 def _collect(env_id: str, policy: str, agents: Sequence[Mapping[str, float]], seed: int,
-             progress: bool) -> list[EpisodeBuffer]:
+             progress: bool, backend: str = "serial", address: str | None = None) -> list[EpisodeBuffer]:
+    """One episode buffer per unit, collected in chunks of units on ``backend``; each unit's
+    episode depends only on (seed, unit), so every backend gives the same buffers."""
+    chunks = [(i, min(i + CHUNK_UNITS, len(agents))) for i in range(0, len(agents), CHUNK_UNITS)]
+    parts = run_tasks(_collect_chunk, chunks, (env_id, policy, [dict(a) for a in agents], seed),
+                      backend, address, desc=f"{env_id} {policy}", progress=progress)
+    return [b for part in parts for b in part]
+
+
+def _collect_chunk(shared: tuple, start: int, stop: int) -> list[EpisodeBuffer]:
     import torch
 
-    env = gym.make(env_id)
-    models: dict[int, Any] = {}
-    buffers = []
+    env_id, policy, agents, seed = shared
+    env = worker_cached(("env", env_id), lambda: gym.make(env_id))
+    models = worker_cached(("policies", env_id), dict)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # one observation at a time: extra threads only cost (10x here)
     try:
-        _collect_into(buffers, env, env_id, policy, agents, seed, progress, models)
+        return [_collect_unit(env, env_id, policy, unit, agents[unit], seed, models)
+                for unit in range(start, stop)]
     finally:
         torch.set_num_threads(threads)
-    return buffers
 
 
-def _collect_into(buffers: list, env: gym.Env, env_id: str, policy: str,
-                  agents: Sequence[Mapping[str, float]], seed: int, progress: bool,
-                  models: dict[int, Any]) -> None:
-    for unit, agent in enumerate(tqdm(agents, desc=f"{env_id} {policy}", unit="unit",
-                                      disable=not progress)):
-        act = BehaviourPolicy(env_id, policy, agent, models)
-        rng = np.random.default_rng([seed, unit])
-        ep_seed = int(np.random.SeedSequence([seed, unit]).generate_state(1)[0])
-        obs, _ = env.reset(seed=ep_seed, options={"params": dict(agent)})
-        observations, actions, rewards, terms, truncs = [obs], [], [], [], []
-        while True:
-            a = act(obs, rng)
-            obs, r, term, trunc, _ = env.step(a)
-            observations.append(obs)
-            actions.append(a)
-            rewards.append(r)
-            terms.append(term)
-            truncs.append(trunc)
-            if term or trunc:
-                break
-        steps = len(rewards) + 1
-        infos = {"unit": np.full(steps, unit, dtype=np.int64)}
-        infos |= {k: np.full(steps, float(v)) for k, v in agent.items()}
-        buffers.append(EpisodeBuffer(
-            id=unit, seed=ep_seed, options={"params": {k: float(v) for k, v in agent.items()}},
-            observations=np.array(observations), actions=np.array(actions),
-            rewards=list(map(float, rewards)), terminations=list(map(bool, terms)),
-            truncations=list(map(bool, truncs)), infos=infos,
-        ))
+def _collect_unit(env: gym.Env, env_id: str, policy: str, unit: int, agent: Mapping[str, float],
+                  seed: int, models: dict[int, Any]) -> EpisodeBuffer:
+    act = BehaviourPolicy(env_id, policy, agent, models)
+    rng = np.random.default_rng([seed, unit])
+    ep_seed = int(np.random.SeedSequence([seed, unit]).generate_state(1)[0])
+    obs, _ = env.reset(seed=ep_seed, options={"params": dict(agent)})
+    observations, actions, rewards, terms, truncs = [obs], [], [], [], []
+    while True:
+        a = act(obs, rng)
+        obs, r, term, trunc, _ = env.step(a)
+        observations.append(obs)
+        actions.append(a)
+        rewards.append(r)
+        terms.append(term)
+        truncs.append(trunc)
+        if term or trunc:
+            break
+    steps = len(rewards) + 1
+    infos = {"unit": np.full(steps, unit, dtype=np.int64)}
+    infos |= {k: np.full(steps, float(v)) for k, v in agent.items()}
+    return EpisodeBuffer(
+        id=unit, seed=ep_seed, options={"params": {k: float(v) for k, v in agent.items()}},
+        observations=np.array(observations), actions=np.array(actions),
+        rewards=list(map(float, rewards)), terminations=list(map(bool, terms)),
+        truncations=list(map(bool, truncs)), infos=infos,
+    )
 
 
 @functools.lru_cache(maxsize=1)
@@ -229,15 +239,17 @@ def reference_scores(env_id: str) -> dict[str, float]:
 
 
 def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] = 500, seed: int = 0,
-          dataset_id: str | None = None, force: bool = False, progress: bool = True
-          ) -> minari.MinariDataset:
+          dataset_id: str | None = None, force: bool = False, progress: bool = True,
+          backend: str = "serial", address: str | None = None) -> minari.MinariDataset:
     """Collect one trajectory per unit with behaviour ``policy`` and publish a Minari dataset.
 
     ``agents`` is a number of units (units 0-4 the test agents, the rest sampled with ``seed``) or
     the explicit list of parameter dicts. The build is atomic: it is written under a temporary
     root and moved into place only when complete, so a failure leaves nothing behind; an existing
-    id is refused unless ``force``.
+    id is refused unless ``force``. ``backend="ray"`` collects chunks of units on a Ray cluster
+    (:mod:`persim_gym.backend`); the dataset is the same, byte for byte.
     """
+    check_backend(backend, address)
     fam = family(env_id)
     if policy not in POLICY_NAMES:
         raise ValueError(f"policy must be one of {', '.join(POLICY_NAMES)}, got {policy!r}")
@@ -273,7 +285,7 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
         tmp = Path(tempfile.mkdtemp(prefix=f"{_BUILD_PREFIX}{_safe(dataset_id)}.", dir=root))
         try:
             t0 = time.perf_counter()
-            buffers = _collect(fam.env_id, policy, units, seed, progress)
+            buffers = _collect(fam.env_id, policy, units, seed, progress, backend, address)
             with _datasets_root(tmp), warnings.catch_warnings():
                 warnings.filterwarnings("ignore", message=".*author_email.*", category=UserWarning)
                 ds = minari.create_dataset_from_buffers(

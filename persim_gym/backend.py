@@ -1,0 +1,90 @@
+"""Where independent tasks run: in this process (``serial``) or on a Ray cluster (``ray``).
+
+``run_tasks(fn, tasks, shared)`` calls ``fn(shared, *task)`` for every task and returns the results
+in task order, whatever the backend, so a result never depends on scheduling: every task derives
+its randomness from its own arguments (seed, unit, episode). With Ray, ``shared`` (a model's bytes,
+say) goes to the object store once; :func:`worker_cached` rebuilds what it describes once per
+worker process, not once per task; a task whose worker dies is retried (Ray's ``max_retries``).
+``ray`` needs the optional extra (``pip install "persim[ray]"``); ``address=None`` starts a local
+cluster on this machine's cores, ``address="HOST:PORT"`` (or ``"auto"``) joins a running one.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from tqdm.auto import tqdm
+
+BACKENDS = ("serial", "ray")
+MAX_RETRIES = 3
+
+_cache: OrderedDict[Any, Any] = OrderedDict()
+_CACHE_SIZE = 8
+
+
+def check_backend(backend: str, address: str | None = None) -> None:
+    """A one-line error for an unknown backend, an address without Ray, or Ray not installed."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if backend == "serial" and address is not None:
+        raise ValueError("--address names a Ray cluster: give it with --backend ray")
+    if backend == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise ValueError('backend "ray" needs Ray: pip install "persim[ray]"') from None
+
+
+def _ray(address: str | None):
+    import ray
+
+    if not ray.is_initialized():  # workers run the installed persim; no dashboard, no log spam
+        ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    return ray
+
+
+def run_tasks(fn: Callable[..., Any], tasks: Sequence[tuple], shared: Any = None,
+              backend: str = "serial", address: str | None = None, desc: str = "tasks",
+              progress: bool = True) -> list[Any]:
+    """``[fn(shared, *task) for task in tasks]`` on ``backend`` (results in task order)."""
+    check_backend(backend, address)
+    if backend == "serial":
+        return [fn(shared, *t) for t in tqdm(tasks, desc=desc, disable=not progress)]
+    ray = _ray(address)
+    remote = ray.remote(num_cpus=1, max_retries=MAX_RETRIES)(_call)
+    ref = ray.put(shared)
+    pending = {remote.remote(fn, ref, *t): i for i, t in enumerate(tasks)}
+    results: list[Any] = [None] * len(tasks)
+    with tqdm(total=len(tasks), desc=f"{desc} (ray)", disable=not progress) as bar:
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for r in done:
+                results[pending.pop(r)] = ray.get(r)
+                bar.update()
+    return results
+
+
+def _call(fn: Callable[..., Any], shared: Any, *task: Any) -> Any:
+    import torch
+
+    torch.set_num_threads(1)  # one task per CPU: the cluster's CPUs are the parallelism
+    return fn(shared, *task)
+
+
+def worker_cached(key: Any, build: Callable[[], Any]) -> Any:
+    """``build()`` once per process for ``key`` (a model rebuilt from its bytes, a policy), then
+    the same object for every later task of this worker."""
+    if key not in _cache:
+        _cache[key] = build()
+        while len(_cache) > _CACHE_SIZE:
+            _cache.popitem(last=False)
+    _cache.move_to_end(key)
+    return _cache[key]
+
+
+def forget(token: Any) -> None:
+    """Drop this process's cached objects whose key names ``token`` (a finished evaluation's)."""
+    for key in [k for k in _cache if isinstance(k, tuple) and token in k]:
+        del _cache[key]

@@ -1,0 +1,88 @@
+"""Ray backend: the same datasets (SHA-256) and returns as serial, also when a worker is killed
+in the middle of a build. One local Ray cluster (2 CPUs) for the module."""
+
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from persim_agent import api, decisions
+from persim_agent.cli import main
+from persim_gym import datasets
+
+ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'persim[ray]')")
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    mp = pytest.MonkeyPatch()
+    mp.setenv("MINARI_DATASETS_PATH", str(tmp_path_factory.mktemp("minari")))
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    yield
+    ray.shutdown()
+    mp.undo()
+
+
+def _busy_workers() -> list[int]:
+    """PIDs of Ray workers running one of our tasks (their process title is ray::_call)."""
+    pids = []
+    for proc in Path("/proc").iterdir():
+        try:
+            if proc.name.isdigit() and (proc / "cmdline").read_bytes().startswith(b"ray::_call"):
+                pids.append(int(proc.name))
+        except OSError:
+            continue
+    return pids
+
+
+def test_a_ray_build_is_byte_identical_even_when_a_worker_dies_midway(cluster):
+    serial = datasets.build("HeteroMountainCar-v0", "random", 400, seed=3, dataset_id="rb/serial-v0",
+                            progress=False)
+    killed: list[int] = []
+    done = threading.Event()
+
+    def kill_one():
+        while not done.is_set() and not killed:
+            for pid in _busy_workers():
+                os.kill(pid, signal.SIGKILL)
+                killed.append(pid)
+                break
+            time.sleep(0.005)
+
+    killer = threading.Thread(target=kill_one)
+    killer.start()
+    try:
+        ds = datasets.build("HeteroMountainCar-v0", "random", 400, seed=3, dataset_id="rb/ray-v0",
+                            progress=False, backend="ray")
+    finally:
+        done.set()
+        killer.join()
+    assert killed, "no worker was caught running a task"
+    assert ds.total_episodes == serial.total_episodes == 400
+    assert datasets.statistics("rb/ray-v0")["sha256"] == datasets.statistics("rb/serial-v0")["sha256"]
+
+
+def test_ray_evaluations_give_the_serial_returns(cluster, tmp_path, capsys):
+    datasets.build("HeteroCartPole-v0", "random", 30, seed=0, progress=False)
+    sim = api.fit(datasets.load_transitions("persim/cartpole/random-v0"), progress=False, epochs=3,
+                  ensemble=2, dataset_id="persim/cartpole/random-v0")
+    budget = dict(num_sequences=64, horizon=15)
+    serial = decisions.evaluate_reward(sim, "mpc", [0, 3], 3, seed=5, progress=False, **budget)
+    on_ray = decisions.evaluate_reward(sim, "mpc", [0, 3], 3, seed=5, progress=False, backend="ray",
+                                       **budget)
+    assert [r.returns for r in on_ray] == [r.returns for r in serial]
+    sim.save(tmp_path / "m")
+    assert main(["eval", "reward", "--model", str(tmp_path / "m"), "--units", "1", "--episodes", "2",
+                 "--candidates", "32", "--horizon", "10", "--backend", "ray"]) == 0
+    assert "force=10, length=0.5" in capsys.readouterr().out
+
+
+def test_backend_flags_are_checked(capsys):
+    assert main(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--address",
+                 "localhost:6379"]) == 2
+    assert "--address names a Ray cluster: give it with --backend ray" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["eval", "reward", "--model", "m", "--backend", "dask"])
