@@ -215,7 +215,7 @@ def _cmd_eval_predict(args: argparse.Namespace) -> int:
     proto = evaluation.protocol(args.protocol, sim.env_id, args.test_epsilon, args.horizon)
     units = _eval_units(sim, args)
     res = evaluation.evaluate_prediction(sim, units, episodes=args.episodes, seed=args.seed,
-                                         protocol_=proto)
+                                         protocol_=proto, backend=args.backend, address=args.address)
     policy = evaluation.dataset_policy_of(sim)
     rows = []
     for r in res:
@@ -307,7 +307,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     from persim_agent.reproduce import reproduce
 
     _check_writable("--out", args.out)
-    report = reproduce(args.env_id, "full" if args.full else "quick", args.out, seed=args.seed)
+    report = reproduce(args.env_id, "full" if args.full else "quick", args.out, seed=args.seed,
+                       backend=args.backend, address=args.address)
     print(report.read_text().split("![")[0])
     print(f"wrote {report} and {report.with_suffix('.html')}")
     return 0
@@ -338,6 +339,7 @@ def build_parser() -> argparse.ArgumentParser:
     mode.add_argument("--full", action="store_true", help="the paper's protocol (hours on CPU)")
     rep.add_argument("--out", help="output directory (default runs/reproduce-<env>-<mode>)")
     rep.add_argument("--seed", type=NON_NEGATIVE, default=0)
+    _add_backend(rep)
     rep.set_defaults(func=_cmd_reproduce)
 
     pol = sub.add_parser("policies", help="the behaviour and test policies").add_subparsers(
@@ -429,6 +431,7 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--json", help="write the results to this JSON file")
     pr.add_argument("--plot", help="PNG of predicted vs true trajectories for the first two units "
                     "(default: <model>/prediction.png)")
+    _add_backend(pr)
     pr.set_defaults(func=_cmd_eval_predict)
     rw = ev.add_parser("reward", help="return on the real env (appendix Tables 9-11)")
     rw.add_argument("--model", required=True, help="directory written by persim train")

@@ -20,6 +20,7 @@ metrics ignore the padding (as ``np.nanmean`` did there).
 
 from __future__ import annotations
 
+import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,10 +28,10 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from tqdm.auto import tqdm
 
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import family, paper
+from persim_gym.backend import check_backend, forget, run_tasks, worker_cached
 from persim_gym.policies import SHORT_NAMES, load_policy
 
 PROTOCOLS = ("paper", "clean")
@@ -138,31 +139,47 @@ def rmse_and_r2(true: np.ndarray, pred: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 def evaluate_prediction(sim: PersonalizedSimulator, units: Sequence[int] | None = None,
                         episodes: int = 200, seed: int = 0, progress: bool = True,
-                        protocol_: PredictionProtocol | str = "paper") -> list[UnitPrediction]:
+                        protocol_: PredictionProtocol | str = "paper", backend: str = "serial",
+                        address: str | None = None) -> list[UnitPrediction]:
     """The F.1 protocol for each unit (default: units 0-4, the test agents); ``protocol_`` is a
-    :class:`PredictionProtocol` or the name of one (``paper``, the default, or ``clean``)."""
+    :class:`PredictionProtocol` or the name of one (``paper``, the default, or ``clean``). Each
+    unit is one task seeded by (seed, unit) alone: ``backend="ray"`` gives the serial result."""
     proto = protocol(protocol_, sim.env_id) if isinstance(protocol_, str) else protocol_
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     units = list(range(5)) if units is None else list(units)
     sim.check_units(units)  # clear error for an unknown unit before any work
-    policy = load_policy(sim.env_id, "test")
-    out = []
-    for u in tqdm(units, desc=f"predict ({proto.name})", unit="unit", disable=not progress):
-        params = sim.units[u]
-        starts, acts, true = collect_test_trajectories(
-            sim.env_id, params, episodes, proto.warmup, proto.horizon, seed + 100_000 * u, policy,
-            proto.test_epsilon)
-        if not len(starts):
-            raise ValueError(f"every one of the {episodes} test episodes of unit {u} ended within "
-                             f"the {proto.warmup}-step warm-up; nothing to score")
-        if sim.num_actions is not None:
-            acts = acts.astype(np.int64)
-        pred = sim.rollout(np.full(len(starts), u), starts, acts)[:, :, 1:].mean(0)
-        rmse, r2 = rmse_and_r2(true, pred)
-        out.append(UnitPrediction(u, params, float(np.nanmean(rmse)), float(np.nanmedian(r2)),
-                                  len(starts), episodes - len(starts), true, pred))
-    return out
+    check_backend(backend, address)
+    load_policy(sim.env_id, "test")  # a missing test policy fails here
+    shared = {"sim": sim if backend == "serial" else sim.to_bytes(), "token": uuid.uuid4().hex,
+              "episodes": episodes, "seed": seed, "protocol": proto}
+    try:
+        return run_tasks(_predict_unit, [(u,) for u in units], shared, backend, address,
+                         desc=f"predict ({proto.name})", progress=progress)
+    finally:
+        forget(shared["token"])
+
+
+def _predict_unit(shared: dict[str, Any], u: int) -> UnitPrediction:
+    sim = shared["sim"]
+    if not isinstance(sim, PersonalizedSimulator):  # bytes on a Ray worker
+        sim = worker_cached(("sim", shared["token"]),
+                            lambda: PersonalizedSimulator.from_bytes(shared["sim"]))
+    proto, episodes = shared["protocol"], shared["episodes"]
+    policy = worker_cached(("test-policy", sim.env_id), lambda: load_policy(sim.env_id, "test"))
+    params = sim.units[u]
+    starts, acts, true = collect_test_trajectories(
+        sim.env_id, params, episodes, proto.warmup, proto.horizon, shared["seed"] + 100_000 * u,
+        policy, proto.test_epsilon)
+    if not len(starts):
+        raise ValueError(f"every one of the {episodes} test episodes of unit {u} ended within "
+                         f"the {proto.warmup}-step warm-up; nothing to score")
+    if sim.num_actions is not None:
+        acts = acts.astype(np.int64)
+    pred = sim.rollout(np.full(len(starts), u), starts, acts)[:, :, 1:].mean(0)
+    rmse, r2 = rmse_and_r2(true, pred)
+    return UnitPrediction(u, params, float(np.nanmean(rmse)), float(np.nanmedian(r2)),
+                          len(starts), episodes - len(starts), true, pred)
 
 
 def paper_prediction(env_id: str, dataset_policy: str | None, params: dict[str, float]

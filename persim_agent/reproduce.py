@@ -79,21 +79,25 @@ def _check_protocol_dataset(dataset_id: str, meta: dict[str, Any]) -> bool:
 
 
 def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, seed: int = 0,
-              progress: bool = True, budget: Budget | None = None) -> Path:
-    """Run the pipeline (``budget`` replaces the mode's); returns the report's path."""
+              progress: bool = True, budget: Budget | None = None, backend: str = "serial",
+              address: str | None = None) -> Path:
+    """Run the pipeline (``budget`` replaces the mode's); returns the report's path. With
+    ``backend="ray"`` dataset builds and evaluations run on a Ray cluster (same results)."""
     env_id = family(env_id).env_id
     if mode not in BUDGETS:
         raise ValueError(f"mode must be one of {', '.join(BUDGETS)}, got {mode!r}")
     budget = budget or BUDGETS[mode][env_id]
     out = Path(out or f"runs/reproduce-{SHORT_NAMES[env_id]}-{mode}")
     out.mkdir(parents=True, exist_ok=True)
+    where = {"backend": backend, "address": address}
     t0 = time.perf_counter()
     results: dict[str, Any] = {"env_id": env_id, "mode": mode, "budget": asdict(budget), "datasets": {}}
     pictures: list[tuple[str, Path]] = []
     for policy in budget.policies:
         ds_id = datasets.default_dataset_id(env_id, policy)
         if not datasets.get_dataset_path(ds_id).exists():
-            datasets.build(env_id, policy, 500, seed=0, progress=progress)
+            datasets.build(env_id, policy, 500, seed=0, progress=progress, backend=backend,
+                           address=address)
         data = datasets.load_transitions(ds_id)
         standard = _check_protocol_dataset(ds_id, datasets.persim_metadata(datasets.load_dataset(ds_id)))
         cell: dict[str, Any] = {"dataset_id": ds_id, "transitions": len(data), "units": len(data.units),
@@ -106,10 +110,10 @@ def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, s
             sim.save(out / "models" / f"{policy}-{kind}")
             sims[kind] = sim
             pred = {proto: evaluate_prediction(sim, episodes=budget.prediction_episodes, seed=seed,
-                                               progress=progress, protocol_=proto)
+                                               progress=progress, protocol_=proto, **where)
                     for proto in PROTOCOLS}
             rew = evaluate_reward(sim, "mpc", episodes=budget.reward_episodes, seed=seed,
-                                  progress=progress, **budget.planner) \
+                                  progress=progress, **where, **budget.planner) \
                 if kind == "persim" or budget.pooled_reward else [None] * len(pred["paper"])
             cell["models"][kind] = {
                 "training": sim.training_summary(),
@@ -125,7 +129,7 @@ def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, s
                                  plot_predictions(pred["paper"][:2], env_id,
                                                   out / f"prediction-{policy}.png")))
         true = evaluate_reward(sims["persim"], "true-mpc", episodes=budget.reward_episodes, seed=seed,
-                               progress=progress, **budget.planner)
+                               progress=progress, **where, **budget.planner)
         cell["planner"] = planner_settings(sims["persim"], "mpc", seed, **budget.planner)
         cell["true_env_mpc"] = [{"unit": r.unit, "mean_return": r.mean, "std_return": r.std} for r in true]
         pictures.append((f"{policy} data: learned agent factors",

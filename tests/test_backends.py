@@ -74,6 +74,11 @@ def test_ray_evaluations_give_the_serial_returns(cluster, tmp_path, capsys):
     on_ray = decisions.evaluate_reward(sim, "mpc", [0, 3], 3, seed=5, progress=False, backend="ray",
                                        **budget)
     assert [r.returns for r in on_ray] == [r.returns for r in serial]
+    from persim_agent.evaluation import evaluate_prediction
+
+    pred = [evaluate_prediction(sim, [0, 4], 20, seed=2, progress=False, backend=b)
+            for b in ("serial", "ray")]
+    assert [(p.rmse, p.r2_median) for p in pred[0]] == [(p.rmse, p.r2_median) for p in pred[1]]
     sim.save(tmp_path / "m")
     assert main(["eval", "reward", "--model", str(tmp_path / "m"), "--units", "1", "--episodes", "2",
                  "--candidates", "32", "--horizon", "10", "--backend", "ray"]) == 0
