@@ -336,7 +336,8 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("env_id", help="e.g. HeteroCartPole-v0")
     mode = rep.add_mutually_exclusive_group()
     mode.add_argument("--quick", action="store_true", help="a CPU budget of minutes (default)")
-    mode.add_argument("--full", action="store_true", help="the paper's protocol (hours on CPU)")
+    mode.add_argument("--full", action="store_true", help="the paper's protocol: 4 datasets, 300 "
+                      "epochs, returns over 5 x 20 episodes (hours on CPU; spread it with --backend ray)")
     rep.add_argument("--out", help="output directory (default runs/reproduce-<env>-<mode>)")
     rep.add_argument("--seed", type=NON_NEGATIVE, default=0)
     _add_backend(rep)

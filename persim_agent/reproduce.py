@@ -17,6 +17,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from persim_agent import api
 from persim_agent.decisions import evaluate_reward, paper_reward, planner_settings
 from persim_agent.evaluation import (PROTOCOLS, evaluate_prediction, paper_prediction,
@@ -42,6 +44,7 @@ class Budget:
     pooled_reward: bool = True    # also plan with the pooled model (prediction is always scored)
     epochs: int | None = None
     val_fraction: float = 0.0     # final models see every transition, as the appendix's did
+    reward_repetitions: int = 1   # the appendix: mean and std over 5 repetitions of 20 episodes
 
 
 BUDGETS: dict[str, dict[str, Budget]] = {
@@ -55,8 +58,19 @@ BUDGETS: dict[str, dict[str, Budget]] = {
                                        {"num_candidates": 50, "horizon": 10, "iterations": 2},
                                        pooled_reward=False, epochs=1),
     },
-    "full": {e: Budget(POLICY_NAMES, None, 200, 20, epochs=PAPER_EPOCHS) for e in SHORT_NAMES},
+    "full": {e: Budget(POLICY_NAMES, None, 200, 20, epochs=PAPER_EPOCHS, reward_repetitions=5)
+             for e in SHORT_NAMES},
 }
+
+
+def _returns(r: Any, repetitions: int) -> dict[str, Any]:
+    """Mean and std of a unit's returns; with repetitions, over the repetitions' means (each a
+    block of consecutive, independently seeded episodes), as the appendix reports them."""
+    if repetitions <= 1:
+        return {"mean_return": r.mean, "std_return": r.std}
+    means = [float(np.mean(b)) for b in np.array_split(np.asarray(r.returns), repetitions)]
+    return {"mean_return": float(np.mean(means)), "std_return": float(np.std(means)),
+            "repetition_means": means}
 
 
 def _fmt_params(p: dict[str, float]) -> str:
@@ -90,6 +104,7 @@ def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, s
     out = Path(out or f"runs/reproduce-{SHORT_NAMES[env_id]}-{mode}")
     out.mkdir(parents=True, exist_ok=True)
     where = {"backend": backend, "address": address}
+    episodes = budget.reward_episodes * budget.reward_repetitions
     t0 = time.perf_counter()
     results: dict[str, Any] = {"env_id": env_id, "mode": mode, "budget": asdict(budget), "datasets": {}}
     pictures: list[tuple[str, Path]] = []
@@ -112,7 +127,7 @@ def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, s
             pred = {proto: evaluate_prediction(sim, episodes=budget.prediction_episodes, seed=seed,
                                                progress=progress, protocol_=proto, **where)
                     for proto in PROTOCOLS}
-            rew = evaluate_reward(sim, "mpc", episodes=budget.reward_episodes, seed=seed,
+            rew = evaluate_reward(sim, "mpc", episodes=episodes, seed=seed,
                                   progress=progress, **where, **budget.planner) \
                 if kind == "persim" or budget.pooled_reward else [None] * len(pred["paper"])
             cell["models"][kind] = {
@@ -121,17 +136,18 @@ def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, s
                 "units": [{"unit": p.unit, "params": p.params,
                            **{f"{proto}_{k}": getattr(r, k) for proto, r in
                               zip(PROTOCOLS, units) for k in ("rmse", "r2_median")},
-                           "mean_return": r.mean if r else None, "std_return": r.std if r else None,
+                           **(_returns(r, budget.reward_repetitions) if r else
+                              {"mean_return": None, "std_return": None}),
                            "episodes": len(r.returns) if r else 0}
                           for p, r, units in zip(pred["paper"], rew, zip(*pred.values()))]}
             if kind == "persim":
                 pictures.append((f"{policy} data: PerSim prediction vs truth (paper protocol)",
                                  plot_predictions(pred["paper"][:2], env_id,
                                                   out / f"prediction-{policy}.png")))
-        true = evaluate_reward(sims["persim"], "true-mpc", episodes=budget.reward_episodes, seed=seed,
+        true = evaluate_reward(sims["persim"], "true-mpc", episodes=episodes, seed=seed,
                                progress=progress, **where, **budget.planner)
         cell["planner"] = planner_settings(sims["persim"], "mpc", seed, **budget.planner)
-        cell["true_env_mpc"] = [{"unit": r.unit, "mean_return": r.mean, "std_return": r.std} for r in true]
+        cell["true_env_mpc"] = [{"unit": r.unit, **_returns(r, budget.reward_repetitions)} for r in true]
         pictures.append((f"{policy} data: learned agent factors",
                          plot_agent_factors(sims["persim"], out / f"agent-factors-{policy}.png")[0]))
         results["datasets"][policy] = cell
@@ -145,8 +161,8 @@ def _write_report(results: dict[str, Any], pictures: list[tuple[str, Path]], out
     env_id = results["env_id"]
     lines = [f"# persim reproduce {env_id} ({results['mode']})", "",
              f"Finished in {results['seconds']:.0f} s. Budget: `{json.dumps(results['budget'])}` "
-             "(`full` follows the paper: 4 datasets, 300 epochs, 200 prediction and 20 reward "
-             "episodes).", "",
+             "(`full` follows the paper: 4 datasets, 300 epochs, 200 prediction episodes, and "
+             "returns as mean ± std over 5 repetitions of 20 episodes).", "",
              "Prediction under two protocols (`persim_agent.evaluation`): **paper**, as the "
              "published code measured it (its DQN test policies acted at random 90 % of the "
              "time), beside the paper's values; **clean**, the test policy as trained, the "

@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from persim_agent.reproduce import BUDGETS, Budget, reproduce
 
 
@@ -31,3 +33,18 @@ def test_budgets_cover_every_environment():
     for mode in ("quick", "full"):
         assert set(BUDGETS[mode]) == {"HeteroMountainCar-v0", "HeteroCartPole-v0", "HeteroHalfCheetah-v0"}
     assert BUDGETS["full"]["HeteroCartPole-v0"].epochs == 300  # the paper's schedule
+
+
+def test_reward_repetitions_are_summarised_as_the_appendix_does():
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from persim_agent.reproduce import _returns
+
+    r = SimpleNamespace(returns=[1.0, 3.0, 5.0, 7.0, 9.0, 11.0], mean=6.0, std=3.4)
+    out = _returns(r, 3)
+    assert out["repetition_means"] == [2.0, 6.0, 10.0] and out["mean_return"] == 6.0
+    assert out["std_return"] == pytest.approx(float(np.std([2.0, 6.0, 10.0])))
+    assert _returns(r, 1) == {"mean_return": 6.0, "std_return": 3.4}
+    assert BUDGETS["full"]["HeteroHalfCheetah-v0"].reward_repetitions == 5
