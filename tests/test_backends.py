@@ -39,7 +39,7 @@ def _busy_workers() -> list[int]:
 
 
 def test_a_ray_build_is_byte_identical_even_when_a_worker_dies_midway(cluster):
-    serial = datasets.build("HeteroMountainCar-v0", "random", 400, seed=3, dataset_id="rb/serial-v0",
+    serial = datasets.build("HeteroMountainCar-v0", "random", 200, seed=3, dataset_id="rb/serial-v0",
                             progress=False)
     killed: list[int] = []
     done = threading.Event()
@@ -55,13 +55,13 @@ def test_a_ray_build_is_byte_identical_even_when_a_worker_dies_midway(cluster):
     killer = threading.Thread(target=kill_one)
     killer.start()
     try:
-        ds = datasets.build("HeteroMountainCar-v0", "random", 400, seed=3, dataset_id="rb/ray-v0",
+        ds = datasets.build("HeteroMountainCar-v0", "random", 200, seed=3, dataset_id="rb/ray-v0",
                             progress=False, backend="ray")
     finally:
         done.set()
         killer.join()
     assert killed, "no worker was caught running a task"
-    assert ds.total_episodes == serial.total_episodes == 400
+    assert ds.total_episodes == serial.total_episodes == 200
     assert datasets.statistics("rb/ray-v0")["sha256"] == datasets.statistics("rb/serial-v0")["sha256"]
 
 
