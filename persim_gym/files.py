@@ -69,15 +69,6 @@ def exclusive_lock(path: str | Path, what: str) -> Iterator[None]:
         os.close(fd)  # closing releases the lock
 
 
-def is_locked(path: str | Path) -> bool:
-    """Whether a live process holds :func:`exclusive_lock` on ``path``."""
-    try:
-        with exclusive_lock(path, str(path)):
-            return False
-    except LockedError:
-        return True
-
-
 def check_memory(name: str, value: object, needed_bytes: float, share: float = 0.5) -> None:
     """Refuse ``name=value`` before allocating when it would need more than ``share`` of this
     machine's memory (``needed_bytes`` is the caller's estimate)."""
