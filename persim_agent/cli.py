@@ -317,10 +317,10 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 def _add_backend(p: argparse.ArgumentParser) -> None:
     from persim_gym.backend import BACKENDS
 
-    p.add_argument("--backend", choices=BACKENDS, default="serial", help="serial (this process, "
-                   "default) or ray (tasks on a Ray cluster; same results; needs persim[ray])")
-    p.add_argument("--address", help="Ray cluster to join, e.g. HEAD:6379 or auto (default with "
-                   "--backend ray: start a local one on this machine's cores)")
+    p.add_argument("--backend", choices=BACKENDS, help="serial (this process) or ray (tasks on a Ray "
+                   "cluster; same results; needs persim[ray]); default $PERSIM_BACKEND or serial")
+    p.add_argument("--address", help="Ray cluster to join, e.g. HEAD:6379 or auto (default "
+                   "$PERSIM_RAY_ADDRESS, else with --backend ray a local cluster on this machine's cores)")
 
 
 def build_parser() -> argparse.ArgumentParser:

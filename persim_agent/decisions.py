@@ -17,7 +17,7 @@ import numpy as np
 from persim_agent.planning import CEM, ICEM, MPCAgent, RandomShooting, TrueEnvEvaluator, position_bonus
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import paper
-from persim_gym.backend import check_backend, forget, run_tasks, worker_cached
+from persim_gym.backend import forget, resolve_backend, run_tasks, worker_cached
 from persim_gym.files import atomic_target, write_json_atomic
 from persim_gym.policies import _algo_class
 
@@ -157,7 +157,7 @@ class UnitReward:
 def evaluate_reward(sim: PersonalizedSimulator, planner: str, units: Sequence[int] | None = None,
                     episodes: int = 20, seed: int = 0, policy_file: str | None = None,
                     progress: bool = True, bf16: bool = False, trust_policy_file: bool = False,
-                    backend: str = "serial", address: str | None = None,
+                    backend: str | None = None, address: str | None = None,
                     **budget: Any) -> list[UnitReward]:
     """Return of ``episodes`` real episodes per unit (default: units 0-4, the test agents);
     ``trust_policy_file`` lets SB3 load a bare policy zip (see :func:`_load_sb3`). Every
@@ -167,7 +167,7 @@ def evaluate_reward(sim: PersonalizedSimulator, planner: str, units: Sequence[in
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     sim.check_units(units)
-    check_backend(backend, address)
+    backend, address = resolve_backend(backend, address)
     shared = {"sim": sim if backend == "serial" else sim.to_bytes(), "token": uuid.uuid4().hex,
               "planner": planner, "policy_file": policy_file, "seed": seed, "bf16": bf16,
               "trust": trust_policy_file, "budget": budget}

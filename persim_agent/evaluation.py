@@ -31,7 +31,7 @@ import numpy as np
 
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import family, paper
-from persim_gym.backend import check_backend, forget, run_tasks, worker_cached
+from persim_gym.backend import forget, resolve_backend, run_tasks, worker_cached
 from persim_gym.policies import SHORT_NAMES, load_policy
 
 PROTOCOLS = ("paper", "clean")
@@ -139,7 +139,7 @@ def rmse_and_r2(true: np.ndarray, pred: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 def evaluate_prediction(sim: PersonalizedSimulator, units: Sequence[int] | None = None,
                         episodes: int = 200, seed: int = 0, progress: bool = True,
-                        protocol_: PredictionProtocol | str = "paper", backend: str = "serial",
+                        protocol_: PredictionProtocol | str = "paper", backend: str | None = None,
                         address: str | None = None) -> list[UnitPrediction]:
     """The F.1 protocol for each unit (default: units 0-4, the test agents); ``protocol_`` is a
     :class:`PredictionProtocol` or the name of one (``paper``, the default, or ``clean``). Each
@@ -149,7 +149,7 @@ def evaluate_prediction(sim: PersonalizedSimulator, units: Sequence[int] | None 
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     units = list(range(5)) if units is None else list(units)
     sim.check_units(units)  # clear error for an unknown unit before any work
-    check_backend(backend, address)
+    backend, address = resolve_backend(backend, address)
     load_policy(sim.env_id, "test")  # a missing test policy fails here
     shared = {"sim": sim if backend == "serial" else sim.to_bytes(), "token": uuid.uuid4().hex,
               "episodes": episodes, "seed": seed, "protocol": proto}

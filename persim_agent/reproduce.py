@@ -93,7 +93,7 @@ def _check_protocol_dataset(dataset_id: str, meta: dict[str, Any]) -> bool:
 
 
 def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, seed: int = 0,
-              progress: bool = True, budget: Budget | None = None, backend: str = "serial",
+              progress: bool = True, budget: Budget | None = None, backend: str | None = None,
               address: str | None = None) -> Path:
     """Run the pipeline (``budget`` replaces the mode's); returns the report's path. With
     ``backend="ray"`` dataset builds and evaluations run on a Ray cluster (same results)."""

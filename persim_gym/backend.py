@@ -7,10 +7,14 @@ say) goes to the object store once; :func:`worker_cached` rebuilds what it descr
 worker process, not once per task; a task whose worker dies is retried (Ray's ``max_retries``).
 ``ray`` needs the optional extra (``pip install "persim[ray]"``); ``address=None`` starts a local
 cluster on this machine's cores, ``address="HOST:PORT"`` (or ``"auto"``) joins a running one.
+``backend=None`` (every default) means ``$PERSIM_BACKEND``, else ``serial``, and ``address=None``
+means ``$PERSIM_RAY_ADDRESS``: so ``PERSIM_BACKEND=ray python benchmarks/...`` runs any script's
+builds and evaluations on Ray without a flag of its own.
 """
 
 from __future__ import annotations
 
+import os
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -22,6 +26,15 @@ MAX_RETRIES = 3
 
 _cache: OrderedDict[Any, Any] = OrderedDict()
 _CACHE_SIZE = 8
+
+
+def resolve_backend(backend: str | None, address: str | None = None) -> tuple[str, str | None]:
+    """``(backend, address)`` with the environment's defaults filled in, checked."""
+    backend = backend or os.environ.get("PERSIM_BACKEND") or "serial"
+    if address is None and backend == "ray":
+        address = os.environ.get("PERSIM_RAY_ADDRESS") or None
+    check_backend(backend, address)
+    return backend, address
 
 
 def check_backend(backend: str, address: str | None = None) -> None:
@@ -46,10 +59,10 @@ def _ray(address: str | None):
 
 
 def run_tasks(fn: Callable[..., Any], tasks: Sequence[tuple], shared: Any = None,
-              backend: str = "serial", address: str | None = None, desc: str = "tasks",
+              backend: str | None = None, address: str | None = None, desc: str = "tasks",
               progress: bool = True) -> list[Any]:
     """``[fn(shared, *task) for task in tasks]`` on ``backend`` (results in task order)."""
-    check_backend(backend, address)
+    backend, address = resolve_backend(backend, address)
     if backend == "serial":
         return [fn(shared, *t) for t in tqdm(tasks, desc=desc, disable=not progress)]
     ray = _ray(address)

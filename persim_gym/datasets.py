@@ -31,7 +31,7 @@ from minari.storage import get_dataset_path
 
 import persim_gym
 from persim_gym.family import Family, family
-from persim_gym.backend import check_backend, run_tasks, worker_cached
+from persim_gym.backend import resolve_backend, run_tasks, worker_cached
 from persim_gym.files import check_memory, exclusive_lock
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES, BehaviourPolicy
 
@@ -91,7 +91,8 @@ CHUNK_UNITS = 25
 
 
 def _collect(env_id: str, policy: str, agents: Sequence[Mapping[str, float]], seed: int,
-             progress: bool, backend: str = "serial", address: str | None = None) -> list[EpisodeBuffer]:
+             progress: bool, backend: str | None = None, address: str | None = None
+             ) -> list[EpisodeBuffer]:
     """One episode buffer per unit, collected in chunks of units on ``backend``; each unit's
     episode depends only on (seed, unit), so every backend gives the same buffers."""
     chunks = [(i, min(i + CHUNK_UNITS, len(agents))) for i in range(0, len(agents), CHUNK_UNITS)]
@@ -240,7 +241,7 @@ def reference_scores(env_id: str) -> dict[str, float]:
 
 def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] = 500, seed: int = 0,
           dataset_id: str | None = None, force: bool = False, progress: bool = True,
-          backend: str = "serial", address: str | None = None) -> minari.MinariDataset:
+          backend: str | None = None, address: str | None = None) -> minari.MinariDataset:
     """Collect one trajectory per unit with behaviour ``policy`` and publish a Minari dataset.
 
     ``agents`` is a number of units (units 0-4 the test agents, the rest sampled with ``seed``) or
@@ -249,7 +250,7 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
     id is refused unless ``force``. ``backend="ray"`` collects chunks of units on a Ray cluster
     (:mod:`persim_gym.backend`); the dataset is the same, byte for byte.
     """
-    check_backend(backend, address)
+    backend, address = resolve_backend(backend, address)
     fam = family(env_id)
     if policy not in POLICY_NAMES:
         raise ValueError(f"policy must be one of {', '.join(POLICY_NAMES)}, got {policy!r}")

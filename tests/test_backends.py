@@ -91,3 +91,17 @@ def test_backend_flags_are_checked(capsys):
     assert "--address names a Ray cluster: give it with --backend ray" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["eval", "reward", "--model", "m", "--backend", "dask"])
+
+
+def test_persim_backend_in_the_environment_sends_default_calls_to_ray(cluster, monkeypatch):
+    from persim_gym.backend import resolve_backend
+
+    monkeypatch.setenv("PERSIM_BACKEND", "ray")
+    assert resolve_backend(None) == ("ray", None)
+    assert resolve_backend("serial") == ("serial", None)  # an explicit choice wins
+    serial = datasets.build("HeteroCartPole-v0", "random", 30, seed=4, dataset_id="rb/env-a-v0",
+                            progress=False, backend="serial")
+    by_env = datasets.build("HeteroCartPole-v0", "random", 30, seed=4, dataset_id="rb/env-b-v0",
+                            progress=False)
+    assert serial.total_episodes == by_env.total_episodes == 30
+    assert datasets.statistics("rb/env-a-v0")["sha256"] == datasets.statistics("rb/env-b-v0")["sha256"]
