@@ -150,7 +150,7 @@ def evaluate_prediction(sim: PersonalizedSimulator, units: Sequence[int] | None 
     units = list(range(5)) if units is None else list(units)
     sim.check_units(units)  # clear error for an unknown unit before any work
     backend, address = resolve_backend(backend, address)
-    load_policy(sim.env_id, "test")  # a missing test policy fails here
+    _test_policy(sim.env_id)  # a missing test policy fails here (and serial tasks reuse it)
     shared = {"sim": sim if backend == "serial" else sim.to_bytes(), "token": uuid.uuid4().hex,
               "episodes": episodes, "seed": seed, "protocol": proto}
     try:
@@ -160,13 +160,17 @@ def evaluate_prediction(sim: PersonalizedSimulator, units: Sequence[int] | None 
         forget(shared["token"])
 
 
+def _test_policy(env_id: str) -> Any:
+    return worker_cached(("test-policy", env_id), lambda: load_policy(env_id, "test"))
+
+
 def _predict_unit(shared: dict[str, Any], u: int) -> UnitPrediction:
     sim = shared["sim"]
     if not isinstance(sim, PersonalizedSimulator):  # bytes on a Ray worker
         sim = worker_cached(("sim", shared["token"]),
                             lambda: PersonalizedSimulator.from_bytes(shared["sim"]))
     proto, episodes = shared["protocol"], shared["episodes"]
-    policy = worker_cached(("test-policy", sim.env_id), lambda: load_policy(sim.env_id, "test"))
+    policy = _test_policy(sim.env_id)
     params = sim.units[u]
     starts, acts, true = collect_test_trajectories(
         sim.env_id, params, episodes, proto.warmup, proto.horizon, shared["seed"] + 100_000 * u,

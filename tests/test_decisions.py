@@ -5,6 +5,7 @@ import json
 import gymnasium as gym
 import numpy as np
 import pytest
+from conftest import small_cartpole_run
 from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
@@ -105,14 +106,7 @@ def test_mpc_with_the_true_env_balances_cartpole_for_200_steps(params):
 
 @pytest.fixture(scope="module")
 def cartpole_model(tmp_path_factory):
-    root = tmp_path_factory.mktemp("minari")
-    mp = pytest.MonkeyPatch()
-    mp.setenv("MINARI_DATASETS_PATH", str(root))
-    datasets.build("HeteroCartPole-v0", "random", 40, seed=0, progress=False)
-    sim = api.fit(datasets.load_transitions("persim/cartpole/random-v0"), progress=False, epochs=3,
-                  ensemble=3, dataset_id="persim/cartpole/random-v0")
-    path = tmp_path_factory.mktemp("run") / "cartpole"
-    sim.save(path)
+    mp, _, path, _ = small_cartpole_run(tmp_path_factory, ensemble=3)
     yield path
     mp.undo()
 

@@ -16,6 +16,7 @@ import gymnasium as gym
 import minari
 import numpy as np
 import pytest
+from conftest import small_cartpole_run
 import torch
 from gymnasium.wrappers import RecordVideo, TimeAwareObservation
 
@@ -33,13 +34,7 @@ DS = "persim/cartpole/random-v0"
 @pytest.fixture(scope="module")
 def root(tmp_path_factory):
     """A Minari root holding a 40-unit CartPole dataset, and a small model with its latent.pt."""
-    path = tmp_path_factory.mktemp("minari")
-    mp = pytest.MonkeyPatch()
-    mp.setenv("MINARI_DATASETS_PATH", str(path))
-    datasets.build("HeteroCartPole-v0", "random", 40, seed=0, progress=False)
-    sim = api.fit(datasets.load_transitions(DS), progress=False, epochs=3, ensemble=2, dataset_id=DS)
-    model = tmp_path_factory.mktemp("run") / "cartpole"
-    sim.save(model)
+    mp, path, model, sim = small_cartpole_run(tmp_path_factory, ensemble=2)
     latent.fit_covariate_map(sim, epochs=100).save(model)
     yield path, model
     mp.undo()
