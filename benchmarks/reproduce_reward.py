@@ -52,10 +52,11 @@ def _rows(res) -> list[dict]:
 
 
 def run(env_id: str, policies: list[str], episodes: int, runs: Path, seed: int, true_env: bool,
-        bf16: bool, budget: dict) -> None:
-    for policy in policies:
+        bf16: bool, budget: dict, only_true_env: bool = False, backend: str | None = None) -> None:
+    for policy in [] if only_true_env else policies:
         sim, _ = simulator(env_id, policy, runs)
-        res = evaluate_reward(sim, "mpc", episodes=episodes, seed=seed, bf16=bf16, **budget)
+        res = evaluate_reward(sim, "mpc", episodes=episodes, seed=seed, bf16=bf16, backend=backend,
+                              **budget)
         _save(f"{SHORT_NAMES[env_id]}-{policy}", {
             "env_id": env_id, "planner": "mpc", "dataset": policy, "budget": budget,
             "settings": planner_settings(sim, "mpc", seed, bf16, **budget),
@@ -64,7 +65,7 @@ def run(env_id: str, policies: list[str], episodes: int, runs: Path, seed: int, 
         render()
     if true_env:
         sim, _ = simulator(env_id, policies[0], runs)
-        res = evaluate_reward(sim, "true-mpc", episodes=episodes, seed=seed, **budget)
+        res = evaluate_reward(sim, "true-mpc", episodes=episodes, seed=seed, backend=backend, **budget)
         _save(f"{SHORT_NAMES[env_id]}-true-mpc", {
             "env_id": env_id, "planner": "true-mpc", "budget": budget, "episodes": episodes,
             "settings": planner_settings(sim, "true-mpc", seed, False, **budget), "units": _rows(res)})
@@ -140,7 +141,13 @@ def main() -> None:
     parser.add_argument("--no-true-env", action="store_true", help="skip the true env + MPC row")
     parser.add_argument("--candidates", type=int, help="planner candidates (default: the paper's)")
     parser.add_argument("--horizon", type=int, help="planning horizon (default: the paper's)")
-    parser.add_argument("--iterations", type=int, help="CEM rounds after the first (default 5)")
+    parser.add_argument("--iterations", type=int, help="CEM rounds after the first (default 5), "
+                        "iCEM rounds (default 3)")
+    parser.add_argument("--optimizer", choices=["cem", "icem"], help="box actions: the paper's CEM "
+                        "(default) or iCEM (its authors' HalfCheetah settings)")
+    parser.add_argument("--elites", type=int, help="CEM/iCEM elites (default: the optimizer's)")
+    parser.add_argument("--only-true-env", action="store_true", help="only the true env + MPC row")
+    parser.add_argument("--backend", choices=["serial", "ray"], help="where episodes run")
     parser.add_argument("--bf16", action="store_true", help="bfloat16 networks while planning")
     parser.add_argument("--render-only", action="store_true")
     args = parser.parse_args()
@@ -157,10 +164,11 @@ def main() -> None:
                 budget = {"num_sequences" if discrete else "num_candidates": args.candidates,
                           "horizon": args.horizon}
                 if not discrete:
-                    budget["iterations"] = args.iterations
+                    budget.update(iterations=args.iterations, optimizer=args.optimizer,
+                                  num_elites=args.elites)
                 budget = {k: v for k, v in budget.items() if v is not None}
                 run(env_id, args.policies, args.episodes, Path(args.runs), args.seed,
-                    not args.no_true_env, args.bf16, budget)
+                    not args.no_true_env, args.bf16, budget, args.only_true_env, args.backend)
     print(f"wrote {render()} ({time.perf_counter() - t0:.0f} s)")
 
 

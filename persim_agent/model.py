@@ -14,7 +14,7 @@ forward pass is a handful of batched matmuls whatever M is.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import nn
@@ -54,6 +54,21 @@ class EnsembleMLP(nn.Module):
             if i < len(self.layers) - 1:
                 x = torch.relu_(x)  # in place: the matmul output is not needed again
         return x
+
+    def frozen(self, dtype: torch.dtype) -> Callable[[torch.Tensor], torch.Tensor]:
+        """An inference-only copy in ``dtype``, weights cast once: (M, B, i) -> (M, B, o) in
+        ``dtype``, for planners that call the network many times per decision (autocast would
+        cast every weight again at every call)."""
+        layers = [(la.weight.detach().to(dtype), la.bias.detach().to(dtype)) for la in self.layers]
+
+        def forward(x: torch.Tensor) -> torch.Tensor:
+            x = x.to(dtype)
+            for i, (w, b) in enumerate(layers):
+                x = torch.baddbmm(b, x, w)
+                if i < len(layers) - 1:
+                    x = torch.relu_(x)
+            return x
+        return forward
 
 
 class TensorDynamicsModel(nn.Module):
@@ -130,3 +145,48 @@ class TensorDynamicsModel(nn.Module):
 
     def forward(self, unit: torch.Tensor, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return self.combine(state, self.factors(unit, action))
+
+    @torch.no_grad()
+    def frozen(self, dtype: torch.dtype = torch.float32, state_mean: torch.Tensor | None = None,
+               state_std: torch.Tensor | None = None, delta_scale: torch.Tensor | None = None
+               ) -> tuple[Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+                          Callable[[torch.Tensor, torch.Tensor], torch.Tensor]]:
+        """Inference-only ``(factors, combine)``, weights cast to ``dtype`` once (a planner's hot
+        path): ``factors(unit, action)`` gives u * w as float32, ``combine(state, uw)`` float32
+        deltas, as :meth:`factors` and :meth:`combine` do. ``state_mean``/``state_std`` (D,) fold
+        the input normalisation into the first layer (``combine`` then takes raw states) and
+        ``delta_scale`` (D,) scales the output. The first layer (D inputs) and the final
+        contraction with u * w run in float32, where small products are cheapest. Later training
+        does not reach a frozen copy."""
+        d, r = self.state_dim, self.rank
+        layers = [(la.weight.detach(), la.bias.detach()) for la in self.g_v.layers]
+        if state_mean is not None:                  # (x - mean) / std @ W + b
+            w0, b0 = layers[0]
+            layers[0] = (w0 / state_std.view(1, d, 1),
+                         b0 - torch.einsum("d,mdo->mo", state_mean / state_std, w0).unsqueeze(1))
+        if delta_scale is not None:                 # output column j = d * r + q
+            col = delta_scale.repeat_interleave(r)
+            layers[-1] = (layers[-1][0] * col, layers[-1][1] * col)
+        layers = layers[:1] + [(w.to(dtype), b.to(dtype)) for w, b in layers[1:]]
+        g_w = None if self.discrete else self.g_w.frozen(dtype)
+        table = self.action_table.detach() if self.discrete else None
+        units = None if self.pooled else self.unit_table.detach() + self.unit_bias.detach()
+
+        def factors(unit: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+            if table is not None:
+                uw = torch.gather(table, 1, action.long().unsqueeze(-1).expand(*action.shape, r))
+            else:
+                uw = g_w(action).float()
+            if units is None:
+                return uw
+            return uw * torch.gather(units, 1, unit.unsqueeze(-1).expand(*unit.shape, r))
+
+        def combine(state: torch.Tensor, uw: torch.Tensor) -> torch.Tensor:
+            m, b, _ = state.shape
+            x = state
+            for i, (w, bias) in enumerate(layers):
+                x = torch.baddbmm(bias, x.to(w.dtype), w)
+                if i < len(layers) - 1:
+                    x = torch.relu_(x)
+            return torch.bmm(x.float().view(m * b, d, r), uw.reshape(m * b, r, 1)).view(m, b, d)
+        return factors, combine

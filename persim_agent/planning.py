@@ -46,9 +46,10 @@ class SimulatorEvaluator:
     ``propagation="members"``: each member rolls its own predictions forward;
     ``"mean"``: every member steps from the ensemble-mean state (the published CEM setting).
     ``shaping(states)`` (states of shape (M, K, H, D)) is added to the score if given.
-    ``bf16=True`` runs the networks in bfloat16 (states and returns stay float32): about 2x faster
-    for HalfCheetah-sized CEM on CPUs with AMX (``benchmarks/results/mpc.json``), no faster for
-    small populations (iCEM) or the tiny CartPole networks.
+    ``bf16=True`` runs the networks in bfloat16 with weights cast once (states and returns stay
+    float32): 2-3x faster HalfCheetah planning on CPUs with AMX (``benchmarks/bench_mpc.py``).
+    The networks are frozen when the evaluator is made: training the simulator afterwards does
+    not reach it.
     """
 
     def __init__(self, sim: PersonalizedSimulator, unit: int, propagation: str = "members",
@@ -60,6 +61,7 @@ class SimulatorEvaluator:
         self.sim, self.unit, self.propagation, self.shaping = sim, int(unit), propagation, shaping
         self.family = persim_gym.family(sim.env_id)
         self.action_space = gym.make(sim.env_id).action_space
+        self._factors, self._step = sim.frozen_step(torch.bfloat16 if self.bf16 else torch.float32)
         self._start: torch.Tensor | None = None
 
     def set_start(self, obs: np.ndarray, state: np.ndarray | None = None) -> None:
@@ -67,25 +69,20 @@ class SimulatorEvaluator:
 
     @torch.no_grad()
     def returns(self, actions: np.ndarray) -> np.ndarray:
-        with torch.autocast(self.sim.device.type, dtype=torch.bfloat16, enabled=self.bf16):
-            return self._returns(actions)
-
-    def _returns(self, actions: np.ndarray) -> np.ndarray:
         k, h = actions.shape[:2]
         m = self.sim.members
         a = self.sim.actions_tensor(actions, (k, h))
+        unit = torch.full((m, k * h), self.unit, dtype=torch.long, device=self.sim.device)
+        # the agent x action factors of every step in one batch; only the state factor is sequential
+        a_all = a.unsqueeze(0).expand(m, *a.shape)                        # (M, K, H, ...)
+        uw = self._factors(unit, a_all.reshape(m, k * h, *a.shape[2:])).view(m, k, h, -1)
         s = self._start.expand(m, k, -1)
-        unit = torch.full((m, k), self.unit, dtype=torch.long, device=self.sim.device)
         total = torch.zeros(m, k, device=self.sim.device)
         alive = torch.ones(m, k, device=self.sim.device)
         path = []
-        # the agent x action factors of every step in one batch; only the state factor is sequential
-        a_all = a.unsqueeze(0).expand(m, *a.shape)                        # (M, K, H, ...)
-        uw = self.sim.model.factors(unit.repeat_interleave(h, 1),
-                                    a_all.reshape(m, k * h, *a.shape[2:])).view(m, k, h, -1)
         for t in range(h):
             at = a_all[:, :, t]
-            nxt = self.sim.step_factors_tensor(s, uw[:, :, t])
+            nxt = self._step(s, uw[:, :, t])
             if self.propagation == "mean":
                 nxt = nxt.mean(0, keepdim=True).expand_as(nxt)
             total += alive * self.family.reward(s, at, nxt)
@@ -95,7 +92,7 @@ class SimulatorEvaluator:
         score = total.mean(0)
         if self.shaping is not None:
             score = score + self.shaping(torch.stack(path, 2)).mean(0)
-        return score.float().cpu().numpy()
+        return score.cpu().numpy()
 
 
 class TrueEnvEvaluator:

@@ -8,6 +8,7 @@ import hashlib
 import io
 import json
 from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
@@ -130,6 +131,19 @@ class PersonalizedSimulator:
         (``model.factors``), e.g. for every step of a planning horizon in one batch."""
         delta = self.model.combine((state - self._mean) / self._std, uw)
         return self._constrain(torch.clamp(state + delta * self._dstd, self._low, self._high))
+
+    def frozen_step(self, dtype: torch.dtype = torch.float32
+                    ) -> tuple[Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+                               Callable[[torch.Tensor, torch.Tensor], torch.Tensor]]:
+        """``(factors, step)`` for planners, the networks' weights cast to ``dtype`` once:
+        ``factors(unit, action)`` as ``model.factors``, ``step(state, uw)`` as
+        :meth:`step_factors_tensor` (raw float32 states in and out)."""
+        factors, combine = self.model.frozen(dtype, self._mean, self._std, self._dstd)
+        low, high = self._low, self._high
+
+        def step(state: torch.Tensor, uw: torch.Tensor) -> torch.Tensor:
+            return self._constrain(torch.clamp(state + combine(state, uw), low, high))
+        return factors, step
 
     def _constrain(self, nxt: torch.Tensor) -> torch.Tensor:
         """The family's known rule (e.g. MountainCar's wall), when this simulator uses it."""

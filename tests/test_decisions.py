@@ -11,6 +11,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import persim_agent  # noqa: F401  (registers PersonalizedSim-v0)
+import persim_gym
 from persim_agent import api
 from persim_agent.cli import main
 from persim_agent.planning import CEM, ICEM, MPCAgent, RandomShooting, TrueEnvEvaluator
@@ -229,6 +230,14 @@ def test_bf16_planning_ranks_like_fp32(cartpole_model):
         ev.set_start(np.array([0.0, 0.1, 0.02, -0.1], dtype=np.float32))
         scores.append(ev.returns(seqs))
     assert scores[1].dtype == np.float32 and np.corrcoef(*scores)[0, 1] > 0.95
+    # the fp32 planning path (frozen weights) scores what the simulator's own rollout gives
+    fam = persim_gym.family(sim.env_id)
+    path = sim.rollout(np.full(200, 2), np.repeat([[0.0, 0.1, 0.02, -0.1]], 200, 0), seqs)
+    s, nxt = path[:, :, :-1], path[:, :, 1:]
+    r = fam.reward(s, seqs[None], nxt)
+    alive = np.cumprod(np.concatenate([np.ones((*r.shape[:2], 1)), ~fam.terminated(s, seqs[None], nxt)[..., :-1]],
+                                      -1), -1)
+    np.testing.assert_allclose(scores[0], (r * alive).sum(-1).mean(0), rtol=1e-4, atol=1e-3)
 
 
 def test_planner_budgets_are_overridable_and_checked(cartpole_model, tmp_path):

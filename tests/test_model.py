@@ -81,6 +81,32 @@ def test_shapes_and_batched_members_equal_separate_members():
     assert pooled(u[:2], s[:2], torch.randint(0, 2, (2, 11))).shape == (2, 11, 5)
 
 
+@pytest.mark.parametrize("kind", ["continuous", "discrete", "pooled", "no hidden layer"])
+def test_frozen_copy_equals_the_model_and_bf16_stays_close(kind):
+    """The planners' frozen copy (weights cast once, normalisation and delta scale folded into the
+    first and last layers) computes what the trainable model does."""
+    torch.manual_seed(0)
+    hidden = () if kind == "no hidden layer" else (32, 32)
+    kw = {"num_actions": 3} if kind == "discrete" else {"action_dim": 2, "action_hidden": (8,)}
+    m = TensorDynamicsModel(num_units=6, state_dim=4, rank=3, state_hidden=hidden, members=2,
+                            pooled=kind == "pooled", **kw)
+    u = torch.randint(0, 6, (2, 9))
+    a = torch.randint(0, 3, (2, 9)) if kind == "discrete" else torch.rand(2, 9, 2) * 2 - 1
+    raw = torch.randn(2, 9, 4) * 3 + 1
+    mean, std, scale = torch.tensor([1.0, -2, 0.5, 3]), torch.tensor([2.0, 0.5, 1, 4]), torch.tensor([0.1, 2, 1, 3])
+    with torch.no_grad():
+        want = m(u, (raw - mean) / std, a) * scale
+        factors, combine = m.frozen(torch.float32, mean, std, scale)
+        torch.testing.assert_close(combine(raw, factors(u, a)), want, rtol=1e-4, atol=1e-4)
+        factors, combine = m.frozen(torch.bfloat16, mean, std, scale)
+        got = combine(raw, factors(u, a))
+    assert got.dtype == torch.float32
+    assert (got - want).abs().max() <= 0.05 * want.abs().max()
+    m.g_v.layers[0].weight.data += 1.0        # later training does not reach a frozen copy
+    with torch.no_grad():
+        torch.testing.assert_close(combine(raw, factors(u, a)), got)
+
+
 def _proposition_1_system(n_units=30, steps=4000, seed=0):
     """The appendix's Proposition 1 example: a rank-3 system with agent latent g_n."""
     rng = np.random.default_rng(seed)
