@@ -235,8 +235,8 @@ def test_bf16_planning_ranks_like_fp32(cartpole_model):
     path = sim.rollout(np.full(200, 2), np.repeat([[0.0, 0.1, 0.02, -0.1]], 200, 0), seqs)
     s, nxt = path[:, :, :-1], path[:, :, 1:]
     r = fam.reward(s, seqs[None], nxt)
-    alive = np.cumprod(np.concatenate([np.ones((*r.shape[:2], 1)), ~fam.terminated(s, seqs[None], nxt)[..., :-1]],
-                                      -1), -1)
+    ended = fam.terminated(s, seqs[None], nxt)[..., :-1]
+    alive = np.cumprod(np.concatenate([np.ones((*r.shape[:2], 1)), ~ended], -1), -1)
     np.testing.assert_allclose(scores[0], (r * alive).sum(-1).mean(0), rtol=1e-4, atol=1e-3)
 
 

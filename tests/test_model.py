@@ -93,7 +93,8 @@ def test_frozen_copy_equals_the_model_and_bf16_stays_close(kind):
     u = torch.randint(0, 6, (2, 9))
     a = torch.randint(0, 3, (2, 9)) if kind == "discrete" else torch.rand(2, 9, 2) * 2 - 1
     raw = torch.randn(2, 9, 4) * 3 + 1
-    mean, std, scale = torch.tensor([1.0, -2, 0.5, 3]), torch.tensor([2.0, 0.5, 1, 4]), torch.tensor([0.1, 2, 1, 3])
+    mean, std = torch.tensor([1.0, -2, 0.5, 3]), torch.tensor([2.0, 0.5, 1, 4])
+    scale = torch.tensor([0.1, 2, 1, 3])
     with torch.no_grad():
         want = m(u, (raw - mean) / std, a) * scale
         factors, combine = m.frozen(torch.float32, mean, std, scale)
