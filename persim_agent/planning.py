@@ -61,7 +61,7 @@ class SimulatorEvaluator:
         self.sim, self.unit, self.propagation, self.shaping = sim, int(unit), propagation, shaping
         self.family = persim_gym.family(sim.env_id)
         self.action_space = gym.make(sim.env_id).action_space
-        self._factors, self._step = sim.frozen_step(torch.bfloat16 if self.bf16 else torch.float32)
+        self._dynamics = sim.frozen(self.bf16)
         self._start: torch.Tensor | None = None
 
     def set_start(self, obs: np.ndarray, state: np.ndarray | None = None) -> None:
@@ -75,14 +75,14 @@ class SimulatorEvaluator:
         unit = torch.full((m, k * h), self.unit, dtype=torch.long, device=self.sim.device)
         # the agent x action factors of every step in one batch; only the state factor is sequential
         a_all = a.unsqueeze(0).expand(m, *a.shape)                        # (M, K, H, ...)
-        uw = self._factors(unit, a_all.reshape(m, k * h, *a.shape[2:])).view(m, k, h, -1)
+        uw = self._dynamics.factors(unit, a_all.reshape(m, k * h, *a.shape[2:])).view(m, k, h, -1)
         s = self._start.expand(m, k, -1)
         total = torch.zeros(m, k, device=self.sim.device)
         alive = torch.ones(m, k, device=self.sim.device)
         path = []
         for t in range(h):
             at = a_all[:, :, t]
-            nxt = self._step(s, uw[:, :, t])
+            nxt = self._dynamics.step(s, uw[:, :, t])
             if self.propagation == "mean":
                 nxt = nxt.mean(0, keepdim=True).expand_as(nxt)
             total += alive * self.family.reward(s, at, nxt)

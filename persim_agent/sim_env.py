@@ -12,7 +12,7 @@ member drawn at reset (``member="random"``) or with the ensemble mean (``member=
 ``uncertainty_penalty=lambda`` subtracts lambda x ensemble disagreement (MOPO-style) from the
 reward; ``max_disagreement`` truncates the episode when the disagreement exceeds it; only then (or
 with ``member="mean"``) does a step run every member and report ``info["disagreement"]``, otherwise
-it runs just the episode's own member (``bf16=True``: under bfloat16 autocast). Observations are
+it runs just the episode's own member (``bf16=True``: bfloat16 weights). Observations are
 always finite and clipped into the observation space. All randomness comes from ``reset(seed=...)``.
 ``env_id`` (optional) must name the model's environment. ``params={...}`` instead of ``unit`` runs
 an agent that contributed no data, its factor given by the covariate map saved as ``latent.pt`` in
@@ -132,6 +132,7 @@ class _SimCore:
         self.observation_space = self.real.observation_space
         self.action_space = self.real.action_space
         self._starts = None
+        self._dynamics = self.sim.frozen(self.bf16)   # after the unit exists (latent.pt adds one)
 
     def _unseen_unit(self, params: dict[str, float]) -> int:
         """A new unit for an agent that contributed no data, its factor from ``latent.pt``."""
@@ -215,8 +216,7 @@ class _SimCore:
         s = torch.as_tensor(obs, dtype=torch.float32, device=sim.device)
         a = sim.actions_tensor(actions, (len(obs),))
         unit = torch.full((len(obs),), self.unit, dtype=torch.long, device=sim.device)
-        with torch.autocast(sim.device.type, dtype=torch.bfloat16, enabled=self.bf16):
-            nxt = sim.step_members_tensor(torch.as_tensor(members, device=sim.device), unit, s, a)
+        nxt = self._dynamics.step_members(torch.as_tensor(members, device=sim.device), unit, s, a)
         return torch.nan_to_num(nxt.float(), nan=0.0, posinf=0.0, neginf=0.0).double().cpu().numpy()
 
 

@@ -8,7 +8,6 @@ import hashlib
 import io
 import json
 from pathlib import Path
-from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
@@ -118,48 +117,23 @@ class PersonalizedSimulator:
 
     # ------------------------------------------------------------------ prediction
     def step_tensor(self, unit: torch.Tensor, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """Raw next states (M, B, D) from raw states (M, B, D): the hot path of planners.
+        """Raw next states (M, B, D) from raw states (M, B, D) (planners use :meth:`frozen`).
 
         Predictions are clipped into the env's observation space, a known constraint of every
         agent (MountainCar's position and speed limits, say), so that open-loop rollouts cannot
         run away to states the system can never reach, and the family's ``known_constraint``
         is applied (``preset.known_constraints``)."""
-        return self.step_factors_tensor(state, self.model.factors(unit, action))
-
-    def step_factors_tensor(self, state: torch.Tensor, uw: torch.Tensor) -> torch.Tensor:
-        """:meth:`step_tensor` with the agent x action factors already computed
-        (``model.factors``), e.g. for every step of a planning horizon in one batch."""
-        delta = self.model.combine((state - self._mean) / self._std, uw)
+        delta = self.model(unit, (state - self._mean) / self._std, action)
         return self._constrain(torch.clamp(state + delta * self._dstd, self._low, self._high))
 
-    def frozen_step(self, dtype: torch.dtype = torch.float32
-                    ) -> tuple[Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
-                               Callable[[torch.Tensor, torch.Tensor], torch.Tensor]]:
-        """``(factors, step)`` for planners, the networks' weights cast to ``dtype`` once:
-        ``factors(unit, action)`` as ``model.factors``, ``step(state, uw)`` as
-        :meth:`step_factors_tensor` (raw float32 states in and out)."""
-        factors, combine = self.model.frozen(dtype, self._mean, self._std, self._dstd)
-        low, high = self._low, self._high
-
-        def step(state: torch.Tensor, uw: torch.Tensor) -> torch.Tensor:
-            return self._constrain(torch.clamp(state + combine(state, uw), low, high))
-        return factors, step
+    def frozen(self, bf16: bool = False) -> "FrozenDynamics":
+        """An inference-only copy of the networks for planners and the learned env (see
+        :class:`FrozenDynamics`); bfloat16 weights with ``bf16``."""
+        return FrozenDynamics(self, torch.bfloat16 if bf16 else torch.float32)
 
     def _constrain(self, nxt: torch.Tensor) -> torch.Tensor:
         """The family's known rule (e.g. MountainCar's wall), when this simulator uses it."""
         return nxt if self._rule is None else self._rule(nxt)
-
-    def step_members_tensor(self, members: torch.Tensor, unit: torch.Tensor, state: torch.Tensor,
-                            action: torch.Tensor) -> torch.Tensor:
-        """Raw next states (B, D) where row i is predicted by member ``members[i]`` only (one
-        dense forward per member present): what a policy stepping one sampled member needs,
-        at 1/M of the full ensemble's cost. Clipped like :meth:`step_tensor`."""
-        out = torch.empty_like(state)
-        x = (state - self._mean) / self._std
-        for m in torch.unique(members).tolist():
-            rows = (members == m).nonzero().squeeze(1)
-            out[rows] = self.model.forward_member(m, unit[rows], x[rows], action[rows]).to(out.dtype)
-        return self._constrain(torch.clamp(state + out * self._dstd, self._low, self._high))
 
     @torch.no_grad()
     def predict(self, units: Any, obs: Any, actions: Any) -> np.ndarray:
@@ -331,3 +305,45 @@ def _check_finite(file: Path, payload: dict[str, Any]) -> None:
                 key != "state_mean" and (v <= 0).any()):
             raise CheckpointError(f"{file}: normaliser {key} must be {payload['state_dim']} finite "
                                   f"values{' > 0' if key != 'state_mean' else ''}, got {v.tolist()}")
+
+
+class FrozenDynamics:
+    """A simulator's networks frozen for inference, weights cast once (autocast would cast each
+    weight again at every call): the hot path of planners and of ``PersonalizedSim-v0``. Raw
+    float32 states in and out, clipped into the observation space and the family's known rule
+    applied, as :meth:`PersonalizedSimulator.step_tensor` does. Training the simulator later
+    does not reach a frozen copy; make a new one."""
+
+    def __init__(self, sim: PersonalizedSimulator, dtype: torch.dtype):
+        self.sim = sim
+        self._factors, self._combine = sim.model.frozen(dtype, sim._mean, sim._std, sim._dstd)
+
+    @torch.no_grad()
+    def factors(self, unit: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The agent x action factors u * w for unit ids (M, B) and actions (M, B, ...)."""
+        return self._factors(unit, action)
+
+    @torch.no_grad()
+    def step(self, state: torch.Tensor, uw: torch.Tensor) -> torch.Tensor:
+        """Next states (M, B, D) from states (M, B, D) and :meth:`factors`."""
+        sim = self.sim
+        return sim._constrain(torch.clamp(state + self._combine(state, uw), sim._low, sim._high))
+
+    @torch.no_grad()
+    def step_members(self, members: torch.Tensor, unit: torch.Tensor, state: torch.Tensor,
+                     action: torch.Tensor) -> torch.Tensor:
+        """Next states (B, D) where row i is predicted by member ``members[i]`` alone: the rows
+        are grouped by member into one (M, rows, D) batch, so a step costs one batched matmul
+        per layer at 1/M of the whole ensemble's work."""
+        m, b = self.sim.members, len(state)
+        counts = torch.bincount(members, minlength=m)
+        width = int(counts.max())
+        order = torch.argsort(members, stable=True)
+        starts = torch.cumsum(counts, 0) - counts
+        slot = torch.arange(b, device=state.device) - starts[members[order]]   # place in its group
+        grid = torch.zeros(m, width, dtype=torch.long, device=state.device)     # padding: row 0
+        grid[members[order], slot] = order
+        nxt = self.step(state[grid], self.factors(unit[grid], action[grid]))
+        out = torch.empty_like(state)
+        out[order] = nxt[members[order], slot]
+        return out
