@@ -8,9 +8,11 @@ their MPC return on the real env, beside the paper's PerSim row and our own N = 
         --units 25 --match-steps
     python benchmarks/reproduce_scarcity.py --env HeteroHalfCheetah-v0 --policy random \\
         --epochs 20 --episodes 1 --num-candidates 50 --iterations 3 --planning-horizon 10 --bf16
+    python benchmarks/reproduce_scarcity.py --env HeteroCartPole-v0 --policy random --draws 5 \\
+        --backend ray --address HEAD:6379      # the paper's 5 covariate draws, on a cluster
 
-Simulators go to runs/scarcity/ (reused when present), each finished N to
-benchmarks/results/scarcity/<env>-<policy>-n<N>.json; benchmarks/results/scarcity-<env>-<policy>.md
+Simulators go to runs/scarcity/ (reused when present), each finished N (and draw d > 0) to
+benchmarks/results/scarcity/<env>-<policy>-n<N>[-d<d>].json; benchmarks/results/scarcity-<env>-<policy>.md
 is rebuilt from the cells present. The N = 500 row reads the cells of reproduce_prediction.py and
 reproduce_reward.py when they exist.
 """
@@ -21,6 +23,7 @@ import argparse
 import json
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from persim_agent import api
@@ -36,22 +39,49 @@ RESULTS = Path(__file__).parent / "results"
 CELLS = RESULTS / "scarcity"
 
 
-def run_n(env_id: str, policy: str, n: int, runs: Path, args: argparse.Namespace) -> dict:
-    short = SHORT_NAMES[env_id]
-    ds = f"persim/{short}/{policy}-n{n}-v0"
-    if not datasets.get_dataset_path(ds).exists():
-        datasets.build(env_id, policy, n, seed=0, dataset_id=ds)
-    scale = 500 / n if args.match_steps else 1.0   # the N = 500 schedule in gradient steps
-    epochs = round(300 * scale) if args.match_steps else args.epochs
-    path = runs / f"{short}-{policy}-n{n}{'-matched' if args.match_steps else ''}-persim"
-    data = datasets.load_transitions(ds)
-    if (path / "simulator.pt").exists():
-        sim = PersonalizedSimulator.load(path)
-    else:
-        sim = api.fit(data, "persim", dataset_id=ds, epochs=epochs)  # lr halved at the midpoint
-        sim.save(path)
+def dataset_id(env_id: str, policy: str, n: int, draw: int) -> str:
+    """Draw 0 keeps the first round's names; draw d > 0 re-draws units 5..N-1 with seed d."""
+    return f"persim/{SHORT_NAMES[env_id]}/{policy}-n{n}{f'-d{draw}' if draw else ''}-v0"
+
+
+def cell_name(env_id: str, policy: str, n: int, draw: int, matched: bool) -> str:
+    return (f"{SHORT_NAMES[env_id]}-{policy}-n{n}{f'-d{draw}' if draw else ''}"
+            f"{'-matched' if matched else ''}")
+
+
+def run_sweep(env_id: str, policy: str, runs: Path, args: argparse.Namespace) -> None:
+    """Every (N, draw): datasets built, the missing simulators fitted as one batch of tasks on
+    ``--backend`` (each fit seeded: the same weights wherever it runs), then each evaluated and
+    its cell written."""
+    grid = [(n, d) for n in args.units for d in range(args.draws)]
+    paths, jobs = {}, []
+    for n, d in grid:
+        ds = dataset_id(env_id, policy, n, d)
+        if not datasets.get_dataset_path(ds).exists():
+            datasets.build(env_id, policy, n, seed=d, dataset_id=ds, backend=args.backend,
+                           address=args.address)
+        paths[n, d] = runs / f"{cell_name(env_id, policy, n, d, args.match_steps)}-persim"
+        if not (paths[n, d] / "simulator.pt").exists():
+            # --match-steps: the N = 500 schedule in gradient steps (lr halved at the midpoint)
+            epochs = round(300 * 500 / n) if args.match_steps else args.epochs
+            jobs.append(((n, d), {"data": datasets.load_transitions(ds), "kind": "persim",
+                                  "dataset_id": ds, "epochs": epochs}))
+    if jobs:
+        for (key, _), sim in zip(jobs, api.fit_all([j for _, j in jobs], backend=args.backend,
+                                                   address=args.address, desc="scarcity fits")):
+            sim.save(paths[key])
+    for n, d in grid:
+        cell = evaluate_cell(env_id, policy, n, d, PersonalizedSimulator.load(paths[n, d]), args)
+        write_json_atomic(CELLS / f"{cell_name(env_id, policy, n, d, args.match_steps)}.json", cell)
+        print(n, d, [round(a["mean_return"], 1) for a in cell["test_agents"]],
+              [round(a["rmse"], 4) for a in cell["test_agents"]], flush=True)
+        render(env_id, policy)
+
+
+def evaluate_cell(env_id: str, policy: str, n: int, draw: int, sim: PersonalizedSimulator,
+                  args: argparse.Namespace) -> dict:
     pred = evaluate_prediction(sim, episodes=args.prediction_episodes, progress=False,
-                               protocol_=args.protocol)
+                               protocol_=args.protocol, backend=args.backend, address=args.address)
     budget = {"num_sequences": args.num_sequences, "num_candidates": args.num_candidates,
               "horizon": args.planning_horizon, "iterations": args.iterations}
     budget = {k: v for k, v in budget.items() if v is not None}
@@ -59,11 +89,13 @@ def run_n(env_id: str, policy: str, n: int, runs: Path, args: argparse.Namespace
         budget.pop("num_candidates", None), budget.pop("iterations", None)
     else:
         budget.pop("num_sequences", None)
-    rew = evaluate_reward(sim, "mpc", episodes=args.episodes, bf16=args.bf16, progress=False, **budget)
-    return {"env_id": env_id, "dataset": policy, "units": n, "transitions": len(data),
+    rew = evaluate_reward(sim, "mpc", episodes=args.episodes, bf16=args.bf16, progress=False,
+                          backend=args.backend, address=args.address, **budget)
+    return {"env_id": env_id, "dataset": policy, "units": n, "draw": draw,
+            "transitions": len(datasets.load_transitions(sim.dataset_id)),
             "epochs": sim.history.epochs, "training": sim.training_summary(),
             "protocol": args.protocol, "matched_steps": bool(args.match_steps), "budget": budget,
-            "reward_episodes": args.episodes, "seed": 0,
+            "reward_episodes": args.episodes, "seed": draw,
             "test_agents": [{"params": p.params, "rmse": p.rmse, "r2_median": p.r2_median,
                              "mean_return": r.mean, "std_return": r.std, "returns": r.returns,
                              "seconds_per_action": r.seconds_per_action} for p, r in zip(pred, rew)]}
@@ -90,7 +122,7 @@ def render(env_id: str, policy: str) -> Path:
     short = SHORT_NAMES[env_id]
     found = [json.loads(f.read_text()) for f in CELLS.glob(f"{short}-{policy}-n*.json")]
     matched = sorted((c for c in found if c.get("matched_steps")), key=lambda c: -c["units"])
-    cells = sorted((c for c in found if not c.get("matched_steps")), key=lambda c: -c["units"])
+    cells = sorted(over_draws([c for c in found if not c.get("matched_steps")]), key=lambda c: -c["units"])
     full = full_data_cell(env_id, policy)
     cells = ([full] if full else []) + cells
     matched_rows = [[c["units"], c["epochs"]]
@@ -102,7 +134,9 @@ def render(env_id: str, policy: str) -> Path:
     reward_rows, pred_rows = [], []
     for c in cells:
         n = c["units"]
-        reward_rows.append([n, "ours"] + [f"{a['mean_return']:.1f} ± {a['std_return']:.1f}"
+        draws = c.get("draws", 1)
+        source = "ours" + (f" ({draws} draws)" if draws > 1 else "")
+        reward_rows.append([n, source] + [f"{a['mean_return']:.1f} ± {a['std_return']:.1f}"
                                           for a in c["test_agents"]])
         if str(n) in published:
             reward_rows.append([n, "paper"] + [f"{a['mean']:.1f} ± {a['std']:.1f}"
@@ -116,7 +150,8 @@ def render(env_id: str, policy: str) -> Path:
     if cells and "budget" in cells[-1]:
         c = cells[-1]
         lines += [f"Our budget: {c['epochs'] or 'preset'} epochs, planner {c['budget'] or 'paper'}, "
-                  f"{c['reward_episodes']} episode(s) per agent, one covariate draw (seed 0).", ""]
+                  f"{c['reward_episodes']} episode(s) per agent; with several covariate draws "
+                  "(`--draws`) a cell is the mean over draws ± their std.", ""]
     lines += ["## Reward", "", format_table(head, reward_rows), "",
               "## 50-step prediction, RMSE / median R² (ours; the paper reports none for F.6)", "",
               format_table(["N"] + head[2:], pred_rows), ""]
@@ -130,6 +165,26 @@ def render(env_id: str, policy: str) -> Path:
     plot(env_id, policy, cells, published)
     out = RESULTS / f"scarcity-{short}-{policy}.md"
     out.write_text("\n".join(lines))
+    return out
+
+
+def over_draws(cells: list[dict]) -> list[dict]:
+    """One cell per N: several draws' cells become the mean over draws of each test agent's
+    mean return and RMSE, with the std of the draws' mean returns."""
+    by_n: dict[int, list[dict]] = {}
+    for c in cells:
+        by_n.setdefault(c["units"], []).append(c)
+    out = []
+    for n, cs in by_n.items():
+        if len(cs) == 1:
+            out.append(cs[0])
+            continue
+        agents = [{"rmse": float(np.mean([c["test_agents"][i]["rmse"] for c in cs])),
+                   "r2_median": float(np.mean([c["test_agents"][i]["r2_median"] for c in cs])),
+                   "mean_return": float(np.mean([c["test_agents"][i]["mean_return"] for c in cs])),
+                   "std_return": float(np.std([c["test_agents"][i]["mean_return"] for c in cs]))}
+                  for i in range(len(cs[0]["test_agents"]))]
+        out.append({**cs[0], "test_agents": agents, "draws": len(cs)})
     return out
 
 
@@ -178,19 +233,18 @@ def main() -> None:
     parser.add_argument("--threads", type=int)
     parser.add_argument("--match-steps", action="store_true", help="train each N for 300 x 500 / N "
                         "epochs (learning rate halved every 150 x 500 / N): N = 500's schedule in steps")
+    parser.add_argument("--draws", type=int, default=1, help="covariate draws per N (units 5..N-1 "
+                        "re-drawn with seed 0..draws-1; the paper: 5)")
+    parser.add_argument("--backend", choices=["serial", "ray"], help="where builds, fits and "
+                        "evaluations run (default $PERSIM_BACKEND or serial)")
+    parser.add_argument("--address", help="Ray cluster address (default: a local one)")
     parser.add_argument("--render-only", action="store_true")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     env_id = next(e for e in SHORT_NAMES if e == args.env or SHORT_NAMES[e] == args.env)
     if not args.render_only:
-        for n in args.units:
-            cell = run_n(env_id, args.policy, n, args.runs, args)
-            tag = "-matched" if args.match_steps else ""
-            write_json_atomic(CELLS / f"{SHORT_NAMES[env_id]}-{args.policy}-n{n}{tag}.json", cell)
-            print(n, [round(a["mean_return"], 1) for a in cell["test_agents"]],
-                  [round(a["rmse"], 4) for a in cell["test_agents"]], flush=True)
-            render(env_id, args.policy)
+        run_sweep(env_id, args.policy, args.runs, args)
     print(f"wrote {render(env_id, args.policy)}")
 
 

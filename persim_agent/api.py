@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from tqdm.auto import tqdm
 
 from persim_agent.presets import RANK_CHOICES, preset
 from persim_agent.simulator import PersonalizedSimulator, check_device
 from persim_agent.training import train_ensemble
+from persim_gym.backend import resolve_backend, run_tasks
 from persim_gym.datasets import Transitions, load_transitions
 
 
@@ -35,28 +37,52 @@ def fit(data: Transitions, kind: str = "persim", seed: int = 0, device: str = "c
                                  device)
 
 
+def fit_all(jobs: Sequence[dict[str, Any]], data: Transitions | None = None,
+            backend: str | None = None, address: str | None = None,
+            desc: str = "fits") -> list[PersonalizedSimulator]:
+    """``[fit(**job) for job in jobs]`` as independent tasks (each job: :func:`fit`'s keyword
+    arguments; ``data`` given here is shared by every job, else each job names its own). On
+    ``backend="ray"`` each fit trains in a worker with one torch thread and comes back as bytes:
+    the same weights as a serial run with one torch thread (training is seeded)."""
+    backend, address = resolve_backend(backend, address)
+    tasks = [(dict(job), backend != "serial") for job in jobs]
+    out = run_tasks(_fit_task, tasks, data, backend, address, desc=desc)
+    return [PersonalizedSimulator.from_bytes(o) if isinstance(o, bytes) else o for o in out]
+
+
+def _fit_task(data: Transitions | None, job: dict[str, Any], as_bytes: bool) -> Any:
+    if data is not None:
+        job["data"] = data
+    sim = fit(progress=False, **job)
+    return sim.to_bytes() if as_bytes else sim
+
+
 def choose_rank(data: Transitions, kind: str = "persim", seed: int = 0, device: str = "cpu",
-                ranks: tuple[int, ...] = RANK_CHOICES, **overrides) -> tuple[int, dict[int, float]]:
-    """The rank with the lowest validation error (mean over members at the best epoch)."""
-    scores = {}
-    for r in tqdm(ranks, desc="select rank", unit="rank"):
-        sim = fit(data, kind, seed, device, progress=False, **{**overrides, "rank": r})
-        scores[r] = float(np.min(sim.history.val_loss))
+                ranks: tuple[int, ...] = RANK_CHOICES, backend: str | None = None,
+                address: str | None = None, **overrides) -> tuple[int, dict[int, float]]:
+    """The rank with the lowest validation error (mean over members at the best epoch); one
+    fit per rank, as tasks on ``backend`` (see :func:`fit_all`)."""
+    jobs = [{"kind": kind, "seed": seed, "device": device, **overrides, "rank": r} for r in ranks]
+    sims = fit_all(jobs, data, backend, address, desc="select rank")
+    scores = {r: float(np.min(sim.history.val_loss)) for r, sim in zip(ranks, sims)}
     return min(scores, key=scores.get), scores
 
 
 def train(dataset_id: str, out: str | Path, model: str = "persim", seed: int = 0,
           device: str = "cpu", select_rank: bool = False, progress: bool = True,
-          resume: bool = False, **overrides) -> PersonalizedSimulator:
+          resume: bool = False, backend: str | None = None, address: str | None = None,
+          **overrides) -> PersonalizedSimulator:
     """``persim train``: load the dataset, (optionally choose the rank,) train, save to ``out``.
     The training state is kept in ``out/training-checkpoint.pt`` after every epoch until the
-    simulator is saved; ``resume=True`` continues an interrupted run from it."""
+    simulator is saved; ``resume=True`` continues an interrupted run from it. ``backend`` and
+    ``address`` say where the rank selection's fits run (:func:`fit_all`)."""
     if resume and select_rank:
         raise ValueError("--resume continues one interrupted training; give it without --select-rank")
     checkpoint = Path(out) / TRAINING_CHECKPOINT
     data = load_transitions(dataset_id)
     if select_rank:
-        rank, scores = choose_rank(data, model, seed, device, **overrides)
+        rank, scores = choose_rank(data, model, seed, device, backend=backend, address=address,
+                                   **overrides)
         print("validation MSE by rank: " + ", ".join(f"r={r}: {v:.4g}" for r, v in scores.items())
               + f" -> rank {rank}")
         overrides["rank"] = rank

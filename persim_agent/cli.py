@@ -148,11 +148,15 @@ def _cmd_train(args: argparse.Namespace) -> int:
         raise FileExistsError(f"--out {out} holds an interrupted training ({TRAINING_CHECKPOINT}); "
                               f"pass --resume to continue it or --force to start over")
     _check_writable("--out", out)
+    if (args.backend or args.address) and not args.select_rank:
+        raise ValueError("--backend/--address spread --select-rank's fits; one training runs in "
+                         "this process")
 
     sim = train(args.dataset, args.out, model=args.kind, rank=args.rank, epochs=args.epochs,
                 steps=args.steps, ensemble=args.ensemble, batch_size=args.batch_size, lr=args.lr,
                 val_fraction=args.val_fraction, seed=args.seed, device=args.device,
-                patience=args.patience, select_rank=args.select_rank, resume=args.resume)
+                patience=args.patience, select_rank=args.select_rank, resume=args.resume,
+                backend=args.backend, address=args.address)
     h = sim.history
     kept = (f"best epoch {h.best_epoch + 1} kept, validation MSE (normalised) {h.best_val:.4g}"
             if h.val_loss else "no hold-out, last weights kept")
@@ -409,7 +413,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "(Ctrl-C, SIGTERM or a crash) from --out's training-checkpoint.pt, with the same "
                    "arguments; the result equals an uninterrupted run's")
     t.add_argument("--select-rank", action="store_true",
-                   help="choose r by validation error over {3, 5, 10, 15, 20, 30}")
+                   help="choose r by validation error over {3, 5, 10, 15, 20, 30} (one fit per "
+                   "rank: tasks on --backend)")
+    _add_backend(t)
     t.set_defaults(func=_cmd_train)
 
     ev = sub.add_parser("eval", help="evaluate a simulator").add_subparsers(
@@ -489,7 +495,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "by more than this (MOReL-style)")
     pt.add_argument("--uncertainty-penalty", type=float, help="subtract this x disagreement from the "
                     "reward (MOPO-style)")
-    pt.add_argument("--bf16", action="store_true", help="simulate under bfloat16 autocast")
+    pt.add_argument("--bf16", action="store_true", help="simulate with bfloat16 network weights")
     pt.add_argument("--steps", type=POSITIVE, required=True)
     pt.add_argument("--out", required=True, help="policy file (.zip)")
     pt.add_argument("--seed", type=NON_NEGATIVE, default=0)

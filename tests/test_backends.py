@@ -105,3 +105,30 @@ def test_persim_backend_in_the_environment_sends_default_calls_to_ray(cluster, m
                             progress=False)
     assert serial.total_episodes == by_env.total_episodes == 30
     assert datasets.statistics("rb/env-a-v0")["sha256"] == datasets.statistics("rb/env-b-v0")["sha256"]
+
+
+def test_sweep_fits_on_ray_give_the_serial_weights(cluster, tmp_path, capsys):
+    """Rank selection (and the scarcity sweep through api.fit_all) trains one simulator per task;
+    on Ray each comes back with the weights a one-thread serial fit gets."""
+    import torch
+
+    datasets.build("HeteroCartPole-v0", "random", 30, seed=1, dataset_id="rb/ranks-v0", progress=False)
+    data = datasets.load_transitions("rb/ranks-v0")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        serial = api.choose_rank(data, epochs=2, ensemble=1, ranks=(2, 4))
+    finally:
+        torch.set_num_threads(threads)
+    assert api.choose_rank(data, epochs=2, ensemble=1, ranks=(2, 4), backend="ray") == serial
+    jobs = [{"data": data, "epochs": 1, "ensemble": 1, "seed": s, "dataset_id": "rb/ranks-v0"}
+            for s in (0, 1)]
+    fitted = api.fit_all(jobs, backend="ray")
+    assert [s.dataset_id for s in fitted] == ["rb/ranks-v0"] * 2
+    w = [next(iter(s.model.state_dict().values())) for s in fitted]
+    assert not torch.equal(w[0], w[1])                  # each job's own seed
+    assert main(["train", "--dataset", "rb/ranks-v0", "--out", str(tmp_path / "m"), "--epochs", "1",
+                 "--ensemble", "1", "--select-rank", "--backend", "ray"]) == 0
+    assert "-> rank" in capsys.readouterr().out
+    assert main(["train", "--dataset", "rb/ranks-v0", "--out", str(tmp_path / "n"), "--backend", "ray"]) == 2
+    assert "spread --select-rank's fits" in capsys.readouterr().err
