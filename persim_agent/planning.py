@@ -77,21 +77,22 @@ class SimulatorEvaluator:
         a_all = a.unsqueeze(0).expand(m, *a.shape)                        # (M, K, H, ...)
         uw = self._dynamics.factors(unit, a_all.reshape(m, k * h, *a.shape[2:])).view(m, k, h, -1)
         s = self._start.expand(m, k, -1)
-        total = torch.zeros(m, k, device=self.sim.device)
-        alive = torch.ones(m, k, device=self.sim.device)
-        path = []
+        path = [s]
         for t in range(h):
-            at = a_all[:, :, t]
-            nxt = self._dynamics.step(s, uw[:, :, t])
+            s = self._dynamics.step(s, uw[:, :, t])
             if self.propagation == "mean":
-                nxt = nxt.mean(0, keepdim=True).expand_as(nxt)
-            total += alive * self.family.reward(s, at, nxt)
-            alive = alive * ~self.family.terminated(s, at, nxt)
-            path.append(nxt)
-            s = nxt
-        score = total.mean(0)
+                s = s.mean(0, keepdim=True).expand_as(s)
+            path.append(s)
+        states = torch.stack(path, 2)                                      # (M, K, H + 1, D)
+        # rewards and terminations of the whole horizon in one call each (not once per step);
+        # a step counts while no earlier step of its sequence terminated
+        before, after = states[:, :, :-1], states[:, :, 1:]
+        reward = self.family.reward(before, a_all, after)
+        ended = self.family.terminated(before, a_all, after).float()
+        alive = torch.cumprod(torch.cat([torch.ones_like(ended[..., :1]), 1 - ended[..., :-1]], -1), -1)
+        score = (alive * reward).sum(-1).mean(0)
         if self.shaping is not None:
-            score = score + self.shaping(torch.stack(path, 2)).mean(0)
+            score = score + self.shaping(after).mean(0)
         return score.cpu().numpy()
 
 
