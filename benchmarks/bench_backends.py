@@ -29,7 +29,7 @@ def _noop(shared, i):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--agents", type=int, default=500)
-    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--reward-episodes", dest="episodes", type=int, default=10)
     parser.add_argument("--cpus", type=int, default=os.cpu_count())
     parser.add_argument("--out", default="benchmarks/results/backends", help="writes OUT.json and OUT.md")
     args = parser.parse_args()

@@ -33,7 +33,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("model")
     parser.add_argument("--units", nargs="+", type=int, default=[0, 1, 2, 3, 4])
-    parser.add_argument("--episodes", type=int, default=200)
+    parser.add_argument("--prediction-episodes", dest="episodes", type=int, default=200)
     parser.add_argument("--protocol", choices=["paper", "clean"], default="paper")
     parser.add_argument("--json", help="write the numbers to this file")
     args = parser.parse_args()

@@ -177,7 +177,7 @@ def main() -> None:
                         help="hold-out for best-epoch selection (default 0: the final models train on "
                         "every transition for the whole schedule, as the appendix's did; the split "
                         "selected hyper-parameters only)")
-    parser.add_argument("--episodes", type=int, default=200)
+    parser.add_argument("--prediction-episodes", dest="episodes", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, help="torch threads (1 is fastest for small models)")
     parser.add_argument("--runs", default="runs/reproduce", help="where the simulators are saved")

@@ -1,7 +1,7 @@
 """Reproduce the reward tables (appendix Tables 9-11): PerSim + MPC on each dataset's simulator,
 the true env + MPC reference, and an SB3 agent trained only inside PersonalizedSim-v0.
 
-    python benchmarks/reproduce_reward.py --envs HeteroCartPole-v0 --episodes 5
+    python benchmarks/reproduce_reward.py --envs HeteroCartPole-v0 --reward-episodes 5
     python benchmarks/reproduce_reward.py --sb3 --envs HeteroCartPole-v0 --policies random
 
 Needs the simulators of ``reproduce_prediction.py`` (runs/reproduce/<env>-<policy>-persim; one
@@ -86,6 +86,24 @@ def run_sb3(env_id: str, policy: str, steps: int, episodes: int, runs: Path, see
     render()
 
 
+PAPER_CEM_COMPUTE = 200 * 6 * 30 * 5   # the paper's CEM: 200 candidates x 6 rounds x horizon 30 x 5 members
+
+
+def _label(base: str, c: dict) -> str:
+    """A row label naming the planner's budget; box-action planners also by compute per action
+    (sequences x horizon x members) as a fraction of the paper's CEM."""
+    st = c.get("settings")
+    if st and st.get("optimizer") in ("CEM", "ICEM"):
+        members = 1 if c["planner"] == "true-mpc" else c.get("training", {}).get("members", 5)
+        compute = st["sequences_per_step"] * st["horizon"] * members
+        return (f"{base} [{st['optimizer'].replace('ICEM', 'iCEM')}, {st['sequences_per_step']} seq x "
+                f"{st['horizon']} steps x {members} members = 1/{PAPER_CEM_COMPUTE / compute:.0f} "
+                f"of the paper's compute]")
+    if c.get("budget"):
+        return base + " [" + ", ".join(f"{k}={v}" for k, v in c["budget"].items()) + "]"
+    return base
+
+
 def render() -> Path:
     lines = ["# Reward on the real environments (Tables 9-11)", "",
              "Mean ± std of the return over the episodes given per cell (the paper: 20 episodes "
@@ -103,9 +121,9 @@ def render() -> Path:
                 f = CELLS / f"{SHORT_NAMES[env_id]}-{policy}{suffix}.json"
                 if f.exists():
                     c = json.loads(f.read_text())
-                    if c.get("budget"):
-                        label += " [" + ", ".join(f"{k}={v}" for k, v in c["budget"].items()) + "]"
-                    rows.append([policy, label] + [fmt(u) for u in c["units"]]
+                    if suffix:
+                        label = label.replace("SB3", c["planner"].replace("sb3-", "").upper())
+                    rows.append([policy, _label(label, c)] + [fmt(u) for u in c["units"]]
                                 + [f"{1000 * np.mean([u['seconds_per_action'] for u in c['units']]):.1f}"])
             ref = paper.tables()["reward"][env_id].get(policy, {}).get("PerSim")
             if ref and any(r[0] == policy for r in rows):
@@ -114,9 +132,7 @@ def render() -> Path:
         f = CELLS / f"{SHORT_NAMES[env_id]}-true-mpc.json"
         if f.exists():
             c = json.loads(f.read_text())
-            label = "true env + MPC (ours)" + (" [" + ", ".join(f"{k}={v}" for k, v in c["budget"].items())
-                                               + "]" if c.get("budget") else "")
-            rows.append(["-", label] + [fmt(u) for u in c["units"]]
+            rows.append(["-", _label("true env + MPC (ours)", c)] + [fmt(u) for u in c["units"]]
                         + [f"{1000 * np.mean([u['seconds_per_action'] for u in c['units']]):.1f}"])
             rows.append(["-", "true env + MPC (paper)"]
                         + [f"{c['mean']:g} ± {c['std']:g}" for c in paper.tables()["true_env_mpc"][env_id]]
@@ -132,7 +148,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--envs", nargs="*", default=list(ENVS))
     parser.add_argument("--policies", nargs="*", default=list(POLICY_NAMES))
-    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--reward-episodes", dest="episodes", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--runs", default="runs/reproduce")
     parser.add_argument("--threads", type=int)

@@ -7,7 +7,7 @@ their MPC return on the real env, beside the paper's PerSim row and our own N = 
     python benchmarks/reproduce_scarcity.py --env HeteroMountainCar-v0 --policy random \\
         --units 25 --match-steps
     python benchmarks/reproduce_scarcity.py --env HeteroHalfCheetah-v0 --policy random \\
-        --epochs 20 --episodes 1 --num-candidates 50 --iterations 3 --planning-horizon 10 --bf16
+        --epochs 20 --reward-episodes 1 --num-candidates 50 --iterations 3 --planning-horizon 10 --bf16
     python benchmarks/reproduce_scarcity.py --env HeteroCartPole-v0 --policy random --draws 5 \\
         --backend ray --address HEAD:6379      # the paper's 5 covariate draws, on a cluster
 
@@ -222,7 +222,8 @@ def main() -> None:
                         "gradient-step schedule)")
     parser.add_argument("--protocol", choices=["paper", "clean"], default="paper",
                         help="prediction protocol (persim_agent.evaluation)")
-    parser.add_argument("--episodes", type=int, default=2, help="real episodes per test agent for the reward")
+    parser.add_argument("--reward-episodes", dest="episodes", type=int, default=2,
+                        help="real episodes per test agent for the reward")
     parser.add_argument("--prediction-episodes", type=int, default=200)
     parser.add_argument("--num-sequences", type=int)
     parser.add_argument("--num-candidates", type=int)

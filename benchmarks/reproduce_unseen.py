@@ -174,7 +174,8 @@ def main() -> None:
     parser.add_argument("--ks", nargs="*", type=int, default=[5, 20, 50, 200])
     parser.add_argument("--reward-ks", nargs="*", type=int, default=[50],
                         help="k rows that also get the (slow) reward test")
-    parser.add_argument("--episodes", type=int, default=200, help="prediction episodes per agent")
+    parser.add_argument("--prediction-episodes", dest="episodes", type=int, default=200,
+                        help="prediction episodes per agent")
     parser.add_argument("--protocol", choices=["paper", "clean"], default="paper",
                         help="prediction protocol (persim_agent.evaluation)")
     parser.add_argument("--reward-episodes", type=int, default=2)

@@ -126,7 +126,8 @@ def render(results: dict) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", nargs="*", choices=list(CASES), default=list(CASES))
-    parser.add_argument("--episodes", type=int, default=100, help="prediction episodes per agent")
+    parser.add_argument("--prediction-episodes", dest="episodes", type=int, default=100,
+                        help="prediction episodes per agent")
     parser.add_argument("--threads", type=int)
     args = parser.parse_args()
     if args.threads:

@@ -55,7 +55,7 @@ def _cmd_envs(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_policies_train(args: argparse.Namespace) -> int:
+def _cmd_behaviour_train(args: argparse.Namespace) -> int:
     from persim_gym import policies
 
     fam = persim_gym.family(args.env)
@@ -75,7 +75,7 @@ def _cmd_policies_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_policies_list(args: argparse.Namespace) -> int:
+def _cmd_behaviour_list(args: argparse.Namespace) -> int:
     import json
 
     from persim_gym import policies
@@ -347,8 +347,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_backend(rep)
     rep.set_defaults(func=_cmd_reproduce)
 
-    pol = sub.add_parser("policies", help="the behaviour and test policies").add_subparsers(
-        dest="policies_command", required=True)
+    pol = sub.add_parser("behaviour", help="the behaviour (logging) and test policies, trained on "
+                         "real envs").add_subparsers(dest="behaviour_command", required=True)
     train = pol.add_parser("train", help="train logging policies (SB3) on the policy-training agents")
     train.add_argument("--env", required=True, help="environment id, e.g. HeteroCartPole-v0")
     train.add_argument("--which", nargs="*", help="policy-training agent indices and/or 'test' "
@@ -358,9 +358,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--init", help="start from this saved policy (fine-tuning)")
     train.add_argument("--out", help="directory for the policies (default $PERSIM_POLICY_DIR; the "
                        "shipped ones in the package are never written)")
-    train.set_defaults(func=_cmd_policies_train)
+    train.set_defaults(func=_cmd_behaviour_train)
     lst = pol.add_parser("list", help="the trained policies and their cards")
-    lst.set_defaults(func=_cmd_policies_list)
+    lst.set_defaults(func=_cmd_behaviour_list)
 
     data = sub.add_parser("data", help="the offline datasets (Minari)").add_subparsers(
         dest="data_command", required=True)

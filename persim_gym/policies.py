@@ -7,7 +7,7 @@ of each family, trained on the default agent, produces the actions of the predic
 never acts in the datasets.
 
 The trained policies ship with the package in ``persim_gym/data/policies/<env>/`` (SB3 ``.zip``
-plus a JSON card). ``persim policies train --env ENV_ID --out DIR`` retrains them into ``DIR``;
+plus a JSON card). ``persim behaviour train --env ENV_ID --out DIR`` retrains them into ``DIR``;
 ``PERSIM_POLICY_DIR=DIR`` makes persim use the policies found there before the shipped ones.
 """
 
@@ -94,7 +94,7 @@ def load_policy(env_id: str, which: int | str):
     path = policy_path(env_id, which)
     if not path.exists():
         raise FileNotFoundError(f"no trained policy at {path}; train it with "
-                                f"`persim policies train --env {env_id}`")
+                                f"`persim behaviour train --env {env_id}`")
     card = json.loads(path.with_suffix(".json").read_text())
     return load_weights(path, family(env_id).env_id, card["algo"],
                         card.get("hyperparameters", {}).get("policy_kwargs"))

@@ -23,7 +23,7 @@ CASES = [
      "argument --protocol: invalid choice: 'strict'"),
     (["policy", "train", "--model", "m", "--unit", "0", "--algo", "ppo", "--steps", "8", "--out", "o.zip",
       "--episodes", "0"], "argument --episodes: must be an integer >= 1, got '0'"),
-    (["policies", "train", "--env", "HeteroCartPole-v0", "--steps", "-5"],
+    (["behaviour", "train", "--env", "HeteroCartPole-v0", "--steps", "-5"],
      "argument --steps: must be an integer >= 1"),
     (["eval", "reward", "--model", "m", "--iterations", "-1"],
      "argument --iterations: must be an integer >= 0"),

@@ -211,11 +211,11 @@ def test_unknown_dataset_is_a_clear_error():
 
 def test_policy_training_refuses_unknown_agents_and_never_writes_the_shipped_policies(capsys, tmp_path,
                                                                                       monkeypatch):
-    assert main(["policies", "train", "--env", "HeteroHalfCheetah-v0", "--which", "7", "--out",
+    assert main(["behaviour", "train", "--env", "HeteroHalfCheetah-v0", "--which", "7", "--out",
                  str(tmp_path)]) == 2
     assert "index 0..3 of HeteroHalfCheetah-v0, got 7" in capsys.readouterr().err
     monkeypatch.delenv("PERSIM_POLICY_DIR", raising=False)
-    assert main(["policies", "train", "--env", "HeteroCartPole-v0", "--which", "0"]) == 2
+    assert main(["behaviour", "train", "--env", "HeteroCartPole-v0", "--which", "0"]) == 2
     assert "give --out DIR for the trained policies" in capsys.readouterr().err
 
 

@@ -233,7 +233,7 @@ RUNTIME = [
     (["policy", "train", "--model", "{model}", "--unit", "0", "--algo", "ppo", "--steps", "8",
       "--out", "{tmp}"],
      "is a directory; give a file name"),
-    (["policies", "train", "--env", "HeteroCartPole-v0", "--which", "0", "--init", "missing.zip",
+    (["behaviour", "train", "--env", "HeteroCartPole-v0", "--which", "0", "--init", "missing.zip",
       "--out", "{tmp}"], "--init missing.zip: no such policy file"),
 ]
 

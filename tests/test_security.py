@@ -71,7 +71,7 @@ def test_persim_never_runs_code_from_a_policy_file(tmp_path, cartpole_model, cap
     # fine-tuning from it reads weights only too
     with pytest.raises(ValueError, match="holds no dqn MlpPolicy weights"):
         load_weights(evil, "HeteroCartPole-v0", "dqn")
-    assert main(["policies", "train", "--env", "HeteroCartPole-v0", "--which", "0", "--init",
+    assert main(["behaviour", "train", "--env", "HeteroCartPole-v0", "--which", "0", "--init",
                  str(tmp_path / "missing.zip"), "--out", str(tmp_path)]) == 2
     assert "--init " + str(tmp_path / "missing.zip") + ": no such policy file" in capsys.readouterr().err
     assert not marker.exists()
