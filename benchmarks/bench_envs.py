@@ -16,6 +16,8 @@ import numpy as np
 import persim_gym
 from persim_gym.tables import format_table
 
+ENV_IDS = tuple(f.env_id for f in persim_gym.families())
+
 
 def vector_steps_per_s(env: gym.vector.VectorEnv, steps: int, rounds: int) -> float:
     """Best of ``rounds`` timings of ``steps`` batched steps, in env-steps per second."""
@@ -69,7 +71,7 @@ def main() -> None:
         "hetero_vs_gymnasium_vector_ratio": max(hetero) / max(base),
         "single_env_steps_per_s": {
             env_id: single_steps_per_s(env_id, 20_000 if "Cheetah" not in env_id else 5_000)
-            for env_id in ("HeteroMountainCar-v0", "HeteroCartPole-v0", "HeteroHalfCheetah-v0")
+            for env_id in ENV_IDS
         },
     }
     rows = [[f"HeteroCartPole vector ({n} envs, per-env params)", f"{max(hetero):,.0f}"],

@@ -24,14 +24,15 @@ import torch
 from persim_agent import api
 from persim_agent.evaluation import PROTOCOLS, evaluate_prediction, plot_predictions, protocol
 from persim_agent.simulator import PersonalizedSimulator
-from persim_gym import datasets, paper
+import persim_gym
+from persim_gym import datasets, family, paper
 from persim_gym.files import write_json_atomic, write_text_atomic
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
 from persim_gym.tables import format_table
 
 RESULTS = Path(__file__).parent / "results"
 CELLS = RESULTS / "prediction"
-ENVS = ("HeteroMountainCar-v0", "HeteroCartPole-v0", "HeteroHalfCheetah-v0")
+ENVS = tuple(f.env_id for f in persim_gym.families())
 
 
 def run_cell(env_id: str, policy: str, overrides: dict, episodes: int, seed: int,
@@ -84,13 +85,13 @@ def render() -> Path:
              "cells in `benchmarks/results/prediction/*.json`, budgets per cell below.", ""]
     wins, fig_rows = [], []
     for env_id in ENVS:
-        tested = paper.tables()["test_agents"][env_id]
+        tested = family(env_id).test_agents
         head = ["data", "model"] + [", ".join(f"{k}={v:g}" for k, v in a.items()) for a in tested]
         tables = {p: [] for p in PROTOCOLS}
         budget = []
         for policy in POLICY_NAMES:
             f = CELLS / f"{SHORT_NAMES[env_id]}-{policy}.json"
-            ref = paper.tables()["prediction"][env_id][policy]["PerSim"]
+            ref = paper.lookup("prediction", env_id, policy, "PerSim")
             cell = json.loads(f.read_text()) if f.exists() else None
             if cell is None or "protocols" not in cell:
                 for p in PROTOCOLS:

@@ -14,7 +14,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from persim_agent.planning import CEM, ICEM, MPCAgent, RandomShooting, TrueEnvEvaluator, position_bonus
+import persim_gym
+from persim_agent.planning import CEM, ICEM, MPCAgent, RandomShooting, TrueEnvEvaluator
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import paper
 from persim_gym.backend import forget, resolve_backend, run_tasks, worker_cached
@@ -25,8 +26,9 @@ PLANNERS = ("mpc", "true-mpc", "sb3")
 
 
 def default_shaping(env_id: str) -> Callable | None:
-    """The published planners' shaping: the position bonus for MountainCar, none elsewhere."""
-    return position_bonus(1.0) if env_id == "HeteroMountainCar-v0" else None
+    """The published planners' shaping, the family's ``planning_bonus`` (MountainCar: the highest
+    position reached; none elsewhere)."""
+    return persim_gym.family(env_id).planning_bonus
 
 
 OPTIMIZERS = {"random-shooting": RandomShooting, "cem": CEM, "icem": ICEM}
@@ -218,10 +220,11 @@ def _reward_episode(shared: dict[str, Any], unit: int, episode: int) -> tuple[fl
 def paper_reward(env_id: str, dataset_policy: str | None, params: dict[str, float]
                  ) -> tuple[dict | None, dict | None]:
     """(PerSim, True env + MPC) cells of Tables 9-11 when ``params`` is a published test agent."""
-    for i, agent in enumerate(paper.tables()["test_agents"][env_id]):
+    for i, agent in enumerate(paper.lookup("test_agents", env_id) or ()):
         if all(abs(params.get(k, np.nan) - v) < 1e-12 for k, v in agent.items()):
-            persim = paper.tables()["reward"][env_id].get(dataset_policy or "", {}).get("PerSim")
-            return (persim[i] if persim else None), paper.tables()["true_env_mpc"][env_id][i]
+            persim = paper.lookup("reward", env_id, dataset_policy or "", "PerSim")
+            true_env = paper.lookup("true_env_mpc", env_id)
+            return (persim[i] if persim else None), (true_env[i] if true_env else None)
     return None, None
 
 

@@ -191,10 +191,9 @@ def paper_prediction(env_id: str, dataset_policy: str | None, params: dict[str, 
     """The paper's PerSim RMSE / R^2 (Tables 6-8) when ``params`` is a published test agent."""
     if dataset_policy is None:
         return None
-    test = paper.tables()["test_agents"][env_id]
-    for i, agent in enumerate(test):
+    for i, agent in enumerate(paper.lookup("test_agents", env_id) or ()):
         if all(abs(params.get(k, np.nan) - v) < 1e-12 for k, v in agent.items()):
-            cell = paper.tables()["prediction"][env_id].get(dataset_policy, {}).get("PerSim")
+            cell = paper.lookup("prediction", env_id, dataset_policy, "PerSim")
             return cell[i] if cell else None
     return None
 

@@ -30,16 +30,6 @@ class Evaluator(Protocol):
     def returns(self, actions: np.ndarray) -> np.ndarray: ...
 
 
-def position_bonus(weight: float = 1.0) -> Callable[[Any], Any]:
-    """MountainCar planning shaping: ``weight`` times the highest position reached on the path.
-
-    The true reward (-1 per step) gives random shooting nothing to rank until a sequence reaches
-    the flag; the published planner adds this bonus. It is used only to rank plans, never reported.
-    """
-    return lambda states: weight * states[..., 0].amax(-1) if isinstance(states, torch.Tensor) \
-        else weight * states[..., 0].max(-1)
-
-
 class SimulatorEvaluator:
     """Returns under a learned simulator for one unit, averaged over the ensemble members.
 

@@ -6,6 +6,8 @@ import math
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+import persim_gym
+
 RANK_CHOICES = (3, 5, 10, 15, 20, 30)
 
 
@@ -75,23 +77,12 @@ class ModelPreset:
         return self.patience
 
 
-PRESETS: dict[str, ModelPreset] = {
-    "HeteroMountainCar-v0": ModelPreset(rank=3, state_hidden=(256,), action_hidden=(),
-                                        batch_size=512, steps=40_000),
-    # batch 256 at lr 2e-3 instead of the paper's 64 at 1e-3: fewer, cheaper steps to a better
-    # fit (benchmarks/results/schedule.md)
-    "HeteroCartPole-v0": ModelPreset(rank=5, state_hidden=(256,), action_hidden=(),
-                                     batch_size=256, steps=30_000, lr=2e-3),
-    "HeteroHalfCheetah-v0": ModelPreset(rank=15, state_hidden=(256, 256, 256, 256),
-                                        action_hidden=(256, 256), batch_size=512, steps=40_000,
-                                        bf16=True),
-}
+#: each family's simulator preset (its ``Family.model`` fields over the appendix's defaults)
+PRESETS: dict[str, ModelPreset] = {f.env_id: ModelPreset(**f.model) for f in persim_gym.families()}
 #: the paper's schedule (appendix D.1): ``persim train --epochs 300``, ``preset(..., epochs=300)``
 PAPER_EPOCHS = 300
 
 
 def preset(env_id: str, **overrides: Any) -> ModelPreset:
     """The preset of ``env_id`` with ``overrides`` applied."""
-    from persim_gym import family
-
-    return PRESETS[family(env_id).env_id].override(**overrides)
+    return PRESETS[persim_gym.family(env_id).env_id].override(**overrides)

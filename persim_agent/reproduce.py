@@ -25,6 +25,7 @@ from persim_agent.evaluation import (PROTOCOLS, evaluate_prediction, paper_predi
                                      plot_agent_factors, plot_predictions, protocol)
 from persim_agent.presets import PAPER_EPOCHS
 from persim_agent.simulator import PersonalizedSimulator
+import persim_gym
 from persim_gym import datasets, family
 from persim_gym.files import write_json_atomic, write_text_atomic
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
@@ -48,18 +49,10 @@ class Budget:
 
 
 BUDGETS: dict[str, dict[str, Budget]] = {
-    "quick": {   # steps alone set the schedule (epochs=1: no 300-epoch floor)
-        "HeteroMountainCar-v0": Budget(("random",), 4000, 50, 1,
-                                       {"num_sequences": 300, "horizon": 50}, pooled_reward=False,
-                                       epochs=1),
-        "HeteroCartPole-v0": Budget(("random",), 12000, 50, 1, {"num_sequences": 200, "horizon": 25},
-                                    pooled_reward=False, epochs=1),
-        "HeteroHalfCheetah-v0": Budget(("random",), 300, 20, 1,
-                                       {"num_candidates": 50, "horizon": 10, "iterations": 2},
-                                       pooled_reward=False, epochs=1),
-    },
-    "full": {e: Budget(POLICY_NAMES, None, 200, 20, epochs=PAPER_EPOCHS, reward_repetitions=5)
-             for e in SHORT_NAMES},
+    # quick: each family's Family.quick_budget (steps alone set the schedule: epochs=1, no floor)
+    "quick": {f.env_id: Budget(**f.quick_budget) for f in persim_gym.families() if f.quick_budget},
+    "full": {f.env_id: Budget(POLICY_NAMES, None, 200, 20, epochs=PAPER_EPOCHS, reward_repetitions=5)
+             for f in persim_gym.families()},
 }
 
 

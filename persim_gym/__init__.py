@@ -1,8 +1,10 @@
 """persim_gym: Gymnasium environments whose physics differ per agent, and their offline datasets.
 
-``import persim_gym`` registers ``HeteroMountainCar-v0``, ``HeteroCartPole-v0`` and
-``HeteroHalfCheetah-v0``; ``persim_gym.family(env_id)`` gives each one's parameters, reward and
-termination functions and published agents.
+``import persim_gym`` imports every module of ``persim_gym.envs`` (each declares one
+:class:`Family`: parameters, reward and termination, agents, policy training, model preset,
+budgets) and registers each family with Gymnasium (``HeteroMountainCar-v0``,
+``HeteroCartPole-v0``, ``HeteroHalfCheetah-v0``, ...); ``persim_gym.families()`` lists them,
+``persim_gym.family(env_id)`` gives one. A new environment is one new module there.
 """
 
 import gymnasium
@@ -15,24 +17,27 @@ except ImportError:
 
 from gymnasium.envs.registration import register, registry  # noqa: E402
 
-from persim_gym.envs import mountain_car, cartpole, half_cheetah  # noqa: F401,E402  (registry order)
-from persim_gym.family import Family, families, family  # noqa: E402
+import importlib  # noqa: E402
+import pkgutil  # noqa: E402
+
+import persim_gym.envs  # noqa: E402
+from persim_gym.family import Family, PolicyTraining, families, family  # noqa: E402
 from persim_gym.params import OutOfTrainingRangeWarning, Param  # noqa: E402
 
 __version__ = "0.1.0"
-__all__ = ["Family", "OutOfTrainingRangeWarning", "Param", "families", "family", "__version__"]
+__all__ = ["Family", "OutOfTrainingRangeWarning", "Param", "PolicyTraining", "families", "family",
+           "__version__"]
 
-_ENTRY_POINTS = {
-    "HeteroMountainCar-v0": ("mountain_car:HeteroMountainCarEnv", "mountain_car:HeteroMountainCarVectorEnv"),
-    "HeteroCartPole-v0": ("cartpole:HeteroCartPoleEnv", "cartpole:HeteroCartPoleVectorEnv"),
-    "HeteroHalfCheetah-v0": ("half_cheetah:HeteroHalfCheetahEnv", "half_cheetah:make_vector_env"),
-}
+for _mod in sorted(pkgutil.iter_modules(persim_gym.envs.__path__), key=lambda m: m.name):
+    if not _mod.name.startswith("_"):
+        importlib.import_module(f"persim_gym.envs.{_mod.name}")
 
-for _env_id, (_single, _vector) in _ENTRY_POINTS.items():
-    if _env_id not in registry:
+for _fam in families():
+    if _fam.env_id not in registry:
         register(
-            id=_env_id,
-            entry_point=f"persim_gym.envs.{_single}",
-            vector_entry_point=f"persim_gym.envs.{_vector}",
-            max_episode_steps=family(_env_id).max_episode_steps,
+            id=_fam.env_id,
+            entry_point=f"persim_gym.envs.{_fam.entry_point}",
+            vector_entry_point=(f"persim_gym.envs.{_fam.vector_entry_point}"
+                                if _fam.vector_entry_point else None),
+            max_episode_steps=_fam.max_episode_steps,
         )

@@ -23,7 +23,7 @@ def write_card(dataset_id: str, out_dir: Path | None = None) -> Path:
     stem = f"{SHORT_NAMES[st['env_id']]}-{st['policy']}" if dataset_id.startswith("persim/") \
         else dataset_id.replace("/", "-")
     write_text_atomic(out_dir / f"{stem}.json", json.dumps(st, indent=2) + "\n")
-    ref = paper.tables()["dataset_stats"][st["env_id"]].get(st["policy"])
+    ref = paper.lookup("dataset_stats", st["env_id"], st["policy"])
     rows = [[k, v] for k, v in st.items() if k != "test_agent_returns"]
     text = (f"# {dataset_id}\n\n"
             f"{st['units']} agents of {st['env_id']} (units 0-4: the appendix's test agents, the "
@@ -47,15 +47,17 @@ def write_index(out_dir: Path | None = None) -> Path:
     for env_id, short in SHORT_NAMES.items():
         for policy in POLICY_NAMES:
             card = out_dir / "cards" / f"{short}-{policy}.json"
-            ref = paper.tables()["dataset_stats"][env_id][policy]
+            ref = paper.lookup("dataset_stats", env_id, policy)
+            paper_cols = ([_fmt(ref["test_agent_return"]), ref["avg_return"], ref["avg_length"]]
+                          if ref else ["-", "-", "-"])
             if not card.exists():
                 rows.append([f"persim/{short}/{policy}-v0", "not built", "", "", "",
-                             _fmt(ref["test_agent_return"]), ref["avg_return"], ref["avg_length"]])
+                             *paper_cols])
                 continue
             st = json.loads(card.read_text())
             rows.append([st["dataset_id"], st["units"], _fmt(st["test_agent_returns"]),
                          round(st["return_mean"], 2), round(st["length_mean"], 2),
-                         _fmt(ref["test_agent_return"]), ref["avg_return"], ref["avg_length"]])
+                         *paper_cols])
     table = format_table(["dataset", "units", "test-agent returns (ours)", "avg return (ours)",
                           "avg length (ours)", "test-agent returns (paper)", "avg return (paper)",
                           "avg length (paper)"], rows)

@@ -4,7 +4,7 @@ termination functions, and its published agents (the appendix's Table 4)."""
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -13,6 +13,20 @@ from persim_gym.params import Param, validate, validate_batch
 
 #: ``f(obs, action, next_obs) -> array`` over any leading batch shape, numpy or torch.
 TransitionFn = Callable[[Any, Any, Any], Any]
+
+
+@dataclass(frozen=True)
+class PolicyTraining:
+    """How the behaviour (logging) and test policies of one family are trained with SB3: training
+    stops at the first evaluation (10 episodes) whose mean return reaches the target, or after
+    ``max_steps``; ``kwargs`` go to the SB3 algorithm."""
+
+    algo: str
+    max_steps: int
+    pure_target: float
+    test_target: float
+    eval_every: int
+    kwargs: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -42,6 +56,22 @@ class Family:
     #: ``(obs, next_obs) -> mask`` of the transitions that rule shaped; training leaves them out,
     #: since they tell nothing about an agent's physics that the rule does not
     constraint_hit: Callable[[Any, Any], Any] | None = None
+    #: the name in dataset ids and file names (``persim/<short_name>/random-v0``)
+    short_name: str = ""
+    #: ``"module:attr"`` under ``persim_gym.envs`` of the single env and of the vector env
+    entry_point: str = ""
+    vector_entry_point: str = ""
+    #: how its behaviour and test policies are trained (``persim behaviour train``)
+    policy_training: PolicyTraining | None = None
+    #: ``persim_agent.ModelPreset`` fields of its simulator (the rest: the appendix's defaults)
+    model: Mapping[str, Any] = field(default_factory=dict)
+    #: ``persim_agent.reproduce.Budget`` fields of ``persim reproduce --quick``
+    quick_budget: Mapping[str, Any] = field(default_factory=dict)
+    #: ``states (..., H, D) -> score`` added when ranking plans (never reported): the published
+    #: planners' shaping where the true reward gives a planner nothing to rank
+    planning_bonus: Callable[[Any], Any] | None = None
+    #: where it comes in listings and tables (the paper's order: MountainCar, CartPole, HalfCheetah)
+    order: int = 100
 
     @property
     def covariates(self) -> tuple[str, ...]:
@@ -117,7 +147,8 @@ def family(env_id: str) -> Family:
 
 
 def families() -> tuple[Family, ...]:
-    return tuple(_FAMILIES.values())
+    """Every registered family, in table order."""
+    return tuple(sorted(_FAMILIES.values(), key=lambda f: (f.order, f.env_id)))
 
 
 def array_namespace(x: Any) -> Any:

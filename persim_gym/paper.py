@@ -17,3 +17,14 @@ def tables() -> dict[str, Any]:
 def agents(env_id: str, kind: str) -> tuple[dict[str, float], ...]:
     """``kind``: ``"test_agents"`` or ``"policy_training_agents"`` (Table 4)."""
     return tuple({k: float(v) for k, v in a.items()} for a in tables()[kind][env_id])
+
+
+def lookup(table: str, env_id: str, *keys: str) -> Any:
+    """``tables()[table][env_id][keys...]``, or ``None`` where the paper has no such cell (an
+    environment it never ran has no paper column anywhere)."""
+    node: Any = tables().get(table, {}).get(env_id)
+    for k in keys:
+        if not isinstance(node, dict):
+            return None
+        node = node.get(k)
+    return node

@@ -17,7 +17,7 @@ import json
 import os
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,47 +25,16 @@ import gymnasium as gym
 import numpy as np
 
 import persim_gym
-from persim_gym.family import family
+from persim_gym.family import PolicyTraining as TrainingPreset, families, family
 from persim_gym.files import atomic_target, write_json_atomic
 
 POLICY_NAMES = ("random", "pure", "pure-eps20", "pure-eps40")
 _EPSILON = {"random": 1.0, "pure": 0.0, "pure-eps20": 0.2, "pure-eps40": 0.4}
-SHORT_NAMES = {"HeteroMountainCar-v0": "mountaincar", "HeteroCartPole-v0": "cartpole",
-               "HeteroHalfCheetah-v0": "halfcheetah"}
-
-
-@dataclass(frozen=True)
-class TrainingPreset:
-    """How the logging and test policies of one family are trained. Training stops at the first
-    evaluation (10 episodes) whose mean return reaches the target, or after ``max_steps``."""
-
-    algo: str
-    max_steps: int
-    pure_target: float
-    test_target: float
-    eval_every: int
-    kwargs: dict[str, Any] = field(default_factory=dict)
-
-
-PRESETS: dict[str, TrainingPreset] = {
-    # DQN settings after rl-baselines3-zoo's tuned MountainCar-v0 / CartPole-v1 entries
-    "HeteroMountainCar-v0": TrainingPreset(
-        "dqn", 200_000, -200.0, -150.0, 10_000,
-        dict(learning_rate=4e-3, batch_size=128, buffer_size=10_000, learning_starts=1_000,
-             gamma=0.98, target_update_interval=600, train_freq=16, gradient_steps=8,
-             exploration_fraction=0.2, exploration_final_eps=0.07,
-             policy_kwargs=dict(net_arch=[256, 256]))),
-    "HeteroCartPole-v0": TrainingPreset(
-        "dqn", 100_000, 120.0, 150.0, 2_500,
-        dict(learning_rate=2.3e-3, batch_size=64, buffer_size=100_000, learning_starts=1_000,
-             gamma=0.99, target_update_interval=10, train_freq=256, gradient_steps=128,
-             exploration_fraction=0.16, exploration_final_eps=0.04,
-             policy_kwargs=dict(net_arch=[256, 256]))),
-    "HeteroHalfCheetah-v0": TrainingPreset(
-        "td3", 120_000, 3000.0, 4000.0, 10_000,
-        dict(learning_rate=1e-3, batch_size=256, buffer_size=200_000, learning_starts=10_000,
-             gamma=0.98, train_freq=1, gradient_steps=1, policy_kwargs=dict(net_arch=[256, 256]))),
-}
+#: dataset and file name of each family (``persim/<short>/<policy>-v0``)
+SHORT_NAMES = {f.env_id: f.short_name for f in families()}
+#: how each family's behaviour and test policies are trained (declared in its env module)
+PRESETS: dict[str, TrainingPreset] = {f.env_id: f.policy_training for f in families()
+                                      if f.policy_training}
 
 
 SHIPPED_POLICIES = Path(__file__).resolve().parent / "data" / "policies"

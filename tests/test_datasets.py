@@ -100,7 +100,7 @@ def test_load_transitions_arrays():
     assert tr.terminated.sum() == sum(n < 500 for n in lengths)  # episodes end at the flag or the limit
 
 
-@pytest.mark.parametrize("env_id", ["HeteroMountainCar-v0", "HeteroCartPole-v0", "HeteroHalfCheetah-v0"])
+@pytest.mark.parametrize("env_id", [f.env_id for f in persim_gym.families()])
 def test_pure_policies_load_and_act(env_id):
     fam = persim_gym.family(env_id)
     for i, agent in enumerate(fam.policy_training_agents):

@@ -14,7 +14,7 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 import persim_gym
 from persim_gym import OutOfTrainingRangeWarning
 
-ENV_IDS = ["HeteroMountainCar-v0", "HeteroCartPole-v0", "HeteroHalfCheetah-v0"]
+ENV_IDS = [f.env_id for f in persim_gym.families()]
 
 
 def _run_pair(ours, theirs, seed, steps, action_seed):

@@ -29,8 +29,8 @@ def cartpole_data(minari_root):
 
 
 def test_presets_follow_the_appendix_and_override_cleanly():
-    assert [PRESETS[e].rank
-            for e in ("HeteroMountainCar-v0", "HeteroCartPole-v0", "HeteroHalfCheetah-v0")] == [3, 5, 15]
+    ranks = {"HeteroMountainCar-v0": 3, "HeteroCartPole-v0": 5, "HeteroHalfCheetah-v0": 15}  # appendix D.1
+    assert {e: PRESETS[e].rank for e in ranks} == ranks
     assert PRESETS["HeteroMountainCar-v0"].batch_size == 512
     assert PRESETS["HeteroHalfCheetah-v0"].state_hidden == (256,) * 4
     assert PRESETS["HeteroHalfCheetah-v0"].action_hidden == (256, 256)

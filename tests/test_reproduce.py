@@ -4,6 +4,7 @@ import json
 
 import pytest
 
+import persim_gym
 from persim_agent.reproduce import BUDGETS, Budget, reproduce
 
 
@@ -31,7 +32,7 @@ def test_reproduce_writes_a_report_with_tables_and_pictures(tmp_path, monkeypatc
 
 def test_budgets_cover_every_environment():
     for mode in ("quick", "full"):
-        assert set(BUDGETS[mode]) == {"HeteroMountainCar-v0", "HeteroCartPole-v0", "HeteroHalfCheetah-v0"}
+        assert set(BUDGETS[mode]) == {f.env_id for f in persim_gym.families()}
     assert BUDGETS["full"]["HeteroCartPole-v0"].epochs == 300  # the paper's schedule
 
 

@@ -34,7 +34,7 @@ import numpy as np
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 
 from persim_gym.envs._classic import HeteroClassicMixin, HeteroClassicVectorEnv
-from persim_gym.family import Family, array_namespace, register_family
+from persim_gym.family import Family, PolicyTraining, array_namespace, register_family
 from persim_gym import paper
 from persim_gym.params import Param
 
@@ -58,6 +58,10 @@ def terminated(obs: Any, action: Any, next_obs: Any) -> Any:
 
 FAMILY = register_family(Family(
     env_id="HeteroCartPole-v0",
+    order=2,
+    short_name="cartpole",
+    entry_point="cartpole:HeteroCartPoleEnv",
+    vector_entry_point="cartpole:HeteroCartPoleVectorEnv",
     params=(
         Param("force", 10.0, 2.0, 18.0, 0.0, 1000.0, "magnitude of the push on the cart (N)"),
         Param("length", 0.5, 0.15, 0.85, 0.0, 100.0, "half the pole's length (m)", low_exclusive=True),
@@ -71,6 +75,18 @@ FAMILY = register_family(Family(
     max_episode_steps=200,
     state_names=("cart position", "cart velocity", "pole angle", "pole angular velocity"),
     paper_test_epsilon=0.9,
+    # DQN settings after rl-baselines3-zoo's tuned CartPole-v1 entry
+    policy_training=PolicyTraining(
+        "dqn", 100_000, 120.0, 150.0, 2_500,
+        dict(learning_rate=2.3e-3, batch_size=64, buffer_size=100_000, learning_starts=1_000,
+             gamma=0.99, target_update_interval=10, train_freq=256, gradient_steps=128,
+             exploration_fraction=0.16, exploration_final_eps=0.04,
+             policy_kwargs=dict(net_arch=[256, 256]))),
+    # batch 256 at lr 2e-3 instead of the paper's 64 at 1e-3: fewer, cheaper steps to a better
+    # fit (benchmarks/results/schedule.md)
+    model=dict(rank=5, state_hidden=(256,), action_hidden=(), batch_size=256, steps=30_000, lr=2e-3),
+    quick_budget=dict(policies=("random",), steps=12000, prediction_episodes=50, reward_episodes=1,
+                      planner={"num_sequences": 200, "horizon": 25}, pooled_reward=False, epochs=1),
 ))
 
 

@@ -34,7 +34,7 @@ import numpy as np
 from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
 from gymnasium.spaces import Box
 
-from persim_gym.family import Family, array_namespace, register_family
+from persim_gym.family import Family, PolicyTraining, array_namespace, register_family
 from persim_gym import paper
 from persim_gym.params import Param
 
@@ -54,6 +54,10 @@ def terminated(obs: Any, action: Any, next_obs: Any) -> Any:
 
 FAMILY = register_family(Family(
     env_id="HeteroHalfCheetah-v0",
+    order=3,
+    short_name="halfcheetah",
+    entry_point="half_cheetah:HeteroHalfCheetahEnv",
+    vector_entry_point="half_cheetah:make_vector_env",
     params=(
         Param("mass_scale", 1.0, 0.2, 1.8, 0.0, 10.0, "factor on every body's mass", low_exclusive=True),
         Param("damping_scale", 1.0, 0.2, 1.8, 0.0, 10.0, "factor on every joint's damping"),
@@ -67,6 +71,15 @@ FAMILY = register_family(Family(
                  "front thigh", "front shin", "front foot", "root x vel", "root z vel", "root angle vel",
                  "back thigh vel", "back shin vel", "back foot vel", "front thigh vel", "front shin vel",
                  "front foot vel"),
+    policy_training=PolicyTraining(
+        "td3", 120_000, 3000.0, 4000.0, 10_000,
+        dict(learning_rate=1e-3, batch_size=256, buffer_size=200_000, learning_starts=10_000,
+             gamma=0.98, train_freq=1, gradient_steps=1, policy_kwargs=dict(net_arch=[256, 256]))),
+    model=dict(rank=15, state_hidden=(256, 256, 256, 256), action_hidden=(256, 256), batch_size=512,
+               steps=40_000, bf16=True),
+    quick_budget=dict(policies=("random",), steps=300, prediction_episodes=20, reward_episodes=1,
+                      planner={"num_candidates": 50, "horizon": 10, "iterations": 2},
+                      pooled_reward=False, epochs=1),
 ))
 
 

@@ -34,7 +34,7 @@ import numpy as np
 from gymnasium.envs.classic_control.mountain_car import MountainCarEnv
 
 from persim_gym.envs._classic import HeteroClassicMixin, HeteroClassicVectorEnv
-from persim_gym.family import Family, array_namespace, register_family
+from persim_gym.family import Family, PolicyTraining, array_namespace, register_family
 from persim_gym import paper
 from persim_gym.params import Param
 
@@ -66,8 +66,19 @@ def hit_wall(obs: Any, next_obs: Any) -> Any:
     return (next_obs[..., 0] <= MIN_POSITION + 1e-6) & (next_obs[..., 1] == 0) & (obs[..., 1] < 0)
 
 
+def highest_position(states: Any) -> Any:
+    """The published planner's shaping: the highest position a planned path reaches (the true
+    reward, -1 per step, ranks nothing until a path reaches the flag)."""
+    x = states[..., 0]
+    return x.amax(-1) if hasattr(x, "amax") else x.max(-1)
+
+
 FAMILY = register_family(Family(
     env_id="HeteroMountainCar-v0",
+    order=1,
+    short_name="mountaincar",
+    entry_point="mountain_car:HeteroMountainCarEnv",
+    vector_entry_point="mountain_car:HeteroMountainCarVectorEnv",
     params=(Param("gravity", 0.0025, 0.0001, 0.0035, 0.0, 0.1, "pull of the hills on the car"),),
     reward=reward,
     terminated=terminated,
@@ -78,6 +89,17 @@ FAMILY = register_family(Family(
     paper_test_epsilon=0.9,
     known_constraint=wall,
     constraint_hit=hit_wall,
+    # DQN settings after rl-baselines3-zoo's tuned MountainCar-v0 entry
+    policy_training=PolicyTraining(
+        "dqn", 200_000, -200.0, -150.0, 10_000,
+        dict(learning_rate=4e-3, batch_size=128, buffer_size=10_000, learning_starts=1_000,
+             gamma=0.98, target_update_interval=600, train_freq=16, gradient_steps=8,
+             exploration_fraction=0.2, exploration_final_eps=0.07,
+             policy_kwargs=dict(net_arch=[256, 256]))),
+    model=dict(rank=3, state_hidden=(256,), action_hidden=(), batch_size=512, steps=40_000),
+    quick_budget=dict(policies=("random",), steps=4000, prediction_episodes=50, reward_episodes=1,
+                      planner={"num_sequences": 300, "horizon": 50}, pooled_reward=False, epochs=1),
+    planning_bonus=highest_position,
 ))
 
 
