@@ -155,9 +155,9 @@ def infer_factors(sim: PersonalizedSimulator, obs: np.ndarray, action: np.ndarra
     u0 = unit_factors(sim).mean(1)                              # (M, r)
     u = nn.Parameter(u0.clone())
     opt = torch.optim.Adam([u], lr=lr)
-    xs = ((s - sim._mean) / sim._std).unsqueeze(0).expand(m, *s.shape)
+    xs = sim.normalised_states(s).unsqueeze(0).expand(m, *s.shape)
     aa = a.unsqueeze(0).expand(m, *a.shape)
-    target = ((y - s) / sim._dstd).unsqueeze(0).expand(m, *s.shape)
+    target = sim.normalised_deltas(s, y).unsqueeze(0).expand(m, *s.shape)
     for p in sim.model.parameters():
         p.requires_grad_(False)
     try:

@@ -115,6 +115,14 @@ class PersonalizedSimulator:
             return torch.as_tensor(a, dtype=torch.long, device=self.device)
         return torch.as_tensor(a, dtype=torch.float32, device=self.device)
 
+    def normalised_states(self, states: torch.Tensor) -> torch.Tensor:
+        """Raw states as the networks see them (the training normaliser's units)."""
+        return (states - self._mean) / self._std
+
+    def normalised_deltas(self, states: torch.Tensor, next_states: torch.Tensor) -> torch.Tensor:
+        """State changes in the units the networks predict them (their training targets)."""
+        return (next_states - states) / self._dstd
+
     # ------------------------------------------------------------------ prediction
     def step_tensor(self, unit: torch.Tensor, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Raw next states (M, B, D) from raw states (M, B, D) (planners use :meth:`frozen`).
@@ -123,7 +131,7 @@ class PersonalizedSimulator:
         agent (MountainCar's position and speed limits, say), so that open-loop rollouts cannot
         run away to states the system can never reach, and the family's ``known_constraint``
         is applied (``preset.known_constraints``)."""
-        delta = self.model(unit, (state - self._mean) / self._std, action)
+        delta = self.model(unit, self.normalised_states(state), action)
         return self._constrain(torch.clamp(state + delta * self._dstd, self._low, self._high))
 
     def frozen(self, bf16: bool = False) -> "FrozenDynamics":
