@@ -37,12 +37,17 @@ CONFIGS = {   # name -> planner budget
     "iCEM ~1/4 (120 first round)": {"optimizer": "icem", "num_candidates": 120, "num_elites": 15},
     "iCEM ~1/10 (authors' 40)": {"optimizer": "icem"},
     "iCEM ~1/20 (20 first round)": {"optimizer": "icem", "num_candidates": 20, "num_elites": 5},
+    # the authors' iCEM with a shorter horizon, and with each member rolling its own predictions
+    # (returns averaged over members, PETS' TS-inf) instead of stepping from the ensemble mean
+    "iCEM ~1/22 (horizon 15)": {"optimizer": "icem", "horizon": 15},
+    "iCEM ~1/10, members propagation": {"optimizer": "icem", "propagation": "members"},
 }
 
 
 def run_config(name: str, where: str, sim: PersonalizedSimulator | None, steps: int, seed: int,
                bf16: bool) -> dict:
-    budget = CONFIGS[name]
+    budget = dict(CONFIGS[name])
+    propagation = budget.pop("propagation", "mean")
     plan = make_planner(False, seed, **budget)
     members = 1 if where == "true env" else sim.members
     agents = family(ENV_ID).test_agents
@@ -53,7 +58,7 @@ def run_config(name: str, where: str, sim: PersonalizedSimulator | None, steps: 
             k = getattr(plan, "max_sequences", plan.num_candidates)
             agent_ = MPCAgent(TrueEnvEvaluator(ENV_ID, dict(agent), k), planner=plan)
         else:
-            agent_ = MPCAgent(sim, unit, plan, bf16=bf16)
+            agent_ = MPCAgent(sim, unit, plan, bf16=bf16, propagation=propagation)
         env = gym.make(ENV_ID, **agent)
         obs, _ = env.reset(seed=seed + unit)
         total, t0 = 0.0, time.perf_counter()
@@ -65,7 +70,7 @@ def run_config(name: str, where: str, sim: PersonalizedSimulator | None, steps: 
         seconds.append((time.perf_counter() - t0) / steps)
         returns.append(total)
     seqs = plan.sequences_per_step
-    return {"config": name, "where": where, "budget": budget, "planner": type(plan).__name__,
+    return {"config": name, "where": where, "budget": CONFIGS[name], "planner": type(plan).__name__,
             "horizon": plan.horizon, "sequences_per_action": seqs, "members": members,
             "compute_per_action": seqs * plan.horizon * members, "bf16": bf16 and where != "true env",
             "steps": steps, "seed": seed, "returns": returns, "mean_return": float(np.mean(returns)),

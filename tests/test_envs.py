@@ -426,3 +426,13 @@ def test_nearest_policy_training_agent():
     fam = persim_gym.family("HeteroCartPole-v0")
     assert fam.nearest({"force": 2.0, "length": 0.5}, fam.policy_training_agents) == 0
     assert fam.nearest({"force": 10.0, "length": 0.8}, fam.policy_training_agents) == 3
+
+
+def test_import_persim_does_not_load_mujoco():
+    """MuJoCo is imported when a MuJoCo env is made, not by ``import persim_gym`` / ``persim_agent``."""
+    import subprocess
+    import sys
+
+    code = ("import sys, persim_gym, persim_agent; assert 'mujoco' not in sys.modules; "
+            "import gymnasium as gym; gym.make('HeteroHalfCheetah-v0'); assert 'mujoco' in sys.modules")
+    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)

@@ -29,17 +29,12 @@ from __future__ import annotations
 from typing import Any
 
 import gymnasium as gym
-import mujoco
-import numpy as np
-from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
-from gymnasium.spaces import Box
 
 from persim_gym.family import Family, PolicyTraining, array_namespace, register_family
 from persim_gym import paper
 from persim_gym.params import Param
 
 CTRL_COST_WEIGHT = 0.1
-_STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 
 
 def reward(obs: Any, action: Any, next_obs: Any) -> Any:
@@ -56,7 +51,7 @@ FAMILY = register_family(Family(
     env_id="HeteroHalfCheetah-v0",
     order=3,
     short_name="halfcheetah",
-    entry_point="half_cheetah:HeteroHalfCheetahEnv",
+    entry_point="_half_cheetah_mujoco:HeteroHalfCheetahEnv",  # MuJoCo imported only there
     vector_entry_point="half_cheetah:make_vector_env",
     params=(
         Param("mass_scale", 1.0, 0.2, 1.8, 0.0, 10.0, "factor on every body's mass", low_exclusive=True),
@@ -81,99 +76,6 @@ FAMILY = register_family(Family(
                       planner={"num_candidates": 50, "horizon": 10, "iterations": 2},
                       pooled_reward=False, epochs=1),
 ))
-
-
-class HeteroHalfCheetahEnv(HalfCheetahEnv):
-    """Half-cheetah of one agent: ``gym.make("HeteroHalfCheetah-v0", mass_scale=1.4)``.
-
-    ``env.unwrapped.params`` holds the current parameters; ``reset(options={"params": {...}})``
-    switches to another agent.
-    """
-
-    family = FAMILY
-
-    def __init__(self, render_mode: str | None = None, **params: float):
-        self._made_with = FAMILY.validate(params)
-        self._forward_velocity = 0.0
-        super().__init__(ctrl_cost_weight=CTRL_COST_WEIGHT, render_mode=render_mode)
-        # pickling and deepcopy re-make the env from these (HalfCheetahEnv recorded its own)
-        gym.utils.EzPickle.__init__(self, render_mode=render_mode, **params)
-        self.observation_space = Box(-np.inf, np.inf, shape=(18,), dtype=np.float64)
-        self._body_mass0 = self.model.body_mass.copy()
-        self._dof_damping0 = self.model.dof_damping.copy()
-        self._apply_params(self._made_with)
-
-    def _apply_params(self, params: dict[str, float]) -> None:
-        self.params = params
-        self.model.body_mass[:] = self._body_mass0 * params["mass_scale"]
-        self.model.dof_damping[:] = self._dof_damping0 * params["damping_scale"]
-
-    def _get_obs(self) -> np.ndarray:
-        return np.concatenate(([self._forward_velocity], self.data.qpos[1:], self.data.qvel))
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        if (agent := FAMILY.switched(self._made_with, options)) is not None:
-            self._apply_params(agent)
-        return super().reset(seed=seed, options=options)
-
-    def reset_model(self) -> np.ndarray:
-        super().reset_model()
-        self._forward_velocity = float(self.data.qvel[0])
-        return self._get_obs()
-
-    def step(self, action: Any):
-        a = np.asarray(action, dtype=np.float64)
-        if a.shape != self.action_space.shape or not np.isfinite(a).all():
-            raise ValueError(f"action must be a finite array of shape {self.action_space.shape}, "
-                             f"got {action!r}")
-        obs = self._get_obs()
-        x_before = self.data.qpos[0]
-        self.do_simulation(a, self.frame_skip)
-        self._forward_velocity = (self.data.qpos[0] - x_before) / self.dt
-        next_obs = self._get_obs()
-        ctrl = CTRL_COST_WEIGHT * float(np.square(a).sum())
-        info = {"x_position": self.data.qpos[0], "x_velocity": self._forward_velocity,
-                "reward_forward": self._forward_velocity, "reward_ctrl": -ctrl}
-        if self.render_mode == "human":
-            self.render()
-        return next_obs, float(reward(obs, a, next_obs)), False, False, info
-
-    def show_observation(self, obs: Any, first: bool = False) -> None:
-        """Pose the model as observation ``obs`` describes, for :meth:`render` (a learned
-        simulator's prediction, say). The observation holds no x position: it is integrated from
-        the forward velocity over the calls since the last one with ``first=True``."""
-        o = np.asarray(obs, dtype=np.float64)
-        x = 0.0 if first else float(self.data.qpos[0]) + self.dt * float(o[0])
-        self.set_state(np.concatenate(([x], o[1:9])), o[9:18])
-        self._forward_velocity = float(o[0])
-
-    def get_state(self) -> np.ndarray:
-        """Everything that restores the simulation exactly: MuJoCo's integration state (time,
-        qpos, qvel, actuation, warm start, ...) followed by the last forward velocity."""
-        size = mujoco.mj_stateSize(self.model, _STATE_SPEC)
-        s = np.empty(size + 1)
-        mujoco.mj_getState(self.model, self.data, s[:size], _STATE_SPEC)
-        s[size] = self._forward_velocity
-        return s
-
-    def set_state(self, state: Any, qvel: Any = None) -> None:
-        """Restore a state from :meth:`get_state`. (Called with ``(qpos, qvel)`` it is MuJoCo-env's
-        ``set_state``, which Gymnasium's reset uses.)"""
-        if qvel is not None:
-            if not (np.isfinite(state).all() and np.isfinite(qvel).all()):
-                raise ValueError("qpos and qvel must be finite")
-            super().set_state(state, qvel)
-            return
-        size = mujoco.mj_stateSize(self.model, _STATE_SPEC)
-        s = np.asarray(state, dtype=np.float64)
-        if s.shape != (size + 1,):
-            raise ValueError(f"state must have shape ({size + 1},) as from get_state(), got {s.shape}")
-        if not np.isfinite(s).all():
-            i = int(np.argwhere(~np.isfinite(s))[0][0])
-            raise ValueError(f"state[{i}] = {float(s[i])!r} is impossible: every entry must be finite")
-        mujoco.mj_setState(self.model, self.data, s[:size], _STATE_SPEC)
-        mujoco.mj_forward(self.model, self.data)
-        self._forward_velocity = float(s[size])
 
 
 def make_vector_env(num_envs: int, max_episode_steps: int | None = None, asynchronous: bool = False,
