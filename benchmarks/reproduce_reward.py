@@ -74,17 +74,23 @@ def run(env_id: str, policies: list[str], episodes: int, runs: Path, seed: int, 
         render()
 
 
-def run_sb3(env_id: str, policy: str, steps: int, episodes: int, runs: Path, seed: int) -> None:
+def run_sb3(env_id: str, policy: str, steps: int, episodes: int, runs: Path, seed: int,
+            units: list[int], **sim_options) -> None:
     sim, path = simulator(env_id, policy, runs)
     algo = "ppo" if sim.num_actions is not None else "sac"
-    units = []
-    for u in range(5):
+    name = f"{SHORT_NAMES[env_id]}-{policy}-sb3"
+    done = {u["unit"]: u for u in json.loads((CELLS / f"{name}.json").read_text())["units"]} \
+        if (CELLS / f"{name}.json").exists() else {}
+    for u in units:   # each unit saved as it finishes (a long run can be split with --units)
         out = runs / "sb3" / f"{SHORT_NAMES[env_id]}-{policy}-unit{u}.zip"
-        info = train_sb3_in_simulator(path, u, algo, steps, out, seed=seed, eval_episodes=episodes)
+        info = train_sb3_in_simulator(path, u, algo, steps, out, seed=seed, eval_episodes=1,
+                                      progress=True, **sim_options)
         res = evaluate_reward(sim, "sb3", [u], episodes, seed, policy_file=str(out), progress=False)[0]
-        units.append({**_rows([res])[0], "train_seconds": info["train_seconds"], "steps": steps})
-    _save(f"{SHORT_NAMES[env_id]}-{policy}-sb3", {"env_id": env_id, "planner": f"sb3-{algo}",
-                                                  "dataset": policy, "units": units})
+        done[u] = {**_rows([res])[0], "train_seconds": info["train_seconds"], "steps": steps,
+                   "simulator_options": sim_options}
+        _save(name, {"env_id": env_id, "planner": f"sb3-{algo}", "dataset": policy,
+                     "units": [done[k] for k in sorted(done)]})
+        print(f"{env_id} {policy} {algo} unit {u}: {res.mean:.1f} ± {res.std:.1f}", flush=True)
     render()
 
 
@@ -118,6 +124,10 @@ def render() -> Path:
                                              for a in tested] + ["ms/action"]
         rows = []
         fmt = lambda u: f"{u['mean_return']:.1f} ± {u['std_return']:.1f} ({u['episodes']})"  # noqa: E731
+
+        def cols(c: dict) -> list[str]:   # one column per test agent, blank where not run
+            by_unit = {u["unit"]: u for u in c["units"]}
+            return [fmt(by_unit[i]) if i in by_unit else "" for i in range(len(tested))]
         for policy in POLICY_NAMES:
             for suffix, label in (("", "PerSim + MPC (ours)"), ("-sb3", "SB3 in PersonalizedSim (ours)")):
                 f = CELLS / f"{SHORT_NAMES[env_id]}-{policy}{suffix}.json"
@@ -125,7 +135,7 @@ def render() -> Path:
                     c = json.loads(f.read_text())
                     if suffix:
                         label = label.replace("SB3", c["planner"].replace("sb3-", "").upper())
-                    rows.append([policy, _label(label, c)] + [fmt(u) for u in c["units"]]
+                    rows.append([policy, _label(label, c)] + cols(c)
                                 + [f"{1000 * np.mean([u['seconds_per_action'] for u in c['units']]):.1f}"])
             ref = paper.lookup("reward", env_id, policy, "PerSim")
             if ref and any(r[0] == policy for r in rows):
@@ -134,7 +144,7 @@ def render() -> Path:
         f = CELLS / f"{SHORT_NAMES[env_id]}-true-mpc.json"
         if f.exists():
             c = json.loads(f.read_text())
-            rows.append(["-", _label("true env + MPC (ours)", c)] + [fmt(u) for u in c["units"]]
+            rows.append(["-", _label("true env + MPC (ours)", c)] + cols(c)
                         + [f"{1000 * np.mean([u['seconds_per_action'] for u in c['units']]):.1f}"])
             published = paper.lookup("true_env_mpc", env_id)
             if published:
@@ -157,6 +167,10 @@ def main() -> None:
     parser.add_argument("--threads", type=int)
     parser.add_argument("--sb3", action="store_true", help="train and score SB3 agents in the simulator")
     parser.add_argument("--sb3-steps", type=int, default=30_000)
+    parser.add_argument("--sb3-start", choices=["env", "dataset", "unit", "all"], default="env",
+                        help="PersonalizedSim-v0 episode starts for --sb3 (see persim policy train)")
+    parser.add_argument("--sb3-horizon", type=int, help="cut simulated episodes after this many steps")
+    parser.add_argument("--units", type=int, nargs="*", default=[0, 1, 2, 3, 4])
     parser.add_argument("--no-true-env", action="store_true", help="skip the true env + MPC row")
     parser.add_argument("--candidates", type=int, help="planner candidates (default: the paper's)")
     parser.add_argument("--horizon", type=int, help="planning horizon (default: the paper's)")
@@ -177,7 +191,10 @@ def main() -> None:
         for env_id in args.envs:
             if args.sb3:
                 for policy in args.policies:
-                    run_sb3(env_id, policy, args.sb3_steps, args.episodes, Path(args.runs), args.seed)
+                    opts = {"start": args.sb3_start,
+                            **({"horizon": args.sb3_horizon} if args.sb3_horizon else {})}
+                    run_sb3(env_id, policy, args.sb3_steps, args.episodes, Path(args.runs), args.seed,
+                            args.units, **opts)
             else:
                 discrete = isinstance(gym.make(env_id).action_space, gym.spaces.Discrete)
                 budget = {"num_sequences" if discrete else "num_candidates": args.candidates,
