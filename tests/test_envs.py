@@ -185,8 +185,11 @@ def _random_transitions(env_id, n, seed):
     rng = np.random.default_rng(seed)
     fam = persim_gym.family(env_id)
     rows = []
+    # where the simulator state is the observation, transitions start from random states;
+    # otherwise (MuJoCo) from the env's own resets
+    obs_is_state = env.get_state().shape == env.observation_space.shape
     for i in range(n):
-        if env_id == "HeteroHalfCheetah-v0":
+        if not obs_is_state:
             if i % 100 == 0:
                 env.reset(seed=seed + i, options={"params": fam.sample_agents(1, seed + i, False)[0]})
         else:
@@ -195,26 +198,22 @@ def _random_transitions(env_id, n, seed):
             box = env.observation_space
             low, high = np.maximum(box.low, -3), np.minimum(box.high, 3)
             env.set_state(rng.uniform(low, high))
-        obs = env.get_state()[:box_dim(env)] if env_id != "HeteroHalfCheetah-v0" else env._get_obs()
+        obs = env.get_state() if obs_is_state else env._get_obs()
         a = _sample(env.action_space, rng)
         next_obs, r, term, _, _ = env.step(a)
-        rows.append((obs, a, env.get_state() if env_id != "HeteroHalfCheetah-v0" else next_obs, r, term))
+        rows.append((obs, a, env.get_state() if obs_is_state else next_obs, r, term))
     obs, act, nxt, rew, term = map(np.array, zip(*rows))
     if act.dtype.kind == "f":
         act = act.astype(np.float64)  # the env computes in float64 on the float32 sample
     return obs, act, nxt, rew, term
 
 
-def box_dim(env):
-    return env.observation_space.shape[0]
-
-
 @pytest.mark.parametrize("env_id", ENV_IDS)
 def test_reward_and_termination_functions_agree_with_env(env_id):
     fam = persim_gym.family(env_id)
     obs, act, nxt, rew, term = _random_transitions(env_id, 10_000, 0)
-    if env_id != "HeteroHalfCheetah-v0":
-        assert 0.01 < term.mean() < 0.99  # both outcomes are exercised
+    if term.any():  # a family that terminates at all: both outcomes are exercised
+        assert 0.01 < term.mean() < 0.99
     r_np, t_np = fam.reward(obs, act, nxt), fam.terminated(obs, act, nxt)
     assert r_np.shape == t_np.shape == (10_000,)
     np.testing.assert_allclose(r_np, rew, rtol=1e-12, atol=1e-12)
@@ -240,17 +239,17 @@ def test_get_state_set_state_restores_the_simulation_exactly(env_id):
     for _ in range(20):
         env.step(env.action_space.sample())
     snap = env.get_state()
-    obs_at_snap = env._get_obs() if env_id == "HeteroHalfCheetah-v0" else np.float32(env.state)
+    obs_at_snap = env._get_obs() if hasattr(env, "_get_obs") else None
     actions = [env.action_space.sample() for _ in range(15)]
     first = [env.step(a)[:3] for a in actions]
     env.set_state(snap)
-    if env_id == "HeteroHalfCheetah-v0":
+    if obs_at_snap is not None:
         assert np.array_equal(env._get_obs(), obs_at_snap)
     second = [env.step(a)[:3] for a in actions]
     for (o1, r1, t1), (o2, r2, t2) in zip(first, second):
         assert np.array_equal(o1, o2) and r1 == r2 and t1 == t2
     with pytest.raises(ValueError, match="state must have shape"):
-        env.set_state(np.zeros(3))
+        env.set_state(np.zeros(7))
 
 
 # ---------------------------------------------------------------- vectorised twins
