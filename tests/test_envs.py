@@ -247,7 +247,8 @@ def test_get_state_set_state_restores_the_simulation_exactly(env_id):
         assert np.array_equal(env._get_obs(), obs_at_snap)
     second = [env.step(a)[:3] for a in actions]
     for (o1, r1, t1), (o2, r2, t2) in zip(first, second):
-        assert np.array_equal(o1, o2) and r1 == r2 and t1 == t2
+        # rewards to 1e-12: a state that is its observation may not keep an angle's turn count
+        assert np.array_equal(o1, o2) and r1 == pytest.approx(r2, abs=1e-12) and t1 == t2
     with pytest.raises(ValueError, match="state must have shape"):
         env.set_state(np.zeros(7))
 
@@ -337,6 +338,8 @@ def test_gymnasium_and_sb3_env_checkers_pass(env_id):
         warnings.filterwarnings("ignore", message=".*settotalmass.*")
         # Gymnasium's own CartPole and HalfCheetah spaces have infinite bounds, as ours do
         warnings.filterwarnings("ignore", message=".*infinity.*")
+        # ... and Gymnasium's Pendulum its torque range [-2, 2]
+        warnings.filterwarnings("ignore", message=".*symmetric and normalized space.*")
         gym_check_env(gym.make(env_id).unwrapped, skip_render_check=True)
     sb3_check_env(gym.make(env_id), warn=True)
 
