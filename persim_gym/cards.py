@@ -26,7 +26,7 @@ def write_card(dataset_id: str, out_dir: Path | None = None) -> Path:
     ref = paper.lookup("dataset_stats", st["env_id"], st["policy"])
     rows = [[k, v] for k, v in st.items() if k != "test_agent_returns"]
     text = (f"# {dataset_id}\n\n"
-            f"{st['units']} agents of {st['env_id']} (units 0-4: the appendix's test agents, the "
+            f"{st['units']} agents of {st['env_id']} (units 0-4: the family's test agents, the "
             f"rest uniform over the training ranges), one trajectory each, behaviour policy "
             f"`{st['policy']}`.\n\nRebuild: `persim data build --env {st['env_id']} --policy "
             f"{st['policy']} --agents {st['units']} --seed {st['seed']}`; the same `sha256` proves "
