@@ -1,0 +1,241 @@
+"""HeteroPendulum: Gymnasium's inverted pendulum swing-up with each agent's own pole mass, pole
+length and gravity.
+
+Built on Gymnasium's ``Pendulum-v1`` (dt 0.05, torque limit 2, speed limit 8); at the defaults it
+steps exactly as ``Pendulum-v1``. The contexts follow CARL's pendulum (mass, length, gravity),
+with the torque limit fixed so that every agent shares one action space.
+
+## Parameters
+| name      | default | training range | valid range | meaning                          |
+|-----------|---------|----------------|-------------|----------------------------------|
+| `mass`    | 1.0     | [0.5, 1.5]     | (0, 100]    | mass of the pole (kg)            |
+| `length`  | 1.0     | [0.5, 1.5]     | (0, 100]    | length of the pole (m)           |
+| `gravity` | 10.0    | [8.0, 12.0]    | [0, 100]    | gravitational acceleration (m/s²) |
+
+## Action space
+``Box(-2, 2, (1,))``: the torque on the pole's free end; actions outside are clipped.
+
+## Observation space
+``Box([-1, -1, -8], [1, 1, 8])``, float32: ``[cos(theta), sin(theta), angular velocity]``, theta 0
+upright.
+
+## Reward and termination
+``-(theta² + 0.1 thetadot² + 0.001 u²)`` of the state the action was taken in (theta normalised
+to [-pi, pi]); never terminates; truncated after 200 steps.
+
+## Starting state
+``Pendulum-v1``'s: theta uniform in [-pi, pi], angular velocity uniform in [-1, 1].
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.envs.classic_control.pendulum import PendulumEnv
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from persim_gym.envs._classic import check_state
+from persim_gym.family import Family, PolicyTraining, array_namespace, register_family
+from persim_gym.params import Param
+
+DT = 0.05
+MAX_SPEED = 8.0
+MAX_TORQUE = 2.0
+
+
+def reward(obs: Any, action: Any, next_obs: Any) -> Any:
+    """Pendulum-v1's negative cost of the state acted in and the (clipped) torque (batched)."""
+    xp = array_namespace(obs)
+    theta = xp.arctan2(obs[..., 1], obs[..., 0])
+    u = xp.clip(action[..., 0], -MAX_TORQUE, MAX_TORQUE)
+    return -(theta ** 2 + 0.1 * obs[..., 2] ** 2 + 0.001 * u ** 2)
+
+
+def terminated(obs: Any, action: Any, next_obs: Any) -> Any:
+    """Never (batched; numpy or torch)."""
+    return array_namespace(next_obs).zeros_like(next_obs[..., 0]) != 0
+
+
+FAMILY = register_family(Family(
+    env_id="HeteroPendulum-v0",
+    order=4,
+    short_name="pendulum",
+    entry_point="pendulum:HeteroPendulumEnv",
+    vector_entry_point="pendulum:HeteroPendulumVectorEnv",
+    params=(
+        Param("mass", 1.0, 0.5, 1.5, 0.0, 100.0, "mass of the pole (kg)", low_exclusive=True),
+        Param("length", 1.0, 0.5, 1.5, 0.0, 100.0, "length of the pole (m)", low_exclusive=True),
+        Param("gravity", 10.0, 8.0, 12.0, 0.0, 100.0, "gravitational acceleration (m/s^2)"),
+    ),
+    reward=reward,
+    terminated=terminated,
+    # the default, the four corners of the mass x length square at the extreme gravities
+    test_agents=({"mass": 1.0, "length": 1.0, "gravity": 10.0},
+                 {"mass": 0.5, "length": 0.5, "gravity": 12.0},
+                 {"mass": 1.5, "length": 1.5, "gravity": 8.0},
+                 {"mass": 0.5, "length": 1.5, "gravity": 10.0},
+                 {"mass": 1.5, "length": 0.5, "gravity": 10.0}),
+    policy_training_agents=({"mass": 0.75, "length": 0.75, "gravity": 10.0},
+                            {"mass": 1.25, "length": 1.25, "gravity": 10.0},
+                            {"mass": 0.75, "length": 1.25, "gravity": 9.0},
+                            {"mass": 1.25, "length": 0.75, "gravity": 11.0}),
+    max_episode_steps=200,
+    state_names=("cos angle", "sin angle", "angular velocity"),
+    # SAC after rl-baselines3-zoo's Pendulum-v1 entry (learning rate 1e-3)
+    policy_training=PolicyTraining("sac", 30_000, -300.0, -250.0, 2_000, dict(learning_rate=1e-3)),
+    model=dict(rank=5, state_hidden=(256, 256), action_hidden=(64,), batch_size=256, steps=30_000),
+    quick_budget=dict(policies=("random",), steps=8000, prediction_episodes=50, reward_episodes=1,
+                      planner={"num_candidates": 100, "horizon": 20, "iterations": 2},
+                      pooled_reward=False, epochs=1),
+))
+
+
+def physics(theta: Any, thetadot: Any, u: Any, p: dict[str, Any]) -> tuple[Any, Any]:
+    """One step from angle ``theta`` and angular velocity ``thetadot`` under clipped torque
+    ``u`` (scalars or arrays), Pendulum-v1's integration."""
+    g, m, length = p["gravity"], p["mass"], p["length"]
+    thetadot = thetadot + (3 * g / (2 * length) * np.sin(theta) + 3.0 / (m * length ** 2) * u) * DT
+    thetadot = np.clip(thetadot, -MAX_SPEED, MAX_SPEED)
+    return theta + thetadot * DT, thetadot
+
+
+def _observe(theta: Any, thetadot: Any) -> np.ndarray:
+    return np.stack([np.cos(theta), np.sin(theta), thetadot], -1)
+
+
+def _torque(action: Any, lead: tuple[int, ...]) -> np.ndarray:
+    """The clipped torque, in the action's own float dtype (as Pendulum-v1 computes with it)."""
+    a = np.asarray(action)
+    if a.dtype.kind != "f":
+        a = a.astype(np.float64)
+    if a.shape != lead + (1,) or not np.isfinite(a).all():
+        raise ValueError(f"action must be a finite array of shape {lead + (1,)}, got {action!r}")
+    return np.clip(a[..., 0], -MAX_TORQUE, MAX_TORQUE)
+
+
+class HeteroPendulumEnv(PendulumEnv):
+    """Pendulum of one agent: ``gym.make("HeteroPendulum-v0", mass=1.2, length=0.8)``.
+
+    ``env.unwrapped.params`` holds the current parameters; ``reset(options={"params": {...}})``
+    switches to another agent. The angle is kept as ``Pendulum-v1`` keeps it (unwrapped), so the
+    observations equal ``Pendulum-v1``'s at the defaults bit for bit.
+    """
+
+    family = FAMILY
+
+    def __init__(self, render_mode: str | None = None, **params: float):
+        super().__init__(render_mode=render_mode)
+        self._made_with = FAMILY.validate(params)
+        self._apply_params(self._made_with)
+
+    def _apply_params(self, params: dict[str, float]) -> None:
+        self.params = params
+        self.g, self.m = params["gravity"], params["mass"]  # the attributes Pendulum-v1 has
+        self.l = params["length"]  # noqa: E741  (Pendulum-v1's name)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        if (agent := FAMILY.switched(self._made_with, options)) is not None:
+            self._apply_params(agent)
+        return super().reset(seed=seed, options=options)
+
+    def step(self, action: Any):
+        if self.state is None:
+            raise RuntimeError("call reset() before step()")
+        u = _torque(action, ())
+        prev = _observe(*self.state)
+        theta, thetadot = physics(self.state[0], self.state[1], u, self.params)
+        self.state = np.array([theta, thetadot])
+        self.last_u = u
+        # the physics uses the torque in the action's dtype, as Pendulum-v1 does (bit-exact
+        # observations); the reward is the family's, in float64 (Pendulum-v1's to ~1e-8)
+        r = float(FAMILY.reward(prev, np.atleast_1d(u).astype(np.float64), _observe(theta, thetadot)))
+        if self.render_mode == "human":
+            self.render()
+        return self._get_obs(), r, False, False, {}
+
+    def get_state(self) -> np.ndarray:
+        """The state as an observation, float64 (``[cos, sin, angular velocity]``)."""
+        return _observe(*self.state).astype(np.float64)
+
+    def set_state(self, state: Any) -> None:
+        """Restore a state from :meth:`get_state` (finite, inside the observation space)."""
+        s = check_state(state, self.observation_space, FAMILY.state_names)
+        self.state = np.array([np.arctan2(s[1], s[0]), s[2]])
+
+    def show_observation(self, obs: Any, first: bool = False) -> None:
+        """Put the pendulum where observation ``obs`` says, for :meth:`render`."""
+        self.set_state(obs)
+
+
+class HeteroPendulumVectorEnv(VectorEnv):
+    """``gym.make_vec("HeteroPendulum-v0", num_envs=N, mass=<N values>, ...)``: N pendulums
+    stepped as numpy arrays, each with its own agent (autoreset: next step)."""
+
+    metadata: dict[str, Any] = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(self, num_envs: int = 1, max_episode_steps: int | None = None, **params: Any):
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        probe = PendulumEnv()
+        self.single_observation_space: spaces.Box = probe.observation_space
+        self.single_action_space: spaces.Box = probe.action_space
+        self.num_envs = int(num_envs)
+        self.max_episode_steps = max_episode_steps or FAMILY.max_episode_steps
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self._made_with = FAMILY.validate_batch(params, self.num_envs)
+        self.params = self._made_with
+        self.state: np.ndarray | None = None          # (2, N): angle, angular velocity
+        self.steps = np.zeros(self.num_envs, dtype=np.int32)
+        self.prev_done = np.zeros(self.num_envs, dtype=np.bool_)
+
+    def _initial_state(self, n: int) -> np.ndarray:
+        return self.np_random.uniform(low=[-np.pi, -1.0], high=[np.pi, 1.0], size=(n, 2)).T
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Reset every sub-env; ``options["params"]`` (scalars or arrays) switches agents."""
+        super().reset(seed=seed)
+        if (agent := FAMILY.switched(self._made_with, options, self.num_envs)) is not None:
+            self.params = agent
+        self.state = self._initial_state(self.num_envs)
+        self.steps[:] = 0
+        self.prev_done[:] = False
+        return _observe(*self.state).astype(np.float32), {}
+
+    def step(self, action: Any):
+        if self.state is None:
+            raise RuntimeError("call reset() before step()")
+        u = _torque(action, (self.num_envs,))
+        prev = _observe(*self.state)
+        self.state = np.stack(physics(self.state[0], self.state[1], u, self.params))
+        reward = np.asarray(FAMILY.reward(prev, u[:, None].astype(np.float64), _observe(*self.state)),
+                            dtype=np.float32)
+        terminated = np.zeros(self.num_envs, dtype=bool)
+        self.steps += 1
+        truncated = self.steps >= self.max_episode_steps
+        done = self.prev_done
+        if done.any():
+            self.state[:, done] = self._initial_state(int(done.sum()))
+            self.steps[done] = 0
+            reward[done] = 0.0
+            truncated[done] = False
+        self.prev_done = terminated | truncated
+        return _observe(*self.state).astype(np.float32), reward, terminated, truncated, {}
+
+    def get_state(self) -> np.ndarray:
+        """States of all sub-envs as observations, shape ``(num_envs, 3)``, float64."""
+        return _observe(*self.state).astype(np.float64)
+
+    def set_state(self, state: Any) -> None:
+        """Set every sub-env's state (shape ``(num_envs, 3)``, or ``(3,)`` broadcast to all);
+        step counters restart from zero."""
+        s = np.asarray(state, dtype=np.float64)
+        if s.shape == (3,):
+            s = np.broadcast_to(s, (self.num_envs, 3))
+        s = check_state(s, self.single_observation_space, FAMILY.state_names, (self.num_envs,))
+        self.state = np.stack([np.arctan2(s[:, 1], s[:, 0]), s[:, 2]])
+        self.steps[:] = 0
+        self.prev_done[:] = False
