@@ -36,10 +36,6 @@ class EnsembleLinear(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.baddbmm(self.bias, x, self.weight)
 
-    def forward_member(self, m: int, x: torch.Tensor) -> torch.Tensor:
-        """Member ``m`` alone: (B, i) -> (B, o), one dense matmul."""
-        return torch.addmm(self.bias[m, 0], x, self.weight[m])
-
 
 class EnsembleMLP(nn.Module):
     def __init__(self, members: int, sizes: Sequence[int], generator: torch.Generator):
@@ -47,10 +43,10 @@ class EnsembleMLP(nn.Module):
         self.layers = nn.ModuleList(EnsembleLinear(members, a, b, generator)
                                     for a, b in zip(sizes[:-1], sizes[1:]))
 
-    def forward(self, x: torch.Tensor, member: int | None = None) -> torch.Tensor:
-        """(M, B, i) -> (M, B, o); with ``member``, that member alone: (B, i) -> (B, o)."""
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(M, B, i) -> (M, B, o)."""
         for i, layer in enumerate(self.layers):
-            x = layer(x) if member is None else layer.forward_member(member, x)
+            x = layer(x)
             if i < len(self.layers) - 1:
                 x = torch.relu_(x)  # in place: the matmul output is not needed again
         return x
@@ -116,20 +112,6 @@ class TensorDynamicsModel(nn.Module):
             idx = action.long().unsqueeze(-1).expand(*action.shape, self.rank)
             return torch.gather(self.action_table, 1, idx)
         return self.g_w(action)
-
-    def forward_member(self, member: int, unit: torch.Tensor, state: torch.Tensor,
-                       action: torch.Tensor) -> torch.Tensor:
-        """Member ``member`` alone on unit ids (B,), states (B, D), actions (B,) or (B, A):
-        normalised deltas (B, D), without computing the other members."""
-        b, d = state.shape
-        v = self.g_v(state, member).view(b, d, self.rank)
-        if self.discrete:
-            uw = self.action_table[member][action.long()]
-        else:
-            uw = self.g_w(action, member)
-        if not self.pooled:
-            uw = uw * (self.unit_table[member][unit] + self.unit_bias[member, 0])
-        return torch.einsum("bdr,br->bd", v, uw)
 
     def factors(self, unit: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """The product u * w of agent and action factors, (M, B) ids and actions -> (M, B, r):
