@@ -1,10 +1,10 @@
 """persim_agent: personalized simulators learned from persim_gym's offline datasets.
 
-``fit`` / ``train`` learn a :class:`PersonalizedSimulator` (an ensemble of
+``fit`` / ``train`` learn a :class:`PersonalizedSimulator` (``fit_all``: many, as tasks) (an ensemble of
 :class:`TensorDynamicsModel` members) from a dataset; ``PersonalizedSimulator.load`` reads one back.
 """
 
-from persim_agent.api import choose_rank, fit, train
+from persim_agent.api import choose_rank, fit, fit_all, train
 from persim_agent.model import TensorDynamicsModel
 from persim_agent.presets import PRESETS, ModelPreset, preset
 from persim_agent.simulator import CheckpointError, PersonalizedSimulator
@@ -16,4 +16,4 @@ if "PersonalizedSim-v0" not in _registry:
               vector_entry_point="persim_agent.sim_env:PersonalizedSimVectorEnv")
 
 __all__ = ["CheckpointError", "ModelPreset", "PRESETS", "PersonalizedSimulator",
-           "TensorDynamicsModel", "choose_rank", "fit", "preset", "train"]
+           "TensorDynamicsModel", "choose_rank", "fit", "fit_all", "preset", "train"]
