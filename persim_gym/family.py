@@ -151,6 +151,11 @@ def families() -> tuple[Family, ...]:
     return tuple(sorted(_FAMILIES.values(), key=lambda f: (f.order, f.env_id)))
 
 
+def never(obs: Any, action: Any, next_obs: Any) -> Any:
+    """The termination of a family whose episodes never end (batched; numpy or torch)."""
+    return array_namespace(next_obs).zeros_like(next_obs[..., 0]) != 0
+
+
 def array_namespace(x: Any) -> Any:
     """``torch`` for a torch tensor, ``numpy`` otherwise: lets one function serve both."""
     if type(x).__module__.startswith("torch"):

@@ -1,5 +1,5 @@
-"""What the two classic-control families share: a single env that takes its physics parameters
-from the family record, and a numpy-vectorised twin in which every sub-env has its own agent."""
+"""What the classic-control families share: a single env that takes its physics parameters from
+the family record, and a numpy-vectorised twin in which every sub-env has its own agent."""
 
 from __future__ import annotations
 
@@ -97,16 +97,19 @@ class HeteroClassicMixin:
 class HeteroClassicVectorEnv(VectorEnv):
     """A numpy-vectorised family env with per-env parameters (autoreset: next step).
 
-    The state is stored as ``(D, num_envs)`` so that each physical quantity is one contiguous row.
-    Subclasses set ``family``, ``physics``, the single spaces, and implement
-    :meth:`_initial_state`.
+    The state is stored as ``(S, num_envs)`` so that each physical quantity is one contiguous row.
+    Subclasses set ``family``, ``physics`` (``(state, action, params) -> rows of the next state``),
+    the single spaces, and implement :meth:`_initial_state`. By default the state is the
+    observation and actions are discrete; a family whose state differs (the pendulum keeps its
+    angle) overrides :meth:`_observe` and :meth:`_from_observation`, one with box actions
+    :meth:`_actions`.
     """
 
     metadata: dict[str, Any] = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
     family: Family
     physics: Any
     single_observation_space: spaces.Box
-    single_action_space: spaces.Discrete
+    single_action_space: spaces.Space
 
     def __init__(self, num_envs: int = 1, max_episode_steps: int | None = None, **params: Any):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
@@ -127,6 +130,19 @@ class HeteroClassicVectorEnv(VectorEnv):
     def _initial_state(self, n: int) -> np.ndarray:
         raise NotImplementedError
 
+    def _observe(self, state: np.ndarray) -> np.ndarray:
+        """Observations ``(num_envs, D)`` of states ``(S, num_envs)``."""
+        return state.T
+
+    def _from_observation(self, obs: np.ndarray) -> np.ndarray:
+        """States ``(S, num_envs)`` of checked observations ``(num_envs, D)``."""
+        return np.array(obs.T, order="C")
+
+    def _actions(self, action: Any) -> tuple[np.ndarray, np.ndarray]:
+        """The batched action, checked: ``(for the physics, for the reward)``."""
+        a = check_discrete_action(action, int(self.single_action_space.n), (self.num_envs,))
+        return a, a
+
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """Reset every sub-env; ``options["params"]`` (scalars or arrays) switches agents."""
         super().reset(seed=seed)
@@ -135,16 +151,17 @@ class HeteroClassicVectorEnv(VectorEnv):
         self.state = self._initial_state(self.num_envs)
         self.steps[:] = 0
         self.prev_done[:] = False
-        return self.state.T.astype(np.float32), {}
+        return self._observe(self.state).astype(np.float32), {}
 
     def step(self, action: Any):
         if self.state is None:
             raise RuntimeError("call reset() before step()")
-        a = check_discrete_action(action, int(self.single_action_space.n), (self.num_envs,))
-        prev = self.state
-        self.state = np.stack(self.physics(prev, a, self.params))
-        terminated = np.asarray(self.family.terminated(prev.T, a, self.state.T))
-        reward = np.asarray(self.family.reward(prev.T, a, self.state.T), dtype=np.float32)
+        a, a_reward = self._actions(action)
+        prev = self._observe(self.state)
+        self.state = np.stack(self.physics(self.state, a, self.params))
+        nxt = self._observe(self.state)
+        terminated = np.asarray(self.family.terminated(prev, a_reward, nxt))
+        reward = np.asarray(self.family.reward(prev, a_reward, nxt), dtype=np.float32)
         self.steps += 1
         truncated = self.steps >= self.max_episode_steps
         done = self.prev_done
@@ -155,11 +172,11 @@ class HeteroClassicVectorEnv(VectorEnv):
             terminated[done] = False
             truncated[done] = False
         self.prev_done = terminated | truncated
-        return self.state.T.astype(np.float32), reward, terminated, truncated, {}
+        return self._observe(self.state).astype(np.float32), reward, terminated, truncated, {}
 
     def get_state(self) -> np.ndarray:
-        """States of all sub-envs, shape ``(num_envs, D)``, float64."""
-        return np.array(self.state.T, dtype=np.float64)
+        """States of all sub-envs as observations, shape ``(num_envs, D)``, float64."""
+        return np.array(self._observe(self.state), dtype=np.float64)
 
     def set_state(self, state: Any) -> None:
         """Set every sub-env's state (shape ``(num_envs, D)``, or ``(D,)`` broadcast to all);
@@ -169,6 +186,6 @@ class HeteroClassicVectorEnv(VectorEnv):
         if s.shape == (d,):
             s = np.broadcast_to(s, (self.num_envs, d))
         s = check_state(s, self.single_observation_space, self.family.state_names, (self.num_envs,))
-        self.state = np.array(s.T, order="C")
+        self.state = self._from_observation(s)
         self.steps[:] = 0
         self.prev_done[:] = False

@@ -30,7 +30,7 @@ from typing import Any
 
 import gymnasium as gym
 
-from persim_gym.family import Family, PolicyTraining, array_namespace, register_family
+from persim_gym.family import Family, PolicyTraining, never, register_family
 from persim_gym import paper
 from persim_gym.params import Param
 
@@ -40,11 +40,6 @@ CTRL_COST_WEIGHT = 0.1
 def reward(obs: Any, action: Any, next_obs: Any) -> Any:
     """Forward velocity minus 0.1 times the squared action norm (batched; numpy or torch)."""
     return next_obs[..., 0] - CTRL_COST_WEIGHT * (action * action).sum(-1)
-
-
-def terminated(obs: Any, action: Any, next_obs: Any) -> Any:
-    """Never (batched; numpy or torch)."""
-    return array_namespace(next_obs).zeros_like(next_obs[..., 0]) != 0
 
 
 FAMILY = register_family(Family(
@@ -58,7 +53,7 @@ FAMILY = register_family(Family(
         Param("damping_scale", 1.0, 0.2, 1.8, 0.0, 10.0, "factor on every joint's damping"),
     ),
     reward=reward,
-    terminated=terminated,
+    terminated=never,
     test_agents=paper.agents("HeteroHalfCheetah-v0", "test_agents"),
     policy_training_agents=paper.agents("HeteroHalfCheetah-v0", "policy_training_agents"),
     max_episode_steps=1000,

@@ -32,13 +32,10 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
 from gymnasium.envs.classic_control.pendulum import PendulumEnv
-from gymnasium.vector import AutoresetMode, VectorEnv
-from gymnasium.vector.utils import batch_space
 
-from persim_gym.envs._classic import check_state
-from persim_gym.family import Family, PolicyTraining, array_namespace, register_family
+from persim_gym.envs._classic import HeteroClassicVectorEnv, check_state
+from persim_gym.family import Family, PolicyTraining, array_namespace, never, register_family
 from persim_gym.params import Param
 
 DT = 0.05
@@ -54,11 +51,6 @@ def reward(obs: Any, action: Any, next_obs: Any) -> Any:
     return -(theta ** 2 + 0.1 * obs[..., 2] ** 2 + 0.001 * u ** 2)
 
 
-def terminated(obs: Any, action: Any, next_obs: Any) -> Any:
-    """Never (batched; numpy or torch)."""
-    return array_namespace(next_obs).zeros_like(next_obs[..., 0]) != 0
-
-
 FAMILY = register_family(Family(
     env_id="HeteroPendulum-v0",
     order=4,
@@ -71,7 +63,7 @@ FAMILY = register_family(Family(
         Param("gravity", 10.0, 8.0, 12.0, 0.0, 100.0, "gravitational acceleration (m/s^2)"),
     ),
     reward=reward,
-    terminated=terminated,
+    terminated=never,
     # the default, the four corners of the mass x length square at the extreme gravities
     test_agents=({"mass": 1.0, "length": 1.0, "gravity": 10.0},
                  {"mass": 0.5, "length": 0.5, "gravity": 12.0},
@@ -93,9 +85,10 @@ FAMILY = register_family(Family(
 ))
 
 
-def physics(theta: Any, thetadot: Any, u: Any, p: dict[str, Any]) -> tuple[Any, Any]:
-    """One step from angle ``theta`` and angular velocity ``thetadot`` under clipped torque
-    ``u`` (scalars or arrays), Pendulum-v1's integration."""
+def physics(state: Any, u: Any, p: dict[str, Any]) -> tuple[Any, Any]:
+    """One step from ``state`` = (angle, angular velocity) under clipped torque ``u`` (scalars or
+    arrays), Pendulum-v1's integration."""
+    theta, thetadot = state
     g, m, length = p["gravity"], p["mass"], p["length"]
     thetadot = thetadot + (3 * g / (2 * length) * np.sin(theta) + 3.0 / (m * length ** 2) * u) * DT
     thetadot = np.clip(thetadot, -MAX_SPEED, MAX_SPEED)
@@ -146,7 +139,7 @@ class HeteroPendulumEnv(PendulumEnv):
             raise RuntimeError("call reset() before step()")
         u = _torque(action, ())
         prev = _observe(*self.state)
-        theta, thetadot = physics(self.state[0], self.state[1], u, self.params)
+        theta, thetadot = physics(self.state, u, self.params)
         self.state = np.array([theta, thetadot])
         self.last_u = u
         # the physics uses the torque in the action's dtype, as Pendulum-v1 does (bit-exact
@@ -170,72 +163,26 @@ class HeteroPendulumEnv(PendulumEnv):
         self.set_state(obs)
 
 
-class HeteroPendulumVectorEnv(VectorEnv):
+class HeteroPendulumVectorEnv(HeteroClassicVectorEnv):
     """``gym.make_vec("HeteroPendulum-v0", num_envs=N, mass=<N values>, ...)``: N pendulums
-    stepped as numpy arrays, each with its own agent (autoreset: next step)."""
+    stepped as numpy arrays, each with its own agent (autoreset: next step). The state rows are
+    the angle and the angular velocity; ``get_state`` / ``set_state`` speak observations."""
 
-    metadata: dict[str, Any] = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
-
-    def __init__(self, num_envs: int = 1, max_episode_steps: int | None = None, **params: Any):
-        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
-            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
-        probe = PendulumEnv()
-        self.single_observation_space: spaces.Box = probe.observation_space
-        self.single_action_space: spaces.Box = probe.action_space
-        self.num_envs = int(num_envs)
-        self.max_episode_steps = max_episode_steps or FAMILY.max_episode_steps
-        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-        self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self._made_with = FAMILY.validate_batch(params, self.num_envs)
-        self.params = self._made_with
-        self.state: np.ndarray | None = None          # (2, N): angle, angular velocity
-        self.steps = np.zeros(self.num_envs, dtype=np.int32)
-        self.prev_done = np.zeros(self.num_envs, dtype=np.bool_)
+    family = FAMILY
+    physics = staticmethod(physics)
+    single_observation_space = PendulumEnv().observation_space
+    single_action_space = PendulumEnv().action_space
 
     def _initial_state(self, n: int) -> np.ndarray:
         return self.np_random.uniform(low=[-np.pi, -1.0], high=[np.pi, 1.0], size=(n, 2)).T
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        """Reset every sub-env; ``options["params"]`` (scalars or arrays) switches agents."""
-        super().reset(seed=seed)
-        if (agent := FAMILY.switched(self._made_with, options, self.num_envs)) is not None:
-            self.params = agent
-        self.state = self._initial_state(self.num_envs)
-        self.steps[:] = 0
-        self.prev_done[:] = False
-        return _observe(*self.state).astype(np.float32), {}
+    def _observe(self, state: np.ndarray) -> np.ndarray:
+        return _observe(*state)
 
-    def step(self, action: Any):
-        if self.state is None:
-            raise RuntimeError("call reset() before step()")
+    def _from_observation(self, obs: np.ndarray) -> np.ndarray:
+        return np.stack([np.arctan2(obs[:, 1], obs[:, 0]), obs[:, 2]])
+
+    def _actions(self, action: Any) -> tuple[np.ndarray, np.ndarray]:
+        # the physics takes the torque in the action's dtype, the reward float64 (as the single env)
         u = _torque(action, (self.num_envs,))
-        prev = _observe(*self.state)
-        self.state = np.stack(physics(self.state[0], self.state[1], u, self.params))
-        reward = np.asarray(FAMILY.reward(prev, u[:, None].astype(np.float64), _observe(*self.state)),
-                            dtype=np.float32)
-        terminated = np.zeros(self.num_envs, dtype=bool)
-        self.steps += 1
-        truncated = self.steps >= self.max_episode_steps
-        done = self.prev_done
-        if done.any():
-            self.state[:, done] = self._initial_state(int(done.sum()))
-            self.steps[done] = 0
-            reward[done] = 0.0
-            truncated[done] = False
-        self.prev_done = terminated | truncated
-        return _observe(*self.state).astype(np.float32), reward, terminated, truncated, {}
-
-    def get_state(self) -> np.ndarray:
-        """States of all sub-envs as observations, shape ``(num_envs, 3)``, float64."""
-        return _observe(*self.state).astype(np.float64)
-
-    def set_state(self, state: Any) -> None:
-        """Set every sub-env's state (shape ``(num_envs, 3)``, or ``(3,)`` broadcast to all);
-        step counters restart from zero."""
-        s = np.asarray(state, dtype=np.float64)
-        if s.shape == (3,):
-            s = np.broadcast_to(s, (self.num_envs, 3))
-        s = check_state(s, self.single_observation_space, FAMILY.state_names, (self.num_envs,))
-        self.state = np.stack([np.arctan2(s[:, 1], s[:, 0]), s[:, 2]])
-        self.steps[:] = 0
-        self.prev_done[:] = False
+        return u, u[:, None].astype(np.float64)
