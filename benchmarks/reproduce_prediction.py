@@ -21,12 +21,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from persim_agent import api
+from persim_agent import experiment
 from persim_agent.evaluation import PROTOCOLS, evaluate_prediction, plot_predictions, protocol
 from persim_agent.simulator import PersonalizedSimulator
 import persim_gym
 from persim_gym import datasets, family, paper
-from persim_gym.files import write_json_atomic, write_text_atomic
+from persim_gym.files import write_text_atomic
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
 from persim_gym.tables import format_table
 
@@ -37,20 +37,15 @@ ENVS = tuple(f.env_id for f in persim_gym.families())
 
 def run_cell(env_id: str, policy: str, overrides: dict, episodes: int, seed: int,
              runs: Path, eval_only: bool = False, reuse: bool = False) -> dict:
-    dataset_id = datasets.default_dataset_id(env_id, policy)
-    if not datasets.get_dataset_path(dataset_id).exists():
-        datasets.build(env_id, policy, 500, seed=0)
+    dataset_id = experiment.ensure_dataset(env_id, policy)
     data = datasets.load_transitions(dataset_id)
     cell = {"env_id": env_id, "policy": policy, "dataset_id": dataset_id, "seed": seed,
             "transitions": len(data), "episodes": episodes, "overrides": overrides,
             "protocols": {p: asdict(protocol(p, env_id)) for p in PROTOCOLS}, "models": {}}
     for kind in ("persim", "pooled"):
-        path = runs / f"{SHORT_NAMES[env_id]}-{policy}-{kind}"
-        if eval_only or (reuse and (path / "simulator.pt").exists()):
-            sim = PersonalizedSimulator.load(path)
-        else:
-            sim = api.fit(data, kind, seed=seed, dataset_id=dataset_id, **overrides)
-            sim.save(path)
+        path = experiment.model_dir(runs, env_id, policy, kind)
+        sim = PersonalizedSimulator.load(path) if eval_only else experiment.fit_or_load(
+            path, dataset_id, kind, reuse=reuse, data=data, seed=seed, **overrides)
         t0 = time.perf_counter()
         res = {p: evaluate_prediction(sim, episodes=episodes, seed=seed, protocol_=p)
                for p in PROTOCOLS}
@@ -61,14 +56,11 @@ def run_cell(env_id: str, policy: str, overrides: dict, episodes: int, seed: int
                                    "(paper protocol)")
         cell["models"][kind] = {
             "training": sim.training_summary(), "eval_seconds": round(time.perf_counter() - t0, 1),
-            "units": [{"unit": r.unit, "params": r.params,
-                       **{p: {"rmse": x.rmse, "r2_median": x.r2_median, "episodes_scored": x.episodes,
-                              "episodes_dropped": x.dropped} for p, x in zip(PROTOCOLS, rows)}}
-                      for r, rows in zip(res["paper"], zip(*res.values()))]}
+            "units": experiment.prediction_units(res)}
         for p in PROTOCOLS:
             print(f"{env_id} {policy} {kind} ({p}): RMSE "
                   + ", ".join(f"{r.rmse:.4f}" for r in res[p]), flush=True)
-    write_json_atomic(CELLS / f"{SHORT_NAMES[env_id]}-{policy}.json", cell)
+    experiment.write_cell(CELLS, f"{SHORT_NAMES[env_id]}-{policy}", cell)
     return cell
 
 

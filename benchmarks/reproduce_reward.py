@@ -20,13 +20,12 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from persim_agent import api
+from persim_agent import experiment
 from persim_agent.decisions import evaluate_reward, planner_settings, train_sb3_in_simulator
 from persim_agent.simulator import PersonalizedSimulator
 import persim_gym
-from persim_gym import datasets, family, paper
+from persim_gym import family, paper
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
-from persim_gym.files import write_json_atomic
 from persim_gym.tables import format_table
 
 RESULTS = Path(__file__).parent / "results"
@@ -35,22 +34,12 @@ ENVS = tuple(f.env_id for f in persim_gym.families())
 
 
 def simulator(env_id: str, policy: str, runs: Path) -> tuple[PersonalizedSimulator, Path]:
-    path = runs / f"{SHORT_NAMES[env_id]}-{policy}-persim"
-    if not (path / "simulator.pt").exists():
-        ds = datasets.default_dataset_id(env_id, policy)
-        if not datasets.get_dataset_path(ds).exists():
-            datasets.build(env_id, policy, 500, seed=0)
-        api.fit(datasets.load_transitions(ds), dataset_id=ds).save(path)
-    return PersonalizedSimulator.load(path), path
-
-
-def _save(name: str, cell: dict) -> None:
-    write_json_atomic(CELLS / f"{name}.json", cell)
+    path = experiment.model_dir(runs, env_id, policy)
+    return experiment.fit_or_load(path, experiment.ensure_dataset(env_id, policy)), path
 
 
 def _rows(res) -> list[dict]:
-    return [{"unit": r.unit, "params": r.params, "mean_return": r.mean, "std_return": r.std,
-             "episodes": len(r.returns), "seconds_per_action": r.seconds_per_action} for r in res]
+    return [experiment.reward_record(r) for r in res]
 
 
 def run(env_id: str, policies: list[str], episodes: int, runs: Path, seed: int, true_env: bool,
@@ -59,7 +48,7 @@ def run(env_id: str, policies: list[str], episodes: int, runs: Path, seed: int, 
         sim, _ = simulator(env_id, policy, runs)
         res = evaluate_reward(sim, "mpc", episodes=episodes, seed=seed, bf16=bf16, backend=backend,
                               **budget)
-        _save(f"{SHORT_NAMES[env_id]}-{policy}", {
+        experiment.write_cell(CELLS, f"{SHORT_NAMES[env_id]}-{policy}", {
             "env_id": env_id, "planner": "mpc", "dataset": policy, "budget": budget,
             "settings": planner_settings(sim, "mpc", seed, bf16, **budget),
             "training": sim.training_summary(), "episodes": episodes, "units": _rows(res)})
@@ -68,7 +57,7 @@ def run(env_id: str, policies: list[str], episodes: int, runs: Path, seed: int, 
     if true_env:
         sim, _ = simulator(env_id, policies[0], runs)
         res = evaluate_reward(sim, "true-mpc", episodes=episodes, seed=seed, backend=backend, **budget)
-        _save(f"{SHORT_NAMES[env_id]}-true-mpc", {
+        experiment.write_cell(CELLS, f"{SHORT_NAMES[env_id]}-true-mpc", {
             "env_id": env_id, "planner": "true-mpc", "budget": budget, "episodes": episodes,
             "settings": planner_settings(sim, "true-mpc", seed, False, **budget), "units": _rows(res)})
         render()
@@ -88,8 +77,8 @@ def run_sb3(env_id: str, policy: str, steps: int, episodes: int, runs: Path, see
         res = evaluate_reward(sim, "sb3", [u], episodes, seed, policy_file=str(out), progress=False)[0]
         done[u] = {**_rows([res])[0], "train_seconds": info["train_seconds"], "steps": steps,
                    "simulator_options": sim_options}
-        _save(name, {"env_id": env_id, "planner": f"sb3-{algo}", "dataset": policy,
-                     "units": [done[k] for k in sorted(done)]})
+        experiment.write_cell(CELLS, name, {"env_id": env_id, "planner": f"sb3-{algo}", "dataset": policy,
+                                            "units": [done[k] for k in sorted(done)]})
         print(f"{env_id} {policy} {algo} unit {u}: {res.mean:.1f} ± {res.std:.1f}", flush=True)
     render()
 

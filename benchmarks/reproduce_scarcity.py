@@ -26,13 +26,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from persim_agent import api
+from persim_agent import api, experiment
 from persim_agent.decisions import evaluate_reward
 from persim_agent.evaluation import evaluate_prediction
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import datasets, paper
 from persim_gym.policies import SHORT_NAMES
-from persim_gym.files import write_json_atomic
 from persim_gym.tables import format_table
 
 RESULTS = Path(__file__).parent / "results"
@@ -57,9 +56,8 @@ def run_sweep(env_id: str, policy: str, runs: Path, args: argparse.Namespace) ->
     paths, jobs = {}, []
     for n, d in grid:
         ds = dataset_id(env_id, policy, n, d)
-        if not datasets.get_dataset_path(ds).exists():
-            datasets.build(env_id, policy, n, seed=d, dataset_id=ds, backend=args.backend,
-                           address=args.address)
+        experiment.ensure_dataset(env_id, policy, n, seed=d, dataset_id=ds, backend=args.backend,
+                                  address=args.address)
         paths[n, d] = runs / f"{cell_name(env_id, policy, n, d, args.match_steps)}-persim"
         if not (paths[n, d] / "simulator.pt").exists():
             # --match-steps: the N = 500 schedule in gradient steps (lr halved at the midpoint)
@@ -72,7 +70,7 @@ def run_sweep(env_id: str, policy: str, runs: Path, args: argparse.Namespace) ->
             sim.save(paths[key])
     for n, d in grid:
         cell = evaluate_cell(env_id, policy, n, d, PersonalizedSimulator.load(paths[n, d]), args)
-        write_json_atomic(CELLS / f"{cell_name(env_id, policy, n, d, args.match_steps)}.json", cell)
+        experiment.write_cell(CELLS, cell_name(env_id, policy, n, d, args.match_steps), cell)
         print(n, d, [round(a["mean_return"], 1) for a in cell["test_agents"]],
               [round(a["rmse"], 4) for a in cell["test_agents"]], flush=True)
         render(env_id, policy)
@@ -96,9 +94,8 @@ def evaluate_cell(env_id: str, policy: str, n: int, draw: int, sim: Personalized
             "epochs": sim.history.epochs, "training": sim.training_summary(),
             "protocol": args.protocol, "matched_steps": bool(args.match_steps), "budget": budget,
             "reward_episodes": args.episodes, "seed": draw,
-            "test_agents": [{"params": p.params, "rmse": p.rmse, "r2_median": p.r2_median,
-                             "mean_return": r.mean, "std_return": r.std, "returns": r.returns,
-                             "seconds_per_action": r.seconds_per_action} for p, r in zip(pred, rew)]}
+            "test_agents": [{**experiment.reward_record(r), **experiment.prediction_record(p),
+                             "returns": r.returns} for p, r in zip(pred, rew)]}
 
 
 def full_data_cell(env_id: str, policy: str) -> dict | None:

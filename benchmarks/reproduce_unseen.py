@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 import persim_gym
-from persim_agent import PersonalizedSimulator, latent
+from persim_agent import PersonalizedSimulator, experiment, latent
 from persim_agent.decisions import evaluate_reward, planner_settings
 from persim_agent.evaluation import dataset_policy_of, evaluate_prediction, protocol
 from persim_gym import paper
@@ -96,14 +96,14 @@ def run_model(model: str, args) -> None:
         else:
             pred = evaluate_prediction(sim, units, episodes=args.episodes, progress=False,
                                        protocol_=args.protocol)
-            row = {"agents": [{"params": a, "rmse": r.rmse, "r2_median": r.r2_median}
+            row = {"agents": [{"params": a, **experiment.prediction_record(r)}
                               for a, r in zip(agents, pred)]}
         if with_reward:
             planner = "true-mpc" if label == TRUE_ENV else "mpc"
             rew = evaluate_reward(sim, planner, units, episodes=args.reward_episodes, seed=args.seed,
                                   progress=False)
             for cell, r in zip(row["agents"], rew):
-                cell.update(mean_return=r.mean, std_return=r.std, returns=r.returns)
+                cell.update(experiment.reward_record(r), returns=r.returns)
         done["rows"][label] = row
         write_json_atomic(file, done)
         print(Path(model).name, label, [round(c.get("rmse", np.nan), 4) for c in row["agents"]],

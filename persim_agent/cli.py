@@ -210,7 +210,7 @@ def _cmd_latent_fit(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval_predict(args: argparse.Namespace) -> int:
-    from persim_agent import evaluation
+    from persim_agent import evaluation, experiment
     from persim_agent.simulator import PersonalizedSimulator
     from persim_gym.files import write_json_atomic
 
@@ -237,9 +237,8 @@ def _cmd_eval_predict(args: argparse.Namespace) -> int:
             "env_id": sim.env_id, "model": str(args.model), "kind": sim.kind,
             "dataset_id": sim.dataset_id, "protocol": dataclasses.asdict(proto),
             "episodes": args.episodes, "seed": args.seed,
-            "units": [{"unit": r.unit, "params": r.params, "rmse": r.rmse,
-                       "r2_median": r.r2_median, "episodes_scored": r.episodes,
-                       "episodes_dropped": r.dropped} for r in res]})
+            "units": [{"unit": r.unit, "params": r.params, **experiment.prediction_record(r)}
+                      for r in res]})
     if args.plot and len(res) >= 1:
         print(f"wrote {evaluation.plot_predictions(res[:2], sim.env_id, args.plot)}")
     return 0
@@ -263,7 +262,8 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval_reward(args: argparse.Namespace) -> int:
-    from persim_agent import decisions, evaluation
+    from persim_agent import decisions, evaluation, experiment
+    from persim_gym.files import write_json_atomic
     from persim_agent.simulator import PersonalizedSimulator
 
     _check_writable("--json", args.json, directory=False)
@@ -294,16 +294,12 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
     print(format_table(["unit", "params", "return", "ms/action", "paper PerSim", "paper true env + MPC"],
                        rows))
     if args.json:
-        from persim_gym.files import write_json_atomic
-
         write_json_atomic(args.json, {
             "env_id": sim.env_id, "planner": args.planner, "model": str(args.model),
             "settings": decisions.planner_settings(sim, args.planner, args.seed, args.bf16, **budget)
             if args.planner != "sb3" else {"planner": "sb3", "policy": args.policy},
             "training": sim.training_summary(), "episodes": args.episodes,
-            "units": [{"unit": r.unit, "params": r.params, "mean_return": r.mean,
-                       "std_return": r.std, "returns": r.returns, "episodes": len(r.returns),
-                       "seconds_per_action": r.seconds_per_action} for r in res]})
+            "units": [{**experiment.reward_record(r), "returns": r.returns} for r in res]})
     return 0
 
 

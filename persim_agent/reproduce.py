@@ -17,9 +17,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 
-from persim_agent import api
+from persim_agent import experiment
 from persim_agent.decisions import evaluate_reward, paper_reward, planner_settings
 from persim_agent.evaluation import (PROTOCOLS, evaluate_prediction, paper_prediction,
                                      plot_agent_factors, plot_predictions, protocol)
@@ -54,16 +53,6 @@ BUDGETS: dict[str, dict[str, Budget]] = {
     "full": {f.env_id: Budget(POLICY_NAMES, None, 200, 20, epochs=PAPER_EPOCHS, reward_repetitions=5)
              for f in persim_gym.families()},
 }
-
-
-def _returns(r: Any, repetitions: int) -> dict[str, Any]:
-    """Mean and std of a unit's returns; with repetitions, over the repetitions' means (each a
-    block of consecutive, independently seeded episodes), as the appendix reports them."""
-    if repetitions <= 1:
-        return {"mean_return": r.mean, "std_return": r.std}
-    means = [float(np.mean(b)) for b in np.array_split(np.asarray(r.returns), repetitions)]
-    return {"mean_return": float(np.mean(means)), "std_return": float(np.std(means)),
-            "repetition_means": means}
 
 
 def _fmt_params(p: dict[str, float]) -> str:
@@ -102,20 +91,17 @@ def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, s
     results: dict[str, Any] = {"env_id": env_id, "mode": mode, "budget": asdict(budget), "datasets": {}}
     pictures: list[tuple[str, Path]] = []
     for policy in budget.policies:
-        ds_id = datasets.default_dataset_id(env_id, policy)
-        if not datasets.get_dataset_path(ds_id).exists():
-            datasets.build(env_id, policy, 500, seed=0, progress=progress, backend=backend,
-                           address=address)
+        ds_id = experiment.ensure_dataset(env_id, policy, progress=progress, **where)
         data = datasets.load_transitions(ds_id)
         standard = _check_protocol_dataset(ds_id, datasets.persim_metadata(datasets.load_dataset(ds_id)))
         cell: dict[str, Any] = {"dataset_id": ds_id, "transitions": len(data), "units": len(data.units),
                                 "protocol_dataset": standard, "models": {}}
         sims: dict[str, PersonalizedSimulator] = {}
         for kind in ("persim", "pooled"):
-            sim = api.fit(data, kind, seed=seed, dataset_id=ds_id, progress=progress,
-                          steps=budget.steps, epochs=budget.epochs,
-                          val_fraction=budget.val_fraction)
-            sim.save(out / "models" / f"{policy}-{kind}")
+            sim = experiment.fit_or_load(out / "models" / f"{policy}-{kind}", ds_id, kind,
+                                         reuse=False, data=data, seed=seed, progress=progress,
+                                         steps=budget.steps, epochs=budget.epochs,
+                                         val_fraction=budget.val_fraction)
             sims[kind] = sim
             pred = {proto: evaluate_prediction(sim, episodes=budget.prediction_episodes, seed=seed,
                                                progress=progress, protocol_=proto, **where)
@@ -126,13 +112,9 @@ def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, s
             cell["models"][kind] = {
                 "training": sim.training_summary(),
                 "protocols": {p: asdict(protocol(p, env_id)) for p in PROTOCOLS},
-                "units": [{"unit": p.unit, "params": p.params,
-                           **{f"{proto}_{k}": getattr(r, k) for proto, r in
-                              zip(PROTOCOLS, units) for k in ("rmse", "r2_median")},
-                           **(_returns(r, budget.reward_repetitions) if r else
-                              {"mean_return": None, "std_return": None}),
-                           "episodes": len(r.returns) if r else 0}
-                          for p, r, units in zip(pred["paper"], rew, zip(*pred.values()))]}
+                "units": [{**u, **(experiment.reward_record(r, budget.reward_repetitions) if r
+                                   else {"mean_return": None, "std_return": None, "episodes": 0})}
+                          for u, r in zip(experiment.prediction_units(pred), rew)]}
             if kind == "persim":
                 pictures.append((f"{policy} data: PerSim prediction vs truth (paper protocol)",
                                  plot_predictions(pred["paper"][:2], env_id,
@@ -140,7 +122,7 @@ def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, s
         true = evaluate_reward(sims["persim"], "true-mpc", episodes=episodes, seed=seed,
                                progress=progress, **where, **budget.planner)
         cell["planner"] = planner_settings(sims["persim"], "mpc", seed, **budget.planner)
-        cell["true_env_mpc"] = [{"unit": r.unit, **_returns(r, budget.reward_repetitions)} for r in true]
+        cell["true_env_mpc"] = [experiment.reward_record(r, budget.reward_repetitions) for r in true]
         pictures.append((f"{policy} data: learned agent factors",
                          plot_agent_factors(sims["persim"], out / f"agent-factors-{policy}.png")[0]))
         results["datasets"][policy] = cell
@@ -168,9 +150,9 @@ def _write_report(results: dict[str, Any], pictures: list[tuple[str, Path]], out
                 pp = paper_prediction(env_id, policy, u["params"])
                 pr, pt = paper_reward(env_id, policy, u["params"])
                 rows.append([u["unit"], _fmt_params(u["params"]), kind,
-                             f"{u['paper_rmse']:.4f}", f"{pp['rmse']:.3f}" if pp else "-",
-                             f"{u['paper_r2_median']:.3f}", f"{pp['r2']:.3f}" if pp else "-",
-                             f"{u['clean_rmse']:.4f}", f"{u['clean_r2_median']:.3f}",
+                             f"{u['paper']['rmse']:.4f}", f"{pp['rmse']:.3f}" if pp else "-",
+                             f"{u['paper']['r2_median']:.3f}", f"{pp['r2']:.3f}" if pp else "-",
+                             f"{u['clean']['rmse']:.4f}", f"{u['clean']['r2_median']:.3f}",
                              f"{u['mean_return']:.1f} ± {u['std_return']:.1f}" if u["episodes"] else "-",
                              f"{pr['mean']:g}" if pr and kind == "persim" else "-",
                              f"{t['mean_return']:.1f}" if kind == "persim" else "",

@@ -21,7 +21,9 @@ def test_reproduce_writes_a_report_with_tables_and_pictures(tmp_path, monkeypatc
     assert all(len(m["units"]) == 5 for m in cell["models"].values())
     persim = cell["models"]["persim"]
     assert persim["training"]["epochs_trained"] == 2 and persim["protocols"]["paper"]["test_epsilon"] == 0.9
-    assert {"paper_rmse", "clean_rmse", "paper_r2_median"} <= set(persim["units"][0])
+    u = persim["units"][0]
+    assert {"rmse", "r2_median", "episodes_scored"} <= set(u["paper"]) and set(u["paper"]) == set(u["clean"])
+    assert u["episodes"] == 1 and u["mean_return"] is not None
     html = (tmp_path / "out" / "report.html").read_text()
     assert html.count("data:image/png;base64,") == 2
     # one HTML row per table row: header + 10 (5 units x PerSim and pooled), 13 cells each
@@ -37,15 +39,42 @@ def test_budgets_cover_every_environment():
 
 
 def test_reward_repetitions_are_summarised_as_the_appendix_does():
-    from types import SimpleNamespace
-
     import numpy as np
 
-    from persim_agent.reproduce import _returns
+    from persim_agent.decisions import UnitReward
+    from persim_agent.experiment import reward_record
 
-    r = SimpleNamespace(returns=[1.0, 3.0, 5.0, 7.0, 9.0, 11.0], mean=6.0, std=3.4)
-    out = _returns(r, 3)
+    r = UnitReward(3, {"force": 10.0}, [1.0, 3.0, 5.0, 7.0, 9.0, 11.0], 0.01)
+    out = reward_record(r, 3)
     assert out["repetition_means"] == [2.0, 6.0, 10.0] and out["mean_return"] == 6.0
     assert out["std_return"] == pytest.approx(float(np.std([2.0, 6.0, 10.0])))
-    assert _returns(r, 1) == {"mean_return": 6.0, "std_return": 3.4}
+    one = reward_record(r, 1)
+    assert one["mean_return"] == 6.0 and one["std_return"] == pytest.approx(float(np.std(r.returns)))
+    assert one["episodes"] == 6 and one["unit"] == 3 and "repetition_means" not in one
     assert BUDGETS["full"]["HeteroHalfCheetah-v0"].reward_repetitions == 5
+
+
+def test_experiment_layer_builds_once_fits_once_and_writes_cells(tmp_path, monkeypatch):
+    import torch
+
+    from persim_agent import experiment
+    from persim_gym import datasets
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    env = "HeteroCartPole-v0"
+    ds = experiment.ensure_dataset(env, "random", units=6, dataset_id="persim/cartpole/tiny-v0",
+                                   progress=False)
+    stamp = datasets.get_dataset_path(ds).stat().st_mtime_ns
+    assert experiment.ensure_dataset(env, "random", units=6, dataset_id=ds) == ds
+    assert datasets.get_dataset_path(ds).stat().st_mtime_ns == stamp   # not rebuilt
+    path = experiment.model_dir(tmp_path / "runs", env, "random")
+    assert path.name == "cartpole-random-persim"
+    fitted = experiment.fit_or_load(path, ds, epochs=1, progress=False)
+    loaded = experiment.fit_or_load(path, ds, epochs=5, progress=False)   # the saved one, as is
+    assert loaded.training_summary()["epochs_trained"] == 1
+    assert all(torch.equal(a, b) for a, b in zip(fitted.model.state_dict().values(),
+                                                  loaded.model.state_dict().values()))
+    refit = experiment.fit_or_load(path, ds, "pooled", reuse=False, epochs=2, progress=False)
+    assert refit.kind == "pooled" and refit.training_summary()["epochs_trained"] == 2
+    cell = experiment.write_cell(tmp_path / "cells", "one", {"units": [1, 2]})
+    assert json.loads(cell.read_text()) == {"units": [1, 2]} and len(list(cell.parent.iterdir())) == 1
