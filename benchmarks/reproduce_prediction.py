@@ -77,6 +77,8 @@ def render() -> Path:
              "cells in `benchmarks/results/prediction/*.json`, budgets per cell below.", ""]
     wins, fig_rows = [], []
     for env_id in ENVS:
+        if not list(CELLS.glob(f"{SHORT_NAMES[env_id]}-*.json")):
+            continue   # a family never run here gets no section
         tested = family(env_id).test_agents
         head = ["data", "model"] + [", ".join(f"{k}={v:g}" for k, v in a.items()) for a in tested]
         tables = {p: [] for p in PROTOCOLS}

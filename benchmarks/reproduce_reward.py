@@ -21,7 +21,8 @@ import numpy as np
 import torch
 
 from persim_agent import experiment
-from persim_agent.decisions import evaluate_reward, planner_settings, train_sb3_in_simulator
+from persim_agent.decisions import (evaluate_reward, planner_budget, planner_settings,
+                                    train_sb3_in_simulator)
 from persim_agent.simulator import PersonalizedSimulator
 import persim_gym
 from persim_gym import family, paper
@@ -186,12 +187,8 @@ def main() -> None:
                             args.units, **opts)
             else:
                 discrete = isinstance(gym.make(env_id).action_space, gym.spaces.Discrete)
-                budget = {"num_sequences" if discrete else "num_candidates": args.candidates,
-                          "horizon": args.horizon}
-                if not discrete:
-                    budget.update(iterations=args.iterations, optimizer=args.optimizer,
-                                  num_elites=args.elites)
-                budget = {k: v for k, v in budget.items() if v is not None}
+                budget = planner_budget(discrete, args.candidates, args.horizon, args.iterations,
+                                        args.elites, args.optimizer)
                 run(env_id, args.policies, args.episodes, Path(args.runs), args.seed,
                     not args.no_true_env, args.bf16, budget, args.only_true_env, args.backend)
     print(f"wrote {render()} ({time.perf_counter() - t0:.0f} s)")

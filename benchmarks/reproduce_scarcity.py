@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from persim_agent import api, experiment
-from persim_agent.decisions import evaluate_reward
+from persim_agent.decisions import evaluate_reward, planner_budget
 from persim_agent.evaluation import evaluate_prediction
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import datasets, paper
@@ -80,13 +80,9 @@ def evaluate_cell(env_id: str, policy: str, n: int, draw: int, sim: Personalized
                   args: argparse.Namespace) -> dict:
     pred = evaluate_prediction(sim, episodes=args.prediction_episodes, progress=False,
                                protocol_=args.protocol, backend=args.backend, address=args.address)
-    budget = {"num_sequences": args.num_sequences, "num_candidates": args.num_candidates,
-              "horizon": args.planning_horizon, "iterations": args.iterations}
-    budget = {k: v for k, v in budget.items() if v is not None}
-    if sim.num_actions is not None:
-        budget.pop("num_candidates", None), budget.pop("iterations", None)
-    else:
-        budget.pop("num_sequences", None)
+    discrete = sim.num_actions is not None
+    budget = planner_budget(discrete, args.num_sequences if discrete else args.num_candidates,
+                            args.planning_horizon, None if discrete else args.iterations)
     rew = evaluate_reward(sim, "mpc", episodes=args.episodes, bf16=args.bf16, progress=False,
                           backend=args.backend, address=args.address, **budget)
     return {"env_id": env_id, "dataset": policy, "units": n, "draw": draw,

@@ -269,16 +269,9 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
     _check_writable("--json", args.json, directory=False)
     sim = PersonalizedSimulator.load(args.model, device=args.device)
     units = _eval_units(sim, args)
-    discrete = sim.num_actions is not None
-    budget = {"num_sequences" if discrete else "num_candidates": args.candidates,
-              "horizon": args.horizon, "iterations": args.iterations, "num_elites": args.elites,
-              "optimizer": args.optimizer}
-    if not discrete and args.optimizer == "icem":
-        budget.update(beta=args.beta, decay=args.decay)
-    elif args.beta is not None or args.decay is not None:
-        raise ValueError("--beta and --decay are iCEM settings: give them with --optimizer icem")
-    if discrete and args.elites is not None:
-        raise ValueError("--elites applies to CEM/iCEM (box actions), not random shooting")
+    budget = decisions.planner_budget(sim.num_actions is not None, args.candidates, args.horizon,
+                                      args.iterations, args.elites, args.optimizer, args.beta,
+                                      args.decay)
     res = decisions.evaluate_reward(sim, args.planner, units, args.episodes, args.seed, args.policy,
                                     bf16=args.bf16, trust_policy_file=args.trust_policy_file,
                                     backend=args.backend, address=args.address, **budget)

@@ -67,6 +67,28 @@ def make_planner(discrete: bool, seed: int = 0, optimizer: str | None = None,
     return cls(seed=seed, **budget)
 
 
+def planner_budget(discrete: bool, candidates: int | None = None, horizon: int | None = None,
+                   iterations: int | None = None, elites: int | None = None,
+                   optimizer: str | None = None, beta: float | None = None,
+                   decay: float | None = None) -> dict[str, Any]:
+    """:func:`make_planner`'s overrides from the command lines' flags (``None``: the default),
+    named for the action space: ``candidates`` are random-shooting sequences for discrete
+    actions, CEM/iCEM samples for box actions; flags the space's planner lacks are refused."""
+    if discrete:
+        for flag, v in (("--iterations", iterations), ("--elites", elites), ("--beta", beta),
+                        ("--decay", decay)):
+            if v is not None:
+                raise ValueError(f"{flag} applies to CEM/iCEM (box actions); discrete actions are "
+                                 f"planned by random shooting, got {flag} {v}")
+        budget = {"num_sequences": candidates, "horizon": horizon, "optimizer": optimizer}
+    else:
+        if (beta is not None or decay is not None) and optimizer != "icem":
+            raise ValueError("--beta and --decay are iCEM settings: give them with --optimizer icem")
+        budget = {"num_candidates": candidates, "horizon": horizon, "iterations": iterations,
+                  "num_elites": elites, "optimizer": optimizer, "beta": beta, "decay": decay}
+    return {k: v for k, v in budget.items() if v is not None}
+
+
 def planner_settings(sim: PersonalizedSimulator, planner: str, seed: int = 0, bf16: bool = False,
                      **budget: Any) -> dict[str, Any]:
     """Every setting of the planner a run used (for result files): its class, all its fields

@@ -259,6 +259,16 @@ def test_planner_budgets_are_overridable_and_checked(cartpole_model, tmp_path):
         make_planner(True, optimizer="icem")
     with pytest.raises(ValueError, match="horizon must be a positive integer, got 0"):
         make_planner(True, horizon=0)
+    # the command lines' flags, named for the action space
+    from persim_agent.decisions import planner_budget
+    assert planner_budget(True, 64, 8) == {"num_sequences": 64, "horizon": 8}
+    assert planner_budget(False, 60, iterations=2, elites=9, optimizer="icem", beta=1.0) == {
+        "num_candidates": 60, "iterations": 2, "num_elites": 9, "optimizer": "icem", "beta": 1.0}
+    assert make_planner(False, **planner_budget(False, 60, optimizer="icem", decay=2.0)).decay == 2.0
+    with pytest.raises(ValueError, match="--elites applies to CEM/iCEM .*got --elites 5"):
+        planner_budget(True, elites=5)
+    with pytest.raises(ValueError, match="--beta and --decay are iCEM settings"):
+        planner_budget(False, beta=0.5)
     js = tmp_path / "small.json"
     assert main(["eval", "reward", "--model", str(cartpole_model), "--units", "2", "--episodes", "1",
                  "--candidates", "64", "--horizon", "8", "--json", str(js)]) == 0

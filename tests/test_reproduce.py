@@ -72,8 +72,8 @@ def test_experiment_layer_builds_once_fits_once_and_writes_cells(tmp_path, monke
     fitted = experiment.fit_or_load(path, ds, epochs=1, progress=False)
     loaded = experiment.fit_or_load(path, ds, epochs=5, progress=False)   # the saved one, as is
     assert loaded.training_summary()["epochs_trained"] == 1
-    assert all(torch.equal(a, b) for a, b in zip(fitted.model.state_dict().values(),
-                                                  loaded.model.state_dict().values()))
+    weights = zip(fitted.model.state_dict().values(), loaded.model.state_dict().values())
+    assert all(torch.equal(a, b) for a, b in weights)
     refit = experiment.fit_or_load(path, ds, "pooled", reuse=False, epochs=2, progress=False)
     assert refit.kind == "pooled" and refit.training_summary()["epochs_trained"] == 2
     cell = experiment.write_cell(tmp_path / "cells", "one", {"units": [1, 2]})
