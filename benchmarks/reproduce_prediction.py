@@ -33,16 +33,27 @@ from persim_gym.tables import format_table
 RESULTS = Path(__file__).parent / "results"
 CELLS = RESULTS / "prediction"
 ENVS = tuple(f.env_id for f in persim_gym.families())
+#: model kinds and the names of their rows (the paper's names, where it has the method)
+KINDS = {"persim": "PerSim", "pooled": "pooled", "cadm": "Vanilla CaDM", "cadm-pets": "PE-TS CaDM"}
 
 
 def run_cell(env_id: str, policy: str, overrides: dict, episodes: int, seed: int,
-             runs: Path, eval_only: bool = False, reuse: bool = False) -> dict:
+             runs: Path, eval_only: bool = False, reuse: bool = False,
+             kinds: tuple[str, ...] = ("persim", "pooled")) -> dict:
+    """Fit (or load) and score each model kind on one dataset; the kinds' results replace theirs
+    in the dataset's cell, other kinds' stay."""
     dataset_id = experiment.ensure_dataset(env_id, policy)
     data = datasets.load_transitions(dataset_id)
+    file = CELLS / f"{SHORT_NAMES[env_id]}-{policy}.json"
+    old = json.loads(file.read_text()) if file.exists() else {}
     cell = {"env_id": env_id, "policy": policy, "dataset_id": dataset_id, "seed": seed,
             "transitions": len(data), "episodes": episodes, "overrides": overrides,
-            "protocols": {p: asdict(protocol(p, env_id)) for p in PROTOCOLS}, "models": {}}
-    for kind in ("persim", "pooled"):
+            "protocols": {p: asdict(protocol(p, env_id)) for p in PROTOCOLS},
+            "models": {k: v for k, v in old.get("models", {}).items() if k not in kinds}}
+    if old and set(cell["models"]) and (old.get("episodes"), old.get("seed")) != (episodes, seed):
+        raise ValueError(f"{file} holds {old.get('episodes')} episodes, seed {old.get('seed')}: "
+                         f"score {', '.join(kinds)} the same way (--prediction-episodes, --seed)")
+    for kind in kinds:
         path = experiment.model_dir(runs, env_id, policy, kind)
         sim = PersonalizedSimulator.load(path) if eval_only else experiment.fit_or_load(
             path, dataset_id, kind, reuse=reuse, data=data, seed=seed, **overrides)
@@ -56,7 +67,7 @@ def run_cell(env_id: str, policy: str, overrides: dict, episodes: int, seed: int
                                    "(paper protocol)")
         cell["models"][kind] = {
             "training": sim.training_summary(), "eval_seconds": round(time.perf_counter() - t0, 1),
-            "units": experiment.prediction_units(res)}
+            "overrides": overrides, "units": experiment.prediction_units(res)}
         for p in PROTOCOLS:
             print(f"{env_id} {policy} {kind} ({p}): RMSE "
                   + ", ".join(f"{r.rmse:.4f}" for r in res[p]), flush=True)
@@ -91,42 +102,52 @@ def render() -> Path:
                 for p in PROTOCOLS:
                     tables[p].append([policy, "(not run under this protocol)"] + [""] * 5)
                 continue
-            for kind in ("persim", "pooled"):
+            for kind in (k for k in KINDS if k in cell["models"]):
                 m = cell["models"][kind]
                 for p in PROTOCOLS:
-                    tables[p].append([policy, "PerSim (ours)" if kind == "persim" else "pooled (ours)"]
+                    tables[p].append([policy, f"{KINDS[kind]} (ours)"]
                                      + [f"{u[p]['rmse']:.4f} / {u[p]['r2_median']:.3f}"
                                         for u in m["units"]])
                 t = m["training"]
                 fit = ("trained on every transition" if not t["val_fraction"] else
                        f"{t['val_fraction']:.0%} held out, val MSE {t['val_mse']:.3g}")
+                shape = f"rank {t['rank']}" if t.get("rank") else f"{t['members']} member(s)"
                 budget.append(f"{policy}/{kind}: {t['epochs_trained']} epochs = {t['gradient_steps']} "
-                              f"steps of batch {t['batch_size']} (lr {t['lr']:g}, rank {t['rank']}"
+                              f"steps of batch {t['batch_size']} (lr {t['lr']:g}, {shape}"
                               f"{', bf16' if t.get('bf16') else ''}), {cell['transitions']} transitions, "
                               f"{fit}, train {t['train_seconds']:.0f} s")
-            tables["paper"].append([policy, "PerSim (paper)"]
-                                   + [f"{c['rmse']:.3f} / {c['r2']:.3f}" for c in ref])
+            for kind, name in KINDS.items():
+                published = paper.lookup("prediction", env_id, policy, name)
+                if published and (kind == "persim" or kind in cell["models"]):
+                    tables["paper"].append([policy, f"{name} (paper)"]
+                                           + [f"{c['rmse']:.3f} / {c['r2']:.3f}" for c in published])
             score = {p: [u[p]["rmse"] for u in cell["models"]["persim"]["units"]] for p in PROTOCOLS}
             pooled = [u["paper"]["rmse"] for u in cell["models"]["pooled"]["units"]]
+            beats = [f"{sum(o < u['paper']['rmse'] for o, u in zip(score['paper'], other['units']))}/5"
+                     if other else "-" for other in map(cell["models"].get, ("pooled", "cadm", "cadm-pets"))]
             wins.append((env_id, policy,
                          *(sum(o <= c["rmse"] + 5e-4 for o, c in zip(score[p], ref)) for p in PROTOCOLS),
-                         sum(o < q for o, q in zip(score["paper"], pooled))))
+                         *beats))
             fig_rows.append((env_id, policy, score["paper"], pooled, [c["rmse"] for c in ref]))
         lines += [f"## {env_id}", "", "Paper protocol, RMSE / median R² per test agent:", "",
                   format_table(head, tables["paper"]), "",
                   "Clean protocol (test policy as trained), RMSE / median R²:", "",
                   format_table(head, tables["clean"]), "", "Budgets: " + "; ".join(budget) + ".", ""]
     if wins:
-        tot = [sum(w[i] for w in wins) for i in (2, 3, 4)]
+        def total(i: int) -> str:
+            done = [w[i] for w in wins if w[i] != "-"]
+            won = sum(int(str(x).split("/")[0]) for x in done)
+            return f"{won}/{5 * len(done)}" if done else "-"
         lines += ["## Summary", "",
                   "A cell counts as meeting the paper when our RMSE is at or below the paper's "
-                  "value, which is printed to 3 decimals (so within 0.0005 of it).", "",
+                  "value, which is printed to 3 decimals (so within 0.0005 of it). \"PerSim beats X\" "
+                  "counts test agents where our PerSim's RMSE is below our X's (paper protocol).", "",
                   format_table(["env", "data", "paper protocol: at or below the paper's RMSE",
                                 "clean protocol: at or below the paper's RMSE",
-                                "PerSim beats pooled (paper protocol)"],
-                               [[e, p, f"{a}/5", f"{b}/5", f"{c}/5"] for e, p, a, b, c in wins]
-                               + [["all", "", f"{tot[0]}/{5 * len(wins)}", f"{tot[1]}/{5 * len(wins)}",
-                                   f"{tot[2]}/{5 * len(wins)}"]]), ""]
+                                "PerSim beats pooled", "PerSim beats Vanilla CaDM",
+                                "PerSim beats PE-TS CaDM"],
+                               [[e, p, f"{a}/5", f"{b}/5", *rest] for e, p, a, b, *rest in wins]
+                               + [["all", ""] + [total(i) for i in range(2, 7)]]), ""]
     out = RESULTS / "prediction.md"
     write_text_atomic(out, "\n".join(lines))
     if fig_rows:
@@ -176,6 +197,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, help="torch threads (1 is fastest for small models)")
     parser.add_argument("--runs", default="runs/reproduce", help="where the simulators are saved")
+    parser.add_argument("--kinds", nargs="+", choices=list(KINDS), default=["persim", "pooled"],
+                        help="models to fit and score (their rows replace theirs in the cells)")
     parser.add_argument("--render-only", action="store_true")
     parser.add_argument("--eval-only", action="store_true",
                         help="re-evaluate the simulators already saved under --runs (no training)")
@@ -190,7 +213,7 @@ def main() -> None:
         for env_id in args.envs:
             for policy in args.policies:
                 run_cell(env_id, policy, overrides, args.episodes, args.seed, Path(args.runs),
-                         args.eval_only, args.reuse)
+                         args.eval_only, args.reuse, tuple(args.kinds))
                 render()
     print(f"wrote {render()}")
 

@@ -22,10 +22,17 @@ TRAINING_CHECKPOINT = "training-checkpoint.pt"
 def fit(data: Transitions, kind: str = "persim", seed: int = 0, device: str = "cpu",
         progress: bool = True, dataset_id: str | None = None, checkpoint: str | Path | None = None,
         resume: bool = False, **overrides) -> PersonalizedSimulator:
-    """Train a simulator on loaded transitions; ``overrides`` change preset fields;
-    ``checkpoint``/``resume`` as in :func:`~persim_agent.training.train_ensemble`."""
+    """Train a simulator on loaded transitions; ``kind``: ``persim``, ``pooled``, or the CaDM
+    baselines ``cadm`` / ``cadm-pets`` (:mod:`persim_agent.cadm`); ``overrides`` change preset
+    fields; ``checkpoint``/``resume`` as in :func:`~persim_agent.training.train_ensemble`
+    (persim and pooled only: CaDM trains without an epoch checkpoint)."""
+    from persim_agent import cadm
+    if kind in cadm.KINDS:
+        if resume:
+            raise ValueError("--resume applies to persim and pooled training, not CaDM")
+        return cadm.fit(data, kind, seed, device, progress, dataset_id, **overrides)
     if kind not in ("persim", "pooled"):
-        raise ValueError(f"model must be 'persim' or 'pooled', got {kind!r}")
+        raise ValueError(f"model must be one of persim, pooled, {', '.join(cadm.KINDS)}, got {kind!r}")
     space = gym.make(data.env_id).action_space
     num_actions = int(space.n) if isinstance(space, gym.spaces.Discrete) else None
     check_device(device)

@@ -160,8 +160,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
     h = sim.history
     kept = (f"best epoch {h.best_epoch + 1} kept, validation MSE (normalised) {h.best_val:.4g}"
             if h.val_loss else "no hold-out, last weights kept")
+    shape = (f"rank {sim.preset.rank}" if not sim.context_steps
+             else f"context from the last {sim.context_steps} transitions")
     print(f"wrote {args.out}: {sim.kind} simulator of {sim.env_id}, {len(sim.units)} units, "
-          f"rank {sim.preset.rank}, {sim.members} members, {h.epochs} of {h.planned_epochs} "
+          f"{shape}, {sim.members} members, {h.epochs} of {h.planned_epochs} "
           f"epochs ({h.steps} gradient steps{', stopped early' if h.stopped_early else ''}) in "
           f"{h.seconds:.0f} s; {kept}")
     return 0
@@ -380,9 +382,11 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train a personalized simulator (ensemble) on a dataset")
     t.add_argument("--dataset", required=True, help="Minari dataset id, e.g. persim/cartpole/random-v0")
     t.add_argument("--out", required=True, help="output directory (simulator.pt is written there)")
-    t.add_argument("--kind", choices=["persim", "pooled"], default="persim",
-                   help="persim: tensor model with agent factors; pooled: same networks, no agent factor "
-                   "(elsewhere --model names a trained model's directory)")
+    t.add_argument("--kind", choices=["persim", "pooled", "cadm", "cadm-pets"], default="persim",
+                   help="persim: tensor model with agent factors; pooled: same networks, no agent factor; "
+                   "cadm / cadm-pets: the paper's CaDM baselines, the agent inferred from its last 10 "
+                   "transitions (Vanilla: one model; PE-TS: 5 probabilistic members; default 20,000 "
+                   "steps of batch 256) (elsewhere --model names a trained model's directory)")
     t.add_argument("--rank", type=POSITIVE, help="tensor rank r (default: the env preset's)")
     t.add_argument("--steps", type=POSITIVE, help="train at least this many gradient steps (default: "
                    "the preset's, 30,000-40,000, so that small datasets are not under-trained)")

@@ -85,13 +85,15 @@ class UnitPrediction:
 
 
 def collect_test_trajectories(env_id: str, params: dict[str, float], episodes: int, warmup: int,
-                              horizon: int, seed: int, policy: Any = None, epsilon: float = 0.0
-                              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                              horizon: int, seed: int, policy: Any = None, epsilon: float = 0.0,
+                              history: bool = False) -> tuple[np.ndarray, ...]:
     """Real trajectories of the test policy, all episodes stepped as one vector env: start states
     (E, D) after ``warmup`` steps, actions (E, H, ...) and true states (E, H, D), NaN after the
     terminal state. With probability ``epsilon`` an action is replaced by a uniform random one,
     drawn from the episode's own generator (seeded by ``(seed, episode)``), at every step.
-    Episodes that end before the first scored state are dropped."""
+    Episodes that end before the first scored state are dropped. With ``history`` a fourth item
+    holds the warm-up transitions ``(obs (E, W, D), actions (E, W, ...), next_obs (E, W, D))``
+    for models that read the agent's recent past (CaDM)."""
     if not 0.0 <= epsilon <= 1.0:
         raise ValueError(f"epsilon must be in [0, 1], got {epsilon!r}")
     policy = policy or load_policy(env_id, "test")
@@ -100,7 +102,7 @@ def collect_test_trajectories(env_id: str, params: dict[str, float], episodes: i
     rngs = [np.random.default_rng([seed, e]) for e in range(episodes)]
     obs, _ = env.reset(seed=seed)
     alive = np.ones(episodes, dtype=bool)
-    states, actions = [], []
+    states, actions, first = [], [], np.asarray(obs, dtype=np.float64)
     for t in range(warmup + horizon):
         a, _ = policy.predict(obs, deterministic=True)
         if epsilon > 0:
@@ -110,15 +112,19 @@ def collect_test_trajectories(env_id: str, params: dict[str, float], episodes: i
                     a[e] = (rng.integers(space.n) if isinstance(space, gym.spaces.Discrete)
                             else rng.uniform(space.low, space.high).astype(a.dtype))
         obs, _, term, trunc, _ = env.step(a)
-        if t >= warmup:
-            actions.append(a)
+        actions.append(a)
         states.append(np.where(alive[:, None], np.asarray(obs, dtype=np.float64), np.nan))
         alive &= ~(term | trunc)
     env.close()
     states = np.stack(states, 1)  # (E, warmup + H, D); states[:, t] follows action t
     # the start state must be live (not terminal) so that a first scored state exists
     keep = ~np.isnan(states[:, warmup]).any(-1)
-    return (states[keep, warmup - 1], np.stack(actions, 1)[keep], states[keep, warmup:])
+    acts = np.stack(actions, 1)[keep]
+    out = (states[keep, warmup - 1], acts[:, warmup:], states[keep, warmup:])
+    if not history:
+        return out
+    before = np.concatenate([first[:, None], states[:, :warmup - 1]], 1)[keep]
+    return (*out, (before, acts[:, :warmup], states[keep, :warmup]))
 
 
 def rmse_and_r2(true: np.ndarray, pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -172,15 +178,16 @@ def _predict_unit(shared: dict[str, Any], u: int) -> UnitPrediction:
     proto, episodes = shared["protocol"], shared["episodes"]
     policy = _test_policy(sim.env_id)
     params = sim.units[u]
-    starts, acts, true = collect_test_trajectories(
+    starts, acts, true, *past = collect_test_trajectories(
         sim.env_id, params, episodes, proto.warmup, proto.horizon, shared["seed"] + 100_000 * u,
-        policy, proto.test_epsilon)
+        policy, proto.test_epsilon, history=sim.context_steps > 0)
     if not len(starts):
         raise ValueError(f"every one of the {episodes} test episodes of unit {u} ended within "
                          f"the {proto.warmup}-step warm-up; nothing to score")
     if sim.num_actions is not None:
         acts = acts.astype(np.int64)
-    pred = sim.rollout(np.full(len(starts), u), starts, acts)[:, :, 1:].mean(0)
+    context = {"history": past[0]} if past else {}   # CaDM: the context of the warm-up
+    pred = sim.rollout(np.full(len(starts), u), starts, acts, **context)[:, :, 1:].mean(0)
     rmse, r2 = rmse_and_r2(true, pred)
     return UnitPrediction(u, params, float(np.nanmean(rmse)), float(np.nanmedian(r2)),
                           len(starts), episodes - len(starts), true, pred)

@@ -22,6 +22,10 @@ from torch import nn
 from persim_gym.files import check_memory
 
 
+_ACTIVATIONS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
+    "relu": torch.relu_, "swish": torch.nn.functional.silu}
+
+
 class EnsembleLinear(nn.Module):
     """``M`` independent linear layers applied as one batched matmul: (M, B, i) -> (M, B, o)."""
 
@@ -38,17 +42,24 @@ class EnsembleLinear(nn.Module):
 
 
 class EnsembleMLP(nn.Module):
-    def __init__(self, members: int, sizes: Sequence[int], generator: torch.Generator):
+    """``M`` independent MLPs; ``activation`` ``"relu"`` (the tensor model's) or ``"swish"``
+    (CaDM's) between layers."""
+
+    def __init__(self, members: int, sizes: Sequence[int], generator: torch.Generator,
+                 activation: str = "relu"):
         super().__init__()
+        if activation not in _ACTIVATIONS:
+            raise ValueError(f"activation must be one of {', '.join(_ACTIVATIONS)}, got {activation!r}")
         self.layers = nn.ModuleList(EnsembleLinear(members, a, b, generator)
                                     for a, b in zip(sizes[:-1], sizes[1:]))
+        self.act = _ACTIVATIONS[activation]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(M, B, i) -> (M, B, o)."""
         for i, layer in enumerate(self.layers):
             x = layer(x)
             if i < len(self.layers) - 1:
-                x = torch.relu_(x)  # in place: the matmul output is not needed again
+                x = self.act(x)  # relu in place: the matmul output is not needed again
         return x
 
     def frozen(self, dtype: torch.dtype) -> Callable[[torch.Tensor], torch.Tensor]:
@@ -56,13 +67,14 @@ class EnsembleMLP(nn.Module):
         ``dtype``, for planners that call the network many times per decision (autocast would
         cast every weight again at every call)."""
         layers = [(la.weight.detach().to(dtype), la.bias.detach().to(dtype)) for la in self.layers]
+        act = self.act
 
         def forward(x: torch.Tensor) -> torch.Tensor:
             x = x.to(dtype)
             for i, (w, b) in enumerate(layers):
                 x = torch.baddbmm(b, x, w)
                 if i < len(layers) - 1:
-                    x = torch.relu_(x)
+                    x = act(x)
             return x
         return forward
 

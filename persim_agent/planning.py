@@ -8,6 +8,8 @@ the env family's own reward and termination functions.
 
 from __future__ import annotations
 
+import collections
+
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -53,9 +55,24 @@ class SimulatorEvaluator:
         self.action_space = gym.make(sim.env_id).action_space
         self._dynamics = sim.frozen(self.bf16)
         self._start: torch.Tensor | None = None
+        self._past: collections.deque = collections.deque(maxlen=sim.context_steps)
 
     def set_start(self, obs: np.ndarray, state: np.ndarray | None = None) -> None:
         self._start = self.sim.states_tensor(np.asarray(obs)[None])[0]
+
+    def observe(self, obs: Any, action: Any, next_obs: Any) -> None:
+        """A real transition of the agent (models that read its recent past, CaDM, update their
+        context from the last ``sim.context_steps``; others ignore it)."""
+        if self._past.maxlen:
+            self._past.append((np.asarray(obs, dtype=np.float64), np.asarray(action),
+                               np.asarray(next_obs, dtype=np.float64)))
+            self._dynamics.observe([np.stack(x) for x in zip(*self._past)])
+
+    def forget(self) -> None:
+        """A new episode: no past transitions."""
+        if self._past.maxlen:
+            self._past.clear()
+            self._dynamics.observe(None)
 
     @torch.no_grad()
     def returns(self, actions: np.ndarray) -> np.ndarray:
@@ -371,6 +388,7 @@ class MPCAgent:
             discrete = isinstance(self.evaluator.action_space, gym.spaces.Discrete)
             planner = RandomShooting() if discrete else CEM()
         self.planner = planner
+        self._last: tuple[Any, Any] | None = None
 
     def reset(self, seed: Any = None) -> None:
         """A new episode: the planner forgets its warm start and, given ``seed`` (anything
@@ -378,7 +396,16 @@ class MPCAgent:
         self.planner.reset()
         if seed is not None:
             self.planner.rng = np.random.default_rng(seed)
+        self._last = None
+        if hasattr(self.evaluator, "forget"):
+            self.evaluator.forget()
 
     def act(self, obs: np.ndarray, state: np.ndarray | None = None) -> Any:
+        """The first action of the plan from ``obs``; the transition since the last call is
+        shown to the evaluator (``observe``) when it reads the agent's recent past."""
+        if self._last is not None and hasattr(self.evaluator, "observe"):
+            self.evaluator.observe(*self._last, obs)
         self.evaluator.set_start(obs, state)
-        return self.planner(self.evaluator)
+        action = self.planner(self.evaluator)
+        self._last = (np.array(obs, copy=True), action)
+        return action

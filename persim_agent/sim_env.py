@@ -58,7 +58,11 @@ MAX_PENALTY = 1e6
 
 
 def _load(model: str | Path | PersonalizedSimulator, device: str) -> PersonalizedSimulator:
-    return model if isinstance(model, PersonalizedSimulator) else PersonalizedSimulator.load(model, device)
+    sim = model if isinstance(model, PersonalizedSimulator) else PersonalizedSimulator.load(model, device)
+    if sim.context_steps:
+        raise ValueError(f"model: PersonalizedSim-v0 needs a persim or pooled simulator, got a "
+                         f"{sim.kind} one (its context comes from real transitions)")
+    return sim
 
 
 #: where episodes start: the real env's initial states, the dataset's episode starts, any state

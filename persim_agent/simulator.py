@@ -49,6 +49,10 @@ class PersonalizedSimulator:
     ``"pooled"``. Arrays in and out are raw (unnormalised) numpy; batched work runs on ``device``.
     """
 
+    #: real transitions of the agent's recent past its predictions condition on: none here (the
+    #: unit's factor says who the agent is); CaDM (``persim_agent.cadm``) reads 10
+    context_steps = 0
+
     def __init__(self, env_id: str, model: TensorDynamicsModel, normaliser: Normaliser,
                  units: list[dict[str, float]], preset: ModelPreset, kind: str = "persim",
                  dataset_id: str | None = None, history: TrainingHistory | None = None,
@@ -276,6 +280,13 @@ class PersonalizedSimulator:
             raise CheckpointError(f"{file}: shapes (state {payload['state_dim']}, action "
                                   f"{payload['action_shape']}) do not match {payload['env_id']}")
         _check_finite(file, payload)
+        from persim_agent import cadm
+        if payload["kind"] in cadm.KINDS:
+            try:
+                return cadm.CaDMSimulator.from_payload(payload, device)
+            except (RuntimeError, TypeError) as e:
+                raise CheckpointError(f"{file}: weights do not match the recorded CaDM architecture "
+                                      f"({str(e).splitlines()[0]})") from None
         p = {k: v for k, v in payload["preset"].items() if k in ModelPreset.__dataclass_fields__}
         p.setdefault("steps", 1)  # checkpoints older than the gradient-step floor
         p.setdefault("known_constraints", False)  # ... and than the known-constraint rule
