@@ -34,9 +34,11 @@ CELLS = RESULTS / "reward"
 ENVS = tuple(f.env_id for f in persim_gym.families())
 
 
-def simulator(env_id: str, policy: str, runs: Path) -> tuple[PersonalizedSimulator, Path]:
-    path = experiment.model_dir(runs, env_id, policy)
-    return experiment.fit_or_load(path, experiment.ensure_dataset(env_id, policy)), path
+def simulator(env_id: str, policy: str, runs: Path, kind: str = "persim",
+              **fit_options) -> tuple[PersonalizedSimulator, Path]:
+    path = experiment.model_dir(runs, env_id, policy, kind)
+    return experiment.fit_or_load(path, experiment.ensure_dataset(env_id, policy), kind,
+                                  **fit_options), path
 
 
 def _rows(res) -> list[dict]:
@@ -44,13 +46,15 @@ def _rows(res) -> list[dict]:
 
 
 def run(env_id: str, policies: list[str], episodes: int, runs: Path, seed: int, true_env: bool,
-        bf16: bool, budget: dict, only_true_env: bool = False, backend: str | None = None) -> None:
+        bf16: bool, budget: dict, only_true_env: bool = False, backend: str | None = None,
+        kind: str = "persim", fit_options: dict | None = None) -> None:
     for policy in [] if only_true_env else policies:
-        sim, _ = simulator(env_id, policy, runs)
+        sim, _ = simulator(env_id, policy, runs, kind, **(fit_options or {}))
         res = evaluate_reward(sim, "mpc", episodes=episodes, seed=seed, bf16=bf16, backend=backend,
                               **budget)
-        experiment.write_cell(CELLS, f"{SHORT_NAMES[env_id]}-{policy}", {
-            "env_id": env_id, "planner": "mpc", "dataset": policy, "budget": budget,
+        name = f"{SHORT_NAMES[env_id]}-{policy}" + ("" if kind == "persim" else f"-{kind}")
+        experiment.write_cell(CELLS, name, {
+            "kind": kind, "env_id": env_id, "planner": "mpc", "dataset": policy, "budget": budget,
             "settings": planner_settings(sim, "mpc", seed, bf16, **budget),
             "training": sim.training_summary(), "episodes": episodes, "units": _rows(res)})
         print(f"{env_id} {policy} mpc: " + ", ".join(f"{r.mean:.1f}" for r in res), flush=True)
@@ -84,6 +88,8 @@ def run_sb3(env_id: str, policy: str, steps: int, episodes: int, runs: Path, see
     render()
 
 
+#: model kinds other than PerSim with MPC rows, by the paper's names for them
+BASELINES = {"pooled": "pooled", "cadm": "Vanilla CaDM", "cadm-pets": "PE-TS CaDM"}
 PAPER_CEM_COMPUTE = 200 * 6 * 30 * 5   # the paper's CEM: 200 candidates x 6 rounds x horizon 30 x 5 members
 
 
@@ -119,7 +125,8 @@ def render() -> Path:
             by_unit = {u["unit"]: u for u in c["units"]}
             return [fmt(by_unit[i]) if i in by_unit else "" for i in range(len(tested))]
         for policy in POLICY_NAMES:
-            for suffix, label in (("", "PerSim + MPC (ours)"), ("-sb3", "SB3 in PersonalizedSim (ours)")):
+            for suffix, label in (("", "PerSim + MPC (ours)"), ("-sb3", "SB3 in PersonalizedSim (ours)"),
+                                  *((f"-{k}", f"{name} + MPC (ours)") for k, name in BASELINES.items())):
                 f = CELLS / f"{SHORT_NAMES[env_id]}-{policy}{suffix}.json"
                 if f.exists():
                     c = json.loads(f.read_text())
@@ -127,10 +134,13 @@ def render() -> Path:
                         label = label.replace("SB3", c["planner"].replace("sb3-", "").upper())
                     rows.append([policy, _label(label, c)] + cols(c)
                                 + [f"{1000 * np.mean([u['seconds_per_action'] for u in c['units']]):.1f}"])
-            ref = paper.lookup("reward", env_id, policy, "PerSim")
-            if ref and any(r[0] == policy for r in rows):
-                rows.append([policy, "PerSim (paper)"] + [f"{c['mean']:g} ± {c['std']:g}" for c in ref]
-                            + [""])
+            for kind, name in {"persim": "PerSim", **BASELINES}.items():
+                ref = paper.lookup("reward", env_id, policy, name)
+                ours = any(r[0] == policy for r in rows) if kind == "persim" else (
+                    CELLS / f"{SHORT_NAMES[env_id]}-{policy}-{kind}.json").exists()
+                if ref and ours:
+                    rows.append([policy, f"{name} (paper)"]
+                                + [f"{c['mean']:g} ± {c['std']:g}" for c in ref] + [""])
         f = CELLS / f"{SHORT_NAMES[env_id]}-true-mpc.json"
         if f.exists():
             c = json.loads(f.read_text())
@@ -172,6 +182,9 @@ def main() -> None:
     parser.add_argument("--only-true-env", action="store_true", help="only the true env + MPC row")
     parser.add_argument("--backend", choices=["serial", "ray"], help="where episodes run")
     parser.add_argument("--bf16", action="store_true", help="bfloat16 networks while planning")
+    parser.add_argument("--kind", choices=["persim", *BASELINES], default="persim",
+                        help="the simulator MPC plans in (trained under --runs when missing)")
+    parser.add_argument("--steps", type=int, help="gradient steps when a --kind simulator is trained")
     parser.add_argument("--render-only", action="store_true")
     args = parser.parse_args()
     if args.threads:
@@ -190,7 +203,8 @@ def main() -> None:
                 budget = planner_budget(discrete, args.candidates, args.horizon, args.iterations,
                                         args.elites, args.optimizer)
                 run(env_id, args.policies, args.episodes, Path(args.runs), args.seed,
-                    not args.no_true_env, args.bf16, budget, args.only_true_env, args.backend)
+                    not args.no_true_env, args.bf16, budget, args.only_true_env, args.backend,
+                    args.kind, {"steps": args.steps} if args.steps else {})
     print(f"wrote {render()} ({time.perf_counter() - t0:.0f} s)")
 
 

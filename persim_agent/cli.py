@@ -385,7 +385,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--kind", choices=["persim", "pooled", "cadm", "cadm-pets"], default="persim",
                    help="persim: tensor model with agent factors; pooled: same networks, no agent factor; "
                    "cadm / cadm-pets: the paper's CaDM baselines, the agent inferred from its last 10 "
-                   "transitions (Vanilla: one model; PE-TS: 5 probabilistic members; default 20,000 "
+                   "transitions (Vanilla: one model; PE-TS: 5 probabilistic members; default 5,000 "
                    "steps of batch 256) (elsewhere --model names a trained model's directory)")
     t.add_argument("--rank", type=POSITIVE, help="tensor rank r (default: the env preset's)")
     t.add_argument("--steps", type=POSITIVE, help="train at least this many gradient steps (default: "
