@@ -25,7 +25,7 @@ from persim_agent.decisions import (evaluate_reward, planner_budget, planner_set
                                     train_sb3_in_simulator)
 from persim_agent.simulator import PersonalizedSimulator
 import persim_gym
-from persim_gym import family, paper
+from persim_gym import datasets, family, paper
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
 from persim_gym.tables import format_table
 
@@ -88,8 +88,47 @@ def run_sb3(env_id: str, policy: str, steps: int, episodes: int, runs: Path, see
     render()
 
 
+def run_morel(env_id: str, policy: str, variant: str, steps: int, episodes: int, runs: Path,
+              seed: int, units: list[int], model_steps: int, kappa: float) -> None:
+    """MOReL-P (the pooled ensemble of all agents' data) or MOReL-A (an ensemble of the test
+    agent's own trajectory, ``model_steps`` gradient steps): an SB3 policy trained in the
+    pessimistic MDP, scored on the real env; each unit saved as it finishes."""
+    from persim_agent import morel
+
+    ds = experiment.ensure_dataset(env_id, policy)
+    data = datasets.load_transitions(ds)
+    name = f"{SHORT_NAMES[env_id]}-{policy}-morel-{variant.lower()}"
+    done = {u["unit"]: u for u in json.loads((CELLS / f"{name}.json").read_text())["units"]} \
+        if (CELLS / f"{name}.json").exists() else {}
+    for u in units:
+        if variant == "P":
+            path, own = experiment.model_dir(runs, env_id, policy, "pooled"), data
+            sim = experiment.fit_or_load(path, ds, "pooled", data=data)
+        else:
+            own = morel.own_data(data, u)
+            path = runs / "morel" / f"{SHORT_NAMES[env_id]}-{policy}-unit{u}-pooled"
+            sim = experiment.fit_or_load(path, ds, "pooled", data=own, steps=model_steps,
+                                         val_fraction=0.0, progress=False)
+        algo = "ppo" if sim.num_actions is not None else "sac"
+        out = runs / "morel" / f"{name}-unit{u}.zip"
+        card = morel.train_morel(path, u, algo, steps, out, kappa, data=own, seed=seed,
+                                 eval_episodes=episodes, progress=True)
+        done[u] = {"unit": u, "params": card["params"], "mean_return": card["real_return_mean"],
+                   "std_return": card["real_return_std"], "episodes": episodes,
+                   "seconds_per_action": card["ms_per_action"] / 1000, "algo": algo, "steps": steps,
+                   "train_seconds": card["train_seconds"], "morel": card["morel"],
+                   "model": {"transitions": len(own), **sim.training_summary()}}
+        experiment.write_cell(CELLS, name, {"env_id": env_id, "planner": f"morel-{variant.lower()}",
+                                            "dataset": policy, "algo": algo,
+                                            "units": [done[k] for k in sorted(done)]})
+        print(f"{env_id} {policy} MOReL-{variant} unit {u}: {card['real_return_mean']:.1f}", flush=True)
+    render()
+
+
 #: model kinds other than PerSim with MPC rows, by the paper's names for them
 BASELINES = {"pooled": "pooled", "cadm": "Vanilla CaDM", "cadm-pets": "PE-TS CaDM"}
+#: offline-RL baselines scored on the real env, by the paper's names
+OFFLINE_RL = {"morel-p": "MOReL-P", "morel-a": "MOReL-A"}
 PAPER_CEM_COMPUTE = 200 * 6 * 30 * 5   # the paper's CEM: 200 candidates x 6 rounds x horizon 30 x 5 members
 
 
@@ -126,15 +165,20 @@ def render() -> Path:
             return [fmt(by_unit[i]) if i in by_unit else "" for i in range(len(tested))]
         for policy in POLICY_NAMES:
             for suffix, label in (("", "PerSim + MPC (ours)"), ("-sb3", "SB3 in PersonalizedSim (ours)"),
-                                  *((f"-{k}", f"{name} + MPC (ours)") for k, name in BASELINES.items())):
+                                  *((f"-{k}", f"{name} + MPC (ours)") for k, name in BASELINES.items()),
+                                  *((f"-{k}", f"{name} (ours)") for k, name in OFFLINE_RL.items())):
                 f = CELLS / f"{SHORT_NAMES[env_id]}-{policy}{suffix}.json"
                 if f.exists():
                     c = json.loads(f.read_text())
-                    if suffix:
+                    if suffix == "-sb3":
                         label = label.replace("SB3", c["planner"].replace("sb3-", "").upper())
+                    elif suffix.startswith("-morel"):
+                        u0 = c["units"][0]
+                        label = (f"{label} [{c['algo'].upper()} {u0['steps']} steps, halting at "
+                                 f"{u0['morel']['kappa']:g} x data disagreement]")
                     rows.append([policy, _label(label, c)] + cols(c)
                                 + [f"{1000 * np.mean([u['seconds_per_action'] for u in c['units']]):.1f}"])
-            for kind, name in {"persim": "PerSim", **BASELINES}.items():
+            for kind, name in {"persim": "PerSim", **BASELINES, **OFFLINE_RL}.items():
                 ref = paper.lookup("reward", env_id, policy, name)
                 ours = any(r[0] == policy for r in rows) if kind == "persim" else (
                     CELLS / f"{SHORT_NAMES[env_id]}-{policy}-{kind}.json").exists()
@@ -185,6 +229,11 @@ def main() -> None:
     parser.add_argument("--kind", choices=["persim", *BASELINES], default="persim",
                         help="the simulator MPC plans in (trained under --runs when missing)")
     parser.add_argument("--steps", type=int, help="gradient steps when a --kind simulator is trained")
+    parser.add_argument("--morel", nargs="+", choices=["P", "A"], help="MOReL-P / MOReL-A rows "
+                        "(SB3 steps: --sb3-steps)")
+    parser.add_argument("--morel-model-steps", type=int, default=3000,
+                        help="gradient steps of MOReL-A's ensemble on the one trajectory")
+    parser.add_argument("--kappa", type=float, default=3.0, help="MOReL's pessimism coefficient")
     parser.add_argument("--render-only", action="store_true")
     args = parser.parse_args()
     if args.threads:
@@ -192,7 +241,13 @@ def main() -> None:
     t0 = time.perf_counter()
     if not args.render_only:
         for env_id in args.envs:
-            if args.sb3:
+            if args.morel:
+                for policy in args.policies:
+                    for variant in args.morel:
+                        run_morel(env_id, policy, variant, args.sb3_steps, args.episodes,
+                                  Path(args.runs), args.seed, args.units, args.morel_model_steps,
+                                  args.kappa)
+            elif args.sb3:
                 for policy in args.policies:
                     opts = {"start": args.sb3_start,
                             **({"horizon": args.sb3_horizon} if args.sb3_horizon else {})}

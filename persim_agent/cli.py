@@ -252,10 +252,24 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
     _check_writable("--out", args.out, directory=False)
     options = {"start": args.start, "horizon": args.rollout_horizon,
                "max_disagreement": args.max_disagreement,
-               "uncertainty_penalty": args.uncertainty_penalty, "bf16": args.bf16}
-    res = train_sb3_in_simulator(args.model, args.unit, args.algo, args.steps, args.out,
-                                 seed=args.seed, eval_episodes=args.episodes, progress=True,
-                                 **{k: v for k, v in options.items() if v is not None})
+               "uncertainty_penalty": args.uncertainty_penalty, "bf16": args.bf16,
+               "halt_penalty": args.halt_penalty}
+    options = {k: v for k, v in options.items() if v is not None}
+    if args.morel_kappa is not None:
+        from persim_agent.morel import train_morel
+
+        if args.max_disagreement is not None:
+            raise ValueError("give --morel-kappa (a threshold relative to the data) or "
+                             "--max-disagreement (an absolute one), not both")
+        res = train_morel(args.model, args.unit, args.algo, args.steps, args.out, args.morel_kappa,
+                          seed=args.seed, eval_episodes=args.episodes, progress=True, **options)
+        m = res["morel"]
+        print(f"MOReL: halting above {m['threshold']:.4g} = {m['kappa']:g} x the largest disagreement "
+              f"on the {m['data_transitions']} dataset transitions ({m['data_disagreement']:.4g})")
+    else:
+        res = train_sb3_in_simulator(args.model, args.unit, args.algo, args.steps, args.out,
+                                     seed=args.seed, eval_episodes=args.episodes, progress=True,
+                                     **options)
     print(f"wrote {args.out}: {args.algo} trained {args.steps} steps inside PersonalizedSim-v0 "
           f"(unit {args.unit}) in {res['train_seconds']} s; {res['ms_per_action']} ms per action")
     print(f"return on the real {res['env_id']} with {res['params']}: "
@@ -488,6 +502,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "by more than this (MOReL-style)")
     pt.add_argument("--uncertainty-penalty", type=float, help="subtract this x disagreement from the "
                     "reward (MOPO-style)")
+    pt.add_argument("--morel-kappa", type=float, help="MOReL: halt once the disagreement exceeds this "
+                    "x its largest value on the model's dataset (mjrl: 3); replaces --max-disagreement")
+    pt.add_argument("--halt-penalty", type=float, help="subtracted from the reward of the step an "
+                    "episode halts on (with --max-disagreement or --morel-kappa; default 0)")
     pt.add_argument("--bf16", action="store_true", help="simulate with bfloat16 network weights")
     pt.add_argument("--steps", type=POSITIVE, required=True)
     pt.add_argument("--out", required=True, help="policy file (.zip)")

@@ -10,7 +10,8 @@ of this unit's own trajectory (``"unit"``) or of the whole dataset (``"all"``); 
 episodes after that many steps (default: the real env's limit). Each episode steps with one ensemble
 member drawn at reset (``member="random"``) or with the ensemble mean (``member="mean"``).
 ``uncertainty_penalty=lambda`` subtracts lambda x ensemble disagreement (MOPO-style) from the
-reward; ``max_disagreement`` truncates the episode when the disagreement exceeds it; only then (or
+reward; ``max_disagreement`` truncates the episode when the disagreement exceeds it (MOReL's
+halting; ``halt_penalty`` is then subtracted from that step's reward); only then (or
 with ``member="mean"``) does a step run every member and report ``info["disagreement"]``, otherwise
 it runs just the episode's own member (``bf16=True``: bfloat16 weights). Observations are
 always finite and clipped into the observation space. All randomness comes from ``reset(seed=...)``.
@@ -87,7 +88,8 @@ class _SimCore:
     """What the single and the vector env share: checked options, starts, one batched step."""
 
     def __init__(self, model, unit, member, start, uncertainty_penalty, max_disagreement, device,
-                 env_id=None, params=None, bf16=False, horizon=None, render_mode=None, threads=1):
+                 env_id=None, params=None, bf16=False, horizon=None, render_mode=None, threads=1,
+                 halt_penalty=0.0):
         self.model = model
         self.sim = _load(model, device)
         self.bf16 = bool(bf16)
@@ -116,12 +118,19 @@ class _SimCore:
                                                  and 0 < max_disagreement < math.inf):
             raise ValueError(f"max_disagreement must be a finite number > 0 or None, got "
                              f"{max_disagreement!r}")
+        if not (isinstance(halt_penalty, (int, float)) and not isinstance(halt_penalty, bool)
+                and 0 <= halt_penalty <= MAX_PENALTY):
+            raise ValueError(f"halt_penalty must be a number in [0, {MAX_PENALTY:g}], got {halt_penalty!r}")
+        if halt_penalty and max_disagreement is None:
+            raise ValueError("halt_penalty is charged when max_disagreement halts an episode; give "
+                             "max_disagreement too")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
             raise ValueError(f"threads must be a positive integer or None (torch's setting), got {threads!r}")
         self.member, self.start = member, start
         self.penalty, self.max_disagreement = float(uncertainty_penalty), max_disagreement
+        self.halt_penalty = float(halt_penalty)
         self.render_mode, self.threads = render_mode, threads
         self.family = persim_gym.family(self.sim.env_id)
         self.max_episode_steps = horizon or self.family.max_episode_steps
@@ -213,7 +222,8 @@ class _SimCore:
         if dis is None:
             return nxt, reward, terminated, np.zeros(len(obs), bool), None
         too_uncertain = (dis > self.max_disagreement) if self.max_disagreement else np.zeros(len(obs), bool)
-        return nxt, reward - self.penalty * dis, terminated, too_uncertain, dis
+        return (nxt, reward - self.penalty * dis - self.halt_penalty * too_uncertain, terminated,
+                too_uncertain, dis)
 
     def _step_own_members(self, obs: np.ndarray, actions: np.ndarray, members: np.ndarray) -> np.ndarray:
         sim = self.sim
@@ -240,9 +250,9 @@ class PersonalizedSimEnv(gym.Env):
                  member: str = "random", start: str = "env", uncertainty_penalty: float = 0.0,
                  max_disagreement: float | None = None, device: str = "cpu", env_id: str | None = None,
                  params: dict[str, float] | None = None, bf16: bool = False, horizon: int | None = None,
-                 render_mode: str | None = None, threads: int | None = 1):
+                 render_mode: str | None = None, threads: int | None = 1, halt_penalty: float = 0.0):
         self.core = _SimCore(model, unit, member, start, uncertainty_penalty, max_disagreement, device,
-                             env_id, params, bf16, horizon, render_mode, threads)
+                             env_id, params, bf16, horizon, render_mode, threads, halt_penalty)
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": self.core.real.metadata.get("render_fps", 30)}
         self.observation_space = self.core.observation_space
@@ -311,9 +321,10 @@ class PersonalizedSimVectorEnv(VectorEnv):
                  max_disagreement: float | None = None, device: str = "cpu", env_id: str | None = None,
                  params: dict[str, float] | None = None, max_episode_steps: int | None = None,
                  bf16: bool = False, horizon: int | None = None, render_mode: str | None = None,
-                 threads: int | None = 1):
+                 threads: int | None = 1, halt_penalty: float = 0.0):
         self.core = _SimCore(model, unit, member, start, uncertainty_penalty, max_disagreement, device,
-                             env_id, params, bf16, horizon or max_episode_steps, render_mode, threads)
+                             env_id, params, bf16, horizon or max_episode_steps, render_mode, threads,
+                             halt_penalty)
         self.num_envs = int(num_envs)
         self.render_mode = render_mode
         self.single_observation_space = self.core.observation_space
