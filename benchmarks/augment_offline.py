@@ -1,16 +1,17 @@
-"""Simulator-augmented offline RL (appendix F.4, Section 5.4): an offline learner (d3rlpy's discrete
-CQL or BCQ) trained on the pooled offline data of all 500 units, on that data plus synthetic
-episodes of one test agent from its personalized simulator (persim_agent.synthetic), and on the
-synthetic episodes alone; each policy's return on the agent's real env.
+"""Offline RL baselines and simulator-augmented offline RL (Tables 9-11, appendix F.4): an offline
+learner (d3rlpy's CQL or BCQ, discrete or continuous) trained on the pooled offline data of all
+500 units (``real``: the paper's BCQ-P / CQL-P rows), on the test agent's own trajectory only
+(``own``: BCQ-A / CQL-A), on the pooled data plus synthetic episodes of the test agent from its
+personalized simulator (``real+sim``, persim_agent.synthetic), and on the synthetic episodes
+alone (``sim``); each policy's return on the agent's real env.
 
-d3rlpy 2.8.1 pins gymnasium==1.0.0 (we need 1.4) and imports the old ``gym`` package, so it is
-installed beside the project without its pins, best in its own environment:
+d3rlpy 2.8.1 pins gymnasium==1.0.0 (persim needs >= 1.1) and imports the old ``gym`` package, so
+it lives in its own environment, made by one command:
 
-    python -m venv --system-site-packages .venv-d3rlpy
-    .venv-d3rlpy/bin/pip install --no-deps d3rlpy==2.8.1
-    .venv-d3rlpy/bin/pip install "gym>=0.26" structlog dataclasses-json colorama click scikit-learn
-    .venv-d3rlpy/bin/pip install --no-deps -e .
+    bash benchmarks/setup_d3rlpy.sh
     .venv-d3rlpy/bin/python benchmarks/augment_offline.py --model runs/reproduce/cartpole-random-persim
+    .venv-d3rlpy/bin/python benchmarks/augment_offline.py --model runs/reproduce/halfcheetah-random-persim \
+        --algo bcq --variants real own --steps 3000
 
 Writes benchmarks/results/augment/<model>-<algo>.json per finished run and rebuilds
 benchmarks/results/augment.md from all of them.
@@ -37,30 +38,42 @@ from persim_gym.tables import format_table
 RESULTS = Path(__file__).parent / "results"
 CELLS = RESULTS / "augment"
 TEST_UNITS = (0, 1, 2, 3, 4)
-VARIANTS = ("real", "real+sim", "sim")
+VARIANTS = ("real", "own", "real+sim", "sim")
 
 
-def to_mdp(parts: list[Transitions]):
+def to_mdp(parts: list[Transitions], discrete: bool):
     import d3rlpy
 
     obs = np.concatenate([p.obs for p in parts]).astype(np.float32)
-    act = np.concatenate([p.action for p in parts]).astype(np.int64)
+    act = np.concatenate([p.action for p in parts]).astype(np.int64 if discrete else np.float32)
     rew = np.concatenate([p.reward for p in parts]).astype(np.float32)
     term = np.concatenate([p.terminated for p in parts]).astype(np.float32)
     # d3rlpy refuses a step that is both: a goal reached on the last allowed step is terminal
     trunc = np.concatenate([p.truncated & ~p.terminated for p in parts]).astype(np.float32)
-    return d3rlpy.dataset.MDPDataset(obs, act, rew, term, timeouts=trunc,
-                                     action_space=d3rlpy.constants.ActionSpace.DISCRETE)
+    space = d3rlpy.constants.ActionSpace.DISCRETE if discrete else d3rlpy.constants.ActionSpace.CONTINUOUS
+    # an episode must end in a terminal or a timeout: the last step of each part's trajectories
+    for i, p in enumerate(parts):
+        end = sum(len(q) for q in parts[:i + 1]) - 1
+        if not (term[end] or trunc[end]):
+            trunc[end] = 1.0
+    return d3rlpy.dataset.MDPDataset(obs, act, rew, term, timeouts=trunc, action_space=space)
 
 
-def learner(algo: str, seed: int, steps: int):
-    """The paper's discrete CQL (3 critics, alpha 1, lr 1e-4; batch 512 there, 256 here) or
-    d3rlpy's discrete BCQ. The target network is synchronised as often relative to training
-    length as d3rlpy's default (every 8000 of the paper's 5.5e5 steps, i.e. 69 times)."""
+def learner(algo: str, seed: int, steps: int, discrete: bool = True):
+    """Discrete: the paper's CQL (3 critics, alpha 1, lr 1e-4; batch 512 there, 256 here) or
+    d3rlpy's discrete BCQ, the target network synchronised as often relative to training length
+    as d3rlpy's default (every 8000 of the paper's 5.5e5 steps, i.e. 69 times). Continuous
+    (HalfCheetah): d3rlpy's CQL and BCQ with their defaults, batch 256."""
     import d3rlpy
 
     d3rlpy.seed(seed)
     sync = max(1, steps // 69)
+    if not discrete:
+        if algo not in ("cql", "bcq"):
+            raise ValueError(f"algo must be 'cql' or 'bcq', got {algo!r}")
+        cfg = (d3rlpy.algos.CQLConfig(batch_size=256) if algo == "cql"
+               else d3rlpy.algos.BCQConfig(batch_size=256))
+        return cfg.create(device="cpu:0")
     if algo == "cql":
         cfg = d3rlpy.algos.DiscreteCQLConfig(n_critics=3, alpha=1.0, learning_rate=1e-4, batch_size=256,
                                              target_update_interval=sync)
@@ -71,11 +84,11 @@ def learner(algo: str, seed: int, steps: int):
     return cfg.create(device="cpu:0")
 
 
-def fit(algo: str, parts: list[Transitions], steps: int, seed: int):
+def fit(algo: str, parts: list[Transitions], steps: int, seed: int, discrete: bool = True):
     import d3rlpy
 
-    model = learner(algo, seed, steps)
-    model.fit(to_mdp(parts), n_steps=steps, n_steps_per_epoch=steps, show_progress=False,
+    model = learner(algo, seed, steps, discrete)
+    model.fit(to_mdp(parts, discrete), n_steps=steps, n_steps_per_epoch=steps, show_progress=False,
               save_interval=10**9, logger_adapter=d3rlpy.logging.NoopAdapterFactory())
     return model
 
@@ -87,7 +100,8 @@ class Greedy:
         self.algo = algo
 
     def predict(self, obs, deterministic: bool = True):
-        return int(self.algo.predict(np.asarray(obs, dtype=np.float32)[None])[0]), None
+        a = self.algo.predict(np.asarray(obs, dtype=np.float32)[None])[0]
+        return (int(a) if np.ndim(a) == 0 else a), None
 
 
 def run(args: argparse.Namespace) -> None:
@@ -109,11 +123,22 @@ def run(args: argparse.Namespace) -> None:
         write_json_atomic(file, cell)
         print(name, key, f"{res[key]['mean']:.1f}", flush=True)
 
+    discrete = sim.num_actions is not None
     if "real" in args.variants and not all(f"real/{u}" in res for u in TEST_UNITS):
         t0 = time.perf_counter()
-        model = fit(args.algo, [real], args.steps, args.seed)
+        model = fit(args.algo, [real], args.steps, args.seed, discrete)
         for u in TEST_UNITS:
-            record(f"real/{u}", model, u, {"train_seconds": time.perf_counter() - t0})
+            record(f"real/{u}", model, u, {"train_seconds": time.perf_counter() - t0,
+                                           "steps": args.steps})
+    for u in TEST_UNITS:   # -A: the agent's one trajectory alone
+        if "own" in args.variants and f"own/{u}" not in res:
+            from persim_agent.morel import own_data
+
+            t0 = time.perf_counter()
+            own = own_data(real, u)
+            model = fit(args.algo, [own], args.own_steps, args.seed, discrete)
+            record(f"own/{u}", model, u, {"train_seconds": time.perf_counter() - t0,
+                                          "steps": args.own_steps, "transitions": len(own)})
     for u in TEST_UNITS:
         todo = [v for v in ("real+sim", "sim") if v in args.variants and f"{v}/{u}" not in res]
         if not todo:
@@ -126,7 +151,8 @@ def run(args: argparse.Namespace) -> None:
                                           for s, e in zip(syn.episode_start, ends)]}
         for v in todo:
             t0 = time.perf_counter()
-            model = fit(args.algo, [real, syn] if v == "real+sim" else [syn], args.steps, args.seed)
+            model = fit(args.algo, [real, syn] if v == "real+sim" else [syn], args.steps, args.seed,
+                        discrete)
             record(f"{v}/{u}", model, u, {**info, "train_seconds": time.perf_counter() - t0})
 
 
@@ -153,13 +179,17 @@ def render() -> Path:
                                    if f"{v}/{u}" in res else "" for u in units])
         published = paper.tables()["reward"][c["env_id"]].get(
             c["dataset"].split("/")[-1].rsplit("-v", 1)[0], {})
-        ref = published.get(f"{c['algo'].upper()}-P")
-        if ref:
-            rows.insert(1, [f"real: paper's {c['algo'].upper()}-P"]
-                        + [f"{r['mean']:.1f} ± {r['std']:.1f}" for r in ref])
+        for v, suffix in (("real", "P"), ("own", "A")):
+            ref = published.get(f"{c['algo'].upper()}-{suffix}")
+            at = next((i for i, r in enumerate(rows) if r[0] == v), None)
+            if ref and at is not None:
+                rows.insert(at + 1, [f"{v}: paper's {c['algo'].upper()}-{suffix}"]
+                            + [f"{r['mean']:.1f} ± {r['std']:.1f}" for r in ref])
         sim_rows = [res[f"sim/{u}"] if f"sim/{u}" in res else res.get(f"real+sim/{u}") for u in units]
-        rows.append(["(synthetic episodes' return in the simulator)"] +
-                    [" ".join(f"{x:.0f}" for x in r["synthetic_sim_returns"]) if r else "" for r in sim_rows])
+        if any(sim_rows):
+            rows.append(["(synthetic episodes' return in the simulator)"] +
+                        [" ".join(f"{x:.0f}" for x in r["synthetic_sim_returns"]) if r else ""
+                         for r in sim_rows])
         picture = plot(file.stem, c, head[1:], units)
         execute = c["execute"] or "horizon"
         lines += [f"## {c['env_id']}, {c['dataset']}, {c['algo'].upper()}", "",
@@ -190,9 +220,12 @@ def plot(stem: str, c: dict, agents: list[str], units: list[int]) -> Path:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", required=True, help="a PerSim simulator directory (discrete actions)")
+    parser.add_argument("--model", required=True, help="a PerSim simulator directory (its dataset is "
+                        "the offline data; its simulator makes the synthetic episodes)")
     parser.add_argument("--algo", default="cql", choices=("cql", "bcq"))
     parser.add_argument("--steps", type=int, default=6000, help="gradient steps per policy")
+    parser.add_argument("--own-steps", type=int, default=2000,
+                        help="gradient steps of an -A policy (one trajectory of data)")
     parser.add_argument("--synthetic", type=int, default=5, help="synthetic episodes per test agent")
     parser.add_argument("--execute", type=int, help="plan steps executed before replanning (default: all)")
     parser.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=VARIANTS)

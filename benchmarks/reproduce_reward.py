@@ -129,6 +129,8 @@ def run_morel(env_id: str, policy: str, variant: str, steps: int, episodes: int,
 BASELINES = {"pooled": "pooled", "cadm": "Vanilla CaDM", "cadm-pets": "PE-TS CaDM"}
 #: offline-RL baselines scored on the real env, by the paper's names
 OFFLINE_RL = {"morel-p": "MOReL-P", "morel-a": "MOReL-A"}
+#: ... and those of augment_offline.py's cells (its ``real`` and ``own`` variants)
+D3RLPY = {f"{a}-{v}": f"{a.upper()}-{v.upper()}" for a in ("bcq", "cql") for v in ("p", "a")}
 PAPER_CEM_COMPUTE = 200 * 6 * 30 * 5   # the paper's CEM: 200 candidates x 6 rounds x horizon 30 x 5 members
 
 
@@ -145,6 +147,24 @@ def _label(base: str, c: dict) -> str:
     if c.get("budget"):
         return base + " [" + ", ".join(f"{k}={v}" for k, v in c["budget"].items()) + "]"
     return base
+
+
+def _d3rlpy_rows(env_id: str, policy: str) -> dict[str, list[str]]:
+    """BCQ-P/-A and CQL-P/-A rows from ``augment_offline.py``'s cells (its ``real`` and ``own``
+    variants), one column per test agent."""
+    rows = {}
+    for algo in ("bcq", "cql"):
+        f = RESULTS / "augment" / f"{SHORT_NAMES[env_id]}-{policy}-persim-{algo}.json"
+        if not f.exists():
+            continue
+        c = json.loads(f.read_text())
+        for variant, suffix in (("real", "P"), ("own", "A")):
+            res = [c["results"].get(f"{variant}/{u}") for u in range(5)]
+            if any(res):
+                steps = next(r.get("steps", c["steps"]) for r in res if r)
+                rows[f"{algo.upper()}-{suffix} (ours) [d3rlpy, {steps} steps]"] = [
+                    f"{r['mean']:.1f} ± {r['std']:.1f} ({len(r['returns'])})" if r else "" for r in res]
+    return rows
 
 
 def render() -> Path:
@@ -178,10 +198,13 @@ def render() -> Path:
                                  f"{u0['morel']['kappa']:g} x data disagreement]")
                     rows.append([policy, _label(label, c)] + cols(c)
                                 + [f"{1000 * np.mean([u['seconds_per_action'] for u in c['units']]):.1f}"])
-            for kind, name in {"persim": "PerSim", **BASELINES, **OFFLINE_RL}.items():
+            d3 = _d3rlpy_rows(env_id, policy)
+            rows += [[policy, label] + c + [""] for label, c in d3.items()]
+            for kind, name in {"persim": "PerSim", **BASELINES, **OFFLINE_RL, **D3RLPY}.items():
                 ref = paper.lookup("reward", env_id, policy, name)
                 ours = any(r[0] == policy for r in rows) if kind == "persim" else (
-                    CELLS / f"{SHORT_NAMES[env_id]}-{policy}-{kind}.json").exists()
+                    CELLS / f"{SHORT_NAMES[env_id]}-{policy}-{kind}.json").exists() or any(
+                    label.startswith(name + " ") for label in d3)
                 if ref and ours:
                     rows.append([policy, f"{name} (paper)"]
                                 + [f"{c['mean']:g} ± {c['std']:g}" for c in ref] + [""])
