@@ -225,7 +225,7 @@ def _cmd_eval_predict(args: argparse.Namespace) -> int:
     policy = evaluation.dataset_policy_of(sim)
     rows = []
     for r in res:
-        ref = evaluation.paper_prediction(sim.env_id, policy, r.params)
+        ref = evaluation.paper_prediction(sim.env_id, policy, r.params, sim.kind)
         rows.append([r.unit, ", ".join(f"{k}={v:g}" for k, v in r.params.items()), f"{r.rmse:.4f}",
                      f"{r.r2_median:.3f}", r.episodes, f"{ref['rmse']:.3f}" if ref else "-",
                      f"{ref['r2']:.3f}" if ref else "-"])
@@ -294,13 +294,15 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
     policy = evaluation.dataset_policy_of(sim)
     rows = []
     for r in res:
-        persim, true_mpc = decisions.paper_reward(sim.env_id, policy, r.params)
+        persim, true_mpc = decisions.paper_reward(sim.env_id, policy, r.params, sim.kind)
         rows.append([r.unit, ", ".join(f"{k}={v:g}" for k, v in r.params.items()),
                      f"{r.mean:.1f} ± {r.std:.1f}", f"{1000 * r.seconds_per_action:.1f}",
                      f"{persim['mean']:g} ± {persim['std']:g}" if persim else "-",
                      f"{true_mpc['mean']:g} ± {true_mpc['std']:g}" if true_mpc else "-"])
     print(f"{sim.env_id}, planner {args.planner}, model {args.model}, {args.episodes} episodes per unit")
-    print(format_table(["unit", "params", "return", "ms/action", "paper PerSim", "paper true env + MPC"],
+    from persim_gym.paper import METHODS
+    print(format_table(["unit", "params", "return", "ms/action", f"paper {METHODS.get(sim.kind, sim.kind)}",
+                        "paper true env + MPC"],
                        rows))
     if args.json:
         write_json_atomic(args.json, {

@@ -239,14 +239,15 @@ def _reward_episode(shared: dict[str, Any], unit: int, episode: int) -> tuple[fl
     return total, steps, time.perf_counter() - t0
 
 
-def paper_reward(env_id: str, dataset_policy: str | None, params: dict[str, float]
-                 ) -> tuple[dict | None, dict | None]:
-    """(PerSim, True env + MPC) cells of Tables 9-11 when ``params`` is a published test agent."""
+def paper_reward(env_id: str, dataset_policy: str | None, params: dict[str, float],
+                 kind: str = "persim") -> tuple[dict | None, dict | None]:
+    """(the method of model ``kind``, True env + MPC) cells of Tables 9-11 when ``params`` is a
+    published test agent (``kind``: see ``persim_gym.paper.METHODS``)."""
     for i, agent in enumerate(paper.lookup("test_agents", env_id) or ()):
         if all(abs(params.get(k, np.nan) - v) < 1e-12 for k, v in agent.items()):
-            persim = paper.lookup("reward", env_id, dataset_policy or "", "PerSim")
+            method = paper.lookup("reward", env_id, dataset_policy or "", paper.METHODS.get(kind, ""))
             true_env = paper.lookup("true_env_mpc", env_id)
-            return (persim[i] if persim else None), (true_env[i] if true_env else None)
+            return (method[i] if method else None), (true_env[i] if true_env else None)
     return None, None
 
 

@@ -193,14 +193,15 @@ def _predict_unit(shared: dict[str, Any], u: int) -> UnitPrediction:
                           len(starts), episodes - len(starts), true, pred)
 
 
-def paper_prediction(env_id: str, dataset_policy: str | None, params: dict[str, float]
-                     ) -> dict[str, float] | None:
-    """The paper's PerSim RMSE / R^2 (Tables 6-8) when ``params`` is a published test agent."""
-    if dataset_policy is None:
+def paper_prediction(env_id: str, dataset_policy: str | None, params: dict[str, float],
+                     kind: str = "persim") -> dict[str, float] | None:
+    """The paper's RMSE / R^2 (Tables 6-8) of the method behind model ``kind`` (PerSim, or a
+    CaDM variant; see ``persim_gym.paper.METHODS``) when ``params`` is a published test agent."""
+    if dataset_policy is None or kind not in paper.METHODS:
         return None
     for i, agent in enumerate(paper.lookup("test_agents", env_id) or ()):
         if all(abs(params.get(k, np.nan) - v) < 1e-12 for k, v in agent.items()):
-            cell = paper.lookup("prediction", env_id, dataset_policy, "PerSim")
+            cell = paper.lookup("prediction", env_id, dataset_policy, paper.METHODS[kind])
             return cell[i] if cell else None
     return None
 

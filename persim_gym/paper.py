@@ -9,6 +9,10 @@ from pathlib import Path
 from typing import Any
 
 
+#: the paper's name for the method behind each model kind (its rows in Tables 6-11)
+METHODS = {"persim": "PerSim", "cadm": "Vanilla CaDM", "cadm-pets": "PE-TS CaDM"}
+
+
 @cache
 def tables() -> dict[str, Any]:
     return json.loads((Path(__file__).parent / "data" / "paper_tables.json").read_text())

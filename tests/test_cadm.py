@@ -79,12 +79,15 @@ def test_cadm_checkpoint_round_trip_and_refusals(cartpole, tmp_path):
         PersonalizedSimEnv(model, unit=0)
 
 
-def test_eval_predict_cli_scores_cadm_with_the_warmup_as_context(cartpole, tmp_path):
+def test_eval_predict_cli_scores_cadm_with_the_warmup_as_context(cartpole, tmp_path, capsys):
     from persim_agent.cli import main
+    from persim_gym import paper
 
     _, _, model = cartpole
     out = tmp_path / "pred.json"
     assert main(["eval", "predict", "--model", str(model), "--episodes", "6", "--json", str(out)]) == 0
+    published = paper.lookup("prediction", "HeteroCartPole-v0", "random", "Vanilla CaDM")[0]["rmse"]
+    assert f"{published:.3f}" in capsys.readouterr().out      # the paper's CaDM column, not PerSim's
     res = json.loads(out.read_text())
     assert res["kind"] == "cadm" and len(res["units"]) == 5
     assert all(np.isfinite(u["rmse"]) and u["episodes_scored"] > 0 for u in res["units"])
