@@ -295,7 +295,7 @@ class CaDMSimulator(PersonalizedSimulator):
         if noise is not None and logvar is not None:
             delta = delta + torch.randn(delta.shape, generator=noise, device=delta.device) * torch.exp(
                 logvar / 2)
-        return self._constrain(torch.clamp(state + delta * self._dstd, self._low, self._high))
+        return self.next_states(state, delta)
 
     # ------------------------------------------------------------------ prediction
     def step_tensor(self, unit: torch.Tensor, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -401,7 +401,7 @@ class FrozenCaDM:
             logvar = net.min_logvar + nn.functional.softplus(logvar - net.min_logvar)
             out = mean + torch.randn(mean.shape, generator=self._noise, device=mean.device) * torch.exp(
                 logvar / 2)
-        return sim._constrain(torch.clamp(state + out * sim._dstd, sim._low, sim._high))
+        return sim.next_states(state, out)
 
     def step_members(self, *args: Any) -> torch.Tensor:
         raise ValueError("PersonalizedSim-v0 needs a PerSim or pooled simulator; CaDM's context "

@@ -9,7 +9,6 @@ the env family's own reward and termination functions.
 from __future__ import annotations
 
 import collections
-
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol

@@ -135,7 +135,11 @@ class PersonalizedSimulator:
         agent (MountainCar's position and speed limits, say), so that open-loop rollouts cannot
         run away to states the system can never reach, and the family's ``known_constraint``
         is applied (``preset.known_constraints``)."""
-        delta = self.model(unit, self.normalised_states(state), action)
+        return self.next_states(state, self.model(unit, self.normalised_states(state), action))
+
+    def next_states(self, state: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+        """Raw next states from raw states and normalised predicted changes, clipped into the
+        observation space and the family's known rule applied."""
         return self._constrain(torch.clamp(state + delta * self._dstd, self._low, self._high))
 
     def frozen(self, bf16: bool = False) -> "FrozenDynamics":
