@@ -129,3 +129,19 @@ def test_pets_members_are_probabilistic_and_sample_reproducibly(cartpole):
     assert not torch.equal(s1, first.step(state, first.factors(None, action)))  # ... that samples
     mean = torch.as_tensor(sim.predict(np.zeros(8, dtype=int), data.obs[:8], data.action[:8]))
     assert (s1 - mean).abs().max() < 10 * (mean - state).abs().max()     # noise of a learned size
+
+
+def test_persim_train_kind_cadm_and_eval_reward_cli(cartpole, tmp_path, capsys):
+    from persim_agent.cli import main
+
+    out = tmp_path / "cli-cadm"
+    assert main(["train", "--dataset", "persim/cartpole/random-v0", "--out", str(out), "--kind",
+                 "cadm", "--steps", "30"]) == 0
+    text = capsys.readouterr().out
+    assert "cadm simulator of HeteroCartPole-v0" in text and "context from the last 10 transitions" in text
+    assert main(["eval", "reward", "--model", str(out), "--units", "0", "--episodes", "1",
+                 "--candidates", "16", "--horizon", "4"]) == 0
+    assert "paper Vanilla CaDM" in capsys.readouterr().out
+    assert main(["train", "--dataset", "persim/cartpole/random-v0", "--out", str(tmp_path / "r"),
+                 "--kind", "cadm", "--rank", "5"]) == 2
+    assert "unknown CaDM setting(s) ['rank']" in capsys.readouterr().err
