@@ -218,6 +218,7 @@ def render() -> Path:
                 f = CELLS / f"{SHORT_NAMES[env_id]}-{policy}{suffix}.json"
                 if f.exists():
                     c = json.loads(f.read_text())
+                    method = label.split(" + ")[0].replace(" (ours)", "")
                     if suffix == "-sb3":
                         label = label.replace("SB3", c["planner"].replace("sb3-", "").upper())
                     elif suffix.startswith("-morel"):
@@ -227,7 +228,7 @@ def render() -> Path:
                     rows.append([policy, _label(label, c)] + cols(c)
                                 + [f"{1000 * np.mean([u['seconds_per_action'] for u in c['units']]):.1f}"])
                     by_unit = {u["unit"]: u["mean_return"] for u in c["units"]}
-                    got[label.split(" + ")[0].replace(" (ours)", "")] = [by_unit.get(i) for i in range(5)]
+                    got[method] = [by_unit.get(i) for i in range(5)]
             d3 = _d3rlpy_rows(env_id, policy)
             rows += [[policy, label] + c + [""] for label, c, _ in d3.values()]
             got.update({name: means for name, (_, _, means) in d3.items()})
