@@ -100,19 +100,21 @@ def run_morel(env_id: str, policy: str, variant: str, steps: int, episodes: int,
     name = f"{SHORT_NAMES[env_id]}-{policy}-morel-{variant.lower()}"
     done = {u["unit"]: u for u in json.loads((CELLS / f"{name}.json").read_text())["units"]} \
         if (CELLS / f"{name}.json").exists() else {}
+    if variant == "P":   # one pooled ensemble, its data disagreement measured once
+        path, own = experiment.model_dir(runs, env_id, policy, "pooled"), data
+        sim = experiment.fit_or_load(path, ds, "pooled", data=data)
+        scale = morel.data_disagreement(sim, data)
     for u in units:
-        if variant == "P":
-            path, own = experiment.model_dir(runs, env_id, policy, "pooled"), data
-            sim = experiment.fit_or_load(path, ds, "pooled", data=data)
-        else:
+        if variant == "A":
             own = morel.own_data(data, u)
             path = runs / "morel" / f"{SHORT_NAMES[env_id]}-{policy}-unit{u}-pooled"
             sim = experiment.fit_or_load(path, ds, "pooled", data=own, steps=model_steps,
                                          val_fraction=0.0, progress=False)
+            scale = morel.data_disagreement(sim, own)
         algo = "ppo" if sim.num_actions is not None else "sac"
         out = runs / "morel" / f"{name}-unit{u}.zip"
         card = morel.train_morel(path, u, algo, steps, out, kappa, data=own, seed=seed,
-                                 eval_episodes=episodes, progress=True)
+                                 eval_episodes=episodes, progress=True, scale=scale)
         done[u] = {"unit": u, "params": card["params"], "mean_return": card["real_return_mean"],
                    "std_return": card["real_return_std"], "episodes": episodes,
                    "seconds_per_action": card["ms_per_action"] / 1000, "algo": algo, "steps": steps,

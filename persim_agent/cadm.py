@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -33,6 +33,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from persim_agent.model import EnsembleMLP
+from persim_agent.presets import checked_replace
 from persim_agent.simulator import PersonalizedSimulator
 from persim_agent.training import Normaliser, TrainingDiverged, TrainingHistory
 from persim_gym import family
@@ -62,28 +63,16 @@ class CaDMPreset:
     steps: int = 5_000
     epochs: int = 1
     val_fraction: float = 0.0     # the whole dataset trains, as the final PerSim models do
-    bf16: bool = True             # bfloat16 autocast: 2.6x faster on AMX, as accurate (CartPole)
+    bf16: bool = True             # bfloat16 autocast (benchmarks/bench_cadm_precision.py)
     known_constraints: bool = True
 
     def override(self, **changes: Any) -> "CaDMPreset":
         """A copy with the given fields changed (``None`` values are ignored), checked."""
-        changes = {k: v for k, v in changes.items() if v is not None}
-        if "epochs" in changes and "steps" not in changes:
-            changes["steps"] = 1  # a fixed epoch count
-        unknown = set(changes) - set(self.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"unknown CaDM setting(s) {sorted(unknown)}; known: "
-                             f"{', '.join(self.__dataclass_fields__)}")
-        new = replace(self, **changes)
-        for name in ("history", "future", "context_dim", "ensemble", "batch_size", "steps", "epochs"):
-            v = getattr(new, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        positive = ("history", "future", "context_dim", "ensemble", "batch_size", "steps", "epochs")
+        new = checked_replace(self, changes, "CaDM setting", positive)
         if len(new.weight_decays) != len(new.hidden) + 1:
             raise ValueError(f"weight_decays needs one value per forward layer "
                              f"({len(new.hidden) + 1}), got {len(new.weight_decays)}")
-        if not new.lr > 0:
-            raise ValueError(f"lr must be positive, got {new.lr!r}")
         if new.val_fraction != 0.0:
             raise ValueError("CaDM trains on every transition (val_fraction=0)")
         return new
@@ -134,7 +123,11 @@ class CaDMNetwork(nn.Module):
 
     def head(self, net: EnsembleMLP, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Mean (and, probabilistic, the bounded log-variance) of ``net`` at inputs ``x``."""
-        out = net(x)
+        return self.split(net(x))
+
+    def split(self, out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """A network's output as (mean, log-variance softly bounded as in PETS; ``None`` for the
+        deterministic model)."""
         if not self.preset.probabilistic:
             return out, None
         mean, logvar = out.float().chunk(2, -1)
@@ -160,6 +153,11 @@ def _windows(data: Transitions) -> tuple[np.ndarray, np.ndarray]:
     starts = np.flatnonzero(first)
     ends = np.r_[starts[1:], n]
     return starts[episode], ends[episode]
+
+
+def _sample(mean: torch.Tensor, logvar: torch.Tensor, noise: torch.Generator) -> torch.Tensor:
+    """A draw from the Gaussian heads' N(mean, exp(logvar))."""
+    return mean + torch.randn(mean.shape, generator=noise, device=mean.device) * torch.exp(logvar / 2)
 
 
 def _loss(err2: torch.Tensor, logvar: torch.Tensor | None) -> torch.Tensor:
@@ -286,16 +284,10 @@ class CaDMSimulator(PersonalizedSimulator):
         with torch.no_grad():
             return net.context(deltas.expand(m, *deltas.shape), acts.expand(m, *acts.shape))
 
-    def _next(self, ctx: torch.Tensor, state: torch.Tensor, action_in: torch.Tensor,
-              noise: torch.Generator | None = None) -> torch.Tensor:
-        """Raw next states (M, B, D): the forward model's mean (a sample with ``noise``)."""
+    def _next(self, ctx: torch.Tensor, state: torch.Tensor, action_in: torch.Tensor) -> torch.Tensor:
+        """Raw next states (M, B, D): the forward model's mean."""
         x = torch.cat([self.normalised_states(state), action_in, ctx], -1)
-        mean, logvar = self.model.head(self.model.forward_model, x)
-        delta = mean.float()
-        if noise is not None and logvar is not None:
-            delta = delta + torch.randn(delta.shape, generator=noise, device=delta.device) * torch.exp(
-                logvar / 2)
-        return self.next_states(state, delta)
+        return self.next_states(state, self.model.head(self.model.forward_model, x)[0].float())
 
     # ------------------------------------------------------------------ prediction
     def step_tensor(self, unit: torch.Tensor, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -393,15 +385,10 @@ class FrozenCaDM:
 
     @torch.no_grad()
     def step(self, state: torch.Tensor, uw: torch.Tensor) -> torch.Tensor:
-        sim, net = self.sim, self.sim.model
+        sim = self.sim
         out = self._forward(torch.cat([sim.normalised_states(state), uw], -1)).float()
-        if net.preset.probabilistic:
-            mean, logvar = out.chunk(2, -1)
-            logvar = net.max_logvar - nn.functional.softplus(net.max_logvar - logvar)
-            logvar = net.min_logvar + nn.functional.softplus(logvar - net.min_logvar)
-            out = mean + torch.randn(mean.shape, generator=self._noise, device=mean.device) * torch.exp(
-                logvar / 2)
-        return sim.next_states(state, out)
+        mean, logvar = sim.model.split(out)
+        return sim.next_states(state, mean if logvar is None else _sample(mean, logvar, self._noise))
 
     def step_members(self, *args: Any) -> torch.Tensor:
         raise ValueError("PersonalizedSim-v0 needs a PerSim or pooled simulator; CaDM's context "

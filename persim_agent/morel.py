@@ -62,25 +62,28 @@ def data_disagreement(sim: PersonalizedSimulator, data: Transitions, chunk: int 
 def train_morel(model: str | Path, unit: int, algo: str, steps: int, out: str | Path,
                 kappa: float = KAPPA, halt_penalty: float = 0.0, data: Transitions | None = None,
                 seed: int = 0, eval_episodes: int = 20, progress: bool = False,
-                **env_kwargs: Any) -> dict[str, Any]:
+                scale: float | None = None, **env_kwargs: Any) -> dict[str, Any]:
     """Train an SB3 policy (``algo``) for ``unit`` inside the pessimistic MDP of ``model``: the
     episode halts once disagreement exceeds ``kappa`` x :func:`data_disagreement` on ``data``
     (default: the model's whole dataset, as for MOReL-P; MOReL-A passes the unit's own
-    trajectory, the model's training data). Returns the policy's card (as
+    trajectory, the model's training data); ``scale``, when given, is that disagreement already
+    measured (several units of one model share it). Returns the policy's card (as
     :func:`~persim_agent.decisions.train_sb3_in_simulator`) with the threshold added."""
     if isinstance(kappa, bool) or not isinstance(kappa, (int, float)) or not kappa > 0:
         raise ValueError(f"kappa must be a positive number, got {kappa!r}")
-    sim = PersonalizedSimulator.load(model)
-    if data is None:
-        if sim.dataset_id is None:
-            raise ValueError("the model names no dataset; pass the transitions it was trained on")
-        data = load_transitions(sim.dataset_id)
-    scale = data_disagreement(sim, data)
+    if scale is None:
+        sim = PersonalizedSimulator.load(model)
+        if data is None:
+            if sim.dataset_id is None:
+                raise ValueError("the model names no dataset; pass the transitions it was trained on")
+            data = load_transitions(sim.dataset_id)
+        scale = data_disagreement(sim, data)
     threshold = kappa * scale if scale > 0 else 1e-9
     card = train_sb3_in_simulator(model, unit, algo, steps, out, seed=seed,
                                   eval_episodes=eval_episodes, progress=progress,
                                   max_disagreement=threshold, halt_penalty=halt_penalty, **env_kwargs)
     card["morel"] = {"kappa": kappa, "data_disagreement": scale, "threshold": threshold,
-                     "halt_penalty": halt_penalty, "data_transitions": len(data)}
+                     "halt_penalty": halt_penalty,
+                     "data_transitions": None if data is None else len(data)}
     write_json_atomic(Path(out).with_suffix(".json"), card)
     return card

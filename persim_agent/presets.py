@@ -44,26 +44,14 @@ class ModelPreset:
 
     def override(self, **changes: Any) -> "ModelPreset":
         """A copy with the given fields changed (``None`` values are ignored)."""
-        changes = {k: v for k, v in changes.items() if v is not None}
-        if "epochs" in changes and "steps" not in changes:
-            changes["steps"] = 1  # a fixed epoch count
-        unknown = set(changes) - set(self.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"unknown preset field(s) {sorted(unknown)}; known: "
-                             f"{', '.join(self.__dataclass_fields__)}")
-        new = replace(self, **changes)
-        for name in ("rank", "batch_size", "steps", "ensemble", "epochs"):
-            v = getattr(new, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        new = checked_replace(self, changes, "preset field",
+                              ("rank", "batch_size", "steps", "ensemble", "epochs"))
         if new.patience is not None and (isinstance(new.patience, bool)
                                          or not isinstance(new.patience, int) or new.patience < 0):
             raise ValueError(f"patience must be a non-negative integer (0 or None: never stop "
                              f"early), got {new.patience!r}")
         if not 0.0 <= new.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in [0, 1), got {new.val_fraction!r}")
-        if not new.lr > 0:
-            raise ValueError(f"lr must be positive, got {new.lr!r}")
         return new
 
     def planned_epochs(self, batches_per_epoch: int) -> int:
@@ -75,6 +63,27 @@ class ModelPreset:
         if self.val_fraction == 0 or not self.patience:
             return None
         return self.patience
+
+
+def checked_replace(preset: Any, changes: dict[str, Any], what: str, positive: tuple[str, ...]) -> Any:
+    """``dataclasses.replace`` for a training preset: ``None`` values ignored, ``epochs`` alone
+    fixes the epoch count (``steps`` becomes 1), unknown names refused (``what`` names them in the
+    error), the ``positive`` fields checked to be positive integers and ``lr`` positive."""
+    changes = {k: v for k, v in changes.items() if v is not None}
+    if "epochs" in changes and "steps" not in changes:
+        changes["steps"] = 1  # a fixed epoch count
+    fields = preset.__dataclass_fields__
+    unknown = set(changes) - set(fields)
+    if unknown:
+        raise ValueError(f"unknown {what}(s) {sorted(unknown)}; known: {', '.join(fields)}")
+    new = replace(preset, **changes)
+    for name in positive:
+        v = getattr(new, name)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"{name} must be a positive integer, got {v!r}")
+    if not new.lr > 0:
+        raise ValueError(f"lr must be positive, got {new.lr!r}")
+    return new
 
 
 #: each family's simulator preset (its ``Family.model`` fields over the appendix's defaults)

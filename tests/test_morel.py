@@ -63,6 +63,9 @@ def test_morel_a_trains_on_the_agents_own_trajectory_and_scores_on_the_real_env(
     assert card["simulator_options"]["max_disagreement"] == m["threshold"]
     assert card["real_return_mean"] >= 8 and card["params"].items() >= data.units[1].items()
     assert json.loads((tmp_path / "pi.json").read_text())["morel"] == m
+    again = morel.train_morel(model, 1, "ppo", 8, tmp_path / "pi2.zip", data=own, eval_episodes=1,
+                              scale=m["data_disagreement"])   # measured once, shared by units
+    assert again["morel"]["threshold"] == m["threshold"]
     with pytest.raises(ValueError, match="kappa must be a positive number, got 0"):
         morel.train_morel(model, 1, "ppo", 8, tmp_path / "x.zip", kappa=0, data=own)
 
