@@ -65,6 +65,7 @@ class CaDMPreset:
     val_fraction: float = 0.0     # the whole dataset trains, as the final PerSim models do
     bf16: bool = True             # bfloat16 autocast (benchmarks/bench_cadm_precision.py)
     known_constraints: bool = True
+    wrap_angles: bool = False     # the authors' CaDM sees raw states
 
     def override(self, **changes: Any) -> "CaDMPreset":
         """A copy with the given fields changed (``None`` values are ignored), checked."""

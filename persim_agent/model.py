@@ -26,6 +26,26 @@ _ACTIVATIONS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
     "relu": torch.relu_, "swish": torch.nn.functional.silu}
 
 
+def relu_(x: torch.Tensor) -> torch.Tensor:
+    """In-place relu; for bfloat16 on the int16 view of its bits (the sign bit is int16's, so
+    clamping at 0 zeroes exactly the negative numbers), which this CPU runs about 5x faster
+    than ``torch.relu_`` on bfloat16."""
+    if x.dtype == torch.bfloat16:
+        x.view(torch.int16).clamp_min_(0)
+        return x
+    return torch.relu_(x)
+
+
+def _padded_rank(state_dim: int, rank: int) -> int:
+    """The smallest rank >= ``rank`` whose ``state_dim * rank`` outputs are a multiple of 16:
+    matmuls of such widths run on this CPU's vector units without a ragged tail (HalfCheetah's
+    18 x 15 = 270 outputs cost 1.6x the time of 18 x 16 = 288). The extra components carry zero
+    weights, so the model's output is unchanged."""
+    while (state_dim * rank) % 16:
+        rank += 1
+    return rank
+
+
 class EnsembleLinear(nn.Module):
     """``M`` independent linear layers applied as one batched matmul: (M, B, i) -> (M, B, o)."""
 
@@ -67,16 +87,19 @@ class EnsembleMLP(nn.Module):
         ``dtype``, for planners that call the network many times per decision (autocast would
         cast every weight again at every call)."""
         layers = [(la.weight.detach().to(dtype), la.bias.detach().to(dtype)) for la in self.layers]
-        act = self.act
+        act = relu_ if self.act is torch.relu_ else self.act
+        return lambda x: _run_frozen(layers, x, act)
 
-        def forward(x: torch.Tensor) -> torch.Tensor:
-            x = x.to(dtype)
-            for i, (w, b) in enumerate(layers):
-                x = torch.baddbmm(b, x, w)
-                if i < len(layers) - 1:
-                    x = act(x)
-            return x
-        return forward
+
+def _run_frozen(layers: list[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor,
+                act: Callable[[torch.Tensor], torch.Tensor] = relu_) -> torch.Tensor:
+    """Frozen ``(weight, bias)`` layers on (M, B, i); each layer's input is cast to its weights'
+    dtype (the activation runs after the cast, on the next layer's dtype)."""
+    for i, (w, b) in enumerate(layers):
+        x = torch.baddbmm(b, x.to(w.dtype), w)
+        if i < len(layers) - 1:
+            x = act(x.to(layers[i + 1][0].dtype))
+    return x
 
 
 class TensorDynamicsModel(nn.Module):
@@ -150,37 +173,41 @@ class TensorDynamicsModel(nn.Module):
         deltas, as :meth:`factors` and :meth:`combine` do. ``state_mean``/``state_std`` (D,) fold
         the input normalisation into the first layer (``combine`` then takes raw states) and
         ``delta_scale`` (D,) scales the output. The first layer (D inputs) and the final
-        contraction with u * w run in float32, where small products are cheapest. Later training
+        contraction with u * w run in float32, where small products are cheapest; the rank is
+        padded with zero components to :func:`_padded_rank` (``uw`` is that wide). Later training
         does not reach a frozen copy."""
         d, r = self.state_dim, self.rank
+        rp = _padded_rank(d, r)
+        pad = lambda t: torch.nn.functional.pad(t, (0, rp - r))  # noqa: E731  (zero components)
         layers = [(la.weight.detach(), la.bias.detach()) for la in self.g_v.layers]
         if state_mean is not None:                  # (x - mean) / std @ W + b
             w0, b0 = layers[0]
             layers[0] = (w0 / state_std.view(1, d, 1),
                          b0 - torch.einsum("d,mdo->mo", state_mean / state_std, w0).unsqueeze(1))
-        if delta_scale is not None:                 # output column j = d * r + q
+        w, b = layers[-1]                           # output column j = d * r + q
+        if delta_scale is not None:
             col = delta_scale.repeat_interleave(r)
-            layers[-1] = (layers[-1][0] * col, layers[-1][1] * col)
+            w, b = w * col, b * col
+        layers[-1] = (pad(w.unflatten(-1, (d, r))).flatten(-2), pad(b.unflatten(-1, (d, r))).flatten(-2))
         layers = layers[:1] + [(w.to(dtype), b.to(dtype)) for w, b in layers[1:]]
-        g_w = None if self.discrete else self.g_w.frozen(dtype)
-        table = self.action_table.detach() if self.discrete else None
-        units = None if self.pooled else self.unit_table.detach() + self.unit_bias.detach()
+        if self.discrete:
+            table = pad(self.action_table.detach())
+        else:
+            g_w = [(la.weight.detach().to(dtype), la.bias.detach().to(dtype)) for la in self.g_w.layers]
+            g_w[-1] = (pad(g_w[-1][0]), pad(g_w[-1][1]))
+        units = None if self.pooled else pad(self.unit_table.detach() + self.unit_bias.detach())
 
         def factors(unit: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-            if table is not None:
-                uw = torch.gather(table, 1, action.long().unsqueeze(-1).expand(*action.shape, r))
+            if self.discrete:
+                uw = torch.gather(table, 1, action.long().unsqueeze(-1).expand(*action.shape, rp))
             else:
-                uw = g_w(action).float()
+                uw = _run_frozen(g_w, action).float()
             if units is None:
                 return uw
-            return uw * torch.gather(units, 1, unit.unsqueeze(-1).expand(*unit.shape, r))
+            return uw * torch.gather(units, 1, unit.unsqueeze(-1).expand(*unit.shape, rp))
 
         def combine(state: torch.Tensor, uw: torch.Tensor) -> torch.Tensor:
             m, b, _ = state.shape
-            x = state
-            for i, (w, bias) in enumerate(layers):
-                x = torch.baddbmm(bias, x.to(w.dtype), w)
-                if i < len(layers) - 1:
-                    x = torch.relu_(x)
-            return torch.bmm(x.float().view(m * b, d, r), uw.reshape(m * b, r, 1)).view(m, b, d)
+            x = _run_frozen(layers, state).float().view(m * b, d, rp)
+            return torch.bmm(x, uw.reshape(m * b, rp, 1)).view(m, b, d)
         return factors, combine

@@ -40,6 +40,7 @@ class ModelPreset:
     patience: int | None = None
     bf16: bool = False            # train under bfloat16 autocast (AMX CPUs; validation in fp32)
     known_constraints: bool = True  # the family's known rule: kept out of training, applied to predictions
+    wrap_angles: bool = True      # the networks see the family's free angles wrapped into [-pi, pi)
     extra: dict[str, Any] = field(default_factory=dict)
 
     def override(self, **changes: Any) -> "ModelPreset":

@@ -67,8 +67,9 @@ class PersonalizedSimulator:
         self.action_shape = space.shape
         self._bounds = (probe.observation_space.low, probe.observation_space.high)
         self.state_dim = model.state_dim
-        rule = persim_gym.family(self.env_id).known_constraint
-        self._rule = rule if preset.known_constraints else None
+        fam = persim_gym.family(self.env_id)
+        self._rule = fam.known_constraint if preset.known_constraints else None
+        self._wrap = fam.wrap_angles if preset.wrap_angles and fam.angles else None
         self.to(device)
 
     # ------------------------------------------------------------------ device
@@ -119,9 +120,14 @@ class PersonalizedSimulator:
             return torch.as_tensor(a, dtype=torch.long, device=self.device)
         return torch.as_tensor(a, dtype=torch.float32, device=self.device)
 
+    def network_states(self, states: torch.Tensor) -> torch.Tensor:
+        """Raw states with the family's free angles wrapped (``preset.wrap_angles``), before
+        normalisation."""
+        return states if self._wrap is None else self._wrap(states)
+
     def normalised_states(self, states: torch.Tensor) -> torch.Tensor:
-        """Raw states as the networks see them (the training normaliser's units)."""
-        return (states - self._mean) / self._std
+        """Raw states as the networks see them (angles wrapped, the training normaliser's units)."""
+        return (self.network_states(states) - self._mean) / self._std
 
     def normalised_deltas(self, states: torch.Tensor, next_states: torch.Tensor) -> torch.Tensor:
         """State changes in the units the networks predict them (their training targets)."""
@@ -195,6 +201,7 @@ class PersonalizedSimulator:
                 "min_steps": self.preset.steps, "min_epochs": self.preset.epochs,
                 "val_fraction": self.preset.val_fraction, "lr": self.preset.lr,
                 "bf16": self.preset.bf16, "known_constraints": self.preset.known_constraints,
+                "wrap_angles": self.preset.wrap_angles,
                 "excluded_by_known_constraint": h.excluded,
                 "members": self.members}
 
@@ -294,6 +301,7 @@ class PersonalizedSimulator:
         p = {k: v for k, v in payload["preset"].items() if k in ModelPreset.__dataclass_fields__}
         p.setdefault("steps", 1)  # checkpoints older than the gradient-step floor
         p.setdefault("known_constraints", False)  # ... and than the known-constraint rule
+        p.setdefault("wrap_angles", False)  # ... and than wrapped angles
         preset = ModelPreset(**{**p, "state_hidden": tuple(p["state_hidden"]),
                                 "action_hidden": tuple(p["action_hidden"])})
         model = TensorDynamicsModel(
@@ -350,7 +358,8 @@ class FrozenDynamics:
     def step(self, state: torch.Tensor, uw: torch.Tensor) -> torch.Tensor:
         """Next states (M, B, D) from states (M, B, D) and :meth:`factors`."""
         sim = self.sim
-        return sim._constrain(torch.clamp(state + self._combine(state, uw), sim._low, sim._high))
+        delta = self._combine(sim.network_states(state), uw)
+        return sim._constrain(torch.clamp(state + delta, sim._low, sim._high))
 
     @torch.no_grad()
     def step_members(self, members: torch.Tensor, unit: torch.Tensor, state: torch.Tensor,

@@ -45,9 +45,11 @@ class Normaliser:
     delta_std: np.ndarray
 
     @classmethod
-    def fit(cls, obs: np.ndarray, next_obs: np.ndarray) -> "Normaliser":
+    def fit(cls, obs: np.ndarray, next_obs: np.ndarray, inputs: np.ndarray | None = None) -> "Normaliser":
+        """From transitions; ``inputs``: the states as the networks see them (default ``obs``)."""
         floor = lambda s: np.where(s > 1e-8, s, 1.0)  # noqa: E731
-        return cls(obs.mean(0), floor(obs.std(0)), floor((next_obs - obs).std(0)))
+        inputs = obs if inputs is None else inputs
+        return cls(inputs.mean(0), floor(inputs.std(0)), floor((next_obs - obs).std(0)))
 
     def tensors(self, device: torch.device | str) -> tuple[torch.Tensor, ...]:
         return tuple(torch.as_tensor(x, dtype=torch.float32, device=device)
@@ -122,17 +124,19 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
         train_idx, val_idx = split_indices(len(data), preset.val_fraction, seed)
     else:
         train_idx, val_idx = np.arange(len(data)), np.arange(0)
-    hit = family(data.env_id).constraint_hit
+    fam = family(data.env_id)
+    hit = fam.constraint_hit
     if preset.known_constraints and hit is not None:  # transitions a known rule shaped
         shaped = np.asarray(hit(data.obs, data.next_obs), dtype=bool)
         train_idx, val_idx = train_idx[~shaped[train_idx]], val_idx[~shaped[val_idx]]
         excluded = int(shaped.sum())
     else:
         excluded = 0
-    norm = Normaliser.fit(data.obs[train_idx], data.next_obs[train_idx])
+    seen = fam.wrap_angles(data.obs) if preset.wrap_angles else data.obs  # as the networks see them
+    norm = Normaliser.fit(data.obs[train_idx], data.next_obs[train_idx], seen[train_idx])
     mean, std, dstd = norm.tensors(dev)
     obs = torch.as_tensor(data.obs, dtype=torch.float32, device=dev)
-    x_all = (obs - mean) / std
+    x_all = (torch.as_tensor(seen, dtype=torch.float32, device=dev) - mean) / std
     y_all = (torch.as_tensor(data.next_obs, dtype=torch.float32, device=dev) - obs) / dstd
     a_all = torch.as_tensor(data.action, device=dev)
     a_all = a_all.long() if num_actions else a_all.float()

@@ -72,6 +72,20 @@ class Family:
     planning_bonus: Callable[[Any], Any] | None = None
     #: where it comes in listings and tables (the paper's order: MountainCar, CartPole, HalfCheetah)
     order: int = 100
+    #: state indices that are free angles in radians (HalfCheetah's root angle, which winds up
+    #: by 2 pi with every somersault): the dynamics repeat every 2 pi, so the learned simulator's
+    #: networks see them wrapped into [-pi, pi) (:meth:`wrap_angles`)
+    angles: tuple[int, ...] = ()
+
+    def wrap_angles(self, states: Any) -> Any:
+        """A copy of ``states`` (..., D), numpy or torch, with the :attr:`angles` wrapped into
+        [-pi, pi); ``states`` itself when the family has none."""
+        if not self.angles:
+            return states
+        out = states.clone() if hasattr(states, "clone") else np.array(states, copy=True)
+        for i in self.angles:
+            out[..., i] = (out[..., i] + np.pi) % (2 * np.pi) - np.pi
+        return out
 
     @property
     def covariates(self) -> tuple[str, ...]:

@@ -8,7 +8,7 @@ import torch
 
 from persim_agent import api
 from persim_agent.cli import main
-from persim_agent.model import TensorDynamicsModel
+from persim_agent.model import TensorDynamicsModel, relu_
 from persim_agent.presets import PRESETS, preset
 from persim_agent.simulator import CheckpointError, PersonalizedSimulator
 from persim_agent.training import TrainingDiverged
@@ -79,6 +79,14 @@ def test_shapes_and_batched_members_equal_separate_members():
     pooled = TensorDynamicsModel(7, 5, 4, (16,), num_actions=2, members=2, pooled=True)
     assert not hasattr(pooled, "unit_table")
     assert pooled(u[:2], s[:2], torch.randint(0, 2, (2, 11))).shape == (2, 11, 5)
+
+
+def test_bf16_relu_on_the_bits_is_torchs_relu():
+    special = torch.tensor([-0.0, 0.0, float("inf"), -float("inf"), 1e-40, -1e-40])
+    x = torch.cat([torch.randn(10_000), special])
+    for dtype in (torch.bfloat16, torch.float32):
+        got = relu_(x.to(dtype))
+        assert torch.equal(got, torch.relu(x.to(dtype)))
 
 
 @pytest.mark.parametrize("kind", ["continuous", "discrete", "pooled", "no hidden layer"])
@@ -313,3 +321,39 @@ def test_mountaincar_wall_is_a_known_rule_left_out_of_training_and_applied_to_pr
     assert (nxt[..., 0] == np.float32(-1.2)).all() and (nxt[..., 1] == 0).all()
     off = api.fit(data, progress=False, epochs=2, ensemble=1, known_constraints=False)
     assert off.history.excluded == 0
+
+
+def test_halfcheetah_simulator_sees_its_root_angle_modulo_two_pi(tmp_path, monkeypatch):
+    """The root angle winds up by 2 pi with every somersault; the networks see it wrapped into
+    [-pi, pi), so a state and the same state one or more turns later predict the same change."""
+    from persim_gym import datasets, family
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    datasets.build("HeteroHalfCheetah-v0", "random", 6, seed=0, progress=False)
+    data = datasets.load_transitions("persim/halfcheetah/random-v0")
+    fam = family("HeteroHalfCheetah-v0")
+    assert fam.angles == (2,) and fam.state_names[2] == "root angle"
+    turned = data.obs.copy()
+    turned[:, 2] += 2 * np.pi * np.array([-3, 1, 4])[np.arange(len(turned)) % 3]
+    wrapped = fam.wrap_angles(turned)
+    assert np.allclose(np.cos(wrapped[:, 2]), np.cos(data.obs[:, 2]), atol=1e-4)
+    assert (wrapped[:, 2] >= -np.pi).all() and (wrapped[:, 2] < np.pi).all()
+    assert torch.equal(fam.wrap_angles(torch.as_tensor(turned)), torch.as_tensor(wrapped))
+    s, a, u = turned[:300].astype(np.float64), data.action[:300], data.unit[:300]
+    base = s.copy()
+    base[:, 2] = wrapped[:300, 2]
+    results = {}
+    for wrap in (True, False):
+        sim = api.fit(data, progress=False, epochs=1, ensemble=2, wrap_angles=wrap, val_fraction=0.0,
+                      state_hidden=(32, 32), action_hidden=(16,))
+        seen = fam.wrap_angles(data.obs) if wrap else data.obs
+        assert np.allclose(sim.normaliser.state_mean, seen.mean(0), atol=1e-4)
+        results[wrap] = np.abs((sim.predict(u, s, a) - s) - (sim.predict(u, base, a) - base)).max()
+        if wrap:
+            f = sim.frozen()
+            st, bt = (torch.as_tensor(x, dtype=torch.float32).expand(2, -1, -1) for x in (s, base))
+            uw = f.factors(torch.as_tensor(u).expand(2, -1), torch.as_tensor(a).float().expand(2, -1, -1))
+            assert ((f.step(st, uw) - st) - (f.step(bt, uw) - bt)).abs().max() < 1e-3
+            sim.save(tmp_path / "hc")
+            assert PersonalizedSimulator.load(tmp_path / "hc").preset.wrap_angles
+    assert results[True] < 1e-3 < results[False]

@@ -61,6 +61,7 @@ FAMILY = register_family(Family(
                  "front thigh", "front shin", "front foot", "root x vel", "root z vel", "root angle vel",
                  "back thigh vel", "back shin vel", "back foot vel", "front thigh vel", "front shin vel",
                  "front foot vel"),
+    angles=(2,),
     policy_training=PolicyTraining(
         "td3", 120_000, 3000.0, 4000.0, 10_000,
         dict(learning_rate=1e-3, batch_size=256, buffer_size=200_000, learning_starts=10_000,
