@@ -1,5 +1,6 @@
 """Serial vs Ray on this machine, side by side in one run: a 500-agent MountainCar ``pure``
-dataset build, 10 CartPole MPC episodes in a learned simulator, and Ray's overhead per task.
+dataset build, 10 CartPole MPC episodes in a learned simulator (serially on torch's threads and on
+one, as each Ray worker plans), and Ray's overhead per task.
 
     python benchmarks/bench_backends.py      # benchmarks/results/backends.{json,md}
 
@@ -14,6 +15,8 @@ import argparse
 import os
 import tempfile
 import time
+
+import torch
 
 from persim_agent import api, decisions
 from persim_gym import datasets
@@ -65,17 +68,25 @@ def main() -> None:
     units = list(range(5))
     per_unit = -(-args.episodes // len(units))
     returns, wall = {}, {}
-    for backend in ("serial", "ray"):
+    threads = torch.get_num_threads()
+    # serial with torch's threads (the default) and with one, as each Ray worker runs
+    runs = (("serial", "serial", threads), ("serial1", "serial", 1), ("ray", "ray", threads))
+    for name, backend, n in runs:
+        torch.set_num_threads(n)
         t0 = time.perf_counter()
         res = decisions.evaluate_reward(sim, "mpc", units, per_unit, progress=False, backend=backend)
-        wall[backend] = time.perf_counter() - t0
-        returns[backend] = [r.returns for r in res]
+        wall[name] = time.perf_counter() - t0
+        returns[name] = [r.returns for r in res]
+    torch.set_num_threads(threads)
     assert returns["serial"] == returns["ray"], "the backends gave different returns"
-    rows.append([f"CartPole MPC, {per_unit * len(units)} episodes (paper budget)",
-                 f"{wall['serial']:.1f}", f"{wall['ray']:.1f}",
-                 f"{wall['serial'] / wall['ray']:.2f}x", "yes"])
-    out["mpc"] = {"episodes": per_unit * len(units), "serial_s": wall["serial"], "ray_s": wall["ray"],
-                  "returns": returns["serial"]}
+    episodes = per_unit * len(units)
+    rows.append([f"CartPole MPC, {episodes} episodes (paper budget)", f"{wall['serial']:.1f}",
+                 f"{wall['ray']:.1f}", f"{wall['serial'] / wall['ray']:.2f}x", "yes"])
+    rows.append([f"the same, serial on 1 torch thread ({threads} above)", f"{wall['serial1']:.1f}",
+                 f"{wall['ray']:.1f}", f"{wall['serial1'] / wall['ray']:.2f}x",
+                 "yes" if returns["serial1"] == returns["ray"] else "no"])
+    out["mpc"] = {"episodes": episodes, "serial_s": wall["serial"], "serial_1_thread_s": wall["serial1"],
+                  "ray_s": wall["ray"], "torch_threads": threads, "returns": returns["serial"]}
     ray.shutdown()
     text = (f"local Ray cluster, {args.cpus} CPUs: start-up {startup:.1f} s, {overhead_ms:.2f} ms per "
             f"empty task\n\n" + format_table(["job", "serial s", "ray s", "speed-up", "same result"], rows))
