@@ -47,7 +47,7 @@ def run_cell(env_id: str, policy: str, overrides: dict, episodes: int, seed: int
     file = CELLS / f"{SHORT_NAMES[env_id]}-{policy}.json"
     old = json.loads(file.read_text()) if file.exists() else {}
     cell = {"env_id": env_id, "policy": policy, "dataset_id": dataset_id, "seed": seed,
-            "transitions": len(data), "episodes": episodes, "overrides": overrides,
+            "transitions": len(data), "episodes": episodes,   # overrides: per model, below
             "protocols": {p: asdict(protocol(p, env_id)) for p in PROTOCOLS},
             "models": {k: v for k, v in old.get("models", {}).items() if k not in kinds}}
     if old and set(cell["models"]) and (old.get("episodes"), old.get("seed")) != (episodes, seed):
