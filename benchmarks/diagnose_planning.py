@@ -65,7 +65,7 @@ def main() -> None:
         if args.watch not in names:
             raise SystemExit(f"--watch must be one of {', '.join(names)}, got {args.watch!r}")
         res = episode(sim, args.unit, args.steps, names.index(args.watch), args.seed)
-        res["wrap_angles"] = bool(getattr(sim.preset, "wrap_angles", False))
+        res["wrap_angles"] = sim.preset.wrap_angles
         out["models"][path] = res
         r = np.cumsum(res["rewards"])
         print(f"{path}: return {r[-1]:.1f} over {len(r)} steps; {args.watch} ends at "

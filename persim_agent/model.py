@@ -29,7 +29,7 @@ _ACTIVATIONS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
 def relu_(x: torch.Tensor) -> torch.Tensor:
     """In-place relu; for bfloat16 on the int16 view of its bits (the sign bit is int16's, so
     clamping at 0 zeroes exactly the negative numbers), which this CPU runs about 5x faster
-    than ``torch.relu_`` on bfloat16."""
+    than ``torch.relu_`` on bfloat16 (``benchmarks/bench_frozen_ops.py``)."""
     if x.dtype == torch.bfloat16:
         x.view(torch.int16).clamp_min_(0)
         return x
@@ -39,8 +39,8 @@ def relu_(x: torch.Tensor) -> torch.Tensor:
 def _padded_rank(state_dim: int, rank: int) -> int:
     """The smallest rank >= ``rank`` whose ``state_dim * rank`` outputs are a multiple of 16:
     matmuls of such widths run on this CPU's vector units without a ragged tail (HalfCheetah's
-    18 x 15 = 270 outputs cost 1.6x the time of 18 x 16 = 288). The extra components carry zero
-    weights, so the model's output is unchanged."""
+    18 x 15 = 270 outputs cost 1.4-1.6x the time of 18 x 16 = 288, ``benchmarks/bench_frozen_ops.py``).
+    The extra components carry zero weights, so the model's output is unchanged."""
     while (state_dim * rank) % 16:
         rank += 1
     return rank
