@@ -26,9 +26,10 @@ from persim_agent.planning import ICEM, MPCAgent
 from persim_gym.files import write_json_atomic
 
 
-def episode(sim: PersonalizedSimulator, unit: int, steps: int, watch: int, seed: int) -> dict:
+def episode(sim: PersonalizedSimulator, unit: int, steps: int, watch: int, seed: int,
+            propagation: str = "mean") -> dict:
     env = gym.make(sim.env_id, **sim.units[unit])
-    agent = MPCAgent(sim, unit, ICEM(), bf16=True)
+    agent = MPCAgent(sim, unit, ICEM(), bf16=True, propagation=propagation)
     agent.reset(seed=seed)
     obs, _ = env.reset(seed=seed)
     rewards, watched, errors = [], [], []
@@ -53,24 +54,28 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--watch", default="root angle", help="a state name of the family")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--propagation", nargs="+", choices=["mean", "members"], default=["mean"],
+                        help="how members roll candidates forward (each listed one is run)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", required=True, help="writes OUT.json and OUT.png")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    out = {"unit": args.unit, "steps": args.steps, "watch": args.watch, "planner": "iCEM, bf16",
-           "models": {}}
+    out = {"unit": args.unit, "steps": args.steps, "watch": args.watch,
+           "planner": "iCEM (authors' HalfCheetah settings), bf16", "models": {}}
     for path in args.models:
         sim = PersonalizedSimulator.load(path)
         names = persim_gym.family(sim.env_id).state_names
         if args.watch not in names:
             raise SystemExit(f"--watch must be one of {', '.join(names)}, got {args.watch!r}")
-        res = episode(sim, args.unit, args.steps, names.index(args.watch), args.seed)
-        res["wrap_angles"] = sim.preset.wrap_angles
-        out["models"][path] = res
-        r = np.cumsum(res["rewards"])
-        print(f"{path}: return {r[-1]:.1f} over {len(r)} steps; {args.watch} ends at "
-              f"{res['watched'][-1]:.2f}; mean one-step RMSE {np.mean(res['one_step_rmse']):.3f}; "
-              f"{1000 * res['seconds_per_action']:.0f} ms/action")
+        for prop in args.propagation:
+            res = episode(sim, args.unit, args.steps, names.index(args.watch), args.seed, prop)
+            res["wrap_angles"], res["propagation"] = sim.preset.wrap_angles, prop
+            label = path if len(args.propagation) == 1 else f"{path} [{prop}]"
+            out["models"][label] = res
+            r = np.cumsum(res["rewards"])
+            print(f"{label}: return {r[-1]:.1f} over {len(r)} steps; {args.watch} ends at "
+                  f"{res['watched'][-1]:.2f}; mean one-step RMSE {np.mean(res['one_step_rmse']):.3f}; "
+                  f"{1000 * res['seconds_per_action']:.0f} ms/action")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(args.out + ".json", out)
 
@@ -79,9 +84,9 @@ def main() -> None:
     import matplotlib.pyplot as plt
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
-    for path, res in out["models"].items():
-        ax1.plot(np.cumsum(res["rewards"]), label=Path(path).name)
-        ax2.plot(res["watched"], label=Path(path).name)
+    for label, res in out["models"].items():
+        ax1.plot(np.cumsum(res["rewards"]), label=Path(label).name)
+        ax2.plot(res["watched"], label=Path(label).name)
     ax1.set(xlabel="real step", ylabel="cumulative return", title=f"unit {args.unit}: MPC (iCEM)")
     ax2.set(xlabel="real step", ylabel=args.watch)
     ax1.legend(fontsize=8)
