@@ -47,15 +47,15 @@ def _rows(res) -> list[dict]:
 
 def run(env_id: str, policies: list[str], episodes: int, runs: Path, seed: int, true_env: bool,
         bf16: bool, budget: dict, only_true_env: bool = False, backend: str | None = None,
-        kind: str = "persim", fit_options: dict | None = None) -> None:
+        kind: str = "persim", fit_options: dict | None = None, penalty: float = 0.0) -> None:
     for policy in [] if only_true_env else policies:
         sim, _ = simulator(env_id, policy, runs, kind, **(fit_options or {}))
         res = evaluate_reward(sim, "mpc", episodes=episodes, seed=seed, bf16=bf16, backend=backend,
-                              **budget)
+                              uncertainty_penalty=penalty, **budget)
         name = f"{SHORT_NAMES[env_id]}-{policy}" + ("" if kind == "persim" else f"-{kind}")
         experiment.write_cell(CELLS, name, {
             "kind": kind, "env_id": env_id, "planner": "mpc", "dataset": policy, "budget": budget,
-            "settings": planner_settings(sim, "mpc", seed, bf16, **budget),
+            "settings": planner_settings(sim, "mpc", seed, bf16, penalty, **budget),
             "training": sim.training_summary(), "episodes": episodes, "units": _rows(res)})
         print(f"{env_id} {policy} mpc: " + ", ".join(f"{r.mean:.1f}" for r in res), flush=True)
         render()
@@ -283,6 +283,8 @@ def main() -> None:
     parser.add_argument("--only-true-env", action="store_true", help="only the true env + MPC row")
     parser.add_argument("--backend", choices=["serial", "ray"], help="where episodes run")
     parser.add_argument("--bf16", action="store_true", help="bfloat16 networks while planning")
+    parser.add_argument("--uncertainty-penalty", type=float, default=0.0, help="MPC in the "
+                        "simulator: reward minus this times the members' disagreement per step")
     parser.add_argument("--kind", choices=["persim", *BASELINES], default="persim",
                         help="the simulator MPC plans in (trained under --runs when missing)")
     parser.add_argument("--steps", type=int, help="gradient steps when a --kind simulator is trained")
@@ -316,7 +318,7 @@ def main() -> None:
                                         args.elites, args.optimizer)
                 run(env_id, args.policies, args.episodes, Path(args.runs), args.seed,
                     not args.no_true_env, args.bf16, budget, args.only_true_env, args.backend,
-                    args.kind, {"steps": args.steps} if args.steps else {})
+                    args.kind, {"steps": args.steps} if args.steps else {}, args.uncertainty_penalty)
     print(f"wrote {render()} ({time.perf_counter() - t0:.0f} s)")
 
 

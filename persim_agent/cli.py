@@ -290,7 +290,8 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
                                       args.decay)
     res = decisions.evaluate_reward(sim, args.planner, units, args.episodes, args.seed, args.policy,
                                     bf16=args.bf16, trust_policy_file=args.trust_policy_file,
-                                    backend=args.backend, address=args.address, **budget)
+                                    backend=args.backend, address=args.address,
+                                    uncertainty_penalty=args.uncertainty_penalty, **budget)
     policy = evaluation.dataset_policy_of(sim)
     rows = []
     for r in res:
@@ -307,7 +308,8 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
     if args.json:
         write_json_atomic(args.json, {
             "env_id": sim.env_id, "planner": args.planner, "model": str(args.model),
-            "settings": decisions.planner_settings(sim, args.planner, args.seed, args.bf16, **budget)
+            "settings": decisions.planner_settings(sim, args.planner, args.seed, args.bf16,
+                                                   args.uncertainty_penalty, **budget)
             if args.planner != "sb3" else {"planner": "sb3", "policy": args.policy},
             "training": sim.training_summary(), "episodes": args.episodes,
             "units": [{**experiment.reward_record(r), "returns": r.returns} for r in res]})
@@ -476,6 +478,9 @@ def build_parser() -> argparse.ArgumentParser:
     rw.add_argument("--decay", type=float, help="iCEM population decay per round (default 1.25)")
     rw.add_argument("--bf16", action="store_true", help="run the simulator's networks in bfloat16 "
                     "while planning (about 2x faster for HalfCheetah's CEM on AMX CPUs)")
+    rw.add_argument("--uncertainty-penalty", type=float, default=0.0, help="--planner mpc: "
+                    "score each planned step's reward minus this times the members' disagreement "
+                    "(default 0: the paper's planner)")
     _add_backend(rw)
     rw.set_defaults(func=_cmd_eval_reward)
 

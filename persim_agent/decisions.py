@@ -90,24 +90,31 @@ def planner_budget(discrete: bool, candidates: int | None = None, horizon: int |
 
 
 def planner_settings(sim: PersonalizedSimulator, planner: str, seed: int = 0, bf16: bool = False,
-                     **budget: Any) -> dict[str, Any]:
+                     uncertainty_penalty: float = 0.0, **budget: Any) -> dict[str, Any]:
     """Every setting of the planner a run used (for result files): its class, all its fields
-    (candidates, horizon, elites, rounds, smoothing, ...), bf16 and the seed."""
+    (candidates, horizon, elites, rounds, smoothing, ...), bf16, the uncertainty penalty and the
+    seed."""
     import dataclasses
 
     plan = make_planner(sim.num_actions is not None, seed, **budget)
     return {"planner": planner, "sequences_per_step": plan.sequences_per_step,
             "optimizer": type(plan).__name__, **dataclasses.asdict(plan),
-            "bf16": bool(bf16 and planner == "mpc"), "seed": seed}
+            "bf16": bool(bf16 and planner == "mpc"),
+            "uncertainty_penalty": float(uncertainty_penalty) if planner == "mpc" else 0.0, "seed": seed}
 
 
 def make_actor(planner: str, sim: PersonalizedSimulator, unit: int, policy_file: str | None = None,
-               seed: int = 0, bf16: bool = False, trust_policy_file: bool = False, **budget: Any
+               seed: int = 0, bf16: bool = False, trust_policy_file: bool = False,
+               uncertainty_penalty: float = 0.0, **budget: Any
                ) -> tuple[Callable[[np.ndarray, np.ndarray], Any], Callable[[], None]]:
     """``(act(obs, state), reset())`` for one unit with the chosen decision maker; ``budget``
-    overrides planner settings (see :func:`make_planner`)."""
+    overrides planner settings (see :func:`make_planner`); ``uncertainty_penalty`` is the
+    learned-simulator planner's pessimism (:class:`~persim_agent.planning.SimulatorEvaluator`)."""
     if planner not in PLANNERS:
         raise ValueError(f"planner must be one of {', '.join(PLANNERS)}, got {planner!r}")
+    if uncertainty_penalty and planner != "mpc":
+        raise ValueError(f"uncertainty_penalty applies to planning in the learned simulator "
+                         f"(planner 'mpc'), not {planner!r}; got {uncertainty_penalty}")
     discrete = sim.num_actions is not None
     plan = make_planner(discrete, seed, **budget)
     if planner == "sb3":
@@ -123,7 +130,8 @@ def make_actor(planner: str, sim: PersonalizedSimulator, unit: int, policy_file:
         agent = MPCAgent(TrueEnvEvaluator(sim.env_id, sim.units[unit], k, default_shaping(sim.env_id)),
                          planner=plan)
     else:
-        agent = MPCAgent(sim, unit, plan, shaping=default_shaping(sim.env_id), bf16=bf16)
+        agent = MPCAgent(sim, unit, plan, shaping=default_shaping(sim.env_id), bf16=bf16,
+                         uncertainty_penalty=uncertainty_penalty)
     return agent.act, agent.reset
 
 
@@ -182,7 +190,7 @@ def evaluate_reward(sim: PersonalizedSimulator, planner: str, units: Sequence[in
                     episodes: int = 20, seed: int = 0, policy_file: str | None = None,
                     progress: bool = True, bf16: bool = False, trust_policy_file: bool = False,
                     backend: str | None = None, address: str | None = None,
-                    **budget: Any) -> list[UnitReward]:
+                    uncertainty_penalty: float = 0.0, **budget: Any) -> list[UnitReward]:
     """Return of ``episodes`` real episodes per unit (default: units 0-4, the test agents);
     ``trust_policy_file`` lets SB3 load a bare policy zip (see :func:`_load_sb3`). Every
     episode is one task seeded by (seed, unit, episode) alone, so ``backend="ray"`` (episodes
@@ -194,7 +202,7 @@ def evaluate_reward(sim: PersonalizedSimulator, planner: str, units: Sequence[in
     backend, address = resolve_backend(backend, address)
     shared = {"sim": sim if backend == "serial" else sim.to_bytes(), "token": uuid.uuid4().hex,
               "planner": planner, "policy_file": policy_file, "seed": seed, "bf16": bf16,
-              "trust": trust_policy_file, "budget": budget}
+              "trust": trust_policy_file, "penalty": uncertainty_penalty, "budget": budget}
     _actor(shared, sim, units[0])  # bad settings fail here, before any task starts
     tasks = [(u, ep) for u in units for ep in range(episodes)]
     try:
@@ -214,7 +222,7 @@ def evaluate_reward(sim: PersonalizedSimulator, planner: str, units: Sequence[in
 def _actor(shared: dict[str, Any], sim: PersonalizedSimulator, unit: int):
     return worker_cached(("actor", shared["token"], unit), lambda: make_actor(
         shared["planner"], sim, unit, shared["policy_file"], shared["seed"], shared["bf16"],
-        shared["trust"], **shared["budget"]))
+        shared["trust"], shared["penalty"], **shared["budget"]))
 
 
 def _reward_episode(shared: dict[str, Any], unit: int, episode: int) -> tuple[float, int, float]:

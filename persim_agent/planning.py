@@ -37,6 +37,10 @@ class SimulatorEvaluator:
     ``propagation="members"``: each member rolls its own predictions forward;
     ``"mean"``: every member steps from the ensemble-mean state (the published CEM setting).
     ``shaping(states)`` (states of shape (M, K, H, D)) is added to the score if given.
+    ``uncertainty_penalty`` λ > 0 scores each step's reward minus λ times the members'
+    disagreement there (the largest member's L2 distance from the ensemble mean, as
+    ``PersonalizedSim-v0`` measures it): pessimism that keeps plans where the members agree,
+    MOPO's penalty applied to planning.
     ``bf16=True`` runs the networks in bfloat16 with weights cast once (states and returns stay
     float32): 2-3x faster HalfCheetah planning on CPUs with AMX (``benchmarks/bench_mpc.py``).
     The networks are frozen when the evaluator is made: training the simulator afterwards does
@@ -44,9 +48,13 @@ class SimulatorEvaluator:
     """
 
     def __init__(self, sim: PersonalizedSimulator, unit: int, propagation: str = "members",
-                 shaping: Callable[[Any], Any] | None = None, bf16: bool = False):
+                 shaping: Callable[[Any], Any] | None = None, bf16: bool = False,
+                 uncertainty_penalty: float = 0.0):
         if propagation not in ("members", "mean"):
             raise ValueError(f"propagation must be 'members' or 'mean', got {propagation!r}")
+        if not (np.isfinite(uncertainty_penalty) and uncertainty_penalty >= 0):
+            raise ValueError(f"uncertainty_penalty must be a finite number >= 0, got {uncertainty_penalty!r}")
+        self.penalty = float(uncertainty_penalty)
         self.bf16 = bool(bf16)
         sim.check_units([unit])
         self.sim, self.unit, self.propagation, self.shaping = sim, int(unit), propagation, shaping
@@ -83,11 +91,15 @@ class SimulatorEvaluator:
         a_all = a.unsqueeze(0).expand(m, *a.shape)                        # (M, K, H, ...)
         uw = self._dynamics.factors(unit, a_all.reshape(m, k * h, *a.shape[2:])).view(m, k, h, -1)
         s = self._start.expand(m, k, -1)
-        path = [s]
+        path, spread = [s], []
         for t in range(h):
             s = self._dynamics.step(s, uw[:, :, t])
-            if self.propagation == "mean":
-                s = s.mean(0, keepdim=True).expand_as(s)
+            if self.penalty or self.propagation == "mean":
+                mean = s.mean(0, keepdim=True)
+                if self.penalty:
+                    spread.append((s - mean).norm(dim=-1).amax(0))          # (K,)
+                if self.propagation == "mean":
+                    s = mean.expand_as(s)
             path.append(s)
         states = torch.stack(path, 2)                                      # (M, K, H + 1, D)
         # rewards and terminations of the whole horizon in one call each (not once per step);
@@ -96,6 +108,8 @@ class SimulatorEvaluator:
         reward = self.family.reward(before, a_all, after)
         ended = self.family.terminated(before, a_all, after).float()
         alive = torch.cumprod(torch.cat([torch.ones_like(ended[..., :1]), 1 - ended[..., :-1]], -1), -1)
+        if self.penalty:
+            reward = reward - self.penalty * torch.stack(spread, -1)       # (K, H), every member
         score = (alive * reward).sum(-1).mean(0)
         if self.shaping is not None:
             score = score + self.shaping(after).mean(0)

@@ -240,6 +240,37 @@ def test_bf16_planning_ranks_like_fp32(cartpole_model):
     np.testing.assert_allclose(scores[0], (r * alive).sum(-1).mean(0), rtol=1e-4, atol=1e-3)
 
 
+def test_uncertainty_penalty_subtracts_the_members_spread_at_every_live_step(cartpole_model, capsys):
+    from persim_agent.decisions import make_actor, planner_settings
+    from persim_agent.planning import SimulatorEvaluator
+
+    sim = persim_agent.PersonalizedSimulator.load(cartpole_model)
+    start = np.array([0.0, 0.3, 0.05, -0.2], dtype=np.float32)
+    seqs = np.random.default_rng(1).integers(2, size=(100, 15))
+    scores = {}
+    for lam in (0.0, 2.0):
+        ev = SimulatorEvaluator(sim, 1, uncertainty_penalty=lam)
+        ev.set_start(start)
+        scores[lam] = ev.returns(seqs)
+    fam = persim_gym.family(sim.env_id)
+    path = sim.rollout(np.full(100, 1), np.repeat(start[None], 100, 0), seqs)   # (M, K, H + 1, D)
+    s, nxt = path[:, :, :-1], path[:, :, 1:]
+    spread = np.linalg.norm(nxt - nxt.mean(0), axis=-1).max(0)                    # (K, H)
+    ended = fam.terminated(s, seqs[None], nxt)[..., :-1]
+    alive = np.cumprod(np.concatenate([np.ones((*ended.shape[:2], 1)), ~ended], -1), -1)  # (M, K, H)
+    assert spread.mean() > 0.01                      # the members do disagree
+    np.testing.assert_allclose(scores[0.0] - scores[2.0], 2.0 * (alive * spread).sum(-1).mean(0),
+                               rtol=1e-3, atol=1e-3)
+    assert planner_settings(sim, "mpc", uncertainty_penalty=2.0)["uncertainty_penalty"] == 2.0
+    with pytest.raises(ValueError, match="uncertainty_penalty must be a finite number >= 0, got -1"):
+        SimulatorEvaluator(sim, 1, uncertainty_penalty=-1)
+    with pytest.raises(ValueError, match="applies to planning in the learned simulator"):
+        make_actor("true-mpc", sim, 0, uncertainty_penalty=1.0)
+    assert main(["eval", "reward", "--model", str(cartpole_model), "--uncertainty-penalty", "nan",
+                 "--episodes", "1", "--units", "0"]) == 2
+    assert "uncertainty_penalty must be a finite number >= 0, got nan" in capsys.readouterr().err
+
+
 def test_planner_budgets_are_overridable_and_checked(cartpole_model, tmp_path):
     from persim_agent.decisions import make_planner
 
