@@ -10,6 +10,8 @@ writes OUT.json and OUT.png (cumulative return and the watched state over time, 
 model). ``--true-env`` adds the same planner with the agent's real physics as the first row;
 ``--start-angle A`` (HalfCheetah) starts every episode posed at root angle A (pi: on its back),
 let fall and settle for 30 zero-action steps, to see whether a planner gets out of that pose.
+``--propagation``, ``--penalty`` (the planner's uncertainty penalty) and ``--units`` take several
+values: each combination is one episode (the figure shows the first unit).
 """
 
 from __future__ import annotations
