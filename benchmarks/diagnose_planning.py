@@ -105,13 +105,16 @@ def main() -> None:
     if args.true_env:
         runs.insert(0, (args.models[0], "true env", 0.0))
     several = len(runs) - args.true_env > 1
-    for path, prop, lam in runs:
-        sim = PersonalizedSimulator.load(path)
+    sims = {path: PersonalizedSimulator.load(path) for path in args.models}
+    for sim in sims.values():
         names = persim_gym.family(sim.env_id).state_names
         if args.watch not in names:
             raise SystemExit(f"--watch must be one of {', '.join(names)}, got {args.watch!r}")
         if args.start_angle is not None and sim.env_id != "HeteroHalfCheetah-v0":
             raise SystemExit(f"--start-angle poses HalfCheetah only, not {sim.env_id}")
+    for path, prop, lam in runs:
+        sim = sims[path]
+        names = persim_gym.family(sim.env_id).state_names
         true_env = prop == "true env"
         label = "true env" if true_env else (f"{path} [{prop}, λ={lam:g}]" if several else path)
         for unit in units:

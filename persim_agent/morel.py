@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from persim_agent.decisions import train_sb3_in_simulator
-from persim_agent.simulator import PersonalizedSimulator
+from persim_agent.simulator import PersonalizedSimulator, members_disagreement
 from persim_gym.datasets import Transitions, load_transitions
 from persim_gym.files import write_json_atomic
 
@@ -54,8 +54,7 @@ def data_disagreement(sim: PersonalizedSimulator, data: Transitions, chunk: int 
     for i in range(0, len(data), chunk):
         sl = slice(i, i + chunk)
         preds = sim.predict(np.asarray(data.unit)[sl], data.obs[sl], actions[sl]).astype(np.float64)
-        dis = np.linalg.norm(preds - preds.mean(0), axis=-1).max(0)
-        top = max(top, float(dis.max()))
+        top = max(top, float(members_disagreement(preds).max()))
     return top
 
 

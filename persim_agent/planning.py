@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 import persim_gym
-from persim_agent.simulator import PersonalizedSimulator
+from persim_agent.simulator import PersonalizedSimulator, members_disagreement
 
 
 class Evaluator(Protocol):
@@ -38,7 +38,7 @@ class SimulatorEvaluator:
     ``"mean"``: every member steps from the ensemble-mean state (the published CEM setting).
     ``shaping(states)`` (states of shape (M, K, H, D)) is added to the score if given.
     ``uncertainty_penalty`` λ > 0 scores each step's reward minus λ times the members'
-    disagreement there (the largest member's L2 distance from the ensemble mean, as
+    disagreement there (:func:`~persim_agent.simulator.members_disagreement`, as
     ``PersonalizedSim-v0`` measures it): pessimism that keeps plans where the members agree,
     MOPO's penalty applied to planning.
     ``bf16=True`` runs the networks in bfloat16 with weights cast once (states and returns stay
@@ -94,12 +94,10 @@ class SimulatorEvaluator:
         path, spread = [s], []
         for t in range(h):
             s = self._dynamics.step(s, uw[:, :, t])
-            if self.penalty or self.propagation == "mean":
-                mean = s.mean(0, keepdim=True)
-                if self.penalty:
-                    spread.append((s - mean).norm(dim=-1).amax(0))          # (K,)
-                if self.propagation == "mean":
-                    s = mean.expand_as(s)
+            if self.penalty:
+                spread.append(members_disagreement(s))                     # (K,)
+            if self.propagation == "mean":
+                s = s.mean(0, keepdim=True).expand_as(s)
             path.append(s)
         states = torch.stack(path, 2)                                      # (M, K, H + 1, D)
         # rewards and terminations of the whole horizon in one call each (not once per step);

@@ -49,7 +49,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 import persim_gym
-from persim_agent.simulator import PersonalizedSimulator
+from persim_agent.simulator import PersonalizedSimulator, members_disagreement
 from persim_gym.envs._classic import check_discrete_action
 
 #: ensemble disagreement is capped here (state units) so that a diverging member cannot overflow
@@ -214,7 +214,7 @@ class _SimCore:
                 mean = preds.mean(0)
                 own = preds[np.maximum(members, 0), np.arange(len(obs))]
                 nxt = np.where((members < 0)[:, None], mean, own)
-                dis = (np.minimum(np.linalg.norm(preds - mean, axis=-1).max(0), DISAGREEMENT_CAP)
+                dis = (np.minimum(members_disagreement(preds), DISAGREEMENT_CAP)
                        if self.sim.members > 1 else np.zeros(len(obs)))
         nxt = np.clip(nxt, self.observation_space.low, self.observation_space.high)
         reward = np.asarray(self.family.reward(obs, given, nxt), dtype=np.float64)

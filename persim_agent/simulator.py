@@ -42,6 +42,14 @@ def check_device(device: str) -> torch.device:
     return dev
 
 
+def members_disagreement(preds: Any) -> Any:
+    """The ensemble's disagreement: the largest member's L2 distance from the members' mean,
+    (M, ..., D) -> (...), numpy or torch (MOReL's halting, MOPO's penalty, the planner's)."""
+    if isinstance(preds, torch.Tensor):
+        return (preds - preds.mean(0)).norm(dim=-1).amax(0)
+    return np.linalg.norm(preds - preds.mean(0), axis=-1).max(0)
+
+
 class PersonalizedSimulator:
     """One simulator per unit of the training data, all in one ensemble.
 
