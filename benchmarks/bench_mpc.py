@@ -6,7 +6,9 @@
 - HalfCheetah iCEM ms per action (fp32, bf16) and an SB3 SAC policy's;
 - PersonalizedSim-v0 vectorised (1000 envs) steps/s against the real vector env's (CartPole),
   and for HalfCheetah with every member against each env's own member (fp32, bf16), beside one
-  real MuJoCo env.
+  real MuJoCo env;
+- the bf16 iCEM decision and the bf16 vector env again with torch on all of the machine's cores
+  (the other rows run on ``--threads`` threads).
 
     python benchmarks/bench_mpc.py [--json benchmarks/results/mpc.json] [--threads N]
 
@@ -17,6 +19,7 @@ weights), so the benchmark needs no dataset.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import gymnasium as gym
@@ -118,6 +121,10 @@ def main() -> None:
     # iCEM (its authors' HalfCheetah settings, ~107 sequences per step) in the same simulator
     icem_ms = ms_per_action(MPCAgent(hc, 0, ICEM()), obs, args.actions)
     icem_bf16_ms = ms_per_action(MPCAgent(hc, 0, ICEM(), bf16=True), obs, args.actions)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(cores := os.cpu_count() or 1)
+    icem_all_cores_ms = ms_per_action(MPCAgent(hc, 0, ICEM(), bf16=True), obs, args.actions)
+    torch.set_num_threads(threads)
     # a policy trained in the simulator decides with one forward of its actor
     from stable_baselines3 import SAC
 
@@ -133,7 +140,8 @@ def main() -> None:
     hc_rates = {}
     hc_actions = np.random.default_rng(0).uniform(-1, 1, (20, n, 6))
     for name, kw in (("all members", {"uncertainty_penalty": 1e-6}), ("own member", {}),
-                     ("own member, bf16", {"bf16": True})):
+                     ("own member, bf16", {"bf16": True}),
+                     (f"own member, bf16, {cores} threads", {"bf16": True, "threads": cores})):
         v = PersonalizedSimVectorEnv(n, hc, unit=0, **kw)
         v.reset(seed=0)
         v.step(hc_actions[0])
@@ -150,6 +158,7 @@ def main() -> None:
 
     res = {"torch_threads": torch.get_num_threads(), "cartpole_ms_per_action": cp_ms,
            "halfcheetah_icem_ms_per_action": icem_ms, "halfcheetah_icem_bf16_ms_per_action": icem_bf16_ms,
+           "halfcheetah_icem_bf16_all_cores_ms_per_action": icem_all_cores_ms, "cores": cores,
            "halfcheetah_sac_policy_ms_per_action": sac_ms,
            "halfcheetah_sim_vector_steps_per_s": hc_rates,
            "halfcheetah_mujoco_single_env_steps_per_s": mujoco_sps,
@@ -166,6 +175,7 @@ def main() -> None:
         ["fraction of matmul peak (goal >= 0.3)", f"{achieved / peak:.2f}"],
         ["HalfCheetah iCEM (40 -> 32 -> 25, 3 rounds, 30 steps): ms/action", f"{icem_ms:.0f}"],
         ["  the same with bf16 networks: ms/action", f"{icem_bf16_ms:.0f}"],
+        [f"  bf16 on all {cores} cores (goal <= 60): ms/action", f"{icem_all_cores_ms:.0f}"],
         ["HalfCheetah SAC policy (256 x 256 actor): ms/action", f"{sac_ms:.2f}"],
         ["PersonalizedSim-v0 vector (CartPole), 1000 envs: steps/s", f"{sim_sps:,.0f}"],
         ["HeteroCartPole-v0 vector, 1000 envs: steps/s", f"{real_sps:,.0f}"],
