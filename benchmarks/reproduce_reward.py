@@ -222,7 +222,11 @@ def render() -> Path:
                     c = json.loads(f.read_text())
                     method = label.split(" + ")[0].replace(" (ours)", "")
                     if suffix == "-sb3":
-                        label = label.replace("SB3", c["planner"].replace("sb3-", "").upper())
+                        u0 = c["units"][0]
+                        opts = ", ".join(f"{k.replace('uncertainty_', '')} {v}"
+                                         for k, v in u0.get("simulator_options", {}).items())
+                        label = (label.replace("SB3", c["planner"].replace("sb3-", "").upper())
+                                 + f" [{u0['steps']} steps{', ' + opts if opts else ''}]")
                     elif suffix.startswith("-morel"):
                         u0 = c["units"][0]
                         label = (f"{label} [{c['algo'].upper()} {u0['steps']} steps, halting at "
@@ -271,6 +275,8 @@ def main() -> None:
     parser.add_argument("--sb3-start", choices=["env", "dataset", "unit", "all"], default="env",
                         help="PersonalizedSim-v0 episode starts for --sb3 (see persim policy train)")
     parser.add_argument("--sb3-horizon", type=int, help="cut simulated episodes after this many steps")
+    parser.add_argument("--sb3-penalty", type=float, help="--sb3: reward minus this times the members' "
+                        "disagreement (MOPO-style)")
     parser.add_argument("--units", type=int, nargs="*", default=[0, 1, 2, 3, 4])
     parser.add_argument("--no-true-env", action="store_true", help="skip the true env + MPC row")
     parser.add_argument("--candidates", type=int, help="planner candidates (default: the paper's)")
@@ -282,7 +288,8 @@ def main() -> None:
     parser.add_argument("--elites", type=int, help="CEM/iCEM elites (default: the optimizer's)")
     parser.add_argument("--only-true-env", action="store_true", help="only the true env + MPC row")
     parser.add_argument("--backend", choices=["serial", "ray"], help="where episodes run")
-    parser.add_argument("--bf16", action="store_true", help="bfloat16 networks while planning")
+    parser.add_argument("--bf16", action="store_true", help="bfloat16 networks while planning "
+                        "(with --sb3: while simulating)")
     parser.add_argument("--uncertainty-penalty", type=float, default=0.0, help="MPC in the "
                         "simulator: reward minus this times the members' disagreement per step")
     parser.add_argument("--kind", choices=["persim", *BASELINES], default="persim",
@@ -309,7 +316,9 @@ def main() -> None:
             elif args.sb3:
                 for policy in args.policies:
                     opts = {"start": args.sb3_start,
-                            **({"horizon": args.sb3_horizon} if args.sb3_horizon else {})}
+                            **({"horizon": args.sb3_horizon} if args.sb3_horizon else {}),
+                            **({"uncertainty_penalty": args.sb3_penalty} if args.sb3_penalty else {}),
+                            **({"bf16": True} if args.bf16 else {})}
                     run_sb3(env_id, policy, args.sb3_steps, args.episodes, Path(args.runs), args.seed,
                             args.units, **opts)
             else:
