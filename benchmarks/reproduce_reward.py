@@ -275,8 +275,6 @@ def main() -> None:
     parser.add_argument("--sb3-start", choices=["env", "dataset", "unit", "all"], default="env",
                         help="PersonalizedSim-v0 episode starts for --sb3 (see persim policy train)")
     parser.add_argument("--sb3-horizon", type=int, help="cut simulated episodes after this many steps")
-    parser.add_argument("--sb3-penalty", type=float, help="--sb3: reward minus this times the members' "
-                        "disagreement (MOPO-style)")
     parser.add_argument("--units", type=int, nargs="*", default=[0, 1, 2, 3, 4])
     parser.add_argument("--no-true-env", action="store_true", help="skip the true env + MPC row")
     parser.add_argument("--candidates", type=int, help="planner candidates (default: the paper's)")
@@ -288,8 +286,7 @@ def main() -> None:
     parser.add_argument("--elites", type=int, help="CEM/iCEM elites (default: the optimizer's)")
     parser.add_argument("--only-true-env", action="store_true", help="only the true env + MPC row")
     parser.add_argument("--backend", choices=["serial", "ray"], help="where episodes run")
-    parser.add_argument("--bf16", action="store_true", help="bfloat16 networks while planning "
-                        "(with --sb3: while simulating)")
+    parser.add_argument("--bf16", action="store_true", help="bfloat16 networks while planning")
     parser.add_argument("--uncertainty-penalty", type=float, default=0.0, help="MPC in the "
                         "simulator: reward minus this times the members' disagreement per step")
     parser.add_argument("--kind", choices=["persim", *BASELINES], default="persim",
@@ -316,9 +313,7 @@ def main() -> None:
             elif args.sb3:
                 for policy in args.policies:
                     opts = {"start": args.sb3_start,
-                            **({"horizon": args.sb3_horizon} if args.sb3_horizon else {}),
-                            **({"uncertainty_penalty": args.sb3_penalty} if args.sb3_penalty else {}),
-                            **({"bf16": True} if args.bf16 else {})}
+                            **({"horizon": args.sb3_horizon} if args.sb3_horizon else {})}
                     run_sb3(env_id, policy, args.sb3_steps, args.episodes, Path(args.runs), args.seed,
                             args.units, **opts)
             else:
