@@ -221,14 +221,12 @@ def render() -> Path:
                 if f.exists():
                     c = json.loads(f.read_text())
                     method = label.split(" + ")[0].replace(" (ours)", "")
+                    u0 = c["units"][0]
                     if suffix == "-sb3":
-                        u0 = c["units"][0]
-                        opts = ", ".join(f"{k.replace('uncertainty_', '')} {v}"
-                                         for k, v in u0.get("simulator_options", {}).items())
+                        opts = "".join(f", {k} {v}" for k, v in u0.get("simulator_options", {}).items())
                         label = (label.replace("SB3", c["planner"].replace("sb3-", "").upper())
-                                 + f" [{u0['steps']} steps{', ' + opts if opts else ''}]")
+                                 + f" [{u0['steps']} steps{opts}]")
                     elif suffix.startswith("-morel"):
-                        u0 = c["units"][0]
                         label = (f"{label} [{c['algo'].upper()} {u0['steps']} steps, halting at "
                                  f"{u0['morel']['kappa']:g} x data disagreement]")
                     rows.append([policy, _label(label, c)] + cols(c)
