@@ -8,7 +8,9 @@
   and for HalfCheetah with every member against each env's own member (fp32, bf16), beside one
   real MuJoCo env;
 - the bf16 iCEM decision and the bf16 vector env again with torch on all of the machine's cores
-  (the other rows run on ``--threads`` threads).
+  (the other rows run on ``--threads`` threads);
+- the bf16 iCEM decision of 25 agents planned together (``plan_together``, as ``persim eval
+  reward --lockstep 25`` plans episodes): ms per agent's decision, on ``--threads`` and all cores.
 
     python benchmarks/bench_mpc.py [--json benchmarks/results/mpc.json] [--threads N]
 
@@ -28,7 +30,7 @@ import torch
 
 import persim_gym
 from persim_agent.model import TensorDynamicsModel
-from persim_agent.planning import CEM, ICEM, MPCAgent, RandomShooting
+from persim_agent.planning import CEM, ICEM, MPCAgent, RandomShooting, plan_together
 from persim_agent.presets import preset
 from persim_agent.sim_env import PersonalizedSimVectorEnv
 from persim_agent.simulator import PersonalizedSimulator
@@ -75,6 +77,20 @@ def ms_per_action(agent: MPCAgent, obs: np.ndarray, n: int) -> float:
     for _ in range(n):
         agent.act(obs)
     return 1000 * (time.perf_counter() - t0) / n
+
+
+def lockstep_ms_per_decision(sim: PersonalizedSimulator, agents: int, n: int) -> float:
+    """ms per agent's decision when ``agents`` agents (units 0, 1, ...) plan together, bf16."""
+    ev = MPCAgent(sim, 0, ICEM(), bf16=True).evaluator
+    planners = [ICEM(seed=i) for i in range(agents)]
+    starts, units = np.zeros((agents, sim.state_dim)), np.arange(agents) % len(sim.units)
+    ev.set_starts(starts, units)
+    plan_together(planners, ev)  # warm-up
+    t0 = time.perf_counter()
+    for _ in range(n):
+        ev.set_starts(starts, units)
+        plan_together(planners, ev)
+    return 1000 * (time.perf_counter() - t0) / (n * agents)
 
 
 def main() -> None:
@@ -124,7 +140,9 @@ def main() -> None:
     threads = torch.get_num_threads()
     torch.set_num_threads(cores := os.cpu_count() or 1)
     icem_all_cores_ms = ms_per_action(MPCAgent(hc, 0, ICEM(), bf16=True), obs, args.actions)
+    lockstep_all_cores_ms = lockstep_ms_per_decision(hc, 25, max(1, args.actions // 2))
     torch.set_num_threads(threads)
+    lockstep_ms = lockstep_ms_per_decision(hc, 25, max(1, args.actions // 2))
     # a policy trained in the simulator decides with one forward of its actor
     from stable_baselines3 import SAC
 
@@ -159,6 +177,8 @@ def main() -> None:
     res = {"torch_threads": torch.get_num_threads(), "cartpole_ms_per_action": cp_ms,
            "halfcheetah_icem_ms_per_action": icem_ms, "halfcheetah_icem_bf16_ms_per_action": icem_bf16_ms,
            "halfcheetah_icem_bf16_all_cores_ms_per_action": icem_all_cores_ms, "cores": cores,
+           "halfcheetah_icem_bf16_25_together_ms_per_decision": lockstep_ms,
+           "halfcheetah_icem_bf16_25_together_all_cores_ms_per_decision": lockstep_all_cores_ms,
            "halfcheetah_sac_policy_ms_per_action": sac_ms,
            "halfcheetah_sim_vector_steps_per_s": hc_rates,
            "halfcheetah_mujoco_single_env_steps_per_s": mujoco_sps,
@@ -176,6 +196,8 @@ def main() -> None:
         ["HalfCheetah iCEM (40 -> 32 -> 25, 3 rounds, 30 steps): ms/action", f"{icem_ms:.0f}"],
         ["  the same with bf16 networks: ms/action", f"{icem_bf16_ms:.0f}"],
         [f"  bf16 on all {cores} cores (goal <= 60): ms/action", f"{icem_all_cores_ms:.0f}"],
+        ["  bf16, 25 agents planned together: ms per agent's decision", f"{lockstep_ms:.0f}"],
+        [f"  the same on all {cores} cores: ms per agent's decision", f"{lockstep_all_cores_ms:.0f}"],
         ["HalfCheetah SAC policy (256 x 256 actor): ms/action", f"{sac_ms:.2f}"],
         ["PersonalizedSim-v0 vector (CartPole), 1000 envs: steps/s", f"{sim_sps:,.0f}"],
         ["HeteroCartPole-v0 vector, 1000 envs: steps/s", f"{real_sps:,.0f}"],

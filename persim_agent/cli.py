@@ -291,7 +291,8 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
     res = decisions.evaluate_reward(sim, args.planner, units, args.episodes, args.seed, args.policy,
                                     bf16=args.bf16, trust_policy_file=args.trust_policy_file,
                                     backend=args.backend, address=args.address,
-                                    uncertainty_penalty=args.uncertainty_penalty, **budget)
+                                    uncertainty_penalty=args.uncertainty_penalty,
+                                    lockstep=args.lockstep, **budget)
     policy = evaluation.dataset_policy_of(sim)
     rows = []
     for r in res:
@@ -300,7 +301,9 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
                      f"{r.mean:.1f} ± {r.std:.1f}", f"{1000 * r.seconds_per_action:.1f}",
                      f"{persim['mean']:g} ± {persim['std']:g}" if persim else "-",
                      f"{true_mpc['mean']:g} ± {true_mpc['std']:g}" if true_mpc else "-"])
-    print(f"{sim.env_id}, planner {args.planner}, model {args.model}, {args.episodes} episodes per unit")
+    print(f"{sim.env_id}, planner {args.planner}, model {args.model}, {args.episodes} episodes per unit"
+          + (f", {args.lockstep} in lockstep (ms/action: the batch's time per decision)"
+             if args.lockstep > 1 else ""))
     from persim_gym.paper import METHODS
     print(format_table(["unit", "params", "return", "ms/action", f"paper {METHODS.get(sim.kind, sim.kind)}",
                         "paper true env + MPC"],
@@ -311,7 +314,7 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
             "settings": decisions.planner_settings(sim, args.planner, args.seed, args.bf16,
                                                    args.uncertainty_penalty, **budget)
             if args.planner != "sb3" else {"planner": "sb3", "policy": args.policy},
-            "training": sim.training_summary(), "episodes": args.episodes,
+            "training": sim.training_summary(), "episodes": args.episodes, "lockstep": args.lockstep,
             "units": [{**experiment.reward_record(r), "returns": r.returns} for r in res]})
     return 0
 
@@ -481,6 +484,10 @@ def build_parser() -> argparse.ArgumentParser:
     rw.add_argument("--uncertainty-penalty", type=float, default=0.0, help="--planner mpc: "
                     "score each planned step's reward minus this times the members' disagreement "
                     "(default 0: the paper's planner)")
+    rw.add_argument("--lockstep", type=POSITIVE, default=1, help="--planner mpc: run this many "
+                    "episodes side by side per task, each step's decisions planned in one batch "
+                    "(the same plans; about half the compute per decision for HalfCheetah's iCEM "
+                    "at 10-25)")
     _add_backend(rw)
     rw.set_defaults(func=_cmd_eval_reward)
 

@@ -15,7 +15,7 @@ import gymnasium as gym
 import numpy as np
 
 import persim_gym
-from persim_agent.planning import CEM, ICEM, MPCAgent, RandomShooting, TrueEnvEvaluator
+from persim_agent.planning import CEM, ICEM, MPCAgent, RandomShooting, TrueEnvEvaluator, plan_together
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import paper
 from persim_gym.backend import forget, resolve_backend, run_tasks, worker_cached
@@ -190,24 +190,40 @@ def evaluate_reward(sim: PersonalizedSimulator, planner: str, units: Sequence[in
                     episodes: int = 20, seed: int = 0, policy_file: str | None = None,
                     progress: bool = True, bf16: bool = False, trust_policy_file: bool = False,
                     backend: str | None = None, address: str | None = None,
-                    uncertainty_penalty: float = 0.0, **budget: Any) -> list[UnitReward]:
+                    uncertainty_penalty: float = 0.0, lockstep: int = 1, **budget: Any) -> list[UnitReward]:
     """Return of ``episodes`` real episodes per unit (default: units 0-4, the test agents);
     ``trust_policy_file`` lets SB3 load a bare policy zip (see :func:`_load_sb3`). Every
     episode is one task seeded by (seed, unit, episode) alone, so ``backend="ray"`` (episodes
-    spread over a Ray cluster, :mod:`persim_gym.backend`) gives the same returns as serial."""
+    spread over a Ray cluster, :mod:`persim_gym.backend`) gives the same returns as serial.
+    ``lockstep`` > 1 (planner ``"mpc"``): that many episodes, of any units, run side by side in
+    one task, their decisions planned together (:func:`~persim_agent.planning.plan_together`):
+    the same plans at a fraction of the compute; ``seconds_per_action`` is then the batch's time
+    shared among its episodes' steps."""
     units = list(range(5)) if units is None else list(units)
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    if isinstance(lockstep, bool) or not isinstance(lockstep, int) or lockstep < 1:
+        raise ValueError(f"lockstep must be a positive integer, got {lockstep!r}")
+    if lockstep > 1 and (planner != "mpc" or sim.context_steps):
+        raise ValueError(f"lockstep plans episodes together in a PerSim or pooled simulator (planner "
+                         f"'mpc'), not with planner {planner!r} and a {sim.kind} model; use lockstep 1")
     sim.check_units(units)
     backend, address = resolve_backend(backend, address)
     shared = {"sim": sim if backend == "serial" else sim.to_bytes(), "token": uuid.uuid4().hex,
               "planner": planner, "policy_file": policy_file, "seed": seed, "bf16": bf16,
-              "trust": trust_policy_file, "penalty": uncertainty_penalty, "budget": budget}
+              "trust": trust_policy_file, "penalty": uncertainty_penalty, "budget": budget,
+              "progress": progress and backend == "serial"}
     _actor(shared, sim, units[0])  # bad settings fail here, before any task starts
     tasks = [(u, ep) for u in units for ep in range(episodes)]
     try:
-        res = run_tasks(_reward_episode, tasks, shared, backend, address, desc=f"{planner} episodes",
-                        progress=progress)
+        if lockstep == 1:
+            res = run_tasks(_reward_episode, tasks, shared, backend, address,
+                            desc=f"{planner} episodes", progress=progress)
+        else:
+            chunks = [(tuple(tasks[i:i + lockstep]),) for i in range(0, len(tasks), lockstep)]
+            res = [r for part in run_tasks(_reward_lockstep, chunks, shared, backend, address,
+                                           desc=f"{planner} episode batches", progress=progress)
+                   for r in part]
     finally:
         forget(shared["token"])
     out = []
@@ -225,13 +241,18 @@ def _actor(shared: dict[str, Any], sim: PersonalizedSimulator, unit: int):
         shared["trust"], shared["penalty"], **shared["budget"]))
 
 
-def _reward_episode(shared: dict[str, Any], unit: int, episode: int) -> tuple[float, int, float]:
-    """One real episode of ``unit`` -> (return, steps, seconds); the actor (planner, its
-    simulator or policy) is built once per worker and re-seeded from (seed, unit, episode)."""
+def _shared_sim(shared: dict[str, Any]) -> PersonalizedSimulator:
     sim = shared["sim"]
     if not isinstance(sim, PersonalizedSimulator):  # bytes on a Ray worker
         sim = worker_cached(("sim", shared["token"]),
                             lambda: PersonalizedSimulator.from_bytes(shared["sim"]))
+    return sim
+
+
+def _reward_episode(shared: dict[str, Any], unit: int, episode: int) -> tuple[float, int, float]:
+    """One real episode of ``unit`` -> (return, steps, seconds); the actor (planner, its
+    simulator or policy) is built once per worker and re-seeded from (seed, unit, episode)."""
+    sim = _shared_sim(shared)
     seed = shared["seed"]
     act, reset = _actor(shared, sim, unit)
     env = worker_cached(("env", shared["token"], unit), lambda: gym.make(sim.env_id, **sim.units[unit]))
@@ -245,6 +266,46 @@ def _reward_episode(shared: dict[str, Any], unit: int, episode: int) -> tuple[fl
         steps += 1
         done = term or trunc
     return total, steps, time.perf_counter() - t0
+
+
+def _reward_lockstep(shared: dict[str, Any], chunk: tuple[tuple[int, int], ...]
+                     ) -> list[tuple[float, int, float]]:
+    """The real episodes ``chunk`` ((unit, episode) pairs) side by side, each with its own planner
+    seeded from (seed, unit, episode) as :func:`_reward_episode`'s, all decisions of a step planned
+    together -> (return, steps, seconds) per episode (seconds: the batch's, shared by steps)."""
+    from tqdm.auto import tqdm
+
+    sim, seed = _shared_sim(shared), shared["seed"]
+    agent = worker_cached(("lockstep", shared["token"]), lambda: MPCAgent(
+        sim, chunk[0][0], make_planner(sim.num_actions is not None, seed, **shared["budget"]),
+        shaping=default_shaping(sim.env_id), bf16=shared["bf16"],
+        uncertainty_penalty=shared["penalty"]))
+    planners, envs, obs = [], [], []
+    for unit, episode in chunk:
+        plan = make_planner(sim.num_actions is not None, seed, **shared["budget"])
+        plan.rng = np.random.default_rng([seed, unit, episode])   # as MPCAgent.reset seeds it
+        planners.append(plan)
+        envs.append(gym.make(sim.env_id, **sim.units[unit]))
+        obs.append(envs[-1].reset(seed=seed + 1000 * unit + episode)[0])
+    total, steps = np.zeros(len(chunk)), np.zeros(len(chunk), dtype=int)
+    active = list(range(len(chunk)))
+    t0 = time.perf_counter()
+    with tqdm(total=persim_gym.family(sim.env_id).max_episode_steps, desc=f"{len(chunk)} episodes "
+              f"in lockstep", disable=not shared["progress"], leave=False) as bar:
+        while active:
+            agent.evaluator.set_starts(np.stack([obs[i] for i in active]), [chunk[i][0] for i in active])
+            actions = plan_together([planners[i] for i in active], agent.evaluator)
+            ended = set()
+            for i, a in zip(active, actions):
+                obs[i], r, term, trunc, _ = envs[i].step(a)
+                total[i] += r
+                steps[i] += 1
+                if term or trunc:
+                    ended.add(i)
+            active = [i for i in active if i not in ended]
+            bar.update()
+    seconds = time.perf_counter() - t0
+    return [(float(total[i]), int(steps[i]), seconds * steps[i] / steps.sum()) for i in range(len(chunk))]
 
 
 def paper_reward(env_id: str, dataset_policy: str | None, params: dict[str, float],

@@ -36,6 +36,12 @@ def relu_(x: torch.Tensor) -> torch.Tensor:
     return torch.relu_(x)
 
 
+#: rows per member of one pass of the action factor's network (frozen): a planner's whole batch
+#: of sequences x horizon comes in slices of this many, each member's activations (about 0.5 MB)
+#: small enough to stay in cache
+FACTOR_ROWS = 2048
+
+
 def _padded_rank(state_dim: int, rank: int) -> int:
     """The smallest rank >= ``rank`` whose ``state_dim * rank`` outputs are a multiple of 16:
     matmuls of such widths run on this CPU's vector units without a ragged tail (HalfCheetah's
@@ -198,6 +204,9 @@ class TensorDynamicsModel(nn.Module):
         units = None if self.pooled else pad(self.unit_table.detach() + self.unit_bias.detach())
 
         def factors(unit: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+            if action.shape[1] > FACTOR_ROWS:        # in slices whose activations stay in cache
+                return torch.cat([factors(u, a) for u, a in zip(unit.split(FACTOR_ROWS, 1),
+                                                                action.split(FACTOR_ROWS, 1))], 1)
             if self.discrete:
                 uw = torch.gather(table, 1, action.long().unsqueeze(-1).expand(*action.shape, rp))
             else:

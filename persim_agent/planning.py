@@ -3,13 +3,15 @@
 A planner asks an *evaluator* for the returns of K candidate sequences from the current state;
 evaluators exist for a learned simulator (all members x candidates x horizon as batched tensor
 operations) and for the real environment (the state cloned into a K-env vector env). Returns use
-the env family's own reward and termination functions.
+the env family's own reward and termination functions. Several agents planning in the same learned
+simulator (a fleet, or many evaluation episodes) can decide together with :func:`plan_together`:
+their rounds run in lockstep, every round's populations scored in one batch.
 """
 
 from __future__ import annotations
 
 import collections
-from collections.abc import Callable
+from collections.abc import Callable, Generator, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -61,11 +63,27 @@ class SimulatorEvaluator:
         self.family = persim_gym.family(sim.env_id)
         self.action_space = gym.make(sim.env_id).action_space
         self._dynamics = sim.frozen(self.bf16)
-        self._start: torch.Tensor | None = None
+        self._start: torch.Tensor | None = None          # (E, D)
+        self._units: torch.Tensor | None = None          # (E,)
+        self._batched = False
         self._past: collections.deque = collections.deque(maxlen=sim.context_steps)
 
     def set_start(self, obs: np.ndarray, state: np.ndarray | None = None) -> None:
-        self._start = self.sim.states_tensor(np.asarray(obs)[None])[0]
+        """The state plans start from, for this evaluator's unit: ``returns`` then scores
+        sequences (K, H, ...) -> (K,)."""
+        self._start = self.sim.states_tensor(np.asarray(obs)[None])
+        self._units = torch.full((1,), self.unit, dtype=torch.long, device=self.sim.device)
+        self._batched = False
+
+    def set_starts(self, obs: np.ndarray, units: Any) -> None:
+        """E problems at once: start states (E, D) of units (E,) (any of the simulator's);
+        ``returns`` then scores sequences (E, K, H, ...) -> (E, K) in one batch."""
+        if self._past.maxlen:
+            raise ValueError(f"a {self.sim.kind} simulator reads one agent's recent past; plan its "
+                             f"agents one at a time")
+        self._start = self.sim.states_tensor(obs)
+        self._units = self.sim.units_tensor(units, len(self._start))
+        self._batched = True
 
     def observe(self, obs: Any, action: Any, next_obs: Any) -> None:
         """A real transition of the agent (models that read its recent past, CaDM, update their
@@ -83,23 +101,31 @@ class SimulatorEvaluator:
 
     @torch.no_grad()
     def returns(self, actions: np.ndarray) -> np.ndarray:
-        k, h = actions.shape[:2]
-        m = self.sim.members
-        a = self.sim.actions_tensor(actions, (k, h))
-        unit = torch.full((m, k * h), self.unit, dtype=torch.long, device=self.sim.device)
+        """Returns of sequences (K, H, ...) from :meth:`set_start`'s state -> (K,), or of
+        (E, K, H, ...) from :meth:`set_starts`' -> (E, K)."""
+        actions = np.asarray(actions)
+        if not self._batched:
+            actions = actions[None]
+        e, k, h = actions.shape[:3]
+        if e != len(self._start):
+            raise ValueError(f"actions must hold sequences for the {len(self._start)} starts set, "
+                             f"got {e}")
+        m, n = self.sim.members, e * k                                     # n rows: (problem, candidate)
+        a = self.sim.actions_tensor(actions.reshape(n, *actions.shape[2:]), (n, h))
+        unit = self._units.repeat_interleave(k * h).expand(m, n * h)
         # the agent x action factors of every step in one batch; only the state factor is sequential
-        a_all = a.unsqueeze(0).expand(m, *a.shape)                        # (M, K, H, ...)
-        uw = self._dynamics.factors(unit, a_all.reshape(m, k * h, *a.shape[2:])).view(m, k, h, -1)
-        s = self._start.expand(m, k, -1)
+        a_all = a.unsqueeze(0).expand(m, *a.shape)                        # (M, N, H, ...)
+        uw = self._dynamics.factors(unit, a_all.reshape(m, n * h, *a.shape[2:])).view(m, n, h, -1)
+        s = self._start.repeat_interleave(k, 0).expand(m, n, -1)
         path, spread = [s], []
         for t in range(h):
             s = self._dynamics.step(s, uw[:, :, t])
             if self.penalty:
-                spread.append(members_disagreement(s))                     # (K,)
+                spread.append(members_disagreement(s))                     # (N,)
             if self.propagation == "mean":
                 s = s.mean(0, keepdim=True).expand_as(s)
             path.append(s)
-        states = torch.stack(path, 2)                                      # (M, K, H + 1, D)
+        states = torch.stack(path, 2)                                      # (M, N, H + 1, D)
         # rewards and terminations of the whole horizon in one call each (not once per step);
         # a step counts while no earlier step of its sequence terminated
         before, after = states[:, :, :-1], states[:, :, 1:]
@@ -107,11 +133,12 @@ class SimulatorEvaluator:
         ended = self.family.terminated(before, a_all, after).float()
         alive = torch.cumprod(torch.cat([torch.ones_like(ended[..., :1]), 1 - ended[..., :-1]], -1), -1)
         if self.penalty:
-            reward = reward - self.penalty * torch.stack(spread, -1)       # (K, H), every member
+            reward = reward - self.penalty * torch.stack(spread, -1)       # (N, H), every member
         score = (alive * reward).sum(-1).mean(0)
         if self.shaping is not None:
             score = score + self.shaping(after).mean(0)
-        return score.cpu().numpy()
+        score = score.view(e, -1).cpu().numpy()
+        return score if self._batched else score[0]
 
 
 class TrueEnvEvaluator:
@@ -162,8 +189,57 @@ class TrueEnvEvaluator:
         return total
 
 
+class _Planner:
+    """One decision is a few rounds, each scoring one population of sequences: ``rounds(space)``
+    is a generator that yields a round's sequences, is sent their returns, and returns the
+    action; :func:`plan_together` runs several planners' rounds in lockstep."""
+
+    def rounds(self, space: gym.Space) -> Generator[np.ndarray, np.ndarray, Any]:
+        raise NotImplementedError
+
+    def __call__(self, evaluator: Evaluator) -> Any:
+        """The action to take from the evaluator's start state."""
+        plan = self.rounds(evaluator.action_space)
+        seqs = next(plan)
+        while True:
+            try:
+                seqs = plan.send(evaluator.returns(seqs))
+            except StopIteration as done:
+                return done.value
+
+
+def plan_together(planners: Sequence[_Planner], evaluator: SimulatorEvaluator) -> list[Any]:
+    """One decision for each of E problems set by ``evaluator.set_starts`` (planner i plans for
+    start i): the planners' rounds run in lockstep and each round's E populations are scored in
+    one batch, so that a fleet's decisions cost a fraction of one at a time (fewer, larger matmuls).
+    Each planner keeps its own random stream and warm start: the actions are those of deciding one
+    at a time, up to the rounding of the batched matmuls. The planners need equal settings."""
+    if not getattr(evaluator, "_batched", False):
+        raise ValueError("plan_together needs a SimulatorEvaluator whose starts were set by "
+                         "set_starts(obs, units)")
+    if len(planners) != len(evaluator._start):
+        raise ValueError(f"planners: one per start set ({len(evaluator._start)}), got {len(planners)}")
+    plans = [p.rounds(evaluator.action_space) for p in planners]
+    seqs = [next(p) for p in plans]
+    while True:
+        if len({x.shape for x in seqs}) != 1:
+            raise ValueError(f"planners in lockstep need the same settings; their populations "
+                             f"have shapes {sorted({x.shape for x in seqs})}")
+        returns = evaluator.returns(np.stack(seqs))
+        seqs, actions = [], []
+        for p, r in zip(plans, returns):
+            try:
+                seqs.append(p.send(r))
+            except StopIteration as done:
+                actions.append(done.value)
+        if actions:
+            if seqs:
+                raise ValueError("planners in lockstep need the same settings; their rounds differ")
+            return actions
+
+
 @dataclass
-class RandomShooting:
+class RandomShooting(_Planner):
     """Uniform random discrete sequences; the previous best plan, shifted, is always a candidate."""
 
     num_sequences: int = 1000
@@ -181,12 +257,12 @@ class RandomShooting:
     def sequences_per_step(self) -> int:
         return self.num_sequences
 
-    def __call__(self, evaluator: Evaluator) -> Any:
-        n = int(evaluator.action_space.n)
+    def rounds(self, space: gym.Space) -> Generator[np.ndarray, np.ndarray, Any]:
+        n = int(space.n)
         seqs = self.rng.integers(n, size=(self.num_sequences, self.horizon))
         if self.plan is not None:
             seqs[0] = np.r_[self.plan[1:], self.rng.integers(n)]
-        best = int(np.argmax(evaluator.returns(seqs)))
+        best = int(np.argmax((yield seqs)))
         self.plan = seqs[best]
         return self.plan[0]
 
@@ -217,7 +293,7 @@ def _refit(mean: np.ndarray, std: np.ndarray, elites: np.ndarray, alpha: float
 
 
 @dataclass
-class CEM:
+class CEM(_Planner):
     """Cross-entropy method for box actions: 1 + ``iterations`` rounds of ``num_candidates``
     Gaussian samples (out-of-bounds samples redrawn), refit to the ``num_elites`` best with
     smoothing ``alpha``; the mean is warm-started from the previous plan shifted by one step.
@@ -256,12 +332,11 @@ class CEM:
             x = np.where(bad, mean + std * self.rng.standard_normal(x.shape), x)
         return np.clip(x, low, high)
 
-    def __call__(self, evaluator: Evaluator) -> np.ndarray:
-        space = evaluator.action_space
+    def rounds(self, space: gym.Space) -> Generator[np.ndarray, np.ndarray, np.ndarray]:
         low, high, mean, std = _start(self.mean, space, self.horizon, self.init_std)
         for _ in range(1 + self.iterations):
             seqs = self._sample(mean, std, low, high)
-            elites = seqs[np.argsort(evaluator.returns(seqs.astype(space.dtype)))[-self.num_elites:]]
+            elites = seqs[np.argsort((yield seqs.astype(space.dtype)))[-self.num_elites:]]
             mean, std = _refit(mean, std, elites, self.alpha)
         self.mean = mean
         return elites[:, 0].mean(0).astype(space.dtype)
@@ -289,7 +364,7 @@ def colored_noise(beta: float, shape: tuple[int, ...], rng: np.random.Generator)
 
 
 @dataclass
-class ICEM:
+class ICEM(_Planner):
     """Improved cross-entropy method (Pinneri et al. 2020, "Sample-efficient Cross-Entropy
     Method for Real-time Planning"), defaults of its authors' HalfCheetah settings.
 
@@ -350,8 +425,7 @@ class ICEM:
         """Action sequences one decision scores (all rounds, kept elites and the mean included)."""
         return sum(self.population(i) for i in range(self.iterations)) + self.kept * self.iterations + 1
 
-    def __call__(self, evaluator: Evaluator) -> np.ndarray:
-        space = evaluator.action_space
+    def rounds(self, space: gym.Space) -> Generator[np.ndarray, np.ndarray, np.ndarray]:
         low, high, mean, std = _start(self.mean, space, self.horizon, self.init_std)
         kept = None
         if self._kept is not None:  # last step's elites, shifted, last action from the sampler
@@ -369,8 +443,7 @@ class ICEM:
             if i == self.iterations - 1:
                 seqs.append(mean[None])
             seqs = np.concatenate(seqs)
-            ret = evaluator.returns(seqs.astype(space.dtype))
-            order = np.argsort(ret)[::-1]
+            order = np.argsort((yield seqs.astype(space.dtype)))[::-1]
             elites = seqs[order[:self.num_elites]]
             mean, std = _refit(mean, std, elites, self.alpha)
             kept = elites

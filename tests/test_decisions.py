@@ -376,3 +376,68 @@ def test_sac_trains_in_short_rollouts_branched_from_the_units_own_states(tmp_pat
     assert card["simulator_options"]["start"] == "unit" and card["simulator_options"]["horizon"] == 10
     assert card["ms_per_action"] > 0 and np.isfinite(card["real_return_mean"])
     assert "ms per action" in capsys.readouterr().out
+
+
+def test_planning_together_gives_each_agent_the_action_it_plans_alone(cartpole_model):
+    from persim_agent.decisions import evaluate_reward
+    from persim_agent.planning import SimulatorEvaluator, plan_together
+
+    sim = persim_agent.PersonalizedSimulator.load(cartpole_model)
+    units, starts = [0, 3, 7], np.random.default_rng(0).uniform(-0.05, 0.05, (3, 4))
+    ev = SimulatorEvaluator(sim, 0)
+    ev.set_starts(starts, units)
+    seqs = np.random.default_rng(1).integers(2, size=(3, 64, 12))
+    batched = ev.returns(seqs)
+    assert batched.shape == (3, 64)
+    for i, u in enumerate(units):                     # each row scored as its own unit would be
+        alone = SimulatorEvaluator(sim, u)
+        alone.set_start(starts[i])
+        np.testing.assert_allclose(batched[i], alone.returns(seqs[i]), rtol=1e-5, atol=1e-5)
+    together = plan_together([RandomShooting(64, 12, seed=i) for i in range(3)], ev)
+    for i, u in enumerate(units):
+        assert together[i] == MPCAgent(sim, u, RandomShooting(64, 12, seed=i)).act(starts[i])
+    # whole episodes side by side: the returns of one at a time (chunks of 3 and 1)
+    kw = dict(units=[0, 1], episodes=2, progress=False, num_sequences=32, horizon=8)
+    assert [r.returns for r in evaluate_reward(sim, "mpc", lockstep=3, **kw)] == \
+        [r.returns for r in evaluate_reward(sim, "mpc", **kw)]
+
+
+def test_icem_planning_together_in_a_half_cheetah_simulator():
+    from persim_agent.model import TensorDynamicsModel
+    from persim_agent.planning import plan_together
+    from persim_agent.presets import preset
+    from persim_agent.training import Normaliser
+
+    p, fam = preset("HeteroHalfCheetah-v0"), persim_gym.family("HeteroHalfCheetah-v0")
+    model = TensorDynamicsModel(10, 18, p.rank, p.state_hidden, action_dim=6,   # untrained weights
+                                action_hidden=p.action_hidden, members=p.ensemble).eval()
+    sim = persim_agent.PersonalizedSimulator(fam.env_id, model, Normaliser(
+        np.zeros(18), np.ones(18), np.full(18, 0.01)), fam.sample_agents(10, seed=0), p)
+    starts, units = np.random.default_rng(0).normal(0, 0.1, (4, 18)), [1, 4, 4, 9]
+    for bf16 in (False, True):
+        ev = MPCAgent(sim, 0, ICEM(), bf16=bf16).evaluator
+        planners = [ICEM(horizon=8, seed=i) for i in range(4)]
+        alone = [MPCAgent(sim, u, ICEM(horizon=8, seed=i), bf16=bf16) for i, u in enumerate(units)]
+        for _ in range(2):                            # the warm start carries over as alone
+            ev.set_starts(starts, units)
+            got = plan_together(planners, ev)
+            want = [a.act(s) for a, s in zip(alone, starts)]
+            np.testing.assert_allclose(np.stack(got), np.stack(want), atol=1e-6)
+    with pytest.raises(ValueError, match="same settings"):
+        plan_together([ICEM(horizon=8), ICEM(horizon=8, num_candidates=60), ICEM(), ICEM()], ev)
+    with pytest.raises(ValueError, match="one per start set"):
+        plan_together([ICEM()], ev)
+    ev.set_start(starts[0])
+    with pytest.raises(ValueError, match="set_starts"):
+        plan_together([ICEM()], ev)
+
+
+def test_lockstep_is_refused_where_it_cannot_apply(cartpole_model, capsys):
+    from persim_agent.decisions import evaluate_reward
+
+    sim = persim_agent.PersonalizedSimulator.load(cartpole_model)
+    with pytest.raises(ValueError, match="lockstep must be a positive integer, got 0"):
+        evaluate_reward(sim, "mpc", lockstep=0)
+    assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "true-mpc",
+                 "--lockstep", "4"]) == 2
+    assert "lockstep plans episodes together in a PerSim or pooled simulator" in capsys.readouterr().err
