@@ -214,9 +214,9 @@ class _SimCore:
                 mean = preds.mean(0)
                 own = preds[np.maximum(members, 0), np.arange(len(obs))]
                 nxt = np.where((members < 0)[:, None], mean, own)
+                nxt = np.clip(nxt, self.observation_space.low, self.observation_space.high)
                 dis = (np.minimum(members_disagreement(preds), DISAGREEMENT_CAP)
                        if self.sim.members > 1 else np.zeros(len(obs)))
-        nxt = np.clip(nxt, self.observation_space.low, self.observation_space.high)
         reward = np.asarray(self.family.reward(obs, given, nxt), dtype=np.float64)
         terminated = np.asarray(self.family.terminated(obs, given, nxt), dtype=bool)
         if dis is None:
@@ -226,12 +226,14 @@ class _SimCore:
                 too_uncertain, dis)
 
     def _step_own_members(self, obs: np.ndarray, actions: np.ndarray, members: np.ndarray) -> np.ndarray:
+        """Next states (N, D), float32, finite and in the observation space."""
         sim = self.sim
         s = torch.as_tensor(obs, dtype=torch.float32, device=sim.device)
         a = sim.actions_tensor(actions, (len(obs),))
         unit = torch.full((len(obs),), self.unit, dtype=torch.long, device=sim.device)
         nxt = self._dynamics.step_members(torch.as_tensor(members, device=sim.device), unit, s, a)
-        return torch.nan_to_num(nxt.float(), nan=0.0, posinf=0.0, neginf=0.0).double().cpu().numpy()
+        nxt = torch.nan_to_num_(nxt, nan=0.0, posinf=0.0, neginf=0.0)
+        return torch.clamp_(nxt, sim._low, sim._high).cpu().numpy()
 
 
 def _with_limit(spec: gym.envs.registration.EnvSpec | None, limit: int):
@@ -332,7 +334,8 @@ class PersonalizedSimVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.max_episode_steps = self.core.max_episode_steps
-        self._obs = np.zeros((self.num_envs, self.single_observation_space.shape[0]))
+        self._obs = np.zeros((self.num_envs, self.single_observation_space.shape[0]),
+                             dtype=self.single_observation_space.dtype)
         self._members = np.full(self.num_envs, -1)
         self._t = np.zeros(self.num_envs, dtype=np.int64)
         self._done = np.zeros(self.num_envs, dtype=bool)

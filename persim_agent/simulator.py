@@ -356,6 +356,7 @@ class FrozenDynamics:
     def __init__(self, sim: PersonalizedSimulator, dtype: torch.dtype):
         self.sim = sim
         self._factors, self._combine = sim.model.frozen(dtype, sim._mean, sim._std, sim._dstd)
+        self._groups: tuple[torch.Tensor, ...] | None = None   # step_members' last grouping
 
     @torch.no_grad()
     def factors(self, unit: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -375,15 +376,22 @@ class FrozenDynamics:
         """Next states (B, D) where row i is predicted by member ``members[i]`` alone: the rows
         are grouped by member into one (M, rows, D) batch, so a step costs one batched matmul
         per layer at 1/M of the whole ensemble's work."""
-        m, b = self.sim.members, len(state)
-        counts = torch.bincount(members, minlength=m)
-        width = int(counts.max())
-        order = torch.argsort(members, stable=True)
-        starts = torch.cumsum(counts, 0) - counts
-        slot = torch.arange(b, device=state.device) - starts[members[order]]   # place in its group
-        grid = torch.zeros(m, width, dtype=torch.long, device=state.device)     # padding: row 0
-        grid[members[order], slot] = order
+        if self._groups is None or not torch.equal(self._groups[0], members):
+            self._groups = (members.clone(), *self._grouping(members))   # kept until members change
+        _, grid, order, group, slot = self._groups
         nxt = self.step(state[grid], self.factors(unit[grid], action[grid]))
         out = torch.empty_like(state)
-        out[order] = nxt[members[order], slot]
+        out[order] = nxt[group, slot]
         return out
+
+    def _grouping(self, members: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``(grid, order, group, slot)``: ``grid`` (M, width) the rows of each member's group
+        (padded with row 0), and row ``order[i]``'s place in it, ``(group[i], slot[i])``."""
+        m, b = self.sim.members, len(members)
+        counts = torch.bincount(members, minlength=m)
+        order = torch.argsort(members, stable=True)
+        group = members[order]
+        slot = torch.arange(b, device=members.device) - (torch.cumsum(counts, 0) - counts)[group]
+        grid = torch.zeros(m, int(counts.max()), dtype=torch.long, device=members.device)
+        grid[group, slot] = order
+        return grid, order, group, slot
