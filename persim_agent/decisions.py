@@ -197,8 +197,9 @@ def evaluate_reward(sim: PersonalizedSimulator, planner: str, units: Sequence[in
     spread over a Ray cluster, :mod:`persim_gym.backend`) gives the same returns as serial.
     ``lockstep`` > 1 (planner ``"mpc"``): that many episodes, of any units, run side by side in
     one task, their decisions planned together (:func:`~persim_agent.planning.plan_together`):
-    the same plans at a fraction of the compute; ``seconds_per_action`` is then the batch's time
-    shared among its episodes' steps."""
+    the same planners and seeds at a fraction of the compute (returns equal to serial ones up to
+    the batched matmuls' rounding, see ``plan_together``); ``seconds_per_action`` is then the
+    batch's time shared among its episodes' steps."""
     units = list(range(5)) if units is None else list(units)
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
