@@ -143,9 +143,10 @@ def _label(base: str, c: dict) -> str:
     if st and st.get("optimizer") in ("CEM", "ICEM"):
         members = 1 if c["planner"] == "true-mpc" else c.get("training", {}).get("members", 5)
         compute = st["sequences_per_step"] * st["horizon"] * members
+        together = f", {c['lockstep']} episodes planned together" if c.get("lockstep", 1) > 1 else ""
         return (f"{base} [{st['optimizer'].replace('ICEM', 'iCEM')}, {st['sequences_per_step']} seq x "
                 f"{st['horizon']} steps x {members} members = 1/{PAPER_CEM_COMPUTE / compute:.0f} "
-                f"of the paper's compute]")
+                f"of the paper's compute{together}]")
     if c.get("budget"):
         return base + " [" + ", ".join(f"{k}={v}" for k, v in c["budget"].items()) + "]"
     return base
