@@ -277,6 +277,7 @@ def _reward_lockstep(shared: dict[str, Any], chunk: tuple[tuple[int, int], ...]
     from tqdm.auto import tqdm
 
     sim, seed = _shared_sim(shared), shared["seed"]
+    # one evaluator with MPCAgent's settings for every episode; a planner per episode
     agent = worker_cached(("lockstep", shared["token"]), lambda: MPCAgent(
         sim, chunk[0][0], make_planner(sim.num_actions is not None, seed, **shared["budget"]),
         shaping=default_shaping(sim.env_id), bf16=shared["bf16"],

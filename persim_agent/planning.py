@@ -215,8 +215,7 @@ def plan_together(planners: Sequence[_Planner], evaluator: SimulatorEvaluator) -
     Each planner keeps its own random stream and warm start, so the actions are those of deciding
     one at a time up to the rounding of the batched matmuls, which can differ with the batch's size
     (bf16 above all): a near-tie between two candidates can then go the other way, and from there
-    an episode runs differently. The planners need equal
-    settings."""
+    an episode runs differently. The planners need equal settings."""
     if not getattr(evaluator, "_batched", False):
         raise ValueError("plan_together needs a SimulatorEvaluator whose starts were set by "
                          "set_starts(obs, units)")
