@@ -486,8 +486,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "(default 0: the paper's planner)")
     rw.add_argument("--lockstep", type=POSITIVE, default=1, help="--planner mpc: run this many "
                     "episodes side by side per task, each step's decisions planned in one batch "
-                    "(the same planners and seeds; about half the compute per decision for "
-                    "HalfCheetah's iCEM at 10-25)")
+                    "(the same planners and seeds; for small populations such as HalfCheetah's "
+                    "iCEM, about 2.5x less compute per decision at 25)")
     _add_backend(rw)
     rw.set_defaults(func=_cmd_eval_reward)
 
