@@ -7,10 +7,15 @@
 - PersonalizedSim-v0 vectorised (1000 envs) steps/s against the real vector env's (CartPole),
   and for HalfCheetah with every member against each env's own member (fp32, bf16), beside one
   real MuJoCo env;
-- the bf16 iCEM decision and the bf16 vector env again with torch on all of the machine's cores
-  (the other rows run on ``--threads`` threads);
-- the bf16 iCEM decision of 25 agents planned together (``plan_together``, as ``persim eval
-  reward --lockstep 25`` plans episodes): ms per agent's decision, on ``--threads`` and all cores.
+- the iCEM decision and the vector env again with torch on all of the machine's cores (the other
+  rows run on ``--threads`` threads), in the machine's fast dtype: bf16 where it is native
+  (``persim_agent.hardware.fast_bf16``: AMX), float32 elsewhere;
+- the iCEM decision of 25 agents planned together (``plan_together``, as ``persim eval reward
+  --lockstep 25`` plans episodes), fast dtype: ms per agent's decision, on ``--threads`` and all
+  cores.
+
+The bf16 rows run only where bf16 is native (emulated, they would take hours; their JSON values
+are then null). The result file records the machine (``hardware.describe()``).
 
     python benchmarks/bench_mpc.py [--json benchmarks/results/mpc.json] [--threads N]
 
@@ -29,6 +34,7 @@ import numpy as np
 import torch
 
 import persim_gym
+from persim_agent.hardware import describe, fast_bf16
 from persim_agent.model import TensorDynamicsModel
 from persim_agent.planning import CEM, ICEM, MPCAgent, RandomShooting, plan_together
 from persim_agent.presets import preset
@@ -79,9 +85,9 @@ def ms_per_action(agent: MPCAgent, obs: np.ndarray, n: int) -> float:
     return 1000 * (time.perf_counter() - t0) / n
 
 
-def lockstep_ms_per_decision(sim: PersonalizedSimulator, agents: int, n: int) -> float:
-    """ms per agent's decision when ``agents`` agents (units 0, 1, ...) plan together, bf16."""
-    ev = MPCAgent(sim, 0, ICEM(), bf16=True).evaluator
+def lockstep_ms_per_decision(sim: PersonalizedSimulator, agents: int, n: int, bf16: bool) -> float:
+    """ms per agent's decision when ``agents`` agents (units 0, 1, ...) plan together."""
+    ev = MPCAgent(sim, 0, ICEM(), bf16=bf16).evaluator
     planners = [ICEM(seed=i) for i in range(agents)]
     starts, units = np.zeros((agents, sim.state_dim)), np.arange(agents) % len(sim.units)
     ev.set_starts(starts, units)
@@ -93,6 +99,10 @@ def lockstep_ms_per_decision(sim: PersonalizedSimulator, agents: int, n: int) ->
     return 1000 * (time.perf_counter() - t0) / (n * agents)
 
 
+def _ms(ms: float | None) -> str:
+    return "n/a (bf16 not native here)" if ms is None else f"{ms:.0f}"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json")
@@ -101,6 +111,9 @@ def main() -> None:
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    native = fast_bf16("cpu")
+    fast = "bf16" if native else "fp32"
+    machine = describe()
 
     cp = random_simulator("HeteroCartPole-v0")
     cp_ms = ms_per_action(MPCAgent(cp, 0, RandomShooting()), np.zeros(4, np.float32), args.actions)
@@ -112,7 +125,8 @@ def main() -> None:
     peak_before = matmul_flops()
     hc_ms = ms_per_action(hc_agent, obs, max(1, args.actions // 2))
     peak_after = matmul_flops()
-    hc_bf16_ms = ms_per_action(MPCAgent(hc, 0, CEM(), bf16=True), obs, max(1, args.actions // 2))
+    hc_bf16_ms = (ms_per_action(MPCAgent(hc, 0, CEM(), bf16=True), obs, max(1, args.actions // 2))
+                  if native else None)
     peak = max(peak_before, peak_after)
     rounds = 1 + cem.iterations
     flops = (rollout_flops_per_sample_step(hc.preset, 18, 6) * hc.members * cem.num_candidates
@@ -136,13 +150,13 @@ def main() -> None:
 
     # iCEM (its authors' HalfCheetah settings, ~107 sequences per step) in the same simulator
     icem_ms = ms_per_action(MPCAgent(hc, 0, ICEM()), obs, args.actions)
-    icem_bf16_ms = ms_per_action(MPCAgent(hc, 0, ICEM(), bf16=True), obs, args.actions)
+    icem_bf16_ms = ms_per_action(MPCAgent(hc, 0, ICEM(), bf16=True), obs, args.actions) if native else None
     threads = torch.get_num_threads()
     torch.set_num_threads(cores := os.cpu_count() or 1)
-    icem_all_cores_ms = ms_per_action(MPCAgent(hc, 0, ICEM(), bf16=True), obs, args.actions)
-    lockstep_all_cores_ms = lockstep_ms_per_decision(hc, 25, max(1, args.actions // 2))
+    icem_all_cores_ms = ms_per_action(MPCAgent(hc, 0, ICEM(), bf16=native), obs, args.actions)
+    lockstep_all_cores_ms = lockstep_ms_per_decision(hc, 25, max(1, args.actions // 2), native)
     torch.set_num_threads(threads)
-    lockstep_ms = lockstep_ms_per_decision(hc, 25, max(1, args.actions // 2))
+    lockstep_ms = lockstep_ms_per_decision(hc, 25, max(1, args.actions // 2), native)
     # a policy trained in the simulator decides with one forward of its actor
     from stable_baselines3 import SAC
 
@@ -157,9 +171,11 @@ def main() -> None:
     # disagreement) against each env's own member, fp32 and bf16; the real MuJoCo env beside it
     hc_rates = {}
     hc_actions = np.random.default_rng(0).uniform(-1, 1, (20, n, 6))
-    for name, kw in (("all members", {"uncertainty_penalty": 1e-6}), ("own member", {}),
-                     ("own member, bf16", {"bf16": True}),
-                     (f"own member, bf16, {cores} threads", {"bf16": True, "threads": cores})):
+    variants = [("all members", {"uncertainty_penalty": 1e-6}), ("own member", {})]
+    if native:
+        variants.append(("own member, bf16", {"bf16": True}))
+    variants.append((f"own member, {fast}, {cores} threads", {"bf16": native, "threads": cores}))
+    for name, kw in variants:
         v = PersonalizedSimVectorEnv(n, hc, unit=0, **kw)
         v.reset(seed=0)
         v.step(hc_actions[0])
@@ -174,11 +190,12 @@ def main() -> None:
         mj.step(a)
     mujoco_sps = 1000 / (time.perf_counter() - t0)
 
-    res = {"torch_threads": torch.get_num_threads(), "cartpole_ms_per_action": cp_ms,
+    res = {"machine": machine, "fast_dtype": fast,
+           "torch_threads": torch.get_num_threads(), "cartpole_ms_per_action": cp_ms,
            "halfcheetah_icem_ms_per_action": icem_ms, "halfcheetah_icem_bf16_ms_per_action": icem_bf16_ms,
-           "halfcheetah_icem_bf16_all_cores_ms_per_action": icem_all_cores_ms, "cores": cores,
-           "halfcheetah_icem_bf16_25_together_ms_per_decision": lockstep_ms,
-           "halfcheetah_icem_bf16_25_together_all_cores_ms_per_decision": lockstep_all_cores_ms,
+           "halfcheetah_icem_fast_all_cores_ms_per_action": icem_all_cores_ms, "cores": cores,
+           "halfcheetah_icem_fast_25_together_ms_per_decision": lockstep_ms,
+           "halfcheetah_icem_fast_25_together_all_cores_ms_per_decision": lockstep_all_cores_ms,
            "halfcheetah_sac_policy_ms_per_action": sac_ms,
            "halfcheetah_sim_vector_steps_per_s": hc_rates,
            "halfcheetah_mujoco_single_env_steps_per_s": mujoco_sps,
@@ -189,14 +206,14 @@ def main() -> None:
     print(format_table(["what", "value"], [
         ["CartPole random shooting 1000 x 50, 5 members: ms/action", f"{cp_ms:.1f}"],
         ["HalfCheetah CEM 200 x 30 x 6 rounds, 5 members: ms/action", f"{hc_ms:.0f}"],
-        ["  the same with bf16 networks (bf16=True): ms/action", f"{hc_bf16_ms:.0f}"],
+        ["  the same with bf16 networks (bf16=True): ms/action", _ms(hc_bf16_ms)],
         ["HalfCheetah rollout GFLOP/s (fp32)", f"{achieved / 1e9:.1f}"],
         ["fp32 2048^2 matmul GFLOP/s (same run)", f"{peak / 1e9:.1f}"],
         ["fraction of matmul peak (goal >= 0.3)", f"{achieved / peak:.2f}"],
         ["HalfCheetah iCEM (40 -> 32 -> 25, 3 rounds, 30 steps): ms/action", f"{icem_ms:.0f}"],
-        ["  the same with bf16 networks: ms/action", f"{icem_bf16_ms:.0f}"],
-        [f"  bf16 on all {cores} cores (goal <= 60): ms/action", f"{icem_all_cores_ms:.0f}"],
-        ["  bf16, 25 agents planned together: ms per agent's decision", f"{lockstep_ms:.0f}"],
+        ["  the same with bf16 networks: ms/action", _ms(icem_bf16_ms)],
+        [f"  {fast} on all {cores} cores (goal <= 60): ms/action", f"{icem_all_cores_ms:.0f}"],
+        [f"  {fast}, 25 agents planned together: ms per agent's decision", f"{lockstep_ms:.0f}"],
         [f"  the same on all {cores} cores: ms per agent's decision", f"{lockstep_all_cores_ms:.0f}"],
         ["HalfCheetah SAC policy (256 x 256 actor): ms/action", f"{sac_ms:.2f}"],
         ["PersonalizedSim-v0 vector (CartPole), 1000 envs: steps/s", f"{sim_sps:,.0f}"],
@@ -204,7 +221,8 @@ def main() -> None:
         *[[f"PersonalizedSim-v0 vector (HalfCheetah, {k}), 1000 envs: steps/s", f"{v:,.0f}"]
           for k, v in hc_rates.items()],
         ["HeteroHalfCheetah-v0 (MuJoCo) single env: steps/s", f"{mujoco_sps:,.0f}"],
-        ["torch threads", res["torch_threads"]]]))
+        ["torch threads", res["torch_threads"]],
+        ["machine", f"{machine['cpu']} ({machine['isa']}, {cores} cores, AMX: {native})"]]))
     if args.json:
         write_json_atomic(args.json, res)
 

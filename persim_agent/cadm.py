@@ -32,6 +32,7 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
+from persim_agent.hardware import training_bf16, warn_slow_bf16
 from persim_agent.model import EnsembleMLP
 from persim_agent.presets import checked_replace
 from persim_agent.simulator import PersonalizedSimulator
@@ -63,7 +64,7 @@ class CaDMPreset:
     steps: int = 5_000
     epochs: int = 1
     val_fraction: float = 0.0     # the whole dataset trains, as the final PerSim models do
-    bf16: bool = True             # bfloat16 autocast (benchmarks/bench_cadm_precision.py)
+    bf16: bool = True             # bf16 autocast where fast (hardware.training_bf16; bench_cadm_precision)
     known_constraints: bool = True
     wrap_angles: bool = False     # the authors' CaDM sees raw states
 
@@ -196,7 +197,7 @@ def train_cadm(data: Transitions, p: CaDMPreset, num_actions: int | None, seed: 
     opt = torch.optim.Adam(net.parameters(), lr=p.lr)
     gen = torch.Generator(device="cpu").manual_seed(seed + 1)
     hist = TrainingHistory(planned_epochs=epochs, batches_per_epoch=n_batches,
-                           excluded=int((~keep).sum()))
+                           excluded=int((~keep).sum()), bf16=training_bf16(p.bf16, dev))
     past, ahead = torch.arange(-k, 0, device=dev), torch.arange(f, device=dev)
     bar = tqdm(range(epochs), desc=f"train cadm{'-pets' if p.probabilistic else ''}", unit="epoch",
                disable=not progress)
@@ -213,7 +214,7 @@ def train_cadm(data: Transitions, p: CaDMPreset, num_actions: int | None, seed: 
             f_ok = f_idx < end[base][..., None]
             f_idx = torch.minimum(f_idx, end[base][..., None] - 1)
             f_ok = f_ok & usable[f_idx]
-            with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=p.bf16):
+            with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=hist.bf16):
                 ctx = net.context(y_all[h_idx] * h_ok, a_all[h_idx] * h_ok)     # (M, B, C)
                 ctx = ctx.unsqueeze(2).expand(*f_idx.shape, -1).reshape(m, -1, p.context_dim)
                 rows = f_idx.reshape(m, -1)
@@ -331,6 +332,8 @@ class CaDMSimulator(PersonalizedSimulator):
         return torch.stack(out, dim=2).cpu().numpy()
 
     def frozen(self, bf16: bool = False) -> "FrozenCaDM":
+        if bf16:
+            warn_slow_bf16(self.device)
         return FrozenCaDM(self, torch.bfloat16 if bf16 else torch.float32)
 
     def training_summary(self) -> dict[str, Any]:
@@ -340,7 +343,7 @@ class CaDMSimulator(PersonalizedSimulator):
                 "best_epoch": h.best_epoch, "stopped_early": False, "val_mse": float("nan"),
                 "train_seconds": round(h.seconds, 1), "batch_size": p.batch_size, "rank": None,
                 "min_steps": p.steps, "min_epochs": p.epochs, "val_fraction": 0.0, "lr": p.lr,
-                "bf16": p.bf16, "known_constraints": p.known_constraints,
+                "bf16": p.bf16 if h.bf16 is None else h.bf16, "known_constraints": p.known_constraints,
                 "excluded_by_known_constraint": h.excluded, "members": self.members,
                 "history": p.history, "future": p.future, "probabilistic": p.probabilistic}
 

@@ -480,7 +480,8 @@ def build_parser() -> argparse.ArgumentParser:
     rw.add_argument("--beta", type=float, help="iCEM colored-noise exponent (default 0.25)")
     rw.add_argument("--decay", type=float, help="iCEM population decay per round (default 1.25)")
     rw.add_argument("--bf16", action="store_true", help="run the simulator's networks in bfloat16 "
-                    "while planning (about 2x faster for HalfCheetah's CEM on AMX CPUs)")
+                    "while planning (2-3x faster for HalfCheetah on CPUs with AMX and on GPUs; 30-60x slower "
+                    "where bf16 is emulated, e.g. AVX2 CPUs: a warning says so)")
     rw.add_argument("--uncertainty-penalty", type=float, default=0.0, help="--planner mpc: "
                     "score each planned step's reward minus this times the members' disagreement "
                     "(default 0: the paper's planner)")
@@ -520,7 +521,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "x its largest value on the model's dataset (mjrl: 3); replaces --max-disagreement")
     pt.add_argument("--halt-penalty", type=float, help="subtracted from the reward of the step an "
                     "episode halts on (with --max-disagreement or --morel-kappa; default 0)")
-    pt.add_argument("--bf16", action="store_true", help="simulate with bfloat16 network weights")
+    pt.add_argument("--bf16", action="store_true", help="simulate with bfloat16 network weights "
+                    "(fast on CPUs with AMX and on GPUs only; a warning says so elsewhere)")
     pt.add_argument("--steps", type=POSITIVE, required=True)
     pt.add_argument("--out", required=True, help="policy file (.zip)")
     pt.add_argument("--seed", type=NON_NEGATIVE, default=0)

@@ -38,7 +38,7 @@ class ModelPreset:
     lr: float = 1e-3
     val_fraction: float = 0.2
     patience: int | None = None
-    bf16: bool = False            # train under bfloat16 autocast (AMX CPUs; validation in fp32)
+    bf16: bool = False            # bf16 autocast where fast (hardware.training_bf16); validation fp32
     known_constraints: bool = True  # the family's known rule: kept out of training, applied to predictions
     wrap_angles: bool = True      # the networks see the family's free angles wrapped into [-pi, pi)
     extra: dict[str, Any] = field(default_factory=dict)

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 import persim_gym
+from persim_agent.hardware import warn_slow_bf16
 from persim_agent.model import TensorDynamicsModel
 from persim_agent.presets import ModelPreset
 from persim_agent.training import Normaliser, TrainingHistory
@@ -158,7 +159,10 @@ class PersonalizedSimulator:
 
     def frozen(self, bf16: bool = False) -> "FrozenDynamics":
         """An inference-only copy of the networks for planners and the learned env (see
-        :class:`FrozenDynamics`); bfloat16 weights with ``bf16``."""
+        :class:`FrozenDynamics`); bfloat16 weights with ``bf16`` (fast only where
+        :func:`~persim_agent.hardware.fast_bf16`; a warning says so elsewhere)."""
+        if bf16:
+            warn_slow_bf16(self.device)
         return FrozenDynamics(self, torch.bfloat16 if bf16 else torch.float32)
 
     def _constrain(self, nxt: torch.Tensor) -> torch.Tensor:
@@ -208,7 +212,8 @@ class PersonalizedSimulator:
                 "batch_size": self.preset.batch_size, "rank": self.preset.rank,
                 "min_steps": self.preset.steps, "min_epochs": self.preset.epochs,
                 "val_fraction": self.preset.val_fraction, "lr": self.preset.lr,
-                "bf16": self.preset.bf16, "known_constraints": self.preset.known_constraints,
+                "bf16": self.preset.bf16 if h.bf16 is None else h.bf16,
+                "known_constraints": self.preset.known_constraints,
                 "wrap_angles": self.preset.wrap_angles,
                 "excluded_by_known_constraint": h.excluded,
                 "members": self.members}

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from persim_agent.hardware import training_bf16
 from persim_agent.model import TensorDynamicsModel
 from persim_agent.presets import ModelPreset
 from persim_gym import family
@@ -70,6 +71,7 @@ class TrainingHistory:
     steps: int = 0                # gradient steps taken (per member)
     stopped_early: bool = False
     excluded: int = 0             # transitions left out as shaped by the family's known rule
+    bf16: bool | None = None      # trained under bf16 autocast (None: not recorded, the preset's)
 
     @property
     def epochs(self) -> int:
@@ -154,7 +156,8 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
     sched = torch.optim.lr_scheduler.LambdaLR(  # halved at the schedule's midpoint
         opt, lambda step: 1.0 if step < total_steps // 2 else 0.5)
     gen = torch.Generator(device="cpu").manual_seed(seed + 1)
-    hist = TrainingHistory(planned_epochs=epochs, batches_per_epoch=n_batches, excluded=excluded)
+    hist = TrainingHistory(planned_epochs=epochs, batches_per_epoch=n_batches, excluded=excluded,
+                           bf16=training_bf16(preset.bf16, dev))
     best, best_state, since_best = math.inf, None, 0
 
     checkpoint = Path(checkpoint) if checkpoint is not None else None
@@ -175,7 +178,7 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
             total = 0.0
             for b in range(n_batches):
                 idx = tr[order[:, b * bs:(b + 1) * bs]]  # (M, B)
-                with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=preset.bf16):
+                with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=hist.bf16):
                     pred = model(u_all[idx], x_all[idx], a_all[idx])
                 loss = (pred.float() - y_all[idx]).pow(2).mean()
                 if not torch.isfinite(loss):

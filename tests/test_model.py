@@ -357,3 +357,36 @@ def test_halfcheetah_simulator_sees_its_root_angle_modulo_two_pi(tmp_path, monke
             sim.save(tmp_path / "hc")
             assert PersonalizedSimulator.load(tmp_path / "hc").preset.wrap_angles
     assert results[True] < 1e-3 < results[False]
+
+
+def test_bf16_presets_train_in_bf16_only_where_it_is_native_and_say_which(cartpole_data, tmp_path):
+    from persim_agent.hardware import fast_bf16
+
+    native = fast_bf16("cpu")
+    sim = api.fit(cartpole_data, progress=False, epochs=1, ensemble=1, bf16=True)
+    assert sim.history.bf16 is native and sim.training_summary()["bf16"] is native
+    sim.save(tmp_path / "m")
+    assert json.loads((tmp_path / "m" / "simulator.json").read_text())["training"]["bf16"] is native
+    assert PersonalizedSimulator.load(tmp_path / "m").history.bf16 is native
+    assert api.fit(cartpole_data, progress=False, epochs=1, ensemble=1).history.bf16 is False
+
+
+def test_explicit_bf16_is_honoured_and_warned_about_where_it_is_emulated(cartpole_data):
+    import warnings
+
+    from persim_agent.hardware import fast_bf16
+
+    sim = api.fit(cartpole_data, progress=False, epochs=1, ensemble=1)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        frozen = sim.frozen(bf16=True)
+    slow = [w for w in caught if "no native bfloat16 matmuls" in str(w.message)]
+    assert len(slow) == (0 if fast_bf16("cpu") else 1)
+    if slow:
+        assert "leave bf16 off" in str(slow[0].message) and slow[0].category is RuntimeWarning
+    # honoured: bfloat16 rounding, not the float32 networks
+    unit, state = torch.zeros(1, 8, dtype=torch.long), torch.randn(1, 8, 4)
+    action = torch.randint(2, (1, 8))
+    ref = sim.frozen().step(state, sim.frozen().factors(unit, action))
+    out = frozen.step(state, frozen.factors(unit, action))
+    assert not torch.equal(out, ref) and torch.allclose(out, ref, atol=0.05)

@@ -1,0 +1,59 @@
+"""Where bfloat16 pays: this project's bf16 options (the HalfCheetah and CaDM training presets,
+``bf16=True`` for planners and ``PersonalizedSim-v0``) are fast only where matmuls run natively in
+bfloat16: CPUs with AMX tile units (Intel Xeon 4th generation and later: 2-3x faster planning than
+float32) and CUDA GPUs that support it. Elsewhere torch emulates them: on an AVX2 CPU (AMD EPYC,
+no AVX-512) a 5 x 43 x 256 x 256 batched bf16 matmul took 25 ms against 0.4 ms in float32, and
+AVX-512-BF16 without AMX was slower than float32 too (``benchmarks/bench_mpc.py`` records the
+machine it ran on)."""
+
+from __future__ import annotations
+
+import os
+import platform
+import warnings
+from typing import Any
+
+import torch
+
+
+def fast_bf16(device: str | torch.device = "cpu") -> bool:
+    """Whether bfloat16 matmuls run natively (faster than float32) on ``device``."""
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    if dev.type == "cpu":
+        return bool(getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)())
+    return False
+
+
+def training_bf16(wanted: bool, device: str | torch.device) -> bool:
+    """A preset's ``bf16`` (train under bfloat16 autocast) applied where it is fast, float32
+    elsewhere: a preset is a default, not a request to run 30-60x slower."""
+    return bool(wanted) and fast_bf16(device)
+
+
+def warn_slow_bf16(device: str | torch.device = "cpu") -> None:
+    """An explicit ``bf16=True`` is honoured; where it is emulated, say so once."""
+    if not fast_bf16(device):
+        warnings.warn(f"bf16 asked for, but this {torch.device(device).type.upper()} has no native "
+                      f"bfloat16 matmuls ({cpu_name()}, {torch.backends.cpu.get_cpu_capability()}, "
+                      f"no AMX): they run 30-60x slower than float32 here; leave bf16 off",
+                      RuntimeWarning, stacklevel=3)
+
+
+def cpu_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), or the platform's processor string."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def describe() -> dict[str, Any]:
+    """The machine a benchmark ran on, for its result file."""
+    return {"cpu": cpu_name(), "cores": os.cpu_count(), "isa": torch.backends.cpu.get_cpu_capability(),
+            "amx": fast_bf16("cpu"), "torch": torch.__version__, "torch_threads": torch.get_num_threads()}
