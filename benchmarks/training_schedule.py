@@ -5,7 +5,8 @@ the data), each comparison run side by side in one process:
   batch 256 / lr 2e-3 with its 30,000-step floor.
 - ``holdout``: CartPole pure, the same schedule trained on 80 % (20 % held out for best-epoch
   selection) and on 100 % of the transitions (last weights kept).
-- ``bf16``: HalfCheetah random, one epoch in fp32 against one under bfloat16 autocast.
+- ``bf16``: HalfCheetah random, one epoch in fp32 against one under bfloat16 autocast (skipped
+  where bf16 is not native: ``persim_agent.hardware.fast_bf16``).
 - ``wall``: MountainCar, the share of the normalised-delta variance carried by the transitions
   that hit the left wall (v reset to 0), which bounds how tightly a smooth model can fit.
 
@@ -26,6 +27,7 @@ import torch
 
 from persim_agent import api
 from persim_agent.evaluation import evaluate_prediction
+from persim_agent.hardware import cpu_name, fast_bf16
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import datasets
 from persim_gym.files import write_json_atomic, write_text_atomic
@@ -135,6 +137,10 @@ def main() -> None:
     file = RESULTS / "schedule.json"
     results = json.loads(file.read_text()) if file.exists() else {}
     for name in args.only:
+        if name == "bf16" and not fast_bf16("cpu"):   # the preset would train in float32
+            print(f"bf16: skipped, this CPU ({cpu_name()}) has no native bfloat16 matmuls (AMX); "
+                  f"the committed entry is kept", flush=True)
+            continue
         results[name] = CASES[name](args.episodes)
         write_json_atomic(file, results)
         print(f"{name}: done", flush=True)

@@ -480,8 +480,8 @@ def build_parser() -> argparse.ArgumentParser:
     rw.add_argument("--beta", type=float, help="iCEM colored-noise exponent (default 0.25)")
     rw.add_argument("--decay", type=float, help="iCEM population decay per round (default 1.25)")
     rw.add_argument("--bf16", action="store_true", help="run the simulator's networks in bfloat16 "
-                    "while planning (2-3x faster for HalfCheetah on CPUs with AMX and on GPUs; 30-60x slower "
-                    "where bf16 is emulated, e.g. AVX2 CPUs: a warning says so)")
+                    "while planning (1.4-3x faster for HalfCheetah on CPUs with AMX and on GPUs; "
+                    "30-60x slower where bf16 is emulated, e.g. AVX2 CPUs: a warning says so)")
     rw.add_argument("--uncertainty-penalty", type=float, default=0.0, help="--planner mpc: "
                     "score each planned step's reward minus this times the members' disagreement "
                     "(default 0: the paper's planner)")

@@ -1,10 +1,10 @@
 """Where bfloat16 pays: this project's bf16 options (the HalfCheetah and CaDM training presets,
 ``bf16=True`` for planners and ``PersonalizedSim-v0``) are fast only where matmuls run natively in
-bfloat16: CPUs with AMX tile units (Intel Xeon 4th generation and later: 2-3x faster planning than
-float32) and CUDA GPUs that support it. Elsewhere torch emulates them: on an AVX2 CPU (AMD EPYC,
-no AVX-512) a 5 x 43 x 256 x 256 batched bf16 matmul took 25 ms against 0.4 ms in float32, and
-AVX-512-BF16 without AMX was slower than float32 too (``benchmarks/bench_mpc.py`` records the
-machine it ran on)."""
+bfloat16: CPUs with AMX tile units (Intel Xeon 4th generation and later: HalfCheetah planning
+1.4x (iCEM) to 3x (CEM) faster than float32) and CUDA GPUs that support it. Elsewhere torch
+emulates them: on an AVX2 CPU (AMD EPYC, no AVX-512) a 5 x 43 x 256 x 256 batched bf16 matmul
+took 25 ms against 0.4 ms in float32, and AVX-512-BF16 without AMX was slower than float32 too
+(``benchmarks/bench_mpc.py`` records the machine it ran on)."""
 
 from __future__ import annotations
 
@@ -34,11 +34,13 @@ def training_bf16(wanted: bool, device: str | torch.device) -> bool:
 
 def warn_slow_bf16(device: str | torch.device = "cpu") -> None:
     """An explicit ``bf16=True`` is honoured; where it is emulated, say so once."""
-    if not fast_bf16(device):
-        warnings.warn(f"bf16 asked for, but this {torch.device(device).type.upper()} has no native "
-                      f"bfloat16 matmuls ({cpu_name()}, {torch.backends.cpu.get_cpu_capability()}, "
-                      f"no AMX): they run 30-60x slower than float32 here; leave bf16 off",
-                      RuntimeWarning, stacklevel=3)
+    if fast_bf16(device):
+        return
+    dev = torch.device(device)
+    what = (f"this CPU has no native bfloat16 matmuls ({cpu_name()}, "
+            f"{torch.backends.cpu.get_cpu_capability()}, no AMX): they run 30-60x slower than float32"
+            if dev.type == "cpu" else f"device {dev} has no native bfloat16 matmuls")
+    warnings.warn(f"bf16 asked for, but {what} here; leave bf16 off", RuntimeWarning, stacklevel=3)
 
 
 def cpu_name() -> str:
