@@ -8,25 +8,30 @@ time of one HalfCheetah-sized epoch (500 agents x 1000 steps, batch 512).
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
+import gymnasium as gym
 import numpy as np
 import torch
 
+from persim_agent.hardware import describe, training_bf16
 from persim_agent.presets import preset
 from persim_agent.training import train_ensemble
 from persim_gym.datasets import Transitions
+from persim_gym.files import write_json_atomic
 from persim_gym.tables import format_table
 
 
-def synthetic(n: int, state_dim: int, action_dim: int | None, units: int, seed: int = 0) -> Transitions:
-    """Random transitions of the right shapes (throughput does not depend on the values)."""
+def synthetic(env_id: str, n: int, units: int, seed: int = 0) -> Transitions:
+    """Random transitions of ``env_id``'s shapes (throughput does not depend on the values)."""
+    env = gym.make(env_id)
+    state_dim = env.observation_space.shape[0]
+    action_dim = None if isinstance(env.action_space, gym.spaces.Discrete) else env.action_space.shape[0]
     rng = np.random.default_rng(seed)
     obs = rng.standard_normal((n, state_dim)).astype(np.float32)
     action = rng.integers(2, size=n) if action_dim is None else \
         rng.uniform(-1, 1, (n, action_dim)).astype(np.float32)
-    return Transitions(env_id="", obs=obs, action=action,
+    return Transitions(env_id=env_id, obs=obs, action=action,
                        next_obs=obs + 0.1 * rng.standard_normal((n, state_dim)).astype(np.float32),
                        reward=np.zeros(n), terminated=np.zeros(n, bool), truncated=np.zeros(n, bool),
                        unit=rng.integers(units, size=n), units=[{}] * units,
@@ -58,20 +63,22 @@ def main() -> None:
         torch.set_num_threads(args.threads)
 
     cp = preset("HeteroCartPole-v0", epochs=1)
-    data = synthetic(args.transitions, 4, None, 500)
-    train_ensemble(synthetic(256, 4, None, 500), cp, num_actions=2, progress=False)  # warm-up
+    data = synthetic("HeteroCartPole-v0", args.transitions, 500)
+    train_ensemble(synthetic("HeteroCartPole-v0", 256, 500), cp, num_actions=2, progress=False)  # warm-up
     batched, separate = [], []
     for _ in range(args.rounds):  # interleaved, best of rounds: the machine is noisy
         batched.append(transitions_per_s(data, cp, 2, 5, separately=False))
         separate.append(transitions_per_s(data, cp, 2, 5, separately=True))
 
     hc = preset("HeteroHalfCheetah-v0", epochs=1)
-    hc_data = synthetic(40 * hc.batch_size, 18, 6, 500)  # 32 batches, scaled to a full epoch
+    hc_data = synthetic("HeteroHalfCheetah-v0", 40 * hc.batch_size, 500)  # 32 batches, scaled to a full epoch
     t0 = time.perf_counter()
     train_ensemble(hc_data, hc, num_actions=None, progress=False)
     per_batch = (time.perf_counter() - t0) / np.ceil(len(hc_data) * 0.8 / hc.batch_size)
     full_epoch_batches = int(np.ceil(500 * 1000 * 0.8 / hc.batch_size))
+    hc_bf16 = training_bf16(hc.bf16, "cpu")
     results = {
+        "machine": describe(), "halfcheetah_bf16_autocast": hc_bf16,
         "torch_threads": torch.get_num_threads(),
         "cartpole_batched_transitions_per_s": max(batched),
         "cartpole_separate_transitions_per_s": max(separate),
@@ -83,13 +90,13 @@ def main() -> None:
         ["CartPole-sized, 5 members batched (member-transitions/s)", f"{max(batched):,.0f}"],
         ["CartPole-sized, 5 members one after another", f"{max(separate):,.0f}"],
         ["ratio (goal >= 2.5)", f"{results['batched_vs_separate_ratio']:.2f}"],
-        ["HalfCheetah-sized, s per batch of 512 (5 members)", f"{per_batch:.3f}"],
+        [f"HalfCheetah-sized, s per batch of 512 (5 members, {'bf16' if hc_bf16 else 'fp32'})",
+         f"{per_batch:.3f}"],
         ["HalfCheetah-sized, s per epoch (400k training transitions)",
          f"{results['halfcheetah_epoch_seconds_500_units']:.0f}"],
         ["torch threads", results["torch_threads"]]]))
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(results, f, indent=2)
+        write_json_atomic(args.json, results, indent=2)
 
 
 if __name__ == "__main__":
