@@ -438,3 +438,24 @@ def test_import_persim_does_not_load_mujoco():
     code = ("import sys, persim_gym, persim_agent; assert 'mujoco' not in sys.modules; "
             "import gymnasium as gym; gym.make('HeteroHalfCheetah-v0'); assert 'mujoco' in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
+
+
+def test_halfcheetah_compiles_without_mujocos_settotalmass_notice(tmp_path, monkeypatch, capfd):
+    import mujoco
+
+    monkeypatch.chdir(tmp_path)
+    env = gym.make_vec("HeteroHalfCheetah-v0", num_envs=3)
+    env.reset(seed=0)
+    assert "settotalmass" not in capfd.readouterr().err
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists() and mujoco.get_mju_user_warning() is None
+    seen = []
+
+    def mine(message):
+        seen.append(message)
+
+    mujoco.set_mju_user_warning(mine)   # a user's own handler: restored, and not sent the notice
+    try:
+        gym.make("HeteroHalfCheetah-v0", mass_scale=1.5).reset(seed=0)
+        assert mujoco.get_mju_user_warning() is mine and seen == []
+    finally:
+        mujoco.set_mju_user_warning(None)

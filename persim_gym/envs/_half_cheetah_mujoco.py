@@ -4,6 +4,9 @@ load MuJoCo."""
 
 from __future__ import annotations
 
+import contextlib
+import warnings
+from collections.abc import Iterator
 from typing import Any
 
 import gymnasium as gym
@@ -15,6 +18,27 @@ from gymnasium.spaces import Box
 from persim_gym.envs.half_cheetah import CTRL_COST_WEIGHT, FAMILY, reward
 
 _STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+_SETTOTALMASS = "compiler attribute 'settotalmass' is deprecated"
+
+
+@contextlib.contextmanager
+def _without_settotalmass_notice() -> Iterator[None]:
+    """Gymnasium's ``half_cheetah.xml`` sets ``settotalmass``, which MuJoCo 4 reports as
+    deprecated at every compile, on stderr and into ``MUJOCO_LOG.TXT`` in the working directory
+    (one line per env: hundreds in a vector env or a dataset build). While the model compiles
+    that notice is dropped and any other MuJoCo warning becomes a Python ``RuntimeWarning``; the
+    handler in place before is restored afterwards."""
+    previous = mujoco.get_mju_user_warning()
+
+    def handler(message: str) -> None:
+        if _SETTOTALMASS not in message:
+            warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=2)
+
+    mujoco.set_mju_user_warning(handler)
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
 
 
 class HeteroHalfCheetahEnv(HalfCheetahEnv):
@@ -29,7 +53,8 @@ class HeteroHalfCheetahEnv(HalfCheetahEnv):
     def __init__(self, render_mode: str | None = None, **params: float):
         self._made_with = FAMILY.validate(params)
         self._forward_velocity = 0.0
-        super().__init__(ctrl_cost_weight=CTRL_COST_WEIGHT, render_mode=render_mode)
+        with _without_settotalmass_notice():
+            super().__init__(ctrl_cost_weight=CTRL_COST_WEIGHT, render_mode=render_mode)
         # pickling and deepcopy re-make the env from these (HalfCheetahEnv recorded its own)
         gym.utils.EzPickle.__init__(self, render_mode=render_mode, **params)
         self.observation_space = Box(-np.inf, np.inf, shape=(18,), dtype=np.float64)
