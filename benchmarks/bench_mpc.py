@@ -14,7 +14,7 @@
   --lockstep 25`` plans episodes), fast dtype: ms per agent's decision, on ``--threads`` and all
   cores.
 
-The bf16 rows run only where bf16 is native (emulated, they would take hours; their JSON values
+The bf16 rows run only where bf16 is native (emulated, they take tens of minutes; their JSON values
 are then null). The result file records the machine (``hardware.describe()``).
 
     python benchmarks/bench_mpc.py [--json benchmarks/results/mpc.json] [--threads N]
