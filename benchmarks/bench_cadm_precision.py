@@ -4,8 +4,8 @@
 
 Each precision trains Vanilla CaDM for ``--steps`` gradient steps on the same data and seed and is
 scored under the paper protocol; one JSON per dataset in benchmarks/results/cadm_precision/.
-Needs native bf16 (``persim_agent.hardware.fast_bf16``: AMX, or a GPU): elsewhere the preset
-trains in float32 and there is nothing to compare.
+Runs on the CPU and needs native bf16 there (``persim_agent.hardware.fast_bf16``: AMX): elsewhere
+the preset trains in float32 and there is nothing to compare.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from persim_agent import api, experiment
-from persim_agent.hardware import cpu_name, fast_bf16
+from persim_agent.hardware import why_not_bf16
 from persim_agent.evaluation import evaluate_prediction
 from persim_gym import datasets
 
@@ -30,9 +30,8 @@ def main() -> None:
     parser.add_argument("--prediction-episodes", type=int, default=50)
     parser.add_argument("--threads", type=int)
     args = parser.parse_args()
-    if not fast_bf16("cpu"):
-        raise SystemExit(f"this CPU ({cpu_name()}) has no native bfloat16 matmuls (no AMX): the "
-                         f"bf16 preset would train in float32, nothing to compare")
+    if why := why_not_bf16("cpu"):
+        raise SystemExit(f"{why}: the bf16 preset would train in float32, nothing to compare")
     if args.threads:
         torch.set_num_threads(args.threads)
     data = datasets.load_transitions(args.dataset)

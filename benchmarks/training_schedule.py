@@ -27,7 +27,7 @@ import torch
 
 from persim_agent import api
 from persim_agent.evaluation import evaluate_prediction
-from persim_agent.hardware import cpu_name, fast_bf16
+from persim_agent.hardware import why_not_bf16
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import datasets
 from persim_gym.files import write_json_atomic, write_text_atomic
@@ -137,9 +137,8 @@ def main() -> None:
     file = RESULTS / "schedule.json"
     results = json.loads(file.read_text()) if file.exists() else {}
     for name in args.only:
-        if name == "bf16" and not fast_bf16("cpu"):   # the preset would train in float32
-            print(f"bf16: skipped, this CPU ({cpu_name()}) has no native bfloat16 matmuls (AMX); "
-                  f"the committed entry is kept", flush=True)
+        if name == "bf16" and (why := why_not_bf16("cpu")):   # the preset would train in float32
+            print(f"bf16: skipped, {why}; the committed entry is kept", flush=True)
             continue
         results[name] = CASES[name](args.episodes)
         write_json_atomic(file, results)

@@ -50,7 +50,8 @@ def fit_all(jobs: Sequence[dict[str, Any]], data: Transitions | None = None,
     """``[fit(**job) for job in jobs]`` as independent tasks (each job: :func:`fit`'s keyword
     arguments; ``data`` given here is shared by every job, else each job names its own). On
     ``backend="ray"`` each fit trains in a worker with one torch thread and comes back as bytes:
-    the same weights as a serial run with one torch thread (training is seeded)."""
+    the same weights as a serial run with one torch thread (training is seeded) on a machine of
+    the same bf16 ability (:func:`~persim_agent.hardware.training_bf16`)."""
     backend, address = resolve_backend(backend, address)
     tasks = [(dict(job), backend != "serial") for job in jobs]
     out = run_tasks(_fit_task, tasks, data, backend, address, desc=desc)

@@ -343,7 +343,7 @@ class CaDMSimulator(PersonalizedSimulator):
                 "best_epoch": h.best_epoch, "stopped_early": False, "val_mse": float("nan"),
                 "train_seconds": round(h.seconds, 1), "batch_size": p.batch_size, "rank": None,
                 "min_steps": p.steps, "min_epochs": p.epochs, "val_fraction": 0.0, "lr": p.lr,
-                "bf16": p.bf16 if h.bf16 is None else h.bf16, "known_constraints": p.known_constraints,
+                "bf16": h.used_bf16(p.bf16), "known_constraints": p.known_constraints,
                 "excluded_by_known_constraint": h.excluded, "members": self.members,
                 "history": p.history, "future": p.future, "probabilistic": p.probabilistic}
 

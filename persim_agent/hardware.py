@@ -17,30 +17,45 @@ import torch
 
 
 def fast_bf16(device: str | torch.device = "cpu") -> bool:
-    """Whether bfloat16 matmuls run natively (faster than float32) on ``device``."""
+    """Whether bfloat16 matmuls run natively (faster than float32) on ``device``: a CPU with AMX
+    tiles, or a CUDA GPU of compute capability 8.0 or later (pre-Ampere cards emulate bf16)."""
     dev = torch.device(device)
     if dev.type == "cuda":
-        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+        if not torch.cuda.is_available():
+            return False
+        index = dev.index if dev.index is not None else torch.cuda.current_device()
+        return torch.cuda.get_device_capability(index)[0] >= 8
     if dev.type == "cpu":
         return bool(getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)())
     return False
 
 
+def why_not_bf16(device: str | torch.device = "cpu") -> str | None:
+    """Why bf16 is emulated on ``device`` (one line naming the hardware), or None where it is
+    native."""
+    if fast_bf16(device):
+        return None
+    dev = torch.device(device)
+    if dev.type == "cpu":
+        return (f"this CPU has no native bfloat16 matmuls ({cpu_name()}, "
+                f"{torch.backends.cpu.get_cpu_capability()}, no AMX): they run 30-60x slower than "
+                f"float32 here")
+    return f"device {dev} has no native bfloat16 matmuls"
+
+
 def training_bf16(wanted: bool, device: str | torch.device) -> bool:
     """A preset's ``bf16`` (train under bfloat16 autocast) applied where it is fast, float32
-    elsewhere: a preset is a default, not a request to run 30-60x slower."""
+    elsewhere: a preset is a default, not a request to run 30-60x slower. The same seed and
+    settings therefore give other weights on machines of different bf16 ability (the simulator's
+    summary records which precision trained it)."""
     return bool(wanted) and fast_bf16(device)
 
 
 def warn_slow_bf16(device: str | torch.device = "cpu") -> None:
-    """An explicit ``bf16=True`` is honoured; where it is emulated, say so once."""
-    if fast_bf16(device):
-        return
-    dev = torch.device(device)
-    what = (f"this CPU has no native bfloat16 matmuls ({cpu_name()}, "
-            f"{torch.backends.cpu.get_cpu_capability()}, no AMX): they run 30-60x slower than float32"
-            if dev.type == "cpu" else f"device {dev} has no native bfloat16 matmuls")
-    warnings.warn(f"bf16 asked for, but {what} here; leave bf16 off", RuntimeWarning, stacklevel=3)
+    """An explicit ``bf16=True`` is honoured; where it is emulated, a ``RuntimeWarning`` says so
+    (how often: Python's warning filters)."""
+    if (why := why_not_bf16(device)) is not None:
+        warnings.warn(f"bf16 asked for, but {why}; leave bf16 off", RuntimeWarning, stacklevel=3)
 
 
 def cpu_name() -> str:

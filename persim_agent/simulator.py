@@ -212,7 +212,7 @@ class PersonalizedSimulator:
                 "batch_size": self.preset.batch_size, "rank": self.preset.rank,
                 "min_steps": self.preset.steps, "min_epochs": self.preset.epochs,
                 "val_fraction": self.preset.val_fraction, "lr": self.preset.lr,
-                "bf16": self.preset.bf16 if h.bf16 is None else h.bf16,
+                "bf16": h.used_bf16(self.preset.bf16),
                 "known_constraints": self.preset.known_constraints,
                 "wrap_angles": self.preset.wrap_angles,
                 "excluded_by_known_constraint": h.excluded,

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from persim_agent.hardware import training_bf16
+from persim_agent.hardware import training_bf16, warn_slow_bf16
 from persim_agent.model import TensorDynamicsModel
 from persim_agent.presets import ModelPreset
 from persim_gym import family
@@ -72,6 +72,11 @@ class TrainingHistory:
     stopped_early: bool = False
     excluded: int = 0             # transitions left out as shaped by the family's known rule
     bf16: bool | None = None      # trained under bf16 autocast (None: not recorded, the preset's)
+
+    def used_bf16(self, preset_bf16: bool) -> bool:
+        """Whether training ran under bf16 autocast (histories from before this was recorded:
+        the preset's ``bf16``, which training then always applied)."""
+        return preset_bf16 if self.bf16 is None else self.bf16
 
     @property
     def epochs(self) -> int:
@@ -167,6 +172,11 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
         start, best, best_state, since_best, seconds = _restore(
             checkpoint, fingerprint, model, opt, sched, gen, hist)
         t0 -= seconds
+        # a resumed run keeps the precision it started in (the same weights as an uninterrupted
+        # run), and says so where that is emulated bf16
+        hist.bf16 = hist.used_bf16(preset.bf16)
+        if hist.bf16:
+            warn_slow_bf16(dev)
     bar = tqdm(range(start, epochs), desc=f"train {'pooled' if pooled else 'persim'}",
                unit="epoch", disable=not progress, initial=start, total=epochs)
     epoch = start
@@ -257,6 +267,7 @@ def _restore(file: Path | None, fingerprint: str, model, opt, sched, gen, hist):
     except Exception as e:  # torch raises several types for damaged files
         raise ValueError(f"--resume: {file} is damaged ({type(e).__name__}); train without "
                          f"--resume") from None
+    hist.bf16 = None   # unless the checkpoint records it (older ones do not)
     for k, v in st["history"].items():
         setattr(hist, k, v)
     return st["epochs_done"], st["best"], st["best_state"], st["since_best"], st["seconds"]

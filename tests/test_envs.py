@@ -441,21 +441,36 @@ def test_import_persim_does_not_load_mujoco():
 
 
 def test_halfcheetah_compiles_without_mujocos_settotalmass_notice(tmp_path, monkeypatch, capfd):
-    import mujoco
+    import threading
 
-    monkeypatch.chdir(tmp_path)
-    env = gym.make_vec("HeteroHalfCheetah-v0", num_envs=3)
-    env.reset(seed=0)
-    assert "settotalmass" not in capfd.readouterr().err
-    assert not (tmp_path / "MUJOCO_LOG.TXT").exists() and mujoco.get_mju_user_warning() is None
+    import mujoco
+    from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
+
     seen = []
 
     def mine(message):
         seen.append(message)
 
-    mujoco.set_mju_user_warning(mine)   # a user's own handler: restored, and not sent the notice
+    mujoco.set_mju_user_warning(mine)
     try:
+        HalfCheetahEnv()                # Gymnasium's own env: does this MuJoCo send the notice?
+        if not any("settotalmass" in m for m in seen):
+            pytest.skip(f"MuJoCo {mujoco.__version__} does not report settotalmass")
+        seen.clear()
         gym.make("HeteroHalfCheetah-v0", mass_scale=1.5).reset(seed=0)
-        assert mujoco.get_mju_user_warning() is mine and seen == []
+        assert mujoco.get_mju_user_warning() is mine and seen == []   # restored, not sent it
     finally:
         mujoco.set_mju_user_warning(None)
+    monkeypatch.chdir(tmp_path)
+    capfd.readouterr()
+    env = gym.make_vec("HeteroHalfCheetah-v0", num_envs=3)
+    env.reset(seed=0)
+    # compiles in several threads take turns with the process-wide callback
+    threads = [threading.Thread(target=lambda: [gym.make("HeteroHalfCheetah-v0") for _ in range(4)])
+               for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert "settotalmass" not in capfd.readouterr().err
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists() and mujoco.get_mju_user_warning() is None

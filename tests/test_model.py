@@ -368,7 +368,12 @@ def test_bf16_presets_train_in_bf16_only_where_it_is_native_and_say_which(cartpo
     sim.save(tmp_path / "m")
     assert json.loads((tmp_path / "m" / "simulator.json").read_text())["training"]["bf16"] is native
     assert PersonalizedSimulator.load(tmp_path / "m").history.bf16 is native
-    assert api.fit(cartpole_data, progress=False, epochs=1, ensemble=1).history.bf16 is False
+    fp32 = api.fit(cartpole_data, progress=False, epochs=1, ensemble=1)
+    assert fp32.history.bf16 is False
+    # where bf16 is not native, the bf16 preset trained exactly the float32 weights
+    same = all(torch.equal(a, b) for a, b in zip(sim.model.state_dict().values(),
+                                                 fp32.model.state_dict().values()))
+    assert same is not native
 
 
 def test_explicit_bf16_is_honoured_and_warned_about_where_it_is_emulated(cartpole_data):

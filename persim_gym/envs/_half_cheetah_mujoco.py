@@ -5,7 +5,8 @@ load MuJoCo."""
 from __future__ import annotations
 
 import contextlib
-import warnings
+import sys
+import threading
 from collections.abc import Iterator
 from typing import Any
 
@@ -19,26 +20,33 @@ from persim_gym.envs.half_cheetah import CTRL_COST_WEIGHT, FAMILY, reward
 
 _STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 _SETTOTALMASS = "compiler attribute 'settotalmass' is deprecated"
+_COMPILE_LOCK = threading.Lock()   # MuJoCo's warning callback is one per process
 
 
 @contextlib.contextmanager
 def _without_settotalmass_notice() -> Iterator[None]:
     """Gymnasium's ``half_cheetah.xml`` sets ``settotalmass``, which MuJoCo 4 reports as
     deprecated at every compile, on stderr and into ``MUJOCO_LOG.TXT`` in the working directory
-    (one line per env: hundreds in a vector env or a dataset build). While the model compiles
-    that notice is dropped and any other MuJoCo warning becomes a Python ``RuntimeWarning``; the
-    handler in place before is restored afterwards."""
-    previous = mujoco.get_mju_user_warning()
+    (one line per env: hundreds in a vector env or a dataset build). While the model compiles that
+    notice is dropped; any other MuJoCo warning goes to the handler in place before (restored
+    afterwards) or, with none, to stderr as MuJoCo would print it. The callback adds no exception
+    of its own (one raised there aborts the process), and compiles in several threads take turns."""
+    with _COMPILE_LOCK:
+        previous = mujoco.get_mju_user_warning()
 
-    def handler(message: str) -> None:
-        if _SETTOTALMASS not in message:
-            warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=2)
+        def handler(message: str) -> None:
+            if _SETTOTALMASS in message:
+                return
+            if previous is not None:
+                previous(message)
+            else:
+                sys.stderr.write(f"WARNING: {message}\n")
 
-    mujoco.set_mju_user_warning(handler)
-    try:
-        yield
-    finally:
-        mujoco.set_mju_user_warning(previous)
+        mujoco.set_mju_user_warning(handler)
+        try:
+            yield
+        finally:
+            mujoco.set_mju_user_warning(previous)
 
 
 class HeteroHalfCheetahEnv(HalfCheetahEnv):
