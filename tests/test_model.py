@@ -392,6 +392,7 @@ def test_explicit_bf16_is_honoured_and_warned_about_where_it_is_emulated(cartpol
     # honoured: bfloat16 rounding, not the float32 networks
     unit, state = torch.zeros(1, 8, dtype=torch.long), torch.randn(1, 8, 4)
     action = torch.randint(2, (1, 8))
-    ref = sim.frozen().step(state, sim.frozen().factors(unit, action))
+    fp32 = sim.frozen()
+    ref = fp32.step(state, fp32.factors(unit, action))
     out = frozen.step(state, frozen.factors(unit, action))
     assert not torch.equal(out, ref) and torch.allclose(out, ref, atol=0.05)
