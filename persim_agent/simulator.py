@@ -291,11 +291,10 @@ class PersonalizedSimulator:
         if missing:
             raise CheckpointError(f"{file} lacks {', '.join(missing)}; it was not written by "
                                   f"PersonalizedSimulator.save")
-        try:
-            persim_gym.family(payload["env_id"])
-        except ValueError:
-            raise CheckpointError(f"{file} is a simulator of {payload['env_id']!r}, an environment "
-                                  f"this persim does not know") from None
+        try:  # before any gym.make: "module:id" would import the module
+            persim_gym.checked_env_id(payload["env_id"], str(file))
+        except ValueError as e:
+            raise CheckpointError(str(e)) from None
         if env_id is not None and persim_gym.family(env_id).env_id != payload["env_id"]:
             raise CheckpointError(f"{file} is a simulator of {payload['env_id']}, not of {env_id}")
         probe = gym.make(payload["env_id"])

@@ -21,12 +21,12 @@ import importlib  # noqa: E402
 import pkgutil  # noqa: E402
 
 import persim_gym.envs  # noqa: E402
-from persim_gym.family import Family, PolicyTraining, families, family  # noqa: E402
+from persim_gym.family import Family, PolicyTraining, checked_env_id, families, family  # noqa: E402
 from persim_gym.params import OutOfTrainingRangeWarning, Param  # noqa: E402
 
 __version__ = "0.1.0"
-__all__ = ["Family", "OutOfTrainingRangeWarning", "Param", "PolicyTraining", "families", "family",
-           "__version__"]
+__all__ = ["Family", "OutOfTrainingRangeWarning", "Param", "PolicyTraining", "checked_env_id", "families",
+           "family", "__version__"]
 
 for _mod in sorted(pkgutil.iter_modules(persim_gym.envs.__path__), key=lambda m: m.name):
     if not _mod.name.startswith("_"):

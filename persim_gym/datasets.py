@@ -30,7 +30,7 @@ from minari.data_collector import EpisodeBuffer
 from minari.storage import get_dataset_path
 
 import persim_gym
-from persim_gym.family import Family, family
+from persim_gym.family import Family, checked_env_id, family
 from persim_gym.backend import resolve_backend, run_tasks, worker_cached
 from persim_gym.files import check_memory, exclusive_lock
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES, BehaviourPolicy
@@ -348,10 +348,15 @@ def load_dataset(dataset_id: str) -> minari.MinariDataset:
                                 f"{', '.join(local) or 'none'})")
     meta = path / "data" / "metadata.json"
     try:
-        json.loads(meta.read_text())
+        raw = json.loads(meta.read_text())
     except (OSError, ValueError) as e:
         raise ValueError(f"dataset {dataset_id!r}: {meta} is missing or malformed "
                          f"({type(e).__name__}); rebuild it with `persim data build ... --force`") from None
+    if not (isinstance(raw, dict) and raw.get("observation_space") and raw.get("action_space")):
+        # minari would then gym.make the file's env_spec, whose entry point names any callable
+        raise ValueError(f"dataset {dataset_id!r}: {meta} lacks the observation or action space, so "
+                         f"minari would build the environment its env_spec names, which can run code; "
+                         f"not read (rebuild it with `persim data build ... --force`)")
     try:
         ds = minari.load_dataset(dataset_id)
         ds.storage.get_episodes([0])  # opens the data file
@@ -378,11 +383,13 @@ def persim_metadata(ds: minari.MinariDataset) -> dict[str, Any]:
     persim datasets has none of its own: its unit table is read from the episodes' infos, one
     unit per episode, so units of different source datasets keep different ids."""
     meta = ds.storage.metadata
-    if "persim" in meta:
+    source = f"dataset {ds.spec.dataset_id!r}"
+    if "persim" in meta:  # its env id goes to gym.make: only an exact persim id
+        checked_env_id(meta["persim"].get("env_id") if isinstance(meta["persim"], dict) else None, source)
         return meta["persim"]
     spec = json.loads(meta["env_spec"]) if meta.get("env_spec") else {}
     try:
-        fam = family(spec.get("id", ""))
+        fam = family(checked_env_id(spec.get("id"), source))
     except ValueError:
         fam = None
     if fam is None or not meta.get("combined_datasets"):

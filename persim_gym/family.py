@@ -160,6 +160,16 @@ def family(env_id: str) -> Family:
     return _FAMILIES[key]
 
 
+def checked_env_id(value: object, source: str) -> str:
+    """``value`` if it is exactly the id of a registered persim family, else a one-line
+    ``ValueError`` naming ``source``. For ids read from files: :func:`family` accepts
+    ``"module:id"``, but ``gym.make`` imports the module named before a colon, which runs code."""
+    if isinstance(value, str) and value in _FAMILIES:
+        return value
+    raise ValueError(f"{source}: env id {value!r} is not a persim environment; one of "
+                     f"{', '.join(f.env_id for f in families())}")
+
+
 def families() -> tuple[Family, ...]:
     """Every registered family, in table order."""
     return tuple(sorted(_FAMILIES.values(), key=lambda f: (f.order, f.env_id)))

@@ -151,9 +151,11 @@ def train_policy(env_id: str, which: int | str, out: str | Path, seed: int = 0,
     policy on the default agent) until it reaches the preset's target return.
 
     ``out`` is the policy file to write (:func:`policy_path` with a ``root`` names the usual one);
-    ``init`` starts from another saved policy (fine-tuning). A checkpoint (model and replay buffer)
-    is kept beside ``out`` while training and resumed if present; the policy and its card are
-    written atomically at the end.
+    ``init`` starts from another saved policy (fine-tuning). At every evaluation a checkpoint is
+    kept beside ``out`` and a rerun resumes from it: weights, optimiser states, counters and the
+    replay buffer, nothing pickled (:func:`_save_checkpoint`; an older persim's SB3 ``.ckpt.zip``
+    or ``.ckpt.buffer.pkl`` is refused unread). The policy and its card are written atomically at
+    the end and the checkpoint removed.
     """
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
@@ -173,7 +175,8 @@ def train_policy(env_id: str, which: int | str, out: str | Path, seed: int = 0,
     target = preset.test_target if which == "test" else preset.pure_target
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    ckpt = out.with_name(out.stem + ".ckpt.zip")
+    run = {"env_id": fam.env_id, "which": str(which), "algo": preset.algo}
+    state = _checkpoint_state(out, run)
     budget = max_steps or preset.max_steps
     cls = _algo_class(preset.algo)
     env = gym.make(env_id, **agent)
@@ -182,21 +185,19 @@ def train_policy(env_id: str, which: int | str, out: str | Path, seed: int = 0,
         from stable_baselines3.common.noise import NormalActionNoise
 
         kwargs["action_noise"] = NormalActionNoise(np.zeros(6), 0.1 * np.ones(6))
-    if ckpt.exists():
-        model = cls.load(ckpt, env=env, device="cpu")
-        if ckpt.with_suffix(".buffer.pkl").exists():
-            model.load_replay_buffer(ckpt.with_suffix(".buffer.pkl"))
-    elif init:  # fine-tuning: the same architecture and training settings, the init's weights
+    if init and state is None:  # fine-tuning: the same architecture and settings, the init's weights
         model = load_weights(init, fam.env_id, preset.algo, kwargs.get("policy_kwargs"),
                              **{k: v for k, v in kwargs.items() if k != "policy_kwargs"}, seed=seed)
         model.set_env(env)
     else:
         model = cls("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **kwargs)
+        if state is not None:
+            _restore_checkpoint(model, out, state)
 
     class StopAtTarget(BaseCallback):
-        def __init__(self) -> None:
+        def __init__(self, last_eval: int) -> None:
             super().__init__()
-            self.last_eval = 0
+            self.last_eval = last_eval  # a resumed run keeps the evaluation grid of its first part
 
         def _on_step(self) -> bool:
             if self.num_timesteps - self.last_eval < preset.eval_every:
@@ -206,15 +207,13 @@ def train_policy(env_id: str, which: int | str, out: str | Path, seed: int = 0,
             if progress:
                 print(f"[{SHORT_NAMES[fam.env_id]} {which}] step {self.num_timesteps}: "
                       f"return {mean:.1f} (target {target:g})", flush=True)
-            self.model.save(ckpt)
-            if hasattr(self.model, "save_replay_buffer") and preset.algo == "td3":
-                self.model.save_replay_buffer(ckpt.with_suffix(".buffer.pkl"))
+            _save_checkpoint(self.model, out, run)
             return mean < target
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    model.learn(total_timesteps=max(budget - model.num_timesteps, 1), callback=StopAtTarget(),
-                reset_num_timesteps=False, progress_bar=False)
+    model.learn(total_timesteps=max(budget - model.num_timesteps, 1),
+                callback=StopAtTarget(model.num_timesteps), reset_num_timesteps=False, progress_bar=False)
     seconds = time.perf_counter() - t0
     returns = evaluate(model, env_id, agent, 20, seed=20_000)
     card = PolicyCard(env_id=fam.env_id, which=str(which), agent=agent, algo=preset.algo,
@@ -226,9 +225,136 @@ def train_policy(env_id: str, which: int | str, out: str | Path, seed: int = 0,
     with atomic_target(out) as tmp:
         model.save(tmp)
     write_json_atomic(out.with_suffix(".json"), asdict(card), indent=2)
-    for f in (ckpt, ckpt.with_suffix(".buffer.pkl")):
-        f.unlink(missing_ok=True)
+    _remove_checkpoint(out)
     return card
+
+
+#: version of the checkpoint's JSON state
+CHECKPOINT_FORMAT = 1
+#: SB3 model attributes a checkpoint keeps besides its tensors (JSON numbers)
+_COUNTERS = ("num_timesteps", "_n_updates", "_episode_num", "_n_calls", "_current_progress_remaining",
+             "exploration_rate")
+#: the replay buffer arrays a checkpoint keeps (their filled rows)
+_BUFFER_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
+#: checkpoints of older persims: SB3 zips and pickles, never read
+_OLD_CHECKPOINTS = (".ckpt.zip", ".ckpt.buffer.pkl")
+
+
+def _state_file(out: Path) -> Path:
+    return out.with_name(f"{out.stem}.ckpt.json")
+
+
+def _checkpoint_files(out: Path, steps: int) -> tuple[Path, Path]:
+    """The weights (``.pt``) and replay buffer (``.npz``) files of the checkpoint at ``steps``."""
+    return (out.with_name(f"{out.stem}.ckpt-{steps}.pt"),
+            out.with_name(f"{out.stem}.ckpt-{steps}.buffer.npz"))
+
+
+def _save_checkpoint(model: Any, out: Path, run: dict[str, str]) -> None:
+    """Keep ``model``'s training state beside ``out``, nothing of it pickled: its state dicts
+    (``get_parameters()``) and torch variables (SAC's entropy coefficient) by ``torch.save``, the
+    filled rows of its replay buffer (off-policy algorithms; SB3 calls back before storing the
+    step's own transition, which is so left out, as SB3's buffer pickle did) in a ``.npz`` and last,
+    the JSON state (``run``, the step and the counters) that names them by their step. Files are
+    written whole, so a kill at any point leaves the previous checkpoint readable; its files are
+    removed once the new one is complete."""
+    import torch
+    from stable_baselines3.common.save_util import recursive_getattr
+
+    steps = int(model.num_timesteps)
+    weights, buffer = _checkpoint_files(out, steps)
+    with atomic_target(weights) as tmp:
+        torch.save({"parameters": model.get_parameters(),
+                    "variables": {name: recursive_getattr(model, name).detach()
+                                  for name in model._get_torch_save_params()[1]}}, tmp)
+    state: dict[str, Any] = {"format": CHECKPOINT_FORMAT, **run}
+    for k in _COUNTERS:
+        if hasattr(model, k):
+            v = getattr(model, k)
+            state[k] = int(v) if isinstance(v, (int, np.integer)) else float(v)
+    rb = getattr(model, "replay_buffer", None)
+    if rb is not None:
+        n = rb.buffer_size if rb.full else rb.pos
+        with atomic_target(buffer) as tmp, open(tmp, "wb") as f:
+            np.savez(f, **{k: getattr(rb, k)[:n] for k in _BUFFER_ARRAYS
+                           if isinstance(getattr(rb, k, None), np.ndarray)})
+        state["buffer"] = {"pos": int(rb.pos), "full": bool(rb.full)}
+    write_json_atomic(_state_file(out), state, indent=2)
+    _remove_checkpoint(out, keep=(weights, buffer))
+
+
+def _checkpoint_state(out: Path, run: dict[str, str]) -> dict[str, Any] | None:
+    """The JSON state of the checkpoint beside ``out`` (``None``: none there). A checkpoint of
+    an older persim (an SB3 zip or pickled buffer) is refused, as is a damaged or foreign one."""
+    for old in (out.with_name(out.stem + suffix) for suffix in _OLD_CHECKPOINTS):
+        if old.exists():
+            raise ValueError(f"{old} is a training checkpoint of an older persim and is not read: "
+                             f"loading it would unpickle it, which can run code; delete it to train "
+                             f"from the start")
+    file = _state_file(out)
+    if not file.exists():
+        return None
+    try:
+        state = json.loads(file.read_text())
+        ok = (isinstance(state, dict) and state.get("format") == CHECKPOINT_FORMAT
+              and all(state.get(k) == v for k, v in run.items())
+              and isinstance(state.get("num_timesteps"), int))
+    except (OSError, ValueError):
+        ok = False
+    if not ok:
+        raise ValueError(f"{file} is damaged or not a training checkpoint of {run['env_id']} "
+                         f"{run['which']} ({run['algo']}); delete it to train from the start")
+    return state
+
+
+def _restore_checkpoint(model: Any, out: Path, state: dict[str, Any]) -> None:
+    """Put the checkpoint that ``state`` names into the freshly built ``model``: tensors read by
+    ``torch.load(weights_only=True)``, the replay buffer's rows by ``np.load(allow_pickle=False)``,
+    each checked against the model's shapes; nothing in the files is executed."""
+    import torch
+    from stable_baselines3.common.save_util import recursive_getattr
+
+    weights, buffer = _checkpoint_files(out, state["num_timesteps"])
+    try:
+        saved = torch.load(weights, map_location="cpu", weights_only=True)
+        model.set_parameters(saved["parameters"], exact_match=True, device="cpu")
+        for name in model._get_torch_save_params()[1]:
+            _copy_into(recursive_getattr(model, name).data, saved["variables"][name])
+        rb = getattr(model, "replay_buffer", None)
+        if rb is not None and "buffer" in state:
+            pos, full = int(state["buffer"]["pos"]), bool(state["buffer"]["full"])
+            n = rb.buffer_size if full else pos
+            with np.load(buffer, allow_pickle=False) as z:
+                for k in _BUFFER_ARRAYS:
+                    if isinstance(getattr(rb, k, None), np.ndarray):
+                        _copy_into(getattr(rb, k)[:n], z[k])
+            rb.pos, rb.full = pos, full
+        for k in _COUNTERS:
+            if k in state and hasattr(model, k):
+                if isinstance(state[k], bool) or not isinstance(state[k], (int, float)):
+                    raise TypeError(f"{k} is not a number")
+                setattr(model, k, state[k])
+    except Exception as e:  # torch, numpy, SB3 and the shape checks raise several types
+        raise ValueError(f"{_state_file(out)}: its checkpoint files are missing, damaged or do not fit "
+                         f"the model ({type(e).__name__}); delete them to train from the start") from None
+
+
+def _copy_into(target: Any, value: Any) -> None:
+    """``target[...] = value`` (numpy or torch) for a ``value`` of exactly ``target``'s shape."""
+    if tuple(target.shape) != tuple(value.shape):
+        raise ValueError(f"shape {tuple(value.shape)}, expected {tuple(target.shape)}")
+    target[...] = value
+
+
+def _remove_checkpoint(out: Path, keep: tuple[Path, ...] = ()) -> None:
+    """Remove the checkpoint files beside ``out`` except ``keep`` (and then its JSON state)."""
+    import glob
+
+    for f in out.parent.glob(f"{glob.escape(out.stem)}.ckpt-*"):
+        if f not in keep:
+            f.unlink(missing_ok=True)
+    if not keep:
+        _state_file(out).unlink(missing_ok=True)
 
 
 class BehaviourPolicy:

@@ -196,7 +196,7 @@ DAMAGED = [
     ("dataset-empty", "is truncated or corrupt"),
     ("dataset-metadata", "metadata.json is missing or malformed"),
     ("ckpt-missing-keys", "lacks units, normaliser"),
-    ("ckpt-unknown-env", "'Pong-v9', an environment this persim does not know"),
+    ("ckpt-unknown-env", "env id 'Pong-v9' is not a persim environment; one of HeteroMountainCar-v0"),
     ("ckpt-nan-weights", "holds non-finite values (NaN or inf)"),
     ("ckpt-zero-normaliser", "normaliser delta_std must be 4 finite values > 0"),
     ("latent-damaged", "is damaged or not a persim covariate map"),

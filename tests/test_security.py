@@ -1,15 +1,21 @@
-"""Policy files are data: loading one never runs code from it."""
+"""Files are data: loading a policy, a training checkpoint, a simulator or a dataset never runs
+code from it."""
 
 import base64
+import contextlib
 import json
 import pickle
 import zipfile
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
 from persim_agent.cli import main
+from persim_gym import policies
 from persim_gym.policies import load_policy, load_weights, policy_path
+
+DS = "persim/cartpole/random-v0"
 
 
 class _Payload:
@@ -44,14 +50,21 @@ def test_the_crafted_zip_does_run_code_when_sb3_loads_it(tmp_path):
 
 
 @pytest.fixture
-def cartpole_model(tmp_path, monkeypatch):
-    from persim_agent import api
+def cartpole_dataset(tmp_path, monkeypatch):
+    """The metadata.json of a small real CartPole dataset under a private minari root."""
     from persim_gym import datasets
 
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
     datasets.build("HeteroCartPole-v0", "random", 10, seed=0, progress=False)
-    sim = api.fit(datasets.load_transitions("persim/cartpole/random-v0"), progress=False, epochs=1,
-                  ensemble=1, dataset_id="persim/cartpole/random-v0")
+    return tmp_path / "minari" / DS / "data" / "metadata.json"
+
+
+@pytest.fixture
+def cartpole_model(tmp_path, cartpole_dataset):
+    from persim_agent import api
+    from persim_gym import datasets
+
+    sim = api.fit(datasets.load_transitions(DS), progress=False, epochs=1, ensemble=1, dataset_id=DS)
     sim.save(tmp_path / "sim")
     return tmp_path / "sim"
 
@@ -102,3 +115,175 @@ def test_atomic_writes_leave_no_temporary_and_the_usual_permissions(tmp_path):
             tmp.write_bytes(b"half")
             raise RuntimeError("killed mid-write")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json"]
+
+
+# --------------------------------------------------------------------------- training checkpoints
+@pytest.mark.parametrize("planted", [".ckpt.zip", ".ckpt.buffer.pkl"])
+def test_old_format_training_checkpoints_are_refused_unread(tmp_path, planted):
+    marker = tmp_path / "pwned"
+    out = policy_path("HeteroCartPole-v0", 0, tmp_path / "policies")
+    out.parent.mkdir(parents=True)
+    crafted_zip(out.with_name(out.stem + ".ckpt.zip"), marker)  # SB3's load would run it
+    if planted == ".ckpt.buffer.pkl":  # SB3's load_replay_buffer would run this one
+        out.with_name(out.stem + ".ckpt.zip").unlink()
+        out.with_name(out.stem + planted).write_bytes(pickle.dumps(_Payload(marker)))
+    with pytest.raises(ValueError) as e:
+        policies.train_policy("HeteroCartPole-v0", 0, out, max_steps=1, progress=False)
+    msg = str(e.value)
+    assert msg.startswith(f"{out.with_name(out.stem + planted)} is a training checkpoint of an older")
+    assert "would unpickle it" in msg and "delete it" in msg and "\n" not in msg
+    assert not marker.exists() and not out.exists()
+
+
+def test_old_format_checkpoint_under_persim_policy_dir_is_a_one_line_cli_error(
+        tmp_path, monkeypatch, capsys):
+    marker = tmp_path / "pwned"
+    monkeypatch.setenv("PERSIM_POLICY_DIR", str(tmp_path / "policies"))
+    out = policy_path("HeteroCartPole-v0", 1, tmp_path / "policies")
+    out.parent.mkdir(parents=True)
+    crafted_zip(out.with_name(out.stem + ".ckpt.zip"), marker)
+    assert main(["behaviour", "train", "--env", "HeteroCartPole-v0", "--which", "1", "--steps", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "train-agent-1.ckpt.zip" in err and "unpickle" in err
+    assert not marker.exists()
+
+
+class _Interrupted(Exception):
+    pass
+
+
+def test_interrupted_policy_training_resumes_from_its_weights_only_checkpoint(
+        tmp_path, monkeypatch, capsys):
+    """A run cut at its second evaluation resumes from the checkpoint of its first: the same
+    weights, counters and replay buffer, and the evaluation grid of an uncut run."""
+    import torch
+
+    real, seen = policies.evaluate, {}
+
+    def evaluate_then_interrupt(model, *args, **kwargs):
+        if "steps" in seen:
+            raise _Interrupted
+        seen.update(steps=model.num_timesteps, calls=model._n_calls, pos=model.replay_buffer.pos,
+                    obs=model.replay_buffer.observations.copy(),
+                    weights={k: v.clone() for k, v in model.policy.state_dict().items()})
+        return real(model, *args, **kwargs)
+
+    out = policy_path("HeteroCartPole-v0", 0, tmp_path)
+    monkeypatch.setattr(policies, "evaluate", evaluate_then_interrupt)
+    with pytest.raises(_Interrupted):
+        policies.train_policy("HeteroCartPole-v0", 0, out, max_steps=5_000, progress=False)
+    monkeypatch.setattr(policies, "evaluate", real)
+    names = sorted(p.name for p in out.parent.iterdir())
+    assert seen["steps"] == 2_500 and names == ["train-agent-0.ckpt-2500.buffer.npz",
+                                                "train-agent-0.ckpt-2500.pt", "train-agent-0.ckpt.json"]
+    state = json.loads((out.parent / "train-agent-0.ckpt.json").read_text())
+    # SB3 calls back before it stores the step's transition: the buffer holds one fewer
+    assert state["num_timesteps"] == 2_500 and state["buffer"] == {"pos": 2_499, "full": False}
+    # what a resumed run starts from: a fresh model holding the checkpoint
+    model = policies._algo_class("dqn")("MlpPolicy", gym.make("HeteroCartPole-v0"), device="cpu",
+                                        **policies.PRESETS["HeteroCartPole-v0"].kwargs)
+    run = {"env_id": "HeteroCartPole-v0", "which": "0", "algo": "dqn"}
+    policies._restore_checkpoint(model, out, policies._checkpoint_state(out, run))
+    assert (model.num_timesteps, model._n_calls, model.replay_buffer.pos) == (2_500, seen["calls"], 2_499)
+    assert np.array_equal(model.replay_buffer.observations, seen["obs"])
+    assert all(torch.equal(v, seen["weights"][k]) for k, v in model.policy.state_dict().items())
+    # the rerun continues to the budget, evaluating where an uncut run would, and cleans up
+    card = policies.train_policy("HeteroCartPole-v0", 0, out, max_steps=5_000, progress=True)
+    printed = [line.split(": ")[0] for line in capsys.readouterr().out.splitlines()]
+    assert card.steps == 5_000 and printed == ["[cartpole 0] step 5000"]
+    assert sorted(p.name for p in out.parent.iterdir()) == ["train-agent-0.json", "train-agent-0.zip"]
+
+
+# --------------------------------------------------------------------------- env ids read from files
+def _planted_module(tmp_path, monkeypatch, name):
+    """A module on ``sys.path`` that creates a marker file when imported, and the env id that
+    makes ``gym.make`` import it."""
+    marker = tmp_path / f"{name}-ran"
+    (tmp_path / f"{name}.py").write_text(f"open({str(marker)!r}, 'w').close()\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    return f"{name}:HeteroCartPole-v0", marker
+
+
+def test_gym_make_does_import_the_module_an_env_id_names(tmp_path, monkeypatch):
+    env_id, marker = _planted_module(tmp_path, monkeypatch, "persim_planted_live")
+    gym.make(env_id)
+    assert marker.exists()   # the payload is live: the checks below can fail
+
+
+def test_checked_env_id_accepts_only_the_exact_persim_ids():
+    import persim_gym
+
+    assert persim_gym.checked_env_id("HeteroPendulum-v0", "x") == "HeteroPendulum-v0"
+    for bad in ("os:HeteroCartPole-v0", "persim_gym:HeteroCartPole-v0", "CartPole-v1", None, 3):
+        with pytest.raises(ValueError, match=f"^f.json: env id {bad!r} is not a persim environment; "
+                                             f"one of HeteroMountainCar-v0, HeteroCartPole-v0, "):
+            persim_gym.checked_env_id(bad, "f.json")
+
+
+def test_an_env_id_from_a_simulator_file_imports_nothing(tmp_path, cartpole_model, monkeypatch):
+    import torch
+
+    from persim_agent.simulator import CheckpointError, PersonalizedSimulator
+
+    env_id, marker = _planted_module(tmp_path, monkeypatch, "persim_planted_sim")
+    file = cartpole_model / "simulator.pt"
+    payload = torch.load(file, weights_only=True)
+    torch.save({**payload, "env_id": env_id}, file)
+    with pytest.raises(CheckpointError) as e:
+        PersonalizedSimulator.load(cartpole_model)
+    assert str(e.value).startswith(f"{file}: env id '{env_id}' is not a persim environment; one of ")
+    assert "\n" not in str(e.value) and not marker.exists()
+
+
+def test_an_env_id_from_dataset_metadata_imports_nothing(tmp_path, cartpole_dataset, monkeypatch):
+    from persim_agent import api
+    from persim_gym import datasets
+
+    env_id, marker = _planted_module(tmp_path, monkeypatch, "persim_planted_ds")
+    meta = json.loads(cartpole_dataset.read_text())
+    meta["persim"]["env_id"] = env_id
+    cartpole_dataset.write_text(json.dumps(meta))
+    with pytest.raises(ValueError) as e:  # unchecked, fit's gym.make would import the module
+        api.fit(datasets.load_transitions(DS), progress=False, epochs=1, ensemble=1, dataset_id=DS)
+    assert str(e.value).startswith(f"dataset '{DS}': env id '{env_id}' is not a persim environment")
+    assert "\n" not in str(e.value) and not marker.exists()
+
+
+def test_a_dataset_without_spaces_is_refused_before_minari_builds_its_env_spec(tmp_path, cartpole_dataset):
+    import minari
+
+    from persim_gym import datasets
+
+    marker = tmp_path / "pwned"
+    meta = json.loads(cartpole_dataset.read_text())
+    del meta["observation_space"]  # minari then builds the env of env_spec to learn it
+    spec = json.loads(meta["env_spec"])
+    meta["env_spec"] = json.dumps({**spec, "entry_point": "builtins:open",
+                                   "kwargs": {"file": str(marker), "mode": "w"}})
+    cartpole_dataset.write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="lacks the observation or action space, so minari would build"):
+        datasets.load_transitions(DS)
+    assert not marker.exists()
+    with contextlib.suppress(Exception):
+        minari.load_dataset(DS)
+    assert marker.exists()   # the payload is live: minari's own loader runs it
+
+
+def test_a_sac_checkpoint_keeps_its_entropy_coefficient_and_replay_buffer(tmp_path):
+    import stable_baselines3 as sb3
+    import torch
+
+    def sac():
+        return sb3.SAC("MlpPolicy", gym.make("HeteroPendulum-v0"), learning_starts=50, buffer_size=1_000,
+                       policy_kwargs=dict(net_arch=[16]), seed=0, device="cpu")
+
+    trained, out, run = sac(), tmp_path / "train-agent-0.zip", {"env_id": "HeteroPendulum-v0"}
+    trained.learn(200)
+    policies._save_checkpoint(trained, out, run)
+    fresh = sac()
+    policies._restore_checkpoint(fresh, out, policies._checkpoint_state(out, run))
+    assert torch.equal(fresh.log_ent_coef, trained.log_ent_coef) and fresh.num_timesteps == 200
+    assert np.array_equal(fresh.replay_buffer.actions, trained.replay_buffer.actions)
+    assert all(torch.equal(v, trained.policy.state_dict()[k]) for k, v in fresh.policy.state_dict().items())
+    assert fresh.actor.optimizer.state_dict()["state"][0]["exp_avg"].equal(
+        trained.actor.optimizer.state_dict()["state"][0]["exp_avg"])
