@@ -21,8 +21,8 @@ import numpy as np
 import torch
 
 from persim_agent import experiment
-from persim_agent.decisions import (evaluate_reward, planner_budget, planner_settings,
-                                    train_sb3_in_simulator)
+from persim_agent.decisions import evaluate_reward, planner_budget, planner_settings
+from persim_agent.policy_training import train_in_simulator
 from persim_agent.simulator import PersonalizedSimulator
 import persim_gym
 from persim_gym import datasets, family, paper
@@ -77,8 +77,8 @@ def run_sb3(env_id: str, policy: str, steps: int, episodes: int, runs: Path, see
         if (CELLS / f"{name}.json").exists() else {}
     for u in units:   # each unit saved as it finishes (a long run can be split with --units)
         out = runs / "sb3" / f"{SHORT_NAMES[env_id]}-{policy}-unit{u}.zip"
-        info = train_sb3_in_simulator(path, u, algo, steps, out, seed=seed, eval_episodes=1,
-                                      progress=True, **sim_options)
+        info = train_in_simulator(path, u, algo, steps, out, seed=seed, eval_episodes=1,
+                                  progress=True, **sim_options)
         res = evaluate_reward(sim, "sb3", [u], episodes, seed, policy_file=str(out), progress=False)[0]
         done[u] = {**_rows([res])[0], "train_seconds": info["train_seconds"], "steps": steps,
                    "simulator_options": sim_options}

@@ -34,13 +34,17 @@ PARAMS_HELP = ("an agent that contributed no data, e.g. gravity=0.004 (repeatabl
 
 
 def _units_list(text: str) -> list[int]:
-    """``"0,3,4"`` -> [0, 3, 4] for ``--units``."""
+    """``"0,3,4"`` -> [0, 3, 4], ``"10-12,20"`` -> [10, 11, 12, 20] for ``--units``."""
+    units: list[int] | None = []
     try:
-        units = [int(u) for u in text.split(",")]
+        for part in text.split(","):
+            low, _, high = part.partition("-")
+            units += range(int(low), int(high or low) + 1)
     except ValueError:
         units = None
     if not units or min(units) < 0:
-        raise argparse.ArgumentTypeError(f"must be comma-separated unit ids >= 0 such as 0,3,4, got {text!r}")
+        raise argparse.ArgumentTypeError(f"must be comma-separated unit ids >= 0 or ranges such as "
+                                         f"0,3,4 or 10-19, got {text!r}")
     return units
 
 
@@ -246,35 +250,72 @@ def _cmd_eval_predict(args: argparse.Namespace) -> int:
     return 0
 
 
+def _hyperparameter(text: str) -> tuple[str, object]:
+    """``--set key=value`` -> (key, value), the value read as JSON where it parses (numbers, lists,
+    dicts, true/false/null), else kept as a string."""
+    import json
+
+    key, sep, value = text.partition("=")
+    if not sep or not key.isidentifier():
+        raise argparse.ArgumentTypeError(f"must be NAME=VALUE such as learning_rate=3e-4, got {text!r}")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
 def _cmd_policy_train(args: argparse.Namespace) -> int:
-    from persim_agent.decisions import train_sb3_in_simulator
+    from persim_agent.policy_training import train_in_simulator
 
     _check_writable("--out", args.out, directory=False)
+    if (args.unit is None) == (args.units is None):
+        raise ValueError("give --unit (a policy for one agent) or --units (one policy for several), not both")
     options = {"start": args.start, "horizon": args.rollout_horizon,
                "max_disagreement": args.max_disagreement,
-               "uncertainty_penalty": args.uncertainty_penalty, "bf16": args.bf16,
+               "uncertainty_penalty": args.uncertainty_penalty, "bf16": args.bf16 or None,
                "halt_penalty": args.halt_penalty}
     options = {k: v for k, v in options.items() if v is not None}
+    units = args.unit if args.units is None else args.units
+    common = dict(recipe=args.recipe, n_envs=args.n_envs, hyperparameters=dict(args.set or []),
+                  agent_features=args.agent_features, seed=args.seed, eval_units=args.eval_units,
+                  eval_episodes=args.episodes, progress=True, resume=args.resume, **options)
     if args.morel_kappa is not None:
         from persim_agent.morel import train_morel
 
         if args.max_disagreement is not None:
             raise ValueError("give --morel-kappa (a threshold relative to the data) or "
                              "--max-disagreement (an absolute one), not both")
-        res = train_morel(args.model, args.unit, args.algo, args.steps, args.out, args.morel_kappa,
-                          seed=args.seed, eval_episodes=args.episodes, progress=True, **options)
+        res = train_morel(args.model, units, args.algo, args.steps, args.out, args.morel_kappa, **common)
         m = res["morel"]
         print(f"MOReL: halting above {m['threshold']:.4g} = {m['kappa']:g} x the largest disagreement "
               f"on the {m['data_transitions']} dataset transitions ({m['data_disagreement']:.4g})")
     else:
-        res = train_sb3_in_simulator(args.model, args.unit, args.algo, args.steps, args.out,
-                                     seed=args.seed, eval_episodes=args.episodes, progress=True,
-                                     **options)
-    print(f"wrote {args.out}: {args.algo} trained {args.steps} steps inside PersonalizedSim-v0 "
-          f"(unit {args.unit}) in {res['train_seconds']} s; {res['ms_per_action']} ms per action")
-    print(f"return on the real {res['env_id']} with {res['params']}: "
-          f"{res['real_return_mean']:.1f} ± {res['real_return_std']:.1f} over {args.episodes} episodes")
+        res = train_in_simulator(args.model, units, args.algo, args.steps, args.out, **common)
+    print(f"wrote {args.out}: {res['algo']} ({res['recipe']}, {res['n_envs']} envs) trained "
+          f"{res['num_timesteps']} simulated steps, {res['gradient_updates']} updates, inside the "
+          f"learned simulator of units {_span(res['units'])} in {res['train_seconds']} s; "
+          f"{res['ms_per_action']} ms per action")
+    print(f"return on the real {res['env_id']} over {args.episodes} episodes:")
+    print(format_table(["unit", "params", "return"],
+                       [[r["unit"], ", ".join(f"{k}={v:g}" for k, v in r["params"].items()),
+                         _mean_std(r["returns"])] for r in res["results"]]))
     return 0
+
+
+def _span(units: list[int]) -> str:
+    """[3] -> '3'; [10, ..., 19] -> '10-19' where contiguous; else comma-separated."""
+    if len(units) > 2 and units == list(range(units[0], units[-1] + 1)):
+        return f"{units[0]}-{units[-1]}"
+    return ",".join(map(str, units))
+
+
+def _mean_std(values: list[float]) -> str:
+    """'mean ± std (n)' over several values, the value alone for one."""
+    import numpy as np
+
+    if len(values) == 1:
+        return f"{values[0]:.1f} (1 episode)"
+    return f"{np.mean(values):.1f} ± {np.std(values):.1f} ({len(values)} episodes)"
 
 
 def _cmd_eval_reward(args: argparse.Namespace) -> int:
@@ -339,12 +380,35 @@ def _add_backend(p: argparse.ArgumentParser) -> None:
                    "$PERSIM_RAY_ADDRESS, else with --backend ray a local cluster on this machine's cores)")
 
 
+THREADS_HELP = ("torch CPU threads (default $PERSIM_THREADS, else 1: the models here are small, and "
+                "torch's one thread per core spins against other load; HalfCheetah training on an idle "
+                "machine gains from 2)")
+
+
+def _with_threads(add_parser):
+    """``add_parser`` of a subparsers action, giving each new parser ``--threads`` (unset unless given,
+    so that the deepest one given wins) and the same treatment for its own subcommands."""
+    def add(*a, **kw):
+        p = add_parser(*a, **kw)
+        p.add_argument("--threads", type=POSITIVE, default=argparse.SUPPRESS, help=THREADS_HELP)
+        subparsers = p.add_subparsers
+
+        def add_subparsers(**skw):
+            action = subparsers(**skw)
+            action.add_parser = _with_threads(action.add_parser)
+            return action
+        p.add_subparsers = add_subparsers
+        return p
+    return add
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="persim", description=__doc__)
     parser.add_argument("--version", action="version", version=f"persim {persim_gym.__version__}")
-    parser.add_argument("--threads", type=POSITIVE, help="torch CPU threads (on a busy 2-core machine "
-                        "1 is often fastest for the small models here)")
+    parser.add_argument("--threads", type=POSITIVE, help=THREADS_HELP)
     sub = parser.add_subparsers(dest="command", required=True)
+    # every subcommand takes --threads too (persim train --threads 2 ...), the last one given wins
+    sub.add_parser = _with_threads(sub.add_parser)
     envs = sub.add_parser("envs", help="list the environments, their parameters and ranges")
     envs.set_defaults(func=_cmd_envs)
 
@@ -503,11 +567,29 @@ def build_parser() -> argparse.ArgumentParser:
 
     po = sub.add_parser("policy", help="policies trained inside a learned simulator").add_subparsers(
         dest="policy_command", required=True)
-    pt = po.add_parser("train", help="train an SB3 agent only inside PersonalizedSim-v0")
+    pt = po.add_parser("train", help="train an SB3 agent only inside the learned simulator")
     pt.add_argument("--model", required=True, help="directory written by persim train")
-    pt.add_argument("--unit", type=NON_NEGATIVE, required=True)
-    pt.add_argument("--algo", choices=["ppo", "dqn", "sac", "td3"], required=True)
-    pt.add_argument("--start", choices=["env", "dataset", "unit", "all"], default="env",
+    pt.add_argument("--unit", type=NON_NEGATIVE, help="train a policy for this unit (agent)")
+    pt.add_argument("--units", type=_units_list, help="one policy for all these units, e.g. 10-19 or "
+                    "0,3,4 (with --agent-features: conditioned on each agent's learned factor)")
+    pt.add_argument("--algo", choices=["ppo", "dqn", "sac", "td3"], help="the algorithm (default: the "
+                    "recipe's; alone: SB3's defaults on one env)")
+    pt.add_argument("--recipe", help="named settings (persim_agent.policy_training.RECIPES): "
+                    "ppo, dqn, sac, td3 (SB3's defaults, one env), ppo-batched (1024 envs), "
+                    "sac-batched (32 envs, 8 updates per step), mopo (sac-batched on 5-step "
+                    "rollouts from dataset states, penalty 1)")
+    pt.add_argument("--set", type=_hyperparameter, action="append", metavar="NAME=VALUE",
+                    help="override one SB3 setting of the recipe, e.g. learning_rate=3e-4 or "
+                    "'policy_kwargs={\"net_arch\": [64, 64]}' (repeatable)")
+    pt.add_argument("--n-envs", type=POSITIVE, help="simulated envs stepped as one batch (default: "
+                    "the recipe's)")
+    pt.add_argument("--agent-features", action="store_true", help="append the agent's learned factor "
+                    "to the observation (one policy for many agents)")
+    pt.add_argument("--eval-units", type=_units_list, help="units scored on the real env (default: "
+                    "the trained ones)")
+    pt.add_argument("--resume", action="store_true", help="continue from the weights-only checkpoint "
+                    "beside --out (same arguments)")
+    pt.add_argument("--start", choices=["env", "dataset", "unit", "all"],
                     help="episode starts: the real env's initial states (default), the dataset's "
                     "episode starts, any state of this unit's trajectory, or of the whole dataset")
     pt.add_argument("--rollout-horizon", type=POSITIVE, help="cut simulated episodes after this many "
@@ -523,20 +605,23 @@ def build_parser() -> argparse.ArgumentParser:
                     "episode halts on (with --max-disagreement or --morel-kappa; default 0)")
     pt.add_argument("--bf16", action="store_true", help="simulate with bfloat16 network weights "
                     "(fast on CPUs with AMX and on GPUs only; a warning says so elsewhere)")
-    pt.add_argument("--steps", type=POSITIVE, required=True)
-    pt.add_argument("--out", required=True, help="policy file (.zip)")
+    pt.add_argument("--steps", type=POSITIVE, required=True, help="simulated steps, summed over the envs")
+    pt.add_argument("--out", required=True, help="policy file (.zip; its card .json beside it)")
     pt.add_argument("--seed", type=NON_NEGATIVE, default=0)
-    pt.add_argument("--episodes", type=POSITIVE, default=20, help="real-env evaluation episodes")
+    pt.add_argument("--episodes", type=POSITIVE, default=20, help="real-env evaluation episodes per unit")
     pt.set_defaults(func=_cmd_policy_train)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.threads:
-        import torch
+    from persim_agent.hardware import set_threads
 
-        torch.set_num_threads(args.threads)
+    try:
+        set_threads(args.threads)  # before any work or worker fork
+    except ValueError as e:
+        print(f"persim: error: {e}", file=sys.stderr)
+        return 2
     if getattr(args, "eval_command", None) == "predict" and args.plot is None:
         args.plot = f"{args.model}/prediction.png"
     main_thread = threading.current_thread() is threading.main_thread()

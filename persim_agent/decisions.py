@@ -19,7 +19,6 @@ from persim_agent.planning import CEM, ICEM, MPCAgent, RandomShooting, TrueEnvEv
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import paper
 from persim_gym.backend import forget, resolve_backend, run_tasks, worker_cached
-from persim_gym.files import atomic_target, write_json_atomic
 from persim_gym.policies import _algo_class
 
 PLANNERS = ("mpc", "true-mpc", "sb3")
@@ -137,7 +136,7 @@ def make_actor(planner: str, sim: PersonalizedSimulator, unit: int, policy_file:
 
 def _load_sb3(path: str | Path, env_id: str, trust: bool = False):
     """An SB3 policy file for ``env_id``. With a card beside it (written by
-    :func:`train_sb3_in_simulator`, naming the algorithm) only its weights are read
+    :func:`persim_agent.policy_training.train_in_simulator`, naming the algorithm) only its weights are read
     (:func:`persim_gym.policies.load_weights`: nothing in the file is executed). A bare SB3 zip
     is loaded by SB3 itself, which unpickles its ``data`` entry and so can run code: only with
     ``trust=True`` (``--trust-policy-file``), and with a warning."""
@@ -320,47 +319,3 @@ def paper_reward(env_id: str, dataset_policy: str | None, params: dict[str, floa
             true_env = paper.lookup("true_env_mpc", env_id)
             return (method[i] if method else None), (true_env[i] if true_env else None)
     return None, None
-
-
-def train_sb3_in_simulator(model: str | Path, unit: int, algo: str, steps: int, out: str | Path,
-                           seed: int = 0, eval_episodes: int = 20, progress: bool = False,
-                           **env_kwargs: Any) -> dict:
-    """Train an SB3 agent only inside ``PersonalizedSim-v0`` of ``unit`` (``env_kwargs``: its
-    options, e.g. ``start="unit", horizon=10`` for short rollouts branched from the unit's own
-    trajectory, ``max_disagreement``, ``uncertainty_penalty``), save it atomically to ``out``
-    with a card, and evaluate it on the real env with the unit's parameters (return, and the
-    decision cost per action)."""
-    import persim_agent  # noqa: F401  (registers PersonalizedSim-v0)
-    from persim_gym.policies import evaluate
-
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-        raise ValueError(f"steps must be a positive integer, got {steps!r}")
-    if isinstance(eval_episodes, bool) or not isinstance(eval_episodes, int) or eval_episodes < 1:
-        raise ValueError(f"eval_episodes must be a positive integer, got {eval_episodes!r}")
-    env = gym.make("PersonalizedSim-v0", model=model, unit=unit, **env_kwargs)
-    core = env.unwrapped.core
-    discrete = isinstance(env.action_space, gym.spaces.Discrete)
-    allowed = ("ppo", "dqn") if discrete else ("ppo", "sac", "td3")
-    if algo not in allowed:
-        raise ValueError(f"algo must be one of {', '.join(allowed)} for this action space, got {algo!r}")
-    agent = _algo_class(algo)("MlpPolicy", env, seed=seed, device="cpu", verbose=0)
-    t0 = time.perf_counter()
-    agent.learn(total_timesteps=steps, progress_bar=progress)
-    seconds = time.perf_counter() - t0
-    out = Path(out).with_suffix(".zip")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_target(out) as tmp:
-        agent.save(tmp)
-    rets = evaluate(agent, core.sim.env_id, core.params, eval_episodes, seed=10_000)
-    obs = env.reset(seed=0)[0]
-    t1 = time.perf_counter()
-    for _ in range(200):
-        agent.predict(obs, deterministic=True)
-    card = {"env_id": core.sim.env_id, "model": str(model), "unit": unit,
-            "params": core.params, "algo": algo, "steps": steps, "seed": seed,
-            "simulator_options": dict(env_kwargs), "train_seconds": round(seconds, 1),
-            "real_return_mean": float(rets.mean()), "real_return_std": float(rets.std()),
-            "eval_episodes": eval_episodes,
-            "ms_per_action": round(1000 * (time.perf_counter() - t1) / 200, 3)}
-    write_json_atomic(out.with_suffix(".json"), card)
-    return card

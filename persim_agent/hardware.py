@@ -58,6 +58,37 @@ def warn_slow_bf16(device: str | torch.device = "cpu") -> None:
         warnings.warn(f"bf16 asked for, but {why}; leave bf16 off", RuntimeWarning, stacklevel=3)
 
 
+#: torch CPU threads unless ``--threads`` or ``$PERSIM_THREADS`` says otherwise. One, because this
+#: project's models are small: torch's default of one thread per core spins against any other load
+#: (on a loaded 2-core machine the CartPole quickstart took 3,890 s with torch's default and 440 s
+#: with one thread), and only HalfCheetah-sized training gains from a second core on an idle machine
+#: (``benchmarks/bench_threads.py``).
+DEFAULT_THREADS = 1
+THREADS_VARIABLE = "PERSIM_THREADS"
+
+
+def resolve_threads(flag: int | None = None) -> int:
+    """The torch thread count to use: ``flag`` if given, else ``$PERSIM_THREADS``, else
+    :data:`DEFAULT_THREADS`. A bad ``$PERSIM_THREADS`` is refused with one line."""
+    if flag is not None:
+        return flag
+    text = os.environ.get(THREADS_VARIABLE, "").strip()
+    if not text:
+        return DEFAULT_THREADS
+    if not text.isdigit() or int(text) < 1:
+        raise ValueError(f"${THREADS_VARIABLE} must be a positive integer (torch CPU threads), got {text!r}")
+    return int(text)
+
+
+def set_threads(flag: int | None = None) -> int:
+    """Apply :func:`resolve_threads` to torch (intra-op threads; call it before any worker forks:
+    a forked child of a parent that ran torch ops on several threads can deadlock); returns it."""
+    n = resolve_threads(flag)
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+    return n
+
+
 def cpu_name() -> str:
     """The CPU's model name (``/proc/cpuinfo``), or the platform's processor string."""
     try:

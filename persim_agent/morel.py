@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from persim_agent.decisions import train_sb3_in_simulator
+from persim_agent.policy_training import train_in_simulator
 from persim_agent.simulator import PersonalizedSimulator, members_disagreement
 from persim_gym.datasets import Transitions, load_transitions
 from persim_gym.files import write_json_atomic
@@ -67,7 +67,7 @@ def train_morel(model: str | Path, unit: int, algo: str, steps: int, out: str | 
     (default: the model's whole dataset, as for MOReL-P; MOReL-A passes the unit's own
     trajectory, the model's training data); ``scale``, when given, is that disagreement already
     measured (several units of one model share it). Returns the policy's card (as
-    :func:`~persim_agent.decisions.train_sb3_in_simulator`) with the threshold added."""
+    :func:`~persim_agent.policy_training.train_in_simulator`) with the threshold added."""
     if isinstance(kappa, bool) or not isinstance(kappa, (int, float)) or not kappa > 0:
         raise ValueError(f"kappa must be a positive number, got {kappa!r}")
     if scale is None:
@@ -78,9 +78,9 @@ def train_morel(model: str | Path, unit: int, algo: str, steps: int, out: str | 
             data = load_transitions(sim.dataset_id)
         scale = data_disagreement(sim, data)
     threshold = kappa * scale if scale > 0 else 1e-9
-    card = train_sb3_in_simulator(model, unit, algo, steps, out, seed=seed,
-                                  eval_episodes=eval_episodes, progress=progress,
-                                  max_disagreement=threshold, halt_penalty=halt_penalty, **env_kwargs)
+    card = train_in_simulator(model, unit, algo, steps, out, seed=seed,
+                              eval_episodes=eval_episodes, progress=progress,
+                              max_disagreement=threshold, halt_penalty=halt_penalty, **env_kwargs)
     card["morel"] = {"kappa": kappa, "data_disagreement": scale, "threshold": threshold,
                      "halt_penalty": halt_penalty,
                      "data_transitions": None if data is None else len(data)}

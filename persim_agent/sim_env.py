@@ -84,6 +84,35 @@ def _torch_threads(n: int | None) -> Iterator[None]:
         torch.set_num_threads(old)
 
 
+def _number_in(value: Any, low: float, high: float) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and low <= value <= high
+
+
+def check_sim_options(member: str, start: str, horizon: int | None, uncertainty_penalty: float,
+                      max_disagreement: float | None, halt_penalty: float, threads: int | None) -> None:
+    """The options every learned env shares (this module's and ``persim_agent.vec_env``'s),
+    checked once; a bad one is a ``ValueError`` naming it, its value and what is allowed."""
+    if member not in ("random", "mean"):
+        raise ValueError(f"member must be 'random' or 'mean', got {member!r}")
+    if start not in START_MODES:
+        raise ValueError(f"start must be one of {', '.join(START_MODES)}, got {start!r}")
+    if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1):
+        raise ValueError(f"horizon must be a positive integer or None, got {horizon!r}")
+    if not _number_in(uncertainty_penalty, 0, MAX_PENALTY):
+        raise ValueError(f"uncertainty_penalty must be a number in [0, {MAX_PENALTY:g}], got "
+                         f"{uncertainty_penalty!r}")
+    if max_disagreement is not None and not (_number_in(max_disagreement, 0, math.inf)
+                                             and 0 < max_disagreement < math.inf):
+        raise ValueError(f"max_disagreement must be a finite number > 0 or None, got {max_disagreement!r}")
+    if not _number_in(halt_penalty, 0, MAX_PENALTY):
+        raise ValueError(f"halt_penalty must be a number in [0, {MAX_PENALTY:g}], got {halt_penalty!r}")
+    if halt_penalty and max_disagreement is None:
+        raise ValueError("halt_penalty is charged when max_disagreement halts an episode; give "
+                         "max_disagreement too")
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+        raise ValueError(f"threads must be a positive integer or None (torch's setting), got {threads!r}")
+
+
 class _SimCore:
     """What the single and the vector env share: checked options, starts, one batched step."""
 
@@ -101,33 +130,13 @@ class _SimCore:
         if params is not None:
             unit = self._unseen_unit(params)
         self.sim.check_units([unit])
-        if member not in ("random", "mean"):
-            raise ValueError(f"member must be 'random' or 'mean', got {member!r}")
-        if start not in START_MODES:
-            raise ValueError(f"start must be one of {', '.join(START_MODES)}, got {start!r}")
+        check_sim_options(member, start, horizon, uncertainty_penalty, max_disagreement, halt_penalty,
+                          threads)
         if params is not None and start != "env":
             raise ValueError(f"start={start!r} needs dataset states; an unseen agent has none, "
                              f"use start='env'")
-        if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1):
-            raise ValueError(f"horizon must be a positive integer or None, got {horizon!r}")
-        if not (isinstance(uncertainty_penalty, (int, float)) and not isinstance(uncertainty_penalty, bool)
-                and 0 <= uncertainty_penalty <= MAX_PENALTY):
-            raise ValueError(f"uncertainty_penalty must be a number in [0, {MAX_PENALTY:g}], got "
-                             f"{uncertainty_penalty!r}")
-        if max_disagreement is not None and not (isinstance(max_disagreement, (int, float))
-                                                 and 0 < max_disagreement < math.inf):
-            raise ValueError(f"max_disagreement must be a finite number > 0 or None, got "
-                             f"{max_disagreement!r}")
-        if not (isinstance(halt_penalty, (int, float)) and not isinstance(halt_penalty, bool)
-                and 0 <= halt_penalty <= MAX_PENALTY):
-            raise ValueError(f"halt_penalty must be a number in [0, {MAX_PENALTY:g}], got {halt_penalty!r}")
-        if halt_penalty and max_disagreement is None:
-            raise ValueError("halt_penalty is charged when max_disagreement halts an episode; give "
-                             "max_disagreement too")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
-            raise ValueError(f"threads must be a positive integer or None (torch's setting), got {threads!r}")
         self.member, self.start = member, start
         self.penalty, self.max_disagreement = float(uncertainty_penalty), max_disagreement
         self.halt_penalty = float(halt_penalty)

@@ -1,0 +1,243 @@
+"""Policies trained only inside learned simulators: SB3 on :class:`~persim_agent.vec_env.SimVecEnv`
+(``persim policy train``).
+
+A *recipe* names an algorithm, how many simulated episodes run side by side and the SB3
+settings that go with that; every value can be overridden (``hyperparameters``). The recipes:
+
+- ``ppo``, ``dqn``, ``sac``, ``td3``: SB3's defaults on one simulated env (the first recipes).
+- ``ppo-batched``: PPO over 1024 simulated envs, Brax-style large batches (16 steps per env per
+  update, 4 epochs of minibatch 4096): millions of simulated steps in minutes, since a batch of
+  1024 learned-simulator steps costs about what one network forward does.
+- ``sac-batched``: SAC with 32 envs per step and 8 updates per step of batch 512: fresh model
+  data for every update (MBPO's lever), with rl-zoo3's Pendulum learning rate 1e-3.
+- ``mopo``: ``sac-batched`` on MOPO's rollouts: 5 steps branched from any dataset state, reward
+  minus 1 x the members' disagreement.
+
+Settings were chosen on training units 10-19 only (``benchmarks/policy_rows.py --select``); the
+test agents 0-4 and units 5-9 are reported side by side (``docs/results.md``).
+
+Checkpoints are weights-only (SB3's ``get_parameters`` under ``torch.save``, read back with
+``torch.load(weights_only=True)``, and a JSON of the settings); ``resume=True`` continues from
+one with the same settings. An off-policy algorithm resumes with an empty replay buffer (it is
+not saved), and refills it for ``learning_starts`` steps.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from persim_agent.vec_env import SimVecEnv, agent_feature_table
+from persim_gym.files import atomic_target, write_json_atomic
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """An SB3 algorithm with the number of simulated envs and the settings that suit it."""
+
+    algo: str
+    n_envs: int = 1
+    #: SB3 constructor arguments (``policy_kwargs`` included)
+    hyperparameters: Mapping[str, Any] = field(default_factory=dict)
+    #: simulator options (``SimVecEnv``'s start, horizon, uncertainty_penalty, ...)
+    simulator: Mapping[str, Any] = field(default_factory=dict)
+    doc: str = ""
+
+
+_SAC_BATCHED = {"learning_rate": 1e-3, "batch_size": 512, "train_freq": 1, "gradient_steps": 8,
+                "learning_starts": 2_000, "buffer_size": 1_000_000}
+RECIPES: dict[str, Recipe] = {
+    "ppo": Recipe("ppo", doc="SB3's PPO defaults, one env"),
+    "dqn": Recipe("dqn", doc="SB3's DQN defaults, one env"),
+    "sac": Recipe("sac", doc="SB3's SAC defaults, one env"),
+    "td3": Recipe("td3", doc="SB3's TD3 defaults, one env"),
+    "ppo-batched": Recipe("ppo", 1024, {"n_steps": 16, "batch_size": 4096, "n_epochs": 4,
+                                        "learning_rate": 3e-4, "gamma": 0.99, "gae_lambda": 0.95,
+                                        "ent_coef": 0.0},
+                          doc="PPO over 1024 simulated envs, large batches"),
+    "sac-batched": Recipe("sac", 32, _SAC_BATCHED, doc="SAC, 32 envs and 8 updates per step"),
+    "mopo": Recipe("sac", 32, _SAC_BATCHED, {"start": "all", "horizon": 5, "uncertainty_penalty": 1.0},
+                   doc="sac-batched on 5-step rollouts from dataset states, penalty 1 x disagreement"),
+}
+
+
+def recipe_for(recipe: str | None, algo: str | None) -> tuple[str, Recipe]:
+    """The recipe named, or the one-env defaults of ``algo``; both given must agree."""
+    if recipe is None:
+        if algo is None:
+            raise ValueError("give a recipe (--recipe) or an algorithm (--algo)")
+        recipe = algo
+    if recipe not in RECIPES:
+        raise ValueError(f"recipe must be one of {', '.join(RECIPES)}, got {recipe!r}")
+    r = RECIPES[recipe]
+    if algo is not None and algo != r.algo:
+        raise ValueError(f"recipe {recipe} trains {r.algo}, not {algo}; leave --algo out or pick another")
+    return recipe, r
+
+
+class _FeatureObservation(gym.ObservationWrapper):
+    """The real env's observation with the agent's features appended (agent-conditioned policies)."""
+
+    def __init__(self, env: gym.Env, features: np.ndarray):
+        super().__init__(env)
+        self.features = features.astype(np.float32)
+        low = np.concatenate([env.observation_space.low, np.full(len(features), -np.inf, np.float32)])
+        high = np.concatenate([env.observation_space.high, np.full(len(features), np.inf, np.float32)])
+        self.observation_space = gym.spaces.Box(low, high, dtype=np.float32)
+
+    def observation(self, obs: np.ndarray) -> np.ndarray:
+        return np.concatenate([obs.astype(np.float32), self.features])
+
+
+def real_env(sim, unit: int, features: np.ndarray | None = None) -> gym.Env:
+    """The real env of ``sim``'s ``unit``, its observation extended by ``features`` if given."""
+    from stable_baselines3.common.monitor import Monitor
+
+    env = Monitor(gym.make(sim.env_id, **sim.units[unit]))
+    return env if features is None else _FeatureObservation(env, features)
+
+
+def evaluate_on_real_env(agent: Any, sim, units: Sequence[int], episodes: int, seed: int = 10_000,
+                         features: np.ndarray | None = None) -> list[dict[str, Any]]:
+    """Deterministic returns of ``agent`` on the real env of each unit (SB3's ``evaluate_policy``,
+    episodes seeded from ``seed + unit``); ``features`` (U, k): the agent features per unit."""
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    rows = []
+    for i, unit in enumerate(units):
+        f = None if features is None else features[i]
+        venv = DummyVecEnv([lambda u=unit, f=f: real_env(sim, u, f)])
+        venv.seed(seed + int(unit))
+        rets, _ = evaluate_policy(agent, venv, n_eval_episodes=episodes, deterministic=True,
+                                  return_episode_rewards=True)
+        venv.close()
+        rows.append({"unit": int(unit), "params": dict(sim.units[unit]), "returns": [float(r) for r in rets],
+                     "mean_return": float(np.mean(rets)), "std_return": float(np.std(rets)),
+                     "episodes": episodes})
+    return rows
+
+
+def _checkpoint_paths(out: Path) -> tuple[Path, Path]:
+    return out.with_suffix(".ckpt.pt"), out.with_suffix(".ckpt.json")
+
+
+def _save_checkpoint(agent: Any, out: Path, settings: dict[str, Any]) -> None:
+    weights, state = _checkpoint_paths(out)
+    with atomic_target(weights) as tmp:
+        torch.save({"parameters": agent.get_parameters(), "num_timesteps": int(agent.num_timesteps)}, tmp)
+    write_json_atomic(state, {"settings": settings, "num_timesteps": int(agent.num_timesteps)})
+
+
+def _load_checkpoint(agent: Any, out: Path, settings: dict[str, Any]) -> int:
+    """Restore ``agent`` from ``out``'s checkpoint (weights only) and return its step count."""
+    weights, state = _checkpoint_paths(out)
+    if not weights.exists() or not state.exists():
+        raise FileNotFoundError(f"--resume: no checkpoint {weights.name} / {state.name} beside {out}")
+    try:
+        saved = json.loads(state.read_text())["settings"]
+        payload = torch.load(weights, map_location="cpu", weights_only=True)
+    except (OSError, ValueError, KeyError, TypeError, RuntimeError) as e:
+        raise ValueError(f"--resume: {weights} / {state} are not a policy checkpoint "
+                         f"({type(e).__name__})") from None
+    if saved != json.loads(json.dumps(settings)):
+        diff = sorted(k for k in set(saved) | set(settings) if saved.get(k) != settings.get(k))
+        raise ValueError(f"--resume: the checkpoint beside {out} was made with other settings "
+                         f"({', '.join(diff)})")
+    agent.set_parameters(payload["parameters"], exact_match=True, device="cpu")
+    agent.num_timesteps = int(payload["num_timesteps"])
+    return agent.num_timesteps
+
+
+def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str | None = None,
+                       steps: int | None = None, out: str | Path = "policy.zip", recipe: str | None = None,
+                       n_envs: int | None = None, hyperparameters: Mapping[str, Any] | None = None,
+                       agent_features: bool = False, seed: int = 0, eval_units: Sequence[int] | None = None,
+                       eval_episodes: int = 20, progress: bool = False, resume: bool = False,
+                       checkpoint_every: int | None = None, threads: int | None = 1,
+                       **simulator: Any) -> dict[str, Any]:
+    """Train an SB3 agent only inside the learned simulators of ``units`` (one unit: a policy for
+    that agent; several: one policy for all of them, agent-conditioned with ``agent_features``),
+    save it atomically to ``out`` (``.zip``, read back weights-only through its card ``.json``),
+    and score it on the real env of each of ``eval_units`` (default: ``units``). ``steps`` are
+    simulated steps summed over the envs; ``simulator`` options go to :class:`SimVecEnv` over the
+    recipe's. Returns the card."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from persim_gym.policies import _algo_class
+
+    name, rec = recipe_for(recipe, algo)
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"steps must be a positive integer, got {steps!r}")
+    if isinstance(eval_episodes, bool) or not isinstance(eval_episodes, int) or eval_episodes < 1:
+        raise ValueError(f"eval_episodes must be a positive integer, got {eval_episodes!r}")
+    if checkpoint_every is not None and (isinstance(checkpoint_every, bool) or checkpoint_every < 1):
+        raise ValueError(f"checkpoint_every must be a positive number of steps, got {checkpoint_every!r}")
+    unit_list = [int(units)] if isinstance(units, (int, np.integer)) else [int(u) for u in units]
+    options = {**rec.simulator, **{k: v for k, v in simulator.items() if v is not None}}
+    venv = SimVecEnv(model, unit_list, num_envs=n_envs or rec.n_envs, agent_features=agent_features,
+                     seed=seed, threads=threads, **options)
+    sim = venv.sim
+    discrete = venv.discrete
+    allowed = ("ppo", "dqn") if discrete else ("ppo", "sac", "td3")
+    if rec.algo not in allowed:
+        raise ValueError(f"algo must be one of {', '.join(allowed)} for this action space, got {rec.algo!r}")
+    hp = {**rec.hyperparameters, **(hyperparameters or {})}
+    out = Path(out).with_suffix(".zip")
+    settings = {"model": str(model), "units": unit_list, "recipe": name, "algo": rec.algo,
+                "n_envs": venv.num_envs, "hyperparameters": hp, "agent_features": agent_features,
+                "simulator_options": options, "seed": seed, "steps": steps}
+    try:
+        agent = _algo_class(rec.algo)("MlpPolicy", venv, seed=seed, device="cpu", verbose=0, **hp)
+    except TypeError as e:
+        raise ValueError(f"hyperparameters: {e}") from None
+    done = _load_checkpoint(agent, out, settings) if resume else 0
+    every = checkpoint_every or max(steps // 20, venv.num_envs)
+
+    class Checkpoint(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.last = done
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps - self.last >= every:
+                _save_checkpoint(self.model, out, settings)
+                self.last = self.num_timesteps
+            return True
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    if steps > done:
+        agent.learn(total_timesteps=steps - done, progress_bar=progress, callback=Checkpoint(),
+                    reset_num_timesteps=not resume)
+    seconds = time.perf_counter() - t0
+    with atomic_target(out) as tmp:
+        agent.save(tmp)
+    eval_units = unit_list if eval_units is None else [int(u) for u in eval_units]
+    sim.check_units(eval_units)
+    feats = agent_feature_table(sim, eval_units) if agent_features else None
+    rows = evaluate_on_real_env(agent, sim, eval_units, eval_episodes, features=feats)
+    obs = real_env(sim, eval_units[0], None if feats is None else feats[0]).reset(seed=0)[0]
+    agent.predict(obs, deterministic=True)
+    t1 = time.perf_counter()
+    for _ in range(200):
+        agent.predict(obs, deterministic=True)
+    card = {"env_id": sim.env_id, **settings, "policy_kwargs": hp.get("policy_kwargs"),
+            "train_seconds": round(seconds, 1), "num_timesteps": int(agent.num_timesteps),
+            "gradient_updates": int(getattr(agent, "_n_updates", 0)), "eval_episodes": eval_episodes,
+            "ms_per_action": round(1000 * (time.perf_counter() - t1) / 200, 3), "results": rows}
+    if len(rows) == 1:   # one agent: its figures at the top level too
+        card.update(unit=rows[0]["unit"], params=rows[0]["params"], real_return_mean=rows[0]["mean_return"],
+                    real_return_std=rows[0]["std_return"])
+    write_json_atomic(out.with_suffix(".json"), card)
+    for f in _checkpoint_paths(out):
+        f.unlink(missing_ok=True)   # finished: the policy file replaces its checkpoint
+    return card
