@@ -144,16 +144,22 @@ def _load_checkpoint(agent: Any, out: Path, settings: dict[str, Any]) -> int:
         raise FileNotFoundError(f"--resume: no checkpoint {weights.name} / {state.name} beside {out}")
     try:
         saved = json.loads(state.read_text())["settings"]
-        payload = torch.load(weights, map_location="cpu", weights_only=True)
-    except (OSError, ValueError, KeyError, TypeError, RuntimeError) as e:
-        raise ValueError(f"--resume: {weights} / {state} are not a policy checkpoint "
-                         f"({type(e).__name__})") from None
+    except (OSError, ValueError, KeyError, TypeError):
+        raise ValueError(f"--resume: {state} is not a policy checkpoint's state") from None
     if saved != json.loads(json.dumps(settings)):
         diff = sorted(k for k in set(saved) | set(settings) if saved.get(k) != settings.get(k))
         raise ValueError(f"--resume: the checkpoint beside {out} was made with other settings "
                          f"({', '.join(diff)})")
-    agent.set_parameters(payload["parameters"], exact_match=True, device="cpu")
-    agent.num_timesteps = int(payload["num_timesteps"])
+    try:
+        payload = torch.load(weights, map_location="cpu", weights_only=True)
+        params, steps = payload["parameters"], int(payload["num_timesteps"])
+    except Exception as e:   # torch.load raises several types for a damaged or foreign file
+        raise ValueError(f"--resume: {weights} is not a policy checkpoint ({type(e).__name__})") from None
+    try:
+        agent.set_parameters(params, exact_match=True, device="cpu")
+    except (ValueError, KeyError, RuntimeError) as e:
+        raise ValueError(f"--resume: {weights} does not fit this policy ({type(e).__name__})") from None
+    agent.num_timesteps = steps
     return agent.num_timesteps
 
 

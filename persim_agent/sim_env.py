@@ -119,6 +119,14 @@ class _SimCore:
     def __init__(self, model, unit, member, start, uncertainty_penalty, max_disagreement, device,
                  env_id=None, params=None, bf16=False, horizon=None, render_mode=None, threads=1,
                  halt_penalty=0.0):
+        check_sim_options(member, start, horizon, uncertainty_penalty, max_disagreement, halt_penalty,
+                          threads)
+        with _torch_threads(threads):   # a child forked from a multi-threaded parent must stay on one
+            self._init(model, unit, member, start, uncertainty_penalty, max_disagreement, device, env_id,
+                       params, bf16, horizon, render_mode, threads, halt_penalty)
+
+    def _init(self, model, unit, member, start, uncertainty_penalty, max_disagreement, device, env_id,
+              params, bf16, horizon, render_mode, threads, halt_penalty) -> None:
         self.model = model
         self.sim = _load(model, device)
         self.bf16 = bool(bf16)
@@ -130,8 +138,6 @@ class _SimCore:
         if params is not None:
             unit = self._unseen_unit(params)
         self.sim.check_units([unit])
-        check_sim_options(member, start, horizon, uncertainty_penalty, max_disagreement, halt_penalty,
-                          threads)
         if params is not None and start != "env":
             raise ValueError(f"start={start!r} needs dataset states; an unseen agent has none, "
                              f"use start='env'")
@@ -145,6 +151,18 @@ class _SimCore:
         self.max_episode_steps = horizon or self.family.max_episode_steps
         self._starts: np.ndarray | None = None
         self.use_unit(unit)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickled without the real env and the frozen networks, which are rebuilt on load."""
+        state = self.__dict__.copy()
+        del state["_dynamics"], state["real"]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        with _torch_threads(self.threads):
+            self.real = gym.make(self.sim.env_id, render_mode=self.render_mode, **self.params)
+            self._dynamics = self.sim.frozen(self.bf16)
 
     def use_unit(self, unit: int) -> None:
         """Simulate ``unit`` from now on (its real env gives spaces, starts and the renderer)."""

@@ -162,7 +162,7 @@ class SimVecEnv(VecEnv):
         if done.any():
             idx = np.flatnonzero(done)
             for i in idx:
-                infos[i] = {"terminal_observation": obs[i],
+                infos[i] = {"terminal_observation": obs[i].copy(),
                             "TimeLimit.truncated": bool(cut[i] and not term[i])}
             self._new_episodes(idx)
             obs[idx] = self._observe(self._state[idx], idx)
