@@ -19,11 +19,12 @@ from persim_agent.hardware import warn_slow_bf16
 from persim_agent.model import TensorDynamicsModel
 from persim_agent.presets import ModelPreset
 from persim_agent.training import Normaliser, TrainingHistory
-from persim_gym.files import atomic_target, write_json_atomic
+from persim_gym.files import atomic_target, write_json_atomic, write_text_atomic
 
 FORMAT_VERSION = 1
 CHECKPOINT_NAME = "simulator.pt"
 SUMMARY_NAME = "simulator.json"
+LOSSES_NAME = "training.csv"
 _KEYS = ("env_id", "kind", "dataset_id", "state_dim", "action_shape", "num_actions", "units",
          "preset", "normaliser", "history", "state_dict")
 
@@ -250,8 +251,15 @@ class PersonalizedSimulator:
             "normaliser": {k: v.tolist() for k, v in dataclasses.asdict(self.normaliser).items()}}
 
     def _write_summary(self, file: Path, sha256: str) -> None:
+        """``simulator.json`` (header, training summary, per-epoch losses, the weights' hash) and
+        ``training.csv`` (epoch, train_loss, val_loss: one row per epoch, for plotting)."""
+        h = self.history
+        val = h.val_loss or [float("nan")] * len(h.train_loss)
+        write_text_atomic(file.parent / LOSSES_NAME, "epoch,train_loss,val_loss\n" + "".join(
+            f"{i + 1},{t:.6g},{v:.6g}\n" for i, (t, v) in enumerate(zip(h.train_loss, val))))
         write_json_atomic(file.parent / SUMMARY_NAME, {
-            **self._header(), "training": self.training_summary(), "weights_sha256": sha256})
+            **self._header(), "training": self.training_summary(),
+            "losses": {"train": h.train_loss, "val": h.val_loss}, "weights_sha256": sha256})
 
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu", env_id: str | None = None

@@ -49,24 +49,52 @@ class LockedError(FileExistsError):
 def exclusive_lock(path: str | Path, what: str) -> Iterator[None]:
     """Hold an advisory lock on ``path`` (created, with the holder's pid) for the block, or raise
     :class:`LockedError` naming ``what`` when another process holds it. The operating system drops
-    the lock when its holder dies, so a killed process never leaves a stale lock (POSIX only)."""
+    the lock when its holder dies, so a killed process never leaves a stale lock (POSIX only); the
+    file is removed when the block ends. A symbolic link, a hard-linked or a non-regular file at
+    ``path`` is refused, never opened for writing (it would be another file's content)."""
+    import errno
     import fcntl
+    import stat
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
-    try:
+    flags = os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+    while True:
+        try:
+            fd = os.open(path, flags, 0o644)
+        except OSError as e:
+            if e.errno == errno.ELOOP:
+                raise ValueError(f"{path} is a symbolic link; a lock is never taken through one") from None
+            raise
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1:
+            os.close(fd)
+            raise ValueError(f"{path} is not a plain file of its own (a hard link or a device); "
+                             f"remove it, a lock is never taken on another file")
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            os.close(fd)
             raise LockedError(f"{what} is in use by another process (pid {holder}); wait for it to "
                               f"finish") from None
+        try:
+            current = os.stat(path, follow_symlinks=False).st_ino
+        except FileNotFoundError:
+            current = None
+        if current == st.st_ino:
+            break
+        os.close(fd)   # the previous holder removed the file as we opened it: lock the new one
+    try:
         os.ftruncate(fd, 0)
         os.pwrite(fd, str(os.getpid()).encode(), 0)
         yield
     finally:
-        os.close(fd)  # closing releases the lock
+        try:
+            os.unlink(path)   # while still held: a waiting process then finds no file, or a new one
+        except FileNotFoundError:
+            pass
+        os.close(fd)          # closing releases the lock
 
 
 def check_memory(name: str, value: object, needed_bytes: float, share: float = 0.5) -> None:

@@ -198,8 +198,8 @@ def test_failed_build_leaves_nothing_and_blocks_no_id(monkeypatch, minari_root):
     monkeypatch.setattr(datasets.minari, "create_dataset_from_buffers", write_then_fail)
     with pytest.raises(OSError, match="injected"):
         datasets.build("HeteroCartPole-v0", "random", 6, seed=0, progress=False)
-    left = [e for e in _entries(minari_root) if ".persim-lock-" not in e]  # locks are kept, empty
-    assert not any("random-v0" in e or "persim-build" in e for e in left)
+    left = _entries(minari_root)
+    assert not any("random-v0" in e or "persim-build" in e or "persim-lock" in e for e in left)
     monkeypatch.setattr(datasets.minari, "create_dataset_from_buffers", real)
     assert datasets.build("HeteroCartPole-v0", "random", 6, seed=0, progress=False).total_episodes == 6
 

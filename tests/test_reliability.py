@@ -73,6 +73,24 @@ def test_a_second_build_of_the_same_id_is_refused(root):
                           progress=False).total_episodes == 6
 
 
+def test_a_lock_follows_no_planted_link_and_leaves_no_file(tmp_path):
+    target = tmp_path / "precious.txt"
+    target.write_text("keep me")
+    link = tmp_path / ".persim-lock-x"
+    link.symlink_to(target)
+    with pytest.raises(ValueError, match="is a symbolic link; a lock is never taken through one"):
+        with exclusive_lock(link, "x"):
+            pass
+    os.link(target, tmp_path / ".persim-lock-y")                 # a hard link to another file
+    with pytest.raises(ValueError, match="not a plain file of its own"):
+        with exclusive_lock(tmp_path / ".persim-lock-y", "y"):
+            pass
+    assert target.read_text() == "keep me"
+    with exclusive_lock(tmp_path / ".persim-lock-z", "z"):
+        assert (tmp_path / ".persim-lock-z").read_text() == str(os.getpid())
+    assert not (tmp_path / ".persim-lock-z").exists()           # removed when released
+
+
 def test_a_build_killed_midway_leaves_no_dataset_and_its_directory_is_cleaned(root):
     path, _ = root
     p = _persim(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents",

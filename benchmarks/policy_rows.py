@@ -1,0 +1,129 @@
+"""The tables' "policy trained in the simulator" rows: an SB3 policy trained only inside a learned
+simulator (``persim_agent.policy_training``), scored on the real env of the test agents 0-4 and of
+units 5-9 side by side (or, with ``--select``, of units 10-19 only: where settings are chosen),
+beside the paper's PerSim mean and, in the same run, the decision cost of the planner it replaces.
+
+    python benchmarks/policy_rows.py --model runs/pendulum-random --recipe ppo-batched \\
+        --set gamma=0.9 --steps 10000000 --name pendulum-random-ppo
+    python benchmarks/policy_rows.py --model runs/pendulum-random --recipe sac-batched \\
+        --per-agent --steps 64000 --name pendulum-random-sac
+
+Default: one agent-conditioned policy trained across every unit of the dataset (``--agent-features``
+on); ``--per-agent``: one policy per scored unit, trained in that unit's simulator alone. Writes
+``benchmarks/results/policy/<name>.{json,md}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from persim_agent import decisions, evaluation, hardware
+from persim_agent.cli import _hyperparameter
+from persim_agent.policy_training import train_in_simulator
+from persim_agent.simulator import PersonalizedSimulator
+from persim_gym.files import write_json_atomic, write_text_atomic
+from persim_gym.tables import format_table
+
+RESULTS = Path(__file__).parent / "results" / "policy"
+TEST, HELD_OUT, SELECTION = list(range(5)), list(range(5, 10)), list(range(10, 20))
+
+
+def planner_ms(sim: PersonalizedSimulator, unit: int, decisions_timed: int = 10) -> tuple[str, float]:
+    """The paper's planner for the action space (random shooting 1000 x 50 for discrete actions,
+    iCEM at its authors' settings for box actions) and its ms per decision on this unit."""
+    import gymnasium as gym
+
+    budget = {} if sim.num_actions is not None else {"optimizer": "icem"}
+    act, reset = decisions.make_actor("mpc", sim, unit, **budget)
+    env = gym.make(sim.env_id, **sim.units[unit])
+    obs, _ = env.reset(seed=0)
+    reset()
+    act(obs, None)                                       # warm-up
+    t0 = time.perf_counter()
+    for _ in range(decisions_timed):
+        act(obs, None)
+    name = "random shooting 1000 x 50" if sim.num_actions is not None else "iCEM (authors' settings)"
+    return name, 1000 * (time.perf_counter() - t0) / decisions_timed
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", required=True)
+    p.add_argument("--recipe", required=True)
+    p.add_argument("--set", type=_hyperparameter, action="append", default=[])
+    p.add_argument("--steps", type=int, required=True)
+    p.add_argument("--n-envs", type=int)
+    p.add_argument("--per-agent", action="store_true")
+    p.add_argument("--select", action="store_true", help="score units 10-19 only (choosing settings)")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--name", required=True)
+    args = p.parse_args()
+    hardware.set_threads()
+
+    sim = PersonalizedSimulator.load(args.model)
+    scored = SELECTION if args.select else TEST + HELD_OUT
+    work = RESULTS / "work" / args.name
+    common = dict(recipe=args.recipe, n_envs=args.n_envs, hyperparameters=dict(args.set), seed=args.seed,
+                  eval_episodes=args.episodes, progress=True)
+    if args.per_agent:
+        cards = [train_in_simulator(args.model, u, steps=args.steps, out=work / f"unit{u}.zip", **common)
+                 for u in scored]
+        rows = [c["results"][0] for c in cards]
+        card = {**cards[0], "results": rows, "train_seconds": sum(c["train_seconds"] for c in cards),
+                "units": scored}
+    else:
+        card = train_in_simulator(args.model, range(len(sim.units)), steps=args.steps, out=work / "all.zip",
+                                  agent_features=True, eval_units=scored, **common)
+        rows = card["results"]
+    planner, mpc_ms = planner_ms(sim, scored[0])
+    dataset = evaluation.dataset_policy_of(sim)
+    table = []
+    for r in rows:
+        persim, _ = decisions.paper_reward(sim.env_id, dataset, r["params"], "persim")
+        r["paper_persim"] = persim["mean"] if persim else None
+        r["at_or_above_paper"] = None if persim is None else bool(r["mean_return"] >= persim["mean"])
+        table.append([r["unit"], ", ".join(f"{k}={v:g}" for k, v in r["params"].items()),
+                      f"{r['mean_return']:.1f} ± {r['std_return']:.1f}",
+                      "-" if persim is None else f"{persim['mean']:g}"])
+    means = {u["unit"]: u["mean_return"] for u in rows}
+    summary = {"decision_ms_policy": card["ms_per_action"], "decision_ms_planner": round(mpc_ms, 2),
+               "planner": planner, "cost_ratio": card["ms_per_action"] / mpc_ms}
+    if not args.select:
+        test, held = np.mean([means[u] for u in TEST]), np.mean([means[u] for u in HELD_OUT])
+        summary.update(mean_test_agents=float(test), mean_units_5_9=float(held),
+                       relative_gap=float(abs(held - test) / max(abs(test), 1e-9)),
+                       at_or_above_paper=sum(bool(r["at_or_above_paper"]) for r in rows))
+    result = {"command": "python benchmarks/policy_rows.py " + " ".join(_argv()),
+              "machine": hardware.describe(), "date": time.strftime("%Y-%m-%d"), "summary": summary, **card}
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(RESULTS / f"{args.name}.json", result)
+    lines = [f"# {args.name}: {card['algo']} ({card['recipe']}) trained only in `{args.model}`",
+             "", f"`{result['command']}`", "",
+             f"{card['num_timesteps']:,} simulated steps, {card['gradient_updates']:,} updates, "
+             f"{card['train_seconds']:.0f} s on {result['machine']['cpu']} ({torch.get_num_threads()} torch "
+             f"thread); {args.episodes} real episodes per unit (mean ± std).", "",
+             format_table(["unit", "params", "return", "paper PerSim (MPC)"], table), "",
+             f"One decision: policy {card['ms_per_action']:.3f} ms, {planner} {mpc_ms:.1f} ms "
+             f"(ratio {summary['cost_ratio']:.4f}, same run)."]
+    if not args.select:
+        lines.append(f"Mean return: test agents 0-4 {summary['mean_test_agents']:.1f}, units 5-9 "
+                     f"{summary['mean_units_5_9']:.1f} (gap {100 * summary['relative_gap']:.0f} %).")
+    write_text_atomic(RESULTS / f"{args.name}.md", "\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+def _argv() -> list[str]:
+    import shlex
+    import sys
+
+    return [shlex.quote(a) for a in sys.argv[1:]]
+
+
+if __name__ == "__main__":
+    main()

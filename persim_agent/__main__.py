@@ -1,0 +1,7 @@
+"""``python -m persim_agent``: the ``persim`` command."""
+
+import sys
+
+from persim_agent.cli import main
+
+sys.exit(main())
