@@ -9,7 +9,6 @@ values. ``quick`` is a CPU budget that finishes in minutes; ``full`` follows the
 from __future__ import annotations
 
 import base64
-import json
 import re
 import time
 import warnings
@@ -127,35 +126,142 @@ def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, s
                          plot_agent_factors(sims["persim"], out / f"agent-factors-{policy}.png")[0]))
         results["datasets"][policy] = cell
     results["seconds"] = round(time.perf_counter() - t0, 1)
+    results["provenance"] = provenance()
+    pictures.insert(0, ("PerSim against the pooled model: prediction error per test agent",
+                        plot_persim_vs_pooled(results, out / "persim-vs-pooled.png")))
     write_json_atomic(out / "results.json", results)
     report = _write_report(results, pictures, out)
     return report
 
 
+def _returns(mean: float, std: float, episodes: int, repetitions: int = 1) -> str:
+    """A return with its spread and what it is over: ``174.0 (1 episode)``, ``181.2 ± 9.1 (20
+    episodes)``, or over repetitions' means ``181.2 ± 2.0 (5 x 20 episodes)``."""
+    if episodes <= 1:
+        return f"{mean:.1f} (1 episode)"
+    over = (f"{repetitions} x {episodes // repetitions} episodes" if repetitions > 1
+            else f"{episodes} episodes")
+    return f"{mean:.1f} ± {std:.1f} ({over})"
+
+
+def provenance() -> dict[str, Any]:
+    """What produced a report: date, persim's commit (when run from a git checkout), versions of
+    the packages that shape its numbers, and the machine (``hardware.describe``)."""
+    import importlib.metadata as md
+    import subprocess
+
+    from persim_agent.hardware import describe
+
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent,
+                                capture_output=True, text=True, timeout=10).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        commit = None
+    versions = {}
+    for pkg in ("persim", "torch", "gymnasium", "stable-baselines3", "minari", "mujoco", "numpy"):
+        try:
+            versions[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            versions[pkg] = None
+    return {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "commit": commit, "versions": versions,
+            "machine": describe()}
+
+
+def plot_persim_vs_pooled(results: dict[str, Any], file: Path) -> Path:
+    """Bars of the paper-protocol RMSE of PerSim and of the pooled model, per dataset and test
+    agent (log scale), with the paper's PerSim RMSE marked where published."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    env_id, cells = results["env_id"], results["datasets"]
+    fig, axes = plt.subplots(1, len(cells), figsize=(4.2 * len(cells), 3.4), squeeze=False)
+    for ax, (policy, cell) in zip(axes[0], cells.items()):
+        units = cell["models"]["persim"]["units"]
+        x = np.arange(len(units))
+        for k, (kind, colour) in enumerate((("persim", "tab:blue"), ("pooled", "tab:grey"))):
+            rmse = [u["paper"]["rmse"] for u in cell["models"][kind]["units"]]
+            ax.bar(x + (k - 0.5) * 0.38, rmse, 0.38, color=colour, label="PerSim" if k == 0 else "pooled")
+        paper = [(paper_prediction(env_id, policy, u["params"]) or {}).get("rmse") for u in units]
+        if any(v is not None for v in paper):
+            ax.scatter(x - 0.19, [np.nan if v is None else v for v in paper], marker="_", s=300,
+                       color="black", label="paper PerSim", zorder=3)
+        ax.set_yscale("log")
+        ax.set_xticks(x, [str(u["unit"]) for u in units])
+        ax.set_xlabel("test agent (unit)")
+        ax.set_title(f"{policy} data")
+    axes[0][0].set_ylabel("RMSE, paper protocol (log)")
+    axes[0][-1].legend(fontsize=8)
+    fig.suptitle(f"{env_id}: PerSim against the agent-blind pooled model", fontsize=10)
+    fig.tight_layout()
+    tmp = file.with_name(f".{file.name}.tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(file)
+    return file
+
+
+def _verdict(env_id: str, policy: str, cell: dict[str, Any]) -> str:
+    """One line: what the table says (PerSim vs pooled, vs the paper's RMSE and return)."""
+    ours, pooled = cell["models"]["persim"]["units"], cell["models"]["pooled"]["units"]
+    n = len(ours)
+    better = sum(a["paper"]["rmse"] < b["paper"]["rmse"] for a, b in zip(ours, pooled))
+    parts = [f"PerSim predicts better than pooled on {better} of {n} agents"]
+    paper = [paper_prediction(env_id, policy, u["params"]) for u in ours]
+    if any(paper):
+        at = sum(bool(p) and u["paper"]["rmse"] <= p["rmse"] for u, p in zip(ours, paper))
+        parts.append(f"at or below the paper's RMSE on {at} of {sum(map(bool, paper))}")
+    rewards = [(u, paper_reward(env_id, policy, u["params"])[0]) for u in ours if u["episodes"]]
+    if any(r for _, r in rewards):
+        at = sum(bool(r) and u["mean_return"] >= r["mean"] for u, r in rewards)
+        published = sum(bool(r) for _, r in rewards)
+        parts.append(f"MPC return at or above the paper's PerSim on {at} of {published}")
+    return "**Verdict:** " + "; ".join(parts) + "."
+
+
 def _write_report(results: dict[str, Any], pictures: list[tuple[str, Path]], out: Path) -> Path:
-    env_id = results["env_id"]
+    env_id, budget, prov = results["env_id"], results["budget"], results["provenance"]
+    reps = budget.get("reward_repetitions", 1)
+    m = prov["machine"]
     lines = [f"# persim reproduce {env_id} ({results['mode']})", "",
-             f"Finished in {results['seconds']:.0f} s. Budget: `{json.dumps(results['budget'])}` "
-             "(`full` follows the paper: 4 datasets, 300 epochs, 200 prediction episodes, and "
-             "returns as mean ± std over 5 repetitions of 20 episodes).", "",
+             f"Finished in {results['seconds']:.0f} s on {prov['date']}.", "",
+             "| budget | this run |", "|---|---|",
+             f"| datasets | {', '.join(budget['policies'])} |",
+             f"| training | {_schedule(budget)} |",
+             f"| prediction episodes per agent | {budget['prediction_episodes']} |",
+             f"| MPC episodes per agent | {budget['reward_episodes']}"
+             + (f" x {reps} repetitions" if reps > 1 else "") + " |",
+             f"| planner overrides | {_fmt_params(budget['planner']) or 'none (the paper’s settings)'} |",
+             f"| pooled model plans too | {'yes' if budget['pooled_reward'] else 'no'} |", "",
+             "`full` follows the paper: 4 datasets, 300 epochs, 200 prediction episodes, and "
+             "returns as mean ± std over 5 repetitions of 20 episodes.", "",
+             f"Provenance: persim {prov['versions']['persim']} (commit {prov['commit'] or 'unknown'}), "
+             + ", ".join(f"{k} {v}" for k, v in prov["versions"].items() if k != "persim" and v)
+             + f"; {m['cpu']} ({m['cores']} cores, {m['isa']}), {m['torch_threads']} torch thread(s).", "",
              "Prediction under two protocols (`persim_agent.evaluation`): **paper**, as the "
              "published code measured it (its DQN test policies acted at random 90 % of the "
              "time), beside the paper's values; **clean**, the test policy as trained, the "
-             "stricter measure.", ""]
+             "stricter measure. R² is 1 - (squared error) / (variance of the true states) over "
+             "the scored steps, so a model whose open-loop predictions leave the range of the "
+             "states (the pooled model's, typically) scores large negative values.", ""]
     for policy, cell in results["datasets"].items():
         rows = []
         for kind in ("persim", "pooled"):
-            m = cell["models"][kind]
-            for u, t in zip(m["units"], cell["true_env_mpc"]):
+            mo = cell["models"][kind]
+            for u, t in zip(mo["units"], cell["true_env_mpc"]):
                 pp = paper_prediction(env_id, policy, u["params"])
                 pr, pt = paper_reward(env_id, policy, u["params"])
                 rows.append([u["unit"], _fmt_params(u["params"]), kind,
                              f"{u['paper']['rmse']:.4f}", f"{pp['rmse']:.3f}" if pp else "-",
                              f"{u['paper']['r2_median']:.3f}", f"{pp['r2']:.3f}" if pp else "-",
                              f"{u['clean']['rmse']:.4f}", f"{u['clean']['r2_median']:.3f}",
-                             f"{u['mean_return']:.1f} ± {u['std_return']:.1f}" if u["episodes"] else "-",
+                             _returns(u["mean_return"], u["std_return"], u["episodes"], reps)
+                             if u["episodes"] else "-",
                              f"{pr['mean']:g}" if pr and kind == "persim" else "-",
-                             f"{t['mean_return']:.1f}" if kind == "persim" else "",
+                             _returns(t["mean_return"], t["std_return"], t["episodes"], reps)
+                             if kind == "persim" else "",
                              f"{pt['mean']:g}" if pt and kind == "persim" else ""])
         tp, tq = cell["models"]["persim"]["training"], cell["models"]["pooled"]["training"]
         units = cell.get("units")
@@ -164,53 +270,48 @@ def _write_report(results: dict[str, Any], pictures: list[tuple[str, Path]], out
                   f"PerSim trained {tp['epochs_trained']} epochs ({tp['gradient_steps']} gradient "
                   f"steps of batch {tp['batch_size']}), pooled {tq['epochs_trained']} epochs "
                   f"({tq['gradient_steps']} steps), on {_share(tp['val_fraction'])}.", "",
-                  format_table(["unit", "params", "model", "RMSE (paper protocol)", "paper", "R²",
-                                "paper", "RMSE (clean)", "R² (clean)", "MPC return",
-                                "paper PerSim", "true env + MPC", "paper"], rows), ""]
+                  format_table(["unit", "params", "model", "RMSE (paper protocol)", "paper RMSE",
+                                "R² (paper protocol)", "paper R²", "RMSE (clean)", "R² (clean)",
+                                "MPC return", "paper PerSim return", "true env + MPC",
+                                "paper true env + MPC"], rows), "",
+                  _verdict(env_id, policy, cell), ""]
     lines += [f"![{title}]({path.name})" for title, path in pictures]
     md = out / "report.md"
-    md.write_text("\n".join(lines) + "\n")
-    write_text_atomic(out / "report.html", markdown_to_html(md.read_text(), pictures))
+    write_text_atomic(md, "\n".join(lines) + "\n")
+    write_text_atomic(out / "report.html", markdown_to_html(md.read_text(), out))
     return md
+
+
+def _schedule(budget: dict[str, Any]) -> str:
+    if budget.get("epochs"):
+        return f"{budget['epochs']} epochs"
+    if budget.get("steps"):
+        return f"{budget['steps']:,} gradient steps"
+    return "the preset's schedule"
 
 
 def _share(val_fraction: float) -> str:
     return "every transition" if not val_fraction else f"{1 - val_fraction:.0%} of the transitions"
 
 
-def markdown_to_html(text: str, pictures: list[tuple[str, Path]]) -> str:
-    """The report's Markdown (headings, paragraphs, pipe tables) as one self-contained HTML page
-    with the pictures embedded."""
+def markdown_to_html(text: str, directory: Path) -> str:
+    """The report's Markdown as one self-contained HTML page (CommonMark with tables, rendered by
+    markdown-it-py), each picture of ``directory`` embedded as a data URI."""
     from html import escape
 
-    def inline(t: str) -> str:
-        t = escape(t)
-        t = re.sub(r"\*\*(.+?)\*\*", r"<b>\1</b>", t)
-        return re.sub(r"`(.+?)`", r"<code>\1</code>", t)
+    from markdown_it import MarkdownIt
 
-    html = ["<!doctype html><meta charset='utf-8'><title>persim report</title>",
-            "<style>body{font-family:sans-serif;max-width:1200px;margin:auto}table{border-collapse:"
-            "collapse;font-size:13px}td,th{border:1px solid #ccc;padding:2px 6px}</style>"]
-    table: list[list[str]] = []
-    for line in text.splitlines() + [""]:
-        if line.startswith("|"):
-            cells = [c.strip() for c in line.strip().strip("|").split("|")]
-            if not set("".join(cells)) <= set("-: "):
-                table.append(cells)
-            continue
-        if table:
-            head, *body = table
-            html.append("<table><tr>" + "".join(f"<th>{inline(c)}</th>" for c in head) + "</tr>"
-                        + "".join("<tr>" + "".join(f"<td>{inline(c)}</td>" for c in r) + "</tr>"
-                                  for r in body) + "</table>")
-            table = []
-        if line.startswith("#"):
-            level = len(line) - len(line.lstrip("#"))
-            html.append(f"<h{level}>{inline(line.lstrip('# '))}</h{level}>")
-        elif line and not line.startswith("!["):
-            html.append(f"<p>{inline(line)}</p>")
-    for title, path in pictures:
-        data = base64.b64encode(path.read_bytes()).decode()
-        html.append(f"<h3>{escape(title)}</h3><img src='data:image/png;base64,{data}' "
-                    f"alt='{escape(title)}' style='max-width:100%'>")
-    return "\n".join(html) + "\n"
+    def embed(match: re.Match) -> str:
+        file = directory / match.group(2)
+        if not file.is_file():
+            return match.group(0)
+        data = base64.b64encode(file.read_bytes()).decode()
+        return f"![{match.group(1)}](data:image/png;base64,{data})"
+
+    body = MarkdownIt("commonmark").enable("table").render(
+        re.sub(r"!\[([^\]]*)\]\(([^)/]+\.png)\)", embed, text))
+    title = escape(text.splitlines()[0].lstrip("# ")) if text else "persim report"
+    return ("<!doctype html><html><head><meta charset='utf-8'><title>" + title + "</title>"
+            "<style>body{font-family:sans-serif;max-width:1250px;margin:auto}table{border-collapse:"
+            "collapse;font-size:13px}td,th{border:1px solid #ccc;padding:2px 6px}img{max-width:100%}"
+            "</style></head><body>\n" + body + "</body></html>\n")

@@ -4,8 +4,9 @@ stable-baselines3 ``VecEnv``, so that SB3 trains on cheap batched samples:
     venv = SimVecEnv("runs/pendulum-random", units=range(10, 20), num_envs=1024)
     PPO("MlpPolicy", venv).learn(10_000_000)
 
-Each sub-env simulates one unit of the model's dataset: ``units`` are spread over the sub-envs in
-turn (``assign="cycle"``) or drawn anew at every episode start (``"sample"``). The options are
+Each episode simulates one unit of the model's dataset: episode starts take ``units`` in turn
+(``assign="cycle"``: with fewer sub-envs than units, every unit still gets its episodes) or draw
+one at random (``"sample"``). The options are
 those of ``PersonalizedSim-v0`` (``persim_agent.sim_env``): ``start`` (``"env"``: the real env's
 initial states, drawn from a pool of ``start_pool`` real resets per unit made once; ``"dataset"``,
 ``"unit"``, ``"all"``: dataset states, for MBPO-style branched rollouts), ``horizon`` (episode cut,
@@ -112,7 +113,8 @@ class SimVecEnv(VecEnv):
         self._rng = np.random.default_rng(seed)
         self._starts: dict[int, np.ndarray] = {}
         self._state = torch.zeros(num_envs, sim.state_dim)
-        self._unit = torch.as_tensor(self.units[np.arange(num_envs) % len(self.units)])
+        self._unit = torch.zeros(num_envs, dtype=torch.long)
+        self._next_unit = 0                 # assign="cycle": the place in ``units`` of the next start
         self._members = torch.zeros(num_envs, dtype=torch.long)
         self._t = np.zeros(num_envs, dtype=np.int64)
         self._actions: np.ndarray | None = None
@@ -127,6 +129,7 @@ class SimVecEnv(VecEnv):
         if self._seeds[0] is not None:
             self.seed(self._seeds[0])
         self._seeds = [None] * self.num_envs
+        self._next_unit = 0
         self._new_episodes(np.arange(self.num_envs))
         return self._observe(self._state)
 
@@ -235,7 +238,11 @@ class SimVecEnv(VecEnv):
     def _new_episodes(self, idx: np.ndarray) -> None:
         rng = self._rng
         if self.assign == "sample":
-            self._unit[idx] = torch.as_tensor(self.units[rng.integers(len(self.units), size=len(idx))])
+            pick = rng.integers(len(self.units), size=len(idx))
+        else:
+            pick = (self._next_unit + np.arange(len(idx))) % len(self.units)
+            self._next_unit = int(pick[-1] + 1) % len(self.units)
+        self._unit[idx] = torch.as_tensor(self.units[pick])
         units = self._unit[idx].numpy()
         states = np.empty((len(idx), self.sim.state_dim), dtype=np.float32)
         for u in np.unique(units):

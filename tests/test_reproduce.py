@@ -24,12 +24,49 @@ def test_reproduce_writes_a_report_with_tables_and_pictures(tmp_path, monkeypatc
     u = persim["units"][0]
     assert {"rmse", "r2_median", "episodes_scored"} <= set(u["paper"]) and set(u["paper"]) == set(u["clean"])
     assert u["episodes"] == 1 and u["mean_return"] is not None
+    assert "(1 episode)" in text and "± 0.0" not in text        # one episode has no spread
+    assert "paper RMSE" in text and "paper R²" in text and "paper true env + MPC" in text
+    assert "**Verdict:** PerSim predicts better than pooled on" in text
+    assert "Provenance: persim" in text and "torch" in text and res["provenance"]["machine"]["cpu"]
+    assert "| datasets | random |" in text and "| training | 2 epochs |" in text
+    tables = _html_tables((tmp_path / "out" / "report.html").read_text())
     html = (tmp_path / "out" / "report.html").read_text()
-    assert html.count("data:image/png;base64,") == 2
-    # one HTML row per table row: header + 10 (5 units x PerSim and pooled), 13 cells each
-    assert html.count("<table>") == 1 and html.count("<tr>") == 11
-    assert html.count("<td>") == 10 * 13 and html.count("<th>") == 13
+    assert html.count("data:image/png;base64,") == 3 and (tmp_path / "out" / "persim-vs-pooled.png").exists()
+    budget, main = tables
+    assert budget[0] == ["budget", "this run"] and ["datasets", "random"] in budget
+    # header + 10 rows (5 units x PerSim and pooled), 13 cells each
+    assert len(main) == 11 and all(len(r) == 13 for r in main) and main[0][4] == "paper RMSE"
     assert (tmp_path / "out" / "models" / "random-persim" / "simulator.pt").exists()
+
+
+def _html_tables(html: str) -> list[list[list[str]]]:
+    """Every table of an HTML page as rows of cell texts (the standard library's parser)."""
+    from html.parser import HTMLParser
+
+    class Tables(HTMLParser):
+        def __init__(self):
+            super().__init__()
+            self.tables, self.cell = [], None
+
+        def handle_starttag(self, tag, attrs):
+            if tag == "table":
+                self.tables.append([])
+            elif tag == "tr":
+                self.tables[-1].append([])
+            elif tag in ("td", "th"):
+                self.cell = ""
+
+        def handle_endtag(self, tag):
+            if tag in ("td", "th"):
+                self.tables[-1][-1].append(self.cell.strip())
+                self.cell = None
+
+        def handle_data(self, data):
+            if self.cell is not None:
+                self.cell += data
+    parser = Tables()
+    parser.feed(html)
+    return parser.tables
 
 
 def test_budgets_cover_every_environment():

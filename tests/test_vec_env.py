@@ -33,7 +33,7 @@ def test_each_sub_env_steps_its_own_unit_and_member(cartpole_model):
     obs = venv.reset()
     assert obs.shape == (12, 4) and venv.observation_space.contains(obs[0])
     units, members = venv._unit.numpy().copy(), venv._members.numpy().copy()
-    assert list(units) == [1, 2, 3] * 4                              # cycled over the sub-envs
+    assert list(units) == [1, 2, 3] * 4                              # taken in turn
     actions = np.arange(12) % 2
     nxt, reward, done, infos = venv.step(actions)
     sim = PersonalizedSimulator.load(cartpole_model)
@@ -41,6 +41,15 @@ def test_each_sub_env_steps_its_own_unit_and_member(cartpole_model):
     live = ~done
     assert np.allclose(nxt[live], alone[live], atol=1e-5)
     assert np.all(reward[live] == 1.0) and reward.dtype == np.float32
+
+
+def test_every_unit_gets_episodes_with_fewer_envs_than_units(cartpole_model):
+    venv = SimVecEnv(cartpole_model, units=range(10), num_envs=4, horizon=1, seed=0)
+    seen = set(venv._unit.tolist()) if venv.reset() is not None else set()
+    for _ in range(3):
+        venv.step(np.zeros(4, dtype=np.int64))
+        seen |= set(venv._unit.tolist())
+    assert seen == set(range(10))
 
 
 def test_episodes_reset_in_the_same_step_as_sb3_expects(cartpole_model):
