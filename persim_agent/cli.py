@@ -273,7 +273,8 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
     options = {"start": args.start, "horizon": args.rollout_horizon,
                "max_disagreement": args.max_disagreement,
                "uncertainty_penalty": args.uncertainty_penalty, "bf16": args.bf16 or None,
-               "halt_penalty": args.halt_penalty}
+               "halt_penalty": args.halt_penalty, "shaping": args.shaping,
+               "standardise": args.standardise or None}
     options = {k: v for k, v in options.items() if v is not None}
     units = args.unit if args.units is None else args.units
     common = dict(recipe=args.recipe, n_envs=args.n_envs, hyperparameters=dict(args.set or []),
@@ -585,6 +586,11 @@ def build_parser() -> argparse.ArgumentParser:
                     "the recipe's)")
     pt.add_argument("--agent-features", action="store_true", help="append the agent's learned factor "
                     "to the observation (one policy for many agents)")
+    pt.add_argument("--shaping", type=float, help="weight of the family's potential-based reward "
+                    "shaping while training (MountainCar: height plus speed squared; the optimal "
+                    "policy is unchanged; reported returns are the real env's)")
+    pt.add_argument("--standardise", action="store_true", help="give the policy observations "
+                    "standardised with the simulator's state statistics (the real env's the same way)")
     pt.add_argument("--eval-units", type=_units_list, help="units scored on the real env (default: "
                     "the trained ones)")
     pt.add_argument("--resume", action="store_true", help="continue from the weights-only checkpoint "

@@ -35,7 +35,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from persim_agent.vec_env import SimVecEnv, agent_feature_table
+from persim_agent.vec_env import SimVecEnv, agent_feature_table, policy_observation
 from persim_gym.files import atomic_target, write_json_atomic
 
 
@@ -61,10 +61,12 @@ RECIPES: dict[str, Recipe] = {
     "td3": Recipe("td3", doc="SB3's TD3 defaults, one env"),
     "ppo-batched": Recipe("ppo", 1024, {"n_steps": 16, "batch_size": 4096, "n_epochs": 4,
                                         "learning_rate": 3e-4, "gamma": 0.99, "gae_lambda": 0.95,
-                                        "ent_coef": 0.0},
+                                        "ent_coef": 0.0}, {"standardise": True},
                           doc="PPO over 1024 simulated envs, large batches"),
-    "sac-batched": Recipe("sac", 32, _SAC_BATCHED, doc="SAC, 32 envs and 8 updates per step"),
-    "mopo": Recipe("sac", 32, _SAC_BATCHED, {"start": "all", "horizon": 5, "uncertainty_penalty": 1.0},
+    "sac-batched": Recipe("sac", 32, _SAC_BATCHED, {"standardise": True},
+                          doc="SAC, 32 envs and 8 updates per step"),
+    "mopo": Recipe("sac", 32, _SAC_BATCHED, {"standardise": True, "start": "all", "horizon": 5,
+                                             "uncertainty_penalty": 1.0},
                    doc="sac-batched on 5-step rollouts from dataset states, penalty 1 x disagreement"),
 }
 
@@ -83,30 +85,41 @@ def recipe_for(recipe: str | None, algo: str | None) -> tuple[str, Recipe]:
     return recipe, r
 
 
-class _FeatureObservation(gym.ObservationWrapper):
-    """The real env's observation with the agent's features appended (agent-conditioned policies)."""
+class _PolicyObservation(gym.ObservationWrapper):
+    """The real env's observation as the policy saw it in the simulator: standardised with the
+    simulator's state statistics (``sim``, or None: as is), the agent's features appended."""
 
-    def __init__(self, env: gym.Env, features: np.ndarray):
+    def __init__(self, env: gym.Env, sim: Any, features: np.ndarray | None):
         super().__init__(env)
-        self.features = features.astype(np.float32)
-        low = np.concatenate([env.observation_space.low, np.full(len(features), -np.inf, np.float32)])
-        high = np.concatenate([env.observation_space.high, np.full(len(features), np.inf, np.float32)])
-        self.observation_space = gym.spaces.Box(low, high, dtype=np.float32)
+        self.sim, self.features = sim, features
+        k = 0 if features is None else len(features)
+        low, high = env.observation_space.low, env.observation_space.high
+        if sim is not None:
+            low, high = np.full_like(low, -np.inf), np.full_like(high, np.inf)
+        self.observation_space = gym.spaces.Box(np.concatenate([low, np.full(k, -np.inf)]),
+                                                np.concatenate([high, np.full(k, np.inf)]), dtype=np.float32)
 
     def observation(self, obs: np.ndarray) -> np.ndarray:
-        return np.concatenate([obs.astype(np.float32), self.features])
+        if self.sim is not None:
+            obs = policy_observation(self.sim, obs[None]).numpy()[0]
+        obs = obs.astype(np.float32)
+        return obs if self.features is None else np.concatenate([obs, self.features.astype(np.float32)])
 
 
-def real_env(sim, unit: int, features: np.ndarray | None = None) -> gym.Env:
-    """The real env of ``sim``'s ``unit``, its observation extended by ``features`` if given."""
+def real_env(sim, unit: int, features: np.ndarray | None = None, standardise: bool = False) -> gym.Env:
+    """The real env of ``sim``'s ``unit`` with the observation a policy trained in
+    :class:`SimVecEnv` takes (``standardise``, ``features``: as it was trained)."""
     from stable_baselines3.common.monitor import Monitor
 
     env = Monitor(gym.make(sim.env_id, **sim.units[unit]))
-    return env if features is None else _FeatureObservation(env, features)
+    if features is None and not standardise:
+        return env
+    return _PolicyObservation(env, sim if standardise else None, features)
 
 
 def evaluate_on_real_env(agent: Any, sim, units: Sequence[int], episodes: int, seed: int = 10_000,
-                         features: np.ndarray | None = None) -> list[dict[str, Any]]:
+                         features: np.ndarray | None = None, standardise: bool = False
+                         ) -> list[dict[str, Any]]:
     """Deterministic returns of ``agent`` on the real env of each unit (SB3's ``evaluate_policy``,
     episodes seeded from ``seed + unit``); ``features`` (U, k): the agent features per unit."""
     from stable_baselines3.common.evaluation import evaluate_policy
@@ -115,7 +128,7 @@ def evaluate_on_real_env(agent: Any, sim, units: Sequence[int], episodes: int, s
     rows = []
     for i, unit in enumerate(units):
         f = None if features is None else features[i]
-        venv = DummyVecEnv([lambda u=unit, f=f: real_env(sim, u, f)])
+        venv = DummyVecEnv([lambda u=unit, f=f: real_env(sim, u, f, standardise)])
         venv.seed(seed + int(unit))
         rets, _ = evaluate_policy(agent, venv, n_eval_episodes=episodes, deterministic=True,
                                   return_episode_rewards=True)
@@ -189,6 +202,9 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
         raise ValueError(f"checkpoint_every must be a positive number of steps, got {checkpoint_every!r}")
     unit_list = [int(units)] if isinstance(units, (int, np.integer)) else [int(u) for u in units]
     options = {**rec.simulator, **{k: v for k, v in simulator.items() if v is not None}}
+    hp = {**rec.hyperparameters, **(hyperparameters or {})}
+    if options.get("shaping"):
+        options.setdefault("shaping_gamma", hp.get("gamma", 0.99))   # the algorithm's discount
     venv = SimVecEnv(model, unit_list, num_envs=n_envs or rec.n_envs, agent_features=agent_features,
                      seed=seed, threads=threads, **options)
     sim = venv.sim
@@ -196,7 +212,6 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
     allowed = ("ppo", "dqn") if discrete else ("ppo", "sac", "td3")
     if rec.algo not in allowed:
         raise ValueError(f"algo must be one of {', '.join(allowed)} for this action space, got {rec.algo!r}")
-    hp = {**rec.hyperparameters, **(hyperparameters or {})}
     out = Path(out).with_suffix(".zip")
     settings = {"model": str(model), "units": unit_list, "recipe": name, "algo": rec.algo,
                 "n_envs": venv.num_envs, "hyperparameters": hp, "agent_features": agent_features,
@@ -230,8 +245,10 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
     eval_units = unit_list if eval_units is None else [int(u) for u in eval_units]
     sim.check_units(eval_units)
     feats = agent_feature_table(sim, eval_units) if agent_features else None
-    rows = evaluate_on_real_env(agent, sim, eval_units, eval_episodes, features=feats)
-    obs = real_env(sim, eval_units[0], None if feats is None else feats[0]).reset(seed=0)[0]
+    standardise = bool(options.get("standardise"))
+    rows = evaluate_on_real_env(agent, sim, eval_units, eval_episodes, features=feats,
+                                standardise=standardise)
+    obs = real_env(sim, eval_units[0], None if feats is None else feats[0], standardise).reset(seed=0)[0]
     agent.predict(obs, deterministic=True)
     t1 = time.perf_counter()
     for _ in range(200):

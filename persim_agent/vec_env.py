@@ -15,6 +15,16 @@ default the real env's limit), ``member`` (``"random"``: one member per episode,
 Episodes reset in the same step, SB3's way: a finished sub-env's info holds
 ``terminal_observation`` and ``TimeLimit.truncated`` (a cut episode, so that SB3 bootstraps).
 
+``shaping=w`` adds ``w * (shaping_gamma * phi(s') - phi(s))`` to the reward, ``phi`` the family's
+``potential`` (MountainCar: height plus speed squared; potential-based, so the optimal policy
+stays the real reward's; ``phi`` of a terminal state is 0). It is training reward only: every
+return persim reports comes from the real env.
+
+``standardise=True`` gives policies their observations standardised with the simulator's own
+state statistics (its training data's mean and spread; HalfCheetah's root angle wrapped first),
+fixed, so that the same transform serves the real env (:func:`policy_observation`): MountainCar's
+velocity (±0.07) otherwise barely reaches a network.
+
 ``agent_features=True`` appends the unit's agent factor (mean over members, standardised over the
 model's units) to each observation: one agent-conditioned policy for many agents
 (:func:`agent_feature_table` gives the same vector for evaluating on the real env, and for an agent
@@ -60,6 +70,11 @@ def agent_feature_table(sim: PersonalizedSimulator, units: Iterable[int] | None 
     return ((table[idx] - mean) / std).astype(np.float32)
 
 
+def policy_observation(sim: PersonalizedSimulator, states: torch.Tensor) -> torch.Tensor:
+    """States standardised as the simulator's networks see them (``standardise=True``)."""
+    return sim.normalised_states(torch.as_tensor(states, dtype=torch.float32))
+
+
 class SimVecEnv(VecEnv):
     """Learned simulators of ``units`` as one SB3 ``VecEnv`` of ``num_envs`` sub-envs (see the
     module docstring)."""
@@ -68,7 +83,8 @@ class SimVecEnv(VecEnv):
                  num_envs: int = 1024, assign: str = "cycle", member: str = "random",
                  start: str = "env", horizon: int | None = None, uncertainty_penalty: float = 0.0,
                  max_disagreement: float | None = None, halt_penalty: float = 0.0,
-                 agent_features: bool = False, device: str = "cpu", bf16: bool = False,
+                 agent_features: bool = False, standardise: bool = False, shaping: float = 0.0,
+                 shaping_gamma: float = 0.99, device: str = "cpu", bf16: bool = False,
                  threads: int | None = 1, start_pool: int = 256, seed: int | None = None):
         self.sim = sim = _load(model, device)
         units = [units] if isinstance(units, (int, np.integer)) else list(units)
@@ -83,11 +99,18 @@ class SimVecEnv(VecEnv):
             raise ValueError(f"start_pool must be a positive integer, got {start_pool!r}")
         check_sim_options(member, start, horizon, uncertainty_penalty, max_disagreement, halt_penalty,
                           threads)
+        if isinstance(shaping, bool) or not (isinstance(shaping, (int, float)) and 0 <= shaping < 1e6):
+            raise ValueError(f"shaping must be a number in [0, 1e6), got {shaping!r}")
+        if not (isinstance(shaping_gamma, (int, float)) and 0 < shaping_gamma <= 1):
+            raise ValueError(f"shaping_gamma must be in (0, 1], got {shaping_gamma!r}")
         self.units = np.asarray(units, dtype=np.int64)
         self.assign, self.member, self.start = assign, member, start
         self.penalty, self.max_disagreement = float(uncertainty_penalty), max_disagreement
         self.halt_penalty, self.threads, self.bf16 = float(halt_penalty), threads, bool(bf16)
         self.family = persim_gym.family(sim.env_id)
+        if shaping and self.family.potential is None:
+            raise ValueError(f"shaping: {sim.env_id} defines no potential (Family.potential) to shape with")
+        self.shaping, self.shaping_gamma = float(shaping), float(shaping_gamma)
         self.max_episode_steps = horizon or self.family.max_episode_steps
         self.start_pool = start_pool
         self.render_mode = None
@@ -100,6 +123,9 @@ class SimVecEnv(VecEnv):
         if not self.discrete:
             self._act_low = torch.as_tensor(act_space.low, dtype=torch.float32)
             self._act_high = torch.as_tensor(act_space.high, dtype=torch.float32)
+        self.standardise = bool(standardise)
+        if self.standardise:
+            obs_space = gym.spaces.Box(-np.inf, np.inf, obs_space.shape, np.float32)
         self.features = None
         if agent_features:
             table = agent_feature_table(sim)
@@ -150,6 +176,9 @@ class SimVecEnv(VecEnv):
             terminated = (torch.as_tensor(terminated).bool() if not isinstance(terminated, bool)
                           else torch.full((self.num_envs,), terminated))
             halted = torch.zeros(self.num_envs, dtype=torch.bool)
+            if self.shaping:
+                phi = self.family.potential
+                reward = reward + self.shaping * (self.shaping_gamma * phi(nxt) * (~terminated) - phi(state))
             if dis is not None:
                 reward = reward - self.penalty * dis
                 if self.max_disagreement is not None:
@@ -229,7 +258,8 @@ class SimVecEnv(VecEnv):
         return torch.maximum(torch.minimum(nxt, self._obs_high), self._obs_low), dis
 
     def _observe(self, state: torch.Tensor, idx: np.ndarray | None = None) -> np.ndarray:
-        obs = state.numpy().astype(np.float32)
+        obs = policy_observation(self.sim, state).numpy() if self.standardise else state.numpy()
+        obs = obs.astype(np.float32)
         if self.features is None:
             return obs
         unit = self._unit if idx is None else self._unit[torch.as_tensor(idx)]

@@ -70,6 +70,10 @@ class Family:
     #: ``states (..., H, D) -> score`` added when ranking plans (never reported): the published
     #: planners' shaping where the true reward gives a planner nothing to rank
     planning_bonus: Callable[[Any], Any] | None = None
+    #: ``states (..., D) -> potential``: potential-based shaping for policies trained in a learned
+    #: simulator (``SimVecEnv(shaping=w)`` adds ``w * (gamma * phi(s') - phi(s))`` to the training
+    #: reward, which leaves the optimal policy unchanged, Ng et al. 1999); never reported
+    potential: Callable[[Any], Any] | None = None
     #: where it comes in listings and tables (the paper's order: MountainCar, CartPole, HalfCheetah)
     order: int = 100
     #: state indices that are free angles in radians (HalfCheetah's root angle, which winds up

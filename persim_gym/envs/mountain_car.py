@@ -73,6 +73,16 @@ def highest_position(states: Any) -> Any:
     return x.amax(-1) if hasattr(x, "amax") else x.max(-1)
 
 
+def energy(states: Any) -> Any:
+    """A potential for shaping policies' training reward: the car's height on the hill (0 at the
+    valley's bottom, 1 at the crests) plus its speed squared on the same scale (0 to 1). Reaching
+    the flag needs the height that only rocking back and forth builds; the -1 per step gives a
+    policy nothing to climb until then."""
+    xp = array_namespace(states)
+    height = (xp.sin(3 * states[..., 0]) + 1) / 2
+    return height + (states[..., 1] / MAX_SPEED) ** 2
+
+
 FAMILY = register_family(Family(
     env_id="HeteroMountainCar-v0",
     order=1,
@@ -100,6 +110,7 @@ FAMILY = register_family(Family(
     quick_budget=dict(policies=("random",), steps=4000, prediction_episodes=50, reward_episodes=1,
                       planner={"num_sequences": 300, "horizon": 50}, pooled_reward=False, epochs=1),
     planning_bonus=highest_position,
+    potential=energy,
 ))
 
 
