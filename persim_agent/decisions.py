@@ -121,6 +121,13 @@ def make_actor(planner: str, sim: PersonalizedSimulator, unit: int, policy_file:
             raise ValueError("planner 'sb3' needs --policy FILE (from `persim policy train`)")
         if not Path(policy_file).exists():
             raise FileNotFoundError(f"policy file {policy_file!r} does not exist")
+        card = _card_of(policy_file)
+        options = card.get("simulator_options")
+        if card.get("agent_features") or (isinstance(options, dict) and options.get("standardise")):
+            from persim_agent.policy_training import conditioned_policy
+
+            act = conditioned_policy(policy_file, card, sim, unit)
+            return (lambda obs, state: act(obs)), (lambda seed=None: None)
         model = _load_sb3(policy_file, sim.env_id, trust_policy_file)
         return (lambda obs, state: model.predict(obs, deterministic=True)[0]), (lambda seed=None: None)
     if planner == "true-mpc":
@@ -132,6 +139,16 @@ def make_actor(planner: str, sim: PersonalizedSimulator, unit: int, policy_file:
         agent = MPCAgent(sim, unit, plan, shaping=default_shaping(sim.env_id), bf16=bf16,
                          uncertainty_penalty=uncertainty_penalty)
     return agent.act, agent.reset
+
+
+def _card_of(path: str | Path) -> dict[str, Any]:
+    """The JSON card beside a policy file ({} where there is none or it is not a JSON object)."""
+    card = Path(path).with_suffix(".json")
+    try:
+        c = json.loads(card.read_text())
+    except (OSError, json.JSONDecodeError):
+        return {}
+    return c if isinstance(c, dict) else {}
 
 
 def _load_sb3(path: str | Path, env_id: str, trust: bool = False):

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -137,6 +137,35 @@ def evaluate_on_real_env(agent: Any, sim, units: Sequence[int], episodes: int, s
                      "mean_return": float(np.mean(rets)), "std_return": float(np.std(rets)),
                      "episodes": episodes})
     return rows
+
+
+def conditioned_policy(path: str | Path, card: Mapping[str, Any], sim, unit: int
+                       ) -> Callable[[np.ndarray], Any]:
+    """``act(real_obs)`` of a policy file whose card says it was trained on standardised
+    observations or with agent features: its weights (``torch.load(weights_only=True)`` of the
+    zip's ``policy.pth``) in an SB3 model built for those observations, fed the real env's
+    observation transformed as in training (``sim``: the model it was trained in)."""
+    import io
+    import zipfile
+
+    from persim_gym.policies import _algo_class
+
+    algo = card["algo"]
+    standardise = bool(card.get("simulator_options", {}).get("standardise"))
+    features = agent_feature_table(sim, [unit])[0] if card.get("agent_features") else None
+    env = real_env(sim, unit, features, standardise)
+    extra = {"buffer_size": 1} if algo in ("dqn", "sac", "td3") else {}
+    kwargs = {k: v for k, v in card.get("hyperparameters", {}).items() if k in ("policy_kwargs", "use_sde")}
+    model = _algo_class(algo)("MlpPolicy", env, device="cpu", verbose=0, **kwargs, **extra)
+    try:
+        with zipfile.ZipFile(path) as z:
+            state = torch.load(io.BytesIO(z.read("policy.pth")), map_location="cpu", weights_only=True)
+        model.policy.load_state_dict(state)
+    except Exception as e:   # zipfile, torch and load_state_dict raise several types
+        raise ValueError(f"{path} holds no {algo} weights for the observations its card describes "
+                         f"({type(e).__name__})") from None
+    transform = env.observation if isinstance(env, gym.ObservationWrapper) else (lambda o: o)
+    return lambda obs: model.predict(transform(np.asarray(obs)), deterministic=True)[0]
 
 
 def _checkpoint_paths(out: Path) -> tuple[Path, Path]:

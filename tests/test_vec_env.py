@@ -112,6 +112,12 @@ def test_policy_train_cli_one_policy_for_many_units(cartpole_model, tmp_path, ca
     assert [r["unit"] for r in card["results"]] == [0, 1]
     assert all(len(r["returns"]) == 2 for r in card["results"])
     assert card["ms_per_action"] > 0 and not out.with_suffix(".ckpt.pt").exists()
+    assert card["simulator_options"]["standardise"] is True          # the batched recipes' choice
+    js = tmp_path / "r.json"                   # scored again as a planner: the same observations
+    assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "sb3", "--policy", str(out),
+                 "--units", "0", "--episodes", "2", "--json", str(js)]) == 0
+    again = json.loads(js.read_text())["units"][0]
+    assert 8 <= again["mean_return"] <= 200 and again["episodes"] == 2
     assert main(["policy", "train", "--model", str(cartpole_model), "--unit", "1", "--units", "2",
                  "--algo", "ppo", "--steps", "8", "--out", str(tmp_path / "x.zip")]) == 2
     assert "not both" in capsys.readouterr().err
