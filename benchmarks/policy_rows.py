@@ -59,6 +59,7 @@ def main() -> None:
     p.add_argument("--steps", type=int, required=True)
     p.add_argument("--n-envs", type=int)
     p.add_argument("--per-agent", action="store_true")
+    p.add_argument("--standardise", action=argparse.BooleanOptionalAction, help="default: the recipe's")
     p.add_argument("--select", action="store_true", help="score units 10-19 only (choosing settings)")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
@@ -70,7 +71,7 @@ def main() -> None:
     scored = SELECTION if args.select else TEST + HELD_OUT
     work = RESULTS / "work" / args.name
     common = dict(recipe=args.recipe, n_envs=args.n_envs, hyperparameters=dict(args.set), seed=args.seed,
-                  eval_episodes=args.episodes, progress=True)
+                  eval_episodes=args.episodes, progress=True, standardise=args.standardise)
     if args.per_agent:
         cards = [train_in_simulator(args.model, u, steps=args.steps, out=work / f"unit{u}.zip", **common)
                  for u in scored]

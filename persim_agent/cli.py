@@ -274,7 +274,7 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
                "max_disagreement": args.max_disagreement,
                "uncertainty_penalty": args.uncertainty_penalty, "bf16": args.bf16 or None,
                "halt_penalty": args.halt_penalty, "shaping": args.shaping,
-               "standardise": args.standardise or None}
+               "standardise": args.standardise}
     options = {k: v for k, v in options.items() if v is not None}
     units = args.unit if args.units is None else args.units
     common = dict(recipe=args.recipe, n_envs=args.n_envs, hyperparameters=dict(args.set or []),
@@ -589,8 +589,9 @@ def build_parser() -> argparse.ArgumentParser:
     pt.add_argument("--shaping", type=float, help="weight of the family's potential-based reward "
                     "shaping while training (MountainCar: height plus speed squared; the optimal "
                     "policy is unchanged; reported returns are the real env's)")
-    pt.add_argument("--standardise", action="store_true", help="give the policy observations "
-                    "standardised with the simulator's state statistics (the real env's the same way)")
+    pt.add_argument("--standardise", action=argparse.BooleanOptionalAction, help="give the policy "
+                    "observations standardised with the simulator's state statistics (the real env's "
+                    "the same way; default: the recipe's, on for the batched ones)")
     pt.add_argument("--eval-units", type=_units_list, help="units scored on the real env (default: "
                     "the trained ones)")
     pt.add_argument("--resume", action="store_true", help="continue from the weights-only checkpoint "
