@@ -209,7 +209,8 @@ class PersonalizedSimulator:
         return {"epochs_trained": h.epochs, "epochs_planned": h.planned_epochs,
                 "gradient_steps": h.steps, "batches_per_epoch": h.batches_per_epoch,
                 "best_epoch": h.best_epoch, "stopped_early": h.stopped_early,
-                "val_mse": h.best_val, "train_seconds": round(h.seconds, 1),
+                "val_mse": h.best_val,
+                "train_seconds": None if h.seconds is None else round(h.seconds, 1),
                 "batch_size": self.preset.batch_size, "rank": self.preset.rank,
                 "min_steps": self.preset.steps, "min_epochs": self.preset.epochs,
                 "val_fraction": self.preset.val_fraction, "lr": self.preset.lr,
@@ -235,7 +236,10 @@ class PersonalizedSimulator:
 
     def to_bytes(self) -> bytes:
         """The checkpoint :meth:`save` writes, as bytes (what a Ray worker receives)."""
-        payload = {**self._header(), "history": dataclasses.asdict(self.history),
+        # no wall-clock time inside the weights: the same inputs give the same bytes (the seconds
+        # live in simulator.json, written beside it)
+        history = {**dataclasses.asdict(self.history), "seconds": None}
+        payload = {**self._header(), "history": history,
                    "state_dict": {k: v.cpu() for k, v in self.model.state_dict().items()}}
         buf = io.BytesIO()
         torch.save(payload, buf)
@@ -274,11 +278,15 @@ class PersonalizedSimulator:
         sim = cls.from_bytes(data, device, env_id, origin=file)
         sha = hashlib.sha256(data).hexdigest()
         try:
-            stale = json.loads((file.parent / SUMMARY_NAME).read_text()).get("weights_sha256") != sha
-        except (OSError, ValueError):
-            stale = True
+            summary = json.loads((file.parent / SUMMARY_NAME).read_text())
+            stale = summary.get("weights_sha256") != sha
+        except (OSError, ValueError, AttributeError):
+            summary, stale = {}, True
         if stale:  # missing, damaged or of the weights before the last save
             sim._write_summary(file, sha)
+        else:      # the wall time, which the weights file does not hold
+            seconds = (summary.get("training") or {}).get("train_seconds")
+            sim.history.seconds = float(seconds) if isinstance(seconds, (int, float)) else None
         return sim
 
     @classmethod

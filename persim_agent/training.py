@@ -65,7 +65,7 @@ class TrainingHistory:
     val_loss: list[float] = field(default_factory=list)       # mean over members
     val_loss_members: list[list[float]] = field(default_factory=list)
     best_epoch: int = 0
-    seconds: float = 0.0
+    seconds: float | None = 0.0   # wall time (None: read back from a checkpoint, which keeps none)
     planned_epochs: int = 0
     batches_per_epoch: int = 0
     steps: int = 0                # gradient steps taken (per member)

@@ -396,3 +396,27 @@ def test_explicit_bf16_is_honoured_and_warned_about_where_it_is_emulated(cartpol
     ref = fp32.step(state, fp32.factors(unit, action))
     out = frozen.step(state, frozen.factors(unit, action))
     assert not torch.equal(out, ref) and torch.allclose(out, ref, atol=0.05)
+
+
+def test_two_trainings_with_the_same_inputs_write_the_same_bytes(tmp_path, monkeypatch):
+    """No wall-clock value inside simulator.pt: the same data, settings and thread count give the
+    same file; the training time is kept in simulator.json and read back from it."""
+    import hashlib
+    import json
+
+    from persim_agent import api
+    from persim_agent.simulator import PersonalizedSimulator
+    from persim_gym import datasets
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    datasets.build("HeteroCartPole-v0", "random", 6, seed=0, progress=False)
+    data = datasets.load_transitions("persim/cartpole/random-v0")
+    digests = []
+    for run in ("a", "b"):
+        sim = api.fit(data, epochs=2, ensemble=2, progress=False)
+        digests.append(hashlib.sha256(sim.save(tmp_path / run).read_bytes()).hexdigest())
+    assert digests[0] == digests[1]
+    seconds = json.loads((tmp_path / "a" / "simulator.json").read_text())["training"]["train_seconds"]
+    assert seconds is not None and seconds >= 0
+    assert PersonalizedSimulator.load(tmp_path / "a").training_summary()["train_seconds"] == seconds
+    assert (tmp_path / "a" / "training.csv").read_text().startswith("epoch,train_loss,val_loss\n1,")
