@@ -51,6 +51,36 @@ def planner_ms(sim: PersonalizedSimulator, unit: int, decisions_timed: int = 10)
     return name, 1000 * (time.perf_counter() - t0) / decisions_timed
 
 
+def _params(p: dict[str, float]) -> str:
+    return ", ".join(f"{k}={v:g}" for k, v in p.items())
+
+
+def unseen_row(sim: PersonalizedSimulator, model: str, policy: Path, card: dict, spec: str,
+               episodes: int) -> dict:
+    """Real-env returns of the agent-conditioned ``policy`` for an agent that contributed no
+    data: its factor from ``latent.pt`` (``persim latent fit``), its real env made with ``spec``."""
+    import gymnasium as gym
+
+    from persim_agent.latent import CovariateMap, add_agent
+    from persim_agent.policy_training import conditioned_policy
+
+    params = {k: float(v) for k, v in (kv.split("=") for kv in spec.split(","))}
+    base = len(sim.units)
+    unit = add_agent(sim, params, CovariateMap.load(model, sim)(params))
+    act = conditioned_policy(policy, card, sim, unit, base_units=base)
+    env = gym.make(sim.env_id, **sim.units[unit])
+    returns = []
+    for e in range(episodes):
+        obs, _ = env.reset(seed=20_000 + e)
+        total, done = 0.0, False
+        while not done:
+            obs, r, term, trunc, _ = env.step(act(obs))
+            total, done = total + float(r), term or trunc
+        returns.append(total)
+    return {"params": dict(sim.units[unit]), "returns": returns, "mean_return": float(np.mean(returns)),
+            "std_return": float(np.std(returns)), "episodes": episodes}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", required=True)
@@ -64,6 +94,9 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--name", required=True)
+    p.add_argument("--unseen", action="append", default=[], metavar="NAME=VALUE,...",
+                   help="also score an agent outside the data (its factor from the model's latent.pt), "
+                   "e.g. force=7,length=0.3 (repeatable; one policy for all units only)")
     args = p.parse_args()
     hardware.set_threads()
 
@@ -82,6 +115,8 @@ def main() -> None:
         card = train_in_simulator(args.model, range(len(sim.units)), steps=args.steps, out=work / "all.zip",
                                   agent_features=True, eval_units=scored, **common)
         rows = card["results"]
+    unseen = [unseen_row(sim, args.model, work / "all.zip", card, spec, args.episodes)
+              for spec in args.unseen] if not args.per_agent else []
     planner, mpc_ms = planner_ms(sim, scored[0])
     dataset = evaluation.dataset_policy_of(sim)
     table = []
@@ -89,7 +124,7 @@ def main() -> None:
         persim, _ = decisions.paper_reward(sim.env_id, dataset, r["params"], "persim")
         r["paper_persim"] = persim["mean"] if persim else None
         r["at_or_above_paper"] = None if persim is None else bool(r["mean_return"] >= persim["mean"])
-        table.append([r["unit"], ", ".join(f"{k}={v:g}" for k, v in r["params"].items()),
+        table.append([r["unit"], _params(r["params"]),
                       f"{r['mean_return']:.1f} ± {r['std_return']:.1f}",
                       "-" if persim is None else f"{persim['mean']:g}"])
     means = {u["unit"]: u["mean_return"] for u in rows}
@@ -100,6 +135,8 @@ def main() -> None:
         summary.update(mean_test_agents=float(test), mean_units_5_9=float(held),
                        relative_gap=float(abs(held - test) / max(abs(test), 1e-9)),
                        at_or_above_paper=sum(bool(r["at_or_above_paper"]) for r in rows))
+    if unseen:
+        summary["unseen"] = unseen
     result = {"command": "python benchmarks/policy_rows.py " + " ".join(_argv()),
               "machine": hardware.describe(), "date": time.strftime("%Y-%m-%d"), "summary": summary, **card}
     RESULTS.mkdir(parents=True, exist_ok=True)
@@ -115,6 +152,9 @@ def main() -> None:
     if not args.select:
         lines.append(f"Mean return: test agents 0-4 {summary['mean_test_agents']:.1f}, units 5-9 "
                      f"{summary['mean_units_5_9']:.1f} (gap {100 * summary['relative_gap']:.0f} %).")
+    for u in unseen:
+        lines.append(f"Agent outside the data ({_params(u['params'])}, factor from latent.pt): "
+                     f"{u['mean_return']:.1f} ± {u['std_return']:.1f} over {u['episodes']} episodes.")
     write_text_atomic(RESULTS / f"{args.name}.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
 

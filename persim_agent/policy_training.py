@@ -96,8 +96,8 @@ class _PolicyObservation(gym.ObservationWrapper):
         low, high = env.observation_space.low, env.observation_space.high
         if sim is not None:
             low, high = np.full_like(low, -np.inf), np.full_like(high, np.inf)
-        self.observation_space = gym.spaces.Box(np.concatenate([low, np.full(k, -np.inf)]),
-                                                np.concatenate([high, np.full(k, np.inf)]), dtype=np.float32)
+        self.observation_space = gym.spaces.Box(np.concatenate([low, np.full(k, -np.inf)]).astype(np.float32),
+                                                np.concatenate([high, np.full(k, np.inf)]).astype(np.float32))
 
     def observation(self, obs: np.ndarray) -> np.ndarray:
         if self.sim is not None:
@@ -139,12 +139,13 @@ def evaluate_on_real_env(agent: Any, sim, units: Sequence[int], episodes: int, s
     return rows
 
 
-def conditioned_policy(path: str | Path, card: Mapping[str, Any], sim, unit: int
-                       ) -> Callable[[np.ndarray], Any]:
+def conditioned_policy(path: str | Path, card: Mapping[str, Any], sim, unit: int,
+                       base_units: int | None = None) -> Callable[[np.ndarray], Any]:
     """``act(real_obs)`` of a policy file whose card says it was trained on standardised
     observations or with agent features: its weights (``torch.load(weights_only=True)`` of the
     zip's ``policy.pth``) in an SB3 model built for those observations, fed the real env's
-    observation transformed as in training (``sim``: the model it was trained in)."""
+    observation transformed as in training (``sim``: the model it was trained in; ``base_units``:
+    see :func:`~persim_agent.vec_env.agent_feature_table`, for a unit added from ``latent.pt``)."""
     import io
     import zipfile
 
@@ -152,7 +153,7 @@ def conditioned_policy(path: str | Path, card: Mapping[str, Any], sim, unit: int
 
     algo = card["algo"]
     standardise = bool(card.get("simulator_options", {}).get("standardise"))
-    features = agent_feature_table(sim, [unit])[0] if card.get("agent_features") else None
+    features = agent_feature_table(sim, [unit], base_units)[0] if card.get("agent_features") else None
     env = real_env(sim, unit, features, standardise)
     extra = {"buffer_size": 1} if algo in ("dqn", "sac", "td3") else {}
     kwargs = {k: v for k, v in card.get("hyperparameters", {}).items() if k in ("policy_kwargs", "use_sde")}

@@ -115,3 +115,18 @@ def test_experiment_layer_builds_once_fits_once_and_writes_cells(tmp_path, monke
     assert refit.kind == "pooled" and refit.training_summary()["epochs_trained"] == 2
     cell = experiment.write_cell(tmp_path / "cells", "one", {"units": [1, 2]})
     assert json.loads(cell.read_text()) == {"units": [1, 2]} and len(list(cell.parent.iterdir())) == 1
+
+
+def test_the_committed_policy_summary_is_what_its_cells_give():
+    """docs/results.md quotes benchmarks/results/policy/summary.md: regenerated from the cells,
+    it must not have drifted from them."""
+    import sys
+    from pathlib import Path
+
+    bench = Path(__file__).parents[1] / "benchmarks"
+    sys.path.insert(0, str(bench))
+    try:
+        from render_policy_rows import render
+    finally:
+        sys.path.remove(str(bench))
+    assert render() == (bench / "results" / "policy" / "summary.md").read_text()
