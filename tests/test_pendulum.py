@@ -55,3 +55,21 @@ def test_pipeline_runs_on_the_pendulum(tmp_path, monkeypatch, capsys):
     out = capsys.readouterr().out
     assert out.count("| 0    | mass=1, length=1, gravity=10") == 2       # predict and reward rows
     assert persim_gym.family("HeteroPendulum-v0").short_name == "pendulum"
+
+
+def test_the_smallest_valid_pendulum_stays_finite_and_smaller_is_refused():
+    import warnings
+
+    import gymnasium as gym
+    import numpy as np
+    import pytest
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")          # far outside the training range, on purpose
+        env = gym.make("HeteroPendulum-v0", mass=1e-3, length=1e-3)
+    env.reset(seed=0)
+    for _ in range(50):
+        obs, reward, *_ = env.step(np.array([2.0], np.float32))
+    assert np.isfinite(obs).all() and np.isfinite(reward)
+    with pytest.raises(ValueError, match=r"'mass' of HeteroPendulum-v0 must be .* \[0.001, 100\], got 1e-300"):
+        gym.make("HeteroPendulum-v0", mass=1e-300)

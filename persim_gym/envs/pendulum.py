@@ -58,8 +58,9 @@ FAMILY = register_family(Family(
     entry_point="pendulum:HeteroPendulumEnv",
     vector_entry_point="pendulum:HeteroPendulumVectorEnv",
     params=(
-        Param("mass", 1.0, 0.5, 1.5, 0.0, 100.0, "mass of the pole (kg)", low_exclusive=True),
-        Param("length", 1.0, 0.5, 1.5, 0.0, 100.0, "length of the pole (m)", low_exclusive=True),
+        # at least 1e-3: below, 3 / (m l^2) of the dynamics overflows float64 into inf and NaN
+        Param("mass", 1.0, 0.5, 1.5, 1e-3, 100.0, "mass of the pole (kg)"),
+        Param("length", 1.0, 0.5, 1.5, 1e-3, 100.0, "length of the pole (m)"),
         Param("gravity", 10.0, 8.0, 12.0, 0.0, 100.0, "gravitational acceleration (m/s^2)"),
     ),
     reward=reward,
