@@ -81,6 +81,41 @@ def unseen_row(sim: PersonalizedSimulator, model: str, policy: Path, card: dict,
             "std_return": float(np.std(returns)), "episodes": episodes}
 
 
+def true_env_baseline(sim: PersonalizedSimulator, args: argparse.Namespace) -> None:
+    """The recipe trained on the real env of one unit (SB3's ``make_vec_env``, the recipe's env
+    count), scored as the simulator's policies are; writes ``<name>.json`` / ``.md``."""
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from persim_agent.policy_training import evaluate_on_real_env, recipe_for
+    from persim_gym.policies import _algo_class
+
+    import gymnasium as gym
+
+    name, rec = recipe_for(args.recipe, None)
+    hp = {**rec.hyperparameters, **dict(args.set)}
+    unit = args.true_env
+    venv = make_vec_env(lambda: gym.make(sim.env_id, **sim.units[unit]), n_envs=args.n_envs or rec.n_envs,
+                        seed=args.seed)
+    agent = _algo_class(rec.algo)("MlpPolicy", venv, seed=args.seed, device="cpu", verbose=0, **hp)
+    t0 = time.perf_counter()
+    agent.learn(args.steps, progress_bar=True)
+    seconds = time.perf_counter() - t0
+    row = evaluate_on_real_env(agent, sim, [unit], args.episodes)[0]
+    result = {"command": "python benchmarks/policy_rows.py " + " ".join(_argv()),
+              "machine": hardware.describe(), "date": time.strftime("%Y-%m-%d"), "env_id": sim.env_id,
+              "recipe": name, "algo": rec.algo, "hyperparameters": hp, "true_env": True,
+              "num_timesteps": int(agent.num_timesteps), "gradient_updates": int(agent._n_updates),
+              "train_seconds": round(seconds, 1), "results": [row]}
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(RESULTS / f"{args.name}.json", result)
+    text = (f"# {args.name}: {rec.algo} ({name}) trained on the real env of unit {unit}\n\n"
+            f"`{result['command']}`\n\n{result['num_timesteps']:,} real steps, "
+            f"{result['gradient_updates']:,} updates, {seconds:.0f} s; {_params(row['params'])}: "
+            f"{row['mean_return']:.1f} ± {row['std_return']:.1f} over {args.episodes} real episodes.\n")
+    write_text_atomic(RESULTS / f"{args.name}.md", text)
+    print(text)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", required=True)
@@ -94,6 +129,8 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--name", required=True)
+    p.add_argument("--true-env", type=int, metavar="UNIT", help="instead: the same recipe and step count "
+                   "trained on the real env of UNIT (the baseline a simulator should approach)")
     p.add_argument("--unseen", action="append", default=[], metavar="NAME=VALUE,...",
                    help="also score an agent outside the data (its factor from the model's latent.pt), "
                    "e.g. force=7,length=0.3 (repeatable; one policy for all units only)")
@@ -101,6 +138,8 @@ def main() -> None:
     hardware.set_threads()
 
     sim = PersonalizedSimulator.load(args.model)
+    if args.true_env is not None:
+        return true_env_baseline(sim, args)
     scored = SELECTION if args.select else TEST + HELD_OUT
     work = RESULTS / "work" / args.name
     common = dict(recipe=args.recipe, n_envs=args.n_envs, hyperparameters=dict(args.set), seed=args.seed,

@@ -21,7 +21,7 @@ def render() -> str:
     """The summary's Markdown, from the cells."""
     rows = []
     for file in sorted(RESULTS.glob("*.json")):
-        if file.name.startswith("select-"):
+        if file.name.startswith("select-") or file.name.startswith("true-env-"):
             continue
         r = json.loads(file.read_text())
         s, units = r["summary"], {u["unit"]: u for u in r["results"]}

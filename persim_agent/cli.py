@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import persim_gym
-from persim_gym.tables import format_table
+from persim_gym.tables import format_return, format_table
 
 
 def _int_at_least(low: int):
@@ -299,7 +299,8 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
     print(f"return on the real {res['env_id']} over {args.episodes} episodes:")
     print(format_table(["unit", "params", "return"],
                        [[r["unit"], ", ".join(f"{k}={v:g}" for k, v in r["params"].items()),
-                         _mean_std(r["returns"])] for r in res["results"]]))
+                         format_return(r["mean_return"], r["std_return"], r["episodes"])]
+                        for r in res["results"]]))
     return 0
 
 
@@ -308,15 +309,6 @@ def _span(units: list[int]) -> str:
     if len(units) > 2 and units == list(range(units[0], units[-1] + 1)):
         return f"{units[0]}-{units[-1]}"
     return ",".join(map(str, units))
-
-
-def _mean_std(values: list[float]) -> str:
-    """'mean ± std (n)' over several values, the value alone for one."""
-    import numpy as np
-
-    if len(values) == 1:
-        return f"{values[0]:.1f} (1 episode)"
-    return f"{np.mean(values):.1f} ± {np.std(values):.1f} ({len(values)} episodes)"
 
 
 def _cmd_eval_reward(args: argparse.Namespace) -> int:

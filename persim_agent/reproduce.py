@@ -27,7 +27,7 @@ import persim_gym
 from persim_gym import datasets, family
 from persim_gym.files import write_json_atomic, write_text_atomic
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
-from persim_gym.tables import format_table
+from persim_gym.tables import format_return, format_table
 
 
 @dataclass(frozen=True)
@@ -132,16 +132,6 @@ def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, s
     write_json_atomic(out / "results.json", results)
     report = _write_report(results, pictures, out)
     return report
-
-
-def _returns(mean: float, std: float, episodes: int, repetitions: int = 1) -> str:
-    """A return with its spread and what it is over: ``174.0 (1 episode)``, ``181.2 ± 9.1 (20
-    episodes)``, or over repetitions' means ``181.2 ± 2.0 (5 x 20 episodes)``."""
-    if episodes <= 1:
-        return f"{mean:.1f} (1 episode)"
-    over = (f"{repetitions} x {episodes // repetitions} episodes" if repetitions > 1
-            else f"{episodes} episodes")
-    return f"{mean:.1f} ± {std:.1f} ({over})"
 
 
 def provenance() -> dict[str, Any]:
@@ -257,10 +247,10 @@ def _write_report(results: dict[str, Any], pictures: list[tuple[str, Path]], out
                              f"{u['paper']['rmse']:.4f}", f"{pp['rmse']:.3f}" if pp else "-",
                              f"{u['paper']['r2_median']:.3f}", f"{pp['r2']:.3f}" if pp else "-",
                              f"{u['clean']['rmse']:.4f}", f"{u['clean']['r2_median']:.3f}",
-                             _returns(u["mean_return"], u["std_return"], u["episodes"], reps)
+                             format_return(u["mean_return"], u["std_return"], u["episodes"], reps)
                              if u["episodes"] else "-",
                              f"{pr['mean']:g}" if pr and kind == "persim" else "-",
-                             _returns(t["mean_return"], t["std_return"], t["episodes"], reps)
+                             format_return(t["mean_return"], t["std_return"], t["episodes"], reps)
                              if kind == "persim" else "",
                              f"{pt['mean']:g}" if pt and kind == "persim" else ""])
         tp, tq = cell["models"]["persim"]["training"], cell["models"]["pooled"]["training"]

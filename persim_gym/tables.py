@@ -14,6 +14,16 @@ def format_table(headers: Sequence[str], rows: Sequence[Sequence[object]]) -> st
                      + [line(r) for r in cells[1:]])
 
 
+def format_return(mean: float, std: float, episodes: int, repetitions: int = 1) -> str:
+    """A return with its spread and what it is over: ``174.0 (1 episode)``, ``181.2 ± 9.1 (20
+    episodes)``, or over repetitions' means ``181.2 ± 2.0 (5 x 20 episodes)``."""
+    if episodes <= 1:
+        return f"{mean:.1f} (1 episode)"
+    over = (f"{repetitions} x {episodes // repetitions} episodes" if repetitions > 1
+            else f"{episodes} episodes")
+    return f"{mean:.1f} ± {std:.1f} ({over})"
+
+
 def _fmt(x: object) -> str:
     if isinstance(x, float):
         return f"{x:.4g}"
