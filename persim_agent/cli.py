@@ -279,7 +279,8 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
     units = args.unit if args.units is None else args.units
     common = dict(recipe=args.recipe, n_envs=args.n_envs, hyperparameters=dict(args.set or []),
                   agent_features=args.agent_features, seed=args.seed, eval_units=args.eval_units,
-                  eval_episodes=args.episodes, progress=True, resume=args.resume, **options)
+                  eval_episodes=args.episodes, progress=True, resume=args.resume,
+                  tensorboard=args.tensorboard, **options)
     if args.morel_kappa is not None:
         from persim_agent.morel import train_morel
 
@@ -586,6 +587,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "the same way; default: the recipe's, on for the batched ones)")
     pt.add_argument("--eval-units", type=_units_list, help="units scored on the real env (default: "
                     "the trained ones)")
+    pt.add_argument("--tensorboard", metavar="DIR", help="write SB3's TensorBoard log (returns, losses) "
+                    "under DIR (needs `pip install persim[tensorboard]`)")
     pt.add_argument("--resume", action="store_true", help="continue from the weights-only checkpoint "
                     "beside --out (same arguments)")
     pt.add_argument("--start", choices=["env", "dataset", "unit", "all"],

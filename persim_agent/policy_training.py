@@ -212,13 +212,14 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
                        agent_features: bool = False, seed: int = 0, eval_units: Sequence[int] | None = None,
                        eval_episodes: int = 20, progress: bool = False, resume: bool = False,
                        checkpoint_every: int | None = None, threads: int | None = 1,
-                       **simulator: Any) -> dict[str, Any]:
+                       tensorboard: str | Path | None = None, **simulator: Any) -> dict[str, Any]:
     """Train an SB3 agent only inside the learned simulators of ``units`` (one unit: a policy for
     that agent; several: one policy for all of them, agent-conditioned with ``agent_features``),
     save it atomically to ``out`` (``.zip``, read back weights-only through its card ``.json``),
     and score it on the real env of each of ``eval_units`` (default: ``units``). ``steps`` are
     simulated steps summed over the envs; ``simulator`` options go to :class:`SimVecEnv` over the
-    recipe's. Returns the card."""
+    recipe's; ``tensorboard``: a directory for SB3's own TensorBoard log (needs the
+    ``tensorboard`` package, ``pip install persim[tensorboard]``). Returns the card."""
     from stable_baselines3.common.callbacks import BaseCallback
 
     from persim_gym.policies import _algo_class
@@ -247,7 +248,8 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
                 "n_envs": venv.num_envs, "hyperparameters": hp, "agent_features": agent_features,
                 "simulator_options": options, "seed": seed, "steps": steps}
     try:
-        agent = _algo_class(rec.algo)("MlpPolicy", venv, seed=seed, device="cpu", verbose=0, **hp)
+        agent = _algo_class(rec.algo)("MlpPolicy", venv, seed=seed, device="cpu", verbose=0,
+                                      tensorboard_log=None if tensorboard is None else str(tensorboard), **hp)
     except TypeError as e:
         raise ValueError(f"hyperparameters: {e}") from None
     done = _load_checkpoint(agent, out, settings) if resume else 0
@@ -268,7 +270,7 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
     t0 = time.perf_counter()
     if steps > done:
         agent.learn(total_timesteps=steps - done, progress_bar=progress, callback=Checkpoint(),
-                    reset_num_timesteps=not resume)
+                    reset_num_timesteps=not resume, tb_log_name=out.stem)
     seconds = time.perf_counter() - t0
     with atomic_target(out) as tmp:
         agent.save(tmp)

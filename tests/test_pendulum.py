@@ -71,5 +71,5 @@ def test_the_smallest_valid_pendulum_stays_finite_and_smaller_is_refused():
     for _ in range(50):
         obs, reward, *_ = env.step(np.array([2.0], np.float32))
     assert np.isfinite(obs).all() and np.isfinite(reward)
-    with pytest.raises(ValueError, match=r"'mass' of HeteroPendulum-v0 must be .* \[0.001, 100\], got 1e-300"):
+    with pytest.raises(ValueError, match=r"'mass' of HeteroPendulum-v0 must .* \[0.001, 100\], got 1e-300"):
         gym.make("HeteroPendulum-v0", mass=1e-300)

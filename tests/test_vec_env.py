@@ -104,7 +104,7 @@ def test_policy_train_cli_one_policy_for_many_units(cartpole_model, tmp_path, ca
     assert main(["policy", "train", "--model", str(cartpole_model), "--units", "5-9", "--recipe",
                  "ppo-batched", "--n-envs", "64", "--set", "n_steps=8", "--set", "batch_size=256",
                  "--agent-features", "--steps", "2048", "--eval-units", "0,1", "--episodes", "2",
-                 "--out", str(out)]) == 0
+                 "--out", str(out), "--tensorboard", str(tmp_path / "tb")]) == 0
     text = capsys.readouterr().out
     assert "ppo (ppo-batched, 64 envs)" in text and "units 5-9" in text and "(2 episodes)" in text
     card = json.loads(out.with_suffix(".json").read_text())
@@ -113,6 +113,7 @@ def test_policy_train_cli_one_policy_for_many_units(cartpole_model, tmp_path, ca
     assert all(len(r["returns"]) == 2 for r in card["results"])
     assert card["ms_per_action"] > 0 and not out.with_suffix(".ckpt.pt").exists()
     assert card["simulator_options"]["standardise"] is True          # the batched recipes' choice
+    assert list((tmp_path / "tb").glob("many_1/events.out.tfevents.*"))  # SB3's TensorBoard log
     js = tmp_path / "r.json"                   # scored again as a planner: the same observations
     assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "sb3", "--policy", str(out),
                  "--units", "0", "--episodes", "2", "--json", str(js)]) == 0
