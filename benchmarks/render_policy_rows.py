@@ -31,6 +31,7 @@ def render() -> str:
         published = sum(u.get("paper_persim") is not None for u in test)
         rows.append([r["env_id"].removeprefix("Hetero").removesuffix("-v0"), Path(r["model"]).name,
                      f"{r['algo']} ({r['recipe']})",
+                     "one for all 500 (agent features)" if r["agent_features"] else "one per agent",
                      f"{r['num_timesteps'] / 1e6:.2f} M / {r['gradient_updates']:,}",
                      f"{r['train_seconds']:.0f}", cells, paper,
                      f"{s['at_or_above_paper']}/{published}" if published else "-",
@@ -38,9 +39,9 @@ def render() -> str:
                      f"{100 * s['relative_gap']:.0f} %",
                      f"{s['decision_ms_policy']:.2f} / {s['decision_ms_planner']:.0f}",
                      f"{s['cost_ratio']:.4f}", f"[{file.stem}]({file.stem}.md)"])
-    head = ["env", "simulator", "policy", "sim. steps / updates", "train s", "return, test agents 0-4",
-            "paper PerSim (MPC)", "at or above", "mean 0-4", "mean 5-9", "gap", "ms: policy / planner",
-            "cost ratio", "cell"]
+    head = ["env", "simulator", "policy", "policies", "sim. steps / updates (each)", "train s",
+            "return, test agents 0-4", "paper PerSim (MPC)", "at or above", "mean 0-4", "mean 5-9", "gap",
+            "ms: policy / planner", "cost ratio", "cell"]
     text = ("# Policies trained only in the learned simulator\n\n"
             "`python benchmarks/render_policy_rows.py` (from the cells beside it; settings chosen on "
             "units 10-19: [selection.md](selection.md)). Returns are means over the real-env episodes "
