@@ -273,10 +273,13 @@ def _write_report(results: dict[str, Any], pictures: list[tuple[str, Path]], out
 
 
 def _schedule(budget: dict[str, Any]) -> str:
-    if budget.get("epochs"):
-        return f"{budget['epochs']} epochs"
-    if budget.get("steps"):
-        return f"{budget['steps']:,} gradient steps"
+    """The budget's training schedule in words (``steps`` is a floor, ``epochs`` too when both)."""
+    steps, epochs = budget.get("steps"), budget.get("epochs")
+    if steps:
+        more = f" and {epochs} epochs" if epochs and epochs > 1 else ""
+        return f"at least {steps:,} gradient steps{more}"
+    if epochs:
+        return f"{epochs} epochs"
     return "the preset's schedule"
 
 
