@@ -62,12 +62,12 @@ def unseen_row(sim: PersonalizedSimulator, model: str, policy: Path, card: dict,
     import gymnasium as gym
 
     from persim_agent.latent import CovariateMap, add_agent
-    from persim_agent.policy_training import conditioned_policy
+    from persim_agent.policy_training import policy_actor
 
     params = {k: float(v) for k, v in (kv.split("=") for kv in spec.split(","))}
     base = len(sim.units)
     unit = add_agent(sim, params, CovariateMap.load(model, sim)(params))
-    act = conditioned_policy(policy, card, sim, unit, base_units=base)
+    act = policy_actor(policy, card, sim, unit, base_units=base)
     env = gym.make(sim.env_id, **sim.units[unit])
     returns = []
     for e in range(episodes):

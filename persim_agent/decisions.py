@@ -122,11 +122,10 @@ def make_actor(planner: str, sim: PersonalizedSimulator, unit: int, policy_file:
         if not Path(policy_file).exists():
             raise FileNotFoundError(f"policy file {policy_file!r} does not exist")
         card = _card_of(policy_file)
-        options = card.get("simulator_options")
-        if card.get("agent_features") or (isinstance(options, dict) and options.get("standardise")):
-            from persim_agent.policy_training import conditioned_policy
+        if card.get("recipe"):   # written by persim policy train: its observations and settings
+            from persim_agent.policy_training import policy_actor
 
-            act = conditioned_policy(policy_file, card, sim, unit)
+            act = policy_actor(policy_file, card, sim, unit)
             return (lambda obs, state: act(obs)), (lambda seed=None: None)
         model = _load_sb3(policy_file, sim.env_id, trust_policy_file)
         return (lambda obs, state: model.predict(obs, deterministic=True)[0]), (lambda seed=None: None)

@@ -139,10 +139,11 @@ def evaluate_on_real_env(agent: Any, sim, units: Sequence[int], episodes: int, s
     return rows
 
 
-def conditioned_policy(path: str | Path, card: Mapping[str, Any], sim, unit: int,
-                       base_units: int | None = None) -> Callable[[np.ndarray], Any]:
-    """``act(real_obs)`` of a policy file whose card says it was trained on standardised
-    observations or with agent features: its weights (``torch.load(weights_only=True)`` of the
+def policy_actor(path: str | Path, card: Mapping[str, Any], sim, unit: int,
+                 base_units: int | None = None) -> Callable[[np.ndarray], Any]:
+    """``act(real_obs)`` of a policy file written by :func:`train_in_simulator` (its ``card``
+    names the algorithm, the settings that shape the network, and whether the observations were
+    standardised or carry agent features): its weights (``torch.load(weights_only=True)`` of the
     zip's ``policy.pth``) in an SB3 model built for those observations, fed the real env's
     observation transformed as in training (``sim``: the model it was trained in; ``base_units``:
     see :func:`~persim_agent.vec_env.agent_feature_table`, for a unit added from ``latent.pt``)."""
@@ -152,11 +153,14 @@ def conditioned_policy(path: str | Path, card: Mapping[str, Any], sim, unit: int
     from persim_gym.policies import _algo_class
 
     algo = card["algo"]
-    standardise = bool(card.get("simulator_options", {}).get("standardise"))
+    options = card.get("simulator_options")
+    standardise = isinstance(options, dict) and bool(options.get("standardise"))
     features = agent_feature_table(sim, [unit], base_units)[0] if card.get("agent_features") else None
     env = real_env(sim, unit, features, standardise)
     extra = {"buffer_size": 1} if algo in ("dqn", "sac", "td3") else {}
-    kwargs = {k: v for k, v in card.get("hyperparameters", {}).items() if k in ("policy_kwargs", "use_sde")}
+    hp = card.get("hyperparameters")
+    kwargs = {k: v for k, v in (hp if isinstance(hp, dict) else {}).items()
+              if k in ("policy_kwargs", "use_sde")}
     model = _algo_class(algo)("MlpPolicy", env, device="cpu", verbose=0, **kwargs, **extra)
     try:
         with zipfile.ZipFile(path) as z:
