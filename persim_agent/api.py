@@ -83,7 +83,15 @@ def train(dataset_id: str, out: str | Path, model: str = "persim", seed: int = 0
     """``persim train``: load the dataset, (optionally choose the rank,) train, save to ``out``.
     The training state is kept in ``out/training-checkpoint.pt`` after every epoch until the
     simulator is saved; ``resume=True`` continues an interrupted run from it. ``backend`` and
-    ``address`` say where the rank selection's fits run (:func:`fit_all`)."""
+    ``address`` say where the rank selection's fits run (:func:`fit_all`).
+
+    ``overrides`` change the environment's preset (``persim_agent.presets.ModelPreset``): ``rank``,
+    ``state_hidden``, ``action_hidden``, ``batch_size``, ``steps`` (a floor of gradient steps),
+    ``epochs`` (alone: exactly that many), ``ensemble``, ``lr``, ``val_fraction``, ``patience``,
+    ``bf16``. The default is the paper's schedule, 300 epochs (CartPole: ~2 min on one core;
+    HalfCheetah: hours on a CPU); ``epochs=20`` gives a quick first simulator. Torch uses its own
+    thread setting here; the ``persim`` command sets one thread (``torch.set_num_threads(1)``
+    does the same in Python, and is faster on a busy machine)."""
     if resume and select_rank:
         raise ValueError("--resume continues one interrupted training; give it without --select-rank")
     checkpoint = Path(out) / TRAINING_CHECKPOINT
