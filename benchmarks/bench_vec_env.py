@@ -3,6 +3,7 @@ vector env's step rate, in interleaved rounds of one run (the overhead SB3 adds:
 forward pass, the rollout buffer, the per-env info dicts).
 
     python benchmarks/bench_vec_env.py --model runs/pendulum-random     # results/vec_env-<env>.{json,md}
+    python benchmarks/bench_vec_env.py --model runs/pendulum-random --profile   # where PPO's time goes
 """
 
 from __future__ import annotations
@@ -48,11 +49,21 @@ def main() -> None:
     p.add_argument("--num-envs", type=int, default=1024)
     p.add_argument("--steps", type=int, default=64, help="vector steps per round")
     p.add_argument("--rounds", type=int, default=5)
+    p.add_argument("--profile", action="store_true", help="print cProfile's top entries of one "
+                   "collection instead (nothing written)")
     args = p.parse_args()
     hardware.set_threads()
     venv = SimVecEnv(args.model, units=range(10, 20), num_envs=args.num_envs, seed=0)
     agent = PPO("MlpPolicy", venv, n_steps=args.steps, batch_size=args.num_envs, device="cpu", seed=0)
     raw_rate(venv, 4), ppo_collection_rate(agent, 4)            # warm-up
+    if args.profile:
+        import cProfile
+        import pstats
+
+        prof = cProfile.Profile()
+        prof.runcall(ppo_collection_rate, agent, args.steps)
+        pstats.Stats(prof).sort_stats("tottime").print_stats(12)
+        return
     raw, ppo = [], []
     for _ in range(args.rounds):                                 # interleaved: same machine load
         raw.append(raw_rate(venv, args.steps))
