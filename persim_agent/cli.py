@@ -139,19 +139,31 @@ def _cmd_data_card(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from persim_agent.api import train
+    from minari.storage import get_dataset_path
 
-    from persim_agent.api import TRAINING_CHECKPOINT
+    from persim_gym.files import exclusive_lock
 
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"--out {out} is a file; give a directory")
+    root = get_dataset_path().resolve()
+    if out.resolve() == root or root in out.resolve().parents:
+        raise ValueError(f"--out {out} is inside the Minari datasets root {root}, where a dataset "
+                         f"rebuild (--force) would delete it; choose a directory outside it")
+    _check_writable("--out", out)
+    with exclusive_lock(out / ".persim-train.lock", f"--out {out} (a training writing there)"):
+        return _train_locked(args, out)
+
+
+def _train_locked(args: argparse.Namespace, out: Path) -> int:
+    """``persim train`` once ``--out`` is held (no second training can write there meanwhile)."""
+    from persim_agent.api import TRAINING_CHECKPOINT, train
+
     if (out / "simulator.pt").exists() and not args.force:
         raise FileExistsError(f"--out {out} already holds a simulator; pass --force to replace it")
     if (out / TRAINING_CHECKPOINT).exists() and not (args.resume or args.force):
         raise FileExistsError(f"--out {out} holds an interrupted training ({TRAINING_CHECKPOINT}); "
                               f"pass --resume to continue it or --force to start over")
-    _check_writable("--out", out)
     if (args.backend or args.address) and not args.select_rank:
         raise ValueError("--backend/--address spread --select-rank's fits; one training runs in "
                          "this process")

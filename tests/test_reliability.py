@@ -454,3 +454,17 @@ def test_half_cheetah_pickles_and_copies_with_its_parameters():
     for clone in (pickle.loads(pickle.dumps(env)), copy.deepcopy(env)):
         assert clone.params == env.params
         assert np.array_equal(clone.model.body_mass, env.model.body_mass)
+
+
+def test_a_training_holds_its_out_and_never_writes_into_the_datasets_root(tmp_path, monkeypatch, capsys):
+    from persim_agent.cli import main
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    (tmp_path / "minari").mkdir()
+    assert main(["train", "--dataset", "x/y-v0", "--out", str(tmp_path / "minari" / "model")]) == 2
+    assert "is inside the Minari datasets root" in capsys.readouterr().err
+    out = tmp_path / "run"
+    with exclusive_lock(out / ".persim-train.lock", "held"):        # a training writing there
+        assert main(["train", "--dataset", "x/y-v0", "--out", str(out)]) == 2
+    assert "is in use by another process" in capsys.readouterr().err
+    assert not (out / ".persim-train.lock").exists()
