@@ -147,28 +147,16 @@ def policy_actor(path: str | Path, card: Mapping[str, Any], sim, unit: int,
     zip's ``policy.pth``) in an SB3 model built for those observations, fed the real env's
     observation transformed as in training (``sim``: the model it was trained in; ``base_units``:
     see :func:`~persim_agent.vec_env.agent_feature_table`, for a unit added from ``latent.pt``)."""
-    import io
-    import zipfile
+    from persim_gym.policies import load_weights
 
-    from persim_gym.policies import _algo_class
-
-    algo = card["algo"]
     options = card.get("simulator_options")
     standardise = isinstance(options, dict) and bool(options.get("standardise"))
     features = agent_feature_table(sim, [unit], base_units)[0] if card.get("agent_features") else None
     env = real_env(sim, unit, features, standardise)
-    extra = {"buffer_size": 1} if algo in ("dqn", "sac", "td3") else {}
     hp = card.get("hyperparameters")
-    kwargs = {k: v for k, v in (hp if isinstance(hp, dict) else {}).items()
-              if k in ("policy_kwargs", "use_sde")}
-    model = _algo_class(algo)("MlpPolicy", env, device="cpu", verbose=0, **kwargs, **extra)
-    try:
-        with zipfile.ZipFile(path) as z:
-            state = torch.load(io.BytesIO(z.read("policy.pth")), map_location="cpu", weights_only=True)
-        model.policy.load_state_dict(state)
-    except Exception as e:   # zipfile, torch and load_state_dict raise several types
-        raise ValueError(f"{path} holds no {algo} weights for the observations its card describes "
-                         f"({type(e).__name__})") from None
+    hp = hp if isinstance(hp, dict) else {}
+    extra = {"use_sde": hp["use_sde"]} if "use_sde" in hp else {}
+    model = load_weights(path, sim.env_id, card["algo"], hp.get("policy_kwargs"), env=env, **extra)
     transform = env.observation if isinstance(env, gym.ObservationWrapper) else (lambda o: o)
     return lambda obs: model.predict(transform(np.asarray(obs)), deterministic=True)[0]
 

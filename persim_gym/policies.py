@@ -70,12 +70,12 @@ def load_policy(env_id: str, which: int | str):
 
 
 def load_weights(path: str | Path, env_id: str, algo: str, policy_kwargs: dict | None = None,
-                 **model_kwargs: Any):
-    """An SB3 ``MlpPolicy`` model of ``algo`` for ``env_id``'s spaces, built from the
-    architecture given here, with the weights of the zip's ``policy.pth`` read by
-    ``torch.load(weights_only=True)``. Unlike SB3's ``load`` it never unpickles the zip's
-    ``data`` entry, so a crafted file cannot run code; a file whose weights do not fit the
-    architecture is refused."""
+                 env: gym.Env | None = None, **model_kwargs: Any):
+    """An SB3 ``MlpPolicy`` model of ``algo`` for ``env_id``'s spaces (or ``env``'s, e.g. a
+    wrapper that changes the observation), built from the architecture given here, with the
+    weights of the zip's ``policy.pth`` read by ``torch.load(weights_only=True)``. Unlike SB3's
+    ``load`` it never unpickles the zip's ``data`` entry, so a crafted file cannot run code; a
+    file whose weights do not fit the architecture is refused."""
     import io
     import zipfile
 
@@ -84,7 +84,7 @@ def load_weights(path: str | Path, env_id: str, algo: str, policy_kwargs: dict |
     cls = _algo_class(algo)
     if algo in ("dqn", "td3", "sac"):
         model_kwargs.setdefault("buffer_size", 1)  # acting needs no replay buffer
-    model = cls("MlpPolicy", gym.make(env_id), policy_kwargs=policy_kwargs or None, device="cpu",
+    model = cls("MlpPolicy", env or gym.make(env_id), policy_kwargs=policy_kwargs or None, device="cpu",
                 verbose=0, **model_kwargs)
     try:
         with zipfile.ZipFile(path) as z:

@@ -5,7 +5,6 @@ import json
 import gymnasium as gym
 import numpy as np
 import pytest
-from conftest import small_cartpole_run
 from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
@@ -103,13 +102,6 @@ def test_mpc_with_the_true_env_balances_cartpole_for_200_steps(params):
         obs, r, term, trunc, _ = env.step(agent.act(obs, env.unwrapped.get_state()))
         assert not term
     assert trunc
-
-
-@pytest.fixture(scope="module")
-def cartpole_model(tmp_path_factory):
-    mp, _, path, _ = small_cartpole_run(tmp_path_factory, ensemble=3)
-    yield path
-    mp.undo()
 
 
 def test_personalized_sim_env_passes_the_checkers(cartpole_model):

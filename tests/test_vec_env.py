@@ -13,19 +13,11 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
 import persim_agent  # noqa: F401  (registers PersonalizedSim-v0)
-from conftest import small_cartpole_run
 from persim_agent import policy_training
 from persim_agent.cli import build_parser, main
 from persim_agent.hardware import resolve_threads
 from persim_agent.simulator import PersonalizedSimulator
 from persim_agent.vec_env import SimVecEnv, agent_feature_table
-
-
-@pytest.fixture(scope="module")
-def cartpole_model(tmp_path_factory):
-    mp, _, path, _ = small_cartpole_run(tmp_path_factory, ensemble=3)
-    yield path
-    mp.undo()
 
 
 def test_each_sub_env_steps_its_own_unit_and_member(cartpole_model):
