@@ -13,6 +13,7 @@ from pathlib import Path
 
 import persim_gym
 from persim_gym.tables import format_return, format_table
+from persim_agent.presets import LR_SCHEDULES
 
 
 def _int_at_least(low: int):
@@ -170,7 +171,7 @@ def _train_locked(args: argparse.Namespace, out: Path) -> int:
 
     sim = train(args.dataset, args.out, model=args.kind, rank=args.rank, epochs=args.epochs,
                 steps=args.steps, ensemble=args.ensemble, batch_size=args.batch_size, lr=args.lr,
-                val_fraction=args.val_fraction, seed=args.seed, device=args.device,
+                lr_schedule=args.lr_schedule, val_fraction=args.val_fraction, seed=args.seed, device=args.device,
                 patience=args.patience, select_rank=args.select_rank, resume=args.resume,
                 backend=args.backend, address=args.address)
     h = sim.history
@@ -486,6 +487,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--ensemble", type=POSITIVE, help="members M (default 5)")
     t.add_argument("--batch-size", type=POSITIVE, help="batch size (default: the preset's)")
     t.add_argument("--lr", type=float, help="Adam learning rate (default: the preset's)")
+    t.add_argument("--lr-schedule", choices=LR_SCHEDULES, help="step: halved at the midpoint (the "
+                   "paper's); cosine: 2 %% linear warm-up, then a cosine to zero (default: the preset's)")
     t.add_argument("--val-fraction", type=float, help="hold-out fraction for early stopping "
                    "(default 0.2; 0 trains on everything for the whole schedule)")
     t.add_argument("--patience", type=NON_NEGATIVE, help="stop after this many epochs without validation "

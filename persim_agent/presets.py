@@ -9,6 +9,7 @@ from typing import Any
 import persim_gym
 
 RANK_CHOICES = (3, 5, 10, 15, 20, 30)
+LR_SCHEDULES = ("step", "cosine")
 
 
 @dataclass(frozen=True)
@@ -20,8 +21,9 @@ class ModelPreset:
 
     Schedule: the paper's ``epochs`` (300), but never fewer than ``steps`` gradient steps, so
     that a small dataset (few agents) gets as many updates as a large one; ``epochs`` given alone
-    to :meth:`override` fixes the epoch count (``steps`` becomes 1). The learning rate is halved
-    at the schedule's midpoint (the paper's 150 of 300 epochs). Validation runs after every epoch on
+    to :meth:`override` fixes the epoch count (``steps`` becomes 1). ``lr_schedule="step"`` halves
+    the learning rate at the schedule's midpoint (the paper's 150 of 300 epochs); ``"cosine"``
+    warms up linearly over the first 2 % of the steps, then decays to zero on a cosine. Validation runs after every epoch on
     a ``val_fraction`` hold-out and the best epoch's weights are kept; with ``patience`` training
     also stops once validation has not improved for that many epochs (default ``None``: never; the
     hold-out of small datasets is noisy, and rollouts kept improving after it plateaued).
@@ -36,6 +38,7 @@ class ModelPreset:
     epochs: int = 300
     ensemble: int = 5
     lr: float = 1e-3
+    lr_schedule: str = "step"     # "step": halved at the midpoint (the paper's); "cosine": warm-up, then to 0
     val_fraction: float = 0.2
     patience: int | None = None
     bf16: bool = False            # bf16 autocast where fast (hardware.training_bf16); validation fp32
@@ -51,6 +54,9 @@ class ModelPreset:
                                          or not isinstance(new.patience, int) or new.patience < 0):
             raise ValueError(f"patience must be a non-negative integer (0 or None: never stop "
                              f"early), got {new.patience!r}")
+        if new.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got "
+                             f"{new.lr_schedule!r}")
         if not 0.0 <= new.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in [0, 1), got {new.val_fraction!r}")
         return new
@@ -58,6 +64,15 @@ class ModelPreset:
     def planned_epochs(self, batches_per_epoch: int) -> int:
         """Epochs of the schedule for a training set of ``batches_per_epoch`` batches."""
         return max(self.epochs, math.ceil(self.steps / batches_per_epoch))
+
+    def lr_factor(self, step: int, total_steps: int) -> float:
+        """The learning rate's multiplier at gradient step ``step`` of ``total_steps``."""
+        if self.lr_schedule == "step":
+            return 1.0 if step < total_steps // 2 else 0.5
+        warm = max(1, total_steps // 50)
+        if step < warm:
+            return (step + 1) / warm
+        return 0.5 * (1.0 + math.cos(math.pi * min(1.0, (step - warm) / max(1, total_steps - warm))))
 
     def planned_patience(self, epochs: int) -> int | None:
         """Epochs without improvement that stop training (``None``: never)."""

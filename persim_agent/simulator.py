@@ -214,6 +214,7 @@ class PersonalizedSimulator:
                 "batch_size": self.preset.batch_size, "rank": self.preset.rank,
                 "min_steps": self.preset.steps, "min_epochs": self.preset.epochs,
                 "val_fraction": self.preset.val_fraction, "lr": self.preset.lr,
+                "lr_schedule": self.preset.lr_schedule,
                 "bf16": h.used_bf16(self.preset.bf16),
                 "known_constraints": self.preset.known_constraints,
                 "wrap_angles": self.preset.wrap_angles,

@@ -110,7 +110,7 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
                    checkpoint: str | Path | None = None, resume: bool = False
                    ) -> tuple[TensorDynamicsModel, Normaliser, TrainingHistory]:
     """Fit ``preset.ensemble`` members on ``data``: MSE on normalised deltas, Adam, the schedule
-    of :class:`ModelPreset` (300 epochs or a gradient-step floor, lr halved at the midpoint, the
+    of :class:`ModelPreset` (300 epochs or a gradient-step floor, its learning-rate schedule, the
     hold-out's best epoch kept, optional early stopping); transitions shaped by the family's known
     rule are left out.
 
@@ -158,8 +158,7 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
     patience = preset.planned_patience(epochs)
     total_steps = epochs * n_batches
     opt = torch.optim.Adam(model.parameters(), lr=preset.lr, fused=True)
-    sched = torch.optim.lr_scheduler.LambdaLR(  # halved at the schedule's midpoint
-        opt, lambda step: 1.0 if step < total_steps // 2 else 0.5)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: preset.lr_factor(step, total_steps))
     gen = torch.Generator(device="cpu").manual_seed(seed + 1)
     hist = TrainingHistory(planned_epochs=epochs, batches_per_epoch=n_batches, excluded=excluded,
                            bf16=training_bf16(preset.bf16, dev))
