@@ -212,6 +212,21 @@ def _eval_units(sim, args: argparse.Namespace) -> list[int] | None:
     return args.units
 
 
+def _cmd_check(args: argparse.Namespace) -> int:
+    from persim_agent.simulator import CheckpointError, PersonalizedSimulator
+
+    try:
+        sim, repaired = PersonalizedSimulator.load(args.model), False
+    except CheckpointError:
+        if not args.repair:
+            raise
+        sim, repaired = PersonalizedSimulator.load(args.model, repair=True), True
+    print(f"{args.model}: {sim.kind} simulator of {sim.env_id}, {len(sim.units)} units; "
+          + ("simulator.json rewritten from simulator.pt, the old one kept beside it" if repaired
+             else "simulator.pt and simulator.json agree"))
+    return 0
+
+
 def _cmd_latent_fit(args: argparse.Namespace) -> int:
     from persim_agent import latent
     from persim_agent.simulator import PersonalizedSimulator
@@ -504,6 +519,12 @@ def build_parser() -> argparse.ArgumentParser:
                    "rank: tasks on --backend)")
     _add_backend(t)
     t.set_defaults(func=_cmd_train)
+    ck = sub.add_parser("check", help="check a trained simulator: simulator.pt loads and "
+                        "simulator.json agrees with it field by field")
+    ck.add_argument("--model", required=True, help="directory written by persim train")
+    ck.add_argument("--repair", action="store_true", help="where they disagree, keep the weights: "
+                    "move simulator.json aside (simulator.json.replaced-<time>) and write it anew")
+    ck.set_defaults(func=_cmd_check)
 
     ev = sub.add_parser("eval", help="evaluate a simulator").add_subparsers(
         dest="eval_command", required=True)

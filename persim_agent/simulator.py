@@ -7,6 +7,9 @@ import dataclasses
 import hashlib
 import io
 import json
+import math
+import os
+import time
 from pathlib import Path
 from typing import Any
 
@@ -228,7 +231,8 @@ class PersonalizedSimulator:
         file = path / CHECKPOINT_NAME if path.suffix != ".pt" else path
         file.parent.mkdir(parents=True, exist_ok=True)
         # simulator.pt is the record; simulator.json its readable summary with the weights'
-        # SHA-256, rewritten by load() whenever a kill between the two writes left it stale
+        # SHA-256, which load() checks field by field (a kill between the two writes leaves them
+        # disagreeing: `persim check --model DIR --repair` then re-summarises)
         data = self.to_bytes()
         with atomic_target(file) as tmp:
             tmp.write_bytes(data)
@@ -255,22 +259,33 @@ class PersonalizedSimulator:
             "preset": dataclasses.asdict(self.preset),
             "normaliser": {k: v.tolist() for k, v in dataclasses.asdict(self.normaliser).items()}}
 
+    def summary(self, sha256: str) -> dict[str, Any]:
+        """What ``simulator.json`` holds: header, training summary, per-epoch losses, the hash of
+        the weights file."""
+        h = self.history
+        return {"weights_sha256": sha256, **self._header(), "training": self.training_summary(),
+                "losses": {"train": h.train_loss, "val": h.val_loss}}
+
     def _write_summary(self, file: Path, sha256: str) -> None:
-        """``simulator.json`` (header, training summary, per-epoch losses, the weights' hash) and
-        ``training.csv`` (epoch, train_loss, val_loss: one row per epoch, for plotting)."""
+        """``simulator.json`` (:meth:`summary`) and ``training.csv`` (epoch, train_loss,
+        val_loss: one row per epoch, for plotting)."""
         h = self.history
         val = h.val_loss or [float("nan")] * len(h.train_loss)
         write_text_atomic(file.parent / LOSSES_NAME, "epoch,train_loss,val_loss\n" + "".join(
             f"{i + 1},{t:.6g},{v:.6g}\n" for i, (t, v) in enumerate(zip(h.train_loss, val))))
-        write_json_atomic(file.parent / SUMMARY_NAME, {
-            **self._header(), "training": self.training_summary(),
-            "losses": {"train": h.train_loss, "val": h.val_loss}, "weights_sha256": sha256})
+        write_json_atomic(file.parent / SUMMARY_NAME, self.summary(sha256))
 
     @classmethod
-    def load(cls, path: str | Path, device: str = "cpu", env_id: str | None = None
-             ) -> "PersonalizedSimulator":
+    def load(cls, path: str | Path, device: str = "cpu", env_id: str | None = None,
+             repair: bool = False) -> "PersonalizedSimulator":
         """Load a checkpoint written by :meth:`save`; refuses a truncated, corrupt or mismatched one
-        with a one-line :class:`CheckpointError`. ``env_id`` (optional) must match the file's."""
+        with a one-line :class:`CheckpointError`. ``env_id`` (optional) must match the file's.
+
+        ``simulator.json`` must agree with ``simulator.pt`` field by field (the weights' SHA-256
+        included); a disagreement is refused, and neither file is touched. ``repair=True``
+        (``persim check --repair``) instead moves the old summary aside as evidence
+        (``simulator.json.replaced-<time>``) and writes one from the weights. A missing summary
+        is written."""
         path = Path(path)
         file = path / CHECKPOINT_NAME if path.is_dir() else path
         if not file.exists():
@@ -278,15 +293,27 @@ class PersonalizedSimulator:
         data = file.read_bytes()
         sim = cls.from_bytes(data, device, env_id, origin=file)
         sha = hashlib.sha256(data).hexdigest()
-        try:
-            summary = json.loads((file.parent / SUMMARY_NAME).read_text())
-            stale = summary.get("weights_sha256") != sha
-        except (OSError, ValueError, AttributeError):
-            summary, stale = {}, True
-        if stale:  # missing, damaged or of the weights before the last save
+        summary_file = file.parent / SUMMARY_NAME
+        if not summary_file.exists():
             sim._write_summary(file, sha)
-        else:      # the wall time, which the weights file does not hold
-            seconds = (summary.get("training") or {}).get("train_seconds")
+            return sim
+        try:
+            recorded = json.loads(summary_file.read_text())
+            problems = summary_differences(sim.summary(sha), recorded)
+        except (OSError, ValueError) as e:
+            problems = [f"unreadable ({type(e).__name__})"]
+        if problems and not repair:
+            raise CheckpointError(
+                f"{file} and {summary_file} disagree ({'; '.join(problems[:3])}"
+                f"{'; ...' if len(problems) > 3 else ''}): one was changed after training. "
+                f"Retrain, restore both, or if {file.name} holds the weights you trust run "
+                f"`persim check --model {file.parent} --repair`")
+        if problems:
+            os.replace(summary_file, summary_file.with_name(
+                f"{SUMMARY_NAME}.replaced-{time.strftime('%Y%m%dT%H%M%S')}"))
+            sim._write_summary(file, sha)
+        else:  # the wall time, which the weights file does not hold
+            seconds = (recorded.get("training") or {}).get("train_seconds")
             sim.history.seconds = float(seconds) if isinstance(seconds, (int, float)) else None
         return sim
 
@@ -350,6 +377,35 @@ class PersonalizedSimulator:
                    payload["dataset_id"], TrainingHistory(**{
                        k: v for k, v in payload["history"].items()
                        if k in TrainingHistory.__dataclass_fields__}), device)
+
+
+#: summary fields the weights file cannot confirm (the wall time; the version that wrote it)
+_UNCHECKED = ("training.train_seconds", "package_version")
+
+
+def summary_differences(expected: Any, recorded: Any, where: str = "") -> list[str]:
+    """Where a recorded ``simulator.json`` disagrees with the summary of the weights: one
+    ``"field: recorded X, weights say Y"`` per field. Fields the recorded summary lacks (written
+    by an older persim) are not differences; NaN equals NaN."""
+    if where in _UNCHECKED:
+        return []
+    if isinstance(expected, dict) and isinstance(recorded, dict):
+        out = [f"{where + '.' if where else ''}{k}: not in the weights' summary"
+               for k in recorded if k not in expected]
+        for k in expected:
+            if k in recorded:
+                out += summary_differences(expected[k], recorded[k], f"{where + '.' if where else ''}{k}")
+        return out
+    same = json.loads(json.dumps(expected)) == recorded or (
+        isinstance(expected, float) and isinstance(recorded, float)
+        and math.isnan(expected) and math.isnan(recorded))
+    if not same and isinstance(expected, (list, tuple)) and isinstance(recorded, list):
+        same = len(expected) == len(recorded) and all(
+            not summary_differences(e, r, where) for e, r in zip(expected, recorded))
+    if same:
+        return []
+    show = lambda v: (s if len(s := json.dumps(v)) <= 40 else s[:36] + "…")  # noqa: E731
+    return [f"{where}: recorded {show(recorded)}, weights say {show(expected)}"]
 
 
 def _check_finite(file: Path, payload: dict[str, Any]) -> None:

@@ -3,6 +3,7 @@ poisoned inputs are refused in one line, and PersonalizedSim-v0 behaves as a Gym
 Kills and signals are real (subprocesses), as are the datasets, checkpoints and envs."""
 
 import hashlib
+import io
 import json
 import os
 import shutil
@@ -24,7 +25,7 @@ from persim_agent import api, latent
 from persim_agent.cli import main
 from persim_agent.model import TensorDynamicsModel
 from persim_agent.reproduce import _check_protocol_dataset
-from persim_agent.simulator import PersonalizedSimulator
+from persim_agent.simulator import CheckpointError, PersonalizedSimulator
 from persim_gym import datasets
 from persim_gym.files import LockedError, exclusive_lock
 
@@ -133,16 +134,58 @@ def test_a_force_rebuild_killed_between_its_renames_gives_the_old_dataset_back(r
     assert not list(path.glob(".persim-build-*"))
 
 
-def test_a_stale_summary_is_rewritten_from_the_checkpoint(root, tmp_path):
+def test_weights_and_summary_that_disagree_are_refused_and_kept_until_repaired(root, tmp_path):
     _, model = root
     a, b = tmp_path / "a", tmp_path / "b"
     shutil.copytree(model, a)
     other = api.fit(datasets.load_transitions(DS), seed=1, progress=False, epochs=1, ensemble=2)
     other.save(b)
     shutil.copy(b / "simulator.pt", a / "simulator.pt")  # what a kill between the two writes leaves
-    PersonalizedSimulator.load(a)
+    before = (a / "simulator.json").read_bytes()
+    with pytest.raises(CheckpointError, match=r"simulator.json disagree \(weights_sha256.*--repair"):
+        PersonalizedSimulator.load(a)
+    assert (a / "simulator.json").read_bytes() == before  # the evidence is not rewritten
+    p = subprocess.run([sys.executable, "-m", "persim_agent", "check", "--model", str(a), "--repair"],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0 and "rewritten" in p.stdout
     summary = json.loads((a / "simulator.json").read_text())
     assert summary["weights_sha256"] == hashlib.sha256((b / "simulator.pt").read_bytes()).hexdigest()
+    kept = list(a.glob("simulator.json.replaced-*"))
+    assert len(kept) == 1 and kept[0].read_bytes() == before
+    PersonalizedSimulator.load(a)
+
+
+def test_one_flipped_byte_in_the_weights_is_refused(root, tmp_path):
+    _, model = root
+    shutil.copytree(model, tmp_path / "m")
+    file = tmp_path / "m" / "simulator.pt"
+    data = bytearray(file.read_bytes())
+    payload = torch.load(io.BytesIO(bytes(data)), weights_only=True)
+    weight = next(v for v in payload["state_dict"].values() if v.numel() > 16)
+    at = bytes(data).find(weight.numpy().tobytes()[:16])  # a byte inside the tensor data
+    assert at > 0
+    data[at + 3] ^= 0x01
+    file.write_bytes(bytes(data))
+    PersonalizedSimulator.from_bytes(bytes(data))  # it still loads as a checkpoint ...
+    with pytest.raises(CheckpointError, match="weights_sha256"):  # ... but not as this model's
+        PersonalizedSimulator.load(tmp_path / "m")
+    p = subprocess.run([sys.executable, "-m", "persim_agent", "check", "--model", str(tmp_path / "m")],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "--repair" in p.stderr
+
+
+def test_an_edited_summary_whose_hash_still_matches_is_refused_field_by_field(root, tmp_path):
+    _, model = root
+    shutil.copytree(model, tmp_path / "m")
+    summary = json.loads((tmp_path / "m" / "simulator.json").read_text())
+    summary["preset"]["rank"] += 2
+    summary["units"][0]["force"] = 3.25
+    (tmp_path / "m" / "simulator.json").write_text(json.dumps(summary))
+    with pytest.raises(CheckpointError, match=r"preset.rank: recorded \d+, weights say \d+"):
+        PersonalizedSimulator.load(tmp_path / "m")
+    (tmp_path / "m" / "simulator.json").unlink()  # a missing summary is written anew
+    PersonalizedSimulator.load(tmp_path / "m")
+    assert json.loads((tmp_path / "m" / "simulator.json").read_text())["preset"]["rank"] == summary["preset"]["rank"] - 2
 
 
 def test_sigterm_during_training_saves_a_checkpoint_and_resume_gives_the_same_weights(root, tmp_path):
