@@ -21,15 +21,18 @@ TRAINING_CHECKPOINT = "training-checkpoint.pt"
 
 def fit(data: Transitions, kind: str = "persim", seed: int = 0, device: str = "cpu",
         progress: bool = True, dataset_id: str | None = None, checkpoint: str | Path | None = None,
-        resume: bool = False, **overrides) -> PersonalizedSimulator:
+        resume: bool = False, tensorboard: str | Path | None = None, **overrides
+        ) -> PersonalizedSimulator:
     """Train a simulator on loaded transitions; ``kind``: ``persim``, ``pooled``, or the CaDM
     baselines ``cadm`` / ``cadm-pets`` (:mod:`persim_agent.cadm`); ``overrides`` change preset
-    fields; ``checkpoint``/``resume`` as in :func:`~persim_agent.training.train_ensemble`
-    (persim and pooled only: CaDM trains without an epoch checkpoint)."""
+    fields; ``checkpoint``/``resume``/``tensorboard`` as in
+    :func:`~persim_agent.training.train_ensemble` (persim and pooled only: CaDM trains without
+    an epoch checkpoint or log)."""
     from persim_agent import cadm
     if kind in cadm.KINDS:
-        if resume:
-            raise ValueError("--resume applies to persim and pooled training, not CaDM")
+        if resume or tensorboard:
+            raise ValueError(f"--{'resume' if resume else 'tensorboard'} applies to persim and "
+                             f"pooled training, not CaDM")
         return cadm.fit(data, kind, seed, device, progress, dataset_id, **overrides)
     if kind not in ("persim", "pooled"):
         raise ValueError(f"model must be one of persim, pooled, {', '.join(cadm.KINDS)}, got {kind!r}")
@@ -39,7 +42,8 @@ def fit(data: Transitions, kind: str = "persim", seed: int = 0, device: str = "c
     p = preset(data.env_id, **overrides)
     model, norm, hist = train_ensemble(data, p, pooled=kind == "pooled", seed=seed,
                                        num_actions=num_actions, device=device, progress=progress,
-                                       checkpoint=checkpoint, resume=resume)
+                                       checkpoint=checkpoint, resume=resume,
+                                       tensorboard=tensorboard)
     return PersonalizedSimulator(data.env_id, model, norm, data.units, p, kind, dataset_id, hist,
                                  device)
 
@@ -79,16 +83,17 @@ def choose_rank(data: Transitions, kind: str = "persim", seed: int = 0, device: 
 def train(dataset_id: str, out: str | Path, model: str = "persim", seed: int = 0,
           device: str = "cpu", select_rank: bool = False, progress: bool = True,
           resume: bool = False, backend: str | None = None, address: str | None = None,
-          **overrides) -> PersonalizedSimulator:
+          tensorboard: str | Path | None = None, **overrides) -> PersonalizedSimulator:
     """``persim train``: load the dataset, (optionally choose the rank,) train, save to ``out``.
     The training state is kept in ``out/training-checkpoint.pt`` after every epoch until the
     simulator is saved; ``resume=True`` continues an interrupted run from it. ``backend`` and
-    ``address`` say where the rank selection's fits run (:func:`fit_all`).
+    ``address`` say where the rank selection's fits run (:func:`fit_all`); ``tensorboard``: a
+    directory for the final training's TensorBoard log.
 
     ``overrides`` change the environment's preset (``persim_agent.presets.ModelPreset``): ``rank``,
     ``state_hidden``, ``action_hidden``, ``batch_size``, ``steps`` (a floor of gradient steps),
-    ``epochs`` (alone: exactly that many), ``ensemble``, ``lr``, ``lr_schedule``, ``val_fraction``, ``patience``,
-    ``bf16``. The default is the paper's schedule, 300 epochs (CartPole: minutes on one core;
+    ``epochs`` (alone: exactly that many), ``ensemble``, ``lr``, ``lr_schedule``,
+    ``val_fraction``, ``patience``, ``bf16``. The default is the paper's schedule, 300 epochs (CartPole: minutes on one core;
     HalfCheetah: hours on a CPU); ``epochs=20`` gives a quick first simulator. Torch uses its own
     thread setting here; the ``persim`` command sets one thread (``torch.set_num_threads(1)``
     does the same in Python, and is faster on a busy machine)."""
@@ -102,7 +107,8 @@ def train(dataset_id: str, out: str | Path, model: str = "persim", seed: int = 0
         print("validation MSE by rank: " + ", ".join(f"r={r}: {v:.4g}" for r, v in scores.items())
               + f" -> rank {rank}")
         overrides["rank"] = rank
-    sim = fit(data, model, seed, device, progress, dataset_id, checkpoint, resume, **overrides)
+    sim = fit(data, model, seed, device, progress, dataset_id, checkpoint, resume, tensorboard,
+              **overrides)
     sim.save(out)
     checkpoint.unlink(missing_ok=True)
     return sim

@@ -173,7 +173,7 @@ def _train_locked(args: argparse.Namespace, out: Path) -> int:
                 steps=args.steps, ensemble=args.ensemble, batch_size=args.batch_size, lr=args.lr,
                 lr_schedule=args.lr_schedule, val_fraction=args.val_fraction, seed=args.seed, device=args.device,
                 patience=args.patience, select_rank=args.select_rank, resume=args.resume,
-                backend=args.backend, address=args.address)
+                backend=args.backend, address=args.address, tensorboard=args.tensorboard)
     h = sim.history
     kept = (f"best epoch {h.best_epoch + 1} kept, validation MSE (normalised) {h.best_val:.4g}"
             if h.val_loss else "no hold-out, last weights kept")
@@ -517,6 +517,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--select-rank", action="store_true",
                    help="choose r by validation error over {3, 5, 10, 15, 20, 30} (one fit per "
                    "rank: tasks on --backend)")
+    t.add_argument("--tensorboard", metavar="DIR", help="write a TensorBoard log of each epoch's "
+                   "losses and learning rate under DIR (SB3's logger; needs `pip install "
+                   "persim[tensorboard]`)")
     _add_backend(t)
     t.set_defaults(func=_cmd_train)
     ck = sub.add_parser("check", help="check a trained simulator: simulator.pt loads and "

@@ -214,6 +214,10 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
     ``tensorboard`` package, ``pip install persim[tensorboard]``). Returns the card."""
     from stable_baselines3.common.callbacks import BaseCallback
 
+    from persim_agent.training import check_tensorboard
+    if tensorboard is not None:
+        check_tensorboard("--tensorboard")
+
     from persim_gym.policies import _algo_class
 
     name, rec = recipe_for(recipe, algo)

@@ -107,7 +107,8 @@ def build_model(data: Transitions, preset: ModelPreset, pooled: bool, seed: int,
 
 def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = False, seed: int = 0,
                    num_actions: int | None = None, device: str = "cpu", progress: bool = True,
-                   checkpoint: str | Path | None = None, resume: bool = False
+                   checkpoint: str | Path | None = None, resume: bool = False,
+                   tensorboard: str | Path | None = None
                    ) -> tuple[TensorDynamicsModel, Normaliser, TrainingHistory]:
     """Fit ``preset.ensemble`` members on ``data``: MSE on normalised deltas, Adam, the schedule
     of :class:`ModelPreset` (300 epochs or a gradient-step floor, its learning-rate schedule, the
@@ -117,7 +118,10 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
     With ``checkpoint`` the whole training state (weights, optimiser, schedule, shuffling
     generator, best weights so far) is written there atomically after every epoch; Ctrl-C or
     SIGTERM then raises :class:`TrainingInterrupted`, and ``resume=True`` continues from the file
-    to the same weights an uninterrupted run gives (same data, settings and threads)."""
+    to the same weights an uninterrupted run gives (same data, settings and threads).
+
+    ``tensorboard``: a directory for a TensorBoard log of each epoch's losses and learning rate,
+    written by SB3's logger (needs ``pip install persim[tensorboard]``)."""
     t0 = time.perf_counter()
     for name in ("obs", "next_obs", "action"):
         arr = np.asarray(getattr(data, name), dtype=np.float64)
@@ -176,6 +180,7 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
         hist.bf16 = hist.used_bf16(preset.bf16)
         if hist.bf16:
             warn_slow_bf16(dev)
+    log = _tensorboard_logger(tensorboard)
     bar = tqdm(range(start, epochs), desc=f"train {'pooled' if pooled else 'persim'}",
                unit="epoch", disable=not progress, initial=start, total=epochs)
     epoch = start
@@ -216,6 +221,12 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
                     best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
                 else:
                     since_best += 1
+            if log is not None:
+                log.record("train/loss", hist.train_loss[-1])
+                if len(va):
+                    log.record("val/loss", hist.val_loss[-1])
+                log.record("train/learning_rate", sched.get_last_lr()[0])
+                log.dump(hist.steps)
             if checkpoint is not None:
                 _save_state(checkpoint, fingerprint, epoch + 1, model, opt, sched, gen, hist, best,
                             best_state, since_best, time.perf_counter() - t0)
@@ -224,11 +235,30 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
                 break
     except KeyboardInterrupt:
         raise TrainingInterrupted(epoch, checkpoint) from None
+    finally:
+        if log is not None:
+            log.close()
     if best_state is not None:
         model.load_state_dict(best_state)
     model.eval()
     hist.seconds = time.perf_counter() - t0
     return model, norm, hist
+
+
+def _tensorboard_logger(directory: str | Path | None):
+    """SB3's logger writing TensorBoard event files under ``directory`` (``None``: no log)."""
+    if directory is None:
+        return None
+    check_tensorboard("--tensorboard")
+    from stable_baselines3.common.logger import configure
+    return configure(str(directory), ["tensorboard"])
+
+
+def check_tensorboard(flag: str) -> None:
+    """Refuse ``flag`` in one line where the ``tensorboard`` package is missing."""
+    import importlib.util
+    if importlib.util.find_spec("tensorboard") is None:
+        raise ValueError(f"{flag} needs the tensorboard package: pip install 'persim[tensorboard]'")
 
 
 def _fingerprint(data: Transitions, preset: ModelPreset, pooled: bool, seed: int) -> str:

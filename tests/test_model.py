@@ -256,8 +256,17 @@ def test_training_on_every_transition_keeps_the_last_weights(cartpole_data):
 def test_cli_train_and_eval_predict(cartpole_data, tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["train", "--dataset", "persim/cartpole/random-v0", "--out", str(out),
-                 "--epochs", "2", "--ensemble", "2", "--rank", "4"]) == 0
+                 "--epochs", "2", "--ensemble", "2", "--rank", "4", "--lr-schedule", "cosine",
+                 "--tensorboard", str(tmp_path / "tb")]) == 0
     assert "rank 4, 2 members" in capsys.readouterr().out
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    events = EventAccumulator(str(next((tmp_path / "tb").rglob("events.out.tfevents.*")).parent))
+    events.Reload()
+    assert {"train/loss", "val/loss", "train/learning_rate"} <= set(events.Tags()["scalars"])
+    summary = json.loads((out / "simulator.json").read_text())
+    assert [e.value for e in events.Scalars("train/loss")] == pytest.approx(summary["losses"]["train"])
+    assert events.Scalars("train/learning_rate")[-1].value == pytest.approx(0.0, abs=1e-9)  # cosine
+    assert summary["training"]["lr_schedule"] == "cosine"
     js = tmp_path / "pred.json"
     assert main(["eval", "predict", "--model", str(out), "--units", "0,3", "--episodes", "4",
                  "--json", str(js)]) == 0
