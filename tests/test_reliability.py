@@ -185,7 +185,8 @@ def test_an_edited_summary_whose_hash_still_matches_is_refused_field_by_field(ro
         PersonalizedSimulator.load(tmp_path / "m")
     (tmp_path / "m" / "simulator.json").unlink()  # a missing summary is written anew
     PersonalizedSimulator.load(tmp_path / "m")
-    assert json.loads((tmp_path / "m" / "simulator.json").read_text())["preset"]["rank"] == summary["preset"]["rank"] - 2
+    written = json.loads((tmp_path / "m" / "simulator.json").read_text())
+    assert written["preset"]["rank"] == summary["preset"]["rank"] - 2
 
 
 def test_sigterm_during_training_saves_a_checkpoint_and_resume_gives_the_same_weights(root, tmp_path):
