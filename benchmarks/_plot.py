@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from persim_gym.files import save_figure_atomic
+
 
 def figure(cols: int = 1, size: tuple[float, float] = (8, 3.6)):
     """``(fig, axes)`` on the headless Agg backend; ``axes`` is one Axes when ``cols == 1``."""
@@ -22,7 +24,7 @@ def save(fig, out: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig.tight_layout()
-    fig.savefig(out, dpi=110)
+    save_figure_atomic(fig, out, dpi=110)
     plt.close(fig)
     return out
 

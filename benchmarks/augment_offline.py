@@ -32,7 +32,7 @@ from persim_agent.synthetic import synthetic_episodes
 from persim_gym import paper
 from persim_gym.datasets import Transitions, load_transitions
 from persim_gym.policies import evaluate
-from persim_gym.files import write_json_atomic
+from persim_gym.files import write_json_atomic, write_text_atomic
 from persim_gym.tables import format_table
 
 RESULTS = Path(__file__).parent / "results"
@@ -200,7 +200,7 @@ def render() -> Path:
                   f"--steps {c['steps']}" + (f" --execute {c['execute']}" if c["execute"] else "") + "`", "",
                   format_table(head, rows), "", f"![offline RL with synthetic data]({picture.name})", ""]
     out = RESULTS / "augment.md"
-    out.write_text("\n".join(lines))
+    write_text_atomic(out, "\n".join(lines))
     return out
 
 

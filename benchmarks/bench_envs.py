@@ -7,13 +7,13 @@ Gymnasium's CartPoleVectorEnv in the same run, and single-env steps/s of all thr
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import gymnasium as gym
 import numpy as np
 
 import persim_gym
+from persim_gym.files import write_json_atomic
 from persim_gym.tables import format_table
 
 ENV_IDS = tuple(f.env_id for f in persim_gym.families())
@@ -80,8 +80,7 @@ def main() -> None:
     rows += [[f"{k} single env", f"{v:,.0f}"] for k, v in results["single_env_steps_per_s"].items()]
     print(format_table(["what", "env-steps/s"], rows))
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(results, f, indent=2)
+        write_json_atomic(args.json, results, indent=2)
 
 
 if __name__ == "__main__":

@@ -27,7 +27,7 @@ import torch
 import persim_gym
 from persim_agent import PersonalizedSimulator
 from persim_agent.planning import ICEM, MPCAgent, TrueEnvEvaluator
-from persim_gym.files import write_json_atomic
+from persim_gym.files import save_figure_atomic, write_json_atomic
 
 
 SETTLE_STEPS = 30
@@ -143,7 +143,7 @@ def main() -> None:
     ax2.set(xlabel="real step", ylabel=args.watch)
     ax1.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(args.out + ".png", dpi=100)
+    save_figure_atomic(fig, args.out + ".png", dpi=100)
     print(f"wrote {args.out}.json and {args.out}.png")
 
 

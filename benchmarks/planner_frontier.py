@@ -27,7 +27,7 @@ from persim_agent.decisions import make_planner
 from persim_agent.planning import MPCAgent, TrueEnvEvaluator
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import family
-from persim_gym.files import write_json_atomic, write_text_atomic
+from persim_gym.files import save_figure_atomic, write_json_atomic, write_text_atomic
 from persim_gym.tables import format_table
 
 RESULTS = Path(__file__).parent / "results"
@@ -114,7 +114,7 @@ def render(cells: dict) -> None:
         ax.legend(fontsize=7)
     fig.suptitle("HeteroHalfCheetah-v0: MPC return against planning compute", fontsize=9)
     fig.tight_layout()
-    fig.savefig(RESULTS / "frontier.png", dpi=110)
+    save_figure_atomic(fig, RESULTS / "frontier.png", dpi=110)
     plt.close(fig)
 
 

@@ -26,7 +26,7 @@ from persim_agent.evaluation import PROTOCOLS, evaluate_prediction, plot_predict
 from persim_agent.simulator import PersonalizedSimulator
 import persim_gym
 from persim_gym import datasets, family, paper
-from persim_gym.files import write_text_atomic
+from persim_gym.files import save_figure_atomic, write_text_atomic
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
 from persim_gym.tables import format_table
 
@@ -179,7 +179,7 @@ def _plot(rows) -> None:
         row[0].set_ylabel("RMSE (log)")
     axes[0][0].legend(fontsize=6)
     fig.tight_layout()
-    fig.savefig(RESULTS / "prediction.png", dpi=110)
+    save_figure_atomic(fig, RESULTS / "prediction.png", dpi=110)
     plt.close(fig)
 
 

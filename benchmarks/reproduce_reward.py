@@ -26,6 +26,7 @@ from persim_agent.policy_training import train_in_simulator
 from persim_agent.simulator import PersonalizedSimulator
 import persim_gym
 from persim_gym import datasets, family, paper
+from persim_gym.files import write_text_atomic
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
 from persim_gym.tables import format_table
 
@@ -257,7 +258,7 @@ def render() -> Path:
             lines += [f"## {env_id}", "", format_table(head, rows), ""]
     lines += _summary(scores)
     out = RESULTS / "reward.md"
-    out.write_text("\n".join(lines))
+    write_text_atomic(out, "\n".join(lines))
     return out
 
 

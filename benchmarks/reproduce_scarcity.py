@@ -31,6 +31,7 @@ from persim_agent.decisions import evaluate_reward, planner_budget
 from persim_agent.evaluation import evaluate_prediction
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import datasets, paper
+from persim_gym.files import write_text_atomic
 from persim_gym.policies import SHORT_NAMES
 from persim_gym.tables import format_table
 
@@ -158,7 +159,7 @@ def render(env_id: str, policy: str) -> Path:
     lines += [f"![reward and prediction against N](scarcity-{short}-{policy}.png)", ""]
     plot(env_id, policy, cells, published)
     out = RESULTS / f"scarcity-{short}-{policy}.md"
-    out.write_text("\n".join(lines))
+    write_text_atomic(out, "\n".join(lines))
     return out
 
 

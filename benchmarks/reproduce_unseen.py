@@ -33,7 +33,7 @@ from persim_agent import PersonalizedSimulator, experiment, latent
 from persim_agent.decisions import evaluate_reward, planner_settings
 from persim_agent.evaluation import dataset_policy_of, evaluate_prediction, protocol
 from persim_gym import paper
-from persim_gym.files import write_json_atomic
+from persim_gym.files import write_json_atomic, write_text_atomic
 from persim_gym.tables import format_table
 
 RESULTS = Path(__file__).parent / "results"
@@ -147,7 +147,7 @@ def render() -> Path:
                   f"### Reward (Table 13; ours: {n_ep} episode(s) per agent)", "",
                   format_table(head, rew_rows), "", f"![unseen agents]({picture.name})", ""]
     out = RESULTS / "unseen.md"
-    out.write_text("\n".join(lines))
+    write_text_atomic(out, "\n".join(lines))
     return out
 
 

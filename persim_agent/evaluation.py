@@ -32,6 +32,7 @@ import numpy as np
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import family, paper
 from persim_gym.backend import forget, resolve_backend, run_tasks, worker_cached
+from persim_gym.files import save_figure_atomic
 from persim_gym.policies import SHORT_NAMES, load_policy
 
 PROTOCOLS = ("paper", "clean")
@@ -228,9 +229,7 @@ def plot_predictions(results: Sequence[UnitPrediction], env_id: str, file: str |
     fig.suptitle(title or f"{env_id}: 50-step open-loop prediction vs truth", fontsize=9)
     fig.supxlabel("steps after the start state", fontsize=8)
     fig.tight_layout()
-    file = Path(file)
-    file.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(file, dpi=110)
+    file = save_figure_atomic(fig, file)
     plt.close(fig)
     return file
 
@@ -279,8 +278,6 @@ def plot_agent_factors(sim: PersonalizedSimulator, file: str | Path, member: int
     fig.suptitle(f"{sim.env_id}: learned agent factors of {len(sim.units)} units "
                  f"({sim.dataset_id}, rank {sim.preset.rank})", fontsize=9)
     fig.tight_layout()
-    file = Path(file)
-    file.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(file, dpi=110)
+    file = save_figure_atomic(fig, file)
     plt.close(fig)
     return file, r2, float((sv[:2] ** 2).sum() / (sv ** 2).sum())

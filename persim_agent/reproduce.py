@@ -25,7 +25,7 @@ from persim_agent.presets import PAPER_EPOCHS
 from persim_agent.simulator import PersonalizedSimulator
 import persim_gym
 from persim_gym import datasets, family
-from persim_gym.files import write_json_atomic, write_text_atomic
+from persim_gym.files import save_figure_atomic, write_json_atomic, write_text_atomic
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
 from persim_gym.tables import format_return, format_table
 
@@ -186,10 +186,8 @@ def plot_persim_vs_pooled(results: dict[str, Any], file: Path) -> Path:
     axes[0][-1].legend(fontsize=8)
     fig.suptitle(f"{env_id}: PerSim against the agent-blind pooled model", fontsize=10)
     fig.tight_layout()
-    tmp = file.with_name(f".{file.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
+    save_figure_atomic(fig, file)
     plt.close(fig)
-    tmp.replace(file)
     return file
 
 

@@ -41,6 +41,13 @@ def write_json_atomic(path: str | Path, obj: Any, indent: int = 1) -> Path:
     return write_text_atomic(path, json.dumps(obj, indent=indent, default=str) + "\n")
 
 
+def save_figure_atomic(fig: Any, path: str | Path, dpi: int = 110) -> Path:
+    """``fig.savefig`` (a matplotlib figure, PNG) through :func:`atomic_target`."""
+    with atomic_target(path) as tmp:
+        fig.savefig(tmp, dpi=dpi, format="png")
+    return Path(path)
+
+
 class LockedError(FileExistsError):
     """Another live process holds the lock."""
 

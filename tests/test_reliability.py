@@ -92,6 +92,26 @@ def test_a_lock_follows_no_planted_link_and_leaves_no_file(tmp_path):
     assert not (tmp_path / ".persim-lock-z").exists()           # removed when released
 
 
+def test_plots_and_reports_replace_a_planted_link_instead_of_writing_through_it(root, tmp_path):
+    from persim_agent import evaluation
+    from persim_gym.files import write_json_atomic, write_text_atomic
+
+    _, model = root
+    sim = PersonalizedSimulator.load(model)
+    res = evaluation.evaluate_prediction(sim, units=[0], episodes=2, progress=False)
+    target = tmp_path / "precious.txt"
+    target.write_text("keep me")
+    writers = {"prediction.png": lambda f: evaluation.plot_predictions(res, sim.env_id, f),
+               "factors.png": lambda f: evaluation.plot_agent_factors(sim, f),
+               "report.md": lambda f: write_text_atomic(f, "# report\n"),
+               "results.json": lambda f: write_json_atomic(f, {"a": 1})}
+    for name, write in writers.items():
+        (tmp_path / name).symlink_to(target)
+        write(tmp_path / name)
+        assert not (tmp_path / name).is_symlink() and (tmp_path / name).stat().st_size > 0, name
+    assert target.read_text() == "keep me"
+
+
 def test_a_build_killed_midway_leaves_no_dataset_and_its_directory_is_cleaned(root):
     path, _ = root
     p = _persim(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents",

@@ -37,6 +37,36 @@ def test_reproduce_writes_a_report_with_tables_and_pictures(tmp_path, monkeypatc
     # header + 10 rows (5 units x PerSim and pooled), 13 cells each
     assert len(main) == 11 and all(len(r) == 13 for r in main) and main[0][4] == "paper RMSE"
     assert (tmp_path / "out" / "models" / "random-persim" / "simulator.pt").exists()
+    _check_in_a_browser(tmp_path / "out" / "report.html", tables, tmp_path)
+
+
+def _check_in_a_browser(page, tables, tmp_path):
+    """The report as a reader sees it: headless Chromium's DOM holds the same tables, and its
+    screenshot is neither blank nor without the plots' colours. Skipped without a Chromium unless
+    ``PERSIM_REQUIRE_BROWSER=1`` (CI, whose script installs one)."""
+    import os
+    import shutil
+    import subprocess
+
+    import matplotlib.image
+
+    browser = next(filter(None, map(shutil.which, ("chromium", "chromium-browser", "google-chrome"))), None)
+    if browser is None:
+        if os.environ.get("PERSIM_REQUIRE_BROWSER") == "1":
+            pytest.fail("PERSIM_REQUIRE_BROWSER=1 but no chromium on PATH")
+        pytest.skip("no headless Chromium on PATH")
+    flags = [browser, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+             f"--user-data-dir={tmp_path / 'chromium'}"]
+    dom = subprocess.run([*flags, "--dump-dom", page.as_uri()], capture_output=True, text=True,
+                         timeout=120).stdout
+    assert _html_tables(dom) == tables
+    shot = tmp_path / "report.png"
+    subprocess.run([*flags, f"--screenshot={shot}", "--window-size=1280,4000", page.as_uri()],
+                   capture_output=True, timeout=120, check=True)
+    rgb = matplotlib.image.imread(shot)[..., :3]
+    ink = (rgb.max(-1) < 0.5).mean()                      # text, rules, axes
+    colour = ((rgb.max(-1) - rgb.min(-1)) > 0.3).mean()   # the plots' coloured lines and bars
+    assert ink > 0.002 and colour > 0.0005, (ink, colour)
 
 
 def _html_tables(html: str) -> list[list[list[str]]]:
