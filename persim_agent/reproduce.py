@@ -167,7 +167,8 @@ def plot_persim_vs_pooled(results: dict[str, Any], file: Path) -> Path:
     import numpy as np
 
     env_id, cells = results["env_id"], results["datasets"]
-    fig, axes = plt.subplots(1, len(cells), figsize=(4.2 * len(cells), 3.4), squeeze=False)
+    fig, axes = plt.subplots(1, len(cells), figsize=(max(6.4, 4.2 * len(cells)), 3.6),
+                             squeeze=False)
     for ax, (policy, cell) in zip(axes[0], cells.items()):
         units = cell["models"]["persim"]["units"]
         x = np.arange(len(units))
@@ -183,7 +184,7 @@ def plot_persim_vs_pooled(results: dict[str, Any], file: Path) -> Path:
         ax.set_xlabel("test agent (unit)")
         ax.set_title(f"{policy} data")
     axes[0][0].set_ylabel("RMSE, paper protocol (log)")
-    axes[0][-1].legend(fontsize=8)
+    axes[0][-1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.suptitle(f"{env_id}: PerSim against the agent-blind pooled model", fontsize=10)
     fig.tight_layout()
     save_figure_atomic(fig, file)
