@@ -2,6 +2,6 @@
 
 import sys
 
-from persim_agent.cli import main
+from persim_cli import main
 
 sys.exit(main())

@@ -674,6 +674,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"persim: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:
+        _close_progress_bars()
         print(f"persim: {str(e) or 'interrupted'}", file=sys.stderr)
         return 130
     except BrokenPipeError:   # `persim ... | head`: the reader left; say nothing more, as cat does
@@ -682,6 +683,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         if main_thread:
             signal.signal(signal.SIGTERM, previous)
+
+
+def _close_progress_bars() -> None:
+    """End the bars an interruption left open, so that the message that follows has its own line."""
+    from tqdm import tqdm
+    for bar in list(getattr(tqdm, "_instances", ())):
+        bar.close()
 
 
 def _terminated(signum: int, frame: object) -> None:
