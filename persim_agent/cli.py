@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import errno
 import os
 import signal
 import sys
@@ -12,6 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import persim_gym
+from persim_gym.files import DiskFull
 from persim_gym.tables import format_return, format_table
 from persim_agent.presets import LR_SCHEDULES
 
@@ -673,6 +675,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, TypeError, FileNotFoundError, FileExistsError, FloatingPointError) as e:
         print(f"persim: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:
+        if not isinstance(e, DiskFull) and e.errno != errno.ENOSPC:
+            raise
+        print(f"persim: error: {e}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt as e:
         _close_progress_bars()
         print(f"persim: {str(e) or 'interrupted'}", file=sys.stderr)

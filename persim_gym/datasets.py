@@ -32,7 +32,7 @@ from minari.storage import get_dataset_path
 import persim_gym
 from persim_gym.family import Family, checked_env_id, family
 from persim_gym.backend import resolve_backend, run_tasks, worker_cached
-from persim_gym.files import check_memory, exclusive_lock
+from persim_gym.files import DiskFull, check_disk, check_memory, exclusive_lock, is_disk_full
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES, BehaviourPolicy
 
 REFERENCE_EPISODES = 5
@@ -263,6 +263,9 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
         raise ValueError(f"agents must be a number of units or a non-empty list of parameter "
                          f"dicts, got {agents!r}")
     check_memory("agents", len(units), len(units) * _bytes_per_episode(fam.env_id))
+    # on disk: about a third of the build's memory (one copy, no buffers); HDF5 crashes rather
+    # than fail cleanly on some full disks, so the space is checked before
+    check_disk("agents", len(units), get_dataset_path(), len(units) * _bytes_per_episode(fam.env_id) / 3)
     if not units:
         raise ValueError("agents must be at least 1 unit")
     dataset_id = default_dataset_id(fam.env_id, policy) if dataset_id is None else dataset_id
@@ -311,6 +314,12 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
             if final.exists():  # --force: the old dataset waits inside the build directory ...
                 os.replace(final, tmp / _REPLACED)
             os.replace(built, final)  # ... until the new one is in place
+        except Exception as e:
+            if is_disk_full(e, root):
+                raise DiskFull(f"No space left on device writing dataset {dataset_id!r} under "
+                               f"{root}; nothing was written"
+                               + (", the old dataset is kept" if final.exists() else "")) from None
+            raise
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
     return minari.load_dataset(dataset_id)

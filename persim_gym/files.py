@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -11,10 +13,38 @@ from pathlib import Path
 from typing import Any
 
 
+class DiskFull(OSError):
+    """No space was left on the device while writing; what was there before is kept."""
+
+
+def is_disk_full(error: BaseException, directory: str | Path) -> bool:
+    """Whether ``error`` came from a full device: ENOSPC, or a library's own error (torch, HDF5
+    name no errno) raised while ``directory``'s device has less than 1 MiB free."""
+    if isinstance(error, OSError) and error.errno == errno.ENOSPC:
+        return True
+    try:
+        return "No space left on device" in str(error) or shutil.disk_usage(directory).free < 2**20
+    except OSError:
+        return False
+
+
+def check_disk(name: str, value: object, directory: str | Path, needed_bytes: float) -> None:
+    """Refuse ``name=value`` before any work when ``directory`` (or its nearest existing parent)
+    has less free space than ``needed_bytes`` (the caller's estimate)."""
+    where = Path(directory).absolute()
+    while not where.exists() and where != where.parent:
+        where = where.parent
+    free = shutil.disk_usage(where).free
+    if needed_bytes > free:
+        raise ValueError(f"{name}={value} needs about {needed_bytes / 2**20:,.0f} MiB on disk; "
+                         f"{where} has {free / 2**20:,.0f} MiB free")
+
+
 @contextmanager
 def atomic_target(path: str | Path) -> Iterator[Path]:
     """A unique temporary file beside ``path`` (parents created) for the block to write; it is
-    renamed onto ``path`` when the block succeeds and removed when it fails."""
+    renamed onto ``path`` when the block succeeds and removed when it fails (a full device
+    raises :class:`DiskFull`, ``path`` left as it was)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}")
@@ -25,6 +55,10 @@ def atomic_target(path: str | Path) -> Iterator[Path]:
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would make the result private
         os.replace(tmp, path)
+    except Exception as e:
+        if is_disk_full(e, path.parent):
+            raise DiskFull(f"No space left on device writing {path}; it was left as it was") from None
+        raise
     finally:
         Path(tmp).unlink(missing_ok=True)
 

@@ -131,6 +131,71 @@ def test_ctrl_c_at_any_moment_is_one_line_and_exit_130(tmp_path):
     assert not list((tmp_path / "m").glob(".persim-build-*"))
 
 
+_FULL_DISK = r"""
+import json, os, subprocess, sys, time
+from pathlib import Path
+disk = Path(sys.argv[1])
+os.environ["MINARI_DATASETS_PATH"] = str(disk / "minari")
+env = dict(os.environ)
+def persim(*args, fill=None):
+    p = subprocess.Popen([sys.executable, "-m", "persim_agent", "--threads", "1", *args], env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    if fill:  # fill the device once the command has started writing where `fill` looks
+        while p.poll() is None and not list((disk / "minari").glob(fill)):
+            time.sleep(0.01)
+        with open(disk / "filler", "wb") as f:
+            try:
+                while True:
+                    f.write(b"x" * 65536); f.flush()
+            except OSError:
+                pass
+    out, err = p.communicate(timeout=600)
+    (disk / "filler").unlink(missing_ok=True)
+    return {"rc": p.returncode, "err": [x for x in err.replace("\r", "\n").splitlines()
+                                        if x.startswith("persim") or "Trace" in x or "Error" in x]}
+build = ["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--dataset-id"]
+r = {"small": persim(*build, "full/small-v0", "--agents", "5"),
+     "too_big": persim(*build, "full/big-v0", "--agents", "3000"),
+     "mid_write": persim(*build, "full/small-v0", "--agents", "40", "--force", fill=".persim-build-*"),
+     "train": persim("train", "--dataset", "full/small-v0", "--out", str(disk / "m"), "--epochs", "2",
+                     fill="../m/.persim-train.lock")}
+import minari
+r["kept_episodes"] = minari.load_dataset("full/small-v0").total_episodes
+r["left"] = sorted(p.name for p in (disk / "minari").iterdir()) + sorted(
+    p.name for p in (disk / "m").iterdir())
+print(json.dumps(r))
+"""
+
+
+def test_a_full_disk_is_one_line_and_keeps_what_was_there(tmp_path):
+    """On a real 3 MiB tmpfs (a private mount namespace): a build that cannot fit is refused before
+    the work; a build or a training that fills the device says so in one line, leaves no partial
+    file, and the old dataset stays."""
+    import shutil
+    if shutil.which("unshare") is None:
+        pytest.skip("no unshare(1) to mount a private tmpfs")
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    script = tmp_path / "full.py"
+    script.write_text(_FULL_DISK)
+    cmd = f"mount -t tmpfs -o size=3m tmpfs {disk} && exec {sys.executable} {script} {disk}"
+    p = subprocess.run(["unshare", "--user", "--map-root-user", "--mount", "sh", "-c", cmd],
+                       capture_output=True, text=True, timeout=900)
+    if "mount" in p.stderr and not p.stdout:
+        pytest.skip(f"cannot mount a tmpfs here: {p.stderr.strip()}")
+    r = json.loads(p.stdout.splitlines()[-1])
+    assert r["small"]["rc"] == 0
+    assert r["too_big"]["rc"] == 2 and len(r["too_big"]["err"]) == 1
+    assert "agents=3000 needs about" in r["too_big"]["err"][0] and "MiB free" in r["too_big"]["err"][0]
+    assert r["mid_write"] == {"rc": 1, "err": [
+        "persim: error: No space left on device writing dataset 'full/small-v0' under "
+        f"{disk}/minari; nothing was written, the old dataset is kept"]}
+    assert r["kept_episodes"] == 5
+    assert r["train"]["rc"] == 1 and len(r["train"]["err"]) == 1
+    assert r["train"]["err"][0].startswith("persim: error: No space left on device writing ")
+    assert r["left"] == ["full"]                      # no build directory, lock, or partial file
+
+
 def test_a_build_killed_midway_leaves_no_dataset_and_its_directory_is_cleaned(root):
     path, _ = root
     p = _persim(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents",
