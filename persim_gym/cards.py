@@ -4,6 +4,7 @@ table of ``datasets/README.md`` beside the appendix's Table 5."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 from persim_gym import paper
@@ -19,9 +20,12 @@ def write_card(dataset_id: str, out_dir: Path | None = None) -> Path:
     """Write the card of a local dataset; returns the Markdown file's path."""
     st = statistics(dataset_id)
     out_dir = Path(out_dir or DATASETS_DIR / "cards")
-    out_dir.mkdir(parents=True, exist_ok=True)
     stem = f"{SHORT_NAMES[st['env_id']]}-{st['policy']}" if dataset_id.startswith("persim/") \
         else dataset_id.replace("/", "-")
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", stem):  # names read from data stay in out_dir
+        raise ValueError(f"dataset {dataset_id!r} records policy {st['policy']!r}, which would name "
+                         f"the card {stem!r} (not a plain file name inside {out_dir}); refusing")
+    out_dir.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out_dir / f"{stem}.json", json.dumps(st, indent=2) + "\n")
     ref = paper.lookup("dataset_stats", st["env_id"], st["policy"])
     rows = [[k, v] for k, v in st.items() if k != "test_agent_returns"]

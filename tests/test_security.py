@@ -287,3 +287,14 @@ def test_a_sac_checkpoint_keeps_its_entropy_coefficient_and_replay_buffer(tmp_pa
     assert all(torch.equal(v, trained.policy.state_dict()[k]) for k, v in fresh.policy.state_dict().items())
     assert fresh.actor.optimizer.state_dict()["state"][0]["exp_avg"].equal(
         trained.actor.optimizer.state_dict()["state"][0]["exp_avg"])
+
+
+def test_a_name_read_from_a_dataset_never_steers_a_path_outside_out(tmp_path, cartpole_dataset, capsys):
+    meta = json.loads(cartpole_dataset.read_text())
+    meta["persim"]["policy"] = "../../escaped"
+    cartpole_dataset.write_text(json.dumps(meta))
+    out = tmp_path / "out"
+    assert main(["data", "card", DS, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "records policy '../../escaped'" in err and err.count("\n") == 1
+    assert not list(tmp_path.rglob("*escaped*")) and not out.exists()
