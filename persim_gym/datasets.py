@@ -14,6 +14,7 @@ import functools
 import hashlib
 import json
 import os
+import re
 import shutil
 import tempfile
 import time
@@ -146,8 +147,9 @@ def _collect_unit(env: gym.Env, env_id: str, policy: str, unit: int, agent: Mapp
 
 @functools.lru_cache(maxsize=1)
 def code_permalink() -> str:
-    """Where the code that built a dataset lives: the git remote and commit of this checkout
-    (``+dirty`` with uncommitted changes), else the installed package version."""
+    """Where the code that built a dataset lives: the git remote (a URL; a local path is replaced
+    by the package version) and commit of this checkout (``+dirty`` with uncommitted changes),
+    else the installed package version."""
     import subprocess
 
     here = Path(__file__).resolve().parent
@@ -163,7 +165,9 @@ def code_permalink() -> str:
         commit = ""
     if not commit:
         return f"persim=={persim_gym.__version__} persim_gym/datasets.py"
-    return f"{remote or 'git'}@{commit}{dirty}#persim_gym/datasets.py"
+    if not re.match(r"(https?|ssh|git)://|[\w.-]+@[\w.-]+:", remote):  # a local path says nothing elsewhere
+        remote = f"persim=={persim_gym.__version__}"
+    return f"{remote}@{commit}{dirty}#persim_gym/datasets.py"
 
 
 def _bytes_per_episode(env_id: str) -> int:

@@ -568,6 +568,7 @@ def test_datasets_carry_an_eval_env_reference_scores_and_a_permalink(root):
     refs = meta["persim"]["reference_returns"]
     assert len(refs) == 5 and refs[1]["random"] == lo and refs[1]["test_policy"] == hi
     assert "persim_gym/datasets.py" in meta["code_permalink"] and meta["author"] == {"persim developers"}
+    assert not meta["code_permalink"].startswith(("/", ".", "~", "file:"))  # no local path of ours
 
 
 def test_combined_datasets_keep_their_units_apart(root):
