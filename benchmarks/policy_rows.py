@@ -129,6 +129,8 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--name", required=True)
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run of the same "
+                   "--name from its checkpoint (off-policy: with an empty replay buffer)")
     p.add_argument("--true-env", type=int, metavar="UNIT", help="instead: the same recipe and step count "
                    "trained on the real env of UNIT (the baseline a simulator should approach)")
     p.add_argument("--unseen", action="append", default=[], metavar="NAME=VALUE,...",
@@ -143,7 +145,8 @@ def main() -> None:
     scored = SELECTION if args.select else TEST + HELD_OUT
     work = RESULTS / "work" / args.name
     common = dict(recipe=args.recipe, n_envs=args.n_envs, hyperparameters=dict(args.set), seed=args.seed,
-                  eval_episodes=args.episodes, progress=True, standardise=args.standardise)
+                  eval_episodes=args.episodes, progress=True, standardise=args.standardise,
+                  resume=args.resume)
     if args.per_agent:
         cards = [train_in_simulator(args.model, u, steps=args.steps, out=work / f"unit{u}.zip", **common)
                  for u in scored]
