@@ -456,6 +456,25 @@ def test_half_cheetah_pickles_and_copies_with_its_parameters():
         assert np.array_equal(clone.model.body_mass, env.model.body_mass)
 
 
+def test_half_cheetah_copies_carry_the_agent_switched_to_at_reset_and_the_state():
+    import copy
+    import pickle
+
+    env = gym.make("HeteroHalfCheetah-v0", mass_scale=1.4).unwrapped
+    env.reset(seed=0, options={"params": {"mass_scale": 0.5, "damping_scale": 0.3}})
+    env.step(np.full(6, 0.5))
+    for clone in (copy.deepcopy(env), pickle.loads(pickle.dumps(env))):
+        assert clone.params == {"mass_scale": 0.5, "damping_scale": 0.3}
+        assert np.array_equal(clone.model.body_mass, env.model.body_mass)
+        assert np.array_equal(clone.model.dof_damping, env.model.dof_damping)
+        assert np.array_equal(clone.get_state(), env.get_state())
+        twin = copy.deepcopy(env)   # the clone and the original step and reset alike from here
+        assert np.array_equal(clone.step(np.full(6, 0.3))[0], twin.step(np.full(6, 0.3))[0])
+        assert np.array_equal(clone.reset()[0], twin.reset()[0])
+        clone.reset(options={"params": {}})   # names left out: the made-with values
+        assert clone.params == {"mass_scale": 1.4, "damping_scale": 1.0}
+
+
 def test_a_training_holds_its_out_and_never_writes_into_the_datasets_root(tmp_path, monkeypatch, capsys):
     from persim_agent.cli import main
 

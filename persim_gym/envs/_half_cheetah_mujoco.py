@@ -63,12 +63,27 @@ class HeteroHalfCheetahEnv(HalfCheetahEnv):
         self._forward_velocity = 0.0
         with _without_settotalmass_notice():
             super().__init__(ctrl_cost_weight=CTRL_COST_WEIGHT, render_mode=render_mode)
-        # pickling and deepcopy re-make the env from these (HalfCheetahEnv recorded its own)
+        # pickling and deepcopy re-make the env from these (HalfCheetahEnv recorded its own), then
+        # restore the current agent and state (__setstate__)
         gym.utils.EzPickle.__init__(self, render_mode=render_mode, **params)
         self.observation_space = Box(-np.inf, np.inf, shape=(18,), dtype=np.float64)
         self._body_mass0 = self.model.body_mass.copy()
         self._dof_damping0 = self.model.dof_damping.copy()
         self._apply_params(self._made_with)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """The made-with arguments (to re-make the env) and what happened since: the current
+        agent (``reset(options={"params": ...})`` may have switched it), the simulation state and
+        the random generator, so a pickled or ``copy.deepcopy``'d env steps on as the original."""
+        return {**super().__getstate__(), "params": dict(self.params), "state": self.get_state(),
+                "np_random": self._np_random, "np_random_seed": self._np_random_seed}
+
+    def __setstate__(self, d: dict[str, Any]) -> None:
+        super().__setstate__(d)
+        if "params" in d:   # a pickle of an older persim holds the made-with arguments only
+            self._apply_params(FAMILY.validate(d["params"]))
+            self.set_state(d["state"])
+            self._np_random, self._np_random_seed = d["np_random"], d["np_random_seed"]
 
     def _apply_params(self, params: dict[str, float]) -> None:
         self.params = params
