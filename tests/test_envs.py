@@ -197,7 +197,10 @@ def _random_transitions(env_id, n, seed):
                 env.reset(options={"params": fam.sample_agents(1, seed + i, False)[0]})
             box = env.observation_space
             low, high = np.maximum(box.low, -3), np.minimum(box.high, 3)
-            env.set_state(rng.uniform(low, high))
+            state = rng.uniform(low, high)
+            if env_id == "HeteroPendulum-v0":   # (cos, sin) on the unit circle, as set_state wants
+                state[:2] = np.cos(np.pi * state[0]), np.sin(np.pi * state[0])
+            env.set_state(state)
         obs = env.get_state() if obs_is_state else env._get_obs()
         a = _sample(env.action_space, rng)
         next_obs, r, term, _, _ = env.step(a)

@@ -39,6 +39,28 @@ def test_parameters_change_the_physics_as_stated():
         gym.make("HeteroPendulum-v0", mass=0.0)
 
 
+def test_set_state_keeps_the_state_as_given_and_refuses_one_off_the_circle():
+    env = gym.make("HeteroPendulum-v0").unwrapped
+    env.reset(seed=0)
+    for _ in range(3):
+        obs = env.step(np.array([1.0], dtype=np.float32))[0]
+    for given in (np.array([np.cos(2.5), np.sin(2.5), -3.0]), obs):   # float64, and a float32 observation
+        env.set_state(given)
+        np.testing.assert_allclose(env.get_state(), given, rtol=0, atol=1e-7)
+        assert env.get_state().dtype == np.float64 and env._get_obs().dtype == np.float32
+    before = env.get_state()
+    with pytest.raises(ValueError, match=r"state\[0:2\] \(cos angle, sin angle\) = \(0.6, 0.6\) is "
+                                         r"impossible: cos\^2 \+ sin\^2 must be 1 \(to 1e-06\), got 0.72"):
+        env.set_state([0.6, 0.6, 0.0])       # no angle has it: refused, not rescaled to 45 degrees
+    assert np.array_equal(env.get_state(), before)
+    vec = gym.make_vec("HeteroPendulum-v0", num_envs=2)
+    vec.reset(seed=0)
+    with pytest.raises(ValueError, match=r"state\[1, 0:2\]"):
+        vec.unwrapped.set_state([[1.0, 0.0, 0.0], [0.0, 0.5, 0.0]])
+    env.show_observation([0.6, 0.6, 0.0])    # a learned model's prediction is drawn at its angle
+    np.testing.assert_allclose(env.get_state(), [np.sqrt(0.5), np.sqrt(0.5), 0.0])
+
+
 def test_pipeline_runs_on_the_pendulum(tmp_path, monkeypatch, capsys):
     """Build a pure dataset with the shipped policies, train, and evaluate prediction and reward
     (no paper column: the paper never ran a pendulum)."""

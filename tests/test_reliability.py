@@ -279,6 +279,8 @@ def test_sizes_are_checked_before_allocating():
     ("HeteroCartPole-v0", [9.0, 0.0, 0.0, 0.0], r"state\[0\] \(cart position\) = 9.0 is impossible"),
     ("HeteroMountainCar-v0", [-0.5, 0.5], r"state\[1\] \(velocity\) = 0.5 is impossible"),
     ("HeteroMountainCar-v0", [np.inf, 0.0], r"state\[0\] \(position\) = inf is impossible"),
+    ("HeteroPendulum-v0", [0.5, 0.5, 0.0], r"state\[0:2\] \(cos angle, sin angle\) = \(0.5, 0.5\) is "
+     r"impossible: cos\^2 \+ sin\^2 must be 1"),
 ])
 def test_set_state_refuses_impossible_states(env_id, state, message):
     env = gym.make(env_id).unwrapped
@@ -287,7 +289,7 @@ def test_set_state_refuses_impossible_states(env_id, state, message):
         env.set_state(state)
     vec = gym.make_vec(env_id, num_envs=3)
     vec.reset(seed=0)
-    batch = np.tile(vec.unwrapped.state.T[0], (3, 1))
+    batch = np.tile(vec.unwrapped.get_state()[0], (3, 1))
     batch[2] = state
     with pytest.raises(ValueError, match=message.replace(r"state\[", r"state\[2, ")):
         vec.unwrapped.set_state(batch)

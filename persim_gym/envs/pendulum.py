@@ -17,7 +17,8 @@ with the torque limit fixed so that every agent shares one action space.
 
 ## Observation space
 ``Box([-1, -1, -8], [1, 1, 8])``, float32: ``[cos(theta), sin(theta), angular velocity]``, theta 0
-upright.
+upright. ``set_state`` takes such an observation as given and refuses a ``(cos, sin)`` off the
+unit circle (see ``HeteroPendulumEnv``).
 
 ## Reward and termination
 ``-(theta² + 0.1 thetadot² + 0.001 u²)`` of the state the action was taken in (theta normalised
@@ -100,6 +101,25 @@ def _observe(theta: Any, thetadot: Any) -> np.ndarray:
     return np.stack([np.cos(theta), np.sin(theta), thetadot], -1)
 
 
+#: how far ``cos^2 + sin^2`` of a state given to ``set_state`` may be from 1 (float32
+#: observations are within about 2e-7)
+CIRCLE_TOLERANCE = 1e-6
+
+
+def _angle(obs: np.ndarray) -> np.ndarray:
+    """The angle in (-pi, pi] of checked observations ``(..., 3)``, or a ValueError naming the first
+    whose ``(cos, sin)`` is not a point of the unit circle (no angle has it; it is never rescaled)."""
+    c, s = obs[..., 0], obs[..., 1]
+    bad = np.abs(c * c + s * s - 1.0) > CIRCLE_TOLERANCE
+    if bad.any():
+        row = tuple(np.argwhere(bad)[0]) if bad.ndim else ()
+        at = f"state[{''.join(f'{i}, ' for i in row)}0:2]"
+        raise ValueError(f"{at} (cos angle, sin angle) = ({float(c[row])!r}, {float(s[row])!r}) is "
+                         f"impossible: cos^2 + sin^2 must be 1 (to {CIRCLE_TOLERANCE:g}), got "
+                         f"{float((c * c + s * s)[row]):.6g}")
+    return np.arctan2(s, c)
+
+
 def _torque(action: Any, lead: tuple[int, ...]) -> np.ndarray:
     """The clipped torque, in the action's own float dtype (as Pendulum-v1 computes with it)."""
     a = np.asarray(action)
@@ -116,6 +136,14 @@ class HeteroPendulumEnv(PendulumEnv):
     ``env.unwrapped.params`` holds the current parameters; ``reset(options={"params": {...}})``
     switches to another agent. The angle is kept as ``Pendulum-v1`` keeps it (unwrapped), so the
     observations equal ``Pendulum-v1``'s at the defaults bit for bit.
+
+    ``get_state`` / ``set_state`` speak observations, ``[cos, sin, angular velocity]``: a state is
+    kept as given (``get_state()`` returns it, to float rounding), never normalised, so a
+    ``(cos, sin)`` off the unit circle (further than :data:`CIRCLE_TOLERANCE`) is refused with a
+    ValueError, like any state outside the observation space. The angle set is the one in
+    (-pi, pi]: the number of turns is no part of the state (the observation, reward and dynamics
+    do not depend on it). ``show_observation`` draws a learned simulator's prediction and does
+    project it onto the circle.
     """
 
     family = FAMILY
@@ -155,19 +183,23 @@ class HeteroPendulumEnv(PendulumEnv):
         return _observe(*self.state).astype(np.float64)
 
     def set_state(self, state: Any) -> None:
-        """Restore a state from :meth:`get_state` (finite, inside the observation space)."""
+        """Restore a state from :meth:`get_state`: finite, inside the observation space, its
+        ``(cos, sin)`` on the unit circle (see the class docstring)."""
         s = check_state(state, self.observation_space, FAMILY.state_names)
-        self.state = np.array([np.arctan2(s[1], s[0]), s[2]])
+        self.state = np.array([_angle(s), s[2]])
 
     def show_observation(self, obs: Any, first: bool = False) -> None:
-        """Put the pendulum where observation ``obs`` says, for :meth:`render`."""
-        self.set_state(obs)
+        """Put the pendulum where observation ``obs`` says, for :meth:`render`; a predicted
+        ``(cos, sin)`` off the unit circle is drawn at its angle."""
+        s = check_state(obs, self.observation_space, FAMILY.state_names)
+        self.state = np.array([np.arctan2(s[1], s[0]), s[2]])
 
 
 class HeteroPendulumVectorEnv(HeteroClassicVectorEnv):
     """``gym.make_vec("HeteroPendulum-v0", num_envs=N, mass=<N values>, ...)``: N pendulums
     stepped as numpy arrays, each with its own agent (autoreset: next step). The state rows are
-    the angle and the angular velocity; ``get_state`` / ``set_state`` speak observations."""
+    the angle and the angular velocity; ``get_state`` / ``set_state`` speak observations, as the
+    single env's do (a ``(cos, sin)`` off the unit circle is refused)."""
 
     family = FAMILY
     physics = staticmethod(physics)
@@ -181,7 +213,7 @@ class HeteroPendulumVectorEnv(HeteroClassicVectorEnv):
         return _observe(*state)
 
     def _from_observation(self, obs: np.ndarray) -> np.ndarray:
-        return np.stack([np.arctan2(obs[:, 1], obs[:, 0]), obs[:, 2]])
+        return np.stack([_angle(obs), obs[:, 2]])
 
     def _actions(self, action: Any) -> tuple[np.ndarray, np.ndarray]:
         # the physics takes the torque in the action's dtype, the reward float64 (as the single env)
