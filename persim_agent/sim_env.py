@@ -25,9 +25,10 @@ the real env's), so ``TimeAwareObservation`` works; a ``max_episode_steps`` give
 ``gym.make`` adds Gymnasium's ``TimeLimit`` as usual, which can shorten episodes but not lengthen
 them past ``horizon``. Actions are what the real env takes: integral floats for a discrete space;
 for a box, any finite action, clipped into the bounds for the dynamics (as MuJoCo clips its
-controls) while the reward's control cost sees the action as given. ``render_mode="rgb_array"``
-draws each predicted state with the real env's renderer (HalfCheetah's x position, absent from
-its observation, integrated from the predicted forward velocity). Torch runs with ``threads``
+controls) while the reward's control cost sees the action as given (one whose cost overflows
+float64 is a ValueError, as in the real env). ``render_mode="rgb_array"`` draws each predicted
+state with the real env's renderer (HalfCheetah's x position, absent from its observation,
+integrated from the predicted forward velocity). Torch runs with ``threads``
 threads (default 1) while the env steps, restored afterwards: one thread is many times faster for
 these small batches on a busy machine.
 """
@@ -244,7 +245,14 @@ class _SimCore:
                 nxt = np.clip(nxt, self.observation_space.low, self.observation_space.high)
                 dis = (np.minimum(members_disagreement(preds), DISAGREEMENT_CAP)
                        if self.sim.members > 1 else np.zeros(len(obs)))
-        reward = np.asarray(self.family.reward(obs, given, nxt), dtype=np.float64)
+        with np.errstate(over="ignore", invalid="ignore"):
+            reward = np.asarray(self.family.reward(obs, given, nxt), dtype=np.float64)
+        if not np.isfinite(reward).all():   # refused before the env's state moves, as the real env does
+            i = int(np.flatnonzero(~np.isfinite(reward))[0])
+            raise ValueError(f"action {given[i].tolist()!r} is too large: its reward is {reward[i]} "
+                             f"(the control cost of {self.family.env_id} overflows float64; the "
+                             f"dynamics clip actions into the action space, so give a finite action "
+                             f"whose entries are at most about 1e153 in size)")
         terminated = np.asarray(self.family.terminated(obs, given, nxt), dtype=bool)
         if dis is None:
             return nxt, reward, terminated, np.zeros(len(obs), bool), None
@@ -351,6 +359,9 @@ class PersonalizedSimVectorEnv(VectorEnv):
                  params: dict[str, float] | None = None, max_episode_steps: int | None = None,
                  bf16: bool = False, horizon: int | None = None, render_mode: str | None = None,
                  threads: int | None = 1, halt_penalty: float = 0.0):
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer (sub-envs stepped as one batch), "
+                             f"got {num_envs!r}")
         self.core = _SimCore(model, unit, member, start, uncertainty_penalty, max_disagreement, device,
                              env_id, params, bf16, horizon or max_episode_steps, render_mode, threads,
                              halt_penalty)

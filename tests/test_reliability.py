@@ -5,6 +5,7 @@ Kills and signals are real (subprocesses), as are the datasets, checkpoints and 
 import hashlib
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -408,6 +409,42 @@ def test_box_actions_are_clipped_for_the_dynamics_and_charged_as_given(tmp_path,
     assert r_in - r_out == pytest.approx(0.1 * 6 * (9 - 1))  # the control cost the given one
     with pytest.raises(ValueError, match="action must be a finite array of shape"):
         env.step(np.full(6, np.nan))
+    # an action whose control cost overflows float64: refused by the learned env as by the real one,
+    # before either moves, instead of a reward of -inf
+    real = gym.make("HeteroHalfCheetah-v0", **env.unwrapped.params).unwrapped
+    real.reset(seed=0)
+    for e in (env.unwrapped, real):
+        before = e._obs.copy() if e is env.unwrapped else real.get_state()
+        with pytest.raises(ValueError, match=r"is too large: .* overflows float64"):
+            e.step(np.full(6, 1e200))
+        assert np.array_equal(before, e._obs if e is env.unwrapped else real.get_state())
+        for bad in (np.inf, np.nan):
+            with pytest.raises(ValueError, match="action must be a finite array of shape"):
+                e.step(np.full(6, bad))
+        assert np.isfinite(e.step(np.full(6, 1e100))[1])   # large but finite cost: charged as given
+
+
+@pytest.mark.parametrize("num_envs", [0, -3, 2.5, True, "4"])
+def test_the_learned_vector_env_refuses_a_number_of_envs_that_is_not_a_positive_integer(root, num_envs):
+    _, model = root
+    with pytest.raises(ValueError, match=rf"^num_envs must be a positive integer \(sub-envs stepped as one "
+                                         rf"batch\), got {re.escape(repr(num_envs))}$"):
+        gym.make_vec("PersonalizedSim-v0", num_envs=num_envs, model=str(model), unit=0)
+
+
+def test_a_learned_pendulum_clips_a_huge_torque_as_the_real_pendulum_does(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    datasets.build("HeteroPendulum-v0", "random", 6, seed=0, progress=False)
+    sim = api.fit(datasets.load_transitions("persim/pendulum/random-v0"), progress=False, epochs=1,
+                  ensemble=1, dataset_id="persim/pendulum/random-v0")
+    env = gym.make("PersonalizedSim-v0", model=sim, unit=1)
+    real = gym.make("HeteroPendulum-v0", **env.unwrapped.params)
+    for e in (env, real):
+        e.reset(seed=0)
+        huge = e.step(np.array([1e200]))
+        e.reset(seed=0)
+        limit = e.step(np.array([2.0]))
+        assert np.isfinite(huge[1]) and huge[1] == limit[1] and np.array_equal(huge[0], limit[0])
 
 
 # --------------------------------------------------------------------------- Minari metadata

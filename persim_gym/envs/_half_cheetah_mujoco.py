@@ -16,7 +16,7 @@ import numpy as np
 from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
 from gymnasium.spaces import Box
 
-from persim_gym.envs.half_cheetah import CTRL_COST_WEIGHT, FAMILY, reward
+from persim_gym.envs.half_cheetah import CTRL_COST_WEIGHT, FAMILY, control_cost_overflow, reward
 
 _STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 _SETTOTALMASS = "compiler attribute 'settotalmass' is deprecated"
@@ -108,12 +108,15 @@ class HeteroHalfCheetahEnv(HalfCheetahEnv):
         if a.shape != self.action_space.shape or not np.isfinite(a).all():
             raise ValueError(f"action must be a finite array of shape {self.action_space.shape}, "
                              f"got {action!r}")
+        with np.errstate(over="ignore"):
+            ctrl = CTRL_COST_WEIGHT * float(np.square(a).sum())
+        if not np.isfinite(ctrl):   # refused before the simulation moves
+            raise ValueError(control_cost_overflow(action))
         obs = self._get_obs()
         x_before = self.data.qpos[0]
         self.do_simulation(a, self.frame_skip)
         self._forward_velocity = (self.data.qpos[0] - x_before) / self.dt
         next_obs = self._get_obs()
-        ctrl = CTRL_COST_WEIGHT * float(np.square(a).sum())
         info = {"x_position": self.data.qpos[0], "x_velocity": self._forward_velocity,
                 "reward_forward": self._forward_velocity, "reward_ctrl": -ctrl}
         if self.render_mode == "human":

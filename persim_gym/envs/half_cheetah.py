@@ -10,7 +10,10 @@ and dampings are always scaled from the model's original arrays, never compounde
 | `damping_scale` | 1.0     | [0.2, 1.8]     | [0, 10]     | factor on every joint damping  |
 
 ## Action space
-``Box(-1, 1, (6,))``: torques on the back and front thigh, shin and foot.
+``Box(-1, 1, (6,))``: torques on the back and front thigh, shin and foot. As in HalfCheetah-v5,
+MuJoCo clips actions outside into the bounds while the control cost charges them as given; an
+action so large that its control cost overflows float64 (entries around 1e153 and beyond) is
+refused with a ValueError, as are NaN and infinite ones, instead of giving a reward of -inf.
 
 ## Observation space
 ``Box(18)``, float64: ``[forward velocity, qpos[1:] (8), qvel (9)]`` -- HalfCheetah-v5's 17-d
@@ -40,6 +43,14 @@ CTRL_COST_WEIGHT = 0.1
 def reward(obs: Any, action: Any, next_obs: Any) -> Any:
     """Forward velocity minus 0.1 times the squared action norm (batched; numpy or torch)."""
     return next_obs[..., 0] - CTRL_COST_WEIGHT * (action * action).sum(-1)
+
+
+def control_cost_overflow(action: Any) -> str:
+    """The refusal of an action whose control cost is not a float64 number (the real env's and
+    ``PersonalizedSim-v0``'s message)."""
+    return (f"action {action!r} is too large: its control cost {CTRL_COST_WEIGHT:g} * sum(a^2) "
+            f"overflows float64 (the dynamics clip actions into [-1, 1]; give a finite action whose "
+            f"entries are at most about 1e153 in size)")
 
 
 FAMILY = register_family(Family(
