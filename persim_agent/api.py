@@ -9,6 +9,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+import persim_gym
 from persim_agent.presets import RANK_CHOICES, preset
 from persim_agent.simulator import PersonalizedSimulator, check_device
 from persim_agent.training import train_ensemble
@@ -76,6 +77,26 @@ def choose_rank(data: Transitions, kind: str = "persim", seed: int = 0, device: 
     return min(scores, key=scores.get), scores
 
 
+def check_ensemble_memory(dataset_id: str, **overrides: Any) -> None:
+    """Refuse an ensemble (``ensemble`` members of ``rank``, the preset's unless overridden) whose
+    weights, gradients and Adam moments would not fit in memory, from the dataset's metadata alone:
+    before its transitions are read."""
+    from persim_agent.model import parameters_per_member
+    from persim_gym.datasets import load_dataset, persim_metadata
+    from persim_gym.files import check_memory
+
+    meta = persim_metadata(load_dataset(dataset_id))
+    p = preset(meta["env_id"], **overrides)
+    space = gym.make(meta["env_id"]).action_space
+    discrete = isinstance(space, gym.spaces.Discrete)
+    params = parameters_per_member(
+        len(meta["units"]), len(persim_gym.family(meta["env_id"]).state_names), p.rank, p.state_hidden,
+        int(space.n) if discrete else None, None if discrete else int(np.prod(space.shape)),
+        p.action_hidden)
+    check_memory("ensemble", f"{p.ensemble} (members of rank {p.rank}, {len(meta['units'])} units)",
+                 16 * p.ensemble * params)
+
+
 def train(dataset_id: str, out: str | Path, model: str = "persim", seed: int = 0,
           device: str = "cpu", select_rank: bool = False, progress: bool = True,
           resume: bool = False, backend: str | None = None, address: str | None = None,
@@ -95,6 +116,8 @@ def train(dataset_id: str, out: str | Path, model: str = "persim", seed: int = 0
     if resume and select_rank:
         raise ValueError("--resume continues one interrupted training; give it without --select-rank")
     checkpoint = Path(out) / TRAINING_CHECKPOINT
+    if model in ("persim", "pooled"):
+        check_ensemble_memory(dataset_id, **overrides)
     data = load_transitions(dataset_id)
     if select_rank:
         rank, scores = choose_rank(data, model, seed, device, backend=backend, address=address,

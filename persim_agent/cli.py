@@ -34,6 +34,20 @@ PARAMS_HELP = ("an agent that contributed no data, e.g. gravity=0.004 (repeatabl
                "from the model's latent.pt, see `persim latent fit`)")
 
 
+DEVICE_HELP = "cpu, cuda or cuda:N (default cpu)"
+
+
+def _device(text: str) -> str:
+    """An argparse type: a torch device this machine has, ``cpu`` or ``cuda[:N]``."""
+    from persim_agent.simulator import check_device
+
+    try:
+        check_device(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return text
+
+
 def _units_list(text: str) -> list[int]:
     """``"0,3,4"`` -> [0, 3, 4], ``"10-12,20"`` -> [10, 11, 12, 20] for ``--units``."""
     units: list[int] | None = []
@@ -133,6 +147,7 @@ def _cmd_data_info(args: argparse.Namespace) -> int:
 def _cmd_data_card(args: argparse.Namespace) -> int:
     from persim_gym import cards
 
+    _check_writable("--out", Path(args.out) / "cards")
     for dataset_id in args.dataset_id:
         print(f"wrote {cards.write_card(dataset_id, Path(args.out) / 'cards')}")
     print(f"wrote {cards.write_index(Path(args.out))}")
@@ -145,6 +160,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from persim_gym.files import exclusive_lock
 
     out = Path(args.out)
+    _check_names("--out", out)
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"--out {out} is a file; give a directory")
     root = get_dataset_path().resolve()
@@ -234,7 +250,13 @@ def _cmd_eval_predict(args: argparse.Namespace) -> int:
     from persim_gym.files import write_json_atomic
 
     _check_writable("--json", args.json, directory=False)
+    if args.plot is not None and Path(args.plot).is_dir():
+        args.plot = str(Path(args.plot) / "prediction.png")   # --plot DIR: the file it writes there
+    _check_writable("--plot", args.plot, directory=False, parent_must_exist=True)
     sim = PersonalizedSimulator.load(args.model, device=args.device)
+    if args.plot is None:   # the default, beside the model just found
+        args.plot = str(Path(args.model) / "prediction.png")
+        _check_writable("--plot", args.plot, directory=False)
     proto = evaluation.protocol(args.protocol, sim.env_id, args.test_epsilon, args.horizon)
     units = _eval_units(sim, args)
     res = evaluation.evaluate_prediction(sim, units, episodes=args.episodes, seed=args.seed,
@@ -280,7 +302,10 @@ def _hyperparameter(text: str) -> tuple[str, object]:
 def _cmd_policy_train(args: argparse.Namespace) -> int:
     from persim_agent.policy_training import train_in_simulator
 
-    _check_writable("--out", args.out, directory=False)
+    out = Path(args.out).with_suffix(".zip")
+    _check_writable("--out", args.out, directory=False,
+                    names=[out.name, *(out.with_suffix(x).name for x in (".json", ".ckpt.pt", ".ckpt.json"))])
+    _check_writable("--tensorboard", args.tensorboard)
     if (args.unit is None) == (args.units is None):
         raise ValueError("give --unit (a policy for one agent) or --units (one policy for several), not both")
     options = {"start": args.start, "horizon": args.rollout_horizon,
@@ -331,6 +356,12 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
     from persim_agent.simulator import PersonalizedSimulator
 
     _check_writable("--json", args.json, directory=False)
+    if args.planner != "sb3":
+        for flag, given in (("--policy", args.policy), ("--trust-policy-file", args.trust_policy_file)):
+            if given:
+                raise ValueError(f"{flag} is read by --planner sb3 only; --planner {args.planner} "
+                                 f"plans its own actions and would ignore it: drop {flag} or add "
+                                 f"--planner sb3")
     sim = PersonalizedSimulator.load(args.model, device=args.device)
     units = _eval_units(sim, args)
     budget = decisions.planner_budget(sim.num_actions is not None, args.candidates, args.horizon,
@@ -494,7 +525,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--patience", type=NON_NEGATIVE, help="stop after this many epochs without validation "
                    "improvement (default: never; the best epoch's weights are kept either way)")
     t.add_argument("--seed", type=NON_NEGATIVE, default=0)
-    t.add_argument("--device", default="cpu", help="cpu or cuda")
+    t.add_argument("--device", type=_device, default="cpu", help=DEVICE_HELP)
     t.add_argument("--force", action="store_true", help="replace a simulator already in --out")
     t.add_argument("--resume", action="store_true", help="continue a training that was interrupted "
                    "(Ctrl-C, SIGTERM or a crash) from --out's training-checkpoint.pt, with the same "
@@ -521,10 +552,11 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--episodes", type=POSITIVE, default=200)
     pr.add_argument("--horizon", type=POSITIVE, help="scored steps (default: the protocol's, 51 or 50)")
     pr.add_argument("--seed", type=NON_NEGATIVE, default=0)
-    pr.add_argument("--device", default="cpu")
+    pr.add_argument("--device", type=_device, default="cpu", help=DEVICE_HELP)
     pr.add_argument("--json", help="write the results to this JSON file")
     pr.add_argument("--plot", help="PNG of predicted vs true trajectories for the first two units "
-                    "(default: <model>/prediction.png)")
+                    "(default: <model>/prediction.png; a directory: prediction.png in it; its "
+                    "directory must exist)")
     _add_backend(pr)
     pr.set_defaults(func=_cmd_eval_predict)
     rw = ev.add_parser("reward", help="return on the real env (appendix Tables 9-11)")
@@ -540,7 +572,7 @@ def build_parser() -> argparse.ArgumentParser:
     rw.add_argument("--params", action="append", help=PARAMS_HELP)
     rw.add_argument("--episodes", type=POSITIVE, default=20)
     rw.add_argument("--seed", type=NON_NEGATIVE, default=0)
-    rw.add_argument("--device", default="cpu")
+    rw.add_argument("--device", type=_device, default="cpu", help=DEVICE_HELP)
     rw.add_argument("--json", help="write the results to this JSON file")
     rw.add_argument("--candidates", type=POSITIVE, help="planner candidates (default: the paper's, "
                     "1000 random-shooting sequences or 200 CEM samples; iCEM: 40 in its first round)")
@@ -639,8 +671,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as e:
         print(f"persim: error: {e}", file=sys.stderr)
         return 2
-    if getattr(args, "eval_command", None) == "predict" and args.plot is None:
-        args.plot = f"{args.model}/prediction.png"
+    try:
+        _check_datasets_root(args)
+    except ValueError as e:
+        print(f"persim: error: {e}", file=sys.stderr)
+        return 2
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _terminated) if main_thread else None
     try:
@@ -659,21 +694,76 @@ def main(argv: Sequence[str] | None = None) -> int:
             signal.signal(signal.SIGTERM, previous)
 
 
+#: the subcommands that read the Minari datasets root, and (True) those that write datasets there
+DATASET_COMMANDS = {"data": False, "train": False, "reproduce": True}
+
+
+def _check_datasets_root(args: argparse.Namespace) -> None:
+    """A bad ``$MINARI_DATASETS_PATH`` refused before a command that uses it starts its work."""
+    if args.command in DATASET_COMMANDS:
+        from persim_gym.datasets import check_datasets_root
+
+        check_datasets_root(write=DATASET_COMMANDS[args.command]
+                            or getattr(args, "data_command", None) == "build")
+
+
 def _terminated(signum: int, frame: object) -> None:
     raise KeyboardInterrupt  # SIGTERM ends a command as Ctrl-C does: checkpoints saved, no traceback
 
 
-def _check_writable(flag: str, path: str | Path | None, directory: bool = True) -> None:
+def _short(name: str, keep: int = 40) -> str:
+    """A long name cut to its first and last characters, for one-line messages."""
+    return name if len(name) <= keep else f"{name[:keep // 2]}...{name[-keep // 2:]}"
+
+
+def _check_names(flag: str, path: str | Path, names: Sequence[str] = ()) -> None:
+    """Refuse a path with a component longer than the file system takes (``NAME_MAX``, 255 bytes
+    on most), before any work: every directory name in ``path``, and each file name in ``names``
+    with room for the temporary name it is first written under (:func:`atomic_target`)."""
+    from persim_gym.files import TEMPORARY_NAME_EXTRA
+
+    path = Path(path)
+    here = next((p for p in path.parents if _exists(p)), Path("."))
+    try:
+        limit = os.pathconf(here, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        limit = 255
+    parts = [(part, limit) for part in path.parts[:len(path.parts) - bool(names)]]
+    parts += [(name, limit - TEMPORARY_NAME_EXTRA) for name in names]
+    for part, most in parts:
+        size = len(part.encode(errors="surrogateescape"))
+        if size > most:
+            why = ("" if most == limit
+                   else f", less {TEMPORARY_NAME_EXTRA} for the temporary name it is first written under")
+            raise ValueError(f"{flag} {_short(str(path))}: the name {_short(part)!r} is {size} bytes; "
+                             f"at most {most} are allowed here (the file system's {limit}{why})")
+
+
+def _exists(path: Path) -> bool:
+    try:
+        return path.exists()
+    except OSError:   # a name too long for the file system, say
+        return False
+
+
+def _check_writable(flag: str, path: str | Path | None, directory: bool = True,
+                    names: Sequence[str] | None = None, parent_must_exist: bool = False) -> None:
     """Refuse an output path that cannot be written, before any work is done: ``path`` (a
-    directory, or with ``directory=False`` a file) or its nearest existing parent must take a file."""
+    directory, or with ``directory=False`` a file) or its nearest existing parent must take a file
+    (with ``parent_must_exist``, the file's own directory), and no name may be too long for the
+    file system (``names``: the files written beside, default the file itself)."""
     import tempfile
 
     if path is None:
         return
     path = Path(path)
+    _check_names(flag, path, [] if directory else names or [path.name])
     if not directory and path.is_dir():
         raise ValueError(f"{flag} {path} is a directory; give a file name")
     start = path if directory else path.parent
+    if parent_must_exist and not start.is_dir():
+        raise ValueError(f"{flag} {path}: the directory {start} does not exist; create it or give "
+                         f"a path in an existing directory")
     parent = next((p for p in (start, *start.parents) if p.exists()), Path("."))
     try:
         with tempfile.TemporaryFile(dir=parent):

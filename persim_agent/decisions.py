@@ -19,6 +19,7 @@ from persim_agent.planning import CEM, ICEM, MPCAgent, RandomShooting, TrueEnvEv
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import paper
 from persim_gym.backend import forget, resolve_backend, run_tasks, worker_cached
+from persim_gym.files import check_memory, env_bytes
 from persim_gym.policies import _algo_class
 
 PLANNERS = ("mpc", "true-mpc", "sb3")
@@ -86,6 +87,31 @@ def planner_budget(discrete: bool, candidates: int | None = None, horizon: int |
         budget = {"num_candidates": candidates, "horizon": horizon, "iterations": iterations,
                   "num_elites": elites, "optimizer": optimizer, "beta": beta, "decay": decay}
     return {k: v for k, v in budget.items() if v is not None}
+
+
+#: what one (unit, episode) task and its result keep in memory until the run ends (a low estimate)
+BYTES_PER_EPISODE = 512
+
+
+def _check_reward_memory(sim: PersonalizedSimulator, planner: str, units: Sequence[int], episodes: int,
+                         lockstep: int, budget: dict[str, Any], seed: int) -> None:
+    """Refuse ``episodes`` or the planner's candidates before anything is allocated when the
+    machine could not hold them: the task list, and per planned step the population's action
+    sequences and predicted states over the horizon (float32, every member, about four copies;
+    ``true-mpc``: float64 and one real env per candidate), ``lockstep`` episodes at once."""
+    check_memory("episodes", f"{episodes} ({len(units)} units)", len(units) * episodes * BYTES_PER_EPISODE)
+    if planner == "sb3":
+        return
+    plan = make_planner(sim.num_actions is not None, seed, **budget)
+    population = getattr(plan, "num_candidates", None) or plan.num_sequences
+    a = 1 if sim.num_actions is not None else int(np.prod(gym.make(sim.env_id).action_space.shape))
+    d = sim.state_dim
+    if planner == "true-mpc":
+        one_env = env_bytes(persim_gym.family(sim.env_id).entry_point, d)
+        need = population * (plan.horizon * (a + 4 * d) * 8 + one_env)
+    else:
+        need = lockstep * population * plan.horizon * (a + 4 * sim.members * d) * 4
+    check_memory("candidates", f"{population} (horizon {plan.horizon})", need)
 
 
 def planner_settings(sim: PersonalizedSimulator, planner: str, seed: int = 0, bf16: bool = False,
@@ -224,6 +250,7 @@ def evaluate_reward(sim: PersonalizedSimulator, planner: str, units: Sequence[in
         raise ValueError(f"lockstep plans episodes together in a PerSim or pooled simulator (planner "
                          f"'mpc'), not with planner {planner!r} and a {sim.kind} model; use lockstep 1")
     sim.check_units(units)
+    _check_reward_memory(sim, planner, units, episodes, lockstep, budget, seed)
     backend, address = resolve_backend(backend, address)
     shared = {"sim": sim if backend == "serial" else sim.to_bytes(), "token": uuid.uuid4().hex,
               "planner": planner, "policy_file": policy_file, "seed": seed, "bf16": bf16,

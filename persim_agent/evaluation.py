@@ -32,6 +32,7 @@ import numpy as np
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import family, paper
 from persim_gym.backend import forget, resolve_backend, run_tasks, worker_cached
+from persim_gym.files import check_memory, env_bytes
 from persim_gym.policies import SHORT_NAMES, load_policy
 
 PROTOCOLS = ("paper", "clean")
@@ -155,6 +156,7 @@ def evaluate_prediction(sim: PersonalizedSimulator, units: Sequence[int] | None 
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     units = list(range(5)) if units is None else list(units)
     sim.check_units(units)  # clear error for an unknown unit before any work
+    check_memory("episodes", episodes, episodes * prediction_bytes_per_episode(sim, proto))
     backend, address = resolve_backend(backend, address)
     _test_policy(sim.env_id)  # a missing test policy fails here (and serial tasks reuse it)
     shared = {"sim": sim if backend == "serial" else sim.to_bytes(), "token": uuid.uuid4().hex,
@@ -164,6 +166,15 @@ def evaluate_prediction(sim: PersonalizedSimulator, units: Sequence[int] | None 
                          desc=f"predict ({proto.name})", progress=progress)
     finally:
         forget(shared["token"])
+
+
+def prediction_bytes_per_episode(sim: PersonalizedSimulator, proto: PredictionProtocol) -> int:
+    """What one test episode of a unit holds at once (a low estimate): its real env, its true
+    states (float64, about four copies: the steps, the masked, the stacked and the kept ones) and
+    the members' predictions over the horizon (float64, about three copies)."""
+    d = sim.state_dim
+    return (env_bytes(family(sim.env_id).entry_point, d) + 4 * 8 * (proto.warmup + proto.horizon) * d
+            + 3 * 8 * sim.members * (proto.horizon + 1) * d)
 
 
 def _test_policy(env_id: str) -> Any:

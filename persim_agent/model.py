@@ -108,6 +108,17 @@ def _run_frozen(layers: list[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor
     return x
 
 
+def parameters_per_member(num_units: int, state_dim: int, rank: int, state_hidden: Sequence[int],
+                          num_actions: int | None = None, action_dim: int | None = None,
+                          action_hidden: Sequence[int] = ()) -> int:
+    """The weights one member of a :class:`TensorDynamicsModel` of these sizes has (biases aside)."""
+    sizes = [state_dim, *state_hidden, state_dim * rank]
+    params = sum(a * b for a, b in zip(sizes, sizes[1:])) + (num_units + (num_actions or 0)) * rank
+    if action_dim:
+        params += sum(a * b for a, b in zip([action_dim, *action_hidden, rank], [*action_hidden, rank]))
+    return params
+
+
 class TensorDynamicsModel(nn.Module):
     """Ensemble of ``members`` tensor models over ``num_units`` agents.
 
@@ -123,11 +134,8 @@ class TensorDynamicsModel(nn.Module):
         super().__init__()
         if (num_actions is None) == (action_dim is None):
             raise ValueError("give exactly one of num_actions (discrete) or action_dim (continuous)")
-        sizes = [state_dim, *state_hidden, state_dim * rank]
-        params = sum(a * b for a, b in zip(sizes, sizes[1:])) + (num_units + (num_actions or 0)) * rank
-        if action_dim:
-            params += sum(a * b for a, b in zip([action_dim, *action_hidden, rank],
-                                                [*action_hidden, rank]))
+        params = parameters_per_member(num_units, state_dim, rank, state_hidden, num_actions, action_dim,
+                                       action_hidden)
         # weights, gradients and Adam's two moments
         check_memory("rank", f"{rank} ({members} members, {num_units} units)", 16 * members * params)
         g = torch.Generator().manual_seed(seed)

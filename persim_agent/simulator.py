@@ -34,11 +34,18 @@ class CheckpointError(ValueError):
 
 
 def check_device(device: str) -> torch.device:
-    """``device`` as a torch device, or a clear error when it is unknown or absent here."""
+    """``device`` as a torch device, or a clear error when it is unknown, absent here, or of a kind
+    this project does not run on (``meta``, ``mps``, ... : only ``cpu`` and ``cuda[:N]``)."""
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError):
+        dev = None
+    if dev is None or dev.type not in ("cpu", "cuda"):
         raise ValueError(f"device must be 'cpu' or 'cuda[:N]', got {device!r}") from None
+    if dev.type == "cuda" and dev.index is not None and torch.cuda.is_available() \
+            and dev.index >= torch.cuda.device_count():
+        raise ValueError(f"device {device!r} asked for but this machine has {torch.cuda.device_count()} "
+                         f"CUDA device(s); use cuda:0 to cuda:{torch.cuda.device_count() - 1} or 'cpu'")
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device {device!r} asked for but CUDA is not available here; use 'cpu'")
     return dev

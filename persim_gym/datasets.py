@@ -73,6 +73,34 @@ def read_agents_file(path: str | Path, fam: Family) -> list[dict[str, float]]:
     return agents
 
 
+ROOT_VARIABLE = "MINARI_DATASETS_PATH"
+
+
+def check_datasets_root(write: bool = False) -> Path:
+    """The Minari datasets root (``$MINARI_DATASETS_PATH``, else ``~/.minari/datasets``), checked
+    before any work: a variable set to the empty string, a root that is a file, and with ``write``
+    a root (or, not made yet, its nearest existing parent) that takes no new file are refused with
+    one ValueError naming the variable, the path and what is allowed."""
+    import tempfile
+
+    text = os.environ.get(ROOT_VARIABLE)
+    if text is not None and not text.strip():
+        raise ValueError(f"${ROOT_VARIABLE} is set but empty; unset it (Minari then uses "
+                         f"~/.minari/datasets) or set it to a directory")
+    root = Path(text).expanduser() if text is not None else Path.home() / ".minari" / "datasets"
+    if root.exists() and not root.is_dir():
+        raise ValueError(f"${ROOT_VARIABLE} {root} is not a directory; set it to a directory")
+    if write:
+        here = next((p for p in (root, *root.parents) if p.exists()), Path("."))
+        try:
+            with tempfile.TemporaryFile(dir=here):
+                pass
+        except OSError as e:
+            raise ValueError(f"${ROOT_VARIABLE} {root}: cannot write a dataset under {here} "
+                             f"({e.strerror}); set it to a writable directory") from None
+    return root
+
+
 @contextlib.contextmanager
 def _datasets_root(path: Path) -> Iterator[None]:
     old = os.environ.get("MINARI_DATASETS_PATH")
@@ -250,6 +278,7 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
     id is refused unless ``force``. ``backend="ray"`` collects chunks of units on a Ray cluster
     (:mod:`persim_gym.backend`); the dataset is the same, byte for byte.
     """
+    check_datasets_root(write=True)
     backend, address = resolve_backend(backend, address)
     fam = family(env_id)
     if policy not in POLICY_NAMES:

@@ -11,6 +11,11 @@ from pathlib import Path
 from typing import Any
 
 
+#: how many bytes longer than its target's name the temporary name of :func:`atomic_target` is
+#: (a dot, a dot, mkstemp's 8 random characters and ``.tmp``)
+TEMPORARY_NAME_EXTRA = 14
+
+
 @contextmanager
 def atomic_target(path: str | Path) -> Iterator[Path]:
     """A unique temporary file beside ``path`` (parents created) for the block to write; it is
@@ -95,6 +100,12 @@ def exclusive_lock(path: str | Path, what: str) -> Iterator[None]:
         except FileNotFoundError:
             pass
         os.close(fd)          # closing releases the lock
+
+
+def env_bytes(entry_point: str, state_dim: int) -> int:
+    """About how much memory one real env takes: 1 MiB for a MuJoCo one (measured: 1.06 MiB per
+    HeteroHalfCheetah-v0), a row of its numpy vector env for the classic ones."""
+    return 2**20 if "mujoco" in entry_point else 64 * state_dim
 
 
 def check_memory(name: str, value: object, needed_bytes: float, share: float = 0.5) -> None:

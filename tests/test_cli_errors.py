@@ -1,8 +1,16 @@
 """Bad command lines get one line naming the flag and what is allowed (exit 2), before any work."""
 
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 
 from persim_agent.cli import main
+
+REPO = Path(__file__).resolve().parents[1]
 
 CASES = [
     (["eval", "predict", "--model", "m", "--episodes", "0"],
@@ -27,6 +35,34 @@ CASES = [
      "argument --steps: must be an integer >= 1"),
     (["eval", "reward", "--model", "m", "--iterations", "-1"],
      "argument --iterations: must be an integer >= 0"),
+    # devices: cpu or cuda[:N] only, on every subcommand that has --device
+    (["train", "--dataset", "d", "--out", "o", "--device", "meta"],
+     "argument --device: device must be 'cpu' or 'cuda[:N]', got 'meta'"),
+    (["eval", "predict", "--model", "m", "--device", "meta"],
+     "argument --device: device must be 'cpu' or 'cuda[:N]', got 'meta'"),
+    (["eval", "reward", "--model", "m", "--device", "mps"],
+     "argument --device: device must be 'cpu' or 'cuda[:N]', got 'mps'"),
+    (["eval", "reward", "--model", "m", "--device", "cuda:x"],
+     "argument --device: device must be 'cpu' or 'cuda[:N]', got 'cuda:x'"),
+]
+
+#: refused by the command before its work (exit 2, one line), not by the parser
+REFUSED = [
+    # names longer than the file system takes (255 bytes; files also need room for their temporary name)
+    (["eval", "predict", "--model", "m", "--json", "a" * 300 + ".json"],
+     "is 305 bytes; at most 241 are allowed"),
+    (["eval", "reward", "--model", "m", "--json", "a" * 240 + ".json"],
+     "is 245 bytes; at most 241 are allowed"),
+    (["train", "--dataset", "d", "--out", "b" * 256], "is 256 bytes; at most 255 are allowed"),
+    (["policy", "train", "--model", "m", "--unit", "0", "--steps", "8", "--out", "c" * 240 + ".zip"],
+     "is 244 bytes; at most 241 are allowed"),
+    (["reproduce", "HeteroCartPole-v0", "--out", "d" * 300], "is 300 bytes; at most 255 are allowed"),
+    (["data", "card", "persim/cartpole/random-v0", "--out", "e" * 300], "is 300 bytes; at most 255"),
+    # --policy is the sb3 planner's: with mpc it would be ignored
+    (["eval", "reward", "--model", "m", "--policy", "p.zip"],
+     "--policy is read by --planner sb3 only; --planner mpc plans its own actions and would ignore it"),
+    (["eval", "reward", "--model", "m", "--planner", "true-mpc", "--trust-policy-file"],
+     "--trust-policy-file is read by --planner sb3 only; --planner true-mpc"),
 ]
 
 
@@ -46,3 +82,97 @@ def test_train_refuses_to_overwrite_a_model_without_force(tmp_path, capsys):
     (tmp_path / "f").write_text("")
     assert main(["train", "--dataset", "persim/cartpole/random-v0", "--out", str(tmp_path / "f")]) == 2
     assert "is a file; give a directory" in capsys.readouterr().err
+
+
+def _one_line_refusal(argv, message, capsys):
+    """``main(argv)`` exits 2 with ``message`` on one line of stderr and no output (no work done)."""
+    assert main(argv) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and len(err.strip().splitlines()) == 1 and message in err, err
+
+
+@pytest.mark.parametrize("argv, message", REFUSED, ids=[" ".join(a[:2]) + " " + a[-2] for a, _ in REFUSED])
+def test_bad_outputs_and_ignored_flags_get_one_line(argv, message, capsys):
+    _one_line_refusal(argv, message, capsys)
+
+
+def test_a_name_too_long_for_its_temporary_name_is_refused(tmp_path, capsys):
+    name = "p" * 235 + ".zip"   # 239 bytes: it fits, its checkpoint's (.ckpt.pt, 243) would not
+    _one_line_refusal(["policy", "train", "--model", "m", "--unit", "0", "--steps", "8", "--out",
+                       str(tmp_path / name)], f"the name {'p' * 20 + '...' + 'p' * 12 + '.ckpt.pt'!r} is 243 "
+                      "bytes; at most 241 are allowed here (the file system's 255, less "
+                      "14 for the temporary name it is first written under)", capsys)
+
+
+def test_an_empty_datasets_root_variable_is_refused(monkeypatch, capsys):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", "")
+    message = "$MINARI_DATASETS_PATH is set but empty; unset it (Minari then uses ~/.minari/datasets)"
+    for argv in (["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "5"],
+                 ["data", "list"], ["train", "--dataset", "persim/cartpole/random-v0", "--out", "o"]):
+        _one_line_refusal(argv, message, capsys)
+
+
+def _unprivileged() -> list[str]:
+    """A command prefix under which a directory without write permission refuses new files: none
+    for an ordinary user, ``setpriv`` dropping root's permission override for root."""
+    if os.geteuid() != 0:
+        return []
+    if shutil.which("setpriv") is None:
+        pytest.skip("running as root without setpriv: a read-only directory would take files")
+    return ["setpriv", "--bounding-set=-dac_override,-dac_read_search"]
+
+
+def test_a_read_only_datasets_root_refuses_a_build_in_one_line_and_still_serves_reads(tmp_path):
+    root = tmp_path / "minari"
+    root.mkdir()
+    root.chmod(0o555)
+    env = {**os.environ, "MINARI_DATASETS_PATH": str(root),
+           "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    try:
+        build = subprocess.run([*_unprivileged(), sys.executable, "-m", "persim_agent", "data", "build",
+                                "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "5"],
+                               capture_output=True, text=True, env=env, cwd=tmp_path, timeout=120)
+        listing = subprocess.run([*_unprivileged(), sys.executable, "-m", "persim_agent", "data", "list"],
+                                 capture_output=True, text=True, env=env, cwd=tmp_path, timeout=120)
+    finally:
+        root.chmod(0o755)
+    assert build.returncode == 2 and build.stdout == "" and build.stderr.strip().splitlines() == [
+        f"persim: error: $MINARI_DATASETS_PATH {root}: cannot write a dataset under {root} "
+        f"(Permission denied); set it to a writable directory"]
+    assert listing.returncode == 0 and "| dataset |" in listing.stdout
+    assert list(root.iterdir()) == []
+
+
+def test_plot_is_checked_before_the_work_and_a_directory_gets_prediction_png(
+        cartpole_model, tmp_path, capsys):
+    (tmp_path / "file").write_text("")
+    base = ["eval", "predict", "--model", str(cartpole_model), "--units", "0", "--episodes", "2"]
+    for bad in (tmp_path / "missing" / "p.png", tmp_path / "file" / "p.png"):
+        _one_line_refusal([*base, "--plot", str(bad)], f"--plot {bad}: the directory {bad.parent} does "
+                          f"not exist; create it or give a path in an existing directory", capsys)
+    assert main([*base, "--plot", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert out.strip().splitlines()[-1] == f"wrote {tmp_path / 'prediction.png'}"
+    assert (tmp_path / "prediction.png").stat().st_size > 0
+
+
+TOO_BIG = [
+    (["eval", "predict", "--episodes", "1000000000"], "episodes=1000000000"),
+    (["eval", "reward", "--episodes", "1000000000"], "episodes=1000000000 (5 units)"),
+    (["eval", "reward", "--candidates", "1000000000"], "candidates=1000000000 (horizon 50)"),
+    (["eval", "reward", "--planner", "true-mpc", "--candidates", "1000000000"],
+     "candidates=1000000000 (horizon 50)"),
+    (["train", "--ensemble", "100000", "--rank", "1000"], "ensemble=100000 (members of rank 1000, 40 units)"),
+]
+
+
+@pytest.mark.parametrize("argv, name", TOO_BIG, ids=[" ".join(a) for a, _ in TOO_BIG])
+def test_sizes_that_cannot_fit_in_memory_are_refused_before_allocation(cartpole_model, argv, name, capsys):
+    where = (["--dataset", "persim/cartpole/random-v0", "--out", str(cartpole_model.parent / "big")]
+             if argv[0] == "train" else ["--model", str(cartpole_model)])
+    argv = [*argv[:1 + (argv[0] == "eval")], *where, *argv[1 + (argv[0] == "eval"):]]
+    total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    _one_line_refusal(argv, f"persim: error: {name} would need about ", capsys)
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert f"GiB, more than 50% of this machine's {total:.1f} GiB; use a smaller value" in err
