@@ -6,6 +6,7 @@ import hashlib
 import io
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -427,6 +428,8 @@ def test_sizes_are_checked_before_allocating():
     ("HeteroCartPole-v0", [9.0, 0.0, 0.0, 0.0], r"state\[0\] \(cart position\) = 9.0 is impossible"),
     ("HeteroMountainCar-v0", [-0.5, 0.5], r"state\[1\] \(velocity\) = 0.5 is impossible"),
     ("HeteroMountainCar-v0", [np.inf, 0.0], r"state\[0\] \(position\) = inf is impossible"),
+    ("HeteroPendulum-v0", [0.5, 0.5, 0.0], r"state\[0:2\] \(cos angle, sin angle\) = \(0.5, 0.5\) is "
+     r"impossible: cos\^2 \+ sin\^2 must be 1"),
 ])
 def test_set_state_refuses_impossible_states(env_id, state, message):
     env = gym.make(env_id).unwrapped
@@ -435,7 +438,7 @@ def test_set_state_refuses_impossible_states(env_id, state, message):
         env.set_state(state)
     vec = gym.make_vec(env_id, num_envs=3)
     vec.reset(seed=0)
-    batch = np.tile(vec.unwrapped.state.T[0], (3, 1))
+    batch = np.tile(vec.unwrapped.get_state()[0], (3, 1))
     batch[2] = state
     with pytest.raises(ValueError, match=message.replace(r"state\[", r"state\[2, ")):
         vec.unwrapped.set_state(batch)
@@ -554,6 +557,42 @@ def test_box_actions_are_clipped_for_the_dynamics_and_charged_as_given(tmp_path,
     assert r_in - r_out == pytest.approx(0.1 * 6 * (9 - 1))  # the control cost the given one
     with pytest.raises(ValueError, match="action must be a finite array of shape"):
         env.step(np.full(6, np.nan))
+    # an action whose control cost overflows float64: refused by the learned env as by the real one,
+    # before either moves, instead of a reward of -inf
+    real = gym.make("HeteroHalfCheetah-v0", **env.unwrapped.params).unwrapped
+    real.reset(seed=0)
+    for e in (env.unwrapped, real):
+        before = e._obs.copy() if e is env.unwrapped else real.get_state()
+        with pytest.raises(ValueError, match=r"is too large: .* overflows float64"):
+            e.step(np.full(6, 1e200))
+        assert np.array_equal(before, e._obs if e is env.unwrapped else real.get_state())
+        for bad in (np.inf, np.nan):
+            with pytest.raises(ValueError, match="action must be a finite array of shape"):
+                e.step(np.full(6, bad))
+        assert np.isfinite(e.step(np.full(6, 1e100))[1])   # large but finite cost: charged as given
+
+
+@pytest.mark.parametrize("num_envs", [0, -3, 2.5, True, "4"])
+def test_the_learned_vector_env_refuses_a_number_of_envs_that_is_not_a_positive_integer(root, num_envs):
+    _, model = root
+    with pytest.raises(ValueError, match=rf"^num_envs must be a positive integer \(sub-envs stepped as one "
+                                         rf"batch\), got {re.escape(repr(num_envs))}$"):
+        gym.make_vec("PersonalizedSim-v0", num_envs=num_envs, model=str(model), unit=0)
+
+
+def test_a_learned_pendulum_clips_a_huge_torque_as_the_real_pendulum_does(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    datasets.build("HeteroPendulum-v0", "random", 6, seed=0, progress=False)
+    sim = api.fit(datasets.load_transitions("persim/pendulum/random-v0"), progress=False, epochs=1,
+                  ensemble=1, dataset_id="persim/pendulum/random-v0")
+    env = gym.make("PersonalizedSim-v0", model=sim, unit=1)
+    real = gym.make("HeteroPendulum-v0", **env.unwrapped.params)
+    for e in (env, real):
+        e.reset(seed=0)
+        huge = e.step(np.array([1e200]))
+        e.reset(seed=0)
+        limit = e.step(np.array([2.0]))
+        assert np.isfinite(huge[1]) and huge[1] == limit[1] and np.array_equal(huge[0], limit[0])
 
 
 # --------------------------------------------------------------------------- Minari metadata
@@ -603,6 +642,25 @@ def test_half_cheetah_pickles_and_copies_with_its_parameters():
     for clone in (pickle.loads(pickle.dumps(env)), copy.deepcopy(env)):
         assert clone.params == env.params
         assert np.array_equal(clone.model.body_mass, env.model.body_mass)
+
+
+def test_half_cheetah_copies_carry_the_agent_switched_to_at_reset_and_the_state():
+    import copy
+    import pickle
+
+    env = gym.make("HeteroHalfCheetah-v0", mass_scale=1.4).unwrapped
+    env.reset(seed=0, options={"params": {"mass_scale": 0.5, "damping_scale": 0.3}})
+    env.step(np.full(6, 0.5))
+    for clone in (copy.deepcopy(env), pickle.loads(pickle.dumps(env))):
+        assert clone.params == {"mass_scale": 0.5, "damping_scale": 0.3}
+        assert np.array_equal(clone.model.body_mass, env.model.body_mass)
+        assert np.array_equal(clone.model.dof_damping, env.model.dof_damping)
+        assert np.array_equal(clone.get_state(), env.get_state())
+        twin = copy.deepcopy(env)   # the clone and the original step and reset alike from here
+        assert np.array_equal(clone.step(np.full(6, 0.3))[0], twin.step(np.full(6, 0.3))[0])
+        assert np.array_equal(clone.reset()[0], twin.reset()[0])
+        clone.reset(options={"params": {}})   # names left out: the made-with values
+        assert clone.params == {"mass_scale": 1.4, "damping_scale": 1.0}
 
 
 def test_a_training_holds_its_out_and_never_writes_into_the_datasets_root(tmp_path, monkeypatch, capsys):
