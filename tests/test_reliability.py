@@ -121,7 +121,9 @@ def test_ctrl_c_at_any_moment_is_one_line_and_exit_130(tmp_path):
     outcomes = []
     for delay in (0.3, 0.8, 1.5, 2.5, 4.0, 6.0):
         p = subprocess.Popen([sys.executable, "-c", launch, *args], env=_env(tmp_path / "m"),
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             # as from a terminal: a background job's shell would have it ignored
+                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         time.sleep(delay)
         if p.poll() is None:
             p.send_signal(signal.SIGINT)
