@@ -5,12 +5,13 @@ learner (d3rlpy's CQL or BCQ, discrete or continuous) trained on the pooled offl
 personalized simulator (``real+sim``, persim_agent.synthetic), and on the synthetic episodes
 alone (``sim``); each policy's return on the agent's real env.
 
-d3rlpy 2.8.1 pins gymnasium==1.0.0 (persim needs >= 1.1) and imports the old ``gym`` package, so
-it lives in its own environment, made by one command:
+d3rlpy 2.8.1 declares gymnasium==1.0.0 (persim needs >= 1.1) but runs on the newer one; one command
+installs it beside persim in the active python (benchmarks/d3rlpy-constraints.txt keeps gymnasium
+>= 1.1):
 
     bash benchmarks/setup_d3rlpy.sh
-    .venv-d3rlpy/bin/python benchmarks/augment_offline.py --model runs/reproduce/cartpole-random-persim
-    .venv-d3rlpy/bin/python benchmarks/augment_offline.py --model runs/reproduce/halfcheetah-random-persim \
+    python benchmarks/augment_offline.py --model runs/reproduce/cartpole-random-persim
+    python benchmarks/augment_offline.py --model runs/reproduce/halfcheetah-random-persim \
         --algo bcq --variants real own --steps 3000
 
 Writes benchmarks/results/augment/<model>-<algo>.json per finished run and rebuilds

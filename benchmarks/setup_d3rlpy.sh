@@ -1,13 +1,34 @@
 #!/usr/bin/env bash
-# One command for the BCQ / CQL baselines' own environment (benchmarks/augment_offline.py):
-# d3rlpy 2.8.1 pins gymnasium==1.0.0, on which persim does not import, so it is installed into
-# .venv-d3rlpy without its pins, on top of this project's packages (--system-site-packages).
+# d3rlpy for the BCQ / CQL baselines (benchmarks/augment_offline.py), installed into whichever
+# python is active (a virtualenv or the system's), beside persim, which must be installed first:
 #
-#     bash benchmarks/setup_d3rlpy.sh && .venv-d3rlpy/bin/python benchmarks/augment_offline.py --help
+#     pip install torch==2.13.0 -e . && bash benchmarks/setup_d3rlpy.sh
+#     python benchmarks/augment_offline.py --help
+#
+# d3rlpy 2.8.1 declares gymnasium==1.0.0, so pip's resolver refuses it beside persim's
+# gymnasium>=1.1. It is therefore installed with --no-deps, then its other requirements, read from
+# its own metadata, under benchmarks/d3rlpy-constraints.txt, which keeps gymnasium >= 1.1.
 set -euo pipefail
-cd "$(dirname "$0")/.."
-python -m venv --system-site-packages .venv-d3rlpy
-.venv-d3rlpy/bin/pip install -q --no-deps d3rlpy==2.8.1
-.venv-d3rlpy/bin/pip install -q "gym>=0.26" structlog dataclasses-json colorama click scikit-learn h5py
-.venv-d3rlpy/bin/pip install -q --no-deps -e .
-.venv-d3rlpy/bin/python -c "import d3rlpy, gymnasium, persim_gym; print('d3rlpy', d3rlpy.__version__, 'beside gymnasium', gymnasium.__version__)"
+here="$(cd "$(dirname "$0")" && pwd)"
+constraints="$here/d3rlpy-constraints.txt"
+python -c "import persim_gym, persim_agent" 2>/dev/null || {
+    echo "setup_d3rlpy.sh: persim is not installed in $(command -v python); first: pip install torch==2.13.0 -e ." >&2
+    exit 1
+}
+python -m pip install -q --no-deps -c "$constraints" d3rlpy
+# d3rlpy's requirements except its gymnasium pin; "gymnasium" stays, bounded by the constraints
+reqs="$(python - <<'PY'
+from importlib.metadata import requires
+from packaging.requirements import Requirement
+names = []
+for line in requires("d3rlpy") or []:
+    req = Requirement(line)
+    if req.marker is None or req.marker.evaluate({"extra": ""}):
+        names.append(req.name if req.name == "gymnasium" else str(req))
+print("\n".join(names))
+PY
+)"
+mapfile -t reqs <<<"$reqs"
+python -m pip install -q -c "$constraints" "${reqs[@]}"
+echo "(a pip note that d3rlpy 2.8.1 requires gymnasium==1.0.0 is that pin, overridden on purpose)"
+python -c "import d3rlpy, gymnasium, persim_gym; print('d3rlpy', d3rlpy.__version__, 'beside gymnasium', gymnasium.__version__, 'in', __import__('sys').prefix)"
