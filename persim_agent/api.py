@@ -87,11 +87,12 @@ def train(dataset_id: str, out: str | Path, model: str = "persim", seed: int = 0
 
     ``overrides`` change the environment's preset (``persim_agent.presets.ModelPreset``): ``rank``,
     ``state_hidden``, ``action_hidden``, ``batch_size``, ``steps`` (a floor of gradient steps),
-    ``epochs`` (alone: exactly that many), ``ensemble``, ``lr``, ``lr_schedule``, ``val_fraction``, ``patience``,
-    ``bf16``. The default is the paper's schedule, 300 epochs (CartPole: minutes on one core;
-    HalfCheetah: hours on a CPU); ``epochs=20`` gives a quick first simulator. Torch uses its own
-    thread setting here; the ``persim`` command sets one thread (``torch.set_num_threads(1)``
-    does the same in Python, and is faster on a busy machine)."""
+    ``epochs`` (alone: exactly that many), ``ensemble``, ``lr``, ``lr_schedule``,
+    ``val_fraction``, ``patience``, ``bf16``. The default is the paper's schedule, 300 epochs
+    (CartPole: minutes on one core; HalfCheetah: hours on a CPU); ``epochs=20`` gives a quick
+    first simulator. Torch uses its own thread setting here; the ``persim`` command sets one
+    thread (``torch.set_num_threads(1)`` does the same in Python, and is faster on a busy
+    machine)."""
     if resume and select_rank:
         raise ValueError("--resume continues one interrupted training; give it without --select-rank")
     checkpoint = Path(out) / TRAINING_CHECKPOINT

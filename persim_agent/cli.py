@@ -171,7 +171,8 @@ def _train_locked(args: argparse.Namespace, out: Path) -> int:
 
     sim = train(args.dataset, args.out, model=args.kind, rank=args.rank, epochs=args.epochs,
                 steps=args.steps, ensemble=args.ensemble, batch_size=args.batch_size, lr=args.lr,
-                lr_schedule=args.lr_schedule, val_fraction=args.val_fraction, seed=args.seed, device=args.device,
+                lr_schedule=args.lr_schedule, val_fraction=args.val_fraction, seed=args.seed,
+                device=args.device,
                 patience=args.patience, select_rank=args.select_rank, resume=args.resume,
                 backend=args.backend, address=args.address)
     h = sim.history

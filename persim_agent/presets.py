@@ -23,10 +23,11 @@ class ModelPreset:
     that a small dataset (few agents) gets as many updates as a large one; ``epochs`` given alone
     to :meth:`override` fixes the epoch count (``steps`` becomes 1). ``lr_schedule="step"`` halves
     the learning rate at the schedule's midpoint (the paper's 150 of 300 epochs); ``"cosine"``
-    warms up linearly over the first 2 % of the steps, then decays to zero on a cosine. Validation runs after every epoch on
-    a ``val_fraction`` hold-out and the best epoch's weights are kept; with ``patience`` training
-    also stops once validation has not improved for that many epochs (default ``None``: never; the
-    hold-out of small datasets is noisy, and rollouts kept improving after it plateaued).
+    warms up linearly over the first 2 % of the steps, then decays to zero on a cosine.
+    Validation runs after every epoch on a ``val_fraction`` hold-out and the best epoch's weights
+    are kept; with ``patience`` training also stops once validation has not improved for that
+    many epochs (default ``None``: never; the hold-out of small datasets is noisy, and rollouts
+    kept improving after it plateaued).
     ``val_fraction=0`` trains on every transition for the whole schedule and keeps the last weights.
     """
 
