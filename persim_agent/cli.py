@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import persim_gym
-from persim_gym.files import DiskFull
+from persim_gym.files import WriteFailed
 from persim_gym.tables import format_return, format_table
 from persim_agent.presets import LR_SCHEDULES
 
@@ -711,7 +711,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"persim: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:
-        if not isinstance(e, DiskFull) and e.errno != errno.ENOSPC:
+        if not isinstance(e, WriteFailed) and e.errno != errno.ENOSPC:
             raise
         print(f"persim: error: {e}", file=sys.stderr)
         return 1

@@ -23,7 +23,7 @@ from torch import nn
 
 import persim_gym
 from persim_agent.simulator import PersonalizedSimulator
-from persim_gym.files import atomic_target
+from persim_gym.files import atomic_target, tensor_digest, torch_bytes
 
 LATENT_NAME = "latent.pt"
 
@@ -62,10 +62,12 @@ class CovariateMap:
     def save(self, path: str | Path) -> Path:
         path = Path(path)
         file = path / LATENT_NAME if path.is_dir() else path
+        state = {"env_id": self.env_id, "covariates": list(self.covariates), "members": self.members,
+                 "rank": self.rank, "fraction": self.fraction, "train_units": self.train_units,
+                 "state_dict": self.net.state_dict()}
+        data = torch_bytes({**state, "digest": tensor_digest(state)})  # the digest: later damage
         with atomic_target(file) as tmp:
-            torch.save({"env_id": self.env_id, "covariates": list(self.covariates),
-                        "members": self.members, "rank": self.rank, "fraction": self.fraction,
-                        "train_units": self.train_units, "state_dict": self.net.state_dict()}, tmp)
+            tmp.write_bytes(data)
         return file
 
     @classmethod
@@ -79,12 +81,15 @@ class CovariateMap:
                                     f"--model {path}`")
         try:
             d = torch.load(file, map_location="cpu", weights_only=True)
+            if d.pop("digest", None) != tensor_digest(d):
+                raise ValueError("digest")
             net = _mlp(len(d["covariates"]), d["members"] * d["rank"])
             net.load_state_dict(d["state_dict"])
             cmap = cls(d["env_id"], tuple(d["covariates"]), net.eval(), d["members"], d["rank"],
                        d["fraction"], d["train_units"])
         except Exception as e:  # torch, pickle and load_state_dict raise several types
-            raise ValueError(f"{file} is damaged or not a persim covariate map ({type(e).__name__}); "
+            why = "changed after it was written" if str(e) == "digest" else type(e).__name__
+            raise ValueError(f"{file} is damaged or not a persim covariate map ({why}); "
                              f"refit it with `persim latent fit`") from None
         if sim is not None:
             want = (sim.env_id, sim.members, sim.preset.rank)

@@ -3,9 +3,11 @@ one-step prediction and open-loop rollouts for any units, and checked, atomic ch
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import io
+import itertools
 import json
 import math
 import os
@@ -22,7 +24,7 @@ from persim_agent.hardware import warn_slow_bf16
 from persim_agent.model import TensorDynamicsModel
 from persim_agent.presets import ModelPreset
 from persim_agent.training import Normaliser, TrainingHistory
-from persim_gym.files import atomic_target, write_json_atomic, write_text_atomic
+from persim_gym.files import atomic_target
 
 FORMAT_VERSION = 1
 CHECKPOINT_NAME = "simulator.pt"
@@ -233,17 +235,16 @@ class PersonalizedSimulator:
 
     # ------------------------------------------------------------------ files
     def save(self, path: str | Path) -> Path:
-        """Write ``path/simulator.pt`` (a directory is created) atomically; returns the file."""
+        """Write ``path/simulator.pt`` (a directory is created), ``simulator.json`` and
+        ``training.csv`` beside it, all or none: each goes to a temporary name, and the three are
+        renamed only once all are written. Returns the checkpoint's path."""
         path = Path(path)
         file = path / CHECKPOINT_NAME if path.suffix != ".pt" else path
         file.parent.mkdir(parents=True, exist_ok=True)
         # simulator.pt is the record; simulator.json its readable summary with the weights'
-        # SHA-256, which load() checks field by field (a kill between the two writes leaves them
-        # disagreeing: `persim check --model DIR --repair` then re-summarises)
+        # SHA-256, which load() checks field by field
         data = self.to_bytes()
-        with atomic_target(file) as tmp:
-            tmp.write_bytes(data)
-        self._write_summary(file, hashlib.sha256(data).hexdigest())
+        self._write_files(file, hashlib.sha256(data).hexdigest(), data)
         return file
 
     def to_bytes(self) -> bytes:
@@ -273,14 +274,20 @@ class PersonalizedSimulator:
         return {"weights_sha256": sha256, **self._header(), "training": self.training_summary(),
                 "losses": {"train": h.train_loss, "val": h.val_loss}}
 
-    def _write_summary(self, file: Path, sha256: str) -> None:
-        """``simulator.json`` (:meth:`summary`) and ``training.csv`` (epoch, train_loss,
-        val_loss: one row per epoch, for plotting)."""
+    def _write_files(self, file: Path, sha256: str, weights: bytes | None = None) -> None:
+        """``simulator.json`` (:meth:`summary`), ``training.csv`` (epoch, train_loss, val_loss:
+        one row per epoch, for plotting) and, given ``weights``, ``simulator.pt``: renamed into
+        place together once all are written."""
         h = self.history
         val = h.val_loss or [float("nan")] * len(h.train_loss)
-        write_text_atomic(file.parent / LOSSES_NAME, "epoch,train_loss,val_loss\n" + "".join(
-            f"{i + 1},{t:.6g},{v:.6g}\n" for i, (t, v) in enumerate(zip(h.train_loss, val))))
-        write_json_atomic(file.parent / SUMMARY_NAME, self.summary(sha256))
+        texts = {file.parent / LOSSES_NAME: "epoch,train_loss,val_loss\n" + "".join(
+                     f"{i + 1},{t:.6g},{v:.6g}\n" for i, (t, v) in enumerate(zip(h.train_loss, val))),
+                 file.parent / SUMMARY_NAME: json.dumps(self.summary(sha256), indent=1, default=str) + "\n"}
+        with contextlib.ExitStack() as stack:
+            if weights is not None:
+                stack.enter_context(atomic_target(file)).write_bytes(weights)
+            for target, text in texts.items():
+                stack.enter_context(atomic_target(target)).write_text(text)
 
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu", env_id: str | None = None,
@@ -290,9 +297,9 @@ class PersonalizedSimulator:
 
         ``simulator.json`` must agree with ``simulator.pt`` field by field (the weights' SHA-256
         included); a disagreement is refused, and neither file is touched. ``repair=True``
-        (``persim check --repair``) instead moves the old summary aside as evidence
-        (``simulator.json.replaced-<time>``) and writes one from the weights. A missing summary
-        is written."""
+        (``persim check --repair``) instead keeps the old summary as evidence
+        (``simulator.json.replaced-<time>[-n]``, never overwritten) and writes one from the
+        weights. A missing summary is refused too: the weights cannot be checked without it."""
         path = Path(path)
         file = path / CHECKPOINT_NAME if path.is_dir() else path
         if not file.exists():
@@ -301,24 +308,25 @@ class PersonalizedSimulator:
         sim = cls.from_bytes(data, device, env_id, origin=file)
         sha = hashlib.sha256(data).hexdigest()
         summary_file = file.parent / SUMMARY_NAME
-        if not summary_file.exists():
-            sim._write_summary(file, sha)
-            return sim
         try:
             recorded = json.loads(summary_file.read_text())
-            problems = summary_differences(sim.summary(sha), recorded)
+            if not isinstance(recorded, dict):
+                raise ValueError("not a JSON object")
+            problems = [f"{k}: missing" for k in _SUMMARY_REQUIRED if k not in recorded]
+            problems = problems or summary_differences(sim.summary(sha), recorded)
+        except FileNotFoundError:
+            problems = [f"no {SUMMARY_NAME}: nothing to check the weights against"]
         except (OSError, ValueError) as e:
-            problems = [f"unreadable ({type(e).__name__})"]
+            problems = [f"{SUMMARY_NAME} unreadable ({type(e).__name__})"]
         if problems and not repair:
             raise CheckpointError(
                 f"{file} and {summary_file} disagree ({'; '.join(problems[:3])}"
                 f"{'; ...' if len(problems) > 3 else ''}): one was changed after training. "
                 f"Retrain, restore both, or if {file.name} holds the weights you trust run "
                 f"`persim check --model {file.parent} --repair`")
-        if problems:
-            os.replace(summary_file, summary_file.with_name(
-                f"{SUMMARY_NAME}.replaced-{time.strftime('%Y%m%dT%H%M%S')}"))
-            sim._write_summary(file, sha)
+        if problems:  # the old summary stays as evidence (a hard link), then is replaced
+            _keep_as_evidence(summary_file)
+            sim._write_files(file, sha)
         else:  # the wall time, which the weights file does not hold
             seconds = (recorded.get("training") or {}).get("train_seconds")
             sim.history.seconds = float(seconds) if isinstance(seconds, (int, float)) else None
@@ -384,6 +392,25 @@ class PersonalizedSimulator:
                    payload["dataset_id"], TrainingHistory(**{
                        k: v for k, v in payload["history"].items()
                        if k in TrainingHistory.__dataclass_fields__}), device)
+
+
+#: fields every summary has held since the weights' hash was recorded (their absence is damage)
+_SUMMARY_REQUIRED = ("weights_sha256", "env_id", "kind", "units", "preset", "normaliser")
+
+
+def _keep_as_evidence(file: Path) -> Path | None:
+    """A hard link to ``file`` under a name not taken yet (``<name>.replaced-<time>[-n]``)."""
+    if not file.exists() or file.is_symlink():
+        return None
+    stamp = time.strftime("%Y%m%dT%H%M%S")
+    for n in itertools.count():
+        kept = file.with_name(f"{file.name}.replaced-{stamp}" + (f"-{n}" if n else ""))
+        try:
+            os.link(file, kept, follow_symlinks=False)
+            return kept
+        except FileExistsError:
+            continue
+    return None
 
 
 #: summary fields the weights file cannot confirm (the wall time; the version that wrote it)

@@ -19,7 +19,7 @@ from persim_agent.model import TensorDynamicsModel
 from persim_agent.presets import ModelPreset
 from persim_gym import family
 from persim_gym.datasets import Transitions
-from persim_gym.files import atomic_target
+from persim_gym.files import atomic_target, tensor_digest, torch_bytes
 
 
 class TrainingDiverged(FloatingPointError):
@@ -271,12 +271,14 @@ def _fingerprint(data: Transitions, preset: ModelPreset, pooled: bool, seed: int
 
 def _save_state(file: Path, fingerprint: str, epochs_done: int, model, opt, sched, gen, hist,
                 best, best_state, since_best, seconds) -> None:
+    state = {"fingerprint": fingerprint, "epochs_done": epochs_done,
+             "model": model.state_dict(), "optimizer": opt.state_dict(),
+             "scheduler": sched.state_dict(), "generator": gen.get_state(),
+             "history": dataclasses.asdict(hist), "best": best, "best_state": best_state,
+             "since_best": since_best, "seconds": seconds}
+    data = torch_bytes({**state, "digest": tensor_digest(state)})  # the digest: damage after the write
     with atomic_target(file) as tmp:
-        torch.save({"fingerprint": fingerprint, "epochs_done": epochs_done,
-                    "model": model.state_dict(), "optimizer": opt.state_dict(),
-                    "scheduler": sched.state_dict(), "generator": gen.get_state(),
-                    "history": dataclasses.asdict(hist), "best": best, "best_state": best_state,
-                    "since_best": since_best, "seconds": seconds}, tmp)
+        tmp.write_bytes(data)
 
 
 def _restore(file: Path | None, fingerprint: str, model, opt, sched, gen, hist):
@@ -287,6 +289,10 @@ def _restore(file: Path | None, fingerprint: str, model, opt, sched, gen, hist):
         if st["fingerprint"] != fingerprint:
             raise ValueError(f"--resume: {file} was written for other data or settings; train "
                              f"without --resume (or with the settings of the interrupted run)")
+        if st.pop("digest", None) != tensor_digest(st):
+            raise ValueError(f"--resume: {file} was changed after it was written (its digest does "
+                             f"not match; or it is from an older persim); train without --resume")
+        _check_state(file, st, hist.planned_epochs)
         model.load_state_dict(st["model"])
         opt.load_state_dict(st["optimizer"])
         sched.load_state_dict(st["scheduler"])
@@ -300,6 +306,22 @@ def _restore(file: Path | None, fingerprint: str, model, opt, sched, gen, hist):
     for k, v in st["history"].items():
         setattr(hist, k, v)
     return st["epochs_done"], st["best"], st["best_state"], st["since_best"], st["seconds"]
+
+
+def _check_state(file: Path, st: dict, epochs: int) -> None:
+    """The counters and weights of a training state are ones a training could have written."""
+    done, since = st["epochs_done"], st["since_best"]
+    if not (isinstance(done, int) and 0 < done <= epochs and isinstance(since, int) and 0 <= since < done):
+        raise ValueError(f"--resume: {file} holds impossible counters (epochs_done {done!r} of "
+                         f"{epochs}, since_best {since!r}); train without --resume")
+    history = st["history"]
+    if not isinstance(history, dict) or not all(
+            isinstance(history.get(k), list) for k in ("train_loss", "val_loss", "val_loss_members")) \
+            or len(history["train_loss"]) != done:
+        raise ValueError(f"--resume: {file} holds no history of its {done} epochs; train without --resume")
+    if not all(torch.isfinite(v).all() for w in (st["model"], st["best_state"] or {})
+               for v in w.values() if torch.is_tensor(v) and v.is_floating_point()):
+        raise ValueError(f"--resume: {file} holds non-finite weights; train without --resume")
 
 
 @torch.no_grad()

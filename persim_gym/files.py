@@ -13,8 +13,17 @@ from pathlib import Path
 from typing import Any
 
 
-class DiskFull(OSError):
+class WriteFailed(OSError):
+    """A write the operating system refused (a file-size limit, an I/O error); what was there
+    before is kept."""
+
+
+class DiskFull(WriteFailed):
     """No space was left on the device while writing; what was there before is kept."""
+
+
+#: torch's words for a write the operating system refused (its errors carry no errno)
+_TORCH_WRITE_ERRORS = ("unexpected pos", "PytorchStreamWriter failed", "file write failed")
 
 
 def is_disk_full(error: BaseException, directory: str | Path) -> bool:
@@ -26,6 +35,63 @@ def is_disk_full(error: BaseException, directory: str | Path) -> bool:
         return "No space left on device" in str(error) or shutil.disk_usage(directory).free < 2**20
     except OSError:
         return False
+
+
+def _write_error(error: BaseException, path: Path) -> WriteFailed | None:
+    """The one-line error for a failed write of ``path``, or ``None`` if ``error`` is no write error."""
+    if isinstance(error, WriteFailed):
+        return error
+    if is_disk_full(error, path.parent):
+        return DiskFull(f"No space left on device writing {path}; it was left as it was")
+    if (isinstance(error, OSError) and error.errno in (errno.EFBIG, errno.EIO, errno.EDQUOT)) or (
+            isinstance(error, RuntimeError) and any(w in str(error) for w in _TORCH_WRITE_ERRORS)):
+        why = os.strerror(error.errno) if isinstance(error, OSError) else "the write was refused"
+        return WriteFailed(f"could not write {path} ({why}: a file-size limit or an I/O error); "
+                           f"it was left as it was")
+    return None
+
+
+def torch_bytes(obj: Any) -> bytes:
+    """``torch.save(obj)`` as bytes: the same object gives the same bytes (saving to a named file
+    records the file's name inside the archive)."""
+    import io
+
+    import torch
+
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    return buf.getvalue()
+
+
+def tensor_digest(obj: Any) -> str:
+    """SHA-256 of nested dicts/lists of tensors and plain values, in a canonical order: stored
+    inside a checkpoint and compared on load, it catches bytes damaged after the write."""
+    import hashlib
+
+    import torch
+
+    h = hashlib.sha256()
+
+    def walk(x: Any) -> None:
+        if torch.is_tensor(x):
+            t = x.detach().cpu().contiguous().reshape(-1)
+            h.update(f"T{t.dtype}{tuple(x.shape)}".encode())
+            h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        elif isinstance(x, dict):
+            h.update(b"{")
+            for k in sorted(x, key=repr):
+                h.update(repr(k).encode())
+                walk(x[k])
+            h.update(b"}")
+        elif isinstance(x, (list, tuple)):
+            h.update(b"[")
+            for v in x:
+                walk(v)
+            h.update(b"]")
+        else:
+            h.update(repr(x).encode())
+    walk(obj)
+    return h.hexdigest()
 
 
 def check_disk(name: str, value: object, directory: str | Path, needed_bytes: float) -> None:
@@ -49,8 +115,12 @@ TEMPORARY_NAME_EXTRA = 14
 def atomic_target(path: str | Path) -> Iterator[Path]:
     """A unique temporary file beside ``path`` (parents created) for the block to write; it is
     renamed onto ``path`` when the block succeeds and removed when it fails (a full device
-    raises :class:`DiskFull`, ``path`` left as it was)."""
+    raises :class:`DiskFull`, another refused write :class:`WriteFailed`, ``path`` left as it
+    was). A directory at ``path`` is refused before anything is written."""
     path = Path(path)
+    if path.is_dir() and not path.is_symlink():
+        raise FileExistsError(f"{path} is a directory, where persim writes a file; remove it or "
+                              f"write elsewhere")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}")
     os.close(fd)
@@ -61,9 +131,10 @@ def atomic_target(path: str | Path) -> Iterator[Path]:
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would make the result private
         os.replace(tmp, path)
     except Exception as e:
-        if is_disk_full(e, path.parent):
-            raise DiskFull(f"No space left on device writing {path}; it was left as it was") from None
-        raise
+        failed = _write_error(e, path)
+        if failed is None or failed is e:
+            raise
+        raise failed from None
     finally:
         Path(tmp).unlink(missing_ok=True)
 

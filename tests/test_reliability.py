@@ -290,8 +290,17 @@ def test_an_edited_summary_whose_hash_still_matches_is_refused_field_by_field(ro
     (tmp_path / "m" / "simulator.json").write_text(json.dumps(summary))
     with pytest.raises(CheckpointError, match=r"preset.rank: recorded \d+, weights say \d+"):
         PersonalizedSimulator.load(tmp_path / "m")
-    (tmp_path / "m" / "simulator.json").unlink()  # a missing summary is written anew
-    PersonalizedSimulator.load(tmp_path / "m")
+    for damage in ({}, {k: v for k, v in summary.items() if k != "weights_sha256"}, None):
+        if damage is None:
+            (tmp_path / "m" / "simulator.json").unlink()   # no summary: nothing to check against
+        else:
+            (tmp_path / "m" / "simulator.json").write_text(json.dumps(damage))
+        with pytest.raises(CheckpointError, match="missing|no simulator.json"):
+            PersonalizedSimulator.load(tmp_path / "m")
+    for _ in range(2):    # two repairs within a second keep both old summaries
+        (tmp_path / "m" / "simulator.json").write_text("{}")
+        PersonalizedSimulator.load(tmp_path / "m", repair=True)
+    assert len(list((tmp_path / "m").glob("simulator.json.replaced-*"))) == 2
     written = json.loads((tmp_path / "m" / "simulator.json").read_text())
     assert written["preset"]["rank"] == summary["preset"]["rank"] - 2
 
@@ -350,11 +359,12 @@ def _damaged(root_path, tmp, what):
         payload["normaliser"]["delta_std"] = [0.0] * payload["state_dim"]
     elif what == "latent-damaged":
         (m / "latent.pt").write_bytes(b"\x80garbage")
-    elif what == "latent-foreign":
-        d = torch.load(m / "latent.pt", weights_only=True)
-        d["env_id"] = "HeteroMountainCar-v0"
-        torch.save(d, m / "latent.pt")
-    torch.save(payload, m / "simulator.pt")
+    elif what == "latent-foreign":   # a sound covariate map, of another simulator
+        cmap = latent.CovariateMap.load(m / "latent.pt")
+        cmap.env_id = "HeteroMountainCar-v0"
+        cmap.save(m / "latent.pt")
+    if what.startswith("ckpt"):
+        torch.save(payload, m / "simulator.pt")
     if what.startswith("latent"):
         return ["eval", "predict", "--model", str(m), "--params", "force=5", "--episodes", "1"]
     return ["eval", "predict", "--model", str(m), "--episodes", "1"]
