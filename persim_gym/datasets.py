@@ -213,14 +213,43 @@ def _lock_path(dataset_id: str) -> Path:
     return get_dataset_path() / f".persim-lock-{_safe(dataset_id)}"
 
 
+#: build directories already warned about as not persim's (each is named once per process)
+_FOREIGN_BUILDS: set[str] = set()
+
+
+def _build_dataset_id(tmp: Path, root: Path) -> str | None:
+    """The dataset id a build directory's name records, or ``None`` (one warning naming the
+    directory) where it is no real directory or the id is no valid Minari id whose dataset path
+    lies inside ``root``: such a folder is not one of persim's builds and is never moved."""
+    dataset_id = tmp.name[len(_BUILD_PREFIX):].rsplit(".", 1)[0].replace("~", "/")
+    try:
+        minari.dataset.minari_dataset.parse_dataset_id(dataset_id)
+        parts = Path(dataset_id).parts
+        final = get_dataset_path(dataset_id).resolve()
+        ok = (not tmp.is_symlink() and tmp.is_dir() and ".." not in parts
+              and not Path(dataset_id).is_absolute() and final.is_relative_to(root.resolve())
+              and final != root.resolve())
+    except (ValueError, TypeError, OSError):  # minari raises TypeError when the version is missing
+        ok = False
+    if not ok and str(tmp) not in _FOREIGN_BUILDS:
+        _FOREIGN_BUILDS.add(str(tmp))
+        warnings.warn(f"{tmp} is not a persim build directory (its name records no valid dataset id "
+                      f"inside {root}); left alone", stacklevel=3)
+    return dataset_id if ok else None
+
+
 def recover_interrupted_builds() -> list[str]:
     """Clean up after builds that were killed: remove their build directories and, where a killed
     ``--force`` rebuild had already moved the old dataset aside, put the old dataset back. Builds
-    still running (their dataset's lock is held) are left alone. Returns the ids restored."""
+    still running (their dataset's lock is held) are left alone, and so is a folder whose name
+    records no valid dataset id inside the root (:func:`_build_dataset_id`). Returns the ids
+    restored."""
     restored = []
     root = get_dataset_path()
     for tmp in sorted(root.glob(f"{_BUILD_PREFIX}*")):
-        dataset_id = tmp.name[len(_BUILD_PREFIX):].rsplit(".", 1)[0].replace("~", "/")
+        dataset_id = _build_dataset_id(tmp, root)
+        if dataset_id is None:
+            continue
         try:
             with exclusive_lock(_lock_path(dataset_id), dataset_id):
                 old, final = tmp / _REPLACED, get_dataset_path(dataset_id)

@@ -298,3 +298,25 @@ def test_a_name_read_from_a_dataset_never_steers_a_path_outside_out(tmp_path, ca
     err = capsys.readouterr().err
     assert "records policy '../../escaped'" in err and err.count("\n") == 1
     assert not list(tmp_path.rglob("*escaped*")) and not out.exists()
+
+
+@pytest.mark.parametrize("name", ["..~L~escaped-v0", "~abs~escaped-v0", "link~escaped-v0", "no-version"])
+def test_a_planted_build_folder_is_never_moved_outside_the_datasets_root(tmp_path, monkeypatch, name):
+    from persim_gym import datasets
+
+    root = tmp_path / "minari"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    (tmp_path / "L").mkdir()
+    root.mkdir()
+    (root / "link").symlink_to(tmp_path / "L")  # a namespace inside the root that leads out of it
+    planted = root / f".persim-build-{name}.abc123" / "replaced"
+    planted.mkdir(parents=True)
+    (planted / "keep").write_text("x")
+    with pytest.warns(UserWarning) as record:
+        datasets.build("HeteroCartPole-v0", "random", 10, seed=0, progress=False)
+        datasets.recover_interrupted_builds()  # a second pass warns no more
+    assert (planted / "keep").read_text() == "x"
+    assert not list((tmp_path / "L").iterdir())
+    named = [str(w.message) for w in record if str(planted.parent) in str(w.message)]
+    assert len(named) == 1 and "not a persim build directory" in named[0] and "\n" not in named[0]
+    assert (root / DS).is_dir()
