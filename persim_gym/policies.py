@@ -14,6 +14,7 @@ plus a JSON card). ``persim behaviour train --env ENV_ID --out DIR`` retrains th
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from collections.abc import Callable, Mapping
@@ -64,9 +65,86 @@ def load_policy(env_id: str, which: int | str):
     if not path.exists():
         raise FileNotFoundError(f"no trained policy at {path}; train it with "
                                 f"`persim behaviour train --env {env_id}`")
-    card = json.loads(path.with_suffix(".json").read_text())
+    card = read_card(path.with_suffix(".json"))
     return load_weights(path, family(env_id).env_id, card["algo"],
-                        card.get("hyperparameters", {}).get("policy_kwargs"))
+                        card["hyperparameters"].get("policy_kwargs"))
+
+
+ALGOS = ("dqn", "td3", "sac", "ppo")
+_TEXT, _OBJECT, _NUMBER, _INT, _TEXT_OR_NULL = ("a string", "a JSON object", "a finite number",
+                                                "an integer", "a string or null")
+#: what each field of a card written by :func:`train_policy` must be (``package_version`` optional)
+_CARD_FIELDS = {"env_id": _TEXT, "which": _TEXT, "agent": _OBJECT, "algo": _TEXT, "steps": _INT,
+                "seed": _INT, "target": _NUMBER, "train_seconds": _NUMBER, "eval_episodes": _INT,
+                "return_mean": _NUMBER, "return_std": _NUMBER, "init": _TEXT_OR_NULL,
+                "hyperparameters": _OBJECT}
+#: the net_arch keys SB3 reads from a dict (actor, critic, Q-function)
+_NET_ARCH_KEYS = ("pi", "vf", "qf")
+
+
+def _is(value: Any, kind: str) -> bool:
+    """Whether a JSON ``value`` is of ``kind`` (one of the descriptions above)."""
+    if kind in (_NUMBER, _INT):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            return False
+        return isinstance(value, int) or (kind == _NUMBER and math.isfinite(value))
+    return isinstance(value, {_TEXT: str, _OBJECT: dict, _TEXT_OR_NULL: (str, type(None))}[kind])
+
+
+def _layers(value: Any) -> bool:
+    return isinstance(value, list) and all(type(n) is int and n > 0 for n in value)
+
+
+def check_policy_kwargs(value: Any) -> str | None:
+    """What is wrong with a card's ``policy_kwargs`` (``None``: nothing). Only what persim writes
+    is allowed: absent, or ``{"net_arch": ...}`` with a list of positive layer widths or a dict of
+    such lists under ``pi``/``vf``/``qf``; nothing that names a class or callable for SB3 to use."""
+    if value is None:
+        return None
+    if not isinstance(value, dict) or set(value) - {"net_arch"}:
+        return (f"policy_kwargs may only hold 'net_arch', got {json.dumps(value)[:80]} (a class or "
+                f"callable named in a card is never used)")
+    arch = value.get("net_arch", [])
+    if not (_layers(arch) or (isinstance(arch, dict) and set(arch) <= set(_NET_ARCH_KEYS)
+                              and all(map(_layers, arch.values())))):
+        return (f"policy_kwargs net_arch must be a list of positive ints or a dict of such lists "
+                f"under {'/'.join(_NET_ARCH_KEYS)}, got {json.dumps(arch)[:80]}")
+    return None
+
+
+def read_card(path: str | Path) -> dict[str, Any]:
+    """A behaviour or test policy's JSON card (as :func:`train_policy` writes it), checked once
+    here for every reader: a missing, unreadable, non-JSON or malformed card (a field missing or of
+    the wrong type, an unknown algo, ``policy_kwargs`` beyond what persim writes) is one
+    ValueError naming the file and what is wrong."""
+    path = Path(path)
+    try:
+        card = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"policy card {path} does not exist (it belongs beside its .zip); retrain "
+                         f"the policy with `persim behaviour train`") from None
+    except IsADirectoryError:
+        raise ValueError(f"policy card {path} is a directory, not a JSON card") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ValueError(f"policy card {path} cannot be read ({type(e).__name__})") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"policy card {path} is not valid JSON ({e})") from None
+    if not isinstance(card, dict):
+        raise ValueError(f"policy card {path} must hold a JSON object, got {type(card).__name__}")
+    for key, kind in _CARD_FIELDS.items():
+        if key not in card:
+            raise ValueError(f"policy card {path} lacks the field {key!r}")
+        if not _is(card[key], kind):
+            raise ValueError(f"policy card {path}: {key} must be {kind}, got {json.dumps(card[key])[:80]}")
+    if card["algo"] not in ALGOS:
+        raise ValueError(f"policy card {path}: algo must be one of {', '.join(ALGOS)}, got {card['algo']!r}")
+    agent = card["agent"]
+    if not all(isinstance(k, str) and _is(v, _NUMBER) for k, v in agent.items()):
+        raise ValueError(f"policy card {path}: agent must map parameter names to finite numbers, "
+                         f"got {json.dumps(agent)[:80]}")
+    if (problem := check_policy_kwargs(card["hyperparameters"].get("policy_kwargs"))) is not None:
+        raise ValueError(f"policy card {path}: {problem}")
+    return card
 
 
 def load_weights(path: str | Path, env_id: str, algo: str, policy_kwargs: dict | None = None,
@@ -99,7 +177,7 @@ def load_weights(path: str | Path, env_id: str, algo: str, policy_kwargs: dict |
 def _algo_class(algo: str):
     import stable_baselines3 as sb3
 
-    classes = {"dqn": sb3.DQN, "td3": sb3.TD3, "sac": sb3.SAC, "ppo": sb3.PPO}
+    classes = dict(zip(ALGOS, (sb3.DQN, sb3.TD3, sb3.SAC, sb3.PPO)))
     if algo not in classes:
         raise ValueError(f"algo must be one of {', '.join(classes)}, got {algo!r}")
     return classes[algo]

@@ -320,3 +320,54 @@ def test_a_planted_build_folder_is_never_moved_outside_the_datasets_root(tmp_pat
     named = [str(w.message) for w in record if str(planted.parent) in str(w.message)]
     assert len(named) == 1 and "not a persim build directory" in named[0] and "\n" not in named[0]
     assert (root / DS).is_dir()
+
+
+def _shipped_card():
+    return json.loads(policy_path("HeteroCartPole-v0", "test").with_suffix(".json").read_text())
+
+
+def _kwargs(policy_kwargs):
+    card = _shipped_card()
+    card["hyperparameters"]["policy_kwargs"] = policy_kwargs
+    return json.dumps(card)
+
+
+@pytest.mark.parametrize("text, problem", [
+    ("{}", "lacks the field 'env_id'"),
+    ("[1]", "must hold a JSON object, got list"),
+    (json.dumps({**_shipped_card(), "algo": ["dqn"]}), "algo must be a string, got [\"dqn\"]"),
+    (json.dumps({**_shipped_card(), "algo": "a2c"}), "algo must be one of dqn, td3, sac, ppo, got 'a2c'"),
+    (_kwargs({"net_arch": {"pi": "x"}}), "net_arch must be a list of positive ints or a dict"),
+    (_kwargs({"features_extractor_class": "os.system"}), "policy_kwargs may only hold 'net_arch'"),
+    ("not json", "is not valid JSON (Expecting value"),
+    (None, "is a directory, not a JSON card"),
+])
+def test_a_malformed_policy_card_is_one_error_naming_the_file(tmp_path, monkeypatch, capsys, text, problem):
+    import shutil
+
+    monkeypatch.setenv("PERSIM_POLICY_DIR", str(tmp_path / "policies"))
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    for which in ["test", *range(5)]:
+        out = policy_path("HeteroCartPole-v0", which, tmp_path / "policies")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(policy_path("HeteroCartPole-v0", which, policies.SHIPPED_POLICIES), out)
+        if text is None:
+            out.with_suffix(".json").mkdir()
+        else:
+            out.with_suffix(".json").write_text(text)
+    card = policy_path("HeteroCartPole-v0", "test").with_suffix(".json")
+    assert card.parent.parent == tmp_path / "policies"
+    with pytest.raises(ValueError) as e:
+        load_policy("HeteroCartPole-v0", "test")
+    assert str(e.value).startswith(f"policy card {card}") and problem in str(e.value)
+    assert "\n" not in str(e.value)
+    # a dataset of a trained behaviour policy reads the cards before collecting
+    assert main(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "pure", "--agents", "10"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("persim: error: policy card ") and problem in err and err.count("\n") == 1
+    assert not (tmp_path / "minari" / "persim").exists()
+
+
+def test_every_shipped_policy_card_passes_the_card_check():
+    cards = sorted(policies.SHIPPED_POLICIES.glob("*/*.json"))
+    assert len(cards) >= 20 and all(policies.read_card(c)["algo"] in policies.ALGOS for c in cards)
