@@ -13,6 +13,7 @@ import contextlib
 import functools
 import hashlib
 import json
+import math
 import os
 import re
 import shutil
@@ -449,6 +450,28 @@ def _episodes(ds: minari.MinariDataset) -> list[dict[str, Any]]:
                          f"`persim data build ... --force`") from None
 
 
+def _check_units(units: Any, fam: Family, episodes: int, source: str) -> None:
+    """A dataset's recorded unit table: a list of one dict per episode, each giving every covariate
+    of ``fam`` (and any of its fixed parameters) as a finite number in its range; else one
+    ValueError naming the dataset and the field."""
+    field = f"{source}: its metadata field persim.units"
+    if not isinstance(units, list) or len(units) != episodes:
+        got = f"{len(units)} entries" if isinstance(units, list) else json.dumps(units)[:60]
+        raise ValueError(f"{field} must be a list of one parameter dict per episode ({episodes}), got "
+                         f"{got}; rebuild it with `persim data build ... --force`")
+    for i, unit in enumerate(units):
+        if not (isinstance(unit, dict) and set(fam.covariates) <= set(unit)
+                and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                        and (isinstance(v, int) or math.isfinite(v)) for v in unit.values())):
+            raise ValueError(f"{field}[{i}] must map {', '.join(fam.covariates)} (and any other "
+                             f"parameter of {fam.env_id}) to finite numbers, got {json.dumps(unit)[:80]}; "
+                             f"rebuild it with `persim data build ... --force`")
+        try:
+            fam.validate(unit)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{field}[{i}]: {e}; rebuild it with `persim data build ... --force`") from None
+
+
 def persim_metadata(ds: minari.MinariDataset) -> dict[str, Any]:
     """The unit table and build facts of a persim dataset. A ``minari.combine_datasets`` of
     persim datasets has none of its own: its unit table is read from the episodes' infos, one
@@ -457,6 +480,8 @@ def persim_metadata(ds: minari.MinariDataset) -> dict[str, Any]:
     source = f"dataset {ds.spec.dataset_id!r}"
     if "persim" in meta:  # its env id goes to gym.make: only an exact persim id
         checked_env_id(meta["persim"].get("env_id") if isinstance(meta["persim"], dict) else None, source)
+        _check_units(meta["persim"]["units"] if "units" in meta["persim"] else None,
+                     family(meta["persim"]["env_id"]), ds.total_episodes, source)
         return meta["persim"]
     spec = json.loads(meta["env_spec"]) if meta.get("env_spec") else {}
     try:

@@ -371,3 +371,29 @@ def test_a_malformed_policy_card_is_one_error_naming_the_file(tmp_path, monkeypa
 def test_every_shipped_policy_card_passes_the_card_check():
     cards = sorted(policies.SHIPPED_POLICIES.glob("*/*.json"))
     assert len(cards) >= 20 and all(policies.read_card(c)["algo"] in policies.ALGOS for c in cards)
+
+
+_CP_UNIT = {"force": 10.0, "length": 0.5}
+
+
+@pytest.mark.parametrize("units, problem", [
+    ("x", "must be a list of one parameter dict per episode (10), got \"x\""),
+    ([_CP_UNIT] * 3, "must be a list of one parameter dict per episode (10), got 3 entries"),
+    ([1] * 10, "persim.units[0] must map force, length"),
+    ([{"force": "5", "length": 0.5}] * 10, "persim.units[0] must map force, length"),
+    ([_CP_UNIT] * 9 + [{"force": 10.0}], "persim.units[9] must map force, length"),
+    ([_CP_UNIT] * 9 + [{"force": True, "length": 0.5}], "persim.units[9] must map"),
+    ([{**_CP_UNIT, "colour": 1.0}] * 10, "persim.units[0]: unknown parameter 'colour'"),
+])
+def test_a_malformed_unit_table_is_one_error_naming_dataset_and_field(
+        tmp_path, cartpole_dataset, capsys, units, problem):
+    meta = json.loads(cartpole_dataset.read_text())
+    meta["persim"]["units"] = units
+    cartpole_dataset.write_text(json.dumps(meta))
+    for argv in (["data", "info", DS], ["data", "card", DS, "--out", str(tmp_path / "cards")],
+                 ["train", "--dataset", DS, "--out", str(tmp_path / "sim"), "--epochs", "1"]):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.startswith(f"persim: error: dataset '{DS}': its metadata field persim.units"), err
+        assert problem in err and err.count("\n") == 1
+    assert not (tmp_path / "sim" / "simulator.pt").exists()
