@@ -67,16 +67,26 @@ DEFAULT_THREADS = 1
 THREADS_VARIABLE = "PERSIM_THREADS"
 
 
+#: the most torch threads asked for that are accepted: 4 per core, at least 64. Far more than any
+#: speed-up here needs; above it torch tries to start that many OpenMP threads, and 50,000 of them
+#: crashed the process with a segfault rather than an error
+MAX_THREADS = max(64, 4 * (os.cpu_count() or 1))
+
+
 def resolve_threads(flag: int | None = None) -> int:
     """The torch thread count to use: ``flag`` if given, else ``$PERSIM_THREADS``, else
-    :data:`DEFAULT_THREADS`. A bad ``$PERSIM_THREADS`` is refused with one line."""
+    :data:`DEFAULT_THREADS`. A count that is no integer in 1..:data:`MAX_THREADS` is refused
+    with one line naming ``--threads`` or the variable."""
+    allowed = f"a positive integer no larger than {MAX_THREADS} (4 per CPU core here, at least 64)"
     if flag is not None:
+        if not 1 <= flag <= MAX_THREADS:
+            raise ValueError(f"--threads must be {allowed}, got {flag}")
         return flag
     text = os.environ.get(THREADS_VARIABLE, "").strip()
     if not text:
         return DEFAULT_THREADS
-    if not text.isdigit() or int(text) < 1:
-        raise ValueError(f"${THREADS_VARIABLE} must be a positive integer (torch CPU threads), got {text!r}")
+    if not (text.isascii() and text.isdigit()) or not 1 <= int(text) <= MAX_THREADS:
+        raise ValueError(f"${THREADS_VARIABLE} must be {allowed} (torch CPU threads), got {text[:40]!r}")
     return int(text)
 
 

@@ -176,3 +176,19 @@ def test_sizes_that_cannot_fit_in_memory_are_refused_before_allocation(cartpole_
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert f"GiB, more than 50% of this machine's {total:.1f} GiB; use a smaller value" in err
+
+
+@pytest.mark.parametrize("flag, variable", [(["--threads", "50000"], None), ([], "50000"),
+                                            (["envs", "--threads", "100000"], None)])
+def test_a_thread_count_above_the_cap_is_one_line_not_a_crash(flag, variable):
+    cap = max(64, 4 * os.cpu_count())
+    env = {k: v for k, v in os.environ.items() if k != "PERSIM_THREADS"}
+    env |= {"PERSIM_THREADS": variable} if variable else {}
+    argv = flag if flag[:1] == ["envs"] else [*flag, "envs"]
+    run = subprocess.run([sys.executable, "-m", "persim_agent", *argv], capture_output=True, text=True,
+                         env=env, timeout=300)
+    assert run.returncode == 2, (run.returncode, run.stderr[-300:])  # -11 is the segfault
+    name, value = ("$PERSIM_THREADS", "'50000'") if variable else ("--threads", flag[-1])
+    assert run.stderr == (f"persim: error: {name} must be a positive integer no larger than {cap} "
+                          f"(4 per CPU core here, at least 64){' (torch CPU threads)' if variable else ''}, "
+                          f"got {value}\n")
