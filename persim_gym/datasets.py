@@ -13,6 +13,7 @@ import contextlib
 import functools
 import hashlib
 import json
+import math
 import os
 import re
 import shutil
@@ -213,14 +214,43 @@ def _lock_path(dataset_id: str) -> Path:
     return get_dataset_path() / f".persim-lock-{_safe(dataset_id)}"
 
 
+#: build directories already warned about as not persim's (each is named once per process)
+_FOREIGN_BUILDS: set[str] = set()
+
+
+def _build_dataset_id(tmp: Path, root: Path) -> str | None:
+    """The dataset id a build directory's name records, or ``None`` (one warning naming the
+    directory) where it is no real directory or the id is no valid Minari id whose dataset path
+    lies inside ``root``: such a folder is not one of persim's builds and is never moved."""
+    dataset_id = tmp.name[len(_BUILD_PREFIX):].rsplit(".", 1)[0].replace("~", "/")
+    try:
+        minari.dataset.minari_dataset.parse_dataset_id(dataset_id)
+        parts = Path(dataset_id).parts
+        final = get_dataset_path(dataset_id).resolve()
+        ok = (not tmp.is_symlink() and tmp.is_dir() and ".." not in parts
+              and not Path(dataset_id).is_absolute() and final.is_relative_to(root.resolve())
+              and final != root.resolve())
+    except (ValueError, TypeError, OSError):  # minari raises TypeError when the version is missing
+        ok = False
+    if not ok and str(tmp) not in _FOREIGN_BUILDS:
+        _FOREIGN_BUILDS.add(str(tmp))
+        warnings.warn(f"{tmp} is not a persim build directory (its name records no valid dataset id "
+                      f"inside {root}); left alone", stacklevel=3)
+    return dataset_id if ok else None
+
+
 def recover_interrupted_builds() -> list[str]:
     """Clean up after builds that were killed: remove their build directories and, where a killed
     ``--force`` rebuild had already moved the old dataset aside, put the old dataset back. Builds
-    still running (their dataset's lock is held) are left alone. Returns the ids restored."""
+    still running (their dataset's lock is held) are left alone, and so is a folder whose name
+    records no valid dataset id inside the root (:func:`_build_dataset_id`). Returns the ids
+    restored."""
     restored = []
     root = get_dataset_path()
     for tmp in sorted(root.glob(f"{_BUILD_PREFIX}*")):
-        dataset_id = tmp.name[len(_BUILD_PREFIX):].rsplit(".", 1)[0].replace("~", "/")
+        dataset_id = _build_dataset_id(tmp, root)
+        if dataset_id is None:
+            continue
         try:
             with exclusive_lock(_lock_path(dataset_id), dataset_id):
                 old, final = tmp / _REPLACED, get_dataset_path(dataset_id)
@@ -420,6 +450,28 @@ def _episodes(ds: minari.MinariDataset) -> list[dict[str, Any]]:
                          f"`persim data build ... --force`") from None
 
 
+def _check_units(units: Any, fam: Family, episodes: int, source: str) -> None:
+    """A dataset's recorded unit table: a list of one dict per episode, each giving every covariate
+    of ``fam`` (and any of its fixed parameters) as a finite number in its range; else one
+    ValueError naming the dataset and the field."""
+    field = f"{source}: its metadata field persim.units"
+    if not isinstance(units, list) or len(units) != episodes:
+        got = f"{len(units)} entries" if isinstance(units, list) else json.dumps(units)[:60]
+        raise ValueError(f"{field} must be a list of one parameter dict per episode ({episodes}), got "
+                         f"{got}; rebuild it with `persim data build ... --force`")
+    for i, unit in enumerate(units):
+        if not (isinstance(unit, dict) and set(fam.covariates) <= set(unit)
+                and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                        and (isinstance(v, int) or math.isfinite(v)) for v in unit.values())):
+            raise ValueError(f"{field}[{i}] must map {', '.join(fam.covariates)} (and any other "
+                             f"parameter of {fam.env_id}) to finite numbers, got {json.dumps(unit)[:80]}; "
+                             f"rebuild it with `persim data build ... --force`")
+        try:
+            fam.validate(unit)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{field}[{i}]: {e}; rebuild it with `persim data build ... --force`") from None
+
+
 def persim_metadata(ds: minari.MinariDataset) -> dict[str, Any]:
     """The unit table and build facts of a persim dataset. A ``minari.combine_datasets`` of
     persim datasets has none of its own: its unit table is read from the episodes' infos, one
@@ -428,6 +480,8 @@ def persim_metadata(ds: minari.MinariDataset) -> dict[str, Any]:
     source = f"dataset {ds.spec.dataset_id!r}"
     if "persim" in meta:  # its env id goes to gym.make: only an exact persim id
         checked_env_id(meta["persim"].get("env_id") if isinstance(meta["persim"], dict) else None, source)
+        _check_units(meta["persim"]["units"] if "units" in meta["persim"] else None,
+                     family(meta["persim"]["env_id"]), ds.total_episodes, source)
         return meta["persim"]
     spec = json.loads(meta["env_spec"]) if meta.get("env_spec") else {}
     try:

@@ -298,3 +298,102 @@ def test_a_name_read_from_a_dataset_never_steers_a_path_outside_out(tmp_path, ca
     err = capsys.readouterr().err
     assert "records policy '../../escaped'" in err and err.count("\n") == 1
     assert not list(tmp_path.rglob("*escaped*")) and not out.exists()
+
+
+@pytest.mark.parametrize("name", ["..~L~escaped-v0", "~abs~escaped-v0", "link~escaped-v0", "no-version"])
+def test_a_planted_build_folder_is_never_moved_outside_the_datasets_root(tmp_path, monkeypatch, name):
+    from persim_gym import datasets
+
+    root = tmp_path / "minari"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    (tmp_path / "L").mkdir()
+    root.mkdir()
+    (root / "link").symlink_to(tmp_path / "L")  # a namespace inside the root that leads out of it
+    planted = root / f".persim-build-{name}.abc123" / "replaced"
+    planted.mkdir(parents=True)
+    (planted / "keep").write_text("x")
+    with pytest.warns(UserWarning) as record:
+        datasets.build("HeteroCartPole-v0", "random", 10, seed=0, progress=False)
+        datasets.recover_interrupted_builds()  # a second pass warns no more
+    assert (planted / "keep").read_text() == "x"
+    assert not list((tmp_path / "L").iterdir())
+    named = [str(w.message) for w in record if str(planted.parent) in str(w.message)]
+    assert len(named) == 1 and "not a persim build directory" in named[0] and "\n" not in named[0]
+    assert (root / DS).is_dir()
+
+
+def _shipped_card():
+    return json.loads(policy_path("HeteroCartPole-v0", "test").with_suffix(".json").read_text())
+
+
+def _kwargs(policy_kwargs):
+    card = _shipped_card()
+    card["hyperparameters"]["policy_kwargs"] = policy_kwargs
+    return json.dumps(card)
+
+
+@pytest.mark.parametrize("text, problem", [
+    ("{}", "lacks the field 'env_id'"),
+    ("[1]", "must hold a JSON object, got list"),
+    (json.dumps({**_shipped_card(), "algo": ["dqn"]}), "algo must be a string, got [\"dqn\"]"),
+    (json.dumps({**_shipped_card(), "algo": "a2c"}), "algo must be one of dqn, td3, sac, ppo, got 'a2c'"),
+    (_kwargs({"net_arch": {"pi": "x"}}), "net_arch must be a list of positive ints or a dict"),
+    (_kwargs({"features_extractor_class": "os.system"}), "policy_kwargs may only hold 'net_arch'"),
+    ("not json", "is not valid JSON (Expecting value"),
+    (None, "is a directory, not a JSON card"),
+])
+def test_a_malformed_policy_card_is_one_error_naming_the_file(tmp_path, monkeypatch, capsys, text, problem):
+    import shutil
+
+    monkeypatch.setenv("PERSIM_POLICY_DIR", str(tmp_path / "policies"))
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    for which in ["test", *range(5)]:
+        out = policy_path("HeteroCartPole-v0", which, tmp_path / "policies")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(policy_path("HeteroCartPole-v0", which, policies.SHIPPED_POLICIES), out)
+        if text is None:
+            out.with_suffix(".json").mkdir()
+        else:
+            out.with_suffix(".json").write_text(text)
+    card = policy_path("HeteroCartPole-v0", "test").with_suffix(".json")
+    assert card.parent.parent == tmp_path / "policies"
+    with pytest.raises(ValueError) as e:
+        load_policy("HeteroCartPole-v0", "test")
+    assert str(e.value).startswith(f"policy card {card}") and problem in str(e.value)
+    assert "\n" not in str(e.value)
+    # a dataset of a trained behaviour policy reads the cards before collecting
+    assert main(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "pure", "--agents", "10"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("persim: error: policy card ") and problem in err and err.count("\n") == 1
+    assert not (tmp_path / "minari" / "persim").exists()
+
+
+def test_every_shipped_policy_card_passes_the_card_check():
+    cards = sorted(policies.SHIPPED_POLICIES.glob("*/*.json"))
+    assert len(cards) >= 20 and all(policies.read_card(c)["algo"] in policies.ALGOS for c in cards)
+
+
+_CP_UNIT = {"force": 10.0, "length": 0.5}
+
+
+@pytest.mark.parametrize("units, problem", [
+    ("x", "must be a list of one parameter dict per episode (10), got \"x\""),
+    ([_CP_UNIT] * 3, "must be a list of one parameter dict per episode (10), got 3 entries"),
+    ([1] * 10, "persim.units[0] must map force, length"),
+    ([{"force": "5", "length": 0.5}] * 10, "persim.units[0] must map force, length"),
+    ([_CP_UNIT] * 9 + [{"force": 10.0}], "persim.units[9] must map force, length"),
+    ([_CP_UNIT] * 9 + [{"force": True, "length": 0.5}], "persim.units[9] must map"),
+    ([{**_CP_UNIT, "colour": 1.0}] * 10, "persim.units[0]: unknown parameter 'colour'"),
+])
+def test_a_malformed_unit_table_is_one_error_naming_dataset_and_field(
+        tmp_path, cartpole_dataset, capsys, units, problem):
+    meta = json.loads(cartpole_dataset.read_text())
+    meta["persim"]["units"] = units
+    cartpole_dataset.write_text(json.dumps(meta))
+    for argv in (["data", "info", DS], ["data", "card", DS, "--out", str(tmp_path / "cards")],
+                 ["train", "--dataset", DS, "--out", str(tmp_path / "sim"), "--epochs", "1"]):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.startswith(f"persim: error: dataset '{DS}': its metadata field persim.units"), err
+        assert problem in err and err.count("\n") == 1
+    assert not (tmp_path / "sim" / "simulator.pt").exists()
