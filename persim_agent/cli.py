@@ -97,14 +97,13 @@ def _cmd_behaviour_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_behaviour_list(args: argparse.Namespace) -> int:
-    import json
-
     from persim_gym import policies
 
     rows = []
     dirs = dict.fromkeys([policies.policy_dir(), policies.SHIPPED_POLICIES])
-    for card_path in sorted(p for d in dirs for p in d.glob("*/*.json")):
-        c = json.loads(card_path.read_text())
+    for card_path in sorted(p for d in dirs for p in d.glob("*/*.json")
+                            if not p.name.endswith(".ckpt.json")):
+        c = policies.read_card(card_path)
         init = Path(c["init"]).stem if c.get("init") else "-"
         rows.append([c["env_id"], c["which"], c["agent"], c["algo"], c["steps"], init,
                      c["train_seconds"], f"{c['return_mean']:.1f} ± {c['return_std']:.1f}", c["target"]])
@@ -210,6 +209,8 @@ def _parse_params(text: str) -> dict[str, float]:
     out = {}
     for item in text.split(","):
         name, eq, value = item.partition("=")
+        if name.strip() in out:
+            raise ValueError(f"--params names {name.strip()!r} twice in {text!r}; give each once")
         try:
             out[name.strip()] = float(value)
         except ValueError:
@@ -226,8 +227,9 @@ def _eval_units(sim, args: argparse.Namespace) -> list[int] | None:
     if args.params:
         from persim_agent.latent import CovariateMap, add_agent
 
+        agents = [_parse_params(p) for p in args.params]   # bad input before the map is read
         cmap = CovariateMap.load(args.model, sim)
-        return [add_agent(sim, p, cmap(p)) for p in map(_parse_params, args.params)]
+        return [add_agent(sim, p, cmap(p)) for p in agents]
     return args.units
 
 
@@ -337,18 +339,23 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
                   agent_features=args.agent_features, seed=args.seed, eval_units=args.eval_units,
                   eval_episodes=args.episodes, progress=True, resume=args.resume,
                   tensorboard=args.tensorboard, **options)
-    if args.morel_kappa is not None:
-        from persim_agent.morel import train_morel
+    from persim_gym.files import exclusive_lock
 
-        if args.max_disagreement is not None:
-            raise ValueError("give --morel-kappa (a threshold relative to the data) or "
-                             "--max-disagreement (an absolute one), not both")
-        res = train_morel(args.model, units, args.algo, args.steps, args.out, args.morel_kappa, **common)
-        m = res["morel"]
-        print(f"MOReL: halting above {m['threshold']:.4g} = {m['kappa']:g} x the largest disagreement "
-              f"on the {m['data_transitions']} dataset transitions ({m['data_disagreement']:.4g})")
-    else:
-        res = train_in_simulator(args.model, units, args.algo, args.steps, args.out, **common)
+    if args.morel_kappa is not None and args.max_disagreement is not None:
+        raise ValueError("give --morel-kappa (a threshold relative to the data) or "
+                         "--max-disagreement (an absolute one), not both")
+    with exclusive_lock(out.with_name(f".{out.name}.lock"), f"--out {out} (a training writing there)"):
+        if args.morel_kappa is not None:
+            from persim_agent.morel import train_morel
+
+            res = train_morel(args.model, units, args.algo, args.steps, args.out, args.morel_kappa,
+                              **common)
+            m = res["morel"]
+            print(f"MOReL: halting above {m['threshold']:.4g} = {m['kappa']:g} x the largest "
+                  f"disagreement on the {m['data_transitions']} dataset transitions "
+                  f"({m['data_disagreement']:.4g})")
+        else:
+            res = train_in_simulator(args.model, units, args.algo, args.steps, args.out, **common)
     print(f"wrote {args.out}: {res['algo']} ({res['recipe']}, {res['n_envs']} envs) trained "
           f"{res['num_timesteps']} simulated steps, {res['gradient_updates']} updates, inside the "
           f"learned simulator of units {_span(res['units'])} in {res['train_seconds']} s; "

@@ -25,6 +25,7 @@ def write_card(dataset_id: str, out_dir: Path | None = None) -> Path:
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", stem):  # names read from data stay in out_dir
         raise ValueError(f"dataset {dataset_id!r} records policy {st['policy']!r}, which would name "
                          f"the card {stem!r} (not a plain file name inside {out_dir}); refusing")
+    _no_link(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out_dir / f"{stem}.json", json.dumps(st, indent=2) + "\n")
     ref = paper.lookup("dataset_stats", st["env_id"], st["policy"])
@@ -55,20 +56,36 @@ def write_index(out_dir: Path | None = None) -> Path:
             paper_cols = ([_fmt(ref["test_agent_return"]), ref["avg_return"], ref["avg_length"]]
                           if ref else ["-", "-", "-"])
             if not card.exists():
-                rows.append([f"persim/{short}/{policy}-v0", "not built", "", "", "",
+                rows.append([short_id(env_id, policy), "not built", "", "", "",
                              *paper_cols])
                 continue
-            st = json.loads(card.read_text())
-            rows.append([st["dataset_id"], st["units"], _fmt(st["test_agent_returns"]),
-                         round(st["return_mean"], 2), round(st["length_mean"], 2),
-                         *paper_cols])
+            try:
+                st = json.loads(card.read_text())
+                rows.append([st["dataset_id"], st["units"], _fmt(st["test_agent_returns"]),
+                             round(st["return_mean"], 2), round(st["length_mean"], 2),
+                             *paper_cols])
+            except (OSError, ValueError, KeyError, TypeError) as e:
+                raise ValueError(f"dataset card {card} is damaged ({type(e).__name__}: {e}); "
+                                 f"rewrite it with `persim data card {short_id(env_id, policy)}`") from None
     table = format_table(["dataset", "units", "test-agent returns (ours)", "avg return (ours)",
                           "avg length (ours)", "test-agent returns (paper)", "avg return (paper)",
                           "avg length (paper)"], rows)
     readme = out_dir / "README.md"
+    _no_link(readme)
     head = readme.read_text().split("<!-- stats -->")[0] if readme.exists() else "# Datasets\n\n"
     write_text_atomic(readme, head + "<!-- stats -->\n" + table + "\n")
     return readme
+
+
+def _no_link(path: Path) -> None:
+    """Refuse a symbolic link where persim reads or writes its own cards."""
+    if path.is_symlink():
+        raise ValueError(f"{path} is a symbolic link; persim writes its cards only where it "
+                         f"made the files, so remove the link")
+
+
+def short_id(env_id: str, policy: str) -> str:
+    return f"persim/{SHORT_NAMES[env_id]}/{policy}-v0"
 
 
 def _fmt(xs: list[float]) -> str:

@@ -192,3 +192,18 @@ def test_a_thread_count_above_the_cap_is_one_line_not_a_crash(flag, variable):
     assert run.stderr == (f"persim: error: {name} must be a positive integer no larger than {cap} "
                           f"(4 per CPU core here, at least 64){' (torch CPU threads)' if variable else ''}, "
                           f"got {value}\n")
+
+
+def test_a_parameter_named_twice_is_refused(cartpole_model, capsys):
+    assert main(["eval", "predict", "--model", str(cartpole_model), "--params", "force=5,force=6"]) == 2
+    assert "--params names 'force' twice" in capsys.readouterr().err
+
+
+def test_a_second_policy_training_on_the_same_out_is_refused(cartpole_model, tmp_path, capsys):
+    from persim_gym.files import exclusive_lock
+
+    out = tmp_path / "p.zip"
+    with exclusive_lock(out.with_name(".p.zip.lock"), "held"):
+        assert main(["policy", "train", "--model", str(cartpole_model), "--unit", "0", "--algo", "ppo",
+                     "--steps", "64", "--out", str(out)]) == 2
+    assert "is in use by another process" in capsys.readouterr().err and not out.exists()

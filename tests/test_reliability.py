@@ -687,3 +687,89 @@ def test_a_training_holds_its_out_and_never_writes_into_the_datasets_root(tmp_pa
         assert main(["train", "--dataset", "x/y-v0", "--out", str(out)]) == 2
     assert "is in use by another process" in capsys.readouterr().err
     assert not (out / ".persim-train.lock").exists()
+
+
+# --------------------------------------------------------------------------- a hostile run's cases
+def test_a_damaged_training_state_is_refused_by_resume(root, tmp_path):
+    from persim_agent.presets import preset
+    from persim_agent.training import train_ensemble
+    from persim_gym.files import tensor_digest
+
+    data = datasets.load_transitions(DS)
+    p = preset("HeteroCartPole-v0", epochs=3, ensemble=2)
+    ck = tmp_path / "state.pt"
+    train_ensemble(data, p, checkpoint=ck, progress=False, num_actions=2)
+    good = torch.load(ck, weights_only=True)
+
+    def write(forged: bool, **changes):
+        st = {k: v for k, v in good.items() if k != "digest"}
+        st.update(changes)
+        torch.save({**st, "digest": tensor_digest(st) if forged else good["digest"]}, ck)
+
+    nan_model = {k: v * float("nan") if v.is_floating_point() else v for k, v in good["model"].items()}
+    cases = [(dict(forged=False, epochs_done=2), "was changed after it was written"),
+             (dict(forged=True, epochs_done=10**9), "impossible counters"),
+             (dict(forged=True, epochs_done=-5), "impossible counters"),
+             (dict(forged=True, history=[1, 2]), "no history"),
+             (dict(forged=True, model=nan_model), "non-finite weights")]
+    for changes, message in cases:
+        write(**changes)
+        with pytest.raises(ValueError, match=message):
+            train_ensemble(data, p, checkpoint=ck, resume=True, progress=False, num_actions=2)
+
+
+def test_latent_pt_damage_is_refused_and_its_bytes_are_reproducible(root, tmp_path):
+    _, model = root
+    cmap = latent.CovariateMap.load(model / "latent.pt")
+    a, b = cmap.save(tmp_path / "a.pt"), cmap.save(tmp_path / "b.pt")
+    assert a.read_bytes() == b.read_bytes()        # no temporary name inside the archive
+    data = bytearray(a.read_bytes())
+    weight = next(iter(cmap.net.state_dict().values())).numpy().tobytes()[:16]
+    data[bytes(data).find(weight) + 2] ^= 0x01
+    a.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="changed after it was written"):
+        latent.CovariateMap.load(a)
+
+
+def test_card_outputs_follow_no_planted_link_and_a_damaged_card_is_one_line(root, tmp_path, capsys):
+    secret, elsewhere = tmp_path / "secret.txt", tmp_path / "elsewhere"
+    secret.write_text("do not copy me")
+    elsewhere.mkdir()
+    for planted, message in (("cards", "cards is a symbolic link"),
+                             ("README.md", "README.md is a symbolic link")):
+        out = tmp_path / f"out-{planted}"
+        out.mkdir()
+        (out / planted).symlink_to(elsewhere if planted == "cards" else secret)
+        assert main(["data", "card", DS, "--out", str(out)]) == 2
+        assert message in capsys.readouterr().err
+    assert not list(elsewhere.iterdir()) and secret.read_text() == "do not copy me"
+    out = tmp_path / "out-bad"
+    (out / "cards").mkdir(parents=True)
+    (out / "cards" / "mountaincar-random.json").write_text("{}")
+    assert main(["data", "card", DS, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "mountaincar-random.json is damaged (KeyError" in err and err.count("\n") == 1
+
+
+def test_a_directory_at_an_output_name_is_one_line_and_changes_nothing(root, tmp_path, capsys):
+    _, model = root
+    shutil.copytree(model, tmp_path / "m")
+    before = (tmp_path / "m" / "simulator.pt").read_bytes()
+    (tmp_path / "m" / "training.csv").unlink()
+    (tmp_path / "m" / "training.csv").mkdir()
+    assert main(["train", "--dataset", DS, "--out", str(tmp_path / "m"), "--epochs", "1",
+                 "--ensemble", "1", "--force"]) == 2
+    assert "training.csv is a directory" in capsys.readouterr().err
+    assert (tmp_path / "m" / "simulator.pt").read_bytes() == before
+
+
+def test_a_file_size_limit_is_one_line_and_leaves_nothing(root, tmp_path):
+    path, _ = root
+    script = ("import resource, sys; resource.setrlimit(resource.RLIMIT_FSIZE, (20000, 20000)); "
+              "from persim_cli import main; sys.exit(main())")
+    p = subprocess.run([sys.executable, "-c", script, "--threads", "1", "train", "--dataset", DS,
+                        "--out", str(tmp_path / "m"), "--epochs", "1", "--ensemble", "2"],
+                       env=_env(path), capture_output=True, text=True, timeout=300)
+    said = [x for x in p.stderr.replace("\r", "\n").splitlines() if x.startswith("persim") or "Trace" in x]
+    assert p.returncode == 1 and said and said[-1].startswith("persim: error: could not write "), said
+    assert len(said) == 1 and not list((tmp_path / "m").glob("*.pt"))
