@@ -402,7 +402,7 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
     for r in res:
         persim, true_mpc = decisions.paper_reward(sim.env_id, policy, r.params, sim.kind)
         rows.append([r.unit, ", ".join(f"{k}={v:g}" for k, v in r.params.items()),
-                     f"{r.mean:.1f} ± {r.std:.1f}", f"{1000 * r.seconds_per_action:.1f}",
+                     format_return(r.mean, r.std, len(r.returns)), f"{1000 * r.seconds_per_action:.1f}",
                      f"{persim['mean']:g} ± {persim['std']:g}" if persim else "-",
                      f"{true_mpc['mean']:g} ± {true_mpc['std']:g}" if true_mpc else "-"])
     print(f"{sim.env_id}, planner {args.planner}, model {args.model}, {args.episodes} episodes per unit"
