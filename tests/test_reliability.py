@@ -526,7 +526,8 @@ def test_reset_params_switches_the_agent_or_is_refused(root, tmp_path):
         env.reset(options={"gravity": 1})
     bare = tmp_path / "bare"
     bare.mkdir()
-    shutil.copy(model / "simulator.pt", bare / "simulator.pt")
+    for name in ("simulator.pt", "simulator.json"):
+        shutil.copy(model / name, bare / name)
     with pytest.raises(FileNotFoundError, match="no covariate map"):
         gym.make("PersonalizedSim-v0", model=str(bare), unit=3).reset(options={"params": {"force": 5.0}})
 
