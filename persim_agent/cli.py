@@ -717,6 +717,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, TypeError, FileNotFoundError, FileExistsError, FloatingPointError) as e:
         print(f"persim: error: {e}", file=sys.stderr)
         return 2
+    except RecursionError:   # a JSON file nested thousands deep (json's reader recurses)
+        print("persim: error: an input file is nested too deeply to read (RecursionError); it is "
+              "not one persim wrote", file=sys.stderr)
+        return 2
     except OSError as e:
         if not isinstance(e, WriteFailed) and e.errno != errno.ENOSPC:
             raise

@@ -304,6 +304,8 @@ class PersonalizedSimulator:
         file = path / CHECKPOINT_NAME if path.is_dir() else path
         if not file.exists():
             raise CheckpointError(f"no simulator checkpoint at {file} (train one with `persim train`)")
+        if not file.is_file():
+            raise CheckpointError(f"{file} is not a file (a directory?); it holds no simulator")
         data = file.read_bytes()
         sim = cls.from_bytes(data, device, env_id, origin=file)
         sha = hashlib.sha256(data).hexdigest()

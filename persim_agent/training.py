@@ -315,10 +315,15 @@ def _check_state(file: Path, st: dict, epochs: int) -> None:
         raise ValueError(f"--resume: {file} holds impossible counters (epochs_done {done!r} of "
                          f"{epochs}, since_best {since!r}); train without --resume")
     history = st["history"]
-    if not isinstance(history, dict) or not all(
-            isinstance(history.get(k), list) for k in ("train_loss", "val_loss", "val_loss_members")) \
-            or len(history["train_loss"]) != done:
+    if not isinstance(history, dict) or set(history) - set(TrainingHistory.__dataclass_fields__) \
+            or not all(isinstance(history.get(k), list)
+                       for k in ("train_loss", "val_loss", "val_loss_members")) \
+            or len(history["train_loss"]) != done or not all(
+                isinstance(x, (int, float)) for k in ("train_loss", "val_loss") for x in history[k]):
         raise ValueError(f"--resume: {file} holds no history of its {done} epochs; train without --resume")
+    if not isinstance(st["best"], float) or math.isnan(st["best"]) \
+            or not isinstance(st["seconds"], (int, float)):
+        raise ValueError(f"--resume: {file} holds an impossible best loss or time; train without --resume")
     if not all(torch.isfinite(v).all() for w in (st["model"], st["best_state"] or {})
                for v in w.values() if torch.is_tensor(v) and v.is_floating_point()):
         raise ValueError(f"--resume: {file} holds non-finite weights; train without --resume")

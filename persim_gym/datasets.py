@@ -254,7 +254,8 @@ def recover_interrupted_builds() -> list[str]:
         try:
             with exclusive_lock(_lock_path(dataset_id), dataset_id):
                 old, final = tmp / _REPLACED, get_dataset_path(dataset_id)
-                if old.is_dir() and not final.exists():
+                if old.is_dir() and not old.is_symlink() and not final.exists():
+                    final.parent.mkdir(parents=True, exist_ok=True)
                     os.replace(old, final)
                     restored.append(dataset_id)
                     warnings.warn(f"restored dataset {dataset_id!r}, which an interrupted --force "

@@ -104,6 +104,11 @@ def check_disk(name: str, value: object, directory: str | Path, needed_bytes: fl
     if needed_bytes > free:
         raise ValueError(f"{name}={value} needs about {needed_bytes / 2**20:,.0f} MiB on disk; "
                          f"{where} has {free / 2**20:,.0f} MiB free")
+    import resource   # a file-size limit (ulimit -f) makes HDF5 crash as a full disk can
+    limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    if limit != resource.RLIM_INFINITY and needed_bytes > limit:
+        raise ValueError(f"{name}={value} needs about {needed_bytes / 2**20:,.1f} MiB in one file; "
+                         f"this process may write files of at most {limit / 2**20:,.1f} MiB (ulimit -f)")
 
 
 #: how many bytes longer than its target's name the temporary name of :func:`atomic_target` is
@@ -182,6 +187,9 @@ def exclusive_lock(path: str | Path, what: str) -> Iterator[None]:
         except OSError as e:
             if e.errno == errno.ELOOP:
                 raise ValueError(f"{path} is a symbolic link; a lock is never taken through one") from None
+            if e.errno == errno.EISDIR:
+                raise ValueError(f"{path} is a directory, where persim keeps a lock file; "
+                                 f"remove it") from None
             raise
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1:

@@ -91,8 +91,14 @@ def _is(value: Any, kind: str) -> bool:
     return isinstance(value, {_TEXT: str, _OBJECT: dict, _TEXT_OR_NULL: (str, type(None))}[kind])
 
 
+#: the widest layer a card may ask for (persim's own policies use 64-256; a card is data, and a
+#: width of 10**9 would be an allocation of exabytes)
+MAX_LAYER_WIDTH = 4096
+
+
 def _layers(value: Any) -> bool:
-    return isinstance(value, list) and all(type(n) is int and n > 0 for n in value)
+    return isinstance(value, list) and len(value) <= 16 and all(
+        type(n) is int and 0 < n <= MAX_LAYER_WIDTH for n in value)
 
 
 def check_policy_kwargs(value: Any) -> str | None:
@@ -107,8 +113,8 @@ def check_policy_kwargs(value: Any) -> str | None:
     arch = value.get("net_arch", [])
     if not (_layers(arch) or (isinstance(arch, dict) and set(arch) <= set(_NET_ARCH_KEYS)
                               and all(map(_layers, arch.values())))):
-        return (f"policy_kwargs net_arch must be a list of positive ints or a dict of such lists "
-                f"under {'/'.join(_NET_ARCH_KEYS)}, got {json.dumps(arch)[:80]}")
+        return (f"policy_kwargs net_arch must be a list of at most 16 layer widths in 1..{MAX_LAYER_WIDTH}, "
+                f"or a dict of such lists under {'/'.join(_NET_ARCH_KEYS)}, got {json.dumps(arch)[:80]}")
     return None
 
 
@@ -168,6 +174,10 @@ def load_weights(path: str | Path, env_id: str, algo: str, policy_kwargs: dict |
         with zipfile.ZipFile(path) as z:
             state = torch.load(io.BytesIO(z.read("policy.pth")), map_location="cpu", weights_only=True)
         model.policy.load_state_dict(state)
+        bad = next((k for k, v in state.items()
+                    if v.is_floating_point() and not torch.isfinite(v).all()), None)
+        if bad is not None:
+            raise ValueError(f"weight {bad} holds non-finite values")
     except Exception as e:  # zipfile, torch and load_state_dict raise several types
         raise ValueError(f"{path} holds no {algo} MlpPolicy weights for {env_id} "
                          f"({type(e).__name__}: {str(e).splitlines()[0][:120] if str(e) else ''})") from None

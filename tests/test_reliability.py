@@ -774,3 +774,54 @@ def test_a_file_size_limit_is_one_line_and_leaves_nothing(root, tmp_path):
     said = [x for x in p.stderr.replace("\r", "\n").splitlines() if x.startswith("persim") or "Trace" in x]
     assert p.returncode == 1 and said and said[-1].startswith("persim: error: could not write "), said
     assert len(said) == 1 and not list((tmp_path / "m").glob("*.pt"))
+
+
+def test_a_second_hostile_runs_cases_are_one_line(root, tmp_path, capsys):
+    """Directories at a lock, a checkpoint and a README; a JSON file nested 100,000 deep; a
+    file-size limit below a dataset's size (HDF5 would crash)."""
+    path, model = root
+    m = tmp_path / "m"
+    shutil.copytree(model, m)
+    (m / ".persim-train.lock").mkdir()
+    assert main(["train", "--dataset", DS, "--out", str(m), "--epochs", "1", "--force"]) == 2
+    assert ".persim-train.lock is a directory" in capsys.readouterr().err
+    shutil.rmtree(m / "simulator.pt") if (m / "simulator.pt").is_dir() else (m / "simulator.pt").unlink()
+    (m / "simulator.pt").mkdir()
+    assert main(["check", "--model", str(m)]) == 2
+    assert "is not a file" in capsys.readouterr().err
+    (tmp_path / "cards-out" / "README.md").mkdir(parents=True)
+    assert main(["data", "card", DS, "--out", str(tmp_path / "cards-out")]) == 2
+    assert "README.md is a directory" in capsys.readouterr().err
+    assert not (tmp_path / "cards-out" / "cards").exists()           # refused before any card
+    deep = tmp_path / "deep.json"
+    deep.write_text("[" * 100_000 + "]" * 100_000)
+    assert main(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random",
+                 "--agents-file", str(deep), "--dataset-id", "rel/deep-v0"]) == 2
+    err = capsys.readouterr().err
+    assert "nested too deeply" in err and err.count("\n") == 1
+    script = ("import resource, sys; resource.setrlimit(resource.RLIMIT_FSIZE, (100_000, 100_000)); "
+              "from persim_cli import main; sys.exit(main())")
+    p = subprocess.run([sys.executable, "-c", script, "data", "build", "--env", "HeteroCartPole-v0",
+                        "--policy", "random", "--agents", "40", "--dataset-id", "rel/fsize-v0"],
+                       env=_env(path), capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2 and "(ulimit -f)" in p.stderr and p.stderr.count("\n") == 1, p.stderr[-500:]
+    assert not (path / "rel" / "fsize-v0").exists() and not list(path.glob(".persim-build-rel~fsize*"))
+
+
+def test_a_forged_training_state_with_impossible_fields_is_refused(root, tmp_path):
+    from persim_agent.presets import preset
+    from persim_agent.training import train_ensemble
+    from persim_gym.files import tensor_digest
+
+    data = datasets.load_transitions(DS)
+    p = preset("HeteroCartPole-v0", epochs=3, ensemble=2)
+    ck = tmp_path / "state.pt"
+    train_ensemble(data, p, checkpoint=ck, progress=False, num_actions=2)
+    good = {k: v for k, v in torch.load(ck, weights_only=True).items() if k != "digest"}
+    for changes, message in ((dict(best=float("nan")), "impossible best loss"),
+                             (dict(seconds="x"), "impossible best loss or time"),
+                             (dict(history={**good["history"], "__class__": 1}), "no history")):
+        st = {**good, **changes}
+        torch.save({**st, "digest": tensor_digest(st)}, ck)
+        with pytest.raises(ValueError, match=message):
+            train_ensemble(data, p, checkpoint=ck, resume=True, progress=False, num_actions=2)

@@ -337,7 +337,8 @@ def _kwargs(policy_kwargs):
     ("[1]", "must hold a JSON object, got list"),
     (json.dumps({**_shipped_card(), "algo": ["dqn"]}), "algo must be a string, got [\"dqn\"]"),
     (json.dumps({**_shipped_card(), "algo": "a2c"}), "algo must be one of dqn, td3, sac, ppo, got 'a2c'"),
-    (_kwargs({"net_arch": {"pi": "x"}}), "net_arch must be a list of positive ints or a dict"),
+    (_kwargs({"net_arch": {"pi": "x"}}), "net_arch must be a list of at most 16 layer widths"),
+    (_kwargs({"net_arch": [10**9, 10**9]}), "widths in 1..4096"),           # exabytes of weights
     (_kwargs({"features_extractor_class": "os.system"}), "policy_kwargs may only hold 'net_arch'"),
     ("not json", "is not valid JSON (Expecting value"),
     (None, "is a directory, not a JSON card"),
@@ -397,3 +398,38 @@ def test_a_malformed_unit_table_is_one_error_naming_dataset_and_field(
         assert err.startswith(f"persim: error: dataset '{DS}': its metadata field persim.units"), err
         assert problem in err and err.count("\n") == 1
     assert not (tmp_path / "sim" / "simulator.pt").exists()
+
+
+def test_a_policy_with_non_finite_weights_is_refused(tmp_path):
+    import io
+    import zipfile
+
+    import torch
+
+    src = policy_path("HeteroCartPole-v0", "test", policies.SHIPPED_POLICIES)
+    bad = tmp_path / "nan.zip"
+    with zipfile.ZipFile(src) as z, zipfile.ZipFile(bad, "w") as out:
+        for item in z.namelist():
+            data = z.read(item)
+            if item == "policy.pth":
+                state = torch.load(io.BytesIO(data), weights_only=True)
+                state = {k: v * float("nan") if v.is_floating_point() else v for k, v in state.items()}
+                buf = io.BytesIO()
+                torch.save(state, buf)
+                data = buf.getvalue()
+            out.writestr(item, data)
+    card = policies.read_card(src.with_suffix(".json"))
+    with pytest.raises(ValueError, match="holds non-finite values"):
+        load_weights(bad, "HeteroCartPole-v0", card["algo"], card["hyperparameters"].get("policy_kwargs"))
+
+
+def test_a_planted_build_folder_whose_replaced_is_a_link_installs_nothing(tmp_path, cartpole_dataset):
+    from persim_gym import datasets
+
+    root, outside = tmp_path / "minari", tmp_path / "outside"
+    outside.mkdir()
+    planted = root / ".persim-build-hostile~new-v0.zzz111"
+    planted.mkdir()
+    (planted / "replaced").symlink_to(outside)
+    datasets.recover_interrupted_builds()
+    assert not (root / "hostile" / "new-v0").exists() and not (root / "hostile" / "new-v0").is_symlink()
