@@ -169,6 +169,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
         raise ValueError(f"--out {out} is inside the Minari datasets root {root}, where a dataset "
                          f"rebuild (--force) would delete it; choose a directory outside it")
     _check_writable("--out", out)
+    for name in ("simulator.pt", "simulator.json", "training.csv", "training-checkpoint.pt"):
+        if (out / name).is_dir() and not (out / name).is_symlink():   # refused before the epochs
+            raise FileExistsError(f"{out / name} is a directory, where persim train writes a file; "
+                                  f"remove it")
     with exclusive_lock(out / ".persim-train.lock", f"--out {out} (a training writing there)"):
         return _train_locked(args, out)
 

@@ -762,6 +762,7 @@ def test_a_directory_at_an_output_name_is_one_line_and_changes_nothing(root, tmp
                  "--ensemble", "1", "--force"]) == 2
     assert "training.csv is a directory" in capsys.readouterr().err
     assert (tmp_path / "m" / "simulator.pt").read_bytes() == before
+    assert not (tmp_path / "m" / "training-checkpoint.pt").exists()    # refused before any epoch
 
 
 def test_a_file_size_limit_is_one_line_and_leaves_nothing(root, tmp_path):
