@@ -71,6 +71,8 @@ class PersonalizedSimulator:
     ``"pooled"``. Arrays in and out are raw (unnormalised) numpy; batched work runs on ``device``.
     """
 
+    #: the persim version that wrote the weights (this one, for a model trained here)
+    package_version: str = persim_gym.__version__
     #: real transitions of the agent's recent past its predictions condition on: none here (the
     #: unit's factor says who the agent is); CaDM (``persim_agent.cadm``) reads 10
     context_steps = 0
@@ -260,7 +262,7 @@ class PersonalizedSimulator:
 
     def _header(self) -> dict[str, Any]:
         return {
-            "format_version": FORMAT_VERSION, "package_version": persim_gym.__version__,
+            "format_version": FORMAT_VERSION, "package_version": self.package_version,
             "env_id": self.env_id, "kind": self.kind, "dataset_id": self.dataset_id,
             "state_dim": self.state_dim, "action_shape": list(self.action_shape),
             "num_actions": self.num_actions, "units": self.units,
@@ -367,7 +369,7 @@ class PersonalizedSimulator:
         from persim_agent import cadm
         if payload["kind"] in cadm.KINDS:
             try:
-                return cadm.CaDMSimulator.from_payload(payload, device)
+                return _written_by(cadm.CaDMSimulator.from_payload(payload, device), payload)
             except (RuntimeError, TypeError) as e:
                 raise CheckpointError(f"{file}: weights do not match the recorded CaDM architecture "
                                       f"({str(e).splitlines()[0]})") from None
@@ -390,10 +392,16 @@ class PersonalizedSimulator:
                                   f"({str(e).splitlines()[0]})") from None
         model.eval()
         norm = Normaliser(**{k: np.asarray(v) for k, v in payload["normaliser"].items()})
-        return cls(payload["env_id"], model, norm, payload["units"], preset, payload["kind"],
-                   payload["dataset_id"], TrainingHistory(**{
-                       k: v for k, v in payload["history"].items()
-                       if k in TrainingHistory.__dataclass_fields__}), device)
+        return _written_by(cls(payload["env_id"], model, norm, payload["units"], preset, payload["kind"],
+                               payload["dataset_id"], TrainingHistory(**{
+                                   k: v for k, v in payload["history"].items()
+                                   if k in TrainingHistory.__dataclass_fields__}), device), payload)
+
+
+def _written_by(sim: "PersonalizedSimulator", payload: dict[str, Any]) -> "PersonalizedSimulator":
+    """``sim`` with the persim version its checkpoint records (kept when it is saved again)."""
+    sim.package_version = str(payload.get("package_version", sim.package_version))
+    return sim
 
 
 #: fields every summary has held since the weights' hash was recorded (their absence is damage)
@@ -415,8 +423,8 @@ def _keep_as_evidence(file: Path) -> Path | None:
     return None
 
 
-#: summary fields the weights file cannot confirm (the wall time; the version that wrote it)
-_UNCHECKED = ("training.train_seconds", "package_version")
+#: summary fields the weights file cannot confirm (the wall time)
+_UNCHECKED = ("training.train_seconds",)
 
 
 def summary_differences(expected: Any, recorded: Any, where: str = "") -> list[str]:

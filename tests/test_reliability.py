@@ -290,6 +290,11 @@ def test_an_edited_summary_whose_hash_still_matches_is_refused_field_by_field(ro
     (tmp_path / "m" / "simulator.json").write_text(json.dumps(summary))
     with pytest.raises(CheckpointError, match=r"preset.rank: recorded \d+, weights say \d+"):
         PersonalizedSimulator.load(tmp_path / "m")
+    summary["preset"]["rank"] -= 2
+    (tmp_path / "m" / "simulator.json").write_text(json.dumps({**summary, "package_version": "9.9.9"}))
+    with pytest.raises(CheckpointError, match="package_version: recorded"):   # who wrote it, too
+        PersonalizedSimulator.load(tmp_path / "m")
+    summary["preset"]["rank"] += 2
     for damage in ({}, {k: v for k, v in summary.items() if k != "weights_sha256"}, None):
         if damage is None:
             (tmp_path / "m" / "simulator.json").unlink()   # no summary: nothing to check against
