@@ -158,7 +158,7 @@ def _cmd_data_card(args: argparse.Namespace) -> int:
 def _cmd_train(args: argparse.Namespace) -> int:
     from minari.storage import get_dataset_path
 
-    from persim_gym.files import exclusive_lock
+    from persim_gym.files import check_not_directory, exclusive_lock
 
     out = Path(args.out)
     _check_names("--out", out)
@@ -169,10 +169,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         raise ValueError(f"--out {out} is inside the Minari datasets root {root}, where a dataset "
                          f"rebuild (--force) would delete it; choose a directory outside it")
     _check_writable("--out", out)
-    for name in ("simulator.pt", "simulator.json", "training.csv", "training-checkpoint.pt"):
-        if (out / name).is_dir() and not (out / name).is_symlink():   # refused before the epochs
-            raise FileExistsError(f"{out / name} is a directory, where persim train writes a file; "
-                                  f"remove it")
+    check_not_directory(*(out / name for name in (  # refused before the epochs, not at the end
+        "simulator.pt", "simulator.json", "training.csv", "training-checkpoint.pt")))
     with exclusive_lock(out / ".persim-train.lock", f"--out {out} (a training writing there)"):
         return _train_locked(args, out)
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from persim_gym import paper
 from persim_gym.datasets import statistics
-from persim_gym.files import write_text_atomic
+from persim_gym.files import check_not_directory, write_text_atomic
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
 from persim_gym.tables import format_table
 
@@ -26,9 +26,7 @@ def write_card(dataset_id: str, out_dir: Path | None = None) -> Path:
         raise ValueError(f"dataset {dataset_id!r} records policy {st['policy']!r}, which would name "
                          f"the card {stem!r} (not a plain file name inside {out_dir}); refusing")
     _no_link(out_dir)
-    for target in (out_dir / f"{stem}.json", out_dir / f"{stem}.md", out_dir.parent / "README.md"):
-        if target.is_dir() and not target.is_symlink():
-            raise ValueError(f"{target} is a directory, where persim writes a file; remove it")
+    check_not_directory(out_dir / f"{stem}.json", out_dir / f"{stem}.md", out_dir.parent / "README.md")
     out_dir.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out_dir / f"{stem}.json", json.dumps(st, indent=2) + "\n")
     ref = paper.lookup("dataset_stats", st["env_id"], st["policy"])
@@ -75,8 +73,7 @@ def write_index(out_dir: Path | None = None) -> Path:
                           "avg length (paper)"], rows)
     readme = out_dir / "README.md"
     _no_link(readme)
-    if readme.is_dir():
-        raise ValueError(f"{readme} is a directory, where persim writes a file; remove it")
+    check_not_directory(readme)
     head = readme.read_text().split("<!-- stats -->")[0] if readme.exists() else "# Datasets\n\n"
     write_text_atomic(readme, head + "<!-- stats -->\n" + table + "\n")
     return readme

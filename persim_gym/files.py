@@ -111,6 +111,13 @@ def check_disk(name: str, value: object, directory: str | Path, needed_bytes: fl
                          f"this process may write files of at most {limit / 2**20:,.1f} MiB (ulimit -f)")
 
 
+def check_not_directory(*paths: str | Path) -> None:
+    """Refuse a directory (not a link to one) planted where persim will write a file."""
+    for path in map(Path, paths):
+        if path.is_dir() and not path.is_symlink():
+            raise FileExistsError(f"{path} is a directory, where persim writes a file; remove it")
+
+
 #: how many bytes longer than its target's name the temporary name of :func:`atomic_target` is
 #: (a dot, a dot, mkstemp's 8 random characters and ``.tmp``)
 TEMPORARY_NAME_EXTRA = 14
@@ -123,9 +130,7 @@ def atomic_target(path: str | Path) -> Iterator[Path]:
     raises :class:`DiskFull`, another refused write :class:`WriteFailed`, ``path`` left as it
     was). A directory at ``path`` is refused before anything is written."""
     path = Path(path)
-    if path.is_dir() and not path.is_symlink():
-        raise FileExistsError(f"{path} is a directory, where persim writes a file; remove it or "
-                              f"write elsewhere")
+    check_not_directory(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}")
     os.close(fd)
