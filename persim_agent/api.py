@@ -91,13 +91,13 @@ def check_ensemble_memory(dataset_id: str, **overrides: Any) -> None:
 
     meta = persim_metadata(load_dataset(dataset_id))
     p = preset(meta["env_id"], **overrides)
+    units = len(meta["units"])
     space = gym.make(meta["env_id"]).action_space
     discrete = isinstance(space, gym.spaces.Discrete)
     params = parameters_per_member(
-        len(meta["units"]), len(persim_gym.family(meta["env_id"]).state_names), p.rank, p.state_hidden,
+        units, len(persim_gym.family(meta["env_id"]).state_names), p.rank, p.state_hidden,
         int(space.n) if discrete else None, None if discrete else int(np.prod(space.shape)),
         p.action_hidden)
-    units = len(meta["units"])
     if overrides.get("rank") is not None and overrides.get("ensemble") is None:   # the rank asked for
         check_memory("rank", f"{p.rank} ({p.ensemble} members, {units} units)", 16 * p.ensemble * params)
     check_memory("ensemble", f"{p.ensemble} (members of rank {p.rank}, {units} units)",

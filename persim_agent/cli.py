@@ -569,7 +569,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "simulator.json agrees with it field by field")
     ck.add_argument("--model", required=True, help="directory written by persim train")
     ck.add_argument("--repair", action="store_true", help="where they disagree, keep the weights: "
-                    "move simulator.json aside (simulator.json.replaced-<time>) and write it anew")
+                    "keep the old simulator.json as simulator.json.replaced-<time> and write it anew")
     ck.set_defaults(func=_cmd_check)
 
     ev = sub.add_parser("eval", help="evaluate a simulator").add_subparsers(
@@ -704,10 +704,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         set_threads(args.threads)  # before any work or worker fork
-    except ValueError as e:
-        print(f"persim: error: {e}", file=sys.stderr)
-        return 2
-    try:
         _check_datasets_root(args)
     except ValueError as e:
         print(f"persim: error: {e}", file=sys.stderr)

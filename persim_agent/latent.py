@@ -23,7 +23,7 @@ from torch import nn
 
 import persim_gym
 from persim_agent.simulator import PersonalizedSimulator
-from persim_gym.files import atomic_target, tensor_digest, torch_bytes
+from persim_gym.files import digest_matches, save_with_digest
 
 LATENT_NAME = "latent.pt"
 
@@ -65,10 +65,7 @@ class CovariateMap:
         state = {"env_id": self.env_id, "covariates": list(self.covariates), "members": self.members,
                  "rank": self.rank, "fraction": self.fraction, "train_units": self.train_units,
                  "state_dict": self.net.state_dict()}
-        data = torch_bytes({**state, "digest": tensor_digest(state)})  # the digest: later damage
-        with atomic_target(file) as tmp:
-            tmp.write_bytes(data)
-        return file
+        return save_with_digest(file, state)
 
     @classmethod
     def load(cls, path: str | Path, sim: PersonalizedSimulator | None = None) -> "CovariateMap":
@@ -81,7 +78,7 @@ class CovariateMap:
                                     f"--model {path}`")
         try:
             d = torch.load(file, map_location="cpu", weights_only=True)
-            if d.pop("digest", None) != tensor_digest(d):
+            if not digest_matches(d):
                 raise ValueError("digest")
             net = _mlp(len(d["covariates"]), d["members"] * d["rank"])
             net.load_state_dict(d["state_dict"])

@@ -24,7 +24,7 @@ from persim_agent.hardware import warn_slow_bf16
 from persim_agent.model import TensorDynamicsModel
 from persim_agent.presets import ModelPreset
 from persim_agent.training import Normaliser, TrainingHistory
-from persim_gym.files import atomic_target
+from persim_gym.files import atomic_target, torch_bytes
 
 FORMAT_VERSION = 1
 CHECKPOINT_NAME = "simulator.pt"
@@ -256,9 +256,7 @@ class PersonalizedSimulator:
         history = {**dataclasses.asdict(self.history), "seconds": None}
         payload = {**self._header(), "history": history,
                    "state_dict": {k: v.cpu() for k, v in self.model.state_dict().items()}}
-        buf = io.BytesIO()
-        torch.save(payload, buf)
-        return buf.getvalue()
+        return torch_bytes(payload)
 
     def _header(self) -> dict[str, Any]:
         return {
@@ -420,7 +418,6 @@ def _keep_as_evidence(file: Path) -> Path | None:
             return kept
         except FileExistsError:
             continue
-    return None
 
 
 #: summary fields the weights file cannot confirm (the wall time)
@@ -434,11 +431,11 @@ def summary_differences(expected: Any, recorded: Any, where: str = "") -> list[s
     if where in _UNCHECKED:
         return []
     if isinstance(expected, dict) and isinstance(recorded, dict):
-        out = [f"{where + '.' if where else ''}{k}: not in the weights' summary"
-               for k in recorded if k not in expected]
+        at = f"{where}." if where else ""
+        out = [f"{at}{k}: not in the weights' summary" for k in recorded if k not in expected]
         for k in expected:
             if k in recorded:
-                out += summary_differences(expected[k], recorded[k], f"{where + '.' if where else ''}{k}")
+                out += summary_differences(expected[k], recorded[k], f"{at}{k}")
         return out
     same = json.loads(json.dumps(expected)) == recorded or (
         isinstance(expected, float) and isinstance(recorded, float)

@@ -19,7 +19,7 @@ from persim_agent.model import TensorDynamicsModel
 from persim_agent.presets import ModelPreset
 from persim_gym import family
 from persim_gym.datasets import Transitions
-from persim_gym.files import atomic_target, tensor_digest, torch_bytes
+from persim_gym.files import digest_matches, save_with_digest
 
 
 class TrainingDiverged(FloatingPointError):
@@ -276,9 +276,7 @@ def _save_state(file: Path, fingerprint: str, epochs_done: int, model, opt, sche
              "scheduler": sched.state_dict(), "generator": gen.get_state(),
              "history": dataclasses.asdict(hist), "best": best, "best_state": best_state,
              "since_best": since_best, "seconds": seconds}
-    data = torch_bytes({**state, "digest": tensor_digest(state)})  # the digest: damage after the write
-    with atomic_target(file) as tmp:
-        tmp.write_bytes(data)
+    save_with_digest(file, state)
 
 
 def _restore(file: Path | None, fingerprint: str, model, opt, sched, gen, hist):
@@ -289,7 +287,7 @@ def _restore(file: Path | None, fingerprint: str, model, opt, sched, gen, hist):
         if st["fingerprint"] != fingerprint:
             raise ValueError(f"--resume: {file} was written for other data or settings; train "
                              f"without --resume (or with the settings of the interrupted run)")
-        if st.pop("digest", None) != tensor_digest(st):
+        if not digest_matches(st):
             raise ValueError(f"--resume: {file} was changed after it was written (its digest does "
                              f"not match; or it is from an older persim); train without --resume")
         _check_state(file, st, hist.planned_epochs)

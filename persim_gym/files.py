@@ -94,6 +94,20 @@ def tensor_digest(obj: Any) -> str:
     return h.hexdigest()
 
 
+def save_with_digest(path: str | Path, state: dict[str, Any]) -> Path:
+    """``state`` saved by torch to ``path`` through :func:`atomic_target`, with its
+    :func:`tensor_digest` under ``"digest"`` (read back with :func:`digest_matches`)."""
+    data = torch_bytes({**state, "digest": tensor_digest(state)})
+    with atomic_target(path) as tmp:
+        tmp.write_bytes(data)
+    return Path(path)
+
+
+def digest_matches(loaded: dict[str, Any]) -> bool:
+    """Whether a state saved by :func:`save_with_digest` is unchanged; removes the digest from it."""
+    return loaded.pop("digest", None) == tensor_digest(loaded)
+
+
 def check_disk(name: str, value: object, directory: str | Path, needed_bytes: float) -> None:
     """Refuse ``name=value`` before any work when ``directory`` (or its nearest existing parent)
     has less free space than ``needed_bytes`` (the caller's estimate)."""

@@ -561,11 +561,15 @@ def test_render_draws_the_prediction_and_record_video_films_it(root, tmp_path):
     assert len(frames) == 3 and frames[0].shape == (400, 600, 3)
 
 
-def test_box_actions_are_clipped_for_the_dynamics_and_charged_as_given(tmp_path, monkeypatch):
+def _one_epoch_simulator(env_id, tmp_path, monkeypatch):
+    """A one-member, one-epoch simulator of a 6-agent random dataset of ``env_id``."""
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
-    datasets.build("HeteroHalfCheetah-v0", "random", 6, seed=0, progress=False)
-    sim = api.fit(datasets.load_transitions("persim/halfcheetah/random-v0"), progress=False, epochs=1,
-                  ensemble=1, dataset_id="persim/halfcheetah/random-v0")
+    ds = datasets.build(env_id, "random", 6, seed=0, progress=False).spec.dataset_id
+    return api.fit(datasets.load_transitions(ds), progress=False, epochs=1, ensemble=1, dataset_id=ds)
+
+
+def test_box_actions_are_clipped_for_the_dynamics_and_charged_as_given(tmp_path, monkeypatch):
+    sim = _one_epoch_simulator("HeteroHalfCheetah-v0", tmp_path, monkeypatch)
     env = gym.make("PersonalizedSim-v0", model=sim, unit=4)
     obs, _ = env.reset(seed=0)
     inside, r_in = env.step(np.ones(6))[:2]
@@ -599,10 +603,7 @@ def test_the_learned_vector_env_refuses_a_number_of_envs_that_is_not_a_positive_
 
 
 def test_a_learned_pendulum_clips_a_huge_torque_as_the_real_pendulum_does(tmp_path, monkeypatch):
-    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
-    datasets.build("HeteroPendulum-v0", "random", 6, seed=0, progress=False)
-    sim = api.fit(datasets.load_transitions("persim/pendulum/random-v0"), progress=False, epochs=1,
-                  ensemble=1, dataset_id="persim/pendulum/random-v0")
+    sim = _one_epoch_simulator("HeteroPendulum-v0", tmp_path, monkeypatch)
     env = gym.make("PersonalizedSim-v0", model=sim, unit=1)
     real = gym.make("HeteroPendulum-v0", **env.unwrapped.params)
     for e in (env, real):
