@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from persim_gym.files import save_figure_atomic
+from persim_core.files import save_figure_atomic
 
 
 def figure(cols: int = 1, size: tuple[float, float] = (8, 3.6)):

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from persim_agent import PersonalizedSimulator
 from persim_agent.evaluation import plot_agent_factors
-from persim_gym.tables import format_table
+from persim_core.tables import format_table
 
 RESULTS = Path(__file__).parent / "results"
 

@@ -30,11 +30,11 @@ import torch
 
 from persim_agent import PersonalizedSimulator
 from persim_agent.synthetic import synthetic_episodes
-from persim_gym import paper
+from persim_core import paper
 from persim_gym.datasets import Transitions, load_transitions
 from persim_gym.policies import evaluate
-from persim_gym.files import write_json_atomic, write_text_atomic
-from persim_gym.tables import format_table
+from persim_core.files import write_json_atomic, write_text_atomic
+from persim_core.tables import format_table
 
 RESULTS = Path(__file__).parent / "results"
 CELLS = RESULTS / "augment"

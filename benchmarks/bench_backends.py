@@ -20,9 +20,9 @@ import torch
 
 from persim_agent import api, decisions
 from persim_gym import datasets
-from persim_gym.backend import run_tasks
-from persim_gym.files import write_json_atomic, write_text_atomic
-from persim_gym.tables import format_table
+from persim_core.backend import run_tasks
+from persim_core.files import write_json_atomic, write_text_atomic
+from persim_core.tables import format_table
 
 
 def _noop(shared, i):

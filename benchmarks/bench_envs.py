@@ -13,8 +13,8 @@ import gymnasium as gym
 import numpy as np
 
 import persim_gym
-from persim_gym.files import write_json_atomic
-from persim_gym.tables import format_table
+from persim_core.files import write_json_atomic
+from persim_core.tables import format_table
 
 ENV_IDS = tuple(f.env_id for f in persim_gym.families())
 

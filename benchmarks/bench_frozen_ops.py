@@ -14,8 +14,8 @@ import time
 import torch
 
 from persim_agent.model import relu_
-from persim_gym.files import write_json_atomic
-from persim_gym.tables import format_table
+from persim_core.files import write_json_atomic
+from persim_core.tables import format_table
 
 
 def best_us(fn, reps: int) -> float:

@@ -41,8 +41,8 @@ from persim_agent.presets import preset
 from persim_agent.sim_env import PersonalizedSimVectorEnv
 from persim_agent.simulator import PersonalizedSimulator
 from persim_agent.training import Normaliser
-from persim_gym.files import write_json_atomic
-from persim_gym.tables import format_table
+from persim_core.files import write_json_atomic
+from persim_core.tables import format_table
 
 
 def random_simulator(env_id: str, units: int = 500) -> PersonalizedSimulator:

@@ -33,8 +33,8 @@ from bench_mpc import random_simulator  # noqa: E402
 
 from persim_agent.hardware import describe, fast_bf16  # noqa: E402
 from persim_agent.planning import CEM, MPCAgent  # noqa: E402
-from persim_gym.files import write_json_atomic, write_text_atomic  # noqa: E402
-from persim_gym.tables import format_table  # noqa: E402
+from persim_core.files import write_json_atomic, write_text_atomic  # noqa: E402
+from persim_core.tables import format_table  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
 ROUNDS = 5      # mbrl-lib's num_iterations=5; our CEM's 1 + iterations

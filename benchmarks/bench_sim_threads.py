@@ -18,8 +18,8 @@ import torch
 import persim_agent  # noqa: F401  (registers PersonalizedSim-v0)
 from persim_agent import api
 from persim_gym import datasets
-from persim_gym.files import write_json_atomic, write_text_atomic
-from persim_gym.tables import format_table
+from persim_core.files import write_json_atomic, write_text_atomic
+from persim_core.tables import format_table
 
 
 def _ms_per_step(env: gym.Env, steps: int) -> float:

@@ -21,8 +21,8 @@ import torch
 from persim_agent import hardware
 from persim_agent.model import TensorDynamicsModel
 from persim_agent.presets import preset
-from persim_gym.files import write_json_atomic, write_text_atomic
-from persim_gym.tables import format_table
+from persim_core.files import write_json_atomic, write_text_atomic
+from persim_core.tables import format_table
 
 RESULTS = Path(__file__).parent / "results"
 SIZES = {"CartPole": ("HeteroCartPole-v0", 4, 2, None), "HalfCheetah": ("HeteroHalfCheetah-v0", 17, None, 6)}

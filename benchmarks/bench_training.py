@@ -18,8 +18,8 @@ from persim_agent.hardware import describe, training_bf16
 from persim_agent.presets import preset
 from persim_agent.training import train_ensemble
 from persim_gym.datasets import Transitions
-from persim_gym.files import write_json_atomic
-from persim_gym.tables import format_table
+from persim_core.files import write_json_atomic
+from persim_core.tables import format_table
 
 
 def synthetic(env_id: str, n: int, units: int, seed: int = 0) -> Transitions:

@@ -17,9 +17,9 @@ from stable_baselines3 import PPO
 
 from persim_agent import hardware
 from persim_agent.vec_env import SimVecEnv
-from persim_gym.files import write_json_atomic, write_text_atomic
+from persim_core.files import write_json_atomic, write_text_atomic
 from persim_gym.policies import SHORT_NAMES
-from persim_gym.tables import format_table
+from persim_core.tables import format_table
 
 RESULTS = Path(__file__).parent / "results"
 

@@ -18,8 +18,8 @@ import torch
 import persim_gym
 from persim_agent import PersonalizedSimulator
 from persim_gym import datasets
-from persim_gym.files import write_json_atomic
-from persim_gym.tables import format_table
+from persim_core.files import write_json_atomic
+from persim_core.tables import format_table
 
 EDGES = (0.0, 0.5, 1.5, 2.5, 2.9, np.pi)
 

@@ -27,7 +27,7 @@ import torch
 import persim_gym
 from persim_agent import PersonalizedSimulator
 from persim_agent.planning import ICEM, MPCAgent, TrueEnvEvaluator
-from persim_gym.files import save_figure_atomic, write_json_atomic
+from persim_core.files import save_figure_atomic, write_json_atomic
 
 
 SETTLE_STEPS = 30

@@ -19,9 +19,9 @@ import numpy as np
 
 from persim_agent import PersonalizedSimulator
 from persim_agent.evaluation import collect_test_trajectories, protocol
-from persim_gym.files import write_json_atomic
+from persim_core.files import write_json_atomic
 from persim_gym.datasets import load_transitions
-from persim_gym.tables import format_table
+from persim_core.tables import format_table
 
 
 def one_step_rmse(sim: PersonalizedSimulator, unit: int, obs, act, nxt) -> float:

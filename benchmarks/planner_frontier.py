@@ -27,8 +27,8 @@ from persim_agent.decisions import make_planner
 from persim_agent.planning import MPCAgent, TrueEnvEvaluator
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import family
-from persim_gym.files import save_figure_atomic, write_json_atomic, write_text_atomic
-from persim_gym.tables import format_table
+from persim_core.files import save_figure_atomic, write_json_atomic, write_text_atomic
+from persim_core.tables import format_table
 
 RESULTS = Path(__file__).parent / "results"
 ENV_ID = "HeteroHalfCheetah-v0"

@@ -26,8 +26,8 @@ from persim_agent import decisions, evaluation, hardware
 from persim_agent.cli import _hyperparameter
 from persim_agent.policy_training import train_in_simulator
 from persim_agent.simulator import PersonalizedSimulator
-from persim_gym.files import write_json_atomic, write_text_atomic
-from persim_gym.tables import format_table
+from persim_core.files import write_json_atomic, write_text_atomic
+from persim_core.tables import format_table
 
 RESULTS = Path(__file__).parent / "results" / "policy"
 TEST, HELD_OUT, SELECTION = list(range(5)), list(range(5, 10)), list(range(10, 20))

@@ -14,10 +14,10 @@ import time
 from pathlib import Path
 
 from persim_gym import datasets, families
-from persim_gym.backend import BACKENDS
-from persim_gym.files import write_json_atomic, write_text_atomic
+from persim_core.backend import BACKENDS
+from persim_core.files import write_json_atomic, write_text_atomic
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
-from persim_gym.tables import format_table
+from persim_core.tables import format_table
 
 
 def main() -> None:

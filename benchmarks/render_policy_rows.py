@@ -11,8 +11,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from persim_gym.files import write_text_atomic
-from persim_gym.tables import format_table
+from persim_core.files import write_text_atomic
+from persim_core.tables import format_table
 
 RESULTS = Path(__file__).parent / "results" / "policy"
 

@@ -23,12 +23,13 @@ import torch
 
 from persim_agent import experiment
 from persim_agent.evaluation import PROTOCOLS, evaluate_prediction, plot_predictions, protocol
-from persim_agent.simulator import PersonalizedSimulator
+from persim_agent.kinds import load_model
 import persim_gym
-from persim_gym import datasets, family, paper
-from persim_gym.files import save_figure_atomic, write_text_atomic
+from persim_gym import datasets, family
+from persim_core import paper
+from persim_core.files import save_figure_atomic, write_text_atomic
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
-from persim_gym.tables import format_table
+from persim_core.tables import format_table
 
 RESULTS = Path(__file__).parent / "results"
 CELLS = RESULTS / "prediction"
@@ -55,7 +56,7 @@ def run_cell(env_id: str, policy: str, overrides: dict, episodes: int, seed: int
                          f"score {', '.join(kinds)} the same way (--prediction-episodes, --seed)")
     for kind in kinds:
         path = experiment.model_dir(runs, env_id, policy, kind)
-        sim = PersonalizedSimulator.load(path) if eval_only else experiment.fit_or_load(
+        sim = load_model(path) if eval_only else experiment.fit_or_load(
             path, dataset_id, kind, reuse=reuse, data=data, seed=seed, **overrides)
         t0 = time.perf_counter()
         res = {p: evaluate_prediction(sim, episodes=episodes, seed=seed, protocol_=p)

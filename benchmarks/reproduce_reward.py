@@ -25,10 +25,11 @@ from persim_agent.decisions import evaluate_reward, planner_budget, planner_sett
 from persim_agent.policy_training import train_in_simulator
 from persim_agent.simulator import PersonalizedSimulator
 import persim_gym
-from persim_gym import datasets, family, paper
-from persim_gym.files import write_text_atomic
+from persim_gym import datasets, family
+from persim_core import paper
+from persim_core.files import write_text_atomic
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
-from persim_gym.tables import format_table
+from persim_core.tables import format_table
 
 RESULTS = Path(__file__).parent / "results"
 CELLS = RESULTS / "reward"

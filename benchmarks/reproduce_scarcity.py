@@ -30,10 +30,11 @@ from persim_agent import api, experiment
 from persim_agent.decisions import evaluate_reward, planner_budget
 from persim_agent.evaluation import evaluate_prediction
 from persim_agent.simulator import PersonalizedSimulator
-from persim_gym import datasets, paper
-from persim_gym.files import write_text_atomic
+from persim_gym import datasets
+from persim_core import paper
+from persim_core.files import write_text_atomic
 from persim_gym.policies import SHORT_NAMES
-from persim_gym.tables import format_table
+from persim_core.tables import format_table
 
 RESULTS = Path(__file__).parent / "results"
 CELLS = RESULTS / "scarcity"

@@ -32,9 +32,9 @@ import persim_gym
 from persim_agent import PersonalizedSimulator, experiment, latent
 from persim_agent.decisions import evaluate_reward, planner_settings
 from persim_agent.evaluation import dataset_policy_of, evaluate_prediction, protocol
-from persim_gym import paper
-from persim_gym.files import write_json_atomic, write_text_atomic
-from persim_gym.tables import format_table
+from persim_core import paper
+from persim_core.files import write_json_atomic, write_text_atomic
+from persim_core.tables import format_table
 
 RESULTS = Path(__file__).parent / "results"
 CELLS = RESULTS / "unseen"

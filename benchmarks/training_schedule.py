@@ -30,9 +30,9 @@ from persim_agent.evaluation import evaluate_prediction
 from persim_agent.hardware import why_not_bf16
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import datasets
-from persim_gym.files import write_json_atomic, write_text_atomic
+from persim_core.files import write_json_atomic, write_text_atomic
 from persim_gym.policies import POLICY_NAMES
-from persim_gym.tables import format_table
+from persim_core.tables import format_table
 
 RESULTS = Path(__file__).parent / "results"
 

@@ -1,10 +1,12 @@
 """persim_agent: personalized simulators learned from persim_gym's offline datasets.
 
-``fit`` / ``train`` learn a :class:`PersonalizedSimulator` (``fit_all``: many, as tasks) (an ensemble of
-:class:`TensorDynamicsModel` members) from a dataset; ``PersonalizedSimulator.load`` reads one back.
+``fit`` / ``train`` learn a :class:`PersonalizedSimulator` (``fit_all``: many, as tasks) (an
+ensemble of :class:`TensorDynamicsModel` members) from a dataset; ``load_model`` reads a model of
+any kind back (``MODEL_KINDS``: kind name -> class).
 """
 
 from persim_agent.api import choose_rank, fit, fit_all, train
+from persim_agent.kinds import MODEL_KINDS, load_model
 from persim_agent.model import TensorDynamicsModel
 from persim_agent.presets import PRESETS, ModelPreset, preset
 from persim_agent.simulator import CheckpointError, PersonalizedSimulator
@@ -15,5 +17,5 @@ if "PersonalizedSim-v0" not in _registry:
     _register(id="PersonalizedSim-v0", entry_point="persim_agent.sim_env:PersonalizedSimEnv",
               vector_entry_point="persim_agent.sim_env:PersonalizedSimVectorEnv")
 
-__all__ = ["CheckpointError", "ModelPreset", "PRESETS", "PersonalizedSimulator",
-           "TensorDynamicsModel", "choose_rank", "fit", "fit_all", "preset", "train"]
+__all__ = ["CheckpointError", "MODEL_KINDS", "ModelPreset", "PRESETS", "PersonalizedSimulator",
+           "TensorDynamicsModel", "choose_rank", "fit", "fit_all", "load_model", "preset", "train"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -10,10 +11,12 @@ import gymnasium as gym
 import numpy as np
 
 import persim_gym
+from persim_agent import cadm
+from persim_agent.kinds import MODEL_KINDS, check_kind
 from persim_agent.presets import RANK_CHOICES, preset
 from persim_agent.simulator import PersonalizedSimulator, check_device
 from persim_agent.training import train_ensemble
-from persim_gym.backend import resolve_backend, run_tasks
+from persim_core.backend import resolve_backend, run_tasks
 from persim_gym.datasets import Transitions, load_transitions
 
 
@@ -29,14 +32,12 @@ def fit(data: Transitions, kind: str = "persim", seed: int = 0, device: str = "c
     fields; ``checkpoint``/``resume``/``tensorboard`` as in
     :func:`~persim_agent.training.train_ensemble` (persim and pooled only: CaDM trains without
     an epoch checkpoint or log)."""
-    from persim_agent import cadm
-    if kind in cadm.KINDS:
+    check_kind(kind)
+    if MODEL_KINDS[kind] is cadm.CaDMSimulator:
         if resume or tensorboard:
             raise ValueError(f"--{'resume' if resume else 'tensorboard'} applies to persim and "
                              f"pooled training, not CaDM")
         return cadm.fit(data, kind, seed, device, progress, dataset_id, **overrides)
-    if kind not in ("persim", "pooled"):
-        raise ValueError(f"model must be one of persim, pooled, {', '.join(cadm.KINDS)}, got {kind!r}")
     space = gym.make(data.env_id).action_space
     num_actions = int(space.n) if isinstance(space, gym.spaces.Discrete) else None
     check_device(device)
@@ -87,7 +88,7 @@ def check_ensemble_memory(dataset_id: str, **overrides: Any) -> None:
     before its transitions are read."""
     from persim_agent.model import parameters_per_member
     from persim_gym.datasets import load_dataset, persim_metadata
-    from persim_gym.files import check_memory
+    from persim_core.files import check_memory
 
     meta = persim_metadata(load_dataset(dataset_id))
     p = preset(meta["env_id"], **overrides)
@@ -104,7 +105,7 @@ def check_ensemble_memory(dataset_id: str, **overrides: Any) -> None:
                  16 * p.ensemble * params)
 
 
-def train(dataset_id: str, out: str | Path, model: str = "persim", seed: int = 0,
+def train(dataset_id: str, out: str | Path, kind: str = "persim", seed: int = 0,
           device: str = "cpu", select_rank: bool = False, progress: bool = True,
           resume: bool = False, backend: str | None = None, address: str | None = None,
           tensorboard: str | Path | None = None, **overrides) -> PersonalizedSimulator:
@@ -121,20 +122,24 @@ def train(dataset_id: str, out: str | Path, model: str = "persim", seed: int = 0
     (CartPole: minutes on one core; HalfCheetah: hours on a CPU); ``epochs=20`` gives a quick
     first simulator. Torch uses its own thread setting here; the ``persim`` command sets one
     thread (``torch.set_num_threads(1)`` does the same in Python, and is faster on a busy
-    machine)."""
+    machine). ``model=`` is the deprecated spelling of ``kind=`` (one release)."""
+    if "model" in overrides:
+        warnings.warn("train(model=...) is deprecated; use kind=", DeprecationWarning, stacklevel=2)
+        kind = overrides.pop("model")
+    check_kind(kind)
     if resume and select_rank:
         raise ValueError("--resume continues one interrupted training; give it without --select-rank")
     checkpoint = Path(out) / TRAINING_CHECKPOINT
-    if model in ("persim", "pooled"):
+    if MODEL_KINDS[kind] is PersonalizedSimulator:
         check_ensemble_memory(dataset_id, **overrides)
     data = load_transitions(dataset_id)
     if select_rank:
-        rank, scores = choose_rank(data, model, seed, device, backend=backend, address=address,
+        rank, scores = choose_rank(data, kind, seed, device, backend=backend, address=address,
                                    **overrides)
         print("validation MSE by rank: " + ", ".join(f"r={r}: {v:.4g}" for r, v in scores.items())
               + f" -> rank {rank}")
         overrides["rank"] = rank
-    sim = fit(data, model, seed, device, progress, dataset_id, checkpoint, resume, tensorboard,
+    sim = fit(data, kind, seed, device, progress, dataset_id, checkpoint, resume, tensorboard,
               **overrides)
     sim.save(out)
     checkpoint.unlink(missing_ok=True)

@@ -249,6 +249,8 @@ class CaDMSimulator(PersonalizedSimulator):
     ``predict`` take the agent's recent real transitions as ``history``; without it the context
     is the one of an episode's first step (no past)."""
 
+    KINDS = KINDS
+
     def __init__(self, env_id: str, model: CaDMNetwork, normaliser: Normaliser,
                  units: list[dict[str, float]], preset: CaDMPreset, kind: str = "cadm",
                  dataset_id: str | None = None, history: TrainingHistory | None = None,

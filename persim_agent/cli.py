@@ -13,8 +13,9 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import persim_gym
-from persim_gym.files import WriteFailed
-from persim_gym.tables import format_return, format_table
+from persim_core.files import WriteFailed
+from persim_core.tables import format_return, format_table
+from persim_agent.kinds import MODEL_KINDS, load_model
 from persim_agent.presets import LR_SCHEDULES
 
 
@@ -158,7 +159,7 @@ def _cmd_data_card(args: argparse.Namespace) -> int:
 def _cmd_train(args: argparse.Namespace) -> int:
     from minari.storage import get_dataset_path
 
-    from persim_gym.files import check_not_directory, exclusive_lock
+    from persim_core.files import check_not_directory, exclusive_lock
 
     out = Path(args.out)
     _check_names("--out", out)
@@ -188,7 +189,7 @@ def _train_locked(args: argparse.Namespace, out: Path) -> int:
         raise ValueError("--backend/--address spread --select-rank's fits; one training runs in "
                          "this process")
 
-    sim = train(args.dataset, args.out, model=args.kind, rank=args.rank, epochs=args.epochs,
+    sim = train(args.dataset, args.out, kind=args.kind, rank=args.rank, epochs=args.epochs,
                 steps=args.steps, ensemble=args.ensemble, batch_size=args.batch_size, lr=args.lr,
                 lr_schedule=args.lr_schedule, val_fraction=args.val_fraction, seed=args.seed,
                 device=args.device,
@@ -236,14 +237,14 @@ def _eval_units(sim, args: argparse.Namespace) -> list[int] | None:
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
-    from persim_agent.simulator import CheckpointError, PersonalizedSimulator
+    from persim_agent.simulator import CheckpointError
 
     try:
-        sim, repaired = PersonalizedSimulator.load(args.model), False
+        sim, repaired = load_model(args.model), False
     except CheckpointError:
         if not args.repair:
             raise
-        sim, repaired = PersonalizedSimulator.load(args.model, repair=True), True
+        sim, repaired = load_model(args.model, repair=True), True
     print(f"{args.model}: {sim.kind} simulator of {sim.env_id}, {len(sim.units)} units; "
           + ("simulator.json rewritten from simulator.pt, the old one kept beside it" if repaired
              else "simulator.pt and simulator.json agree"))
@@ -268,14 +269,13 @@ def _cmd_latent_fit(args: argparse.Namespace) -> int:
 
 def _cmd_eval_predict(args: argparse.Namespace) -> int:
     from persim_agent import evaluation, experiment
-    from persim_agent.simulator import PersonalizedSimulator
-    from persim_gym.files import write_json_atomic
+    from persim_core.files import write_json_atomic
 
     _check_writable("--json", args.json, directory=False)
     if args.plot is not None and Path(args.plot).is_dir():
         args.plot = str(Path(args.plot) / "prediction.png")   # --plot DIR: the file it writes there
     _check_writable("--plot", args.plot, directory=False, parent_must_exist=True)
-    sim = PersonalizedSimulator.load(args.model, device=args.device)
+    sim = load_model(args.model, device=args.device)
     if args.plot is None:   # the default, beside the model just found
         args.plot = str(Path(args.model) / "prediction.png")
         _check_writable("--plot", args.plot, directory=False)
@@ -341,7 +341,7 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
                   agent_features=args.agent_features, seed=args.seed, eval_units=args.eval_units,
                   eval_episodes=args.episodes, progress=True, resume=args.resume,
                   tensorboard=args.tensorboard, **options)
-    from persim_gym.files import exclusive_lock
+    from persim_core.files import exclusive_lock
 
     if args.morel_kappa is not None and args.max_disagreement is not None:
         raise ValueError("give --morel-kappa (a threshold relative to the data) or "
@@ -379,8 +379,7 @@ def _span(units: list[int]) -> str:
 
 def _cmd_eval_reward(args: argparse.Namespace) -> int:
     from persim_agent import decisions, evaluation, experiment
-    from persim_gym.files import write_json_atomic
-    from persim_agent.simulator import PersonalizedSimulator
+    from persim_core.files import write_json_atomic
 
     _check_writable("--json", args.json, directory=False)
     if args.planner != "sb3":
@@ -389,7 +388,7 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
                 raise ValueError(f"{flag} is read by --planner sb3 only; --planner {args.planner} "
                                  f"plans its own actions and would ignore it: drop {flag} or add "
                                  f"--planner sb3")
-    sim = PersonalizedSimulator.load(args.model, device=args.device)
+    sim = load_model(args.model, device=args.device)
     units = _eval_units(sim, args)
     budget = decisions.planner_budget(sim.num_actions is not None, args.candidates, args.horizon,
                                       args.iterations, args.elites, args.optimizer, args.beta,
@@ -410,7 +409,7 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
     print(f"{sim.env_id}, planner {args.planner}, model {args.model}, {args.episodes} episodes per unit"
           + (f", {args.lockstep} in lockstep (ms/action: the batch's time per decision)"
              if args.lockstep > 1 else ""))
-    from persim_gym.paper import METHODS
+    from persim_core.paper import METHODS
     print(format_table(["unit", "params", "return", "ms/action", f"paper {METHODS.get(sim.kind, sim.kind)}",
                         "paper true env + MPC"],
                        rows))
@@ -437,7 +436,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def _add_backend(p: argparse.ArgumentParser) -> None:
-    from persim_gym.backend import BACKENDS
+    from persim_core.backend import BACKENDS
 
     p.add_argument("--backend", choices=BACKENDS, help="serial (this process) or ray (tasks on a Ray "
                    "cluster; same results; needs persim[ray]); default $PERSIM_BACKEND or serial")
@@ -532,7 +531,7 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train a personalized simulator (ensemble) on a dataset")
     t.add_argument("--dataset", required=True, help="Minari dataset id, e.g. persim/cartpole/random-v0")
     t.add_argument("--out", required=True, help="output directory (simulator.pt is written there)")
-    t.add_argument("--kind", choices=["persim", "pooled", "cadm", "cadm-pets"], default="persim",
+    t.add_argument("--kind", choices=list(MODEL_KINDS), default="persim",
                    help="persim: tensor model with agent factors; pooled: same networks, no agent factor; "
                    "cadm / cadm-pets: the paper's CaDM baselines, the agent inferred from its last 10 "
                    "transitions (Vanilla: one model; PE-TS: 5 probabilistic members; default 5,000 "
@@ -769,7 +768,7 @@ def _check_names(flag: str, path: str | Path, names: Sequence[str] = ()) -> None
     """Refuse a path with a component longer than the file system takes (``NAME_MAX``, 255 bytes
     on most), before any work: every directory name in ``path``, and each file name in ``names``
     with room for the temporary name it is first written under (:func:`atomic_target`)."""
-    from persim_gym.files import TEMPORARY_NAME_EXTRA
+    from persim_core.files import TEMPORARY_NAME_EXTRA
 
     path = Path(path)
     here = next((p for p in path.parents if _exists(p)), Path("."))

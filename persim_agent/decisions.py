@@ -17,9 +17,9 @@ import numpy as np
 import persim_gym
 from persim_agent.planning import CEM, ICEM, MPCAgent, RandomShooting, TrueEnvEvaluator, plan_together
 from persim_agent.simulator import PersonalizedSimulator
-from persim_gym import paper
-from persim_gym.backend import forget, resolve_backend, run_tasks, worker_cached
-from persim_gym.files import check_memory, env_bytes
+from persim_core import paper
+from persim_core.backend import forget, resolve_backend, run_tasks, worker_cached
+from persim_core.files import check_memory, env_bytes
 from persim_gym.policies import _algo_class
 
 PLANNERS = ("mpc", "true-mpc", "sb3")
@@ -235,7 +235,7 @@ def evaluate_reward(sim: PersonalizedSimulator, planner: str, units: Sequence[in
     """Return of ``episodes`` real episodes per unit (default: units 0-4, the test agents);
     ``trust_policy_file`` lets SB3 load a bare policy zip (see :func:`_load_sb3`). Every
     episode is one task seeded by (seed, unit, episode) alone, so ``backend="ray"`` (episodes
-    spread over a Ray cluster, :mod:`persim_gym.backend`) gives the same returns as serial.
+    spread over a Ray cluster, :mod:`persim_core.backend`) gives the same returns as serial.
     ``lockstep`` > 1 (planner ``"mpc"``): that many episodes, of any units, run side by side in
     one task, their decisions planned together (:func:`~persim_agent.planning.plan_together`):
     the same planners and seeds at a fraction of the compute (returns equal to serial ones up to
@@ -355,7 +355,7 @@ def _reward_lockstep(shared: dict[str, Any], chunk: tuple[tuple[int, int], ...]
 def paper_reward(env_id: str, dataset_policy: str | None, params: dict[str, float],
                  kind: str = "persim") -> tuple[dict | None, dict | None]:
     """(the method of model ``kind``, True env + MPC) cells of Tables 9-11 when ``params`` is a
-    published test agent (``kind``: see ``persim_gym.paper.METHODS``)."""
+    published test agent (``kind``: see ``persim_core.paper.METHODS``)."""
     for i, agent in enumerate(paper.lookup("test_agents", env_id) or ()):
         if all(abs(params.get(k, np.nan) - v) < 1e-12 for k, v in agent.items()):
             method = paper.lookup("reward", env_id, dataset_policy or "", paper.METHODS.get(kind, ""))

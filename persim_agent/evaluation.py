@@ -30,9 +30,10 @@ import gymnasium as gym
 import numpy as np
 
 from persim_agent.simulator import PersonalizedSimulator
-from persim_gym import family, paper
-from persim_gym.backend import forget, resolve_backend, run_tasks, worker_cached
-from persim_gym.files import check_memory, env_bytes, save_figure_atomic
+from persim_gym import family
+from persim_core import paper
+from persim_core.backend import forget, resolve_backend, run_tasks, worker_cached
+from persim_core.files import check_memory, env_bytes, save_figure_atomic
 from persim_gym.policies import SHORT_NAMES, load_policy
 
 PROTOCOLS = ("paper", "clean")
@@ -207,7 +208,7 @@ def _predict_unit(shared: dict[str, Any], u: int) -> UnitPrediction:
 def paper_prediction(env_id: str, dataset_policy: str | None, params: dict[str, float],
                      kind: str = "persim") -> dict[str, float] | None:
     """The paper's RMSE / R^2 (Tables 6-8) of the method behind model ``kind`` (PerSim, or a
-    CaDM variant; see ``persim_gym.paper.METHODS``) when ``params`` is a published test agent."""
+    CaDM variant; see ``persim_core.paper.METHODS``) when ``params`` is a published test agent."""
     if dataset_policy is None or kind not in paper.METHODS:
         return None
     for i, agent in enumerate(paper.lookup("test_agents", env_id) or ()):

@@ -16,9 +16,10 @@ from typing import Any
 import numpy as np
 
 from persim_agent import api
+from persim_agent.kinds import load_model
 from persim_agent.simulator import CHECKPOINT_NAME, PersonalizedSimulator
 from persim_gym import datasets, family
-from persim_gym.files import write_json_atomic
+from persim_core.files import write_json_atomic
 
 PROTOCOL_UNITS = 500   # the paper's datasets: 500 agents, seed 0, the five test agents first
 
@@ -47,7 +48,7 @@ def fit_or_load(path: str | Path, dataset_id: str, kind: str = "persim", reuse: 
     saved to ``path``."""
     path = Path(path)
     if reuse and (path / CHECKPOINT_NAME).exists():
-        return PersonalizedSimulator.load(path)
+        return load_model(path)
     data = data if data is not None else datasets.load_transitions(dataset_id)
     sim = api.fit(data, kind, dataset_id=dataset_id, **fit_options)
     sim.save(path)

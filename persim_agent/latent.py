@@ -23,7 +23,7 @@ from torch import nn
 
 import persim_gym
 from persim_agent.simulator import PersonalizedSimulator
-from persim_gym.files import digest_matches, save_with_digest
+from persim_core.files import digest_matches, save_with_digest
 
 LATENT_NAME = "latent.pt"
 

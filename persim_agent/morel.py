@@ -23,7 +23,7 @@ import numpy as np
 from persim_agent.policy_training import train_in_simulator
 from persim_agent.simulator import PersonalizedSimulator, members_disagreement
 from persim_gym.datasets import Transitions, load_transitions
-from persim_gym.files import write_json_atomic
+from persim_core.files import write_json_atomic
 
 KAPPA = 3.0   # mjrl's pessimism_coef in its D4RL configurations
 

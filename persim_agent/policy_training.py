@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from persim_agent.vec_env import SimVecEnv, agent_feature_table, policy_observation
-from persim_gym.files import atomic_target, write_json_atomic
+from persim_core.files import atomic_target, write_json_atomic
 
 
 @dataclass(frozen=True)

@@ -25,9 +25,9 @@ from persim_agent.presets import PAPER_EPOCHS
 from persim_agent.simulator import PersonalizedSimulator
 import persim_gym
 from persim_gym import datasets, family
-from persim_gym.files import save_figure_atomic, write_json_atomic, write_text_atomic
+from persim_core.files import save_figure_atomic, write_json_atomic, write_text_atomic
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
-from persim_gym.tables import format_return, format_table
+from persim_core.tables import format_return, format_table
 
 
 @dataclass(frozen=True)

@@ -50,6 +50,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 import persim_gym
+from persim_agent.kinds import load_model
 from persim_agent.simulator import PersonalizedSimulator, members_disagreement
 from persim_gym.envs._classic import check_discrete_action
 
@@ -60,7 +61,7 @@ MAX_PENALTY = 1e6
 
 
 def _load(model: str | Path | PersonalizedSimulator, device: str) -> PersonalizedSimulator:
-    sim = model if isinstance(model, PersonalizedSimulator) else PersonalizedSimulator.load(model, device)
+    sim = model if isinstance(model, PersonalizedSimulator) else load_model(model, device)
     if sim.context_steps:
         raise ValueError(f"model: PersonalizedSim-v0 needs a persim or pooled simulator, got a "
                          f"{sim.kind} one (its context comes from real transitions)")

@@ -13,7 +13,8 @@ import math
 import os
 import time
 from pathlib import Path
-from typing import Any
+from collections.abc import Mapping
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -24,7 +25,7 @@ from persim_agent.hardware import warn_slow_bf16
 from persim_agent.model import TensorDynamicsModel
 from persim_agent.presets import ModelPreset
 from persim_agent.training import Normaliser, TrainingHistory
-from persim_gym.files import atomic_target, torch_bytes
+from persim_core.files import atomic_target, torch_bytes
 
 FORMAT_VERSION = 1
 CHECKPOINT_NAME = "simulator.pt"
@@ -71,6 +72,8 @@ class PersonalizedSimulator:
     ``"pooled"``. Arrays in and out are raw (unnormalised) numpy; batched work runs on ``device``.
     """
 
+    #: the model kinds this class builds (``persim_agent.kinds.MODEL_KINDS`` lists every kind)
+    KINDS: ClassVar[tuple[str, ...]] = ("persim", "pooled")
     #: the persim version that wrote the weights (this one, for a model trained here)
     package_version: str = persim_gym.__version__
     #: real transitions of the agent's recent past its predictions condition on: none here (the
@@ -291,7 +294,7 @@ class PersonalizedSimulator:
 
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu", env_id: str | None = None,
-             repair: bool = False) -> "PersonalizedSimulator":
+             repair: bool = False, kinds: Mapping[str, type] | None = None) -> "PersonalizedSimulator":
         """Load a checkpoint written by :meth:`save`; refuses a truncated, corrupt or mismatched one
         with a one-line :class:`CheckpointError`. ``env_id`` (optional) must match the file's.
 
@@ -307,7 +310,7 @@ class PersonalizedSimulator:
         if not file.is_file():
             raise CheckpointError(f"{file} is not a file (a directory?); it holds no simulator")
         data = file.read_bytes()
-        sim = cls.from_bytes(data, device, env_id, origin=file)
+        sim = cls.from_bytes(data, device, env_id, origin=file, kinds=kinds)
         sha = hashlib.sha256(data).hexdigest()
         summary_file = file.parent / SUMMARY_NAME
         try:
@@ -336,8 +339,11 @@ class PersonalizedSimulator:
 
     @classmethod
     def from_bytes(cls, data: bytes, device: str = "cpu", env_id: str | None = None,
-                   origin: str | Path = "checkpoint") -> "PersonalizedSimulator":
-        """:meth:`load` from a checkpoint's bytes (``origin`` names it in errors)."""
+                   origin: str | Path = "checkpoint", kinds: Mapping[str, type] | None = None
+                   ) -> "PersonalizedSimulator":
+        """:meth:`load` from a checkpoint's bytes (``origin`` names it in errors). ``kinds`` maps
+        each model kind accepted to its class (default: this class's :attr:`KINDS`;
+        :func:`persim_agent.load_model` passes :data:`persim_agent.kinds.MODEL_KINDS`)."""
         file = origin
         try:
             payload = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
@@ -364,13 +370,19 @@ class PersonalizedSimulator:
             raise CheckpointError(f"{file}: shapes (state {payload['state_dim']}, action "
                                   f"{payload['action_shape']}) do not match {payload['env_id']}")
         _check_finite(file, payload)
-        from persim_agent import cadm
-        if payload["kind"] in cadm.KINDS:
-            try:
-                return _written_by(cadm.CaDMSimulator.from_payload(payload, device), payload)
-            except (RuntimeError, TypeError) as e:
-                raise CheckpointError(f"{file}: weights do not match the recorded CaDM architecture "
-                                      f"({str(e).splitlines()[0]})") from None
+        classes = kinds or {kind: cls for kind in cls.KINDS}
+        if payload["kind"] not in classes:
+            raise CheckpointError(f"{file} holds a {payload['kind']!r} model, not one of "
+                                  f"{', '.join(classes)}; load it with persim_agent.load_model")
+        try:
+            return _written_by(classes[payload["kind"]].from_payload(payload, device), payload)
+        except (RuntimeError, TypeError) as e:
+            raise CheckpointError(f"{file}: weights do not match the recorded architecture "
+                                  f"({str(e).splitlines()[0]})") from None
+
+    @classmethod
+    def from_payload(cls, payload: dict[str, Any], device: str = "cpu") -> "PersonalizedSimulator":
+        """The simulator of a checked checkpoint payload (see :meth:`from_bytes`)."""
         p = {k: v for k, v in payload["preset"].items() if k in ModelPreset.__dataclass_fields__}
         p.setdefault("steps", 1)  # checkpoints older than the gradient-step floor
         p.setdefault("known_constraints", False)  # ... and than the known-constraint rule
@@ -383,17 +395,13 @@ class PersonalizedSimulator:
             action_dim=None if payload["num_actions"] else payload["action_shape"][0],
             action_hidden=preset.action_hidden, members=preset.ensemble,
             pooled=payload["kind"] == "pooled")
-        try:
-            model.load_state_dict(payload["state_dict"])
-        except RuntimeError as e:
-            raise CheckpointError(f"{file}: weights do not match the recorded architecture "
-                                  f"({str(e).splitlines()[0]})") from None
+        model.load_state_dict(payload["state_dict"])
         model.eval()
         norm = Normaliser(**{k: np.asarray(v) for k, v in payload["normaliser"].items()})
-        return _written_by(cls(payload["env_id"], model, norm, payload["units"], preset, payload["kind"],
-                               payload["dataset_id"], TrainingHistory(**{
-                                   k: v for k, v in payload["history"].items()
-                                   if k in TrainingHistory.__dataclass_fields__}), device), payload)
+        return cls(payload["env_id"], model, norm, payload["units"], preset, payload["kind"],
+                   payload["dataset_id"], TrainingHistory(**{
+                       k: v for k, v in payload["history"].items()
+                       if k in TrainingHistory.__dataclass_fields__}), device)
 
 
 def _written_by(sim: "PersonalizedSimulator", payload: dict[str, Any]) -> "PersonalizedSimulator":

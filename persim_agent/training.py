@@ -19,7 +19,7 @@ from persim_agent.model import TensorDynamicsModel
 from persim_agent.presets import ModelPreset
 from persim_gym import family
 from persim_gym.datasets import Transitions
-from persim_gym.files import digest_matches, save_with_digest
+from persim_core.files import digest_matches, save_with_digest
 
 
 class TrainingDiverged(FloatingPointError):

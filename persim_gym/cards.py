@@ -7,11 +7,11 @@ import json
 import re
 from pathlib import Path
 
-from persim_gym import paper
+from persim_core import paper
 from persim_gym.datasets import statistics
-from persim_gym.files import check_not_directory, write_text_atomic
+from persim_core.files import check_not_directory, write_text_atomic
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
-from persim_gym.tables import format_table
+from persim_core.tables import format_table
 
 DATASETS_DIR = Path("datasets")  # the repository's, relative to where the command runs
 

@@ -33,8 +33,8 @@ from minari.storage import get_dataset_path
 
 import persim_gym
 from persim_gym.family import Family, checked_env_id, family
-from persim_gym.backend import resolve_backend, run_tasks, worker_cached
-from persim_gym.files import DiskFull, check_disk, check_memory, exclusive_lock, is_disk_full
+from persim_core.backend import resolve_backend, run_tasks, worker_cached
+from persim_core.files import DiskFull, check_disk, check_memory, exclusive_lock, is_disk_full
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES, BehaviourPolicy
 
 REFERENCE_EPISODES = 5
@@ -311,7 +311,7 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
     the explicit list of parameter dicts. The build is atomic: it is written under a temporary
     root and moved into place only when complete, so a failure leaves nothing behind; an existing
     id is refused unless ``force``. ``backend="ray"`` collects chunks of units on a Ray cluster
-    (:mod:`persim_gym.backend`); the dataset is the same, byte for byte.
+    (:mod:`persim_core.backend`); the dataset is the same, byte for byte.
     """
     check_datasets_root(write=True)
     backend, address = resolve_backend(backend, address)

@@ -27,7 +27,7 @@ import numpy as np
 
 import persim_gym
 from persim_gym.family import PolicyTraining as TrainingPreset, families, family
-from persim_gym.files import atomic_target, write_json_atomic
+from persim_core.files import atomic_target, write_json_atomic
 
 POLICY_NAMES = ("random", "pure", "pure-eps20", "pure-eps40")
 _EPSILON = {"random": 1.0, "pure": 0.0, "pure-eps20": 0.2, "pure-eps40": 0.4}

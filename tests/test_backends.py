@@ -94,7 +94,7 @@ def test_backend_flags_are_checked(capsys):
 
 
 def test_persim_backend_in_the_environment_sends_default_calls_to_ray(cluster, monkeypatch):
-    from persim_gym.backend import resolve_backend
+    from persim_core.backend import resolve_backend
 
     monkeypatch.setenv("PERSIM_BACKEND", "ray")
     assert resolve_backend(None) == ("ray", None)

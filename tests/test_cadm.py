@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 import torch
 
+import persim_agent
 from persim_agent import api, cadm
+from persim_agent.kinds import load_model
 from persim_agent.simulator import CheckpointError, PersonalizedSimulator
 
 SMALL = {"hidden": (64, 64), "encoder_hidden": (32,), "weight_decays": (2.5e-5, 5e-5, 1e-4)}
@@ -53,7 +55,11 @@ def test_cadm_learns_and_reads_the_agent_from_its_past(cartpole):
 
 def test_cadm_checkpoint_round_trip_and_refusals(cartpole, tmp_path):
     data, sim, model = cartpole
-    loaded = PersonalizedSimulator.load(model)
+    loaded = load_model(model)
+    assert persim_agent.MODEL_KINDS["cadm"] is cadm.CaDMSimulator
+    with pytest.raises(CheckpointError, match="holds a 'cadm' model, not one of persim, pooled; "
+                                              "load it with persim_agent.load_model"):
+        PersonalizedSimulator.load(model)
     assert isinstance(loaded, cadm.CaDMSimulator) and loaded.kind == "cadm" and loaded.context_steps == 10
     assert loaded.preset == sim.preset and loaded.members == 1
     obs, acts = data.obs[:3], np.zeros((3, 6), dtype=np.int64)
@@ -68,8 +74,8 @@ def test_cadm_checkpoint_round_trip_and_refusals(cartpole, tmp_path):
     key = next(iter(payload["state_dict"]))
     payload["state_dict"][key] = payload["state_dict"][key][:1, :1]
     torch.save(payload, tmp_path / "bad.pt")
-    with pytest.raises(CheckpointError, match="do not match the recorded CaDM architecture"):
-        PersonalizedSimulator.load(tmp_path / "bad.pt")
+    with pytest.raises(CheckpointError, match="do not match the recorded architecture"):
+        load_model(tmp_path / "bad.pt")
     with pytest.raises(ValueError, match=r"unknown CaDM setting\(s\) \['rank'\]"):
         api.fit(data, "cadm", rank=5, progress=False)
     with pytest.raises(ValueError, match="history must be"):
@@ -81,7 +87,7 @@ def test_cadm_checkpoint_round_trip_and_refusals(cartpole, tmp_path):
 
 def test_eval_predict_cli_scores_cadm_with_the_warmup_as_context(cartpole, tmp_path, capsys):
     from persim_agent.cli import main
-    from persim_gym import paper
+    from persim_core import paper
 
     _, _, model = cartpole
     out = tmp_path / "pred.json"

@@ -200,7 +200,7 @@ def test_a_parameter_named_twice_is_refused(cartpole_model, capsys):
 
 
 def test_a_second_policy_training_on_the_same_out_is_refused(cartpole_model, tmp_path, capsys):
-    from persim_gym.files import exclusive_lock
+    from persim_core.files import exclusive_lock
 
     out = tmp_path / "p.zip"
     with exclusive_lock(out.with_name(".p.zip.lock"), "held"):

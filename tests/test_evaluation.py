@@ -7,7 +7,8 @@ import pytest
 from persim_agent import api
 from persim_agent.evaluation import collect_test_trajectories, protocol, rmse_and_r2
 from persim_agent.planning import MPCAgent, RandomShooting
-from persim_gym import datasets, paper
+from persim_gym import datasets
+from persim_core import paper
 from persim_gym.policies import load_policy
 
 

@@ -28,7 +28,7 @@ from persim_agent.model import TensorDynamicsModel
 from persim_agent.reproduce import _check_protocol_dataset
 from persim_agent.simulator import CheckpointError, PersonalizedSimulator
 from persim_gym import datasets
-from persim_gym.files import LockedError, exclusive_lock
+from persim_core.files import LockedError, exclusive_lock
 
 DS = "persim/cartpole/random-v0"
 
@@ -95,7 +95,7 @@ def test_a_lock_follows_no_planted_link_and_leaves_no_file(tmp_path):
 
 def test_plots_and_reports_replace_a_planted_link_instead_of_writing_through_it(root, tmp_path):
     from persim_agent import evaluation
-    from persim_gym.files import write_json_atomic, write_text_atomic
+    from persim_core.files import write_json_atomic, write_text_atomic
 
     _, model = root
     sim = PersonalizedSimulator.load(model)
@@ -700,7 +700,7 @@ def test_a_training_holds_its_out_and_never_writes_into_the_datasets_root(tmp_pa
 def test_a_damaged_training_state_is_refused_by_resume(root, tmp_path):
     from persim_agent.presets import preset
     from persim_agent.training import train_ensemble
-    from persim_gym.files import tensor_digest
+    from persim_core.files import tensor_digest
 
     data = datasets.load_transitions(DS)
     p = preset("HeteroCartPole-v0", epochs=3, ensemble=2)
@@ -818,7 +818,7 @@ def test_a_second_hostile_runs_cases_are_one_line(root, tmp_path, capsys):
 def test_a_forged_training_state_with_impossible_fields_is_refused(root, tmp_path):
     from persim_agent.presets import preset
     from persim_agent.training import train_ensemble
-    from persim_gym.files import tensor_digest
+    from persim_core.files import tensor_digest
 
     data = datasets.load_transitions(DS)
     p = preset("HeteroCartPole-v0", epochs=3, ensemble=2)

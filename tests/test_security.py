@@ -104,7 +104,7 @@ def test_shipped_policies_load_from_weights_and_act_as_saved():
 def test_atomic_writes_leave_no_temporary_and_the_usual_permissions(tmp_path):
     import os
 
-    from persim_gym.files import atomic_target, write_json_atomic
+    from persim_core.files import atomic_target, write_json_atomic
 
     out = write_json_atomic(tmp_path / "a.json", {"x": 1})
     umask = os.umask(0)

@@ -34,7 +34,7 @@ from typing import Any
 import gymnasium as gym
 
 from persim_gym.family import Family, PolicyTraining, never, register_family
-from persim_gym import paper
+from persim_core import paper
 from persim_gym.params import Param
 
 CTRL_COST_WEIGHT = 0.1

@@ -35,7 +35,7 @@ from gymnasium.envs.classic_control.mountain_car import MountainCarEnv
 
 from persim_gym.envs._classic import HeteroClassicMixin, HeteroClassicVectorEnv
 from persim_gym.family import Family, PolicyTraining, array_namespace, register_family
-from persim_gym import paper
+from persim_core import paper
 from persim_gym.params import Param
 
 FORCE = 0.001
