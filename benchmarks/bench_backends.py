@@ -74,7 +74,8 @@ def main() -> None:
     for name, backend, n in runs:
         torch.set_num_threads(n)
         t0 = time.perf_counter()
-        res = decisions.evaluate_reward(sim, "mpc", units, per_unit, progress=False, backend=backend)
+        res = decisions.evaluate_reward(sim, decisions.RewardSettings(episodes=per_unit), units,
+                                        progress=False, backend=backend)
         wall[name] = time.perf_counter() - t0
         returns[name] = [r.returns for r in res]
     torch.set_num_threads(threads)

@@ -128,8 +128,8 @@ def main() -> None:
     hc_bf16_ms = (ms_per_action(MPCAgent(hc, 0, CEM(), bf16=True), obs, max(1, args.actions // 2))
                   if native else None)
     peak = max(peak_before, peak_after)
-    rounds = 1 + cem.iterations
-    flops = (rollout_flops_per_sample_step(hc.preset, 18, 6) * hc.members * cem.num_candidates
+    rounds = 1 + cem.settings.iterations
+    flops = (rollout_flops_per_sample_step(hc.preset, 18, 6) * hc.members * cem.settings.candidates
              * cem.horizon * rounds)
     achieved = flops / (hc_ms / 1000)
 

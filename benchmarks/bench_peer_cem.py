@@ -79,7 +79,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     sim = random_simulator("HeteroHalfCheetah-v0")
     dtypes = ("fp32", "bf16") if fast_bf16("cpu") else ("fp32",)
-    agents = {dt: MPCAgent(sim, 0, CEM(num_candidates=200, horizon=30, num_elites=50,
+    agents = {dt: MPCAgent(sim, 0, CEM(candidates=200, horizon=30, elites=50,
                                        iterations=ROUNDS - 1), bf16=dt == "bf16")
               for dt in dtypes}
     ours = {dt: time_ours(a, args.reps) for dt, a in agents.items()}

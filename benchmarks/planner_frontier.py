@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from persim_agent.decisions import make_planner
+from persim_agent.planning import planner_settings
 from persim_agent.planning import MPCAgent, TrueEnvEvaluator
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import family
@@ -34,9 +34,9 @@ RESULTS = Path(__file__).parent / "results"
 ENV_ID = "HeteroHalfCheetah-v0"
 CONFIGS = {   # name -> planner budget
     "CEM paper (200 x 30, 6 rounds)": {"optimizer": "cem"},
-    "iCEM ~1/4 (120 first round)": {"optimizer": "icem", "num_candidates": 120, "num_elites": 15},
+    "iCEM ~1/4 (120 first round)": {"optimizer": "icem", "candidates": 120, "elites": 15},
     "iCEM ~1/10 (authors' 40)": {"optimizer": "icem"},
-    "iCEM ~1/20 (20 first round)": {"optimizer": "icem", "num_candidates": 20, "num_elites": 5},
+    "iCEM ~1/20 (20 first round)": {"optimizer": "icem", "candidates": 20, "elites": 5},
     # the authors' iCEM with a shorter horizon, and with each member rolling its own predictions
     # (returns averaged over members, PETS' TS-inf) instead of stepping from the ensemble mean
     "iCEM ~1/22 (horizon 15)": {"optimizer": "icem", "horizon": 15},
@@ -48,15 +48,15 @@ def run_config(name: str, where: str, sim: PersonalizedSimulator | None, steps: 
                bf16: bool) -> dict:
     budget = dict(CONFIGS[name])
     propagation = budget.pop("propagation", "mean")
-    plan = make_planner(False, seed, **budget)
+    settings = planner_settings(False, **budget)
+    plan = settings.build(seed)
     members = 1 if where == "true env" else sim.members
     agents = family(ENV_ID).test_agents
     returns, seconds = [], []
     for unit, agent in enumerate(tqdm(agents, desc=f"{where}: {name}", unit="agent")):
-        plan = make_planner(False, seed, **budget)
+        plan = settings.build(seed)
         if where == "true env":
-            k = getattr(plan, "max_sequences", plan.num_candidates)
-            agent_ = MPCAgent(TrueEnvEvaluator(ENV_ID, dict(agent), k), planner=plan)
+            agent_ = MPCAgent(TrueEnvEvaluator(ENV_ID, dict(agent), settings.max_sequences), planner=plan)
         else:
             agent_ = MPCAgent(sim, unit, plan, bf16=bf16, propagation=propagation)
         env = gym.make(ENV_ID, **agent)

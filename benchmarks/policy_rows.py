@@ -24,6 +24,7 @@ import torch
 
 from persim_agent import decisions, evaluation, hardware
 from persim_agent.cli import _hyperparameter
+from persim_agent.planning import planner_settings
 from persim_agent.policy_training import train_in_simulator
 from persim_agent.simulator import PersonalizedSimulator
 from persim_core.files import write_json_atomic, write_text_atomic
@@ -38,8 +39,8 @@ def planner_ms(sim: PersonalizedSimulator, unit: int, decisions_timed: int = 10)
     iCEM at its authors' settings for box actions) and its ms per decision on this unit."""
     import gymnasium as gym
 
-    budget = {} if sim.num_actions is not None else {"optimizer": "icem"}
-    act, reset = decisions.make_actor("mpc", sim, unit, **budget)
+    plan = planner_settings(sim.num_actions is not None, None if sim.num_actions is not None else "icem")
+    act, reset = decisions.make_actor(sim, unit, decisions.RewardSettings(plan=plan))
     env = gym.make(sim.env_id, **sim.units[unit])
     obs, _ = env.reset(seed=0)
     reset()

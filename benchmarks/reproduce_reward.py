@@ -16,12 +16,12 @@ import json
 import time
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import torch
 
 from persim_agent import experiment
-from persim_agent.decisions import evaluate_reward, planner_budget, planner_settings
+from persim_agent.decisions import RewardSettings, evaluate_reward
+from persim_agent.planning import planner_settings
 from persim_agent.policy_training import train_in_simulator
 from persim_agent.simulator import PersonalizedSimulator
 import persim_gym
@@ -52,21 +52,24 @@ def run(env_id: str, policies: list[str], episodes: int, runs: Path, seed: int, 
         kind: str = "persim", fit_options: dict | None = None, penalty: float = 0.0) -> None:
     for policy in [] if only_true_env else policies:
         sim, _ = simulator(env_id, policy, runs, kind, **(fit_options or {}))
-        res = evaluate_reward(sim, "mpc", episodes=episodes, seed=seed, bf16=bf16, backend=backend,
-                              uncertainty_penalty=penalty, **budget)
+        settings = RewardSettings("mpc", planner_settings(sim.num_actions is not None, **budget),
+                                  episodes, seed, bf16=bf16, uncertainty_penalty=penalty)
+        res = evaluate_reward(sim, settings, backend=backend)
         name = f"{SHORT_NAMES[env_id]}-{policy}" + ("" if kind == "persim" else f"-{kind}")
         experiment.write_cell(CELLS, name, {
             "kind": kind, "env_id": env_id, "planner": "mpc", "dataset": policy, "budget": budget,
-            "settings": planner_settings(sim, "mpc", seed, bf16, penalty, **budget),
+            "settings": settings.record(),
             "training": sim.training_summary(), "episodes": episodes, "units": _rows(res)})
         print(f"{env_id} {policy} mpc: " + ", ".join(f"{r.mean:.1f}" for r in res), flush=True)
         render()
     if true_env:
         sim, _ = simulator(env_id, policies[0], runs)
-        res = evaluate_reward(sim, "true-mpc", episodes=episodes, seed=seed, backend=backend, **budget)
+        settings = RewardSettings("true-mpc", planner_settings(sim.num_actions is not None, **budget),
+                                  episodes, seed)
+        res = evaluate_reward(sim, settings, backend=backend)
         experiment.write_cell(CELLS, f"{SHORT_NAMES[env_id]}-true-mpc", {
             "env_id": env_id, "planner": "true-mpc", "budget": budget, "episodes": episodes,
-            "settings": planner_settings(sim, "true-mpc", seed, False, **budget), "units": _rows(res)})
+            "settings": settings.record(), "units": _rows(res)})
         render()
 
 
@@ -81,7 +84,8 @@ def run_sb3(env_id: str, policy: str, steps: int, episodes: int, runs: Path, see
         out = runs / "sb3" / f"{SHORT_NAMES[env_id]}-{policy}-unit{u}.zip"
         info = train_in_simulator(path, u, algo, steps, out, seed=seed, eval_episodes=1,
                                   progress=True, **sim_options)
-        res = evaluate_reward(sim, "sb3", [u], episodes, seed, policy_file=str(out), progress=False)[0]
+        res = evaluate_reward(sim, RewardSettings("sb3", episodes=episodes, seed=seed, policy=str(out)),
+                              [u], progress=False)[0]
         done[u] = {**_rows([res])[0], "train_seconds": info["train_seconds"], "steps": steps,
                    "simulator_options": sim_options}
         experiment.write_cell(CELLS, name, {"env_id": env_id, "planner": f"sb3-{algo}", "dataset": policy,
@@ -141,14 +145,16 @@ PAPER_CEM_COMPUTE = 200 * 6 * 30 * 5   # the paper's CEM: 200 candidates x 6 rou
 def _label(base: str, c: dict) -> str:
     """A row label naming the planner's budget; box-action planners also by compute per action
     (sequences x horizon x members) as a fraction of the paper's CEM."""
-    st = c.get("settings")
-    if st and st.get("optimizer") in ("CEM", "ICEM"):
+    st = c.get("settings") or {}
+    optimizer = {"cem": "CEM", "icem": "iCEM", "ICEM": "iCEM"}.get(st.get("optimizer"), st.get("optimizer"))
+    if optimizer in ("CEM", "iCEM"):   # cells before RewardSettings: flat settings, lockstep beside
+        horizon = st.get("horizon") or st["plan"]["horizon"]
+        lockstep = st.get("lockstep") or c.get("lockstep", 1)
         members = 1 if c["planner"] == "true-mpc" else c.get("training", {}).get("members", 5)
-        compute = st["sequences_per_step"] * st["horizon"] * members
-        together = f", {c['lockstep']} episodes planned together" if c.get("lockstep", 1) > 1 else ""
-        return (f"{base} [{st['optimizer'].replace('ICEM', 'iCEM')}, {st['sequences_per_step']} seq x "
-                f"{st['horizon']} steps x {members} members = 1/{PAPER_CEM_COMPUTE / compute:.0f} "
-                f"of the paper's compute{together}]")
+        compute = st["sequences_per_step"] * horizon * members
+        together = f", {lockstep} episodes planned together" if lockstep > 1 else ""
+        return (f"{base} [{optimizer}, {st['sequences_per_step']} seq x {horizon} steps x {members} "
+                f"members = 1/{PAPER_CEM_COMPUTE / compute:.0f} of the paper's compute{together}]")
     if c.get("budget"):
         return base + " [" + ", ".join(f"{k}={v}" for k, v in c["budget"].items()) + "]"
     return base
@@ -318,9 +324,8 @@ def main() -> None:
                     run_sb3(env_id, policy, args.sb3_steps, args.episodes, Path(args.runs), args.seed,
                             args.units, **opts)
             else:
-                discrete = isinstance(gym.make(env_id).action_space, gym.spaces.Discrete)
-                budget = planner_budget(discrete, args.candidates, args.horizon, args.iterations,
-                                        args.elites, args.optimizer)
+                budget = {k: getattr(args, k) for k in ("optimizer", "candidates", "horizon", "iterations",
+                                                        "elites") if getattr(args, k) is not None}
                 run(env_id, args.policies, args.episodes, Path(args.runs), args.seed,
                     not args.no_true_env, args.bf16, budget, args.only_true_env, args.backend,
                     args.kind, {"steps": args.steps} if args.steps else {}, args.uncertainty_penalty)

@@ -27,7 +27,8 @@ import numpy as np
 import torch
 
 from persim_agent import api, experiment
-from persim_agent.decisions import evaluate_reward, planner_budget
+from persim_agent.decisions import RewardSettings, evaluate_reward
+from persim_agent.planning import planner_settings
 from persim_agent.evaluation import evaluate_prediction
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import datasets
@@ -83,10 +84,12 @@ def evaluate_cell(env_id: str, policy: str, n: int, draw: int, sim: Personalized
     pred = evaluate_prediction(sim, episodes=args.prediction_episodes, progress=False,
                                protocol_=args.protocol, backend=args.backend, address=args.address)
     discrete = sim.num_actions is not None
-    budget = planner_budget(discrete, args.num_sequences if discrete else args.num_candidates,
-                            args.planning_horizon, None if discrete else args.iterations)
-    rew = evaluate_reward(sim, "mpc", episodes=args.episodes, bf16=args.bf16, progress=False,
-                          backend=args.backend, address=args.address, **budget)
+    budget = {"candidates": args.num_sequences if discrete else args.num_candidates,
+              "horizon": args.planning_horizon, "iterations": None if discrete else args.iterations}
+    budget = {k: v for k, v in budget.items() if v is not None}
+    settings = RewardSettings(plan=planner_settings(discrete, **budget), episodes=args.episodes,
+                              bf16=args.bf16)
+    rew = evaluate_reward(sim, settings, progress=False, backend=args.backend, address=args.address)
     return {"env_id": env_id, "dataset": policy, "units": n, "draw": draw,
             "transitions": len(datasets.load_transitions(sim.dataset_id)),
             "epochs": sim.history.epochs, "training": sim.training_summary(),

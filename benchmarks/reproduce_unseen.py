@@ -30,7 +30,7 @@ import torch
 
 import persim_gym
 from persim_agent import PersonalizedSimulator, experiment, latent
-from persim_agent.decisions import evaluate_reward, planner_settings
+from persim_agent.decisions import RewardSettings, evaluate_reward
 from persim_agent.evaluation import dataset_policy_of, evaluate_prediction, protocol
 from persim_core import paper
 from persim_core.files import write_json_atomic, write_text_atomic
@@ -83,7 +83,7 @@ def run_model(model: str, args) -> None:
         "model": model, "env_id": base.env_id, "dataset": dataset_policy_of(base), "rows": {},
         "protocol": asdict(protocol(args.protocol, base.env_id)), "seed": args.seed,
         "training": base.training_summary(), "reward_episodes": args.reward_episodes,
-        "planner": planner_settings(base, "mpc", args.seed)}
+        "planner": RewardSettings(seed=args.seed).for_model(base).record()}
     sources = factor_sources(base, agents, args)
     sources[TRUE_ENV] = (sources["mean training factor"][0], True)  # the factor is not used
     for label, (fs, with_reward) in sources.items():
@@ -100,8 +100,8 @@ def run_model(model: str, args) -> None:
                               for a, r in zip(agents, pred)]}
         if with_reward:
             planner = "true-mpc" if label == TRUE_ENV else "mpc"
-            rew = evaluate_reward(sim, planner, units, episodes=args.reward_episodes, seed=args.seed,
-                                  progress=False)
+            settings = RewardSettings(planner, episodes=args.reward_episodes, seed=args.seed)
+            rew = evaluate_reward(sim, settings, units, progress=False)
             for cell, r in zip(row["agents"], rew):
                 cell.update(experiment.reward_record(r), returns=r.returns)
         done["rows"][label] = row

@@ -15,7 +15,10 @@ from pathlib import Path
 import persim_gym
 from persim_core.files import WriteFailed
 from persim_core.tables import format_return, format_table
+from persim_agent.decisions import PLANNERS, RewardSettings
+from persim_agent.flags import add_fields, flag_name, from_args
 from persim_agent.kinds import MODEL_KINDS, load_model
+from persim_agent.planning import PLANNER_SETTINGS, planner_settings
 from persim_agent.presets import LR_SCHEDULES
 
 
@@ -382,22 +385,19 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
     from persim_core.files import write_json_atomic
 
     _check_writable("--json", args.json, directory=False)
-    if args.planner != "sb3":
-        for flag, given in (("--policy", args.policy), ("--trust-policy-file", args.trust_policy_file)):
-            if given:
-                raise ValueError(f"{flag} is read by --planner sb3 only; --planner {args.planner} "
-                                 f"plans its own actions and would ignore it: drop {flag} or add "
-                                 f"--planner sb3")
+    settings = from_args(decisions.RewardSettings, args)   # checked before the model is read
+    names = ["optimizer", *{f.name for cls in PLANNER_SETTINGS.values() for f in dataclasses.fields(cls)}]
+    given = {k: getattr(args, k) for k in names if getattr(args, k) is not None}
+    if given and settings.planner == "sb3":
+        raise ValueError(f"{', '.join(flag_name(k) for k in given)}: planner settings; --planner sb3 "
+                         f"acts with its policy and would ignore them")
     sim = load_model(args.model, device=args.device)
+    if settings.planner != "sb3":
+        plan = planner_settings(sim.num_actions is not None, **given)
+        settings = dataclasses.replace(settings, plan=plan)
+    settings = settings.for_model(sim)
     units = _eval_units(sim, args)
-    budget = decisions.planner_budget(sim.num_actions is not None, args.candidates, args.horizon,
-                                      args.iterations, args.elites, args.optimizer, args.beta,
-                                      args.decay)
-    res = decisions.evaluate_reward(sim, args.planner, units, args.episodes, args.seed, args.policy,
-                                    bf16=args.bf16, trust_policy_file=args.trust_policy_file,
-                                    backend=args.backend, address=args.address,
-                                    uncertainty_penalty=args.uncertainty_penalty,
-                                    lockstep=args.lockstep, **budget)
+    res = decisions.evaluate_reward(sim, settings, units, backend=args.backend, address=args.address)
     policy = evaluation.dataset_policy_of(sim)
     rows = []
     for r in res:
@@ -406,20 +406,17 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
                      format_return(r.mean, r.std, len(r.returns)), f"{1000 * r.seconds_per_action:.1f}",
                      f"{persim['mean']:g} ± {persim['std']:g}" if persim else "-",
                      f"{true_mpc['mean']:g} ± {true_mpc['std']:g}" if true_mpc else "-"])
-    print(f"{sim.env_id}, planner {args.planner}, model {args.model}, {args.episodes} episodes per unit"
-          + (f", {args.lockstep} in lockstep (ms/action: the batch's time per decision)"
-             if args.lockstep > 1 else ""))
+    print(f"{sim.env_id}, planner {settings.planner}, model {args.model}, {settings.episodes} episodes "
+          f"per unit" + (f", {settings.lockstep} in lockstep (ms/action: the batch's time per decision)"
+                         if settings.lockstep > 1 else ""))
     from persim_core.paper import METHODS
     print(format_table(["unit", "params", "return", "ms/action", f"paper {METHODS.get(sim.kind, sim.kind)}",
                         "paper true env + MPC"],
                        rows))
     if args.json:
         write_json_atomic(args.json, {
-            "env_id": sim.env_id, "planner": args.planner, "model": str(args.model),
-            "settings": decisions.planner_settings(sim, args.planner, args.seed, args.bf16,
-                                                   args.uncertainty_penalty, **budget)
-            if args.planner != "sb3" else {"planner": "sb3", "policy": args.policy},
-            "training": sim.training_summary(), "episodes": args.episodes, "lockstep": args.lockstep,
+            "env_id": sim.env_id, "model": str(args.model), "settings": settings.record(),
+            "training": sim.training_summary(),
             "units": [{**experiment.reward_record(r), "returns": r.returns} for r in res]})
     return 0
 
@@ -596,39 +593,21 @@ def build_parser() -> argparse.ArgumentParser:
     pr.set_defaults(func=_cmd_eval_predict)
     rw = ev.add_parser("reward", help="return on the real env (appendix Tables 9-11)")
     rw.add_argument("--model", required=True, help="directory written by persim train")
-    rw.add_argument("--planner", choices=["mpc", "true-mpc", "sb3"], default="mpc",
-                    help="mpc: plan in the learned simulator; true-mpc: plan with the real env; "
-                    "sb3: a policy from `persim policy train` (--policy)")
-    rw.add_argument("--policy", help="SB3 policy file for --planner sb3 (with its card from `persim "
-                    "policy train`, only the weights are read)")
-    rw.add_argument("--trust-policy-file", action="store_true", help="let stable-baselines3 load a "
-                    "policy zip without a card; its loader unpickles the file and can run code in it")
+    add_fields(rw, [RewardSettings], only=["planner"], choices={"planner": PLANNERS})
+    add_fields(rw, [RewardSettings], only=["policy", "trust_policy_file"])
     rw.add_argument("--units", type=_units_list, help="comma-separated unit ids (default: 0,1,2,3,4)")
     rw.add_argument("--params", action="append", help=PARAMS_HELP)
-    rw.add_argument("--episodes", type=POSITIVE, default=20)
-    rw.add_argument("--seed", type=NON_NEGATIVE, default=0)
+    add_fields(rw, [RewardSettings], only=["episodes", "seed"],
+               types_={"episodes": POSITIVE, "seed": NON_NEGATIVE})
     rw.add_argument("--device", type=_device, default="cpu", help=DEVICE_HELP)
     rw.add_argument("--json", help="write the results to this JSON file")
-    rw.add_argument("--candidates", type=POSITIVE, help="planner candidates (default: the paper's, "
-                    "1000 random-shooting sequences or 200 CEM samples; iCEM: 40 in its first round)")
-    rw.add_argument("--horizon", type=POSITIVE, help="planning horizon (default 50, or 30 for CEM)")
-    rw.add_argument("--optimizer", choices=["cem", "icem"], help="box actions: the paper's CEM "
-                    "(default) or iCEM (Pinneri et al. 2020; ~100 instead of 1,200 sequences per step)")
-    rw.add_argument("--iterations", type=NON_NEGATIVE, help="CEM refinement rounds after the first "
-                    "(default 5, 0 allowed); iCEM rounds (default 3, at least 1)")
-    rw.add_argument("--elites", type=POSITIVE, help="CEM/iCEM elites (default 50 / 10)")
-    rw.add_argument("--beta", type=float, help="iCEM colored-noise exponent (default 0.25)")
-    rw.add_argument("--decay", type=float, help="iCEM population decay per round (default 1.25)")
-    rw.add_argument("--bf16", action="store_true", help="run the simulator's networks in bfloat16 "
-                    "while planning (1.4-3x faster for HalfCheetah on CPUs with AMX and on GPUs; "
-                    "30-60x slower where bf16 is emulated, e.g. AVX2 CPUs: a warning says so)")
-    rw.add_argument("--uncertainty-penalty", type=float, default=0.0, help="--planner mpc: "
-                    "score each planned step's reward minus this times the members' disagreement "
-                    "(default 0: the paper's planner)")
-    rw.add_argument("--lockstep", type=POSITIVE, default=1, help="--planner mpc: run this many "
-                    "episodes side by side per task, each step's decisions planned in one batch "
-                    "(the same planners and seeds; for small populations such as HalfCheetah's "
-                    "iCEM, about 2.5x less compute per decision at 25)")
+    rw.add_argument("--optimizer", choices=list(PLANNER_SETTINGS), help="the planner: random-shooting "
+                    "(discrete actions), the paper's cem (box actions, default) or icem (Pinneri et al. "
+                    "2020; ~100 instead of 1,200 sequences per step)")
+    add_fields(rw, PLANNER_SETTINGS.values(), types_={
+        "candidates": POSITIVE, "horizon": POSITIVE, "elites": POSITIVE, "iterations": NON_NEGATIVE})
+    add_fields(rw, [RewardSettings], only=["bf16", "uncertainty_penalty", "lockstep"],
+               types_={"lockstep": POSITIVE})
     _add_backend(rw)
     rw.set_defaults(func=_cmd_eval_reward)
 

@@ -7,6 +7,7 @@ import json
 import time
 import uuid
 from collections.abc import Callable, Sequence
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -15,7 +16,8 @@ import gymnasium as gym
 import numpy as np
 
 import persim_gym
-from persim_agent.planning import CEM, ICEM, MPCAgent, RandomShooting, TrueEnvEvaluator, plan_together
+from persim_agent.planning import (PLANNER_SETTINGS, MPCAgent, PlannerSettings, RandomShootingSettings,
+                                   TrueEnvEvaluator, plan_together, planner_settings)
 from persim_agent.simulator import PersonalizedSimulator
 from persim_core import paper
 from persim_core.backend import forget, resolve_backend, run_tasks, worker_cached
@@ -31,120 +33,110 @@ def default_shaping(env_id: str) -> Callable | None:
     return persim_gym.family(env_id).planning_bonus
 
 
-OPTIMIZERS = {"random-shooting": RandomShooting, "cem": CEM, "icem": ICEM}
+@dataclass(frozen=True)
+class RewardSettings:
+    """How ``persim eval reward`` (and :func:`evaluate_reward`) decides and scores: one object from
+    the flags to the result file, which records it whole (:meth:`record`)."""
 
+    planner: str = "mpc"
+    """mpc: plan in the learned simulator; true-mpc: plan with the real env; sb3: a policy (--policy)"""
+    plan: PlannerSettings | None = None
+    """the planner's settings (default: the paper's: random shooting 1000 x 50, or CEM 200 x 30)"""
+    episodes: int = 20
+    """real episodes per unit"""
+    seed: int = 0
+    """seeds episode (seed, unit, episode)'s env reset and planner"""
+    lockstep: int = 1
+    """planner mpc: this many episodes side by side per task, each step's decisions in one batch"""
+    bf16: bool = False
+    """run the simulator's networks in bfloat16 while planning (faster on AMX CPUs and GPUs only)"""
+    uncertainty_penalty: float = 0.0
+    """planner mpc: score each planned step's reward minus this x the members' disagreement"""
+    policy: str | None = None
+    """planner sb3's policy file (with its card from persim policy train, only the weights are read)"""
+    trust_policy_file: bool = False
+    """let stable-baselines3 load a policy zip without a card (its loader unpickles it: can run code)"""
 
-def make_planner(discrete: bool, seed: int = 0, optimizer: str | None = None,
-                 **budget: Any) -> RandomShooting | CEM | ICEM:
-    """The planner for the action space, with any budget field overridden (``None`` values
-    ignored): discrete actions get RandomShooting(num_sequences, horizon); box actions
-    ``optimizer`` ``"cem"`` (default: the paper's CEM(num_candidates, horizon, num_elites,
-    iterations, ...)) or ``"icem"`` (:class:`ICEM`, its authors' HalfCheetah settings)."""
-    if discrete:
-        if optimizer not in (None, "random-shooting"):
-            raise ValueError(f"discrete actions are planned by random shooting; --optimizer "
-                             f"{optimizer!r} applies to box actions only")
-        cls = RandomShooting
-    else:
-        optimizer = optimizer or "cem"
-        if optimizer not in ("cem", "icem"):
-            raise ValueError(f"optimizer must be 'cem' or 'icem' for box actions, got {optimizer!r}")
-        cls = OPTIMIZERS[optimizer]
-    budget = {k: v for k, v in budget.items() if v is not None}
-    if cls is CEM and "num_candidates" in budget and "num_elites" not in budget:
-        budget["num_elites"] = max(1, budget["num_candidates"] // 4)  # the paper's 50 of 200
-    if discrete and "iterations" in budget:
-        raise ValueError("--iterations applies to CEM/iCEM (box actions); random shooting has "
-                         "a single round")
-    unknown = set(budget) - set(cls.__dataclass_fields__)
-    if unknown:
-        raise ValueError(f"unknown {cls.__name__} setting(s) {sorted(unknown)}; known: "
-                         f"{', '.join(f for f in cls.__dataclass_fields__ if f != 'seed')}")
-    for k, v in budget.items():
-        if k in ("num_sequences", "num_candidates", "horizon", "num_elites", "iterations") and (
-                isinstance(v, bool) or not isinstance(v, int) or v < 1):
-            raise ValueError(f"{k} must be a positive integer, got {v!r}")
-    return cls(seed=seed, **budget)
+    def __post_init__(self) -> None:
+        if self.planner not in PLANNERS:
+            raise ValueError(f"planner must be one of {', '.join(PLANNERS)}, got {self.planner!r}")
+        for name in ("episodes", "lockstep"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+        p = self.uncertainty_penalty
+        if isinstance(p, bool) or not isinstance(p, (int, float)) or not np.isfinite(p) or p < 0:
+            raise ValueError(f"uncertainty_penalty must be a finite number >= 0, got {p!r}")
+        if p and self.planner != "mpc":
+            raise ValueError(f"uncertainty_penalty applies to planning in the learned simulator "
+                             f"(planner 'mpc'), not {self.planner!r}; got {p}")
+        if self.lockstep > 1 and self.planner != "mpc":
+            raise ValueError(f"lockstep plans episodes together in the learned simulator (planner "
+                             f"'mpc'), not with planner {self.planner!r}; use lockstep 1")
+        if self.planner == "sb3" and not self.policy:
+            raise ValueError("planner 'sb3' needs a policy file (from `persim policy train`)")
+        if self.planner != "sb3" and (self.policy or self.trust_policy_file):
+            raise ValueError(f"policy and trust_policy_file are read by planner sb3 only; planner "
+                             f"{self.planner!r} plans its own actions and would ignore them")
+        if self.plan is not None and not isinstance(self.plan, tuple(PLANNER_SETTINGS.values())):
+            kinds = ", ".join(c.__name__ for c in PLANNER_SETTINGS.values())
+            raise ValueError(f"plan must be planner settings ({kinds}), got {type(self.plan).__name__}")
 
+    def for_model(self, sim: PersonalizedSimulator) -> "RewardSettings":
+        """These settings with ``plan`` filled in for the model's action space (refused where it
+        does not fit: CEM for discrete actions, random shooting for box actions)."""
+        discrete = sim.num_actions is not None
+        plan = self.plan or planner_settings(discrete)
+        if discrete != isinstance(plan, RandomShootingSettings):
+            raise ValueError(f"{sim.env_id} has {'discrete' if discrete else 'box'} actions, planned "
+                             f"by {'random-shooting' if discrete else 'cem or icem'}, not {plan.name}")
+        if self.lockstep > 1 and sim.context_steps:
+            raise ValueError(f"lockstep plans episodes together in a PerSim or pooled simulator, "
+                             f"not a {sim.kind} model; use lockstep 1")
+        return dataclasses.replace(self, plan=plan)
 
-def planner_budget(discrete: bool, candidates: int | None = None, horizon: int | None = None,
-                   iterations: int | None = None, elites: int | None = None,
-                   optimizer: str | None = None, beta: float | None = None,
-                   decay: float | None = None) -> dict[str, Any]:
-    """:func:`make_planner`'s overrides from the command lines' flags (``None``: the default),
-    named for the action space: ``candidates`` are random-shooting sequences for discrete
-    actions, CEM/iCEM samples for box actions; flags the space's planner lacks are refused."""
-    if discrete:
-        for flag, v in (("--iterations", iterations), ("--elites", elites), ("--beta", beta),
-                        ("--decay", decay)):
-            if v is not None:
-                raise ValueError(f"{flag} applies to CEM/iCEM (box actions); discrete actions are "
-                                 f"planned by random shooting, got {flag} {v}")
-        budget = {"num_sequences": candidates, "horizon": horizon, "optimizer": optimizer}
-    else:
-        if (beta is not None or decay is not None) and optimizer != "icem":
-            raise ValueError("--beta and --decay are iCEM settings: give them with --optimizer icem")
-        budget = {"num_candidates": candidates, "horizon": horizon, "iterations": iterations,
-                  "num_elites": elites, "optimizer": optimizer, "beta": beta, "decay": decay}
-    return {k: v for k, v in budget.items() if v is not None}
+    def record(self) -> dict[str, Any]:
+        """Every setting, for result files: the fields, the optimizer's name and its sequences
+        scored per decision."""
+        out = dataclasses.asdict(self)
+        if self.plan is not None:
+            out["optimizer"] = self.plan.name
+            out["sequences_per_step"] = self.plan.sequences_per_step
+        return out
 
 
 #: what one (unit, episode) task and its result keep in memory until the run ends (a low estimate)
 BYTES_PER_EPISODE = 512
 
 
-def _check_reward_memory(sim: PersonalizedSimulator, planner: str, units: Sequence[int], episodes: int,
-                         lockstep: int, budget: dict[str, Any], seed: int) -> None:
+def _check_reward_memory(sim: PersonalizedSimulator, settings: RewardSettings, units: Sequence[int]) -> None:
     """Refuse ``episodes`` or the planner's candidates before anything is allocated when the
     machine could not hold them: the task list, and per planned step the population's action
     sequences and predicted states over the horizon (float32, every member, about four copies;
     ``true-mpc``: float64 and one real env per candidate), ``lockstep`` episodes at once."""
-    check_memory("episodes", f"{episodes} ({len(units)} units)", len(units) * episodes * BYTES_PER_EPISODE)
-    if planner == "sb3":
+    check_memory("episodes", f"{settings.episodes} ({len(units)} units)",
+                 len(units) * settings.episodes * BYTES_PER_EPISODE)
+    if settings.planner == "sb3":
         return
-    plan = make_planner(sim.num_actions is not None, seed, **budget)
-    population = getattr(plan, "num_candidates", None) or plan.num_sequences
+    plan = settings.plan
     a = 1 if sim.num_actions is not None else int(np.prod(gym.make(sim.env_id).action_space.shape))
     d = sim.state_dim
-    if planner == "true-mpc":
+    if settings.planner == "true-mpc":
         one_env = env_bytes(persim_gym.family(sim.env_id).entry_point, d)
-        need = population * (plan.horizon * (a + 4 * d) * 8 + one_env)
+        need = plan.max_sequences * (plan.horizon * (a + 4 * d) * 8 + one_env)
     else:
-        need = lockstep * population * plan.horizon * (a + 4 * sim.members * d) * 4
-    check_memory("candidates", f"{population} (horizon {plan.horizon})", need)
+        need = settings.lockstep * plan.max_sequences * plan.horizon * (a + 4 * sim.members * d) * 4
+    check_memory("candidates", f"{plan.candidates} (horizon {plan.horizon})", need)
 
 
-def planner_settings(sim: PersonalizedSimulator, planner: str, seed: int = 0, bf16: bool = False,
-                     uncertainty_penalty: float = 0.0, **budget: Any) -> dict[str, Any]:
-    """Every setting of the planner a run used (for result files): its class, all its fields
-    (candidates, horizon, elites, rounds, smoothing, ...), bf16, the uncertainty penalty and the
-    seed."""
-    import dataclasses
-
-    plan = make_planner(sim.num_actions is not None, seed, **budget)
-    return {"planner": planner, "sequences_per_step": plan.sequences_per_step,
-            "optimizer": type(plan).__name__, **dataclasses.asdict(plan),
-            "bf16": bool(bf16 and planner == "mpc"),
-            "uncertainty_penalty": float(uncertainty_penalty) if planner == "mpc" else 0.0, "seed": seed}
-
-
-def make_actor(planner: str, sim: PersonalizedSimulator, unit: int, policy_file: str | None = None,
-               seed: int = 0, bf16: bool = False, trust_policy_file: bool = False,
-               uncertainty_penalty: float = 0.0, **budget: Any
+def make_actor(sim: PersonalizedSimulator, unit: int, settings: RewardSettings
                ) -> tuple[Callable[[np.ndarray, np.ndarray], Any], Callable[[], None]]:
-    """``(act(obs, state), reset())`` for one unit with the chosen decision maker; ``budget``
-    overrides planner settings (see :func:`make_planner`); ``uncertainty_penalty`` is the
-    learned-simulator planner's pessimism (:class:`~persim_agent.planning.SimulatorEvaluator`)."""
-    if planner not in PLANNERS:
-        raise ValueError(f"planner must be one of {', '.join(PLANNERS)}, got {planner!r}")
-    if uncertainty_penalty and planner != "mpc":
-        raise ValueError(f"uncertainty_penalty applies to planning in the learned simulator "
-                         f"(planner 'mpc'), not {planner!r}; got {uncertainty_penalty}")
-    discrete = sim.num_actions is not None
-    plan = make_planner(discrete, seed, **budget)
-    if planner == "sb3":
-        if not policy_file:
-            raise ValueError("planner 'sb3' needs --policy FILE (from `persim policy train`)")
+    """``(act(obs, state), reset())`` for one unit with the decision maker of ``settings``."""
+    settings = settings.for_model(sim)
+    if settings.planner == "sb3":
+        policy_file = settings.policy
         if not Path(policy_file).exists():
             raise FileNotFoundError(f"policy file {policy_file!r} does not exist")
         card = _card_of(policy_file)
@@ -153,16 +145,15 @@ def make_actor(planner: str, sim: PersonalizedSimulator, unit: int, policy_file:
 
             act = policy_actor(policy_file, card, sim, unit)
             return (lambda obs, state: act(obs)), (lambda seed=None: None)
-        model = _load_sb3(policy_file, sim.env_id, trust_policy_file)
+        model = _load_sb3(policy_file, sim.env_id, settings.trust_policy_file)
         return (lambda obs, state: model.predict(obs, deterministic=True)[0]), (lambda seed=None: None)
-    if planner == "true-mpc":
-        k = plan.max_sequences if isinstance(plan, ICEM) else (
-            plan.num_sequences if discrete else plan.num_candidates)
-        agent = MPCAgent(TrueEnvEvaluator(sim.env_id, sim.units[unit], k, default_shaping(sim.env_id)),
-                         planner=plan)
+    plan = settings.plan.build(settings.seed)
+    if settings.planner == "true-mpc":
+        agent = MPCAgent(TrueEnvEvaluator(sim.env_id, sim.units[unit], settings.plan.max_sequences,
+                                          default_shaping(sim.env_id)), planner=plan)
     else:
-        agent = MPCAgent(sim, unit, plan, shaping=default_shaping(sim.env_id), bf16=bf16,
-                         uncertainty_penalty=uncertainty_penalty)
+        agent = MPCAgent(sim, unit, plan, shaping=default_shaping(sim.env_id), bf16=settings.bf16,
+                         uncertainty_penalty=settings.uncertainty_penalty)
     return agent.act, agent.reset
 
 
@@ -227,13 +218,11 @@ class UnitReward:
         return float(np.std(self.returns))
 
 
-def evaluate_reward(sim: PersonalizedSimulator, planner: str, units: Sequence[int] | None = None,
-                    episodes: int = 20, seed: int = 0, policy_file: str | None = None,
-                    progress: bool = True, bf16: bool = False, trust_policy_file: bool = False,
-                    backend: str | None = None, address: str | None = None,
-                    uncertainty_penalty: float = 0.0, lockstep: int = 1, **budget: Any) -> list[UnitReward]:
-    """Return of ``episodes`` real episodes per unit (default: units 0-4, the test agents);
-    ``trust_policy_file`` lets SB3 load a bare policy zip (see :func:`_load_sb3`). Every
+def evaluate_reward(sim: PersonalizedSimulator, settings: RewardSettings | None = None,
+                    units: Sequence[int] | None = None, progress: bool = True,
+                    backend: str | None = None, address: str | None = None) -> list[UnitReward]:
+    """Return of ``settings.episodes`` real episodes per unit (default: units 0-4, the test
+    agents) with the decision maker of ``settings`` (default: :class:`RewardSettings`'). Every
     episode is one task seeded by (seed, unit, episode) alone, so ``backend="ray"`` (episodes
     spread over a Ray cluster, :mod:`persim_core.backend`) gives the same returns as serial.
     ``lockstep`` > 1 (planner ``"mpc"``): that many episodes, of any units, run side by side in
@@ -241,31 +230,24 @@ def evaluate_reward(sim: PersonalizedSimulator, planner: str, units: Sequence[in
     the same planners and seeds at a fraction of the compute (returns equal to serial ones up to
     the batched matmuls' rounding, see ``plan_together``); ``seconds_per_action`` is then the
     batch's time shared among its episodes' steps."""
+    settings = (settings or RewardSettings()).for_model(sim)
     units = list(range(5)) if units is None else list(units)
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
-        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
-    if isinstance(lockstep, bool) or not isinstance(lockstep, int) or lockstep < 1:
-        raise ValueError(f"lockstep must be a positive integer, got {lockstep!r}")
-    if lockstep > 1 and (planner != "mpc" or sim.context_steps):
-        raise ValueError(f"lockstep plans episodes together in a PerSim or pooled simulator (planner "
-                         f"'mpc'), not with planner {planner!r} and a {sim.kind} model; use lockstep 1")
     sim.check_units(units)
-    _check_reward_memory(sim, planner, units, episodes, lockstep, budget, seed)
+    _check_reward_memory(sim, settings, units)
     backend, address = resolve_backend(backend, address)
     shared = {"sim": sim if backend == "serial" else sim.to_bytes(), "token": uuid.uuid4().hex,
-              "planner": planner, "policy_file": policy_file, "seed": seed, "bf16": bf16,
-              "trust": trust_policy_file, "penalty": uncertainty_penalty, "budget": budget,
-              "progress": progress and backend == "serial"}
+              "settings": settings, "progress": progress and backend == "serial"}
     _actor(shared, sim, units[0])  # bad settings fail here, before any task starts
-    tasks = [(u, ep) for u in units for ep in range(episodes)]
+    tasks = [(u, ep) for u in units for ep in range(settings.episodes)]
     try:
-        if lockstep == 1:
+        if settings.lockstep == 1:
             res = run_tasks(_reward_episode, tasks, shared, backend, address,
-                            desc=f"{planner} episodes", progress=progress)
+                            desc=f"{settings.planner} episodes", progress=progress)
         else:
-            chunks = [(tuple(tasks[i:i + lockstep]),) for i in range(0, len(tasks), lockstep)]
+            n = settings.lockstep
+            chunks = [(tuple(tasks[i:i + n]),) for i in range(0, len(tasks), n)]
             res = [r for part in run_tasks(_reward_lockstep, chunks, shared, backend, address,
-                                           desc=f"{planner} episode batches", progress=progress)
+                                           desc=f"{settings.planner} episode batches", progress=progress)
                    for r in part]
     finally:
         forget(shared["token"])
@@ -279,9 +261,7 @@ def evaluate_reward(sim: PersonalizedSimulator, planner: str, units: Sequence[in
 
 
 def _actor(shared: dict[str, Any], sim: PersonalizedSimulator, unit: int):
-    return worker_cached(("actor", shared["token"], unit), lambda: make_actor(
-        shared["planner"], sim, unit, shared["policy_file"], shared["seed"], shared["bf16"],
-        shared["trust"], shared["penalty"], **shared["budget"]))
+    return worker_cached(("actor", shared["token"], unit), lambda: make_actor(sim, unit, shared["settings"]))
 
 
 def _shared_sim(shared: dict[str, Any]) -> PersonalizedSimulator:
@@ -296,7 +276,7 @@ def _reward_episode(shared: dict[str, Any], unit: int, episode: int) -> tuple[fl
     """One real episode of ``unit`` -> (return, steps, seconds); the actor (planner, its
     simulator or policy) is built once per worker and re-seeded from (seed, unit, episode)."""
     sim = _shared_sim(shared)
-    seed = shared["seed"]
+    seed = shared["settings"].seed
     act, reset = _actor(shared, sim, unit)
     env = worker_cached(("env", shared["token"], unit), lambda: gym.make(sim.env_id, **sim.units[unit]))
     t0 = time.perf_counter()
@@ -318,15 +298,15 @@ def _reward_lockstep(shared: dict[str, Any], chunk: tuple[tuple[int, int], ...]
     together -> (return, steps, seconds) per episode (seconds: the batch's, shared by steps)."""
     from tqdm.auto import tqdm
 
-    sim, seed = _shared_sim(shared), shared["seed"]
+    sim, settings = _shared_sim(shared), shared["settings"]
+    seed = settings.seed
     # one evaluator with MPCAgent's settings for every episode; a planner per episode
     agent = worker_cached(("lockstep", shared["token"]), lambda: MPCAgent(
-        sim, chunk[0][0], make_planner(sim.num_actions is not None, seed, **shared["budget"]),
-        shaping=default_shaping(sim.env_id), bf16=shared["bf16"],
-        uncertainty_penalty=shared["penalty"]))
+        sim, chunk[0][0], settings.plan.build(seed), shaping=default_shaping(sim.env_id),
+        bf16=settings.bf16, uncertainty_penalty=settings.uncertainty_penalty))
     planners, envs, obs = [], [], []
     for unit, episode in chunk:
-        plan = make_planner(sim.num_actions is not None, seed, **shared["budget"])
+        plan = settings.plan.build(seed)
         plan.rng = np.random.default_rng([seed, unit, episode])   # as MPCAgent.reset seeds it
         planners.append(plan)
         envs.append(gym.make(sim.env_id, **sim.units[unit]))

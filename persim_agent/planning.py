@@ -11,9 +11,11 @@ their rounds run in lockstep, every round's populations scored in one batch.
 from __future__ import annotations
 
 import collections
+import dataclasses
+import math
 from collections.abc import Callable, Generator, Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, ClassVar, Protocol
 
 import gymnasium as gym
 import numpy as np
@@ -192,7 +194,22 @@ class TrueEnvEvaluator:
 class _Planner:
     """One decision is a few rounds, each scoring one population of sequences: ``rounds(space)``
     is a generator that yields a round's sequences, is sent their returns, and returns the
-    action; :func:`plan_together` runs several planners' rounds in lockstep."""
+    action; :func:`plan_together` runs several planners' rounds in lockstep. ``settings`` holds
+    its frozen settings (:class:`RandomShootingSettings`, :class:`CEMSettings`, ...)."""
+
+    settings: Any
+
+    @property
+    def horizon(self) -> int:
+        return self.settings.horizon
+
+    @property
+    def sequences_per_step(self) -> int:
+        return self.settings.sequences_per_step
+
+    @property
+    def max_sequences(self) -> int:
+        return self.settings.max_sequences
 
     def rounds(self, space: gym.Space) -> Generator[np.ndarray, np.ndarray, Any]:
         raise NotImplementedError
@@ -240,41 +257,6 @@ def plan_together(planners: Sequence[_Planner], evaluator: SimulatorEvaluator) -
             return actions
 
 
-@dataclass
-class RandomShooting(_Planner):
-    """Uniform random discrete sequences; the previous best plan, shifted, is always a candidate."""
-
-    num_sequences: int = 1000
-    horizon: int = 50
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        self.rng = np.random.default_rng(self.seed)
-        self.plan: np.ndarray | None = None
-
-    def reset(self) -> None:
-        self.plan = None
-
-    @property
-    def sequences_per_step(self) -> int:
-        return self.num_sequences
-
-    def rounds(self, space: gym.Space) -> Generator[np.ndarray, np.ndarray, Any]:
-        n = int(space.n)
-        seqs = self.rng.integers(n, size=(self.num_sequences, self.horizon))
-        if self.plan is not None:
-            seqs[0] = np.r_[self.plan[1:], self.rng.integers(n)]
-        best = int(np.argmax((yield seqs)))
-        self.plan = seqs[best]
-        return self.plan[0]
-
-
-def _check_elites(num_elites: int, num_candidates: int) -> None:
-    if not 0 < num_elites < num_candidates:
-        raise ValueError(f"num_elites must be in 1..num_candidates-1 ({num_candidates - 1}), got "
-                         f"{num_elites}: with every candidate an elite the returns are ignored")
-
-
 def _start(previous_mean: np.ndarray | None, space: gym.spaces.Box, horizon: int, init_std: float
            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Bounds, and the sampling mean (the previous plan shifted by one step, or mid-range) and
@@ -294,39 +276,215 @@ def _refit(mean: np.ndarray, std: np.ndarray, elites: np.ndarray, alpha: float
     return (alpha * mean + (1 - alpha) * elites.mean(0), alpha * std + (1 - alpha) * elites.std(0))
 
 
-@dataclass
-class CEM(_Planner):
-    """Cross-entropy method for box actions: 1 + ``iterations`` rounds of ``num_candidates``
-    Gaussian samples (out-of-bounds samples redrawn), refit to the ``num_elites`` best with
-    smoothing ``alpha``; the mean is warm-started from the previous plan shifted by one step.
-    The action taken is the mean of the final elites' first action."""
+def _positive_int(owner: str, name: str, value: Any, minimum: int = 1) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{owner}.{name} must be an integer >= {minimum}, got {value!r}")
 
-    num_candidates: int = 200
-    horizon: int = 30
-    num_elites: int = 50
-    iterations: int = 5
-    alpha: float = 0.1
-    init_std: float = 0.5
-    seed: int = 0
+
+def _number(owner: str, name: str, value: Any, low: float, high: float, high_open: bool = False) -> None:
+    ok = (not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+          and low <= value and (value < high if high_open else value <= high))
+    if not ok:
+        raise ValueError(f"{owner}.{name} must be a number in [{low:g}, {high:g}{')' if high_open else ']'}, "
+                         f"got {value!r}")
+
+
+@dataclass(frozen=True)
+class RandomShootingSettings:
+    """Random shooting: uniform random discrete action sequences, the best one's first action
+    taken; the previous best plan, shifted by one step, is always a candidate. The paper's planner
+    for discrete actions (1000 x 50)."""
+
+    name: ClassVar[str] = "random-shooting"
+
+    candidates: int = 1000
+    """action sequences sampled per round (random shooting has one round)"""
+    horizon: int = 50
+    """steps each sequence looks ahead"""
 
     def __post_init__(self) -> None:
-        _check_elites(self.num_elites, self.num_candidates)
-        if not self.iterations >= 0:
-            raise ValueError(f"iterations (refinement rounds after the first) must be >= 0, got "
-                             f"{self.iterations!r}")
-        self.rng = np.random.default_rng(self.seed)
+        _positive_int(type(self).__name__, "candidates", self.candidates)
+        _positive_int(type(self).__name__, "horizon", self.horizon)
+
+    @property
+    def sequences_per_step(self) -> int:
+        """Action sequences one decision scores (all rounds)."""
+        return self.candidates
+
+    @property
+    def max_sequences(self) -> int:
+        """The most sequences one round asks an evaluator to score."""
+        return self.candidates
+
+    def build(self, seed: int = 0) -> "RandomShooting":
+        return RandomShooting(self, seed)
+
+
+@dataclass(frozen=True)
+class CEMSettings:
+    """Cross-entropy method for box actions: 1 + ``iterations`` rounds of ``candidates`` Gaussian
+    samples (out-of-bounds samples redrawn), refit to the ``elites`` best with smoothing
+    ``alpha``; the mean is warm-started from the previous plan shifted by one step. The action
+    taken is the mean of the final elites' first action. The paper's settings for box actions."""
+
+    name: ClassVar[str] = "cem"
+
+    candidates: int = 200
+    """Gaussian action sequences sampled per round"""
+    horizon: int = 30
+    """steps each sequence looks ahead"""
+    elites: int | None = None
+    """best sequences the distribution is refit to (default: candidates // 4, the paper's 50 of 200)"""
+    iterations: int = 5
+    """refinement rounds after the first"""
+    alpha: float = 0.1
+    """weight kept on the old mean and std at each refit"""
+    init_std: float = 0.5
+    """standard deviation of the first round's samples"""
+
+    def __post_init__(self) -> None:
+        owner = type(self).__name__
+        _positive_int(owner, "candidates", self.candidates)
+        _positive_int(owner, "horizon", self.horizon)
+        _positive_int(owner, "iterations", self.iterations, minimum=self._min_iterations)
+        if self.elites is None:
+            object.__setattr__(self, "elites", max(1, self.candidates // 4))
+        _positive_int(owner, "elites", self.elites)
+        if not self.elites < self.candidates:
+            raise ValueError(f"{owner}.elites must be in 1..candidates-1 ({self.candidates - 1}), got "
+                             f"{self.elites}: with every candidate an elite the returns are ignored")
+        _number(owner, "alpha", self.alpha, 0.0, 1.0, high_open=True)
+        _number(owner, "init_std", self.init_std, 0.0, math.inf)
+
+    _min_iterations: ClassVar[int] = 0
+
+    @property
+    def sequences_per_step(self) -> int:
+        """Action sequences one decision scores (all rounds)."""
+        return self.candidates * (1 + self.iterations)
+
+    @property
+    def max_sequences(self) -> int:
+        """The most sequences one round asks an evaluator to score."""
+        return self.candidates
+
+    def build(self, seed: int = 0) -> "CEM":
+        return CEM(self, seed)
+
+
+@dataclass(frozen=True)
+class ICEMSettings(CEMSettings):
+    """Improved cross-entropy method (Pinneri et al. 2020, "Sample-efficient Cross-Entropy Method
+    for Real-time Planning"), defaults of its authors' HalfCheetah settings (107 sequences per
+    step; the paper's CEM: 1,200). Every step: ``iterations`` rounds; round i samples
+    ``max(2 * elites, candidates / decay**i)`` sequences of colored noise (exponent ``beta``)
+    around the mean, clipped to the bounds; a ``keep_elites`` fraction of the last round's elites
+    joins the next round, and at the next step joins its first round shifted by one step; the last
+    round also scores the mean itself. The first action of the last round's best sequence is
+    taken (as its authors' controller does)."""
+
+    name: ClassVar[str] = "icem"
+    _min_iterations: ClassVar[int] = 1
+
+    candidates: int = 40
+    """colored-noise action sequences sampled in the first round"""
+    iterations: int = 3
+    """rounds per decision"""
+    decay: float = 1.25
+    """each round samples 1/decay as many sequences as the one before"""
+    keep_elites: float = 0.3
+    """fraction of a round's elites carried into the next round and, shifted, the next step"""
+    beta: float = 0.25
+    """colored-noise exponent: power falls as 1/f**beta along time (0: white noise)"""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        owner = type(self).__name__
+        _number(owner, "decay", self.decay, 1.0, math.inf)
+        _number(owner, "keep_elites", self.keep_elites, 0.0, 1.0)
+        _number(owner, "beta", self.beta, 0.0, math.inf)
+
+    def population(self, i: int) -> int:
+        """Sampled sequences in round ``i`` (kept elites and the mean come on top)."""
+        return max(2 * self.elites, int(self.candidates / self.decay ** i))
+
+    @property
+    def kept(self) -> int:
+        """Elites carried into the next round (and, shifted, into the next step)."""
+        return int(np.ceil(self.keep_elites * self.elites))
+
+    @property
+    def max_sequences(self) -> int:
+        return self.candidates + self.kept + 1
+
+    @property
+    def sequences_per_step(self) -> int:
+        """Action sequences one decision scores (all rounds, kept elites and the mean included)."""
+        return sum(self.population(i) for i in range(self.iterations)) + self.kept * self.iterations + 1
+
+    def build(self, seed: int = 0) -> "ICEM":
+        return ICEM(self, seed)
+
+
+#: the planners' settings by the name a command line or result file gives them
+PLANNER_SETTINGS: dict[str, type] = {c.name: c for c in (RandomShootingSettings, CEMSettings, ICEMSettings)}
+PlannerSettings = RandomShootingSettings | CEMSettings | ICEMSettings
+
+
+def planner_settings(discrete: bool, optimizer: str | None = None, **fields: Any) -> PlannerSettings:
+    """The settings of the planner for the action space with ``fields`` given (``None`` values
+    left at their defaults): discrete actions are planned by random shooting, box actions by
+    ``optimizer`` ``"cem"`` (default) or ``"icem"``. A field the chosen planner lacks is refused."""
+    if optimizer is None:
+        optimizer = "random-shooting" if discrete else "cem"
+    if optimizer not in PLANNER_SETTINGS:
+        raise ValueError(f"optimizer must be one of {', '.join(PLANNER_SETTINGS)}, got {optimizer!r}")
+    if discrete != (optimizer == "random-shooting"):
+        raise ValueError(f"{'discrete' if discrete else 'box'} actions are planned by "
+                         f"{'random-shooting' if discrete else 'cem or icem'}, not {optimizer}")
+    cls = PLANNER_SETTINGS[optimizer]
+    given = {k: v for k, v in fields.items() if v is not None}
+    unknown = sorted(set(given) - {f.name for f in dataclasses.fields(cls)})
+    if unknown:
+        raise ValueError(f"{', '.join(unknown)}: not a setting of {optimizer} (its settings: "
+                         f"{', '.join(f.name for f in dataclasses.fields(cls))})")
+    return cls(**given)
+
+
+class RandomShooting(_Planner):
+    """Plans with :class:`RandomShootingSettings` (``settings``, or the fields as keywords)."""
+
+    def __init__(self, settings: RandomShootingSettings | None = None, seed: int = 0, **fields: Any):
+        self.settings = settings or RandomShootingSettings(**fields)
+        self.rng = np.random.default_rng(seed)
+        self.plan: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self.plan = None
+
+    def rounds(self, space: gym.Space) -> Generator[np.ndarray, np.ndarray, Any]:
+        n, s = int(space.n), self.settings
+        seqs = self.rng.integers(n, size=(s.candidates, s.horizon))
+        if self.plan is not None:
+            seqs[0] = np.r_[self.plan[1:], self.rng.integers(n)]
+        best = int(np.argmax((yield seqs)))
+        self.plan = seqs[best]
+        return self.plan[0]
+
+
+class CEM(_Planner):
+    """Plans with :class:`CEMSettings` (``settings``, or the fields as keywords)."""
+
+    def __init__(self, settings: CEMSettings | None = None, seed: int = 0, **fields: Any):
+        self.settings = settings or CEMSettings(**fields)
+        self.rng = np.random.default_rng(seed)
         self.mean: np.ndarray | None = None
 
     def reset(self) -> None:
         self.mean = None
 
-    @property
-    def sequences_per_step(self) -> int:
-        """Action sequences one decision scores (all rounds)."""
-        return self.num_candidates * (1 + self.iterations)
-
     def _sample(self, mean: np.ndarray, std: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
-        x = mean + std * self.rng.standard_normal((self.num_candidates, *mean.shape))
+        x = mean + std * self.rng.standard_normal((self.settings.candidates, *mean.shape))
         for _ in range(10):
             bad = (x < low) | (x > high)
             if not bad.any():
@@ -335,11 +493,12 @@ class CEM(_Planner):
         return np.clip(x, low, high)
 
     def rounds(self, space: gym.Space) -> Generator[np.ndarray, np.ndarray, np.ndarray]:
-        low, high, mean, std = _start(self.mean, space, self.horizon, self.init_std)
-        for _ in range(1 + self.iterations):
+        s = self.settings
+        low, high, mean, std = _start(self.mean, space, s.horizon, s.init_std)
+        for _ in range(1 + s.iterations):
             seqs = self._sample(mean, std, low, high)
-            elites = seqs[np.argsort((yield seqs.astype(space.dtype)))[-self.num_elites:]]
-            mean, std = _refit(mean, std, elites, self.alpha)
+            elites = seqs[np.argsort((yield seqs.astype(space.dtype)))[-s.elites:]]
+            mean, std = _refit(mean, std, elites, s.alpha)
         self.mean = mean
         return elites[:, 0].mean(0).astype(space.dtype)
 
@@ -365,89 +524,40 @@ def colored_noise(beta: float, shape: tuple[int, ...], rng: np.random.Generator)
     return x / (np.sqrt(var) / n)
 
 
-@dataclass
 class ICEM(_Planner):
-    """Improved cross-entropy method (Pinneri et al. 2020, "Sample-efficient Cross-Entropy
-    Method for Real-time Planning"), defaults of its authors' HalfCheetah settings.
+    """Plans with :class:`ICEMSettings` (``settings``, or the fields as keywords)."""
 
-    Every step: ``iterations`` rounds; round i samples ``max(2 * num_elites, num_candidates /
-    decay**i)`` sequences of colored noise (exponent ``beta``: smoother action sequences than
-    white noise) around the mean, clipped to the bounds; a ``keep_elites`` fraction of the last
-    round's elites joins the next round, and at the next step joins its first round shifted by
-    one step; the last round also scores the mean itself. Mean and std are refit to the
-    ``num_elites`` best with smoothing ``alpha``; the first action of the last round's best
-    sequence is taken (as its authors' controller does). With the defaults 107 sequences per step
-    (the paper's CEM: 1,200).
-    """
-
-    num_candidates: int = 40
-    horizon: int = 30
-    num_elites: int = 10
-    iterations: int = 3
-    decay: float = 1.25
-    keep_elites: float = 0.3
-    beta: float = 0.25
-    alpha: float = 0.1
-    init_std: float = 0.5
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        _check_elites(self.num_elites, self.num_candidates)
-        if not self.iterations >= 1:
-            raise ValueError(f"iterations (iCEM rounds) must be >= 1, got {self.iterations!r}")
-        if not self.decay >= 1.0:
-            raise ValueError(f"decay must be >= 1 (the population never grows), got {self.decay!r}")
-        if not 0.0 <= self.keep_elites <= 1.0:
-            raise ValueError(f"keep_elites must be in [0, 1], got {self.keep_elites!r}")
-        if not 0.0 <= self.alpha < 1.0:
-            raise ValueError(f"alpha must be in [0, 1), got {self.alpha!r}")
-        self.rng = np.random.default_rng(self.seed)
+    def __init__(self, settings: ICEMSettings | None = None, seed: int = 0, **fields: Any):
+        self.settings = settings or ICEMSettings(**fields)
+        self.rng = np.random.default_rng(seed)
         self.reset()
 
     def reset(self) -> None:
         self.mean: np.ndarray | None = None
         self._kept: np.ndarray | None = None
 
-    def population(self, i: int) -> int:
-        """Sampled sequences in round ``i`` (kept elites and the mean come on top)."""
-        return max(2 * self.num_elites, int(self.num_candidates / self.decay ** i))
-
-    @property
-    def kept(self) -> int:
-        """Elites carried into the next round (and, shifted, into the next step)."""
-        return int(np.ceil(self.keep_elites * self.num_elites))
-
-    @property
-    def max_sequences(self) -> int:
-        """The most sequences one round asks an evaluator to score."""
-        return self.num_candidates + self.kept + 1
-
-    @property
-    def sequences_per_step(self) -> int:
-        """Action sequences one decision scores (all rounds, kept elites and the mean included)."""
-        return sum(self.population(i) for i in range(self.iterations)) + self.kept * self.iterations + 1
-
     def rounds(self, space: gym.Space) -> Generator[np.ndarray, np.ndarray, np.ndarray]:
-        low, high, mean, std = _start(self.mean, space, self.horizon, self.init_std)
+        s = self.settings
+        low, high, mean, std = _start(self.mean, space, s.horizon, s.init_std)
         kept = None
         if self._kept is not None:  # last step's elites, shifted, last action from the sampler
             tail = np.clip(mean[-1] + std[-1] * self.rng.standard_normal((len(self._kept), 1, *space.shape)),
                            low, high)
             kept = np.concatenate([self._kept[:, 1:], tail], 1)
-        n_keep = self.kept
-        for i in range(self.iterations):
-            n = self.population(i)
+        n_keep = s.kept
+        for i in range(s.iterations):
+            n = s.population(i)
             # noise along time (axis 1): sample (n, *action_shape, horizon), then move time forward
-            noise = np.moveaxis(colored_noise(self.beta, (n, *space.shape, self.horizon), self.rng), -1, 1)
+            noise = np.moveaxis(colored_noise(s.beta, (n, *space.shape, s.horizon), self.rng), -1, 1)
             seqs = [np.clip(mean + std * noise, low, high)]
             if kept is not None and n_keep:
                 seqs.append(kept[:n_keep])
-            if i == self.iterations - 1:
+            if i == s.iterations - 1:
                 seqs.append(mean[None])
             seqs = np.concatenate(seqs)
             order = np.argsort((yield seqs.astype(space.dtype)))[::-1]
-            elites = seqs[order[:self.num_elites]]
-            mean, std = _refit(mean, std, elites, self.alpha)
+            elites = seqs[order[:s.elites]]
+            mean, std = _refit(mean, std, elites, s.alpha)
             kept = elites
         self.mean, self._kept = mean, kept[:n_keep] if n_keep else None
         return elites[0, 0].astype(space.dtype)   # the best sequence of the last round

@@ -9,6 +9,7 @@ values. ``quick`` is a CPU budget that finishes in minutes; ``full`` follows the
 from __future__ import annotations
 
 import base64
+import dataclasses
 import re
 import time
 import warnings
@@ -18,7 +19,8 @@ from typing import Any
 
 
 from persim_agent import experiment
-from persim_agent.decisions import evaluate_reward, paper_reward, planner_settings
+from persim_agent.decisions import RewardSettings, evaluate_reward, paper_reward
+from persim_agent.planning import PlannerSettings, planner_settings
 from persim_agent.evaluation import (PROTOCOLS, evaluate_prediction, paper_prediction,
                                      plot_agent_factors, plot_predictions, protocol)
 from persim_agent.presets import PAPER_EPOCHS
@@ -39,7 +41,7 @@ class Budget:
     steps: int | None
     prediction_episodes: int
     reward_episodes: int
-    planner: dict[str, int] = field(default_factory=dict)   # overrides of the paper's planner
+    planner: dict[str, int] = field(default_factory=dict)   # planner_settings' fields (else the paper's)
     pooled_reward: bool = True    # also plan with the pooled model (prediction is always scored)
     epochs: int | None = None
     val_fraction: float = 0.0     # final models see every transition, as the appendix's did
@@ -86,6 +88,9 @@ def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, s
     out.mkdir(parents=True, exist_ok=True)
     where = {"backend": backend, "address": address}
     episodes = budget.reward_episodes * budget.reward_repetitions
+
+    def plan_of(sim: PersonalizedSimulator) -> PlannerSettings:
+        return planner_settings(sim.num_actions is not None, **budget.planner)
     t0 = time.perf_counter()
     results: dict[str, Any] = {"env_id": env_id, "mode": mode, "budget": asdict(budget), "datasets": {}}
     pictures: list[tuple[str, Path]] = []
@@ -105,8 +110,8 @@ def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, s
             pred = {proto: evaluate_prediction(sim, episodes=budget.prediction_episodes, seed=seed,
                                                progress=progress, protocol_=proto, **where)
                     for proto in PROTOCOLS}
-            rew = evaluate_reward(sim, "mpc", episodes=episodes, seed=seed,
-                                  progress=progress, **where, **budget.planner) \
+            rew = evaluate_reward(sim, RewardSettings("mpc", plan_of(sim), episodes, seed),
+                                  progress=progress, **where) \
                 if kind == "persim" or budget.pooled_reward else [None] * len(pred["paper"])
             cell["models"][kind] = {
                 "training": sim.training_summary(),
@@ -118,9 +123,10 @@ def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, s
                 pictures.append((f"{policy} data: PerSim prediction vs truth (paper protocol)",
                                  plot_predictions(pred["paper"][:2], env_id,
                                                   out / f"prediction-{policy}.png")))
-        true = evaluate_reward(sims["persim"], "true-mpc", episodes=episodes, seed=seed,
-                               progress=progress, **where, **budget.planner)
-        cell["planner"] = planner_settings(sims["persim"], "mpc", seed, **budget.planner)
+        mpc = RewardSettings("mpc", plan_of(sims["persim"]), episodes, seed)
+        true = evaluate_reward(sims["persim"], dataclasses.replace(mpc, planner="true-mpc"),
+                               progress=progress, **where)
+        cell["planner"] = mpc.record()
         cell["true_env_mpc"] = [experiment.reward_record(r, budget.reward_repetitions) for r in true]
         pictures.append((f"{policy} data: learned agent factors",
                          plot_agent_factors(sims["persim"], out / f"agent-factors-{policy}.png")[0]))

@@ -11,13 +11,12 @@ functions; MountainCar's planner ranks plans with the position bonus
 
 from __future__ import annotations
 
-from typing import Any
 
 import numpy as np
 from tqdm.auto import tqdm
 
-from persim_agent.decisions import default_shaping, make_planner
-from persim_agent.planning import SimulatorEvaluator
+from persim_agent.decisions import default_shaping
+from persim_agent.planning import PlannerSettings, SimulatorEvaluator, planner_settings
 from persim_agent.sim_env import PersonalizedSimEnv
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym.datasets import Transitions
@@ -25,19 +24,19 @@ from persim_gym.datasets import Transitions
 
 def synthetic_episodes(sim: PersonalizedSimulator, unit: int, episodes: int = 5, seed: int = 0,
                        member: str = "mean", execute: int | None = None, progress: bool = True,
-                       **budget: Any) -> Transitions:
+                       plan: PlannerSettings | None = None) -> Transitions:
     """``episodes`` MPC-planned episodes of ``unit`` inside ``sim`` as flat transitions (the
     layout of :func:`persim_gym.datasets.load_transitions`; ``unit`` column = ``unit``).
     ``member``: step with the ensemble mean or one random member per episode (see
     ``PersonalizedSim-v0``); ``execute``: steps of each plan carried out before replanning
-    (default: the whole plan, as published; 1 is ordinary MPC); ``budget`` overrides planner
-    settings (see ``make_planner``)."""
+    (default: the whole plan, as published; 1 is ordinary MPC); ``plan``: the planner's
+    settings (default: the paper's for the action space)."""
     for name, v in (("episodes", episodes), ("execute", 1 if execute is None else execute)):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ValueError(f"{name} must be a positive integer, got {v!r}")
     env = PersonalizedSimEnv(sim, unit=unit, member=member)
     discrete = sim.num_actions is not None
-    planner = make_planner(discrete, seed, **budget)
+    planner = (plan or planner_settings(discrete)).build(seed)
     # plans are scored in the world that executes them: the ensemble mean, or all members
     evaluator = SimulatorEvaluator(sim, unit, propagation="mean" if member == "mean" else "members",
                                    shaping=default_shaping(sim.env_id))

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from persim_agent import api, decisions
+from persim_agent.planning import RandomShootingSettings
 from persim_agent.cli import main
 from persim_gym import datasets
 
@@ -69,10 +70,10 @@ def test_ray_evaluations_give_the_serial_returns(cluster, tmp_path, capsys):
     datasets.build("HeteroCartPole-v0", "random", 30, seed=0, progress=False)
     sim = api.fit(datasets.load_transitions("persim/cartpole/random-v0"), progress=False, epochs=3,
                   ensemble=2, dataset_id="persim/cartpole/random-v0")
-    budget = dict(num_sequences=64, horizon=15)
-    serial = decisions.evaluate_reward(sim, "mpc", [0, 3], 3, seed=5, progress=False, **budget)
-    on_ray = decisions.evaluate_reward(sim, "mpc", [0, 3], 3, seed=5, progress=False, backend="ray",
-                                       **budget)
+    settings = decisions.RewardSettings(plan=RandomShootingSettings(candidates=64, horizon=15),
+                                        episodes=3, seed=5)
+    serial = decisions.evaluate_reward(sim, settings, [0, 3], progress=False)
+    on_ray = decisions.evaluate_reward(sim, settings, [0, 3], progress=False, backend="ray")
     assert [r.returns for r in on_ray] == [r.returns for r in serial]
     from persim_agent.evaluation import evaluate_prediction
 

@@ -100,11 +100,11 @@ def test_eval_predict_cli_scores_cadm_with_the_warmup_as_context(cartpole, tmp_p
 
 
 def test_mpc_feeds_cadm_the_last_real_transitions(cartpole):
-    from persim_agent.decisions import evaluate_reward
-    from persim_agent.planning import MPCAgent, RandomShooting
+    from persim_agent.decisions import RewardSettings, evaluate_reward
+    from persim_agent.planning import MPCAgent, RandomShooting, RandomShootingSettings
 
     data, sim, _ = cartpole
-    agent = MPCAgent(sim, 0, RandomShooting(num_sequences=16, horizon=4, seed=0))
+    agent = MPCAgent(sim, 0, RandomShooting(candidates=16, horizon=4, seed=0))
     dyn = agent.evaluator._dynamics
     blank = dyn._ctx.clone()
     agent.reset(0)
@@ -116,10 +116,9 @@ def test_mpc_feeds_cadm_the_last_real_transitions(cartpole):
     np.testing.assert_array_equal(agent.evaluator._past[0][1], a0)
     agent.reset(0)
     assert torch.equal(dyn._ctx, blank) and not agent.evaluator._past
-    res = evaluate_reward(sim, "mpc", [0, 1], episodes=1, seed=0, progress=False,
-                          num_sequences=32, horizon=5)
-    again = evaluate_reward(sim, "mpc", [0, 1], episodes=1, seed=0, progress=False,
-                            num_sequences=32, horizon=5)
+    settings = RewardSettings(plan=RandomShootingSettings(candidates=32, horizon=5), episodes=1)
+    res = evaluate_reward(sim, settings, [0, 1], progress=False)
+    again = evaluate_reward(sim, settings, [0, 1], progress=False)
     assert [r.returns for r in res] == [r.returns for r in again] and all(r.mean >= 5 for r in res)
 
 

@@ -1,6 +1,8 @@
 """Planners, MPC with the true env, PersonalizedSim-v0 and SB3 inside it."""
 
+import dataclasses
 import json
+from dataclasses import replace
 
 import gymnasium as gym
 import numpy as np
@@ -13,7 +15,9 @@ import persim_agent  # noqa: F401  (registers PersonalizedSim-v0)
 import persim_gym
 from persim_agent import api
 from persim_agent.cli import main
-from persim_agent.planning import CEM, ICEM, MPCAgent, RandomShooting, TrueEnvEvaluator
+from persim_agent.decisions import RewardSettings
+from persim_agent.planning import (CEM, ICEM, MPCAgent, RandomShooting, RandomShootingSettings,
+                                   TrueEnvEvaluator)
 from persim_gym import datasets
 
 
@@ -43,19 +47,19 @@ class ToyContinuous:
 
 
 def test_planners_find_the_optimum_of_a_toy_problem():
-    rs = RandomShooting(num_sequences=500, horizon=6)
+    rs = RandomShooting(candidates=500, horizon=6)
     assert rs(ToyDiscrete()) == 1
     assert (rs.plan[:3] == 1).all()
-    cem = CEM(num_candidates=200, horizon=5, num_elites=20, iterations=8)
+    cem = CEM(candidates=200, horizon=5, elites=20, iterations=8)
     a = cem(ToyContinuous())
     assert a.shape == (2,) and np.abs(a - ToyContinuous.target).max() < 0.05
     # warm start: the next plan begins from the shifted mean
     assert np.abs(cem.mean[:-1] - ToyContinuous.target).max() < 0.1
-    icem = ICEM(num_candidates=200, horizon=5, num_elites=20, iterations=6)
+    icem = ICEM(candidates=200, horizon=5, elites=20, iterations=6)
     a = icem(ToyContinuous())
     assert a.shape == (2,) and np.abs(a - ToyContinuous.target).max() < 0.1
     assert icem._kept.shape == (6, 5, 2)  # 30 % of the elites carried to the next step
-    assert [icem.population(i) for i in range(4)] == [200, 160, 128, 102]
+    assert [icem.settings.population(i) for i in range(4)] == [200, 160, 128, 102]
 
 
 class Counting(ToyContinuous):
@@ -96,7 +100,7 @@ def test_colored_noise_has_unit_variance_and_the_asked_correlation():
 def test_mpc_with_the_true_env_balances_cartpole_for_200_steps(params):
     env = gym.make("HeteroCartPole-v0", **params)
     agent = MPCAgent(TrueEnvEvaluator("HeteroCartPole-v0", env.unwrapped.params, 1000),
-                     planner=RandomShooting(1000, 50))  # the paper's budget
+                     planner=RandomShooting(candidates=1000, horizon=50))  # the paper's budget
     obs, _ = env.reset(seed=0)
     for t in range(200):
         obs, r, term, trunc, _ = env.step(agent.act(obs, env.unwrapped.get_state()))
@@ -169,7 +173,7 @@ def test_sb3_trains_inside_the_learned_simulator(cartpole_model, tmp_path, capsy
     assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "sb3", "--policy",
                  str(out), "--units", "1", "--episodes", "2", "--json", str(js)]) == 0
     res = json.loads(js.read_text())
-    assert res["planner"] == "sb3" and res["units"][0]["episodes"] == 2
+    assert res["settings"]["planner"] == "sb3" and res["units"][0]["episodes"] == 2
     assert set(res["units"][0]) >= {"unit", "params", "mean_return", "std_return", "episodes"}
     # read from its weights only, the policy acts exactly as SB3's own loader restores it
     from persim_agent.decisions import _load_sb3
@@ -233,7 +237,6 @@ def test_bf16_planning_ranks_like_fp32(cartpole_model):
 
 
 def test_uncertainty_penalty_subtracts_the_members_spread_at_every_live_step(cartpole_model, capsys):
-    from persim_agent.decisions import make_actor, planner_settings
     from persim_agent.planning import SimulatorEvaluator
 
     sim = persim_agent.PersonalizedSimulator.load(cartpole_model)
@@ -253,45 +256,54 @@ def test_uncertainty_penalty_subtracts_the_members_spread_at_every_live_step(car
     assert spread.mean() > 0.01                      # the members do disagree
     np.testing.assert_allclose(scores[0.0] - scores[2.0], 2.0 * (alive * spread).sum(-1).mean(0),
                                rtol=1e-3, atol=1e-3)
-    assert planner_settings(sim, "mpc", uncertainty_penalty=2.0)["uncertainty_penalty"] == 2.0
+    assert RewardSettings(uncertainty_penalty=2.0).for_model(sim).record()["uncertainty_penalty"] == 2.0
     with pytest.raises(ValueError, match="uncertainty_penalty must be a finite number >= 0, got -1"):
         SimulatorEvaluator(sim, 1, uncertainty_penalty=-1)
     with pytest.raises(ValueError, match="applies to planning in the learned simulator"):
-        make_actor("true-mpc", sim, 0, uncertainty_penalty=1.0)
+        RewardSettings("true-mpc", uncertainty_penalty=1.0)
     assert main(["eval", "reward", "--model", str(cartpole_model), "--uncertainty-penalty", "nan",
                  "--episodes", "1", "--units", "0"]) == 2
     assert "uncertainty_penalty must be a finite number >= 0, got nan" in capsys.readouterr().err
 
 
-def test_planner_budgets_are_overridable_and_checked(cartpole_model, tmp_path):
-    from persim_agent.decisions import make_planner
+def test_planner_settings_are_typed_checked_once_and_recorded_whole(cartpole_model, tmp_path):
+    from persim_agent.planning import CEMSettings, ICEMSettings, planner_settings
 
-    rs = make_planner(True, num_sequences=64, horizon=8)
-    assert (rs.num_sequences, rs.horizon) == (64, 8)
-    cem = make_planner(False, num_candidates=50, iterations=2)
-    assert (cem.num_candidates, cem.num_elites, cem.iterations, cem.horizon) == (50, 12, 2, 30)
-    with pytest.raises(ValueError, match="num_elites must be in 1..num_candidates-1"):
-        make_planner(False, num_candidates=50, num_elites=50)
-    with pytest.raises(ValueError, match=r"--iterations applies to CEM/iCEM"):
-        make_planner(True, iterations=3)
-    icem = make_planner(False, optimizer="icem", num_candidates=60)
-    assert (icem.num_candidates, icem.num_elites, icem.iterations, icem.beta) == (60, 10, 3, 0.25)
-    with pytest.raises(ValueError, match="optimizer must be 'cem' or 'icem' for box actions"):
-        make_planner(False, optimizer="mppi")
-    with pytest.raises(ValueError, match="applies to box actions only"):
-        make_planner(True, optimizer="icem")
-    with pytest.raises(ValueError, match="horizon must be a positive integer, got 0"):
-        make_planner(True, horizon=0)
-    # the command lines' flags, named for the action space
-    from persim_agent.decisions import planner_budget
-    assert planner_budget(True, 64, 8) == {"num_sequences": 64, "horizon": 8}
-    assert planner_budget(False, 60, iterations=2, elites=9, optimizer="icem", beta=1.0) == {
-        "num_candidates": 60, "iterations": 2, "num_elites": 9, "optimizer": "icem", "beta": 1.0}
-    assert make_planner(False, **planner_budget(False, 60, optimizer="icem", decay=2.0)).decay == 2.0
-    with pytest.raises(ValueError, match="--elites applies to CEM/iCEM .*got --elites 5"):
-        planner_budget(True, elites=5)
-    with pytest.raises(ValueError, match="--beta and --decay are iCEM settings"):
-        planner_budget(False, beta=0.5)
+    rs = planner_settings(True, candidates=64, horizon=8)
+    assert rs == RandomShootingSettings(64, 8) and isinstance(rs.build(), RandomShooting)
+    cem = planner_settings(False, candidates=50, iterations=2)
+    assert (cem.candidates, cem.elites, cem.iterations, cem.horizon) == (50, 12, 2, 30)
+    assert CEMSettings() == CEMSettings(elites=50)          # the paper's 50 of 200
+    with pytest.raises(ValueError, match=r"CEMSettings.elites must be in 1..candidates-1 \(49\)"):
+        planner_settings(False, candidates=50, elites=50)
+    with pytest.raises(ValueError, match="iterations: not a setting of random-shooting"):
+        planner_settings(True, iterations=3)
+    icem = planner_settings(False, optimizer="icem", candidates=60)
+    assert (icem.candidates, icem.elites, icem.iterations, icem.beta) == (60, 15, 3, 0.25)
+    assert ICEMSettings().elites == 10 and ICEMSettings().sequences_per_step == 107
+    with pytest.raises(ValueError, match="optimizer must be one of random-shooting, cem, icem"):
+        planner_settings(False, optimizer="mppi")
+    with pytest.raises(ValueError, match="discrete actions are planned by random-shooting, not icem"):
+        planner_settings(True, optimizer="icem")
+    with pytest.raises(ValueError, match="RandomShootingSettings.horizon must be an integer >= 1, got 0"):
+        planner_settings(True, horizon=0)
+    with pytest.raises(ValueError, match="beta: not a setting of cem"):
+        planner_settings(False, beta=0.5)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cem.horizon = 3
+    sim = persim_agent.PersonalizedSimulator.load(cartpole_model)
+    with pytest.raises(ValueError, match="discrete actions, planned by random-shooting, not cem"):
+        RewardSettings(plan=CEMSettings()).for_model(sim)
+    # one object from the flags to the result file, recorded whole
+    js = tmp_path / "settings.json"
+    assert main(["eval", "reward", "--model", str(cartpole_model), "--units", "2", "--episodes", "1",
+                 "--candidates", "64", "--horizon", "8", "--seed", "3", "--json", str(js)]) == 0
+    recorded = json.loads(js.read_text())["settings"]
+    want = RewardSettings(plan=RandomShootingSettings(64, 8), episodes=1, seed=3)
+    assert recorded == json.loads(json.dumps(want.record()))
+    assert recorded["plan"] == {"candidates": 64, "horizon": 8} and recorded["optimizer"] == "random-shooting"
+    assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "sb3", "--policy", "x.zip",
+                 "--horizon", "8"]) == 2
     js = tmp_path / "small.json"
     assert main(["eval", "reward", "--model", str(cartpole_model), "--units", "2", "--episodes", "1",
                  "--candidates", "64", "--horizon", "8", "--json", str(js)]) == 0
@@ -302,13 +314,13 @@ def test_true_env_mpc_drives_the_half_cheetah_forward():
     env = gym.make("HeteroHalfCheetah-v0")
     obs, _ = env.reset(seed=0)
     agent = MPCAgent(TrueEnvEvaluator("HeteroHalfCheetah-v0", env.unwrapped.params, 40),
-                     planner=CEM(num_candidates=40, num_elites=10, horizon=10, iterations=2))
+                     planner=CEM(candidates=40, elites=10, horizon=10, iterations=2))
     total = 0.0
     for _ in range(30):
         obs, r, *_ = env.step(agent.act(obs, env.unwrapped.get_state()))
         total += r
     assert total > 10.0  # planning with the true MuJoCo model runs forward (measured: 37.3)
-    icem = ICEM(num_candidates=30, num_elites=6, horizon=10, iterations=2)
+    icem = ICEM(candidates=30, elites=6, horizon=10, iterations=2)
     agent = MPCAgent(TrueEnvEvaluator("HeteroHalfCheetah-v0", env.unwrapped.params,
                                       icem.max_sequences), planner=icem)
     obs, _ = env.reset(seed=0)
@@ -325,7 +337,7 @@ def test_synthetic_episodes_are_mpc_plans_executed_in_the_simulator(cartpole_mod
     from persim_agent.synthetic import synthetic_episodes
 
     sim = PersonalizedSimulator.load(cartpole_model)
-    budget = dict(num_sequences=100, horizon=10)
+    budget = dict(plan=RandomShootingSettings(candidates=100, horizon=10))
     tr = synthetic_episodes(sim, 2, episodes=3, seed=0, execute=5, progress=False, **budget)
     again = synthetic_episodes(sim, 2, episodes=3, seed=0, execute=5, progress=False, **budget)
     assert np.array_equal(tr.obs, again.obs) and np.array_equal(tr.action, again.action)
@@ -385,13 +397,15 @@ def test_planning_together_gives_each_agent_the_action_it_plans_alone(cartpole_m
         alone = SimulatorEvaluator(sim, u)
         alone.set_start(starts[i])
         np.testing.assert_allclose(batched[i], alone.returns(seqs[i]), rtol=1e-5, atol=1e-5)
-    together = plan_together([RandomShooting(64, 12, seed=i) for i in range(3)], ev)
+    together = plan_together([RandomShooting(candidates=64, horizon=12, seed=i) for i in range(3)], ev)
     for i, u in enumerate(units):
-        assert together[i] == MPCAgent(sim, u, RandomShooting(64, 12, seed=i)).act(starts[i])
+        alone = MPCAgent(sim, u, RandomShooting(candidates=64, horizon=12, seed=i))
+        assert together[i] == alone.act(starts[i])
     # whole episodes side by side: the returns of one at a time (chunks of 3 and 1)
-    kw = dict(units=[0, 1], episodes=2, progress=False, num_sequences=32, horizon=8)
-    assert [r.returns for r in evaluate_reward(sim, "mpc", lockstep=3, **kw)] == \
-        [r.returns for r in evaluate_reward(sim, "mpc", **kw)]
+    one = RewardSettings(plan=RandomShootingSettings(candidates=32, horizon=8), episodes=2)
+    three = evaluate_reward(sim, replace(one, lockstep=3), [0, 1], progress=False)
+    alone = evaluate_reward(sim, one, [0, 1], progress=False)
+    assert [r.returns for r in three] == [r.returns for r in alone]
 
 
 def test_icem_planning_together_in_a_half_cheetah_simulator():
@@ -416,7 +430,7 @@ def test_icem_planning_together_in_a_half_cheetah_simulator():
             want = [a.act(s) for a, s in zip(alone, starts)]
             np.testing.assert_allclose(np.stack(got), np.stack(want), atol=1e-6)
     with pytest.raises(ValueError, match="same settings"):
-        plan_together([ICEM(horizon=8), ICEM(horizon=8, num_candidates=60), ICEM(), ICEM()], ev)
+        plan_together([ICEM(horizon=8), ICEM(horizon=8, candidates=60), ICEM(), ICEM()], ev)
     with pytest.raises(ValueError, match="one per start set"):
         plan_together([ICEM()], ev)
     ev.set_start(starts[0])
@@ -425,11 +439,9 @@ def test_icem_planning_together_in_a_half_cheetah_simulator():
 
 
 def test_lockstep_is_refused_where_it_cannot_apply(cartpole_model, capsys):
-    from persim_agent.decisions import evaluate_reward
-
-    sim = persim_agent.PersonalizedSimulator.load(cartpole_model)
     with pytest.raises(ValueError, match="lockstep must be a positive integer, got 0"):
-        evaluate_reward(sim, "mpc", lockstep=0)
+        RewardSettings(lockstep=0)
     assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "true-mpc",
                  "--lockstep", "4"]) == 2
-    assert "lockstep plans episodes together in a PerSim or pooled simulator" in capsys.readouterr().err
+    assert "lockstep plans episodes together in the learned simulator (planner 'mpc'), not with " \
+        "planner 'true-mpc'" in capsys.readouterr().err

@@ -87,7 +87,7 @@ def test_mpc_inside_a_trained_simulator_balances_cartpole(tmp_path, monkeypatch)
     returns = []
     for unit in (1, 3):   # force 10 with the default and the long pole
         env = gym.make("HeteroCartPole-v0", **sim.units[unit])
-        agent = MPCAgent(sim, unit, RandomShooting(200, 20, seed=0))
+        agent = MPCAgent(sim, unit, RandomShooting(candidates=200, horizon=20, seed=0))
         obs, _ = env.reset(seed=unit)
         total, done = 0.0, False
         while not done:

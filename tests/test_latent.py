@@ -59,7 +59,7 @@ def test_unseen_agent_in_personalized_sim_env_and_mpc(tmp_path, monkeypatch):
     assert env.step(1)[0].shape == (4,)
     new = latent.add_agent(sim, {"force": 7.5, "length": 0.4}, torch.zeros(2, sim.preset.rank))
     assert new == 30 and sim.units[30] == {"force": 7.5, "length": 0.4}
-    assert MPCAgent(sim, new, RandomShooting(32, 5)).act(obs) in (0, 1)
+    assert MPCAgent(sim, new, RandomShooting(candidates=32, horizon=5)).act(obs) in (0, 1)
     with pytest.raises(ValueError, match="exactly one of unit"):
         gym.make("PersonalizedSim-v0", model=str(tmp_path / "m"), unit=0, params={"force": 3.0})
     with pytest.raises(ValueError, match=r"factors must have shape \(2, 5\)"):

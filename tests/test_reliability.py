@@ -649,7 +649,7 @@ def test_cem_allows_zero_refinement_rounds_and_icem_needs_one():
     from persim_agent.planning import CEM, ICEM
 
     assert CEM(iterations=0).sequences_per_step == 200
-    with pytest.raises(ValueError, match=r"iterations \(iCEM rounds\) must be >= 1, got 0"):
+    with pytest.raises(ValueError, match=r"ICEMSettings.iterations must be an integer >= 1, got 0"):
         ICEM(iterations=0)
 
 

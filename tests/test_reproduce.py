@@ -10,7 +10,7 @@ from persim_agent.reproduce import BUDGETS, Budget, reproduce
 
 def test_reproduce_writes_a_report_with_tables_and_pictures(tmp_path, monkeypatch):
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
-    tiny = Budget(("random",), None, 4, 1, {"num_sequences": 32, "horizon": 5}, epochs=2)
+    tiny = Budget(("random",), None, 4, 1, {"candidates": 32, "horizon": 5}, epochs=2)
     report = reproduce("HeteroCartPole-v0", out=tmp_path / "out", progress=False, budget=tiny)
     text = report.read_text()
     assert "persim/cartpole/random-v0" in text and "paper PerSim" in text and "0.014" in text

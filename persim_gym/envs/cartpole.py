@@ -86,7 +86,7 @@ FAMILY = register_family(Family(
     # fit (benchmarks/results/schedule.md)
     model=dict(rank=5, state_hidden=(256,), action_hidden=(), batch_size=256, steps=30_000, lr=2e-3),
     quick_budget=dict(policies=("random",), steps=12000, prediction_episodes=50, reward_episodes=1,
-                      planner={"num_sequences": 200, "horizon": 25}, pooled_reward=False, epochs=1),
+                      planner={"candidates": 200, "horizon": 25}, pooled_reward=False, epochs=1),
 ))
 
 

@@ -80,7 +80,7 @@ FAMILY = register_family(Family(
     model=dict(rank=15, state_hidden=(256, 256, 256, 256), action_hidden=(256, 256), batch_size=512,
                steps=40_000, bf16=True),
     quick_budget=dict(policies=("random",), steps=300, prediction_episodes=20, reward_episodes=1,
-                      planner={"num_candidates": 50, "horizon": 10, "iterations": 2},
+                      planner={"candidates": 50, "horizon": 10, "iterations": 2},
                       pooled_reward=False, epochs=1),
 ))
 

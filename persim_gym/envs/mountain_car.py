@@ -108,7 +108,7 @@ FAMILY = register_family(Family(
              policy_kwargs=dict(net_arch=[256, 256]))),
     model=dict(rank=3, state_hidden=(256,), action_hidden=(), batch_size=512, steps=40_000),
     quick_budget=dict(policies=("random",), steps=4000, prediction_episodes=50, reward_episodes=1,
-                      planner={"num_sequences": 300, "horizon": 50}, pooled_reward=False, epochs=1),
+                      planner={"candidates": 300, "horizon": 50}, pooled_reward=False, epochs=1),
     planning_bonus=highest_position,
     potential=energy,
 ))

@@ -82,7 +82,7 @@ FAMILY = register_family(Family(
     policy_training=PolicyTraining("sac", 30_000, -300.0, -250.0, 2_000, dict(learning_rate=1e-3)),
     model=dict(rank=5, state_hidden=(256, 256), action_hidden=(64,), batch_size=256, steps=30_000),
     quick_budget=dict(policies=("random",), steps=8000, prediction_episodes=50, reward_episodes=1,
-                      planner={"num_candidates": 100, "horizon": 20, "iterations": 2},
+                      planner={"candidates": 100, "horizon": 20, "iterations": 2},
                       pooled_reward=False, epochs=1),
 ))
 
