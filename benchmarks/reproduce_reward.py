@@ -84,7 +84,7 @@ def run_sb3(env_id: str, policy: str, steps: int, episodes: int, runs: Path, see
         out = runs / "sb3" / f"{SHORT_NAMES[env_id]}-{policy}-unit{u}.zip"
         info = train_in_simulator(path, u, algo, steps, out, seed=seed, eval_episodes=1,
                                   progress=True, **sim_options)
-        res = evaluate_reward(sim, RewardSettings("sb3", episodes=episodes, seed=seed, policy=str(out)),
+        res = evaluate_reward(sim, RewardSettings("sb3", episodes=episodes, seed=seed, policy_file=str(out)),
                               [u], progress=False)[0]
         done[u] = {**_rows([res])[0], "train_seconds": info["train_seconds"], "steps": steps,
                    "simulator_options": sim_options}

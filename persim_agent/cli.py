@@ -16,7 +16,7 @@ import persim_gym
 from persim_core.files import WriteFailed
 from persim_core.tables import format_return, format_table
 from persim_agent.decisions import PLANNERS, RewardSettings
-from persim_agent.flags import add_fields, flag_name, from_args
+from persim_agent.flags import Deprecated, add_fields, flag_name, from_args, warn_deprecated
 from persim_agent.kinds import MODEL_KINDS, load_model
 from persim_agent.planning import PLANNER_SETTINGS, planner_settings
 from persim_agent.presets import LR_SCHEDULES
@@ -41,6 +41,23 @@ PARAMS_HELP = ("an agent that contributed no data, e.g. gravity=0.004 (repeatabl
 
 
 DEVICE_HELP = "cpu, cuda or cuda:N (default cpu)"
+SEED_HELP = "random seed (default 0)"
+ENV_HELP = "environment id, e.g. HeteroCartPole-v0 (`persim envs` lists them)"
+DATASET_HELP = "Minari dataset id, e.g. persim/cartpole/random-v0 (`persim data list`)"
+
+
+def _renamed_positional(args: argparse.Namespace, old: str, flag: str, new: str):
+    """The value of ``flag`` (destination ``new``), or of the deprecated positional ``old`` with a
+    warning; one of them is required, not both."""
+    value, legacy = getattr(args, new), getattr(args, old)
+    if legacy and value:
+        raise ValueError(f"give {flag} once (the positional spelling is deprecated), not both")
+    if legacy:
+        warn_deprecated(f"the positional {old}", flag)
+        return legacy
+    if not value:
+        raise ValueError(f"{flag} is required")
+    return value
 
 
 def _device(text: str) -> str:
@@ -125,7 +142,7 @@ def _cmd_data_build(args: argparse.Namespace) -> int:
                          "themselves), not both")
     agents = datasets.read_agents_file(args.agents_file, fam) if args.agents_file else args.agents or 500
     ds = datasets.build(fam.env_id, args.policy, agents, seed=args.seed,
-                        dataset_id=args.dataset_id, force=args.force, backend=args.backend,
+                        dataset_id=args.dataset, force=args.force, backend=args.backend,
                         address=args.address)
     print(f"wrote {ds.spec.dataset_id}: {ds.total_episodes} episodes, {ds.total_steps} steps")
     return 0
@@ -144,7 +161,7 @@ def _cmd_data_list(args: argparse.Namespace) -> int:
 def _cmd_data_info(args: argparse.Namespace) -> int:
     from persim_gym import datasets
 
-    st = datasets.statistics(args.dataset_id)
+    st = datasets.statistics(_renamed_positional(args, "dataset_id", "--dataset", "dataset"))
     print(format_table(["field", "value"], [[k, v] for k, v in st.items()]))
     return 0
 
@@ -153,7 +170,7 @@ def _cmd_data_card(args: argparse.Namespace) -> int:
     from persim_gym import cards
 
     _check_writable("--out", Path(args.out) / "cards")
-    for dataset_id in args.dataset_id:
+    for dataset_id in _renamed_positional(args, "dataset_id", "--dataset", "dataset"):
         print(f"wrote {cards.write_card(dataset_id, Path(args.out) / 'cards')}")
     print(f"wrote {cards.write_index(Path(args.out))}")
     return 0
@@ -258,7 +275,7 @@ def _cmd_latent_fit(args: argparse.Namespace) -> int:
     from persim_agent import latent
     from persim_agent.simulator import PersonalizedSimulator
 
-    sim = PersonalizedSimulator.load(args.model)
+    sim = PersonalizedSimulator.load(args.model, device=args.device)
     cmap = latent.fit_covariate_map(sim, fraction=args.fraction, seed=args.seed)
     factors = latent.unit_factors(sim)
     held = [i for i in range(len(sim.units)) if i not in set(cmap.train_units)] or cmap.train_units
@@ -282,7 +299,7 @@ def _cmd_eval_predict(args: argparse.Namespace) -> int:
     if args.plot is None:   # the default, beside the model just found
         args.plot = str(Path(args.model) / "prediction.png")
         _check_writable("--plot", args.plot, directory=False)
-    proto = evaluation.protocol(args.protocol, sim.env_id, args.test_epsilon, args.horizon)
+    proto = evaluation.protocol(args.protocol, sim.env_id, args.test_epsilon, args.scored_steps)
     units = _eval_units(sim, args)
     res = evaluation.evaluate_prediction(sim, units, episodes=args.episodes, seed=args.seed,
                                          protocol_=proto, backend=args.backend, address=args.address)
@@ -327,19 +344,24 @@ def _hyperparameter(text: str) -> tuple[str, object]:
 def _cmd_policy_train(args: argparse.Namespace) -> int:
     from persim_agent.policy_training import train_in_simulator
 
-    out = Path(args.out).with_suffix(".zip")
-    _check_writable("--out", args.out, directory=False,
+    if Path(args.out).suffix == ".zip":
+        warn_deprecated("--out FILE.zip", "--out DIR (DIR/policy.zip)")
+        out = Path(args.out)
+    else:
+        _check_writable("--out", args.out)
+        out = Path(args.out) / "policy.zip"
+    _check_writable("--out", str(out), directory=False,
                     names=[out.name, *(out.with_suffix(x).name for x in (".json", ".ckpt.pt", ".ckpt.json"))])
     _check_writable("--tensorboard", args.tensorboard)
-    if (args.unit is None) == (args.units is None):
-        raise ValueError("give --unit (a policy for one agent) or --units (one policy for several), not both")
     options = {"start": args.start, "horizon": args.rollout_horizon,
                "max_disagreement": args.max_disagreement,
                "uncertainty_penalty": args.uncertainty_penalty, "bf16": args.bf16 or None,
                "halt_penalty": args.halt_penalty, "shaping": args.shaping,
-               "standardise": args.standardise}
+               "standardise": args.standardise, "device": None if args.device == "cpu" else args.device}
     options = {k: v for k, v in options.items() if v is not None}
-    units = args.unit if args.units is None else args.units
+    if args.units is None:
+        raise ValueError("--units is required: one unit (a policy for that agent) or several")
+    units = args.units[0] if len(args.units) == 1 else args.units
     common = dict(recipe=args.recipe, n_envs=args.n_envs, hyperparameters=dict(args.set or []),
                   agent_features=args.agent_features, seed=args.seed, eval_units=args.eval_units,
                   eval_episodes=args.episodes, progress=True, resume=args.resume,
@@ -349,19 +371,20 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
     if args.morel_kappa is not None and args.max_disagreement is not None:
         raise ValueError("give --morel-kappa (a threshold relative to the data) or "
                          "--max-disagreement (an absolute one), not both")
+    out.parent.mkdir(parents=True, exist_ok=True)
     with exclusive_lock(out.with_name(f".{out.name}.lock"), f"--out {out} (a training writing there)"):
         if args.morel_kappa is not None:
             from persim_agent.morel import train_morel
 
-            res = train_morel(args.model, units, args.algo, args.steps, args.out, args.morel_kappa,
+            res = train_morel(args.model, units, args.algo, args.steps, out, args.morel_kappa,
                               **common)
             m = res["morel"]
             print(f"MOReL: halting above {m['threshold']:.4g} = {m['kappa']:g} x the largest "
                   f"disagreement on the {m['data_transitions']} dataset transitions "
                   f"({m['data_disagreement']:.4g})")
         else:
-            res = train_in_simulator(args.model, units, args.algo, args.steps, args.out, **common)
-    print(f"wrote {args.out}: {res['algo']} ({res['recipe']}, {res['n_envs']} envs) trained "
+            res = train_in_simulator(args.model, units, args.algo, args.steps, out, **common)
+    print(f"wrote {out}: {res['algo']} ({res['recipe']}, {res['n_envs']} envs) trained "
           f"{res['num_timesteps']} simulated steps, {res['gradient_updates']} updates, inside the "
           f"learned simulator of units {_span(res['units'])} in {res['train_seconds']} s; "
           f"{res['ms_per_action']} ms per action")
@@ -385,6 +408,8 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
     from persim_core.files import write_json_atomic
 
     _check_writable("--json", args.json, directory=False)
+    if args.policy_file and Path(args.policy_file).is_dir():   # persim policy train --out DIR
+        args.policy_file = str(Path(args.policy_file) / "policy.zip")
     settings = from_args(decisions.RewardSettings, args)   # checked before the model is read
     names = ["optimizer", *{f.name for cls in PLANNER_SETTINGS.values() for f in dataclasses.fields(cls)}]
     given = {k: getattr(args, k) for k in names if getattr(args, k) is not None}
@@ -424,8 +449,9 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from persim_agent.reproduce import reproduce
 
+    env = _renamed_positional(args, "env_id", "--env", "env")
     _check_writable("--out", args.out)
-    report = reproduce(args.env_id, "full" if args.full else "quick", args.out, seed=args.seed,
+    report = reproduce(env, "full" if args.full else "quick", args.out, seed=args.seed,
                        backend=args.backend, address=args.address)
     print(report.read_text().split("![")[0])
     print(f"wrote {report} and {report.with_suffix('.html')}")
@@ -474,24 +500,25 @@ def build_parser() -> argparse.ArgumentParser:
     envs.set_defaults(func=_cmd_envs)
 
     rep = sub.add_parser("reproduce", help="the whole pipeline for one environment, with a report")
-    rep.add_argument("env_id", help="e.g. HeteroCartPole-v0")
+    rep.add_argument("--env", help=ENV_HELP)
+    rep.add_argument("env_id", nargs="?", help=argparse.SUPPRESS)   # deprecated spelling of --env
     mode = rep.add_mutually_exclusive_group()
     mode.add_argument("--quick", action="store_true", help="a CPU budget of minutes (default)")
     mode.add_argument("--full", action="store_true", help="the paper's protocol: 4 datasets, 300 "
                       "epochs, returns over 5 x 20 episodes (hours on CPU; spread it with --backend ray)")
     rep.add_argument("--out", help="output directory (default runs/reproduce-<env>-<mode>)")
-    rep.add_argument("--seed", type=NON_NEGATIVE, default=0)
+    rep.add_argument("--seed", type=NON_NEGATIVE, default=0, help=SEED_HELP)
     _add_backend(rep)
     rep.set_defaults(func=_cmd_reproduce)
 
     pol = sub.add_parser("behaviour", help="the behaviour (logging) and test policies, trained on "
                          "real envs").add_subparsers(dest="behaviour_command", required=True)
     train = pol.add_parser("train", help="train logging policies (SB3) on the policy-training agents")
-    train.add_argument("--env", required=True, help="environment id, e.g. HeteroCartPole-v0")
+    train.add_argument("--env", required=True, help=ENV_HELP)
     train.add_argument("--which", nargs="*", help="policy-training agent indices and/or 'test' "
                        "(default: all of them and the test policy)")
-    train.add_argument("--steps", type=POSITIVE, help="step budget (default: the preset's)")
-    train.add_argument("--seed", type=NON_NEGATIVE, default=0)
+    train.add_argument("--steps", type=POSITIVE, help="env steps of training (default: the preset's)")
+    train.add_argument("--seed", type=NON_NEGATIVE, default=0, help=SEED_HELP)
     train.add_argument("--init", help="start from this saved policy (fine-tuning)")
     train.add_argument("--out", help="directory for the policies (default $PERSIM_POLICY_DIR; the "
                        "shipped ones in the package are never written)")
@@ -502,7 +529,7 @@ def build_parser() -> argparse.ArgumentParser:
     data = sub.add_parser("data", help="the offline datasets (Minari)").add_subparsers(
         dest="data_command", required=True)
     b = data.add_parser("build", help="collect one trajectory per agent into a Minari dataset")
-    b.add_argument("--env", required=True, help="environment id, e.g. HeteroCartPole-v0")
+    b.add_argument("--env", required=True, help=ENV_HELP)
     b.add_argument("--policy", required=True, help="random, pure, pure-eps20 or pure-eps40")
     b.add_argument("--agents", type=POSITIVE,
                    help="number of units; units 0-4 are the test agents (default 500)")
@@ -510,34 +537,39 @@ def build_parser() -> argparse.ArgumentParser:
                    "unit order; parameters (training range): " + "; ".join(
                        f"{f.env_id}: " + ", ".join(f"{p.name} {p.train_range_str()}" for p in f.params
                                                    if p.varied) for f in persim_gym.families()))
-    b.add_argument("--seed", type=NON_NEGATIVE, default=0)
-    b.add_argument("--dataset-id", help="default persim/<env>/<policy>-v0")
+    b.add_argument("--seed", type=NON_NEGATIVE, default=0, help=SEED_HELP)
+    b.add_argument("--dataset", help="dataset id to write (default persim/<env>/<policy>-v0)")
+    b.add_argument("--dataset-id", action=Deprecated, new="--dataset", dest="dataset")
     b.add_argument("--force", action="store_true", help="replace an existing dataset")
     _add_backend(b)
     b.set_defaults(func=_cmd_data_build)
     data.add_parser("list", help="local persim datasets").set_defaults(func=_cmd_data_list)
     i = data.add_parser("info", help="units, episodes, transitions, return/length statistics")
-    i.add_argument("dataset_id")
+    i.add_argument("--dataset", help=DATASET_HELP)
+    i.add_argument("dataset_id", nargs="?", help=argparse.SUPPRESS)   # deprecated spelling of --dataset
     i.set_defaults(func=_cmd_data_info)
     c = data.add_parser("card", help="write datasets/cards/<id>.md and refresh datasets/README.md")
-    c.add_argument("dataset_id", nargs="+")
+    c.add_argument("--dataset", nargs="+", help="Minari dataset ids, e.g. persim/cartpole/random-v0")
+    c.add_argument("dataset_id", nargs="*", help=argparse.SUPPRESS)   # deprecated spelling of --dataset
     c.add_argument("--out", default="datasets", help="directory of the cards and README.md "
                    "(default ./datasets, the repository's)")
     c.set_defaults(func=_cmd_data_card)
 
     t = sub.add_parser("train", help="train a personalized simulator (ensemble) on a dataset")
-    t.add_argument("--dataset", required=True, help="Minari dataset id, e.g. persim/cartpole/random-v0")
+    t.add_argument("--dataset", required=True, help=DATASET_HELP)
     t.add_argument("--out", required=True, help="output directory (simulator.pt is written there)")
     t.add_argument("--kind", choices=list(MODEL_KINDS), default="persim",
                    help="persim: tensor model with agent factors; pooled: same networks, no agent factor; "
                    "cadm / cadm-pets: the paper's CaDM baselines, the agent inferred from its last 10 "
                    "transitions (Vanilla: one model; PE-TS: 5 probabilistic members; default 5,000 "
                    "steps of batch 256) (elsewhere --model names a trained model's directory)")
+    t.add_argument("--steps", type=POSITIVE, action=Deprecated, new="--gradient-steps", dest="steps")
     t.add_argument("--rank", type=POSITIVE, help="tensor rank r (default: the env preset's)")
-    t.add_argument("--steps", type=POSITIVE, help="train at least this many gradient steps (default: "
+    t.add_argument("--gradient-steps", type=POSITIVE, dest="steps", help="train at least this many "
+                   "gradient steps (default: "
                    "the preset's, 30,000-40,000, so that small datasets are not under-trained)")
     t.add_argument("--epochs", type=POSITIVE, help="epochs (default: the paper's 300, or more to reach "
-                   "--steps); given without --steps, exactly this many")
+                   "--gradient-steps); given without --gradient-steps, exactly this many")
     t.add_argument("--ensemble", type=POSITIVE, help="members M (default 5)")
     t.add_argument("--batch-size", type=POSITIVE, help="batch size (default: the preset's)")
     t.add_argument("--lr", type=float, help="Adam learning rate (default: the preset's)")
@@ -547,7 +579,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default 0.2; 0 trains on everything for the whole schedule)")
     t.add_argument("--patience", type=NON_NEGATIVE, help="stop after this many epochs without validation "
                    "improvement (default: never; the best epoch's weights are kept either way)")
-    t.add_argument("--seed", type=NON_NEGATIVE, default=0)
+    t.add_argument("--seed", type=NON_NEGATIVE, default=0, help=SEED_HELP)
     t.add_argument("--device", type=_device, default="cpu", help=DEVICE_HELP)
     t.add_argument("--force", action="store_true", help="replace a simulator already in --out")
     t.add_argument("--resume", action="store_true", help="continue a training that was interrupted "
@@ -581,9 +613,11 @@ def build_parser() -> argparse.ArgumentParser:
                     "as trained, 50 steps from step 10 (default paper)")
     pr.add_argument("--test-epsilon", type=float, help="probability that a test action is replaced "
                     "by a uniform random one (default: the protocol's)")
-    pr.add_argument("--episodes", type=POSITIVE, default=200)
-    pr.add_argument("--horizon", type=POSITIVE, help="scored steps (default: the protocol's, 51 or 50)")
-    pr.add_argument("--seed", type=NON_NEGATIVE, default=0)
+    pr.add_argument("--episodes", type=POSITIVE, default=200, help="episodes per unit scored (default 200)")
+    pr.add_argument("--scored-steps", type=POSITIVE, help="steps scored per episode (default: the "
+                    "protocol's, 51 or 50)")
+    pr.add_argument("--horizon", type=POSITIVE, action=Deprecated, new="--scored-steps", dest="scored_steps")
+    pr.add_argument("--seed", type=NON_NEGATIVE, default=0, help=SEED_HELP)
     pr.add_argument("--device", type=_device, default="cpu", help=DEVICE_HELP)
     pr.add_argument("--json", help="write the results to this JSON file")
     pr.add_argument("--plot", help="PNG of predicted vs true trajectories for the first two units "
@@ -594,7 +628,8 @@ def build_parser() -> argparse.ArgumentParser:
     rw = ev.add_parser("reward", help="return on the real env (appendix Tables 9-11)")
     rw.add_argument("--model", required=True, help="directory written by persim train")
     add_fields(rw, [RewardSettings], only=["planner"], choices={"planner": PLANNERS})
-    add_fields(rw, [RewardSettings], only=["policy", "trust_policy_file"])
+    add_fields(rw, [RewardSettings], only=["policy_file", "trust_policy_file"])
+    rw.add_argument("--policy", action=Deprecated, new="--policy-file", dest="policy_file")
     rw.add_argument("--units", type=_units_list, help="comma-separated unit ids (default: 0,1,2,3,4)")
     rw.add_argument("--params", action="append", help=PARAMS_HELP)
     add_fields(rw, [RewardSettings], only=["episodes", "seed"],
@@ -617,16 +652,18 @@ def build_parser() -> argparse.ArgumentParser:
     lf.add_argument("--model", required=True, help="directory written by persim train (a persim model)")
     lf.add_argument("--fraction", type=float, default=1.0, help="fraction p of the units whose "
                     "covariates are used (default 1)")
-    lf.add_argument("--seed", type=NON_NEGATIVE, default=0)
+    lf.add_argument("--seed", type=NON_NEGATIVE, default=0, help=SEED_HELP)
+    lf.add_argument("--device", type=_device, default="cpu", help=DEVICE_HELP)
     lf.set_defaults(func=_cmd_latent_fit)
 
     po = sub.add_parser("policy", help="policies trained inside a learned simulator").add_subparsers(
         dest="policy_command", required=True)
     pt = po.add_parser("train", help="train an SB3 agent only inside the learned simulator")
     pt.add_argument("--model", required=True, help="directory written by persim train")
-    pt.add_argument("--unit", type=NON_NEGATIVE, help="train a policy for this unit (agent)")
-    pt.add_argument("--units", type=_units_list, help="one policy for all these units, e.g. 10-19 or "
-                    "0,3,4 (with --agent-features: conditioned on each agent's learned factor)")
+    pt.add_argument("--units", type=_units_list, help="the units (agents) trained for: "
+                    "one (a policy for that agent), or several, e.g. 10-19 or 0,3,4, for one policy "
+                    "for all (with --agent-features: conditioned on each agent's learned factor)")
+    pt.add_argument("--unit", type=_units_list, action=Deprecated, new="--units", dest="units")
     pt.add_argument("--algo", choices=["ppo", "dqn", "sac", "td3"], help="the algorithm (default: the "
                     "recipe's; alone: SB3's defaults on one env)")
     pt.add_argument("--recipe", help="named settings (persim_agent.policy_training.RECIPES): "
@@ -668,10 +705,16 @@ def build_parser() -> argparse.ArgumentParser:
                     "episode halts on (with --max-disagreement or --morel-kappa; default 0)")
     pt.add_argument("--bf16", action="store_true", help="simulate with bfloat16 network weights "
                     "(fast on CPUs with AMX and on GPUs only; a warning says so elsewhere)")
-    pt.add_argument("--steps", type=POSITIVE, required=True, help="simulated steps, summed over the envs")
-    pt.add_argument("--out", required=True, help="policy file (.zip; its card .json beside it)")
-    pt.add_argument("--seed", type=NON_NEGATIVE, default=0)
-    pt.add_argument("--episodes", type=POSITIVE, default=20, help="real-env evaluation episodes per unit")
+    pt.add_argument("--steps", type=POSITIVE, required=True, help="simulated env steps of training, "
+                    "summed over the envs")
+    pt.add_argument("--out", required=True, help="output directory (policy.zip and its card "
+                    "policy.json are written there; a path ending in .zip, the old spelling, is "
+                    "deprecated)")
+    pt.add_argument("--device", type=_device, default="cpu", help="where the learned simulator runs: "
+                    + DEVICE_HELP + "; SB3's networks stay on the CPU")
+    pt.add_argument("--seed", type=NON_NEGATIVE, default=0, help=SEED_HELP)
+    pt.add_argument("--episodes", type=POSITIVE, default=20, help="real episodes per unit scored after "
+                    "training (default 20)")
     pt.set_defaults(func=_cmd_policy_train)
     return parser
 

@@ -39,7 +39,7 @@ class RewardSettings:
     the flags to the result file, which records it whole (:meth:`record`)."""
 
     planner: str = "mpc"
-    """mpc: plan in the learned simulator; true-mpc: plan with the real env; sb3: a policy (--policy)"""
+    """mpc: plan in the learned simulator; true-mpc: plan with the real env; sb3: act with a policy file"""
     plan: PlannerSettings | None = None
     """the planner's settings (default: the paper's: random shooting 1000 x 50, or CEM 200 x 30)"""
     episodes: int = 20
@@ -52,8 +52,8 @@ class RewardSettings:
     """run the simulator's networks in bfloat16 while planning (faster on AMX CPUs and GPUs only)"""
     uncertainty_penalty: float = 0.0
     """planner mpc: score each planned step's reward minus this x the members' disagreement"""
-    policy: str | None = None
-    """planner sb3's policy file (with its card from persim policy train, only the weights are read)"""
+    policy_file: str | None = None
+    """planner sb3's policy: a directory or .zip from persim policy train (only its weights are read)"""
     trust_policy_file: bool = False
     """let stable-baselines3 load a policy zip without a card (its loader unpickles it: can run code)"""
 
@@ -75,10 +75,10 @@ class RewardSettings:
         if self.lockstep > 1 and self.planner != "mpc":
             raise ValueError(f"lockstep plans episodes together in the learned simulator (planner "
                              f"'mpc'), not with planner {self.planner!r}; use lockstep 1")
-        if self.planner == "sb3" and not self.policy:
+        if self.planner == "sb3" and not self.policy_file:
             raise ValueError("planner 'sb3' needs a policy file (from `persim policy train`)")
-        if self.planner != "sb3" and (self.policy or self.trust_policy_file):
-            raise ValueError(f"policy and trust_policy_file are read by planner sb3 only; planner "
+        if self.planner != "sb3" and (self.policy_file or self.trust_policy_file):
+            raise ValueError(f"policy_file and trust_policy_file are read by planner sb3 only; planner "
                              f"{self.planner!r} plans its own actions and would ignore them")
         if self.plan is not None and not isinstance(self.plan, tuple(PLANNER_SETTINGS.values())):
             kinds = ", ".join(c.__name__ for c in PLANNER_SETTINGS.values())
@@ -136,7 +136,7 @@ def make_actor(sim: PersonalizedSimulator, unit: int, settings: RewardSettings
     """``(act(obs, state), reset())`` for one unit with the decision maker of ``settings``."""
     settings = settings.for_model(sim)
     if settings.planner == "sb3":
-        policy_file = settings.policy
+        policy_file = settings.policy_file
         if not Path(policy_file).exists():
             raise FileNotFoundError(f"policy file {policy_file!r} does not exist")
         card = _card_of(policy_file)

@@ -93,7 +93,7 @@ class Deprecated(argparse.Action):
 
     def __init__(self, option_strings: list[str], dest: str, new: str, nargs: Any = None, **kw: Any):
         self.new = new
-        kw["help"] = f"deprecated spelling of {new} (kept for one release)"
+        kw["help"] = argparse.SUPPRESS   # works, warns, and is no longer shown
         super().__init__(option_strings, dest, nargs=nargs, **kw)
 
     def __call__(self, parser, namespace, values, option_string=None):

@@ -67,7 +67,8 @@ def write_index(out_dir: Path | None = None) -> Path:
                              *paper_cols])
             except (OSError, ValueError, KeyError, TypeError) as e:
                 raise ValueError(f"dataset card {card} is damaged ({type(e).__name__}: {e}); "
-                                 f"rewrite it with `persim data card {short_id(env_id, policy)}`") from None
+                                 f"rewrite it with `persim data card --dataset "
+                                 f"{short_id(env_id, policy)}`") from None
     table = format_table(["dataset", "units", "test-agent returns (ours)", "avg return (ours)",
                           "avg length (ours)", "test-agent returns (paper)", "avg return (paper)",
                           "avg length (paper)"], rows)

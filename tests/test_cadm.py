@@ -141,7 +141,7 @@ def test_persim_train_kind_cadm_and_eval_reward_cli(cartpole, tmp_path, capsys):
 
     out = tmp_path / "cli-cadm"
     assert main(["train", "--dataset", "persim/cartpole/random-v0", "--out", str(out), "--kind",
-                 "cadm", "--steps", "30"]) == 0
+                 "cadm", "--gradient-steps", "30"]) == 0
     text = capsys.readouterr().out
     assert "cadm simulator of HeteroCartPole-v0" in text and "context from the last 10 transitions" in text
     assert main(["eval", "reward", "--model", str(out), "--units", "0", "--episodes", "1",

@@ -15,8 +15,8 @@ REPO = Path(__file__).resolve().parents[1]
 CASES = [
     (["eval", "predict", "--model", "m", "--episodes", "0"],
      "argument --episodes: must be an integer >= 1, got '0'"),
-    (["eval", "predict", "--model", "m", "--horizon", "-3"],
-     "argument --horizon: must be an integer >= 1, got '-3'"),
+    (["eval", "predict", "--model", "m", "--scored-steps", "-3"],
+     "argument --scored-steps: must be an integer >= 1, got '-3'"),
     (["eval", "reward", "--model", "m", "--seed", "-1"],
      "argument --seed: must be an integer >= 0, got '-1'"),
     (["--threads", "0", "envs"], "argument --threads: must be an integer >= 1, got '0'"),
@@ -24,12 +24,13 @@ CASES = [
      "argument --units: must be comma-separated unit ids"),
     (["train", "--dataset", "d", "--out", "o", "--patience", "-2"],
      "argument --patience: must be an integer >= 0"),
-    (["train", "--dataset", "d", "--out", "o", "--steps", "0"], "argument --steps: must be an integer >= 1"),
+    (["train", "--dataset", "d", "--out", "o", "--gradient-steps", "0"],
+     "argument --gradient-steps: must be an integer >= 1"),
     (["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "0"],
      "argument --agents: must be an integer >= 1"),
     (["eval", "predict", "--model", "m", "--protocol", "strict"],
      "argument --protocol: invalid choice: 'strict'"),
-    (["policy", "train", "--model", "m", "--unit", "0", "--algo", "ppo", "--steps", "8", "--out", "o.zip",
+    (["policy", "train", "--model", "m", "--units", "0", "--algo", "ppo", "--steps", "8", "--out", "o",
       "--episodes", "0"], "argument --episodes: must be an integer >= 1, got '0'"),
     (["behaviour", "train", "--env", "HeteroCartPole-v0", "--steps", "-5"],
      "argument --steps: must be an integer >= 1"),
@@ -54,15 +55,18 @@ REFUSED = [
     (["eval", "reward", "--model", "m", "--json", "a" * 240 + ".json"],
      "is 245 bytes; at most 241 are allowed"),
     (["train", "--dataset", "d", "--out", "b" * 256], "is 256 bytes; at most 255 are allowed"),
-    (["policy", "train", "--model", "m", "--unit", "0", "--steps", "8", "--out", "c" * 240 + ".zip"],
-     "is 244 bytes; at most 241 are allowed"),
-    (["reproduce", "HeteroCartPole-v0", "--out", "d" * 300], "is 300 bytes; at most 255 are allowed"),
-    (["data", "card", "persim/cartpole/random-v0", "--out", "e" * 300], "is 300 bytes; at most 255"),
-    # --policy is the sb3 planner's: with mpc it would be ignored
-    (["eval", "reward", "--model", "m", "--policy", "p.zip"],
-     "--policy is read by --planner sb3 only; --planner mpc plans its own actions and would ignore it"),
+    (["policy", "train", "--model", "m", "--units", "0", "--steps", "8", "--out", "c" * 300],
+     "is 300 bytes; at most 255 are allowed"),
+    (["reproduce", "--env", "HeteroCartPole-v0", "--out", "d" * 300],
+     "is 300 bytes; at most 255 are allowed"),
+    (["data", "card", "--dataset", "persim/cartpole/random-v0", "--out", "e" * 300],
+     "is 300 bytes; at most 255"),
+    # --policy-file is the sb3 planner's: with mpc it would be ignored
+    (["eval", "reward", "--model", "m", "--policy-file", "p.zip"],
+     "policy_file and trust_policy_file are read by planner sb3 only; planner 'mpc' plans its own "
+     "actions and would ignore them"),
     (["eval", "reward", "--model", "m", "--planner", "true-mpc", "--trust-policy-file"],
-     "--trust-policy-file is read by --planner sb3 only; --planner true-mpc"),
+     "are read by planner sb3 only; planner 'true-mpc'"),
 ]
 
 
@@ -98,10 +102,13 @@ def test_bad_outputs_and_ignored_flags_get_one_line(argv, message, capsys):
 
 def test_a_name_too_long_for_its_temporary_name_is_refused(tmp_path, capsys):
     name = "p" * 235 + ".zip"   # 239 bytes: it fits, its checkpoint's (.ckpt.pt, 243) would not
-    _one_line_refusal(["policy", "train", "--model", "m", "--unit", "0", "--steps", "8", "--out",
-                       str(tmp_path / name)], f"the name {'p' * 20 + '...' + 'p' * 12 + '.ckpt.pt'!r} is 243 "
-                      "bytes; at most 241 are allowed here (the file system's 255, less "
-                      "14 for the temporary name it is first written under)", capsys)
+    assert main(["policy", "train", "--model", "m", "--units", "0", "--steps", "8", "--out",
+                 str(tmp_path / name)]) == 2   # the deprecated --out FILE.zip
+    warning, error = capsys.readouterr().err.strip().splitlines()
+    assert warning.startswith("persim: warning: --out FILE.zip is deprecated")
+    assert f"the name {'p' * 20 + '...' + 'p' * 12 + '.ckpt.pt'!r} is 243 bytes; at most 241 are " \
+        "allowed here (the file system's 255, less 14 for the temporary name it is first written " \
+        "under)" in error
 
 
 def test_an_empty_datasets_root_variable_is_refused(monkeypatch, capsys):
@@ -204,6 +211,6 @@ def test_a_second_policy_training_on_the_same_out_is_refused(cartpole_model, tmp
 
     out = tmp_path / "p.zip"
     with exclusive_lock(out.with_name(".p.zip.lock"), "held"):
-        assert main(["policy", "train", "--model", str(cartpole_model), "--unit", "0", "--algo", "ppo",
+        assert main(["policy", "train", "--model", str(cartpole_model), "--units", "0", "--algo", "ppo",
                      "--steps", "64", "--out", str(out)]) == 2
     assert "is in use by another process" in capsys.readouterr().err and not out.exists()

@@ -141,7 +141,7 @@ def test_cli_build_info_list_and_agents_file(tmp_path, capsys, minari_root):
     f = tmp_path / "agents.json"
     f.write_text(json.dumps(agents))
     assert main(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random",
-                 "--agents-file", str(f), "--dataset-id", "mine/pop-v0"]) == 0
+                 "--agents-file", str(f), "--dataset", "mine/pop-v0"]) == 0
     units = minari.load_dataset("mine/pop-v0").storage.metadata["persim"]["units"]
     assert units == [{"force": 3.0, "length": 0.3}, {"force": 17.0, "length": 0.8},
                      {"force": 9.0, "length": 0.5}]

@@ -166,11 +166,11 @@ def test_sb3_trains_inside_the_learned_simulator(cartpole_model, tmp_path, capsy
     env = gym.make("PersonalizedSim-v0", model=str(cartpole_model), unit=1)
     PPO("MlpPolicy", env, n_steps=128, batch_size=64, seed=0, device="cpu").learn(256)
     out = tmp_path / "ppo.zip"
-    assert main(["policy", "train", "--model", str(cartpole_model), "--unit", "1", "--algo", "ppo",
+    assert main(["policy", "train", "--model", str(cartpole_model), "--units", "1", "--algo", "ppo",
                  "--steps", "256", "--out", str(out), "--episodes", "2"]) == 0
     assert out.exists() and "return on the real HeteroCartPole-v0" in capsys.readouterr().out
     js = tmp_path / "r.json"
-    assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "sb3", "--policy",
+    assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "sb3", "--policy-file",
                  str(out), "--units", "1", "--episodes", "2", "--json", str(js)]) == 0
     res = json.loads(js.read_text())
     assert res["settings"]["planner"] == "sb3" and res["units"][0]["episodes"] == 2
@@ -204,14 +204,14 @@ def test_bad_input_to_decisions(cartpole_model, tmp_path, capsys):
     env.reset(seed=0)
     with pytest.raises(ValueError, match=r"action must be an integer in \{0, ..., 1\}"):
         env.step(2)
-    assert main(["policy", "train", "--model", str(cartpole_model), "--unit", "0", "--algo", "sac",
+    assert main(["policy", "train", "--model", str(cartpole_model), "--units", "0", "--algo", "sac",
                  "--steps", "10", "--out", str(tmp_path / "x.zip")]) == 2
     assert "algo must be one of ppo, dqn for this action space" in capsys.readouterr().err
     assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "sb3"]) == 2
-    assert "needs --policy" in capsys.readouterr().err
+    assert "planner 'sb3' needs a policy file" in capsys.readouterr().err
     (tmp_path / "stray.zip").write_bytes(b"not a policy")
     assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "sb3",
-                 "--policy", str(tmp_path / "stray.zip")]) == 2
+                 "--policy-file", str(tmp_path / "stray.zip")]) == 2
     assert "has no card stray.json" in capsys.readouterr().err
 
 
@@ -302,7 +302,8 @@ def test_planner_settings_are_typed_checked_once_and_recorded_whole(cartpole_mod
     want = RewardSettings(plan=RandomShootingSettings(64, 8), episodes=1, seed=3)
     assert recorded == json.loads(json.dumps(want.record()))
     assert recorded["plan"] == {"candidates": 64, "horizon": 8} and recorded["optimizer"] == "random-shooting"
-    assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "sb3", "--policy", "x.zip",
+    assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "sb3",
+                 "--policy-file", "x.zip",
                  "--horizon", "8"]) == 2
     js = tmp_path / "small.json"
     assert main(["eval", "reward", "--model", str(cartpole_model), "--units", "2", "--episodes", "1",
@@ -373,7 +374,7 @@ def test_sac_trains_in_short_rollouts_branched_from_the_units_own_states(tmp_pat
         *_, trunc, _ = env.step(env.action_space.sample())
     assert trunc                                            # the rollout horizon cut it
     out = tmp_path / "sac.zip"
-    assert main(["policy", "train", "--model", str(tmp_path / "hc"), "--unit", "2", "--algo", "sac",
+    assert main(["policy", "train", "--model", str(tmp_path / "hc"), "--units", "2", "--algo", "sac",
                  "--steps", "300", "--start", "unit", "--rollout-horizon", "10", "--out", str(out),
                  "--episodes", "1"]) == 0
     card = json.loads(out.with_suffix(".json").read_text())

@@ -75,11 +75,11 @@ def test_policy_train_cli_with_morel_kappa(run, tmp_path, capsys):
 
     path = run[0]
     out = tmp_path / "morel.zip"
-    assert main(["policy", "train", "--model", str(path), "--unit", "0", "--algo", "ppo", "--steps",
+    assert main(["policy", "train", "--model", str(path), "--units", "0", "--algo", "ppo", "--steps",
                  "128", "--out", str(out), "--episodes", "1", "--morel-kappa", "3"]) == 0
     text = capsys.readouterr().out
     assert "MOReL: halting above" in text and "3 x the largest disagreement" in text and out.exists()
-    assert main(["policy", "train", "--model", str(path), "--unit", "0", "--algo", "ppo", "--steps",
+    assert main(["policy", "train", "--model", str(path), "--units", "0", "--algo", "ppo", "--steps",
                  "8", "--out", str(tmp_path / "b.zip"), "--morel-kappa", "3",
                  "--max-disagreement", "1"]) == 2
     assert "not both" in capsys.readouterr().err

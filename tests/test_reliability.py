@@ -64,7 +64,7 @@ def test_a_second_build_of_the_same_id_is_refused(root):
     path, _ = root
     with exclusive_lock(datasets._lock_path("rel/locked-v0"), "dataset 'rel/locked-v0'"):
         p = _persim(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents",
-                     "6", "--dataset-id", "rel/locked-v0"], path)
+                     "6", "--dataset", "rel/locked-v0"], path)
         out, err = p.communicate(timeout=300)
         assert p.returncode == 2
         assert f"dataset 'rel/locked-v0' is in use by another process (pid {os.getpid()})" in err
@@ -117,7 +117,7 @@ def test_ctrl_c_at_any_moment_is_one_line_and_exit_130(tmp_path):
     """While the libraries load, while a build collects, while it writes: never a traceback."""
     launch = "import sys; from persim_cli import main; sys.exit(main())"  # the console script's call
     args = ["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "4000",
-            "--dataset-id", "rel/sigint-v0", "--force"]
+            "--dataset", "rel/sigint-v0", "--force"]
     outcomes = []
     for delay in (0.3, 0.8, 1.5, 2.5, 4.0, 6.0):
         p = subprocess.Popen([sys.executable, "-c", launch, *args], env=_env(tmp_path / "m"),
@@ -156,7 +156,7 @@ def persim(*args, fill=None):
     (disk / "filler").unlink(missing_ok=True)
     return {"rc": p.returncode, "err": [x for x in err.replace("\r", "\n").splitlines()
                                         if x.startswith("persim") or "Trace" in x or "Error" in x]}
-build = ["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--dataset-id"]
+build = ["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--dataset"]
 r = {"small": persim(*build, "full/small-v0", "--agents", "5"),
      "too_big": persim(*build, "full/big-v0", "--agents", "3000"),
      "mid_write": persim(*build, "full/small-v0", "--agents", "40", "--force", fill=".persim-build-*"),
@@ -202,7 +202,7 @@ def test_a_full_disk_is_one_line_and_keeps_what_was_there(tmp_path):
 def test_a_build_killed_midway_leaves_no_dataset_and_its_directory_is_cleaned(root):
     path, _ = root
     p = _persim(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents",
-                 "3000", "--dataset-id", "rel/killed-v0"], path)
+                 "3000", "--dataset", "rel/killed-v0"], path)
     _wait_for(lambda: list(path.glob(".persim-build-rel~killed-v0.*")))
     p.send_signal(signal.SIGKILL)
     p.wait(timeout=60)
@@ -399,9 +399,9 @@ def test_damaged_files_are_one_line_errors(root, tmp_path, capsys, what, message
 RUNTIME = [
     (["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents-file", "{tmp}"],
      "is a directory; give a JSON file"),
-    (["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--dataset-id", "persim/x"],
+    (["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--dataset", "persim/x"],
      "dataset_id must look like namespace/name-vN"),
-    (["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--dataset-id", ""],
+    (["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--dataset", ""],
      "dataset_id must look like namespace/name-vN"),
     (["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "3",
       "--agents-file", "{tmp}/a.json"], "give --agents (a number of sampled units) or --agents-file"),
@@ -414,7 +414,7 @@ RUNTIME = [
     (["eval", "predict", "--model", "{model}", "--json", "/proc/x/p.json"],
      "--json /proc/x/p.json: cannot write"),
     (["eval", "reward", "--model", "{model}", "--iterations", "2"], "--iterations applies to CEM/iCEM"),
-    (["policy", "train", "--model", "{model}", "--unit", "0", "--algo", "ppo", "--steps", "8",
+    (["policy", "train", "--model", "{model}", "--units", "0", "--algo", "ppo", "--steps", "8",
       "--out", "{tmp}"],
      "is a directory; give a file name"),
     (["behaviour", "train", "--env", "HeteroCartPole-v0", "--which", "0", "--init", "missing.zip",
@@ -803,13 +803,13 @@ def test_a_second_hostile_runs_cases_are_one_line(root, tmp_path, capsys):
     deep = tmp_path / "deep.json"
     deep.write_text("[" * 100_000 + "]" * 100_000)
     assert main(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random",
-                 "--agents-file", str(deep), "--dataset-id", "rel/deep-v0"]) == 2
+                 "--agents-file", str(deep), "--dataset", "rel/deep-v0"]) == 2
     err = capsys.readouterr().err
     assert "nested too deeply" in err and err.count("\n") == 1
     script = ("import resource, sys; resource.setrlimit(resource.RLIMIT_FSIZE, (100_000, 100_000)); "
               "from persim_cli import main; sys.exit(main())")
     p = subprocess.run([sys.executable, "-c", script, "data", "build", "--env", "HeteroCartPole-v0",
-                        "--policy", "random", "--agents", "40", "--dataset-id", "rel/fsize-v0"],
+                        "--policy", "random", "--agents", "40", "--dataset", "rel/fsize-v0"],
                        env=_env(path), capture_output=True, text=True, timeout=300)
     assert p.returncode == 2 and "(ulimit -f)" in p.stderr and p.stderr.count("\n") == 1, p.stderr[-500:]
     assert not (path / "rel" / "fsize-v0").exists() and not list(path.glob(".persim-build-rel~fsize*"))

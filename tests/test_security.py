@@ -73,12 +73,12 @@ def test_persim_never_runs_code_from_a_policy_file(tmp_path, cartpole_model, cap
     marker = tmp_path / "pwned"
     evil = crafted_zip(tmp_path / "evil.zip", marker)
     # a bare SB3 zip is refused without --trust-policy-file
-    assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "sb3", "--policy",
+    assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "sb3", "--policy-file",
                  str(evil), "--units", "0", "--episodes", "1"]) == 2
     assert "--trust-policy-file" in capsys.readouterr().err and not marker.exists()
     # with a card naming an algorithm only its weights are read: refused, nothing run
     evil.with_suffix(".json").write_text(json.dumps({"algo": "ppo"}))
-    assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "sb3", "--policy",
+    assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "sb3", "--policy-file",
                  str(evil), "--units", "0", "--episodes", "1"]) == 2
     assert "holds no ppo MlpPolicy weights" in capsys.readouterr().err and not marker.exists()
     # fine-tuning from it reads weights only too

@@ -107,14 +107,12 @@ def test_policy_train_cli_one_policy_for_many_units(cartpole_model, tmp_path, ca
     assert card["simulator_options"]["standardise"] is True          # the batched recipes' choice
     assert list((tmp_path / "tb").glob("many_1/events.out.tfevents.*"))  # SB3's TensorBoard log
     js = tmp_path / "r.json"                   # scored again as a planner: the same observations
-    assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "sb3", "--policy", str(out),
+    assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "sb3",
+                 "--policy-file", str(out),
                  "--units", "0", "--episodes", "2", "--json", str(js)]) == 0
     again = json.loads(js.read_text())["units"][0]
     assert 8 <= again["mean_return"] <= 200 and again["episodes"] == 2
-    assert main(["policy", "train", "--model", str(cartpole_model), "--unit", "1", "--units", "2",
-                 "--algo", "ppo", "--steps", "8", "--out", str(tmp_path / "x.zip")]) == 2
-    assert "not both" in capsys.readouterr().err
-    assert main(["policy", "train", "--model", str(cartpole_model), "--unit", "1", "--recipe",
+    assert main(["policy", "train", "--model", str(cartpole_model), "--units", "1", "--recipe",
                  "sac-batched", "--algo", "ppo", "--steps", "8", "--out", str(tmp_path / "x.zip")]) == 2
     assert "recipe sac-batched trains sac, not ppo" in capsys.readouterr().err
 
