@@ -16,8 +16,9 @@ import gymnasium as gym
 import numpy as np
 
 import persim_gym
-from persim_agent.planning import (PLANNER_SETTINGS, MPCAgent, PlannerSettings, RandomShootingSettings,
-                                   TrueEnvEvaluator, plan_together, planner_settings)
+from persim_agent.planning import (PLANNER_SETTINGS, ICEMSettings, MPCAgent, PlannerSettings,
+                                   RandomShootingSettings, TrueEnvEvaluator, plan_together,
+                                   planner_settings, policy_guide)
 from persim_agent.simulator import PersonalizedSimulator
 from persim_core import paper
 from persim_core.backend import forget, resolve_backend, run_tasks, worker_cached
@@ -54,6 +55,8 @@ class RewardSettings:
     """planner mpc: score each planned step's reward minus this x the members' disagreement"""
     policy_file: str | None = None
     """planner sb3's policy: a directory or .zip from persim policy train (only its weights are read)"""
+    guide_policy_file: str | None = None
+    """planner mpc, icem: a policy file whose actions rolled out in the model seed each decision"""
     trust_policy_file: bool = False
     """let stable-baselines3 load a policy zip without a card (its loader unpickles it: can run code)"""
 
@@ -80,6 +83,11 @@ class RewardSettings:
         if self.planner != "sb3" and (self.policy_file or self.trust_policy_file):
             raise ValueError(f"policy_file and trust_policy_file are read by planner sb3 only; planner "
                              f"{self.planner!r} plans its own actions and would ignore them")
+        if self.guide_policy_file and (self.planner != "mpc" or self.lockstep > 1):
+            raise ValueError(f"guide_policy_file guides planner mpc one episode at a time; got planner "
+                             f"{self.planner!r}, lockstep {self.lockstep}")
+        if self.guide_policy_file and self.plan is not None and not isinstance(self.plan, ICEMSettings):
+            raise ValueError(f"guide_policy_file seeds iCEM's search; the planner is {self.plan.name}")
         if self.plan is not None and not isinstance(self.plan, tuple(PLANNER_SETTINGS.values())):
             kinds = ", ".join(c.__name__ for c in PLANNER_SETTINGS.values())
             raise ValueError(f"plan must be planner settings ({kinds}), got {type(self.plan).__name__}")
@@ -148,12 +156,22 @@ def make_actor(sim: PersonalizedSimulator, unit: int, settings: RewardSettings
         model = _load_sb3(policy_file, sim.env_id, settings.trust_policy_file)
         return (lambda obs, state: model.predict(obs, deterministic=True)[0]), (lambda seed=None: None)
     plan = settings.plan.build(settings.seed)
+    guide = None
+    if settings.guide_policy_file:
+        from persim_agent.policy_training import policy_actor
+
+        card = _card_of(settings.guide_policy_file)
+        if not card.get("recipe"):
+            raise ValueError(f"guide_policy_file {settings.guide_policy_file} has no card from "
+                             f"persim policy train beside it")
+        guide = policy_guide(sim, unit, policy_actor(settings.guide_policy_file, card, sim, unit),
+                             settings.plan.horizon)
     if settings.planner == "true-mpc":
         agent = MPCAgent(TrueEnvEvaluator(sim.env_id, sim.units[unit], settings.plan.max_sequences,
                                           default_shaping(sim.env_id)), planner=plan)
     else:
-        agent = MPCAgent(sim, unit, plan, shaping=default_shaping(sim.env_id), bf16=settings.bf16,
-                         uncertainty_penalty=settings.uncertainty_penalty)
+        agent = MPCAgent(sim, unit, plan, guide=guide, shaping=default_shaping(sim.env_id),
+                         bf16=settings.bf16, uncertainty_penalty=settings.uncertainty_penalty)
     return agent.act, agent.reset
 
 

@@ -525,11 +525,15 @@ def colored_noise(beta: float, shape: tuple[int, ...], rng: np.random.Generator)
 
 
 class ICEM(_Planner):
-    """Plans with :class:`ICEMSettings` (``settings``, or the fields as keywords)."""
+    """Plans with :class:`ICEMSettings` (``settings``, or the fields as keywords). ``prior``, set
+    before a decision (:class:`MPCAgent`'s ``guide`` does), is an action sequence of the horizon
+    that becomes that decision's first sampling mean and one of its first round's candidates
+    (policy-guided iCEM); it is used once."""
 
     def __init__(self, settings: ICEMSettings | None = None, seed: int = 0, **fields: Any):
         self.settings = settings or ICEMSettings(**fields)
         self.rng = np.random.default_rng(seed)
+        self.prior: np.ndarray | None = None
         self.reset()
 
     def reset(self) -> None:
@@ -539,6 +543,13 @@ class ICEM(_Planner):
     def rounds(self, space: gym.Space) -> Generator[np.ndarray, np.ndarray, np.ndarray]:
         s = self.settings
         low, high, mean, std = _start(self.mean, space, s.horizon, s.init_std)
+        prior, self.prior = self.prior, None
+        if prior is not None:
+            prior = np.asarray(prior, dtype=np.float64)
+            if prior.shape != mean.shape:
+                raise ValueError(f"prior must be an action sequence of shape {mean.shape}, got {prior.shape}")
+            mean = np.clip(prior, low, high)
+            prior = mean.copy()
         kept = None
         if self._kept is not None:  # last step's elites, shifted, last action from the sampler
             tail = np.clip(mean[-1] + std[-1] * self.rng.standard_normal((len(self._kept), 1, *space.shape)),
@@ -552,6 +563,8 @@ class ICEM(_Planner):
             seqs = [np.clip(mean + std * noise, low, high)]
             if kept is not None and n_keep:
                 seqs.append(kept[:n_keep])
+            if i == 0 and prior is not None:
+                seqs.append(prior[None])
             if i == s.iterations - 1:
                 seqs.append(mean[None])
             seqs = np.concatenate(seqs)
@@ -563,15 +576,32 @@ class ICEM(_Planner):
         return elites[0, 0].astype(space.dtype)   # the best sequence of the last round
 
 
+def policy_guide(sim: PersonalizedSimulator, unit: int, act: Callable[[np.ndarray], Any],
+                 horizon: int) -> Callable[[np.ndarray], np.ndarray]:
+    """``guide(obs)``: the actions policy ``act`` takes over ``horizon`` steps from ``obs`` inside
+    ``unit``'s learned simulator (the members' mean), for :class:`MPCAgent`'s ``guide``."""
+    def guide(obs: np.ndarray) -> np.ndarray:
+        state, actions = np.asarray(obs, dtype=np.float32), []
+        for _ in range(horizon):
+            a = np.asarray(act(state))
+            actions.append(a)
+            state = sim.predict([unit], state[None], a[None]).mean(0)[0]
+        return np.stack(actions)
+    return guide
+
+
 class MPCAgent:
     """Plans at every step and acts with the first action of the plan.
 
     ``MPCAgent(simulator, unit, planner)`` plans inside the learned simulator of ``unit``; pass an
-    evaluator instead (e.g. :class:`TrueEnvEvaluator`) to plan with another model.
+    evaluator instead (e.g. :class:`TrueEnvEvaluator`) to plan with another model. ``guide``
+    (iCEM only): ``obs -> action sequence`` whose result seeds each decision's search, e.g.
+    :func:`policy_guide`.
     """
 
     def __init__(self, simulator: PersonalizedSimulator | Evaluator, unit: int | None = None,
-                 planner: RandomShooting | CEM | ICEM | None = None, **evaluator_kwargs: Any):
+                 planner: RandomShooting | CEM | ICEM | None = None,
+                 guide: Callable[[np.ndarray], np.ndarray] | None = None, **evaluator_kwargs: Any):
         if isinstance(simulator, PersonalizedSimulator):
             if unit is None:
                 raise ValueError("unit is required when planning in a PersonalizedSimulator")
@@ -583,7 +613,9 @@ class MPCAgent:
         if planner is None:
             discrete = isinstance(self.evaluator.action_space, gym.spaces.Discrete)
             planner = RandomShooting() if discrete else CEM()
-        self.planner = planner
+        if guide is not None and not isinstance(planner, ICEM):
+            raise ValueError(f"guide seeds iCEM's first mean; the planner is {type(planner).__name__}")
+        self.planner, self.guide = planner, guide
         self._last: tuple[Any, Any] | None = None
 
     def reset(self, seed: Any = None) -> None:
@@ -602,6 +634,8 @@ class MPCAgent:
         if self._last is not None and hasattr(self.evaluator, "observe"):
             self.evaluator.observe(*self._last, obs)
         self.evaluator.set_start(obs, state)
+        if self.guide is not None:
+            self.planner.prior = self.guide(obs)
         action = self.planner(self.evaluator)
         self._last = (np.array(obs, copy=True), action)
         return action
