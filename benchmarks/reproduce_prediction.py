@@ -36,6 +36,13 @@ CELLS = RESULTS / "prediction"
 ENVS = tuple(f.env_id for f in persim_gym.families())
 #: model kinds and the names of their rows (the paper's names, where it has the method)
 KINDS = {"persim": "PerSim", "pooled": "pooled", "cadm": "Vanilla CaDM", "cadm-pets": "PE-TS CaDM"}
+#: the paper prints RMSE to 3 decimals: ours meets a cell when at most half a last digit above it
+TOLERANCE = 5e-4
+
+
+def at_or_below(ours: float, published: float) -> bool:
+    """Whether our RMSE meets the paper's printed value (``TOLERANCE``)."""
+    return ours <= published + TOLERANCE
 
 
 def run_cell(env_id: str, policy: str, overrides: dict, episodes: int, seed: int,
@@ -127,7 +134,7 @@ def render() -> Path:
             beats = [f"{sum(o < u['paper']['rmse'] for o, u in zip(score['paper'], other['units']))}/5"
                      if other else "-" for other in map(cell["models"].get, ("pooled", "cadm", "cadm-pets"))]
             wins.append((env_id, policy,
-                         *(sum(o <= c["rmse"] + 5e-4 for o, c in zip(score[p], ref)) for p in PROTOCOLS),
+                         *(sum(at_or_below(o, c["rmse"]) for o, c in zip(score[p], ref)) for p in PROTOCOLS),
                          *beats))
             fig_rows.append((env_id, policy, score["paper"], pooled, [c["rmse"] for c in ref]))
         lines += [f"## {env_id}", "", "Paper protocol, RMSE / median R² per test agent:", "",
