@@ -159,6 +159,10 @@ PROSE = {
 }
 
 
+#: result directories git ignores (see .gitignore)
+IGNORED = ("policy/work/",)
+
+
 class Cells:
     """The committed cells, read once each; remembers which were tabled."""
 
@@ -173,7 +177,10 @@ class Cells:
         return (self.root / rel).exists()
 
     def glob(self, pattern: str) -> list[str]:
-        return sorted(str(p.relative_to(self.root)) for p in self.root.glob(pattern))
+        """Committed cells matching ``pattern`` (``policy/work/``, a git-ignored scratch
+        directory of the policy runs, is never read: a clean checkout has none)."""
+        return sorted(str(p.relative_to(self.root)) for p in self.root.glob(pattern)
+                      if not p.relative_to(self.root).as_posix().startswith(IGNORED))
 
 
 def nums(xs: Iterable[float | None], digits: int) -> str:

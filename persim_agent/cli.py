@@ -628,7 +628,7 @@ def build_parser() -> argparse.ArgumentParser:
     rw = ev.add_parser("reward", help="return on the real env (appendix Tables 9-11)")
     rw.add_argument("--model", required=True, help="directory written by persim train")
     add_fields(rw, [RewardSettings], only=["planner"], choices={"planner": PLANNERS})
-    add_fields(rw, [RewardSettings], only=["policy_file", "trust_policy_file"])
+    add_fields(rw, [RewardSettings], only=["policy_file", "trust_policy_file", "guide_policy_file"])
     rw.add_argument("--policy", action=Deprecated, new="--policy-file", dest="policy_file")
     rw.add_argument("--units", type=_units_list, help="comma-separated unit ids (default: 0,1,2,3,4)")
     rw.add_argument("--params", action="append", help=PARAMS_HELP)
