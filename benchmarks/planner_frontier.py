@@ -24,7 +24,9 @@ import torch
 from tqdm.auto import tqdm
 
 from persim_agent.planning import planner_settings
-from persim_agent.planning import MPCAgent, TrueEnvEvaluator
+from persim_agent.decisions import _card_of
+from persim_agent.planning import MPCAgent, TrueEnvEvaluator, policy_guide
+from persim_agent.policy_training import policy_actor
 from persim_agent.simulator import PersonalizedSimulator
 from persim_gym import family
 from persim_core.files import save_figure_atomic, write_json_atomic, write_text_atomic
@@ -41,24 +43,39 @@ CONFIGS = {   # name -> planner budget
     # (returns averaged over members, PETS' TS-inf) instead of stepping from the ensemble mean
     "iCEM ~1/22 (horizon 15)": {"optimizer": "icem", "horizon": 15},
     "iCEM ~1/10, members propagation": {"optimizer": "icem", "propagation": "members"},
+    # with --policy-file: the policy alone, and iCEM whose first mean and one candidate each step
+    # are the policy's actions rolled out in the learned simulator (policy-guided iCEM)
+    "policy alone": {"policy": True},
+    "iCEM ~1/10 + policy guide": {"optimizer": "icem", "guide": True},
+    "iCEM ~1/20 + policy guide": {"optimizer": "icem", "candidates": 20, "elites": 5, "guide": True},
+    "iCEM ~1/40 + policy guide": {"optimizer": "icem", "candidates": 10, "elites": 3, "iterations": 2,
+                                  "guide": True},
+    "iCEM ~1/40 (10 first round, 2 rounds)": {"optimizer": "icem", "candidates": 10, "elites": 3,
+                                              "iterations": 2},
 }
+POLICY_CONFIGS = {n for n, c in CONFIGS.items() if c.get("policy") or c.get("guide")}
 
 
 def run_config(name: str, where: str, sim: PersonalizedSimulator | None, steps: int, seed: int,
-               bf16: bool) -> dict:
+               bf16: bool, units: list[int], policy_file: str | None = None) -> dict:
     budget = dict(CONFIGS[name])
     propagation = budget.pop("propagation", "mean")
+    alone, guided = budget.pop("policy", False), budget.pop("guide", False)
     settings = planner_settings(False, **budget)
     plan = settings.build(seed)
     members = 1 if where == "true env" else sim.members
-    agents = family(ENV_ID).test_agents
+    agents = [sim.units[u] for u in units] if sim is not None else family(ENV_ID).test_agents
     returns, seconds = [], []
-    for unit, agent in enumerate(tqdm(agents, desc=f"{where}: {name}", unit="agent")):
+    for unit, agent in zip(units, tqdm(agents, desc=f"{where}: {name}", unit="agent")):
         plan = settings.build(seed)
-        if where == "true env":
+        policy = policy_actor(policy_file, _card_of(policy_file), sim, unit) if alone or guided else None
+        if alone:
+            agent_ = _PolicyAgent(policy)
+        elif where == "true env":
             agent_ = MPCAgent(TrueEnvEvaluator(ENV_ID, dict(agent), settings.max_sequences), planner=plan)
         else:
-            agent_ = MPCAgent(sim, unit, plan, bf16=bf16, propagation=propagation)
+            guide = policy_guide(sim, unit, policy, settings.horizon) if guided else None
+            agent_ = MPCAgent(sim, unit, plan, guide=guide, bf16=bf16, propagation=propagation)
         env = gym.make(ENV_ID, **agent)
         obs, _ = env.reset(seed=seed + unit)
         total, t0 = 0.0, time.perf_counter()
@@ -69,26 +86,40 @@ def run_config(name: str, where: str, sim: PersonalizedSimulator | None, steps: 
                 break
         seconds.append((time.perf_counter() - t0) / steps)
         returns.append(total)
-    seqs = plan.sequences_per_step
-    return {"config": name, "where": where, "budget": CONFIGS[name], "planner": type(plan).__name__,
+    seqs = 0 if alone else plan.sequences_per_step + (1 if guided else 0)
+    # a guide rolls the policy through the model once per decision: one sequence more
+    return {"config": name, "where": where, "budget": CONFIGS[name], "units": units,
+            "planner": "policy" if alone else type(plan).__name__, "policy_file": policy_file,
             "horizon": plan.horizon, "sequences_per_action": seqs, "members": members,
-            "compute_per_action": seqs * plan.horizon * members, "bf16": bf16 and where != "true env",
+            "compute_per_action": max(seqs, 1) * plan.horizon * members, "bf16": bf16 and where != "true env",
             "steps": steps, "seed": seed, "returns": returns, "mean_return": float(np.mean(returns)),
             "ms_per_action": 1000 * float(np.mean(seconds))}
 
 
-def render(cells: dict) -> None:
+class _PolicyAgent:
+    """A policy with :class:`MPCAgent`'s ``act(obs, state)``."""
+
+    def __init__(self, act) -> None:
+        self._act = act
+
+    def act(self, obs, state=None):
+        return self._act(obs)
+
+
+def render(cells: dict, file: Path = RESULTS / "frontier.json") -> None:
     rows = [[c["where"], c["config"], c["sequences_per_action"], c["compute_per_action"],
              f"{c['ms_per_action']:.0f}", " ".join(f"{r:.0f}" for r in c["returns"]),
              f"{c['mean_return']:.1f}"] for c in cells.values()]
     model = next((c.get("model") for c in cells.values() if c.get("model")), "-")
+    units = sorted({u for c in cells.values() for u in c.get("units", range(5))})
     lines = ["# Planning frontier: HalfCheetah return against compute per action", "",
              f"Generated by `python benchmarks/planner_frontier.py` (learned simulator: `{model}`); "
-             f"returns over the first {next(iter(cells.values()))['steps']} real steps per test agent "
-             "(units 0-4). Compute = sequences x horizon x members.", "",
+             f"returns over the first {next(iter(cells.values()))['steps']} real steps per agent "
+             f"(units {', '.join(map(str, units))}). Compute = sequences x horizon x members.", "",
              format_table(["evaluator", "planner", "sequences/action", "compute/action", "ms/action",
-                           "return per agent", "mean"], rows), "", "![frontier](frontier.png)", ""]
-    write_text_atomic(RESULTS / "frontier.md", "\n".join(lines))
+                           "return per agent", "mean"], rows), "",
+             f"![frontier]({file.with_suffix('.png').name})", ""]
+    write_text_atomic(file.with_suffix(".md"), "\n".join(lines))
     import matplotlib
 
     matplotlib.use("Agg")
@@ -114,7 +145,7 @@ def render(cells: dict) -> None:
         ax.legend(fontsize=7)
     fig.suptitle("HeteroHalfCheetah-v0: MPC return against planning compute", fontsize=9)
     fig.tight_layout()
-    save_figure_atomic(fig, RESULTS / "frontier.png", dpi=110)
+    save_figure_atomic(fig, file.with_suffix(".png"), dpi=110)
     plt.close(fig)
 
 
@@ -127,23 +158,32 @@ def main() -> None:
     parser.add_argument("--only", nargs="*", default=list(CONFIGS), help="configuration names")
     parser.add_argument("--bf16", action="store_true", help="bf16 networks in the simulator")
     parser.add_argument("--threads", type=int)
+    parser.add_argument("--units", type=lambda s: [int(u) for u in s.split(",")], default=[0, 1, 2, 3, 4],
+                        help="comma-separated units of --model (default the test agents 0-4)")
+    parser.add_argument("--policy-file", help="a policy from persim policy train trained in --model: "
+                        "enables the 'policy alone' and '+ policy guide' configurations")
+    parser.add_argument("--results", default=str(RESULTS / "frontier.json"),
+                        help="the cells' JSON file (default benchmarks/results/frontier.json)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    file = RESULTS / "frontier.json"
+    file = Path(args.results)
     cells = json.loads(file.read_text()) if file.exists() else {}
     sim = PersonalizedSimulator.load(args.model) if args.model else None
     for where in args.where:
         if where == "learned simulator" and sim is None:
             continue
         for name in args.only:
-            cell = run_config(name, where, sim, args.steps, args.seed, args.bf16)
+            if name in POLICY_CONFIGS and (where == "true env" or not args.policy_file):
+                continue
+            cell = run_config(name, where, sim, args.steps, args.seed, args.bf16, args.units,
+                              args.policy_file)
             if sim is not None and where != "true env":
                 cell["model"] = args.model
             cells = json.loads(file.read_text()) if file.exists() else {}  # other runs' cells too
             cells[f"{where}: {name}"] = cell
             write_json_atomic(file, cells)
-            render(cells)
+            render(cells, file)
             print(f"{where} {name}: {cell['mean_return']:.1f} at {cell['ms_per_action']:.0f} ms/action",
                   flush=True)
 

@@ -16,8 +16,8 @@ import persim_gym
 from persim_agent import api
 from persim_agent.cli import main
 from persim_agent.decisions import RewardSettings
-from persim_agent.planning import (CEM, ICEM, MPCAgent, RandomShooting, RandomShootingSettings,
-                                   TrueEnvEvaluator)
+from persim_agent.planning import (CEM, ICEM, CEMSettings, MPCAgent, RandomShooting,
+                                   RandomShootingSettings, TrueEnvEvaluator)
 from persim_gym import datasets
 
 
@@ -84,6 +84,31 @@ def test_icem_shrinks_its_population_and_reuses_elites():
     assert CEM().sequences_per_step == 1200 and RandomShooting().sequences_per_step == 1000
     icem.reset()
     assert icem._kept is None and icem.mean is None
+
+
+def test_a_policy_guide_seeds_icem_with_its_sequence_once():
+    target = np.broadcast_to(ToyContinuous.target, (5, 2))
+    toy = Counting()
+    guided = ICEM(candidates=4, elites=2, iterations=1, horizon=5)
+    guided.prior = target.copy()                       # the optimum, as a perfect policy would give
+    np.testing.assert_allclose(guided(toy), ToyContinuous.target)
+    assert toy.sizes == [4 + 1 + 1] and guided.prior is None   # one candidate more, used once
+    plain = ICEM(candidates=4, elites=2, iterations=1, horizon=5)
+    assert np.abs(plain(ToyContinuous()) - ToyContinuous.target).max() > 0.01
+    with pytest.raises(ValueError, match=r"prior must be an action sequence of shape \(5, 2\)"):
+        guided.prior = np.zeros((4, 2))
+        guided(ToyContinuous())
+    calls = []
+    agent = MPCAgent(ToyContinuous(), planner=ICEM(candidates=4, elites=2, iterations=1, horizon=5),
+                     guide=lambda obs: calls.append(obs) or target.copy())
+    np.testing.assert_allclose(agent.act(np.zeros(3)), ToyContinuous.target)
+    assert len(calls) == 1
+    with pytest.raises(ValueError, match="guide seeds iCEM's first mean; the planner is CEM"):
+        MPCAgent(ToyContinuous(), planner=CEM(), guide=lambda obs: target)
+    with pytest.raises(ValueError, match="guide_policy_file seeds iCEM's search; the planner is cem"):
+        RewardSettings(plan=CEMSettings(), guide_policy_file="p.zip")
+    with pytest.raises(ValueError, match="guides planner mpc one episode at a time"):
+        RewardSettings(lockstep=2, guide_policy_file="p.zip")
 
 
 def test_colored_noise_has_unit_variance_and_the_asked_correlation():
@@ -267,7 +292,7 @@ def test_uncertainty_penalty_subtracts_the_members_spread_at_every_live_step(car
 
 
 def test_planner_settings_are_typed_checked_once_and_recorded_whole(cartpole_model, tmp_path):
-    from persim_agent.planning import CEMSettings, ICEMSettings, planner_settings
+    from persim_agent.planning import ICEMSettings, planner_settings
 
     rs = planner_settings(True, candidates=64, horizon=8)
     assert rs == RandomShootingSettings(64, 8) and isinstance(rs.build(), RandomShooting)
