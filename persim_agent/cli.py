@@ -19,7 +19,7 @@ from persim_agent.decisions import PLANNERS, RewardSettings
 from persim_agent.flags import Deprecated, add_fields, flag_name, from_args, warn_deprecated
 from persim_agent.kinds import MODEL_KINDS, load_model
 from persim_agent.planning import PLANNER_SETTINGS, planner_settings
-from persim_agent.presets import LR_SCHEDULES
+from persim_agent.presets import LR_SCHEDULES, ModelPreset
 
 
 def _int_at_least(low: int):
@@ -41,6 +41,8 @@ PARAMS_HELP = ("an agent that contributed no data, e.g. gravity=0.004 (repeatabl
 
 
 DEVICE_HELP = "cpu, cuda or cuda:N (default cpu)"
+#: persim train's flags generated from ModelPreset's fields (its --gradient-steps is the field steps)
+TRAIN_FIELDS = ["rank", "epochs", "ensemble", "batch_size", "lr", "lr_schedule", "val_fraction", "patience"]
 SEED_HELP = "random seed (default 0)"
 ENV_HELP = "environment id, e.g. HeteroCartPole-v0 (`persim envs` lists them)"
 DATASET_HELP = "Minari dataset id, e.g. persim/cartpole/random-v0 (`persim data list`)"
@@ -209,12 +211,10 @@ def _train_locked(args: argparse.Namespace, out: Path) -> int:
         raise ValueError("--backend/--address spread --select-rank's fits; one training runs in "
                          "this process")
 
-    sim = train(args.dataset, args.out, kind=args.kind, rank=args.rank, epochs=args.epochs,
-                steps=args.steps, ensemble=args.ensemble, batch_size=args.batch_size, lr=args.lr,
-                lr_schedule=args.lr_schedule, val_fraction=args.val_fraction, seed=args.seed,
-                device=args.device,
-                patience=args.patience, select_rank=args.select_rank, resume=args.resume,
-                backend=args.backend, address=args.address, tensorboard=args.tensorboard)
+    sim = train(args.dataset, args.out, kind=args.kind, steps=args.steps, seed=args.seed,
+                device=args.device, select_rank=args.select_rank, resume=args.resume,
+                backend=args.backend, address=args.address, tensorboard=args.tensorboard,
+                **{k: getattr(args, k) for k in TRAIN_FIELDS})
     h = sim.history
     kept = (f"best epoch {h.best_epoch + 1} kept, validation MSE (normalised) {h.best_val:.4g}"
             if h.val_loss else "no hold-out, last weights kept")
@@ -564,21 +564,12 @@ def build_parser() -> argparse.ArgumentParser:
                    "transitions (Vanilla: one model; PE-TS: 5 probabilistic members; default 5,000 "
                    "steps of batch 256) (elsewhere --model names a trained model's directory)")
     t.add_argument("--steps", type=POSITIVE, action=Deprecated, new="--gradient-steps", dest="steps")
-    t.add_argument("--rank", type=POSITIVE, help="tensor rank r (default: the env preset's)")
     t.add_argument("--gradient-steps", type=POSITIVE, dest="steps", help="train at least this many "
                    "gradient steps (default: "
                    "the preset's, 30,000-40,000, so that small datasets are not under-trained)")
-    t.add_argument("--epochs", type=POSITIVE, help="epochs (default: the paper's 300, or more to reach "
-                   "--gradient-steps); given without --gradient-steps, exactly this many")
-    t.add_argument("--ensemble", type=POSITIVE, help="members M (default 5)")
-    t.add_argument("--batch-size", type=POSITIVE, help="batch size (default: the preset's)")
-    t.add_argument("--lr", type=float, help="Adam learning rate (default: the preset's)")
-    t.add_argument("--lr-schedule", choices=LR_SCHEDULES, help="step: halved at the midpoint (the "
-                   "paper's); cosine: 2 %% linear warm-up, then a cosine to zero (default: the preset's)")
-    t.add_argument("--val-fraction", type=float, help="hold-out fraction for early stopping "
-                   "(default 0.2; 0 trains on everything for the whole schedule)")
-    t.add_argument("--patience", type=NON_NEGATIVE, help="stop after this many epochs without validation "
-                   "improvement (default: never; the best epoch's weights are kept either way)")
+    add_fields(t, [ModelPreset], only=TRAIN_FIELDS, defaults="the environment's preset, persim_agent.PRESETS",
+               types_={"rank": POSITIVE, "epochs": POSITIVE, "ensemble": POSITIVE, "batch_size": POSITIVE,
+                       "patience": NON_NEGATIVE}, choices={"lr_schedule": LR_SCHEDULES})
     t.add_argument("--seed", type=NON_NEGATIVE, default=0, help=SEED_HELP)
     t.add_argument("--device", type=_device, default="cpu", help=DEVICE_HELP)
     t.add_argument("--force", action="store_true", help="replace a simulator already in --out")

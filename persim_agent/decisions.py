@@ -3,11 +3,11 @@ trained only inside ``PersonalizedSim-v0``; and their return on the real env (Ta
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 import uuid
 from collections.abc import Callable, Sequence
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any

@@ -55,11 +55,12 @@ def flag_name(field: str) -> str:
 
 
 def add_fields(parser: argparse.ArgumentParser, classes: Sequence[type], only: Sequence[str] | None = None,
-               types_: dict[str, Any] | None = None, choices: dict[str, Sequence[str]] | None = None) -> None:
+               types_: dict[str, Any] | None = None, choices: dict[str, Sequence[str]] | None = None,
+               defaults: str | None = None) -> None:
     """A ``--flag`` per field of ``classes`` (the union of their fields, ``only`` those if given),
     unset (None) unless given, so that the settings' own defaults apply; the help is the field's
-    docstring and every class's default. ``types_`` replaces a field's argparse type (a checked
-    integer, say)."""
+    docstring and every class's default (or the words ``defaults``, where the values come from
+    elsewhere). ``types_`` replaces a field's argparse type (a checked integer, say)."""
     seen: dict[str, list[tuple[type, Any]]] = {}
     for cls in classes:
         for f in dataclasses.fields(cls):
@@ -70,9 +71,9 @@ def add_fields(parser: argparse.ArgumentParser, classes: Sequence[type], only: S
         cls = owners[0][0]
         doc = next((field_docs(c)[name] for c, _ in owners if name in field_docs(c)), "")
         kind = _scalar(cls, name)
-        defaults = ", ".join(f"{getattr(c, 'name', c.__name__)}: {d}" for c, d in owners
-                             if d is not dataclasses.MISSING and d is not None)
-        help_ = doc + (f" (default {defaults})" if defaults else "")
+        shown = defaults or ", ".join(f"{getattr(c, 'name', c.__name__)}: {d}" for c, d in owners
+                                      if d is not dataclasses.MISSING and d is not None)
+        help_ = doc + (f" (default {shown})" if shown else "")
         if kind is bool:
             parser.add_argument(flag_name(name), action="store_true", default=None, help=help_)
         else:

@@ -32,16 +32,24 @@ class ModelPreset:
     """
 
     rank: int
+    """tensor rank r (agent x state x action factors)"""
     state_hidden: tuple[int, ...]
     action_hidden: tuple[int, ...]
     batch_size: int
+    """transitions per gradient step"""
     steps: int
     epochs: int = 300
+    """epochs (the paper's 300, or more to reach the gradient-step floor; alone: exactly this many)"""
     ensemble: int = 5
+    """members M, each trained on its own shuffle of the data"""
     lr: float = 1e-3
-    lr_schedule: str = "step"     # "step": halved at the midpoint (the paper's); "cosine": warm-up, then to 0
+    """Adam learning rate"""
+    lr_schedule: str = "step"
+    """step: halved at the midpoint (the paper's); cosine: 2 % linear warm-up, then a cosine to zero"""
     val_fraction: float = 0.2
+    """hold-out fraction for choosing the best epoch (0 trains on everything for the whole schedule)"""
     patience: int | None = None
+    """stop after this many epochs without validation improvement (unset: never)"""
     bf16: bool = False            # bf16 autocast where fast (hardware.training_bf16); validation fp32
     known_constraints: bool = True  # the family's known rule: kept out of training, applied to predictions
     wrap_angles: bool = True      # the networks see the family's free angles wrapped into [-pi, pi)
