@@ -145,7 +145,7 @@ def test_cli_build_info_list_and_agents_file(tmp_path, capsys, minari_root):
     units = minari.load_dataset("mine/pop-v0").storage.metadata["persim"]["units"]
     assert units == [{"force": 3.0, "length": 0.3}, {"force": 17.0, "length": 0.8},
                      {"force": 9.0, "length": 0.5}]
-    assert main(["data", "info", "mine/pop-v0"]) == 0
+    assert main(["data", "info", "--dataset", "mine/pop-v0"]) == 0
     out = capsys.readouterr().out
     assert "| units" in out and "| transitions" in out and "sha256" in out
     assert main(["data", "list"]) == 0

@@ -349,7 +349,7 @@ def _damaged(root_path, tmp, what):
             data.write_bytes(b"")
         elif what == "dataset-metadata":
             meta.write_text("{not json")
-        return ["data", "info", f"rel/{what}-v0"]
+        return ["data", "info", "--dataset", f"rel/{what}-v0"]
     m = tmp / what
     shutil.copytree(model, m)
     payload = torch.load(m / "simulator.pt", weights_only=True)
@@ -413,10 +413,11 @@ RUNTIME = [
      "--out /proc/persim-model: cannot write under /proc"),
     (["eval", "predict", "--model", "{model}", "--json", "/proc/x/p.json"],
      "--json /proc/x/p.json: cannot write"),
-    (["eval", "reward", "--model", "{model}", "--iterations", "2"], "--iterations applies to CEM/iCEM"),
+    (["eval", "reward", "--model", "{model}", "--iterations", "2"],
+     "iterations: not a setting of random-shooting (its settings: candidates, horizon)"),
     (["policy", "train", "--model", "{model}", "--units", "0", "--algo", "ppo", "--steps", "8",
-      "--out", "{tmp}"],
-     "is a directory; give a file name"),
+      "--out", "/proc/persim-policy"],
+     "--out /proc/persim-policy: cannot write under /proc"),
     (["behaviour", "train", "--env", "HeteroCartPole-v0", "--which", "0", "--init", "missing.zip",
       "--out", "{tmp}"], "--init missing.zip: no such policy file"),
 ]
@@ -747,13 +748,13 @@ def test_card_outputs_follow_no_planted_link_and_a_damaged_card_is_one_line(root
         out = tmp_path / f"out-{planted}"
         out.mkdir()
         (out / planted).symlink_to(elsewhere if planted == "cards" else secret)
-        assert main(["data", "card", DS, "--out", str(out)]) == 2
+        assert main(["data", "card", "--dataset", DS, "--out", str(out)]) == 2
         assert message in capsys.readouterr().err
     assert not list(elsewhere.iterdir()) and secret.read_text() == "do not copy me"
     out = tmp_path / "out-bad"
     (out / "cards").mkdir(parents=True)
     (out / "cards" / "mountaincar-random.json").write_text("{}")
-    assert main(["data", "card", DS, "--out", str(out)]) == 2
+    assert main(["data", "card", "--dataset", DS, "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "mountaincar-random.json is damaged (KeyError" in err and err.count("\n") == 1
 
@@ -797,7 +798,7 @@ def test_a_second_hostile_runs_cases_are_one_line(root, tmp_path, capsys):
     assert main(["check", "--model", str(m)]) == 2
     assert "is not a file" in capsys.readouterr().err
     (tmp_path / "cards-out" / "README.md").mkdir(parents=True)
-    assert main(["data", "card", DS, "--out", str(tmp_path / "cards-out")]) == 2
+    assert main(["data", "card", "--dataset", DS, "--out", str(tmp_path / "cards-out")]) == 2
     assert "README.md is a directory" in capsys.readouterr().err
     assert not (tmp_path / "cards-out" / "cards").exists()           # refused before any card
     deep = tmp_path / "deep.json"

@@ -294,7 +294,7 @@ def test_a_name_read_from_a_dataset_never_steers_a_path_outside_out(tmp_path, ca
     meta["persim"]["policy"] = "../../escaped"
     cartpole_dataset.write_text(json.dumps(meta))
     out = tmp_path / "out"
-    assert main(["data", "card", DS, "--out", str(out)]) == 2
+    assert main(["data", "card", "--dataset", DS, "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "records policy '../../escaped'" in err and err.count("\n") == 1
     assert not list(tmp_path.rglob("*escaped*")) and not out.exists()
@@ -391,7 +391,7 @@ def test_a_malformed_unit_table_is_one_error_naming_dataset_and_field(
     meta = json.loads(cartpole_dataset.read_text())
     meta["persim"]["units"] = units
     cartpole_dataset.write_text(json.dumps(meta))
-    for argv in (["data", "info", DS], ["data", "card", DS, "--out", str(tmp_path / "cards")],
+    for argv in (["data", "info", "--dataset", DS], ["data", "card", "--dataset", DS, "--out", str(tmp_path / "cards")],
                  ["train", "--dataset", DS, "--out", str(tmp_path / "sim"), "--epochs", "1"]):
         assert main(argv) == 2, argv
         err = capsys.readouterr().err
