@@ -391,7 +391,8 @@ def test_a_malformed_unit_table_is_one_error_naming_dataset_and_field(
     meta = json.loads(cartpole_dataset.read_text())
     meta["persim"]["units"] = units
     cartpole_dataset.write_text(json.dumps(meta))
-    for argv in (["data", "info", "--dataset", DS], ["data", "card", "--dataset", DS, "--out", str(tmp_path / "cards")],
+    for argv in (["data", "info", "--dataset", DS],
+                 ["data", "card", "--dataset", DS, "--out", str(tmp_path / "cards")],
                  ["train", "--dataset", DS, "--out", str(tmp_path / "sim"), "--epochs", "1"]):
         assert main(argv) == 2, argv
         err = capsys.readouterr().err
