@@ -3,13 +3,14 @@ table of ``datasets/README.md`` beside the appendix's Table 5."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 from pathlib import Path
 
 from persim_core import paper
 from persim_gym.datasets import statistics
-from persim_core.files import check_not_directory, write_text_atomic
+from persim_core.files import atomic_target, check_not_directory, write_text_atomic
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
 from persim_core.tables import format_table
 
@@ -17,7 +18,9 @@ DATASETS_DIR = Path("datasets")  # the repository's, relative to where the comma
 
 
 def write_card(dataset_id: str, out_dir: Path | None = None) -> Path:
-    """Write the card of a local dataset; returns the Markdown file's path."""
+    """Write the card of a local dataset, its ``.json`` and ``.md`` renamed into place together
+    once both are written (a failed write leaves neither changed); returns the Markdown file's
+    path."""
     st = statistics(dataset_id)
     out_dir = Path(out_dir or DATASETS_DIR / "cards")
     stem = f"{SHORT_NAMES[st['env_id']]}-{st['policy']}" if dataset_id.startswith("persim/") \
@@ -28,7 +31,6 @@ def write_card(dataset_id: str, out_dir: Path | None = None) -> Path:
     _no_link(out_dir)
     check_not_directory(out_dir / f"{stem}.json", out_dir / f"{stem}.md", out_dir.parent / "README.md")
     out_dir.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(out_dir / f"{stem}.json", json.dumps(st, indent=2) + "\n")
     ref = paper.lookup("dataset_stats", st["env_id"], st["policy"])
     rows = [[k, v] for k, v in st.items() if k != "test_agent_returns"]
     text = (f"# {dataset_id}\n\n"
@@ -42,7 +44,9 @@ def write_card(dataset_id: str, out_dir: Path | None = None) -> Path:
                            [["ours"] + st["test_agent_returns"]]
                            + ([["paper (Table 5)"] + ref["test_agent_return"]] if ref else []))
             + "\n")
-    write_text_atomic(out_dir / f"{stem}.md", text)
+    with contextlib.ExitStack() as stack:
+        for name, content in ((f"{stem}.json", json.dumps(st, indent=2) + "\n"), (f"{stem}.md", text)):
+            stack.enter_context(atomic_target(out_dir / name)).write_text(content)
     return out_dir / f"{stem}.md"
 
 
