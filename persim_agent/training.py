@@ -306,6 +306,21 @@ def _restore(file: Path | None, fingerprint: str, model, opt, sched, gen, hist):
     return st["epochs_done"], st["best"], st["best_state"], st["since_best"], st["seconds"]
 
 
+def _count(v: object) -> bool:
+    return type(v) is int and v >= 0
+
+
+#: a training state's history fields besides the losses: what each must be, and its check
+_HISTORY_FIELDS = {
+    **{k: ("an int >= 0", _count) for k in ("best_epoch", "planned_epochs", "batches_per_epoch",
+                                            "steps", "excluded")},
+    "val_loss_members": ("a list of lists of numbers", lambda v: all(
+        isinstance(row, list) and all(type(x) in (int, float) for x in row) for row in v)),
+    "stopped_early": ("a bool", lambda v: type(v) is bool),
+    "bf16": ("a bool or None", lambda v: v is None or type(v) is bool),
+    "seconds": ("a number >= 0 or None", lambda v: v is None or (type(v) in (int, float) and v >= 0))}
+
+
 def _check_state(file: Path, st: dict, epochs: int) -> None:
     """The counters and weights of a training state are ones a training could have written."""
     done, since = st["epochs_done"], st["since_best"]
@@ -319,6 +334,13 @@ def _check_state(file: Path, st: dict, epochs: int) -> None:
             or len(history["train_loss"]) != done or not all(
                 isinstance(x, (int, float)) for k in ("train_loss", "val_loss") for x in history[k]):
         raise ValueError(f"--resume: {file} holds no history of its {done} epochs; train without --resume")
+    for k, (allowed, ok) in _HISTORY_FIELDS.items():
+        if k in history and not ok(history[k]):
+            raise ValueError(f"--resume: {file} holds history.{k} = {history[k]!r:.40} "
+                             f"({type(history[k]).__name__}); it must be {allowed}; train without --resume")
+    if history.get("planned_epochs", epochs) != epochs:
+        raise ValueError(f"--resume: {file} holds history.planned_epochs = {history['planned_epochs']}, "
+                         f"but this training plans {epochs} epochs; train without --resume")
     if not isinstance(st["best"], float) or math.isnan(st["best"]) \
             or not isinstance(st["seconds"], (int, float)):
         raise ValueError(f"--resume: {file} holds an impossible best loss or time; train without --resume")

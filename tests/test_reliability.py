@@ -852,3 +852,31 @@ def test_a_card_under_a_file_size_limit_writes_both_of_its_files_or_neither(root
     assert p.returncode == 1 and p.stderr.count("\n") == 1, p.stderr
     assert p.stderr.startswith("persim: error: could not write ") and "cartpole-random.md" in p.stderr
     assert sorted(f.read_text() for f in (out / "cards").iterdir()) == ["the old card\n"] * 2
+
+
+@pytest.mark.parametrize("field, value, allowed", [
+    ("planned_epochs", "3", "an int >= 0"), ("planned_epochs", 3.0, "an int >= 0"),
+    ("planned_epochs", True, "an int >= 0"), ("steps", -1, "an int >= 0"),
+    ("best_epoch", None, "an int >= 0"), ("stopped_early", 0, "a bool"), ("bf16", "no", "a bool or None"),
+    ("seconds", [1], "a number >= 0 or None"), ("val_loss_members", [["x"]], "a list of lists of numbers"),
+])
+def test_a_training_state_with_a_history_field_of_the_wrong_type_is_refused(root, tmp_path, field, value,
+                                                                            allowed):
+    from persim_agent.presets import preset
+    from persim_agent.training import train_ensemble
+    from persim_core.files import tensor_digest
+
+    data = datasets.load_transitions(DS)
+    p = preset("HeteroCartPole-v0", epochs=3, ensemble=2)
+    ck = tmp_path / "training-checkpoint.pt"
+    train_ensemble(data, p, checkpoint=ck, progress=False, num_actions=2)
+    good = {k: v for k, v in torch.load(ck, weights_only=True).items() if k != "digest"}
+    st = {**good, "history": {**good["history"], field: value}}
+    torch.save({**st, "digest": tensor_digest(st)}, ck)
+    with pytest.raises(ValueError, match=rf"^--resume: {re.escape(str(ck))} holds history\.{field} = "
+                                         rf".* \({type(value).__name__}\); it must be {allowed}; train"):
+        train_ensemble(data, p, checkpoint=ck, resume=True, progress=False, num_actions=2)
+    st = {**good, "history": {**good["history"], "planned_epochs": 7}}    # an int, not this schedule's
+    torch.save({**st, "digest": tensor_digest(st)}, ck)
+    with pytest.raises(ValueError, match=r"holds history\.planned_epochs = 7, but this training plans 3"):
+        train_ensemble(data, p, checkpoint=ck, resume=True, progress=False, num_actions=2)
