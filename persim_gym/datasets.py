@@ -473,6 +473,26 @@ def _check_units(units: Any, fam: Family, episodes: int, source: str) -> None:
             raise ValueError(f"{field}[{i}]: {e}; rebuild it with `persim data build ... --force`") from None
 
 
+#: a persim dataset's build facts besides its env id and units: what each must be, and its check
+_BUILD_FACTS = {
+    "policy": ("a non-empty string (the behaviour policy's name, e.g. 'random')",
+               lambda v: isinstance(v, str) and bool(v)),
+    "seed": ("an int or null", lambda v: v is None or type(v) is int),
+    "package_version": ("a string or null", lambda v: v is None or isinstance(v, str)),
+    "build_seconds": ("a number or null", lambda v: v is None or type(v) in (int, float)),
+}
+
+
+def _check_build_facts(meta: dict[str, Any], source: str) -> None:
+    """A dataset's recorded policy, seed, version and build time are of the types persim writes
+    (``policy`` required); else one ValueError naming the dataset, the field and the value's type."""
+    for k, (allowed, ok) in _BUILD_FACTS.items():
+        if (k in meta or k == "policy") and not ok(meta.get(k)):
+            raise ValueError(f"{source}: its metadata field persim.{k} must be {allowed}, got "
+                             f"{json.dumps(meta.get(k))[:40]} ({type(meta.get(k)).__name__}); "
+                             f"rebuild it with `persim data build ... --force`")
+
+
 def persim_metadata(ds: minari.MinariDataset) -> dict[str, Any]:
     """The unit table and build facts of a persim dataset. A ``minari.combine_datasets`` of
     persim datasets has none of its own: its unit table is read from the episodes' infos, one
@@ -483,6 +503,7 @@ def persim_metadata(ds: minari.MinariDataset) -> dict[str, Any]:
         checked_env_id(meta["persim"].get("env_id") if isinstance(meta["persim"], dict) else None, source)
         _check_units(meta["persim"]["units"] if "units" in meta["persim"] else None,
                      family(meta["persim"]["env_id"]), ds.total_episodes, source)
+        _check_build_facts(meta["persim"], source)
         return meta["persim"]
     spec = json.loads(meta["env_spec"]) if meta.get("env_spec") else {}
     try:

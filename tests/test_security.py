@@ -433,3 +433,16 @@ def test_a_planted_build_folder_whose_replaced_is_a_link_installs_nothing(tmp_pa
     (planted / "replaced").symlink_to(outside)
     datasets.recover_interrupted_builds()
     assert not (root / "hostile" / "new-v0").exists() and not (root / "hostile" / "new-v0").is_symlink()
+
+
+@pytest.mark.parametrize("policy", [{"a": 1}, ["random"], 3, None, ""], ids=repr)
+def test_a_dataset_policy_that_is_no_name_is_one_line_naming_the_field(cartpole_dataset, capsys, policy):
+    meta = json.loads(cartpole_dataset.read_text())
+    meta["persim"]["policy"] = policy
+    cartpole_dataset.write_text(json.dumps(meta))
+    for argv in (["data", "info", DS], ["data", "card", DS, "--out", str(cartpole_dataset.parent / "c")]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and (f"dataset '{DS}': its metadata field persim.policy must be a "
+                                         f"non-empty string") in err
+        assert f"got {json.dumps(policy)} ({type(policy).__name__})" in err
