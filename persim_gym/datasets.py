@@ -210,6 +210,29 @@ def _safe(dataset_id: str) -> str:
     return dataset_id.replace("/", "~")
 
 
+def _linked_directory(dataset_id: str) -> Path | None:
+    """The first directory below the datasets root on the way to ``dataset_id``'s (itself
+    included) that is a symbolic link, or ``None``."""
+    here = get_dataset_path()
+    for part in Path(dataset_id).parts:
+        here = here / part
+        if here.is_symlink():
+            return here
+    return None
+
+
+def dataset_path(dataset_id: str) -> Path:
+    """``get_dataset_path(dataset_id)``, refused in one ValueError where a directory on the way
+    (a namespace, the dataset's own) is a symbolic link: persim never reads or writes a dataset
+    through one, so a planted link cannot send a build, a recovery or a removal elsewhere."""
+    link = _linked_directory(dataset_id)
+    if link is not None:
+        raise ValueError(f"dataset {dataset_id!r}: {link} is a symbolic link inside the datasets root "
+                         f"{get_dataset_path()}; persim keeps datasets only in the root's own "
+                         f"directories, so remove the link (or set ${ROOT_VARIABLE} to where it points)")
+    return get_dataset_path(dataset_id)
+
+
 def _lock_path(dataset_id: str) -> Path:
     return get_dataset_path() / f".persim-lock-{_safe(dataset_id)}"
 
@@ -229,13 +252,13 @@ def _build_dataset_id(tmp: Path, root: Path) -> str | None:
         final = get_dataset_path(dataset_id).resolve()
         ok = (not tmp.is_symlink() and tmp.is_dir() and ".." not in parts
               and not Path(dataset_id).is_absolute() and final.is_relative_to(root.resolve())
-              and final != root.resolve())
+              and final != root.resolve() and _linked_directory(dataset_id) is None)
     except (ValueError, TypeError, OSError):  # minari raises TypeError when the version is missing
         ok = False
     if not ok and str(tmp) not in _FOREIGN_BUILDS:
         _FOREIGN_BUILDS.add(str(tmp))
         warnings.warn(f"{tmp} is not a persim build directory (its name records no valid dataset id "
-                      f"inside {root}); left alone", stacklevel=3)
+                      f"inside {root}, or one reached through a symbolic link); left alone", stacklevel=3)
     return dataset_id if ok else None
 
 
@@ -253,7 +276,7 @@ def recover_interrupted_builds() -> list[str]:
             continue
         try:
             with exclusive_lock(_lock_path(dataset_id), dataset_id):
-                old, final = tmp / _REPLACED, get_dataset_path(dataset_id)
+                old, final = tmp / _REPLACED, dataset_path(dataset_id)
                 if old.is_dir() and not old.is_symlink() and not final.exists():
                     final.parent.mkdir(parents=True, exist_ok=True)
                     os.replace(old, final)
@@ -339,7 +362,7 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
         raise ValueError(f"dataset_id must look like namespace/name-vN (e.g. persim/cartpole/"
                          f"random-v0), got {dataset_id!r}") from None
     root = get_dataset_path()
-    final = get_dataset_path(dataset_id)
+    final = dataset_path(dataset_id)
     recover_interrupted_builds()
     with exclusive_lock(_lock_path(dataset_id), f"dataset {dataset_id!r}"):
         if final.exists() and not force:
@@ -374,6 +397,7 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
                     "build_seconds": round(time.perf_counter() - t0, 2),
                 }})
                 built = get_dataset_path(dataset_id)
+            dataset_path(dataset_id)   # no link planted on the way while the build ran
             final.parent.mkdir(parents=True, exist_ok=True)
             if final.exists():  # --force: the old dataset waits inside the build directory ...
                 os.replace(final, tmp / _REPLACED)
@@ -411,7 +435,7 @@ class Transitions:
 def load_dataset(dataset_id: str) -> minari.MinariDataset:
     """``minari.load_dataset`` with one-line errors for an unknown id and for a damaged
     ``metadata.json`` or data file (first recovering a dataset an interrupted rebuild moved aside)."""
-    path = get_dataset_path(dataset_id)
+    path = dataset_path(dataset_id)
     if not path.exists():
         recover_interrupted_builds()
     if not path.exists():
@@ -568,4 +592,4 @@ def statistics(dataset_id: str) -> dict[str, Any]:
 
 def delete(dataset_id: str) -> None:
     """Remove a local dataset (used by ``--force`` rebuilds and tests)."""
-    shutil.rmtree(get_dataset_path(dataset_id), ignore_errors=True)
+    shutil.rmtree(dataset_path(dataset_id), ignore_errors=True)

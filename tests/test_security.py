@@ -5,6 +5,7 @@ import base64
 import contextlib
 import json
 import pickle
+import shutil
 import zipfile
 
 import gymnasium as gym
@@ -446,3 +447,30 @@ def test_a_dataset_policy_that_is_no_name_is_one_line_naming_the_field(cartpole_
         assert err.count("\n") == 1 and (f"dataset '{DS}': its metadata field persim.policy must be a "
                                          f"non-empty string") in err
         assert f"got {json.dumps(policy)} ({type(policy).__name__})" in err
+
+
+def test_a_linked_namespace_in_the_datasets_root_is_never_followed(tmp_path, cartpole_dataset, capsys):
+    from persim_gym import datasets
+
+    root, elsewhere, inner = tmp_path / "minari", tmp_path / "elsewhere", tmp_path / "minari" / "inner"
+    elsewhere.mkdir()
+    inner.mkdir()
+    (root / "evil").symlink_to(elsewhere)
+    shutil.copytree(root / DS, elsewhere / "old-v0")      # a dataset only reachable through the link
+    meta = elsewhere / "old-v0" / "data" / "metadata.json"
+    meta.write_text(meta.read_text().replace(DS, "evil/old-v0"))
+    before = sorted(p.relative_to(elsewhere) for p in elsewhere.rglob("*"))
+    for argv in (["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "6",
+                  "--dataset-id", "evil/new-v0"], ["data", "info", "evil/old-v0"]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and f"{root / 'evil'} is a symbolic link inside the datasets root" in err
+    with pytest.raises(ValueError, match="is a symbolic link inside the datasets root"):
+        datasets.delete("evil/old-v0")
+    # a killed --force rebuild's old dataset, to be restored through a link into the root
+    (root / "twisted").symlink_to(inner)
+    (root / ".persim-build-twisted~x-v0.abc" / "replaced").mkdir(parents=True)
+    with pytest.warns(UserWarning, match="or one reached through a symbolic link"):
+        assert datasets.recover_interrupted_builds() == []
+    assert not list(inner.iterdir()) and (root / ".persim-build-twisted~x-v0.abc" / "replaced").is_dir()
+    assert sorted(p.relative_to(elsewhere) for p in elsewhere.rglob("*")) == before
