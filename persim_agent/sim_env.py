@@ -248,12 +248,7 @@ class _SimCore:
                        if self.sim.members > 1 else np.zeros(len(obs)))
         with np.errstate(over="ignore", invalid="ignore"):
             reward = np.asarray(self.family.reward(obs, given, nxt), dtype=np.float64)
-        if not np.isfinite(reward).all():   # refused before the env's state moves, as the real env does
-            i = int(np.flatnonzero(~np.isfinite(reward))[0])
-            raise ValueError(f"action {given[i].tolist()!r} is too large: its reward is {reward[i]} "
-                             f"(the control cost of {self.family.env_id} overflows float64; the "
-                             f"dynamics clip actions into the action space, so give a finite action "
-                             f"whose entries are at most about 1e153 in size)")
+        check_reward(reward, given, self.family.env_id)
         terminated = np.asarray(self.family.terminated(obs, given, nxt), dtype=bool)
         if dis is None:
             return nxt, reward, terminated, np.zeros(len(obs), bool), None
@@ -270,6 +265,23 @@ class _SimCore:
         nxt = self._dynamics.step_members(torch.as_tensor(members, device=sim.device), unit, s, a)
         nxt = torch.nan_to_num_(nxt, nan=0.0, posinf=0.0, neginf=0.0)
         return torch.clamp_(nxt, sim._low, sim._high).cpu().numpy()
+
+
+def check_reward(reward: np.ndarray, given: np.ndarray, env_id: str) -> None:
+    """The rule of both learned envs, ``PersonalizedSim-v0`` and ``SimVecEnv``, as of the real
+    ones: the dynamics clip a box action into the action space, the reward's control cost charges
+    it as given, and an action whose reward (batched, of the env's reward type: float64 here,
+    float32 in SB3's ``SimVecEnv``) is then no finite number is refused before the state moves."""
+    reward = np.asarray(reward)
+    if np.isfinite(reward).all():
+        return
+    i = int(np.flatnonzero(~np.isfinite(reward))[0])
+    size = int(math.log10(math.sqrt(float(np.finfo(reward.dtype).max)))) - 1
+    which = f" (sub-env {i})" if len(reward) > 1 else ""
+    raise ValueError(f"action {np.asarray(given)[i].tolist()!r}{which} is too large: its reward is "
+                     f"{reward[i]} (the control cost of {env_id} overflows {reward.dtype}; the dynamics "
+                     f"clip actions into the action space, so give a finite action whose entries are "
+                     f"at most about 1e{size} in size)")
 
 
 def _with_limit(spec: gym.envs.registration.EnvSpec | None, limit: int):

@@ -12,8 +12,11 @@ initial states, drawn from a pool of ``start_pool`` real resets per unit made on
 ``"unit"``, ``"all"``: dataset states, for MBPO-style branched rollouts), ``horizon`` (episode cut,
 default the real env's limit), ``member`` (``"random"``: one member per episode, ``"mean"``),
 ``uncertainty_penalty`` (MOPO), ``max_disagreement`` and ``halt_penalty`` (MOReL halting).
-Episodes reset in the same step, SB3's way: a finished sub-env's info holds
-``terminal_observation`` and ``TimeLimit.truncated`` (a cut episode, so that SB3 bootstraps).
+Box actions follow ``PersonalizedSim-v0``'s rule (:func:`~persim_agent.sim_env.check_reward`):
+clipped into the action space for the dynamics, charged as given by the reward, and refused before
+the state moves where the reward (float32, SB3's) then overflows. Episodes reset in the same step,
+SB3's way: a finished sub-env's info holds ``terminal_observation`` and ``TimeLimit.truncated`` (a
+cut episode, so that SB3 bootstraps).
 
 ``shaping=w`` adds ``w * (shaping_gamma * phi(s') - phi(s))`` to the reward, ``phi`` the family's
 ``potential`` (MountainCar: height plus speed squared; potential-based, so the optimal policy
@@ -46,7 +49,7 @@ import torch
 from stable_baselines3.common.vec_env import VecEnv
 
 import persim_gym
-from persim_agent.sim_env import DISAGREEMENT_CAP, _load, _torch_threads, check_sim_options
+from persim_agent.sim_env import DISAGREEMENT_CAP, _load, _torch_threads, check_reward, check_sim_options
 from persim_agent.simulator import PersonalizedSimulator, members_disagreement
 
 
@@ -172,6 +175,7 @@ class SimVecEnv(VecEnv):
             state = self._state
             nxt, dis = self._predict(state, given)
             reward = self.family.reward(state, given, nxt).float()
+            check_reward(reward.numpy(), actions, self.sim.env_id)   # before the state moves
             terminated = self.family.terminated(state, given, nxt)
             terminated = (torch.as_tensor(terminated).bool() if not isinstance(terminated, bool)
                           else torch.full((self.num_envs,), terminated))
@@ -236,7 +240,7 @@ class SimVecEnv(VecEnv):
         shape = (self.num_envs, *self.action_space.shape)
         if a.shape != shape or not np.isfinite(a).all():
             raise ValueError(f"actions must be a finite array of shape {shape}, got shape {a.shape}")
-        return torch.as_tensor(a, dtype=torch.float32)
+        return torch.as_tensor(a, dtype=torch.float32)   # clipped in _predict, charged as given
 
     def _predict(self, state: torch.Tensor, given: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Next states (N, D) and the members' disagreement (N,), ``None`` where not needed."""

@@ -880,3 +880,28 @@ def test_a_training_state_with_a_history_field_of_the_wrong_type_is_refused(root
     torch.save({**st, "digest": tensor_digest(st)}, ck)
     with pytest.raises(ValueError, match=r"holds history\.planned_epochs = 7, but this training plans 3"):
         train_ensemble(data, p, checkpoint=ck, resume=True, progress=False, num_actions=2)
+
+
+def test_the_batched_learned_env_refuses_an_overflowing_action_as_the_single_one_does(tmp_path, monkeypatch):
+    from persim_agent.vec_env import SimVecEnv
+
+    sim = _one_epoch_simulator("HeteroHalfCheetah-v0", tmp_path, monkeypatch)
+    venv = SimVecEnv(sim, units=[4], num_envs=2, seed=0)
+    venv.reset()
+    state, t = venv._state.clone(), venv._t.copy()
+    for big in (1e200, 1e30):     # finite in float64, an infinite reward in SimVecEnv's float32
+        with pytest.raises(ValueError, match=r"\(sub-env 1\) is too large: its reward is -inf \(the control "
+                                             r"cost of HeteroHalfCheetah-v0 overflows float32.*about 1e18"):
+            venv.step(np.stack([np.ones(6), np.full(6, big)]))
+        assert torch.equal(venv._state, state) and np.array_equal(venv._t, t)   # nothing moved
+    for bad in (np.inf, np.nan):
+        with pytest.raises(ValueError, match="actions must be a finite array of shape"):
+            venv.step(np.full((2, 6), bad))
+    rewards = []
+    for a in (1.0, 3.0, 1e18):    # clipped for the dynamics, charged as given, as PersonalizedSim-v0
+        venv.seed(0)
+        venv.reset()
+        obs, r = venv.step(np.full((2, 6), a))[:2]
+        rewards.append(r)
+        assert np.isfinite(r).all()
+    assert rewards[0] - rewards[1] == pytest.approx(np.full(2, 0.1 * 6 * (9 - 1)), rel=1e-4)
