@@ -82,21 +82,26 @@ def choose_rank(data: Transitions, kind: str = "persim", seed: int = 0, device: 
     return min(scores, key=scores.get), scores
 
 
-def check_ensemble_memory(dataset_id: str, **overrides: Any) -> None:
-    """Refuse an ensemble (``ensemble`` members of ``rank``, the preset's unless overridden) whose
-    weights, gradients and Adam moments would not fit in memory, from the dataset's metadata alone:
-    before its transitions are read."""
+def check_ensemble_memory(dataset_id: str, kind: str = "persim", **overrides: Any) -> None:
+    """Refuse an ensemble of ``kind`` (``ensemble`` members, of ``rank`` for persim and pooled;
+    the preset's unless overridden) whose weights, gradients and Adam moments would not fit in
+    memory, from the dataset's metadata alone: before its transitions are read."""
     from persim_agent.model import parameters_per_member
     from persim_gym.datasets import load_dataset, persim_metadata
     from persim_core.files import check_memory
 
     meta = persim_metadata(load_dataset(dataset_id))
-    p = preset(meta["env_id"], **overrides)
-    units = len(meta["units"])
     space = gym.make(meta["env_id"]).action_space
     discrete = isinstance(space, gym.spaces.Discrete)
+    state_dim = len(persim_gym.family(meta["env_id"]).state_names)
+    if MODEL_KINDS[check_kind(kind)] is cadm.CaDMSimulator:
+        cadm.check_members_memory(state_dim, int(space.n) if discrete else int(np.prod(space.shape)),
+                                  cadm.preset(kind, **overrides))
+        return
+    p = preset(meta["env_id"], **overrides)
+    units = len(meta["units"])
     params = parameters_per_member(
-        units, len(persim_gym.family(meta["env_id"]).state_names), p.rank, p.state_hidden,
+        units, state_dim, p.rank, p.state_hidden,
         int(space.n) if discrete else None, None if discrete else int(np.prod(space.shape)),
         p.action_hidden)
     if overrides.get("rank") is not None and overrides.get("ensemble") is None:   # the rank asked for
@@ -130,8 +135,7 @@ def train(dataset_id: str, out: str | Path, kind: str = "persim", seed: int = 0,
     if resume and select_rank:
         raise ValueError("--resume continues one interrupted training; give it without --select-rank")
     checkpoint = Path(out) / TRAINING_CHECKPOINT
-    if MODEL_KINDS[kind] is PersonalizedSimulator:
-        check_ensemble_memory(dataset_id, **overrides)
+    check_ensemble_memory(dataset_id, kind, **overrides)
     data = load_transitions(dataset_id)
     if select_rank:
         rank, scores = choose_rank(data, kind, seed, device, backend=backend, address=address,

@@ -37,6 +37,7 @@ from persim_agent.model import EnsembleMLP
 from persim_agent.presets import checked_replace
 from persim_agent.simulator import PersonalizedSimulator
 from persim_agent.training import Normaliser, TrainingDiverged, TrainingHistory
+from persim_core.files import check_memory
 from persim_gym import family
 from persim_gym.datasets import Transitions
 
@@ -91,6 +92,24 @@ def preset(kind: str, **overrides: Any) -> CaDMPreset:
     return base.override(**overrides)
 
 
+def parameters_per_member(state_dim: int, action_in: int, p: CaDMPreset) -> int:
+    """Weights and biases of one member of :class:`CaDMNetwork` (encoder, forward and backward
+    models, PETS' log-variance bounds); ``action_in``: the number of actions or the action size."""
+    def mlp(sizes: Sequence[int]) -> int:
+        return sum(a * b + b for a, b in zip(sizes[:-1], sizes[1:]))
+    width = state_dim + action_in + p.context_dim
+    out = state_dim * (2 if p.probabilistic else 1)
+    return (mlp([p.history * (state_dim + action_in), *p.encoder_hidden, p.context_dim])
+            + 2 * mlp([width, *p.hidden, out]) + (2 * state_dim if p.probabilistic else 0))
+
+
+def check_members_memory(state_dim: int, action_in: int, p: CaDMPreset) -> None:
+    """Refuse ``p.ensemble`` members whose weights, gradients and Adam moments would not fit in
+    memory, before anything is allocated."""
+    check_memory("ensemble", f"{p.ensemble} (CaDM members)",
+                 16 * p.ensemble * parameters_per_member(state_dim, action_in, p))
+
+
 class CaDMNetwork(nn.Module):
     """Encoder, forward and backward models of ``preset.ensemble`` members, each layer one
     batched matmul over the members. Inputs are normalised; shapes lead with (M, B)."""
@@ -98,6 +117,7 @@ class CaDMNetwork(nn.Module):
     def __init__(self, state_dim: int, num_actions: int | None, action_dim: int | None,
                  p: CaDMPreset, seed: int = 0):
         super().__init__()
+        check_members_memory(state_dim, num_actions or action_dim, p)
         g = torch.Generator().manual_seed(seed)
         self.state_dim, self.num_actions, self.preset = state_dim, num_actions, p
         self.action_in = num_actions or action_dim

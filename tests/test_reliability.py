@@ -409,6 +409,8 @@ RUNTIME = [
      "agents=1000000000 would need about"),
     (["train", "--dataset", DS, "--out", "{tmp}/m", "--rank", "1000000"],
      "rank=1000000 (5 members, 40 units) would need"),
+    (["train", "--dataset", DS, "--out", "{tmp}/m", "--kind", "cadm-pets", "--ensemble", "100000"],
+     "ensemble=100000 (CaDM members) would need about"),
     (["train", "--dataset", DS, "--out", "/proc/persim-model"],
      "--out /proc/persim-model: cannot write under /proc"),
     (["eval", "predict", "--model", "{model}", "--json", "/proc/x/p.json"],
@@ -905,3 +907,10 @@ def test_the_batched_learned_env_refuses_an_overflowing_action_as_the_single_one
         rewards.append(r)
         assert np.isfinite(r).all()
     assert rewards[0] - rewards[1] == pytest.approx(np.full(2, 0.1 * 6 * (9 - 1)), rel=1e-4)
+
+
+def test_an_impossible_cadm_ensemble_is_refused_before_its_data_is_read(root):
+    for kind in ("cadm", "cadm-pets"):
+        with pytest.raises(ValueError, match=r"^ensemble=100000 \(CaDM members\) would need about"):
+            api.check_ensemble_memory(DS, kind, ensemble=100_000)
+    api.check_ensemble_memory(DS, "cadm-pets")     # the paper's five members fit
