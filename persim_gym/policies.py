@@ -27,7 +27,7 @@ import numpy as np
 
 import persim_gym
 from persim_gym.family import PolicyTraining as TrainingPreset, families, family
-from persim_core.files import atomic_target, write_json_atomic
+from persim_core.files import atomic_target, torch_bytes, write_json_atomic
 
 POLICY_NAMES = ("random", "pure", "pure-eps20", "pure-eps40")
 _EPSILON = {"random": 1.0, "pure": 0.0, "pure-eps20": 0.2, "pure-eps40": 0.4}
@@ -345,16 +345,16 @@ def _save_checkpoint(model: Any, out: Path, run: dict[str, str]) -> None:
     step's own transition, which is so left out, as SB3's buffer pickle did) in a ``.npz`` and last,
     the JSON state (``run``, the step and the counters) that names them by their step. Files are
     written whole, so a kill at any point leaves the previous checkpoint readable; its files are
-    removed once the new one is complete."""
-    import torch
+    removed once the new one is complete; the same model gives the same bytes."""
     from stable_baselines3.common.save_util import recursive_getattr
 
     steps = int(model.num_timesteps)
     weights, buffer = _checkpoint_files(out, steps)
+    data = torch_bytes({"parameters": model.get_parameters(),   # no temporary name inside
+                        "variables": {name: recursive_getattr(model, name).detach()
+                                      for name in model._get_torch_save_params()[1]}})
     with atomic_target(weights) as tmp:
-        torch.save({"parameters": model.get_parameters(),
-                    "variables": {name: recursive_getattr(model, name).detach()
-                                  for name in model._get_torch_save_params()[1]}}, tmp)
+        tmp.write_bytes(data)
     state: dict[str, Any] = {"format": CHECKPOINT_FORMAT, **run}
     for k in _COUNTERS:
         if hasattr(model, k):

@@ -914,3 +914,22 @@ def test_an_impossible_cadm_ensemble_is_refused_before_its_data_is_read(root):
         with pytest.raises(ValueError, match=r"^ensemble=100000 \(CaDM members\) would need about"):
             api.check_ensemble_memory(DS, kind, ensemble=100_000)
     api.check_ensemble_memory(DS, "cadm-pets")     # the paper's five members fit
+
+
+def test_two_saves_of_a_behaviour_policy_checkpoint_are_the_same_bytes(tmp_path):
+    import stable_baselines3 as sb3
+    from persim_gym import policies
+
+    agent = sb3.SAC("MlpPolicy", gym.make("HeteroPendulum-v0"), learning_starts=50, buffer_size=1_000,
+                    policy_kwargs=dict(net_arch=[16]), seed=0, device="cpu")
+    agent.learn(100)
+    run = {"env_id": "HeteroPendulum-v0"}
+    saved = []
+    for name in ("a", "b"):
+        (tmp_path / name).mkdir()
+        policies._save_checkpoint(agent, tmp_path / name / "train-agent-0.zip", run)
+        saved.append({f.name: f.read_bytes() for f in (tmp_path / name).iterdir()})
+        time.sleep(2.1 if name == "a" else 0)    # a zip's clock resolution is 2 s: no time inside either
+    assert sorted(saved[0]) == ["train-agent-0.ckpt-100.buffer.npz", "train-agent-0.ckpt-100.pt",
+                                "train-agent-0.ckpt.json"]
+    assert saved[0] == saved[1]
