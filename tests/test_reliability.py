@@ -933,3 +933,24 @@ def test_two_saves_of_a_behaviour_policy_checkpoint_are_the_same_bytes(tmp_path)
     assert sorted(saved[0]) == ["train-agent-0.ckpt-100.buffer.npz", "train-agent-0.ckpt-100.pt",
                                 "train-agent-0.ckpt.json"]
     assert saved[0] == saved[1]
+
+
+def test_a_signal_while_the_command_shuts_down_is_ignored(root):
+    """Once the command is over, the interpreter's teardown (torch's finalisers) takes most of a
+    second; SIGINT or SIGTERM then ended it with a traceback or a silent death by the signal."""
+    path, _ = root
+    launch = "import sys; from persim_cli import main; sys.exit(main())"  # the console script's call
+    outcomes = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        for delay in (0.05, 0.3):
+            p = subprocess.Popen([sys.executable, "-u", "-c", launch, "data", "info", DS], env=_env(path),
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                 preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+            for line in p.stdout:
+                if line.startswith("| sha256"):     # the command's last line: it is returning
+                    break
+            time.sleep(delay)
+            p.send_signal(sig)
+            _, err = p.communicate(timeout=120)
+            outcomes.append((sig, delay, p.returncode, err[-200:]))
+    assert all(rc == 0 and not err for *_, rc, err in outcomes), outcomes
