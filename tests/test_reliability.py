@@ -409,6 +409,8 @@ RUNTIME = [
      "agents=1000000000 would need about"),
     (["train", "--dataset", DS, "--out", "{tmp}/m", "--rank", "1000000"],
      "rank=1000000 (5 members, 40 units) would need"),
+    (["train", "--dataset", DS, "--out", "{tmp}/m", "--kind", "cadm-pets", "--ensemble", "100000"],
+     "ensemble=100000 (CaDM members) would need about"),
     (["train", "--dataset", DS, "--out", "/proc/persim-model"],
      "--out /proc/persim-model: cannot write under /proc"),
     (["eval", "predict", "--model", "{model}", "--json", "/proc/x/p.json"],
@@ -833,3 +835,123 @@ def test_a_forged_training_state_with_impossible_fields_is_refused(root, tmp_pat
         torch.save({**st, "digest": tensor_digest(st)}, ck)
         with pytest.raises(ValueError, match=message):
             train_ensemble(data, p, checkpoint=ck, resume=True, progress=False, num_actions=2)
+
+
+# --------------------------------------------------------------------------- issue 27's leftovers
+def test_a_card_under_a_file_size_limit_writes_both_of_its_files_or_neither(root, tmp_path):
+    path, _ = root
+    whole = tmp_path / "whole"
+    assert main(["data", "card", DS, "--out", str(whole)]) == 0
+    json_size = (whole / "cards" / "cartpole-random.json").stat().st_size
+    assert (whole / "cards" / "cartpole-random.md").stat().st_size > json_size + 100
+    out = tmp_path / "out"
+    (out / "cards").mkdir(parents=True)
+    for name in ("cartpole-random.json", "cartpole-random.md"):
+        (out / "cards" / name).write_text("the old card\n")
+    script = (f"import resource, sys; resource.setrlimit(resource.RLIMIT_FSIZE, ({json_size + 50},) * 2); "
+              "from persim_cli import main; sys.exit(main())")     # room for the .json, not the .md
+    p = subprocess.run([sys.executable, "-c", script, "data", "card", DS, "--out", str(out)],
+                       env=_env(path), capture_output=True, text=True, timeout=300)
+    assert p.returncode == 1 and p.stderr.count("\n") == 1, p.stderr
+    assert p.stderr.startswith("persim: error: could not write ") and "cartpole-random.md" in p.stderr
+    assert sorted(f.read_text() for f in (out / "cards").iterdir()) == ["the old card\n"] * 2
+
+
+@pytest.mark.parametrize("field, value, allowed", [
+    ("planned_epochs", "3", "an int >= 0"), ("planned_epochs", 3.0, "an int >= 0"),
+    ("planned_epochs", True, "an int >= 0"), ("steps", -1, "an int >= 0"),
+    ("best_epoch", None, "an int >= 0"), ("stopped_early", 0, "a bool"), ("bf16", "no", "a bool or None"),
+    ("seconds", [1], "a number >= 0 or None"), ("val_loss_members", [["x"]], "a list of lists of numbers"),
+])
+def test_a_training_state_with_a_history_field_of_the_wrong_type_is_refused(root, tmp_path, field, value,
+                                                                            allowed):
+    from persim_agent.presets import preset
+    from persim_agent.training import train_ensemble
+    from persim_core.files import tensor_digest
+
+    data = datasets.load_transitions(DS)
+    p = preset("HeteroCartPole-v0", epochs=3, ensemble=2)
+    ck = tmp_path / "training-checkpoint.pt"
+    train_ensemble(data, p, checkpoint=ck, progress=False, num_actions=2)
+    good = {k: v for k, v in torch.load(ck, weights_only=True).items() if k != "digest"}
+    st = {**good, "history": {**good["history"], field: value}}
+    torch.save({**st, "digest": tensor_digest(st)}, ck)
+    with pytest.raises(ValueError, match=rf"^--resume: {re.escape(str(ck))} holds history\.{field} = "
+                                         rf".* \({type(value).__name__}\); it must be {allowed}; train"):
+        train_ensemble(data, p, checkpoint=ck, resume=True, progress=False, num_actions=2)
+    st = {**good, "history": {**good["history"], "planned_epochs": 7}}    # an int, not this schedule's
+    torch.save({**st, "digest": tensor_digest(st)}, ck)
+    with pytest.raises(ValueError, match=r"holds history\.planned_epochs = 7, but this training plans 3"):
+        train_ensemble(data, p, checkpoint=ck, resume=True, progress=False, num_actions=2)
+
+
+def test_the_batched_learned_env_refuses_an_overflowing_action_as_the_single_one_does(tmp_path, monkeypatch):
+    from persim_agent.vec_env import SimVecEnv
+
+    sim = _one_epoch_simulator("HeteroHalfCheetah-v0", tmp_path, monkeypatch)
+    venv = SimVecEnv(sim, units=[4], num_envs=2, seed=0)
+    venv.reset()
+    state, t = venv._state.clone(), venv._t.copy()
+    for big in (1e200, 1e30):     # finite in float64, an infinite reward in SimVecEnv's float32
+        with pytest.raises(ValueError, match=r"\(sub-env 1\) is too large: its reward is -inf \(the control "
+                                             r"cost of HeteroHalfCheetah-v0 overflows float32.*about 1e18"):
+            venv.step(np.stack([np.ones(6), np.full(6, big)]))
+        assert torch.equal(venv._state, state) and np.array_equal(venv._t, t)   # nothing moved
+    for bad in (np.inf, np.nan):
+        with pytest.raises(ValueError, match="actions must be a finite array of shape"):
+            venv.step(np.full((2, 6), bad))
+    rewards = []
+    for a in (1.0, 3.0, 1e18):    # clipped for the dynamics, charged as given, as PersonalizedSim-v0
+        venv.seed(0)
+        venv.reset()
+        obs, r = venv.step(np.full((2, 6), a))[:2]
+        rewards.append(r)
+        assert np.isfinite(r).all()
+    assert rewards[0] - rewards[1] == pytest.approx(np.full(2, 0.1 * 6 * (9 - 1)), rel=1e-4)
+
+
+def test_an_impossible_cadm_ensemble_is_refused_before_its_data_is_read(root):
+    for kind in ("cadm", "cadm-pets"):
+        with pytest.raises(ValueError, match=r"^ensemble=100000 \(CaDM members\) would need about"):
+            api.check_ensemble_memory(DS, kind, ensemble=100_000)
+    api.check_ensemble_memory(DS, "cadm-pets")     # the paper's five members fit
+
+
+def test_two_saves_of_a_behaviour_policy_checkpoint_are_the_same_bytes(tmp_path):
+    import stable_baselines3 as sb3
+    from persim_gym import policies
+
+    agent = sb3.SAC("MlpPolicy", gym.make("HeteroPendulum-v0"), learning_starts=50, buffer_size=1_000,
+                    policy_kwargs=dict(net_arch=[16]), seed=0, device="cpu")
+    agent.learn(100)
+    run = {"env_id": "HeteroPendulum-v0"}
+    saved = []
+    for name in ("a", "b"):
+        (tmp_path / name).mkdir()
+        policies._save_checkpoint(agent, tmp_path / name / "train-agent-0.zip", run)
+        saved.append({f.name: f.read_bytes() for f in (tmp_path / name).iterdir()})
+        time.sleep(2.1 if name == "a" else 0)    # a zip's clock resolution is 2 s: no time inside either
+    assert sorted(saved[0]) == ["train-agent-0.ckpt-100.buffer.npz", "train-agent-0.ckpt-100.pt",
+                                "train-agent-0.ckpt.json"]
+    assert saved[0] == saved[1]
+
+
+def test_a_signal_while_the_command_shuts_down_is_ignored(root):
+    """Once the command is over, the interpreter's teardown (torch's finalisers) takes most of a
+    second; SIGINT or SIGTERM then ended it with a traceback or a silent death by the signal."""
+    path, _ = root
+    launch = "import sys; from persim_cli import main; sys.exit(main())"  # the console script's call
+    outcomes = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        for delay in (0.05, 0.3):
+            p = subprocess.Popen([sys.executable, "-u", "-c", launch, "data", "info", DS], env=_env(path),
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                 preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+            for line in p.stdout:
+                if line.startswith("| sha256"):     # the command's last line: it is returning
+                    break
+            time.sleep(delay)
+            p.send_signal(sig)
+            _, err = p.communicate(timeout=120)
+            outcomes.append((sig, delay, p.returncode, err[-200:]))
+    assert all(rc == 0 and not err for *_, rc, err in outcomes), outcomes
