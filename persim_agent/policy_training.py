@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from persim_agent.vec_env import SimVecEnv, agent_feature_table, policy_observation
-from persim_core.files import atomic_target, write_json_atomic
+from persim_core.files import atomic_target, torch_bytes, write_json_atomic
 
 
 @dataclass(frozen=True)
@@ -167,8 +167,9 @@ def _checkpoint_paths(out: Path) -> tuple[Path, Path]:
 
 def _save_checkpoint(agent: Any, out: Path, settings: dict[str, Any]) -> None:
     weights, state = _checkpoint_paths(out)
-    with atomic_target(weights) as tmp:
-        torch.save({"parameters": agent.get_parameters(), "num_timesteps": int(agent.num_timesteps)}, tmp)
+    with atomic_target(weights) as tmp:   # through bytes: the temporary name stays out of the file
+        tmp.write_bytes(torch_bytes({"parameters": agent.get_parameters(),
+                                     "num_timesteps": int(agent.num_timesteps)}))
     write_json_atomic(state, {"settings": settings, "num_timesteps": int(agent.num_timesteps)})
 
 

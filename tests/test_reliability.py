@@ -324,7 +324,10 @@ def test_sigterm_during_training_saves_a_checkpoint_and_resume_gives_the_same_we
     again = _persim([*args, "--out", str(tmp_path / "cut")], path)
     assert again.wait(timeout=120) == 2 and "pass --resume to continue it" in again.stderr.read()
     resumed = _persim([*args, "--out", str(tmp_path / "cut"), "--resume"], path)
-    assert resumed.wait(timeout=600) == 0 and whole.wait(timeout=600) == 0
+    # communicate, not wait: a 400-epoch progress bar can fill an unread stderr pipe and stall
+    for p in (resumed, whole):
+        p.communicate(timeout=900)
+    assert resumed.returncode == 0 and whole.returncode == 0
     assert not (tmp_path / "cut" / "training-checkpoint.pt").exists()
     w1 = torch.load(tmp_path / "whole" / "simulator.pt", weights_only=True)["state_dict"]
     w2 = torch.load(tmp_path / "cut" / "simulator.pt", weights_only=True)["state_dict"]
@@ -944,7 +947,8 @@ def test_a_signal_while_the_command_shuts_down_is_ignored(root):
     outcomes = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         for delay in (0.05, 0.3):
-            p = subprocess.Popen([sys.executable, "-u", "-c", launch, "data", "info", DS], env=_env(path),
+            p = subprocess.Popen([sys.executable, "-u", "-c", launch, "data", "info", "--dataset", DS],
+                                 env=_env(path),
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                  preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
             for line in p.stdout:

@@ -442,7 +442,8 @@ def test_a_dataset_policy_that_is_no_name_is_one_line_naming_the_field(cartpole_
     meta = json.loads(cartpole_dataset.read_text())
     meta["persim"]["policy"] = policy
     cartpole_dataset.write_text(json.dumps(meta))
-    for argv in (["data", "info", DS], ["data", "card", DS, "--out", str(cartpole_dataset.parent / "c")]):
+    for argv in (["data", "info", "--dataset", DS],
+                 ["data", "card", "--dataset", DS, "--out", str(cartpole_dataset.parent / "c")]):
         assert main(argv) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and (f"dataset '{DS}': its metadata field persim.policy must be a "
@@ -462,7 +463,7 @@ def test_a_linked_namespace_in_the_datasets_root_is_never_followed(tmp_path, car
     meta.write_text(meta.read_text().replace(DS, "evil/old-v0"))
     before = sorted(p.relative_to(elsewhere) for p in elsewhere.rglob("*"))
     for argv in (["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "6",
-                  "--dataset-id", "evil/new-v0"], ["data", "info", "evil/old-v0"]):
+                  "--dataset", "evil/new-v0"], ["data", "info", "--dataset", "evil/old-v0"]):
         assert main(argv) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and f"{root / 'evil'} is a symbolic link inside the datasets root" in err
