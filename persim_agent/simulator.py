@@ -25,7 +25,7 @@ from persim_agent.hardware import warn_slow_bf16
 from persim_agent.model import TensorDynamicsModel
 from persim_agent.presets import ModelPreset
 from persim_agent.training import Normaliser, TrainingHistory
-from persim_core.files import atomic_target, torch_bytes
+from persim_core.files import atomic_target, read_json_file, torch_bytes
 
 FORMAT_VERSION = 1
 CHECKPOINT_NAME = "simulator.pt"
@@ -314,7 +314,7 @@ class PersonalizedSimulator:
         sha = hashlib.sha256(data).hexdigest()
         summary_file = file.parent / SUMMARY_NAME
         try:
-            recorded = json.loads(summary_file.read_text())
+            recorded = read_json_file(summary_file, SUMMARY_NAME)
             if not isinstance(recorded, dict):
                 raise ValueError("not a JSON object")
             problems = [f"{k}: missing" for k in _SUMMARY_REQUIRED if k not in recorded]
@@ -322,7 +322,7 @@ class PersonalizedSimulator:
         except FileNotFoundError:
             problems = [f"no {SUMMARY_NAME}: nothing to check the weights against"]
         except (OSError, ValueError) as e:
-            problems = [f"{SUMMARY_NAME} unreadable ({type(e).__name__})"]
+            problems = [f"{SUMMARY_NAME} unreadable ({type(e).__name__}: {str(e)[:120]})"]
         if problems and not repair:
             raise CheckpointError(
                 f"{file} and {summary_file} disagree ({'; '.join(problems[:3])}"

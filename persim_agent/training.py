@@ -279,6 +279,31 @@ def _save_state(file: Path, fingerprint: str, epochs_done: int, model, opt, sche
     save_with_digest(file, state)
 
 
+def _check_optimizer(file: Path, saved: object, opt: torch.optim.Optimizer) -> None:
+    """Refuse an optimizer state that does not fit ``opt``'s parameters (Adam's moments of another
+    shape or dtype, other groups): torch would load it and then fail inside its kernels, up to a
+    segmentation fault."""
+    params = [p for group in opt.param_groups for p in group["params"]]
+    own = opt.state_dict()["param_groups"]
+    try:
+        groups, state = saved["param_groups"], saved["state"]
+        ok = (isinstance(groups, list) and len(groups) == len(own)
+              and all(isinstance(g, dict) and g.get("params") == o["params"] for g, o in zip(groups, own))
+              and isinstance(state, dict) and set(state) <= set(range(len(params))))
+        for i, s in state.items() if ok else ():
+            p = params[i]
+            ok = ok and isinstance(s, dict) and all(
+                isinstance(s.get(k), torch.Tensor) and s[k].shape == p.shape and s[k].dtype == p.dtype
+                and bool(torch.isfinite(s[k]).all()) for k in ("exp_avg", "exp_avg_sq"))
+            step = s.get("step") if isinstance(s, dict) else None
+            ok = ok and isinstance(step, torch.Tensor) and step.numel() == 1 and bool(torch.isfinite(step))
+    except (KeyError, TypeError, AttributeError):
+        ok = False
+    if not ok:
+        raise ValueError(f"--resume: {file} holds an optimizer state that does not fit this model "
+                         f"(Adam's moments of other shapes or types); train without --resume")
+
+
 def _restore(file: Path | None, fingerprint: str, model, opt, sched, gen, hist):
     if file is None or not file.exists():
         raise FileNotFoundError(f"--resume: no training checkpoint at {file}; train without --resume")
@@ -291,6 +316,7 @@ def _restore(file: Path | None, fingerprint: str, model, opt, sched, gen, hist):
             raise ValueError(f"--resume: {file} was changed after it was written (its digest does "
                              f"not match; or it is from an older persim); train without --resume")
         _check_state(file, st, hist.planned_epochs)
+        _check_optimizer(file, st["optimizer"], opt)
         model.load_state_dict(st["model"])
         opt.load_state_dict(st["optimizer"])
         sched.load_state_dict(st["scheduler"])

@@ -126,10 +126,47 @@ def check_disk(name: str, value: object, directory: str | Path, needed_bytes: fl
 
 
 def check_not_directory(*paths: str | Path) -> None:
-    """Refuse a directory (not a link to one) planted where persim will write a file."""
+    """Refuse a directory (not a link to one), or a device, FIFO or socket, planted where persim
+    writes a file: renaming a new file onto it would replace the node (a link is replaced, never
+    followed)."""
+    import stat
+
     for path in map(Path, paths):
-        if path.is_dir() and not path.is_symlink():
+        try:
+            mode = os.lstat(path).st_mode
+        except OSError:
+            continue
+        if stat.S_ISDIR(mode):
             raise FileExistsError(f"{path} is a directory, where persim writes a file; remove it")
+        if not (stat.S_ISREG(mode) or stat.S_ISLNK(mode)):
+            raise FileExistsError(f"{path} is a device, FIFO or socket, not a file persim may "
+                                  f"replace; give another path")
+
+
+#: the largest JSON file persim reads (summaries, cards, states): a bigger one is not persim's
+MAX_JSON_BYTES = 64 * 2**20
+
+
+def read_json_file(path: str | Path, what: str = "file") -> Any:
+    """``json.loads`` of a regular file (links followed) of at most :data:`MAX_JSON_BYTES`;
+    a FIFO, device or directory, or a larger file, is a ValueError naming it, never a read that
+    blocks or fills memory. A missing file is FileNotFoundError."""
+    import stat
+
+    path = Path(path)
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise ValueError(f"{what} {path} is not a regular file (a FIFO, device or directory)")
+        if st.st_size > MAX_JSON_BYTES:
+            raise ValueError(f"{what} {path} is {st.st_size} bytes, more than any persim writes "
+                             f"({MAX_JSON_BYTES})")
+        with os.fdopen(fd, "rb", closefd=False) as f:
+            data = f.read(MAX_JSON_BYTES + 1)
+    finally:
+        os.close(fd)
+    return json.loads(data)
 
 
 #: how many bytes longer than its target's name the temporary name of :func:`atomic_target` is
