@@ -33,6 +33,8 @@ def fit(data: Transitions, kind: str = "persim", seed: int = 0, device: str = "c
     :func:`~persim_agent.training.train_ensemble` (persim and pooled only: CaDM trains without
     an epoch checkpoint or log)."""
     check_kind(kind)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     if MODEL_KINDS[kind] is cadm.CaDMSimulator:
         if resume or tensorboard:
             raise ValueError(f"--{'resume' if resume else 'tensorboard'} applies to persim and "

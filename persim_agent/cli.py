@@ -108,7 +108,12 @@ def _cmd_behaviour_train(args: argparse.Namespace) -> int:
         raise ValueError("give --out DIR for the trained policies (then PERSIM_POLICY_DIR=DIR makes "
                          "persim use them; the shipped ones stay as they are)")
     _check_writable("--out", Path(out))
-    which = args.which or [str(i) for i in range(len(fam.policy_training_agents))] + ["test"]
+    known = [str(i) for i in range(len(fam.policy_training_agents))] + ["test"]
+    which = args.which or known
+    bad = [w for w in which if w not in known]
+    if bad:
+        raise ValueError(f"--which {bad[0]!r}: not a policy of {fam.env_id}; give agent indices "
+                         f"0..{len(known) - 2} and/or 'test'")
     for w in which:
         w = int(w) if w.isdigit() else w
         card = policies.train_policy(fam.env_id, w, seed=args.seed, max_steps=args.steps,

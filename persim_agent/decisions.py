@@ -75,6 +75,9 @@ class RewardSettings:
         if p and self.planner != "mpc":
             raise ValueError(f"uncertainty_penalty applies to planning in the learned simulator "
                              f"(planner 'mpc'), not {self.planner!r}; got {p}")
+        if self.bf16 and self.planner != "mpc":
+            raise ValueError(f"bf16 runs the learned simulator's networks; planner {self.planner!r} "
+                             f"has none to run and would ignore it")
         if self.lockstep > 1 and self.planner != "mpc":
             raise ValueError(f"lockstep plans episodes together in the learned simulator (planner "
                              f"'mpc'), not with planner {self.planner!r}; use lockstep 1")

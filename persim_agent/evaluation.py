@@ -157,7 +157,9 @@ def evaluate_prediction(sim: PersonalizedSimulator, units: Sequence[int] | None 
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     units = list(range(5)) if units is None else list(units)
     sim.check_units(units)  # clear error for an unknown unit before any work
-    check_memory("episodes", episodes, episodes * prediction_bytes_per_episode(sim, proto))
+    one = prediction_bytes_per_episode(sim, proto)
+    check_memory("scored_steps", f"{proto.horizon} (one episode)", one)   # a long horizon alone
+    check_memory("episodes", f"{episodes} of {proto.horizon} scored steps", episodes * one)
     backend, address = resolve_backend(backend, address)
     _test_policy(sim.env_id)  # a missing test policy fails here (and serial tasks reuse it)
     shared = {"sim": sim if backend == "serial" else sim.to_bytes(), "token": uuid.uuid4().hex,
