@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import persim_gym
-from persim_core.files import WriteFailed
+from persim_core.files import WriteFailed, check_not_directory
 from persim_core.tables import format_return, format_table
 from persim_agent.decisions import PLANNERS, RewardSettings
 from persim_agent.flags import Deprecated, add_fields, flag_name, from_args, warn_deprecated
@@ -826,6 +826,11 @@ def _check_writable(flag: str, path: str | Path | None, directory: bool = True,
     _check_names(flag, path, [] if directory else names or [path.name])
     if not directory and path.is_dir():
         raise ValueError(f"{flag} {path} is a directory; give a file name")
+    if not directory:
+        try:
+            check_not_directory(path)
+        except FileExistsError as e:
+            raise ValueError(f"{flag}: {e}") from None
     start = path if directory else path.parent
     if parent_must_exist and not start.is_dir():
         raise ValueError(f"{flag} {path}: the directory {start} does not exist; create it or give "

@@ -49,6 +49,14 @@ CASES = [
 
 #: refused by the command before its work (exit 2, one line), not by the parser
 REFUSED = [
+    # a setting the chosen planner has no use for, a policy a family does not have
+    (["eval", "reward", "--model", "m", "--planner", "true-mpc", "--bf16"],
+     "bf16 runs the learned simulator's networks; planner 'true-mpc' has none to run"),
+    (["behaviour", "train", "--env", "HeteroCartPole-v0", "--which", "evil", "--out", "o"],
+     "--which 'evil': not a policy of HeteroCartPole-v0; give agent indices 0..4 and/or 'test'"),
+    # a device or FIFO at an output name is never replaced by a file (it once turned /dev/full into one)
+    (["eval", "predict", "--model", "m", "--json", "/dev/null"],
+     "--json: /dev/null is a device, FIFO or socket, not a file persim may replace"),
     # names longer than the file system takes (255 bytes; files also need room for their temporary name)
     (["eval", "predict", "--model", "m", "--json", "a" * 300 + ".json"],
      "is 305 bytes; at most 241 are allowed"),
@@ -214,3 +222,27 @@ def test_a_second_policy_training_on_the_same_out_is_refused(cartpole_model, tmp
         assert main(["policy", "train", "--model", str(cartpole_model), "--units", "0", "--algo", "ppo",
                      "--steps", "64", "--out", str(out)]) == 2
     assert "is in use by another process" in capsys.readouterr().err and not out.exists()
+
+
+def test_the_learned_env_names_a_bad_unit_or_model(cartpole_model):
+    import gymnasium as gym
+
+    import persim_agent  # noqa: F401  (registers PersonalizedSim-v0)
+
+    for unit in ("x", 1.5, True, 10**6):
+        with pytest.raises(ValueError, match=r"unit must be an integer in 0\.\.\d+ \(a unit of the model\)"):
+            gym.make("PersonalizedSim-v0", model=str(cartpole_model), unit=unit)
+    with pytest.raises(ValueError, match="model must be a simulator directory .* got None"):
+        gym.make("PersonalizedSim-v0", model=None, unit=0)
+
+
+def test_a_summary_that_is_a_fifo_or_a_device_is_refused_not_read(cartpole_model, tmp_path, capsys):
+    """Reading a FIFO blocked forever and /dev/zero filled memory; both are one line now."""
+    for name, make in (("fifo", os.mkfifo), ("zero", lambda p: os.symlink("/dev/zero", p))):
+        model = tmp_path / name
+        model.mkdir()
+        shutil.copy(cartpole_model / "simulator.pt", model)
+        make(model / "simulator.json")
+        assert main(["check", "--model", str(model)]) == 2
+        err = capsys.readouterr().err
+        assert "simulator.json is not a regular file" in err and len(err.strip().splitlines()) == 1

@@ -4,6 +4,7 @@ Kills and signals are real (subprocesses), as are the datasets, checkpoints and 
 
 import hashlib
 import io
+import copy
 import json
 import os
 import re
@@ -886,6 +887,31 @@ def test_a_training_state_with_a_history_field_of_the_wrong_type_is_refused(root
     torch.save({**st, "digest": tensor_digest(st)}, ck)
     with pytest.raises(ValueError, match=r"holds history\.planned_epochs = 7, but this training plans 3"):
         train_ensemble(data, p, checkpoint=ck, resume=True, progress=False, num_actions=2)
+
+
+def test_a_training_state_whose_adam_moments_do_not_fit_is_refused_not_loaded(root, tmp_path):
+    """Moments of the wrong shape, under a recomputed digest, made torch segfault on resume."""
+    from persim_agent.presets import preset
+    from persim_agent.training import train_ensemble
+    from persim_core.files import tensor_digest
+
+    data = datasets.load_transitions(DS)
+    p = preset("HeteroCartPole-v0", epochs=3, ensemble=2)
+    ck = tmp_path / "training-checkpoint.pt"
+    train_ensemble(data, p, checkpoint=ck, progress=False, num_actions=2)
+    good = {k: v for k, v in torch.load(ck, weights_only=True).items() if k != "digest"}
+    for damage in ("shape", "dtype", "groups"):
+        st = copy.deepcopy(good)
+        first = st["optimizer"]["state"][0]
+        if damage == "shape":
+            first["exp_avg"] = torch.zeros(1)
+        elif damage == "dtype":
+            first["exp_avg_sq"] = first["exp_avg_sq"].double()
+        else:
+            st["optimizer"]["param_groups"] = []
+        torch.save({**st, "digest": tensor_digest(st)}, ck)
+        with pytest.raises(ValueError, match="holds an optimizer state that does not fit this model"):
+            train_ensemble(data, p, checkpoint=ck, resume=True, progress=False, num_actions=2)
 
 
 def test_the_batched_learned_env_refuses_an_overflowing_action_as_the_single_one_does(tmp_path, monkeypatch):
