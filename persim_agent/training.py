@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import io
 import math
 import time
 from dataclasses import dataclass, field
@@ -19,7 +20,7 @@ from persim_agent.model import TensorDynamicsModel
 from persim_agent.presets import ModelPreset
 from persim_gym import family
 from persim_gym.datasets import Transitions
-from persim_core.files import digest_matches, save_with_digest
+from persim_core.files import digest_matches, read_regular_file, save_with_digest
 
 
 class TrainingDiverged(FloatingPointError):
@@ -308,7 +309,8 @@ def _restore(file: Path | None, fingerprint: str, model, opt, sched, gen, hist):
     if file is None or not file.exists():
         raise FileNotFoundError(f"--resume: no training checkpoint at {file}; train without --resume")
     try:
-        st = torch.load(file, map_location="cpu", weights_only=True)
+        st = torch.load(io.BytesIO(read_regular_file(file, "--resume: training checkpoint")),
+                        map_location="cpu", weights_only=True)
         if st["fingerprint"] != fingerprint:
             raise ValueError(f"--resume: {file} was written for other data or settings; train "
                              f"without --resume (or with the settings of the interrupted run)")
@@ -317,6 +319,9 @@ def _restore(file: Path | None, fingerprint: str, model, opt, sched, gen, hist):
                              f"not match; or it is from an older persim); train without --resume")
         _check_state(file, st, hist.planned_epochs)
         _check_optimizer(file, st["optimizer"], opt)
+        _check_like(file, st["optimizer"]["param_groups"], opt.state_dict()["param_groups"],
+                    "optimizer.param_groups")
+        _check_like(file, st["scheduler"], sched.state_dict(), "scheduler")
         model.load_state_dict(st["model"])
         opt.load_state_dict(st["optimizer"])
         sched.load_state_dict(st["scheduler"])
@@ -332,19 +337,64 @@ def _restore(file: Path | None, fingerprint: str, model, opt, sched, gen, hist):
     return st["epochs_done"], st["best"], st["best_state"], st["since_best"], st["seconds"]
 
 
+def _unlike(saved: object, own: object, at: str) -> tuple[str, object] | None:
+    """The first place (and its value) where ``saved`` lacks ``own``'s structure (dict keys, list
+    lengths, value types) or holds a number not finite and >= 0 (an optimizer's or scheduler's
+    state: rates, betas, counters); ``None`` where it has it."""
+    if isinstance(own, dict):
+        if not isinstance(saved, dict) or set(saved) != set(own):
+            return at, saved
+        return next(filter(None, (_unlike(saved[k], own[k], f"{at}.{k}") for k in own)), None)
+    if isinstance(own, (list, tuple)):
+        if type(saved) is not type(own) or len(saved) != len(own):
+            return at, saved
+        return next(filter(None, (_unlike(s, o, f"{at}[{i}]") for i, (s, o) in enumerate(zip(saved, own)))),
+                    None)
+    if type(own) in (int, float):
+        return None if _finite(saved) else (at, saved)
+    return None if type(saved) is type(own) else (at, saved)
+
+
+def _check_like(file: Path, saved: object, own: object, at: str) -> None:
+    """Refuse a saved state ``at`` not of the structure of this training's own (:func:`_unlike`)."""
+    bad = _unlike(saved, own, at)
+    if bad is not None:
+        raise ValueError(f"--resume: {file} holds {bad[0]} = {bad[1]!r:.40} ({type(bad[1]).__name__}); "
+                         f"it must be as this training's own (its keys, types, finite numbers >= 0); "
+                         f"train without --resume")
+
+
 def _count(v: object) -> bool:
     return type(v) is int and v >= 0
+
+
+def _finite(v: object) -> bool:
+    return type(v) in (int, float) and math.isfinite(v) and v >= 0
 
 
 #: a training state's history fields besides the losses: what each must be, and its check
 _HISTORY_FIELDS = {
     **{k: ("an int >= 0", _count) for k in ("best_epoch", "planned_epochs", "batches_per_epoch",
                                             "steps", "excluded")},
-    "val_loss_members": ("a list of lists of numbers", lambda v: all(
+    **{k: ("a list of numbers", lambda v: isinstance(v, list) and all(type(x) in (int, float) for x in v))
+       for k in ("train_loss", "val_loss")},
+    "val_loss_members": ("a list of lists of numbers", lambda v: isinstance(v, list) and all(
         isinstance(row, list) and all(type(x) in (int, float) for x in row) for row in v)),
     "stopped_early": ("a bool", lambda v: type(v) is bool),
     "bf16": ("a bool or None", lambda v: v is None or type(v) is bool),
-    "seconds": ("a number >= 0 or None", lambda v: v is None or (type(v) in (int, float) and v >= 0))}
+    "seconds": ("a finite number >= 0 or None", lambda v: v is None or _finite(v))}
+
+
+def history_problem(history: dict) -> str | None:
+    """What is wrong with a saved history's fields (``"history.best_epoch = 'x' (str); it must
+    be an int >= 0"``), or ``None`` when each is of the type training writes."""
+    for k, (allowed, ok) in _HISTORY_FIELDS.items():
+        if k in history and not ok(history[k]):
+            return f"history.{k} = {history[k]!r:.40} ({type(history[k]).__name__}); it must be {allowed}"
+    val, best = history.get("val_loss", []), history.get("best_epoch", 0)
+    if val and best >= len(val):
+        return f"history.best_epoch = {best}; it must be below the {len(val)} epochs of history.val_loss"
+    return None
 
 
 def _check_state(file: Path, st: dict, epochs: int) -> None:
@@ -360,15 +410,14 @@ def _check_state(file: Path, st: dict, epochs: int) -> None:
             or len(history["train_loss"]) != done or not all(
                 isinstance(x, (int, float)) for k in ("train_loss", "val_loss") for x in history[k]):
         raise ValueError(f"--resume: {file} holds no history of its {done} epochs; train without --resume")
-    for k, (allowed, ok) in _HISTORY_FIELDS.items():
-        if k in history and not ok(history[k]):
-            raise ValueError(f"--resume: {file} holds history.{k} = {history[k]!r:.40} "
-                             f"({type(history[k]).__name__}); it must be {allowed}; train without --resume")
+    problem = history_problem(history)
+    if problem:
+        raise ValueError(f"--resume: {file} holds {problem}; train without --resume")
     if history.get("planned_epochs", epochs) != epochs:
         raise ValueError(f"--resume: {file} holds history.planned_epochs = {history['planned_epochs']}, "
                          f"but this training plans {epochs} epochs; train without --resume")
     if not isinstance(st["best"], float) or math.isnan(st["best"]) \
-            or not isinstance(st["seconds"], (int, float)):
+            or not _finite(st["seconds"]):
         raise ValueError(f"--resume: {file} holds an impossible best loss or time; train without --resume")
     if not all(torch.isfinite(v).all() for w in (st["model"], st["best_state"] or {})
                for v in w.values() if torch.is_tensor(v) and v.is_floating_point()):

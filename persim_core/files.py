@@ -169,6 +169,34 @@ def read_json_file(path: str | Path, what: str = "file") -> Any:
     return json.loads(data)
 
 
+#: the largest weights file persim reads (simulators, training states, covariate maps)
+MAX_WEIGHTS_BYTES = 4 * 2**30
+
+
+def read_regular_file(path: str | Path, what: str = "file", max_bytes: int = MAX_WEIGHTS_BYTES) -> bytes:
+    """The bytes of a regular file (links followed) of at most ``max_bytes``, for ``torch.load``:
+    a FIFO, device or directory, or a larger file, is a ValueError naming it, never a read that
+    blocks or fills memory. A missing file is FileNotFoundError."""
+    import stat
+
+    path = Path(path)
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise ValueError(f"{what} {path} is not a regular file (a FIFO, device or directory)")
+        if st.st_size > max_bytes:
+            raise ValueError(f"{what} {path} is {st.st_size} bytes, more than any persim writes "
+                             f"({max_bytes})")
+        with os.fdopen(fd, "rb", closefd=False) as f:
+            data = f.read(max_bytes + 1)
+    finally:
+        os.close(fd)
+    if len(data) > max_bytes:
+        raise ValueError(f"{what} {path} grew past {max_bytes} bytes while it was read")
+    return data
+
+
 #: how many bytes longer than its target's name the temporary name of :func:`atomic_target` is
 #: (a dot, a dot, mkstemp's 8 random characters and ``.tmp``)
 TEMPORARY_NAME_EXTRA = 14
