@@ -12,8 +12,9 @@ import json
 import math
 import os
 import time
+import warnings
 from pathlib import Path
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -24,8 +25,8 @@ import persim_gym
 from persim_agent.hardware import warn_slow_bf16
 from persim_agent.model import TensorDynamicsModel
 from persim_agent.presets import ModelPreset
-from persim_agent.training import Normaliser, TrainingHistory
-from persim_core.files import atomic_target, read_json_file, torch_bytes
+from persim_agent.training import Normaliser, TrainingHistory, history_problem
+from persim_core.files import atomic_target, read_json_file, read_regular_file, torch_bytes
 
 FORMAT_VERSION = 1
 CHECKPOINT_NAME = "simulator.pt"
@@ -305,11 +306,13 @@ class PersonalizedSimulator:
         weights. A missing summary is refused too: the weights cannot be checked without it."""
         path = Path(path)
         file = path / CHECKPOINT_NAME if path.is_dir() else path
-        if not file.exists():
-            raise CheckpointError(f"no simulator checkpoint at {file} (train one with `persim train`)")
-        if not file.is_file():
-            raise CheckpointError(f"{file} is not a file (a directory?); it holds no simulator")
-        data = file.read_bytes()
+        try:
+            data = read_regular_file(file, "simulator checkpoint")
+        except FileNotFoundError:
+            raise CheckpointError(f"no simulator checkpoint at {file} (train one with "
+                                  f"`persim train`)") from None
+        except (OSError, ValueError) as e:
+            raise CheckpointError(f"{file} is not a simulator checkpoint persim reads ({e})") from None
         sim = cls.from_bytes(data, device, env_id, origin=file, kinds=kinds)
         sha = hashlib.sha256(data).hexdigest()
         summary_file = file.parent / SUMMARY_NAME
@@ -330,6 +333,9 @@ class PersonalizedSimulator:
                 f"Retrain, restore both, or if {file.name} holds the weights you trust run "
                 f"`persim check --model {file.parent} --repair`")
         if problems:  # the old summary stays as evidence (a hard link), then is replaced
+            if os.path.lexists(summary_file) and not (summary_file.is_symlink() or summary_file.is_file()):
+                raise CheckpointError(f"{summary_file} is a directory, FIFO or device, not a summary "
+                                      f"--repair may replace; remove it, then run --repair again")
             _keep_as_evidence(summary_file)
             sim._write_files(file, sha)
         else:  # the wall time, which the weights file does not hold
@@ -362,6 +368,7 @@ class PersonalizedSimulator:
             persim_gym.checked_env_id(payload["env_id"], str(file))
         except ValueError as e:
             raise CheckpointError(str(e)) from None
+        _check_types(file, payload)
         if env_id is not None and persim_gym.family(env_id).env_id != payload["env_id"]:
             raise CheckpointError(f"{file} is a simulator of {payload['env_id']}, not of {env_id}")
         probe = gym.make(payload["env_id"])
@@ -369,6 +376,12 @@ class PersonalizedSimulator:
                 or list(probe.action_space.shape) != payload["action_shape"]):
             raise CheckpointError(f"{file}: shapes (state {payload['state_dim']}, action "
                                   f"{payload['action_shape']}) do not match {payload['env_id']}")
+        space = probe.action_space
+        want = int(space.n) if isinstance(space, gym.spaces.Discrete) else None
+        if payload["num_actions"] != want:
+            raise CheckpointError(f"{file}: field num_actions is {payload['num_actions']!r}, but "
+                                  f"{payload['env_id']} has {want if want else 'no'} discrete actions")
+        _check_units(file, payload["env_id"], payload["units"])
         _check_finite(file, payload)
         classes = kinds or {kind: cls for kind in cls.KINDS}
         if payload["kind"] not in classes:
@@ -457,6 +470,61 @@ def summary_differences(expected: Any, recorded: Any, where: str = "") -> list[s
     return [f"{where}: recorded {show(recorded)}, weights say {show(expected)}"]
 
 
+def _is_dict(v: object) -> bool:
+    return isinstance(v, dict) and all(isinstance(k, str) for k in v)
+
+
+#: a checkpoint payload's fields besides its env id and format: what each must be, and its check
+_PAYLOAD_FIELDS: dict[str, tuple[str, Callable[[Any], bool]]] = {
+    "package_version": ("a string", lambda v: isinstance(v, str)),
+    "kind": ("a string", lambda v: isinstance(v, str)),
+    "dataset_id": ("a string or None", lambda v: v is None or isinstance(v, str)),
+    "state_dim": ("an int > 0", lambda v: type(v) is int and v > 0),
+    "action_shape": ("a list of ints > 0", lambda v: isinstance(v, list) and all(
+        type(x) is int and x > 0 for x in v)),
+    "num_actions": ("an int > 0 or None", lambda v: v is None or (type(v) is int and v > 0)),
+    "units": ("a non-empty list of parameter dicts", lambda v: isinstance(v, list) and bool(v)
+              and all(_is_dict(u) for u in v)),
+    "preset": ("a dict of preset fields", _is_dict),
+    "normaliser": ("a dict of state_mean, state_std and delta_std", lambda v: _is_dict(v)
+                   and set(v) == set(Normaliser.__dataclass_fields__)),
+    "history": ("a dict of history fields", _is_dict),
+    "state_dict": ("a dict of tensors", lambda v: _is_dict(v) and all(map(torch.is_tensor, v.values()))),
+}
+
+
+def _check_types(file: Path | str, payload: dict[str, Any]) -> None:
+    """Each payload field of the type :meth:`PersonalizedSimulator.to_bytes` writes, the
+    history's fields included; else one :class:`CheckpointError` naming the file and the field."""
+    for k, (allowed, ok) in _PAYLOAD_FIELDS.items():
+        if (k in payload or k != "package_version") and not ok(payload.get(k)):
+            v = payload.get(k)
+            raise CheckpointError(f"{file}: field {k} = {v!r:.40} ({type(v).__name__}); it must be "
+                                  f"{allowed}; retrain or restore it")
+    problem = history_problem(payload["history"])
+    if problem:
+        raise CheckpointError(f"{file}: field {problem}; retrain or restore it")
+
+
+def _check_units(file: Path | str, env_id: str, units: list[dict[str, Any]]) -> None:
+    """The unit table of a checkpoint: each unit gives every covariate of ``env_id``'s family
+    (and maybe some fixed parameters), nothing else, as a finite number in its valid range (what
+    ``persim_gym.datasets`` writes); else one :class:`CheckpointError` naming the file and unit."""
+    fam = persim_gym.family(env_id)
+    names = {p.name for p in fam.params}
+    for i, unit in enumerate(units):
+        try:
+            if not set(fam.covariates) <= set(unit) <= names:
+                raise ValueError(f"its keys must include {', '.join(fam.covariates)} and be parameters "
+                                 f"of {env_id} ({', '.join(p.name for p in fam.params)})")
+            with warnings.catch_warnings():  # units added by persim_agent.latent may lie outside
+                warnings.simplefilter("ignore", persim_gym.OutOfTrainingRangeWarning)
+                fam.validate(unit)
+        except (TypeError, ValueError, OverflowError) as e:
+            raise CheckpointError(f"{file}: field units[{i}] = {json.dumps(unit, default=str)[:80]}: "
+                                  f"{e}; retrain or restore it") from None
+
+
 def _check_finite(file: Path, payload: dict[str, Any]) -> None:
     """Refuse weights or a normaliser that would poison every prediction."""
     for key, value in payload["state_dict"].items():
@@ -465,11 +533,15 @@ def _check_finite(file: Path, payload: dict[str, Any]) -> None:
                                   f"retrain the simulator")
     norm = payload["normaliser"]
     for key in ("state_mean", "state_std", "delta_std"):
-        v = np.asarray(norm.get(key, []), dtype=float)
+        try:
+            v = np.asarray(norm[key], dtype=float)
+        except (TypeError, ValueError, OverflowError):
+            v = np.full(1, np.nan)
         if v.shape != (payload["state_dim"],) or not np.isfinite(v).all() or (
                 key != "state_mean" and (v <= 0).any()):
-            raise CheckpointError(f"{file}: normaliser {key} must be {payload['state_dim']} finite "
-                                  f"values{' > 0' if key != 'state_mean' else ''}, got {v.tolist()}")
+            raise CheckpointError(f"{file}: field normaliser {key} must be {payload['state_dim']} "
+                                  f"finite values{' > 0' if key != 'state_mean' else ''}, got "
+                                  f"{json.dumps(norm[key], default=str)[:60]}")
 
 
 class FrozenDynamics:
