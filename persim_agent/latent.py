@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+import io
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,7 @@ from torch import nn
 
 import persim_gym
 from persim_agent.simulator import PersonalizedSimulator
-from persim_core.files import digest_matches, save_with_digest
+from persim_core.files import digest_matches, read_regular_file, save_with_digest
 
 LATENT_NAME = "latent.pt"
 
@@ -77,24 +78,76 @@ class CovariateMap:
             raise FileNotFoundError(f"no covariate map at {file}; fit one with `persim latent fit "
                                     f"--model {path}`")
         try:
-            d = torch.load(file, map_location="cpu", weights_only=True)
-            if not digest_matches(d):
+            data = read_regular_file(file, "covariate map")
+        except ValueError as e:
+            raise ValueError(f"{e}; refit it with `persim latent fit`") from None
+        try:
+            d = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+            if not isinstance(d, dict) or not digest_matches(d):
                 raise ValueError("digest")
-            net = _mlp(len(d["covariates"]), d["members"] * d["rank"])
-            net.load_state_dict(d["state_dict"])
-            cmap = cls(d["env_id"], tuple(d["covariates"]), net.eval(), d["members"], d["rank"],
-                       d["fraction"], d["train_units"])
-        except Exception as e:  # torch, pickle and load_state_dict raise several types
+        except Exception as e:  # torch and pickle raise several types
             why = "changed after it was written" if str(e) == "digest" else type(e).__name__
             raise ValueError(f"{file} is damaged or not a persim covariate map ({why}); "
                              f"refit it with `persim latent fit`") from None
-        if sim is not None:
-            want = (sim.env_id, sim.members, sim.preset.rank)
-            if (cmap.env_id, cmap.members, cmap.rank) != want:
-                raise ValueError(f"{file} was fitted for another simulator ({cmap.env_id}, "
-                                 f"{cmap.members} members, rank {cmap.rank}; this one: {want[0]}, "
-                                 f"{want[1]} members, rank {want[2]}); refit it with `persim latent fit`")
-        return cmap
+        _check_fields(file, d, sim)
+        try:
+            net = _mlp(len(d["covariates"]), d["members"] * d["rank"])
+            net.load_state_dict(d["state_dict"])
+        except Exception as e:  # load_state_dict raises several types
+            raise ValueError(f"{file} is damaged or not a persim covariate map ({type(e).__name__}); "
+                             f"refit it with `persim latent fit`") from None
+        return cls(d["env_id"], tuple(d["covariates"]), net.eval(), d["members"], d["rank"],
+                   d["fraction"], d["train_units"])
+
+
+def _positive(v: object) -> bool:
+    return type(v) is int and v > 0
+
+
+#: a covariate map's fields: what each must be, and its check
+_FIELDS = {
+    "env_id": ("a string", lambda v: isinstance(v, str)),
+    "covariates": ("a list of parameter names", lambda v: isinstance(v, list) and all(
+        isinstance(c, str) for c in v)),
+    "members": ("an int > 0", _positive),
+    "rank": ("an int > 0", _positive),
+    "fraction": ("a number in (0, 1]", lambda v: type(v) in (int, float) and 0 < v <= 1),
+    "train_units": ("a list of distinct unit ids (ints >= 0)", lambda v: isinstance(v, list) and all(
+        type(u) is int and u >= 0 for u in v) and len(set(v)) == len(v)),
+    "state_dict": ("a dict of tensors", lambda v: isinstance(v, dict) and all(
+        map(torch.is_tensor, v.values()))),
+}
+
+
+def _check_fields(file: Path, d: dict, sim: PersonalizedSimulator | None) -> None:
+    """A loaded covariate map's fields are what :func:`fit_covariate_map` writes, for ``sim``'s
+    env, members, rank and units; else one ``ValueError`` naming the file and the field."""
+    refit = "refit it with `persim latent fit`"
+    for k, (allowed, ok) in _FIELDS.items():
+        if not ok(d.get(k)):
+            raise ValueError(f"{file}: field {k} = {d.get(k)!r:.40} ({type(d.get(k)).__name__}); "
+                             f"it must be {allowed}; {refit}")
+    try:
+        fam = persim_gym.family(persim_gym.checked_env_id(d["env_id"], str(file)))
+    except ValueError as e:
+        raise ValueError(f"{e}; {refit}") from None
+    if sim is not None:
+        want = (sim.env_id, sim.members, sim.preset.rank)
+        if (d["env_id"], d["members"], d["rank"]) != want:
+            raise ValueError(f"{file} was fitted for another simulator ({d['env_id']}, "
+                             f"{d['members']} members, rank {d['rank']}; this one: {want[0]}, "
+                             f"{want[1]} members, rank {want[2]}); {refit}")
+    if tuple(d["covariates"]) != fam.covariates:
+        raise ValueError(f"{file}: field covariates = {d['covariates']!r:.60}; it must be "
+                         f"{list(fam.covariates)}, the covariates of {fam.env_id} in that order; {refit}")
+    units = len(sim.units) if sim is not None else None
+    if len(d["train_units"]) < 2 or (units is not None and max(d["train_units"]) >= units):
+        raise ValueError(f"{file}: field train_units = {d['train_units']!r:.60}; it must list at least "
+                         f"2 units{f' of 0..{units - 1}' if units else ''}; {refit}")
+    bias = d["state_dict"].get("4.bias")
+    if bias is None or tuple(bias.shape) != (d["members"] * d["rank"],):
+        raise ValueError(f"{file}: field state_dict does not hold the network of {d['members']} "
+                         f"members x rank {d['rank']}; {refit}")
 
 
 def _mlp(n_in: int, n_out: int) -> nn.Module:
