@@ -1,0 +1,213 @@
+"""Hostile model files: a simulator.pt, training-checkpoint.pt or latent.pt of the right format
+(digests recomputed) whose fields are of the wrong type or value, or a FIFO in a file's place,
+is refused in one line naming the file and the field; never a traceback, a hang, or a value used."""
+
+import os
+import shutil
+
+import pytest
+import torch
+
+from conftest import small_cartpole_run
+from persim_agent import latent
+from persim_agent.cli import main
+from persim_agent.presets import preset
+from persim_agent.simulator import CHECKPOINT_NAME, CheckpointError, PersonalizedSimulator
+from persim_agent.training import train_ensemble
+from persim_core.files import read_regular_file, save_with_digest
+
+DS = "persim/cartpole/random-v0"
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """(model dir, simulator, transitions) of a 2-member CartPole simulator."""
+    from persim_gym import datasets
+
+    mp, _, model, sim = small_cartpole_run(tmp_path_factory, ensemble=2)
+    yield model, sim, datasets.load_transitions(DS)
+    mp.undo()
+
+
+def crafted(model, tmp_path, change):
+    """A copy of ``model`` whose simulator.pt payload ``change`` mutated (simulator.json kept)."""
+    out = tmp_path / "crafted"
+    shutil.copytree(model, out)
+    payload = torch.load(out / CHECKPOINT_NAME, weights_only=True)
+    change(payload)
+    torch.save(payload, out / CHECKPOINT_NAME)
+    return out
+
+
+def _set(key, value):
+    return lambda p: p.__setitem__(key, value)
+
+
+def _units(**extra):
+    return lambda p: [u.update(extra) for u in p["units"]]
+
+
+@pytest.mark.parametrize("change", [
+    _set("units", "abcdefgh"), _set("units", []), _set("units", [1, 2]),
+    _units(max_episode_steps=3), _units(vectorization_mode="async"), _units(force=float("nan")),
+    _units(force=10**400), _units(force="x"), lambda p: [u.pop("force") for u in p["units"]]],
+    ids=["string", "empty", "ints", "max_episode_steps", "vectorization_mode", "nan", "bigint",
+         "str-value", "no-covariate"])
+def test_a_checkpoints_unit_table_is_checked(run, tmp_path, change):
+    m = crafted(run[0], tmp_path, change)
+    with pytest.raises(CheckpointError, match=r"simulator\.pt: field units"):
+        PersonalizedSimulator.load(m)
+
+
+def test_a_sound_unit_table_still_loads(run, tmp_path):
+    m = crafted(run[0], tmp_path, lambda p: None)
+    assert PersonalizedSimulator.from_bytes((m / CHECKPOINT_NAME).read_bytes()).units == run[1].units
+
+
+def _history(key, value):
+    return lambda p: p["history"].__setitem__(key, value)
+
+
+@pytest.mark.parametrize("change, field", [
+    (_set("history", [1]), "history"), (_set("preset", [1]), "preset"),
+    (_set("normaliser", [1]), "normaliser"), (_set("state_dict", [1]), "state_dict"),
+    (_set("num_actions", 0), "num_actions"), (_set("num_actions", None), "num_actions"),
+    (_set("num_actions", 3), "num_actions"), (_set("kind", ["persim"]), "kind"),
+    (_set("kind", {"a": 1}), "kind"), (_set("state_dim", "4"), "state_dim"),
+    (_set("dataset_id", 5), "dataset_id"), (_history("best_epoch", "x"), "history.best_epoch"),
+    (_history("best_epoch", 99), "history.best_epoch"), (_history("train_loss", "abc"), "history.train_loss"),
+    (lambda p: p["normaliser"].__setitem__("state_mean", "abcd"), "normaliser state_mean")])
+def test_payload_fields_of_the_wrong_type_are_named(run, tmp_path, capsys, change, field):
+    m = crafted(run[0], tmp_path, change)
+    with pytest.raises(CheckpointError, match=rf"simulator\.pt: field {field}\b"):
+        PersonalizedSimulator.load(m)
+    assert main(["check", "--model", str(m)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("persim: error: ") and err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_repair_refuses_a_history_of_strings_and_leaves_the_files(run, tmp_path, capsys):
+    m = crafted(run[0], tmp_path, _history("train_loss", "abc"))
+    before = sorted(os.listdir(m))
+    assert main(["check", "--model", str(m), "--repair"]) == 2
+    err = capsys.readouterr().err
+    assert "field history.train_loss" in err and "format code" not in err
+    assert sorted(os.listdir(m)) == before
+
+
+def test_repair_with_a_directory_as_the_summary_is_one_line(run, tmp_path, capsys):
+    m = crafted(run[0], tmp_path, lambda p: None)
+    (m / "simulator.json").unlink()
+    (m / "simulator.json").mkdir()
+    assert main(["check", "--model", str(m), "--repair"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("persim: error: ") and "is a directory, FIFO or device" in err
+    assert "Traceback" not in err and not [f for f in os.listdir(m) if "replaced" in f]
+
+
+# ---------------------------------------------------------------------------- training state
+@pytest.fixture(scope="module")
+def training(run, tmp_path_factory):
+    """(transitions, preset, checkpoint file) of a finished 2-epoch training."""
+    data, p = run[2], preset("HeteroCartPole-v0", epochs=2, ensemble=2)
+    file = tmp_path_factory.mktemp("train") / "training-checkpoint.pt"
+    train_ensemble(data, p, num_actions=2, progress=False, checkpoint=file)
+    return data, p, file
+
+
+def resume(training, tmp_path, change):
+    """Resume ``training`` from a copy of its checkpoint that ``change`` mutated (digest
+    recomputed)."""
+    data, p, file = training
+    st = torch.load(file, weights_only=True)
+    st.pop("digest")
+    change(st)
+    out = save_with_digest(tmp_path / "training-checkpoint.pt", st)
+    return train_ensemble(data, p, num_actions=2, progress=False, checkpoint=out, resume=True)
+
+
+def _lr(st):
+    st["optimizer"]["param_groups"][0]["lr"] = "x"
+
+
+@pytest.mark.parametrize("change, words", [
+    (lambda st: st["history"].__setitem__("bf16", "yes"), "history.bf16 = 'yes'"),
+    (lambda st: st["history"].__setitem__("stopped_early", "x"), "history.stopped_early"),
+    (_lr, "optimizer.param_groups[0].lr = 'x'"),
+    (lambda st: st["scheduler"].__setitem__("base_lrs", ["x"]), "scheduler.base_lrs[0] = 'x'"),
+    (lambda st: st["scheduler"].__setitem__("last_epoch", -3), "scheduler.last_epoch = -3"),
+    (lambda st: st["scheduler"].pop("_last_lr"), "scheduler = "),
+    (lambda st: st.__setitem__("seconds", float("nan")), "impossible best loss or time"),
+    (lambda st: st.__setitem__("seconds", float("inf")), "impossible best loss or time"),
+    (lambda st: st.__setitem__("seconds", -1.0), "impossible best loss or time"),
+    (lambda st: st["history"].__setitem__("seconds", float("nan")), "history.seconds")])
+def test_a_training_states_fields_are_checked_at_resume(training, tmp_path, change, words):
+    with pytest.raises(ValueError, match=r"^--resume: .*training-checkpoint\.pt holds ") as e:
+        resume(training, tmp_path, change)
+    assert words in str(e.value)
+
+
+def test_a_sound_training_state_resumes(training, tmp_path):
+    assert resume(training, tmp_path, lambda st: None)[2].epochs == 2
+
+
+# ---------------------------------------------------------------------------- covariate map
+@pytest.fixture(scope="module")
+def cmap_state(run):
+    """The saved state of a covariate map of the run's simulator (digest removed)."""
+    file = latent.fit_covariate_map(run[1], fraction=0.5, epochs=5).save(run[0].parent / "latent.pt")
+    d = torch.load(file, weights_only=True)
+    d.pop("digest")
+    return d
+
+
+def _latent(key, value):
+    return lambda s: s.__setitem__(key, value)
+
+
+@pytest.mark.parametrize("change, field", [
+    (_latent("covariates", ["evil", "x"]), "covariates"), (_latent("covariates", ["masspole", "masscart"]),
+                                                           "covariates"),
+    (_latent("covariates", "fl"), "covariates"), (_latent("covariates", ["length", "force"]), "covariates"),
+    (_latent("covariates", ["force", "force"]), "covariates"), (_latent("fraction", "x"), "fraction"),
+    (_latent("fraction", 0.0), "fraction"), (_latent("fraction", float("nan")), "fraction"),
+    (_latent("train_units", "x"), "train_units"), (_latent("train_units", [0, 999]), "train_units"),
+    (_latent("train_units", [1, 1]), "train_units"), (_latent("members", "2"), "members")])
+def test_a_covariate_maps_fields_are_checked(run, cmap_state, tmp_path, change, field):
+    import copy
+    d = copy.deepcopy(cmap_state)
+    change(d)
+    save_with_digest(tmp_path / latent.LATENT_NAME, d)
+    with pytest.raises(ValueError, match=rf"latent\.pt: field {field} = "):
+        latent.CovariateMap.load(tmp_path / latent.LATENT_NAME, run[1])
+
+
+def test_a_sound_covariate_map_loads(run, cmap_state, tmp_path):
+    save_with_digest(tmp_path / latent.LATENT_NAME, dict(cmap_state))
+    cmap = latent.CovariateMap.load(tmp_path / latent.LATENT_NAME, run[1])
+    assert cmap.covariates == ("force", "length")
+
+
+# ---------------------------------------------------------------------------- FIFOs
+def test_binary_files_are_read_only_from_regular_files(run, training, tmp_path):
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    for path in (fifo, tmp_path):
+        with pytest.raises(ValueError, match="is not a regular file"):
+            read_regular_file(path, "weights")
+    (tmp_path / "big").write_bytes(b"x" * 10)
+    with pytest.raises(ValueError, match="is 10 bytes"):
+        read_regular_file(tmp_path / "big", "weights", max_bytes=9)
+    m = tmp_path / "m"
+    m.mkdir()
+    os.mkfifo(m / CHECKPOINT_NAME)
+    with pytest.raises(CheckpointError, match="not a regular file"):
+        PersonalizedSimulator.load(m)
+    os.mkfifo(m / latent.LATENT_NAME)
+    with pytest.raises(ValueError, match="latent.pt is not a regular file"):
+        latent.CovariateMap.load(m / latent.LATENT_NAME, run[1])
+    data, p, _ = training
+    os.mkfifo(m / "training-checkpoint.pt")
+    with pytest.raises(ValueError, match="^--resume: training checkpoint .* is not a regular file"):
+        train_ensemble(data, p, num_actions=2, progress=False, checkpoint=m / "training-checkpoint.pt",
+                       resume=True)
