@@ -342,8 +342,11 @@ def _hyperparameter(text: str) -> tuple[str, object]:
 
 
 def _cmd_policy_train(args: argparse.Namespace) -> int:
-    from persim_agent.policy_training import train_in_simulator
+    from persim_agent.policy_training import check_checkpoint, recipe_for, train_in_simulator
+    from persim_gym.datasets import check_outside_datasets_root
 
+    if not args.out.strip():
+        raise ValueError("--out is empty; give the directory to write policy.zip and policy.json in")
     if Path(args.out).suffix == ".zip":
         warn_deprecated("--out FILE.zip", "--out DIR (DIR/policy.zip)")
         out = Path(args.out)
@@ -352,6 +355,7 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
         out = Path(args.out) / "policy.zip"
     _check_writable("--out", str(out), directory=False,
                     names=[out.name, *(out.with_suffix(x).name for x in (".json", ".ckpt.pt", ".ckpt.json"))])
+    check_outside_datasets_root("--out", out.parent)
     _check_writable("--tensorboard", args.tensorboard)
     options = {"start": args.start, "horizon": args.rollout_horizon,
                "max_disagreement": args.max_disagreement,
@@ -371,19 +375,27 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
     if args.morel_kappa is not None and args.max_disagreement is not None:
         raise ValueError("give --morel-kappa (a threshold relative to the data) or "
                          "--max-disagreement (an absolute one), not both")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with exclusive_lock(out.with_name(f".{out.name}.lock"), f"--out {out} (a training writing there)"):
-        if args.morel_kappa is not None:
-            from persim_agent.morel import train_morel
+    recipe_for(args.recipe, args.algo)   # refused before --out is made
+    if args.resume:
+        check_checkpoint(out)
+    made = not out.parent.exists()
+    try:
+        with exclusive_lock(out.with_name(f".{out.name}.lock"), f"--out {out} (a training writing there)"):
+            if args.morel_kappa is not None:
+                from persim_agent.morel import train_morel
 
-            res = train_morel(args.model, units, args.algo, args.steps, out, args.morel_kappa,
-                              **common)
-            m = res["morel"]
-            print(f"MOReL: halting above {m['threshold']:.4g} = {m['kappa']:g} x the largest "
-                  f"disagreement on the {m['data_transitions']} dataset transitions "
-                  f"({m['data_disagreement']:.4g})")
-        else:
-            res = train_in_simulator(args.model, units, args.algo, args.steps, out, **common)
+                res = train_morel(args.model, units, args.algo, args.steps, out, args.morel_kappa,
+                                  **common)
+                m = res["morel"]
+                print(f"MOReL: halting above {m['threshold']:.4g} = {m['kappa']:g} x the largest "
+                      f"disagreement on the {m['data_transitions']} dataset transitions "
+                      f"({m['data_disagreement']:.4g})")
+            else:
+                res = train_in_simulator(args.model, units, args.algo, args.steps, out, **common)
+    except BaseException:
+        if made and out.parent.is_dir() and not any(out.parent.iterdir()):
+            out.parent.rmdir()   # a refused run leaves no empty --out behind
+        raise
     print(f"wrote {out}: {res['algo']} ({res['recipe']}, {res['n_envs']} envs) trained "
           f"{res['num_timesteps']} simulated steps, {res['gradient_updates']} updates, inside the "
           f"learned simulator of units {_span(res['units'])} in {res['train_seconds']} s; "

@@ -173,11 +173,17 @@ def _save_checkpoint(agent: Any, out: Path, settings: dict[str, Any]) -> None:
     write_json_atomic(state, {"settings": settings, "num_timesteps": int(agent.num_timesteps)})
 
 
+def check_checkpoint(out: str | Path) -> None:
+    """Refuse ``--resume`` when no checkpoint lies beside the policy file ``out``."""
+    weights, state = _checkpoint_paths(Path(out).with_suffix(".zip"))
+    if not weights.exists() or not state.exists():
+        raise FileNotFoundError(f"--resume: no checkpoint {weights.name} / {state.name} beside {out}")
+
+
 def _load_checkpoint(agent: Any, out: Path, settings: dict[str, Any]) -> int:
     """Restore ``agent`` from ``out``'s checkpoint (weights only) and return its step count."""
     weights, state = _checkpoint_paths(out)
-    if not weights.exists() or not state.exists():
-        raise FileNotFoundError(f"--resume: no checkpoint {weights.name} / {state.name} beside {out}")
+    check_checkpoint(out)
     try:
         saved = json.loads(state.read_text())["settings"]
     except (OSError, ValueError, KeyError, TypeError):

@@ -103,6 +103,17 @@ def check_datasets_root(write: bool = False) -> Path:
     return root
 
 
+def check_outside_datasets_root(flag: str, out: str | Path) -> None:
+    """Refuse an output directory ``out`` inside the Minari datasets root, where a dataset rebuild
+    (``--force``) would delete it (what ``persim train`` refuses for its ``--out``)."""
+    from minari.storage import get_dataset_path
+
+    root, here = get_dataset_path().resolve(), Path(out).resolve()
+    if here == root or root in here.parents:
+        raise ValueError(f"{flag} {out} is inside the Minari datasets root {root}, where a dataset "
+                         f"rebuild (--force) would delete it; choose a directory outside it")
+
+
 @contextlib.contextmanager
 def _datasets_root(path: Path) -> Iterator[None]:
     old = os.environ.get("MINARI_DATASETS_PATH")
