@@ -35,6 +35,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from persim_agent.sim_env import _load
 from persim_agent.vec_env import SimVecEnv, agent_feature_table, policy_observation
 from persim_core.files import atomic_target, torch_bytes, write_json_atomic
 
@@ -83,6 +84,70 @@ def recipe_for(recipe: str | None, algo: str | None) -> tuple[str, Recipe]:
     if algo is not None and algo != r.algo:
         raise ValueError(f"recipe {recipe} trains {r.algo}, not {algo}; leave --algo out or pick another")
     return recipe, r
+
+
+#: the SB3 settings checked before a model is built: (integer?, lowest, highest, what is allowed)
+_HYPERPARAMETERS: dict[str, tuple[bool, float, float, str]] = {
+    "learning_rate": (False, 0.0, 10.0, "a number in (0, 10]"),
+    "n_steps": (True, 1, 10**7, "an integer in 1..10**7"),
+    "batch_size": (True, 1, 10**7, "an integer in 1..10**7"),
+    "n_epochs": (True, 1, 10**4, "an integer in 1..10**4"),
+    "buffer_size": (True, 1, 10**9, "an integer in 1..10**9"),
+    "learning_starts": (True, 0, 10**9, "an integer in 0..10**9"),
+    "train_freq": (True, 1, 10**7, "an integer in 1..10**7"),
+    "gradient_steps": (True, -1, 10**4, "-1 (as many as env steps) or an integer in 1..10**4"),
+    "target_update_interval": (True, 1, 10**9, "an integer in 1..10**9"),
+    "policy_delay": (True, 1, 10**4, "an integer in 1..10**4"),
+    "sde_sample_freq": (True, -1, 10**7, "-1 or an integer in 0..10**7"),
+    "gamma": (False, 0.0, 1.0, "a number in [0, 1]"),
+    "gae_lambda": (False, 0.0, 1.0, "a number in [0, 1]"),
+    "tau": (False, 0.0, 1.0, "a number in (0, 1]"),
+    "clip_range": (False, 0.0, 10.0, "a number in (0, 10]"),
+    "ent_coef": (False, 0.0, 1e3, "a number in [0, 1e3]"),
+    "vf_coef": (False, 0.0, 1e3, "a number in [0, 1e3]"),
+    "max_grad_norm": (False, 0.0, 1e6, "a number in (0, 1e6]"),
+    "exploration_fraction": (False, 0.0, 1.0, "a number in [0, 1]"),
+    "exploration_initial_eps": (False, 0.0, 1.0, "a number in [0, 1]"),
+    "exploration_final_eps": (False, 0.0, 1.0, "a number in [0, 1]"),
+    "target_policy_noise": (False, 0.0, 1e3, "a number in [0, 1e3]"),
+    "target_noise_clip": (False, 0.0, 1e3, "a number in [0, 1e3]"),
+}
+#: settings that must be strictly above their lowest value
+_ABOVE_LOWEST = ("learning_rate", "tau", "clip_range", "max_grad_norm")
+_BOOLEANS = ("use_sde", "normalize_advantage", "optimize_memory_usage")
+
+
+def hyperparameter_problem(algo: str, hp: Mapping[str, Any], n_envs: int = 1) -> str | None:
+    """What is wrong with the SB3 settings ``hp`` of ``algo`` on ``n_envs`` envs (``None``:
+    nothing): each setting the recipes use by type and range, SB3's own asserts (PPO's rollout and
+    minibatch of at least 2) before SB3 meets them, and ``policy_kwargs`` as cards allow it."""
+    from persim_gym.policies import check_policy_kwargs
+
+    for key, value in hp.items():
+        if key == "policy_kwargs":
+            if (problem := check_policy_kwargs(value)) is not None:
+                return problem
+        elif key in _BOOLEANS:
+            if not isinstance(value, bool):
+                return f"{key} must be true or false, got {json.dumps(value)[:80]}"
+        elif key == "ent_coef" and algo == "sac" and isinstance(value, str):
+            if not (value == "auto" or value.startswith("auto_")):
+                return f"ent_coef must be a number, 'auto' or 'auto_<initial value>', got {value[:80]!r}"
+        elif key in _HYPERPARAMETERS:
+            integer, low, high, allowed = _HYPERPARAMETERS[key]
+            kinds = (int,) if integer else (int, float)
+            ok = (not isinstance(value, bool) and isinstance(value, kinds) and np.isfinite(value)
+                  and low <= value <= high and not (key in _ABOVE_LOWEST and value == low)
+                  and not (key == "gradient_steps" and value == 0))
+            if not ok:
+                return f"{key} must be {allowed}, got {json.dumps(value)[:80]}"
+    if algo == "ppo":
+        if hp.get("n_steps", 2048) * n_envs < 2:
+            return (f"n_steps x n_envs must be at least 2 (PPO normalises advantages), "
+                    f"got {hp['n_steps']} x {n_envs}")
+        if hp.get("batch_size", 64) < 2:
+            return f"batch_size must be at least 2 for PPO, got {hp['batch_size']}"
+    return None
 
 
 class _PolicyObservation(gym.ObservationWrapper):
@@ -159,6 +224,24 @@ def policy_actor(path: str | Path, card: Mapping[str, Any], sim, unit: int,
     model = load_weights(path, sim.env_id, card["algo"], hp.get("policy_kwargs"), env=env, **extra)
     transform = env.observation if isinstance(env, gym.ObservationWrapper) else (lambda o: o)
     return lambda obs: model.predict(transform(np.asarray(obs)), deterministic=True)[0]
+
+
+def _check_training_memory(sim, algo: str, hp: Mapping[str, Any], n_envs: int, given: bool) -> None:
+    """Refuse, before anything is allocated, ``n_envs`` simulated envs (about 2 KiB each besides
+    the members' batched states) and ``algo``'s buffer (PPO: ``n_steps`` x ``n_envs`` rollout rows;
+    the others: ``buffer_size`` transitions) that would need more than half this machine's memory."""
+    from persim_core.files import check_memory
+
+    obs, act = sim.state_dim + 8, int(np.prod(sim.action_shape or (1,)))   # + agent features
+    per_env = 2048 + 4 * 4 * (sim.members + 2) * (obs + act)
+    if algo == "ppo":
+        rows, name, value = hp.get("n_steps", 2048) * n_envs, "n_steps", hp.get("n_steps", 2048)
+        buffer = rows * 4 * (obs + act + 6)
+    else:
+        name, value = "buffer_size", hp.get("buffer_size", 1_000_000)
+        buffer = value * 4 * (2 * obs + act + 3)
+    check_memory("n_envs", n_envs, n_envs * per_env)
+    check_memory(f"n_envs={n_envs}, {name}" if given else name, value, n_envs * per_env + buffer)
 
 
 def _checkpoint_paths(out: Path) -> tuple[Path, Path]:
@@ -239,16 +322,22 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
     hp = {**rec.hyperparameters, **(hyperparameters or {})}
     if options.get("shaping"):
         options.setdefault("shaping_gamma", hp.get("gamma", 0.99))   # the algorithm's discount
-    venv = SimVecEnv(model, unit_list, num_envs=n_envs or rec.n_envs, agent_features=agent_features,
+    num_envs = n_envs or rec.n_envs
+    if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+        raise ValueError(f"n_envs must be a positive integer, got {num_envs!r}")
+    if (problem := hyperparameter_problem(rec.algo, hp, num_envs)) is not None:
+        raise ValueError(f"hyperparameters: {problem}")
+    sim = _load(model, options.get("device", "cpu"))
+    _check_training_memory(sim, rec.algo, hp, num_envs, n_envs is not None)
+    venv = SimVecEnv(sim, unit_list, num_envs=num_envs, agent_features=agent_features,
                      seed=seed, threads=threads, **options)
-    sim = venv.sim
     discrete = venv.discrete
     allowed = ("ppo", "dqn") if discrete else ("ppo", "sac", "td3")
     if rec.algo not in allowed:
         raise ValueError(f"algo must be one of {', '.join(allowed)} for this action space, got {rec.algo!r}")
     out = Path(out).with_suffix(".zip")
     settings = {"model": str(model), "units": unit_list, "recipe": name, "algo": rec.algo,
-                "n_envs": venv.num_envs, "hyperparameters": hp, "agent_features": agent_features,
+                "n_envs": num_envs, "hyperparameters": hp, "agent_features": agent_features,
                 "simulator_options": options, "seed": seed, "steps": steps}
     try:
         agent = _algo_class(rec.algo)("MlpPolicy", venv, seed=seed, device="cpu", verbose=0,

@@ -4,6 +4,8 @@ refused with one line naming the file or argument, before any work or output."""
 import os
 from pathlib import Path
 
+import pytest
+
 from persim_agent.cli import main
 
 
@@ -31,3 +33,22 @@ def test_policy_train_empty_out_and_refused_runs_leave_no_output(cartpole_model,
     assert main(_policy_train(cartpole_model, str(tmp_path / "b"), "--algo", "ppo", "--resume")) == 2
     assert "no checkpoint policy.ckpt.pt" in capsys.readouterr().err
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+@pytest.mark.parametrize("setting, field", [
+    ("learning_rate=NaN", "learning_rate"), ("learning_rate=abc", "learning_rate"),
+    ("n_steps=1", "n_steps"), ("batch_size=0", "batch_size"), ("gamma=2", "gamma"),
+    ('policy_kwargs={"net_arch": [100000, 100000]}', "net_arch")])
+def test_policy_train_hyperparameters_are_checked_before_sb3_builds_its_model(
+        cartpole_model, tmp_path, capsys, setting, field):
+    assert main(_policy_train(cartpole_model, str(tmp_path / "p"), "--algo", "ppo", "--set", setting)) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("persim: error: hyperparameters: ") and field in err and err.count("\n") == 1
+    assert "Traceback" not in err and not (tmp_path / "p").exists()
+
+
+def test_policy_train_n_envs_beyond_memory_is_refused_before_allocating(cartpole_model, tmp_path, capsys):
+    assert main(_policy_train(cartpole_model, str(tmp_path / "p"), "--algo", "ppo",
+                              "--n-envs", str(10**9))) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("persim: error: n_envs=1000000000 would need about") and err.count("\n") == 1
