@@ -280,12 +280,38 @@ def _load_checkpoint(agent: Any, out: Path, settings: dict[str, Any]) -> int:
         params, steps = payload["parameters"], int(payload["num_timesteps"])
     except Exception as e:   # torch.load raises several types for a damaged or foreign file
         raise ValueError(f"--resume: {weights} is not a policy checkpoint ({type(e).__name__})") from None
+    most = settings["steps"] + agent.n_envs * settings["hyperparameters"].get("n_steps", 2048)
+    if not 0 <= steps <= most or steps % agent.n_envs:
+        raise ValueError(f"--resume: {weights}: num_timesteps must be a multiple of n_envs "
+                         f"{agent.n_envs} in 0..{most} (this run's steps and one rollout), got {steps}")
+    _check_checkpoint_tensors(agent, weights, params)
     try:
         agent.set_parameters(params, exact_match=True, device="cpu")
     except (ValueError, KeyError, RuntimeError) as e:
         raise ValueError(f"--resume: {weights} does not fit this policy ({type(e).__name__})") from None
     agent.num_timesteps = steps
     return agent.num_timesteps
+
+
+def _check_checkpoint_tensors(agent: Any, weights: Path, params: Any) -> None:
+    """Refuse non-finite weights and optimizer states that do not fit ``agent``'s parameters
+    (Adam's moments of another shape: SB3 would load them and fail inside ``learn``)."""
+    from stable_baselines3.common.save_util import recursive_getattr
+
+    from persim_agent.training import _check_optimizer
+
+    if not isinstance(params, dict) or set(params) != set(agent.get_parameters()):
+        raise ValueError(f"--resume: {weights} does not hold this policy's parameters "
+                         f"({', '.join(sorted(agent.get_parameters()))})")
+    for name, value in params.items():
+        target = recursive_getattr(agent, name)
+        if isinstance(target, torch.optim.Optimizer):
+            _check_optimizer(weights, value, target)
+        elif not isinstance(value, dict) or not all(
+                isinstance(v, torch.Tensor) and (not v.is_floating_point() or bool(torch.isfinite(v).all()))
+                for v in value.values()):
+            raise ValueError(f"--resume: {weights}: {name} holds non-finite or non-tensor weights; "
+                             f"train without --resume")
 
 
 def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str | None = None,

@@ -2,10 +2,13 @@
 refused with one line naming the file or argument, before any work or output."""
 
 import os
+import shutil
 from pathlib import Path
 
 import pytest
+import torch
 
+from persim_agent import policy_training
 from persim_agent.cli import main
 
 
@@ -52,3 +55,54 @@ def test_policy_train_n_envs_beyond_memory_is_refused_before_allocating(cartpole
                               "--n-envs", str(10**9))) == 2
     err = capsys.readouterr().err
     assert err.startswith("persim: error: n_envs=1000000000 would need about") and err.count("\n") == 1
+
+
+@pytest.fixture(scope="module")
+def interrupted_policy(cartpole_model, tmp_path_factory):
+    """policy.zip's weights-only checkpoint (policy.ckpt.pt/.ckpt.json) of a PPO run stopped after
+    training, and the arguments that resume it."""
+    out = tmp_path_factory.mktemp("policy") / "policy.zip"
+    kwargs = dict(recipe="ppo", n_envs=2, hyperparameters={"n_steps": 16, "batch_size": 32},
+                  eval_episodes=1, checkpoint_every=16)
+    mp = pytest.MonkeyPatch()
+
+    def stop(*args, **kwargs):
+        raise KeyboardInterrupt
+    mp.setattr(policy_training, "evaluate_on_real_env", stop)
+    with pytest.raises(KeyboardInterrupt):
+        policy_training.train_in_simulator(cartpole_model, 0, steps=64, out=out, **kwargs)
+    mp.undo()
+    assert out.with_suffix(".ckpt.pt").exists()
+    return out, kwargs
+
+
+def _adam_of_another_shape(s):
+    for st in s["parameters"]["policy.optimizer"]["state"].values():
+        st.update(exp_avg=torch.zeros(1), exp_avg_sq=torch.zeros(1))
+
+
+def _nan_weight(s):
+    weights = s["parameters"]["policy"]
+    key = next(iter(weights))
+    weights[key] = weights[key] * float("nan")
+
+
+@pytest.mark.parametrize("craft, message", [
+    (_adam_of_another_shape, "holds an optimizer state that does not fit"),
+    (lambda s: s.update(num_timesteps=-5), "num_timesteps must be a multiple of n_envs 2 in 0..96"),
+    (lambda s: s.update(num_timesteps=10**12), "num_timesteps must be a multiple of n_envs 2 in 0..96"),
+    (lambda s: s.update(num_timesteps=33), "num_timesteps must be a multiple"),
+    (_nan_weight, "policy holds non-finite or non-tensor weights")])
+def test_a_crafted_policy_checkpoint_is_refused_at_resume(cartpole_model, interrupted_policy, tmp_path,
+                                                          craft, message):
+    src, kwargs = interrupted_policy
+    out = tmp_path / "policy.zip"
+    for suffix in (".ckpt.pt", ".ckpt.json"):
+        shutil.copy(src.with_suffix(suffix), out.with_suffix(suffix))
+    state = torch.load(out.with_suffix(".ckpt.pt"), weights_only=True)
+    craft(state)
+    torch.save(state, out.with_suffix(".ckpt.pt"))
+    with pytest.raises(ValueError) as e:
+        policy_training.train_in_simulator(cartpole_model, 0, steps=64, out=out, resume=True, **kwargs)
+    assert str(e.value).startswith(f"--resume: {out.with_suffix('.ckpt.pt')}")
+    assert message in str(e.value) and "\n" not in str(e.value) and not out.exists()
