@@ -204,6 +204,56 @@ def evaluate_on_real_env(agent: Any, sim, units: Sequence[int], episodes: int, s
     return rows
 
 
+def _card_problem(card: Any, env_id: str | None) -> str | None:
+    """What is wrong with a card of :func:`train_in_simulator` (``None``: nothing)."""
+    from persim_gym.policies import ALGOS, check_policy_kwargs
+
+    if not isinstance(card, dict):
+        return f"must hold a JSON object, got {type(card).__name__}"
+
+    def count(v: Any) -> bool:
+        return type(v) is int and 0 <= v < 2**63
+    fields: dict[str, tuple[Callable[[Any], bool], str]] = {
+        "env_id": (lambda v: isinstance(v, str), "a string"),
+        "recipe": (lambda v: v in RECIPES, f"one of {', '.join(RECIPES)}"),
+        "algo": (lambda v: v in ALGOS, f"one of {', '.join(ALGOS)}"),
+        "hyperparameters": (lambda v: isinstance(v, dict), "a JSON object"),
+        "simulator_options": (lambda v: isinstance(v, dict), "a JSON object"),
+        "agent_features": (lambda v: isinstance(v, bool), "true or false"),
+        "units": (lambda v: isinstance(v, list) and bool(v) and all(map(count, v)),
+                  "a non-empty list of unit numbers"),
+        "n_envs": (lambda v: count(v) and v > 0, "a positive integer"),
+        "seed": (count, "a non-negative integer"), "steps": (count, "a non-negative integer"),
+        "num_timesteps": (count, "a non-negative integer")}
+    for key, (ok, allowed) in fields.items():
+        if key not in card:
+            return f"lacks the field {key!r}"
+        if not ok(card[key]):
+            return f"{key} must be {allowed}, got {json.dumps(card[key])[:80]}"
+    if env_id is not None and card["env_id"] != env_id:
+        return f"env_id is {card['env_id']!r}, but the model simulates {env_id}"
+    standardise = card["simulator_options"].get("standardise", False)
+    if not isinstance(standardise, bool):
+        return f"simulator_options standardise must be true or false, got {json.dumps(standardise)[:80]}"
+    if (problem := hyperparameter_problem(card["algo"], card["hyperparameters"], card["n_envs"])) is not None:
+        return f"hyperparameters: {problem}"
+    return check_policy_kwargs(card.get("policy_kwargs"))
+
+
+def read_policy_card(path: str | Path, env_id: str | None = None) -> dict[str, Any]:
+    """The card (``.json`` beside the ``.zip``) of a policy written by :func:`train_in_simulator`,
+    every field it is read for checked by type and value (``env_id``: the model's, which it must
+    name); one ValueError naming the file and the field otherwise."""
+    card_path = Path(path).with_suffix(".json")
+    try:
+        card = json.loads(card_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"policy card {card_path} cannot be read as JSON ({type(e).__name__})") from None
+    if (problem := _card_problem(card, env_id)) is not None:
+        raise ValueError(f"policy card {card_path}: {problem}")
+    return card
+
+
 def policy_actor(path: str | Path, card: Mapping[str, Any], sim, unit: int,
                  base_units: int | None = None) -> Callable[[np.ndarray], Any]:
     """``act(real_obs)`` of a policy file written by :func:`train_in_simulator` (its ``card``
@@ -214,12 +264,12 @@ def policy_actor(path: str | Path, card: Mapping[str, Any], sim, unit: int,
     see :func:`~persim_agent.vec_env.agent_feature_table`, for a unit added from ``latent.pt``)."""
     from persim_gym.policies import load_weights
 
-    options = card.get("simulator_options")
-    standardise = isinstance(options, dict) and bool(options.get("standardise"))
-    features = agent_feature_table(sim, [unit], base_units)[0] if card.get("agent_features") else None
+    if (problem := _card_problem(card, sim.env_id)) is not None:
+        raise ValueError(f"policy card {Path(path).with_suffix('.json')}: {problem}")
+    standardise = card["simulator_options"].get("standardise", False)
+    features = agent_feature_table(sim, [unit], base_units)[0] if card["agent_features"] else None
     env = real_env(sim, unit, features, standardise)
-    hp = card.get("hyperparameters")
-    hp = hp if isinstance(hp, dict) else {}
+    hp = card["hyperparameters"]
     extra = {"use_sde": hp["use_sde"]} if "use_sde" in hp else {}
     model = load_weights(path, sim.env_id, card["algo"], hp.get("policy_kwargs"), env=env, **extra)
     transform = env.observation if isinstance(env, gym.ObservationWrapper) else (lambda o: o)

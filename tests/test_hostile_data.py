@@ -1,6 +1,7 @@
 """Hostile inputs to ``persim policy train``, its checkpoints and cards, and to datasets: each is
 refused with one line naming the file or argument, before any work or output."""
 
+import json
 import os
 import shutil
 from pathlib import Path
@@ -106,3 +107,50 @@ def test_a_crafted_policy_checkpoint_is_refused_at_resume(cartpole_model, interr
         policy_training.train_in_simulator(cartpole_model, 0, steps=64, out=out, resume=True, **kwargs)
     assert str(e.value).startswith(f"--resume: {out.with_suffix('.ckpt.pt')}")
     assert message in str(e.value) and "\n" not in str(e.value) and not out.exists()
+
+
+@pytest.fixture(scope="module")
+def trained_policy(cartpole_model, tmp_path_factory):
+    """policy.zip and its card from persim policy train (PPO, 64 steps)."""
+    out = tmp_path_factory.mktemp("trained") / "policy.zip"
+    policy_training.train_in_simulator(cartpole_model, 0, "ppo", 64, out, eval_episodes=1,
+                                       hyperparameters={"n_steps": 64})
+    return out
+
+
+def _set(*keys):
+    def edit(card, value):
+        for k in keys[:-1]:
+            card = card[k]
+        card[keys[-1]] = value
+    return edit
+
+
+@pytest.mark.parametrize("edit, value, field", [
+    (_set("algo"), ["ppo"], "algo"),
+    (_set("hyperparameters", "policy_kwargs"), {"activation_fn": "os.system"}, "policy_kwargs"),
+    (_set("hyperparameters", "policy_kwargs"), {"evil": 1}, "policy_kwargs"),
+    (_set("hyperparameters", "policy_kwargs"), "x", "policy_kwargs"),
+    (_set("hyperparameters", "policy_kwargs"), {"net_arch": [30000] * 3}, "net_arch"),
+    (_set("hyperparameters", "policy_kwargs"), {"ortho_init": "x", "log_std_init": "y"}, "policy_kwargs"),
+    (_set("hyperparameters", "use_sde"), "x", "use_sde"),
+    (_set("simulator_options", "standardise"), "yes", "standardise"),
+    (_set("agent_features"), 1, "agent_features"),
+    (_set("env_id"), "HeteroPendulum-v0", "env_id")])
+def test_a_crafted_policy_card_is_refused_naming_the_card_and_field(cartpole_model, trained_policy, tmp_path,
+                                                                    edit, value, field):
+    from persim_agent.kinds import load_model
+
+    out = tmp_path / "policy.zip"
+    shutil.copy(trained_policy, out)
+    card = json.loads(trained_policy.with_suffix(".json").read_text())
+    edit(card, value)
+    out.with_suffix(".json").write_text(json.dumps(card))
+    sim = load_model(cartpole_model)
+    for read in (lambda: policy_training.read_policy_card(out, sim.env_id),
+                 lambda: policy_training.policy_actor(out, card, sim, 0)):
+        with pytest.raises(ValueError) as e:
+            read()
+        assert str(e.value).startswith(f"policy card {out.with_suffix('.json')}: ")
+        assert field in str(e.value) and "\n" not in str(e.value)
+    assert policy_training.read_policy_card(trained_policy)["algo"] == "ppo"
