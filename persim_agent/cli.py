@@ -153,9 +153,16 @@ def _cmd_data_build(args: argparse.Namespace) -> int:
 def _cmd_data_list(args: argparse.Namespace) -> int:
     import minari
 
-    rows = [[k, m.get("total_episodes"), m.get("total_steps"), m.get("persim", {}).get("policy"),
-             m.get("persim", {}).get("seed")]
-            for k, m in sorted(minari.list_local_datasets().items()) if "persim" in m]
+    rows = []
+    for k, m in sorted(minari.list_local_datasets().items()):
+        if not isinstance(m, dict) or "persim" not in m:
+            continue
+        if not isinstance(m["persim"], dict):
+            print(f"persim: warning: dataset {k!r} skipped: its metadata field persim must be a JSON "
+                  f"object, got {type(m['persim']).__name__}", file=sys.stderr)
+            continue
+        rows.append([k, m.get("total_episodes"), m.get("total_steps"), m["persim"].get("policy"),
+                     m["persim"].get("seed")])
     print(format_table(["dataset", "episodes", "steps", "policy", "seed"], rows))
     return 0
 

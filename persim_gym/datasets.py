@@ -70,6 +70,9 @@ def read_agents_file(path: str | Path, fam: Family) -> list[dict[str, float]]:
     for i, a in enumerate(data):
         try:
             agents.append(unit_record(fam, a))
+        except OverflowError:
+            raise ValueError(f"agents file {str(path)!r}, unit {i}: a value is too large for a float, "
+                             f"got {json.dumps(a)[:80]}; give finite numbers in range") from None
         except (TypeError, ValueError) as e:
             raise type(e)(f"agents file {str(path)!r}, unit {i}: {e}") from None
     return agents
@@ -106,8 +109,6 @@ def check_datasets_root(write: bool = False) -> Path:
 def check_outside_datasets_root(flag: str, out: str | Path) -> None:
     """Refuse an output directory ``out`` inside the Minari datasets root, where a dataset rebuild
     (``--force``) would delete it (what ``persim train`` refuses for its ``--out``)."""
-    from minari.storage import get_dataset_path
-
     root, here = get_dataset_path().resolve(), Path(out).resolve()
     if here == root or root in here.parents:
         raise ValueError(f"{flag} {out} is inside the Minari datasets root {root}, where a dataset "
@@ -486,11 +487,12 @@ def _episodes(ds: minari.MinariDataset) -> list[dict[str, Any]]:
                          f"`persim data build ... --force`") from None
 
 
-def _check_units(units: Any, fam: Family, episodes: int, source: str) -> None:
+def _check_units(units: Any, fam: Family, episodes: int, source: str,
+                 field: str = "its metadata field persim.units") -> None:
     """A dataset's recorded unit table: a list of one dict per episode, each giving every covariate
     of ``fam`` (and any of its fixed parameters) as a finite number in its range; else one
     ValueError naming the dataset and the field."""
-    field = f"{source}: its metadata field persim.units"
+    field = f"{source}: {field}"
     if not isinstance(units, list) or len(units) != episodes:
         got = f"{len(units)} entries" if isinstance(units, list) else json.dumps(units)[:60]
         raise ValueError(f"{field} must be a list of one parameter dict per episode ({episodes}), got "
@@ -498,7 +500,8 @@ def _check_units(units: Any, fam: Family, episodes: int, source: str) -> None:
     for i, unit in enumerate(units):
         if not (isinstance(unit, dict) and set(fam.covariates) <= set(unit)
                 and all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                        and (isinstance(v, int) or math.isfinite(v)) for v in unit.values())):
+                        and abs(v) < 1e308 and (isinstance(v, int) or math.isfinite(v))
+                        for v in unit.values())):
             raise ValueError(f"{field}[{i}] must map {', '.join(fam.covariates)} (and any other "
                              f"parameter of {fam.env_id}) to finite numbers, got {json.dumps(unit)[:80]}; "
                              f"rebuild it with `persim data build ... --force`")
@@ -547,17 +550,57 @@ def persim_metadata(ds: minari.MinariDataset) -> dict[str, Any]:
         fam = None
     if fam is None or not meta.get("combined_datasets"):
         raise ValueError(f"dataset {ds.spec.dataset_id!r} was not built by persim (no unit table)")
-    units = [{p.name: float(np.asarray(ep["infos"][p.name])[0]) for p in fam.params
-              if p.name in ep["infos"]} for ep in _episodes(ds)]
+    units = [{p.name: _first_info(ep["infos"][p.name]) for p in fam.params if p.name in ep["infos"]}
+             for ep in _episodes(ds)]
+    _check_units(units, fam, ds.total_episodes, source, "the unit of its episodes' infos")
     return {"env_id": fam.env_id, "policy": "+".join(meta["combined_datasets"]), "seed": None,
             "units": units, "package_version": None, "combined_from": list(meta["combined_datasets"])}
 
 
+def _first_info(value: Any) -> Any:
+    """An episode's parameter as its infos record it (the first step's; None where it has none,
+    for :func:`_check_units` to refuse)."""
+    a = np.asarray(value)
+    return a.flat[0].item() if a.size and a.dtype.kind in "biuf" else None
+
+
+def _check_episodes(episodes: list[dict[str, Any]], env_id: str, source: str) -> None:
+    """Each episode's arrays against ``env_id``'s spaces: one more observation than actions, of the
+    observation shape, finite numbers; actions of the action shape (Discrete: integers in range);
+    rewards, terminations and truncations one per action; else one ValueError naming the episode."""
+    env = gym.make(env_id)
+    obs_shape, space = env.observation_space.shape, env.action_space
+    env.close()
+    discrete = isinstance(space, gym.spaces.Discrete)
+    for i, ep in enumerate(episodes):
+        where = f"{source}: episode {i}"
+        keys = ("observations", "actions", "rewards", "terminations", "truncations")
+        arrays = {k: np.asarray(ep[k]) for k in keys}
+        n = len(arrays["rewards"])
+        want = {"observations": (n + 1, *obs_shape), "actions": (n, *space.shape), "rewards": (n,),
+                "terminations": (n,), "truncations": (n,)}
+        for key, a in arrays.items():
+            kinds = "iu" if key == "actions" and discrete else "biuf"
+            if a.shape != want[key] or a.dtype.kind not in kinds:
+                raise ValueError(f"{where}: {key} must be {'integers' if kinds == 'iu' else 'numbers'} "
+                                 f"of shape {want[key]}, got {a.dtype} of shape {a.shape}; rebuild it "
+                                 f"with `persim data build ... --force`")
+            if a.dtype.kind == "f" and not np.isfinite(a).all():
+                raise ValueError(f"{where}: {key} hold non-finite values; rebuild it with "
+                                 f"`persim data build ... --force`")
+        if discrete and not ((arrays["actions"] >= 0) & (arrays["actions"] < space.n)).all():
+            bad = arrays["actions"][(arrays["actions"] < 0) | (arrays["actions"] >= space.n)][0]
+            raise ValueError(f"{where}: actions must be in 0..{space.n - 1}, got {bad}; rebuild it "
+                             f"with `persim data build ... --force`")
+
+
 def load_transitions(dataset_id: str) -> Transitions:
-    """Read a persim dataset into flat arrays: per-episode reads, no per-step Python loop."""
+    """Read a persim dataset into flat arrays: per-episode reads, no per-step Python loop; every
+    episode checked against the env's spaces first."""
     ds = load_dataset(dataset_id)
     meta = persim_metadata(ds)
     episodes = _episodes(ds)
+    _check_episodes(episodes, meta["env_id"], f"dataset {dataset_id!r}")
     lengths = np.array([len(ep["rewards"]) for ep in episodes])
 
     def cat(key: str, sl: slice = slice(None)) -> np.ndarray:

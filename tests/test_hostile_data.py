@@ -6,6 +6,7 @@ import os
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -154,3 +155,97 @@ def test_a_crafted_policy_card_is_refused_naming_the_card_and_field(cartpole_mod
         assert str(e.value).startswith(f"policy card {out.with_suffix('.json')}: ")
         assert field in str(e.value) and "\n" not in str(e.value)
     assert policy_training.read_policy_card(trained_policy)["algo"] == "ppo"
+
+
+DS = "persim/cartpole/random-v0"
+
+
+@pytest.fixture
+def cartpole_data(tmp_path, monkeypatch):
+    """The data folder (metadata.json, main_data.hdf5) of a small CartPole dataset under a private
+    minari root."""
+    from persim_gym import datasets
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    datasets.build("HeteroCartPole-v0", "random", 5, seed=0, progress=False)
+    return tmp_path / "minari" / DS / "data"
+
+
+def _edit_metadata(data: Path, edit) -> None:
+    meta = json.loads((data / "metadata.json").read_text())
+    edit(meta)
+    (data / "metadata.json").write_text(json.dumps(meta))
+
+
+def test_a_huge_integer_unit_is_one_line_in_the_unit_table_and_the_agents_file(cartpole_data, tmp_path):
+    from persim_gym import datasets
+    from persim_gym.family import family
+
+    _edit_metadata(cartpole_data, lambda m: m["persim"]["units"][0].update(force=10**400))
+    with pytest.raises(ValueError, match=r"persim.units\[0\] must map force, length"):
+        datasets.statistics(DS)
+    agents = tmp_path / "agents.json"
+    agents.write_text('[{"force": 1' + "0" * 400 + "}]")
+    with pytest.raises(ValueError, match="agents.json', unit 0: a value is too large for a float"):
+        datasets.read_agents_file(agents, family("HeteroCartPole-v0"))
+
+
+def _replace(name, make):
+    def edit(f):
+        a = f[f"episode_1/{name}"][:]
+        del f[f"episode_1/{name}"]
+        f["episode_1"].create_dataset(name, data=make(a))
+    return edit
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda f: f["episode_1/actions"].__setitem__(3, 7), "episode 1: actions must be in 0..1, got 7"),
+    (lambda f: f["episode_1/actions"].__setitem__(3, -1), "episode 1: actions must be in 0..1, got -1"),
+    (_replace("actions", lambda a: a.astype(np.float64) + 0.5), "episode 1: actions must be integers"),
+    (_replace("observations", lambda o: o[:5]), "episode 1: observations must be numbers of shape"),
+    (_replace("observations", lambda o: np.zeros((len(o), 7), np.float32)), "episode 1: observations"),
+    (_replace("observations", lambda o: o.astype("S8")), "episode 1: observations must be numbers"),
+    (_replace("rewards", lambda r: r * np.nan), "episode 1: rewards hold non-finite values")])
+def test_episode_arrays_are_checked_against_the_env_spaces(cartpole_data, edit, message):
+    import h5py
+
+    from persim_gym import datasets
+
+    with h5py.File(cartpole_data / "main_data.hdf5", "r+") as f:
+        edit(f)
+    with pytest.raises(ValueError) as e:
+        datasets.load_transitions(DS)
+    assert str(e.value).startswith(f"dataset '{DS}': ") and message in str(e.value)
+    assert "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("infos, got", [(np.array([np.nan]), '"force": NaN'),
+                                        (np.zeros(0), '"force": null')])
+def test_units_read_from_a_combined_dataset_infos_are_checked(cartpole_data, infos, got):
+    import h5py
+
+    from persim_gym import datasets
+
+    def combined(m):
+        del m["persim"]
+        m["combined_datasets"] = [DS]
+    _edit_metadata(cartpole_data, combined)
+    with h5py.File(cartpole_data / "main_data.hdf5", "r+") as f:
+        del f["episode_0/infos/force"]
+        f["episode_0/infos"].create_dataset("force", data=infos)
+    with pytest.raises(ValueError) as e:
+        datasets.load_transitions(DS)
+    assert "the unit of its episodes' infos[0] must map force" in str(e.value) and got in str(e.value)
+
+
+def test_data_list_skips_a_dataset_with_a_malformed_persim_field(cartpole_data, capsys):
+    bad = cartpole_data.parent.parent / "bad-v0"
+    shutil.copytree(cartpole_data.parent, bad)
+    meta = json.loads((bad / "data" / "metadata.json").read_text())
+    meta.update(dataset_id="persim/cartpole/bad-v0", persim=[1])
+    (bad / "data" / "metadata.json").write_text(json.dumps(meta))
+    assert main(["data", "list"]) == 0
+    out, err = capsys.readouterr()
+    assert DS in out and "bad-v0" not in out
+    assert err == ("persim: warning: dataset 'persim/cartpole/bad-v0' skipped: its metadata field persim "
+                   "must be a JSON object, got list\n")
