@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import time
+import zipfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -240,6 +241,35 @@ def _card_problem(card: Any, env_id: str | None) -> str | None:
     return check_policy_kwargs(card.get("policy_kwargs"))
 
 
+#: the zip entry of a policy from :func:`train_in_simulator` recording what its card must say
+SHAPING_ENTRY = "persim-settings.json"
+
+
+def _shaping(card: Mapping[str, Any]) -> dict[str, Any]:
+    """The card fields that shape the policy's network and observations."""
+    hp = card["hyperparameters"]
+    return {"env_id": card.get("env_id"), "algo": card["algo"], "policy_kwargs": hp.get("policy_kwargs"),
+            "use_sde": hp.get("use_sde", False), "agent_features": card["agent_features"],
+            "standardise": card["simulator_options"].get("standardise", False)}
+
+
+def _check_card_matches(path: str | Path, card: Mapping[str, Any]) -> None:
+    """Refuse a card whose shaping fields differ from those the policy zip recorded (a policy
+    written before the entry existed has none: nothing to compare)."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            if SHAPING_ENTRY not in z.namelist():
+                return
+            saved = json.loads(z.read(SHAPING_ENTRY))
+    except (OSError, zipfile.BadZipFile, ValueError) as e:
+        raise ValueError(f"{path} is not a policy zip with readable settings ({type(e).__name__})") from None
+    own = _shaping(card)
+    diff = [k for k in own if not isinstance(saved, dict) or saved.get(k) != own[k]]
+    if diff:
+        raise ValueError(f"policy card {Path(path).with_suffix('.json')}: {', '.join(diff)} differ from "
+                         f"what {Path(path).name} was trained with; restore the card or retrain")
+
+
 def read_policy_card(path: str | Path, env_id: str | None = None) -> dict[str, Any]:
     """The card (``.json`` beside the ``.zip``) of a policy written by :func:`train_in_simulator`,
     every field it is read for checked by type and value (``env_id``: the model's, which it must
@@ -251,6 +281,7 @@ def read_policy_card(path: str | Path, env_id: str | None = None) -> dict[str, A
         raise ValueError(f"policy card {card_path} cannot be read as JSON ({type(e).__name__})") from None
     if (problem := _card_problem(card, env_id)) is not None:
         raise ValueError(f"policy card {card_path}: {problem}")
+    _check_card_matches(path, card)
     return card
 
 
@@ -266,6 +297,7 @@ def policy_actor(path: str | Path, card: Mapping[str, Any], sim, unit: int,
 
     if (problem := _card_problem(card, sim.env_id)) is not None:
         raise ValueError(f"policy card {Path(path).with_suffix('.json')}: {problem}")
+    _check_card_matches(path, card)
     standardise = card["simulator_options"].get("standardise", False)
     features = agent_feature_table(sim, [unit], base_units)[0] if card["agent_features"] else None
     env = real_env(sim, unit, features, standardise)
@@ -442,6 +474,8 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
     seconds = time.perf_counter() - t0
     with atomic_target(out) as tmp:
         agent.save(tmp)
+        with zipfile.ZipFile(tmp, "a") as z:   # what the card must say (policy_actor compares)
+            z.writestr(SHAPING_ENTRY, json.dumps(_shaping({"env_id": sim.env_id, **settings})))
     eval_units = unit_list if eval_units is None else [int(u) for u in eval_units]
     sim.check_units(eval_units)
     feats = agent_feature_table(sim, eval_units) if agent_features else None

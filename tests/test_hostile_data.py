@@ -249,3 +249,25 @@ def test_data_list_skips_a_dataset_with_a_malformed_persim_field(cartpole_data, 
     assert DS in out and "bad-v0" not in out
     assert err == ("persim: warning: dataset 'persim/cartpole/bad-v0' skipped: its metadata field persim "
                    "must be a JSON object, got list\n")
+
+
+@pytest.mark.parametrize("edit, value, field", [
+    (_set("simulator_options", "standardise"), True, "standardise"),
+    (_set("agent_features"), True, "agent_features"),
+    (_set("hyperparameters", "policy_kwargs"), {"net_arch": [8]}, "policy_kwargs")])
+def test_a_card_edit_the_policy_zip_disagrees_with_is_refused(cartpole_model, trained_policy, tmp_path,
+                                                              edit, value, field):
+    from persim_agent.kinds import load_model
+
+    out = tmp_path / "policy.zip"
+    shutil.copy(trained_policy, out)
+    card = json.loads(trained_policy.with_suffix(".json").read_text())
+    edit(card, value)
+    out.with_suffix(".json").write_text(json.dumps(card))
+    with pytest.raises(ValueError, match=f"policy card .*policy.json: {field} differ from what policy.zip"):
+        policy_training.read_policy_card(out)
+    with pytest.raises(ValueError, match=f"{field} differ"):
+        policy_training.policy_actor(out, card, load_model(cartpole_model), 0)
+    act = policy_training.policy_actor(trained_policy, policy_training.read_policy_card(trained_policy),
+                                       load_model(cartpole_model), 0)
+    assert act(np.zeros(4, np.float32)) in (0, 1)
