@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import time
+import zipfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +36,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from persim_agent.sim_env import _load
 from persim_agent.vec_env import SimVecEnv, agent_feature_table, policy_observation
 from persim_core.files import atomic_target, torch_bytes, write_json_atomic
 
@@ -83,6 +85,70 @@ def recipe_for(recipe: str | None, algo: str | None) -> tuple[str, Recipe]:
     if algo is not None and algo != r.algo:
         raise ValueError(f"recipe {recipe} trains {r.algo}, not {algo}; leave --algo out or pick another")
     return recipe, r
+
+
+#: the SB3 settings checked before a model is built: (integer?, lowest, highest, what is allowed)
+_HYPERPARAMETERS: dict[str, tuple[bool, float, float, str]] = {
+    "learning_rate": (False, 0.0, 10.0, "a number in (0, 10]"),
+    "n_steps": (True, 1, 10**7, "an integer in 1..10**7"),
+    "batch_size": (True, 1, 10**7, "an integer in 1..10**7"),
+    "n_epochs": (True, 1, 10**4, "an integer in 1..10**4"),
+    "buffer_size": (True, 1, 10**9, "an integer in 1..10**9"),
+    "learning_starts": (True, 0, 10**9, "an integer in 0..10**9"),
+    "train_freq": (True, 1, 10**7, "an integer in 1..10**7"),
+    "gradient_steps": (True, -1, 10**4, "-1 (as many as env steps) or an integer in 1..10**4"),
+    "target_update_interval": (True, 1, 10**9, "an integer in 1..10**9"),
+    "policy_delay": (True, 1, 10**4, "an integer in 1..10**4"),
+    "sde_sample_freq": (True, -1, 10**7, "-1 or an integer in 0..10**7"),
+    "gamma": (False, 0.0, 1.0, "a number in [0, 1]"),
+    "gae_lambda": (False, 0.0, 1.0, "a number in [0, 1]"),
+    "tau": (False, 0.0, 1.0, "a number in (0, 1]"),
+    "clip_range": (False, 0.0, 10.0, "a number in (0, 10]"),
+    "ent_coef": (False, 0.0, 1e3, "a number in [0, 1e3]"),
+    "vf_coef": (False, 0.0, 1e3, "a number in [0, 1e3]"),
+    "max_grad_norm": (False, 0.0, 1e6, "a number in (0, 1e6]"),
+    "exploration_fraction": (False, 0.0, 1.0, "a number in [0, 1]"),
+    "exploration_initial_eps": (False, 0.0, 1.0, "a number in [0, 1]"),
+    "exploration_final_eps": (False, 0.0, 1.0, "a number in [0, 1]"),
+    "target_policy_noise": (False, 0.0, 1e3, "a number in [0, 1e3]"),
+    "target_noise_clip": (False, 0.0, 1e3, "a number in [0, 1e3]"),
+}
+#: settings that must be strictly above their lowest value
+_ABOVE_LOWEST = ("learning_rate", "tau", "clip_range", "max_grad_norm")
+_BOOLEANS = ("use_sde", "normalize_advantage", "optimize_memory_usage")
+
+
+def hyperparameter_problem(algo: str, hp: Mapping[str, Any], n_envs: int = 1) -> str | None:
+    """What is wrong with the SB3 settings ``hp`` of ``algo`` on ``n_envs`` envs (``None``:
+    nothing): each setting the recipes use by type and range, SB3's own asserts (PPO's rollout and
+    minibatch of at least 2) before SB3 meets them, and ``policy_kwargs`` as cards allow it."""
+    from persim_gym.policies import check_policy_kwargs
+
+    for key, value in hp.items():
+        if key == "policy_kwargs":
+            if (problem := check_policy_kwargs(value)) is not None:
+                return problem
+        elif key in _BOOLEANS:
+            if not isinstance(value, bool):
+                return f"{key} must be true or false, got {json.dumps(value)[:80]}"
+        elif key == "ent_coef" and algo == "sac" and isinstance(value, str):
+            if not (value == "auto" or value.startswith("auto_")):
+                return f"ent_coef must be a number, 'auto' or 'auto_<initial value>', got {value[:80]!r}"
+        elif key in _HYPERPARAMETERS:
+            integer, low, high, allowed = _HYPERPARAMETERS[key]
+            kinds = (int,) if integer else (int, float)
+            ok = (not isinstance(value, bool) and isinstance(value, kinds) and np.isfinite(value)
+                  and low <= value <= high and not (key in _ABOVE_LOWEST and value == low)
+                  and not (key == "gradient_steps" and value == 0))
+            if not ok:
+                return f"{key} must be {allowed}, got {json.dumps(value)[:80]}"
+    if algo == "ppo":
+        if hp.get("n_steps", 2048) * n_envs < 2:
+            return (f"n_steps x n_envs must be at least 2 (PPO normalises advantages), "
+                    f"got {hp['n_steps']} x {n_envs}")
+        if hp.get("batch_size", 64) < 2:
+            return f"batch_size must be at least 2 for PPO, got {hp['batch_size']}"
+    return None
 
 
 class _PolicyObservation(gym.ObservationWrapper):
@@ -139,6 +205,86 @@ def evaluate_on_real_env(agent: Any, sim, units: Sequence[int], episodes: int, s
     return rows
 
 
+def _card_problem(card: Any, env_id: str | None) -> str | None:
+    """What is wrong with a card of :func:`train_in_simulator` (``None``: nothing)."""
+    from persim_gym.policies import ALGOS, check_policy_kwargs
+
+    if not isinstance(card, dict):
+        return f"must hold a JSON object, got {type(card).__name__}"
+
+    def count(v: Any) -> bool:
+        return type(v) is int and 0 <= v < 2**63
+    fields: dict[str, tuple[Callable[[Any], bool], str]] = {
+        "env_id": (lambda v: isinstance(v, str), "a string"),
+        "recipe": (lambda v: v in RECIPES, f"one of {', '.join(RECIPES)}"),
+        "algo": (lambda v: v in ALGOS, f"one of {', '.join(ALGOS)}"),
+        "hyperparameters": (lambda v: isinstance(v, dict), "a JSON object"),
+        "simulator_options": (lambda v: isinstance(v, dict), "a JSON object"),
+        "agent_features": (lambda v: isinstance(v, bool), "true or false"),
+        "units": (lambda v: isinstance(v, list) and bool(v) and all(map(count, v)),
+                  "a non-empty list of unit numbers"),
+        "n_envs": (lambda v: count(v) and v > 0, "a positive integer"),
+        "seed": (count, "a non-negative integer"), "steps": (count, "a non-negative integer"),
+        "num_timesteps": (count, "a non-negative integer")}
+    for key, (ok, allowed) in fields.items():
+        if key not in card:
+            return f"lacks the field {key!r}"
+        if not ok(card[key]):
+            return f"{key} must be {allowed}, got {json.dumps(card[key])[:80]}"
+    if env_id is not None and card["env_id"] != env_id:
+        return f"env_id is {card['env_id']!r}, but the model simulates {env_id}"
+    standardise = card["simulator_options"].get("standardise", False)
+    if not isinstance(standardise, bool):
+        return f"simulator_options standardise must be true or false, got {json.dumps(standardise)[:80]}"
+    if (problem := hyperparameter_problem(card["algo"], card["hyperparameters"], card["n_envs"])) is not None:
+        return f"hyperparameters: {problem}"
+    return check_policy_kwargs(card.get("policy_kwargs"))
+
+
+#: the zip entry of a policy from :func:`train_in_simulator` recording what its card must say
+SHAPING_ENTRY = "persim-settings.json"
+
+
+def _shaping(card: Mapping[str, Any]) -> dict[str, Any]:
+    """The card fields that shape the policy's network and observations."""
+    hp = card["hyperparameters"]
+    return {"env_id": card.get("env_id"), "algo": card["algo"], "policy_kwargs": hp.get("policy_kwargs"),
+            "use_sde": hp.get("use_sde", False), "agent_features": card["agent_features"],
+            "standardise": card["simulator_options"].get("standardise", False)}
+
+
+def _check_card_matches(path: str | Path, card: Mapping[str, Any]) -> None:
+    """Refuse a card whose shaping fields differ from those the policy zip recorded (a policy
+    written before the entry existed has none: nothing to compare)."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            if SHAPING_ENTRY not in z.namelist():
+                return
+            saved = json.loads(z.read(SHAPING_ENTRY))
+    except (OSError, zipfile.BadZipFile, ValueError) as e:
+        raise ValueError(f"{path} is not a policy zip with readable settings ({type(e).__name__})") from None
+    own = _shaping(card)
+    diff = [k for k in own if not isinstance(saved, dict) or saved.get(k) != own[k]]
+    if diff:
+        raise ValueError(f"policy card {Path(path).with_suffix('.json')}: {', '.join(diff)} differ from "
+                         f"what {Path(path).name} was trained with; restore the card or retrain")
+
+
+def read_policy_card(path: str | Path, env_id: str | None = None) -> dict[str, Any]:
+    """The card (``.json`` beside the ``.zip``) of a policy written by :func:`train_in_simulator`,
+    every field it is read for checked by type and value (``env_id``: the model's, which it must
+    name); one ValueError naming the file and the field otherwise."""
+    card_path = Path(path).with_suffix(".json")
+    try:
+        card = json.loads(card_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"policy card {card_path} cannot be read as JSON ({type(e).__name__})") from None
+    if (problem := _card_problem(card, env_id)) is not None:
+        raise ValueError(f"policy card {card_path}: {problem}")
+    _check_card_matches(path, card)
+    return card
+
+
 def policy_actor(path: str | Path, card: Mapping[str, Any], sim, unit: int,
                  base_units: int | None = None) -> Callable[[np.ndarray], Any]:
     """``act(real_obs)`` of a policy file written by :func:`train_in_simulator` (its ``card``
@@ -149,16 +295,35 @@ def policy_actor(path: str | Path, card: Mapping[str, Any], sim, unit: int,
     see :func:`~persim_agent.vec_env.agent_feature_table`, for a unit added from ``latent.pt``)."""
     from persim_gym.policies import load_weights
 
-    options = card.get("simulator_options")
-    standardise = isinstance(options, dict) and bool(options.get("standardise"))
-    features = agent_feature_table(sim, [unit], base_units)[0] if card.get("agent_features") else None
+    if (problem := _card_problem(card, sim.env_id)) is not None:
+        raise ValueError(f"policy card {Path(path).with_suffix('.json')}: {problem}")
+    _check_card_matches(path, card)
+    standardise = card["simulator_options"].get("standardise", False)
+    features = agent_feature_table(sim, [unit], base_units)[0] if card["agent_features"] else None
     env = real_env(sim, unit, features, standardise)
-    hp = card.get("hyperparameters")
-    hp = hp if isinstance(hp, dict) else {}
+    hp = card["hyperparameters"]
     extra = {"use_sde": hp["use_sde"]} if "use_sde" in hp else {}
     model = load_weights(path, sim.env_id, card["algo"], hp.get("policy_kwargs"), env=env, **extra)
     transform = env.observation if isinstance(env, gym.ObservationWrapper) else (lambda o: o)
     return lambda obs: model.predict(transform(np.asarray(obs)), deterministic=True)[0]
+
+
+def _check_training_memory(sim, algo: str, hp: Mapping[str, Any], n_envs: int, given: bool) -> None:
+    """Refuse, before anything is allocated, ``n_envs`` simulated envs (about 2 KiB each besides
+    the members' batched states) and ``algo``'s buffer (PPO: ``n_steps`` x ``n_envs`` rollout rows;
+    the others: ``buffer_size`` transitions) that would need more than half this machine's memory."""
+    from persim_core.files import check_memory
+
+    obs, act = sim.state_dim + 8, int(np.prod(sim.action_shape or (1,)))   # + agent features
+    per_env = 2048 + 4 * 4 * (sim.members + 2) * (obs + act)
+    if algo == "ppo":
+        rows, name, value = hp.get("n_steps", 2048) * n_envs, "n_steps", hp.get("n_steps", 2048)
+        buffer = rows * 4 * (obs + act + 6)
+    else:
+        name, value = "buffer_size", hp.get("buffer_size", 1_000_000)
+        buffer = value * 4 * (2 * obs + act + 3)
+    check_memory("n_envs", n_envs, n_envs * per_env)
+    check_memory(f"n_envs={n_envs}, {name}" if given else name, value, n_envs * per_env + buffer)
 
 
 def _checkpoint_paths(out: Path) -> tuple[Path, Path]:
@@ -173,11 +338,17 @@ def _save_checkpoint(agent: Any, out: Path, settings: dict[str, Any]) -> None:
     write_json_atomic(state, {"settings": settings, "num_timesteps": int(agent.num_timesteps)})
 
 
+def check_checkpoint(out: str | Path) -> None:
+    """Refuse ``--resume`` when no checkpoint lies beside the policy file ``out``."""
+    weights, state = _checkpoint_paths(Path(out).with_suffix(".zip"))
+    if not weights.exists() or not state.exists():
+        raise FileNotFoundError(f"--resume: no checkpoint {weights.name} / {state.name} beside {out}")
+
+
 def _load_checkpoint(agent: Any, out: Path, settings: dict[str, Any]) -> int:
     """Restore ``agent`` from ``out``'s checkpoint (weights only) and return its step count."""
     weights, state = _checkpoint_paths(out)
-    if not weights.exists() or not state.exists():
-        raise FileNotFoundError(f"--resume: no checkpoint {weights.name} / {state.name} beside {out}")
+    check_checkpoint(out)
     try:
         saved = json.loads(state.read_text())["settings"]
     except (OSError, ValueError, KeyError, TypeError):
@@ -191,12 +362,38 @@ def _load_checkpoint(agent: Any, out: Path, settings: dict[str, Any]) -> int:
         params, steps = payload["parameters"], int(payload["num_timesteps"])
     except Exception as e:   # torch.load raises several types for a damaged or foreign file
         raise ValueError(f"--resume: {weights} is not a policy checkpoint ({type(e).__name__})") from None
+    most = settings["steps"] + agent.n_envs * settings["hyperparameters"].get("n_steps", 2048)
+    if not 0 <= steps <= most or steps % agent.n_envs:
+        raise ValueError(f"--resume: {weights}: num_timesteps must be a multiple of n_envs "
+                         f"{agent.n_envs} in 0..{most} (this run's steps and one rollout), got {steps}")
+    _check_checkpoint_tensors(agent, weights, params)
     try:
         agent.set_parameters(params, exact_match=True, device="cpu")
     except (ValueError, KeyError, RuntimeError) as e:
         raise ValueError(f"--resume: {weights} does not fit this policy ({type(e).__name__})") from None
     agent.num_timesteps = steps
     return agent.num_timesteps
+
+
+def _check_checkpoint_tensors(agent: Any, weights: Path, params: Any) -> None:
+    """Refuse non-finite weights and optimizer states that do not fit ``agent``'s parameters
+    (Adam's moments of another shape: SB3 would load them and fail inside ``learn``)."""
+    from stable_baselines3.common.save_util import recursive_getattr
+
+    from persim_agent.training import _check_optimizer
+
+    if not isinstance(params, dict) or set(params) != set(agent.get_parameters()):
+        raise ValueError(f"--resume: {weights} does not hold this policy's parameters "
+                         f"({', '.join(sorted(agent.get_parameters()))})")
+    for name, value in params.items():
+        target = recursive_getattr(agent, name)
+        if isinstance(target, torch.optim.Optimizer):
+            _check_optimizer(weights, value, target)
+        elif not isinstance(value, dict) or not all(
+                isinstance(v, torch.Tensor) and (not v.is_floating_point() or bool(torch.isfinite(v).all()))
+                for v in value.values()):
+            raise ValueError(f"--resume: {weights}: {name} holds non-finite or non-tensor weights; "
+                             f"train without --resume")
 
 
 def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str | None = None,
@@ -233,16 +430,22 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
     hp = {**rec.hyperparameters, **(hyperparameters or {})}
     if options.get("shaping"):
         options.setdefault("shaping_gamma", hp.get("gamma", 0.99))   # the algorithm's discount
-    venv = SimVecEnv(model, unit_list, num_envs=n_envs or rec.n_envs, agent_features=agent_features,
+    num_envs = n_envs or rec.n_envs
+    if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+        raise ValueError(f"n_envs must be a positive integer, got {num_envs!r}")
+    if (problem := hyperparameter_problem(rec.algo, hp, num_envs)) is not None:
+        raise ValueError(f"hyperparameters: {problem}")
+    sim = _load(model, options.get("device", "cpu"))
+    _check_training_memory(sim, rec.algo, hp, num_envs, n_envs is not None)
+    venv = SimVecEnv(sim, unit_list, num_envs=num_envs, agent_features=agent_features,
                      seed=seed, threads=threads, **options)
-    sim = venv.sim
     discrete = venv.discrete
     allowed = ("ppo", "dqn") if discrete else ("ppo", "sac", "td3")
     if rec.algo not in allowed:
         raise ValueError(f"algo must be one of {', '.join(allowed)} for this action space, got {rec.algo!r}")
     out = Path(out).with_suffix(".zip")
     settings = {"model": str(model), "units": unit_list, "recipe": name, "algo": rec.algo,
-                "n_envs": venv.num_envs, "hyperparameters": hp, "agent_features": agent_features,
+                "n_envs": num_envs, "hyperparameters": hp, "agent_features": agent_features,
                 "simulator_options": options, "seed": seed, "steps": steps}
     try:
         agent = _algo_class(rec.algo)("MlpPolicy", venv, seed=seed, device="cpu", verbose=0,
@@ -271,6 +474,8 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
     seconds = time.perf_counter() - t0
     with atomic_target(out) as tmp:
         agent.save(tmp)
+        with zipfile.ZipFile(tmp, "a") as z:   # what the card must say (policy_actor compares)
+            z.writestr(SHAPING_ENTRY, json.dumps(_shaping({"env_id": sim.env_id, **settings})))
     eval_units = unit_list if eval_units is None else [int(u) for u in eval_units]
     sim.check_units(eval_units)
     feats = agent_feature_table(sim, eval_units) if agent_features else None

@@ -1,0 +1,273 @@
+"""Hostile inputs to ``persim policy train``, its checkpoints and cards, and to datasets: each is
+refused with one line naming the file or argument, before any work or output."""
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from persim_agent import policy_training
+from persim_agent.cli import main
+
+
+def _policy_train(model: Path, out: str, *extra: str) -> list[str]:
+    return ["policy", "train", "--model", str(model), "--units", "0", "--steps", "64",
+            "--episodes", "1", "--out", out, *extra]
+
+
+def test_policy_train_out_inside_the_datasets_root_is_refused(cartpole_model, capsys):
+    root = Path(os.environ["MINARI_DATASETS_PATH"])
+    out = root / "persim" / "cartpole" / "random-v0" / "pol"
+    assert main(_policy_train(cartpole_model, str(out), "--algo", "ppo", "--set", "n_steps=64")) == 2
+    err = capsys.readouterr().err
+    assert "--out" in err and "inside the Minari datasets root" in err and err.count("\n") == 1
+    assert not out.exists()
+
+
+def test_policy_train_empty_out_and_refused_runs_leave_no_output(cartpole_model, tmp_path, capsys,
+                                                                 monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(_policy_train(cartpole_model, "", "--algo", "ppo")) == 2
+    assert "--out is empty" in capsys.readouterr().err and not list(tmp_path.iterdir())
+    assert main(_policy_train(cartpole_model, str(tmp_path / "a"))) == 2
+    assert "--algo" in capsys.readouterr().err
+    assert main(_policy_train(cartpole_model, str(tmp_path / "b"), "--algo", "ppo", "--resume")) == 2
+    assert "no checkpoint policy.ckpt.pt" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+@pytest.mark.parametrize("setting, field", [
+    ("learning_rate=NaN", "learning_rate"), ("learning_rate=abc", "learning_rate"),
+    ("n_steps=1", "n_steps"), ("batch_size=0", "batch_size"), ("gamma=2", "gamma"),
+    ('policy_kwargs={"net_arch": [100000, 100000]}', "net_arch")])
+def test_policy_train_hyperparameters_are_checked_before_sb3_builds_its_model(
+        cartpole_model, tmp_path, capsys, setting, field):
+    assert main(_policy_train(cartpole_model, str(tmp_path / "p"), "--algo", "ppo", "--set", setting)) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("persim: error: hyperparameters: ") and field in err and err.count("\n") == 1
+    assert "Traceback" not in err and not (tmp_path / "p").exists()
+
+
+def test_policy_train_n_envs_beyond_memory_is_refused_before_allocating(cartpole_model, tmp_path, capsys):
+    assert main(_policy_train(cartpole_model, str(tmp_path / "p"), "--algo", "ppo",
+                              "--n-envs", str(10**9))) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("persim: error: n_envs=1000000000 would need about") and err.count("\n") == 1
+
+
+@pytest.fixture(scope="module")
+def interrupted_policy(cartpole_model, tmp_path_factory):
+    """policy.zip's weights-only checkpoint (policy.ckpt.pt/.ckpt.json) of a PPO run stopped after
+    training, and the arguments that resume it."""
+    out = tmp_path_factory.mktemp("policy") / "policy.zip"
+    kwargs = dict(recipe="ppo", n_envs=2, hyperparameters={"n_steps": 16, "batch_size": 32},
+                  eval_episodes=1, checkpoint_every=16)
+    mp = pytest.MonkeyPatch()
+
+    def stop(*args, **kwargs):
+        raise KeyboardInterrupt
+    mp.setattr(policy_training, "evaluate_on_real_env", stop)
+    with pytest.raises(KeyboardInterrupt):
+        policy_training.train_in_simulator(cartpole_model, 0, steps=64, out=out, **kwargs)
+    mp.undo()
+    assert out.with_suffix(".ckpt.pt").exists()
+    return out, kwargs
+
+
+def _adam_of_another_shape(s):
+    for st in s["parameters"]["policy.optimizer"]["state"].values():
+        st.update(exp_avg=torch.zeros(1), exp_avg_sq=torch.zeros(1))
+
+
+def _nan_weight(s):
+    weights = s["parameters"]["policy"]
+    key = next(iter(weights))
+    weights[key] = weights[key] * float("nan")
+
+
+@pytest.mark.parametrize("craft, message", [
+    (_adam_of_another_shape, "holds an optimizer state that does not fit"),
+    (lambda s: s.update(num_timesteps=-5), "num_timesteps must be a multiple of n_envs 2 in 0..96"),
+    (lambda s: s.update(num_timesteps=10**12), "num_timesteps must be a multiple of n_envs 2 in 0..96"),
+    (lambda s: s.update(num_timesteps=33), "num_timesteps must be a multiple"),
+    (_nan_weight, "policy holds non-finite or non-tensor weights")])
+def test_a_crafted_policy_checkpoint_is_refused_at_resume(cartpole_model, interrupted_policy, tmp_path,
+                                                          craft, message):
+    src, kwargs = interrupted_policy
+    out = tmp_path / "policy.zip"
+    for suffix in (".ckpt.pt", ".ckpt.json"):
+        shutil.copy(src.with_suffix(suffix), out.with_suffix(suffix))
+    state = torch.load(out.with_suffix(".ckpt.pt"), weights_only=True)
+    craft(state)
+    torch.save(state, out.with_suffix(".ckpt.pt"))
+    with pytest.raises(ValueError) as e:
+        policy_training.train_in_simulator(cartpole_model, 0, steps=64, out=out, resume=True, **kwargs)
+    assert str(e.value).startswith(f"--resume: {out.with_suffix('.ckpt.pt')}")
+    assert message in str(e.value) and "\n" not in str(e.value) and not out.exists()
+
+
+@pytest.fixture(scope="module")
+def trained_policy(cartpole_model, tmp_path_factory):
+    """policy.zip and its card from persim policy train (PPO, 64 steps)."""
+    out = tmp_path_factory.mktemp("trained") / "policy.zip"
+    policy_training.train_in_simulator(cartpole_model, 0, "ppo", 64, out, eval_episodes=1,
+                                       hyperparameters={"n_steps": 64})
+    return out
+
+
+def _set(*keys):
+    def edit(card, value):
+        for k in keys[:-1]:
+            card = card[k]
+        card[keys[-1]] = value
+    return edit
+
+
+@pytest.mark.parametrize("edit, value, field", [
+    (_set("algo"), ["ppo"], "algo"),
+    (_set("hyperparameters", "policy_kwargs"), {"activation_fn": "os.system"}, "policy_kwargs"),
+    (_set("hyperparameters", "policy_kwargs"), {"evil": 1}, "policy_kwargs"),
+    (_set("hyperparameters", "policy_kwargs"), "x", "policy_kwargs"),
+    (_set("hyperparameters", "policy_kwargs"), {"net_arch": [30000] * 3}, "net_arch"),
+    (_set("hyperparameters", "policy_kwargs"), {"ortho_init": "x", "log_std_init": "y"}, "policy_kwargs"),
+    (_set("hyperparameters", "use_sde"), "x", "use_sde"),
+    (_set("simulator_options", "standardise"), "yes", "standardise"),
+    (_set("agent_features"), 1, "agent_features"),
+    (_set("env_id"), "HeteroPendulum-v0", "env_id")])
+def test_a_crafted_policy_card_is_refused_naming_the_card_and_field(cartpole_model, trained_policy, tmp_path,
+                                                                    edit, value, field):
+    from persim_agent.kinds import load_model
+
+    out = tmp_path / "policy.zip"
+    shutil.copy(trained_policy, out)
+    card = json.loads(trained_policy.with_suffix(".json").read_text())
+    edit(card, value)
+    out.with_suffix(".json").write_text(json.dumps(card))
+    sim = load_model(cartpole_model)
+    for read in (lambda: policy_training.read_policy_card(out, sim.env_id),
+                 lambda: policy_training.policy_actor(out, card, sim, 0)):
+        with pytest.raises(ValueError) as e:
+            read()
+        assert str(e.value).startswith(f"policy card {out.with_suffix('.json')}: ")
+        assert field in str(e.value) and "\n" not in str(e.value)
+    assert policy_training.read_policy_card(trained_policy)["algo"] == "ppo"
+
+
+DS = "persim/cartpole/random-v0"
+
+
+@pytest.fixture
+def cartpole_data(tmp_path, monkeypatch):
+    """The data folder (metadata.json, main_data.hdf5) of a small CartPole dataset under a private
+    minari root."""
+    from persim_gym import datasets
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    datasets.build("HeteroCartPole-v0", "random", 5, seed=0, progress=False)
+    return tmp_path / "minari" / DS / "data"
+
+
+def _edit_metadata(data: Path, edit) -> None:
+    meta = json.loads((data / "metadata.json").read_text())
+    edit(meta)
+    (data / "metadata.json").write_text(json.dumps(meta))
+
+
+def test_a_huge_integer_unit_is_one_line_in_the_unit_table_and_the_agents_file(cartpole_data, tmp_path):
+    from persim_gym import datasets
+    from persim_gym.family import family
+
+    _edit_metadata(cartpole_data, lambda m: m["persim"]["units"][0].update(force=10**400))
+    with pytest.raises(ValueError, match=r"persim.units\[0\] must map force, length"):
+        datasets.statistics(DS)
+    agents = tmp_path / "agents.json"
+    agents.write_text('[{"force": 1' + "0" * 400 + "}]")
+    with pytest.raises(ValueError, match="agents.json', unit 0: a value is too large for a float"):
+        datasets.read_agents_file(agents, family("HeteroCartPole-v0"))
+
+
+def _replace(name, make):
+    def edit(f):
+        a = f[f"episode_1/{name}"][:]
+        del f[f"episode_1/{name}"]
+        f["episode_1"].create_dataset(name, data=make(a))
+    return edit
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda f: f["episode_1/actions"].__setitem__(3, 7), "episode 1: actions must be in 0..1, got 7"),
+    (lambda f: f["episode_1/actions"].__setitem__(3, -1), "episode 1: actions must be in 0..1, got -1"),
+    (_replace("actions", lambda a: a.astype(np.float64) + 0.5), "episode 1: actions must be integers"),
+    (_replace("observations", lambda o: o[:5]), "episode 1: observations must be numbers of shape"),
+    (_replace("observations", lambda o: np.zeros((len(o), 7), np.float32)), "episode 1: observations"),
+    (_replace("observations", lambda o: o.astype("S8")), "episode 1: observations must be numbers"),
+    (_replace("rewards", lambda r: r * np.nan), "episode 1: rewards hold non-finite values")])
+def test_episode_arrays_are_checked_against_the_env_spaces(cartpole_data, edit, message):
+    import h5py
+
+    from persim_gym import datasets
+
+    with h5py.File(cartpole_data / "main_data.hdf5", "r+") as f:
+        edit(f)
+    with pytest.raises(ValueError) as e:
+        datasets.load_transitions(DS)
+    assert str(e.value).startswith(f"dataset '{DS}': ") and message in str(e.value)
+    assert "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("infos, got", [(np.array([np.nan]), '"force": NaN'),
+                                        (np.zeros(0), '"force": null')])
+def test_units_read_from_a_combined_dataset_infos_are_checked(cartpole_data, infos, got):
+    import h5py
+
+    from persim_gym import datasets
+
+    def combined(m):
+        del m["persim"]
+        m["combined_datasets"] = [DS]
+    _edit_metadata(cartpole_data, combined)
+    with h5py.File(cartpole_data / "main_data.hdf5", "r+") as f:
+        del f["episode_0/infos/force"]
+        f["episode_0/infos"].create_dataset("force", data=infos)
+    with pytest.raises(ValueError) as e:
+        datasets.load_transitions(DS)
+    assert "the unit of its episodes' infos[0] must map force" in str(e.value) and got in str(e.value)
+
+
+def test_data_list_skips_a_dataset_with_a_malformed_persim_field(cartpole_data, capsys):
+    bad = cartpole_data.parent.parent / "bad-v0"
+    shutil.copytree(cartpole_data.parent, bad)
+    meta = json.loads((bad / "data" / "metadata.json").read_text())
+    meta.update(dataset_id="persim/cartpole/bad-v0", persim=[1])
+    (bad / "data" / "metadata.json").write_text(json.dumps(meta))
+    assert main(["data", "list"]) == 0
+    out, err = capsys.readouterr()
+    assert DS in out and "bad-v0" not in out
+    assert err == ("persim: warning: dataset 'persim/cartpole/bad-v0' skipped: its metadata field persim "
+                   "must be a JSON object, got list\n")
+
+
+@pytest.mark.parametrize("edit, value, field", [
+    (_set("simulator_options", "standardise"), True, "standardise"),
+    (_set("agent_features"), True, "agent_features"),
+    (_set("hyperparameters", "policy_kwargs"), {"net_arch": [8]}, "policy_kwargs")])
+def test_a_card_edit_the_policy_zip_disagrees_with_is_refused(cartpole_model, trained_policy, tmp_path,
+                                                              edit, value, field):
+    from persim_agent.kinds import load_model
+
+    out = tmp_path / "policy.zip"
+    shutil.copy(trained_policy, out)
+    card = json.loads(trained_policy.with_suffix(".json").read_text())
+    edit(card, value)
+    out.with_suffix(".json").write_text(json.dumps(card))
+    with pytest.raises(ValueError, match=f"policy card .*policy.json: {field} differ from what policy.zip"):
+        policy_training.read_policy_card(out)
+    with pytest.raises(ValueError, match=f"{field} differ"):
+        policy_training.policy_actor(out, card, load_model(cartpole_model), 0)
+    act = policy_training.policy_actor(trained_policy, policy_training.read_policy_card(trained_policy),
+                                       load_model(cartpole_model), 0)
+    assert act(np.zeros(4, np.float32)) in (0, 1)
