@@ -98,20 +98,20 @@ def render(cells: list[dict]) -> Path:
     paper = next((c for c in cells if not c["overrides"]), None)
     rows = []
     for c in cells:
-        ret, rmse = np.mean(c["icem_returns_selection"]), np.mean(c["rmse"]["selection"])
+        ret, rmse = np.mean(c["icem_returns_selection"]), np.median(c["rmse"]["selection"])
         rows.append([c["config"], f"{c['flops_per_step']:,}", f"{c['parameters']:,}",
                      f"{c['flops_per_step'] / paper['flops_per_step']:.3f}" if paper else "-",
-                     f"{rmse:.3f}", f"{np.mean(c['rmse']['test']):.3f}",
+                     f"{rmse:.3f}", f"{np.median(c['rmse']['test']):.3f}",
                      " ".join(f"{x:.0f}" for x in c["icem_returns_selection"]), f"{ret:.0f}",
                      f"{c['icem_ms_per_decision']:.0f}"])
-    table = format_table(["network", "FLOPs/step/member", "parameters", "x paper", "RMSE 5-9",
-                          "RMSE 0-4", "iCEM return 5-9 (1 ep each)", "mean", "ms/decision"], rows)
+    table = format_table(["network", "FLOPs/step/member", "parameters", "x paper", "median RMSE 5-9",
+                          "median RMSE 0-4", "iCEM return 5-9 (1 ep each)", "mean", "ms/decision"], rows)
     fig, (a, b) = figure(2, (10, 3.6))
     x = [c["flops_per_step"] for c in cells]
-    a.plot(x, [np.mean(c["rmse"]["selection"]) for c in cells], "o-", label="units 5-9")
-    a.plot(x, [np.mean(c["rmse"]["test"]) for c in cells], "s--", label="test agents 0-4")
+    a.plot(x, [np.median(c["rmse"]["selection"]) for c in cells], "o-", label="units 5-9")
+    a.plot(x, [np.median(c["rmse"]["test"]) for c in cells], "s--", label="test agents 0-4")
     b.plot(x, [np.mean(c["icem_returns_selection"]) for c in cells], "o-", color="C2")
-    for ax, ylabel in ((a, "prediction RMSE (paper protocol)"), (b, "iCEM return, units 5-9")):
+    for ax, ylabel in ((a, "median prediction RMSE"), (b, "iCEM return, units 5-9")):
         ax.set_xscale("log")
         ax.set_xlabel("FLOPs per simulated step per member")
         ax.set_ylabel(ylabel)
@@ -125,7 +125,8 @@ def render(cells: list[dict]) -> Path:
         "    python benchmarks/model_frontier.py", "",
         f"Every network trained on `{DATASET}` with the same schedule ({SCHEDULE['epochs']} epochs, "
         f"cosine learning rate, no hold-out, batch 512, 5 members); prediction RMSE under the paper "
-        f"protocol ({cells[0]['prediction_episodes'] if cells else '-'} episodes per unit); return: "
+        f"protocol ({cells[0]['prediction_episodes'] if cells else '-'} episodes per unit; the median "
+        f"over units, as one diverging unit swamps a mean); return: "
         f"iCEM at its authors' settings, one 1000-step episode per training unit 5-9, the five "
         f"planned in lockstep. Units 5-9 choose; the test agents' RMSE is shown beside, never "
         f"used. Machine: {machine}.", "", table, "", "![frontier](frontier.png)", ""])
@@ -150,7 +151,7 @@ def main() -> None:
                 continue
             cell = run_config(name, Path(args.runs), args.prediction_episodes, args.reuse_paper)
             write_json_atomic(file, cell)
-            print(f"{name}: RMSE 5-9 {np.mean(cell['rmse']['selection']):.3f}, iCEM 5-9 "
+            print(f"{name}: RMSE 5-9 {np.median(cell['rmse']['selection']):.3f}, iCEM 5-9 "
                   f"{np.mean(cell['icem_returns_selection']):.0f}", flush=True)
     cells = [json.loads(f.read_text()) for f in sorted(cells_dir.glob("*.json"))]
     print(render(cells).read_text())

@@ -22,7 +22,7 @@ from persim_agent.planning import (PLANNER_SETTINGS, ICEMSettings, MPCAgent, Pla
 from persim_agent.simulator import PersonalizedSimulator
 from persim_core import paper
 from persim_core.backend import forget, resolve_backend, run_tasks, worker_cached
-from persim_core.files import check_memory, env_bytes
+from persim_core.files import check_memory, env_bytes, read_json_file
 from persim_gym.policies import _algo_class
 
 PLANNERS = ("mpc", "true-mpc", "sb3")
@@ -179,13 +179,19 @@ def make_actor(sim: PersonalizedSimulator, unit: int, settings: RewardSettings
 
 
 def _card_of(path: str | Path) -> dict[str, Any]:
-    """The JSON card beside a policy file ({} where there is none or it is not a JSON object)."""
+    """The JSON card beside a policy file ({} where there is none); a card that is there but
+    cannot be read, or is no JSON object, is a ValueError naming it (never read as no card, which
+    would send the policy to SB3's unpickling loader)."""
     card = Path(path).with_suffix(".json")
-    try:
-        c = json.loads(card.read_text())
-    except (OSError, json.JSONDecodeError):
+    if not card.exists() and not card.is_symlink():
         return {}
-    return c if isinstance(c, dict) else {}
+    try:
+        c = read_json_file(card, "policy card")
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"policy card {card} cannot be read as JSON ({type(e).__name__})") from None
+    if not isinstance(c, dict):
+        raise ValueError(f"policy card {card} is not a JSON object")
+    return c
 
 
 def _load_sb3(path: str | Path, env_id: str, trust: bool = False):
@@ -200,12 +206,14 @@ def _load_sb3(path: str | Path, env_id: str, trust: bool = False):
 
     card = Path(path).with_suffix(".json")
     if card.exists():
-        try:
-            c = json.loads(card.read_text())
-            algo = c["algo"]
-        except (json.JSONDecodeError, KeyError, TypeError):
-            raise ValueError(f"{card} is not a policy card naming an algorithm ('algo')") from None
-        return load_weights(path, env_id, algo, c.get("policy_kwargs"))
+        from persim_gym.policies import check_policy_kwargs
+
+        c = _card_of(path)
+        problem = check_policy_kwargs(c.get("policy_kwargs")) if c.get("policy_kwargs") is not None else None
+        if not isinstance(c.get("algo"), str) or problem:
+            raise ValueError(f"{card} is not a policy card naming an algorithm ('algo') and sound "
+                             f"policy_kwargs{f' ({problem})' if problem else ''}")
+        return load_weights(path, env_id, c["algo"], c.get("policy_kwargs"))
     if not trust:
         raise ValueError(f"{path} has no card {card.name} naming its algorithm, so only SB3's own "
                          f"loader could read it, and that unpickles the file's 'data' entry, which "

@@ -845,7 +845,7 @@ def test_a_forged_training_state_with_impossible_fields_is_refused(root, tmp_pat
 def test_a_card_under_a_file_size_limit_writes_both_of_its_files_or_neither(root, tmp_path):
     path, _ = root
     whole = tmp_path / "whole"
-    assert main(["data", "card", DS, "--out", str(whole)]) == 0
+    assert main(["data", "card", "--dataset", DS, "--out", str(whole)]) == 0
     json_size = (whole / "cards" / "cartpole-random.json").stat().st_size
     assert (whole / "cards" / "cartpole-random.md").stat().st_size > json_size + 100
     out = tmp_path / "out"
@@ -854,7 +854,7 @@ def test_a_card_under_a_file_size_limit_writes_both_of_its_files_or_neither(root
         (out / "cards" / name).write_text("the old card\n")
     script = (f"import resource, sys; resource.setrlimit(resource.RLIMIT_FSIZE, ({json_size + 50},) * 2); "
               "from persim_cli import main; sys.exit(main())")     # room for the .json, not the .md
-    p = subprocess.run([sys.executable, "-c", script, "data", "card", DS, "--out", str(out)],
+    p = subprocess.run([sys.executable, "-c", script, "data", "card", "--dataset", DS, "--out", str(out)],
                        env=_env(path), capture_output=True, text=True, timeout=300)
     assert p.returncode == 1 and p.stderr.count("\n") == 1, p.stderr
     assert p.stderr.startswith("persim: error: could not write ") and "cartpole-random.md" in p.stderr
