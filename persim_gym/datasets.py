@@ -63,6 +63,8 @@ def read_agents_file(path: str | Path, fam: Family) -> list[dict[str, float]]:
         raise ValueError(f"agents file {str(path)!r} is a directory; give a JSON file") from None
     except json.JSONDecodeError as e:
         raise ValueError(f"agents file {str(path)!r} is not valid JSON: {e}") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"agents file {str(path)!r} is not text (not UTF-8); give a JSON file") from None
     if not isinstance(data, list) or not data or not all(isinstance(a, dict) for a in data):
         raise ValueError(f"agents file {str(path)!r} must hold a non-empty JSON list of parameter "
                          f"dicts like {json.dumps(dict(fam.test_agents[0]))}")

@@ -175,12 +175,16 @@ def test_force_replaces_and_without_it_an_existing_id_is_refused(capsys, minari_
     (["--env", "HeteroCartPole-v0", "--policy", "random", "--agents-file", "RANGE"],
      "unit 1: parameter 'length'"),
     (["--env", "HeteroCartPole-v0", "--policy", "random", "--agents-file", "MISSING"], "does not exist"),
+    (["--env", "HeteroCartPole-v0", "--policy", "random", "--agents-file", "BINARY"],
+     "is not text (not UTF-8)"),
 ])
 def test_bad_input_exits_nonzero_and_writes_nothing(extra, message, tmp_path, capsys, minari_root):
     files = {"BAD": "[{not json", "LIST": '{"force": 3}', "RANGE": '[{"force": 3}, {"length": -1}]'}
     extra = [str(tmp_path / x) if x in files or x == "MISSING" else x for x in extra]
     for name, text in files.items():
         (tmp_path / name).write_text(text)
+    (tmp_path / "BINARY").write_bytes(b"\xff\xfe[]")
+    extra = [str(tmp_path / x) if x == "BINARY" else x for x in extra]
     before = _entries(minari_root)
     assert main(["data", "build"] + extra) == 2
     err = capsys.readouterr().err
