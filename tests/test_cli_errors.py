@@ -172,7 +172,7 @@ def test_plot_is_checked_before_the_work_and_a_directory_gets_prediction_png(
 
 
 TOO_BIG = [
-    (["eval", "predict", "--episodes", "1000000000"], "episodes=1000000000"),
+    (["eval", "predict", "--episodes", "1000000000"], "episodes=1000000000 of 51 scored steps"),
     (["eval", "reward", "--episodes", "1000000000"], "episodes=1000000000 (5 units)"),
     (["eval", "reward", "--candidates", "1000000000"], "candidates=1000000000 (horizon 50)"),
     (["eval", "reward", "--planner", "true-mpc", "--candidates", "1000000000"],

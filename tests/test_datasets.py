@@ -217,7 +217,8 @@ def test_policy_training_refuses_unknown_agents_and_never_writes_the_shipped_pol
                                                                                       monkeypatch):
     assert main(["behaviour", "train", "--env", "HeteroHalfCheetah-v0", "--which", "7", "--out",
                  str(tmp_path)]) == 2
-    assert "index 0..3 of HeteroHalfCheetah-v0, got 7" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "--which '7': not a policy of HeteroHalfCheetah-v0; give agent indices 0..3" in err
     monkeypatch.delenv("PERSIM_POLICY_DIR", raising=False)
     assert main(["behaviour", "train", "--env", "HeteroCartPole-v0", "--which", "0"]) == 2
     assert "give --out DIR for the trained policies" in capsys.readouterr().err

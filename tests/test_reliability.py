@@ -802,7 +802,7 @@ def test_a_second_hostile_runs_cases_are_one_line(root, tmp_path, capsys):
     shutil.rmtree(m / "simulator.pt") if (m / "simulator.pt").is_dir() else (m / "simulator.pt").unlink()
     (m / "simulator.pt").mkdir()
     assert main(["check", "--model", str(m)]) == 2
-    assert "is not a file" in capsys.readouterr().err
+    assert "simulator.pt is not a regular file" in capsys.readouterr().err
     (tmp_path / "cards-out" / "README.md").mkdir(parents=True)
     assert main(["data", "card", "--dataset", DS, "--out", str(tmp_path / "cards-out")]) == 2
     assert "README.md is a directory" in capsys.readouterr().err
@@ -865,7 +865,8 @@ def test_a_card_under_a_file_size_limit_writes_both_of_its_files_or_neither(root
     ("planned_epochs", "3", "an int >= 0"), ("planned_epochs", 3.0, "an int >= 0"),
     ("planned_epochs", True, "an int >= 0"), ("steps", -1, "an int >= 0"),
     ("best_epoch", None, "an int >= 0"), ("stopped_early", 0, "a bool"), ("bf16", "no", "a bool or None"),
-    ("seconds", [1], "a number >= 0 or None"), ("val_loss_members", [["x"]], "a list of lists of numbers"),
+    ("seconds", [1], "a finite number >= 0 or None"),
+    ("val_loss_members", [["x"]], "a list of lists of numbers"),
 ])
 def test_a_training_state_with_a_history_field_of_the_wrong_type_is_refused(root, tmp_path, field, value,
                                                                             allowed):
