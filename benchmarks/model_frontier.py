@@ -93,6 +93,7 @@ def run_config(name: str, runs: Path, episodes: int, reuse_paper: str | None) ->
 
 def render(cells: list[dict]) -> Path:
     from _plot import figure, save
+    from matplotlib.ticker import NullFormatter
 
     cells = sorted(cells, key=lambda c: c["flops_per_step"])
     paper = next((c for c in cells if not c["overrides"]), None)
@@ -113,6 +114,7 @@ def render(cells: list[dict]) -> Path:
     b.plot(x, [np.mean(c["icem_returns_selection"]) for c in cells], "o-", color="C2")
     for ax, ylabel in ((a, "median prediction RMSE"), (b, "iCEM return, units 5-9")):
         ax.set_xscale("log")
+        ax.xaxis.set_minor_formatter(NullFormatter())   # the minor labels overlap
         ax.set_xlabel("FLOPs per simulated step per member")
         ax.set_ylabel(ylabel)
     for c, xx in zip(cells, x):
