@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import persim_gym
-from persim_core.files import WriteFailed, check_not_directory
+from persim_core.files import WriteFailed, check_output_name
 from persim_core.tables import format_return, format_table
 from persim_agent.decisions import PLANNERS, RewardSettings
 from persim_agent.flags import Deprecated, add_fields, flag_name, from_args, warn_deprecated
@@ -191,20 +191,16 @@ def _cmd_data_card(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from minari.storage import get_dataset_path
-
-    from persim_core.files import check_not_directory, exclusive_lock
+    from persim_core.files import check_output_name, exclusive_lock
+    from persim_gym.datasets import check_outside_datasets_root
 
     out = Path(args.out)
     _check_names("--out", out)
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"--out {out} is a file; give a directory")
-    root = get_dataset_path().resolve()
-    if out.resolve() == root or root in out.resolve().parents:
-        raise ValueError(f"--out {out} is inside the Minari datasets root {root}, where a dataset "
-                         f"rebuild (--force) would delete it; choose a directory outside it")
+    check_outside_datasets_root("--out", out)
     _check_writable("--out", out)
-    check_not_directory(*(out / name for name in (  # refused before the epochs, not at the end
+    check_output_name(*(out / name for name in (  # refused before the epochs, not at the end
         "simulator.pt", "simulator.json", "training.csv", "training-checkpoint.pt")))
     with exclusive_lock(out / ".persim-train.lock", f"--out {out} (a training writing there)"):
         return _train_locked(args, out)
@@ -847,7 +843,7 @@ def _check_writable(flag: str, path: str | Path | None, directory: bool = True,
         raise ValueError(f"{flag} {path} is a directory; give a file name")
     if not directory:
         try:
-            check_not_directory(path)
+            check_output_name(path)
         except FileExistsError as e:
             raise ValueError(f"{flag}: {e}") from None
     start = path if directory else path.parent

@@ -380,7 +380,7 @@ def _check_checkpoint_tensors(agent: Any, weights: Path, params: Any) -> None:
     (Adam's moments of another shape: SB3 would load them and fail inside ``learn``)."""
     from stable_baselines3.common.save_util import recursive_getattr
 
-    from persim_agent.training import _check_optimizer
+    from persim_agent.training import check_optimizer_state
 
     if not isinstance(params, dict) or set(params) != set(agent.get_parameters()):
         raise ValueError(f"--resume: {weights} does not hold this policy's parameters "
@@ -388,7 +388,7 @@ def _check_checkpoint_tensors(agent: Any, weights: Path, params: Any) -> None:
     for name, value in params.items():
         target = recursive_getattr(agent, name)
         if isinstance(target, torch.optim.Optimizer):
-            _check_optimizer(weights, value, target)
+            check_optimizer_state(weights, value, target)
         elif not isinstance(value, dict) or not all(
                 isinstance(v, torch.Tensor) and (not v.is_floating_point() or bool(torch.isfinite(v).all()))
                 for v in value.values()):

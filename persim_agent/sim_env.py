@@ -142,7 +142,7 @@ class _SimCore:
                              "agent's parameters, mapped to a factor by the model's latent.pt)")
         if params is not None:
             unit = self._unseen_unit(params)
-        self._check_unit(unit)
+        self.sim.check_units([unit])
         if params is not None and start != "env":
             raise ValueError(f"start={start!r} needs dataset states; an unseen agent has none, "
                              f"use start='env'")
@@ -169,14 +169,8 @@ class _SimCore:
             self.real = gym.make(self.sim.env_id, render_mode=self.render_mode, **self.params)
             self._dynamics = self.sim.frozen(self.bf16)
 
-    def _check_unit(self, unit: Any) -> None:
-        n = len(self.sim.units)
-        if isinstance(unit, bool) or not isinstance(unit, (int, np.integer)) or not 0 <= unit < n:
-            raise ValueError(f"unit must be an integer in 0..{n - 1} (a unit of the model), got {unit!r}")
-
     def use_unit(self, unit: int) -> None:
         """Simulate ``unit`` from now on (its real env gives spaces, starts and the renderer)."""
-        self._check_unit(unit)
         self.unit = int(unit)
         self.params = self.family.validate(self.sim.units[self.unit])
         self.real = gym.make(self.sim.env_id, render_mode=self.render_mode, **self.params)

@@ -123,7 +123,9 @@ class PersonalizedSimulator:
         """Unit ids (a scalar broadcast to ``n``, or ``n`` integers) as a long tensor, checked."""
         u = np.broadcast_to(np.asarray(units), (n,)) if np.ndim(units) == 0 else np.asarray(units)
         if u.shape != (n,) or u.dtype.kind not in "iu":
-            raise ValueError(f"units must be an integer or {n} integers, got shape {u.shape}")
+            what = "an integer unit id" if n == 1 else f"an integer or {n} integer unit ids"
+            raise ValueError(f"units must be {what} (0..{len(self.units) - 1}), got "
+                             f"{np.asarray(units).tolist()!r}")
         if (u < 0).any() or (u >= len(self.units)).any():
             bad = u[(u < 0) | (u >= len(self.units))][0]
             raise ValueError(f"unknown unit {int(bad)}: this simulator has units 0..{len(self.units) - 1}")

@@ -280,7 +280,7 @@ def _save_state(file: Path, fingerprint: str, epochs_done: int, model, opt, sche
     save_with_digest(file, state)
 
 
-def _check_optimizer(file: Path, saved: object, opt: torch.optim.Optimizer) -> None:
+def check_optimizer_state(file: Path, saved: object, opt: torch.optim.Optimizer) -> None:
     """Refuse an optimizer state that does not fit ``opt``'s parameters (Adam's moments of another
     shape or dtype, other groups): torch would load it and then fail inside its kernels, up to a
     segmentation fault."""
@@ -318,7 +318,7 @@ def _restore(file: Path | None, fingerprint: str, model, opt, sched, gen, hist):
             raise ValueError(f"--resume: {file} was changed after it was written (its digest does "
                              f"not match; or it is from an older persim); train without --resume")
         _check_state(file, st, hist.planned_epochs)
-        _check_optimizer(file, st["optimizer"], opt)
+        check_optimizer_state(file, st["optimizer"], opt)
         _check_like(file, st["optimizer"]["param_groups"], opt.state_dict()["param_groups"],
                     "optimizer.param_groups")
         _check_like(file, st["scheduler"], sched.state_dict(), "scheduler")

@@ -125,7 +125,7 @@ def check_disk(name: str, value: object, directory: str | Path, needed_bytes: fl
                          f"this process may write files of at most {limit / 2**20:,.1f} MiB (ulimit -f)")
 
 
-def check_not_directory(*paths: str | Path) -> None:
+def check_output_name(*paths: str | Path) -> None:
     """Refuse a directory (not a link to one), or a device, FIFO or socket, planted where persim
     writes a file: renaming a new file onto it would replace the node (a link is replaced, never
     followed)."""
@@ -148,25 +148,8 @@ MAX_JSON_BYTES = 64 * 2**20
 
 
 def read_json_file(path: str | Path, what: str = "file") -> Any:
-    """``json.loads`` of a regular file (links followed) of at most :data:`MAX_JSON_BYTES`;
-    a FIFO, device or directory, or a larger file, is a ValueError naming it, never a read that
-    blocks or fills memory. A missing file is FileNotFoundError."""
-    import stat
-
-    path = Path(path)
-    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
-    try:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            raise ValueError(f"{what} {path} is not a regular file (a FIFO, device or directory)")
-        if st.st_size > MAX_JSON_BYTES:
-            raise ValueError(f"{what} {path} is {st.st_size} bytes, more than any persim writes "
-                             f"({MAX_JSON_BYTES})")
-        with os.fdopen(fd, "rb", closefd=False) as f:
-            data = f.read(MAX_JSON_BYTES + 1)
-    finally:
-        os.close(fd)
-    return json.loads(data)
+    """``json.loads`` of :func:`read_regular_file` capped at :data:`MAX_JSON_BYTES`."""
+    return json.loads(read_regular_file(path, what, MAX_JSON_BYTES))
 
 
 #: the largest weights file persim reads (simulators, training states, covariate maps)
@@ -209,7 +192,7 @@ def atomic_target(path: str | Path) -> Iterator[Path]:
     raises :class:`DiskFull`, another refused write :class:`WriteFailed`, ``path`` left as it
     was). A directory at ``path`` is refused before anything is written."""
     path = Path(path)
-    check_not_directory(path)
+    check_output_name(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}")
     os.close(fd)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from persim_core import paper
 from persim_gym.datasets import statistics
-from persim_core.files import atomic_target, check_not_directory, write_text_atomic
+from persim_core.files import atomic_target, check_output_name, write_text_atomic
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
 from persim_core.tables import format_table
 
@@ -29,7 +29,7 @@ def write_card(dataset_id: str, out_dir: Path | None = None) -> Path:
         raise ValueError(f"dataset {dataset_id!r} records policy {st['policy']!r}, which would name "
                          f"the card {stem!r} (not a plain file name inside {out_dir}); refusing")
     _no_link(out_dir)
-    check_not_directory(out_dir / f"{stem}.json", out_dir / f"{stem}.md", out_dir.parent / "README.md")
+    check_output_name(out_dir / f"{stem}.json", out_dir / f"{stem}.md", out_dir.parent / "README.md")
     out_dir.mkdir(parents=True, exist_ok=True)
     ref = paper.lookup("dataset_stats", st["env_id"], st["policy"])
     rows = [[k, v] for k, v in st.items() if k != "test_agent_returns"]
@@ -78,7 +78,7 @@ def write_index(out_dir: Path | None = None) -> Path:
                           "avg length (paper)"], rows)
     readme = out_dir / "README.md"
     _no_link(readme)
-    check_not_directory(readme)
+    check_output_name(readme)
     head = readme.read_text().split("<!-- stats -->")[0] if readme.exists() else "# Datasets\n\n"
     write_text_atomic(readme, head + "<!-- stats -->\n" + table + "\n")
     return readme

@@ -1,6 +1,7 @@
 """Bad command lines get one line naming the flag and what is allowed (exit 2), before any work."""
 
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -229,9 +230,12 @@ def test_the_learned_env_names_a_bad_unit_or_model(cartpole_model):
 
     import persim_agent  # noqa: F401  (registers PersonalizedSim-v0)
 
-    for unit in ("x", 1.5, True, 10**6):
-        with pytest.raises(ValueError, match=r"unit must be an integer in 0\.\.\d+ \(a unit of the model\)"):
+    for unit in ("x", 1.5, True):
+        with pytest.raises(ValueError, match=rf"units must be an integer unit id \(0\.\.39\), "
+                                             rf"got \[{re.escape(repr(unit))}\]"):
             gym.make("PersonalizedSim-v0", model=str(cartpole_model), unit=unit)
+    with pytest.raises(ValueError, match="unknown unit 1000000: this simulator has units 0..39"):
+        gym.make("PersonalizedSim-v0", model=str(cartpole_model), unit=10**6)
     with pytest.raises(ValueError, match="model must be a simulator directory .* got None"):
         gym.make("PersonalizedSim-v0", model=None, unit=0)
 

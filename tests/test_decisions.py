@@ -219,7 +219,7 @@ def test_eval_reward_cli_with_true_env_mpc(cartpole_model, tmp_path, capsys):
 
 
 def test_bad_input_to_decisions(cartpole_model, tmp_path, capsys):
-    with pytest.raises(ValueError, match=r"unit must be an integer in 0\.\.39 \(a unit of the model\)"):
+    with pytest.raises(ValueError, match="unknown unit 40: this simulator has units 0..39"):
         gym.make("PersonalizedSim-v0", model=str(cartpole_model), unit=40)
     with pytest.raises(ValueError, match="simulator of HeteroCartPole-v0, not of HeteroMountainCar-v0"):
         gym.make("PersonalizedSim-v0", model=str(cartpole_model), unit=0, env_id="HeteroMountainCar-v0")

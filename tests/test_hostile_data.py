@@ -119,6 +119,16 @@ def trained_policy(cartpole_model, tmp_path_factory):
     return out
 
 
+def _edited_copy(policy, tmp_path, edit, value):
+    """A copy of ``policy`` whose card has had ``edit(card, value)`` applied: (zip, card)."""
+    out = tmp_path / "policy.zip"
+    shutil.copy(policy, out)
+    card = json.loads(policy.with_suffix(".json").read_text())
+    edit(card, value)
+    out.with_suffix(".json").write_text(json.dumps(card))
+    return out, card
+
+
 def _set(*keys):
     def edit(card, value):
         for k in keys[:-1]:
@@ -142,11 +152,7 @@ def test_a_crafted_policy_card_is_refused_naming_the_card_and_field(cartpole_mod
                                                                     edit, value, field):
     from persim_agent.kinds import load_model
 
-    out = tmp_path / "policy.zip"
-    shutil.copy(trained_policy, out)
-    card = json.loads(trained_policy.with_suffix(".json").read_text())
-    edit(card, value)
-    out.with_suffix(".json").write_text(json.dumps(card))
+    out, card = _edited_copy(trained_policy, tmp_path, edit, value)
     sim = load_model(cartpole_model)
     for read in (lambda: policy_training.read_policy_card(out, sim.env_id),
                  lambda: policy_training.policy_actor(out, card, sim, 0)):
@@ -259,11 +265,7 @@ def test_a_card_edit_the_policy_zip_disagrees_with_is_refused(cartpole_model, tr
                                                               edit, value, field):
     from persim_agent.kinds import load_model
 
-    out = tmp_path / "policy.zip"
-    shutil.copy(trained_policy, out)
-    card = json.loads(trained_policy.with_suffix(".json").read_text())
-    edit(card, value)
-    out.with_suffix(".json").write_text(json.dumps(card))
+    out, card = _edited_copy(trained_policy, tmp_path, edit, value)
     with pytest.raises(ValueError, match=f"policy card .*policy.json: {field} differ from what policy.zip"):
         policy_training.read_policy_card(out)
     with pytest.raises(ValueError, match=f"{field} differ"):
