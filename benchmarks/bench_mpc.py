@@ -2,7 +2,9 @@
 
 - ms per action: CartPole random shooting (1000 x 50, 5 members), HalfCheetah CEM (200 x 30,
   1 + 5 rounds, 5 members);
-- the HalfCheetah rollout's achieved FLOP/s as a fraction of a dense fp32 2048^2 matmul's;
+- the FLOP rate of the HalfCheetah CEM rollout, of (a) one iCEM decision and (b) the 1000-env
+  learned HalfCheetah env (own member), each as a fraction of the same run's dense fp32 2048^2
+  matmul rate (``_speed``);
 - HalfCheetah iCEM ms per action (fp32, bf16) and an SB3 SAC policy's;
 - PersonalizedSim-v0 vectorised (1000 envs) steps/s against the real vector env's (CartPole),
   and for HalfCheetah with every member against each env's own member (fp32, bf16), beside one
@@ -44,6 +46,8 @@ from persim_agent.training import Normaliser
 from persim_core.files import write_json_atomic
 from persim_core.tables import format_table
 
+from _speed import flops_per_step, matmul_flops
+
 
 def random_simulator(env_id: str, units: int = 500) -> PersonalizedSimulator:
     p = preset(env_id)
@@ -57,24 +61,6 @@ def random_simulator(env_id: str, units: int = 500) -> PersonalizedSimulator:
     norm = Normaliser(np.zeros(d), np.ones(d), np.full(d, 0.01))
     agents = persim_gym.family(env_id).sample_agents(units, seed=0)
     return PersonalizedSimulator(env_id, model, norm, agents, p)
-
-
-def matmul_flops(n: int = 2048, reps: int = 10) -> float:
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    a @ b
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        a @ b
-    return 2 * n**3 * reps / (time.perf_counter() - t0)
-
-
-def rollout_flops_per_sample_step(p, d: int, action_dim: int) -> int:
-    """Multiply-adds x 2 of one member's forward for one sample (the matmuls dominate)."""
-    sizes = [d, *p.state_hidden, d * p.rank]
-    flops = sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:]))
-    asizes = [action_dim, *p.action_hidden, p.rank]
-    flops += sum(2 * a * b for a, b in zip(asizes[:-1], asizes[1:]))
-    return flops + 2 * d * p.rank
 
 
 def ms_per_action(agent: MPCAgent, obs: np.ndarray, n: int) -> float:
@@ -129,7 +115,7 @@ def main() -> None:
                   if native else None)
     peak = max(peak_before, peak_after)
     rounds = 1 + cem.settings.iterations
-    flops = (rollout_flops_per_sample_step(hc.preset, 18, 6) * hc.members * cem.settings.candidates
+    flops = (flops_per_step(hc.preset, 18, 6) * hc.members * cem.settings.candidates
              * cem.horizon * rounds)
     achieved = flops / (hc_ms / 1000)
 
@@ -189,6 +175,15 @@ def main() -> None:
     for a in hc_actions[:, 0].repeat(50, 0)[:1000]:
         mj.step(a)
     mujoco_sps = 1000 / (time.perf_counter() - t0)
+    peak = max(peak, matmul_flops())
+    # issue 31's ratios: each FLOP rate / the same run's dense fp32 matmul rate (best of three
+    # measurements spread over the run, so that a quiet moment is the yardstick)
+    fwd = flops_per_step(hc.preset, 18, 6)
+    icem_settings = ICEM().settings
+    icem_flops = fwd * hc.members * icem_settings.sequences_per_step * icem_settings.horizon
+    ratios = {"icem_decision": icem_flops / (icem_ms / 1000) / peak,
+              "learned_env_1000": hc_rates["own member"] * fwd / peak,
+              "cem_decision": achieved / peak}
 
     res = {"machine": machine, "fast_dtype": fast,
            "torch_threads": torch.get_num_threads(), "cartpole_ms_per_action": cp_ms,
@@ -202,7 +197,9 @@ def main() -> None:
            "halfcheetah_ms_per_action": hc_ms, "halfcheetah_bf16_ms_per_action": hc_bf16_ms,
            "halfcheetah_rollout_flops_per_s": achieved,
            "fp32_matmul_flops_per_s": peak, "halfcheetah_fraction_of_matmul_peak": achieved / peak,
-           "personalized_sim_vector_steps_per_s": sim_sps, "real_vector_steps_per_s": real_sps}
+           "personalized_sim_vector_steps_per_s": sim_sps, "real_vector_steps_per_s": real_sps,
+           "halfcheetah_flops_per_member_step": fwd, "halfcheetah_icem_flops_per_decision": icem_flops,
+           "fraction_of_fp32_matmul": ratios}
     print(format_table(["what", "value"], [
         ["CartPole random shooting 1000 x 50, 5 members: ms/action", f"{cp_ms:.1f}"],
         ["HalfCheetah CEM 200 x 30 x 6 rounds, 5 members: ms/action", f"{hc_ms:.0f}"],
@@ -216,6 +213,9 @@ def main() -> None:
         [f"  {fast}, 25 agents planned together: ms per agent's decision", f"{lockstep_ms:.0f}"],
         [f"  the same on all {cores} cores: ms per agent's decision", f"{lockstep_all_cores_ms:.0f}"],
         ["HalfCheetah SAC policy (256 x 256 actor): ms/action", f"{sac_ms:.2f}"],
+        ["(a) iCEM decision FLOP/s / fp32 matmul's (goal >= 0.80)", f"{ratios['icem_decision']:.2f}"],
+        ["(b) learned HalfCheetah env, 1000 envs, own member / fp32 matmul's (goal >= 0.85)",
+         f"{ratios['learned_env_1000']:.2f}"],
         ["PersonalizedSim-v0 vector (CartPole), 1000 envs: steps/s", f"{sim_sps:,.0f}"],
         ["HeteroCartPole-v0 vector, 1000 envs: steps/s", f"{real_sps:,.0f}"],
         *[[f"PersonalizedSim-v0 vector (HalfCheetah, {k}), 1000 envs: steps/s", f"{v:,.0f}"]

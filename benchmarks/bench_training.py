@@ -1,6 +1,7 @@
 """Training throughput: the batched 5-member ensemble against 5 members trained one after
 another (the obvious baseline), in the same run, through the real ``train_ensemble``; and the
-time of one HalfCheetah-sized epoch (500 agents x 1000 steps, batch 512).
+time of one HalfCheetah-sized epoch (500 agents x 1000 steps, batch 512) and its FLOP rate
+as a fraction of the same run's dense fp32 matmul rate (``_speed``).
 
     python benchmarks/bench_training.py [--json benchmarks/results/training.json]
 """
@@ -20,6 +21,8 @@ from persim_agent.training import train_ensemble
 from persim_gym.datasets import Transitions
 from persim_core.files import write_json_atomic
 from persim_core.tables import format_table
+
+from _speed import flops_per_step, matmul_flops
 
 
 def synthetic(env_id: str, n: int, units: int, seed: int = 0) -> Transitions:
@@ -72,9 +75,17 @@ def main() -> None:
 
     hc = preset("HeteroHalfCheetah-v0", epochs=1)
     hc_data = synthetic("HeteroHalfCheetah-v0", 40 * hc.batch_size, 500)  # 32 batches, scaled to a full epoch
+    peak = matmul_flops()
     t0 = time.perf_counter()
     train_ensemble(hc_data, hc, num_actions=None, progress=False)
     per_batch = (time.perf_counter() - t0) / np.ceil(len(hc_data) * 0.8 / hc.batch_size)
+    seconds = time.perf_counter() - t0
+    peak = max(peak, matmul_flops())
+    # (c) of issue 31: every member's forward and backward (~3 forwards) of the training share and
+    # forward of the validation share, as a FLOP rate against the same run's dense fp32 matmul's
+    n_train = int(len(hc_data) * (1 - hc.val_fraction))
+    epoch_flops = (flops_per_step(hc, 18, 6) * hc.ensemble
+                   * (3 * n_train + (len(hc_data) - n_train)))
     full_epoch_batches = int(np.ceil(500 * 1000 * 0.8 / hc.batch_size))
     hc_bf16 = training_bf16(hc.bf16, "cpu")
     results = {
@@ -85,6 +96,8 @@ def main() -> None:
         "batched_vs_separate_ratio": max(batched) / max(separate),
         "halfcheetah_seconds_per_batch": per_batch,
         "halfcheetah_epoch_seconds_500_units": per_batch * full_epoch_batches,
+        "fp32_matmul_flops_per_s": peak,
+        "halfcheetah_epoch_fraction_of_fp32_matmul": epoch_flops / seconds / peak,
     }
     print(format_table(["what", "value"], [
         ["CartPole-sized, 5 members batched (member-transitions/s)", f"{max(batched):,.0f}"],
@@ -94,6 +107,8 @@ def main() -> None:
          f"{per_batch:.3f}"],
         ["HalfCheetah-sized, s per epoch (400k training transitions)",
          f"{results['halfcheetah_epoch_seconds_500_units']:.0f}"],
+        ["(c) HalfCheetah epoch FLOP/s / fp32 matmul's (goal >= 0.80)",
+         f"{results['halfcheetah_epoch_fraction_of_fp32_matmul']:.2f}"],
         ["torch threads", results["torch_threads"]]]))
     if args.json:
         write_json_atomic(args.json, results, indent=2)

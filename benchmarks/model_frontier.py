@@ -34,6 +34,8 @@ from persim_agent.planning import ICEMSettings
 from persim_core.files import write_json_atomic, write_text_atomic
 from persim_core.tables import format_table
 
+from _speed import flops_per_step
+
 RESULTS = Path(__file__).parent / "results" / "model-frontier"
 DATASET, ENV_ID = "persim/halfcheetah/random-v0", "HeteroHalfCheetah-v0"
 SCHEDULE = {"epochs": 25, "lr_schedule": "cosine", "val_fraction": 0.0}
@@ -49,14 +51,6 @@ CONFIGS = {
 }
 
 
-def flops_per_step(p, d: int = 18, action_dim: int = 6) -> int:
-    """Multiply-adds x 2 of one member's forward for one (state, action) sample."""
-    sizes = [d, *p.state_hidden, d * p.rank]
-    asizes = [action_dim, *p.action_hidden, p.rank]
-    return (sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:]))
-            + sum(2 * a * b for a, b in zip(asizes[:-1], asizes[1:])) + 2 * d * p.rank)
-
-
 def _slug(name: str) -> str:
     return "".join(c if c.isalnum() else "-" for c in name).strip("-").replace("--", "-")
 
@@ -70,7 +64,7 @@ def run_config(name: str, runs: Path, episodes: int, reuse_paper: str | None) ->
         sim = api.train(DATASET, out, **SCHEDULE, **CONFIGS[name])
     trained_here = time.perf_counter() - t0 > 60
     p, h = sim.preset, sim.history
-    fwd = flops_per_step(p)
+    fwd = flops_per_step(p, 18, 6)
     pred = {"selection": evaluate_prediction(sim, SELECTION, episodes=episodes, progress=False),
             "test": evaluate_prediction(sim, TEST, episodes=episodes, progress=False)}
     t1 = time.perf_counter()
