@@ -335,7 +335,9 @@ def _save_checkpoint(agent: Any, out: Path, settings: dict[str, Any]) -> None:
     with atomic_target(weights) as tmp:   # through bytes: the temporary name stays out of the file
         tmp.write_bytes(torch_bytes({"parameters": agent.get_parameters(),
                                      "num_timesteps": int(agent.num_timesteps)}))
-    write_json_atomic(state, {"settings": settings, "num_timesteps": int(agent.num_timesteps)})
+    # the model as an absolute path too: a resume may name it another way (relative, via ./)
+    write_json_atomic(state, {"settings": settings, "num_timesteps": int(agent.num_timesteps),
+                              "model_path": str(Path(settings["model"]).resolve())})
 
 
 def check_checkpoint(out: str | Path) -> None:
@@ -350,7 +352,10 @@ def _load_checkpoint(agent: Any, out: Path, settings: dict[str, Any]) -> int:
     weights, state = _checkpoint_paths(out)
     check_checkpoint(out)
     try:
-        saved = json.loads(state.read_text())["settings"]
+        record = json.loads(state.read_text())
+        saved = dict(record["settings"])
+        if record.get("model_path") == str(Path(settings["model"]).resolve()):
+            saved["model"] = settings["model"]          # the same model, spelt another way
     except (OSError, ValueError, KeyError, TypeError):
         raise ValueError(f"--resume: {state} is not a policy checkpoint's state") from None
     if saved != json.loads(json.dumps(settings)):

@@ -110,6 +110,18 @@ def test_a_crafted_policy_checkpoint_is_refused_at_resume(cartpole_model, interr
     assert message in str(e.value) and "\n" not in str(e.value) and not out.exists()
 
 
+def test_a_resume_may_name_the_model_another_way(cartpole_model, interrupted_policy, tmp_path, monkeypatch):
+    src, kwargs = interrupted_policy
+    out = tmp_path / "policy.zip"
+    for suffix in (".ckpt.pt", ".ckpt.json"):
+        shutil.copy(src.with_suffix(suffix), out.with_suffix(suffix))
+    model = Path(cartpole_model)
+    monkeypatch.chdir(model.parent)                      # relative, with a ./ the card never had
+    card = policy_training.train_in_simulator(f"./{model.name}/", 0, steps=64, out=out, resume=True,
+                                              **kwargs)
+    assert card["num_timesteps"] >= 64 and out.exists()
+
+
 @pytest.fixture(scope="module")
 def trained_policy(cartpole_model, tmp_path_factory):
     """policy.zip and its card from persim policy train (PPO, 64 steps)."""
