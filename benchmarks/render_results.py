@@ -144,7 +144,7 @@ PROSE = {
     "speed": "Timings per cell and machine, beside the goals the issues set. What the tables cannot say: "
              "most speed goals are missed on these CPUs. An iCEM decision at the authors' budget is a chain "
              "of small sequential matmuls whose arithmetic alone "
-             "(`bench_mpc.rollout_flops_per_sample_step`), "
+             "(`_speed.flops_per_step`), "
              "at the dense matmul rate the cores reach, leaves almost no room under the goal on the AMD "
              "EPYC, which also lacks native `bfloat16` (its cells run in `float32`); no GPU has been tried. "
              "Ray's speed-up for MPC is bounded where serial planning already uses every core's thread "
@@ -605,6 +605,10 @@ def speed(cells: Cells) -> list[str]:
         ("the same, bf16", "{:.0f}", "", ("halfcheetah_bf16_ms_per_action",)),
         ("CEM rollout FLOP/s / the same run's dense fp32 matmul's", "{:.2f}", "",
          ("halfcheetah_fraction_of_matmul_peak",)),
+        ("(a) iCEM decision FLOP/s / the same run's dense fp32 matmul's", "{:.2f}", "≥ 0.80",
+         ("fraction_of_fp32_matmul/icem_decision",)),
+        ("(b) learned HalfCheetah env, 1000 envs, own member: the same", "{:.2f}", "≥ 0.85",
+         ("fraction_of_fp32_matmul/learned_env_1000",)),
         ("learned HalfCheetah env, own member: env-steps/s", "{:,.0f}", "",
          ("halfcheetah_sim_vector_steps_per_s/own member",)),
         ("the same, fastest dtype, both cores", "{:,.0f}", f"≥ {GOALS['env_steps']:,}",
@@ -635,14 +639,17 @@ def speed(cells: Cells) -> list[str]:
             *table(["cell", "CPU", "dtype", "ours: ms", "mbrl-lib: ms", "ours as fast (x)",
                     "fraction of a dense matmul's rate, ours / mbrl-lib"], rows)]
     names, got = _col(cells, ["training.json", *cells.glob("epyc-avx2/training*.json")])
-    rows = [[label, goal] + [fmt.format(d[key]) for d in got] for label, fmt, goal, key in (
+    rows = [[label, goal] + [fmt.format(d[key]) if key in d else "-" for d in got]
+            for label, fmt, goal, key in (
         ("torch threads", "{}", "", "torch_threads"),
         ("CartPole-sized ensemble, members batched: member-transitions/s", "{:,.0f}", "",
 
          "cartpole_batched_transitions_per_s"),
         ("the same, members one after another", "{:,.0f}", "", "cartpole_separate_transitions_per_s"),
         ("ratio", "{:.2f}", f"≥ {GOALS['batched']:g}", "batched_vs_separate_ratio"),
-        ("HalfCheetah-sized: s per epoch", "{:.0f}", "", "halfcheetah_epoch_seconds_500_units"))]
+        ("HalfCheetah-sized: s per epoch", "{:.0f}", "", "halfcheetah_epoch_seconds_500_units"),
+        ("(c) its FLOP/s / the same run's dense fp32 matmul's", "{:.2f}", "≥ 0.80",
+         "halfcheetah_epoch_fraction_of_fp32_matmul"))]
     out += ["## Training speed", "", *table(["what", "goal", *names], rows)]
     e, k = cells("envs.json"), cells("backends.json")
     rows = [[f"HeteroCartPole vector ({e['num_envs']} envs, per-env params): env-steps/s",
