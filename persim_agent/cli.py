@@ -22,20 +22,24 @@ from persim_agent.planning import PLANNER_SETTINGS, planner_settings
 from persim_agent.presets import LR_SCHEDULES, ModelPreset
 
 
-def _int_at_least(low: int):
-    """An argparse type: an integer >= ``low``, with a message naming what is allowed."""
+def _int_at_least(low: int, high: int | None = None):
+    """An argparse type: an integer >= ``low`` (and <= ``high``), with a message naming what is
+    allowed."""
     def parse(text: str) -> int:
         try:
             value = int(text)
         except ValueError:
             value = None
-        if value is None or value < low:
-            raise argparse.ArgumentTypeError(f"must be an integer >= {low}, got {text!r}")
+        if value is None or value < low or (high is not None and value > high):
+            allowed = f">= {low}" if high is None else f"in {low}..{high}"
+            raise argparse.ArgumentTypeError(f"must be an integer {allowed}, got {text!r:.40}")
         return value
     return parse
 
 
 POSITIVE, NON_NEGATIVE = _int_at_least(1), _int_at_least(0)
+#: seeds: what numpy, torch and Gymnasium all take, with room for the per-agent offsets added
+SEED = _int_at_least(0, 2**32 - 1)
 PARAMS_HELP = ("an agent that contributed no data, e.g. gravity=0.004 (repeatable; its factor comes "
                "from the model's latent.pt, see `persim latent fit`)")
 
@@ -156,10 +160,10 @@ def _cmd_data_build(args: argparse.Namespace) -> int:
 
 
 def _cmd_data_list(args: argparse.Namespace) -> int:
-    import minari
+    from persim_gym import datasets
 
     rows = []
-    for k, m in sorted(minari.list_local_datasets().items()):
+    for k, m in sorted(datasets.local_datasets().items()):
         if not isinstance(m, dict) or "persim" not in m:
             continue
         if not isinstance(m["persim"], dict):
@@ -527,7 +531,7 @@ def build_parser() -> argparse.ArgumentParser:
     mode.add_argument("--full", action="store_true", help="the paper's protocol: 4 datasets, 300 "
                       "epochs, returns over 5 x 20 episodes (hours on CPU; spread it with --backend ray)")
     rep.add_argument("--out", help="output directory (default runs/reproduce-<env>-<mode>)")
-    rep.add_argument("--seed", type=NON_NEGATIVE, default=0, help=SEED_HELP)
+    rep.add_argument("--seed", type=SEED, default=0, help=SEED_HELP)
     _add_backend(rep)
     rep.set_defaults(func=_cmd_reproduce)
 
@@ -538,7 +542,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--which", nargs="*", help="policy-training agent indices and/or 'test' "
                        "(default: all of them and the test policy)")
     train.add_argument("--steps", type=POSITIVE, help="env steps of training (default: the preset's)")
-    train.add_argument("--seed", type=NON_NEGATIVE, default=0, help=SEED_HELP)
+    train.add_argument("--seed", type=SEED, default=0, help=SEED_HELP)
     train.add_argument("--init", help="start from this saved policy (fine-tuning)")
     train.add_argument("--out", help="directory for the policies (default $PERSIM_POLICY_DIR; the "
                        "shipped ones in the package are never written)")
@@ -557,7 +561,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "unit order; parameters (training range): " + "; ".join(
                        f"{f.env_id}: " + ", ".join(f"{p.name} {p.train_range_str()}" for p in f.params
                                                    if p.varied) for f in persim_gym.families()))
-    b.add_argument("--seed", type=NON_NEGATIVE, default=0, help=SEED_HELP)
+    b.add_argument("--seed", type=SEED, default=0, help=SEED_HELP)
     b.add_argument("--dataset", help="dataset id to write (default persim/<env>/<policy>-v0)")
     b.add_argument("--dataset-id", action=Deprecated, new="--dataset", dest="dataset")
     b.add_argument("--force", action="store_true", help="replace an existing dataset")
@@ -590,7 +594,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_fields(t, [ModelPreset], only=TRAIN_FIELDS, defaults="the environment's preset, persim_agent.PRESETS",
                types_={"rank": POSITIVE, "epochs": POSITIVE, "ensemble": POSITIVE, "batch_size": POSITIVE,
                        "patience": NON_NEGATIVE}, choices={"lr_schedule": LR_SCHEDULES})
-    t.add_argument("--seed", type=NON_NEGATIVE, default=0, help=SEED_HELP)
+    t.add_argument("--seed", type=SEED, default=0, help=SEED_HELP)
     t.add_argument("--device", type=_device, default="cpu", help=DEVICE_HELP)
     t.add_argument("--force", action="store_true", help="replace a simulator already in --out")
     t.add_argument("--resume", action="store_true", help="continue a training that was interrupted "
@@ -628,7 +632,7 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--scored-steps", type=POSITIVE, help="steps scored per episode (default: the "
                     "protocol's, 51 or 50)")
     pr.add_argument("--horizon", type=POSITIVE, action=Deprecated, new="--scored-steps", dest="scored_steps")
-    pr.add_argument("--seed", type=NON_NEGATIVE, default=0, help=SEED_HELP)
+    pr.add_argument("--seed", type=SEED, default=0, help=SEED_HELP)
     pr.add_argument("--device", type=_device, default="cpu", help=DEVICE_HELP)
     pr.add_argument("--json", help="write the results to this JSON file")
     pr.add_argument("--plot", help="PNG of predicted vs true trajectories for the first two units "
@@ -644,7 +648,7 @@ def build_parser() -> argparse.ArgumentParser:
     rw.add_argument("--units", type=_units_list, help="comma-separated unit ids (default: 0,1,2,3,4)")
     rw.add_argument("--params", action="append", help=PARAMS_HELP)
     add_fields(rw, [RewardSettings], only=["episodes", "seed"],
-               types_={"episodes": POSITIVE, "seed": NON_NEGATIVE})
+               types_={"episodes": POSITIVE, "seed": SEED})
     rw.add_argument("--device", type=_device, default="cpu", help=DEVICE_HELP)
     rw.add_argument("--json", help="write the results to this JSON file")
     rw.add_argument("--optimizer", choices=list(PLANNER_SETTINGS), help="the planner: random-shooting "
@@ -663,7 +667,7 @@ def build_parser() -> argparse.ArgumentParser:
     lf.add_argument("--model", required=True, help="directory written by persim train (a persim model)")
     lf.add_argument("--fraction", type=float, default=1.0, help="fraction p of the units whose "
                     "covariates are used (default 1)")
-    lf.add_argument("--seed", type=NON_NEGATIVE, default=0, help=SEED_HELP)
+    lf.add_argument("--seed", type=SEED, default=0, help=SEED_HELP)
     lf.add_argument("--device", type=_device, default="cpu", help=DEVICE_HELP)
     lf.set_defaults(func=_cmd_latent_fit)
 
@@ -723,7 +727,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "deprecated)")
     pt.add_argument("--device", type=_device, default="cpu", help="where the learned simulator runs: "
                     + DEVICE_HELP + "; SB3's networks stay on the CPU")
-    pt.add_argument("--seed", type=NON_NEGATIVE, default=0, help=SEED_HELP)
+    pt.add_argument("--seed", type=SEED, default=0, help=SEED_HELP)
     pt.add_argument("--episodes", type=POSITIVE, default=20, help="real episodes per unit scored after "
                     "training (default 20)")
     pt.set_defaults(func=_cmd_policy_train)

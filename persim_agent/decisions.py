@@ -137,9 +137,15 @@ def _check_reward_memory(sim: PersonalizedSimulator, settings: RewardSettings, u
     if settings.planner == "true-mpc":
         one_env = env_bytes(persim_gym.family(sim.env_id).entry_point, d)
         need = plan.max_sequences * (plan.horizon * (a + 4 * d) * 8 + one_env)
+        check_memory("candidates", f"{plan.candidates} (horizon {plan.horizon})", need)
+        return
+    together = min(settings.lockstep, len(units) * settings.episodes)   # no more than there are
+    need = together * plan.max_sequences * plan.horizon * (a + 4 * sim.members * d) * 4
+    if together > 1:
+        check_memory("lockstep", f"{settings.lockstep} ({together} episodes planned together, "
+                     f"candidates {plan.candidates}, horizon {plan.horizon})", need)
     else:
-        need = settings.lockstep * plan.max_sequences * plan.horizon * (a + 4 * sim.members * d) * 4
-    check_memory("candidates", f"{plan.candidates} (horizon {plan.horizon})", need)
+        check_memory("candidates", f"{plan.candidates} (horizon {plan.horizon})", need)
 
 
 def make_actor(sim: PersonalizedSimulator, unit: int, settings: RewardSettings

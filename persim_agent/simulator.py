@@ -322,8 +322,7 @@ class PersonalizedSimulator:
             recorded = read_json_file(summary_file, SUMMARY_NAME)
             if not isinstance(recorded, dict):
                 raise ValueError("not a JSON object")
-            problems = [f"{k}: missing" for k in _SUMMARY_REQUIRED if k not in recorded]
-            problems = problems or summary_differences(sim.summary(sha), recorded)
+            problems = summary_differences(sim.summary(sha), recorded)
         except FileNotFoundError:
             problems = [f"no {SUMMARY_NAME}: nothing to check the weights against"]
         except (OSError, ValueError) as e:
@@ -425,10 +424,6 @@ def _written_by(sim: "PersonalizedSimulator", payload: dict[str, Any]) -> "Perso
     return sim
 
 
-#: fields every summary has held since the weights' hash was recorded (their absence is damage)
-_SUMMARY_REQUIRED = ("weights_sha256", "env_id", "kind", "units", "preset", "normaliser")
-
-
 def _keep_as_evidence(file: Path) -> Path | None:
     """A hard link to ``file`` under a name not taken yet (``<name>.replaced-<time>[-n]``)."""
     if not file.exists() or file.is_symlink():
@@ -449,8 +444,9 @@ _UNCHECKED = ("training.train_seconds",)
 
 def summary_differences(expected: Any, recorded: Any, where: str = "") -> list[str]:
     """Where a recorded ``simulator.json`` disagrees with the summary of the weights: one
-    ``"field: recorded X, weights say Y"`` per field. Fields the recorded summary lacks (written
-    by an older persim) are not differences; NaN equals NaN."""
+    ``"field: recorded X, weights say Y"`` per field; a field either side lacks is one too (an
+    older persim's summary lacks the newer fields: ``persim check --repair`` re-summarises it);
+    NaN equals NaN."""
     if where in _UNCHECKED:
         return []
     if isinstance(expected, dict) and isinstance(recorded, dict):
@@ -459,6 +455,8 @@ def summary_differences(expected: Any, recorded: Any, where: str = "") -> list[s
         for k in expected:
             if k in recorded:
                 out += summary_differences(expected[k], recorded[k], f"{at}{k}")
+            elif f"{at}{k}" not in _UNCHECKED:
+                out.append(f"{at}{k}: missing")
         return out
     same = json.loads(json.dumps(expected)) == recorded or (
         isinstance(expected, float) and isinstance(recorded, float)

@@ -134,6 +134,9 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
     dev = torch.device(device)
     if preset.val_fraction > 0:
         train_idx, val_idx = split_indices(len(data), preset.val_fraction, seed)
+        if len(train_idx) == 0:
+            raise ValueError(f"val_fraction={preset.val_fraction:g} leaves none of the dataset's "
+                             f"{len(data)} transitions to train on; use a smaller one (0.2 is usual)")
     else:
         train_idx, val_idx = np.arange(len(data)), np.arange(0)
     fam = family(data.env_id)

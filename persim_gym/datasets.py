@@ -34,7 +34,8 @@ from minari.storage import get_dataset_path
 import persim_gym
 from persim_gym.family import Family, checked_env_id, family
 from persim_core.backend import resolve_backend, run_tasks, worker_cached
-from persim_core.files import DiskFull, check_disk, check_memory, exclusive_lock, is_disk_full
+from persim_core.files import (DiskFull, check_disk, check_memory, exclusive_lock, is_disk_full,
+                               read_json_file)
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES, BehaviourPolicy
 
 REFERENCE_EPISODES = 5
@@ -56,15 +57,15 @@ def unit_record(fam: Family, agent: Mapping[str, object]) -> dict[str, float]:
 def read_agents_file(path: str | Path, fam: Family) -> list[dict[str, float]]:
     """A JSON list of parameter dicts (one per unit, in file order), each checked."""
     try:
-        data = json.loads(Path(path).read_text())
+        data = read_json_file(path, "agents file")      # never a read that blocks (a FIFO)
     except FileNotFoundError:
         raise FileNotFoundError(f"agents file {str(path)!r} does not exist") from None
-    except IsADirectoryError:
-        raise ValueError(f"agents file {str(path)!r} is a directory; give a JSON file") from None
     except json.JSONDecodeError as e:
         raise ValueError(f"agents file {str(path)!r} is not valid JSON: {e}") from None
     except UnicodeDecodeError:
         raise ValueError(f"agents file {str(path)!r} is not text (not UTF-8); give a JSON file") from None
+    except ValueError as e:
+        raise ValueError(f"{e}; give a JSON file") from None
     if not isinstance(data, list) or not data or not all(isinstance(a, dict) for a in data):
         raise ValueError(f"agents file {str(path)!r} must hold a non-empty JSON list of parameter "
                          f"dicts like {json.dumps(dict(fam.test_agents[0]))}")
@@ -247,6 +248,21 @@ def dataset_path(dataset_id: str) -> Path:
     return get_dataset_path(dataset_id)
 
 
+def _check_id_length(dataset_id: str, root: Path) -> None:
+    """Refuse an id whose build directory (``.persim-build-<id>.<8 random>``, the longest name a
+    build makes) would be a name longer than the file system under ``root`` takes."""
+    try:
+        limit = os.pathconf(root if root.exists() else root.parent, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        limit = 255
+    extra = len(_BUILD_PREFIX) + 9
+    size = len(_safe(dataset_id).encode(errors="surrogateescape"))
+    if size + extra > limit:
+        raise ValueError(f"dataset_id {dataset_id[:30]!r}... is {size} bytes; at most {limit - extra} "
+                         f"are allowed (the build's directory name adds {extra} to it and the file "
+                         f"system takes {limit})")
+
+
 def _lock_path(dataset_id: str) -> Path:
     return get_dataset_path() / f".persim-lock-{_safe(dataset_id)}"
 
@@ -376,6 +392,7 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
         raise ValueError(f"dataset_id must look like namespace/name-vN (e.g. persim/cartpole/"
                          f"random-v0), got {dataset_id!r}") from None
     root = get_dataset_path()
+    _check_id_length(dataset_id, root)
     final = dataset_path(dataset_id)
     recover_interrupted_builds()
     with exclusive_lock(_lock_path(dataset_id), f"dataset {dataset_id!r}"):
@@ -446,6 +463,16 @@ class Transitions:
         return len(self.reward)
 
 
+def local_datasets() -> dict[str, dict[str, Any]]:
+    """``minari.list_local_datasets()``, once every ``metadata.json`` under the root is known to
+    be a regular file (minari reads each, and a FIFO in its place would block the listing)."""
+    for meta in get_dataset_path().rglob("metadata.json"):
+        if not meta.is_file():
+            raise ValueError(f"{meta} is not a regular file (a FIFO, device or directory); remove "
+                             f"it or rebuild that dataset")
+    return minari.list_local_datasets()
+
+
 def load_dataset(dataset_id: str) -> minari.MinariDataset:
     """``minari.load_dataset`` with one-line errors for an unknown id and for a damaged
     ``metadata.json`` or data file (first recovering a dataset an interrupted rebuild moved aside)."""
@@ -453,16 +480,22 @@ def load_dataset(dataset_id: str) -> minari.MinariDataset:
     if not path.exists():
         recover_interrupted_builds()
     if not path.exists():
-        local = sorted(k for k in minari.list_local_datasets() if k.startswith("persim/"))
+        local = sorted(k for k in local_datasets() if k.startswith("persim/"))
         raise FileNotFoundError(f"no dataset {dataset_id!r} under {get_dataset_path()}; build it "
                                 f"with `persim data build` (local persim datasets: "
                                 f"{', '.join(local) or 'none'})")
     meta = path / "data" / "metadata.json"
     try:
-        raw = json.loads(meta.read_text())
-    except (OSError, ValueError) as e:
+        raw = read_json_file(meta, "dataset file")      # a FIFO there is refused, not waited on
+        for f in (path / "data").iterdir():            # nor is one in place of the data file
+            if not f.is_file():
+                raise ValueError(f"dataset file {f} is not a regular file (a FIFO, device or directory)")
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ValueError(f"dataset {dataset_id!r}: {meta} is missing or malformed "
                          f"({type(e).__name__}); rebuild it with `persim data build ... --force`") from None
+    except ValueError as e:
+        raise ValueError(f"dataset {dataset_id!r}: {e}; rebuild it with `persim data build ... "
+                         f"--force`") from None
     if not (isinstance(raw, dict) and raw.get("observation_space") and raw.get("action_space")):
         # minari would then gym.make the file's env_spec, whose entry point names any callable
         raise ValueError(f"dataset {dataset_id!r}: {meta} lacks the observation or action space, so "

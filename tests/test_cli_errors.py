@@ -19,7 +19,7 @@ CASES = [
     (["eval", "predict", "--model", "m", "--scored-steps", "-3"],
      "argument --scored-steps: must be an integer >= 1, got '-3'"),
     (["eval", "reward", "--model", "m", "--seed", "-1"],
-     "argument --seed: must be an integer >= 0, got '-1'"),
+     "argument --seed: must be an integer in 0..4294967295, got '-1'"),
     (["--threads", "0", "envs"], "argument --threads: must be an integer >= 1, got '0'"),
     (["eval", "reward", "--model", "m", "--units", "a,b"],
      "argument --units: must be comma-separated unit ids"),
@@ -37,6 +37,9 @@ CASES = [
      "argument --steps: must be an integer >= 1"),
     (["eval", "reward", "--model", "m", "--iterations", "-1"],
      "argument --iterations: must be an integer >= 0"),
+    # a seed every library takes (torch overflowed past 2**64 with a message naming no flag)
+    (["train", "--dataset", "d", "--out", "o", "--seed", "9" * 23],
+     "argument --seed: must be an integer in 0..4294967295, got '99999999999999999999999'"),
     # devices: cpu or cuda[:N] only, on every subcommand that has --device
     (["train", "--dataset", "d", "--out", "o", "--device", "meta"],
      "argument --device: device must be 'cpu' or 'cuda[:N]', got 'meta'"),
@@ -179,6 +182,9 @@ TOO_BIG = [
     (["eval", "reward", "--planner", "true-mpc", "--candidates", "1000000000"],
      "candidates=1000000000 (horizon 50)"),
     (["train", "--ensemble", "100000", "--rank", "1000"], "ensemble=100000 (members of rank 1000, 40 units)"),
+    # episodes planned together: named as such, and never more of them than there are episodes
+    (["eval", "reward", "--episodes", "1000", "--lockstep", "1000000000", "--candidates", "5000"],
+     "lockstep=1000000000 (5000 episodes planned together, candidates 5000, horizon 50)"),
 ]
 
 
@@ -250,3 +256,37 @@ def test_a_summary_that_is_a_fifo_or_a_device_is_refused_not_read(cartpole_model
         assert main(["check", "--model", str(model)]) == 2
         err = capsys.readouterr().err
         assert "simulator.json is not a regular file" in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_fifo_in_place_of_a_file_persim_reads_is_one_line_not_a_wait(tmp_path, monkeypatch, capsys):
+    """An agents file or a dataset's metadata.json that is a FIFO blocked forever."""
+    os.mkfifo(tmp_path / "agents.json")
+    assert main(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents-file",
+                 str(tmp_path / "agents.json"), "--dataset", "persim/cartpole/fifo-v0"]) == 2
+    assert "agents.json is not a regular file" in capsys.readouterr().err
+    root = tmp_path / "root"
+    (root / "persim" / "cartpole" / "fifo-v0" / "data").mkdir(parents=True)
+    os.mkfifo(root / "persim" / "cartpole" / "fifo-v0" / "data" / "metadata.json")
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    for argv in (["data", "list"], ["data", "info", "--dataset", "persim/cartpole/fifo-v0"]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert "metadata.json is not a regular file" in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_dataset_id_too_long_for_its_build_directory_is_refused_first(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    assert main(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "5",
+                 "--dataset", f"persim/cartpole/{'a' * 300}-v0"]) == 2
+    err = capsys.readouterr().err
+    assert "is 319 bytes; at most 232 are allowed (the build's directory name adds 23" in err
+    assert list(tmp_path.iterdir()) in ([], [tmp_path / ".persim-lock-none"]) or not any(
+        p.name.startswith(".persim-build") for p in tmp_path.iterdir())
+
+
+def test_a_validation_share_that_leaves_nothing_to_train_on_is_refused(cartpole_model, tmp_path, capsys):
+    assert main(["train", "--dataset", "persim/cartpole/random-v0", "--out", str(tmp_path / "m"),
+                 "--val-fraction", "0.999999"]) == 2
+    err = capsys.readouterr().err
+    assert "val_fraction=0.999999 leaves none of the dataset's" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "m" / "simulator.pt").exists()

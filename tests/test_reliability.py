@@ -5,6 +5,7 @@ Kills and signals are real (subprocesses), as are the datasets, checkpoints and 
 import hashlib
 import io
 import copy
+import itertools
 import json
 import os
 import re
@@ -296,6 +297,12 @@ def test_an_edited_summary_whose_hash_still_matches_is_refused_field_by_field(ro
     with pytest.raises(CheckpointError, match="package_version: recorded"):   # who wrote it, too
         PersonalizedSimulator.load(tmp_path / "m")
     summary["preset"]["rank"] += 2
+    intact = json.loads((model / "simulator.json").read_text())
+    lost = {k: v for k, v in intact.items() if k not in ("training", "losses", "dataset_id")}
+    lost["preset"] = {k: v for k, v in intact["preset"].items() if k != "lr"}
+    (tmp_path / "m" / "simulator.json").write_text(json.dumps(lost))
+    with pytest.raises(CheckpointError, match="dataset_id: missing; preset.lr: missing; training: missing"):
+        PersonalizedSimulator.load(tmp_path / "m")          # fields deleted are damage too
     for damage in ({}, {k: v for k, v in summary.items() if k != "weights_sha256"}, None):
         if damage is None:
             (tmp_path / "m" / "simulator.json").unlink()   # no summary: nothing to check against
@@ -477,18 +484,27 @@ def test_half_cheetah_set_state_refuses_non_finite_states():
         env.set_state(s)
 
 
-def test_cartpole_extremes_inside_the_valid_range_terminate_instead_of_overflowing():
+@pytest.mark.parametrize("env_id, corners", [
+    ("HeteroCartPole-v0", {"force": (0, 1000), "length": (1e-3, 100), "masspole": (1e-3, 100),
+                           "masscart": (1e-3, 100)}),
+    ("HeteroHalfCheetah-v0", {"mass_scale": (1e-3, 10), "damping_scale": (0, 10)})])
+def test_every_corner_of_the_valid_range_keeps_the_state_finite(env_id, corners):
+    """A dataset built anywhere in the valid range holds finite observations (training refuses
+    others as damage); below the range, the env refuses the parameter by name."""
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        env = gym.make("HeteroCartPole-v0", force=1000, length=1e-300, masspole=1e-300, masscart=1e-300)
-        env.reset(seed=0)
-        for _ in range(200):
-            with np.errstate(all="ignore"):
-                obs, _, term, trunc, _ = env.step(1)
-            assert np.isfinite(obs).all() or term
-            if term or trunc:
-                break
-    assert term
+        warnings.simplefilter("ignore")       # outside the training range, said once per make
+        for values in itertools.product(*corners.values()):
+            env = gym.make(env_id, **dict(zip(corners, values)))
+            obs, _ = env.reset(seed=0)
+            push = np.ones_like(env.action_space.sample())
+            for t in range(100):
+                obs, reward, term, trunc, _ = env.step(env.action_space.sample() if t % 2 else push)
+                assert np.isfinite(obs).all() and np.isfinite(reward), (values, t)
+                if term or trunc:
+                    break
+    name = next(iter(k for k, (low, _) in corners.items() if low > 0 and k != "force"))
+    with pytest.raises(ValueError, match=rf"'{name}' of {env_id} must .* \[0.001, "):
+        gym.make(env_id, **{name: 1e-300})
 
 
 @pytest.mark.parametrize("option, value, message", [

@@ -4,12 +4,12 @@ Physics, spaces, start state and termination are those of Gymnasium's ``CartPole
 (Euler integration, tau = 0.02 s); at the default parameters the two agree bit for bit.
 
 ## Parameters
-| name       | default | training range | valid range | meaning                       |
-|------------|---------|----------------|-------------|-------------------------------|
-| `force`    | 10.0    | [2, 18]        | [0, 1000]   | magnitude of the push (N)     |
-| `length`   | 0.5     | [0.15, 0.85]   | (0, 100]    | HALF the pole's length (m)    |
-| `masspole` | 0.1     | fixed          | (0, 100]    | pole mass (kg)                |
-| `masscart` | 1.0     | fixed          | (0, 100]    | cart mass (kg)                |
+| name       | default | training range | valid range  | meaning                    |
+|------------|---------|----------------|--------------|----------------------------|
+| `force`    | 10.0    | [2, 18]        | [0, 1000]    | magnitude of the push (N)  |
+| `length`   | 0.5     | [0.15, 0.85]   | [0.001, 100] | HALF the pole's length (m) |
+| `masspole` | 0.1     | fixed          | [0.001, 100] | pole mass (kg)             |
+| `masscart` | 1.0     | fixed          | [0.001, 100] | cart mass (kg)             |
 
 ## Action space
 ``Discrete(2)``: 0 pushes the cart left, 1 pushes it right.
@@ -64,9 +64,9 @@ FAMILY = register_family(Family(
     vector_entry_point="cartpole:HeteroCartPoleVectorEnv",
     params=(
         Param("force", 10.0, 2.0, 18.0, 0.0, 1000.0, "magnitude of the push on the cart (N)"),
-        Param("length", 0.5, 0.15, 0.85, 0.0, 100.0, "half the pole's length (m)", low_exclusive=True),
-        Param("masspole", 0.1, 0.1, 0.1, 0.0, 100.0, "mass of the pole (kg)", low_exclusive=True),
-        Param("masscart", 1.0, 1.0, 1.0, 0.0, 100.0, "mass of the cart (kg)", low_exclusive=True),
+        Param("length", 0.5, 0.15, 0.85, 1e-3, 100.0, "half the pole's length (m)"),
+        Param("masspole", 0.1, 0.1, 0.1, 1e-3, 100.0, "mass of the pole (kg)"),
+        Param("masscart", 1.0, 1.0, 1.0, 1e-3, 100.0, "mass of the cart (kg)"),
     ),
     reward=reward,
     terminated=terminated,

@@ -4,10 +4,10 @@ Built on Gymnasium's ``HalfCheetah-v5`` (frame skip 5, timestep 0.01, so dt = 0.
 and dampings are always scaled from the model's original arrays, never compounded across resets.
 
 ## Parameters
-| name            | default | training range | valid range | meaning                        |
-|-----------------|---------|----------------|-------------|--------------------------------|
-| `mass_scale`    | 1.0     | [0.2, 1.8]     | (0, 10]     | factor on every body's mass    |
-| `damping_scale` | 1.0     | [0.2, 1.8]     | [0, 10]     | factor on every joint damping  |
+| name            | default | training range | valid range | meaning                       |
+|-----------------|---------|----------------|-------------|-------------------------------|
+| `mass_scale`    | 1.0     | [0.2, 1.8]     | [0.001, 10] | factor on every body's mass   |
+| `damping_scale` | 1.0     | [0.2, 1.8]     | [0, 10]     | factor on every joint damping |
 
 ## Action space
 ``Box(-1, 1, (6,))``: torques on the back and front thigh, shin and foot. As in HalfCheetah-v5,
@@ -60,7 +60,7 @@ FAMILY = register_family(Family(
     entry_point="_half_cheetah_mujoco:HeteroHalfCheetahEnv",  # MuJoCo imported only there
     vector_entry_point="half_cheetah:make_vector_env",
     params=(
-        Param("mass_scale", 1.0, 0.2, 1.8, 0.0, 10.0, "factor on every body's mass", low_exclusive=True),
+        Param("mass_scale", 1.0, 0.2, 1.8, 1e-3, 10.0, "factor on every body's mass"),
         Param("damping_scale", 1.0, 0.2, 1.8, 0.0, 10.0, "factor on every joint's damping"),
     ),
     reward=reward,
