@@ -115,23 +115,25 @@ def test_plots_and_reports_replace_a_planted_link_instead_of_writing_through_it(
     assert target.read_text() == "keep me"
 
 
-def test_ctrl_c_at_any_moment_is_one_line_and_exit_130(tmp_path):
-    """While the libraries load, while a build collects, while it writes: never a traceback."""
+def test_ctrl_c_or_sigterm_at_any_moment_is_one_line_and_exit_130(tmp_path):
+    """While the libraries load, while a build collects, while it writes: never a traceback (and
+    SIGTERM while the libraries load was once a silent exit 143)."""
     launch = "import sys; from persim_cli import main; sys.exit(main())"  # the console script's call
     args = ["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "4000",
             "--dataset", "rel/sigint-v0", "--force"]
     outcomes = []
-    for delay in (0.3, 0.8, 1.5, 2.5, 4.0, 6.0):
+    moments = [(signal.SIGINT, d) for d in (0.3, 0.8, 1.5, 2.5, 4.0, 6.0)]
+    for sig, delay in moments + [(signal.SIGTERM, d) for d in (0.2, 0.6, 1.5)]:
         p = subprocess.Popen([sys.executable, "-c", launch, *args], env=_env(tmp_path / "m"),
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                              # as from a terminal: a background job's shell would have it ignored
                              preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         time.sleep(delay)
         if p.poll() is None:
-            p.send_signal(signal.SIGINT)
+            p.send_signal(sig)
         _, err = p.communicate(timeout=120)
         said = [x for x in err.replace("\r", "\n").splitlines() if "persim" in x or "Trace" in x]
-        outcomes.append((delay, p.returncode, said))   # (the progress bar's redraws aside)
+        outcomes.append((sig, delay, p.returncode, said))   # (the progress bar's redraws aside)
         assert p.returncode == 130 and said == ["persim: interrupted"], outcomes
     assert not list((tmp_path / "m").glob(".persim-build-*"))
 
