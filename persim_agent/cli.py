@@ -77,18 +77,25 @@ def _device(text: str) -> str:
     return text
 
 
+#: the largest unit id a command line may name (ranges are checked before they are expanded)
+MAX_UNIT = 10**7 - 1
+
+
 def _units_list(text: str) -> list[int]:
     """``"0,3,4"`` -> [0, 3, 4], ``"10-12,20"`` -> [10, 11, 12, 20] for ``--units``."""
     units: list[int] | None = []
     try:
         for part in text.split(","):
             low, _, high = part.partition("-")
-            units += range(int(low), int(high or low) + 1)
+            low, high = int(low), int(high or low)
+            if max(low, high) > MAX_UNIT:
+                raise argparse.ArgumentTypeError(f"unit ids go up to {MAX_UNIT:,}, got {part[:40]!r}")
+            units += range(low, high + 1)
     except ValueError:
         units = None
     if not units or min(units) < 0:
         raise argparse.ArgumentTypeError(f"must be comma-separated unit ids >= 0 or ranges such as "
-                                         f"0,3,4 or 10-19, got {text!r}")
+                                         f"0,3,4 or 10-19, got {text[:60]!r}")
     return units
 
 

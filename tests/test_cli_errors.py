@@ -23,6 +23,11 @@ CASES = [
     (["--threads", "0", "envs"], "argument --threads: must be an integer >= 1, got '0'"),
     (["eval", "reward", "--model", "m", "--units", "a,b"],
      "argument --units: must be comma-separated unit ids"),
+    # a range is bounded before it is expanded (0-1000000000 filled memory)
+    (["eval", "predict", "--model", "m", "--units", "0-1000000000"],
+     "argument --units: unit ids go up to 9,999,999, got '0-1000000000'"),
+    (["policy", "train", "--model", "m", "--eval-units", "5,99999999999", "--out", "o"],
+     "argument --eval-units: unit ids go up to 9,999,999, got '99999999999'"),
     (["train", "--dataset", "d", "--out", "o", "--patience", "-2"],
      "argument --patience: must be an integer >= 0"),
     (["train", "--dataset", "d", "--out", "o", "--gradient-steps", "0"],
