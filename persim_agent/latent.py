@@ -16,6 +16,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 import io
+import re
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +48,8 @@ class CovariateMap:
     rank: int
     fraction: float
     train_units: list[int]
+    #: the SHA-256 of the simulator it was fitted to (its factors live in that model's space only)
+    simulator_sha256: str
 
     def _x(self, params: Mapping[str, float]) -> torch.Tensor:
         fam = persim_gym.family(self.env_id)
@@ -65,7 +68,7 @@ class CovariateMap:
         file = path / LATENT_NAME if path.is_dir() else path
         state = {"env_id": self.env_id, "covariates": list(self.covariates), "members": self.members,
                  "rank": self.rank, "fraction": self.fraction, "train_units": self.train_units,
-                 "state_dict": self.net.state_dict()}
+                 "simulator_sha256": self.simulator_sha256, "state_dict": self.net.state_dict()}
         return save_with_digest(file, state)
 
     @classmethod
@@ -97,7 +100,7 @@ class CovariateMap:
             raise ValueError(f"{file} is damaged or not a persim covariate map ({type(e).__name__}); "
                              f"refit it with `persim latent fit`") from None
         return cls(d["env_id"], tuple(d["covariates"]), net.eval(), d["members"], d["rank"],
-                   d["fraction"], d["train_units"])
+                   d["fraction"], d["train_units"], d["simulator_sha256"])
 
 
 def _positive(v: object) -> bool:
@@ -114,6 +117,8 @@ _FIELDS = {
     "fraction": ("a number in (0, 1]", lambda v: type(v) in (int, float) and 0 < v <= 1),
     "train_units": ("a list of distinct unit ids (ints >= 0)", lambda v: isinstance(v, list) and all(
         type(u) is int and u >= 0 for u in v) and len(set(v)) == len(v)),
+    "simulator_sha256": ("the SHA-256 of the simulator it was fitted to (64 hex digits)",
+                         lambda v: isinstance(v, str) and re.fullmatch("[0-9a-f]{64}", v) is not None),
     "state_dict": ("a dict of tensors", lambda v: isinstance(v, dict) and all(
         map(torch.is_tensor, v.values()))),
 }
@@ -137,6 +142,10 @@ def _check_fields(file: Path, d: dict, sim: PersonalizedSimulator | None) -> Non
             raise ValueError(f"{file} was fitted for another simulator ({d['env_id']}, "
                              f"{d['members']} members, rank {d['rank']}; this one: {want[0]}, "
                              f"{want[1]} members, rank {want[2]}); {refit}")
+        if d["simulator_sha256"] != sim.weights_sha256:   # same shapes, another model's factors
+            raise ValueError(f"{file} was fitted for another simulator (its weights' SHA-256 "
+                             f"{d['simulator_sha256'][:12]}..., this one's {sim.weights_sha256[:12]}...); "
+                             f"{refit}")
     if tuple(d["covariates"]) != fam.covariates:
         raise ValueError(f"{file}: field covariates = {d['covariates']!r:.60}; it must be "
                          f"{list(fam.covariates)}, the covariates of {fam.env_id} in that order; {refit}")
@@ -169,7 +178,7 @@ def fit_covariate_map(sim: PersonalizedSimulator, fraction: float = 1.0, seed: i
     train = np.sort(rng.choice(pool, size=max(2, int(round(fraction * len(pool)))), replace=False))
     torch.manual_seed(seed)
     cmap = CovariateMap(fam.env_id, fam.covariates, _mlp(len(fam.covariates), m * r), m, r,
-                        float(fraction), train.tolist())
+                        float(fraction), train.tolist(), sim.weights_sha256)
     x = torch.cat([cmap._x(sim.units[i]) for i in train])
     y = target[:, train].permute(1, 0, 2).reshape(len(train), m * r)
     opt = torch.optim.Adam(cmap.net.parameters(), lr=lr)

@@ -252,8 +252,17 @@ class PersonalizedSimulator:
         # simulator.pt is the record; simulator.json its readable summary with the weights'
         # SHA-256, which load() checks field by field
         data = self.to_bytes()
-        self._write_files(file, hashlib.sha256(data).hexdigest(), data)
+        self._weights_sha256 = hashlib.sha256(data).hexdigest()
+        self._write_files(file, self._weights_sha256, data)
         return file
+
+    @property
+    def weights_sha256(self) -> str:
+        """The SHA-256 of the checkpoint these weights were loaded from or saved as (else of the
+        one :meth:`save` would write): what files fitted to this simulator record, e.g. ``latent.pt``."""
+        if getattr(self, "_weights_sha256", None) is None:
+            self._weights_sha256 = hashlib.sha256(self.to_bytes()).hexdigest()
+        return self._weights_sha256
 
     def to_bytes(self) -> bytes:
         """The checkpoint :meth:`save` writes, as bytes (what a Ray worker receives)."""
@@ -389,7 +398,9 @@ class PersonalizedSimulator:
             raise CheckpointError(f"{file} holds a {payload['kind']!r} model, not one of "
                                   f"{', '.join(classes)}; load it with persim_agent.load_model")
         try:
-            return _written_by(classes[payload["kind"]].from_payload(payload, device), payload)
+            sim = _written_by(classes[payload["kind"]].from_payload(payload, device), payload)
+            sim._weights_sha256 = hashlib.sha256(data).hexdigest()
+            return sim
         except (RuntimeError, TypeError) as e:
             raise CheckpointError(f"{file}: weights do not match the recorded architecture "
                                   f"({str(e).splitlines()[0]})") from None

@@ -172,7 +172,8 @@ def _latent(key, value):
     (_latent("covariates", ["force", "force"]), "covariates"), (_latent("fraction", "x"), "fraction"),
     (_latent("fraction", 0.0), "fraction"), (_latent("fraction", float("nan")), "fraction"),
     (_latent("train_units", "x"), "train_units"), (_latent("train_units", [0, 999]), "train_units"),
-    (_latent("train_units", [1, 1]), "train_units"), (_latent("members", "2"), "members")])
+    (_latent("train_units", [1, 1]), "train_units"), (_latent("members", "2"), "members"),
+    (_latent("simulator_sha256", None), "simulator_sha256")])
 def test_a_covariate_maps_fields_are_checked(run, cmap_state, tmp_path, change, field):
     import copy
     d = copy.deepcopy(cmap_state)
@@ -186,6 +187,15 @@ def test_a_sound_covariate_map_loads(run, cmap_state, tmp_path):
     save_with_digest(tmp_path / latent.LATENT_NAME, dict(cmap_state))
     cmap = latent.CovariateMap.load(tmp_path / latent.LATENT_NAME, run[1])
     assert cmap.covariates == ("force", "length")
+
+
+def test_a_covariate_map_of_another_simulator_of_the_same_shape_is_refused(run, cmap_state, tmp_path):
+    """Its factors live in that model's latent space: the shapes agreeing is not enough."""
+    save_with_digest(tmp_path / latent.LATENT_NAME, {**cmap_state, "simulator_sha256": "0" * 64})
+    with pytest.raises(ValueError, match=r"latent\.pt was fitted for another simulator \(its weights' "
+                                         r"SHA-256 000000000000\.\.\., this one's [0-9a-f]{12}"):
+        latent.CovariateMap.load(tmp_path / latent.LATENT_NAME, run[1])
+    assert cmap_state["simulator_sha256"] == run[1].weights_sha256
 
 
 # ---------------------------------------------------------------------------- FIFOs
