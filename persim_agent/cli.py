@@ -211,6 +211,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         raise FileExistsError(f"--out {out} is a file; give a directory")
     check_outside_datasets_root("--out", out)
     _check_writable("--out", out)
+    _check_writable("--tensorboard", args.tensorboard)
     check_output_name(*(out / name for name in (  # refused before the epochs, not at the end
         "simulator.pt", "simulator.json", "training.csv", "training-checkpoint.pt")))
     with exclusive_lock(out / ".persim-train.lock", f"--out {out} (a training writing there)"):
@@ -283,6 +284,8 @@ def _cmd_check(args: argparse.Namespace) -> int:
     except CheckpointError:
         if not args.repair:
             raise
+        model = Path(args.model)                    # the new summary goes beside the weights
+        _check_writable("--model", model if model.is_dir() else model.parent)
         sim, repaired = load_model(args.model, repair=True), True
     print(f"{args.model}: {sim.kind} simulator of {sim.env_id}, {len(sim.units)} units; "
           + ("simulator.json rewritten from simulator.pt, the old one kept beside it" if repaired
@@ -295,11 +298,13 @@ def _cmd_latent_fit(args: argparse.Namespace) -> int:
     from persim_agent.simulator import PersonalizedSimulator
 
     sim = PersonalizedSimulator.load(args.model, device=args.device)
+    file = latent.latent_file(args.model)            # beside the weights
+    _check_writable("--model", file.parent)
     cmap = latent.fit_covariate_map(sim, fraction=args.fraction, seed=args.seed)
     factors = latent.unit_factors(sim)
     held = [i for i in range(len(sim.units)) if i not in set(cmap.train_units)] or cmap.train_units
     err = sum(float((cmap(sim.units[i]) - factors[:, i]).pow(2).mean()) for i in held) / len(held)
-    print(f"wrote {cmap.save(args.model)}: covariates {', '.join(cmap.covariates)} -> agent factors, "
+    print(f"wrote {cmap.save(file)}: covariates {', '.join(cmap.covariates)} -> agent factors, "
           f"fitted on {len(cmap.train_units)} of {len(sim.units)} units; factor MSE on "
           f"{'the other' if len(held) < len(sim.units) else 'all'} {len(held)} units {err:.3g} "
           f"(factor variance {float(factors.var()):.3g})")
@@ -316,7 +321,8 @@ def _cmd_eval_predict(args: argparse.Namespace) -> int:
     _check_writable("--plot", args.plot, directory=False, parent_must_exist=True)
     sim = load_model(args.model, device=args.device)
     if args.plot is None:   # the default, beside the model just found
-        args.plot = str(Path(args.model) / "prediction.png")
+        model = Path(args.model)            # the folder, or its simulator.pt
+        args.plot = str((model if model.is_dir() else model.parent) / "prediction.png")
         _check_writable("--plot", args.plot, directory=False)
     proto = evaluation.protocol(args.protocol, sim.env_id, args.test_epsilon, args.scored_steps)
     units = _eval_units(sim, args)

@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 import persim_gym
-from persim_agent.simulator import PersonalizedSimulator
+from persim_agent.simulator import CHECKPOINT_NAME, PersonalizedSimulator
 from persim_core.files import digest_matches, read_regular_file, save_with_digest
 
 LATENT_NAME = "latent.pt"
@@ -35,6 +35,15 @@ def unit_factors(sim: PersonalizedSimulator) -> torch.Tensor:
     if sim.kind != "persim":
         raise ValueError(f"a {sim.kind} simulator has no agent factors")
     return (sim.model.unit_table + sim.model.unit_bias).detach()
+
+
+def latent_file(path: str | Path) -> Path:
+    """Where a model's covariate map lives: ``latent.pt`` in the model's folder, given as the
+    folder or as its ``simulator.pt`` (never that file itself); any other file name as given."""
+    path = Path(path)
+    if path.is_dir():
+        return path / LATENT_NAME
+    return path.with_name(LATENT_NAME) if path.name == CHECKPOINT_NAME else path
 
 
 @dataclass
@@ -64,8 +73,8 @@ class CovariateMap:
         return self.net(self._x(params)).view(self.members, self.rank)
 
     def save(self, path: str | Path) -> Path:
-        path = Path(path)
-        file = path / LATENT_NAME if path.is_dir() else path
+        """Write the map to :func:`latent_file` of ``path`` (weights only, with a digest)."""
+        file = latent_file(path)
         state = {"env_id": self.env_id, "covariates": list(self.covariates), "members": self.members,
                  "rank": self.rank, "fraction": self.fraction, "train_units": self.train_units,
                  "simulator_sha256": self.simulator_sha256, "state_dict": self.net.state_dict()}
@@ -75,8 +84,7 @@ class CovariateMap:
     def load(cls, path: str | Path, sim: PersonalizedSimulator | None = None) -> "CovariateMap":
         """Read :meth:`save`'s file; a damaged one, or one fitted for another simulator than
         ``sim`` (env, members, rank), is a one-line ``ValueError``."""
-        path = Path(path)
-        file = path / LATENT_NAME if path.is_dir() else path
+        file = latent_file(path)
         if not file.exists():
             raise FileNotFoundError(f"no covariate map at {file}; fit one with `persim latent fit "
                                     f"--model {path}`")

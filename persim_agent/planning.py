@@ -282,11 +282,12 @@ def _positive_int(owner: str, name: str, value: Any, minimum: int = 1) -> None:
 
 
 def _number(owner: str, name: str, value: Any, low: float, high: float, high_open: bool = False) -> None:
+    """Refuse a setting that is no finite number in its range, naming the field and its flag."""
     ok = (not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
           and low <= value and (value < high if high_open else value <= high))
     if not ok:
-        raise ValueError(f"{owner}.{name} must be a number in [{low:g}, {high:g}{')' if high_open else ']'}, "
-                         f"got {value!r}")
+        raise ValueError(f"{owner}.{name} (--{name.replace('_', '-')}) must be a finite number in "
+                         f"[{low:g}, {high:g}{')' if high_open else ']'}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -354,7 +355,7 @@ class CEMSettings:
             raise ValueError(f"{owner}.elites must be in 1..candidates-1 ({self.candidates - 1}), got "
                              f"{self.elites}: with every candidate an elite the returns are ignored")
         _number(owner, "alpha", self.alpha, 0.0, 1.0, high_open=True)
-        _number(owner, "init_std", self.init_std, 0.0, math.inf)
+        _number(owner, "init_std", self.init_std, 0.0, 1e3)   # actions lie in [-1, 1]-sized boxes
 
     _min_iterations: ClassVar[int] = 0
 
@@ -400,9 +401,9 @@ class ICEMSettings(CEMSettings):
     def __post_init__(self) -> None:
         super().__post_init__()
         owner = type(self).__name__
-        _number(owner, "decay", self.decay, 1.0, math.inf)
+        _number(owner, "decay", self.decay, 1.0, 1e3)
         _number(owner, "keep_elites", self.keep_elites, 0.0, 1.0)
-        _number(owner, "beta", self.beta, 0.0, math.inf)
+        _number(owner, "beta", self.beta, 0.0, 10.0)          # iCEM's authors use 0-4
 
     def population(self, i: int) -> int:
         """Sampled sequences in round ``i`` (kept elites and the mean come on top)."""

@@ -295,3 +295,59 @@ def test_a_validation_share_that_leaves_nothing_to_train_on_is_refused(cartpole_
     err = capsys.readouterr().err
     assert "val_fraction=0.999999 leaves none of the dataset's" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "m" / "simulator.pt").exists()
+
+
+@pytest.mark.parametrize("field, value, allowed", [
+    ("beta", float("inf"), r"\[0, 10\]"), ("decay", float("inf"), r"\[1, 1000\]"),
+    ("init_std", 1e308, r"\[0, 1000\]"), ("alpha", float("nan"), r"\[0, 1\)")])
+def test_a_planner_setting_out_of_range_names_its_flag_and_a_finite_range(field, value, allowed):
+    """'must be a number in [0, inf], got inf' refused what it said was allowed; 1e308 overflowed."""
+    from persim_agent.planning import planner_settings
+
+    flag = "--" + field.replace("_", "-")
+    with pytest.raises(ValueError, match=rf"ICEMSettings\.{field} \({flag}\) must be a finite number in "
+                                         rf"{allowed}, got {re.escape(repr(value))}"):
+        planner_settings(False, "icem", **{field: value})
+
+
+def test_tensorboard_dir_is_checked_before_training(tmp_path, capsys):
+    (tmp_path / "file").write_text("keep")
+    for tb, message in ((tmp_path / "file", "--tensorboard"), (tmp_path / ("t" * 300), "is 300 bytes")):
+        assert main(["train", "--dataset", "persim/cartpole/random-v0", "--out", str(tmp_path / "m"),
+                     "--tensorboard", str(tb)]) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1
+    assert (tmp_path / "file").read_text() == "keep" and not (tmp_path / "m").exists()
+
+
+_READ_ONLY = """
+set -e
+mount -t tmpfs -o size=4m tmpfs "$1"
+cp -r "$2" "$1/m"
+cp -r "$2" "$1/g"
+sed -i 's/"kind": "persim"/"kind": "x"/' "$1/m/simulator.json"
+mount -o remount,ro "$1"
+set +e
+for cmd in "check --model $1/m --repair" "latent fit --model $1/g"; do
+    "$3" -c "import sys; from persim_cli import main; sys.exit(main())" $cmd 2>&1 | tail -n 3
+    echo "rc=${PIPESTATUS[0]}"
+done
+"""
+
+
+def test_a_read_only_model_folder_is_one_line_before_the_work(cartpole_model, tmp_path):
+    """check --repair and latent fit write beside the weights: EROFS was a traceback after the fit."""
+    if shutil.which("unshare") is None:
+        pytest.skip("no unshare(1) to mount a private tmpfs")
+    (tmp_path / "ro").mkdir()
+    (tmp_path / "ro.sh").write_text(_READ_ONLY)
+    p = subprocess.run(["unshare", "--user", "--map-root-user", "--mount", "bash", str(tmp_path / "ro.sh"),
+                        str(tmp_path / "ro"), str(cartpole_model), sys.executable],
+                       capture_output=True, text=True, timeout=300, cwd=REPO,
+                       env={**os.environ, "PYTHONPATH": str(REPO)})
+    if "mount" in p.stderr and "rc=" not in p.stdout:
+        pytest.skip(f"cannot mount a tmpfs here: {p.stderr.strip()}")
+    out = p.stdout.strip().splitlines()
+    assert len(out) == 4 and out[1] == out[3] == "rc=2", (out, p.stderr[-500:])
+    for line in (out[0], out[2]):
+        assert line.startswith("persim: error: --model ") and "cannot write" in line, out

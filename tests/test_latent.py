@@ -95,3 +95,10 @@ def test_cli_fits_the_covariate_map_and_evaluates_unseen_agents(tmp_path, monkey
         assert msg in capsys.readouterr().err
     assert main(["latent", "fit", "--model", str(m), "--fraction", "0"]) == 2
     assert "fraction must be in (0, 1]" in capsys.readouterr().err
+    # --model given as its simulator.pt: latent.pt goes beside it (it once replaced simulator.pt)
+    weights = (m / "simulator.pt").read_bytes()
+    (m / "latent.pt").unlink()
+    assert main(["latent", "fit", "--model", str(m / "simulator.pt"), "--fraction", "0.5"]) == 0
+    assert (m / "simulator.pt").read_bytes() == weights and (m / "latent.pt").exists()
+    assert main(["eval", "predict", "--model", str(m / "simulator.pt"), "--params", "force=7.5",
+                 "--episodes", "2"]) == 0
