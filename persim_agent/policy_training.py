@@ -38,7 +38,7 @@ import torch
 
 from persim_agent.sim_env import _load
 from persim_agent.vec_env import SimVecEnv, agent_feature_table, policy_observation
-from persim_core.files import atomic_target, torch_bytes, write_json_atomic
+from persim_core.files import atomic_target, read_json_file, torch_bytes, write_json_atomic
 
 
 @dataclass(frozen=True)
@@ -276,7 +276,7 @@ def read_policy_card(path: str | Path, env_id: str | None = None) -> dict[str, A
     name); one ValueError naming the file and the field otherwise."""
     card_path = Path(path).with_suffix(".json")
     try:
-        card = json.loads(card_path.read_text())
+        card = read_json_file(card_path, "policy card")
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ValueError(f"policy card {card_path} cannot be read as JSON ({type(e).__name__})") from None
     if (problem := _card_problem(card, env_id)) is not None:
@@ -352,7 +352,7 @@ def _load_checkpoint(agent: Any, out: Path, settings: dict[str, Any]) -> int:
     weights, state = _checkpoint_paths(out)
     check_checkpoint(out)
     try:
-        record = json.loads(state.read_text())
+        record = read_json_file(state, "policy checkpoint state")
         saved = dict(record["settings"])
         if record.get("model_path") == str(Path(settings["model"]).resolve()):
             saved["model"] = settings["model"]          # the same model, spelt another way

@@ -9,8 +9,8 @@ import re
 from pathlib import Path
 
 from persim_core import paper
-from persim_gym.datasets import statistics
-from persim_core.files import atomic_target, check_output_name, write_text_atomic
+from persim_gym.datasets import default_dataset_id, statistics
+from persim_core.files import atomic_target, check_output_name, read_json_file, write_text_atomic
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
 from persim_core.tables import format_table
 
@@ -23,8 +23,10 @@ def write_card(dataset_id: str, out_dir: Path | None = None) -> Path:
     path."""
     st = statistics(dataset_id)
     out_dir = Path(out_dir or DATASETS_DIR / "cards")
-    stem = f"{SHORT_NAMES[st['env_id']]}-{st['policy']}" if dataset_id.startswith("persim/") \
-        else dataset_id.replace("/", "-")
+    # the published datasets' cards are <env>-<policy>; any other id is named by itself, so that
+    # two datasets of one env and policy never share (and silently replace) one card
+    published = dataset_id == default_dataset_id(st["env_id"], st["policy"])
+    stem = f"{SHORT_NAMES[st['env_id']]}-{st['policy']}" if published else dataset_id.replace("/", "-")
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", stem):  # names read from data stay in out_dir
         raise ValueError(f"dataset {dataset_id!r} records policy {st['policy']!r}, which would name "
                          f"the card {stem!r} (not a plain file name inside {out_dir}); refusing")
@@ -65,7 +67,7 @@ def write_index(out_dir: Path | None = None) -> Path:
                              *paper_cols])
                 continue
             try:
-                st = json.loads(card.read_text())
+                st = read_json_file(card, "dataset card")   # never a read that blocks
                 rows.append([st["dataset_id"], st["units"], _fmt(st["test_agent_returns"]),
                              round(st["return_mean"], 2), round(st["length_mean"], 2),
                              *paper_cols])

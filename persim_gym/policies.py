@@ -27,7 +27,7 @@ import numpy as np
 
 import persim_gym
 from persim_gym.family import PolicyTraining as TrainingPreset, families, family
-from persim_core.files import atomic_target, torch_bytes, write_json_atomic
+from persim_core.files import atomic_target, read_json_file, torch_bytes, write_json_atomic
 
 POLICY_NAMES = ("random", "pure", "pure-eps20", "pure-eps40")
 _EPSILON = {"random": 1.0, "pure": 0.0, "pure-eps20": 0.2, "pure-eps40": 0.4}
@@ -125,16 +125,14 @@ def read_card(path: str | Path) -> dict[str, Any]:
     ValueError naming the file and what is wrong."""
     path = Path(path)
     try:
-        card = json.loads(path.read_text())
+        card = read_json_file(path, "policy card")      # a FIFO or device is refused, not read
     except FileNotFoundError:
         raise ValueError(f"policy card {path} does not exist (it belongs beside its .zip); retrain "
                          f"the policy with `persim behaviour train`") from None
-    except IsADirectoryError:
-        raise ValueError(f"policy card {path} is a directory, not a JSON card") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise ValueError(f"policy card {path} cannot be read ({type(e).__name__})") from None
     except json.JSONDecodeError as e:
         raise ValueError(f"policy card {path} is not valid JSON ({e})") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ValueError(f"policy card {path} cannot be read ({type(e).__name__})") from None
     if not isinstance(card, dict):
         raise ValueError(f"policy card {path} must hold a JSON object, got {type(card).__name__}")
     for key, kind in _CARD_FIELDS.items():
@@ -383,7 +381,7 @@ def _checkpoint_state(out: Path, run: dict[str, str]) -> dict[str, Any] | None:
     if not file.exists():
         return None
     try:
-        state = json.loads(file.read_text())
+        state = read_json_file(file, "training state")
         ok = (isinstance(state, dict) and state.get("format") == CHECKPOINT_FORMAT
               and all(state.get(k) == v for k, v in run.items())
               and isinstance(state.get("num_timesteps"), int))

@@ -1004,3 +1004,30 @@ def test_a_signal_while_the_command_shuts_down_is_ignored(root):
             _, err = p.communicate(timeout=120)
             outcomes.append((sig, delay, p.returncode, err[-200:]))
     assert all(rc == 0 and not err for *_, rc, err in outcomes), outcomes
+
+
+# --------------------------------------------------------------------------- fourth hostile run
+def test_two_datasets_of_one_env_and_policy_get_two_cards(root, tmp_path):
+    """Both were once written to cartpole-random.*, the second silently replacing the first."""
+    path, _ = root
+    other = "persim/cartpole/other-v0"
+    datasets.build("HeteroCartPole-v0", "random", 6, seed=5, dataset_id=other, progress=False)
+    assert main(["data", "card", "--dataset", DS, other, "--out", str(tmp_path)]) == 0
+    names = sorted(p.name for p in (tmp_path / "cards").iterdir())
+    assert names == ["cartpole-random.json", "cartpole-random.md",
+                     "persim-cartpole-other-v0.json", "persim-cartpole-other-v0.md"]
+
+
+def test_a_fifo_among_the_cards_is_one_line_not_a_wait(root, tmp_path, monkeypatch, capsys):
+    (tmp_path / "cards").mkdir()
+    os.mkfifo(tmp_path / "cards" / "pendulum-pure.json")        # another dataset's card
+    assert main(["data", "card", "--dataset", DS, "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "pendulum-pure.json is not a regular file" in err and len(err.strip().splitlines()) == 1
+    (tmp_path / "policies" / "cartpole").mkdir(parents=True)
+    os.mkfifo(tmp_path / "policies" / "cartpole" / "x.json")   # a behaviour policy's card
+    monkeypatch.setenv("PERSIM_POLICY_DIR", str(tmp_path / "policies"))
+    assert main(["behaviour", "list"]) == 2
+    err = capsys.readouterr().err
+    assert "policy card" in err and "x.json is not a regular file" in err
+    assert len(err.strip().splitlines()) == 1
