@@ -214,8 +214,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
     _check_writable("--tensorboard", args.tensorboard)
     check_output_name(*(out / name for name in (  # refused before the epochs, not at the end
         "simulator.pt", "simulator.json", "training.csv", "training-checkpoint.pt")))
-    with exclusive_lock(out / ".persim-train.lock", f"--out {out} (a training writing there)"):
-        return _train_locked(args, out)
+    made = not out.exists()
+    try:
+        with exclusive_lock(out / ".persim-train.lock", f"--out {out} (a training writing there)"):
+            return _train_locked(args, out)
+    except BaseException:
+        if made and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()   # a refused run leaves no empty --out behind
+        raise
 
 
 def _train_locked(args: argparse.Namespace, out: Path) -> int:
@@ -403,6 +409,9 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
     recipe_for(args.recipe, args.algo)   # refused before --out is made
     if args.resume:
         check_checkpoint(out)
+    elif out.exists() and not args.force:
+        raise FileExistsError(f"--out {out.parent} already holds a policy ({out.name}); pass --force to "
+                              f"replace it")
     made = not out.parent.exists()
     try:
         with exclusive_lock(out.with_name(f".{out.name}.lock"), f"--out {out} (a training writing there)"):
@@ -715,6 +724,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "the trained ones)")
     pt.add_argument("--tensorboard", metavar="DIR", help="write SB3's TensorBoard log (returns, losses) "
                     "under DIR (needs `pip install persim[tensorboard]`)")
+    pt.add_argument("--force", action="store_true", help="replace a policy already in --out")
     pt.add_argument("--resume", action="store_true", help="continue from the weights-only checkpoint "
                     "beside --out (same arguments)")
     pt.add_argument("--start", choices=["env", "dataset", "unit", "all"],

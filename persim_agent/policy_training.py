@@ -24,6 +24,7 @@ not saved), and refills it for ``learning_starts`` steps.
 
 from __future__ import annotations
 
+import inspect
 import json
 import time
 import zipfile
@@ -122,9 +123,19 @@ def hyperparameter_problem(algo: str, hp: Mapping[str, Any], n_envs: int = 1) ->
     """What is wrong with the SB3 settings ``hp`` of ``algo`` on ``n_envs`` envs (``None``:
     nothing): each setting the recipes use by type and range, SB3's own asserts (PPO's rollout and
     minibatch of at least 2) before SB3 meets them, and ``policy_kwargs`` as cards allow it."""
-    from persim_gym.policies import check_policy_kwargs
+    from persim_gym.policies import _algo_class, check_policy_kwargs
 
+    reserved = {"device": "--device", "seed": "--seed", "verbose": None, "tensorboard_log": "--tensorboard",
+                "policy": None, "env": None, "_init_setup_model": None}
+    cls = _algo_class(algo)
+    known = {k for k in inspect.signature(cls.__init__).parameters       # (never a class by name)
+             if k not in ("self", *reserved) and not k.endswith("_class")}
     for key, value in hp.items():
+        if key in reserved:
+            flag = reserved[key]
+            return (f"{key} is not an SB3 setting persim passes on" + (f"; use {flag}" if flag else ""))
+        if key not in known:
+            return (f"{key} is not a setting of {cls.__name__}; its settings: {', '.join(sorted(known))}")
         if key == "policy_kwargs":
             if (problem := check_policy_kwargs(value)) is not None:
                 return problem

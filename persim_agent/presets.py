@@ -106,8 +106,15 @@ def checked_replace(preset: Any, changes: dict[str, Any], what: str, positive: t
         v = getattr(new, name)
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ValueError(f"{name} must be a positive integer, got {v!r}")
-    if not new.lr > 0:
-        raise ValueError(f"lr must be positive, got {new.lr!r}")
+    if isinstance(new.lr, bool) or not isinstance(new.lr, (int, float)) or not 0 < new.lr <= 10:
+        raise ValueError(f"lr must be a number in (0, 10], got {new.lr!r}")
+    for name in ("state_hidden", "action_hidden"):
+        if name in fields:
+            v = getattr(new, name)
+            if not isinstance(v, (tuple, list)) or not all(
+                    type(w) is int and 1 <= w <= 65536 for w in v) or (name == "state_hidden" and not v):
+                raise ValueError(f"{name} must be a{' non-empty' if name == 'state_hidden' else ''} "
+                                 f"tuple of layer widths (integers in 1..65536), got {v!r}")
     return new
 
 

@@ -51,6 +51,7 @@ from stable_baselines3.common.vec_env import VecEnv
 import persim_gym
 from persim_agent.sim_env import DISAGREEMENT_CAP, _load, _torch_threads, check_reward, check_sim_options
 from persim_agent.simulator import PersonalizedSimulator, members_disagreement
+from persim_core.files import check_memory
 
 
 #: how sub-envs get their unit: in turn over ``units``, or drawn anew at each episode start
@@ -96,6 +97,8 @@ class SimVecEnv(VecEnv):
         sim.check_units(units)
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        # SB3's VecEnv keeps per-env lists, and each env its batched states: ~2 KiB + members' rows
+        check_memory("num_envs", num_envs, num_envs * (2048 + 16 * (sim.members + 2) * (sim.state_dim + 8)))
         if assign not in ASSIGN_MODES:
             raise ValueError(f"assign must be one of {', '.join(ASSIGN_MODES)}, got {assign!r}")
         if isinstance(start_pool, bool) or not isinstance(start_pool, int) or start_pool < 1:
@@ -238,8 +241,12 @@ class SimVecEnv(VecEnv):
                 raise ValueError(f"actions must be {self.num_envs} integers in [0, {n}), got {actions!r}")
             return torch.as_tensor(a.astype(np.int64))
         shape = (self.num_envs, *self.action_space.shape)
-        if a.shape != shape or not np.isfinite(a).all():
+        if a.shape != shape:
             raise ValueError(f"actions must be a finite array of shape {shape}, got shape {a.shape}")
+        if not np.issubdtype(a.dtype, np.number) or not np.isfinite(a).all():
+            bad = "not numbers" if not np.issubdtype(a.dtype, np.number) else \
+                f"non-finite at env {int(np.argwhere(~np.isfinite(a))[0][0])}"
+            raise ValueError(f"actions must be a finite array of shape {shape}; got one {bad}")
         return torch.as_tensor(a, dtype=torch.float32)   # clipped in _predict, charged as given
 
     def _predict(self, state: torch.Tensor, given: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:

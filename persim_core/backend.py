@@ -74,7 +74,12 @@ def run_tasks(fn: Callable[..., Any], tasks: Sequence[tuple], shared: Any = None
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)
             for r in done:
-                results[pending.pop(r)] = ray.get(r)
+                try:
+                    results[pending.pop(r)] = ray.get(r)
+                except ray.exceptions.RayTaskError as e:   # the task's own error, as serial gives it
+                    if isinstance(getattr(e, "cause", None), Exception):
+                        raise e.cause from None
+                    raise
                 bar.update()
     return results
 

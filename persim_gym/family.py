@@ -104,6 +104,17 @@ class Family:
         """All parameters of one agent, checked, defaults filled in."""
         return validate(self.params, values, self.env_id)
 
+    def episode_limit(self, max_episode_steps: object = None) -> int:
+        """The step limit a vector env truncates at: ``max_episode_steps`` (a positive integer) or,
+        given None, the family's."""
+        if max_episode_steps is None:
+            return self.max_episode_steps
+        if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, (int, np.integer)) \
+                or max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be a positive integer or None (the family's "
+                             f"{self.max_episode_steps}), got {max_episode_steps!r}")
+        return int(max_episode_steps)
+
     def validate_batch(self, values: Mapping[str, object], num_envs: int) -> dict[str, np.ndarray]:
         """Per-env parameter arrays of shape ``(num_envs,)``, checked, defaults filled in."""
         return validate_batch(self.params, values, num_envs, self.env_id)

@@ -13,6 +13,7 @@ from persim_agent import api, decisions
 from persim_agent.planning import RandomShootingSettings
 from persim_agent.cli import main
 from persim_gym import datasets
+from persim_core.backend import run_tasks
 
 ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'persim[ray]')")
 
@@ -133,3 +134,13 @@ def test_sweep_fits_on_ray_give_the_serial_weights(cluster, tmp_path, capsys):
     assert "-> rank" in capsys.readouterr().out
     assert main(["train", "--dataset", "rb/ranks-v0", "--out", str(tmp_path / "n"), "--backend", "ray"]) == 2
     assert "spread --select-rank's fits" in capsys.readouterr().err
+
+
+def test_a_tasks_error_on_ray_is_its_own_one_line_error(cluster):
+    """It came wrapped in Ray's RayTaskError, whose text is the remote traceback."""
+    import operator
+
+    assert run_tasks(operator.truediv, [(1,), (2,)], shared=1, backend="ray", progress=False) == [1, 0.5]
+    with pytest.raises(ZeroDivisionError) as e:
+        run_tasks(operator.truediv, [(1,), (0,)], shared=1, backend="ray", progress=False)
+    assert str(e.value) == "division by zero"

@@ -351,3 +351,40 @@ def test_a_read_only_model_folder_is_one_line_before_the_work(cartpole_model, tm
     assert len(out) == 4 and out[1] == out[3] == "rc=2", (out, p.stderr[-500:])
     for line in (out[0], out[2]):
         assert line.startswith("persim: error: --model ") and "cannot write" in line, out
+
+
+def test_scored_steps_beyond_the_episode_limit_are_refused(cartpole_model, capsys):
+    """300 was reported as '300 scored steps' of 200-step episodes; 100000 stepped finished envs."""
+    assert main(["eval", "predict", "--model", str(cartpole_model), "--scored-steps", "300"]) == 2
+    assert "scored steps (--scored-steps, horizon) must be at most 191: HeteroCartPole-v0's episodes " \
+           "end at 200 steps, 9 of them the warm-up; got 300" in capsys.readouterr().err
+
+
+def test_policy_train_keeps_a_policy_without_force_and_train_leaves_no_empty_out(cartpole_model, tmp_path,
+                                                                                capsys):
+    (tmp_path / "p").mkdir()
+    (tmp_path / "p" / "policy.zip").write_bytes(b"an earlier policy")
+    assert main(["policy", "train", "--model", str(cartpole_model), "--units", "0", "--algo", "ppo",
+                 "--steps", "64", "--out", str(tmp_path / "p")]) == 2
+    assert "already holds a policy (policy.zip); pass --force" in capsys.readouterr().err
+    assert (tmp_path / "p" / "policy.zip").read_bytes() == b"an earlier policy"
+    assert main(["train", "--dataset", "persim/cartpole/random-v0", "--out", str(tmp_path / "m"),
+                 "--lr", "nan"]) == 2
+    assert "lr must be a number in (0, 10], got nan" in capsys.readouterr().err
+    assert not (tmp_path / "m").exists()
+
+
+def test_api_sizes_and_shapes_are_refused_by_name():
+    """gym.make_vec's max_episode_steps (-1 and 0.5 truncated every step, NaN never), SimVecEnv's
+    num_envs (10**10 ran out of memory) and a preset's layer widths (errors deep in torch)."""
+    import gymnasium as gym
+
+    import persim_agent
+
+    for bad in (-1, 0, 0.5, float("nan")):
+        with pytest.raises(ValueError, match=rf"max_episode_steps must be a positive integer or None "
+                                             rf"\(the family's 200\), got {re.escape(repr(bad))}"):
+            gym.make_vec("HeteroCartPole-v0", num_envs=2, max_episode_steps=bad)
+    for bad in ((-1,), (0,), (2.5,), ()):
+        with pytest.raises(ValueError, match="state_hidden must be a non-empty tuple of layer widths"):
+            persim_agent.preset("HeteroCartPole-v0", state_hidden=bad)

@@ -43,7 +43,11 @@ def test_policy_train_empty_out_and_refused_runs_leave_no_output(cartpole_model,
 @pytest.mark.parametrize("setting, field", [
     ("learning_rate=NaN", "learning_rate"), ("learning_rate=abc", "learning_rate"),
     ("n_steps=1", "n_steps"), ("batch_size=0", "batch_size"), ("gamma=2", "gamma"),
-    ('policy_kwargs={"net_arch": [100000, 100000]}', "net_arch")])
+    ('policy_kwargs={"net_arch": [100000, 100000]}', "net_arch"),
+    # settings SB3 does not have, or that persim sets itself: named, with the way to set them
+    ("foo=1", "foo is not a setting of PPO; its settings: batch_size, clip_range"),
+    ("device=cuda", "device is not an SB3 setting persim passes on; use --device"),
+    ('rollout_buffer_class="x"', "rollout_buffer_class is not a setting of PPO")])
 def test_policy_train_hyperparameters_are_checked_before_sb3_builds_its_model(
         cartpole_model, tmp_path, capsys, setting, field):
     assert main(_policy_train(cartpole_model, str(tmp_path / "p"), "--algo", "ppo", "--set", setting)) == 2

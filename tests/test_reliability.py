@@ -946,7 +946,8 @@ def test_the_batched_learned_env_refuses_an_overflowing_action_as_the_single_one
             venv.step(np.stack([np.ones(6), np.full(6, big)]))
         assert torch.equal(venv._state, state) and np.array_equal(venv._t, t)   # nothing moved
     for bad in (np.inf, np.nan):
-        with pytest.raises(ValueError, match="actions must be a finite array of shape"):
+        with pytest.raises(ValueError, match=r"actions must be a finite array of shape \(2, 6\); got one "
+                                             r"non-finite at env 0"):
             venv.step(np.full((2, 6), bad))
     rewards = []
     for a in (1.0, 3.0, 1e18):    # clipped for the dynamics, charged as given, as PersonalizedSim-v0

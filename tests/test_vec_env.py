@@ -208,3 +208,8 @@ def test_personalized_sim_pickles_and_runs_in_forked_workers(cartpole_model):
     finally:
         torch.set_num_threads(before)
     assert "fork" in multiprocessing.get_all_start_methods()
+
+
+def test_a_num_envs_beyond_memory_is_refused_before_allocating(cartpole_model):
+    with pytest.raises(ValueError, match=r"num_envs=10000000000 would need about \d+\.\d GiB"):
+        SimVecEnv(cartpole_model, [0], num_envs=10**10)

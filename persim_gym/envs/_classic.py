@@ -115,7 +115,7 @@ class HeteroClassicVectorEnv(VectorEnv):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         self.num_envs = int(num_envs)
-        self.max_episode_steps = max_episode_steps or self.family.max_episode_steps
+        self.max_episode_steps = self.family.episode_limit(max_episode_steps)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._made_with = self.family.validate_batch(params, self.num_envs)

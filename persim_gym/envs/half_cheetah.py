@@ -91,6 +91,6 @@ def make_vector_env(num_envs: int, max_episode_steps: int | None = None, asynchr
     (or, with ``asynchronous=True``, Async) vector of half-cheetahs, each with its own agent."""
     columns = FAMILY.validate_batch(params, num_envs)
     agents = [{k: float(v[i]) for k, v in columns.items()} for i in range(num_envs)]
-    steps = max_episode_steps or FAMILY.max_episode_steps
+    steps = FAMILY.episode_limit(max_episode_steps)
     fns = [lambda p=p: gym.make("HeteroHalfCheetah-v0", max_episode_steps=steps, **p) for p in agents]
     return gym.vector.AsyncVectorEnv(fns) if asynchronous else gym.vector.SyncVectorEnv(fns)
