@@ -71,9 +71,9 @@ def protocol(name: str, env_id: str, test_epsilon: float | None = None,
     eps = base.test_epsilon if test_epsilon is None else float(test_epsilon)
     h = base.horizon if horizon is None else horizon
     if isinstance(h, int) and not isinstance(h, bool) and base.warmup + h > fam.max_episode_steps:
-        raise ValueError(f"scored steps (--scored-steps, horizon) must be at most {fam.max_episode_steps - base.warmup}: "
-                         f"{env_id}'s episodes end at {fam.max_episode_steps} steps, {base.warmup} of "
-                         f"them the warm-up; got {h}")
+        raise ValueError(f"scored steps (--scored-steps, horizon) must be at most "
+                         f"{fam.max_episode_steps - base.warmup}: {env_id}'s episodes end at "
+                         f"{fam.max_episode_steps} steps, {base.warmup} of them the warm-up; got {h}")
     custom = eps != base.test_epsilon or h != base.horizon
     return PredictionProtocol(name + ("+custom" if custom else ""), base.warmup, h, eps)
 

@@ -360,8 +360,8 @@ def test_scored_steps_beyond_the_episode_limit_are_refused(cartpole_model, capsy
            "end at 200 steps, 9 of them the warm-up; got 300" in capsys.readouterr().err
 
 
-def test_policy_train_keeps_a_policy_without_force_and_train_leaves_no_empty_out(cartpole_model, tmp_path,
-                                                                                capsys):
+def test_policy_train_keeps_a_policy_without_force_and_train_leaves_no_empty_out(
+        cartpole_model, tmp_path, capsys):
     (tmp_path / "p").mkdir()
     (tmp_path / "p" / "policy.zip").write_bytes(b"an earlier policy")
     assert main(["policy", "train", "--model", str(cartpole_model), "--units", "0", "--algo", "ppo",
