@@ -148,8 +148,9 @@ MAX_JSON_BYTES = 64 * 2**20
 
 
 def read_json_file(path: str | Path, what: str = "file") -> Any:
-    """``json.loads`` of :func:`read_regular_file` capped at :data:`MAX_JSON_BYTES`."""
-    return json.loads(read_regular_file(path, what, MAX_JSON_BYTES))
+    """``json.loads`` of :func:`read_regular_file` capped at :data:`MAX_JSON_BYTES`, as UTF-8 (a
+    binary file is a UnicodeDecodeError, not a guess at another encoding)."""
+    return json.loads(read_regular_file(path, what, MAX_JSON_BYTES).decode("utf-8"))
 
 
 #: the largest weights file persim reads (simulators, training states, covariate maps)

@@ -366,11 +366,11 @@ def test_string_entry_points_and_json_kwargs():
      r"unknown parameter 'forc'.*known parameters: force, length"),
     ("HeteroCartPole-v0", {"force": "strong"}, TypeError, r"'force'.*real number.*\[0, 1000\].*'strong'"),
     ("HeteroCartPole-v0", {"force": True}, TypeError, r"'force'.*True"),
-    ("HeteroCartPole-v0", {"length": 0.0}, ValueError, r"'length'.*\(0, 100\].*0\.0"),
+    ("HeteroCartPole-v0", {"length": 0.0}, ValueError, r"'length'.*\[0.001, 100\].*0\.0"),
     ("HeteroCartPole-v0", {"length": float("nan")}, ValueError, r"'length'.*finite.*nan"),
     ("HeteroMountainCar-v0", {"gravity": float("inf")}, ValueError, r"'gravity'.*inf"),
     ("HeteroMountainCar-v0", {"gravity": -0.001}, ValueError, r"'gravity'.*\[0, 0\.1\].*-0\.001"),
-    ("HeteroHalfCheetah-v0", {"mass_scale": 0.0}, ValueError, r"'mass_scale'.*\(0, 10\]"),
+    ("HeteroHalfCheetah-v0", {"mass_scale": 0.0}, ValueError, r"'mass_scale'.*\[0.001, 10\]"),
     ("HeteroHalfCheetah-v0", {"damping_scale": [1.0]}, TypeError, r"'damping_scale'"),
 ])
 def test_bad_parameters_are_refused_with_their_name_value_and_range(env_id, kwargs, exc, pattern):
