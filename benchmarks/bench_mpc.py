@@ -4,7 +4,8 @@
   1 + 5 rounds, 5 members);
 - the FLOP rate of the HalfCheetah CEM rollout, of (a) one iCEM decision and (b) the 1000-env
   learned HalfCheetah env (own member), each as a fraction of the same run's dense fp32 2048^2
-  matmul rate (``_speed``);
+  matmul rate (``_speed``), and where (a)'s time goes: iCEM's simulator rollouts alone (their
+  share of a decision, their FLOP rate at iCEM's small batches) against the planner's own work;
 - HalfCheetah iCEM ms per action (fp32, bf16) and an SB3 SAC policy's;
 - PersonalizedSim-v0 vectorised (1000 envs) steps/s against the real vector env's (CartPole),
   and for HalfCheetah with every member against each env's own member (fp32, bf16), beside one
@@ -38,7 +39,7 @@ import torch
 import persim_gym
 from persim_agent.hardware import describe, fast_bf16
 from persim_agent.model import TensorDynamicsModel
-from persim_agent.planning import CEM, ICEM, MPCAgent, RandomShooting, plan_together
+from persim_agent.planning import CEM, ICEM, MPCAgent, RandomShooting, SimulatorEvaluator, plan_together
 from persim_agent.presets import preset
 from persim_agent.sim_env import PersonalizedSimVectorEnv
 from persim_agent.simulator import PersonalizedSimulator
@@ -83,6 +84,24 @@ def lockstep_ms_per_decision(sim: PersonalizedSimulator, agents: int, n: int, bf
         ev.set_starts(starts, units)
         plan_together(planners, ev)
     return 1000 * (time.perf_counter() - t0) / (n * agents)
+
+
+def icem_rollouts_ms(sim: PersonalizedSimulator, obs: np.ndarray, n: int) -> float:
+    """ms per decision that iCEM's simulator rollouts alone take: its rounds' populations (kept
+    elites and the mean included) scored by the evaluator, without the planner's sampling,
+    sorting and refitting; the rest of an iCEM decision is the planner's own work."""
+    s, ev = ICEM().settings, SimulatorEvaluator(sim, 0)
+    ev.set_start(obs)
+    rng = np.random.default_rng(0)
+    sizes = [s.population(i) + s.kept + (i == s.iterations - 1) for i in range(s.iterations)]
+    seqs = [rng.uniform(-1, 1, (k, s.horizon, 6)) for k in sizes]
+    for x in seqs:
+        ev.returns(x)  # warm-up
+    t0 = time.perf_counter()
+    for _ in range(n):
+        for x in seqs:
+            ev.returns(x)
+    return 1000 * (time.perf_counter() - t0) / n
 
 
 def _ms(ms: float | None) -> str:
@@ -135,7 +154,11 @@ def main() -> None:
     real_sps = 50 * n / (time.perf_counter() - t0)
 
     # iCEM (its authors' HalfCheetah settings, ~107 sequences per step) in the same simulator
-    icem_ms = ms_per_action(MPCAgent(hc, 0, ICEM()), obs, args.actions)
+    # (the decision and its rollouts alone interleaved, best of three each: the machine is noisy)
+    icem_agent = MPCAgent(hc, 0, ICEM())
+    pairs = [(ms_per_action(icem_agent, obs, args.actions), icem_rollouts_ms(hc, obs, args.actions))
+             for _ in range(3)]
+    icem_ms, rollouts_ms = (min(x) for x in zip(*pairs))
     icem_bf16_ms = ms_per_action(MPCAgent(hc, 0, ICEM(), bf16=True), obs, args.actions) if native else None
     threads = torch.get_num_threads()
     torch.set_num_threads(cores := os.cpu_count() or 1)
@@ -183,7 +206,12 @@ def main() -> None:
     icem_flops = fwd * hc.members * icem_settings.sequences_per_step * icem_settings.horizon
     ratios = {"icem_decision": icem_flops / (icem_ms / 1000) / peak,
               "learned_env_1000": hc_rates["own member"] * fwd / peak,
-              "cem_decision": achieved / peak}
+              "cem_decision": achieved / peak,
+              "icem_rollouts_alone": icem_flops / (rollouts_ms / 1000) / peak}
+    # where an iCEM decision's time goes: the simulator rollouts (whose FLOP rate at iCEM's small
+    # batches is the ceiling of (a)) and the planner's own sampling, sorting and refitting
+    profile = {"rollouts_ms": rollouts_ms, "planner_ms": icem_ms - rollouts_ms,
+               "rollouts_share": rollouts_ms / icem_ms}
 
     res = {"machine": machine, "fast_dtype": fast,
            "torch_threads": torch.get_num_threads(), "cartpole_ms_per_action": cp_ms,
@@ -199,7 +227,7 @@ def main() -> None:
            "fp32_matmul_flops_per_s": peak, "halfcheetah_fraction_of_matmul_peak": achieved / peak,
            "personalized_sim_vector_steps_per_s": sim_sps, "real_vector_steps_per_s": real_sps,
            "halfcheetah_flops_per_member_step": fwd, "halfcheetah_icem_flops_per_decision": icem_flops,
-           "fraction_of_fp32_matmul": ratios}
+           "fraction_of_fp32_matmul": ratios, "icem_profile": profile}
     print(format_table(["what", "value"], [
         ["CartPole random shooting 1000 x 50, 5 members: ms/action", f"{cp_ms:.1f}"],
         ["HalfCheetah CEM 200 x 30 x 6 rounds, 5 members: ms/action", f"{hc_ms:.0f}"],
@@ -214,6 +242,9 @@ def main() -> None:
         [f"  the same on all {cores} cores: ms per agent's decision", f"{lockstep_all_cores_ms:.0f}"],
         ["HalfCheetah SAC policy (256 x 256 actor): ms/action", f"{sac_ms:.2f}"],
         ["(a) iCEM decision FLOP/s / fp32 matmul's (goal >= 0.80)", f"{ratios['icem_decision']:.2f}"],
+        ["  its simulator rollouts alone: share of the decision", f"{profile['rollouts_share']:.2f}"],
+        ["  their FLOP/s / fp32 matmul's (the ceiling of (a) at iCEM's batch sizes)",
+         f"{ratios['icem_rollouts_alone']:.2f}"],
         ["(b) learned HalfCheetah env, 1000 envs, own member / fp32 matmul's (goal >= 0.85)",
          f"{ratios['learned_env_1000']:.2f}"],
         ["PersonalizedSim-v0 vector (CartPole), 1000 envs: steps/s", f"{sim_sps:,.0f}"],
