@@ -370,7 +370,10 @@ def test_policy_train_keeps_a_policy_without_force_and_train_leaves_no_empty_out
     assert (tmp_path / "p" / "policy.zip").read_bytes() == b"an earlier policy"
     assert main(["train", "--dataset", "persim/cartpole/random-v0", "--out", str(tmp_path / "m"),
                  "--lr", "nan"]) == 2
-    assert "lr must be a number in (0, 10], got nan" in capsys.readouterr().err
+    assert "lr must be a finite number > 0, got nan" in capsys.readouterr().err
+    assert main(["train", "--dataset", "persim/cartpole/random-v0", "--out", str(tmp_path / "m"),
+                 "--lr", "inf"]) == 2
+    assert "lr must be a finite number > 0, got inf" in capsys.readouterr().err
     assert not (tmp_path / "m").exists()
 
 
