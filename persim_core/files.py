@@ -168,7 +168,9 @@ def read_regular_file(path: str | Path, what: str = "file", max_bytes: int = MAX
     try:
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode):
-            raise ValueError(f"{what} {path} is not a regular file (a FIFO, device or directory)")
+            kind = ("a directory" if stat.S_ISDIR(st.st_mode) else "a FIFO" if stat.S_ISFIFO(st.st_mode)
+                    else "a socket" if stat.S_ISSOCK(st.st_mode) else "a device")
+            raise ValueError(f"{what} {path} is not a regular file ({kind})")
         if st.st_size > max_bytes:
             raise ValueError(f"{what} {path} is {st.st_size} bytes, more than any persim writes "
                              f"({max_bytes})")

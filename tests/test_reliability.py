@@ -168,8 +168,9 @@ r = {"small": persim(*build, "full/small-v0", "--agents", "5"),
                      fill="../m/.persim-train.lock")}
 import minari
 r["kept_episodes"] = minari.load_dataset("full/small-v0").total_episodes
-r["left"] = sorted(p.name for p in (disk / "minari").iterdir()) + sorted(
-    p.name for p in (disk / "m").iterdir())
+r["left"] = sorted(p.name for p in (disk / "minari").iterdir()) + (
+    sorted(p.name for p in (disk / "m").iterdir()) if (disk / "m").exists() else [])
+r["out_kept"] = (disk / "m").exists()
 print(json.dumps(r))
 """
 
@@ -201,6 +202,7 @@ def test_a_full_disk_is_one_line_and_keeps_what_was_there(tmp_path):
     assert r["train"]["rc"] == 1 and len(r["train"]["err"]) == 1
     assert r["train"]["err"][0].startswith("persim: error: No space left on device writing ")
     assert r["left"] == ["full"]                      # no build directory, lock, or partial file
+    assert not r["out_kept"]                          # nor the --out the refused training made
 
 
 def test_a_build_killed_midway_leaves_no_dataset_and_its_directory_is_cleaned(root):
@@ -411,7 +413,7 @@ def test_damaged_files_are_one_line_errors(root, tmp_path, capsys, what, message
 
 RUNTIME = [
     (["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents-file", "{tmp}"],
-     "is a directory; give a JSON file"),
+     "is not a regular file (a directory); give a JSON file"),
     (["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--dataset", "persim/x"],
      "dataset_id must look like namespace/name-vN"),
     (["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--dataset", ""],
