@@ -23,13 +23,16 @@ def write_card(dataset_id: str, out_dir: Path | None = None) -> Path:
     path."""
     st = statistics(dataset_id)
     out_dir = Path(out_dir or DATASETS_DIR / "cards")
+    if st["policy"] not in POLICY_NAMES:  # a card's name and rebuild command come from it
+        raise ValueError(f"dataset {dataset_id!r} records policy {st['policy']!r}, not one of "
+                         f"{', '.join(POLICY_NAMES)}; refusing to write its card")
     # the published datasets' cards are <env>-<policy>; any other id is named by itself, so that
     # two datasets of one env and policy never share (and silently replace) one card
     published = dataset_id == default_dataset_id(st["env_id"], st["policy"])
     stem = f"{SHORT_NAMES[st['env_id']]}-{st['policy']}" if published else dataset_id.replace("/", "-")
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", stem):  # names read from data stay in out_dir
-        raise ValueError(f"dataset {dataset_id!r} records policy {st['policy']!r}, which would name "
-                         f"the card {stem!r} (not a plain file name inside {out_dir}); refusing")
+        raise ValueError(f"dataset {dataset_id!r} would name the card {stem!r} (not a plain file name "
+                         f"inside {out_dir}); refusing")
     _no_link(out_dir)
     check_output_name(out_dir / f"{stem}.json", out_dir / f"{stem}.md", out_dir.parent / "README.md")
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -342,7 +342,7 @@ def _kwargs(policy_kwargs):
     (_kwargs({"net_arch": [10**9, 10**9]}), "widths in 1..4096"),           # exabytes of weights
     (_kwargs({"features_extractor_class": "os.system"}), "policy_kwargs may only hold 'net_arch'"),
     ("not json", "is not valid JSON (Expecting value"),
-    (None, "is a directory, not a JSON card"),
+    (None, "is not a regular file (a directory)"),
 ])
 def test_a_malformed_policy_card_is_one_error_naming_the_file(tmp_path, monkeypatch, capsys, text, problem):
     import shutil

@@ -23,7 +23,7 @@ VOCABULARY = {
     "--units": r"unit",
     "--episodes": r"episodes per unit",
     "--steps": r"env steps of training",           # persim train's gradient steps: --gradient-steps
-    "--force": r"^replace an existing|^replace a simulator",
+    "--force": r"^replace an existing|^replace a (simulator|policy) already in --out",
     "--resume": r"^continue",
     "--tensorboard": r"TensorBoard log",
     "--backend": r"^serial \(this process\) or ray",
