@@ -195,6 +195,7 @@ def _cmd_data_card(args: argparse.Namespace) -> int:
     from persim_gym import cards
 
     _check_writable("--out", Path(args.out) / "cards")
+    cards.no_link(Path(args.out) / "README.md")   # before any card is written
     for dataset_id in _renamed_positional(args, "dataset_id", "--dataset", "dataset"):
         print(f"wrote {cards.write_card(dataset_id, Path(args.out) / 'cards')}")
     print(f"wrote {cards.write_index(Path(args.out))}")
@@ -535,8 +536,28 @@ def _with_threads(add_parser):
     return add
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse whose errors follow the rule of every other bad input: one line naming the flag,
+    the value and what is allowed, exit 2 (the usage block is one ``--help`` away); a path flag
+    given as an empty string is refused (it would mean the current directory)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+    def parse_known_args(self, args=None, namespace=None):
+        ns, rest = super().parse_known_args(args, namespace)
+        for name in PATH_FLAGS:
+            if getattr(ns, name, None) == "":
+                self.error(f"argument --{name.replace('_', '-')}: give a path, not an empty string")
+        return ns, rest
+
+
+#: the flags that name a file or folder
+PATH_FLAGS = ("out", "model", "json", "plot", "agents_file", "policy_file", "init", "tensorboard")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="persim", description=__doc__)
+    parser = _Parser(prog="persim", description=__doc__)
     parser.add_argument("--version", action="version", version=f"persim {persim_gym.__version__}")
     parser.add_argument("--threads", type=POSITIVE, help=THREADS_HELP)
     sub = parser.add_subparsers(dest="command", required=True)

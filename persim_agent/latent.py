@@ -25,7 +25,7 @@ from torch import nn
 
 import persim_gym
 from persim_agent.simulator import CHECKPOINT_NAME, PersonalizedSimulator
-from persim_core.files import digest_matches, read_regular_file, save_with_digest
+from persim_core.files import digest_matches, load_weights, read_regular_file, save_with_digest
 
 LATENT_NAME = "latent.pt"
 
@@ -93,7 +93,7 @@ class CovariateMap:
         except ValueError as e:
             raise ValueError(f"{e}; refit it with `persim latent fit`") from None
         try:
-            d = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+            d = load_weights(io.BytesIO(data))
             if not isinstance(d, dict) or not digest_matches(d):
                 raise ValueError("digest")
         except Exception as e:  # torch and pickle raise several types

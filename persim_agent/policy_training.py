@@ -39,7 +39,7 @@ import torch
 
 from persim_agent.sim_env import _load
 from persim_agent.vec_env import SimVecEnv, agent_feature_table, policy_observation
-from persim_core.files import atomic_target, read_json_file, torch_bytes, write_json_atomic
+from persim_core.files import atomic_target, load_weights, read_json_file, torch_bytes, write_json_atomic
 
 
 @dataclass(frozen=True)
@@ -374,7 +374,7 @@ def _load_checkpoint(agent: Any, out: Path, settings: dict[str, Any]) -> int:
         raise ValueError(f"--resume: the checkpoint beside {out} was made with other settings "
                          f"({', '.join(diff)})")
     try:
-        payload = torch.load(weights, map_location="cpu", weights_only=True)
+        payload = load_weights(weights)
         params, steps = payload["parameters"], int(payload["num_timesteps"])
     except Exception as e:   # torch.load raises several types for a damaged or foreign file
         raise ValueError(f"--resume: {weights} is not a policy checkpoint ({type(e).__name__})") from None

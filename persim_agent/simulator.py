@@ -26,7 +26,7 @@ from persim_agent.hardware import warn_slow_bf16
 from persim_agent.model import TensorDynamicsModel
 from persim_agent.presets import ModelPreset
 from persim_agent.training import Normaliser, TrainingHistory, history_problem
-from persim_core.files import atomic_target, read_json_file, read_regular_file, torch_bytes
+from persim_core.files import atomic_target, load_weights, read_json_file, read_regular_file, torch_bytes
 
 FORMAT_VERSION = 1
 CHECKPOINT_NAME = "simulator.pt"
@@ -362,7 +362,7 @@ class PersonalizedSimulator:
         :func:`persim_agent.load_model` passes :data:`persim_agent.kinds.MODEL_KINDS`)."""
         file = origin
         try:
-            payload = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+            payload = load_weights(io.BytesIO(data))
         except Exception as e:  # torch raises several types for damaged files
             raise CheckpointError(f"{file} is truncated or corrupt ({type(e).__name__}); "
                                   f"retrain or restore it") from None

@@ -20,7 +20,7 @@ from persim_agent.model import TensorDynamicsModel
 from persim_agent.presets import ModelPreset
 from persim_gym import family
 from persim_gym.datasets import Transitions
-from persim_core.files import digest_matches, read_regular_file, save_with_digest
+from persim_core.files import digest_matches, load_weights, read_regular_file, save_with_digest
 
 
 class TrainingDiverged(FloatingPointError):
@@ -311,9 +311,13 @@ def check_optimizer_state(file: Path, saved: object, opt: torch.optim.Optimizer)
 def _restore(file: Path | None, fingerprint: str, model, opt, sched, gen, hist):
     if file is None or not file.exists():
         raise FileNotFoundError(f"--resume: no training checkpoint at {file}; train without --resume")
+    data = read_regular_file(file, "--resume: training checkpoint")
     try:
-        st = torch.load(io.BytesIO(read_regular_file(file, "--resume: training checkpoint")),
-                        map_location="cpu", weights_only=True)
+        st = load_weights(io.BytesIO(data))
+    except Exception as e:  # torch raises several types (a ValueError among them) for damaged files
+        raise ValueError(f"--resume: {file} is damaged or truncated ({type(e).__name__}); train "
+                         f"without --resume") from None
+    try:
         if st["fingerprint"] != fingerprint:
             raise ValueError(f"--resume: {file} was written for other data or settings; train "
                              f"without --resume (or with the settings of the interrupted run)")

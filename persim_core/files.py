@@ -183,6 +183,19 @@ def read_regular_file(path: str | Path, what: str = "file", max_bytes: int = MAX
     return data
 
 
+def load_weights(source: Any) -> Any:
+    """``torch.load(source, weights_only=True)`` onto the CPU, torch's warnings about a foreign
+    file (a raw pickle's protocol, ...) silenced: the callers turn any exception into their own
+    one-line error naming the file, and nothing of a refused file is unpickled."""
+    import warnings
+
+    import torch
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return torch.load(source, map_location="cpu", weights_only=True)
+
+
 #: how many bytes longer than its target's name the temporary name of :func:`atomic_target` is
 #: (a dot, a dot, mkstemp's 8 random characters and ``.tmp``)
 TEMPORARY_NAME_EXTRA = 14

@@ -33,7 +33,7 @@ def write_card(dataset_id: str, out_dir: Path | None = None) -> Path:
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", stem):  # names read from data stay in out_dir
         raise ValueError(f"dataset {dataset_id!r} would name the card {stem!r} (not a plain file name "
                          f"inside {out_dir}); refusing")
-    _no_link(out_dir)
+    no_link(out_dir)
     check_output_name(out_dir / f"{stem}.json", out_dir / f"{stem}.md", out_dir.parent / "README.md")
     out_dir.mkdir(parents=True, exist_ok=True)
     ref = paper.lookup("dataset_stats", st["env_id"], st["policy"])
@@ -82,14 +82,14 @@ def write_index(out_dir: Path | None = None) -> Path:
                           "avg length (ours)", "test-agent returns (paper)", "avg return (paper)",
                           "avg length (paper)"], rows)
     readme = out_dir / "README.md"
-    _no_link(readme)
+    no_link(readme)
     check_output_name(readme)
     head = readme.read_text().split("<!-- stats -->")[0] if readme.exists() else "# Datasets\n\n"
     write_text_atomic(readme, head + "<!-- stats -->\n" + table + "\n")
     return readme
 
 
-def _no_link(path: Path) -> None:
+def no_link(path: Path) -> None:
     """Refuse a symbolic link where persim reads or writes its own cards."""
     if path.is_symlink():
         raise ValueError(f"{path} is a symbolic link; persim writes its cards only where it "

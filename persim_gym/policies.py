@@ -27,6 +27,7 @@ import numpy as np
 
 import persim_gym
 from persim_gym.family import PolicyTraining as TrainingPreset, families, family
+from persim_core import files
 from persim_core.files import atomic_target, read_json_file, torch_bytes, write_json_atomic
 
 POLICY_NAMES = ("random", "pure", "pure-eps20", "pure-eps40")
@@ -170,7 +171,7 @@ def load_weights(path: str | Path, env_id: str, algo: str, policy_kwargs: dict |
                 verbose=0, **model_kwargs)
     try:
         with zipfile.ZipFile(path) as z:
-            state = torch.load(io.BytesIO(z.read("policy.pth")), map_location="cpu", weights_only=True)
+            state = files.load_weights(io.BytesIO(z.read("policy.pth")))
         model.policy.load_state_dict(state)
         bad = next((k for k, v in state.items()
                     if v.is_floating_point() and not torch.isfinite(v).all()), None)
@@ -397,12 +398,11 @@ def _restore_checkpoint(model: Any, out: Path, state: dict[str, Any]) -> None:
     """Put the checkpoint that ``state`` names into the freshly built ``model``: tensors read by
     ``torch.load(weights_only=True)``, the replay buffer's rows by ``np.load(allow_pickle=False)``,
     each checked against the model's shapes; nothing in the files is executed."""
-    import torch
     from stable_baselines3.common.save_util import recursive_getattr
 
     weights, buffer = _checkpoint_files(out, state["num_timesteps"])
     try:
-        saved = torch.load(weights, map_location="cpu", weights_only=True)
+        saved = files.load_weights(weights)
         model.set_parameters(saved["parameters"], exact_match=True, device="cpu")
         for name in model._get_torch_save_params()[1]:
             _copy_into(recursive_getattr(model, name).data, saved["variables"][name])

@@ -91,8 +91,37 @@ REFUSED = [
 def test_bad_flags_get_one_line(argv, message, capsys):
     with pytest.raises(SystemExit) as e:
         main(argv)
-    err = capsys.readouterr().err.strip().splitlines()[-1]
-    assert e.value.code == 2 and message in err
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and message in err[0], err   # no usage block
+
+
+@pytest.mark.parametrize("argv", [
+    ["train", "--dataset", "persim/cartpole/random-v0", "--out", "o", "--epochs", "0"],
+    ["train", "--dataset", "persim/cartpole/random-v0", "--out", "o", "--device", "tpu"],
+    ["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "-3"],
+    ["eval", "predict", "--model", "m", "--units", ""],
+    ["eval", "reward", "--model", "m", "--candidates", "0"],
+    ["bogus"]])
+def test_a_value_the_parser_refuses_is_one_line_without_the_usage_block(argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err.count("\n") == 1 and ": error: " in err and "--help)" in err, err
+
+
+@pytest.mark.parametrize("argv", [
+    ["train", "--dataset", "persim/cartpole/random-v0", "--out", ""],
+    ["eval", "reward", "--model", "m", "--json", ""],
+    ["eval", "predict", "--model", "", "--units", "0"],
+    ["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents-file", ""]])
+def test_an_empty_path_is_refused_not_taken_for_the_current_directory(argv, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    flag = argv[argv.index("") - 1]
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and f"argument {flag}: give a path, not an empty string" in err
+    assert not list(tmp_path.iterdir())
 
 
 def test_train_refuses_to_overwrite_a_model_without_force(tmp_path, capsys):

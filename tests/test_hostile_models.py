@@ -147,6 +147,24 @@ def test_a_training_states_fields_are_checked_at_resume(training, tmp_path, chan
     assert words in str(e.value)
 
 
+@pytest.mark.parametrize("damage", ["truncated", "raw pickle"])
+def test_a_truncated_or_foreign_training_state_is_one_error_naming_it(training, tmp_path, damage):
+    """A cut checkpoint was 'negative seek value -3212' (no file named); a raw pickle added torch's
+    warning lines before the error (warnings are errors here, so either fails the test)."""
+    import pickle
+    import warnings
+
+    data, p, file = training
+    out = tmp_path / "training-checkpoint.pt"
+    out.write_bytes(file.read_bytes()[:50_000] if damage == "truncated"
+                    else pickle.dumps({"fingerprint": "x"}, protocol=4))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(ValueError, match=r"^--resume: .*training-checkpoint\.pt is damaged or "
+                                             r"truncated \(\w+\); train without --resume$"):
+            train_ensemble(data, p, num_actions=2, progress=False, checkpoint=out, resume=True)
+
+
 def test_a_sound_training_state_resumes(training, tmp_path):
     assert resume(training, tmp_path, lambda st: None)[2].epochs == 2
 

@@ -122,7 +122,7 @@ def test_ctrl_c_or_sigterm_at_any_moment_is_one_line_and_exit_130(tmp_path):
     args = ["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "4000",
             "--dataset", "rel/sigint-v0", "--force"]
     outcomes = []
-    moments = [(signal.SIGINT, d) for d in (0.3, 0.8, 1.5, 2.5, 4.0, 6.0)]
+    moments = [(signal.SIGINT, d) for d in (0.3, 0.35, 0.45, 0.55, 0.8, 1.5, 2.5, 4.0, 6.0)]
     for sig, delay in moments + [(signal.SIGTERM, d) for d in (0.2, 0.6, 1.5)]:
         p = subprocess.Popen([sys.executable, "-c", launch, *args], env=_env(tmp_path / "m"),
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,

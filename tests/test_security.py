@@ -301,6 +301,17 @@ def test_a_name_read_from_a_dataset_never_steers_a_path_outside_out(tmp_path, ca
     assert not list(tmp_path.rglob("*escaped*")) and not out.exists()
 
 
+def test_a_planted_index_link_is_refused_before_any_card_is_written(tmp_path, cartpole_dataset, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (tmp_path / "victim").write_text("keep me")
+    (out / "README.md").symlink_to(tmp_path / "victim")
+    assert main(["data", "card", "--dataset", DS, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "README.md is a symbolic link" in err and err.count("\n") == 1
+    assert (tmp_path / "victim").read_text() == "keep me" and not (out / "cards").exists()
+
+
 @pytest.mark.parametrize("name", ["..~L~escaped-v0", "~abs~escaped-v0", "link~escaped-v0", "no-version"])
 def test_a_planted_build_folder_is_never_moved_outside_the_datasets_root(tmp_path, monkeypatch, name):
     from persim_gym import datasets
