@@ -234,6 +234,9 @@ class SimVecEnv(VecEnv):
     def _checked_actions(self, actions: Any) -> torch.Tensor:
         a = np.asarray(actions)
         if self.discrete:
+            if a.size != self.num_envs:
+                raise ValueError(f"actions must be {self.num_envs} integers (one per env), got shape "
+                                 f"{a.shape}")
             a = a.reshape(self.num_envs)
             n = int(self.action_space.n)
             if not np.issubdtype(a.dtype, np.number) or not np.isfinite(a).all() or \

@@ -124,6 +124,8 @@ class Family:
         """The agent a ``reset(options={"params": {...}})`` switches to (names left out keep the
         values the env was made with), checked; ``None`` when the options ask for no switch.
         With ``num_envs`` the values are per-env arrays, as in the vector envs."""
+        if options is not None and not isinstance(options, Mapping):
+            raise ValueError(f"reset options must be a dict (e.g. {{'params': {{...}}}}), got {options!r}")
         if not options or options.get("params") is None:
             return None
         merged = {**made_with, **options["params"]}

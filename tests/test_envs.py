@@ -176,6 +176,13 @@ def test_switching_agents_by_reset_options_and_back(env_id, other):
     assert np.array_equal(original, _trajectory(env, 5, actions))
 
 
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_reset_options_that_are_not_a_dict_are_refused(env_id):
+    env = gym.make(env_id)
+    with pytest.raises(ValueError, match=r"reset options must be a dict .*got 'str'"):
+        env.reset(options="str")
+
+
 # ---------------------------------------------------------------- one reward / termination
 
 def _random_transitions(env_id, n, seed):

@@ -82,6 +82,8 @@ def test_bad_options_are_refused_in_one_line(cartpole_model):
     venv.reset()
     with pytest.raises(ValueError, match=r"actions must be 2 integers in \[0, 2\)"):
         venv.step(np.array([0, 2]))
+    with pytest.raises(ValueError, match=r"actions must be 2 integers \(one per env\), got shape \(1,\)"):
+        venv.step(np.array([0]))
 
 
 def test_sb3_trains_on_it_with_its_wrappers(cartpole_model):
