@@ -377,8 +377,6 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
     from persim_agent.policy_training import check_checkpoint, recipe_for, train_in_simulator
     from persim_gym.datasets import check_outside_datasets_root
 
-    if not args.out.strip():
-        raise ValueError("--out is empty; give the directory to write policy.zip and policy.json in")
     if Path(args.out).suffix == ".zip":
         warn_deprecated("--out FILE.zip", "--out DIR (DIR/policy.zip)")
         out = Path(args.out)
@@ -547,7 +545,7 @@ class _Parser(argparse.ArgumentParser):
     def parse_known_args(self, args=None, namespace=None):
         ns, rest = super().parse_known_args(args, namespace)
         for name in PATH_FLAGS:
-            if getattr(ns, name, None) == "":
+            if isinstance(v := getattr(ns, name, None), str) and not v.strip():
                 self.error(f"argument --{name.replace('_', '-')}: give a path, not an empty string")
         return ns, rest
 

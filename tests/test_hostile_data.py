@@ -31,8 +31,10 @@ def test_policy_train_out_inside_the_datasets_root_is_refused(cartpole_model, ca
 def test_policy_train_empty_out_and_refused_runs_leave_no_output(cartpole_model, tmp_path, capsys,
                                                                  monkeypatch):
     monkeypatch.chdir(tmp_path)
-    assert main(_policy_train(cartpole_model, "", "--algo", "ppo")) == 2
-    assert "--out is empty" in capsys.readouterr().err and not list(tmp_path.iterdir())
+    with pytest.raises(SystemExit):
+        main(_policy_train(cartpole_model, " ", "--algo", "ppo"))
+    assert "--out: give a path, not an empty string" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
     assert main(_policy_train(cartpole_model, str(tmp_path / "a"))) == 2
     assert "--algo" in capsys.readouterr().err
     assert main(_policy_train(cartpole_model, str(tmp_path / "b"), "--algo", "ppo", "--resume")) == 2
