@@ -669,13 +669,15 @@ def speed(cells: Cells) -> list[str]:
             ["ratio", f"{e['hetero_vs_gymnasium_vector_ratio']:.2f}", f"≥ {GOALS['vector']:g}"],
             *([f"{env} single env: steps/s", f"{v:,.0f}", ""]
               for env, v in e["single_env_steps_per_s"].items())]
-    v = cells("vec_env-pendulum.json")
+    vec = [(rel, cells(rel)) for rel in cells.glob("vec_env-*.json")]
     out += ["## Environment speed", "",
             f"`envs.json` ({(e.get('machine') or {}).get('cpu', 'earlier machine')}):", "",
             *table(["what", "value", "goal"], rows),
-            f"`SimVecEnv` under SB3 (`vec_env-pendulum.json`, {v['machine']['cpu']}): PPO's rollout "
-            f"collection over {v['num_envs']} {v['env_id']} envs runs at {v['ppo_over_raw_median']:.2f} of "
-            f"the raw env's step rate (median of interleaved rounds; goal ≥ {GOALS['vec_env']:g}).", ""]
+            "`SimVecEnv` under SB3: PPO's rollout collection against the raw env's step rate in the same "
+            f"run (median of interleaved rounds; goal ≥ {GOALS['vec_env']:g}):", "",
+            *table(["cell", "CPU", "learned simulator of", "envs", "PPO collection / raw env rate"],
+                   [[f"`{rel}`", v["machine"]["cpu"], v["env_id"], str(v["num_envs"]),
+                     f"{v['ppo_over_raw_median']:.2f}"] for rel, v in vec])]
     m, bd = k["mpc"], k["build"]
     rows = [[f"MountainCar `pure` build, {bd['agents']} agents", f"{bd['serial_s']:.1f}",
              f"{bd['ray_s']:.1f}", f"{bd['serial_s'] / bd['ray_s']:.2f}", ""],
