@@ -542,7 +542,23 @@ def schedule(cells: Cells) -> list[str]:
             "### HalfCheetah random: the simulator by training length", "",
             agents_line(env) + " RMSE: paper protocol; return: iCEM at the authors' settings.", "",
             *table(["simulator", "training", "RMSE per test agent", "at or below", "return per test agent",
-                    "at or above", "episodes"], rows)]
+                    "at or above", "episodes"], rows), *short_schedule(cells)]
+
+
+def short_schedule(cells: Cells) -> list[str]:
+    """hc_schedule_report.py's summary: 25 cosine epochs against 150 on each HalfCheetah dataset."""
+    rows = [[d, f"{c['flops_25'] / 1e15:.2f} / {c['flops_150'] / 1e15:.2f}",
+             " / ".join(nums([sum(r) / 5 if None not in r else None], 3)
+                        for r in (c["rmse_25"][:5], c["rmse_150"])),
+             f"{c['at_paper_25']}/5", f"{c['at_paper_150_first']}/5", f"{c['at_paper_150_mean']}/5"]
+            for d, c in cells("hc-schedule/summary.json").items()]
+    return ["", "### HalfCheetah: 25 cosine epochs against 150, per dataset", "",
+            "Cell `hc-schedule/summary.json` (`python benchmarks/hc_schedule_report.py`; per agent: "
+            "[`summary.md`](../benchmarks/results/hc-schedule/summary.md)). Return: iCEM at the authors' "
+            "settings, one episode per test agent for the short schedule; for the long one its first "
+            "episode (the same start) and its mean of ten.", "",
+            *table(["data", "training PFLOP (25 / 150 epochs)", "mean RMSE, test agents (25 / 150)",
+                    "25 ep at paper", "150 ep at paper (episode 1)", "150 ep at paper (mean of 10)"], rows)]
 
 
 def frontier(cells: Cells) -> list[str]:

@@ -1,0 +1,125 @@
+"""Issue 31's first measure, from committed cells: the 25-epoch cosine HalfCheetah simulators
+(1/6 of the training arithmetic) against the 150-epoch ones, per dataset, on prediction RMSE (test
+agents and units 5-9) and Table 11 return with iCEM at 1/11 of the paper's compute, beside the
+paper's PerSim; a picture of both against training FLOPs.
+
+    python benchmarks/hc_schedule_report.py      # results/hc-schedule/summary.{md,json,png}
+
+Reads ``hc-schedule/{prediction,reward}-<data>-e25-cos*.json`` and the 150-epoch
+``hc150/prediction-<data>-150ep.json`` and ``hc150/reward-<data>-icem-10ep.json``. The 25-epoch
+rewards are one episode per test agent (seed 0), so the 150-epoch column shows its first episode
+(the same start state) beside its 10-episode mean. Wall time is not compared: the two schedules
+ran on different CPUs and precisions; the arithmetic (gradient steps x batch x members x FLOPs
+per sample x 3 for forward and backward) is exact.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from persim_agent.presets import preset
+from persim_core import paper
+from persim_core.files import write_json_atomic, write_text_atomic
+from persim_core.tables import format_table
+
+from _plot import figure, save
+from _speed import flops_per_step
+
+RESULTS = Path(__file__).parent / "results"
+ENV = "HeteroHalfCheetah-v0"
+DATASETS = ("random", "pure", "pure-eps20", "pure-eps40")
+
+
+def _read(path: Path) -> dict | None:
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _units(d: dict | None, key: str) -> dict[int, object]:
+    return {} if d is None else {u["unit"]: u[key] for u in d["units"]}
+
+
+def training_flops(training: dict) -> float:
+    p = preset(ENV)
+    return 3.0 * training["gradient_steps"] * training["batch_size"] * training["members"] * \
+        flops_per_step(p, 18, 6)
+
+
+def main() -> None:
+    short, long_ = RESULTS / "hc-schedule", RESULTS / "hc150"
+    rows, cells = [], {}
+    for data in DATASETS:
+        r25 = _read(short / f"reward-{data}-e25-cos-icem-1ep.json")
+        if r25 is None:
+            continue
+        p25 = _read(short / f"prediction-{data}-e25-cos.json")
+        p150 = _read(long_ / f"prediction-{data}-150ep.json")
+        r150 = _read(long_ / f"reward-{data}-icem-10ep.json")
+        paper_ret = [x["mean"] for x in paper.lookup("reward", ENV, data)["PerSim"]]
+        paper_rmse = [x["rmse"] for x in paper.lookup("prediction", ENV, data)["PerSim"]]
+        rm25, rm150 = _units(p25, "rmse"), _units(p150, "rmse")
+        ret25, ret150 = _units(r25, "returns"), _units(r150, "returns")
+        at25 = sum(ret25[u][0] >= paper_ret[u] for u in range(5))
+        at150_first = sum(ret150[u][0] >= paper_ret[u] for u in range(5)) if ret150 else None
+        at150 = sum(np.mean(ret150[u]) >= paper_ret[u] for u in range(5)) if ret150 else None
+        cells[data] = {
+            "flops_25": training_flops(r25["training"]),
+            "flops_150": training_flops(r150["training"]) if r150 else None,
+            "rmse_25": [rm25.get(u) for u in range(10)], "rmse_150": [rm150.get(u) for u in range(5)],
+            "return_25": [ret25[u][0] for u in range(5)],
+            "return_150_first": [ret150[u][0] for u in range(5)] if ret150 else None,
+            "return_150_mean": [float(np.mean(ret150[u])) for u in range(5)] if ret150 else None,
+            "paper_return": paper_ret, "paper_rmse": paper_rmse,
+            "at_paper_25": at25, "at_paper_150_first": at150_first, "at_paper_150_mean": at150}
+        for u in range(10):
+            test = u < 5
+            rows.append([data, u, "test" if test else "held out (5-9)",
+                         f"{paper_rmse[u]:.3f}" if test else "-",
+                         f"{rm150[u]:.3f}" if u in rm150 else "-",
+                         f"{rm25[u]:.3f}" if u in rm25 else "-",
+                         f"{paper_ret[u]:.0f}" if test else "-",
+                         f"{ret150[u][0]:.0f} / {np.mean(ret150[u]):.0f}" if test and ret150 else "-",
+                         f"{ret25[u][0]:.0f}" if test else "-"])
+    if not cells:
+        raise SystemExit("no hc-schedule/reward-*-e25-cos-icem-1ep.json cell to report")
+    summary = [[d, f"{c['flops_25'] / 1e15:.2f}", f"{c['flops_150'] / 1e15:.2f}" if c["flops_150"] else "-",
+                f"{c['at_paper_25']}/5",
+                f"{c['at_paper_150_first']}/5 ({c['at_paper_150_mean']}/5 over 10)"
+                if c["at_paper_150_first"] is not None else "-"]
+               for d, c in cells.items()]
+    total25 = sum(c["at_paper_25"] for c in cells.values())
+    total150 = sum(c["at_paper_150_mean"] or 0 for c in cells.values())
+    text = ("# 25 cosine epochs against 150 (HalfCheetah, issue 31)\n\n"
+            "`python benchmarks/hc_schedule_report.py`, from the cells in this folder and `../hc150/` "
+            "(the commands are in [README.md](README.md)). Return: iCEM at its authors' settings (1/11 "
+            "of the paper's planning compute), one episode per test agent for 25 epochs; for 150 epochs "
+            "its first episode (same start) / its 10-episode mean.\n\n"
+            + format_table(["data", "training PFLOP, 25 ep", "150 ep", "25 ep at paper (1 ep)",
+                            "150 ep at paper (ep 1; mean of 10)"], summary)
+            + f"\n\nOver the datasets with both: 25 epochs at the paper's PerSim mean on {total25} of "
+              f"{5 * len(cells)} cells, 150 epochs (10-episode mean) on {total150}.\n\n"
+            + format_table(["data", "unit", "agent", "paper RMSE", "150 ep RMSE", "25 ep RMSE",
+                            "paper return", "150 ep return (ep 1 / mean)", "25 ep return (1 ep)"], rows)
+            + "\n\n![summary](summary.png)\n")
+    write_json_atomic(short / "summary.json", cells)
+    write_text_atomic(short / "summary.md", text)
+
+    fig, (ax1, ax2) = figure(2, (10, 3.8))
+    for data, c in cells.items():
+        if c["flops_150"] is None:
+            continue
+        x = [c["flops_25"] / 1e15, c["flops_150"] / 1e15]
+        ax1.plot(x, [np.mean(c["rmse_25"][:5]), np.mean(c["rmse_150"])], "o-", label=data)
+        ax2.plot(x, [c["at_paper_25"], c["at_paper_150_first"]], "o-", label=data)
+    ax1.set(xlabel="training PFLOP", ylabel="mean RMSE, test agents", title="prediction (paper protocol)")
+    ax2.set(xlabel="training PFLOP", ylabel="test agents at the paper's mean (episode 1)",
+            title="Table 11, iCEM 1/11 compute", ylim=(-0.2, 5.2))
+    ax1.legend(fontsize=7)
+    save(fig, short / "summary.png")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
