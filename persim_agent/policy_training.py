@@ -39,7 +39,8 @@ import torch
 
 from persim_agent.sim_env import _load
 from persim_agent.vec_env import SimVecEnv, agent_feature_table, policy_observation
-from persim_core.files import atomic_target, load_weights, read_json_file, torch_bytes, write_json_atomic
+from persim_core.files import (atomic_target, digest_matches, load_weights, read_json_file, save_with_digest,
+                               write_json_atomic)
 
 
 @dataclass(frozen=True)
@@ -343,9 +344,8 @@ def _checkpoint_paths(out: Path) -> tuple[Path, Path]:
 
 def _save_checkpoint(agent: Any, out: Path, settings: dict[str, Any]) -> None:
     weights, state = _checkpoint_paths(out)
-    with atomic_target(weights) as tmp:   # through bytes: the temporary name stays out of the file
-        tmp.write_bytes(torch_bytes({"parameters": agent.get_parameters(),
-                                     "num_timesteps": int(agent.num_timesteps)}))
+    save_with_digest(weights, {"parameters": agent.get_parameters(),
+                               "num_timesteps": int(agent.num_timesteps)})
     # the model as an absolute path too: a resume may name it another way (relative, via ./)
     write_json_atomic(state, {"settings": settings, "num_timesteps": int(agent.num_timesteps),
                               "model_path": str(Path(settings["model"]).resolve())})
@@ -375,9 +375,13 @@ def _load_checkpoint(agent: Any, out: Path, settings: dict[str, Any]) -> int:
                          f"({', '.join(diff)})")
     try:
         payload = load_weights(weights)
+        intact = digest_matches(payload)
         params, steps = payload["parameters"], int(payload["num_timesteps"])
     except Exception as e:   # torch.load raises several types for a damaged or foreign file
         raise ValueError(f"--resume: {weights} is not a policy checkpoint ({type(e).__name__})") from None
+    if not intact:
+        raise ValueError(f"--resume: {weights} is damaged (its digest does not match its tensors); "
+                         f"train without --resume")
     most = settings["steps"] + agent.n_envs * settings["hyperparameters"].get("n_steps", 2048)
     if not 0 <= steps <= most or steps % agent.n_envs:
         raise ValueError(f"--resume: {weights}: num_timesteps must be a multiple of n_envs "

@@ -175,11 +175,11 @@ def read_regular_file(path: str | Path, what: str = "file", max_bytes: int = MAX
             raise ValueError(f"{what} {path} is {st.st_size} bytes, more than any persim writes "
                              f"({max_bytes})")
         with os.fdopen(fd, "rb", closefd=False) as f:
-            data = f.read(max_bytes + 1)
+            data = f.read(min(st.st_size, max_bytes) + 1)   # read(n) allocates n bytes first
     finally:
         os.close(fd)
-    if len(data) > max_bytes:
-        raise ValueError(f"{what} {path} grew past {max_bytes} bytes while it was read")
+    if len(data) > min(st.st_size, max_bytes):
+        raise ValueError(f"{what} {path} grew while it was read")
     return data
 
 

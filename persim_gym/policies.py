@@ -13,6 +13,7 @@ plus a JSON card). ``persim behaviour train --env ENV_ID --out DIR`` retrains th
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -317,7 +318,7 @@ def train_policy(env_id: str, which: int | str, out: str | Path, seed: int = 0,
 
 
 #: version of the checkpoint's JSON state
-CHECKPOINT_FORMAT = 1
+CHECKPOINT_FORMAT = 2   # 2: the state records its files' SHA-256
 #: SB3 model attributes a checkpoint keeps besides its tensors (JSON numbers)
 _COUNTERS = ("num_timesteps", "_n_updates", "_episode_num", "_n_calls", "_current_progress_remaining",
              "exploration_rate")
@@ -354,7 +355,7 @@ def _save_checkpoint(model: Any, out: Path, run: dict[str, str]) -> None:
                                       for name in model._get_torch_save_params()[1]}})
     with atomic_target(weights) as tmp:
         tmp.write_bytes(data)
-    state: dict[str, Any] = {"format": CHECKPOINT_FORMAT, **run}
+    state: dict[str, Any] = {"format": CHECKPOINT_FORMAT, **run, "sha256": {"weights": _sha256(data)}}
     for k in _COUNTERS:
         if hasattr(model, k):
             v = getattr(model, k)
@@ -362,10 +363,13 @@ def _save_checkpoint(model: Any, out: Path, run: dict[str, str]) -> None:
     rb = getattr(model, "replay_buffer", None)
     if rb is not None:
         n = rb.buffer_size if rb.full else rb.pos
-        with atomic_target(buffer) as tmp, open(tmp, "wb") as f:
-            np.savez(f, **{k: getattr(rb, k)[:n] for k in _BUFFER_ARRAYS
-                           if isinstance(getattr(rb, k, None), np.ndarray)})
+        rows = io.BytesIO()
+        np.savez(rows, **{k: getattr(rb, k)[:n] for k in _BUFFER_ARRAYS
+                          if isinstance(getattr(rb, k, None), np.ndarray)})
+        with atomic_target(buffer) as tmp:
+            tmp.write_bytes(rows.getvalue())
         state["buffer"] = {"pos": int(rb.pos), "full": bool(rb.full)}
+        state["sha256"]["buffer"] = _sha256(rows.getvalue())
     write_json_atomic(_state_file(out), state, indent=2)
     _remove_checkpoint(out, keep=(weights, buffer))
 
@@ -402,7 +406,11 @@ def _restore_checkpoint(model: Any, out: Path, state: dict[str, Any]) -> None:
 
     weights, buffer = _checkpoint_files(out, state["num_timesteps"])
     try:
-        saved = files.load_weights(weights)
+        saved = files.load_weights(io.BytesIO(_intact(weights, state, "weights")))
+        if not all(bool(np.isfinite(v.detach().cpu().float().numpy()).all())
+                   for sd in saved["parameters"].values() for v in sd.values()
+                   if hasattr(v, "is_floating_point") and v.is_floating_point()):
+            raise ValueError("non-finite weights")
         model.set_parameters(saved["parameters"], exact_match=True, device="cpu")
         for name in model._get_torch_save_params()[1]:
             _copy_into(recursive_getattr(model, name).data, saved["variables"][name])
@@ -410,7 +418,7 @@ def _restore_checkpoint(model: Any, out: Path, state: dict[str, Any]) -> None:
         if rb is not None and "buffer" in state:
             pos, full = int(state["buffer"]["pos"]), bool(state["buffer"]["full"])
             n = rb.buffer_size if full else pos
-            with np.load(buffer, allow_pickle=False) as z:
+            with np.load(io.BytesIO(_intact(buffer, state, "buffer")), allow_pickle=False) as z:
                 for k in _BUFFER_ARRAYS:
                     if isinstance(getattr(rb, k, None), np.ndarray):
                         _copy_into(getattr(rb, k)[:n], z[k])
@@ -423,6 +431,20 @@ def _restore_checkpoint(model: Any, out: Path, state: dict[str, Any]) -> None:
     except Exception as e:  # torch, numpy, SB3 and the shape checks raise several types
         raise ValueError(f"{_state_file(out)}: its checkpoint files are missing, damaged or do not fit "
                          f"the model ({type(e).__name__}); delete them to train from the start") from None
+
+
+def _sha256(data: bytes) -> str:
+    import hashlib
+
+    return hashlib.sha256(data).hexdigest()
+
+
+def _intact(path: Path, state: dict[str, Any], which: str) -> bytes:
+    """``path``'s bytes, when their SHA-256 is the one the JSON state records for ``which``."""
+    data = files.read_regular_file(path, "training checkpoint", max_bytes=2**40)
+    if _sha256(data) != state["sha256"][which]:
+        raise ValueError(f"{path} was changed after it was written")
+    return data
 
 
 def _copy_into(target: Any, value: Any) -> None:

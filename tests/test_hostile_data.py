@@ -12,6 +12,7 @@ import torch
 
 from persim_agent import policy_training
 from persim_agent.cli import main
+from persim_core.files import save_with_digest
 
 
 def _policy_train(model: Path, out: str, *extra: str) -> list[str]:
@@ -108,12 +109,33 @@ def test_a_crafted_policy_checkpoint_is_refused_at_resume(cartpole_model, interr
     for suffix in (".ckpt.pt", ".ckpt.json"):
         shutil.copy(src.with_suffix(suffix), out.with_suffix(suffix))
     state = torch.load(out.with_suffix(".ckpt.pt"), weights_only=True)
-    craft(state)
-    torch.save(state, out.with_suffix(".ckpt.pt"))
+    state.pop("digest")
+    craft(state)          # with a digest that matches: what each check refuses on its own
+    save_with_digest(out.with_suffix(".ckpt.pt"), state)
     with pytest.raises(ValueError) as e:
         policy_training.train_in_simulator(cartpole_model, 0, steps=64, out=out, resume=True, **kwargs)
     assert str(e.value).startswith(f"--resume: {out.with_suffix('.ckpt.pt')}")
     assert message in str(e.value) and "\n" not in str(e.value) and not out.exists()
+
+
+def test_a_policy_checkpoint_with_a_flipped_byte_is_refused_at_resume(cartpole_model, interrupted_policy,
+                                                                      tmp_path):
+    """policy.ckpt.pt carries the digest of its tensors: one flipped byte inside a weight is
+    refused, not trained on."""
+    src, kwargs = interrupted_policy
+    out = tmp_path / "policy.zip"
+    for suffix in (".ckpt.pt", ".ckpt.json"):
+        shutil.copy(src.with_suffix(suffix), out.with_suffix(suffix))
+    state = torch.load(out.with_suffix(".ckpt.pt"), weights_only=True)
+    first = next(v for v in state["parameters"]["policy"].values() if v.numel() > 8)
+    needle = first.flatten()[:8].numpy().tobytes()
+    data = bytearray(out.with_suffix(".ckpt.pt").read_bytes())
+    at = bytes(data).index(needle)
+    data[at + 2] ^= 0x01
+    out.with_suffix(".ckpt.pt").write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="is damaged .its digest does not match its tensors.; train without"):
+        policy_training.train_in_simulator(cartpole_model, 0, steps=64, out=out, resume=True, **kwargs)
+    assert not out.exists()
 
 
 def test_a_resume_may_name_the_model_another_way(cartpole_model, interrupted_policy, tmp_path, monkeypatch):

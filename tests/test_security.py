@@ -290,6 +290,40 @@ def test_a_sac_checkpoint_keeps_its_entropy_coefficient_and_replay_buffer(tmp_pa
         trained.actor.optimizer.state_dict()["state"][0]["exp_avg"])
 
 
+@pytest.mark.parametrize("damage", ["flip weights", "flip buffer", "nan weights"])
+def test_a_damaged_behaviour_checkpoint_is_refused_at_resume(tmp_path, damage):
+    """The JSON state records its files' SHA-256 (a flipped byte is refused) and non-finite
+    weights are refused even where the hashes were rewritten to match."""
+    import hashlib
+
+    import stable_baselines3 as sb3
+    import torch
+
+    def sac():
+        return sb3.SAC("MlpPolicy", gym.make("HeteroPendulum-v0"), learning_starts=50, buffer_size=1_000,
+                       policy_kwargs=dict(net_arch=[16]), seed=0, device="cpu")
+
+    trained, out, run = sac(), tmp_path / "train-agent-0.zip", {"env_id": "HeteroPendulum-v0"}
+    trained.learn(100)
+    policies._save_checkpoint(trained, out, run)
+    weights, buffer = policies._checkpoint_files(out, 100)
+    state_file = policies._state_file(out)
+    state = json.loads(state_file.read_text())
+    if damage == "nan weights":
+        saved = torch.load(weights, weights_only=True)
+        next(iter(saved["parameters"]["policy"].values()))[0] = float("nan")
+        torch.save(saved, weights)
+        state["sha256"]["weights"] = hashlib.sha256(weights.read_bytes()).hexdigest()
+        state_file.write_text(json.dumps(state))
+    else:
+        target = weights if damage == "flip weights" else buffer
+        data = bytearray(target.read_bytes())
+        data[len(data) // 2] ^= 0x01
+        target.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="checkpoint files are missing, damaged or do not fit"):
+        policies._restore_checkpoint(sac(), out, policies._checkpoint_state(out, run))
+
+
 def test_a_name_read_from_a_dataset_never_steers_a_path_outside_out(tmp_path, cartpole_dataset, capsys):
     meta = json.loads(cartpole_dataset.read_text())
     meta["persim"]["policy"] = "../../escaped"
