@@ -107,6 +107,9 @@ class CovariateMap:
         except Exception as e:  # load_state_dict raises several types
             raise ValueError(f"{file} is damaged or not a persim covariate map ({type(e).__name__}); "
                              f"refit it with `persim latent fit`") from None
+        if not all(bool(torch.isfinite(t).all()) for t in net.state_dict().values()):
+            raise ValueError(f"{file} holds non-finite weights (a diverged fit?); refit it with "
+                             f"`persim latent fit`")
         return cls(d["env_id"], tuple(d["covariates"]), net.eval(), d["members"], d["rank"],
                    d["fraction"], d["train_units"], d["simulator_sha256"])
 

@@ -404,6 +404,8 @@ class PersonalizedSimulator:
         except (RuntimeError, TypeError) as e:
             raise CheckpointError(f"{file}: weights do not match the recorded architecture "
                                   f"({str(e).splitlines()[0]})") from None
+        except ValueError as e:   # a preset field out of range, or sizes beyond memory
+            raise CheckpointError(f"{file}: its recorded architecture is refused: {e}") from None
 
     @classmethod
     def from_payload(cls, payload: dict[str, Any], device: str = "cpu") -> "PersonalizedSimulator":
@@ -413,7 +415,7 @@ class PersonalizedSimulator:
         p.setdefault("known_constraints", False)  # ... and than the known-constraint rule
         p.setdefault("wrap_angles", False)  # ... and than wrapped angles
         preset = ModelPreset(**{**p, "state_hidden": tuple(p["state_hidden"]),
-                                "action_hidden": tuple(p["action_hidden"])})
+                                "action_hidden": tuple(p["action_hidden"])}).override()   # checked
         model = TensorDynamicsModel(
             num_units=len(payload["units"]), state_dim=payload["state_dim"], rank=preset.rank,
             state_hidden=preset.state_hidden, num_actions=payload["num_actions"],

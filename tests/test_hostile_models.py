@@ -86,6 +86,29 @@ def test_payload_fields_of_the_wrong_type_are_named(run, tmp_path, capsys, chang
     assert err.startswith("persim: error: ") and err.count("\n") == 1 and "Traceback" not in err
 
 
+def _preset(key, value):
+    return lambda p: p["preset"].__setitem__(key, value)
+
+
+@pytest.mark.parametrize("change, message", [
+    (_preset("state_hidden", [0]), "state_hidden must be a non-empty tuple of layer widths"),
+    (_preset("state_hidden", []), "state_hidden must be a non-empty tuple of layer widths"),
+    (_preset("action_hidden", [-3]), "action_hidden must be a tuple of layer widths"),
+    (_preset("rank", 0), "rank must be a positive integer"),
+    (_preset("ensemble", True), "ensemble must be a positive integer"),
+    (_preset("lr", float("nan")), "lr must be a finite number > 0")])
+def test_a_checkpoints_preset_is_checked_as_a_flag_would_be(run, tmp_path, capsys, change, message):
+    """A crafted architecture (a zero-width layer divided by zero inside the model) is one line
+    naming the file, from the weights alone and through ``persim check``."""
+    m = crafted(run[0], tmp_path, change)
+    refused = rf"simulator\.pt: its recorded architecture is refused: {message}"
+    with pytest.raises(CheckpointError, match=refused):
+        PersonalizedSimulator.from_bytes((m / CHECKPOINT_NAME).read_bytes(), origin=m / CHECKPOINT_NAME)
+    assert main(["check", "--model", str(m)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("persim: error: ") and err.count("\n") == 1 and "Traceback" not in err
+
+
 def test_repair_refuses_a_history_of_strings_and_leaves_the_files(run, tmp_path, capsys):
     m = crafted(run[0], tmp_path, _history("train_loss", "abc"))
     before = sorted(os.listdir(m))
@@ -205,6 +228,17 @@ def test_a_sound_covariate_map_loads(run, cmap_state, tmp_path):
     save_with_digest(tmp_path / latent.LATENT_NAME, dict(cmap_state))
     cmap = latent.CovariateMap.load(tmp_path / latent.LATENT_NAME, run[1])
     assert cmap.covariates == ("force", "length")
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_a_covariate_map_with_non_finite_weights_is_refused(run, cmap_state, tmp_path, bad):
+    """What a diverged fit would save, digest and all: refused, never planned with."""
+    import copy
+    d = copy.deepcopy(cmap_state)
+    next(iter(d["state_dict"].values()))[0] = bad
+    save_with_digest(tmp_path / latent.LATENT_NAME, d)
+    with pytest.raises(ValueError, match=r"latent\.pt holds non-finite weights"):
+        latent.CovariateMap.load(tmp_path / latent.LATENT_NAME, run[1])
 
 
 def test_a_covariate_map_of_another_simulator_of_the_same_shape_is_refused(run, cmap_state, tmp_path):
