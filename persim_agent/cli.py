@@ -386,6 +386,12 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
     _check_writable("--out", str(out), directory=False,
                     names=[out.name, *(out.with_suffix(x).name for x in (".json", ".ckpt.pt", ".ckpt.json"))])
     check_outside_datasets_root("--out", out.parent)
+    from persim_agent.simulator import CHECKPOINT_NAME
+
+    if (out.parent / CHECKPOINT_NAME).exists():   # its card would be simulator.json for simulator.zip
+        raise ValueError(f"--out {args.out}: {out.parent} holds a simulator ({CHECKPOINT_NAME}); a "
+                         f"policy's files there could replace the model's, so give a directory of "
+                         f"its own (e.g. {out.parent / 'policy'})")
     _check_writable("--tensorboard", args.tensorboard)
     options = {"start": args.start, "horizon": args.rollout_horizon,
                "max_disagreement": args.max_disagreement,

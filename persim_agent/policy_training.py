@@ -456,6 +456,11 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
     if (problem := hyperparameter_problem(rec.algo, hp, num_envs)) is not None:
         raise ValueError(f"hyperparameters: {problem}")
     sim = _load(model, options.get("device", "cpu"))
+    eval_units = unit_list if eval_units is None else [int(u) for u in eval_units]
+    try:
+        sim.check_units(eval_units)   # before the training, not after it
+    except ValueError as e:
+        raise ValueError(f"eval_units: {e}") from None
     _check_training_memory(sim, rec.algo, hp, num_envs, n_envs is not None)
     venv = SimVecEnv(sim, unit_list, num_envs=num_envs, agent_features=agent_features,
                      seed=seed, threads=threads, **options)
@@ -496,8 +501,6 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
         agent.save(tmp)
         with zipfile.ZipFile(tmp, "a") as z:   # what the card must say (policy_actor compares)
             z.writestr(SHAPING_ENTRY, json.dumps(_shaping({"env_id": sim.env_id, **settings})))
-    eval_units = unit_list if eval_units is None else [int(u) for u in eval_units]
-    sim.check_units(eval_units)
     feats = agent_feature_table(sim, eval_units) if agent_features else None
     standardise = bool(options.get("standardise"))
     rows = evaluate_on_real_env(agent, sim, eval_units, eval_episodes, features=feats,

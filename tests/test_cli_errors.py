@@ -406,6 +406,27 @@ def test_policy_train_keeps_a_policy_without_force_and_train_leaves_no_empty_out
     assert not (tmp_path / "m").exists()
 
 
+def test_policy_train_refuses_a_model_folder_as_out_and_unknown_eval_units_before_training(
+        cartpole_model, tmp_path, capsys):
+    """--out MODEL/simulator.zip (the deprecated spelling) wrote its card over MODEL/simulator.json;
+    an unknown --eval-units was refused after the whole training, leaving a card-less policy."""
+    m = tmp_path / "m"
+    shutil.copytree(cartpole_model, m)
+    summary = (m / "simulator.json").read_bytes()
+    for out in (m / "simulator.zip", m):
+        assert main(["policy", "train", "--model", str(m), "--units", "0", "--algo", "ppo", "--steps", "64",
+                     "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert "holds a simulator (simulator.pt); a policy's files there could replace the model's" in err
+    assert (m / "simulator.json").read_bytes() == summary and not (m / "simulator.zip").exists()
+    out = tmp_path / "p"
+    assert main(["policy", "train", "--model", str(m), "--units", "0", "--algo", "ppo", "--steps", "64",
+                 "--eval-units", "999", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "eval_units: " in err and "999" in err and err.count("\n") == 1
+    assert not out.exists()
+
+
 def test_api_sizes_and_shapes_are_refused_by_name():
     """gym.make_vec's max_episode_steps (-1 and 0.5 truncated every step, NaN never), SimVecEnv's
     num_envs (10**10 ran out of memory) and a preset's layer widths (errors deep in torch)."""
