@@ -263,6 +263,23 @@ def _check_id_length(dataset_id: str, root: Path) -> None:
                          f"system takes {limit})")
 
 
+def _overlapping_dataset(dataset_id: str, root: Path) -> str | None:
+    """Why ``dataset_id``'s folder overlaps another dataset's (``None``: it does not): it lies
+    inside one (``a/b-v0/data/c-v0`` writes into ``a/b-v0``'s files), or holds one (``--force``
+    on ``a/b-v0`` would delete ``a/b-v0/c-v0``). Minari's ids may nest; persim's may not."""
+    parts = Path(dataset_id).parts
+    for i in range(1, len(parts)):
+        if (root.joinpath(*parts[:i]) / "data" / "metadata.json").exists():
+            return f"its folder would lie inside dataset {'/'.join(parts[:i])!r}'s"
+    final = root / dataset_id
+    if final.is_dir():
+        for meta in sorted(final.rglob("metadata.json")):
+            if meta.parent.name == "data" and meta.parent.parent != final:
+                return (f"its folder holds dataset {meta.parent.parent.relative_to(root).as_posix()!r}, "
+                        f"which a build there would delete")
+    return None
+
+
 def _lock_path(dataset_id: str) -> Path:
     return get_dataset_path() / f".persim-lock-{_safe(dataset_id)}"
 
@@ -396,6 +413,9 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
     final = dataset_path(dataset_id)
     recover_interrupted_builds()
     with exclusive_lock(_lock_path(dataset_id), f"dataset {dataset_id!r}"):
+        if (other := _overlapping_dataset(dataset_id, root)) is not None:
+            raise ValueError(f"dataset_id {dataset_id!r}: {other}; ids whose folders nest are not "
+                             f"allowed, choose another id")
         if final.exists() and not force:
             raise FileExistsError(f"dataset {dataset_id!r} already exists at {final}; pass --force "
                                   f"(force=True) to replace it")

@@ -165,6 +165,25 @@ def test_force_replaces_and_without_it_an_existing_id_is_refused(capsys, minari_
     assert [e for e in _entries(minari_root) if "persim-build" in e] == []
 
 
+def test_dataset_ids_whose_folders_nest_are_refused(capsys, minari_root):
+    """Minari's ids may nest; a build inside another dataset's folder broke it, and --force on
+    the outer id deleted the inner dataset."""
+    args = ["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "5"]
+    assert main(args + ["--dataset", "hx/b-v0"]) == 0
+    before = datasets.statistics("hx/b-v0")["sha256"]
+    for inner in ("hx/b-v0/c-v0", "hx/b-v0/data/x-v0"):
+        assert main(args + ["--dataset", inner]) == 2
+        err = capsys.readouterr().err
+        assert f"dataset_id {inner!r}: its folder would lie inside dataset 'hx/b-v0''s" in err
+    assert datasets.statistics("hx/b-v0")["sha256"] == before
+    assert main(args + ["--dataset", "hy/b-v0/c-v0"]) == 0
+    for force in ([], ["--force"]):
+        assert main(args + ["--dataset", "hy/b-v0", *force]) == 2
+        assert "its folder holds dataset 'hy/b-v0/c-v0', which a build there would delete" in \
+            capsys.readouterr().err
+    assert datasets.statistics("hy/b-v0/c-v0")["units"] == 5
+
+
 @pytest.mark.parametrize("extra,message", [
     (["--env", "Pendulum-v1", "--policy", "random"], "unknown environment 'Pendulum-v1'"),
     (["--env", "HeteroCartPole-v0", "--policy", "expert"], "policy must be one of random, pure"),
