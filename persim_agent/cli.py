@@ -899,6 +899,10 @@ def _check_writable(flag: str, path: str | Path | None, directory: bool = True,
         except FileExistsError as e:
             raise ValueError(f"{flag}: {e}") from None
     start = path if directory else path.parent
+    for p in (start, *start.parents):
+        if p.is_symlink() and not p.exists():   # mkdir would fail on it after the work
+            raise ValueError(f"{flag} {path}: {p} is a link to {os.readlink(p)}, which does not exist; "
+                             f"remove the link or create its target")
     if parent_must_exist and not start.is_dir():
         raise ValueError(f"{flag} {path}: the directory {start} does not exist; create it or give "
                          f"a path in an existing directory")

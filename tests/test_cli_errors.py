@@ -427,6 +427,19 @@ def test_policy_train_refuses_a_model_folder_as_out_and_unknown_eval_units_befor
     assert not out.exists()
 
 
+@pytest.mark.parametrize("flag", ["--json", "--plot"])
+def test_an_output_under_a_dangling_link_is_refused_before_the_work(cartpole_model, tmp_path, capsys, flag):
+    """The whole evaluation ran, then mkdir met the link: '[Errno 17] File exists', no flag named."""
+    (tmp_path / "dangling").symlink_to(tmp_path / "nowhere" / "new")
+    out = tmp_path / "dangling" / ("out.json" if flag == "--json" else "p.png")
+    assert main(["eval", "predict", "--model", str(cartpole_model), "--units", "0", "--episodes", "2",
+                 flag, str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"{flag} {out}: {tmp_path / 'dangling'} is a link to {tmp_path / 'nowhere' / 'new'}, which " \
+           f"does not exist" in err and err.count("\n") == 1
+    assert "RMSE" not in capsys.readouterr().out and not (tmp_path / "nowhere").exists()
+
+
 def test_api_sizes_and_shapes_are_refused_by_name():
     """gym.make_vec's max_episode_steps (-1 and 0.5 truncated every step, NaN never), SimVecEnv's
     num_envs (10**10 ran out of memory) and a preset's layer widths (errors deep in torch)."""
