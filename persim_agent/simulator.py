@@ -471,12 +471,14 @@ def summary_differences(expected: Any, recorded: Any, where: str = "") -> list[s
             elif f"{at}{k}" not in _UNCHECKED:
                 out.append(f"{at}{k}: missing")
         return out
-    same = json.loads(json.dumps(expected)) == recorded or (
-        isinstance(expected, float) and isinstance(recorded, float)
-        and math.isnan(expected) and math.isnan(recorded))
-    if not same and isinstance(expected, (list, tuple)) and isinstance(recorded, list):
+    if isinstance(expected, (list, tuple)) and isinstance(recorded, list):
         same = len(expected) == len(recorded) and all(
             not summary_differences(e, r, where) for e, r in zip(expected, recorded))
+    else:   # the JSON type too: true is not 1, 4.0 is not 4
+        canon = json.loads(json.dumps(expected))
+        same = (type(canon) is type(recorded) and canon == recorded) or (
+            isinstance(canon, float) and isinstance(recorded, float)
+            and math.isnan(canon) and math.isnan(recorded))
     if same:
         return []
     show = lambda v: (s if len(s := json.dumps(v)) <= 40 else s[:36] + "…")  # noqa: E731

@@ -605,6 +605,11 @@ def persim_metadata(ds: minari.MinariDataset) -> dict[str, Any]:
         fam = None
     if fam is None or not meta.get("combined_datasets"):
         raise ValueError(f"dataset {ds.spec.dataset_id!r} was not built by persim (no unit table)")
+    combined = meta["combined_datasets"]
+    if not isinstance(combined, list) or not all(isinstance(c, str) for c in combined):
+        raise ValueError(f"dataset {ds.spec.dataset_id!r}: its metadata's combined_datasets must be a "
+                         f"list of dataset ids, got {str(combined)[:60]!r}; rebuild it with "
+                         f"`persim data build ... --force`")
     units = [{p.name: _first_info(ep["infos"][p.name]) for p in fam.params if p.name in ep["infos"]}
              for ep in _episodes(ds)]
     _check_units(units, fam, ds.total_episodes, source, "the unit of its episodes' infos")

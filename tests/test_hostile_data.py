@@ -284,6 +284,20 @@ def test_units_read_from_a_combined_dataset_infos_are_checked(cartpole_data, inf
     assert "the unit of its episodes' infos[0] must map force" in str(e.value) and got in str(e.value)
 
 
+@pytest.mark.parametrize("value", [5, "persim/cartpole/random-v0", [DS, 3]])
+def test_a_combined_datasets_field_that_is_not_a_list_of_ids_is_named(cartpole_data, value):
+    """It was 'can only join an iterable', naming neither the dataset nor the field."""
+    from persim_gym import datasets
+
+    def combined(m):
+        del m["persim"]
+        m["combined_datasets"] = value
+    _edit_metadata(cartpole_data, combined)
+    with pytest.raises(ValueError, match=rf"dataset '{DS}': its metadata's combined_datasets must be a "
+                                         rf"list of dataset ids"):
+        datasets.load_transitions(DS)
+
+
 def test_data_list_skips_a_dataset_with_a_malformed_persim_field(cartpole_data, capsys):
     bad = cartpole_data.parent.parent / "bad-v0"
     shutil.copytree(cartpole_data.parent, bad)

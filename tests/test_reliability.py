@@ -300,8 +300,13 @@ def test_an_edited_summary_whose_hash_still_matches_is_refused_field_by_field(ro
     (tmp_path / "m" / "simulator.json").write_text(json.dumps({**summary, "package_version": "9.9.9"}))
     with pytest.raises(CheckpointError, match="package_version: recorded"):   # who wrote it, too
         PersonalizedSimulator.load(tmp_path / "m")
-    summary["preset"]["rank"] += 2
     intact = json.loads((model / "simulator.json").read_text())
+    for field, value in (("format_version", True), ("state_dim", 4.0)):   # == in Python, not in JSON
+        assert intact[field] == value and type(intact[field]) is not type(value)
+        (tmp_path / "m" / "simulator.json").write_text(json.dumps({**intact, field: value}))
+        with pytest.raises(CheckpointError, match=rf"{field}: recorded {json.dumps(value)}, weights say"):
+            PersonalizedSimulator.load(tmp_path / "m")
+    summary["preset"]["rank"] += 2
     lost = {k: v for k, v in intact.items() if k not in ("training", "losses", "dataset_id")}
     lost["preset"] = {k: v for k, v in intact["preset"].items() if k != "lr"}
     (tmp_path / "m" / "simulator.json").write_text(json.dumps(lost))
