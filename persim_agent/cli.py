@@ -231,6 +231,10 @@ def _train_locked(args: argparse.Namespace, out: Path) -> int:
 
     if (out / "simulator.pt").exists() and not args.force:
         raise FileExistsError(f"--out {out} already holds a simulator; pass --force to replace it")
+    if (out / "simulator.json").exists() and not (out / "simulator.pt").exists():
+        raise FileExistsError(f"--out {out} holds a simulator.json but no simulator.pt (another "
+                              f"tool's file, e.g. the card of a policy saved as simulator.zip); "
+                              f"choose another directory")
     if (out / TRAINING_CHECKPOINT).exists() and not (args.resume or args.force):
         raise FileExistsError(f"--out {out} holds an interrupted training ({TRAINING_CHECKPOINT}); "
                               f"pass --resume to continue it or --force to start over")

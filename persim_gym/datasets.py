@@ -408,6 +408,9 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
     except (ValueError, TypeError):  # minari raises TypeError when the version is missing
         raise ValueError(f"dataset_id must look like namespace/name-vN (e.g. persim/cartpole/"
                          f"random-v0), got {dataset_id!r}") from None
+    if any(part in ("", ".", "..") for part in dataset_id.split("/")):   # one folder, one spelling
+        raise ValueError(f"dataset_id {dataset_id!r} has an empty, '.' or '..' part; write it as "
+                         f"{'/'.join(p for p in dataset_id.split('/') if p not in ('', '.', '..'))!r}")
     root = get_dataset_path()
     _check_id_length(dataset_id, root)
     final = dataset_path(dataset_id)

@@ -419,6 +419,11 @@ def test_policy_train_refuses_a_model_folder_as_out_and_unknown_eval_units_befor
         err = capsys.readouterr().err
         assert "holds a simulator (simulator.pt); a policy's files there could replace the model's" in err
     assert (m / "simulator.json").read_bytes() == summary and not (m / "simulator.zip").exists()
+    (tmp_path / "d").mkdir()     # the other order: a policy card named simulator.json
+    (tmp_path / "d" / "simulator.json").write_text('{"algo": "ppo"}')
+    assert main(["train", "--dataset", "persim/cartpole/random-v0", "--out", str(tmp_path / "d")]) == 2
+    assert "holds a simulator.json but no simulator.pt" in capsys.readouterr().err
+    assert (tmp_path / "d" / "simulator.json").read_text() == '{"algo": "ppo"}'
     out = tmp_path / "p"
     assert main(["policy", "train", "--model", str(m), "--units", "0", "--algo", "ppo", "--steps", "64",
                  "--eval-units", "999", "--out", str(out)]) == 2

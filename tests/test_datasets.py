@@ -182,6 +182,10 @@ def test_dataset_ids_whose_folders_nest_are_refused(capsys, minari_root):
         assert "its folder holds dataset 'hy/b-v0/c-v0', which a build there would delete" in \
             capsys.readouterr().err
     assert datasets.statistics("hy/b-v0/c-v0")["units"] == 5
+    for spelling in ("hy//b-v0/c-v0", "hy///b-v0/c-v0"):   # one folder, another lock: refused
+        assert main(args + ["--dataset", spelling, "--force"]) == 2
+        assert f"dataset_id {spelling!r} has an empty, '.' or '..' part; write it as 'hy/b-v0/c-v0'" in \
+            capsys.readouterr().err
 
 
 @pytest.mark.parametrize("extra,message", [
