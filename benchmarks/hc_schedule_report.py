@@ -41,6 +41,11 @@ def _units(d: dict | None, key: str) -> dict[int, object]:
     return {} if d is None else {u["unit"]: u[key] for u in d["units"]}
 
 
+def _mean(xs: list) -> float:
+    """The mean, NaN where a cell is missing (the 150-epoch pure model has no prediction cell)."""
+    return float("nan") if None in xs else float(np.mean(xs))
+
+
 def training_flops(training: dict) -> float:
     p = preset(ENV)
     return 3.0 * training["gradient_steps"] * training["batch_size"] * training["members"] * \
@@ -111,7 +116,7 @@ def main() -> None:
         if c["flops_150"] is None:
             continue
         x = [c["flops_25"] / 1e15, c["flops_150"] / 1e15]
-        ax1.plot(x, [np.mean(c["rmse_25"][:5]), np.mean(c["rmse_150"])], "o-", label=data)
+        ax1.plot(x, [_mean(c["rmse_25"][:5]), _mean(c["rmse_150"])], "o-", label=data)
         ax2.plot(x, [c["at_paper_25"], c["at_paper_150_first"]], "o-", label=data)
     ax1.set(xlabel="training PFLOP", ylabel="mean RMSE, test agents", title="prediction (paper protocol)")
     ax2.set(xlabel="training PFLOP", ylabel="test agents at the paper's mean (episode 1)",

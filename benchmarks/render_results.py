@@ -191,8 +191,9 @@ class Cells:
 
 def nums(xs: Iterable[float | None], digits: int) -> str:
     """Numbers side by side, ``-`` for a missing one (and no ``-0``)."""
-    shown = ("-" if x is None else f"{x:.{digits}f}" for x in xs)
-    return " ".join(s.removeprefix("-") if s.strip("-0.") == "" else s for s in shown)
+    shown = (f"{x:.{digits}f}" for x in xs if x is not None)
+    fixed = iter([s.removeprefix("-") if s.strip("-0.") == "" else s for s in shown])
+    return " ".join("-" if x is None else next(fixed) for x in xs)
 
 
 def count(flags: Sequence[bool]) -> str:
