@@ -400,6 +400,7 @@ class PersonalizedSimulator:
         try:
             sim = _written_by(classes[payload["kind"]].from_payload(payload, device), payload)
             sim._weights_sha256 = hashlib.sha256(data).hexdigest()
+            _check_predicts(file, sim, payload)
             return sim
         except (RuntimeError, TypeError) as e:
             raise CheckpointError(f"{file}: weights do not match the recorded architecture "
@@ -549,7 +550,8 @@ def _check_finite(file: Path, payload: dict[str, Any]) -> None:
     norm = payload["normaliser"]
     for key in ("state_mean", "state_std", "delta_std"):
         try:
-            v = np.asarray(norm[key], dtype=float)
+            with np.errstate(over="ignore"):   # the model computes in float32: check it there
+                v = np.asarray(norm[key], dtype=float).astype(np.float32)
         except (TypeError, ValueError, OverflowError):
             v = np.full(1, np.nan)
         if v.shape != (payload["state_dim"],) or not np.isfinite(v).all() or (
@@ -557,6 +559,20 @@ def _check_finite(file: Path, payload: dict[str, Any]) -> None:
             raise CheckpointError(f"{file}: field normaliser {key} must be {payload['state_dim']} "
                                   f"finite values{' > 0' if key != 'state_mean' else ''}, got "
                                   f"{json.dumps(norm[key], default=str)[:60]}")
+
+
+def _check_predicts(file: Path, sim: "PersonalizedSimulator", payload: dict[str, Any]) -> None:
+    """One step of every unit and member from the data's mean state: weights or a normaliser that
+    are finite in float64 but overflow or vanish in float32 give NaN or inf here."""
+    n = len(payload["units"])
+    mean = np.tile(np.asarray(payload["normaliser"]["state_mean"], dtype=np.float32), (n, 1))
+    action = np.zeros(n, dtype=np.int64) if payload["num_actions"] else \
+        np.zeros((n, payload["action_shape"][0]), dtype=np.float32)
+    with torch.no_grad():
+        probe = sim.predict(np.arange(n), mean, action)
+    if not np.isfinite(probe).all():
+        raise CheckpointError(f"{file}: its predictions are not finite (weights or normaliser beyond "
+                              f"float32's range); retrain the simulator")
 
 
 class FrozenDynamics:

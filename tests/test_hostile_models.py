@@ -109,6 +109,28 @@ def test_a_checkpoints_preset_is_checked_as_a_flag_would_be(run, tmp_path, capsy
     assert err.startswith("persim: error: ") and err.count("\n") == 1 and "Traceback" not in err
 
 
+def _norm(key, value):
+    return lambda p: p["normaliser"].__setitem__(key, [value] * p["state_dim"])
+
+
+def _big_weight(p):
+    key = next(k for k, v in p["state_dict"].items() if v.is_floating_point() and v.dim() > 1)
+    p["state_dict"][key] = p["state_dict"][key].clone().fill_(3e38)
+
+
+@pytest.mark.parametrize("change, message", [
+    (_norm("state_std", 5e-324), "field normaliser state_std must be 4 finite values > 0"),
+    (_norm("delta_std", 1e308), "field normaliser delta_std must be 4 finite values > 0"),
+    (_norm("state_mean", 1e308), "field normaliser state_mean must be 4 finite values"),
+    (_big_weight, "its predictions are not finite")],
+    ids=["tiny-std", "huge-delta-std", "huge-mean", "weight-3e38"])
+def test_values_finite_in_float64_but_not_in_float32_are_refused(run, tmp_path, change, message):
+    """They passed every check and every prediction came out NaN, with exit 0."""
+    m = crafted(run[0], tmp_path, change)
+    with pytest.raises(CheckpointError, match=message):
+        PersonalizedSimulator.from_bytes((m / CHECKPOINT_NAME).read_bytes(), origin=m / CHECKPOINT_NAME)
+
+
 def test_repair_refuses_a_history_of_strings_and_leaves_the_files(run, tmp_path, capsys):
     m = crafted(run[0], tmp_path, _history("train_loss", "abc"))
     before = sorted(os.listdir(m))
