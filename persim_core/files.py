@@ -149,8 +149,18 @@ MAX_JSON_BYTES = 64 * 2**20
 
 def read_json_file(path: str | Path, what: str = "file") -> Any:
     """``json.loads`` of :func:`read_regular_file` capped at :data:`MAX_JSON_BYTES`, as UTF-8 (a
-    binary file is a UnicodeDecodeError, not a guess at another encoding)."""
-    return json.loads(read_regular_file(path, what, MAX_JSON_BYTES).decode("utf-8"))
+    binary file is a UnicodeDecodeError, not a guess at another encoding). A key given twice in
+    one object is a ValueError: readers that keep the first and those that keep the last would
+    see different files."""
+    def unique(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+        keys = [k for k, _ in pairs]
+        if len(set(keys)) < len(keys):
+            twice = next(k for k in keys if keys.count(k) > 1)
+            raise ValueError(f"the key {twice!r} appears twice in one object of {what} {path}")
+        return dict(pairs)
+
+    return json.loads(read_regular_file(path, what, MAX_JSON_BYTES).decode("utf-8"),
+                      object_pairs_hook=unique)
 
 
 #: the largest weights file persim reads (simulators, training states, covariate maps)

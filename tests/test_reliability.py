@@ -301,6 +301,11 @@ def test_an_edited_summary_whose_hash_still_matches_is_refused_field_by_field(ro
     with pytest.raises(CheckpointError, match="package_version: recorded"):   # who wrote it, too
         PersonalizedSimulator.load(tmp_path / "m")
     intact = json.loads((model / "simulator.json").read_text())
+    text = json.dumps(intact)     # a key twice: which one a reader keeps differs between readers
+    (tmp_path / "m" / "simulator.json").write_text(text.replace('"kind": "persim"',
+                                                                '"kind": "pooled", "kind": "persim"', 1))
+    with pytest.raises(CheckpointError, match="the key 'kind' appears twice in one object"):
+        PersonalizedSimulator.load(tmp_path / "m")
     for field, value in (("format_version", True), ("state_dim", 4.0)):   # == in Python, not in JSON
         assert intact[field] == value and type(intact[field]) is not type(value)
         (tmp_path / "m" / "simulator.json").write_text(json.dumps({**intact, field: value}))
