@@ -786,6 +786,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line(e: BaseException) -> str:
+    """An error's message in one line: a library's own message may span many (SB3's
+    distributions print the tensors they refuse)."""
+    lines = str(e).strip().splitlines() or [type(e).__name__]
+    return lines[0] if len(lines) == 1 else f"{lines[0].rstrip(':')} (and {len(lines) - 1} more lines)"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from persim_agent.hardware import set_threads
@@ -801,7 +808,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except (ValueError, TypeError, FileNotFoundError, FileExistsError, FloatingPointError) as e:
-        print(f"persim: error: {e}", file=sys.stderr)
+        print(f"persim: error: {_one_line(e)}", file=sys.stderr)
         return 2
     except RecursionError:   # a JSON file nested thousands deep (json's reader recurses)
         print("persim: error: an input file is nested too deeply to read (RecursionError); it is "

@@ -298,14 +298,24 @@ def check_optimizer_state(file: Path, saved: object, opt: torch.optim.Optimizer)
             p = params[i]
             ok = ok and isinstance(s, dict) and all(
                 isinstance(s.get(k), torch.Tensor) and s[k].shape == p.shape and s[k].dtype == p.dtype
-                and bool(torch.isfinite(s[k]).all()) for k in ("exp_avg", "exp_avg_sq"))
+                and bool(torch.isfinite(s[k]).all()) for k in ("exp_avg", "exp_avg_sq")) \
+                and bool((s["exp_avg_sq"] >= 0).all())   # a mean of squares
             step = s.get("step") if isinstance(s, dict) else None
             ok = ok and isinstance(step, torch.Tensor) and step.numel() == 1 and bool(torch.isfinite(step))
+        ok = ok and all(_adam_settings_possible(g) for g in groups)
     except (KeyError, TypeError, AttributeError):
         ok = False
     if not ok:
         raise ValueError(f"--resume: {file} holds an optimizer state that does not fit this model "
-                         f"(Adam's moments of other shapes or types); train without --resume")
+                         f"(Adam's moments of other shapes or types, or settings no Adam has); train "
+                         f"without --resume")
+
+
+def _adam_settings_possible(group: dict) -> bool:
+    """betas in [0, 1) and eps > 0 where the group has them (lr and the rest: :func:`_check_like`)."""
+    betas, eps = group.get("betas", (0.0, 0.0)), group.get("eps", 1.0)
+    return (isinstance(betas, (list, tuple)) and len(betas) == 2 and all(_finite(b) and b < 1 for b in betas)
+            and _finite(eps) and eps > 0)
 
 
 def _restore(file: Path | None, fingerprint: str, model, opt, sched, gen, hist):
@@ -423,8 +433,8 @@ def _check_state(file: Path, st: dict, epochs: int) -> None:
     if history.get("planned_epochs", epochs) != epochs:
         raise ValueError(f"--resume: {file} holds history.planned_epochs = {history['planned_epochs']}, "
                          f"but this training plans {epochs} epochs; train without --resume")
-    if not isinstance(st["best"], float) or math.isnan(st["best"]) \
-            or not _finite(st["seconds"]):
+    if not isinstance(st["best"], float) or math.isnan(st["best"]) or st["best"] < 0 \
+            or not _finite(st["seconds"]):   # best: a mean squared error (inf before the first)
         raise ValueError(f"--resume: {file} holds an impossible best loss or time; train without --resume")
     if not all(torch.isfinite(v).all() for w in (st["model"], st["best_state"] or {})
                for v in w.values() if torch.is_tensor(v) and v.is_floating_point()):

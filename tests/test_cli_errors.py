@@ -459,3 +459,18 @@ def test_api_sizes_and_shapes_are_refused_by_name():
     for bad in ((-1,), (0,), (2.5,), ()):
         with pytest.raises(ValueError, match="state_hidden must be a non-empty tuple of layer widths"):
             persim_agent.preset("HeteroCartPole-v0", state_hidden=bad)
+
+
+def test_a_library_error_of_many_lines_is_printed_as_one(cartpole_model, tmp_path, capsys, monkeypatch):
+    """SB3's distributions raise ValueErrors that print the refused tensors (66 lines seen by the
+    hostile run, from a crafted checkpoint); the error is injected here where that one was."""
+    from persim_agent import policy_training
+
+    def many_lines(*args, **kwargs):
+        raise ValueError("Expected parameter loc of shape (1, 2) to satisfy the constraint Real(), "
+                         "but found invalid values:\ntensor([[nan, nan],\n        [nan, nan]])")
+    monkeypatch.setattr(policy_training, "train_in_simulator", many_lines)
+    assert main(["policy", "train", "--model", str(cartpole_model), "--units", "0", "--algo", "ppo",
+                 "--steps", "64", "--out", str(tmp_path / "p")]) == 2
+    assert capsys.readouterr().err == ("persim: error: Expected parameter loc of shape (1, 2) to satisfy the "
+                                       "constraint Real(), but found invalid values (and 2 more lines)\n")

@@ -101,7 +101,9 @@ def _nan_weight(s):
     (lambda s: s.update(num_timesteps=-5), "num_timesteps must be a multiple of n_envs 2 in 0..96"),
     (lambda s: s.update(num_timesteps=10**12), "num_timesteps must be a multiple of n_envs 2 in 0..96"),
     (lambda s: s.update(num_timesteps=33), "num_timesteps must be a multiple"),
-    (_nan_weight, "policy holds non-finite or non-tensor weights")])
+    (_nan_weight, "policy holds non-finite or non-tensor weights"),
+    (lambda s: s["parameters"]["policy.optimizer"]["param_groups"][0].update(betas=(2.0, 2.0)),
+     "settings no Adam has")])
 def test_a_crafted_policy_checkpoint_is_refused_at_resume(cartpole_model, interrupted_policy, tmp_path,
                                                           craft, message):
     src, kwargs = interrupted_policy

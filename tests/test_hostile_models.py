@@ -175,6 +175,15 @@ def _lr(st):
     st["optimizer"]["param_groups"][0]["lr"] = "x"
 
 
+def _negative_second_moment(st):   # a mean of squares below zero: Adam's step is NaN
+    for s in st["optimizer"]["state"].values():
+        s["exp_avg_sq"] = s["exp_avg_sq"] - 1.0
+
+
+def _betas(*betas):
+    return lambda st: st["optimizer"]["param_groups"][0].__setitem__("betas", betas)
+
+
 @pytest.mark.parametrize("change, words", [
     (lambda st: st["history"].__setitem__("bf16", "yes"), "history.bf16 = 'yes'"),
     (lambda st: st["history"].__setitem__("stopped_early", "x"), "history.stopped_early"),
@@ -185,7 +194,10 @@ def _lr(st):
     (lambda st: st.__setitem__("seconds", float("nan")), "impossible best loss or time"),
     (lambda st: st.__setitem__("seconds", float("inf")), "impossible best loss or time"),
     (lambda st: st.__setitem__("seconds", -1.0), "impossible best loss or time"),
-    (lambda st: st["history"].__setitem__("seconds", float("nan")), "history.seconds")])
+    (lambda st: st["history"].__setitem__("seconds", float("nan")), "history.seconds"),
+    (lambda st: st.__setitem__("best", -1.0), "impossible best loss or time"),
+    (_negative_second_moment, "optimizer state that does not fit"),
+    (_betas(2.0, 2.0), "settings no Adam has"), (_betas(0.9, float("nan")), "settings no Adam has")])
 def test_a_training_states_fields_are_checked_at_resume(training, tmp_path, change, words):
     with pytest.raises(ValueError, match=r"^--resume: .*training-checkpoint\.pt holds ") as e:
         resume(training, tmp_path, change)
