@@ -657,6 +657,20 @@ def _check_episodes(episodes: list[dict[str, Any]], env_id: str, source: str) ->
                              f"with `persim data build ... --force`")
 
 
+def _check_episode_units(episodes: list[dict[str, Any]], units: list[dict[str, float]], source: str) -> None:
+    """Episode ``i`` is unit ``i``'s trajectory: the parameters its infos record are the unit
+    table's (one unit's data under another's physics would train silently). Minari numbers the
+    episodes by their HDF5 group names, so an ``id`` attribute edited in the file is never read."""
+    for i, ep in enumerate(episodes):
+        infos = ep.get("infos") or {}
+        for name, value in units[int(ep["id"])].items():
+            got = _first_info(infos[name]) if name in infos else None
+            if got is not None and not np.isclose(got, value, rtol=1e-6, atol=0.0):
+                raise ValueError(f"{source}: episode {i} records {name}={got:g} in its infos, but the "
+                                 f"unit table gives {value:g}; rebuild it with `persim data build ... "
+                                 f"--force`")
+
+
 def load_transitions(dataset_id: str) -> Transitions:
     """Read a persim dataset into flat arrays: per-episode reads, no per-step Python loop; every
     episode checked against the env's spaces first."""
@@ -664,6 +678,7 @@ def load_transitions(dataset_id: str) -> Transitions:
     meta = persim_metadata(ds)
     episodes = _episodes(ds)
     _check_episodes(episodes, meta["env_id"], f"dataset {dataset_id!r}")
+    _check_episode_units(episodes, meta["units"], f"dataset {dataset_id!r}")
     lengths = np.array([len(ep["rewards"]) for ep in episodes])
 
     def cat(key: str, sl: slice = slice(None)) -> np.ndarray:

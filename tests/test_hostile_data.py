@@ -300,6 +300,31 @@ def test_a_combined_datasets_field_that_is_not_a_list_of_ids_is_named(cartpole_d
         datasets.load_transitions(DS)
 
 
+@pytest.mark.parametrize("damage, message", [
+    ("infos", "episode 3 records force=99 in its infos, but the unit table gives"),
+    ("id", None)])
+def test_episodes_that_contradict_the_unit_table_are_refused(cartpole_data, damage, message):
+    """An episode whose recorded physics is not its unit's was trained on with exit 0; an ``id``
+    attribute edited in the file is never read (minari numbers episodes by their group names)."""
+    import h5py
+
+    from persim_gym import datasets
+
+    with h5py.File(cartpole_data / "main_data.hdf5", "r+") as f:
+        ep = f["episode_3"]
+        if damage == "infos":
+            force = ep["infos/force"][()]
+            del ep["infos/force"]
+            ep["infos"].create_dataset("force", data=np.full_like(force, 99.0))
+        else:
+            ep.attrs["id"] = 1000
+    if message is None:
+        assert np.count_nonzero(datasets.load_transitions(DS).unit == 3) > 0
+        return
+    with pytest.raises(ValueError, match=message):
+        datasets.load_transitions(DS)
+
+
 def test_data_list_skips_a_dataset_with_a_malformed_persim_field(cartpole_data, capsys):
     bad = cartpole_data.parent.parent / "bad-v0"
     shutil.copytree(cartpole_data.parent, bad)
