@@ -402,14 +402,14 @@ def _restore_checkpoint(model: Any, out: Path, state: dict[str, Any]) -> None:
     """Put the checkpoint that ``state`` names into the freshly built ``model``: tensors read by
     ``torch.load(weights_only=True)``, the replay buffer's rows by ``np.load(allow_pickle=False)``,
     each checked against the model's shapes; nothing in the files is executed."""
+    import torch
     from stable_baselines3.common.save_util import recursive_getattr
 
     weights, buffer = _checkpoint_files(out, state["num_timesteps"])
     try:
         saved = files.load_weights(io.BytesIO(_intact(weights, state, "weights")))
-        if not all(bool(np.isfinite(v.detach().cpu().float().numpy()).all())
-                   for sd in saved["parameters"].values() for v in sd.values()
-                   if hasattr(v, "is_floating_point") and v.is_floating_point()):
+        if not all(bool(torch.isfinite(v).all()) for sd in saved["parameters"].values()
+                   for v in sd.values() if torch.is_tensor(v) and v.is_floating_point()):
             raise ValueError("non-finite weights")
         model.set_parameters(saved["parameters"], exact_match=True, device="cpu")
         for name in model._get_torch_save_params()[1]:

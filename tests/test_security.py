@@ -270,18 +270,21 @@ def test_a_dataset_without_spaces_is_refused_before_minari_builds_its_env_spec(t
     assert marker.exists()   # the payload is live: minari's own loader runs it
 
 
-def test_a_sac_checkpoint_keeps_its_entropy_coefficient_and_replay_buffer(tmp_path):
+def _small_sac():
+    """A tiny SAC on Pendulum: an off-policy model with a replay buffer and an entropy coefficient."""
     import stable_baselines3 as sb3
+
+    return sb3.SAC("MlpPolicy", gym.make("HeteroPendulum-v0"), learning_starts=50, buffer_size=1_000,
+                   policy_kwargs=dict(net_arch=[16]), seed=0, device="cpu")
+
+
+def test_a_sac_checkpoint_keeps_its_entropy_coefficient_and_replay_buffer(tmp_path):
     import torch
 
-    def sac():
-        return sb3.SAC("MlpPolicy", gym.make("HeteroPendulum-v0"), learning_starts=50, buffer_size=1_000,
-                       policy_kwargs=dict(net_arch=[16]), seed=0, device="cpu")
-
-    trained, out, run = sac(), tmp_path / "train-agent-0.zip", {"env_id": "HeteroPendulum-v0"}
+    trained, out, run = _small_sac(), tmp_path / "train-agent-0.zip", {"env_id": "HeteroPendulum-v0"}
     trained.learn(200)
     policies._save_checkpoint(trained, out, run)
-    fresh = sac()
+    fresh = _small_sac()
     policies._restore_checkpoint(fresh, out, policies._checkpoint_state(out, run))
     assert torch.equal(fresh.log_ent_coef, trained.log_ent_coef) and fresh.num_timesteps == 200
     assert np.array_equal(fresh.replay_buffer.actions, trained.replay_buffer.actions)
@@ -296,14 +299,9 @@ def test_a_damaged_behaviour_checkpoint_is_refused_at_resume(tmp_path, damage):
     weights are refused even where the hashes were rewritten to match."""
     import hashlib
 
-    import stable_baselines3 as sb3
     import torch
 
-    def sac():
-        return sb3.SAC("MlpPolicy", gym.make("HeteroPendulum-v0"), learning_starts=50, buffer_size=1_000,
-                       policy_kwargs=dict(net_arch=[16]), seed=0, device="cpu")
-
-    trained, out, run = sac(), tmp_path / "train-agent-0.zip", {"env_id": "HeteroPendulum-v0"}
+    trained, out, run = _small_sac(), tmp_path / "train-agent-0.zip", {"env_id": "HeteroPendulum-v0"}
     trained.learn(100)
     policies._save_checkpoint(trained, out, run)
     weights, buffer = policies._checkpoint_files(out, 100)
@@ -321,7 +319,7 @@ def test_a_damaged_behaviour_checkpoint_is_refused_at_resume(tmp_path, damage):
         data[len(data) // 2] ^= 0x01
         target.write_bytes(bytes(data))
     with pytest.raises(ValueError, match="checkpoint files are missing, damaged or do not fit"):
-        policies._restore_checkpoint(sac(), out, policies._checkpoint_state(out, run))
+        policies._restore_checkpoint(_small_sac(), out, policies._checkpoint_state(out, run))
 
 
 def test_a_name_read_from_a_dataset_never_steers_a_path_outside_out(tmp_path, cartpole_dataset, capsys):
