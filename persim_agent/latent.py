@@ -16,6 +16,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 import io
+import math
 import re
 from pathlib import Path
 
@@ -28,6 +29,8 @@ from persim_agent.simulator import CHECKPOINT_NAME, PersonalizedSimulator
 from persim_core.files import digest_matches, load_weights, read_regular_file, save_with_digest
 
 LATENT_NAME = "latent.pt"
+#: how far beyond the learned units' largest factor an added agent's may reach
+FACTOR_LIMIT = 1000.0
 
 
 def unit_factors(sim: PersonalizedSimulator) -> torch.Tensor:
@@ -69,8 +72,13 @@ class CovariateMap:
 
     @torch.no_grad()
     def __call__(self, params: Mapping[str, float]) -> torch.Tensor:
-        """Factors (M, r) for one agent's parameters."""
-        return self.net(self._x(params)).view(self.members, self.rank)
+        """Factors (M, r) for one agent's parameters; a ``ValueError`` where they are not finite
+        (weights beyond float32's range)."""
+        f = self.net(self._x(params)).view(self.members, self.rank)
+        if not bool(torch.isfinite(f).all()):
+            raise ValueError(f"the covariate map gives non-finite factors for {dict(params)} (weights "
+                             f"beyond float32's range); refit it with `persim latent fit`")
+        return f
 
     def save(self, path: str | Path) -> Path:
         """Write the map to :func:`latent_file` of ``path`` (weights only, with a digest)."""
@@ -110,6 +118,12 @@ class CovariateMap:
         if not all(bool(torch.isfinite(t).all()) for t in net.state_dict().values()):
             raise ValueError(f"{file} holds non-finite weights (a diverged fit?); refit it with "
                              f"`persim latent fit`")
+        with torch.no_grad():   # finite weights can still overflow float32 (3e38): probe the box
+            corners = torch.cartesian_prod(*[torch.tensor([0.0, 0.5, 1.0])] * len(d["covariates"]))
+            probe = net(corners.view(-1, len(d["covariates"])))
+        if not bool(torch.isfinite(probe).all()):
+            raise ValueError(f"{file}: its factors are not finite over the training ranges (weights "
+                             f"beyond float32's range); refit it with `persim latent fit`")
         return cls(d["env_id"], tuple(d["covariates"]), net.eval(), d["members"], d["rank"],
                    d["fraction"], d["train_units"], d["simulator_sha256"])
 
@@ -209,6 +223,12 @@ def add_agent(sim: PersonalizedSimulator, params: Mapping[str, float], factors: 
     f = torch.as_tensor(factors, dtype=torch.float32, device=sim.device)
     if f.shape != (sim.members, sim.model.rank):
         raise ValueError(f"factors must have shape ({sim.members}, {sim.model.rank}), got {tuple(f.shape)}")
+    learned = float(unit_factors(sim).abs().max())
+    largest = float(f.abs().max()) if bool(torch.isfinite(f).all()) else math.inf
+    if largest > FACTOR_LIMIT * max(learned, 1.0):   # NaN, or 3e38 from a crafted map: garbage states
+        raise ValueError(f"the factors for {dict(params)} reach {largest:.3g}, beyond {FACTOR_LIMIT:g} "
+                         f"times the learned units' largest ({learned:.3g}); refit the covariate map "
+                         f"with `persim latent fit`")
     row = (f - sim.model.unit_bias[:, 0]).unsqueeze(1)
     sim.model.unit_table = nn.Parameter(torch.cat([sim.model.unit_table.detach(), row], 1))
     sim.model.num_units += 1

@@ -137,7 +137,8 @@ class TensorDynamicsModel(nn.Module):
         params = parameters_per_member(num_units, state_dim, rank, state_hidden, num_actions, action_dim,
                                        action_hidden)
         # weights, gradients and Adam's two moments
-        check_memory("rank", f"{rank} ({members} members, {num_units} units)", 16 * members * params)
+        check_memory("network", f"(rank {rank}, state_hidden {list(state_hidden)}, action_hidden "
+                     f"{list(action_hidden)}, {members} members, {num_units} units)", 16 * members * params)
         g = torch.Generator().manual_seed(seed)
         self.num_units, self.state_dim, self.rank, self.members = num_units, state_dim, rank, members
         self.pooled, self.discrete = pooled, num_actions is not None

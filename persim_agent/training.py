@@ -3,6 +3,7 @@ each member with its own initialisation and its own shuffling of the training tr
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import io
@@ -179,6 +180,8 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
         start, best, best_state, since_best, seconds = _restore(
             checkpoint, fingerprint, model, opt, sched, gen, hist)
         t0 -= seconds
+        idx = tr[:min(len(tr), bs)].unsqueeze(0).expand(m, -1)
+        _check_resumed_predicts(checkpoint, model, best_state, (u_all[idx], x_all[idx], a_all[idx]))
         # a resumed run keeps the precision it started in (the same weights as an uninterrupted
         # run), and says so where that is emulated bf16
         hist.bf16 = hist.used_bf16(preset.bf16)
@@ -339,6 +342,7 @@ def _restore(file: Path | None, fingerprint: str, model, opt, sched, gen, hist):
         _check_like(file, st["optimizer"]["param_groups"], opt.state_dict()["param_groups"],
                     "optimizer.param_groups")
         _check_like(file, st["scheduler"], sched.state_dict(), "scheduler")
+        _check_scheduler(file, st, sched, hist.batches_per_epoch)
         model.load_state_dict(st["model"])
         opt.load_state_dict(st["optimizer"])
         sched.load_state_dict(st["scheduler"])
@@ -352,6 +356,40 @@ def _restore(file: Path | None, fingerprint: str, model, opt, sched, gen, hist):
     for k, v in st["history"].items():
         setattr(hist, k, v)
     return st["epochs_done"], st["best"], st["best_state"], st["since_best"], st["seconds"]
+
+
+def _check_scheduler(file: Path, st: dict, sched, batches_per_epoch: int) -> None:
+    """The learning-rate schedule is this training's own, at the step its epochs reached: a crafted
+    ``last_epoch`` or ``base_lrs`` would train on at another rate."""
+    saved, steps = st["scheduler"], st["epochs_done"] * batches_per_epoch
+    for key, want in (("last_epoch", steps), ("_step_count", steps + 1),
+                      ("base_lrs", sched.state_dict()["base_lrs"])):
+        if saved[key] != want:
+            raise ValueError(f"--resume: {file} holds scheduler.{key} = {saved[key]!r:.40}, but "
+                             f"{st['epochs_done']} epochs of this training reach {want!r:.40}; train "
+                             f"without --resume")
+    if st["history"].get("batches_per_epoch", batches_per_epoch) != batches_per_epoch:
+        raise ValueError(f"--resume: {file} holds history.batches_per_epoch = "
+                         f"{st['history']['batches_per_epoch']}, but this training has "
+                         f"{batches_per_epoch}; train without --resume")
+
+
+def _check_resumed_predicts(file: Path, model: torch.nn.Module, best_state: dict | None, batch: tuple) -> None:
+    """The resumed weights (and the best epoch's) predict finite deltas on a batch of the data:
+    weights that are finite but beyond float32's range (3e38) would train on to NaN."""
+    with torch.no_grad():
+        for state in (None, best_state):
+            net = model
+            if state is not None:
+                net = copy.deepcopy(model)
+                try:
+                    net.load_state_dict(state)
+                except (RuntimeError, TypeError, AttributeError) as e:
+                    raise ValueError(f"--resume: {file} holds a best epoch's weights of another "
+                                     f"model ({type(e).__name__}); train without --resume") from None
+            if not bool(torch.isfinite(net(*batch)).all()):
+                raise ValueError(f"--resume: {file} holds weights whose predictions are not finite "
+                                 f"(beyond float32's range); train without --resume")
 
 
 def _unlike(saved: object, own: object, at: str) -> tuple[str, object] | None:

@@ -184,6 +184,14 @@ def _betas(*betas):
     return lambda st: st["optimizer"]["param_groups"][0].__setitem__("betas", betas)
 
 
+def _huge_weights(key):   # finite, so no finiteness check sees them; float32 overflows on them
+    def change(st):
+        if st[key] is None:      # no hold-out: the best epoch's weights are the last ones
+            st[key] = {k: v.clone() for k, v in st["model"].items()}
+        next(v for v in st[key].values() if v.is_floating_point()).fill_(3e38)
+    return change
+
+
 @pytest.mark.parametrize("change, words", [
     (lambda st: st["history"].__setitem__("bf16", "yes"), "history.bf16 = 'yes'"),
     (lambda st: st["history"].__setitem__("stopped_early", "x"), "history.stopped_early"),
@@ -197,7 +205,12 @@ def _betas(*betas):
     (lambda st: st["history"].__setitem__("seconds", float("nan")), "history.seconds"),
     (lambda st: st.__setitem__("best", -1.0), "impossible best loss or time"),
     (_negative_second_moment, "optimizer state that does not fit"),
-    (_betas(2.0, 2.0), "settings no Adam has"), (_betas(0.9, float("nan")), "settings no Adam has")])
+    (_betas(2.0, 2.0), "settings no Adam has"), (_betas(0.9, float("nan")), "settings no Adam has"),
+    (lambda st: st["scheduler"].__setitem__("last_epoch", 10**6), "scheduler.last_epoch = 1000000, but"),
+    (lambda st: st["scheduler"].__setitem__("base_lrs", [0.5]), "scheduler.base_lrs = [0.5], but"),
+    (lambda st: st["history"].__setitem__("batches_per_epoch", 7), "history.batches_per_epoch = 7, but"),
+    (_huge_weights("model"), "weights whose predictions are not finite"),
+    (_huge_weights("best_state"), "weights whose predictions are not finite")])
 def test_a_training_states_fields_are_checked_at_resume(training, tmp_path, change, words):
     with pytest.raises(ValueError, match=r"^--resume: .*training-checkpoint\.pt holds ") as e:
         resume(training, tmp_path, change)
@@ -273,6 +286,26 @@ def test_a_covariate_map_with_non_finite_weights_is_refused(run, cmap_state, tmp
     save_with_digest(tmp_path / latent.LATENT_NAME, d)
     with pytest.raises(ValueError, match=r"latent\.pt holds non-finite weights"):
         latent.CovariateMap.load(tmp_path / latent.LATENT_NAME, run[1])
+
+
+def test_a_covariate_map_with_huge_finite_weights_is_refused(run, cmap_state, tmp_path):
+    """3e38 is finite, so the weights pass; the factors it gives overflow float32 (they were NaN)."""
+    import copy
+    d = copy.deepcopy(cmap_state)
+    next(iter(d["state_dict"].values())).fill_(3e38)
+    save_with_digest(tmp_path / latent.LATENT_NAME, d)
+    with pytest.raises(ValueError, match=r"latent\.pt: its factors are not finite over the training ranges"):
+        latent.CovariateMap.load(tmp_path / latent.LATENT_NAME, run[1])
+
+
+@pytest.mark.parametrize("value", [3e38, 1e20, float("nan")])
+def test_factors_far_beyond_the_learned_ones_add_no_unit(run, value):
+    """Finite but huge factors gave states of 1e37 (CartPole's bounds clamp only the positions)."""
+    sim = run[1]
+    n, table = len(sim.units), sim.model.unit_table.detach().clone()
+    with pytest.raises(ValueError, match=r"reach (nan|inf|\S+e\+\d+), beyond 1000 times the learned units' largest"):
+        latent.add_agent(sim, {"force": 10.0, "length": 0.5}, torch.full((sim.members, sim.model.rank), value))
+    assert len(sim.units) == n == sim.model.num_units and torch.equal(sim.model.unit_table, table)
 
 
 def test_a_covariate_map_of_another_simulator_of_the_same_shape_is_refused(run, cmap_state, tmp_path):
