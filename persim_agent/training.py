@@ -374,7 +374,8 @@ def _check_scheduler(file: Path, st: dict, sched, batches_per_epoch: int) -> Non
                          f"{batches_per_epoch}; train without --resume")
 
 
-def _check_resumed_predicts(file: Path, model: torch.nn.Module, best_state: dict | None, batch: tuple) -> None:
+def _check_resumed_predicts(file: Path, model: torch.nn.Module, best_state: dict | None,
+                            batch: tuple) -> None:
     """The resumed weights (and the best epoch's) predict finite deltas on a batch of the data:
     weights that are finite but beyond float32's range (3e38) would train on to NaN."""
     with torch.no_grad():

@@ -303,8 +303,9 @@ def test_factors_far_beyond_the_learned_ones_add_no_unit(run, value):
     """Finite but huge factors gave states of 1e37 (CartPole's bounds clamp only the positions)."""
     sim = run[1]
     n, table = len(sim.units), sim.model.unit_table.detach().clone()
-    with pytest.raises(ValueError, match=r"reach (nan|inf|\S+e\+\d+), beyond 1000 times the learned units' largest"):
-        latent.add_agent(sim, {"force": 10.0, "length": 0.5}, torch.full((sim.members, sim.model.rank), value))
+    factors = torch.full((sim.members, sim.model.rank), value)
+    with pytest.raises(ValueError, match=r"reach (nan|inf|\S+e\+\d+), beyond 1000 times the learned units'"):
+        latent.add_agent(sim, {"force": 10.0, "length": 0.5}, factors)
     assert len(sim.units) == n == sim.model.num_units and torch.equal(sim.model.unit_table, table)
 
 
