@@ -460,8 +460,9 @@ def test_bad_runs_get_one_line_before_any_work(root, tmp_path, capsys, argv, mes
 
 
 def test_sizes_are_checked_before_allocating():
-    with pytest.raises(ValueError, match=r"network=\(rank 1000000, state_hidden \[256, 256, 256, 256\], action_"
-                                         r"hidden \[256, 256\], 5 members, 500 units\) would need about"):
+    with pytest.raises(ValueError, match=r"network=\(rank 1000000, state_hidden \[256, 256, 256, 256\], "
+                                         r"action_hidden \[256, 256\], 5 members, 500 units\) would "
+                                         r"need about"):
         TensorDynamicsModel(num_units=500, state_dim=18, rank=1_000_000, state_hidden=(256,) * 4,
                             action_dim=6, action_hidden=(256, 256))
     with pytest.raises(ValueError, match="agents=1000000000 would need about"):
