@@ -29,6 +29,8 @@ import gymnasium as gym
 import minari
 import numpy as np
 from minari.data_collector import EpisodeBuffer
+from minari.dataset.minari_storage import MinariStorage
+from minari.serialization import deserialize_space
 from minari.storage import get_dataset_path
 
 import persim_gym
@@ -464,7 +466,7 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
             raise
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
-    return minari.load_dataset(dataset_id)
+    return load_dataset(dataset_id)
 
 
 @dataclass
@@ -524,14 +526,29 @@ def load_dataset(dataset_id: str) -> minari.MinariDataset:
         raise ValueError(f"dataset {dataset_id!r}: {meta} lacks the observation or action space, so "
                          f"minari would build the environment its env_spec names, which can run code; "
                          f"not read (rebuild it with `persim data build ... --force`)")
+    if raw.get("data_format") != "hdf5":
+        raise ValueError(f"dataset {dataset_id!r}: {meta} records data_format "
+                         f"{str(raw.get('data_format'))[:40]!r}; persim datasets are 'hdf5' (rebuild it "
+                         f"with `persim data build ... --force`)")
     try:
-        ds = minari.load_dataset(dataset_id)
+        ds = minari.MinariDataset(_storage(path / "data", raw))
         ds.storage.get_episodes([0])  # opens the data file
     except Exception as e:  # h5py, minari and json raise several types for damaged files
         raise ValueError(f"dataset {dataset_id!r}: its data under {path / 'data'} is truncated or "
                          f"corrupt ({type(e).__name__}: {str(e)[:100]}); rebuild it with "
                          f"`persim data build ... --force`") from None
     return ds
+
+
+def _storage(data: Path, raw: dict) -> MinariStorage:
+    """The dataset's storage from the metadata persim checked: the spaces come from that copy, so
+    minari never reads the file again to decide whether to build its ``env_spec``'s environment
+    (a file swapped between the check and such a read could name any callable)."""
+    from minari.dataset._storages import get_minari_storage   # minari's own format registry
+
+    return get_minari_storage("hdf5")(data, deserialize_space(raw["observation_space"]),
+                                      deserialize_space(raw["action_space"]),
+                                      jpeg_encoding=bool(raw.get("jpeg_encoding", True)))
 
 
 def _episodes(ds: minari.MinariDataset) -> list[dict[str, Any]]:

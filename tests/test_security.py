@@ -7,6 +7,7 @@ import json
 import pickle
 import shutil
 import zipfile
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -268,6 +269,31 @@ def test_a_dataset_without_spaces_is_refused_before_minari_builds_its_env_spec(t
     with contextlib.suppress(Exception):
         minari.load_dataset(DS)
     assert marker.exists()   # the payload is live: minari's own loader runs it
+
+
+def test_a_metadata_file_swapped_after_its_check_chooses_no_code(tmp_path, cartpole_dataset, monkeypatch):
+    """The eighth hostile run won a race: metadata.json checked, then swapped for one without spaces
+    before minari read it again, and minari built its env_spec's entry point. The checked copy is
+    now the only one the spaces come from (the swap is made deterministic here)."""
+    from persim_gym import datasets
+
+    marker = tmp_path / "pwned"
+    good = json.loads(cartpole_dataset.read_text())
+    evil = {k: v for k, v in good.items() if k not in ("observation_space", "action_space")}
+    evil["env_spec"] = json.dumps({**json.loads(good["env_spec"]), "entry_point": "builtins:open",
+                                   "kwargs": {"file": str(marker), "mode": "w"}})
+    checked = datasets.read_json_file
+
+    def check_then_swap(path, what):
+        content = checked(path, what)
+        if Path(path).name == "metadata.json":
+            Path(path).write_text(json.dumps(evil))   # the attacker's write lands right after the check
+        return content
+
+    monkeypatch.setattr(datasets, "read_json_file", check_then_swap)
+    with contextlib.suppress(ValueError):
+        datasets.load_transitions(DS)
+    assert json.loads(cartpole_dataset.read_text()) == evil and not marker.exists()
 
 
 def _small_sac():
