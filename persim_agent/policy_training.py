@@ -24,8 +24,12 @@ not saved), and refills it for ``learning_starts`` steps.
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import inspect
+import io
 import json
+import re
 import time
 import zipfile
 from collections.abc import Callable, Mapping, Sequence
@@ -39,8 +43,8 @@ import torch
 
 from persim_agent.sim_env import _load
 from persim_agent.vec_env import SimVecEnv, agent_feature_table, policy_observation
-from persim_core.files import (atomic_target, digest_matches, load_weights, read_json_file, save_with_digest,
-                               write_json_atomic)
+from persim_core.files import (DeferredSignals, atomic_target, digest_matches, load_weights, parse_json,
+                               read_json_file, read_regular_file, save_with_digest, write_json_atomic)
 
 
 @dataclass(frozen=True)
@@ -237,7 +241,9 @@ def _card_problem(card: Any, env_id: str | None) -> str | None:
                   "a non-empty list of unit numbers"),
         "n_envs": (lambda v: count(v) and v > 0, "a positive integer"),
         "seed": (count, "a non-negative integer"), "steps": (count, "a non-negative integer"),
-        "num_timesteps": (count, "a non-negative integer")}
+        "num_timesteps": (count, "a non-negative integer"),
+        "policy_sha256": (lambda v: isinstance(v, str) and re.fullmatch("[0-9a-f]{64}", v) is not None,
+                          "the SHA-256 of its zip (64 hex digits; cards before it: retrain)")}
     for key, (ok, allowed) in fields.items():
         if key not in card:
             return f"lacks the field {key!r}"
@@ -268,13 +274,18 @@ def _shaping(card: Mapping[str, Any]) -> dict[str, Any]:
 def _check_card_matches(path: str | Path, card: Mapping[str, Any]) -> None:
     """Refuse a card whose shaping fields differ from those the policy zip recorded (a policy
     written before the entry existed has none: nothing to compare)."""
+    data = read_regular_file(path, "policy file")    # a FIFO is refused, never waited on
+    if card["policy_sha256"] != hashlib.sha256(data).hexdigest():
+        raise ValueError(f"policy card {Path(path).with_suffix('.json')} records another "
+                         f"{Path(path).name} (its SHA-256 differs); retrain, or restore the pair")
     try:
-        with zipfile.ZipFile(path) as z:
+        with zipfile.ZipFile(io.BytesIO(data)) as z:
             if SHAPING_ENTRY not in z.namelist():
                 return
-            saved = json.loads(z.read(SHAPING_ENTRY))
+            saved = parse_json(z.read(SHAPING_ENTRY), f"{path}'s {SHAPING_ENTRY}")
     except (OSError, zipfile.BadZipFile, ValueError) as e:
-        raise ValueError(f"{path} is not a policy zip with readable settings ({type(e).__name__})") from None
+        why = str(e) if "twice" in str(e) else type(e).__name__
+        raise ValueError(f"{path} is not a policy zip with readable settings ({why})") from None
     own = _shaping(card)
     diff = [k for k in own if not isinstance(saved, dict) or saved.get(k) != own[k]]
     if diff:
@@ -497,10 +508,29 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
         agent.learn(total_timesteps=steps - done, progress_bar=progress, callback=Checkpoint(),
                     reset_num_timesteps=not resume, tb_log_name=out.stem)
     seconds = time.perf_counter() - t0
-    with atomic_target(out) as tmp:
-        agent.save(tmp)
-        with zipfile.ZipFile(tmp, "a") as z:   # what the card must say (policy_actor compares)
-            z.writestr(SHAPING_ENTRY, json.dumps(_shaping({"env_id": sim.env_id, **settings})))
+    # the zip and its card replace an old pair together, after the evaluation (an interrupted one
+    # keeps the old pair); the card records the zip's SHA-256, so no other pair is ever read
+    deferred = DeferredSignals()
+    with contextlib.ExitStack() as stack:
+        stack.callback(deferred.end)
+        tmp = stack.enter_context(atomic_target(out))
+        card = _evaluate_and_describe(agent, tmp, sim, settings, hp, seconds, eval_units, eval_episodes,
+                                      agent_features, options)
+        stack.enter_context(atomic_target(out.with_suffix(".json"))).write_text(
+            json.dumps(card, indent=1, default=str) + "\n")
+        deferred.begin()   # the two renames that follow are not parted by Ctrl-C or SIGTERM
+    for f in _checkpoint_paths(out):
+        f.unlink(missing_ok=True)   # finished: the policy file replaces its checkpoint
+    return card
+
+
+def _evaluate_and_describe(agent: Any, zip_file: Path, sim, settings: dict[str, Any], hp: Mapping[str, Any],
+                           seconds: float, eval_units: list[int], eval_episodes: int, agent_features: bool,
+                           options: Mapping[str, Any]) -> dict[str, Any]:
+    """Save ``agent`` to ``zip_file``, score it on the real env, and return its card."""
+    agent.save(zip_file)
+    with zipfile.ZipFile(zip_file, "a") as z:   # what the card must say (policy_actor compares)
+        z.writestr(SHAPING_ENTRY, json.dumps(_shaping({"env_id": sim.env_id, **settings})))
     feats = agent_feature_table(sim, eval_units) if agent_features else None
     standardise = bool(options.get("standardise"))
     rows = evaluate_on_real_env(agent, sim, eval_units, eval_episodes, features=feats,
@@ -517,7 +547,5 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
     if len(rows) == 1:   # one agent: its figures at the top level too
         card.update(unit=rows[0]["unit"], params=rows[0]["params"], real_return_mean=rows[0]["mean_return"],
                     real_return_std=rows[0]["std_return"])
-    write_json_atomic(out.with_suffix(".json"), card)
-    for f in _checkpoint_paths(out):
-        f.unlink(missing_ok=True)   # finished: the policy file replaces its checkpoint
+    card["policy_sha256"] = hashlib.sha256(zip_file.read_bytes()).hexdigest()
     return card

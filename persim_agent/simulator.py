@@ -26,7 +26,8 @@ from persim_agent.hardware import warn_slow_bf16
 from persim_agent.model import TensorDynamicsModel
 from persim_agent.presets import ModelPreset
 from persim_agent.training import Normaliser, TrainingHistory, history_problem
-from persim_core.files import atomic_target, load_weights, read_json_file, read_regular_file, torch_bytes
+from persim_core.files import (DeferredSignals, atomic_target, load_weights, read_json_file,
+                               read_regular_file, torch_bytes)
 
 FORMAT_VERSION = 1
 CHECKPOINT_NAME = "simulator.pt"
@@ -298,11 +299,14 @@ class PersonalizedSimulator:
         texts = {file.parent / LOSSES_NAME: "epoch,train_loss,val_loss\n" + "".join(
                      f"{i + 1},{t:.6g},{v:.6g}\n" for i, (t, v) in enumerate(zip(h.train_loss, val))),
                  file.parent / SUMMARY_NAME: json.dumps(self.summary(sha256), indent=1, default=str) + "\n"}
+        deferred = DeferredSignals()
         with contextlib.ExitStack() as stack:
+            stack.callback(deferred.end)
             if weights is not None:
                 stack.enter_context(atomic_target(file)).write_bytes(weights)
             for target, text in texts.items():
                 stack.enter_context(atomic_target(target)).write_text(text)
+            deferred.begin()   # the renames that follow are not parted by Ctrl-C or SIGTERM
 
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu", env_id: str | None = None,

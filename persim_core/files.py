@@ -152,15 +152,20 @@ def read_json_file(path: str | Path, what: str = "file") -> Any:
     binary file is a UnicodeDecodeError, not a guess at another encoding). A key given twice in
     one object is a ValueError: readers that keep the first and those that keep the last would
     see different files."""
+    return parse_json(read_regular_file(path, what, MAX_JSON_BYTES), f"{what} {path}")
+
+
+def parse_json(data: bytes, what: str) -> Any:
+    """``json.loads`` of UTF-8 ``data``, a key given twice in one object refused (a ValueError
+    naming ``what``)."""
     def unique(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
         keys = [k for k, _ in pairs]
         if len(set(keys)) < len(keys):
             twice = next(k for k in keys if keys.count(k) > 1)
-            raise ValueError(f"the key {twice!r} appears twice in one object of {what} {path}")
+            raise ValueError(f"the key {twice!r} appears twice in one object of {what}")
         return dict(pairs)
 
-    return json.loads(read_regular_file(path, what, MAX_JSON_BYTES).decode("utf-8"),
-                      object_pairs_hook=unique)
+    return json.loads(data.decode("utf-8"), object_pairs_hook=unique)
 
 
 #: the largest weights file persim reads (simulators, training states, covariate maps)
@@ -235,6 +240,38 @@ def atomic_target(path: str | Path) -> Iterator[Path]:
         raise failed from None
     finally:
         Path(tmp).unlink(missing_ok=True)
+
+
+class DeferredSignals:
+    """Ctrl-C and SIGTERM that arrive between :meth:`begin` and :meth:`end` take effect at
+    :meth:`end`: for a group of renames that must all happen (a model's weights and its summary,
+    a policy and its card), entered as the first callback of their ``ExitStack`` with ``begin()``
+    as the block's last line. Outside the main thread it does nothing (no handler can be set)."""
+
+    def __init__(self) -> None:
+        self._old: dict[int, Any] = {}
+        self._got: list[int] = []
+
+    def begin(self) -> None:
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            self._old = {s: signal.signal(s, lambda n, f: self._got.append(n))
+                         for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def end(self) -> None:
+        import signal
+
+        for s, handler in self._old.items():
+            signal.signal(s, handler)
+        self._old = {}
+        if self._got:
+            handler = signal.getsignal(self._got[0])
+            if callable(handler):
+                handler(self._got[0], None)        # persim's: KeyboardInterrupt, exit 130
+            elif handler == signal.SIG_DFL:
+                signal.raise_signal(self._got[0])
 
 
 def write_text_atomic(path: str | Path, text: str) -> Path:

@@ -171,7 +171,7 @@ def load_weights(path: str | Path, env_id: str, algo: str, policy_kwargs: dict |
     model = cls("MlpPolicy", env or gym.make(env_id), policy_kwargs=policy_kwargs or None, device="cpu",
                 verbose=0, **model_kwargs)
     try:
-        with zipfile.ZipFile(path) as z:
+        with zipfile.ZipFile(io.BytesIO(files.read_regular_file(path, "policy file"))) as z:
             state = files.load_weights(io.BytesIO(z.read("policy.pth")))
         model.policy.load_state_dict(state)
         bad = next((k for k, v in state.items()

@@ -354,3 +354,78 @@ def test_a_card_edit_the_policy_zip_disagrees_with_is_refused(cartpole_model, tr
     act = policy_training.policy_actor(trained_policy, policy_training.read_policy_card(trained_policy),
                                        load_model(cartpole_model), 0)
     assert act(np.zeros(4, np.float32)) in (0, 1)
+
+
+# ------------------------------------------------------------ eighth hostile run: policy pairs
+def _copy_pair(policy, tmp_path):
+    out = tmp_path / "policy.zip"
+    shutil.copy(policy, out)
+    shutil.copy(policy.with_suffix(".json"), out.with_suffix(".json"))
+    return out
+
+
+def test_a_retraining_interrupted_in_its_evaluation_keeps_the_old_pair(
+        cartpole_model, trained_policy, tmp_path, monkeypatch):
+    """The new zip was renamed into place before the real-env evaluation and the card after it:
+    Ctrl-C there left the new weights under the old card, and both were read (exit 0)."""
+    out = _copy_pair(trained_policy, tmp_path)
+    before = out.read_bytes(), out.with_suffix(".json").read_bytes()
+
+    def stop(*args, **kwargs):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(policy_training, "evaluate_on_real_env", stop)
+    with pytest.raises(KeyboardInterrupt):
+        policy_training.train_in_simulator(cartpole_model, 0, "ppo", 64, out, eval_episodes=1, seed=1,
+                                           hyperparameters={"n_steps": 64})
+    assert (out.read_bytes(), out.with_suffix(".json").read_bytes()) == before
+    left = sorted(p.name for p in tmp_path.iterdir())
+    assert left == ["policy.ckpt.json", "policy.ckpt.pt", "policy.json", "policy.zip"]
+
+
+def _rezip(src, dst, settings: bytes | None = None):
+    """``src``'s entries copied to ``dst``, its settings entry replaced by ``settings``."""
+    import zipfile
+    with zipfile.ZipFile(src) as a, zipfile.ZipFile(dst, "w") as b:
+        for name in a.namelist():
+            data = a.read(name)
+            b.writestr(name, settings if name == policy_training.SHAPING_ENTRY and settings else data)
+
+
+def test_a_card_reads_only_the_zip_it_was_written_with(trained_policy, tmp_path):
+    out = _copy_pair(trained_policy, tmp_path)
+    _rezip(trained_policy, out)     # the same entries, other bytes: another pair's zip
+    with pytest.raises(ValueError, match=r"policy\.json records another policy\.zip \(its SHA-256 differs\)"):
+        policy_training.read_policy_card(out)
+
+
+def test_a_key_twice_in_the_zips_settings_is_refused(trained_policy, tmp_path):
+    """Its persim-settings.json was read with plain json.loads, which keeps the last of two keys."""
+    import hashlib
+    import zipfile
+    out = _copy_pair(trained_policy, tmp_path)
+    with zipfile.ZipFile(trained_policy) as z:
+        text = z.read(policy_training.SHAPING_ENTRY).decode()
+    _rezip(trained_policy, out, ('{"algo": "dqn", ' + text[1:]).encode())
+    card = json.loads(out.with_suffix(".json").read_text())
+    card["policy_sha256"] = hashlib.sha256(out.read_bytes()).hexdigest()   # the attacker recomputes it
+    out.with_suffix(".json").write_text(json.dumps(card))
+    with pytest.raises(ValueError, match=r"not a policy zip with readable settings \(the key 'algo' appears "
+                                         r"twice"):
+        policy_training.read_policy_card(out)
+
+
+def test_a_fifo_in_a_policy_zips_place_is_refused_not_waited_on(trained_policy, tmp_path):
+    import signal
+    out = tmp_path / "policy.zip"
+    shutil.copy(trained_policy.with_suffix(".json"), out.with_suffix(".json"))
+    os.mkfifo(out)
+    signal.signal(signal.SIGALRM, signal.default_int_handler)
+    signal.alarm(20)   # a read that blocks fails the test instead of hanging it
+    try:
+        with pytest.raises(ValueError, match="is not a regular file"):
+            policy_training.read_policy_card(out)
+        from persim_gym.policies import load_weights
+        with pytest.raises(ValueError, match="is not a regular file"):
+            load_weights(out, "HeteroCartPole-v0", "ppo")
+    finally:
+        signal.alarm(0)

@@ -3,6 +3,7 @@
 is refused in one line naming the file and the field; never a traceback, a hang, or a value used."""
 
 import os
+from pathlib import Path
 import shutil
 
 import pytest
@@ -341,3 +342,33 @@ def test_binary_files_are_read_only_from_regular_files(run, training, tmp_path):
     with pytest.raises(ValueError, match="^--resume: training checkpoint .* is not a regular file"):
         train_ensemble(data, p, num_actions=2, progress=False, checkpoint=m / "training-checkpoint.pt",
                        resume=True)
+
+
+# ---------------------------------------------------------------------------- interrupted saves
+def test_ctrl_c_between_a_models_renames_waits_for_the_last(run, tmp_path, monkeypatch):
+    """The eighth hostile run sent SIGINT at the first rename of a --force save: the new
+    simulator.json sat beside the old simulator.pt, so neither model loaded. The signal now takes
+    effect after the last rename: the new pair, whole, then the interruption."""
+    import copy
+    import signal
+
+    from persim_core import files
+
+    sim = copy.deepcopy(run[1])
+    sim.save(tmp_path / "m")
+    with torch.no_grad():
+        sim.model.unit_table += 0.25          # the retrained weights
+    real, renames = os.replace, []
+
+    def interrupted(src, dst):
+        renames.append(Path(dst).name)
+        if len(renames) == 1:
+            signal.raise_signal(signal.SIGINT)   # arrives in the middle of the group
+        real(src, dst)
+    monkeypatch.setattr(files.os, "replace", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        sim.save(tmp_path / "m")
+    monkeypatch.setattr(files.os, "replace", real)
+    assert sorted(renames) == ["simulator.json", "simulator.pt", "training.csv"]
+    loaded = PersonalizedSimulator.load(tmp_path / "m")
+    assert torch.equal(loaded.model.unit_table, sim.model.unit_table)
