@@ -890,6 +890,24 @@ def _exists(path: Path) -> bool:
         return False
 
 
+#: what a report flag writes; it replaces no other kind of file
+REPORT_SUFFIX = {"--json": ".json", "--plot": ".png"}
+#: a model's own files, never replaced by a report
+MODEL_FILES = ("simulator.pt", "simulator.json", "training.csv", "training-checkpoint.pt", "latent.pt")
+
+
+def _check_report_name(flag: str, path: Path) -> None:
+    """A report (``--json``, ``--plot``) ends in its suffix and replaces no model file or policy card."""
+    want = REPORT_SUFFIX[flag]
+    if path.suffix.lower() != want:
+        raise ValueError(f"{flag} {path}: {flag} writes a {want} file; give a name ending in {want}")
+    if path.name in MODEL_FILES:
+        raise ValueError(f"{flag} {path}: {path.name} is a model's own file; give another name")
+    if path.with_suffix(".zip").exists():
+        raise ValueError(f"{flag} {path}: it is the card of the policy {path.with_suffix('.zip')}; "
+                         f"give another name")
+
+
 def _check_writable(flag: str, path: str | Path | None, directory: bool = True,
                     names: Sequence[str] | None = None, parent_must_exist: bool = False) -> None:
     """Refuse an output path that cannot be written, before any work is done: ``path`` (a
@@ -897,6 +915,8 @@ def _check_writable(flag: str, path: str | Path | None, directory: bool = True,
     (with ``parent_must_exist``, the file's own directory), and no name may be too long for the
     file system (``names``: the files written beside, default the file itself)."""
     import tempfile
+
+    from persim_gym.datasets import check_outside_datasets_root
 
     if path is None:
         return
@@ -909,6 +929,9 @@ def _check_writable(flag: str, path: str | Path | None, directory: bool = True,
             check_output_name(path)
         except FileExistsError as e:
             raise ValueError(f"{flag}: {e}") from None
+        if flag in REPORT_SUFFIX:
+            _check_report_name(flag, path)
+    check_outside_datasets_root(flag, path if directory else path.parent)
     start = path if directory else path.parent
     for p in (start, *start.parents):
         if p.is_symlink() and not p.exists():   # mkdir would fail on it after the work

@@ -114,7 +114,14 @@ def check_datasets_root(write: bool = False) -> Path:
 def check_outside_datasets_root(flag: str, out: str | Path) -> None:
     """Refuse an output directory ``out`` inside the Minari datasets root, where a dataset rebuild
     (``--force``) would delete it (what ``persim train`` refuses for its ``--out``)."""
-    root, here = get_dataset_path().resolve(), Path(out).resolve()
+    text = os.environ.get(ROOT_VARIABLE)
+    if text is not None and not text.strip():
+        return                             # no root (refused by the commands that read one)
+    root = Path(text).expanduser() if text is not None else Path.home() / ".minari" / "datasets"
+    try:
+        root, here = root.resolve(), Path(out).resolve()
+    except (OSError, RuntimeError):        # a link loop: the write check names it
+        return
     if here == root or root in here.parents:
         raise ValueError(f"{flag} {out} is inside the Minari datasets root {root}, where a dataset "
                          f"rebuild (--force) would delete it; choose a directory outside it")

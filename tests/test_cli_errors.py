@@ -474,3 +474,39 @@ def test_a_library_error_of_many_lines_is_printed_as_one(cartpole_model, tmp_pat
                  "--steps", "64", "--out", str(tmp_path / "p")]) == 2
     assert capsys.readouterr().err == ("persim: error: Expected parameter loc of shape (1, 2) to satisfy the "
                                        "constraint Real(), but found invalid values (and 2 more lines)\n")
+
+
+def test_a_report_replaces_no_weights_card_or_dataset_file(tmp_path, monkeypatch, capsys):
+    """The eighth hostile run pointed --json and --plot at a model's simulator.pt (weights became
+    448 bytes of JSON, exit 0), at a dataset's main_data.hdf5, and put --tensorboard and data
+    card's --out inside a dataset: each is refused before the work, the file kept."""
+    root = tmp_path / "minari"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    data = root / "persim" / "cartpole" / "random-v0" / "data"
+    data.mkdir(parents=True)
+    model, policy = tmp_path / "m", tmp_path / "p"
+    for d, names in ((model, ["simulator.pt", "simulator.json"]), (policy, ["policy.zip", "policy.json"]),
+                     (data, ["main_data.hdf5", "metadata.json"])):
+        d.mkdir(exist_ok=True)
+        for n in names:
+            (d / n).write_bytes(b"kept")
+    cases = [
+        (["eval", "predict", "--model", str(model), "--json", str(model / "simulator.pt")],
+         "--json writes a .json file; give a name ending in .json"),
+        (["eval", "predict", "--model", str(model), "--plot", str(model / "simulator.pt")],
+         "--plot writes a .png file; give a name ending in .png"),
+        (["eval", "reward", "--model", str(model), "--json", str(model / "simulator.json")],
+         "simulator.json is a model's own file; give another name"),
+        (["eval", "reward", "--model", str(model), "--json", str(policy / "policy.json")],
+         f"it is the card of the policy {policy / 'policy.zip'}"),
+        (["eval", "reward", "--model", str(model), "--json", str(data / "metadata.json")],
+         "is inside the Minari datasets root"),
+        (["train", "--dataset", "persim/cartpole/random-v0", "--out", str(tmp_path / "o"),
+          "--tensorboard", str(data.parent / "tb")],
+         f"--tensorboard {data.parent / 'tb'} is inside the Minari datasets root"),
+        (["data", "card", "--dataset", "persim/cartpole/random-v0", "--out", str(data)],
+         "is inside the Minari datasets root")]
+    for argv, message in cases:
+        _one_line_refusal(argv, message, capsys)
+    assert all(f.read_bytes() == b"kept" for d in (model, policy, data) for f in d.iterdir())
+    assert not (data / "cards").exists() and not (data.parent / "tb").exists()

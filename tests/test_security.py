@@ -512,7 +512,7 @@ def test_a_dataset_policy_that_is_no_name_is_one_line_naming_the_field(cartpole_
     meta["persim"]["policy"] = policy
     cartpole_dataset.write_text(json.dumps(meta))
     for argv in (["data", "info", "--dataset", DS],
-                 ["data", "card", "--dataset", DS, "--out", str(cartpole_dataset.parent / "c")]):
+                 ["data", "card", "--dataset", DS, "--out", str(cartpole_dataset.parents[5] / "c")]):
         assert main(argv) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and (f"dataset '{DS}': its metadata field persim.policy must be a "
