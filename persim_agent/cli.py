@@ -125,13 +125,20 @@ def _cmd_behaviour_train(args: argparse.Namespace) -> int:
     if bad:
         raise ValueError(f"--which {bad[0]!r}: not a policy of {fam.env_id}; give agent indices "
                          f"0..{len(known) - 2} and/or 'test'")
-    for w in which:
-        w = int(w) if w.isdigit() else w
-        card = policies.train_policy(fam.env_id, w, seed=args.seed, max_steps=args.steps,
-                                     init=args.init, out=policies.policy_path(fam.env_id, w, out))
-        print(format_table(["policy", "agent", "algo", "steps", "train s", "return (20 ep)"],
-                           [[card.which, card.agent, card.algo, card.steps, card.train_seconds,
-                             f"{card.return_mean:.1f} ± {card.return_std:.1f}"]]))
+    from persim_core.files import exclusive_lock
+
+    targets = {w: policies.policy_path(fam.env_id, int(w) if w.isdigit() else w, out) for w in which}
+    with exclusive_lock(Path(out) / TRAINING_LOCK, f"--out {out} (a training writing there)"):
+        held = [p for p in targets.values() if p.exists()]
+        if held and not args.force:   # an interrupted one (its checkpoint, no policy yet) resumes
+            raise FileExistsError(f"--out {out} already holds the policy {held[0]}; pass --force to "
+                                  f"replace it")
+        for w, target in targets.items():
+            card = policies.train_policy(fam.env_id, int(w) if w.isdigit() else w, seed=args.seed,
+                                         max_steps=args.steps, init=args.init, out=target)
+            print(format_table(["policy", "agent", "algo", "steps", "train s", "return (20 ep)"],
+                               [[card.which, card.agent, card.algo, card.steps, card.train_seconds,
+                                 f"{card.return_mean:.1f} ± {card.return_std:.1f}"]]))
     return 0
 
 
@@ -217,7 +224,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         "simulator.pt", "simulator.json", "training.csv", "training-checkpoint.pt")))
     made = not out.exists()
     try:
-        with exclusive_lock(out / ".persim-train.lock", f"--out {out} (a training writing there)"):
+        with exclusive_lock(out / TRAINING_LOCK, f"--out {out} (a training writing there)"):
             return _train_locked(args, out)
     except BaseException:
         if made and out.is_dir() and not any(out.iterdir()):
@@ -390,12 +397,7 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
     _check_writable("--out", str(out), directory=False,
                     names=[out.name, *(out.with_suffix(x).name for x in (".json", ".ckpt.pt", ".ckpt.json"))])
     check_outside_datasets_root("--out", out.parent)
-    from persim_agent.simulator import CHECKPOINT_NAME
-
-    if (out.parent / CHECKPOINT_NAME).exists():   # its card would be simulator.json for simulator.zip
-        raise ValueError(f"--out {args.out}: {out.parent} holds a simulator ({CHECKPOINT_NAME}); a "
-                         f"policy's files there could replace the model's, so give a directory of "
-                         f"its own (e.g. {out.parent / 'policy'})")
+    _check_no_model_in(args.out, out)
     _check_writable("--tensorboard", args.tensorboard)
     options = {"start": args.start, "horizon": args.rollout_horizon,
                "max_disagreement": args.max_disagreement,
@@ -423,7 +425,9 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
                               f"replace it")
     made = not out.parent.exists()
     try:
-        with exclusive_lock(out.with_name(f".{out.name}.lock"), f"--out {out} (a training writing there)"):
+        # the lock a model's training takes too: neither writes while the other does
+        with exclusive_lock(out.parent / TRAINING_LOCK, f"--out {out} (a training writing there)"):
+            _check_no_model_in(args.out, out)   # again: one may have finished meanwhile
             if args.morel_kappa is not None:
                 from persim_agent.morel import train_morel
 
@@ -449,6 +453,15 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
                          format_return(r["mean_return"], r["std_return"], r["episodes"])]
                         for r in res["results"]]))
     return 0
+
+
+def _check_no_model_in(flag_value: str, out: Path) -> None:
+    from persim_agent.simulator import CHECKPOINT_NAME
+
+    if (out.parent / CHECKPOINT_NAME).exists():   # its card would be simulator.json for simulator.zip
+        raise ValueError(f"--out {flag_value}: {out.parent} holds a simulator ({CHECKPOINT_NAME}); a "
+                         f"policy's files there could replace the model's, so give a directory of "
+                         f"its own (e.g. {out.parent / 'policy'})")
 
 
 def _span(units: list[int]) -> str:
@@ -597,6 +610,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--init", help="start from this saved policy (fine-tuning)")
     train.add_argument("--out", help="directory for the policies (default $PERSIM_POLICY_DIR; the "
                        "shipped ones in the package are never written)")
+    train.add_argument("--force", action="store_true", help="replace policies already in --out")
     train.set_defaults(func=_cmd_behaviour_train)
     lst = pol.add_parser("list", help="the trained policies and their cards")
     lst.set_defaults(func=_cmd_behaviour_list)
@@ -890,6 +904,8 @@ def _exists(path: Path) -> bool:
         return False
 
 
+#: the lock every training holds on its output folder (a model's, a policy's, behaviour policies')
+TRAINING_LOCK = ".persim-train.lock"
 #: what a report flag writes; it replaces no other kind of file
 REPORT_SUFFIX = {"--json": ".json", "--plot": ".png"}
 #: a model's own files, never replaced by a report

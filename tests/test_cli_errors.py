@@ -259,7 +259,7 @@ def test_a_second_policy_training_on_the_same_out_is_refused(cartpole_model, tmp
     from persim_core.files import exclusive_lock
 
     out = tmp_path / "p.zip"
-    with exclusive_lock(out.with_name(".p.zip.lock"), "held"):
+    with exclusive_lock(out.with_name(".persim-train.lock"), "held"):
         assert main(["policy", "train", "--model", str(cartpole_model), "--units", "0", "--algo", "ppo",
                      "--steps", "64", "--out", str(out)]) == 2
     assert "is in use by another process" in capsys.readouterr().err and not out.exists()
@@ -510,3 +510,30 @@ def test_a_report_replaces_no_weights_card_or_dataset_file(tmp_path, monkeypatch
         _one_line_refusal(argv, message, capsys)
     assert all(f.read_bytes() == b"kept" for d in (model, policy, data) for f in d.iterdir())
     assert not (data / "cards").exists() and not (data.parent / "tb").exists()
+
+
+def test_a_policy_and_a_model_training_share_their_folders_lock(cartpole_model, tmp_path, capsys):
+    """`persim train --out m` and `policy train --out m/simulator.zip` at once both exited 0, the
+    policy's card over the model's simulator.json: they took different locks."""
+    from persim_core.files import exclusive_lock
+
+    m = tmp_path / "m"
+    with exclusive_lock(m / ".persim-train.lock", "held"):   # persim train --out m, running
+        assert main(["policy", "train", "--model", str(cartpole_model), "--units", "0", "--algo", "ppo",
+                     "--steps", "64", "--out", str(m / "simulator.zip")]) == 2
+    warning, error = capsys.readouterr().err.strip().splitlines()   # the deprecated spelling's warning
+    assert "is in use by another process" in error and sorted(p.name for p in m.iterdir()) == []
+
+
+def test_behaviour_train_replaces_a_policy_only_with_force_and_holds_a_lock(tmp_path, capsys):
+    from persim_core.files import exclusive_lock
+    from persim_gym.policies import policy_path
+
+    target = policy_path("HeteroCartPole-v0", 0, tmp_path)
+    target.parent.mkdir(parents=True)
+    target.write_bytes(b"kept")
+    argv = ["behaviour", "train", "--env", "HeteroCartPole-v0", "--which", "0", "--out", str(tmp_path)]
+    _one_line_refusal(argv, f"already holds the policy {target}; pass --force to replace it", capsys)
+    with exclusive_lock(tmp_path / ".persim-train.lock", "held"):
+        _one_line_refusal([*argv, "--force"], "is in use by another process", capsys)
+    assert target.read_bytes() == b"kept"
