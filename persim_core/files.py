@@ -298,12 +298,13 @@ class LockedError(FileExistsError):
 
 
 @contextmanager
-def exclusive_lock(path: str | Path, what: str) -> Iterator[None]:
+def exclusive_lock(path: str | Path, what: str, wait: bool = False) -> Iterator[None]:
     """Hold an advisory lock on ``path`` (created, with the holder's pid) for the block, or raise
     :class:`LockedError` naming ``what`` when another process holds it. The operating system drops
     the lock when its holder dies, so a killed process never leaves a stale lock (POSIX only); the
     file is removed when the block ends. A symbolic link, a hard-linked or a non-regular file at
-    ``path`` is refused, never opened for writing (it would be another file's content)."""
+    ``path`` is refused, never opened for writing (it would be another file's content). With
+    ``wait``, the block waits for the holder instead (for short critical sections)."""
     import errno
     import fcntl
     import stat
@@ -327,7 +328,7 @@ def exclusive_lock(path: str | Path, what: str) -> Iterator[None]:
             raise ValueError(f"{path} is not a plain file of its own (a hard link or a device); "
                              f"remove it, a lock is never taken on another file")
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(fd, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
         except BlockingIOError:
             holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
             os.close(fd)

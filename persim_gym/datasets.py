@@ -289,6 +289,10 @@ def _overlapping_dataset(dataset_id: str, root: Path) -> str | None:
     return None
 
 
+#: held by every build for its final renames (a moment), so that overlapping ids cannot both commit
+COMMIT_LOCK = ".persim-lock-commit"
+
+
 def _lock_path(dataset_id: str) -> Path:
     return get_dataset_path() / f".persim-lock-{_safe(dataset_id)}"
 
@@ -461,10 +465,16 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
                 }})
                 built = get_dataset_path(dataset_id)
             dataset_path(dataset_id)   # no link planted on the way while the build ran
-            final.parent.mkdir(parents=True, exist_ok=True)
-            if final.exists():  # --force: the old dataset waits inside the build directory ...
-                os.replace(final, tmp / _REPLACED)
-            os.replace(built, final)  # ... until the new one is in place
+            # builds of other ids commit one at a time, the overlap checked again: a nested id
+            # built meanwhile would otherwise be deleted with this one's old folder
+            with exclusive_lock(root / COMMIT_LOCK, "the datasets root's commit lock", wait=True):
+                if (other := _overlapping_dataset(dataset_id, root)) is not None:
+                    raise ValueError(f"dataset_id {dataset_id!r}: {other} (built while this one "
+                                     f"ran); ids whose folders nest are not allowed, choose another id")
+                final.parent.mkdir(parents=True, exist_ok=True)
+                if final.exists():  # --force: the old dataset waits inside the build directory ...
+                    os.replace(final, tmp / _REPLACED)
+                os.replace(built, final)  # ... until the new one is in place
         except Exception as e:
             if is_disk_full(e, root):
                 raise DiskFull(f"No space left on device writing dataset {dataset_id!r} under "

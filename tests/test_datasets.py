@@ -188,6 +188,25 @@ def test_dataset_ids_whose_folders_nest_are_refused(capsys, minari_root):
             capsys.readouterr().err
 
 
+def test_a_nested_id_built_while_another_builds_is_not_deleted_by_it(minari_root, monkeypatch):
+    """The eighth hostile run built hz/a-v0 and hz/a-v0/b-v0 at once: both exited 0 and b-v0 was
+    gone (each checked the nesting under its own lock; a-v0's commit moved the folder b-v0 had made
+    for itself aside). The commit now checks again, one build at a time."""
+    collect, calls = datasets._collect, []
+
+    def inner_build_meanwhile(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:   # the outer build is collecting: the inner one runs to its end
+            datasets.build("HeteroCartPole-v0", "random", 5, dataset_id="hz/a-v0/b-v0", progress=False)
+        return collect(*args, **kwargs)
+    monkeypatch.setattr(datasets, "_collect", inner_build_meanwhile)
+    with pytest.raises(ValueError, match=r"dataset_id 'hz/a-v0': its folder holds dataset 'hz/a-v0/b-v0', "
+                                         r"which a build there would delete \(built while this one ran\)"):
+        datasets.build("HeteroCartPole-v0", "random", 5, dataset_id="hz/a-v0", progress=False)
+    assert datasets.statistics("hz/a-v0/b-v0")["units"] == 5
+    assert not [e for e in _entries(minari_root) if "persim-build" in e or "persim-lock" in e]
+
+
 @pytest.mark.parametrize("extra,message", [
     (["--env", "Pendulum-v1", "--policy", "random"], "unknown environment 'Pendulum-v1'"),
     (["--env", "HeteroCartPole-v0", "--policy", "expert"], "policy must be one of random, pure"),
