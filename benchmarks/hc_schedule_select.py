@@ -1,0 +1,69 @@
+"""Issue 31, the choice among short HalfCheetah schedules, from committed cells: every candidate
+has at most 1/6 of the 150-epoch simulators' training arithmetic (members x epochs <= 125 of
+their 5 x 150) and is scored by iCEM return on training units 10-14 only (one episode each, the
+five planned in lockstep); the test agents never choose.
+
+    python benchmarks/hc_schedule_select.py --data pure   # results/hc-schedule/select-pure.{md,json}
+
+Reads ``hc-schedule/select-<data>-<candidate>.json`` (``persim eval reward`` cells, the commands
+in hc-schedule/README.md). Arithmetic: gradient steps x batch x members x FLOPs per sample x 3
+(forward and backward), against the 150-epoch schedule's on the same data and network.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from persim_core.files import write_json_atomic, write_text_atomic
+from persim_core.tables import format_table
+
+from hc_schedule_report import training_flops
+
+RESULTS = Path(__file__).parent / "results" / "hc-schedule"
+#: the 150-epoch schedule's arithmetic in member-epochs (5 members x 150 epochs, same batches)
+FULL_MEMBER_EPOCHS = 5 * 150
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", default="pure", help="HalfCheetah dataset (random, pure, pure-eps20, pure-eps40)")
+    args = ap.parse_args()
+    cells = sorted(RESULTS.glob(f"select-{args.data}-*.json"))
+    if not cells:
+        raise SystemExit(f"no {RESULTS}/select-{args.data}-*.json cell to report")
+    rows, out = [], {}
+    for path in cells:
+        d = json.loads(path.read_text())
+        t = d["training"]
+        returns = [u["returns"][0] for u in d["units"]]
+        name = path.stem.removeprefix(f"select-{args.data}-")
+        share = t["members"] * t["epochs_trained"] / FULL_MEMBER_EPOCHS
+        out[name] = {"members": t["members"], "epochs": t["epochs_trained"], "lr_schedule": t["lr_schedule"],
+                     "batch_size": t["batch_size"], "arithmetic_share": share,
+                     "training_pflop": training_flops(t) / 1e15, "units": [u["unit"] for u in d["units"]],
+                     "returns": returns, "mean_return": float(np.mean(returns)),
+                     "ms_per_decision": 1e3 * float(np.mean([u["seconds_per_action"] for u in d["units"]])),
+                     "model": d["model"]}
+        c = out[name]
+        rows.append([name, c["members"], c["epochs"], f"{share:.3f}", f"{c['training_pflop']:.2f}",
+                     " ".join(f"{r:.0f}" for r in returns), f"{c['mean_return']:.0f}",
+                     f"{c['ms_per_decision']:.0f}"])
+    best = max(out, key=lambda k: out[k]["mean_return"])
+    text = (f"# Short HalfCheetah schedules on `{args.data}`: the choice on units 10-14\n\n"
+            f"`python benchmarks/hc_schedule_select.py --data {args.data}`, from the `select-{args.data}-*.json` "
+            f"cells here. iCEM at its authors' settings, one 1000-step episode per unit (seed 0). Every "
+            f"candidate is at most 1/6 of the 150-epoch arithmetic (share column).\n\n"
+            + format_table(["candidate", "members", "epochs", "share of 150 ep", "training PFLOP",
+                            "iCEM return, units 10-14", "mean", "ms/decision"], rows)
+            + f"\n\nChosen (highest mean on units 10-14): **{best}**.\n")
+    write_json_atomic(RESULTS / f"select-{args.data}.json", {"chosen": best, "candidates": out})
+    write_text_atomic(RESULTS / f"select-{args.data}.md", text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
