@@ -30,7 +30,8 @@ FULL_MEMBER_EPOCHS = 5 * 150
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", default="pure", help="HalfCheetah dataset (random, pure, pure-eps20, pure-eps40)")
+    ap.add_argument("--data", default="pure", help="the HalfCheetah dataset: random, pure, pure-eps20, "
+                    "pure-eps40")
     args = ap.parse_args()
     cells = sorted(RESULTS.glob(f"select-{args.data}-*.json"))
     if not cells:
@@ -54,9 +55,10 @@ def main() -> None:
                      f"{c['ms_per_decision']:.0f}"])
     best = max(out, key=lambda k: out[k]["mean_return"])
     text = (f"# Short HalfCheetah schedules on `{args.data}`: the choice on units 10-14\n\n"
-            f"`python benchmarks/hc_schedule_select.py --data {args.data}`, from the `select-{args.data}-*.json` "
-            f"cells here. iCEM at its authors' settings, one 1000-step episode per unit (seed 0). Every "
-            f"candidate is at most 1/6 of the 150-epoch arithmetic (share column).\n\n"
+            f"`python benchmarks/hc_schedule_select.py --data {args.data}`, from the "
+            f"`select-{args.data}-*.json` cells here. iCEM at its authors' settings, one 1000-step "
+            f"episode per unit (seed 0). Every candidate is at most 1/6 of the 150-epoch arithmetic "
+            f"(share column).\n\n"
             + format_table(["candidate", "members", "epochs", "share of 150 ep", "training PFLOP",
                             "iCEM return, units 10-14", "mean", "ms/decision"], rows)
             + f"\n\nChosen (highest mean on units 10-14): **{best}**.\n")
