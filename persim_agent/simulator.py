@@ -30,6 +30,8 @@ from persim_core.files import (DeferredSignals, atomic_target, load_weights, rea
                                read_regular_file, torch_bytes)
 
 FORMAT_VERSION = 1
+#: the largest weight magnitude a simulator may hold (training's stay below 10)
+WEIGHT_LIMIT = 1e4
 CHECKPOINT_NAME = "simulator.pt"
 SUMMARY_NAME = "simulator.json"
 LOSSES_NAME = "training.csv"
@@ -551,6 +553,11 @@ def _check_finite(file: Path, payload: dict[str, Any]) -> None:
         if not torch.is_tensor(value) or not torch.isfinite(value).all():
             raise CheckpointError(f"{file}: weight {key} holds non-finite values (NaN or inf); "
                                   f"retrain the simulator")
+        if value.is_floating_point() and value.numel() and float(value.abs().max()) > WEIGHT_LIMIT:
+            # finite, but it overflows float32 on some states the probe at the mean may not meet
+            raise CheckpointError(f"{file}: weight {key} reaches {float(value.abs().max()):.3g}, beyond "
+                                  f"{WEIGHT_LIMIT:g} (trained simulators' weights stay below 10); retrain "
+                                  f"the simulator")
     norm = payload["normaliser"]
     for key in ("state_mean", "state_std", "delta_std"):
         try:

@@ -692,17 +692,23 @@ def _check_episodes(episodes: list[dict[str, Any]], env_id: str, source: str) ->
 
 
 def _check_episode_units(episodes: list[dict[str, Any]], units: list[dict[str, float]], source: str) -> None:
-    """Episode ``i`` is unit ``i``'s trajectory: the parameters its infos record are the unit
-    table's (one unit's data under another's physics would train silently). Minari numbers the
-    episodes by their HDF5 group names, so an ``id`` attribute edited in the file is never read."""
+    """Episode ``i`` is unit ``i``'s trajectory: its infos record its unit number and the unit
+    table's parameters (one unit's data under another's physics would train silently; a build
+    writes both, so an episode without them is refused too). Minari numbers the episodes by their
+    HDF5 group names, so an ``id`` attribute edited in the file is never read."""
+    rebuild = "rebuild it with `persim data build ... --force`"
     for i, ep in enumerate(episodes):
         infos = ep.get("infos") or {}
-        for name, value in units[int(ep["id"])].items():
-            got = _first_info(infos[name]) if name in infos else None
-            if got is not None and not np.isclose(got, value, rtol=1e-6, atol=0.0):
-                raise ValueError(f"{source}: episode {i} records {name}={got:g} in its infos, but the "
-                                 f"unit table gives {value:g}; rebuild it with `persim data build ... "
-                                 f"--force`")
+        uid = int(ep["id"])
+        for name, value in {"unit": uid, **units[uid]}.items():
+            if name not in infos:
+                raise ValueError(f"{source}: episode {i} records no {name} in its infos (a build writes "
+                                 f"it at every step); {rebuild}")
+            got = _first_info(infos[name])
+            if got is None or not np.isclose(got, value, rtol=1e-6, atol=0.0):
+                shown = "nothing" if got is None else f"{got:g}"
+                raise ValueError(f"{source}: episode {i} records {name}={shown} in its infos, but the "
+                                 f"unit table gives {value:g}; {rebuild}")
 
 
 def load_transitions(dataset_id: str) -> Transitions:

@@ -302,6 +302,10 @@ def test_a_combined_datasets_field_that_is_not_a_list_of_ids_is_named(cartpole_d
 
 @pytest.mark.parametrize("damage, message", [
     ("infos", "episode 3 records force=99 in its infos, but the unit table gives"),
+    # the eighth hostile run: episodes 0 and 2 swapped, their physics deleted, unit 0 trained on
+    # unit 2's trajectory (exit 0); their recorded unit numbers give them away
+    ("swap", "episode 0 records unit=2 in its infos, but the unit table gives 0"),
+    ("drop", r"episode 3 records no length in its infos \(a build writes it at every step\)"),
     ("id", None)])
 def test_episodes_that_contradict_the_unit_table_are_refused(cartpole_data, damage, message):
     """An episode whose recorded physics is not its unit's was trained on with exit 0; an ``id``
@@ -316,6 +320,14 @@ def test_episodes_that_contradict_the_unit_table_are_refused(cartpole_data, dama
             force = ep["infos/force"][()]
             del ep["infos/force"]
             ep["infos"].create_dataset("force", data=np.full_like(force, 99.0))
+        elif damage == "swap":
+            f.move("episode_0", "episode_x")
+            f.move("episode_2", "episode_0")
+            f.move("episode_x", "episode_2")
+            for name in ("episode_0", "episode_2"):
+                del f[f"{name}/infos/force"], f[f"{name}/infos/length"]
+        elif damage == "drop":
+            del ep["infos/length"]
         else:
             ep.attrs["id"] = 1000
     if message is None:

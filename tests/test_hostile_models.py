@@ -119,12 +119,24 @@ def _big_weight(p):
     p["state_dict"][key] = p["state_dict"][key].clone().fill_(3e38)
 
 
+def _one_weight(value):
+    """One weight of the first layer: the eighth hostile run put 3e38 on an input that is 0 at the
+    mean state, where the load probe looks, so the model loaded and predicted NaN elsewhere."""
+    def change(p):
+        key = next(k for k, v in p["state_dict"].items() if v.is_floating_point() and v.dim() > 1)
+        p["state_dict"][key] = p["state_dict"][key].clone()
+        p["state_dict"][key].view(-1)[0] = value
+    return change
+
+
 @pytest.mark.parametrize("change, message", [
     (_norm("state_std", 5e-324), "field normaliser state_std must be 4 finite values > 0"),
     (_norm("delta_std", 1e308), "field normaliser delta_std must be 4 finite values > 0"),
     (_norm("state_mean", 1e308), "field normaliser state_mean must be 4 finite values"),
-    (_big_weight, "its predictions are not finite")],
-    ids=["tiny-std", "huge-delta-std", "huge-mean", "weight-3e38"])
+    (_big_weight, r"reaches 3e\+38, beyond 10000 \(trained simulators' weights stay below 10\)"),
+    (_one_weight(3e38), r"reaches 3e\+38, beyond 10000"),
+    (_one_weight(1e5), r"reaches 1e\+05, beyond 10000")],
+    ids=["tiny-std", "huge-delta-std", "huge-mean", "weight-3e38", "one-weight-3e38", "one-weight-1e5"])
 def test_values_finite_in_float64_but_not_in_float32_are_refused(run, tmp_path, change, message):
     """They passed every check and every prediction came out NaN, with exit 0."""
     m = crafted(run[0], tmp_path, change)
