@@ -807,6 +807,11 @@ def _one_line(e: BaseException) -> str:
     return lines[0] if len(lines) == 1 else f"{lines[0].rstrip(':')} (and {len(lines) - 1} more lines)"
 
 
+def _escaped(text: str) -> str:
+    """``text`` with its line breaks written as ``\\n`` (a path may hold one)."""
+    return text.replace("\n", "\\n").replace("\r", "\\r")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from persim_agent.hardware import set_threads
@@ -815,7 +820,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         set_threads(args.threads)  # before any work or worker fork
         _check_datasets_root(args)
     except ValueError as e:
-        print(f"persim: error: {e}", file=sys.stderr)
+        print(f"persim: error: {_escaped(str(e))}", file=sys.stderr)   # a path with a newline
         return 2
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _terminated) if main_thread else None
@@ -829,9 +834,12 @@ def main(argv: Sequence[str] | None = None) -> int:
               "not one persim wrote", file=sys.stderr)
         return 2
     except OSError as e:
+        if e.errno in BAD_PATH_ERRORS and not isinstance(e, WriteFailed):   # an input path, as given
+            print(f"persim: error: {_escaped(str(e.filename))}: {e.strerror}", file=sys.stderr)
+            return 2
         if not isinstance(e, WriteFailed) and e.errno != errno.ENOSPC:
             raise
-        print(f"persim: error: {e}", file=sys.stderr)
+        print(f"persim: error: {_one_line(e)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as e:
         _close_progress_bars()
@@ -843,6 +851,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         if main_thread:
             signal.signal(signal.SIGTERM, previous)
+
+
+#: errors of a path given to persim (too long a name, a link loop, a file where a folder must be)
+BAD_PATH_ERRORS = (errno.ENAMETOOLONG, errno.ELOOP, errno.ENOTDIR, errno.EISDIR, errno.EACCES)
 
 
 def _close_progress_bars() -> None:

@@ -385,11 +385,12 @@ def _load_checkpoint(agent: Any, out: Path, settings: dict[str, Any]) -> int:
         raise ValueError(f"--resume: the checkpoint beside {out} was made with other settings "
                          f"({', '.join(diff)})")
     try:
-        payload = load_weights(weights)
+        payload = load_weights(io.BytesIO(read_regular_file(weights, "--resume: policy checkpoint")))
         intact = digest_matches(payload)
         params, steps = payload["parameters"], int(payload["num_timesteps"])
     except Exception as e:   # torch.load raises several types for a damaged or foreign file
-        raise ValueError(f"--resume: {weights} is not a policy checkpoint ({type(e).__name__})") from None
+        why = str(e) if "not a regular file" in str(e) else type(e).__name__
+        raise ValueError(f"--resume: {weights} is not a policy checkpoint ({why})") from None
     if not intact:
         raise ValueError(f"--resume: {weights} is damaged (its digest does not match its tensors); "
                          f"train without --resume")

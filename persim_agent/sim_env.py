@@ -114,8 +114,12 @@ def check_sim_options(member: str, start: str, horizon: int | None, uncertainty_
     if halt_penalty and max_disagreement is None:
         raise ValueError("halt_penalty is charged when max_disagreement halts an episode; give "
                          "max_disagreement too")
-    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
-        raise ValueError(f"threads must be a positive integer or None (torch's setting), got {threads!r}")
+    from persim_agent.hardware import MAX_THREADS
+
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int)
+                                or not 1 <= threads <= MAX_THREADS):   # 10**6 made torch segfault
+        raise ValueError(f"threads must be an integer in 1..{MAX_THREADS} or None (torch's setting), got "
+                         f"{threads!r}")
 
 
 class _SimCore:

@@ -321,6 +321,7 @@ class PersonalizedSimulator:
         (``persim check --repair``) instead keeps the old summary as evidence
         (``simulator.json.replaced-<time>[-n]``, never overwritten) and writes one from the
         weights. A missing summary is refused too: the weights cannot be checked without it."""
+        check_device(device)   # a device this machine lacks is named, not blamed on the file
         path = Path(path)
         file = path / CHECKPOINT_NAME if path.is_dir() else path
         try:

@@ -30,10 +30,16 @@ _CACHE_SIZE = 8
 
 def resolve_backend(backend: str | None, address: str | None = None) -> tuple[str, str | None]:
     """``(backend, address)`` with the environment's defaults filled in, checked."""
+    given = backend
     backend = backend or os.environ.get("PERSIM_BACKEND") or "serial"
     if address is None and backend == "ray":
         address = os.environ.get("PERSIM_RAY_ADDRESS") or None
-    check_backend(backend, address)
+    try:
+        check_backend(backend, address)
+    except ValueError as e:
+        if given is None and os.environ.get("PERSIM_BACKEND"):
+            raise ValueError(f"$PERSIM_BACKEND: {e}") from None
+        raise
     return backend, address
 
 

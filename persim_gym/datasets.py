@@ -100,6 +100,9 @@ def check_datasets_root(write: bool = False) -> Path:
     root = Path(text).expanduser() if text is not None else Path.home() / ".minari" / "datasets"
     if root.exists() and not root.is_dir():
         raise ValueError(f"${ROOT_VARIABLE} {root} is not a directory; set it to a directory")
+    if root.is_symlink() and not root.exists():
+        raise ValueError(f"${ROOT_VARIABLE} {root} is a link that leads nowhere (a loop or a missing "
+                         f"target); set it to a directory")
     if write:
         here = next((p for p in (root, *root.parents) if p.exists()), Path("."))
         try:
@@ -661,6 +664,10 @@ def _first_info(value: Any) -> Any:
     return a.flat[0].item() if a.size and a.dtype.kind in "biuf" else None
 
 
+#: the largest magnitude a dataset's observation, action or reward may have (HalfCheetah's reach ~70)
+VALUE_LIMIT = 1e6
+
+
 def _check_episodes(episodes: list[dict[str, Any]], env_id: str, source: str) -> None:
     """Each episode's arrays against ``env_id``'s spaces: one more observation than actions, of the
     observation shape, finite numbers; actions of the action shape (Discrete: integers in range);
@@ -685,6 +692,11 @@ def _check_episodes(episodes: list[dict[str, Any]], env_id: str, source: str) ->
             if a.dtype.kind == "f" and not np.isfinite(a).all():
                 raise ValueError(f"{where}: {key} hold non-finite values; rebuild it with "
                                  f"`persim data build ... --force`")
+            if key in ("observations", "actions", "rewards") and a.size and np.abs(a).max() > VALUE_LIMIT:
+                # finite, but squares overflow float32: training would end in an inf loss
+                raise ValueError(f"{where}: {key} reach {float(np.abs(a).max()):.3g}, beyond {VALUE_LIMIT:g} "
+                                 f"(no persim environment comes near); rebuild it with `persim data "
+                                 f"build ... --force`")
         if discrete and not ((arrays["actions"] >= 0) & (arrays["actions"] < space.n)).all():
             bad = arrays["actions"][(arrays["actions"] < 0) | (arrays["actions"] >= space.n)][0]
             raise ValueError(f"{where}: actions must be in 0..{space.n - 1}, got {bad}; rebuild it "

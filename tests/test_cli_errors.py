@@ -537,3 +537,36 @@ def test_behaviour_train_replaces_a_policy_only_with_force_and_holds_a_lock(tmp_
     with exclusive_lock(tmp_path / ".persim-train.lock", "held"):
         _one_line_refusal([*argv, "--force"], "is in use by another process", capsys)
     assert target.read_bytes() == b"kept"
+
+
+def test_bad_input_paths_and_variables_are_one_line(cartpole_model, tmp_path, monkeypatch, capsys):
+    """The eighth hostile run's tracebacks and unclear lines: a name too long for the file system,
+    a link loop or a path through a file as an input; a newline or a link loop in
+    $MINARI_DATASETS_PATH; an unknown $PERSIM_BACKEND."""
+    loop = tmp_path / "loop"
+    loop.symlink_to(loop)
+    (tmp_path / "file").write_text("x")
+    for path, why in (("n" * 300, "File name too long"), (str(loop), "Too many levels of symbolic links"),
+                      (str(tmp_path / "file" / "a.json"), "Not a directory")):
+        _one_line_refusal(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random",
+                           "--agents-file", path], f"{path}: {why}", capsys)
+        _one_line_refusal(["check", "--model", path], f"{path}", capsys)
+    (tmp_path / "a\nb").write_text("a file, not a folder")
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "a\nb"))
+    _one_line_refusal(["data", "list"], "a\\nb is not a directory", capsys)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(loop))
+    _one_line_refusal(["data", "list"], f"$MINARI_DATASETS_PATH {loop} is a link that leads nowhere", capsys)
+    monkeypatch.delenv("MINARI_DATASETS_PATH")
+    monkeypatch.setenv("PERSIM_BACKEND", "bogus")
+    _one_line_refusal(["eval", "predict", "--model", str(cartpole_model), "--units", "0", "--episodes", "1",
+                       "--json", str(tmp_path / "p.json")], "$PERSIM_BACKEND: backend must be one of", capsys)
+
+
+def test_the_learned_env_names_an_impossible_thread_count_or_device(cartpole_model):
+    """threads=10**6 made torch segfault (exit 139); cuda:7 was blamed on the model's file."""
+    import gymnasium as gym
+
+    with pytest.raises(ValueError, match=r"threads must be an integer in 1\.\.\d+ or None"):
+        gym.make("PersonalizedSim-v0", model=str(cartpole_model), unit=0, threads=10**6)
+    with pytest.raises(ValueError, match=r"device 'cuda:7' asked for but"):
+        gym.make("PersonalizedSim-v0", model=str(cartpole_model), unit=0, device="cuda:7")

@@ -441,3 +441,35 @@ def test_a_fifo_in_a_policy_zips_place_is_refused_not_waited_on(trained_policy, 
             load_weights(out, "HeteroCartPole-v0", "ppo")
     finally:
         signal.alarm(0)
+
+
+def test_a_fifo_in_a_policy_checkpoints_place_is_refused_at_resume(cartpole_model, interrupted_policy,
+                                                                   tmp_path):
+    """policy train --resume waited forever on it: torch.load was given the path."""
+    import signal
+    src, kwargs = interrupted_policy
+    out = tmp_path / "policy.zip"
+    shutil.copy(src.with_suffix(".ckpt.json"), out.with_suffix(".ckpt.json"))
+    os.mkfifo(out.with_suffix(".ckpt.pt"))
+    signal.signal(signal.SIGALRM, signal.default_int_handler)
+    signal.alarm(20)   # a read that blocks fails the test instead of hanging it
+    try:
+        with pytest.raises(ValueError, match=r"is not a policy checkpoint \(.*is not a regular file"):
+            policy_training.train_in_simulator(cartpole_model, 0, steps=64, out=out, resume=True, **kwargs)
+    finally:
+        signal.alarm(0)
+
+
+def test_observations_beyond_any_environment_are_refused_before_training(cartpole_data):
+    """A finite 3e38 ended in 'training loss became inf ... lower the learning rate', mid-training."""
+    import h5py
+
+    from persim_gym import datasets
+
+    with h5py.File(cartpole_data / "main_data.hdf5", "r+") as f:
+        obs = f["episode_1/observations"][()]
+        obs[0, 1] = 3e38
+        del f["episode_1/observations"]
+        f["episode_1"].create_dataset("observations", data=obs)
+    with pytest.raises(ValueError, match=r"episode 1: observations reach 3e\+38, beyond 1e\+06"):
+        datasets.load_transitions(DS)
