@@ -4,8 +4,9 @@ agents and units 5-9) and Table 11 return with iCEM at 1/11 of the paper's compu
 paper's PerSim; a picture of both against training FLOPs.
 
     python benchmarks/hc_schedule_report.py      # results/hc-schedule/summary.{md,json,png}
+    python benchmarks/hc_schedule_report.py --schedule m2-e62-cos   # summary-m2-e62-cos.*: 2 x 62
 
-Reads ``hc-schedule/{prediction,reward}-<data>-e25-cos*.json`` and the 150-epoch
+Reads ``hc-schedule/{prediction,reward}-<data>-<schedule>*.json`` and the 150-epoch
 ``hc150/prediction-<data>-150ep.json`` and ``hc150/reward-<data>-icem-10ep.json``. The 25-epoch
 rewards are one episode per test agent (seed 0), so the 150-epoch column shows its first episode
 (the same start state) beside its 10-episode mean. Wall time is not compared: the two schedules
@@ -15,6 +16,7 @@ per sample x 3 for forward and backward) is exact.
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
@@ -53,13 +55,18 @@ def training_flops(training: dict) -> float:
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--schedule", default="e25-cos", help="the short schedule's cell name: e25-cos (5 "
+                    "members x 25 epochs) or m2-e62-cos (2 x 62)")
+    sched = ap.parse_args().schedule
     short, long_ = RESULTS / "hc-schedule", RESULTS / "hc150"
+    suffix = "" if sched == "e25-cos" else f"-{sched}"
     rows, cells = [], {}
     for data in DATASETS:
-        r25 = _read(short / f"reward-{data}-e25-cos-icem-1ep.json")
+        r25 = _read(short / f"reward-{data}-{sched}-icem-1ep.json")
         if r25 is None:
             continue
-        p25 = _read(short / f"prediction-{data}-e25-cos.json")
+        p25 = _read(short / f"prediction-{data}-{sched}.json")
         p150 = _read(long_ / f"prediction-{data}-150ep.json")
         r150 = _read(long_ / f"reward-{data}-icem-10ep.json")
         paper_ret = [x["mean"] for x in paper.lookup("reward", ENV, data)["PerSim"]]
@@ -70,6 +77,7 @@ def main() -> None:
         at150_first = sum(ret150[u][0] >= paper_ret[u] for u in range(5)) if ret150 else None
         at150 = sum(np.mean(ret150[u]) >= paper_ret[u] for u in range(5)) if ret150 else None
         cells[data] = {
+            "members": r25["training"]["members"], "epochs": r25["training"]["epochs_trained"],
             "flops_25": training_flops(r25["training"]),
             "flops_150": training_flops(r150["training"]) if r150 else None,
             "rmse_25": [rm25.get(u) for u in range(10)], "rmse_150": [rm150.get(u) for u in range(5)],
@@ -88,7 +96,7 @@ def main() -> None:
                          f"{ret150[u][0]:.0f} / {np.mean(ret150[u]):.0f}" if test and ret150 else "-",
                          f"{ret25[u][0]:.0f}" if test else "-"])
     if not cells:
-        raise SystemExit("no hc-schedule/reward-*-e25-cos-icem-1ep.json cell to report")
+        raise SystemExit(f"no hc-schedule/reward-*-{sched}-icem-1ep.json cell to report")
     summary = [[d, f"{c['flops_25'] / 1e15:.2f}", f"{c['flops_150'] / 1e15:.2f}" if c["flops_150"] else "-",
                 f"{c['at_paper_25']}/5",
                 f"{c['at_paper_150_first']}/5 ({c['at_paper_150_mean']}/5 over 10)"
@@ -96,20 +104,22 @@ def main() -> None:
                for d, c in cells.items()]
     total25 = sum(c["at_paper_25"] for c in cells.values())
     total150 = sum(c["at_paper_150_mean"] or 0 for c in cells.values())
-    text = ("# 25 cosine epochs against 150 (HalfCheetah, issue 31)\n\n"
-            "`python benchmarks/hc_schedule_report.py`, from the cells in this folder and `../hc150/` "
-            "(the commands are in [README.md](README.md)). Return: iCEM at its authors' settings (1/11 "
-            "of the paper's planning compute), one episode per test agent for 25 epochs; for 150 epochs "
-            "its first episode (same start) / its 10-episode mean.\n\n"
-            + format_table(["data", "training PFLOP, 25 ep", "150 ep", "25 ep at paper (1 ep)",
+    t = next(iter(cells.values()))
+    short_name = f"{t['members']} x {t['epochs']} ep"
+    text = (f"# {short_name} (cosine) against 5 x 150 epochs (HalfCheetah, issue 31)\n\n"
+            f"`python benchmarks/hc_schedule_report.py --schedule {sched}`, from the cells in this folder "
+            f"and `../hc150/` (the commands are in [README.md](README.md)). Return: iCEM at its authors' "
+            f"settings (1/11 of the paper's planning compute), one episode per test agent for the short "
+            f"schedule; for 150 epochs its first episode (same start) / its 10-episode mean.\n\n"
+            + format_table(["data", f"training PFLOP, {short_name}", "150 ep", "short at paper (1 ep)",
                             "150 ep at paper (ep 1; mean of 10)"], summary)
-            + f"\n\nOver the datasets with both: 25 epochs at the paper's PerSim mean on {total25} of "
+            + f"\n\nOver the datasets with both: {short_name} at the paper's PerSim mean on {total25} of "
               f"{5 * len(cells)} cells, 150 epochs (10-episode mean) on {total150}.\n\n"
-            + format_table(["data", "unit", "agent", "paper RMSE", "150 ep RMSE", "25 ep RMSE",
-                            "paper return", "150 ep return (ep 1 / mean)", "25 ep return (1 ep)"], rows)
-            + "\n\n![summary](summary.png)\n")
-    write_json_atomic(short / "summary.json", cells)
-    write_text_atomic(short / "summary.md", text)
+            + format_table(["data", "unit", "agent", "paper RMSE", "150 ep RMSE", "short RMSE",
+                            "paper return", "150 ep return (ep 1 / mean)", "short return (1 ep)"], rows)
+            + f"\n\n![summary](summary{suffix}.png)\n")
+    write_json_atomic(short / f"summary{suffix}.json", cells)
+    write_text_atomic(short / f"summary{suffix}.md", text)
 
     fig, (ax1, ax2) = figure(2, (10, 3.8))
     for data, c in cells.items():
@@ -122,7 +132,7 @@ def main() -> None:
     ax2.set(xlabel="training PFLOP", ylabel="test agents at the paper's mean (episode 1)",
             title="Table 11, iCEM 1/11 compute", ylim=(-0.2, 5.2))
     ax1.legend(fontsize=7)
-    save(fig, short / "summary.png")
+    save(fig, short / f"summary{suffix}.png")
     print(text)
 
 
