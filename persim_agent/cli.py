@@ -610,7 +610,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--init", help="start from this saved policy (fine-tuning)")
     train.add_argument("--out", help="directory for the policies (default $PERSIM_POLICY_DIR; the "
                        "shipped ones in the package are never written)")
-    train.add_argument("--force", action="store_true", help="replace policies already in --out")
+    train.add_argument("--force", action="store_true", help="replace a policy already in --out (any of "
+                       "--which)")
     train.set_defaults(func=_cmd_behaviour_train)
     lst = pol.add_parser("list", help="the trained policies and their cards")
     lst.set_defaults(func=_cmd_behaviour_list)

@@ -703,16 +703,18 @@ def _check_episodes(episodes: list[dict[str, Any]], env_id: str, source: str) ->
                              f"with `persim data build ... --force`")
 
 
-def _check_episode_units(episodes: list[dict[str, Any]], units: list[dict[str, float]], source: str) -> None:
-    """Episode ``i`` is unit ``i``'s trajectory: its infos record its unit number and the unit
-    table's parameters (one unit's data under another's physics would train silently; a build
-    writes both, so an episode without them is refused too). Minari numbers the episodes by their
-    HDF5 group names, so an ``id`` attribute edited in the file is never read."""
+def _check_episode_units(episodes: list[dict[str, Any]], units: list[dict[str, float]], source: str,
+                         numbered: bool = True) -> None:
+    """Episode ``i`` is unit ``i``'s trajectory: its infos record its unit number (``numbered``: a
+    persim build's; a combined dataset's record their source's) and the unit table's parameters
+    (one unit's data under another's physics would train silently; a build writes both, so an
+    episode without them is refused too). Minari numbers the episodes by their HDF5 group names,
+    so an ``id`` attribute edited in the file is never read."""
     rebuild = "rebuild it with `persim data build ... --force`"
     for i, ep in enumerate(episodes):
         infos = ep.get("infos") or {}
         uid = int(ep["id"])
-        for name, value in {"unit": uid, **units[uid]}.items():
+        for name, value in (({"unit": uid} if numbered else {}) | units[uid]).items():
             if name not in infos:
                 raise ValueError(f"{source}: episode {i} records no {name} in its infos (a build writes "
                                  f"it at every step); {rebuild}")
@@ -730,7 +732,7 @@ def load_transitions(dataset_id: str) -> Transitions:
     meta = persim_metadata(ds)
     episodes = _episodes(ds)
     _check_episodes(episodes, meta["env_id"], f"dataset {dataset_id!r}")
-    _check_episode_units(episodes, meta["units"], f"dataset {dataset_id!r}")
+    _check_episode_units(episodes, meta["units"], f"dataset {dataset_id!r}", "combined_from" not in meta)
     lengths = np.array([len(ep["rewards"]) for ep in episodes])
 
     def cat(key: str, sl: slice = slice(None)) -> np.ndarray:

@@ -527,7 +527,7 @@ def test_every_corner_of_the_valid_range_keeps_the_state_finite(env_id, corners)
     ("uncertainty_penalty", float("inf"), r"uncertainty_penalty must be a number in \[0, 1e\+06\]"),
     ("uncertainty_penalty", 1e300, r"uncertainty_penalty must be a number in \[0, 1e\+06\]"),
     ("max_disagreement", float("inf"), "max_disagreement must be a finite number > 0"),
-    ("threads", 0, "threads must be a positive integer"),
+    ("threads", 0, r"threads must be an integer in 1\.\.\d+ or None"),
     ("render_mode", "ansi", "render_mode must be None or 'rgb_array'"),
 ])
 def test_personalized_sim_refuses_poisoning_options(root, option, value, message):
