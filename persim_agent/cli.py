@@ -456,6 +456,7 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
 
 
 def _check_no_model_in(flag_value: str, out: Path) -> None:
+    """Refuse a policy ``out`` in a folder holding a simulator (its files could replace the model's)."""
     from persim_agent.simulator import CHECKPOINT_NAME
 
     if (out.parent / CHECKPOINT_NAME).exists():   # its card would be simulator.json for simulator.zip

@@ -272,8 +272,8 @@ def _shaping(card: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def _check_card_matches(path: str | Path, card: Mapping[str, Any]) -> None:
-    """Refuse a card whose shaping fields differ from those the policy zip recorded (a policy
-    written before the entry existed has none: nothing to compare)."""
+    """Refuse a card that records another zip (its SHA-256) or whose shaping fields differ from
+    those the zip recorded (a zip written before that entry existed has none to compare)."""
     data = read_regular_file(path, "policy file")    # a FIFO is refused, never waited on
     if card["policy_sha256"] != hashlib.sha256(data).hexdigest():
         raise ValueError(f"policy card {Path(path).with_suffix('.json')} records another "
