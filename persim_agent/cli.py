@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import errno
+import math
 import os
 import signal
 import sys
@@ -38,6 +39,19 @@ def _int_at_least(low: int, high: int | None = None):
 
 
 POSITIVE, NON_NEGATIVE = _int_at_least(1), _int_at_least(0)
+
+
+def _fraction(text: str) -> float:
+    """An argparse type: a number in (0, 1]."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0 < value <= 1:
+        raise argparse.ArgumentTypeError(f"must be a number in (0, 1], got {text!r:.40}")
+    return value
+
+
 #: seeds: what numpy, torch and Gymnasium all take, with room for the per-agent offsets added
 SEED = _int_at_least(0, 2**32 - 1)
 PARAMS_HELP = ("an agent that contributed no data, e.g. gravity=0.004 (repeatable; its factor comes "
@@ -315,9 +329,22 @@ def _cmd_latent_fit(args: argparse.Namespace) -> int:
     from persim_agent import latent
     from persim_agent.simulator import PersonalizedSimulator
 
+    from persim_core.files import exclusive_lock
+
     sim = PersonalizedSimulator.load(args.model, device=args.device)
     file = latent.latent_file(args.model)            # beside the weights
     _check_writable("--model", file.parent)
+    with exclusive_lock(file.parent / TRAINING_LOCK, f"--model {args.model} (a training writing there)"):
+        if file.exists() and not args.force:
+            raise FileExistsError(f"--model {args.model} already holds a covariate map ({file.name}); "
+                                  f"pass --force to replace it")
+        return _fit_latent_locked(args, sim, file)
+
+
+def _fit_latent_locked(args: argparse.Namespace, sim, file: Path) -> int:
+    """``persim latent fit`` once the model's folder is held."""
+    from persim_agent import latent
+
     cmap = latent.fit_covariate_map(sim, fraction=args.fraction, seed=args.seed)
     factors = latent.unit_factors(sim)
     held = [i for i in range(len(sim.units)) if i not in set(cmap.train_units)] or cmap.train_units
@@ -518,10 +545,16 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from persim_agent.reproduce import reproduce
 
+    from persim_agent.reproduce import default_out
+    from persim_core.files import exclusive_lock
+
     env = _renamed_positional(args, "env_id", "--env", "env")
     _check_writable("--out", args.out)
-    report = reproduce(env, "full" if args.full else "quick", args.out, seed=args.seed,
-                       backend=args.backend, address=args.address)
+    out = Path(args.out) if args.out else None
+    out = out or default_out(env, "full" if args.full else "quick")
+    with exclusive_lock(out / TRAINING_LOCK, f"--out {out} (a reproduction writing there)"):
+        report = reproduce(env, "full" if args.full else "quick", out, seed=args.seed,
+                           backend=args.backend, address=args.address)
     print(report.read_text().split("![")[0])
     print(f"wrote {report} and {report.with_suffix('.html')}")
     return 0
@@ -732,9 +765,10 @@ def build_parser() -> argparse.ArgumentParser:
         dest="latent_command", required=True)
     lf = la.add_parser("fit", help="learn covariates -> agent factors; writes <model>/latent.pt")
     lf.add_argument("--model", required=True, help="directory written by persim train (a persim model)")
-    lf.add_argument("--fraction", type=float, default=1.0, help="fraction p of the units whose "
+    lf.add_argument("--fraction", type=_fraction, default=1.0, help="fraction p of the units whose "
                     "covariates are used (default 1)")
     lf.add_argument("--seed", type=SEED, default=0, help=SEED_HELP)
+    lf.add_argument("--force", action="store_true", help="replace a covariate map already in --model")
     lf.add_argument("--device", type=_device, default="cpu", help=DEVICE_HELP)
     lf.set_defaults(func=_cmd_latent_fit)
 
@@ -839,9 +873,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if e.errno in BAD_PATH_ERRORS and not isinstance(e, WriteFailed):   # an input path, as given
             print(f"persim: error: {_escaped(str(e.filename))}: {e.strerror}", file=sys.stderr)
             return 2
-        if not isinstance(e, WriteFailed) and e.errno != errno.ENOSPC:
+        if not isinstance(e, WriteFailed) and e.errno != errno.ENOSPC and e.filename is None:
             raise
-        print(f"persim: error: {_one_line(e)}", file=sys.stderr)
+        print(f"persim: error: {_escaped(_one_line(e))}", file=sys.stderr)   # EPERM, EROFS, ...
         return 1
     except KeyboardInterrupt as e:
         _close_progress_bars()

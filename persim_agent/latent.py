@@ -200,6 +200,9 @@ def fit_covariate_map(sim: PersonalizedSimulator, fraction: float = 1.0, seed: i
     m, n, r = target.shape
     rng = np.random.default_rng(seed)
     pool = np.setdiff1d(np.arange(n), np.asarray(exclude, dtype=int))
+    if len(pool) < 2:
+        raise ValueError(f"a covariate map is fitted on at least 2 units; this simulator has {len(pool)} "
+                         f"to fit on ({n} units{f', {n - len(pool)} excluded' if n > len(pool) else ''})")
     train = np.sort(rng.choice(pool, size=max(2, int(round(fraction * len(pool)))), replace=False))
     torch.manual_seed(seed)
     cmap = CovariateMap(fam.env_id, fam.covariates, _mlp(len(fam.covariates), m * r), m, r,

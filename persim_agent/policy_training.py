@@ -282,9 +282,11 @@ def _check_card_matches(path: str | Path, card: Mapping[str, Any]) -> None:
         with zipfile.ZipFile(io.BytesIO(data)) as z:
             if SHAPING_ENTRY not in z.namelist():
                 return
+            if z.getinfo(SHAPING_ENTRY).file_size > 2**20:   # a few hundred bytes when persim writes it
+                raise ValueError(f"its {SHAPING_ENTRY} would inflate beyond 1 MiB")
             saved = parse_json(z.read(SHAPING_ENTRY), f"{path}'s {SHAPING_ENTRY}")
     except (OSError, zipfile.BadZipFile, ValueError) as e:
-        why = str(e) if "twice" in str(e) else type(e).__name__
+        why = str(e) if "twice" in str(e) or "inflate" in str(e) else type(e).__name__
         raise ValueError(f"{path} is not a policy zip with readable settings ({why})") from None
     own = _shaping(card)
     diff = [k for k in own if not isinstance(saved, dict) or saved.get(k) != own[k]]

@@ -27,7 +27,7 @@ from persim_agent.presets import PAPER_EPOCHS
 from persim_agent.simulator import PersonalizedSimulator
 import persim_gym
 from persim_gym import datasets, family
-from persim_core.files import save_figure_atomic, write_json_atomic, write_text_atomic
+from persim_core.files import refuse_links_below, save_figure_atomic, write_json_atomic, write_text_atomic
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
 from persim_core.tables import format_return, format_table
 
@@ -75,6 +75,11 @@ def _check_protocol_dataset(dataset_id: str, meta: dict[str, Any]) -> bool:
     return ok
 
 
+def default_out(env_id: str, mode: str) -> Path:
+    """Where ``persim reproduce`` writes without ``--out``."""
+    return Path(f"runs/reproduce-{SHORT_NAMES[family(env_id).env_id]}-{mode}")
+
+
 def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, seed: int = 0,
               progress: bool = True, budget: Budget | None = None, backend: str | None = None,
               address: str | None = None) -> Path:
@@ -84,7 +89,12 @@ def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, s
     if mode not in BUDGETS:
         raise ValueError(f"mode must be one of {', '.join(BUDGETS)}, got {mode!r}")
     budget = budget or BUDGETS[mode][env_id]
-    out = Path(out or f"runs/reproduce-{SHORT_NAMES[env_id]}-{mode}")
+    out = Path(out or default_out(env_id, mode))
+    # every folder and file written below --out: a link planted there would take them elsewhere
+    refuse_links_below(out, *(Path("models") / f"{p}-{k}" for p in budget.policies
+                              for k in ("persim", "pooled")),
+                       *(f"{n}-{p}.png" for p in budget.policies for n in ("prediction", "agent-factors")),
+                       "persim-vs-pooled.png", "results.json", "report.md", "report.html")
     out.mkdir(parents=True, exist_ok=True)
     where = {"backend": backend, "address": address}
     episodes = budget.reward_episodes * budget.reward_repetitions

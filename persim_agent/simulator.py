@@ -127,8 +127,9 @@ class PersonalizedSimulator:
         u = np.broadcast_to(np.asarray(units), (n,)) if np.ndim(units) == 0 else np.asarray(units)
         if u.shape != (n,) or u.dtype.kind not in "iu":
             what = "an integer unit id" if n == 1 else f"an integer or {n} integer unit ids"
-            raise ValueError(f"units must be {what} (0..{len(self.units) - 1}), got "
-                             f"{np.asarray(units).tolist()!r}")
+            count = f" ({u.size} ids for {n} states)" if u.dtype.kind in "iu" and u.size != n else ""
+            raise ValueError(f"units must be {what} (0..{len(self.units) - 1}), one per state, got "
+                             f"{np.asarray(units).tolist()!r}{count}")
         if (u < 0).any() or (u >= len(self.units)).any():
             bad = u[(u < 0) | (u >= len(self.units))][0]
             raise ValueError(f"unknown unit {int(bad)}: this simulator has units 0..{len(self.units) - 1}")
@@ -139,6 +140,9 @@ class PersonalizedSimulator:
         s = torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=self.device)
         if s.ndim != 2 or s.shape[1] != self.state_dim:
             raise ValueError(f"obs must have shape (batch, {self.state_dim}), got {tuple(s.shape)}")
+        if not bool(torch.isfinite(s).all()):   # NaN states gave NaN rollouts without a word
+            row = int(torch.nonzero(~torch.isfinite(s))[0, 0])
+            raise ValueError(f"obs must be finite numbers; row {row} is not")
         return s
 
     def actions_tensor(self, actions: Any, lead: tuple[int, ...]) -> torch.Tensor:
@@ -324,6 +328,9 @@ class PersonalizedSimulator:
         check_device(device)   # a device this machine lacks is named, not blamed on the file
         path = Path(path)
         file = path / CHECKPOINT_NAME if path.is_dir() else path
+        if repair and file.name != CHECKPOINT_NAME:   # its summary would describe another file
+            raise ValueError(f"--repair re-summarises a model folder's {CHECKPOINT_NAME}; {file} is "
+                             f"another file (give its folder, or rename it {CHECKPOINT_NAME})")
         try:
             data = read_regular_file(file, "simulator checkpoint")
         except FileNotFoundError:

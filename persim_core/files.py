@@ -125,6 +125,20 @@ def check_disk(name: str, value: object, directory: str | Path, needed_bytes: fl
                          f"this process may write files of at most {limit / 2**20:,.1f} MiB (ulimit -f)")
 
 
+def refuse_links_below(root: str | Path, *relative: str | Path) -> None:
+    """Refuse a symbolic link at any folder or file between ``root`` (itself not checked: the
+    caller named it) and each ``relative`` path below it, before anything is written there: a
+    link planted inside an output folder would take its files elsewhere."""
+    root = Path(root)
+    for rel in map(Path, relative):
+        here = root
+        for part in rel.parts:
+            here = here / part
+            if here.is_symlink():
+                raise ValueError(f"{here} is a symbolic link inside {root}; persim writes there only "
+                                 f"through folders and files of its own (remove the link)")
+
+
 def check_output_name(*paths: str | Path) -> None:
     """Refuse a directory (not a link to one), or a device, FIFO or socket, planted where persim
     writes a file: renaming a new file onto it would replace the node (a link is replaced, never

@@ -572,7 +572,10 @@ def _storage(data: Path, raw: dict) -> MinariStorage:
 
 
 def _episodes(ds: minari.MinariDataset) -> list[dict[str, Any]]:
-    """Every episode of ``ds``; a file damaged past its first episode is a one-line error."""
+    """Every episode of ``ds``; a file damaged past its first episode is a one-line error, and
+    one whose episodes would not fit in memory (or hold other steps than its metadata records)
+    is refused before they are read."""
+    _check_sizes(ds)
     try:
         return list(ds.storage.get_episodes(range(ds.total_episodes)))
     except Exception as e:
@@ -580,6 +583,33 @@ def _episodes(ds: minari.MinariDataset) -> list[dict[str, Any]]:
                          f"{get_dataset_path(ds.spec.dataset_id) / 'data'} is truncated or corrupt "
                          f"({type(e).__name__}: {str(e)[:100]}); rebuild it with "
                          f"`persim data build ... --force`") from None
+
+
+def _check_sizes(ds: minari.MinariDataset) -> None:
+    """The steps and bytes the HDF5 file's episode arrays declare (read from their shapes, not
+    their data: a 469 KB file of unwritten compressed chunks declared 5 GB), against the steps
+    the metadata records and this machine's memory."""
+    import h5py
+
+    from persim_core.files import check_memory
+
+    dataset_id, steps, size = ds.spec.dataset_id, 0, 0
+    try:
+        with h5py.File(Path(ds.storage.data_path) / "main_data.hdf5", "r") as f:
+            for group in f.values():
+                arrays = {k: v for k, v in group.items() if isinstance(v, h5py.Dataset)} \
+                    if isinstance(group, h5py.Group) else {}
+                size += sum(a.size * a.dtype.itemsize for a in arrays.values())
+                rewards = arrays.get("rewards")
+                steps += rewards.shape[0] if rewards is not None and rewards.shape else 0
+    except Exception as e:   # h5py raises several types for a damaged file
+        raise ValueError(f"dataset {dataset_id!r}: its data file is truncated or corrupt "
+                         f"({type(e).__name__}); rebuild it with `persim data build ... --force`") from None
+    if steps != ds.storage.total_steps:
+        raise ValueError(f"dataset {dataset_id!r}: its episodes hold {steps:,} steps, but its metadata "
+                         f"records {ds.storage.total_steps:,}; rebuild it with `persim data build ... "
+                         f"--force`")
+    check_memory("dataset", f"{dataset_id} ({steps:,} steps)", 2 * size)
 
 
 def _check_units(units: Any, fam: Family, episodes: int, source: str,
@@ -758,7 +788,10 @@ def statistics(dataset_id: str) -> dict[str, Any]:
     meta = persim_metadata(ds)
     h = hashlib.sha256()
     returns, lengths = [], []
-    for ep in _episodes(ds):
+    episodes = _episodes(ds)
+    _check_episodes(episodes, meta["env_id"], f"dataset {dataset_id!r}")   # as training reads them
+    _check_episode_units(episodes, meta["units"], f"dataset {dataset_id!r}", "combined_from" not in meta)
+    for ep in episodes:
         for key in ("observations", "actions", "rewards", "terminations", "truncations"):
             h.update(np.ascontiguousarray(ep[key]).tobytes())
         returns.append(float(np.sum(ep["rewards"])))

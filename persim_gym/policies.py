@@ -153,6 +153,10 @@ def read_card(path: str | Path) -> dict[str, Any]:
     return card
 
 
+#: the largest policy.pth a policy zip may inflate to
+MAX_POLICY_BYTES = 256 * 2**20
+
+
 def load_weights(path: str | Path, env_id: str, algo: str, policy_kwargs: dict | None = None,
                  env: gym.Env | None = None, **model_kwargs: Any):
     """An SB3 ``MlpPolicy`` model of ``algo`` for ``env_id``'s spaces (or ``env``'s, e.g. a
@@ -172,6 +176,10 @@ def load_weights(path: str | Path, env_id: str, algo: str, policy_kwargs: dict |
                 verbose=0, **model_kwargs)
     try:
         with zipfile.ZipFile(io.BytesIO(files.read_regular_file(path, "policy file"))) as z:
+            inflated = z.getinfo("policy.pth").file_size     # what it declares, before inflating
+            if inflated > MAX_POLICY_BYTES:
+                raise ValueError(f"policy.pth would inflate to {inflated / 2**20:,.0f} MiB, beyond "
+                                 f"{MAX_POLICY_BYTES / 2**20:.0f} MiB (persim's policies are a few MiB)")
             state = files.load_weights(io.BytesIO(z.read("policy.pth")))
         model.policy.load_state_dict(state)
         bad = next((k for k, v in state.items()

@@ -570,3 +570,94 @@ def test_the_learned_env_names_an_impossible_thread_count_or_device(cartpole_mod
         gym.make("PersonalizedSim-v0", model=str(cartpole_model), unit=0, threads=10**6)
     with pytest.raises(ValueError, match=r"device 'cuda:7' asked for but"):
         gym.make("PersonalizedSim-v0", model=str(cartpole_model), unit=0, device="cuda:7")
+
+
+# ------------------------------------------------------------------ ninth hostile run
+def test_an_os_error_at_the_end_is_one_line_not_a_traceback(cartpole_model, tmp_path, monkeypatch, capsys):
+    """An immutable simulator.json (EPERM) under check --repair ended in a traceback."""
+    import shutil
+
+    m = tmp_path / "m"
+    shutil.copytree(cartpole_model, m)
+    summary = (m / "simulator.json").read_text()
+    (m / "simulator.json").write_text(summary.replace('"kind": "persim"', '"kind": "pooled"'))
+
+    def immutable(*args, **kwargs):
+        raise PermissionError(1, "Operation not permitted", str(m / "simulator.json"))
+    monkeypatch.setattr(os, "link", immutable)
+    assert main(["check", "--model", str(m), "--repair"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "Operation not permitted" in err[0] and "simulator.json" in err[0], err
+
+
+def test_reproduce_refuses_a_link_inside_its_out_and_a_second_run(tmp_path, capsys):
+    from persim_core.files import exclusive_lock
+
+    out, elsewhere = tmp_path / "R", tmp_path / "elsewhere"
+    out.mkdir()
+    elsewhere.mkdir()
+    (out / "models").symlink_to(elsewhere)
+    _one_line_refusal(["reproduce", "--env", "HeteroCartPole-v0", "--out", str(out)],
+                      f"{out / 'models'} is a symbolic link inside {out}", capsys)
+    (out / "models").unlink()
+    with exclusive_lock(out / ".persim-train.lock", "held"):
+        _one_line_refusal(["reproduce", "--env", "HeteroCartPole-v0", "--out", str(out)],
+                          "is in use by another process", capsys)
+    assert not list(elsewhere.iterdir())
+
+
+def test_latent_fit_replaces_a_map_only_with_force_and_checks_its_flags_first(
+        cartpole_model, tmp_path, capsys):
+    import shutil
+
+    from persim_core.files import exclusive_lock
+
+    m = tmp_path / "m"
+    shutil.copytree(cartpole_model, m)
+    (m / "latent.pt").write_bytes(b"kept")
+    _one_line_refusal(["latent", "fit", "--model", str(m)], "already holds a covariate map (latent.pt); "
+                      "pass --force to replace it", capsys)
+    with exclusive_lock(m / ".persim-train.lock", "held"):
+        _one_line_refusal(["latent", "fit", "--model", str(m), "--force"], "is in use by another process",
+                          capsys)
+    assert (m / "latent.pt").read_bytes() == b"kept"
+    for bad in ("0", "-1", "1.5", "nan", "inf"):
+        with pytest.raises(SystemExit):
+            main(["latent", "fit", "--model", str(m), "--fraction", bad])
+        assert "argument --fraction: must be a number in (0, 1]" in capsys.readouterr().err
+
+
+def test_repair_of_another_file_than_the_folders_simulator_is_refused(cartpole_model, tmp_path, capsys):
+    """check --repair --model DIR/other.pt rewrote DIR's summary and training.csv from other.pt."""
+    import shutil
+
+    import torch
+
+    from persim_agent import load_model
+
+    m = tmp_path / "m"
+    shutil.copytree(cartpole_model, m)
+    other = load_model(m)
+    with torch.no_grad():
+        other.model.unit_table += 0.5       # another model's weights
+    shutil.copy(other.save(tmp_path / "o"), m / "other.pt")
+    before = {p.name: p.read_bytes() for p in m.iterdir()}
+    _one_line_refusal(["check", "--model", str(m / "other.pt"), "--repair"],
+                      "--repair re-summarises a model folder's simulator.pt", capsys)
+    assert {p.name: p.read_bytes() for p in m.iterdir()} == before
+
+
+def test_the_python_api_refuses_non_finite_states_and_names_a_count_mismatch(cartpole_model):
+    import numpy as np
+
+    from persim_agent import latent, load_model
+
+    sim = load_model(cartpole_model)
+    for bad in (np.nan, np.inf):
+        with pytest.raises(ValueError, match="obs must be finite numbers; row 0 is not"):
+            sim.rollout([3], np.full((1, 4), bad, np.float32), np.ones((1, 5), np.int64))
+    with pytest.raises(ValueError, match=r"one per state, got \[3, 4\] \(2 ids for 1 states\)"):
+        sim.rollout([3, 4], np.zeros((1, 4), np.float32), np.ones((1, 5), np.int64))
+    with pytest.raises(ValueError, match="a covariate map is fitted on at least 2 units; this simulator "
+                                         "has 1"):
+        latent.fit_covariate_map(sim, exclude=tuple(range(1, len(sim.units))))

@@ -473,3 +473,50 @@ def test_observations_beyond_any_environment_are_refused_before_training(cartpol
         f["episode_1"].create_dataset("observations", data=obs)
     with pytest.raises(ValueError, match=r"episode 1: observations reach 3e\+38, beyond 1e\+06"):
         datasets.load_transitions(DS)
+
+
+# ------------------------------------------------------------------ ninth hostile run: datasets
+def test_data_info_checks_the_episodes_as_training_does(cartpole_data, capsys):
+    """data info and data card printed statistics of an episode training refused."""
+    import h5py
+
+    with h5py.File(cartpole_data / "main_data.hdf5", "r+") as f:
+        del f["episode_2/infos/length"]
+    for argv in (["data", "info", "--dataset", DS],
+                 ["data", "card", "--dataset", DS, "--out", str(cartpole_data.parents[5] / "c")]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "episode 2 records no length in its infos" in err
+
+
+def test_an_episode_declaring_more_steps_than_recorded_is_refused_unread(cartpole_data):
+    """469 KB of unwritten compressed chunks declared 10**8 steps: 5 GB read before a refusal."""
+    import h5py
+
+    from persim_gym import datasets
+
+    n = 10**9
+    with h5py.File(cartpole_data / "main_data.hdf5", "r+") as f:
+        ep = f["episode_0"]
+        for key, shape, dtype in (("observations", (n + 1, 4), "<f4"), ("actions", (n,), "int64"),
+                                  ("rewards", (n,), "<f8")):
+            del ep[key]
+            ep.create_dataset(key, shape=shape, dtype=dtype, chunks=True, compression="gzip")
+    assert (cartpole_data / "main_data.hdf5").stat().st_size < 10**7
+    with pytest.raises(ValueError, match=r"its episodes hold 1,000,000,\d+ steps, but its metadata records"):
+        datasets.load_transitions(DS)
+
+
+def test_a_policy_zip_that_would_inflate_beyond_any_policy_is_refused_before_inflating(tmp_path):
+    import zipfile
+
+    from persim_gym.policies import MAX_POLICY_BYTES, load_weights
+
+    bomb = tmp_path / "bomb.zip"
+    with zipfile.ZipFile(bomb, "w", zipfile.ZIP_DEFLATED) as z, \
+            z.open("policy.pth", "w", force_zip64=True) as f:
+        for _ in range(MAX_POLICY_BYTES // 2**24 + 1):
+            f.write(bytes(2**24))
+    assert bomb.stat().st_size < 2 * 2**20
+    with pytest.raises(ValueError, match=r"policy\.pth would inflate to 272 MiB, beyond 256 MiB"):
+        load_weights(bomb, "HeteroCartPole-v0", "ppo")
