@@ -77,7 +77,7 @@ class CovariateMap:
         f = self.net(self._x(params)).view(self.members, self.rank)
         if not bool(torch.isfinite(f).all()):
             raise ValueError(f"the covariate map gives non-finite factors for {dict(params)} (weights "
-                             f"beyond float32's range); refit it with `persim latent fit`")
+                             f"beyond float32's range); refit it with `persim latent fit --force`")
         return f
 
     def save(self, path: str | Path) -> Path:
@@ -99,7 +99,7 @@ class CovariateMap:
         try:
             data = read_regular_file(file, "covariate map")
         except ValueError as e:
-            raise ValueError(f"{e}; refit it with `persim latent fit`") from None
+            raise ValueError(f"{e}; refit it with `persim latent fit --force`") from None
         try:
             d = load_weights(io.BytesIO(data))
             if not isinstance(d, dict) or not digest_matches(d):
@@ -107,23 +107,23 @@ class CovariateMap:
         except Exception as e:  # torch and pickle raise several types
             why = "changed after it was written" if str(e) == "digest" else type(e).__name__
             raise ValueError(f"{file} is damaged or not a persim covariate map ({why}); "
-                             f"refit it with `persim latent fit`") from None
+                             f"refit it with `persim latent fit --force`") from None
         _check_fields(file, d, sim)
         try:
             net = _mlp(len(d["covariates"]), d["members"] * d["rank"])
             net.load_state_dict(d["state_dict"])
         except Exception as e:  # load_state_dict raises several types
             raise ValueError(f"{file} is damaged or not a persim covariate map ({type(e).__name__}); "
-                             f"refit it with `persim latent fit`") from None
+                             f"refit it with `persim latent fit --force`") from None
         if not all(bool(torch.isfinite(t).all()) for t in net.state_dict().values()):
             raise ValueError(f"{file} holds non-finite weights (a diverged fit?); refit it with "
-                             f"`persim latent fit`")
+                             f"`persim latent fit --force`")
         with torch.no_grad():   # finite weights can still overflow float32 (3e38): probe the box
             corners = torch.cartesian_prod(*[torch.tensor([0.0, 0.5, 1.0])] * len(d["covariates"]))
             probe = net(corners.view(-1, len(d["covariates"])))
         if not bool(torch.isfinite(probe).all()):
             raise ValueError(f"{file}: its factors are not finite over the training ranges (weights "
-                             f"beyond float32's range); refit it with `persim latent fit`")
+                             f"beyond float32's range); refit it with `persim latent fit --force`")
         return cls(d["env_id"], tuple(d["covariates"]), net.eval(), d["members"], d["rank"],
                    d["fraction"], d["train_units"], d["simulator_sha256"])
 
@@ -152,7 +152,7 @@ _FIELDS = {
 def _check_fields(file: Path, d: dict, sim: PersonalizedSimulator | None) -> None:
     """A loaded covariate map's fields are what :func:`fit_covariate_map` writes, for ``sim``'s
     env, members, rank and units; else one ``ValueError`` naming the file and the field."""
-    refit = "refit it with `persim latent fit`"
+    refit = "refit it with `persim latent fit --force`"
     for k, (allowed, ok) in _FIELDS.items():
         if not ok(d.get(k)):
             raise ValueError(f"{file}: field {k} = {d.get(k)!r:.40} ({type(d.get(k)).__name__}); "
@@ -231,7 +231,7 @@ def add_agent(sim: PersonalizedSimulator, params: Mapping[str, float], factors: 
     if largest > FACTOR_LIMIT * max(learned, 1.0):   # NaN, or 3e38 from a crafted map: garbage states
         raise ValueError(f"the factors for {dict(params)} reach {largest:.3g}, beyond {FACTOR_LIMIT:g} "
                          f"times the learned units' largest ({learned:.3g}); refit the covariate map "
-                         f"with `persim latent fit`")
+                         f"with `persim latent fit --force`")
     row = (f - sim.model.unit_bias[:, 0]).unsqueeze(1)
     sim.model.unit_table = nn.Parameter(torch.cat([sim.model.unit_table.detach(), row], 1))
     sim.model.num_units += 1
