@@ -93,8 +93,9 @@ def test_cli_fits_the_covariate_map_and_evaluates_unseen_agents(tmp_path, monkey
                      (["--params", "force=-3"], "force")):
         assert main(["eval", "predict", "--model", str(m), "--episodes", "2", *bad]) == 2
         assert msg in capsys.readouterr().err
-    assert main(["latent", "fit", "--model", str(m), "--fraction", "0"]) == 2
-    assert "fraction must be in (0, 1]" in capsys.readouterr().err
+    with pytest.raises(SystemExit):   # refused by the parser, before the model is read
+        main(["latent", "fit", "--model", str(m), "--fraction", "0"])
+    assert "argument --fraction: must be a number in (0, 1]" in capsys.readouterr().err
     # --model given as its simulator.pt: latent.pt goes beside it (it once replaced simulator.pt)
     weights = (m / "simulator.pt").read_bytes()
     (m / "latent.pt").unlink()
