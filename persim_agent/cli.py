@@ -768,7 +768,8 @@ def build_parser() -> argparse.ArgumentParser:
     lf.add_argument("--fraction", type=_fraction, default=1.0, help="fraction p of the units whose "
                     "covariates are used (default 1)")
     lf.add_argument("--seed", type=SEED, default=0, help=SEED_HELP)
-    lf.add_argument("--force", action="store_true", help="replace a covariate map already in --model")
+    lf.add_argument("--force", action="store_true",
+                    help="replace an existing covariate map (latent.pt) in --model")
     lf.add_argument("--device", type=_device, default="cpu", help=DEVICE_HELP)
     lf.set_defaults(func=_cmd_latent_fit)
 

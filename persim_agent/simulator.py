@@ -128,7 +128,7 @@ class PersonalizedSimulator:
         if u.shape != (n,) or u.dtype.kind not in "iu":
             what = "an integer unit id" if n == 1 else f"an integer or {n} integer unit ids"
             count = f" ({u.size} ids for {n} states)" if u.dtype.kind in "iu" and u.size != n else ""
-            raise ValueError(f"units must be {what} (0..{len(self.units) - 1}), one per state, got "
+            raise ValueError(f"units must be {what} (0..{len(self.units) - 1}), got "
                              f"{np.asarray(units).tolist()!r}{count}")
         if (u < 0).any() or (u >= len(self.units)).any():
             bad = u[(u < 0) | (u >= len(self.units))][0]

@@ -656,7 +656,7 @@ def test_the_python_api_refuses_non_finite_states_and_names_a_count_mismatch(car
     for bad in (np.nan, np.inf):
         with pytest.raises(ValueError, match="obs must be finite numbers; row 0 is not"):
             sim.rollout([3], np.full((1, 4), bad, np.float32), np.ones((1, 5), np.int64))
-    with pytest.raises(ValueError, match=r"one per state, got \[3, 4\] \(2 ids for 1 states\)"):
+    with pytest.raises(ValueError, match=r"got \[3, 4\] \(2 ids for 1 states\)"):
         sim.rollout([3, 4], np.zeros((1, 4), np.float32), np.ones((1, 5), np.int64))
     with pytest.raises(ValueError, match="a covariate map is fitted on at least 2 units; this simulator "
                                          "has 1"):
