@@ -547,19 +547,29 @@ def schedule(cells: Cells) -> list[str]:
 
 
 def short_schedule(cells: Cells) -> list[str]:
-    """hc_schedule_report.py's summary: 25 cosine epochs against 150 on each HalfCheetah dataset."""
-    rows = [[d, f"{c['flops_25'] / 1e15:.2f} / {c['flops_150'] / 1e15:.2f}",
-             " / ".join(nums([sum(r) / 5 if None not in r else None], 3)
-                        for r in (c["rmse_25"][:5], c["rmse_150"])),
-             f"{c['at_paper_25']}/5", f"{c['at_paper_150_first']}/5", f"{c['at_paper_150_mean']}/5"]
-            for d, c in cells("hc-schedule/summary.json").items()]
-    return ["", "### HalfCheetah: 25 cosine epochs against 150, per dataset", "",
-            "Cell `hc-schedule/summary.json` (`python benchmarks/hc_schedule_report.py`; per agent: "
-            "[`summary.md`](../benchmarks/results/hc-schedule/summary.md)). Return: iCEM at the authors' "
-            "settings, one episode per test agent for the short schedule; for the long one its first "
-            "episode (the same start) and its mean of ten.", "",
-            *table(["data", "training PFLOP (25 / 150 epochs)", "mean RMSE, test agents (25 / 150)",
-                    "25 ep at paper", "150 ep at paper (episode 1)", "150 ep at paper (mean of 10)"], rows)]
+    """hc_schedule_report.py's summaries: each short schedule (1/6 of the arithmetic) against 5
+    members x 150 epochs on each HalfCheetah dataset."""
+    rows = []
+    for rel in ("hc-schedule/summary.json", "hc-schedule/summary-m2-e62-cos.json"):
+        if not cells.has(rel):
+            continue
+        for d, c in cells(rel).items():
+            name = f"{c.get('members', 5)} x {c.get('epochs', 25)}"
+            rows.append([d, name, f"{c['flops_25'] / 1e15:.2f} / {c['flops_150'] / 1e15:.2f}",
+                         " / ".join(nums([sum(r) / 5 if None not in r else None], 3)
+                                    for r in (c["rmse_25"][:5], c["rmse_150"])),
+                         f"{c['at_paper_25']}/5", f"{c['at_paper_150_first']}/5",
+                         f"{c['at_paper_150_mean']}/5"])
+    return ["", "### HalfCheetah: short schedules against 150 epochs, per dataset", "",
+            "Cells `hc-schedule/summary*.json` (`python benchmarks/hc_schedule_report.py [--schedule "
+            "m2-e62-cos]`; per agent: [`summary.md`](../benchmarks/results/hc-schedule/summary.md), "
+            "[`summary-m2-e62-cos.md`](../benchmarks/results/hc-schedule/summary-m2-e62-cos.md); the "
+            "choice of 2 x 62 on units 10-14: [`select-pure.md`](../benchmarks/results/hc-schedule/"
+            "select-pure.md)). Return: iCEM at the authors' settings, one episode per test agent for the "
+            "short schedule; for the long one its first episode (the same start) and its mean of ten.", "",
+            *table(["data", "members x epochs", "training PFLOP (short / 150 epochs)",
+                    "mean RMSE, test agents (short / 150)", "short at paper", "150 ep at paper (episode 1)",
+                    "150 ep at paper (mean of 10)"], rows)]
 
 
 def frontier(cells: Cells) -> list[str]:
