@@ -94,7 +94,7 @@ def main() -> None:
                          f"{rm25[u]:.3f}" if u in rm25 else "-",
                          f"{paper_ret[u]:.0f}" if test else "-",
                          f"{ret150[u][0]:.0f} / {np.mean(ret150[u]):.0f}" if test and ret150 else "-",
-                         f"{ret25[u][0]:.0f}" if test else "-"])
+                         f"{ret25[u][0]:.0f}" if u in ret25 else "-"])
     if not cells:
         raise SystemExit(f"no hc-schedule/reward-*-{sched}-icem-1ep.json cell to report")
     summary = [[d, f"{c['flops_25'] / 1e15:.2f}", f"{c['flops_150'] / 1e15:.2f}" if c["flops_150"] else "-",
