@@ -302,6 +302,10 @@ def _eval_units(sim, args: argparse.Namespace) -> list[int] | None:
     if args.params:
         from persim_agent.latent import CovariateMap, add_agent
 
+        if sim.kind != "persim":   # the advice to fit a map would then be refused in turn
+            raise ValueError(f"--params: a {sim.kind} simulator has no agent factors to map an unseen "
+                             f"agent to; use a persim model (persim train --kind persim)")
+
         agents = [_parse_params(p) for p in args.params]   # bad input before the map is read
         cmap = CovariateMap.load(args.model, sim)
         return [add_agent(sim, p, cmap(p)) for p in agents]

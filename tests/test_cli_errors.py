@@ -661,3 +661,17 @@ def test_the_python_api_refuses_non_finite_states_and_names_a_count_mismatch(car
     with pytest.raises(ValueError, match="a covariate map is fitted on at least 2 units; this simulator "
                                          "has 1"):
         latent.fit_covariate_map(sim, exclude=tuple(range(1, len(sim.units))))
+
+
+def test_params_on_a_model_without_agent_factors_says_so(tmp_path, monkeypatch, capsys):
+    """It advised `persim latent fit`, which then refused a pooled model in turn."""
+    from persim_agent import api
+    from persim_gym import datasets
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    datasets.build("HeteroCartPole-v0", "random", 5, progress=False)
+    sim = api.fit(datasets.load_transitions("persim/cartpole/random-v0"), "pooled", progress=False,
+                  epochs=1, ensemble=1, dataset_id="persim/cartpole/random-v0")
+    sim.save(tmp_path / "pooled")
+    _one_line_refusal(["eval", "predict", "--model", str(tmp_path / "pooled"), "--params", "force=7.5"],
+                      "--params: a pooled simulator has no agent factors", capsys)
