@@ -141,15 +141,16 @@ def _cmd_behaviour_train(args: argparse.Namespace) -> int:
                          f"0..{len(known) - 2} and/or 'test'")
     from persim_core.files import exclusive_lock
 
-    targets = {w: policies.policy_path(fam.env_id, int(w) if w.isdigit() else w, out) for w in which}
+    which = [int(w) if w.isdigit() else w for w in which]
+    targets = {w: policies.policy_path(fam.env_id, w, out) for w in which}
     with exclusive_lock(Path(out) / TRAINING_LOCK, f"--out {out} (a training writing there)"):
         held = [p for p in targets.values() if p.exists()]
         if held and not args.force:   # an interrupted one (its checkpoint, no policy yet) resumes
             raise FileExistsError(f"--out {out} already holds the policy {held[0]}; pass --force to "
                                   f"replace it")
         for w, target in targets.items():
-            card = policies.train_policy(fam.env_id, int(w) if w.isdigit() else w, seed=args.seed,
-                                         max_steps=args.steps, init=args.init, out=target)
+            card = policies.train_policy(fam.env_id, w, seed=args.seed, max_steps=args.steps,
+                                         init=args.init, out=target)
             print(format_table(["policy", "agent", "algo", "steps", "train s", "return (20 ep)"],
                                [[card.which, card.agent, card.algo, card.steps, card.train_seconds,
                                  f"{card.return_mean:.1f} ± {card.return_std:.1f}"]]))
@@ -234,8 +235,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     check_outside_datasets_root("--out", out)
     _check_writable("--out", out)
     _check_writable("--tensorboard", args.tensorboard)
-    check_output_name(*(out / name for name in (  # refused before the epochs, not at the end
-        "simulator.pt", "simulator.json", "training.csv", "training-checkpoint.pt")))
+    check_output_name(*(out / name for name in _model_files()))   # before the epochs, not at the end
     made = not out.exists()
     try:
         with exclusive_lock(out / TRAINING_LOCK, f"--out {out} (a training writing there)"):
@@ -961,8 +961,15 @@ def _exists(path: Path) -> bool:
 TRAINING_LOCK = ".persim-train.lock"
 #: what a report flag writes; it replaces no other kind of file
 REPORT_SUFFIX = {"--json": ".json", "--plot": ".png"}
-#: a model's own files, never replaced by a report
-MODEL_FILES = ("simulator.pt", "simulator.json", "training.csv", "training-checkpoint.pt", "latent.pt")
+
+
+def _model_files() -> tuple[str, ...]:
+    """A model folder's own files (weights, summary, losses, training state, covariate map)."""
+    from persim_agent.api import TRAINING_CHECKPOINT
+    from persim_agent.latent import LATENT_NAME
+    from persim_agent.simulator import CHECKPOINT_NAME, LOSSES_NAME, SUMMARY_NAME
+
+    return CHECKPOINT_NAME, SUMMARY_NAME, LOSSES_NAME, TRAINING_CHECKPOINT, LATENT_NAME
 
 
 def _check_report_name(flag: str, path: Path) -> None:
@@ -970,7 +977,7 @@ def _check_report_name(flag: str, path: Path) -> None:
     want = REPORT_SUFFIX[flag]
     if path.suffix.lower() != want:
         raise ValueError(f"{flag} {path}: {flag} writes a {want} file; give a name ending in {want}")
-    if path.name in MODEL_FILES:
+    if path.name in _model_files():
         raise ValueError(f"{flag} {path}: {path.name} is a model's own file; give another name")
     if path.with_suffix(".zip").exists():
         raise ValueError(f"{flag} {path}: it is the card of the policy {path.with_suffix('.zip')}; "

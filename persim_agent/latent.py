@@ -72,13 +72,9 @@ class CovariateMap:
 
     @torch.no_grad()
     def __call__(self, params: Mapping[str, float]) -> torch.Tensor:
-        """Factors (M, r) for one agent's parameters; a ``ValueError`` where they are not finite
-        (weights beyond float32's range)."""
-        f = self.net(self._x(params)).view(self.members, self.rank)
-        if not bool(torch.isfinite(f).all()):
-            raise ValueError(f"the covariate map gives non-finite factors for {dict(params)} (weights "
-                             f"beyond float32's range); refit it with `persim latent fit --force`")
-        return f
+        """Factors (M, r) for one agent's parameters (:func:`add_agent` refuses non-finite or
+        far-off ones)."""
+        return self.net(self._x(params)).view(self.members, self.rank)
 
     def save(self, path: str | Path) -> Path:
         """Write the map to :func:`latent_file` of ``path`` (weights only, with a digest)."""

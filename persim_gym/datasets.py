@@ -86,6 +86,15 @@ def read_agents_file(path: str | Path, fam: Family) -> list[dict[str, float]]:
 ROOT_VARIABLE = "MINARI_DATASETS_PATH"
 
 
+def _root_path() -> Path | None:
+    """The datasets root as ``$MINARI_DATASETS_PATH`` names it (else Minari's default), without
+    creating it as minari's ``get_dataset_path`` does; ``None`` where the variable is empty."""
+    text = os.environ.get(ROOT_VARIABLE)
+    if text is not None and not text.strip():
+        return None
+    return Path(text).expanduser() if text is not None else Path.home() / ".minari" / "datasets"
+
+
 def check_datasets_root(write: bool = False) -> Path:
     """The Minari datasets root (``$MINARI_DATASETS_PATH``, else ``~/.minari/datasets``), checked
     before any work: a variable set to the empty string, a root that is a file, and with ``write``
@@ -93,11 +102,10 @@ def check_datasets_root(write: bool = False) -> Path:
     one ValueError naming the variable, the path and what is allowed."""
     import tempfile
 
-    text = os.environ.get(ROOT_VARIABLE)
-    if text is not None and not text.strip():
+    root = _root_path()
+    if root is None:
         raise ValueError(f"${ROOT_VARIABLE} is set but empty; unset it (Minari then uses "
                          f"~/.minari/datasets) or set it to a directory")
-    root = Path(text).expanduser() if text is not None else Path.home() / ".minari" / "datasets"
     if root.exists() and not root.is_dir():
         raise ValueError(f"${ROOT_VARIABLE} {root} is not a directory; set it to a directory")
     if root.is_symlink() and not root.exists():
@@ -117,10 +125,9 @@ def check_datasets_root(write: bool = False) -> Path:
 def check_outside_datasets_root(flag: str, out: str | Path) -> None:
     """Refuse an output directory ``out`` inside the Minari datasets root, where a dataset rebuild
     (``--force``) would delete it (what ``persim train`` refuses for its ``--out``)."""
-    text = os.environ.get(ROOT_VARIABLE)
-    if text is not None and not text.strip():
-        return                             # no root (refused by the commands that read one)
-    root = Path(text).expanduser() if text is not None else Path.home() / ".minari" / "datasets"
+    root = _root_path()
+    if root is None:                       # no root (refused by the commands that read one)
+        return
     try:
         root, here = root.resolve(), Path(out).resolve()
     except (OSError, RuntimeError):        # a link loop: the write check names it
@@ -755,14 +762,21 @@ def _check_episode_units(episodes: list[dict[str, Any]], units: list[dict[str, f
                                  f"unit table gives {value:g}; {rebuild}")
 
 
+def _checked_episodes(ds: minari.MinariDataset, meta: dict[str, Any]) -> list[dict[str, Any]]:
+    """Every episode of ``ds``, checked against the env's spaces and the unit table."""
+    source = f"dataset {ds.spec.dataset_id!r}"
+    episodes = _episodes(ds)
+    _check_episodes(episodes, meta["env_id"], source)
+    _check_episode_units(episodes, meta["units"], source, "combined_from" not in meta)
+    return episodes
+
+
 def load_transitions(dataset_id: str) -> Transitions:
     """Read a persim dataset into flat arrays: per-episode reads, no per-step Python loop; every
     episode checked against the env's spaces first."""
     ds = load_dataset(dataset_id)
     meta = persim_metadata(ds)
-    episodes = _episodes(ds)
-    _check_episodes(episodes, meta["env_id"], f"dataset {dataset_id!r}")
-    _check_episode_units(episodes, meta["units"], f"dataset {dataset_id!r}", "combined_from" not in meta)
+    episodes = _checked_episodes(ds, meta)
     lengths = np.array([len(ep["rewards"]) for ep in episodes])
 
     def cat(key: str, sl: slice = slice(None)) -> np.ndarray:
@@ -788,10 +802,7 @@ def statistics(dataset_id: str) -> dict[str, Any]:
     meta = persim_metadata(ds)
     h = hashlib.sha256()
     returns, lengths = [], []
-    episodes = _episodes(ds)
-    _check_episodes(episodes, meta["env_id"], f"dataset {dataset_id!r}")   # as training reads them
-    _check_episode_units(episodes, meta["units"], f"dataset {dataset_id!r}", "combined_from" not in meta)
-    for ep in episodes:
+    for ep in _checked_episodes(ds, meta):   # as training reads them
         for key in ("observations", "actions", "rewards", "terminations", "truncations"):
             h.update(np.ascontiguousarray(ep[key]).tobytes())
         returns.append(float(np.sum(ep["rewards"])))
