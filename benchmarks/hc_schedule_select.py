@@ -51,8 +51,7 @@ def main() -> None:
                      "model": d["model"]}
         c = out[name]
         rows.append([name, c["members"], c["epochs"], f"{share:.3f}", f"{c['training_pflop']:.2f}",
-                     " ".join(f"{r:.0f}" for r in returns), f"{c['mean_return']:.0f}",
-                     f"{c['ms_per_decision']:.0f}"])
+                     " ".join(f"{r:.0f}" for r in returns), f"{c['mean_return']:.0f}"])
     best = max(out, key=lambda k: out[k]["mean_return"])
     text = (f"# Short HalfCheetah schedules on `{args.data}`: the choice on units 10-14\n\n"
             f"`python benchmarks/hc_schedule_select.py --data {args.data}`, from the "
@@ -60,7 +59,7 @@ def main() -> None:
             f"episode per unit (seed 0). Every candidate is at most 1/6 of the 150-epoch arithmetic "
             f"(share column).\n\n"
             + format_table(["candidate", "members", "epochs", "share of 150 ep", "training PFLOP",
-                            "iCEM return, units 10-14", "mean", "ms/decision"], rows)
+                            "iCEM return, units 10-14", "mean"], rows)
             + f"\n\nChosen (highest mean on units 10-14): **{best}**.\n")
     write_json_atomic(RESULTS / f"select-{args.data}.json", {"chosen": best, "candidates": out})
     write_text_atomic(RESULTS / f"select-{args.data}.md", text)
