@@ -10,7 +10,9 @@ import os
 import signal
 import sys
 import threading
+import warnings
 from collections.abc import Sequence
+from typing import Any
 from pathlib import Path
 
 import persim_gym
@@ -853,6 +855,12 @@ def _escaped(text: str) -> str:
     return text.replace("\n", "\\n").replace("\r", "\\r")
 
 
+def _warning_line(message: Warning | str, category: type, filename: str, lineno: int,
+                  file: Any = None, line: str | None = None) -> None:
+    """``warnings.showwarning`` for the command line: one line, as errors are."""
+    print(f"persim: warning: {_escaped(str(message).strip())}", file=sys.stderr)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from persim_agent.hardware import set_threads
@@ -865,6 +873,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _terminated) if main_thread else None
+    show, warnings.showwarning = warnings.showwarning, _warning_line
     try:
         return int(args.func(args) or 0)
     except (ValueError, TypeError, FileNotFoundError, FileExistsError, FloatingPointError) as e:
@@ -890,6 +899,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
     finally:
+        warnings.showwarning = show
         if main_thread:
             signal.signal(signal.SIGTERM, previous)
 

@@ -675,3 +675,15 @@ def test_params_on_a_model_without_agent_factors_says_so(tmp_path, monkeypatch, 
     sim.save(tmp_path / "pooled")
     _one_line_refusal(["eval", "predict", "--model", str(tmp_path / "pooled"), "--params", "force=7.5"],
                       "--params: a pooled simulator has no agent factors", capsys)
+
+
+def test_a_warning_is_one_line_as_errors_are(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    agents = tmp_path / "agents.json"
+    agents.write_text('[{"force": 25, "length": 0.5}, {"force": 10, "length": 0.5}]')
+    assert main(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random",
+                 "--agents-file", str(agents), "--dataset", "persim/cartpole/warned-v0"]) == 0
+    warned = [line for line in capsys.readouterr().err.splitlines() if "force" in line]
+    # Python's own format is two lines: "FILE:LINE: OutOfTrainingRangeWarning: ..." and the source
+    assert warned == ["persim: warning: parameter 'force' of HeteroCartPole-v0 = 25 is outside the "
+                      "training range [2, 18]: the offline datasets hold no agent like this"]
