@@ -386,20 +386,21 @@ def _cmd_eval_predict(args: argparse.Namespace) -> int:
         rows.append([r.unit, ", ".join(f"{k}={v:g}" for k, v in r.params.items()), f"{r.rmse:.4f}",
                      f"{r.r2_median:.3f}", r.episodes, f"{ref['rmse']:.3f}" if ref else "-",
                      f"{ref['r2']:.3f}" if ref else "-"])
-    print(f"{sim.env_id}, {sim.kind} model {args.model}, protocol {proto.name} (test epsilon "
-          f"{proto.test_epsilon:g}, warm-up {proto.warmup}, {proto.horizon} scored steps), "
-          f"{args.episodes} episodes per unit")
-    print(format_table(["unit", "params", "RMSE", "median R2", "episodes scored", "paper RMSE",
-                        "paper R2"], rows))
-    if args.json:
+    if args.json:   # the files first: a reader of stdout that leaves early loses no work
         write_json_atomic(args.json, {
             "env_id": sim.env_id, "model": str(args.model), "kind": sim.kind,
             "dataset_id": sim.dataset_id, "protocol": dataclasses.asdict(proto),
             "episodes": args.episodes, "seed": args.seed,
             "units": [{"unit": r.unit, "params": r.params, **experiment.prediction_record(r)}
                       for r in res]})
-    if args.plot and len(res) >= 1:
-        print(f"wrote {evaluation.plot_predictions(res[:2], sim.env_id, args.plot)}")
+    plot = evaluation.plot_predictions(res[:2], sim.env_id, args.plot) if args.plot and res else None
+    print(f"{sim.env_id}, {sim.kind} model {args.model}, protocol {proto.name} (test epsilon "
+          f"{proto.test_epsilon:g}, warm-up {proto.warmup}, {proto.horizon} scored steps), "
+          f"{args.episodes} episodes per unit")
+    print(format_table(["unit", "params", "RMSE", "median R2", "episodes scored", "paper RMSE",
+                        "paper R2"], rows))
+    if plot:
+        print(f"wrote {plot}")
     return 0
 
 
@@ -533,6 +534,11 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
                      format_return(r.mean, r.std, len(r.returns)), f"{1000 * r.seconds_per_action:.1f}",
                      f"{persim['mean']:g} ± {persim['std']:g}" if persim else "-",
                      f"{true_mpc['mean']:g} ± {true_mpc['std']:g}" if true_mpc else "-"])
+    if args.json:   # before the table: a reader of stdout that leaves early loses no work
+        write_json_atomic(args.json, {
+            "env_id": sim.env_id, "model": str(args.model), "settings": settings.record(),
+            "training": sim.training_summary(),
+            "units": [{**experiment.reward_record(r), "returns": r.returns} for r in res]})
     print(f"{sim.env_id}, planner {settings.planner}, model {args.model}, {settings.episodes} episodes "
           f"per unit" + (f", {settings.lockstep} in lockstep (ms/action: the batch's time per decision)"
                          if settings.lockstep > 1 else ""))
@@ -540,11 +546,6 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
     print(format_table(["unit", "params", "return", "ms/action", f"paper {METHODS.get(sim.kind, sim.kind)}",
                         "paper true env + MPC"],
                        rows))
-    if args.json:
-        write_json_atomic(args.json, {
-            "env_id": sim.env_id, "model": str(args.model), "settings": settings.record(),
-            "training": sim.training_summary(),
-            "units": [{**experiment.reward_record(r), "returns": r.returns} for r in res]})
     return 0
 
 
@@ -883,6 +884,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("persim: error: an input file is nested too deeply to read (RecursionError); it is "
               "not one persim wrote", file=sys.stderr)
         return 2
+    except BrokenPipeError:   # `persim ... | head`: the reader left; say nothing more, as cat does
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except OSError as e:
         if e.errno in BAD_PATH_ERRORS and not isinstance(e, WriteFailed):   # an input path, as given
             print(f"persim: error: {_escaped(str(e.filename))}: {e.strerror}", file=sys.stderr)
@@ -895,9 +899,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         _close_progress_bars()
         print(f"persim: {str(e) or 'interrupted'}", file=sys.stderr)
         return 130
-    except BrokenPipeError:   # `persim ... | head`: the reader left; say nothing more, as cat does
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 141
     finally:
         warnings.showwarning = show
         if main_thread:

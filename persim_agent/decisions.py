@@ -216,10 +216,11 @@ def _load_sb3(path: str | Path, env_id: str, trust: bool = False):
 
         c = _card_of(path)
         problem = check_policy_kwargs(c.get("policy_kwargs")) if c.get("policy_kwargs") is not None else None
-        if not isinstance(c.get("algo"), str) or problem:
-            raise ValueError(f"{card} is not a policy card naming an algorithm ('algo') and sound "
+        if not isinstance(c.get("algo"), str) or not isinstance(c.get("policy_sha256"), str) or problem:
+            raise ValueError(f"{card} is not a policy card naming an algorithm ('algo'), its zip's "
+                             f"SHA-256 ('policy_sha256') and sound "
                              f"policy_kwargs{f' ({problem})' if problem else ''}")
-        return load_weights(path, env_id, c["algo"], c.get("policy_kwargs"))
+        return load_weights(path, env_id, c["algo"], c.get("policy_kwargs"), sha256=c["policy_sha256"])
     if not trust:
         raise ValueError(f"{path} has no card {card.name} naming its algorithm, so only SB3's own "
                          f"loader could read it, and that unpickles the file's 'data' entry, which "

@@ -328,7 +328,8 @@ def policy_actor(path: str | Path, card: Mapping[str, Any], sim, unit: int,
     env = real_env(sim, unit, features, standardise)
     hp = card["hyperparameters"]
     extra = {"use_sde": hp["use_sde"]} if "use_sde" in hp else {}
-    model = load_weights(path, sim.env_id, card["algo"], hp.get("policy_kwargs"), env=env, **extra)
+    model = load_weights(path, sim.env_id, card["algo"], hp.get("policy_kwargs"), env=env,
+                         sha256=card["policy_sha256"], **extra)   # the bytes checked are those loaded
     transform = env.observation if isinstance(env, gym.ObservationWrapper) else (lambda o: o)
     return lambda obs: model.predict(transform(np.asarray(obs)), deterministic=True)[0]
 

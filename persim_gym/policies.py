@@ -13,6 +13,7 @@ plus a JSON card). ``persim behaviour train --env ENV_ID --out DIR`` retrains th
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import math
@@ -69,7 +70,7 @@ def load_policy(env_id: str, which: int | str):
                                 f"`persim behaviour train --env {env_id}`")
     card = read_card(path.with_suffix(".json"))
     return load_weights(path, family(env_id).env_id, card["algo"],
-                        card["hyperparameters"].get("policy_kwargs"))
+                        card["hyperparameters"].get("policy_kwargs"), sha256=card["policy_sha256"])
 
 
 ALGOS = ("dqn", "td3", "sac", "ppo")
@@ -79,7 +80,7 @@ _TEXT, _OBJECT, _NUMBER, _INT, _TEXT_OR_NULL = ("a string", "a JSON object", "a 
 _CARD_FIELDS = {"env_id": _TEXT, "which": _TEXT, "agent": _OBJECT, "algo": _TEXT, "steps": _INT,
                 "seed": _INT, "target": _NUMBER, "train_seconds": _NUMBER, "eval_episodes": _INT,
                 "return_mean": _NUMBER, "return_std": _NUMBER, "init": _TEXT_OR_NULL,
-                "hyperparameters": _OBJECT}
+                "hyperparameters": _OBJECT, "policy_sha256": _TEXT}
 #: the net_arch keys SB3 reads from a dict (actor, critic, Q-function)
 _NET_ARCH_KEYS = ("pi", "vf", "qf")
 
@@ -158,24 +159,29 @@ MAX_POLICY_BYTES = 256 * 2**20
 
 
 def load_weights(path: str | Path, env_id: str, algo: str, policy_kwargs: dict | None = None,
-                 env: gym.Env | None = None, **model_kwargs: Any):
+                 env: gym.Env | None = None, *, sha256: str, **model_kwargs: Any):
     """An SB3 ``MlpPolicy`` model of ``algo`` for ``env_id``'s spaces (or ``env``'s, e.g. a
     wrapper that changes the observation), built from the architecture given here, with the
     weights of the zip's ``policy.pth`` read by ``torch.load(weights_only=True)``. Unlike SB3's
     ``load`` it never unpickles the zip's ``data`` entry, so a crafted file cannot run code; a
-    file whose weights do not fit the architecture is refused."""
-    import io
+    file whose weights do not fit the architecture is refused, and so is one whose bytes are not
+    those its card recorded (``sha256``; checked on the bytes that are then loaded, so a file
+    swapped after an earlier check is refused too)."""
     import zipfile
 
     import torch
 
     cls = _algo_class(algo)
+    data = files.read_regular_file(path, "policy file")
+    if _sha256(data) != sha256:
+        raise ValueError(f"policy file {path} is not the one its card {Path(path).with_suffix('.json').name} "
+                         f"records (its SHA-256 differs); restore the pair or retrain")
     if algo in ("dqn", "td3", "sac"):
         model_kwargs.setdefault("buffer_size", 1)  # acting needs no replay buffer
     model = cls("MlpPolicy", env or gym.make(env_id), policy_kwargs=policy_kwargs or None, device="cpu",
                 verbose=0, **model_kwargs)
     try:
-        with zipfile.ZipFile(io.BytesIO(files.read_regular_file(path, "policy file"))) as z:
+        with zipfile.ZipFile(io.BytesIO(data)) as z:
             inflated = z.getinfo("policy.pth").file_size     # what it declares, before inflating
             if inflated > MAX_POLICY_BYTES:
                 raise ValueError(f"policy.pth would inflate to {inflated / 2**20:,.0f} MiB, beyond "
@@ -237,6 +243,8 @@ class PolicyCard:
     return_std: float
     init: str | None
     hyperparameters: dict[str, Any]
+    policy_sha256: str
+    """the SHA-256 of the zip beside the card: a zip swapped whole (its CRCs intact) is refused"""
     package_version: str = persim_gym.__version__
 
 
@@ -283,6 +291,7 @@ def train_policy(env_id: str, which: int | str, out: str | Path, seed: int = 0,
         kwargs["action_noise"] = NormalActionNoise(np.zeros(6), 0.1 * np.ones(6))
     if init and state is None:  # fine-tuning: the same architecture and settings, the init's weights
         model = load_weights(init, fam.env_id, preset.algo, kwargs.get("policy_kwargs"),
+                             sha256=read_card(Path(init).with_suffix(".json"))["policy_sha256"],
                              **{k: v for k, v in kwargs.items() if k != "policy_kwargs"}, seed=seed)
         model.set_env(env)
     else:
@@ -312,14 +321,15 @@ def train_policy(env_id: str, which: int | str, out: str | Path, seed: int = 0,
                 callback=StopAtTarget(model.num_timesteps), reset_num_timesteps=False, progress_bar=False)
     seconds = time.perf_counter() - t0
     returns = evaluate(model, env_id, agent, 20, seed=20_000)
+    with atomic_target(out) as tmp:
+        model.save(tmp)
+        digest = _sha256(files.read_regular_file(tmp, "policy file"))
     card = PolicyCard(env_id=fam.env_id, which=str(which), agent=agent, algo=preset.algo,
                       steps=int(model.num_timesteps), seed=seed, target=target,
                       train_seconds=round(seconds, 1), eval_episodes=20,
                       return_mean=float(returns.mean()), return_std=float(returns.std()),
                       init=str(init) if init else None,
-                      hyperparameters={k: v for k, v in preset.kwargs.items()})
-    with atomic_target(out) as tmp:
-        model.save(tmp)
+                      hyperparameters={k: v for k, v in preset.kwargs.items()}, policy_sha256=digest)
     write_json_atomic(out.with_suffix(".json"), asdict(card), indent=2)
     _remove_checkpoint(out)
     return card
@@ -442,8 +452,6 @@ def _restore_checkpoint(model: Any, out: Path, state: dict[str, Any]) -> None:
 
 
 def _sha256(data: bytes) -> str:
-    import hashlib
-
     return hashlib.sha256(data).hexdigest()
 
 

@@ -1,5 +1,6 @@
 """Bad command lines get one line naming the flag and what is allowed (exit 2), before any work."""
 
+import json
 import os
 import re
 import shutil
@@ -687,3 +688,16 @@ def test_a_warning_is_one_line_as_errors_are(tmp_path, monkeypatch, capsys):
     # Python's own format is two lines: "FILE:LINE: OutOfTrainingRangeWarning: ..." and the source
     assert warned == ["persim: warning: parameter 'force' of HeteroCartPole-v0 = 25 is outside the "
                       "training range [2, 18]: the offline datasets hold no agent like this"]
+
+
+def test_a_reader_that_leaves_early_gets_no_traceback_and_the_files_are_written(cartpole_model, tmp_path):
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    js, png = tmp_path / "r.json", tmp_path / "r.png"
+    for argv in (["envs"], ["eval", "predict", "--model", str(cartpole_model), "--units", "0", "--episodes",
+                            "2", "--json", str(js), "--plot", str(png)]):
+        run = subprocess.Popen([sys.executable, "-m", "persim_agent", *argv], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, env=env, cwd=tmp_path)
+        run.stdout.close()          # `persim ... | head -c1`: the reader is gone before the table
+        err = run.stderr.read().decode()
+        assert run.wait(timeout=120) == 141 and "Error" not in err and "persim:" not in err, err   # as `cat`
+    assert json.loads(js.read_text())["units"][0]["unit"] == 0 and png.stat().st_size > 1000

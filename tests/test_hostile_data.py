@@ -1,6 +1,7 @@
 """Hostile inputs to ``persim policy train``, its checkpoints and cards, and to datasets: each is
 refused with one line naming the file or argument, before any work or output."""
 
+import hashlib
 import json
 import os
 import shutil
@@ -438,7 +439,7 @@ def test_a_fifo_in_a_policy_zips_place_is_refused_not_waited_on(trained_policy, 
             policy_training.read_policy_card(out)
         from persim_gym.policies import load_weights
         with pytest.raises(ValueError, match="is not a regular file"):
-            load_weights(out, "HeteroCartPole-v0", "ppo")
+            load_weights(out, "HeteroCartPole-v0", "ppo", sha256="0" * 64)
     finally:
         signal.alarm(0)
 
@@ -519,4 +520,69 @@ def test_a_policy_zip_that_would_inflate_beyond_any_policy_is_refused_before_inf
             f.write(bytes(2**24))
     assert bomb.stat().st_size < 2 * 2**20
     with pytest.raises(ValueError, match=r"policy\.pth would inflate to 272 MiB, beyond 256 MiB"):
-        load_weights(bomb, "HeteroCartPole-v0", "ppo")
+        load_weights(bomb, "HeteroCartPole-v0", "ppo", sha256=hashlib.sha256(bomb.read_bytes()).hexdigest())
+
+
+def _reweighted(src: Path, dst: Path) -> Path:
+    """A copy of the policy zip ``src`` whose weights are negated: the same architecture, intact
+    CRCs, another policy."""
+    import io
+    import zipfile
+
+    with zipfile.ZipFile(src) as z, zipfile.ZipFile(dst, "w") as out:
+        for item in z.namelist():
+            data = z.read(item)
+            if item == "policy.pth":
+                state = torch.load(io.BytesIO(data), weights_only=True)
+                buf = io.BytesIO()
+                torch.save({k: -v if v.is_floating_point() else v for k, v in state.items()}, buf)
+                data = buf.getvalue()
+            out.writestr(item, data)
+    return dst
+
+
+@pytest.mark.parametrize("recipe", ["removed", None])
+def test_a_card_without_its_recipe_still_refuses_a_swapped_zip(cartpole_model, trained_policy, tmp_path,
+                                                               capsys, recipe):
+    def edit(card, value):
+        card.pop("recipe") if value == "removed" else card.update(recipe=value)
+    out, _ = _edited_copy(trained_policy, tmp_path, edit, recipe)
+    _reweighted(trained_policy, out)
+    assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "sb3", "--policy-file",
+                 str(out), "--units", "0", "--episodes", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "is not the one its card policy.json records (its SHA-256 differs)" in err and err.count("\n") == 1
+
+
+def test_a_policy_zip_swapped_after_its_check_is_refused_not_loaded(cartpole_model, trained_policy,
+                                                                    tmp_path, monkeypatch):
+    from persim_agent.kinds import load_model
+
+    out, card = _edited_copy(trained_policy, tmp_path, lambda c, v: None, None)
+    other = _reweighted(trained_policy, tmp_path / "other.zip")
+    check = policy_training._check_card_matches
+
+    def check_then_swap(path, card):   # the swap lands between the check and the load
+        check(path, card)
+        os.replace(other, path)
+    monkeypatch.setattr(policy_training, "_check_card_matches", check_then_swap)
+    with pytest.raises(ValueError, match="is not the one its card policy.json records"):
+        policy_training.policy_actor(out, card, load_model(cartpole_model), 0)
+
+
+def test_a_behaviour_policy_zip_swapped_whole_is_refused(tmp_path, monkeypatch):
+    from persim_gym import policies
+
+    root = tmp_path / "policies"
+    monkeypatch.setenv("PERSIM_POLICY_DIR", str(root))
+    shutil.copytree(policies.SHIPPED_POLICIES / "cartpole", root / "cartpole")
+    policies.load_policy("HeteroCartPole-v0", 0)                     # the pair as shipped loads
+    shutil.copy(root / "cartpole" / "test-policy.zip", root / "cartpole" / "train-agent-0.zip")
+    swapped = r"train-agent-0.zip is not the one its card train-agent-0.json records \(its SHA-256 differs\)"
+    with pytest.raises(ValueError, match=swapped):
+        policies.load_policy("HeteroCartPole-v0", 0)
+    card = root / "cartpole" / "train-agent-1.json"
+    fields = json.loads(card.read_text())
+    card.write_text(json.dumps({k: v for k, v in fields.items() if k != "policy_sha256"}))
+    with pytest.raises(ValueError, match="lacks the field 'policy_sha256'"):
+        policies.load_policy("HeteroCartPole-v0", 1)

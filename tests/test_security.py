@@ -3,6 +3,7 @@ code from it."""
 
 import base64
 import contextlib
+import hashlib
 import json
 import pickle
 import shutil
@@ -16,6 +17,11 @@ import pytest
 from persim_agent.cli import main
 from persim_gym import policies
 from persim_gym.policies import load_policy, load_weights, policy_path
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
 
 DS = "persim/cartpole/random-v0"
 
@@ -79,13 +85,13 @@ def test_persim_never_runs_code_from_a_policy_file(tmp_path, cartpole_model, cap
                  str(evil), "--units", "0", "--episodes", "1"]) == 2
     assert "--trust-policy-file" in capsys.readouterr().err and not marker.exists()
     # with a card naming an algorithm only its weights are read: refused, nothing run
-    evil.with_suffix(".json").write_text(json.dumps({"algo": "ppo"}))
+    evil.with_suffix(".json").write_text(json.dumps({"algo": "ppo", "policy_sha256": _sha256(evil)}))
     assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "sb3", "--policy-file",
                  str(evil), "--units", "0", "--episodes", "1"]) == 2
     assert "holds no ppo MlpPolicy weights" in capsys.readouterr().err and not marker.exists()
     # fine-tuning from it reads weights only too
     with pytest.raises(ValueError, match="holds no dqn MlpPolicy weights"):
-        load_weights(evil, "HeteroCartPole-v0", "dqn")
+        load_weights(evil, "HeteroCartPole-v0", "dqn", sha256=_sha256(evil))
     assert main(["behaviour", "train", "--env", "HeteroCartPole-v0", "--which", "0", "--init",
                  str(tmp_path / "missing.zip"), "--out", str(tmp_path)]) == 2
     assert "--init " + str(tmp_path / "missing.zip") + ": no such policy file" in capsys.readouterr().err
@@ -491,7 +497,8 @@ def test_a_policy_with_non_finite_weights_is_refused(tmp_path):
             out.writestr(item, data)
     card = policies.read_card(src.with_suffix(".json"))
     with pytest.raises(ValueError, match="holds non-finite values"):
-        load_weights(bad, "HeteroCartPole-v0", card["algo"], card["hyperparameters"].get("policy_kwargs"))
+        load_weights(bad, "HeteroCartPole-v0", card["algo"], card["hyperparameters"].get("policy_kwargs"),
+                     sha256=_sha256(bad))
 
 
 def test_a_planted_build_folder_whose_replaced_is_a_link_installs_nothing(tmp_path, cartpole_dataset):
