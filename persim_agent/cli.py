@@ -984,15 +984,22 @@ def _model_files() -> tuple[str, ...]:
 
 
 def _check_report_name(flag: str, path: Path) -> None:
-    """A report (``--json``, ``--plot``) ends in its suffix and replaces no model file or policy card."""
+    """A report (``--json``, ``--plot``) ends in its suffix and replaces no model file, policy or
+    dataset card, or training checkpoint state (``X.json`` beside an ``X.zip``, ``X.pt`` or
+    ``X.md``, any ``*.ckpt.json``)."""
     want = REPORT_SUFFIX[flag]
     if path.suffix.lower() != want:
         raise ValueError(f"{flag} {path}: {flag} writes a {want} file; give a name ending in {want}")
     if path.name in _model_files():
         raise ValueError(f"{flag} {path}: {path.name} is a model's own file; give another name")
-    if path.with_suffix(".zip").exists():
-        raise ValueError(f"{flag} {path}: it is the card of the policy {path.with_suffix('.zip')}; "
-                         f"give another name")
+    if path.name.lower().endswith(".ckpt.json"):
+        raise ValueError(f"{flag} {path}: the name of an interrupted training's state, which --resume "
+                         f"reads; give another name")
+    if want == ".json":
+        for kind, suffix in (("the card of the policy", ".zip"), ("the state of", ".pt"),
+                             ("the card beside", ".md")):
+            if path.with_suffix(suffix).exists():
+                raise ValueError(f"{flag} {path}: it is {kind} {path.with_suffix(suffix)}; give another name")
 
 
 def _check_writable(flag: str, path: str | Path | None, directory: bool = True,

@@ -35,6 +35,7 @@ def write_card(dataset_id: str, out_dir: Path | None = None) -> Path:
                          f"inside {out_dir}); refusing")
     no_link(out_dir)
     check_output_name(out_dir / f"{stem}.json", out_dir / f"{stem}.md", out_dir.parent / "README.md")
+    _check_card_is_ours(out_dir / f"{stem}.json", dataset_id)
     out_dir.mkdir(parents=True, exist_ok=True)
     ref = paper.lookup("dataset_stats", st["env_id"], st["policy"])
     rows = [[k, v] for k, v in st.items() if k != "test_agent_returns"]
@@ -53,6 +54,20 @@ def write_card(dataset_id: str, out_dir: Path | None = None) -> Path:
         for name, content in ((f"{stem}.json", json.dumps(st, indent=2) + "\n"), (f"{stem}.md", text)):
             stack.enter_context(atomic_target(out_dir / name)).write_text(content)
     return out_dir / f"{stem}.md"
+
+
+def _check_card_is_ours(card: Path, dataset_id: str) -> None:
+    """Refuse to replace a card of another dataset (``a/b-v0`` and ``a-b-v0`` name one file)."""
+    if not card.exists():
+        return
+    try:
+        other = read_json_file(card, "dataset card").get("dataset_id")
+    except (OSError, ValueError, AttributeError):
+        other = None
+    if other != dataset_id:
+        whose = f"dataset {other!r}" if isinstance(other, str) else "no dataset persim can read"
+        raise ValueError(f"{card} is the card of {whose}, not of {dataset_id!r}; give another --out "
+                         f"or remove that card")
 
 
 def write_index(out_dir: Path | None = None) -> Path:

@@ -486,8 +486,10 @@ def test_a_report_replaces_no_weights_card_or_dataset_file(tmp_path, monkeypatch
     data = root / "persim" / "cartpole" / "random-v0" / "data"
     data.mkdir(parents=True)
     model, policy = tmp_path / "m", tmp_path / "p"
-    for d, names in ((model, ["simulator.pt", "simulator.json"]), (policy, ["policy.zip", "policy.json"]),
-                     (data, ["main_data.hdf5", "metadata.json"])):
+    cards = tmp_path / "cards"
+    for d, names in ((model, ["simulator.pt", "simulator.json"]),
+                     (policy, ["policy.zip", "policy.json", "policy.ckpt.json", "policy.ckpt.pt"]),
+                     (data, ["main_data.hdf5", "metadata.json"]), (cards, ["d-v0.md", "d-v0.json"])):
         d.mkdir(exist_ok=True)
         for n in names:
             (d / n).write_bytes(b"kept")
@@ -500,6 +502,11 @@ def test_a_report_replaces_no_weights_card_or_dataset_file(tmp_path, monkeypatch
          "simulator.json is a model's own file; give another name"),
         (["eval", "reward", "--model", str(model), "--json", str(policy / "policy.json")],
          f"it is the card of the policy {policy / 'policy.zip'}"),
+        # the tenth: an interrupted policy training's state (its --resume was then refused)
+        (["eval", "predict", "--model", str(model), "--json", str(policy / "policy.ckpt.json")],
+         "the name of an interrupted training's state, which --resume reads"),
+        (["eval", "reward", "--model", str(model), "--json", str(cards / "d-v0.json")],
+         f"it is the card beside {cards / 'd-v0.md'}"),
         (["eval", "reward", "--model", str(model), "--json", str(data / "metadata.json")],
          "is inside the Minari datasets root"),
         (["train", "--dataset", "persim/cartpole/random-v0", "--out", str(tmp_path / "o"),
@@ -509,7 +516,7 @@ def test_a_report_replaces_no_weights_card_or_dataset_file(tmp_path, monkeypatch
          "is inside the Minari datasets root")]
     for argv, message in cases:
         _one_line_refusal(argv, message, capsys)
-    assert all(f.read_bytes() == b"kept" for d in (model, policy, data) for f in d.iterdir())
+    assert all(f.read_bytes() == b"kept" for d in (model, policy, data, cards) for f in d.iterdir())
     assert not (data / "cards").exists() and not (data.parent / "tb").exists()
 
 

@@ -1033,6 +1033,22 @@ def test_two_datasets_of_one_env_and_policy_get_two_cards(root, tmp_path):
                      "persim-cartpole-other-v0.json", "persim-cartpole-other-v0.md"]
 
 
+def test_two_dataset_ids_that_name_one_card_file_do_not_replace_each_other(root, tmp_path, capsys):
+    """The tenth hostile run: persim/cartpole-other-v0 and persim-cartpole/other-v0 both name
+    persim-cartpole-other-v0.*, and the second replaced the first, both saying "wrote"."""
+    first, second = "persim/cartpole/other-v0", "persim/cartpole-other-v0"
+    for dataset_id, seed in ((first, 5), (second, 6)):
+        if dataset_id not in datasets.local_datasets():
+            datasets.build("HeteroCartPole-v0", "random", 6, seed=seed, dataset_id=dataset_id, progress=False)
+    assert main(["data", "card", "--dataset", first, "--out", str(tmp_path)]) == 0
+    card = (tmp_path / "cards" / "persim-cartpole-other-v0.json").read_bytes()
+    assert main(["data", "card", "--dataset", second, "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert f"is the card of dataset {first!r}, not of {second!r}" in err and err.count("\n") == 1
+    assert (tmp_path / "cards" / "persim-cartpole-other-v0.json").read_bytes() == card
+    assert main(["data", "card", "--dataset", first, "--out", str(tmp_path)]) == 0   # its own: replaced
+
+
 def test_a_fifo_among_the_cards_is_one_line_not_a_wait(root, tmp_path, monkeypatch, capsys):
     (tmp_path / "cards").mkdir()
     os.mkfifo(tmp_path / "cards" / "pendulum-pure.json")        # another dataset's card
