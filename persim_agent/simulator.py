@@ -378,8 +378,8 @@ class PersonalizedSimulator:
         try:
             payload = load_weights(io.BytesIO(data))
         except Exception as e:  # torch raises several types for damaged files
-            raise CheckpointError(f"{file} is truncated or corrupt ({type(e).__name__}); "
-                                  f"retrain or restore it") from None
+            why = str(e).splitlines()[0][:160] if isinstance(e, ValueError) and str(e) else type(e).__name__
+            raise CheckpointError(f"{file} is truncated or corrupt ({why}); retrain or restore it") from None
         if not isinstance(payload, dict) or payload.get("format_version") != FORMAT_VERSION:
             got = payload.get("format_version") if isinstance(payload, dict) else None
             raise CheckpointError(f"{file} has format version {got!r}; this persim reads version "

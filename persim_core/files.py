@@ -222,7 +222,28 @@ def load_weights(source: Any) -> Any:
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return torch.load(source, map_location="cpu", weights_only=True)
+        loaded = torch.load(source, map_location="cpu", weights_only=True)
+    _check_views(loaded)
+    return loaded
+
+
+def _check_views(value: Any, depth: int = 0) -> None:
+    """Refuse a tensor that declares more elements than its storage holds (a stride of 0 lets a
+    136 KB file declare 10**11 elements, allocated by the first whole-tensor operation); persim
+    saves only plain tensors."""
+    import torch
+
+    if torch.is_tensor(value):
+        held = value.untyped_storage().nbytes() // max(1, value.element_size())
+        if value.numel() > held:
+            raise ValueError(f"a tensor of shape {tuple(value.shape)} declares {value.numel():,} elements "
+                             f"over a storage of {held:,} (a stride trick; persim saves plain tensors)")
+    elif depth < 32 and isinstance(value, dict):
+        for v in value.values():
+            _check_views(v, depth + 1)
+    elif depth < 32 and isinstance(value, (list, tuple)):
+        for v in value:
+            _check_views(v, depth + 1)
 
 
 #: how many bytes longer than its target's name the temporary name of :func:`atomic_target` is

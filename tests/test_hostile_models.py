@@ -144,6 +144,19 @@ def test_values_finite_in_float64_but_not_in_float32_are_refused(run, tmp_path, 
         PersonalizedSimulator.from_bytes((m / CHECKPOINT_NAME).read_bytes(), origin=m / CHECKPOINT_NAME)
 
 
+def test_a_tensor_declaring_more_elements_than_it_stores_is_refused_unallocated(run, tmp_path, capsys):
+    """The tenth hostile run: a 136 KB simulator.pt whose one tensor declares 10**11 elements over
+    one (stride 0) crashed check, eval and the learned env in the allocator (400 GB asked)."""
+    def change(p):
+        p["state_dict"]["action_table"] = torch.zeros(1).as_strided((10**11,), (0,))
+    m = crafted(run[0], tmp_path, change)
+    assert (m / CHECKPOINT_NAME).stat().st_size < 2**20
+    assert main(["check", "--model", str(m)]) == 2
+    err = capsys.readouterr().err
+    assert "declares 100,000,000,000 elements over a storage of 1 (a stride trick" in err
+    assert err.count("\n") == 1
+
+
 def test_repair_refuses_a_history_of_strings_and_leaves_the_files(run, tmp_path, capsys):
     m = crafted(run[0], tmp_path, _history("train_loss", "abc"))
     before = sorted(os.listdir(m))
