@@ -86,13 +86,15 @@ def choose_rank(data: Transitions, kind: str = "persim", seed: int = 0, device: 
 
 def check_ensemble_memory(dataset_id: str, kind: str = "persim", **overrides: Any) -> None:
     """Refuse an ensemble of ``kind`` (``ensemble`` members, of ``rank`` for persim and pooled;
-    the preset's unless overridden) whose weights, gradients and Adam moments would not fit in
-    memory, from the dataset's metadata alone: before its transitions are read."""
+    the preset's unless overridden) whose weights, gradients and Adam moments, with one batch's
+    activations and their gradients, would not fit in memory, from the dataset's metadata alone:
+    before its transitions are read."""
     from persim_agent.model import parameters_per_member
     from persim_gym.datasets import load_dataset, persim_metadata
     from persim_core.files import check_memory
 
-    meta = persim_metadata(load_dataset(dataset_id))
+    ds = load_dataset(dataset_id)
+    meta = persim_metadata(ds)
     space = gym.make(meta["env_id"]).action_space
     discrete = isinstance(space, gym.spaces.Discrete)
     state_dim = len(persim_gym.family(meta["env_id"]).state_names)
@@ -106,10 +108,13 @@ def check_ensemble_memory(dataset_id: str, kind: str = "persim", **overrides: An
         units, state_dim, p.rank, p.state_hidden,
         int(space.n) if discrete else None, None if discrete else int(np.prod(space.shape)),
         p.action_hidden)
+    # per sample: every layer's output and its gradient (float32), the inputs and the deltas
+    widths = sum(p.state_hidden) + state_dim * p.rank + sum(p.action_hidden) + p.rank + 4 * state_dim
+    batch = min(p.batch_size, int(ds.total_steps))    # the batch is never larger than the data
+    need = p.ensemble * (16 * params + 2 * 4 * batch * widths)
     if overrides.get("rank") is not None and overrides.get("ensemble") is None:   # the rank asked for
-        check_memory("rank", f"{p.rank} ({p.ensemble} members, {units} units)", 16 * p.ensemble * params)
-    check_memory("ensemble", f"{p.ensemble} (members of rank {p.rank}, {units} units)",
-                 16 * p.ensemble * params)
+        check_memory("rank", f"{p.rank} ({p.ensemble} members, {units} units)", need)
+    check_memory("ensemble", f"{p.ensemble} (members of rank {p.rank}, batch {batch}, {units} units)", need)
 
 
 def train(dataset_id: str, out: str | Path, kind: str = "persim", seed: int = 0,

@@ -7,6 +7,7 @@ import dataclasses
 import errno
 import math
 import os
+import re
 import signal
 import sys
 import threading
@@ -93,8 +94,9 @@ def _device(text: str) -> str:
     return text
 
 
-#: the largest unit id a command line may name (ranges are checked before they are expanded)
-MAX_UNIT = 10**7 - 1
+#: the largest unit id a command line may name, and how many it may name (ranges are checked
+#: before they are expanded)
+MAX_UNIT, MAX_UNITS_NAMED = 10**7 - 1, 10**6
 
 
 def _units_list(text: str) -> list[int]:
@@ -106,6 +108,9 @@ def _units_list(text: str) -> list[int]:
             low, high = int(low), int(high or low)
             if max(low, high) > MAX_UNIT:
                 raise argparse.ArgumentTypeError(f"unit ids go up to {MAX_UNIT:,}, got {part[:40]!r}")
+            if len(units) + high - low + 1 > MAX_UNITS_NAMED:
+                raise argparse.ArgumentTypeError(f"names more than {MAX_UNITS_NAMED:,} unit ids, "
+                                                 f"got {text[:40]!r}{'...' if len(text) > 40 else ''}")
             units += range(low, high + 1)
     except ValueError:
         units = None
@@ -880,10 +885,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, TypeError, FileNotFoundError, FileExistsError, FloatingPointError) as e:
         print(f"persim: error: {_one_line(e)}", file=sys.stderr)
         return 2
+    except MemoryError:
+        print("persim: error: out of memory (a size beyond what this process may allocate); use "
+              "smaller values", file=sys.stderr)
+        return 1
     except RecursionError:   # a JSON file nested thousands deep (json's reader recurses)
         print("persim: error: an input file is nested too deeply to read (RecursionError); it is "
               "not one persim wrote", file=sys.stderr)
         return 2
+    except RuntimeError as e:
+        if "allocate" not in str(e):   # torch's allocator: "... you tried to allocate N bytes"
+            raise
+        asked = re.search(r"allocate (\d+) bytes", str(e))
+        print(f"persim: error: out of memory: torch could not allocate "
+              f"{f'{int(asked[1]) / 2**30:.1f} GiB' if asked else 'a tensor'} (the estimate before the "
+              f"work allowed it; a memory limit or other processes took the rest); use smaller values",
+              file=sys.stderr)
+        return 1
     except BrokenPipeError:   # `persim ... | head`: the reader left; say nothing more, as cat does
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141

@@ -396,11 +396,31 @@ def env_bytes(entry_point: str, state_dim: int) -> int:
 
 def check_memory(name: str, value: object, needed_bytes: float, share: float = 0.5) -> None:
     """Refuse ``name=value`` before allocating when it would need more than ``share`` of this
-    machine's memory (``needed_bytes`` is the caller's estimate)."""
+    machine's memory, or more than this process may still map under its address-space limit
+    (``ulimit -v``), ``needed_bytes`` being the caller's estimate."""
     try:
         total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     except (ValueError, OSError, AttributeError):
         return  # unknown here: no check
-    if needed_bytes > share * total:
+    limit, what = share * total, f"{share:.0%} of this machine's {total / 2**30:.1f} GiB"
+    left = _address_space_left()
+    if left is not None and left < limit:
+        limit, what = left, f"the {max(left, 0) / 2**30:.1f} GiB this process may still map (ulimit -v)"
+    if needed_bytes > limit:
         raise ValueError(f"{name}={value} would need about {needed_bytes / 2**30:.1f} GiB, more than "
-                         f"{share:.0%} of this machine's {total / 2**30:.1f} GiB; use a smaller value")
+                         f"{what}; use a smaller value")
+
+
+def _address_space_left() -> float | None:
+    """Bytes this process may still map under ``RLIMIT_AS`` (``None``: no limit, or unknown)."""
+    import resource
+
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    if soft == resource.RLIM_INFINITY:
+        return None
+    try:
+        with open("/proc/self/statm") as f:
+            mapped = int(f.read().split()[0]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return None
+    return float(soft - mapped)

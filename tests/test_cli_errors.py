@@ -27,6 +27,9 @@ CASES = [
     # a range is bounded before it is expanded (0-1000000000 filled memory)
     (["eval", "predict", "--model", "m", "--units", "0-1000000000"],
      "argument --units: unit ids go up to 9,999,999, got '0-1000000000'"),
+    # and their count before they are expanded (40 ranges of 10**7 ended in a MemoryError)
+    (["eval", "predict", "--model", "m", "--units", "0-999999,0-1"],
+     "argument --units: names more than 1,000,000 unit ids, got '0-999999,0-1'"),
     (["policy", "train", "--model", "m", "--eval-units", "5,99999999999", "--out", "o"],
      "argument --eval-units: unit ids go up to 9,999,999, got '99999999999'"),
     (["train", "--dataset", "d", "--out", "o", "--patience", "-2"],
@@ -216,7 +219,8 @@ TOO_BIG = [
     (["eval", "reward", "--candidates", "1000000000"], "candidates=1000000000 (horizon 50)"),
     (["eval", "reward", "--planner", "true-mpc", "--candidates", "1000000000"],
      "candidates=1000000000 (horizon 50)"),
-    (["train", "--ensemble", "100000", "--rank", "1000"], "ensemble=100000 (members of rank 1000, 40 units)"),
+    (["train", "--ensemble", "100000", "--rank", "1000"],
+     "ensemble=100000 (members of rank 1000, batch 256, 40 units)"),
     # episodes planned together: named as such, and never more of them than there are episodes
     (["eval", "reward", "--episodes", "1000", "--lockstep", "1000000000", "--candidates", "5000"],
      "lockstep=1000000000 (5000 episodes planned together, candidates 5000, horizon 50)"),
@@ -233,6 +237,34 @@ def test_sizes_that_cannot_fit_in_memory_are_refused_before_allocation(cartpole_
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert f"GiB, more than 50% of this machine's {total:.1f} GiB; use a smaller value" in err
+
+
+def test_a_training_estimate_counts_a_batchs_activations_not_only_the_weights(cartpole_model):
+    """The tenth hostile run: --ensemble 100000 passed (weights: about 5 GiB), then asked the
+    allocator for 26 GB of one layer's outputs."""
+    from persim_agent import api
+
+    with pytest.raises(ValueError, match=r"ensemble=100000 \(members of rank 5, batch 256, 40 units\) "
+                                         r"would need about [0-9.]+ GiB"):
+        api.check_ensemble_memory("persim/cartpole/random-v0", ensemble=100000)
+    api.check_ensemble_memory("persim/cartpole/random-v0", ensemble=10)
+
+
+def test_the_memory_check_honours_the_process_address_space_limit(cartpole_model, tmp_path):
+    """The tenth hostile run: under `ulimit -v 4000000` a size within half the machine's memory
+    passed the check and ended in the allocator's traceback."""
+    import resource
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    argv = ["eval", "reward", "--model", str(cartpole_model), "--units", "0", "--episodes", "1",
+            "--candidates", "200000", "--horizon", "100"]
+    run = subprocess.run([sys.executable, "-m", "persim_agent", *argv],
+                         capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300,
+                         preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_AS, (4 * 10**9, 4 * 10**9)))
+    assert run.returncode == 2, run.stderr[-500:]
+    assert re.fullmatch(r"persim: error: candidates=200000 \(horizon 100\) would need about [0-9.]+ GiB, "
+                        r"more than the [0-9.]+ GiB this process may still map \(ulimit -v\); use a "
+                        r"smaller value\n", run.stderr), run.stderr[-500:]
 
 
 @pytest.mark.parametrize("flag, variable", [(["--threads", "50000"], None), ([], "50000"),
