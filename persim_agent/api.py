@@ -141,8 +141,21 @@ def train(dataset_id: str, out: str | Path, kind: str = "persim", seed: int = 0,
     check_kind(kind)
     if resume and select_rank:
         raise ValueError("--resume continues one interrupted training; give it without --select-rank")
+    if select_rank and MODEL_KINDS[kind] is cadm.CaDMSimulator:
+        raise ValueError(f"--select-rank chooses the tensor rank of persim and pooled models; a {kind} "
+                         f"model has none")
+    if select_rank and overrides.get("rank") is not None:
+        raise ValueError(f"--rank {overrides['rank']} and --select-rank: the rank is either given or "
+                         f"chosen; give one of them")
     checkpoint = Path(out) / TRAINING_CHECKPOINT
     check_ensemble_memory(dataset_id, kind, **overrides)
+    if overrides.get("patience") and MODEL_KINDS[kind] is not cadm.CaDMSimulator:
+        from persim_gym.datasets import load_dataset, persim_metadata
+
+        p = preset(persim_metadata(load_dataset(dataset_id))["env_id"], **overrides)
+        if p.val_fraction == 0:
+            raise ValueError(f"--patience {p.patience} stops on the validation error, and val_fraction 0 "
+                             f"holds no validation set out; give --val-fraction > 0 or no --patience")
     data = load_transitions(dataset_id)
     if select_rank:
         rank, scores = choose_rank(data, kind, seed, device, backend=backend, address=address,

@@ -883,6 +883,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except (ValueError, TypeError, FileNotFoundError, FileExistsError, FloatingPointError) as e:
+        _close_progress_bars()   # the message on a line of its own
         print(f"persim: error: {_one_line(e)}", file=sys.stderr)
         return 2
     except MemoryError:

@@ -740,3 +740,18 @@ def test_a_reader_that_leaves_early_gets_no_traceback_and_the_files_are_written(
         err = run.stderr.read().decode()
         assert run.wait(timeout=120) == 141 and "Error" not in err and "persim:" not in err, err   # as `cat`
     assert json.loads(js.read_text())["units"][0]["unit"] == 0 and png.stat().st_size > 1000
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--val-fraction", "0", "--patience", "1"],
+     "--patience 1 stops on the validation error, and val_fraction 0 holds no validation set out"),
+    (["--select-rank", "--rank", "3"], "--rank 3 and --select-rank: the rank is either given or chosen"),
+    (["--kind", "cadm", "--select-rank"], "--select-rank chooses the tensor rank of persim and pooled "
+                                          "models; a cadm model has none")])
+def test_train_flags_that_would_be_ignored_are_refused_before_the_work(cartpole_model, tmp_path, capsys,
+                                                                       flags, message):
+    """The tenth hostile run: each trained with exit 0 (or named a --rank never given, late)."""
+    out = tmp_path / "o"
+    _one_line_refusal(["train", "--dataset", "persim/cartpole/random-v0", "--out", str(out), "--epochs", "1",
+                       *flags], message, capsys)
+    assert not out.exists()
