@@ -413,6 +413,10 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
         raise ValueError(f"policy must be one of {', '.join(POLICY_NAMES)}, got {policy!r}")
     if isinstance(agents, (int, np.integer)) and not isinstance(agents, bool):
         check_memory("agents", int(agents), int(agents) * _bytes_per_episode(fam.env_id))
+        if int(agents) < len(fam.test_agents):
+            raise ValueError(f"agents={agents} cannot hold the {len(fam.test_agents)} test agents of "
+                             f"{fam.env_id} (units 0-{len(fam.test_agents) - 1}); use agents >= "
+                             f"{len(fam.test_agents)}, or an agents file")
         units = fam.sample_agents(int(agents), seed)
     elif isinstance(agents, Sequence) and agents and all(isinstance(a, Mapping) for a in agents):
         units = [unit_record(fam, a) for a in agents]
@@ -445,6 +449,14 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
         if final.exists() and not force:
             raise FileExistsError(f"dataset {dataset_id!r} already exists at {final}; pass --force "
                                   f"(force=True) to replace it")
+        for folder in [final, *final.parents]:    # a file in a folder's place, found only at the end
+            if folder == root:
+                break
+            if folder.exists() and not folder.is_dir():
+                raise ValueError(f"dataset_id {dataset_id!r}: {folder} is a file, where the dataset's "
+                                 f"folder must be; remove it or choose another id")
+        with exclusive_lock(root / COMMIT_LOCK, "the datasets root's commit lock", wait=True):
+            pass   # a directory or link at the commit lock: refused now, not after collecting
         if policy != "random":  # fail before collecting if a policy file is missing
             for src in {fam.nearest(a, fam.policy_training_agents) for a in units}:
                 BehaviourPolicy(fam.env_id, policy, fam.policy_training_agents[src])

@@ -120,12 +120,17 @@ class Family:
         return validate_batch(self.params, values, num_envs, self.env_id)
 
     def switched(self, made_with: Mapping[str, Any], options: Mapping[str, Any] | None,
-                 num_envs: int | None = None) -> dict[str, Any] | None:
+                 num_envs: int | None = None, allowed: tuple[str, ...] = ()) -> dict[str, Any] | None:
         """The agent a ``reset(options={"params": {...}})`` switches to (names left out keep the
         values the env was made with), checked; ``None`` when the options ask for no switch.
-        With ``num_envs`` the values are per-env arrays, as in the vector envs."""
+        With ``num_envs`` the values are per-env arrays, as in the vector envs. Keys other than
+        ``params`` and the base env's own options (``allowed``) are refused, not ignored."""
         if options is not None and not isinstance(options, Mapping):
             raise ValueError(f"reset options must be a dict (e.g. {{'params': {{...}}}}), got {options!r}")
+        unknown = sorted(map(str, set(options or ()) - {"params", *allowed}))
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {unknown} for {self.env_id}; known: "
+                             f"{', '.join(['params', *allowed])}")
         if not options or options.get("params") is None:
             return None
         merged = {**made_with, **options["params"]}

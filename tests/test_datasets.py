@@ -211,7 +211,7 @@ def test_a_nested_id_built_while_another_builds_is_not_deleted_by_it(minari_root
     (["--env", "Pendulum-v1", "--policy", "random"], "unknown environment 'Pendulum-v1'"),
     (["--env", "HeteroCartPole-v0", "--policy", "expert"], "policy must be one of random, pure"),
     (["--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "3"],
-     "n=3 agents cannot hold the 5 test agents"),
+     "agents=3 cannot hold the 5 test agents of HeteroCartPole-v0 (units 0-4); use agents >= 5"),
     (["--env", "HeteroCartPole-v0", "--policy", "random", "--agents-file", "BAD"], "is not valid JSON"),
     (["--env", "HeteroCartPole-v0", "--policy", "random", "--agents-file", "LIST"], "non-empty JSON list"),
     (["--env", "HeteroCartPole-v0", "--policy", "random", "--agents-file", "RANGE"],

@@ -484,3 +484,23 @@ def test_halfcheetah_compiles_without_mujocos_settotalmass_notice(tmp_path, monk
         t.join()
     assert "settotalmass" not in capfd.readouterr().err
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists() and mujoco.get_mju_user_warning() is None
+
+
+@pytest.mark.parametrize("env_id, options, message", [
+    ("HeteroCartPole-v0", {"low": -1e39, "high": 1e39}, "low/high give an impossible initial state"),
+    ("HeteroMountainCar-v0", {"low": 5, "high": 6}, r"state\[0\] \(position\) = 5\.6.* in \[-1\.2, 0\.6\]"),
+    ("HeteroPendulum-v0", {"y_init": 100}, r"x_init/y_init give an impossible initial state"),
+    ("HeteroCartPole-v0", {"parms": {"force": 2.0}},
+     r"unknown reset option\(s\) \['parms'\].*params, low, high"),
+    ("HeteroHalfCheetah-v0", {"low": 1}, r"unknown reset option\(s\) \['low'\] for HeteroHalfCheetah-v0"),
+])
+def test_reset_options_that_give_an_impossible_state_or_are_unknown_are_refused(env_id, options, message):
+    """The tenth hostile run: Gymnasium's low/high gave -inf or out-of-space states, and a
+    mistyped key was ignored (the learned env refused both)."""
+    env = gym.make(env_id)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)   # Gymnasium's own cast of 1e39 to float32
+        with pytest.raises(ValueError, match=message):
+            env.reset(seed=0, options=options)
+    obs, _ = env.reset(seed=0, options={"low": -0.1, "high": 0.1} if "Pole" in env_id else None)
+    assert env.observation_space.contains(obs)

@@ -1062,3 +1062,28 @@ def test_a_fifo_among_the_cards_is_one_line_not_a_wait(root, tmp_path, monkeypat
     err = capsys.readouterr().err
     assert "policy card" in err and "x.json is not a regular file" in err
     assert len(err.strip().splitlines()) == 1
+
+
+# --------------------------------------------------------------------------- tenth hostile run
+@pytest.mark.parametrize("block", ["file-in-a-folders-place", "directory-at-the-commit-lock"])
+def test_a_blocked_dataset_place_is_refused_before_collecting(tmp_path, monkeypatch, capsys, block):
+    """Both were reported only after the whole collection, the first as a bare [Errno 17]."""
+    from persim_gym import datasets as ds_module
+
+    root = tmp_path / "minari"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    (root / "hx").mkdir(parents=True)
+    if block == "file-in-a-folders-place":
+        (root / "hx" / "afile").write_text("hi")
+        dataset_id = "hx/afile/y-v0"
+        message = f"dataset_id 'hx/afile/y-v0': {root / 'hx' / 'afile'} is a file"
+    else:
+        (root / ds_module.COMMIT_LOCK).mkdir()
+        dataset_id, message = "hx/lockdir-v0", "is a directory, where persim keeps a lock file"
+    collected = []
+    real = ds_module._collect
+    monkeypatch.setattr(ds_module, "_collect", lambda *a, **k: collected.append(1) or real(*a, **k))
+    assert main(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "6",
+                 "--dataset", dataset_id]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1 and collected == []

@@ -61,11 +61,18 @@ class HeteroClassicMixin:
         self.params = params
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        """``options["params"]`` switches to another agent (missing names: the made-with values)."""
-        if (agent := self.family.switched(self._made_with, options)) is not None:
+        """``options["params"]`` switches to another agent (missing names: the made-with values);
+        Gymnasium's ``low``/``high`` bound the initial state, which must be a possible one."""
+        if (agent := self.family.switched(self._made_with, options, allowed=("low", "high"))) is not None:
             self._apply_params(agent)
         obs, info = super().reset(seed=seed, options=options)
         self.state = np.asarray(self.state, dtype=np.float64)
+        if options and ("low" in options or "high" in options):
+            try:
+                check_state(self.state, self.observation_space, self.family.state_names)
+            except ValueError as e:
+                self.state = None
+                raise ValueError(f"reset options low/high give an impossible initial state: {e}") from None
         return obs, info
 
     def step(self, action: Any):

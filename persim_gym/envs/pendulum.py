@@ -159,9 +159,17 @@ class HeteroPendulumEnv(PendulumEnv):
         self.l = params["length"]  # noqa: E741  (Pendulum-v1's name)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        if (agent := FAMILY.switched(self._made_with, options)) is not None:
+        if (agent := FAMILY.switched(self._made_with, options, allowed=("x_init", "y_init"))) is not None:
             self._apply_params(agent)
-        return super().reset(seed=seed, options=options)
+        obs, info = super().reset(seed=seed, options=options)
+        if options and ("x_init" in options or "y_init" in options):
+            try:
+                check_state(obs, self.observation_space, FAMILY.state_names)
+            except ValueError as e:
+                self.state = None
+                raise ValueError(f"reset options x_init/y_init give an impossible initial state: "
+                                 f"{e}") from None
+        return obs, info
 
     def step(self, action: Any):
         if self.state is None:
