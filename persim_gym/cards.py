@@ -57,17 +57,17 @@ def write_card(dataset_id: str, out_dir: Path | None = None) -> Path:
 
 
 def _check_card_is_ours(card: Path, dataset_id: str) -> None:
-    """Refuse to replace a card of another dataset (``a/b-v0`` and ``a-b-v0`` name one file)."""
+    """Refuse to replace the card of another dataset (``a/b-v0`` and ``a-b-v0`` name one file);
+    an unreadable one is replaced (a card is derived from its dataset, rebuilt at will)."""
     if not card.exists():
         return
     try:
         other = read_json_file(card, "dataset card").get("dataset_id")
     except (OSError, ValueError, AttributeError):
-        other = None
-    if other != dataset_id:
-        whose = f"dataset {other!r}" if isinstance(other, str) else "no dataset persim can read"
-        raise ValueError(f"{card} is the card of {whose}, not of {dataset_id!r}; give another --out "
-                         f"or remove that card")
+        return
+    if isinstance(other, str) and other != dataset_id:
+        raise ValueError(f"{card} is the card of dataset {other!r}, not of {dataset_id!r}; give another "
+                         f"--out or remove that card")
 
 
 def write_index(out_dir: Path | None = None) -> Path:
