@@ -98,14 +98,23 @@ def render(cells: list[dict]) -> Path:
                      f"{c['flops_per_step'] / paper['flops_per_step']:.3f}" if paper else "-",
                      f"{rmse:.3f}", f"{np.median(c['rmse']['test']):.3f}",
                      " ".join(f"{x:.0f}" for x in c["icem_returns_selection"]), f"{ret:.0f}",
-                     f"{c['icem_ms_per_decision']:.0f}"])
+                     f"{c['icem_ms_per_decision']:.0f}", c["machine"]["isa"]])
     table = format_table(["network", "FLOPs/step/member", "parameters", "x paper", "median RMSE 5-9",
-                          "median RMSE 0-4", "iCEM return 5-9 (1 ep each)", "mean", "ms/decision"], rows)
+                          "median RMSE 0-4", "iCEM return 5-9 (1 ep each)", "mean", "ms/decision",
+                          "CPU"], rows)
     fig, (a, b) = figure(2, (10, 3.6))
     x = [c["flops_per_step"] for c in cells]
-    a.plot(x, [np.median(c["rmse"]["selection"]) for c in cells], "o-", label="units 5-9")
-    a.plot(x, [np.median(c["rmse"]["test"]) for c in cells], "s--", label="test agents 0-4")
-    b.plot(x, [np.mean(c["icem_returns_selection"]) for c in cells], "o-", color="C2")
+    # the widths at rank 15 as lines; other ranks as points beside them
+    for ranked, style in ((False, "-"), (True, "")):
+        part = [c for c in cells if ("rank" in c["overrides"]) == ranked]
+        px = [c["flops_per_step"] for c in part]
+        a.plot(px, [np.median(c["rmse"]["selection"]) for c in part], "o" + style, color="C0",
+               label="units 5-9" if style else None)
+        a.plot(px, [np.median(c["rmse"]["test"]) for c in part], "s" + style.replace("-", "--"), color="C1",
+               label="test agents 0-4" if style else None)
+        b.plot(px, [np.mean(c["icem_returns_selection"]) for c in part], "o" + style, color="C2")
+    for c, xx in zip(cells, x):
+        a.annotate(c["config"], (xx, np.median(c["rmse"]["test"])), fontsize=7)
     for ax, ylabel in ((a, "median prediction RMSE"), (b, "iCEM return, units 5-9")):
         ax.set_xscale("log")
         ax.xaxis.set_minor_formatter(NullFormatter())   # the minor labels overlap
@@ -115,7 +124,8 @@ def render(cells: list[dict]) -> Path:
         b.annotate(c["config"], (xx, np.mean(c["icem_returns_selection"])), fontsize=7)
     a.legend()
     save(fig, RESULTS / "frontier.png")
-    machine = cells[0]["machine"] if cells else "-"
+    machines = sorted({f"{c['machine']['cpu']}, {c['machine']['cores']} cores, {c['machine']['isa']}"
+                       for c in cells})
     text = "\n".join([
         "# HalfCheetah simulator: model-size frontier (issue 31 item 2)", "",
         "    python benchmarks/model_frontier.py", "",
@@ -125,7 +135,9 @@ def render(cells: list[dict]) -> Path:
         f"over units, as one diverging unit swamps a mean); return: "
         f"iCEM at its authors' settings, one 1000-step episode per training unit 5-9, the five "
         f"planned in lockstep. Units 5-9 choose; the test agents' RMSE is shown beside, never "
-        f"used. Machine: {machine}.", "", table, "", "![frontier](frontier.png)", ""])
+        f"used. Machines (the CPU column): {'; '.join(machines)}, one torch thread, each shared with "
+        f"other jobs: milliseconds compare only loosely, FLOPs exactly.", "", table, "",
+        "![frontier](frontier.png)", ""])
     return write_text_atomic(RESULTS / "README.md", text)
 
 
