@@ -225,9 +225,13 @@ def _cmd_data_card(args: argparse.Namespace) -> int:
 
     _check_writable("--out", Path(args.out) / "cards")
     cards.no_link(Path(args.out) / "README.md")   # before any card is written
-    for dataset_id in _renamed_positional(args, "dataset_id", "--dataset", "dataset"):
-        print(f"wrote {cards.write_card(dataset_id, Path(args.out) / 'cards')}")
-    print(f"wrote {cards.write_index(Path(args.out))}")
+    ids = _renamed_positional(args, "dataset_id", "--dataset", "dataset")
+    for dataset_id in ids:
+        cards.check_cardable(dataset_id)
+    written = [cards.write_card(dataset_id, Path(args.out) / "cards", args.force) for dataset_id in ids]
+    written.append(cards.write_index(Path(args.out)))
+    for path in written:   # after the files: a reader of stdout that leaves early loses none
+        print(f"wrote {path}")
     return 0
 
 
@@ -689,6 +693,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("dataset_id", nargs="*", help=argparse.SUPPRESS)   # deprecated spelling of --dataset
     c.add_argument("--out", default="datasets", help="directory of the cards and README.md "
                    "(default ./datasets, the repository's)")
+    c.add_argument("--force", action="store_true", help="replace a card that records other arrays "
+                   "(a rebuilt or damaged dataset); the old card is kept beside it as .replaced-<time>")
     c.set_defaults(func=_cmd_data_card)
 
     t = sub.add_parser("train", help="train a personalized simulator (ensemble) on a dataset")

@@ -7,11 +7,9 @@ import contextlib
 import dataclasses
 import hashlib
 import io
-import itertools
 import json
 import math
 import os
-import time
 import warnings
 from pathlib import Path
 from collections.abc import Callable, Mapping
@@ -26,8 +24,8 @@ from persim_agent.hardware import warn_slow_bf16
 from persim_agent.model import TensorDynamicsModel
 from persim_agent.presets import ModelPreset
 from persim_agent.training import Normaliser, TrainingHistory, history_problem
-from persim_core.files import (DeferredSignals, atomic_target, load_weights, read_json_file,
-                               read_regular_file, torch_bytes)
+from persim_core.files import (DeferredSignals, atomic_target, keep_as_evidence, load_weights,
+                               read_json_file, read_regular_file, torch_bytes)
 
 FORMAT_VERSION = 1
 #: the largest weight magnitude a simulator may hold (training's stay below 10)
@@ -360,7 +358,7 @@ class PersonalizedSimulator:
             if os.path.lexists(summary_file) and not (summary_file.is_symlink() or summary_file.is_file()):
                 raise CheckpointError(f"{summary_file} is a directory, FIFO or device, not a summary "
                                       f"--repair may replace; remove it, then run --repair again")
-            _keep_as_evidence(summary_file)
+            keep_as_evidence(summary_file)
             sim._write_files(file, sha)
         else:  # the wall time, which the weights file does not hold
             seconds = (recorded.get("training") or {}).get("train_seconds")
@@ -450,20 +448,6 @@ def _written_by(sim: "PersonalizedSimulator", payload: dict[str, Any]) -> "Perso
     """``sim`` with the persim version its checkpoint records (kept when it is saved again)."""
     sim.package_version = str(payload.get("package_version", sim.package_version))
     return sim
-
-
-def _keep_as_evidence(file: Path) -> Path | None:
-    """A hard link to ``file`` under a name not taken yet (``<name>.replaced-<time>[-n]``)."""
-    if not file.exists() or file.is_symlink():
-        return None
-    stamp = time.strftime("%Y%m%dT%H%M%S")
-    for n in itertools.count():
-        kept = file.with_name(f"{file.name}.replaced-{stamp}" + (f"-{n}" if n else ""))
-        try:
-            os.link(file, kept, follow_symlinks=False)
-            return kept
-        except FileExistsError:
-            continue
 
 
 #: summary fields the weights file cannot confirm (the wall time)

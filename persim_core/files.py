@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import errno
+import itertools
 import json
 import os
 import shutil
 import tempfile
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -424,3 +426,17 @@ def _address_space_left() -> float | None:
     except (OSError, ValueError, IndexError):
         return None
     return float(soft - mapped)
+
+
+def keep_as_evidence(file: Path) -> Path | None:
+    """A hard link to ``file`` under a name not taken yet (``<name>.replaced-<time>[-n]``)."""
+    if not file.exists() or file.is_symlink():
+        return None
+    stamp = time.strftime("%Y%m%dT%H%M%S")
+    for n in itertools.count():
+        kept = file.with_name(f"{file.name}.replaced-{stamp}" + (f"-{n}" if n else ""))
+        try:
+            os.link(file, kept, follow_symlinks=False)
+            return kept
+        except FileExistsError:
+            continue

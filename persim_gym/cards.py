@@ -9,23 +9,33 @@ import re
 from pathlib import Path
 
 from persim_core import paper
-from persim_gym.datasets import default_dataset_id, statistics
-from persim_core.files import atomic_target, check_output_name, read_json_file, write_text_atomic
+from persim_gym.datasets import default_dataset_id, load_dataset, persim_metadata, statistics
+from persim_core.files import (atomic_target, check_output_name, keep_as_evidence, read_json_file,
+                               write_text_atomic)
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
 from persim_core.tables import format_table
 
 DATASETS_DIR = Path("datasets")  # the repository's, relative to where the command runs
 
 
-def write_card(dataset_id: str, out_dir: Path | None = None) -> Path:
+def check_cardable(dataset_id: str) -> None:
+    """Refuse, from its metadata alone, a dataset that cannot have a card (a combined dataset's
+    policy is none of persim's): before any card of a command is written."""
+    policy = persim_metadata(load_dataset(dataset_id))["policy"]
+    if policy not in POLICY_NAMES:  # a card's name and rebuild command come from it
+        raise ValueError(f"dataset {dataset_id!r} records policy {policy!r}, not one of "
+                         f"{', '.join(POLICY_NAMES)}; refusing to write its card")
+
+
+def write_card(dataset_id: str, out_dir: Path | None = None, force: bool = False) -> Path:
     """Write the card of a local dataset, its ``.json`` and ``.md`` renamed into place together
     once both are written (a failed write leaves neither changed); returns the Markdown file's
-    path."""
+    path. A card already there that records other arrays (another SHA-256: the dataset was
+    rebuilt or damaged) is replaced only with ``force``, and then kept beside as
+    ``<card>.replaced-<time>``."""
+    check_cardable(dataset_id)
     st = statistics(dataset_id)
     out_dir = Path(out_dir or DATASETS_DIR / "cards")
-    if st["policy"] not in POLICY_NAMES:  # a card's name and rebuild command come from it
-        raise ValueError(f"dataset {dataset_id!r} records policy {st['policy']!r}, not one of "
-                         f"{', '.join(POLICY_NAMES)}; refusing to write its card")
     # the published datasets' cards are <env>-<policy>; any other id is named by itself, so that
     # two datasets of one env and policy never share (and silently replace) one card
     published = dataset_id == default_dataset_id(st["env_id"], st["policy"])
@@ -35,7 +45,7 @@ def write_card(dataset_id: str, out_dir: Path | None = None) -> Path:
                          f"inside {out_dir}); refusing")
     no_link(out_dir)
     check_output_name(out_dir / f"{stem}.json", out_dir / f"{stem}.md", out_dir.parent / "README.md")
-    _check_card_is_ours(out_dir / f"{stem}.json", dataset_id)
+    _check_card_is_ours(out_dir / f"{stem}.json", dataset_id, st["sha256"], force)
     out_dir.mkdir(parents=True, exist_ok=True)
     ref = paper.lookup("dataset_stats", st["env_id"], st["policy"])
     rows = [[k, v] for k, v in st.items() if k != "test_agent_returns"]
@@ -56,18 +66,27 @@ def write_card(dataset_id: str, out_dir: Path | None = None) -> Path:
     return out_dir / f"{stem}.md"
 
 
-def _check_card_is_ours(card: Path, dataset_id: str) -> None:
-    """Refuse to replace the card of another dataset (``a/b-v0`` and ``a-b-v0`` name one file);
-    an unreadable one is replaced (a card is derived from its dataset, rebuilt at will)."""
+def _check_card_is_ours(card: Path, dataset_id: str, sha256: str, force: bool) -> None:
+    """Refuse to replace the card of another dataset (``a/b-v0`` and ``a-b-v0`` name one file),
+    or, without ``force``, one recording other arrays than the dataset's now (kept beside with
+    ``force``); an unreadable one is replaced (a card is derived from its dataset)."""
     if not card.exists():
         return
     try:
-        other = read_json_file(card, "dataset card").get("dataset_id")
+        old = read_json_file(card, "dataset card")
+        other, recorded = old.get("dataset_id"), old.get("sha256")
     except (OSError, ValueError, AttributeError):
         return
     if isinstance(other, str) and other != dataset_id:
         raise ValueError(f"{card} is the card of dataset {other!r}, not of {dataset_id!r}; give another "
                          f"--out or remove that card")
+    if isinstance(recorded, str) and recorded != sha256:
+        if not force:
+            raise ValueError(f"dataset {dataset_id!r} is not the one its card {card} records (sha256 "
+                             f"{sha256[:12]}..., the card {recorded[:12]}...): rebuilt or damaged; pass "
+                             f"--force to replace the card (the old one is kept beside it)")
+        for f in (card, card.with_suffix(".md")):
+            keep_as_evidence(f)
 
 
 def write_index(out_dir: Path | None = None) -> Path:

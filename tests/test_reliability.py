@@ -17,6 +17,7 @@ import time
 import warnings
 
 import gymnasium as gym
+import h5py
 import minari
 import numpy as np
 import pytest
@@ -1087,3 +1088,41 @@ def test_a_blocked_dataset_place_is_refused_before_collecting(tmp_path, monkeypa
                  "--dataset", dataset_id]) == 2
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1 and collected == []
+
+
+# --------------------------------------------------------------------------- eleventh hostile run
+def test_a_card_of_other_arrays_is_replaced_only_with_force_and_kept(root, tmp_path, capsys):
+    """A reward edited in the HDF5 file, then `data card`: the card's SHA-256 was rewritten to the
+    damaged dataset's, the old record lost."""
+    path, _ = root
+    other = "persim/cartpole/carded-v0"
+    datasets.build("HeteroCartPole-v0", "random", 6, seed=8, dataset_id=other, progress=False)
+    assert main(["data", "card", "--dataset", other, "--out", str(tmp_path)]) == 0
+    card = tmp_path / "cards" / "persim-cartpole-carded-v0.json"
+    before = card.read_bytes()
+    with h5py.File(datasets.dataset_path(other) / "data" / "main_data.hdf5", "r+") as f:
+        f["episode_3"]["rewards"][0] = 5.0
+    capsys.readouterr()
+    assert main(["data", "card", "--dataset", other, "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert f"dataset {other!r} is not the one its card {card} records" in err and err.count("\n") == 1
+    assert card.read_bytes() == before
+    assert main(["data", "card", "--dataset", other, "--out", str(tmp_path), "--force"]) == 0
+    kept = sorted(p.name for p in card.parent.glob("*.replaced-*"))
+    assert len(kept) == 2 and (card.parent / kept[0]).read_bytes() == before and card.read_bytes() != before
+
+
+def test_data_card_refuses_a_combined_dataset_before_any_card_and_writes_before_printing(root, tmp_path):
+    path, _ = root
+    combined = "persim/cartpole/combined-v0"
+    if combined not in datasets.local_datasets():
+        minari.combine_datasets([datasets.load_dataset(DS), datasets.load_dataset(DS)], combined)
+    assert main(["data", "card", "--dataset", DS, combined, "--out", str(tmp_path / "a")]) == 2
+    assert not (tmp_path / "a" / "cards").exists() or not any((tmp_path / "a" / "cards").iterdir())
+    run = subprocess.Popen([sys.executable, "-m", "persim_agent", "data", "card", "--dataset", DS,
+                            "--out", str(tmp_path / "b")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                           env=_env(path))
+    run.stdout.close()       # `persim data card ... | true`: the cards and the index were cut short
+    assert run.wait(timeout=300) == 141
+    assert sorted(p.name for p in (tmp_path / "b").rglob("*") if p.is_file()) == [
+        "README.md", "cartpole-random.json", "cartpole-random.md"]
