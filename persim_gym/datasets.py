@@ -460,6 +460,10 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
         if policy != "random":  # fail before collecting if a policy file is missing
             for src in {fam.nearest(a, fam.policy_training_agents) for a in units}:
                 BehaviourPolicy(fam.env_id, policy, fam.policy_training_agents[src])
+        from persim_gym.policies import load_policy, policy_path
+
+        if policy_path(fam.env_id, "test").exists():   # the reference scores' policy, too
+            load_policy(fam.env_id, "test")
         # the build directory exists for the whole build: a killed build leaves it for
         # recover_interrupted_builds, which knows its dataset from its name
         tmp = Path(tempfile.mkdtemp(prefix=f"{_BUILD_PREFIX}{_safe(dataset_id)}.", dir=root))

@@ -69,6 +69,11 @@ def load_policy(env_id: str, which: int | str):
         raise FileNotFoundError(f"no trained policy at {path}; train it with "
                                 f"`persim behaviour train --env {env_id}`")
     card = read_card(path.with_suffix(".json"))
+    want = "test" if which == "test" else str(int(which))
+    if card["env_id"] != family(env_id).env_id or card["which"] != want:   # a pair swapped with another
+        raise ValueError(f"policy card {path.with_suffix('.json')} is the card of {card['env_id']} policy "
+                         f"{card['which']!r}, not of {family(env_id).env_id} policy {want!r}; restore the "
+                         f"pair or retrain it with `persim behaviour train`")
     return load_weights(path, family(env_id).env_id, card["algo"],
                         card["hyperparameters"].get("policy_kwargs"), sha256=card["policy_sha256"])
 

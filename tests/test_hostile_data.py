@@ -586,3 +586,32 @@ def test_a_behaviour_policy_zip_swapped_whole_is_refused(tmp_path, monkeypatch):
     card.write_text(json.dumps({k: v for k, v in fields.items() if k != "policy_sha256"}))
     with pytest.raises(ValueError, match="lacks the field 'policy_sha256'"):
         policies.load_policy("HeteroCartPole-v0", 1)
+
+
+def test_behaviour_pairs_swapped_whole_or_a_foreign_test_policy_are_refused_before_collecting(
+        tmp_path, monkeypatch, capsys):
+    """The eleventh hostile run: train-agent-0 and -1 swapped as zip+card pairs built a `pure`
+    dataset with each other's policies; a MountainCar test policy was found after collecting."""
+    from persim_gym import datasets, policies
+
+    root = tmp_path / "policies" / "cartpole"
+    monkeypatch.setenv("PERSIM_POLICY_DIR", str(tmp_path / "policies"))
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    shutil.copytree(policies.SHIPPED_POLICIES / "cartpole", root)
+    for suffix in (".zip", ".json"):
+        a, b = root / f"train-agent-0{suffix}", root / f"train-agent-1{suffix}"
+        a.rename(tmp_path / "t"), b.rename(a), (tmp_path / "t").rename(b)
+    with pytest.raises(ValueError, match="is the card of HeteroCartPole-v0 policy '1', not of "
+                                         "HeteroCartPole-v0 policy '0'"):
+        policies.load_policy("HeteroCartPole-v0", 0)
+    shutil.rmtree(root)
+    shutil.copytree(policies.SHIPPED_POLICIES / "cartpole", root)
+    for suffix in (".zip", ".json"):
+        shutil.copy(policies.SHIPPED_POLICIES / "mountaincar" / f"test-policy{suffix}", root)
+    collected = []
+    real = datasets._collect
+    monkeypatch.setattr(datasets, "_collect", lambda *a, **k: collected.append(1) or real(*a, **k))
+    assert main(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "pure", "--agents", "6",
+                 "--dataset", "hx/mc-v0"]) == 2
+    err = capsys.readouterr().err
+    assert "is the card of HeteroMountainCar-v0 policy 'test'" in err and collected == []
