@@ -118,10 +118,15 @@ _HYPERPARAMETERS: dict[str, tuple[bool, float, float, str]] = {
     "exploration_final_eps": (False, 0.0, 1.0, "a number in [0, 1]"),
     "target_policy_noise": (False, 0.0, 1e3, "a number in [0, 1e3]"),
     "target_noise_clip": (False, 0.0, 1e3, "a number in [0, 1e3]"),
+    "clip_range_vf": (False, 0.0, 10.0, "null or a number in (0, 10]"),
+    "target_kl": (False, 0.0, 1e3, "null or a number in (0, 1e3]"),
+    "stats_window_size": (True, 1, 10**6, "an integer in 1..10**6"),
 }
+#: settings that may also be null (SB3: not used)
+_NULLABLE = ("clip_range_vf", "target_kl")
 #: settings that must be strictly above their lowest value
-_ABOVE_LOWEST = ("learning_rate", "tau", "clip_range", "max_grad_norm")
-_BOOLEANS = ("use_sde", "normalize_advantage", "optimize_memory_usage")
+_ABOVE_LOWEST = ("learning_rate", "tau", "clip_range", "max_grad_norm", "clip_range_vf", "target_kl")
+_BOOLEANS = ("use_sde", "normalize_advantage", "optimize_memory_usage", "use_sde_at_warmup")
 
 
 def hyperparameter_problem(algo: str, hp: Mapping[str, Any], n_envs: int = 1) -> str | None:
@@ -150,6 +155,8 @@ def hyperparameter_problem(algo: str, hp: Mapping[str, Any], n_envs: int = 1) ->
         elif key == "ent_coef" and algo == "sac" and isinstance(value, str):
             if not (value == "auto" or value.startswith("auto_")):
                 return f"ent_coef must be a number, 'auto' or 'auto_<initial value>', got {value[:80]!r}"
+        elif key in _NULLABLE and value is None:
+            continue
         elif key in _HYPERPARAMETERS:
             integer, low, high, allowed = _HYPERPARAMETERS[key]
             kinds = (int,) if integer else (int, float)
@@ -158,6 +165,11 @@ def hyperparameter_problem(algo: str, hp: Mapping[str, Any], n_envs: int = 1) ->
                   and not (key == "gradient_steps" and value == 0))
             if not ok:
                 return f"{key} must be {allowed}, got {json.dumps(value)[:80]}"
+        else:   # a setting with no check here never reaches SB3, whose asserts come mid-training
+            checked = sorted(k for k in known if k in _HYPERPARAMETERS or k in _BOOLEANS
+                             or k in ("policy_kwargs", "ent_coef"))
+            return (f"{key} is a setting of {cls.__name__} persim does not check, so it is not passed "
+                    f"on; the settings it checks: {', '.join(checked)}")
     if algo == "ppo":
         if hp.get("n_steps", 2048) * n_envs < 2:
             return (f"n_steps x n_envs must be at least 2 (PPO normalises advantages), "

@@ -51,7 +51,13 @@ def test_policy_train_empty_out_and_refused_runs_leave_no_output(cartpole_model,
     # settings SB3 does not have, or that persim sets itself: named, with the way to set them
     ("foo=1", "foo is not a setting of PPO; its settings: batch_size, clip_range"),
     ("device=cuda", "device is not an SB3 setting persim passes on; use --device"),
-    ('rollout_buffer_class="x"', "rollout_buffer_class is not a setting of PPO")])
+    ('rollout_buffer_class="x"', "rollout_buffer_class is not a setting of PPO"),
+    # the eleventh run: settings SB3 asserts on mid-training, or that NaN turns off (the card held NaN)
+    ("clip_range_vf=abc", "clip_range_vf must be null or a number in (0, 10]"),
+    ("clip_range_vf=-5", "clip_range_vf must be null"), ("target_kl=NaN", "target_kl must be null"),
+    ("target_kl=-1", "target_kl must be null"), ('target_kl="0.1"', "target_kl must be null"),
+    ("stats_window_size=0", "stats_window_size must be an integer in 1..10**6"),
+    ("rollout_buffer_kwargs={}", "rollout_buffer_kwargs is a setting of PPO persim does not check")])
 def test_policy_train_hyperparameters_are_checked_before_sb3_builds_its_model(
         cartpole_model, tmp_path, capsys, setting, field):
     assert main(_policy_train(cartpole_model, str(tmp_path / "p"), "--algo", "ppo", "--set", setting)) == 2
