@@ -41,7 +41,7 @@ from typing import Any
 import contextlib
 import dataclasses
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 
 import gymnasium as gym
 import numpy as np
@@ -187,6 +187,11 @@ class _SimCore:
         """A new unit for an agent that contributed no data, its factor from ``latent.pt``."""
         from persim_agent.latent import CovariateMap, add_agent
 
+        if not isinstance(params, Mapping):
+            raise ValueError(f"params must be a dict of parameter names to values (e.g. {{'force': 3.0}}), "
+                             f"got {type(params).__name__} {params!r:.60}")
+        params = dict(params)
+
         if isinstance(self.model, PersonalizedSimulator):
             raise ValueError("params needs a model directory holding latent.pt, not a simulator object")
         return add_agent(self.sim, params, CovariateMap.load(self.model, self.sim)(params))
@@ -201,7 +206,7 @@ class _SimCore:
         if self.start != "env":
             raise ValueError(f"options['params'] runs an agent without data: it needs start='env', "
                              f"not {self.start!r}")
-        self.use_unit(self._unseen_unit(dict(options["params"])))
+        self.use_unit(self._unseen_unit(options["params"]))
 
     def initial_states(self, rng: np.random.Generator, n: int) -> np.ndarray:
         if self.start != "env":

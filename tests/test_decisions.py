@@ -471,3 +471,8 @@ def test_lockstep_is_refused_where_it_cannot_apply(cartpole_model, capsys):
                  "--lockstep", "4"]) == 2
     assert "lockstep plans episodes together in the learned simulator (planner 'mpc'), not with " \
         "planner 'true-mpc'" in capsys.readouterr().err
+
+
+def test_the_learned_env_names_params_that_are_not_a_dict(cartpole_model):
+    with pytest.raises(ValueError, match=r"params must be a dict of parameter names to values .* got list"):
+        gym.make("PersonalizedSim-v0", model=str(cartpole_model), params=[("force", 3.0)])

@@ -504,3 +504,13 @@ def test_reset_options_that_give_an_impossible_state_or_are_unknown_are_refused(
             env.reset(seed=0, options=options)
     obs, _ = env.reset(seed=0, options={"low": -0.1, "high": 0.1} if "Pole" in env_id else None)
     assert env.observation_space.contains(obs)
+
+
+@pytest.mark.parametrize("env_id", ["HeteroCartPole-v0", "HeteroMountainCar-v0", "HeteroPendulum-v0"])
+def test_state_before_reset_is_refused_in_one_sentence(env_id):
+    """The eleventh hostile run: a NaN state, or an AttributeError from inside the env."""
+    single, vector = gym.make(env_id).unwrapped, gym.make_vec(env_id, num_envs=2)
+    step = lambda: single.step(single.action_space.sample())   # noqa: E731
+    for call, name in ((single.get_state, "get_state"), (step, "step"), (vector.get_state, "get_state")):
+        with pytest.raises(RuntimeError, match=rf"call reset\(\) before {name}\(\)"):
+            call()

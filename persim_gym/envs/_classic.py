@@ -76,7 +76,7 @@ class HeteroClassicMixin:
         return obs, info
 
     def step(self, action: Any):
-        if self.state is None:
+        if getattr(self, "state", None) is None:
             raise RuntimeError("call reset() before step()")
         a = int(check_discrete_action(action, int(self.action_space.n)))
         prev = self.state
@@ -94,6 +94,8 @@ class HeteroClassicMixin:
 
     def get_state(self) -> np.ndarray:
         """The full simulator state (for these systems: the observation, in float64)."""
+        if getattr(self, "state", None) is None:
+            raise RuntimeError("call reset() before get_state()")
         return np.array(self.state, dtype=np.float64)
 
     def set_state(self, state: Any) -> None:
@@ -161,7 +163,7 @@ class HeteroClassicVectorEnv(VectorEnv):
         return self._observe(self.state).astype(np.float32), {}
 
     def step(self, action: Any):
-        if self.state is None:
+        if getattr(self, "state", None) is None:
             raise RuntimeError("call reset() before step()")
         a, a_reward = self._actions(action)
         prev = self._observe(self.state)
@@ -183,6 +185,8 @@ class HeteroClassicVectorEnv(VectorEnv):
 
     def get_state(self) -> np.ndarray:
         """States of all sub-envs as observations, shape ``(num_envs, D)``, float64."""
+        if self.state is None:
+            raise RuntimeError("call reset() before get_state()")
         return np.array(self._observe(self.state), dtype=np.float64)
 
     def set_state(self, state: Any) -> None:

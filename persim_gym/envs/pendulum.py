@@ -172,7 +172,7 @@ class HeteroPendulumEnv(PendulumEnv):
         return obs, info
 
     def step(self, action: Any):
-        if self.state is None:
+        if getattr(self, "state", None) is None:
             raise RuntimeError("call reset() before step()")
         u = _torque(action, ())
         prev = _observe(*self.state)
@@ -188,6 +188,8 @@ class HeteroPendulumEnv(PendulumEnv):
 
     def get_state(self) -> np.ndarray:
         """The state as an observation, float64 (``[cos, sin, angular velocity]``)."""
+        if getattr(self, "state", None) is None:
+            raise RuntimeError("call reset() before get_state()")
         return _observe(*self.state).astype(np.float64)
 
     def set_state(self, state: Any) -> None:
