@@ -22,7 +22,7 @@ import numpy as np
 
 from persim_agent.policy_training import train_in_simulator
 from persim_agent.simulator import PersonalizedSimulator, members_disagreement
-from persim_gym.datasets import Transitions, load_transitions
+from persim_gym.datasets import Transitions
 from persim_core.files import write_json_atomic
 
 KAPPA = 3.0   # mjrl's pessimism_coef in its D4RL configurations
@@ -73,9 +73,7 @@ def train_morel(model: str | Path, unit: int, algo: str, steps: int, out: str | 
     if scale is None:
         sim = PersonalizedSimulator.load(model)
         if data is None:
-            if sim.dataset_id is None:
-                raise ValueError("the model names no dataset; pass the transitions it was trained on")
-            data = load_transitions(sim.dataset_id)
+            data = sim.training_transitions()
         scale = data_disagreement(sim, data)
     threshold = kappa * scale if scale > 0 else 1e-9
     card = train_in_simulator(model, unit, algo, steps, out, seed=seed,

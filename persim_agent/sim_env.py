@@ -211,11 +211,12 @@ class _SimCore:
     def initial_states(self, rng: np.random.Generator, n: int) -> np.ndarray:
         if self.start != "env":
             if self._starts is None:
-                from persim_gym.datasets import load_transitions
-
-                data = load_transitions(self.sim.dataset_id)
+                data = self.sim.training_transitions()
                 pick = {"dataset": data.episode_start, "unit": data.unit == self.unit,
                         "all": np.ones(len(data), bool)}[self.start]
+                if not pick.any():
+                    raise ValueError(f"start={self.start!r}: unit {self.unit} has no states in "
+                                     f"{self.sim.dataset_id}")
                 self._starts = data.obs[pick]
             return self._starts[rng.integers(len(self._starts), size=n)].astype(np.float64)
         return np.stack([self.real.reset(seed=int(rng.integers(2**31)))[0] for _ in range(n)])

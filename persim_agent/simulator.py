@@ -228,6 +228,22 @@ class PersonalizedSimulator:
             out.append(state)
         return torch.stack(out, dim=2).cpu().numpy()
 
+    def training_transitions(self):
+        """The transitions of the dataset this model was trained on (``dataset_id``), for starts
+        and disagreement scales; refused when that dataset's agents are no longer the model's
+        (rebuilt under it with another seed or count: its unit numbers name other agents)."""
+        from persim_gym.datasets import load_transitions
+
+        if self.dataset_id is None:
+            raise ValueError("the model names no dataset; pass the transitions it was trained on")
+        data = load_transitions(self.dataset_id)
+        n = len(data.units)
+        if n > len(self.units) or [dict(u) for u in data.units] != [dict(u) for u in self.units[:n]]:
+            raise ValueError(f"dataset {self.dataset_id!r} holds other agents than this model was trained "
+                             f"on (rebuilt after the training?); retrain the model on it, or rebuild it "
+                             f"as it was")
+        return data
+
     def training_summary(self) -> dict[str, Any]:
         """What training did: schedule planned and run, weights kept, time (for result files)."""
         h = self.history

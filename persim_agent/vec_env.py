@@ -310,9 +310,7 @@ class SimVecEnv(VecEnv):
         return self._starts[unit]
 
     def _dataset_starts(self) -> dict[int, np.ndarray]:
-        from persim_gym.datasets import load_transitions
-
-        data = load_transitions(self.sim.dataset_id)
+        data = self.sim.training_transitions()
         obs = data.obs.astype(np.float32)
         if self.start == "dataset":
             pool = {u: obs[data.episode_start] for u in self.units.tolist()}

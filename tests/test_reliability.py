@@ -1126,3 +1126,24 @@ def test_data_card_refuses_a_combined_dataset_before_any_card_and_writes_before_
     assert run.wait(timeout=300) == 141
     assert sorted(p.name for p in (tmp_path / "b").rglob("*") if p.is_file()) == [
         "README.md", "cartpole-random.json", "cartpole-random.md"]
+
+
+def test_a_dataset_rebuilt_under_its_model_is_refused_for_starts_and_scales(root, tmp_path):
+    """The eleventh hostile run: after `data build --force --seed 1`, start="unit"/"dataset" and
+    MOReL's disagreement scale used other agents' states, exit 0."""
+    from persim_agent import api, morel
+    from persim_agent.vec_env import SimVecEnv
+
+    rebuilt = "persim/cartpole/rebuilt-v0"
+    datasets.build("HeteroCartPole-v0", "random", 8, seed=1, dataset_id=rebuilt, progress=False)
+    api.train(rebuilt, tmp_path / "m", epochs=1, ensemble=2, progress=False)
+    gym.make("PersonalizedSim-v0", model=str(tmp_path / "m"), unit=6, start="unit").reset(seed=0)
+    datasets.build("HeteroCartPole-v0", "random", 8, seed=2, dataset_id=rebuilt, force=True, progress=False)
+    other = "holds other agents than this model was trained on"
+    with pytest.raises(ValueError, match=other):
+        gym.make("PersonalizedSim-v0", model=str(tmp_path / "m"), unit=6, start="unit").reset(seed=0)
+    with pytest.raises(ValueError, match=other):
+        SimVecEnv(tmp_path / "m", units=[6], num_envs=2, start="dataset", seed=0).reset()
+    with pytest.raises(ValueError, match=other):
+        morel.train_morel(tmp_path / "m", 6, "ppo", 64, tmp_path / "p", kappa=3.0)
+    gym.make("PersonalizedSim-v0", model=str(tmp_path / "m"), unit=6).reset(seed=0)   # start="env": no data
