@@ -336,6 +336,10 @@ def policy_actor(path: str | Path, card: Mapping[str, Any], sim, unit: int,
         raise ValueError(f"policy card {Path(path).with_suffix('.json')}: {problem}")
     _check_card_matches(path, card)
     standardise = card["simulator_options"].get("standardise", False)
+    if (standardise or card["agent_features"]) and card.get("simulator_sha256") != sim.weights_sha256:
+        sees = "standardised by" if standardise else "with agent features from"
+        raise ValueError(f"policy {path} sees observations {sees} the simulator it was trained in "
+                         f"({card.get('model')}), and this one is another; evaluate it with that model")
     features = agent_feature_table(sim, [unit], base_units)[0] if card["agent_features"] else None
     env = real_env(sim, unit, features, standardise)
     hp = card["hyperparameters"]
@@ -564,4 +568,5 @@ def _evaluate_and_describe(agent: Any, zip_file: Path, sim, settings: dict[str, 
         card.update(unit=rows[0]["unit"], params=rows[0]["params"], real_return_mean=rows[0]["mean_return"],
                     real_return_std=rows[0]["std_return"])
     card["policy_sha256"] = hashlib.sha256(zip_file.read_bytes()).hexdigest()
+    card["simulator_sha256"] = sim.weights_sha256   # its statistics and agent factors, if it uses them
     return card

@@ -621,3 +621,20 @@ def test_behaviour_pairs_swapped_whole_or_a_foreign_test_policy_are_refused_befo
                  "--dataset", "hx/mc-v0"]) == 2
     err = capsys.readouterr().err
     assert "is the card of HeteroMountainCar-v0 policy 'test'" in err and collected == []
+
+
+def test_a_standardised_policy_is_refused_in_another_simulator_than_its_own(cartpole_model, tmp_path):
+    """The eleventh hostile run: its observations were standardised with the other model's
+    statistics (unit 4: 157 against 200), exit 0."""
+    from persim_agent import api
+    from persim_agent.kinds import load_model
+
+    out = tmp_path / "policy.zip"
+    policy_training.train_in_simulator(cartpole_model, 0, "ppo", 64, out, eval_episodes=1,
+                                       hyperparameters={"n_steps": 64}, standardise=True)
+    card = policy_training.read_policy_card(out)
+    policy_training.policy_actor(out, card, load_model(cartpole_model), 0)     # its own: acts
+    other = api.train("persim/cartpole/random-v0", tmp_path / "other", epochs=1, seed=1, progress=False)
+    with pytest.raises(ValueError, match="sees observations standardised by the simulator it was trained in"):
+        policy_training.policy_actor(out, card, load_model(tmp_path / "other"), 0)
+    assert other.weights_sha256 != card["simulator_sha256"]
