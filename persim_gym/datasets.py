@@ -729,6 +729,7 @@ def _check_episodes(episodes: list[dict[str, Any]], env_id: str, source: str) ->
     obs_shape, space = env.observation_space.shape, env.action_space
     env.close()
     discrete = isinstance(space, gym.spaces.Discrete)
+    reward = family(env_id).reward
     for i, ep in enumerate(episodes):
         where = f"{source}: episode {i}"
         keys = ("observations", "actions", "rewards", "terminations", "truncations")
@@ -754,6 +755,17 @@ def _check_episodes(episodes: list[dict[str, Any]], env_id: str, source: str) ->
             bad = arrays["actions"][(arrays["actions"] < 0) | (arrays["actions"] >= space.n)][0]
             raise ValueError(f"{where}: actions must be in 0..{space.n - 1}, got {bad}; rebuild it "
                              f"with `persim data build ... --force`")
+        # every family's reward is a function of the step (the real envs compute it so): a reward
+        # it cannot give is damage (float32 observations round Pendulum's by ~1e-7)
+        obs, rewards = arrays["observations"].astype(np.float64), arrays["rewards"].astype(np.float64)
+        acts = arrays["actions"] if discrete else arrays["actions"].astype(np.float64)
+        expected = np.broadcast_to(np.asarray(reward(obs[:-1], acts, obs[1:]), dtype=np.float64), (n,))
+        off = np.abs(rewards - expected) > 1e-4 * (1 + np.abs(expected))
+        if off.any():
+            k = int(np.argmax(off))
+            raise ValueError(f"{where}: step {k}'s reward is {rewards[k]:g}, which {env_id} gives as "
+                             f"{expected[k]:g} for that step; the file is damaged, rebuild it with "
+                             f"`persim data build ... --force`")
 
 
 def _check_episode_units(episodes: list[dict[str, Any]], units: list[dict[str, float]], source: str,

@@ -1092,8 +1092,8 @@ def test_a_blocked_dataset_place_is_refused_before_collecting(tmp_path, monkeypa
 
 # --------------------------------------------------------------------------- eleventh hostile run
 def test_a_card_of_other_arrays_is_replaced_only_with_force_and_kept(root, tmp_path, capsys):
-    """A reward edited in the HDF5 file, then `data card`: the card's SHA-256 was rewritten to the
-    damaged dataset's, the old record lost."""
+    """An observation edited in the HDF5 file, then `data card`: the card's SHA-256 was rewritten
+    to the damaged dataset's, the old record lost (a reward no step gives is refused outright)."""
     path, _ = root
     other = "persim/cartpole/carded-v0"
     datasets.build("HeteroCartPole-v0", "random", 6, seed=8, dataset_id=other, progress=False)
@@ -1102,7 +1102,11 @@ def test_a_card_of_other_arrays_is_replaced_only_with_force_and_kept(root, tmp_p
     before = card.read_bytes()
     with h5py.File(datasets.dataset_path(other) / "data" / "main_data.hdf5", "r+") as f:
         f["episode_3"]["rewards"][0] = 5.0
-    capsys.readouterr()
+    assert main(["data", "info", "--dataset", other]) == 2
+    assert "episode 3: step 0's reward is 5, which HeteroCartPole-v0 gives as 1" in capsys.readouterr().err
+    with h5py.File(datasets.dataset_path(other) / "data" / "main_data.hdf5", "r+") as f:
+        f["episode_3"]["rewards"][0] = 1.0
+        f["episode_3"]["observations"][1, 0] += 1e-3
     assert main(["data", "card", "--dataset", other, "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert f"dataset {other!r} is not the one its card {card} records" in err and err.count("\n") == 1
