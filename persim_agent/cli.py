@@ -693,8 +693,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("dataset_id", nargs="*", help=argparse.SUPPRESS)   # deprecated spelling of --dataset
     c.add_argument("--out", default="datasets", help="directory of the cards and README.md "
                    "(default ./datasets, the repository's)")
-    c.add_argument("--force", action="store_true", help="replace a card that records other arrays "
-                   "(a rebuilt or damaged dataset); the old card is kept beside it as .replaced-<time>")
+    c.add_argument("--force", action="store_true", help="replace an existing card that records other "
+                   "arrays (a rebuilt or damaged dataset); the old card is kept beside it as "
+                   ".replaced-<time>")
     c.set_defaults(func=_cmd_data_card)
 
     t = sub.add_parser("train", help="train a personalized simulator (ensemble) on a dataset")
@@ -869,8 +870,11 @@ def _escaped(text: str) -> str:
 
 def _warning_line(message: Warning | str, category: type, filename: str, lineno: int,
                   file: Any = None, line: str | None = None) -> None:
-    """``warnings.showwarning`` for the command line: one line, as errors are."""
-    print(f"persim: warning: {_escaped(str(message).strip())}", file=sys.stderr)
+    """``warnings.showwarning`` for the command line: one line, as errors are, above any
+    progress bar."""
+    from tqdm import tqdm
+
+    tqdm.write(f"persim: warning: {_escaped(str(message).strip())}", file=sys.stderr)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -725,8 +725,9 @@ def test_a_warning_is_one_line_as_errors_are(tmp_path, monkeypatch, capsys):
                  "--agents-file", str(agents), "--dataset", "persim/cartpole/warned-v0"]) == 0
     warned = [line for line in capsys.readouterr().err.splitlines() if "force" in line]
     # Python's own format is two lines: "FILE:LINE: OutOfTrainingRangeWarning: ..." and the source
-    assert warned == ["persim: warning: parameter 'force' of HeteroCartPole-v0 = 25 is outside the "
-                      "training range [2, 18]: the offline datasets hold no agent like this"]
+    line = ("persim: warning: parameter 'force' of HeteroCartPole-v0 = 25 is outside the training range "
+            "[2, 18]: the offline datasets hold no agent like this")
+    assert warned and set(warned) == {line}   # above the progress bar, never on its line
 
 
 def test_a_reader_that_leaves_early_gets_no_traceback_and_the_files_are_written(cartpole_model, tmp_path):
