@@ -139,7 +139,7 @@ def _cmd_behaviour_train(args: argparse.Namespace) -> int:
     if not out:
         raise ValueError("give --out DIR for the trained policies (then PERSIM_POLICY_DIR=DIR makes "
                          "persim use them; the shipped ones stay as they are)")
-    _check_writable("--out", Path(out))
+    _check_writable("--out" if args.out else "$PERSIM_POLICY_DIR", Path(out))
     known = [str(i) for i in range(len(fam.policy_training_agents))] + ["test"]
     which = args.which or known
     bad = [w for w in which if w not in known]
@@ -334,9 +334,11 @@ def _cmd_check(args: argparse.Namespace) -> int:
         model = Path(args.model)                    # the new summary goes beside the weights
         _check_writable("--model", model if model.is_dir() else model.parent)
         sim, repaired = load_model(args.model, repair=True), True
+    kept = getattr(sim, "replaced_summary", None)
     print(f"{args.model}: {sim.kind} simulator of {sim.env_id}, {len(sim.units)} units; "
-          + ("simulator.json rewritten from simulator.pt, the old one kept beside it" if repaired
-             else "simulator.pt and simulator.json agree"))
+          + ("simulator.pt and simulator.json agree" if not repaired else
+             "simulator.json written from simulator.pt, " + (f"the old one kept as {kept.name}" if kept
+                                                             else "where there was none")))
     return 0
 
 

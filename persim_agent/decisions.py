@@ -157,6 +157,9 @@ def make_actor(sim: PersonalizedSimulator, unit: int, settings: RewardSettings
         if not Path(policy_file).exists():
             raise FileNotFoundError(f"policy file {policy_file!r} does not exist")
         card = _card_of(policy_file)
+        if card and settings.trust_policy_file:
+            raise ValueError(f"trust_policy_file (--trust-policy-file) is for a bare SB3 zip; "
+                             f"{policy_file} has a card, so only its weights are read: drop the flag")
         if card.get("recipe"):   # written by persim policy train: its observations and settings
             from persim_agent.policy_training import policy_actor
 

@@ -43,12 +43,16 @@ def model_dir(runs: str | Path, env_id: str, policy: str, kind: str = "persim") 
 
 def fit_or_load(path: str | Path, dataset_id: str, kind: str = "persim", reuse: bool = True,
                 data: datasets.Transitions | None = None, **fit_options: Any) -> PersonalizedSimulator:
-    """The simulator saved in ``path`` when ``reuse`` and one is there; otherwise fitted on the
-    dataset (``data`` when already loaded; ``fit_options`` as :func:`persim_agent.api.fit`) and
-    saved to ``path``."""
+    """The simulator saved in ``path`` when ``reuse`` and one of this ``kind`` and dataset is
+    there (one of another is refused, not used); otherwise fitted on the dataset (``data`` when
+    already loaded; ``fit_options`` as :func:`persim_agent.api.fit`) and saved to ``path``."""
     path = Path(path)
     if reuse and (path / CHECKPOINT_NAME).exists():
-        return load_model(path)
+        sim = load_model(path)
+        if (sim.kind, sim.dataset_id) != (kind, dataset_id):
+            raise ValueError(f"{path} holds a {sim.kind} model of {sim.dataset_id}, not the {kind} model "
+                             f"of {dataset_id} asked for; give another path or reuse=False")
+        return sim
     data = data if data is not None else datasets.load_transitions(dataset_id)
     sim = api.fit(data, kind, dataset_id=dataset_id, **fit_options)
     sim.save(path)

@@ -138,7 +138,9 @@ class _SimCore:
               params, bf16, horizon, render_mode, threads, halt_penalty) -> None:
         self.model = model
         self.sim = _load(model, device)
-        self.bf16 = bool(bf16)
+        if not isinstance(bf16, bool):
+            raise ValueError(f"bf16 must be True or False, got {bf16!r}")
+        self.bf16 = bf16
         if env_id is not None and persim_gym.family(env_id).env_id != self.sim.env_id:
             raise ValueError(f"model is a simulator of {self.sim.env_id}, not of {env_id}")
         if (unit is None) == (params is None):

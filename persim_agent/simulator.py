@@ -374,7 +374,7 @@ class PersonalizedSimulator:
             if os.path.lexists(summary_file) and not (summary_file.is_symlink() or summary_file.is_file()):
                 raise CheckpointError(f"{summary_file} is a directory, FIFO or device, not a summary "
                                       f"--repair may replace; remove it, then run --repair again")
-            keep_as_evidence(summary_file)
+            sim.replaced_summary = keep_as_evidence(summary_file)   # None: there was none
             sim._write_files(file, sha)
         else:  # the wall time, which the weights file does not hold
             seconds = (recorded.get("training") or {}).get("train_seconds")

@@ -101,8 +101,11 @@ class SimVecEnv(VecEnv):
         check_memory("num_envs", num_envs, num_envs * (2048 + 16 * (sim.members + 2) * (sim.state_dim + 8)))
         if assign not in ASSIGN_MODES:
             raise ValueError(f"assign must be one of {', '.join(ASSIGN_MODES)}, got {assign!r}")
-        if isinstance(start_pool, bool) or not isinstance(start_pool, int) or start_pool < 1:
-            raise ValueError(f"start_pool must be a positive integer, got {start_pool!r}")
+        if isinstance(start_pool, bool) or not isinstance(start_pool, int) or not 1 <= start_pool <= 10**5:
+            raise ValueError(f"start_pool must be an integer in 1..100,000 (real resets per unit, made "
+                             f"once), got {start_pool!r}")
+        if not isinstance(bf16, bool):
+            raise ValueError(f"bf16 must be True or False, got {bf16!r}")
         check_sim_options(member, start, horizon, uncertainty_penalty, max_disagreement, halt_penalty,
                           threads)
         if isinstance(shaping, bool) or not (isinstance(shaping, (int, float)) and 0 <= shaping < 1e6):
@@ -112,7 +115,7 @@ class SimVecEnv(VecEnv):
         self.units = np.asarray(units, dtype=np.int64)
         self.assign, self.member, self.start = assign, member, start
         self.penalty, self.max_disagreement = float(uncertainty_penalty), max_disagreement
-        self.halt_penalty, self.threads, self.bf16 = float(halt_penalty), threads, bool(bf16)
+        self.halt_penalty, self.threads, self.bf16 = float(halt_penalty), threads, bf16
         self.family = persim_gym.family(sim.env_id)
         if shaping and self.family.potential is None:
             raise ValueError(f"shaping: {sim.env_id} defines no potential (Family.potential) to shape with")

@@ -181,7 +181,21 @@ def parse_json(data: bytes, what: str) -> Any:
             raise ValueError(f"the key {twice!r} appears twice in one object of {what}")
         return dict(pairs)
 
-    return json.loads(data.decode("utf-8"), object_pairs_hook=unique)
+    text = data.decode("utf-8")
+    try:
+        return json.loads(text, object_pairs_hook=unique, parse_int=_bounded_int)
+    except ValueError as e:
+        if isinstance(e, json.JSONDecodeError) or "appears twice" in str(e):
+            raise
+        raise json.JSONDecodeError(str(e), text, 0) from None   # the callers name the file
+
+
+def _bounded_int(digits: str) -> int:
+    """A JSON integer of at most 100 digits (Python refuses 4,300 with a message naming no file;
+    no persim file holds an integer beyond 2**64)."""
+    if len(digits.lstrip("-")) > 100:
+        raise ValueError(f"an integer of {len(digits.lstrip('-')):,} digits, beyond any persim writes")
+    return int(digits)
 
 
 #: the largest weights file persim reads (simulators, training states, covariate maps)
@@ -429,14 +443,19 @@ def _address_space_left() -> float | None:
 
 
 def keep_as_evidence(file: Path) -> Path | None:
-    """A hard link to ``file`` under a name not taken yet (``<name>.replaced-<time>[-n]``)."""
-    if not file.exists() or file.is_symlink():
+    """A hard link to ``file`` under a name not taken yet (``<name>.replaced-<time>[-n]``); a
+    symbolic link is kept as a link to the same target (never followed); ``None`` when there is
+    no ``file``."""
+    if not os.path.lexists(file):
         return None
     stamp = time.strftime("%Y%m%dT%H%M%S")
     for n in itertools.count():
         kept = file.with_name(f"{file.name}.replaced-{stamp}" + (f"-{n}" if n else ""))
         try:
-            os.link(file, kept, follow_symlinks=False)
+            if file.is_symlink():
+                os.symlink(os.readlink(file), kept)
+            else:
+                os.link(file, kept, follow_symlinks=False)
             return kept
         except FileExistsError:
             continue

@@ -45,8 +45,14 @@ SHIPPED_POLICIES = Path(__file__).resolve().parent / "data" / "policies"
 
 
 def policy_dir() -> Path:
-    """Where policies are looked up first: ``$PERSIM_POLICY_DIR``, else the shipped ones."""
-    return Path(os.environ.get("PERSIM_POLICY_DIR") or SHIPPED_POLICIES)
+    """Where policies are looked up first: ``$PERSIM_POLICY_DIR``, else the shipped ones. A
+    variable naming something that is not a directory is refused (a missing one is where
+    ``persim behaviour train`` writes; until then the shipped policies serve)."""
+    given = os.environ.get("PERSIM_POLICY_DIR")
+    if given and os.path.lexists(given) and not Path(given).is_dir():
+        raise ValueError(f"$PERSIM_POLICY_DIR {given} is not a directory; set it to the folder of "
+                         f"`persim behaviour train --out`, or unset it")
+    return Path(given or SHIPPED_POLICIES)
 
 
 def policy_path(env_id: str, which: int | str, root: str | Path | None = None) -> Path:
@@ -57,8 +63,11 @@ def policy_path(env_id: str, which: int | str, root: str | Path | None = None) -
     rel = Path(SHORT_NAMES[family(env_id).env_id]) / f"{name}.zip"
     if root is not None:
         return Path(root) / rel
-    return next((d / rel for d in (policy_dir(), SHIPPED_POLICIES) if (d / rel).exists()),
-                policy_dir() / rel)
+    own = policy_dir() / rel
+    if os.path.lexists(own.with_suffix(".json")) and not own.exists():   # a pair half gone: no fallback
+        raise ValueError(f"policy card {own.with_suffix('.json')} has no {own.name} beside it; restore "
+                         f"the pair or retrain it with `persim behaviour train`")
+    return next((d / rel for d in (policy_dir(), SHIPPED_POLICIES) if (d / rel).exists()), own)
 
 
 def load_policy(env_id: str, which: int | str):

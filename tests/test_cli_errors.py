@@ -756,3 +756,21 @@ def test_train_flags_that_would_be_ignored_are_refused_before_the_work(cartpole_
     _one_line_refusal(["train", "--dataset", "persim/cartpole/random-v0", "--out", str(out), "--epochs", "1",
                        *flags], message, capsys)
     assert not out.exists()
+
+
+def test_repair_says_what_it_kept_and_keeps_a_linked_summary_as_a_link(cartpole_model, tmp_path, capsys):
+    """The twelfth hostile run: a summary that was a link (or missing) was reported "kept beside
+    it", and nothing was kept."""
+    model = tmp_path / "m"
+    shutil.copytree(cartpole_model, model)
+    victim = tmp_path / "victim.json"
+    victim.write_text((model / "simulator.json").read_text().replace('"kind": "persim"', '"kind": "x"'))
+    (model / "simulator.json").unlink()
+    (model / "simulator.json").symlink_to(victim)
+    assert main(["check", "--model", str(model), "--repair"]) == 0
+    kept = next(model.glob("simulator.json.replaced-*"))
+    assert f"the old one kept as {kept.name}" in capsys.readouterr().out
+    assert kept.is_symlink() and os.readlink(kept) == str(victim) and "x" in victim.read_text()
+    (model / "simulator.json").unlink()
+    assert main(["check", "--model", str(model), "--repair"]) == 0
+    assert "simulator.json written from simulator.pt, where there was none" in capsys.readouterr().out

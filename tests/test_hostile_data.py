@@ -7,6 +7,7 @@ import os
 import shutil
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -638,3 +639,48 @@ def test_a_standardised_policy_is_refused_in_another_simulator_than_its_own(cart
     with pytest.raises(ValueError, match="sees observations standardised by the simulator it was trained in"):
         policy_training.policy_actor(out, card, load_model(tmp_path / "other"), 0)
     assert other.weights_sha256 != card["simulator_sha256"]
+
+
+# --------------------------------------------------------------------------- twelfth hostile run
+def test_policy_dir_problems_are_named_not_fallen_back_from(tmp_path, monkeypatch, capsys):
+    """A card whose zip is gone fell back to the shipped policy (exit 0); a file as
+    $PERSIM_POLICY_DIR was ignored; inside the datasets root it was blamed on --out; an integer of
+    5,000 digits in a card named no file."""
+    from persim_gym import policies
+
+    root = tmp_path / "policies"
+    monkeypatch.setenv("PERSIM_POLICY_DIR", str(root))
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    (root / "cartpole").mkdir(parents=True)
+    card = root / "cartpole" / "test-policy.json"
+    shutil.copy(policies.SHIPPED_POLICIES / "cartpole" / "test-policy.json", card)
+    with pytest.raises(ValueError, match=r"test-policy.json has no test-policy.zip beside it"):
+        policies.load_policy("HeteroCartPole-v0", "test")
+    shutil.copy(policies.SHIPPED_POLICIES / "cartpole" / "test-policy.zip", root / "cartpole")
+    card.write_text(card.read_text().replace('"steps": 32500', '"steps": 1' + "0" * 5000))
+    assert main(["behaviour", "list"]) == 2
+    assert f"policy card {card} is not valid JSON (an integer of 5,001 digits" in capsys.readouterr().err
+    (tmp_path / "afile").write_text("x")
+    monkeypatch.setenv("PERSIM_POLICY_DIR", str(tmp_path / "afile"))
+    assert main(["behaviour", "list"]) == 2
+    assert f"$PERSIM_POLICY_DIR {tmp_path / 'afile'} is not a directory" in capsys.readouterr().err
+    monkeypatch.setenv("PERSIM_POLICY_DIR", str(tmp_path / "minari" / "persim"))
+    assert main(["behaviour", "train", "--env", "HeteroCartPole-v0", "--which", "0", "--steps", "100"]) == 2
+    assert capsys.readouterr().err.startswith(f"persim: error: $PERSIM_POLICY_DIR {tmp_path / 'minari'}")
+
+
+def test_trust_policy_file_with_a_carded_policy_is_refused(cartpole_model, trained_policy, capsys):
+    assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "sb3", "--policy-file",
+                 str(trained_policy), "--trust-policy-file", "--units", "0", "--episodes", "1"]) == 2
+    assert "is for a bare SB3 zip; " in capsys.readouterr().err
+
+
+def test_learned_env_settings_of_the_wrong_type_are_refused(cartpole_model):
+    from persim_agent.vec_env import SimVecEnv
+
+    with pytest.raises(ValueError, match="bf16 must be True or False, got 'no'"):
+        gym.make("PersonalizedSim-v0", model=str(cartpole_model), unit=0, bf16="no")
+    with pytest.raises(ValueError, match="bf16 must be True or False, got 'no'"):
+        SimVecEnv(cartpole_model, 0, num_envs=2, bf16="no")
+    with pytest.raises(ValueError, match=r"start_pool must be an integer in 1\.\.100,000"):
+        SimVecEnv(cartpole_model, 0, num_envs=2, start_pool=10**10)

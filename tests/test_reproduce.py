@@ -143,6 +143,9 @@ def test_experiment_layer_builds_once_fits_once_and_writes_cells(tmp_path, monke
     assert all(torch.equal(a, b) for a, b in weights)
     refit = experiment.fit_or_load(path, ds, "pooled", reuse=False, epochs=2, progress=False)
     assert refit.kind == "pooled" and refit.training_summary()["epochs_trained"] == 2
+    # the twelfth hostile run: a saved model of another kind (or dataset) was handed back as asked for
+    with pytest.raises(ValueError, match=f"holds a pooled model of {ds}, not the persim model of {ds}"):
+        experiment.fit_or_load(path, ds, "persim", epochs=1, progress=False)
     cell = experiment.write_cell(tmp_path / "cells", "one", {"units": [1, 2]})
     assert json.loads(cell.read_text()) == {"units": [1, 2]} and len(list(cell.parent.iterdir())) == 1
 
