@@ -238,11 +238,18 @@ def test_a_huge_integer_unit_is_one_line_in_the_unit_table_and_the_agents_file(c
     from persim_gym.family import family
 
     _edit_metadata(cartpole_data, lambda m: m["persim"]["units"][0].update(force=10**400))
+    with pytest.raises(ValueError, match=r"metadata.json is missing or malformed \(JSONDecodeError\)"):
+        datasets.statistics(DS)   # refused as it is parsed: no JSON persim reads holds such an integer
+    _edit_metadata(cartpole_data, lambda m: m["persim"]["units"][0].update(force=1e308 * 10))
     with pytest.raises(ValueError, match=r"persim.units\[0\] must map force, length"):
         datasets.statistics(DS)
     agents = tmp_path / "agents.json"
     agents.write_text('[{"force": 1' + "0" * 400 + "}]")
-    with pytest.raises(ValueError, match="agents.json', unit 0: a value is too large for a float"):
+    with pytest.raises(ValueError, match="agents.json' is not valid JSON: an integer of 401 digits"):
+        datasets.read_agents_file(agents, family("HeteroCartPole-v0"))
+    agents.write_text('[{"force": 1' + "0" * 400 + ".0}]")   # a float: inf, refused as out of range
+    with pytest.raises(ValueError, match="agents.json', unit 0: parameter 'force' of HeteroCartPole-v0 "
+                                         "must be finite"):
         datasets.read_agents_file(agents, family("HeteroCartPole-v0"))
 
 

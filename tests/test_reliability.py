@@ -261,7 +261,7 @@ def test_weights_and_summary_that_disagree_are_refused_and_kept_until_repaired(r
     assert (a / "simulator.json").read_bytes() == before  # the evidence is not rewritten
     p = subprocess.run([sys.executable, "-m", "persim_agent", "check", "--model", str(a), "--repair"],
                        capture_output=True, text=True, timeout=300)
-    assert p.returncode == 0 and "rewritten" in p.stdout
+    assert p.returncode == 0 and "simulator.json written from simulator.pt, the old one kept as" in p.stdout
     summary = json.loads((a / "simulator.json").read_text())
     assert summary["weights_sha256"] == hashlib.sha256((b / "simulator.pt").read_bytes()).hexdigest()
     kept = list(a.glob("simulator.json.replaced-*"))
