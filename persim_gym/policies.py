@@ -78,11 +78,6 @@ def load_policy(env_id: str, which: int | str):
         raise FileNotFoundError(f"no trained policy at {path}; train it with "
                                 f"`persim behaviour train --env {env_id}`")
     card = read_card(path.with_suffix(".json"))
-    want = "test" if which == "test" else str(int(which))
-    if card["env_id"] != family(env_id).env_id or card["which"] != want:   # a pair swapped with another
-        raise ValueError(f"policy card {path.with_suffix('.json')} is the card of {card['env_id']} policy "
-                         f"{card['which']!r}, not of {family(env_id).env_id} policy {want!r}; restore the "
-                         f"pair or retrain it with `persim behaviour train`")
     return load_weights(path, family(env_id).env_id, card["algo"],
                         card["hyperparameters"].get("policy_kwargs"), sha256=card["policy_sha256"])
 
@@ -165,6 +160,15 @@ def read_card(path: str | Path) -> dict[str, Any]:
                          f"got {json.dumps(agent)[:80]}")
     if (problem := check_policy_kwargs(card["hyperparameters"].get("policy_kwargs"))) is not None:
         raise ValueError(f"policy card {path}: {problem}")
+    # in a policy folder (<env>/test-policy, <env>/train-agent-N) the card names the policy of its
+    # file name: a pair swapped whole with another's is refused (an --init file is named freely)
+    env_id = next((f.env_id for f in families() if f.short_name == path.parent.name), None)
+    which = "test" if path.stem == "test-policy" else path.stem.removeprefix("train-agent-")
+    named = env_id is not None and (which == "test" or which != path.stem)
+    if named and (card["env_id"] != env_id or card["which"] != which):
+        raise ValueError(f"policy card {path} is the card of {card['env_id']} policy {card['which']!r}, "
+                         f"not of {env_id} policy {which!r} its name says; restore the pair or retrain "
+                         f"it with `persim behaviour train`")
     return card
 
 

@@ -618,6 +618,8 @@ def test_behaviour_pairs_swapped_whole_or_a_foreign_test_policy_are_refused_befo
     with pytest.raises(ValueError, match="is the card of HeteroCartPole-v0 policy '1', not of "
                                          "HeteroCartPole-v0 policy '0'"):
         policies.load_policy("HeteroCartPole-v0", 0)
+    assert main(["behaviour", "list"]) == 2      # the listing shows no swapped (or forged) names either
+    assert "not of HeteroCartPole-v0 policy '0' its name says" in capsys.readouterr().err
     shutil.rmtree(root)
     shutil.copytree(policies.SHIPPED_POLICIES / "cartpole", root)
     for suffix in (".zip", ".json"):
