@@ -84,13 +84,16 @@ class RewardSettings:
         if self.planner == "sb3" and not self.policy_file:
             raise ValueError("planner 'sb3' needs a policy file (from `persim policy train`)")
         if self.planner != "sb3" and (self.policy_file or self.trust_policy_file):
-            raise ValueError(f"policy_file and trust_policy_file are read by planner sb3 only; planner "
+            raise ValueError(f"policy_file and trust_policy_file (--policy-file, --trust-policy-file) are "
+                             f"read by planner sb3 only; planner "
                              f"{self.planner!r} plans its own actions and would ignore them")
         if self.guide_policy_file and (self.planner != "mpc" or self.lockstep > 1):
-            raise ValueError(f"guide_policy_file guides planner mpc one episode at a time; got planner "
+            raise ValueError(f"guide_policy_file (--guide-policy-file) guides planner mpc one episode at "
+                             f"a time; got planner "
                              f"{self.planner!r}, lockstep {self.lockstep}")
         if self.guide_policy_file and self.plan is not None and not isinstance(self.plan, ICEMSettings):
-            raise ValueError(f"guide_policy_file seeds iCEM's search; the planner is {self.plan.name}")
+            raise ValueError(f"guide_policy_file (--guide-policy-file) seeds iCEM's search; the planner "
+                             f"is {self.plan.name}")
         if self.plan is not None and not isinstance(self.plan, tuple(PLANNER_SETTINGS.values())):
             kinds = ", ".join(c.__name__ for c in PLANNER_SETTINGS.values())
             raise ValueError(f"plan must be planner settings ({kinds}), got {type(self.plan).__name__}")

@@ -84,8 +84,8 @@ REFUSED = [
      "is 300 bytes; at most 255"),
     # --policy-file is the sb3 planner's: with mpc it would be ignored
     (["eval", "reward", "--model", "m", "--policy-file", "p.zip"],
-     "policy_file and trust_policy_file are read by planner sb3 only; planner 'mpc' plans its own "
-     "actions and would ignore them"),
+     "policy_file and trust_policy_file (--policy-file, --trust-policy-file) are read by planner sb3 "
+     "only; planner 'mpc' plans its own actions and would ignore them"),
     (["eval", "reward", "--model", "m", "--planner", "true-mpc", "--trust-policy-file"],
      "are read by planner sb3 only; planner 'true-mpc'"),
 ]

@@ -105,7 +105,7 @@ def test_a_policy_guide_seeds_icem_with_its_sequence_once():
     assert len(calls) == 1
     with pytest.raises(ValueError, match="guide seeds iCEM's first mean; the planner is CEM"):
         MPCAgent(ToyContinuous(), planner=CEM(), guide=lambda obs: target)
-    with pytest.raises(ValueError, match="guide_policy_file seeds iCEM's search; the planner is cem"):
+    with pytest.raises(ValueError, match=r"\(--guide-policy-file\) seeds iCEM's search; the planner is cem"):
         RewardSettings(plan=CEMSettings(), guide_policy_file="p.zip")
     with pytest.raises(ValueError, match="guides planner mpc one episode at a time"):
         RewardSettings(lockstep=2, guide_policy_file="p.zip")
