@@ -522,8 +522,9 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
     from persim_core.files import write_json_atomic
 
     _check_writable("--json", args.json, directory=False)
-    if args.policy_file and Path(args.policy_file).is_dir():   # persim policy train --out DIR
-        args.policy_file = str(Path(args.policy_file) / "policy.zip")
+    for flag in ("policy_file", "guide_policy_file"):   # persim policy train --out DIR: its policy.zip
+        if getattr(args, flag) and Path(getattr(args, flag)).is_dir():
+            setattr(args, flag, str(Path(getattr(args, flag)) / "policy.zip"))
     settings = from_args(decisions.RewardSettings, args)   # checked before the model is read
     names = ["optimizer", *{f.name for cls in PLANNER_SETTINGS.values() for f in dataclasses.fields(cls)}]
     given = {k: getattr(args, k) for k in names if getattr(args, k) is not None}

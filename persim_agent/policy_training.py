@@ -502,7 +502,9 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
     out = Path(out).with_suffix(".zip")
     settings = {"model": str(model), "units": unit_list, "recipe": name, "algo": rec.algo,
                 "n_envs": num_envs, "hyperparameters": hp, "agent_features": agent_features,
-                "simulator_options": options, "seed": seed, "steps": steps}
+                "simulator_options": options, "seed": seed, "steps": steps,
+                # the very simulator: a --resume after the model was retrained in place is refused
+                "simulator_sha256": sim.weights_sha256}
     try:
         agent = _algo_class(rec.algo)("MlpPolicy", venv, seed=seed, device="cpu", verbose=0,
                                       tensorboard_log=None if tensorboard is None else str(tensorboard), **hp)
@@ -568,5 +570,4 @@ def _evaluate_and_describe(agent: Any, zip_file: Path, sim, settings: dict[str, 
         card.update(unit=rows[0]["unit"], params=rows[0]["params"], real_return_mean=rows[0]["mean_return"],
                     real_return_std=rows[0]["std_return"])
     card["policy_sha256"] = hashlib.sha256(zip_file.read_bytes()).hexdigest()
-    card["simulator_sha256"] = sim.weights_sha256   # its statistics and agent factors, if it uses them
     return card

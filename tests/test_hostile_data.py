@@ -693,3 +693,23 @@ def test_learned_env_settings_of_the_wrong_type_are_refused(cartpole_model):
         SimVecEnv(cartpole_model, 0, num_envs=2, bf16="no")
     with pytest.raises(ValueError, match=r"start_pool must be an integer in 1\.\.100,000"):
         SimVecEnv(cartpole_model, 0, num_envs=2, start_pool=10**10)
+
+
+# --------------------------------------------------------------------------- thirteenth hostile run
+def test_a_policy_resume_in_a_retrained_simulator_is_refused(cartpole_model, interrupted_policy,
+                                                             tmp_path):
+    """The model was retrained in place (`train --force`) and --resume went on in the new one."""
+    out, kwargs = interrupted_policy
+    model, policy = tmp_path / "m", tmp_path / "p"
+    shutil.copytree(cartpole_model, model)
+    policy.mkdir()
+    for f in out.parent.glob("policy.ckpt*"):
+        shutil.copy(f, policy)
+    state = json.loads((policy / "policy.ckpt.json").read_text())
+    state["settings"]["model"], state["model_path"] = str(model), str(model.resolve())
+    (policy / "policy.ckpt.json").write_text(json.dumps(state))
+    from persim_agent import api
+    api.train("persim/cartpole/random-v0", model, epochs=1, ensemble=3, seed=5, progress=False)   # in place
+    with pytest.raises(ValueError, match=r"made with other settings \(simulator_sha256\)"):
+        policy_training.train_in_simulator(model, 0, steps=64, out=policy / "policy.zip", resume=True,
+                                           **kwargs)
