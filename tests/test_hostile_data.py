@@ -713,3 +713,18 @@ def test_a_policy_resume_in_a_retrained_simulator_is_refused(cartpole_model, int
     with pytest.raises(ValueError, match=r"made with other settings \(simulator_sha256\)"):
         policy_training.train_in_simulator(model, 0, steps=64, out=policy / "policy.zip", resume=True,
                                            **kwargs)
+
+
+def test_a_guide_policy_folder_is_read_as_its_policy_zip(tmp_path, monkeypatch, capsys):
+    """`policy train --out DIR` writes DIR/policy.zip; --guide-policy-file DIR said it had no card
+    (a continuous family: guiding seeds iCEM)."""
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    model, policy = str(tmp_path / "m"), str(tmp_path / "p")
+    assert main(["data", "build", "--env", "HeteroPendulum-v0", "--policy", "random", "--agents", "6"]) == 0
+    assert main(["train", "--dataset", "persim/pendulum/random-v0", "--out", model, "--epochs", "1"]) == 0
+    assert main(["policy", "train", "--model", model, "--units", "0", "--algo", "ppo", "--steps", "64",
+                 "--set", "n_steps=64", "--out", policy, "--episodes", "1"]) == 0
+    capsys.readouterr()
+    assert main(["eval", "reward", "--model", model, "--optimizer", "icem", "--guide-policy-file", policy,
+                 "--units", "0", "--episodes", "1", "--candidates", "8", "--horizon", "3",
+                 "--iterations", "1"]) == 0, capsys.readouterr().err
