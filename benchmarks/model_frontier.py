@@ -98,10 +98,11 @@ def render(cells: list[dict]) -> Path:
                      f"{c['flops_per_step'] / paper['flops_per_step']:.3f}" if paper else "-",
                      f"{rmse:.3f}", f"{np.median(c['rmse']['test']):.3f}",
                      " ".join(f"{x:.0f}" for x in c["icem_returns_selection"]), f"{ret:.0f}",
-                     f"{c['icem_ms_per_decision']:.0f}", c["machine"]["isa"]])
+                     c["machine"]["isa"]])
+    # the cells' wall times ran on two CPU kinds under other load: the FLOP ratio (x paper) is the
+    # speed figure; each cell's milliseconds stay in its JSON
     table = format_table(["network", "FLOPs/step/member", "parameters", "x paper", "median RMSE 5-9",
-                          "median RMSE 0-4", "iCEM return 5-9 (1 ep each)", "mean", "ms/decision",
-                          "CPU"], rows)
+                          "median RMSE 0-4", "iCEM return 5-9 (1 ep each)", "mean", "CPU"], rows)
     fig, (a, b) = figure(2, (10, 3.6))
     x = [c["flops_per_step"] for c in cells]
     # the widths at rank 15 as lines; other ranks as points beside them
@@ -136,7 +137,8 @@ def render(cells: list[dict]) -> Path:
         f"iCEM at its authors' settings, one 1000-step episode per training unit 5-9, the five "
         f"planned in lockstep. Units 5-9 choose; the test agents' RMSE is shown beside, never "
         f"used. Machines (the CPU column): {'; '.join(machines)}, one torch thread, each shared with "
-        f"other jobs: milliseconds compare only loosely, FLOPs exactly.", "", table, "",
+        f"other jobs, so no wall time is compared: the cost is the FLOP ratio to the paper's "
+        f"network (x paper).", "", table, "",
         "![frontier](frontier.png)", ""])
     return write_text_atomic(RESULTS / "README.md", text)
 

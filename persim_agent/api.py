@@ -149,13 +149,6 @@ def train(dataset_id: str, out: str | Path, kind: str = "persim", seed: int = 0,
                          f"chosen; give one of them")
     checkpoint = Path(out) / TRAINING_CHECKPOINT
     check_ensemble_memory(dataset_id, kind, **overrides)
-    if overrides.get("patience") and MODEL_KINDS[kind] is not cadm.CaDMSimulator:
-        from persim_gym.datasets import load_dataset, persim_metadata
-
-        p = preset(persim_metadata(load_dataset(dataset_id))["env_id"], **overrides)
-        if p.val_fraction == 0:
-            raise ValueError(f"--patience {p.patience} stops on the validation error, and val_fraction 0 "
-                             f"holds no validation set out; give --val-fraction > 0 or no --patience")
     data = load_transitions(dataset_id)
     if select_rank:
         rank, scores = choose_rank(data, kind, seed, device, backend=backend, address=address,

@@ -334,7 +334,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
         model = Path(args.model)                    # the new summary goes beside the weights
         _check_writable("--model", model if model.is_dir() else model.parent)
         sim, repaired = load_model(args.model, repair=True), True
-    kept = getattr(sim, "replaced_summary", None)
+    kept = sim.replaced_summary
     print(f"{args.model}: {sim.kind} simulator of {sim.env_id}, {len(sim.units)} units; "
           + ("simulator.pt and simulator.json agree" if not repaired else
              "simulator.json written from simulator.pt, " + (f"the old one kept as {kept.name}" if kept

@@ -68,6 +68,12 @@ class ModelPreset:
                              f"{new.lr_schedule!r}")
         if not 0.0 <= new.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in [0, 1), got {new.val_fraction!r}")
+        # asked for together, patience would be ignored (a saved preset re-checked at load is not
+        # asked: an older model trained so still loads)
+        asked = {k for k, v in changes.items() if v is not None}
+        if new.patience and new.val_fraction == 0 and {"patience", "val_fraction"} & asked:
+            raise ValueError(f"--patience {new.patience} stops on the validation error, and val_fraction 0 "
+                             f"holds no validation set out; give --val-fraction > 0 or no --patience")
         return new
 
     def planned_epochs(self, batches_per_epoch: int) -> int:

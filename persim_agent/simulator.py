@@ -78,6 +78,8 @@ class PersonalizedSimulator:
     KINDS: ClassVar[tuple[str, ...]] = ("persim", "pooled")
     #: the persim version that wrote the weights (this one, for a model trained here)
     package_version: str = persim_gym.__version__
+    #: where ``load(repair=True)`` kept the summary it replaced (``None``: it kept none)
+    replaced_summary: Path | None = None
     #: real transitions of the agent's recent past its predictions condition on: none here (the
     #: unit's factor says who the agent is); CaDM (``persim_agent.cadm``) reads 10
     context_steps = 0

@@ -1,6 +1,7 @@
 """The tensor dynamics model, its batched ensemble training and the saved simulator."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -429,3 +430,10 @@ def test_two_trainings_with_the_same_inputs_write_the_same_bytes(tmp_path, monke
     assert seconds is not None and seconds >= 0
     assert PersonalizedSimulator.load(tmp_path / "a").training_summary()["train_seconds"] == seconds
     assert (tmp_path / "a" / "training.csv").read_text().startswith("epoch,train_loss,val_loss\n1,")
+
+
+def test_patience_without_a_hold_out_is_refused_when_asked_but_a_saved_preset_still_loads():
+    with pytest.raises(ValueError, match="--patience 3 stops on the validation error, and val_fraction 0"):
+        preset("HeteroCartPole-v0", patience=3, val_fraction=0.0)
+    saved = replace(preset("HeteroCartPole-v0"), patience=3, val_fraction=0.0)   # an older model's
+    assert saved.override() == saved
