@@ -48,8 +48,12 @@ def _mean(xs: list) -> float:
     return float("nan") if None in xs else float(np.mean(xs))
 
 
-def training_flops(training: dict) -> float:
-    p = preset(ENV)
+def training_flops(training: dict, network: dict | None = None) -> float:
+    """FLOPs of a training run from its summary; ``network``: the cell's ``preset`` (widths and
+    rank; a cell without one trained the HalfCheetah preset's network)."""
+    keys = ("state_hidden", "action_hidden", "rank")
+    p = preset(ENV, **{k: tuple(v) if isinstance(v, list) else v for k, v in (network or {}).items()
+                       if k in keys})
     return 3.0 * training["gradient_steps"] * training["batch_size"] * training["members"] * \
         flops_per_step(p, 18, 6)
 
@@ -78,7 +82,7 @@ def main() -> None:
         at150 = sum(np.mean(ret150[u]) >= paper_ret[u] for u in range(5)) if ret150 else None
         cells[data] = {
             "members": r25["training"]["members"], "epochs": r25["training"]["epochs_trained"],
-            "flops_25": training_flops(r25["training"]),
+            "flops_25": training_flops(r25["training"], r25.get("preset")),
             "flops_150": training_flops(r150["training"]) if r150 else None,
             "rmse_25": [rm25.get(u) for u in range(10)], "rmse_150": [rm150.get(u) for u in range(5)],
             "return_25": [ret25[u][0] for u in range(5)],

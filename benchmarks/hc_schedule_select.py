@@ -1,6 +1,6 @@
 """Issue 31, the choice among short HalfCheetah schedules, from committed cells: every candidate
-has at most 1/6 of the 150-epoch simulators' training arithmetic (members x epochs <= 125 of
-their 5 x 150) and is scored by iCEM return on training units 10-14 only (one episode each, the
+has at most 1/6 of the 150-epoch simulators' training arithmetic (members x epochs x FLOPs per
+sample, against their 5 x 150 of the paper's network) and is scored by iCEM return on training units 10-14 only (one episode each, the
 five planned in lockstep); the test agents never choose.
 
     python benchmarks/hc_schedule_select.py --data pure   # results/hc-schedule/select-pure.{md,json}
@@ -24,8 +24,8 @@ from persim_core.tables import format_table
 from hc_schedule_report import training_flops
 
 RESULTS = Path(__file__).parent / "results" / "hc-schedule"
-#: the 150-epoch schedule's arithmetic in member-epochs (5 members x 150 epochs, same batches)
-FULL_MEMBER_EPOCHS = 5 * 150
+#: the 150-epoch schedule: 5 members x 150 epochs of the paper's network, the same batches
+FULL_MEMBERS, FULL_EPOCHS = 5, 150
 
 
 def main() -> None:
@@ -42,15 +42,18 @@ def main() -> None:
         t = d["training"]
         returns = [u["returns"][0] for u in d["units"]]
         name = path.stem.removeprefix(f"select-{args.data}-")
-        share = t["members"] * t["epochs_trained"] / FULL_MEMBER_EPOCHS
-        out[name] = {"members": t["members"], "epochs": t["epochs_trained"], "lr_schedule": t["lr_schedule"],
+        net = d.get("preset") or {}
+        full = {**t, "members": FULL_MEMBERS, "gradient_steps": FULL_EPOCHS * t["batches_per_epoch"]}
+        share = training_flops(t, net) / training_flops(full)
+        width = "x".join(str(w) for w in net.get("state_hidden", (256,) * 4))
+        out[name] = {"state_hidden": width, "members": t["members"], "epochs": t["epochs_trained"], "lr_schedule": t["lr_schedule"],
                      "batch_size": t["batch_size"], "arithmetic_share": share,
                      "training_pflop": training_flops(t) / 1e15, "units": [u["unit"] for u in d["units"]],
                      "returns": returns, "mean_return": float(np.mean(returns)),
                      "ms_per_decision": 1e3 * float(np.mean([u["seconds_per_action"] for u in d["units"]])),
                      "model": d["model"]}
         c = out[name]
-        rows.append([name, c["members"], c["epochs"], f"{share:.3f}", f"{c['training_pflop']:.2f}",
+        rows.append([name, width, c["members"], c["epochs"], f"{share:.3f}", f"{c['training_pflop']:.2f}",
                      " ".join(f"{r:.0f}" for r in returns), f"{c['mean_return']:.0f}"])
     best = max(out, key=lambda k: out[k]["mean_return"])
     text = (f"# Short HalfCheetah schedules on `{args.data}`: the choice on units 10-14\n\n"
@@ -58,7 +61,7 @@ def main() -> None:
             f"`select-{args.data}-*.json` cells here. iCEM at its authors' settings, one 1000-step "
             f"episode per unit (seed 0). Every candidate is at most 1/6 of the 150-epoch arithmetic "
             f"(share column).\n\n"
-            + format_table(["candidate", "members", "epochs", "share of 150 ep", "training PFLOP",
+            + format_table(["candidate", "state factor", "members", "epochs", "share of 150 ep", "training PFLOP",
                             "iCEM return, units 10-14", "mean"], rows)
             + f"\n\nChosen (highest mean on units 10-14): **{best}**.\n")
     write_json_atomic(RESULTS / f"select-{args.data}.json", {"chosen": best, "candidates": out})

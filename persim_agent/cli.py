@@ -277,7 +277,7 @@ def _train_locked(args: argparse.Namespace, out: Path) -> int:
     sim = train(args.dataset, args.out, kind=args.kind, steps=args.steps, seed=args.seed,
                 device=args.device, select_rank=args.select_rank, resume=args.resume,
                 backend=args.backend, address=args.address, tensorboard=args.tensorboard,
-                **{k: getattr(args, k) for k in TRAIN_FIELDS})
+                **{k: getattr(args, k) for k in TRAIN_FIELDS}, **_widths(args))
     h = sim.history
     kept = (f"best epoch {h.best_epoch + 1} kept, validation MSE (normalised) {h.best_val:.4g}"
             if h.val_loss else "no hold-out, last weights kept")
@@ -288,6 +288,22 @@ def _train_locked(args: argparse.Namespace, out: Path) -> int:
           f"epochs ({h.steps} gradient steps{', stopped early' if h.stopped_early else ''}) in "
           f"{h.seconds:.0f} s; {kept}")
     return 0
+
+
+def _widths(args: argparse.Namespace) -> dict[str, tuple[int, ...]]:
+    """``--width N``: every hidden layer of the preset's state and action factors N wide (the
+    depths kept); nothing without it."""
+    if args.width is None:
+        return {}
+    if args.kind not in ("persim", "pooled"):
+        raise ValueError(f"--width {args.width} sets the tensor model's factor networks (--kind persim "
+                         f"or pooled); --kind {args.kind} has CaDM's networks")
+    from persim_agent.presets import preset
+    from persim_gym.datasets import load_dataset, persim_metadata
+
+    p = preset(persim_metadata(load_dataset(args.dataset))["env_id"])
+    return {"state_hidden": (args.width,) * len(p.state_hidden),
+            "action_hidden": (args.width,) * len(p.action_hidden)}
 
 
 def _parse_params(text: str) -> dict[str, float]:
@@ -549,7 +565,7 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
     if args.json:   # before the table: a reader of stdout that leaves early loses no work
         write_json_atomic(args.json, {
             "env_id": sim.env_id, "model": str(args.model), "settings": settings.record(),
-            "training": sim.training_summary(),
+            "training": sim.training_summary(), "preset": dataclasses.asdict(sim.preset),
             "units": [{**experiment.reward_record(r), "returns": r.returns} for r in res]})
     print(f"{sim.env_id}, planner {settings.planner}, model {args.model}, {settings.episodes} episodes "
           f"per unit" + (f", {settings.lockstep} in lockstep (ms/action: the batch's time per decision)"
@@ -716,6 +732,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_fields(t, [ModelPreset], only=TRAIN_FIELDS, defaults="the environment's preset, persim_agent.PRESETS",
                types_={"rank": POSITIVE, "epochs": POSITIVE, "ensemble": POSITIVE, "batch_size": POSITIVE,
                        "patience": NON_NEGATIVE}, choices={"lr_schedule": LR_SCHEDULES})
+    t.add_argument("--width", type=_int_at_least(1, 65536), help="units in every hidden layer of the "
+                   "state and action factors, their depths kept (default the preset's widths, the paper's)")
     t.add_argument("--seed", type=SEED, default=0, help=SEED_HELP)
     t.add_argument("--device", type=_device, default="cpu", help=DEVICE_HELP)
     t.add_argument("--force", action="store_true", help="replace a simulator already in --out")

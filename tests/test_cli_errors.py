@@ -748,7 +748,9 @@ def test_a_reader_that_leaves_early_gets_no_traceback_and_the_files_are_written(
      "--patience 1 stops on the validation error, and val_fraction 0 holds no validation set out"),
     (["--select-rank", "--rank", "3"], "--rank 3 and --select-rank: the rank is either given or chosen"),
     (["--kind", "cadm", "--select-rank"], "--select-rank chooses the tensor rank of persim and pooled "
-                                          "models; a cadm model has none")])
+                                          "models; a cadm model has none"),
+    (["--kind", "cadm", "--width", "64"], "--width 64 sets the tensor model's factor networks (--kind "
+                                          "persim or pooled); --kind cadm has CaDM's networks")])
 def test_train_flags_that_would_be_ignored_are_refused_before_the_work(cartpole_model, tmp_path, capsys,
                                                                        flags, message):
     """The tenth hostile run: each trained with exit 0 (or named a --rank never given, late)."""

@@ -260,6 +260,10 @@ def test_cli_train_and_eval_predict(cartpole_data, tmp_path, capsys):
                  "--epochs", "2", "--ensemble", "2", "--rank", "4", "--lr-schedule", "cosine",
                  "--tensorboard", str(tmp_path / "tb")]) == 0
     assert "rank 4, 2 members" in capsys.readouterr().out
+    assert main(["train", "--dataset", "persim/cartpole/random-v0", "--out", str(tmp_path / "narrow"),
+                 "--epochs", "1", "--ensemble", "1", "--width", "32"]) == 0
+    narrow = json.loads((tmp_path / "narrow" / "simulator.json").read_text())["preset"]
+    assert narrow["state_hidden"] == [32] and narrow["action_hidden"] == []   # CartPole's depths: 1, 0
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
     events = EventAccumulator(str(next((tmp_path / "tb").rglob("events.out.tfevents.*")).parent))
     events.Reload()
