@@ -1,7 +1,7 @@
 """Issue 31, the choice among short HalfCheetah schedules, from committed cells: every candidate
 has at most 1/6 of the 150-epoch simulators' training arithmetic (members x epochs x FLOPs per
-sample, against their 5 x 150 of the paper's network) and is scored by iCEM return on training units 10-14 only (one episode each, the
-five planned in lockstep); the test agents never choose.
+sample, against their 5 x 150 of the paper's network) and is scored by iCEM return on training
+units 10-14 only (one episode each, the five planned in lockstep); the test agents never choose.
 
     python benchmarks/hc_schedule_select.py --data pure   # results/hc-schedule/select-pure.{md,json}
 
@@ -46,7 +46,8 @@ def main() -> None:
         full = {**t, "members": FULL_MEMBERS, "gradient_steps": FULL_EPOCHS * t["batches_per_epoch"]}
         share = training_flops(t, net) / training_flops(full)
         width = "x".join(str(w) for w in net.get("state_hidden", (256,) * 4))
-        out[name] = {"state_hidden": width, "members": t["members"], "epochs": t["epochs_trained"], "lr_schedule": t["lr_schedule"],
+        out[name] = {"state_hidden": width, "members": t["members"], "epochs": t["epochs_trained"],
+                     "lr_schedule": t["lr_schedule"],
                      "batch_size": t["batch_size"], "arithmetic_share": share,
                      "training_pflop": training_flops(t) / 1e15, "units": [u["unit"] for u in d["units"]],
                      "returns": returns, "mean_return": float(np.mean(returns)),
@@ -61,8 +62,8 @@ def main() -> None:
             f"`select-{args.data}-*.json` cells here. iCEM at its authors' settings, one 1000-step "
             f"episode per unit (seed 0). Every candidate is at most 1/6 of the 150-epoch arithmetic "
             f"(share column).\n\n"
-            + format_table(["candidate", "state factor", "members", "epochs", "share of 150 ep", "training PFLOP",
-                            "iCEM return, units 10-14", "mean"], rows)
+            + format_table(["candidate", "state factor", "members", "epochs", "share of 150 ep",
+                            "training PFLOP", "iCEM return, units 10-14", "mean"], rows)
             + f"\n\nChosen (highest mean on units 10-14): **{best}**.\n")
     write_json_atomic(RESULTS / f"select-{args.data}.json", {"chosen": best, "candidates": out})
     write_text_atomic(RESULTS / f"select-{args.data}.md", text)
