@@ -347,9 +347,13 @@ def _cmd_check(args: argparse.Namespace) -> int:
     except CheckpointError:
         if not args.repair:
             raise
+        from persim_core.files import exclusive_lock
+
         model = Path(args.model)                    # the new summary goes beside the weights
-        _check_writable("--model", model if model.is_dir() else model.parent)
-        sim, repaired = load_model(args.model, repair=True), True
+        folder = model if model.is_dir() else model.parent
+        _check_writable("--model", folder)
+        with exclusive_lock(folder / TRAINING_LOCK, f"--model {args.model} (a training writing there)"):
+            sim, repaired = load_model(args.model, repair=True), True
     kept = sim.replaced_summary
     print(f"{args.model}: {sim.kind} simulator of {sim.env_id}, {len(sim.units)} units; "
           + ("simulator.pt and simulator.json agree" if not repaired else

@@ -776,3 +776,18 @@ def test_repair_says_what_it_kept_and_keeps_a_linked_summary_as_a_link(cartpole_
     (model / "simulator.json").unlink()
     assert main(["check", "--model", str(model), "--repair"]) == 0
     assert "simulator.json written from simulator.pt, where there was none" in capsys.readouterr().out
+
+
+def test_repair_waits_for_no_training_it_refuses_one_in_progress(cartpole_model, tmp_path, capsys):
+    """The twelfth run's minor observation: `check --repair` took no lock, so it could write a
+    summary beside weights a training was replacing."""
+    from persim_core.files import exclusive_lock
+
+    model = tmp_path / "m"
+    shutil.copytree(cartpole_model, model)
+    (model / "simulator.json").unlink()
+    with exclusive_lock(model / ".persim-train.lock", "held"):   # persim train --out m --force, running
+        assert main(["check", "--model", str(model), "--repair"]) == 2
+    assert "is in use by another process" in capsys.readouterr().err
+    assert not (model / "simulator.json").exists()
+    assert main(["check", "--model", str(model), "--repair"]) == 0
