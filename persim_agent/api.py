@@ -111,6 +111,9 @@ def check_ensemble_memory(dataset_id: str, kind: str = "persim", **overrides: An
     # per sample: every layer's output and its gradient (float32), the inputs and the deltas
     widths = sum(p.state_hidden) + state_dim * p.rank + sum(p.action_hidden) + p.rank + 4 * state_dim
     batch = min(p.batch_size, int(ds.total_steps))    # the batch is never larger than the data
+    if overrides.get("batch_size") is not None and p.batch_size > batch:
+        warnings.warn(f"--batch-size {p.batch_size} is more than the dataset's {batch} transitions: "
+                      f"each gradient step takes all of them", stacklevel=2)
     need = p.ensemble * (16 * params + 2 * 4 * batch * widths)
     if overrides.get("rank") is not None and overrides.get("ensemble") is None:   # the rank asked for
         check_memory("rank", f"{p.rank} ({p.ensemble} members, {units} units)", need)

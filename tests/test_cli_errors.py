@@ -778,6 +778,15 @@ def test_repair_says_what_it_kept_and_keeps_a_linked_summary_as_a_link(cartpole_
     assert "simulator.json written from simulator.pt, where there was none" in capsys.readouterr().out
 
 
+def test_a_batch_larger_than_the_dataset_is_named_not_clamped_silently(cartpole_model, tmp_path, capsys):
+    """The twelfth run's minor observation: `--batch-size 10^9` trained without a word."""
+    assert main(["train", "--dataset", "persim/cartpole/random-v0", "--out", str(tmp_path / "o"),
+                 "--epochs", "1", "--ensemble", "1", "--batch-size", "1000000000"]) == 0
+    err = capsys.readouterr().err
+    assert "persim: warning: --batch-size 1000000000 is more than the dataset's" in err
+    assert "transitions: each gradient step takes all of them" in err
+
+
 def test_repair_waits_for_no_training_it_refuses_one_in_progress(cartpole_model, tmp_path, capsys):
     """The twelfth run's minor observation: `check --repair` took no lock, so it could write a
     summary beside weights a training was replacing."""
