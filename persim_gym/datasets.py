@@ -573,6 +573,7 @@ def load_dataset(dataset_id: str) -> minari.MinariDataset:
         raise ValueError(f"dataset {dataset_id!r}: {meta} records data_format "
                          f"{str(raw.get('data_format'))[:40]!r}; persim datasets are 'hdf5' (rebuild it "
                          f"with `persim data build ... --force`)")
+    _check_self_contained(path / "data" / "main_data.hdf5", dataset_id)
     try:
         ds = minari.MinariDataset(_storage(path / "data", raw))
         ds.storage.get_episodes([0])  # opens the data file
@@ -581,6 +582,45 @@ def load_dataset(dataset_id: str) -> minari.MinariDataset:
                          f"corrupt ({type(e).__name__}: {str(e)[:100]}); rebuild it with "
                          f"`persim data build ... --force`") from None
     return ds
+
+
+def _check_self_contained(file: Path, dataset_id: str) -> None:
+    """Refuse a data file whose arrays live elsewhere, before anything reads them: an external
+    link or external storage names another path (any file, or a FIFO that blocks the reader), a
+    virtual dataset maps other files; and a filter beyond HDF5's own (an unknown filter id loads
+    a plugin). The walk reads links and array headers only,
+    through HDF5's own visitors, which follow no soft or external link."""
+    import h5py
+    from h5py import h5d, h5l, h5o, h5z
+
+    filters = {h5z.FILTER_DEFLATE, h5z.FILTER_SHUFFLE, h5z.FILTER_FLETCHER32, 32000}   # 32000: lzf
+
+    def link(name: bytes, info: Any) -> str | None:
+        return f"{name.decode(errors='replace')} is a link to another file" \
+            if info.type == h5l.TYPE_EXTERNAL else None
+
+    def array(name: bytes, info: Any) -> str | None:
+        if info.type != h5o.TYPE_DATASET:
+            return None
+        where = name.decode(errors="replace")
+        d = h5d.open(f.id, name)
+        plist = d.get_create_plist()
+        if plist.get_external_count() or plist.get_layout() == h5d.VIRTUAL:
+            return f"{where} stores its array in other files"
+        if any(plist.get_filter(i)[0] not in filters for i in range(plist.get_nfilters())):
+            return f"{where} uses an HDF5 filter plugin"
+        return None
+
+    try:
+        with h5py.File(file, "r") as f:
+            problem = f.id.links.visit(link, info=True) or h5o.visit(f.id, array, info=True)
+    except Exception as e:   # h5py raises several types for a damaged file
+        raise ValueError(f"dataset {dataset_id!r}: its data file {file} is truncated or corrupt "
+                         f"({type(e).__name__}); rebuild it with `persim data build ... --force`") from None
+    if problem:
+        raise ValueError(f"dataset {dataset_id!r}: {file}: {problem[:160]}, which `persim data build` "
+                         f"never writes (its arrays would come from outside the dataset); not read, "
+                         f"rebuild it with `persim data build ... --force`")
 
 
 def _storage(data: Path, raw: dict) -> MinariStorage:

@@ -728,3 +728,56 @@ def test_a_guide_policy_folder_is_read_as_its_policy_zip(tmp_path, monkeypatch, 
     assert main(["eval", "reward", "--model", model, "--optimizer", "icem", "--guide-policy-file", policy,
                  "--units", "0", "--episodes", "1", "--candidates", "8", "--horizon", "3",
                  "--iterations", "1"]) == 0, capsys.readouterr().err
+
+
+def _external(kind: str, target: Path):
+    """An edit moving episode 0's observations out of the data file: an external link to
+    ``target`` (an HDF5 file), or external storage in ``target`` (raw bytes)."""
+    def edit(f):
+        import h5py
+
+        obs = f["episode_0/observations"][()]
+        del f["episode_0/observations"]
+        if kind == "link":
+            if not target.exists():   # a FIFO stays as it is: the reader would block on it
+                with h5py.File(target, "w") as g:
+                    g["obs"] = obs
+            f["episode_0/observations"] = h5py.ExternalLink(str(target), "/obs")
+        else:
+            if not target.exists():
+                obs.tofile(target)
+            f["episode_0"].create_dataset("observations", shape=obs.shape, dtype=obs.dtype,
+                                          external=[(str(target), 0, obs.nbytes)])
+    return edit
+
+
+@pytest.mark.parametrize("kind, message", [("link", "episode_0/observations is a link to another file"),
+                                           ("storage", "episode_0/observations stores its array in other "
+                                                       "files")])
+def test_arrays_stored_outside_the_data_file_are_refused_before_any_read(cartpole_data, tmp_path, kind,
+                                                                         message):
+    """The fourteenth hostile run: an external link or external storage (another file, /dev/zero) was
+    read, trained on and carded; one naming a FIFO blocked every reader, SIGTERM included."""
+    import subprocess
+    import sys
+
+    import h5py
+
+    from persim_gym import datasets
+
+    with h5py.File(cartpole_data / "main_data.hdf5", "r+") as f:
+        _external(kind, tmp_path / "elsewhere")(f)
+    for read in (datasets.load_transitions, datasets.statistics):
+        with pytest.raises(ValueError) as e:
+            read(DS)
+        assert str(e.value).startswith(f"dataset '{DS}': ") and message in str(e.value)
+        assert "never writes" in str(e.value) and "\n" not in str(e.value)
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    with h5py.File(cartpole_data / "main_data.hdf5", "r+") as f:
+        del f["episode_0/observations"]
+        f["episode_0/observations"] = np.zeros((3, 4), np.float32)
+        _external(kind, fifo)(f)
+    run = subprocess.run([sys.executable, "-m", "persim_agent", "data", "info", "--dataset", DS],
+                         capture_output=True, text=True, timeout=120, env=os.environ)
+    assert run.returncode == 2 and message in run.stderr and run.stderr.count("\n") == 1, run.stderr
