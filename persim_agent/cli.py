@@ -915,6 +915,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _terminated) if main_thread else None
     show, warnings.showwarning = warnings.showwarning, _warning_line
+    unraisable, sys.unraisablehook = sys.unraisablehook, _swallowed_interrupt(sys.unraisablehook)
     try:
         return int(args.func(args) or 0)
     except (ValueError, TypeError, FileNotFoundError, FileExistsError, FloatingPointError) as e:
@@ -954,7 +955,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"persim: {str(e) or 'interrupted'}", file=sys.stderr)
         return 130
     finally:
-        warnings.showwarning = show
+        warnings.showwarning, sys.unraisablehook = show, unraisable
         if main_thread:
             signal.signal(signal.SIGTERM, previous)
 
@@ -981,6 +982,19 @@ def _check_datasets_root(args: argparse.Namespace) -> None:
 
         check_datasets_root(write=DATASET_COMMANDS[args.command]
                             or getattr(args, "data_command", None) == "build")
+
+
+def _swallowed_interrupt(hook):
+    """A ``sys.unraisablehook`` for a Ctrl-C or SIGTERM that arrived inside a finaliser or a
+    weakref callback, where Python prints a traceback and drops it: raised again, silently, where
+    the command runs (one line, exit 130); anything else goes to ``hook``."""
+    def unraisable(args) -> None:
+        if isinstance(args.exc_value, KeyboardInterrupt):
+            import _thread   # from another thread: raised in this one it would be dropped again
+            threading.Timer(0.05, _thread.interrupt_main).start()
+        else:
+            hook(args)
+    return unraisable
 
 
 def _terminated(signum: int, frame: object) -> None:

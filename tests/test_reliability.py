@@ -139,6 +139,27 @@ def test_ctrl_c_or_sigterm_at_any_moment_is_one_line_and_exit_130(tmp_path):
     assert not list((tmp_path / "m").glob(".persim-build-*"))
 
 
+def test_an_interrupt_python_would_drop_in_a_finaliser_still_ends_the_command(monkeypatch, capsys):
+    """The fourteenth hostile run: a SIGTERM that landed in a weakref callback printed "Exception
+    ignored ... KeyboardInterrupt" and was lost (the command went on)."""
+    from persim_agent import cli
+
+    class Finalised:
+        def __del__(self):
+            raise KeyboardInterrupt   # as the SIGTERM handler raises, inside a finaliser
+
+    def command(args):
+        Finalised()                   # dropped at once: Python reports the exception and goes on
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:   # where the command runs, the interrupt arrives again
+            pass
+        return 0
+
+    monkeypatch.setattr(cli, "_cmd_envs", command)
+    assert cli.main(["envs"]) == 130
+    assert capsys.readouterr().err == "persim: interrupted\n"
+
+
 _FULL_DISK = r"""
 import json, os, subprocess, sys, time
 from pathlib import Path
