@@ -99,24 +99,32 @@ def _device(text: str) -> str:
 MAX_UNIT, MAX_UNITS_NAMED = 10**7 - 1, 10**6
 
 
+_UNIT_PART = re.compile(r"([0-9]+)(?:-([0-9]+))?", re.ASCII)
+
+
 def _units_list(text: str) -> list[int]:
-    """``"0,3,4"`` -> [0, 3, 4], ``"10-12,20"`` -> [10, 11, 12, 20] for ``--units``."""
-    units: list[int] | None = []
-    try:
-        for part in text.split(","):
-            low, _, high = part.partition("-")
-            low, high = int(low), int(high or low)
-            if max(low, high) > MAX_UNIT:
-                raise argparse.ArgumentTypeError(f"unit ids go up to {MAX_UNIT:,}, got {part[:40]!r}")
-            if len(units) + high - low + 1 > MAX_UNITS_NAMED:
-                raise argparse.ArgumentTypeError(f"names more than {MAX_UNITS_NAMED:,} unit ids, "
-                                                 f"got {text[:40]!r}{'...' if len(text) > 40 else ''}")
-            units += range(low, high + 1)
-    except ValueError:
-        units = None
-    if not units or min(units) < 0:
-        raise argparse.ArgumentTypeError(f"must be comma-separated unit ids >= 0 or ranges such as "
-                                         f"0,3,4 or 10-19, got {text[:60]!r}")
+    """``"0,3,4"`` -> [0, 3, 4], ``"10-12,20"`` -> [10, 11, 12, 20] for ``--units``: ASCII digits,
+    ranges low-high, each unit once."""
+    allowed = "comma-separated unit ids >= 0 or ranges such as 0,3,4 or 10-19, each unit once"
+    units: list[int] = []
+    for part in text.split(","):
+        match = _UNIT_PART.fullmatch(part.strip())
+        if not match:
+            raise argparse.ArgumentTypeError(f"must be {allowed}; {part[:40]!r} is not an id or a range")
+        digits = max(len(match[1]), len(match[2] or ""))
+        if digits > len(str(MAX_UNIT)) or int(match[2] or match[1]) > MAX_UNIT:
+            raise argparse.ArgumentTypeError(f"unit ids go up to {MAX_UNIT:,}, got {part[:40]!r}")
+        low, high = int(match[1]), int(match[2] or match[1])
+        if high < low:
+            raise argparse.ArgumentTypeError(f"must be {allowed}; the range {part[:40]!r} runs high to low")
+        if len(units) + high - low + 1 > MAX_UNITS_NAMED:
+            raise argparse.ArgumentTypeError(f"names more than {MAX_UNITS_NAMED:,} unit ids, "
+                                             f"got {text[:40]!r}{'...' if len(text) > 40 else ''}")
+        units += range(low, high + 1)
+    if len(set(units)) < len(units):
+        seen: set[int] = set()
+        twice = next(u for u in units if u in seen or seen.add(u))
+        raise argparse.ArgumentTypeError(f"must be {allowed}; unit {twice} is named twice in {text[:60]!r}")
     return units
 
 

@@ -30,6 +30,17 @@ CASES = [
     # and their count before they are expanded (40 ranges of 10**7 ended in a MemoryError)
     (["eval", "predict", "--model", "m", "--units", "0-999999,0-1"],
      "argument --units: names more than 1,000,000 unit ids, got '0-999999,0-1'"),
+    # the fourteenth run: each ran (a reversed range beside another dropped, a unit scored twice,
+    # 1_0 read as 10, an Arabic-Indic digit as 3)
+    (["eval", "predict", "--model", "m", "--units", "0,19-10"],
+     "argument --units: must be comma-separated unit ids >= 0 or ranges such as 0,3,4 or 10-19, each "
+     "unit once; the range '19-10' runs high to low"),
+    (["eval", "predict", "--model", "m", "--units", "3,0--1"], "; '0--1' is not an id or a range"),
+    (["eval", "predict", "--model", "m", "--units", "0-"], "; '0-' is not an id or a range"),
+    (["eval", "reward", "--model", "m", "--units", "0,1-3,2"], "; unit 2 is named twice in '0,1-3,2'"),
+    (["eval", "predict", "--model", "m", "--units", "1_0"], "; '1_0' is not an id or a range"),
+    (["eval", "predict", "--model", "m", "--units", "\u0663"], "is not an id or a range"),
+    (["policy", "train", "--model", "m", "--units", "+1", "--out", "o"], "; '+1' is not an id or a range"),
     (["policy", "train", "--model", "m", "--eval-units", "5,99999999999", "--out", "o"],
      "argument --eval-units: unit ids go up to 9,999,999, got '99999999999'"),
     (["train", "--dataset", "d", "--out", "o", "--patience", "-2"],
