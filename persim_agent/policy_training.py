@@ -31,6 +31,7 @@ import io
 import json
 import re
 import time
+import warnings
 import zipfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -177,6 +178,29 @@ def hyperparameter_problem(algo: str, hp: Mapping[str, Any], n_envs: int = 1) ->
         if hp.get("batch_size", 64) < 2:
             return f"batch_size must be at least 2 for PPO, got {hp['batch_size']}"
     return None
+
+
+def _check_steps(algo: str, hp: Mapping[str, Any], n_envs: int, steps: int) -> None:
+    """What SB3 would make of ``steps``, said before the work: PPO trains whole rollouts of
+    ``n_steps`` x ``n_envs`` (more than asked is a warning), an off-policy algorithm makes no
+    update before ``learning_starts`` (no update at all is refused: the policy would be the
+    untrained network)."""
+    from persim_gym.policies import _algo_class
+
+    default = inspect.signature(_algo_class(algo)).parameters
+    if algo == "ppo":
+        rollout = hp.get("n_steps", default["n_steps"].default) * n_envs
+        if steps % rollout:
+            trained = -(-steps // rollout) * rollout
+            warnings.warn(f"--steps {steps} is not a whole number of PPO rollouts (n_steps x n_envs = "
+                          f"{rollout:,} simulated steps): SB3 trains {trained:,} (--set n_steps=... "
+                          f"for shorter rollouts)", stacklevel=3)
+        return
+    starts = hp.get("learning_starts", default["learning_starts"].default)
+    if steps <= starts:
+        raise ValueError(f"--steps {steps} ends before {algo.upper()}'s learning_starts {starts}: no "
+                         f"gradient update would be made, and the policy written would be the untrained "
+                         f"network; give --steps above {starts} or --set learning_starts=...")
 
 
 class _PolicyObservation(gym.ObservationWrapper):
@@ -486,6 +510,7 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
         raise ValueError(f"n_envs must be a positive integer, got {num_envs!r}")
     if (problem := hyperparameter_problem(rec.algo, hp, num_envs)) is not None:
         raise ValueError(f"hyperparameters: {problem}")
+    _check_steps(rec.algo, hp, num_envs, steps)
     sim = _load(model, options.get("device", "cpu"))
     eval_units = unit_list if eval_units is None else [int(u) for u in eval_units]
     try:

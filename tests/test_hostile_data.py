@@ -781,3 +781,22 @@ def test_arrays_stored_outside_the_data_file_are_refused_before_any_read(cartpol
     run = subprocess.run([sys.executable, "-m", "persim_agent", "data", "info", "--dataset", DS],
                          capture_output=True, text=True, timeout=120, env=os.environ)
     assert run.returncode == 2 and message in run.stderr and run.stderr.count("\n") == 1, run.stderr
+
+
+def test_policy_steps_sb3_would_not_honour_are_said_before_the_work(cartpole_model, tmp_path, capsys):
+    """The fourteenth hostile run: `--algo dqn --steps 50` wrote the untrained network (no update
+    before learning_starts 100) and `--algo ppo --steps 256` trained 2048 steps, both said only in
+    the closing line."""
+    assert main(_policy_train(cartpole_model, str(tmp_path / "d"), "--algo", "dqn")) == 2
+    assert ("--steps 64 ends before DQN's learning_starts 100: no gradient update would be made"
+            in capsys.readouterr().err) and not (tmp_path / "d").exists()
+    assert main(_policy_train(cartpole_model, str(tmp_path / "s"), "--algo", "sac")) == 2   # Box only
+    capsys.readouterr()
+    assert main(_policy_train(cartpole_model, str(tmp_path / "p"), "--algo", "ppo",
+                              "--set", "n_steps=48")) == 0
+    err = capsys.readouterr().err
+    assert ("persim: warning: --steps 64 is not a whole number of PPO rollouts (n_steps x n_envs = 48 "
+            "simulated steps): SB3 trains 96") in err
+    assert main(_policy_train(cartpole_model, str(tmp_path / "q"), "--algo", "ppo", "--set", "n_steps=32",
+                              "--set", "batch_size=32")) == 0
+    assert "whole number of PPO rollouts" not in capsys.readouterr().err
