@@ -575,9 +575,12 @@ def _evaluate_and_describe(agent: Any, zip_file: Path, sim, settings: dict[str, 
                            seconds: float, eval_units: list[int], eval_episodes: int, agent_features: bool,
                            options: Mapping[str, Any]) -> dict[str, Any]:
     """Save ``agent`` to ``zip_file``, score it on the real env, and return its card."""
+    from persim_gym.policies import same_bytes_zip
+
     agent.save(zip_file)
     with zipfile.ZipFile(zip_file, "a") as z:   # what the card must say (policy_actor compares)
         z.writestr(SHAPING_ENTRY, json.dumps(_shaping({"env_id": sim.env_id, **settings})))
+    same_bytes_zip(zip_file)
     feats = agent_feature_table(sim, eval_units) if agent_features else None
     standardise = bool(options.get("standardise"))
     rows = evaluate_on_real_env(agent, sim, eval_units, eval_episodes, features=feats,

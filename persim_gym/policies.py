@@ -341,6 +341,7 @@ def train_policy(env_id: str, which: int | str, out: str | Path, seed: int = 0,
     returns = evaluate(model, env_id, agent, 20, seed=20_000)
     with atomic_target(out) as tmp:
         model.save(tmp)
+        same_bytes_zip(tmp)
         digest = _sha256(files.read_regular_file(tmp, "policy file"))
     card = PolicyCard(env_id=fam.env_id, which=str(which), agent=agent, algo=preset.algo,
                       steps=int(model.num_timesteps), seed=seed, target=target,
@@ -467,6 +468,27 @@ def _restore_checkpoint(model: Any, out: Path, state: dict[str, Any]) -> None:
     except Exception as e:  # torch, numpy, SB3 and the shape checks raise several types
         raise ValueError(f"{_state_file(out)}: its checkpoint files are missing, damaged or do not fit "
                          f"the model ({type(e).__name__}); delete them to train from the start") from None
+
+
+def same_bytes_zip(path: Path) -> None:
+    """Rewrite SB3's saved ``path`` so that the same policy gives the same bytes: every member
+    dated 1980-01-01 (SB3 dates some with the wall clock), the ``data`` member's ``start_time``
+    zeroed and the object addresses in its descriptive reprs (``<function f at 0x7f..>``) blanked;
+    tensors, settings and the serialised classes stay as they are, so ``PPO.load`` reads it."""
+    import re
+    import zipfile
+
+    with zipfile.ZipFile(path) as z:
+        members = [(info, z.read(info.filename)) for info in z.infolist()]
+    with zipfile.ZipFile(path, "w") as z:
+        for info, data in members:
+            if info.filename == "data":
+                fields = json.loads(data)
+                if "start_time" in fields:
+                    fields["start_time"] = 0
+                data = re.sub(r" at 0x[0-9a-f]+>", " at 0x0>", json.dumps(fields, indent=4)).encode()
+            z.writestr(zipfile.ZipInfo(info.filename, date_time=(1980, 1, 1, 0, 0, 0)), data,
+                       compress_type=info.compress_type)
 
 
 def _sha256(data: bytes) -> str:

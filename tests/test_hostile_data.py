@@ -800,3 +800,18 @@ def test_policy_steps_sb3_would_not_honour_are_said_before_the_work(cartpole_mod
     assert main(_policy_train(cartpole_model, str(tmp_path / "q"), "--algo", "ppo", "--set", "n_steps=32",
                               "--set", "batch_size=32")) == 0
     assert "whole number of PPO rollouts" not in capsys.readouterr().err
+
+
+def test_two_policy_trainings_with_the_same_inputs_write_the_same_zip(cartpole_model, tmp_path):
+    """The fourteenth hostile run: the tensors agreed, but the zip held wall-clock dates, SB3's
+    start_time and object addresses, so `policy.zip` and its card's policy_sha256 differed."""
+    from stable_baselines3 import PPO
+
+    cards = []
+    for out in ("a", "b"):
+        assert main(_policy_train(cartpole_model, str(tmp_path / out), "--algo", "ppo", "--set", "n_steps=32",
+                                  "--set", "batch_size=32")) == 0
+        cards.append(json.loads((tmp_path / out / "policy.json").read_text()))
+    assert (tmp_path / "a" / "policy.zip").read_bytes() == (tmp_path / "b" / "policy.zip").read_bytes()
+    assert cards[0]["policy_sha256"] == cards[1]["policy_sha256"]
+    assert PPO.load(tmp_path / "a" / "policy.zip", device="cpu").num_timesteps == 64   # SB3 still reads it
