@@ -551,8 +551,12 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
 
     _check_writable("--json", args.json, directory=False)
     for flag in ("policy_file", "guide_policy_file"):   # persim policy train --out DIR: its policy.zip
-        if getattr(args, flag) and Path(getattr(args, flag)).is_dir():
-            setattr(args, flag, str(Path(getattr(args, flag)) / "policy.zip"))
+        given = getattr(args, flag)
+        if given and Path(given).is_dir():
+            setattr(args, flag, str(Path(given) / "policy.zip"))
+        elif given and Path(given).suffix == ".json" and Path(given).with_suffix(".zip").is_file():
+            raise ValueError(f"{flag_name(flag)} {given} is the card of the policy "
+                             f"{Path(given).with_suffix('.zip')}; give that zip or its folder")
     settings = from_args(decisions.RewardSettings, args)   # checked before the model is read
     names = ["optimizer", *{f.name for cls in PLANNER_SETTINGS.values() for f in dataclasses.fields(cls)}]
     given = {k: getattr(args, k) for k in names if getattr(args, k) is not None}

@@ -815,3 +815,16 @@ def test_two_policy_trainings_with_the_same_inputs_write_the_same_zip(cartpole_m
     assert (tmp_path / "a" / "policy.zip").read_bytes() == (tmp_path / "b" / "policy.zip").read_bytes()
     assert cards[0]["policy_sha256"] == cards[1]["policy_sha256"]
     assert PPO.load(tmp_path / "a" / "policy.zip", device="cpu").num_timesteps == 64   # SB3 still reads it
+
+
+def test_a_policy_card_given_as_the_policy_file_is_named_as_the_card(cartpole_model, tmp_path, capsys):
+    """The fourteenth hostile run: `--policy-file DIR/policy.json` said the pair was damaged."""
+    assert main(_policy_train(cartpole_model, str(tmp_path / "a"), "--algo", "ppo",
+                              "--set", "n_steps=64")) == 0
+    capsys.readouterr()
+    card = tmp_path / "a" / "policy.json"
+    for flag in ("--policy-file", "--guide-policy-file"):
+        assert main(["eval", "reward", "--model", str(cartpole_model), "--units", "0", "--episodes", "1",
+                     "--planner", "sb3" if flag == "--policy-file" else "mpc", flag, str(card)]) == 2
+        assert capsys.readouterr().err == (f"persim: error: {flag} {card} is the card of the policy "
+                                           f"{card.with_suffix('.zip')}; give that zip or its folder\n")
