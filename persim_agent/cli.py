@@ -445,16 +445,23 @@ def _cmd_eval_predict(args: argparse.Namespace) -> int:
 
 def _hyperparameter(text: str) -> tuple[str, object]:
     """``--set key=value`` -> (key, value), the value read as JSON where it parses (numbers, lists,
-    dicts, true/false/null), else kept as a string."""
+    dicts, true/false/null; a key twice in one object refused, as in every file), else kept as a
+    string."""
     import json
+
+    from persim_core.files import parse_json
 
     key, sep, value = text.partition("=")
     if not sep or not key.isidentifier():
         raise argparse.ArgumentTypeError(f"must be NAME=VALUE such as learning_rate=3e-4, got {text!r}")
     try:
-        return key, json.loads(value)
-    except json.JSONDecodeError:
+        return key, parse_json(value.encode("utf-8", "surrogateescape"), f"--set {key}")
+    except (json.JSONDecodeError, UnicodeError):
         return key, value
+    except RecursionError:
+        raise argparse.ArgumentTypeError(f"{key}: a value nested too deeply to read") from None
+    except ValueError as e:   # a key twice
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def _cmd_policy_train(args: argparse.Namespace) -> int:
