@@ -458,9 +458,7 @@ def _hyperparameter(text: str) -> tuple[str, object]:
         return key, parse_json(value.encode("utf-8", "surrogateescape"), f"--set {key}")
     except (json.JSONDecodeError, UnicodeError):
         return key, value
-    except RecursionError:
-        raise argparse.ArgumentTypeError(f"{key}: a value nested too deeply to read") from None
-    except ValueError as e:   # a key twice
+    except ValueError as e:   # a key twice, a nesting too deep
         raise argparse.ArgumentTypeError(str(e)) from None
 
 

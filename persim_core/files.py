@@ -172,8 +172,8 @@ def read_json_file(path: str | Path, what: str = "file") -> Any:
 
 
 def parse_json(data: bytes, what: str) -> Any:
-    """``json.loads`` of UTF-8 ``data``, a key given twice in one object refused (a ValueError
-    naming ``what``)."""
+    """``json.loads`` of UTF-8 ``data``, a key given twice in one object or a nesting too deep
+    to read refused (a ValueError naming ``what``)."""
     def unique(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
         keys = [k for k, _ in pairs]
         if len(set(keys)) < len(keys):
@@ -184,6 +184,8 @@ def parse_json(data: bytes, what: str) -> Any:
     text = data.decode("utf-8")
     try:
         return json.loads(text, object_pairs_hook=unique, parse_int=_bounded_int)
+    except RecursionError:   # json's reader recurses: thousands of nested brackets
+        raise ValueError(f"{what} is nested too deeply to read; it is not one persim wrote") from None
     except ValueError as e:
         if isinstance(e, json.JSONDecodeError) or "appears twice" in str(e):
             raise

@@ -46,7 +46,7 @@ CASES = [
       'policy_kwargs={"net_arch": [64, 64], "net_arch": [1]}'],
      "argument --set: the key 'net_arch' appears twice in one object of --set policy_kwargs"),
     (["policy", "train", "--model", "m", "--out", "o", "--set", "policy_kwargs=" + "[" * 10**5 + "]" * 10**5],
-     "argument --set: policy_kwargs: a value nested too deeply to read"),
+     "argument --set: --set policy_kwargs is nested too deeply to read"),
     (["policy", "train", "--model", "m", "--eval-units", "5,99999999999", "--out", "o"],
      "argument --eval-units: unit ids go up to 9,999,999, got '99999999999'"),
     (["train", "--dataset", "d", "--out", "o", "--patience", "-2"],

@@ -865,8 +865,8 @@ def test_a_second_hostile_runs_cases_are_one_line(root, tmp_path, capsys):
     deep.write_text("[" * 100_000 + "]" * 100_000)
     assert main(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random",
                  "--agents-file", str(deep), "--dataset", "rel/deep-v0"]) == 2
-    err = capsys.readouterr().err
-    assert "nested too deeply" in err and err.count("\n") == 1
+    err = capsys.readouterr().err   # the file named (the fourteenth run: "an input file")
+    assert f"agents file {deep} is nested too deeply to read" in err and err.count("\n") == 1
     script = ("import resource, sys; resource.setrlimit(resource.RLIMIT_FSIZE, (100_000, 100_000)); "
               "from persim_cli import main; sys.exit(main())")
     p = subprocess.run([sys.executable, "-c", script, "data", "build", "--env", "HeteroCartPole-v0",
