@@ -510,7 +510,6 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
         raise ValueError(f"n_envs must be a positive integer, got {num_envs!r}")
     if (problem := hyperparameter_problem(rec.algo, hp, num_envs)) is not None:
         raise ValueError(f"hyperparameters: {problem}")
-    _check_steps(rec.algo, hp, num_envs, steps)
     sim = _load(model, options.get("device", "cpu"))
     eval_units = unit_list if eval_units is None else [int(u) for u in eval_units]
     try:
@@ -524,6 +523,7 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
     allowed = ("ppo", "dqn") if discrete else ("ppo", "sac", "td3")
     if rec.algo not in allowed:
         raise ValueError(f"algo must be one of {', '.join(allowed)} for this action space, got {rec.algo!r}")
+    _check_steps(rec.algo, hp, num_envs, steps)   # the last check: a warning here precedes the work
     out = Path(out).with_suffix(".zip")
     settings = {"model": str(model), "units": unit_list, "recipe": name, "algo": rec.algo,
                 "n_envs": num_envs, "hyperparameters": hp, "agent_features": agent_features,
