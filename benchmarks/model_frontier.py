@@ -48,6 +48,8 @@ CONFIGS = {
     "1/8 width": {"state_hidden": (32,) * 4, "action_hidden": (32,) * 2},
     "1/2 width, rank 5": {"state_hidden": (128,) * 4, "action_hidden": (128,) * 2, "rank": 5},
     "1/2 width, rank 30": {"state_hidden": (128,) * 4, "action_hidden": (128,) * 2, "rank": 30},
+    # the paper network's training arithmetic at 25 epochs, spent on half the width (x0.308 FLOPs)
+    "1/2 width, 81 epochs": {"state_hidden": (128,) * 4, "action_hidden": (128,) * 2, "epochs": 81},
 }
 
 
@@ -61,7 +63,7 @@ def run_config(name: str, runs: Path, episodes: int, reuse_paper: str | None) ->
     if (out / "simulator.pt").exists():
         sim = load_model(out)
     else:
-        sim = api.train(DATASET, out, **SCHEDULE, **CONFIGS[name])
+        sim = api.train(DATASET, out, **{**SCHEDULE, **CONFIGS[name]})
     trained_here = time.perf_counter() - t0 > 60
     p, h = sim.preset, sim.history
     fwd = flops_per_step(p, 18, 6)
@@ -72,7 +74,8 @@ def run_config(name: str, runs: Path, episodes: int, reuse_paper: str | None) ->
                           SELECTION, progress=True)
     return {"config": name, "overrides": {k: list(v) if isinstance(v, tuple) else v
                                           for k, v in CONFIGS[name].items()},
-            "model": str(out), "schedule": SCHEDULE, "flops_per_step": fwd,
+            "model": str(out), "schedule": {k: CONFIGS[name].get(k, v) for k, v in SCHEDULE.items()},
+            "flops_per_step": fwd,
             "parameters": int(sum(x.numel() for x in sim.model.parameters())),
             "gradient_steps": h.steps,
             # forward + backward ~ 3 forwards, per sample of every batch, for every member
@@ -96,18 +99,20 @@ def render(cells: list[dict]) -> Path:
         ret, rmse = np.mean(c["icem_returns_selection"]), np.median(c["rmse"]["selection"])
         rows.append([c["config"], f"{c['flops_per_step']:,}", f"{c['parameters']:,}",
                      f"{c['flops_per_step'] / paper['flops_per_step']:.3f}" if paper else "-",
+                     f"{c['training_flops'] / paper['training_flops']:.2f}" if paper else "-",
                      f"{rmse:.3f}", f"{np.median(c['rmse']['test']):.3f}",
                      " ".join(f"{x:.0f}" for x in c["icem_returns_selection"]), f"{ret:.0f}",
                      c["machine"]["isa"]])
     # the cells' wall times ran on two CPU kinds under other load: the FLOP ratio (x paper) is the
     # speed figure; each cell's milliseconds stay in its JSON
-    table = format_table(["network", "FLOPs/step/member", "parameters", "x paper", "median RMSE 5-9",
+    table = format_table(["network", "FLOPs/step/member", "parameters", "x paper", "training x paper",
+                          "median RMSE 5-9",
                           "median RMSE 0-4", "iCEM return 5-9 (1 ep each)", "mean", "CPU"], rows)
     fig, (a, b) = figure(2, (10, 3.6))
     x = [c["flops_per_step"] for c in cells]
-    # the widths at rank 15 as lines; other ranks as points beside them
+    # the widths at rank 15 and 25 epochs as lines; other ranks and schedules as points beside them
     for ranked, style in ((False, "-"), (True, "")):
-        part = [c for c in cells if ("rank" in c["overrides"]) == ranked]
+        part = [c for c in cells if bool({"rank", "epochs"} & set(c["overrides"])) == ranked]
         px = [c["flops_per_step"] for c in part]
         a.plot(px, [np.median(c["rmse"]["selection"]) for c in part], "o" + style, color="C0",
                label="units 5-9" if style else None)
@@ -130,8 +135,9 @@ def render(cells: list[dict]) -> Path:
     text = "\n".join([
         "# HalfCheetah simulator: model-size frontier (issue 31 item 2)", "",
         "    python benchmarks/model_frontier.py", "",
-        f"Every network trained on `{DATASET}` with the same schedule ({SCHEDULE['epochs']} epochs, "
-        f"cosine learning rate, no hold-out, batch 512, 5 members); prediction RMSE under the paper "
+        f"Every network trained on `{DATASET}` with the same schedule ({SCHEDULE['epochs']} epochs "
+        f"unless its name gives others, cosine learning rate, no hold-out, batch 512, 5 members); "
+        f"prediction RMSE under the paper "
         f"protocol ({cells[0]['prediction_episodes'] if cells else '-'} episodes per unit; the median "
         f"over units, as one diverging unit swamps a mean); return: "
         f"iCEM at its authors' settings, one 1000-step episode per training unit 5-9, the five "
