@@ -588,8 +588,8 @@ def _check_self_contained(file: Path, dataset_id: str) -> None:
     """Refuse a data file whose arrays live elsewhere, before anything reads them: an external
     link or external storage names another path (any file, or a FIFO that blocks the reader), a
     virtual dataset maps other files; and a filter beyond HDF5's own (an unknown filter id loads
-    a plugin). The walk reads links and array headers only,
-    through HDF5's own visitors, which follow no soft or external link."""
+    a plugin). The walk reads links and array headers only, through HDF5's own visitors, which
+    follow no soft or external link."""
     import h5py
     from h5py import h5d, h5l, h5o, h5z
 
