@@ -12,14 +12,17 @@ from __future__ import annotations
 import contextlib
 import functools
 import hashlib
+import io
 import json
 import math
 import os
 import re
 import shutil
+import stat
 import tempfile
 import time
 import warnings
+import weakref
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -573,23 +576,61 @@ def load_dataset(dataset_id: str) -> minari.MinariDataset:
         raise ValueError(f"dataset {dataset_id!r}: {meta} records data_format "
                          f"{str(raw.get('data_format'))[:40]!r}; persim datasets are 'hdf5' (rebuild it "
                          f"with `persim data build ... --force`)")
-    _check_self_contained(path / "data" / "main_data.hdf5", dataset_id)
+    pinned = _pin(path / "data" / "main_data.hdf5", dataset_id)
     try:
-        ds = minari.MinariDataset(_storage(path / "data", raw))
-        ds.storage.get_episodes([0])  # opens the data file
-    except Exception as e:  # h5py, minari and json raise several types for damaged files
-        raise ValueError(f"dataset {dataset_id!r}: its data under {path / 'data'} is truncated or "
-                         f"corrupt ({type(e).__name__}: {str(e)[:100]}); rebuild it with "
-                         f"`persim data build ... --force`") from None
+        _check_self_contained(pinned, dataset_id, path / "data" / "main_data.hdf5")
+        try:
+            storage = _storage(path / "data", raw)
+            storage._file_path = pinned   # minari's reads open the very file checked (a private field)
+            storage._persim_pin = pinned, _identity(os.fstat(pinned.fileno()))
+            ds = minari.MinariDataset(storage)
+            ds.storage.get_episodes([0])  # opens the data file
+        except Exception as e:  # h5py, minari and json raise several types for damaged files
+            raise ValueError(f"dataset {dataset_id!r}: its data under {path / 'data'} is truncated or "
+                             f"corrupt ({type(e).__name__}: {str(e)[:100]}); rebuild it with "
+                             f"`persim data build ... --force`") from None
+    except BaseException:
+        pinned.close()
+        raise
+    weakref.finalize(ds.storage, pinned.close)
     return ds
 
 
-def _check_self_contained(file: Path, dataset_id: str) -> None:
-    """Refuse a data file whose arrays live elsewhere, before anything reads them: an external
-    link or external storage names another path (any file, or a FIFO that blocks the reader), a
-    virtual dataset maps other files; and a filter beyond HDF5's own (an unknown filter id loads
-    a plugin). The walk reads links and array headers only, through HDF5's own visitors, which
-    follow no soft or external link."""
+def _identity(st: os.stat_result) -> tuple[int, ...]:
+    return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns
+
+
+def _pin(file: Path, dataset_id: str) -> io.BufferedReader:
+    """``file`` opened for the dataset's life: h5py reads the open file (its file-object driver),
+    so a file renamed over it after the checks is never read. Closed when the dataset's storage
+    goes."""
+    try:
+        fd = os.open(file, os.O_RDONLY | os.O_NONBLOCK)   # a FIFO swapped in is never waited on
+    except OSError as e:
+        raise ValueError(f"dataset {dataset_id!r}: its data file {file} cannot be read ({e.strerror}); "
+                         f"rebuild it with `persim data build ... --force`") from None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise ValueError(f"dataset {dataset_id!r}: its data file {file} is not a regular file (a FIFO, "
+                         f"device or directory)")
+    return os.fdopen(fd, "rb")
+
+
+def _check_unchanged(ds: minari.MinariDataset) -> None:
+    """Refuse arrays read from a data file that was written to since it was checked (its size or
+    modification time moved): they may hold what the check refused."""
+    file, identity = getattr(ds.storage, "_persim_pin", (None, None))
+    if file is not None and _identity(os.fstat(file.fileno())) != identity:
+        raise ValueError(f"dataset {ds.spec.dataset_id!r}: its data file was written to while persim "
+                         f"read it; nothing read is used (run the command again once the writer is done)")
+
+
+def _check_self_contained(file: io.BufferedReader, dataset_id: str, where: Path) -> None:
+    """Refuse a data file (``file``, open; ``where``, its path) whose arrays live elsewhere, before
+    anything reads them: an external link or external storage names another path (any file, or
+    a FIFO that blocks the reader), a virtual dataset maps other files; and a filter beyond
+    HDF5's own (an unknown filter id loads a plugin). The walk reads links and array headers
+    only, through HDF5's own visitors, which follow no soft or external link."""
     import h5py
     from h5py import h5d, h5l, h5o, h5z
 
@@ -615,10 +656,10 @@ def _check_self_contained(file: Path, dataset_id: str) -> None:
         with h5py.File(file, "r") as f:
             problem = f.id.links.visit(link, info=True) or h5o.visit(f.id, array, info=True)
     except Exception as e:   # h5py raises several types for a damaged file
-        raise ValueError(f"dataset {dataset_id!r}: its data file {file} is truncated or corrupt "
+        raise ValueError(f"dataset {dataset_id!r}: its data file {where} is truncated or corrupt "
                          f"({type(e).__name__}); rebuild it with `persim data build ... --force`") from None
     if problem:
-        raise ValueError(f"dataset {dataset_id!r}: {file}: {problem[:160]}, which `persim data build` "
+        raise ValueError(f"dataset {dataset_id!r}: {where}: {problem[:160]}, which `persim data build` "
                          f"never writes (its arrays would come from outside the dataset); not read, "
                          f"rebuild it with `persim data build ... --force`")
 
@@ -640,12 +681,14 @@ def _episodes(ds: minari.MinariDataset) -> list[dict[str, Any]]:
     is refused before they are read."""
     _check_sizes(ds)
     try:
-        return list(ds.storage.get_episodes(range(ds.total_episodes)))
+        episodes = list(ds.storage.get_episodes(range(ds.total_episodes)))
     except Exception as e:
         raise ValueError(f"dataset {ds.spec.dataset_id!r}: its data under "
                          f"{get_dataset_path(ds.spec.dataset_id) / 'data'} is truncated or corrupt "
                          f"({type(e).__name__}: {str(e)[:100]}); rebuild it with "
                          f"`persim data build ... --force`") from None
+    _check_unchanged(ds)
+    return episodes
 
 
 def _check_sizes(ds: minari.MinariDataset) -> None:
@@ -658,7 +701,7 @@ def _check_sizes(ds: minari.MinariDataset) -> None:
 
     dataset_id, steps, size = ds.spec.dataset_id, 0, 0
     try:
-        with h5py.File(Path(ds.storage.data_path) / "main_data.hdf5", "r") as f:
+        with h5py.File(ds.storage._file_path, "r") as f:   # the pinned file load_dataset checked
             for group in f.values():
                 arrays = {k: v for k, v in group.items() if isinstance(v, h5py.Dataset)} \
                     if isinstance(group, h5py.Group) else {}

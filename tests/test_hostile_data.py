@@ -828,3 +828,37 @@ def test_a_policy_card_given_as_the_policy_file_is_named_as_the_card(cartpole_mo
                      "--planner", "sb3" if flag == "--policy-file" else "mpc", flag, str(card)]) == 2
         assert capsys.readouterr().err == (f"persim: error: {flag} {card} is the card of the policy "
                                            f"{card.with_suffix('.zip')}; give that zip or its folder\n")
+
+
+def test_a_data_file_swapped_or_written_after_its_checks_is_never_read(cartpole_data, tmp_path):
+    """The fifteenth hostile run: `load_dataset` checked main_data.hdf5, then minari reopened it by
+    path at every read, so a file renamed over it afterwards (holding an external link) was read."""
+    import time
+
+    import h5py
+
+    from persim_gym import datasets
+
+    main_file = cartpole_data / "main_data.hdf5"
+    with h5py.File(main_file, "r") as f:
+        good = f["episode_0/observations"][()]
+    other, evil = tmp_path / "other.h5", tmp_path / "evil.h5"
+    shutil.copy(main_file, other)
+    with h5py.File(other, "r+") as f:
+        f["episode_0/observations"][...] *= 2
+    shutil.copy(main_file, evil)
+    with h5py.File(evil, "r+") as f:
+        del f["episode_0"]
+        f["episode_0"] = h5py.ExternalLink(str(other), "/episode_0")
+    ds = datasets.load_dataset(DS)                 # checked: self-contained
+    os.replace(evil, main_file)                    # swapped after the check
+    assert np.array_equal(datasets._episodes(ds)[0]["observations"], good)   # the file checked, still
+    with pytest.raises(ValueError, match="episode_0 is a link to another file"):
+        datasets.load_dataset(DS)                  # the new one, checked in its turn
+    shutil.copy(other, main_file)                  # a file of its own again, then written in place
+    ds = datasets.load_dataset(DS)
+    time.sleep(0.05)                               # past the file system's clock tick
+    with h5py.File(main_file, "r+") as f:
+        f["episode_0/observations"][0, 0] += 1
+    with pytest.raises(ValueError, match="its data file was written to while persim read it"):
+        datasets._episodes(ds)
