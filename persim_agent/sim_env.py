@@ -53,6 +53,7 @@ import persim_gym
 from persim_agent.kinds import load_model
 from persim_agent.simulator import PersonalizedSimulator, members_disagreement
 from persim_gym.envs._classic import check_discrete_action
+from persim_core.files import check_memory
 
 #: ensemble disagreement is capped here (state units) so that a diverging member cannot overflow
 #: a penalised reward; penalties are at most MAX_PENALTY
@@ -393,6 +394,9 @@ class PersonalizedSimVectorEnv(VectorEnv):
         self.core = _SimCore(model, unit, member, start, uncertainty_penalty, max_disagreement, device,
                              env_id, params, bf16, horizon or max_episode_steps, render_mode, threads,
                              halt_penalty)
+        sim = self.core.sim   # per sub-env: its rows of states, members' predictions and counters,
+        per_env = 2048 + 16 * (sim.members + 2) * (sim.state_dim + 8)   # and a real env to render with
+        check_memory("num_envs", num_envs, num_envs * (per_env + (2**20 if render_mode else 0)))
         self.num_envs = int(num_envs)
         self.render_mode = render_mode
         self.single_observation_space = self.core.observation_space

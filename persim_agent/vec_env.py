@@ -104,8 +104,9 @@ class SimVecEnv(VecEnv):
         if isinstance(start_pool, bool) or not isinstance(start_pool, int) or not 1 <= start_pool <= 10**5:
             raise ValueError(f"start_pool must be an integer in 1..100,000 (real resets per unit, made "
                              f"once), got {start_pool!r}")
-        if not isinstance(bf16, bool):
-            raise ValueError(f"bf16 must be True or False, got {bf16!r}")
+        for name, value in (("bf16", bf16), ("standardise", standardise), ("agent_features", agent_features)):
+            if not isinstance(value, bool):   # "no" would turn it on
+                raise ValueError(f"{name} must be True or False, got {value!r}")
         check_sim_options(member, start, horizon, uncertainty_penalty, max_disagreement, halt_penalty,
                           threads)
         if isinstance(shaping, bool) or not (isinstance(shaping, (int, float)) and 0 <= shaping < 1e6):

@@ -693,6 +693,16 @@ def test_learned_env_settings_of_the_wrong_type_are_refused(cartpole_model):
         SimVecEnv(cartpole_model, 0, num_envs=2, bf16="no")
     with pytest.raises(ValueError, match=r"start_pool must be an integer in 1\.\.100,000"):
         SimVecEnv(cartpole_model, 0, num_envs=2, start_pool=10**10)
+    for name in ("standardise", "agent_features"):   # the fifteenth run: "no" turned them on
+        with pytest.raises(ValueError, match=f"{name} must be True or False, got 'no'"):
+            SimVecEnv(cartpole_model, 0, num_envs=2, **{name: "no"})
+
+
+def test_a_learned_vector_env_too_large_for_memory_is_refused_with_an_estimate(cartpole_model):
+    """The fifteenth run: `gym.make_vec("PersonalizedSim-v0", num_envs=10**9)` filled 13 GB before
+    numpy's MemoryError (SimVecEnv had the estimate)."""
+    with pytest.raises(ValueError, match=r"num_envs=1000000000 would need about [0-9.]+ GiB, more than"):
+        gym.make_vec("PersonalizedSim-v0", num_envs=10**9, model=str(cartpole_model), unit=0)
 
 
 # --------------------------------------------------------------------------- thirteenth hostile run
