@@ -493,6 +493,11 @@ def test_halfcheetah_compiles_without_mujocos_settotalmass_notice(tmp_path, monk
     ("HeteroCartPole-v0", {"parms": {"force": 2.0}},
      r"unknown reset option\(s\) \['parms'\].*params, low, high"),
     ("HeteroHalfCheetah-v0", {"low": 1}, r"unknown reset option\(s\) \['low'\] for HeteroHalfCheetah-v0"),
+    # the fifteenth run: numpy's OverflowError, naming no option
+    ("HeteroCartPole-v0", {"low": float("nan"), "high": 0.1},
+     "reset option low must be a finite number bounding the initial state, got nan"),
+    ("HeteroPendulum-v0", {"x_init": float("inf"), "y_init": 1.0}, "reset option x_init must be a finite"),
+    ("HeteroMountainCar-v0", {"high": "0.1"}, "reset option high must be a finite number"),
 ])
 def test_reset_options_that_give_an_impossible_state_or_are_unknown_are_refused(env_id, options, message):
     """The tenth hostile run: Gymnasium's low/high gave -inf or out-of-space states, and a

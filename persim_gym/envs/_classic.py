@@ -25,6 +25,17 @@ def check_discrete_action(action: Any, n: int, shape: tuple[int, ...] = ()) -> n
     return a.astype(np.int64)
 
 
+def check_bound_options(options: dict[str, Any] | None, names: tuple[str, ...]) -> None:
+    """The reset options ``names`` that bound the initial state, where given: finite numbers, or a
+    ValueError naming the option (numpy's uniform draw would say only "range exceeds bounds")."""
+    for name in names:
+        value = (options or {}).get(name)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float, np.number))
+                                  or not np.isfinite(value)):
+            raise ValueError(f"reset option {name} must be a finite number bounding the initial state, "
+                             f"got {value!r:.40}")
+
+
 def check_state(state: Any, space: spaces.Box, names: tuple[str, ...], lead: tuple[int, ...] = ()
                 ) -> np.ndarray:
     """``state`` as a float64 array of shape ``lead + space.shape``, finite and inside the
@@ -65,6 +76,7 @@ class HeteroClassicMixin:
         Gymnasium's ``low``/``high`` bound the initial state, which must be a possible one."""
         if (agent := self.family.switched(self._made_with, options, allowed=("low", "high"))) is not None:
             self._apply_params(agent)
+        check_bound_options(options, ("low", "high"))
         obs, info = super().reset(seed=seed, options=options)
         self.state = np.asarray(self.state, dtype=np.float64)
         if options and ("low" in options or "high" in options):

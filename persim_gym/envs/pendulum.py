@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 from gymnasium.envs.classic_control.pendulum import PendulumEnv
 
-from persim_gym.envs._classic import HeteroClassicVectorEnv, check_state
+from persim_gym.envs._classic import HeteroClassicVectorEnv, check_bound_options, check_state
 from persim_gym.family import Family, PolicyTraining, array_namespace, never, register_family
 from persim_gym.params import Param
 
@@ -161,6 +161,7 @@ class HeteroPendulumEnv(PendulumEnv):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         if (agent := FAMILY.switched(self._made_with, options, allowed=("x_init", "y_init"))) is not None:
             self._apply_params(agent)
+        check_bound_options(options, ("x_init", "y_init"))
         obs, info = super().reset(seed=seed, options=options)
         if options and ("x_init" in options or "y_init" in options):
             try:
