@@ -654,7 +654,7 @@ def speed(cells: Cells) -> list[str]:
         ("one MuJoCo HeteroHalfCheetah-v0: steps/s", "{:,.0f}", "",
          ("halfcheetah_mujoco_single_env_steps_per_s",)),
         ("HalfCheetah SAC policy: ms per decision", "{:.2f}", "", ("halfcheetah_sac_policy_ms_per_action",))]
-    names, got = _col(cells, [*cells.glob("epyc-avx2/mpc-*.json"), "mpc.json", *cells.glob("mpc-ab/*.json")])
+    names, got = _col(cells, [*cells.glob("epyc-*/mpc-*.json"), "mpc.json", *cells.glob("mpc-ab/*.json")])
     rows = [[label, goal] + [("-" if (v := _pick(d, *keys)) is None else fmt.format(v)) for d in got]
             for label, fmt, goal, keys in mpc_rows]
     out = ["## Planning and learned-env speed", "", "Cells of `python benchmarks/bench_mpc.py --threads 1 "
@@ -664,7 +664,7 @@ def speed(cells: Cells) -> list[str]:
            "--backend ray`, each written by its `--json` or `--out`.", "", PROSE["speed"], "",
            *table(["what", "goal", *names], rows)]
     rows = []
-    for rel in ("peer_cem.json", *cells.glob("epyc-avx2/peer_cem*.json")):
+    for rel in ("peer_cem.json", *cells.glob("epyc-*/peer_cem*.json")):
         d = cells(rel)
         for dtype, r in d["dtypes"].items():
             rows.append([f"`{rel.removesuffix('.json')}`", d["peer_env"]["cpu"], dtype, f"{r['ours_ms']:.0f}",
@@ -676,7 +676,7 @@ def speed(cells: Cells) -> list[str]:
             f"{GOALS['peer']:g}x as fast.", "",
             *table(["cell", "CPU", "dtype", "ours: ms", "mbrl-lib: ms", "ours as fast (x)",
                     "fraction of a dense matmul's rate, ours / mbrl-lib"], rows)]
-    names, got = _col(cells, ["training.json", *cells.glob("epyc-avx2/training*.json")])
+    names, got = _col(cells, ["training.json", *cells.glob("epyc-*/training*.json")])
     rows = [[label, goal] + [fmt.format(d[key]) if key in d else "-" for d in got]
             for label, fmt, goal, key in (
         ("torch threads", "{}", "", "torch_threads"),
