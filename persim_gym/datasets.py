@@ -557,6 +557,10 @@ def load_dataset(dataset_id: str) -> minari.MinariDataset:
                                 f"{', '.join(local) or 'none'})")
     meta = path / "data" / "metadata.json"
     try:
+        for f in (path / "data", *(path / "data").iterdir()):   # the folder's own files, no link out
+            if f.is_symlink():
+                raise ValueError(f"{f} is a symbolic link; a dataset's files are its folder's own "
+                                 f"(persim never links them), so remove the link")
         raw = read_json_file(meta, "dataset file")      # a FIFO there is refused, not waited on
         for f in (path / "data").iterdir():            # nor is one in place of the data file
             if not f.is_file():
@@ -605,7 +609,7 @@ def _pin(file: Path, dataset_id: str) -> io.BufferedReader:
     so a file renamed over it after the checks is never read. Closed when the dataset's storage
     goes."""
     try:
-        fd = os.open(file, os.O_RDONLY | os.O_NONBLOCK)   # a FIFO swapped in is never waited on
+        fd = os.open(file, os.O_RDONLY | os.O_NONBLOCK | os.O_NOFOLLOW)   # nor a FIFO or a link swapped in
     except OSError as e:
         raise ValueError(f"dataset {dataset_id!r}: its data file {file} cannot be read ({e.strerror}); "
                          f"rebuild it with `persim data build ... --force`") from None

@@ -872,3 +872,18 @@ def test_a_data_file_swapped_or_written_after_its_checks_is_never_read(cartpole_
         f["episode_0/observations"][0, 0] += 1
     with pytest.raises(ValueError, match="its data file was written to while persim read it"):
         datasets._episodes(ds)
+
+
+@pytest.mark.parametrize("link", ["main_data.hdf5", "metadata.json", "data"])
+def test_a_dataset_file_or_data_folder_that_is_a_link_is_refused(cartpole_data, tmp_path, link):
+    """The sixteenth hostile run: a data file or `data/` linked out of the dataset's folder (into
+    another dataset's) was read, trained on and recorded as this dataset."""
+    from persim_gym import datasets
+
+    planted = cartpole_data / link if link != "data" else cartpole_data
+    target = tmp_path / "elsewhere"
+    shutil.move(planted, target)
+    planted.symlink_to(target)
+    with pytest.raises(ValueError, match=f"{planted} is a symbolic link; a dataset's files are its folder's "
+                                         f"own"):
+        datasets.load_transitions(DS)
