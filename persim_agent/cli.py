@@ -158,6 +158,10 @@ def _cmd_behaviour_train(args: argparse.Namespace) -> int:
 
     which = [int(w) if w.isdigit() else w for w in which]
     targets = {w: policies.policy_path(fam.env_id, w, out) for w in which}
+    for folder in {t.parent for t in targets.values()}:
+        if folder.is_symlink():   # the policies would be written where the link points
+            raise ValueError(f"{folder} is a symbolic link; persim writes its policies only in folders it "
+                             f"made, so remove the link")
     with exclusive_lock(Path(out) / TRAINING_LOCK, f"--out {out} (a training writing there)"):
         held = [p for p in targets.values() if p.exists()]
         if held and not args.force:   # an interrupted one (its checkpoint, no policy yet) resumes

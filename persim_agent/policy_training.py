@@ -31,7 +31,6 @@ import io
 import json
 import re
 import time
-import warnings
 import zipfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -178,29 +177,6 @@ def hyperparameter_problem(algo: str, hp: Mapping[str, Any], n_envs: int = 1) ->
         if hp.get("batch_size", 64) < 2:
             return f"batch_size must be at least 2 for PPO, got {hp['batch_size']}"
     return None
-
-
-def _check_steps(algo: str, hp: Mapping[str, Any], n_envs: int, steps: int) -> None:
-    """What SB3 would make of ``steps``, said before the work: PPO trains whole rollouts of
-    ``n_steps`` x ``n_envs`` (more than asked is a warning), an off-policy algorithm makes no
-    update before ``learning_starts`` (no update at all is refused: the policy would be the
-    untrained network)."""
-    from persim_gym.policies import _algo_class
-
-    default = inspect.signature(_algo_class(algo)).parameters
-    if algo == "ppo":
-        rollout = hp.get("n_steps", default["n_steps"].default) * n_envs
-        if steps % rollout:
-            trained = -(-steps // rollout) * rollout
-            warnings.warn(f"--steps {steps} is not a whole number of PPO rollouts (n_steps x n_envs = "
-                          f"{rollout:,} simulated steps): SB3 trains {trained:,} (--set n_steps=... "
-                          f"for shorter rollouts)", stacklevel=3)
-        return
-    starts = hp.get("learning_starts", default["learning_starts"].default)
-    if steps <= starts:
-        raise ValueError(f"--steps {steps} ends before {algo.upper()}'s learning_starts {starts}: no "
-                         f"gradient update would be made, and the policy written would be the untrained "
-                         f"network; give --steps above {starts} or --set learning_starts=...")
 
 
 class _PolicyObservation(gym.ObservationWrapper):
@@ -491,7 +467,7 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
     if tensorboard is not None:
         check_tensorboard("--tensorboard")
 
-    from persim_gym.policies import _algo_class
+    from persim_gym.policies import _algo_class, check_sb3_steps
 
     name, rec = recipe_for(recipe, algo)
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
@@ -523,7 +499,7 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
     allowed = ("ppo", "dqn") if discrete else ("ppo", "sac", "td3")
     if rec.algo not in allowed:
         raise ValueError(f"algo must be one of {', '.join(allowed)} for this action space, got {rec.algo!r}")
-    _check_steps(rec.algo, hp, num_envs, steps)   # the last check: a warning here precedes the work
+    check_sb3_steps(rec.algo, hp, num_envs, steps)   # the last check: a warning here precedes the work
     out = Path(out).with_suffix(".zip")
     settings = {"model": str(model), "units": unit_list, "recipe": name, "algo": rec.algo,
                 "n_envs": num_envs, "hyperparameters": hp, "agent_features": agent_features,

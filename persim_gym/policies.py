@@ -300,6 +300,7 @@ def train_policy(env_id: str, which: int | str, out: str | Path, seed: int = 0,
     run = {"env_id": fam.env_id, "which": str(which), "algo": preset.algo}
     state = _checkpoint_state(out, run)
     budget = max_steps or preset.max_steps
+    check_sb3_steps(preset.algo, preset.kwargs, 1, budget)
     cls = _algo_class(preset.algo)
     env = gym.make(env_id, **agent)
     kwargs = dict(preset.kwargs)
@@ -468,6 +469,32 @@ def _restore_checkpoint(model: Any, out: Path, state: dict[str, Any]) -> None:
     except Exception as e:  # torch, numpy, SB3 and the shape checks raise several types
         raise ValueError(f"{_state_file(out)}: its checkpoint files are missing, damaged or do not fit "
                          f"the model ({type(e).__name__}); delete them to train from the start") from None
+
+
+def check_sb3_steps(algo: str, hp: Mapping[str, Any], n_envs: int, steps: int) -> None:
+    """What SB3 would make of ``--steps``, said before the work: it collects whole rollouts
+    (PPO's ``n_steps``, an off-policy ``train_freq`` in steps, times ``n_envs``), so more than
+    asked is a warning; an off-policy algorithm makes no update before ``learning_starts``, so no
+    update at all is refused (the policy written would be the untrained network)."""
+    import inspect
+    import warnings
+
+    default = inspect.signature(_algo_class(algo)).parameters
+    if algo == "ppo":
+        rollout = hp.get("n_steps", default["n_steps"].default)
+    else:
+        starts = hp.get("learning_starts", default["learning_starts"].default)
+        if steps <= starts:
+            raise ValueError(f"--steps {steps} ends before {algo.upper()}'s learning_starts {starts}: "
+                             f"no gradient update would be made, and the policy written would be the "
+                             f"untrained network; give --steps above {starts} or --set learning_starts=...")
+        freq = hp.get("train_freq", default["train_freq"].default)
+        rollout = freq if isinstance(freq, int) else freq[0] if tuple(freq)[1:] == ("step",) else 1
+    rollout *= n_envs
+    if steps % rollout:
+        what = "n_steps" if algo == "ppo" else "train_freq"
+        warnings.warn(f"--steps {steps} is not a whole number of {algo.upper()} rollouts ({what} x n_envs "
+                      f"= {rollout:,} steps): SB3 trains {-(-steps // rollout) * rollout:,}", stacklevel=3)
 
 
 def same_bytes_zip(path: Path) -> None:

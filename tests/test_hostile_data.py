@@ -806,7 +806,7 @@ def test_policy_steps_sb3_would_not_honour_are_said_before_the_work(cartpole_mod
                               "--set", "n_steps=48")) == 0
     err = capsys.readouterr().err
     assert ("persim: warning: --steps 64 is not a whole number of PPO rollouts (n_steps x n_envs = 48 "
-            "simulated steps): SB3 trains 96") in err
+            "steps): SB3 trains 96") in err
     assert main(_policy_train(cartpole_model, str(tmp_path / "q"), "--algo", "ppo", "--set", "n_steps=32",
                               "--set", "batch_size=32")) == 0
     assert "whole number of PPO rollouts" not in capsys.readouterr().err
@@ -887,3 +887,21 @@ def test_a_dataset_file_or_data_folder_that_is_a_link_is_refused(cartpole_data, 
     with pytest.raises(ValueError, match=f"{planted} is a symbolic link; a dataset's files are its folder's "
                                          f"own"):
         datasets.load_transitions(DS)
+
+
+def test_behaviour_training_refuses_a_linked_env_folder_and_steps_that_make_no_update(tmp_path, capsys):
+    """The sixteenth hostile run: `behaviour train` wrote through a link planted at <out>/<env>, and
+    `--steps 100` (DQN, learning_starts 1000) wrote the untrained network, recorded as 256 steps."""
+    victim = tmp_path / "victim"
+    victim.mkdir()
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "cartpole").symlink_to(victim)
+    base = ["behaviour", "train", "--env", "HeteroCartPole-v0", "--which", "1"]
+    assert main([*base, "--steps", "2000", "--out", str(tmp_path / "out")]) == 2
+    assert (f"{tmp_path / 'out' / 'cartpole'} is a symbolic link; persim writes its policies only in "
+            "folders it made") in capsys.readouterr().err
+    assert not any(victim.iterdir())
+    assert main([*base, "--steps", "100", "--out", str(tmp_path / "new")]) == 2
+    assert ("--steps 100 ends before DQN's learning_starts 1000: no gradient update would be made"
+            in capsys.readouterr().err)
+    assert not list((tmp_path / "new").rglob("*.zip"))
