@@ -500,7 +500,8 @@ def check_sb3_steps(algo: str, hp: Mapping[str, Any], n_envs: int, steps: int) -
 def same_bytes_zip(path: Path) -> None:
     """Rewrite SB3's saved ``path`` so that the same policy gives the same bytes: every member
     dated 1980-01-01 (SB3 dates some with the wall clock), the ``data`` member's ``start_time``
-    zeroed and the object addresses in its descriptive reprs (``<function f at 0x7f..>``) blanked;
+    zeroed, its episode-info buffers (wall-clock times) left out and the object addresses in its
+    descriptive reprs (``<function f at 0x7f..>``) blanked;
     tensors, settings and the serialised classes stay as they are, so ``PPO.load`` reads it."""
     import re
     import zipfile
@@ -513,6 +514,8 @@ def same_bytes_zip(path: Path) -> None:
                 fields = json.loads(data)
                 if "start_time" in fields:
                     fields["start_time"] = 0
+                for name in ("ep_info_buffer", "ep_success_buffer"):   # episodes' wall-clock times
+                    fields.pop(name, None)                            # (a loaded model starts anew)
                 data = re.sub(r" at 0x[0-9a-f]+>", " at 0x0>", json.dumps(fields, indent=4)).encode()
             z.writestr(zipfile.ZipInfo(info.filename, date_time=(1980, 1, 1, 0, 0, 0)), data,
                        compress_type=info.compress_type)

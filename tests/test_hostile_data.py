@@ -905,3 +905,12 @@ def test_behaviour_training_refuses_a_linked_env_folder_and_steps_that_make_no_u
     assert ("--steps 100 ends before DQN's learning_starts 1000: no gradient update would be made"
             in capsys.readouterr().err)
     assert not list((tmp_path / "new").rglob("*.zip"))
+
+
+def test_two_behaviour_trainings_with_the_same_inputs_write_the_same_zip(tmp_path, capsys):
+    """The sixteenth hostile run: the zip's `data` kept SB3's episode buffer with wall-clock times."""
+    for out in ("a", "b"):
+        assert main(["behaviour", "train", "--env", "HeteroCartPole-v0", "--which", "test", "--steps", "2048",
+                     "--out", str(tmp_path / out)]) == 0
+    a, b = (tmp_path / out / "cartpole" / "test-policy.zip" for out in ("a", "b"))
+    assert a.read_bytes() == b.read_bytes()
