@@ -407,7 +407,11 @@ class ICEMSettings(CEMSettings):
 
     def population(self, i: int) -> int:
         """Sampled sequences in round ``i`` (kept elites and the mean come on top)."""
-        return max(2 * self.elites, int(self.candidates / self.decay ** i))
+        try:
+            shrink = self.decay ** i
+        except OverflowError:   # --decay 1000 --iterations 200: the floor, not a traceback
+            shrink = math.inf
+        return max(2 * self.elites, int(self.candidates / shrink))
 
     @property
     def kept(self) -> int:

@@ -84,6 +84,8 @@ def test_icem_shrinks_its_population_and_reuses_elites():
     assert CEM().sequences_per_step == 1200 and RandomShooting().sequences_per_step == 1000
     icem.reset()
     assert icem._kept is None and icem.mean is None
+    # the sixteenth hostile run: decay ** round overflowed mid-episode (decay 1000, 200 rounds)
+    assert ICEMSettings(decay=1000.0, iterations=200).population(199) == 20
 
 
 def test_a_policy_guide_seeds_icem_with_its_sequence_once():
