@@ -85,6 +85,8 @@ def test_icem_shrinks_its_population_and_reuses_elites():
     icem.reset()
     assert icem._kept is None and icem.mean is None
     # the sixteenth hostile run: decay ** round overflowed mid-episode (decay 1000, 200 rounds)
+    from persim_agent.planning import ICEMSettings
+
     assert ICEMSettings(decay=1000.0, iterations=200).population(199) == 20
 
 
