@@ -46,8 +46,8 @@ def write_card(dataset_id: str, out_dir: Path | None = None, force: bool = False
     no_link(out_dir)
     check_output_name(out_dir / f"{stem}.json", out_dir / f"{stem}.md", out_dir.parent / "README.md")
     _check_card_is_ours(out_dir / f"{stem}.json", dataset_id, st["sha256"], force)
-    out_dir.mkdir(parents=True, exist_ok=True)
     ref = paper.lookup("dataset_stats", st["env_id"], st["policy"])
+    n = len(st["test_agent_returns"])   # fewer than 5 in a dataset built from a short --agents-file
     rows = [[k, v] for k, v in st.items() if k != "test_agent_returns"]
     text = (f"# {dataset_id}\n\n"
             f"{st['units']} agents of {st['env_id']} (units 0-4: the family's test agents, the "
@@ -55,11 +55,13 @@ def write_card(dataset_id: str, out_dir: Path | None = None, force: bool = False
             f"`{st['policy']}`.\n\nRebuild: `persim data build --env {st['env_id']} --policy "
             f"{st['policy']} --agents {st['units']} --seed {st['seed']}`; the same `sha256` proves "
             f"the same arrays.\n\n" + format_table(["field", "value"], rows) + "\n\n"
-            "Return of the five test agents (units 0-4):\n\n"
-            + format_table(["", "unit 0", "unit 1", "unit 2", "unit 3", "unit 4"],
+            + ("Return of the five test agents (units 0-4):\n\n" if n == 5 else
+               f"Return of its {n} test agents (units 0-{n - 1}):\n\n")
+            + format_table(["", *(f"unit {i}" for i in range(n))],
                            [["ours"] + st["test_agent_returns"]]
-                           + ([["paper (Table 5)"] + ref["test_agent_return"]] if ref else []))
+                           + ([["paper (Table 5)"] + ref["test_agent_return"][:n]] if ref else []))
             + "\n")
+    out_dir.mkdir(parents=True, exist_ok=True)   # once the card is made: a refusal leaves no folder
     with contextlib.ExitStack() as stack:
         for name, content in ((f"{stem}.json", json.dumps(st, indent=2) + "\n"), (f"{stem}.md", text)):
             stack.enter_context(atomic_target(out_dir / name)).write_text(content)

@@ -914,3 +914,16 @@ def test_two_behaviour_trainings_with_the_same_inputs_write_the_same_zip(tmp_pat
                      "--out", str(tmp_path / out)]) == 0
     a, b = (tmp_path / out / "cartpole" / "test-policy.zip" for out in ("a", "b"))
     assert a.read_bytes() == b.read_bytes()
+
+
+def test_a_card_of_a_dataset_with_fewer_than_five_units_names_those_it_has(tmp_path, monkeypatch, capsys):
+    """The sixteenth hostile run: `data card` of a one-unit dataset (built from an --agents-file)
+    was an IndexError traceback, and left an empty cards/ folder."""
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    agents = tmp_path / "agents.json"
+    agents.write_text('[{"force": 5, "length": 0.5}]')
+    assert main(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents-file",
+                 str(agents), "--dataset", "persim/cartpole/one-v0"]) == 0
+    assert main(["data", "card", "--dataset", "persim/cartpole/one-v0", "--out", str(tmp_path / "c")]) == 0
+    text = (tmp_path / "c" / "cards" / "persim-cartpole-one-v0.md").read_text()
+    assert "Return of its 1 test agents (units 0-0)" in text and "| unit 0 |" in text
