@@ -199,7 +199,10 @@ def fit_covariate_map(sim: PersonalizedSimulator, fraction: float = 1.0, seed: i
     if len(pool) < 2:
         raise ValueError(f"a covariate map is fitted on at least 2 units; this simulator has {len(pool)} "
                          f"to fit on ({n} units{f', {n - len(pool)} excluded' if n > len(pool) else ''})")
-    train = np.sort(rng.choice(pool, size=max(2, int(round(fraction * len(pool)))), replace=False))
+    if round(fraction * len(pool)) < 2:   # was quietly 2 units, and the map recorded the fraction
+        raise ValueError(f"fraction {fraction:g} of {len(pool)} units leaves fewer than the 2 a covariate "
+                         f"map is fitted on; give at least {2 / len(pool):.3g}")
+    train = np.sort(rng.choice(pool, size=int(round(fraction * len(pool))), replace=False))
     torch.manual_seed(seed)
     cmap = CovariateMap(fam.env_id, fam.covariates, _mlp(len(fam.covariates), m * r), m, r,
                         float(fraction), train.tolist(), sim.weights_sha256)

@@ -96,6 +96,9 @@ def test_cli_fits_the_covariate_map_and_evaluates_unseen_agents(tmp_path, monkey
     with pytest.raises(SystemExit):   # refused by the parser, before the model is read
         main(["latent", "fit", "--model", str(m), "--fraction", "0"])
     assert "argument --fraction: must be a number in (0, 1]" in capsys.readouterr().err
+    # the sixteenth hostile run: 1e-300 of the units was quietly 2 units, the map recording 1e-300
+    assert main(["latent", "fit", "--model", str(m), "--fraction", "1e-300", "--force"]) == 2
+    assert "fraction 1e-300 of " in capsys.readouterr().err
     # --model given as its simulator.pt: latent.pt goes beside it (it once replaced simulator.pt)
     weights = (m / "simulator.pt").read_bytes()
     (m / "latent.pt").unlink()
