@@ -26,6 +26,12 @@ def main() -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, _interrupted_while_loading)
     try:
+        os.getcwd()
+    except FileNotFoundError:   # torch's libraries would then fail to load, naming themselves
+        print("persim: error: the current directory no longer exists; cd to one that does",
+              file=sys.stderr)
+        return 2
+    try:
         from persim_agent.cli import main as persim
         signal.signal(signal.SIGINT, signal.default_int_handler)
         signal.signal(signal.SIGTERM, _terminated)

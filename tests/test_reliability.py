@@ -160,6 +160,19 @@ def test_an_interrupt_python_would_drop_in_a_finaliser_still_ends_the_command(mo
     assert capsys.readouterr().err == "persim: interrupted\n"
 
 
+def test_a_deleted_current_directory_is_one_line_not_a_library_that_failed_to_load(tmp_path):
+    """The sixteenth hostile run: every command said "Intel oneMKL FATAL ERROR: Cannot load
+    libtorch_cpu.so" from a deleted working directory."""
+    gone = tmp_path / "gone"
+    gone.mkdir()
+    launch = (f"import os, sys; os.chdir({str(gone)!r}); os.rmdir({str(gone)!r}); "
+              "from persim_cli import main; sys.exit(main())")
+    run = subprocess.run([sys.executable, "-c", launch, "envs"], capture_output=True, text=True,
+                         timeout=120, env=_env(tmp_path / "m"))
+    assert run.returncode == 2, run.stderr
+    assert run.stderr == "persim: error: the current directory no longer exists; cd to one that does\n"
+
+
 _FULL_DISK = r"""
 import json, os, subprocess, sys, time
 from pathlib import Path
