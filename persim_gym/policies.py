@@ -196,8 +196,7 @@ def load_weights(path: str | Path, env_id: str, algo: str, policy_kwargs: dict |
                          f"records (its SHA-256 differs); restore the pair or retrain")
     if algo in ("dqn", "td3", "sac"):
         model_kwargs.setdefault("buffer_size", 1)  # acting needs no replay buffer
-    model = cls("MlpPolicy", env or gym.make(env_id), policy_kwargs=policy_kwargs or None, device="cpu",
-                verbose=0, **model_kwargs)
+    env = env or gym.make(env_id)
     try:
         with zipfile.ZipFile(io.BytesIO(data)) as z:
             inflated = z.getinfo("policy.pth").file_size     # what it declares, before inflating
@@ -205,6 +204,15 @@ def load_weights(path: str | Path, env_id: str, algo: str, policy_kwargs: dict |
                 raise ValueError(f"policy.pth would inflate to {inflated / 2**20:,.0f} MiB, beyond "
                                  f"{MAX_POLICY_BYTES / 2**20:.0f} MiB (persim's policies are a few MiB)")
             state = files.load_weights(io.BytesIO(z.read("policy.pth")))
+        if not (isinstance(state, dict) and all(isinstance(v, torch.Tensor) for v in state.values())):
+            raise ValueError("policy.pth is not a state dict of tensors")
+    except Exception as e:  # zipfile and torch raise several types
+        raise ValueError(f"{path} holds no {algo} MlpPolicy weights for {env_id} "
+                         f"({type(e).__name__}: {str(e).splitlines()[0][:120] if str(e) else ''})") from None
+    _check_architecture_fits(path, policy_kwargs, env, state)
+    model = cls("MlpPolicy", env, policy_kwargs=policy_kwargs or None, device="cpu", verbose=0,
+                **model_kwargs)
+    try:
         model.policy.load_state_dict(state)
         bad = next((k for k, v in state.items()
                     if v.is_floating_point() and not torch.isfinite(v).all()), None)
@@ -214,6 +222,21 @@ def load_weights(path: str | Path, env_id: str, algo: str, policy_kwargs: dict |
         raise ValueError(f"{path} holds no {algo} MlpPolicy weights for {env_id} "
                          f"({type(e).__name__}: {str(e).splitlines()[0][:120] if str(e) else ''})") from None
     return model
+
+
+def _check_architecture_fits(path: str | Path, policy_kwargs: dict | None, env: gym.Env, state: dict) -> None:
+    """Refuse, before building it, an architecture with more weights than the zip holds: each of
+    its ``net_arch`` networks (from the observation to one output, a lower bound of SB3's) must
+    fit in the weights, so a card naming 16 layers of 4096 is not built (gigabytes) to be refused."""
+    arch = (policy_kwargs or {}).get("net_arch") or []
+    nets = list(arch.values()) if isinstance(arch, dict) else [arch]
+    n_in = int(gym.spaces.flatdim(env.observation_space))
+    least = sum(sum(a * b + b for a, b in zip([n_in, *net], [*net, 1])) for net in nets)
+    held = sum(v.numel() for v in state.values())
+    if least > held:
+        raise ValueError(f"{path}: its card's architecture (net_arch {json.dumps(arch)[:60]}) has at least "
+                         f"{least:,} weights, its policy.pth {held:,}; they do not belong together "
+                         f"(restore the pair or retrain)")
 
 
 def _algo_class(algo: str):

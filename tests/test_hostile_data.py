@@ -927,3 +927,21 @@ def test_a_card_of_a_dataset_with_fewer_than_five_units_names_those_it_has(tmp_p
     assert main(["data", "card", "--dataset", "persim/cartpole/one-v0", "--out", str(tmp_path / "c")]) == 0
     text = (tmp_path / "c" / "cards" / "persim-cartpole-one-v0.md").read_text()
     assert "Return of its 1 test agents (units 0-0)" in text and "| unit 0 |" in text
+
+
+def test_a_card_architecture_larger_than_its_weights_is_refused_before_it_is_built(trained_policy):
+    """The sixteenth hostile run: a card naming 16 layers of 4096 built a 2 GB network, then found
+    that the zip's weights did not fit it."""
+    import resource
+
+    from persim_gym.policies import load_weights
+
+    card = json.loads(trained_policy.with_suffix(".json").read_text())
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with pytest.raises(ValueError, match=r"its card's architecture \(net_arch \[4096, .*\) has at least "
+                                         r"[0-9,]+ weights, its policy.pth [0-9,]+; they do not belong"):
+        load_weights(trained_policy, "HeteroCartPole-v0", "ppo", {"net_arch": [4096] * 16},
+                     sha256=card["policy_sha256"])
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 500_000   # KiB: nothing built
+    assert load_weights(trained_policy, "HeteroCartPole-v0", "ppo", card["policy_kwargs"],
+                        sha256=card["policy_sha256"]) is not None
