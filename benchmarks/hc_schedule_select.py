@@ -47,9 +47,9 @@ def main() -> None:
         share = training_flops(t, net) / training_flops(full)
         width = "x".join(str(w) for w in net.get("state_hidden", (256,) * 4))
         out[name] = {"state_hidden": width, "members": t["members"], "epochs": t["epochs_trained"],
-                     "lr_schedule": t["lr_schedule"],
-                     "batch_size": t["batch_size"], "arithmetic_share": share,
-                     "training_pflop": training_flops(t, net) / 1e15, "units": [u["unit"] for u in d["units"]],
+                     "lr_schedule": t["lr_schedule"], "batch_size": t["batch_size"],
+                     "arithmetic_share": share, "training_pflop": training_flops(t, net) / 1e15,
+                     "units": [u["unit"] for u in d["units"]],
                      "returns": returns, "mean_return": float(np.mean(returns)),
                      "ms_per_decision": 1e3 * float(np.mean([u["seconds_per_action"] for u in d["units"]])),
                      "model": d["model"]}
