@@ -576,6 +576,10 @@ def load_dataset(dataset_id: str) -> minari.MinariDataset:
         raise ValueError(f"dataset {dataset_id!r}: {meta} lacks the observation or action space, so "
                          f"minari would build the environment its env_spec names, which can run code; "
                          f"not read (rebuild it with `persim data build ... --force`)")
+    if raw.get("dataset_id") != dataset_id:   # a folder copied under another name serves another dataset
+        raise ValueError(f"dataset {dataset_id!r}: {meta} records the dataset "
+                         f"{str(raw.get('dataset_id'))[:60]!r}; a dataset is read only under its own id "
+                         f"(rebuild it with `persim data build ... --force`)")
     if raw.get("data_format") != "hdf5":
         raise ValueError(f"dataset {dataset_id!r}: {meta} records data_format "
                          f"{str(raw.get('data_format'))[:40]!r}; persim datasets are 'hdf5' (rebuild it "

@@ -945,3 +945,15 @@ def test_a_card_architecture_larger_than_its_weights_is_refused_before_it_is_bui
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 500_000   # KiB: nothing built
     assert load_weights(trained_policy, "HeteroCartPole-v0", "ppo", card["policy_kwargs"],
                         sha256=card["policy_sha256"]) is not None
+
+
+def test_a_dataset_folder_copied_under_another_id_is_refused(cartpole_data):
+    """The sixteenth run's observation: a folder whose metadata records another dataset was read
+    under the folder's id, and a model trained on it recorded the folder's id."""
+    from persim_gym import datasets
+
+    copy = cartpole_data.parents[1] / "copy-v0"
+    shutil.copytree(cartpole_data.parent, copy)
+    with pytest.raises(ValueError, match=f"records the dataset '{DS}'; a dataset is read only under its "
+                                         f"own id"):
+        datasets.load_transitions("persim/cartpole/copy-v0")
