@@ -140,7 +140,7 @@ def _check_reward_memory(sim: PersonalizedSimulator, settings: RewardSettings, u
     if settings.planner == "true-mpc":
         one_env = env_bytes(persim_gym.family(sim.env_id).entry_point, d)
         need = plan.max_sequences * (plan.horizon * (a + 4 * d) * 8 + one_env)
-        check_memory("candidates", f"{plan.candidates} (horizon {plan.horizon})", need)
+        check_memory("candidates", plan.candidates, need, label=_plan_size(plan))
         return
     together = min(settings.lockstep, len(units) * settings.episodes)   # no more than there are
     need = together * plan.max_sequences * plan.horizon * (a + 4 * sim.members * d) * 4
@@ -148,7 +148,12 @@ def _check_reward_memory(sim: PersonalizedSimulator, settings: RewardSettings, u
         check_memory("lockstep", f"{settings.lockstep} ({together} episodes planned together, "
                      f"candidates {plan.candidates}, horizon {plan.horizon})", need)
     else:
-        check_memory("candidates", f"{plan.candidates} (horizon {plan.horizon})", need)
+        check_memory("candidates", plan.candidates, need, label=_plan_size(plan))
+
+
+def _plan_size(plan: Any) -> str:
+    """The two flags that size a plan, as given (either may be the one to lower)."""
+    return f"--candidates {plan.candidates} with --horizon {plan.horizon}"
 
 
 def make_actor(sim: PersonalizedSimulator, unit: int, settings: RewardSettings

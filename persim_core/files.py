@@ -412,10 +412,12 @@ def env_bytes(entry_point: str, state_dim: int) -> int:
     return 2**20 if "mujoco" in entry_point else 64 * state_dim
 
 
-def check_memory(name: str, value: object, needed_bytes: float, share: float = 0.5) -> None:
-    """Refuse ``name=value`` before allocating when it would need more than ``share`` of this
-    machine's memory, or more than this process may still map under its address-space limit
-    (``ulimit -v``), ``needed_bytes`` being the caller's estimate."""
+def check_memory(name: str, value: object, needed_bytes: float, share: float = 0.5, *,
+                 label: str | None = None) -> None:
+    """Refuse ``name=value`` (or ``label``, where the size comes from several settings) before
+    allocating when it would need more than ``share`` of this machine's memory, or more than this
+    process may still map under its address-space limit (``ulimit -v``), ``needed_bytes`` being
+    the caller's estimate."""
     try:
         total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     except (ValueError, OSError, AttributeError):
@@ -425,8 +427,8 @@ def check_memory(name: str, value: object, needed_bytes: float, share: float = 0
     if left is not None and left < limit:
         limit, what = left, f"the {max(left, 0) / 2**30:.1f} GiB this process may still map (ulimit -v)"
     if needed_bytes > limit:
-        raise ValueError(f"{name}={value} would need about {needed_bytes / 2**30:.1f} GiB, more than "
-                         f"{what}; use a smaller value")
+        raise ValueError(f"{label or f'{name}={value}'} would need about {needed_bytes / 2**30:.1f} GiB, "
+                         f"more than {what}; use a smaller value")
 
 
 def _address_space_left() -> float | None:

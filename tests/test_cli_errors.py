@@ -233,9 +233,11 @@ def test_plot_is_checked_before_the_work_and_a_directory_gets_prediction_png(
 TOO_BIG = [
     (["eval", "predict", "--episodes", "1000000000"], "episodes=1000000000 of 51 scored steps"),
     (["eval", "reward", "--episodes", "1000000000"], "episodes=1000000000 (5 units)"),
-    (["eval", "reward", "--candidates", "1000000000"], "candidates=1000000000 (horizon 50)"),
+    (["eval", "reward", "--candidates", "1000000000"], "--candidates 1000000000 with --horizon 50"),
     (["eval", "reward", "--planner", "true-mpc", "--candidates", "1000000000"],
-     "candidates=1000000000 (horizon 50)"),
+     "--candidates 1000000000 with --horizon 50"),
+    # the seventeenth run: a horizon alone named "candidates=1000 (horizon 100000000)"
+    (["eval", "reward", "--horizon", "100000000"], "--candidates 1000 with --horizon 100000000"),
     (["train", "--ensemble", "100000", "--rank", "1000"],
      "ensemble=100000 (members of rank 1000, batch 256, 40 units)"),
     # episodes planned together: named as such, and never more of them than there are episodes
@@ -279,8 +281,8 @@ def test_the_memory_check_honours_the_process_address_space_limit(cartpole_model
                          capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300,
                          preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_AS, (4 * 10**9, 4 * 10**9)))
     assert run.returncode == 2, run.stderr[-500:]
-    assert re.fullmatch(r"persim: error: candidates=200000 \(horizon 100\) would need about [0-9.]+ GiB, "
-                        r"more than the [0-9.]+ GiB this process may still map \(ulimit -v\); use a "
+    assert re.fullmatch(r"persim: error: --candidates 200000 with --horizon 100 would need about [0-9.]+ "
+                        r"GiB, more than the [0-9.]+ GiB this process may still map \(ulimit -v\); use a "
                         r"smaller value\n", run.stderr), run.stderr[-500:]
 
 
