@@ -157,6 +157,9 @@ def _cmd_behaviour_train(args: argparse.Namespace) -> int:
     from persim_core.files import exclusive_lock
 
     which = [int(w) if w.isdigit() else w for w in which]
+    if args.init and Path(args.init).suffix == ".json" and Path(args.init).with_suffix(".zip").is_file():
+        raise ValueError(f"--init {args.init} is the card of the policy "
+                         f"{Path(args.init).with_suffix('.zip')}; give that zip")
     targets = {w: policies.policy_path(fam.env_id, w, out) for w in which}
     for folder in {t.parent for t in targets.values()}:
         if folder.is_symlink():   # the policies would be written where the link points

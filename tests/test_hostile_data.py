@@ -901,6 +901,13 @@ def test_behaviour_training_refuses_a_linked_env_folder_and_steps_that_make_no_u
     assert (f"{tmp_path / 'out' / 'cartpole'} is a symbolic link; persim writes its policies only in "
             "folders it made") in capsys.readouterr().err
     assert not any(victim.iterdir())
+    policy = tmp_path / "given" / "p.zip"                  # the seventeenth run: --init CARD was "damaged"
+    policy.parent.mkdir()
+    policy.write_bytes(b"a zip")
+    assert main([*base, "--steps", "2000", "--out", str(tmp_path / "o2"), "--init",
+                 str(policy.with_suffix(".json"))]) == 2
+    assert f"--init {policy.with_suffix('.json')} is the card of the policy {policy}; give that zip" \
+        in capsys.readouterr().err
     assert main([*base, "--steps", "100", "--out", str(tmp_path / "new")]) == 2
     assert ("--steps 100 ends before DQN's learning_starts 1000: no gradient update would be made"
             in capsys.readouterr().err)
