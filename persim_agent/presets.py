@@ -112,10 +112,10 @@ def checked_replace(preset: Any, changes: dict[str, Any], what: str, positive: t
         v = getattr(new, name)
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ValueError(f"{name} must be a positive integer, got {v!r}")
-    # a positive lr up to 10 (Adam's steps are lr-sized: 1e300 diverged at the first batch); one
-    # still too large for the data ends in TrainingDiverged, which says so
-    if isinstance(new.lr, bool) or not isinstance(new.lr, (int, float)) or not 0 < new.lr <= 10:
-        raise ValueError(f"lr must be a finite number > 0 and at most 10, got {new.lr!r}")
+    # a positive lr up to 1e6 (Adam's steps are lr-sized: 1e300 began training to diverge at the
+    # first batch); one still too large for the data ends in TrainingDiverged, which says so
+    if isinstance(new.lr, bool) or not isinstance(new.lr, (int, float)) or not 0 < new.lr <= 1e6:
+        raise ValueError(f"lr must be a finite number > 0 and at most 1e6, got {new.lr!r}")
     for name in ("state_hidden", "action_hidden"):
         if name in fields:
             v = getattr(new, name)

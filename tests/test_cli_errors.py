@@ -451,11 +451,11 @@ def test_policy_train_keeps_a_policy_without_force_and_train_leaves_no_empty_out
     assert (tmp_path / "p" / "policy.zip").read_bytes() == b"an earlier policy"
     assert main(["train", "--dataset", "persim/cartpole/random-v0", "--out", str(tmp_path / "m"),
                  "--lr", "nan"]) == 2
-    assert "lr must be a finite number > 0 and at most 10, got nan" in capsys.readouterr().err
+    assert "lr must be a finite number > 0 and at most 1e6, got nan" in capsys.readouterr().err
     for lr in ("inf", "1e300"):   # the seventeenth run: 1e300 began training and diverged at batch 1
         assert main(["train", "--dataset", "persim/cartpole/random-v0", "--out", str(tmp_path / "m"),
                      "--lr", lr]) == 2
-        assert f"lr must be a finite number > 0 and at most 10, got {float(lr)!r}" in capsys.readouterr().err
+        assert f"lr must be a finite number > 0 and at most 1e6, got {float(lr)!r}" in capsys.readouterr().err
     assert not (tmp_path / "m").exists()
 
 

@@ -97,7 +97,7 @@ def _preset(key, value):
     (_preset("action_hidden", [-3]), "action_hidden must be a tuple of layer widths"),
     (_preset("rank", 0), "rank must be a positive integer"),
     (_preset("ensemble", True), "ensemble must be a positive integer"),
-    (_preset("lr", float("nan")), "lr must be a finite number > 0 and at most 10")])
+    (_preset("lr", float("nan")), "lr must be a finite number > 0 and at most 1e6")])
 def test_a_checkpoints_preset_is_checked_as_a_flag_would_be(run, tmp_path, capsys, change, message):
     """A crafted architecture (a zero-width layer divided by zero inside the model) is one line
     naming the file, from the weights alone and through ``persim check``."""

@@ -222,7 +222,7 @@ def test_wrong_shapes_and_units_are_clear_errors(cartpole_data):
 def test_diverging_training_stops_with_a_clear_error(cartpole_data):
     with pytest.raises(TrainingDiverged, match=r"training loss became (nan|inf) at epoch \d+, batch \d+; "
                                                r"lower the learning rate"):
-        api.fit(cartpole_data, progress=False, epochs=50, ensemble=1, lr=1e12)
+        api.fit(cartpole_data, progress=False, epochs=50, ensemble=1, lr=1e6)   # the most allowed
     cartpole_data.next_obs[10, 0] = np.nan
     with pytest.raises(ValueError, match="next_obs holds non-finite values \\(first at transition 10\\)"):
         api.fit(cartpole_data, progress=False, epochs=2, ensemble=1)
