@@ -157,9 +157,7 @@ def _cmd_behaviour_train(args: argparse.Namespace) -> int:
     from persim_core.files import exclusive_lock
 
     which = [int(w) if w.isdigit() else w for w in which]
-    if args.init and Path(args.init).suffix == ".json" and Path(args.init).with_suffix(".zip").is_file():
-        raise ValueError(f"--init {args.init} is the card of the policy "
-                         f"{Path(args.init).with_suffix('.zip')}; give that zip")
+    _not_a_policy_card("--init", args.init)
     targets = {w: policies.policy_path(fam.env_id, w, out) for w in which}
     for folder in {t.parent for t in targets.values()}:
         if folder.is_symlink():   # the policies would be written where the link points
@@ -303,6 +301,13 @@ def _train_locked(args: argparse.Namespace, out: Path) -> int:
           f"epochs ({h.steps} gradient steps{', stopped early' if h.stopped_early else ''}) in "
           f"{h.seconds:.0f} s; {kept}")
     return 0
+
+
+def _not_a_policy_card(flag: str, given: str | None, instead: str = "that zip") -> None:
+    """Refuse a policy's JSON card given where its zip belongs (it was taken for a damaged pair)."""
+    if given and Path(given).suffix == ".json" and Path(given).with_suffix(".zip").is_file():
+        raise ValueError(f"{flag} {given} is the card of the policy {Path(given).with_suffix('.zip')}; "
+                         f"give {instead}")
 
 
 def _widths(args: argparse.Namespace) -> dict[str, tuple[int, ...]]:
@@ -566,9 +571,7 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
         given = getattr(args, flag)
         if given and Path(given).is_dir():
             setattr(args, flag, str(Path(given) / "policy.zip"))
-        elif given and Path(given).suffix == ".json" and Path(given).with_suffix(".zip").is_file():
-            raise ValueError(f"{flag_name(flag)} {given} is the card of the policy "
-                             f"{Path(given).with_suffix('.zip')}; give that zip or its folder")
+        _not_a_policy_card(flag_name(flag), getattr(args, flag), "that zip or its folder")
     settings = from_args(decisions.RewardSettings, args)   # checked before the model is read
     names = ["optimizer", *{f.name for cls in PLANNER_SETTINGS.values() for f in dataclasses.fields(cls)}]
     given = {k: getattr(args, k) for k in names if getattr(args, k) is not None}

@@ -123,6 +123,13 @@ def check_sim_options(member: str, start: str, horizon: int | None, uncertainty_
                          f"{threads!r}")
 
 
+def check_num_envs_memory(sim: PersonalizedSimulator, num_envs: int, extra_per_env: int = 0) -> None:
+    """Refuse ``num_envs`` learned sub-envs this machine could not hold: each keeps ~2 KiB of
+    lists and counters and its members' batched states, plus ``extra_per_env`` bytes."""
+    per_env = 2048 + 16 * (sim.members + 2) * (sim.state_dim + 8) + extra_per_env
+    check_memory("num_envs", num_envs, num_envs * per_env)
+
+
 class _SimCore:
     """What the single and the vector env share: checked options, starts, one batched step."""
 
@@ -394,9 +401,7 @@ class PersonalizedSimVectorEnv(VectorEnv):
         self.core = _SimCore(model, unit, member, start, uncertainty_penalty, max_disagreement, device,
                              env_id, params, bf16, horizon or max_episode_steps, render_mode, threads,
                              halt_penalty)
-        sim = self.core.sim   # per sub-env: its rows of states, members' predictions and counters,
-        per_env = 2048 + 16 * (sim.members + 2) * (sim.state_dim + 8)   # and a real env to render with
-        check_memory("num_envs", num_envs, num_envs * (per_env + (2**20 if render_mode else 0)))
+        check_num_envs_memory(self.core.sim, num_envs, 2**20 if render_mode else 0)   # a real env each
         self.num_envs = int(num_envs)
         self.render_mode = render_mode
         self.single_observation_space = self.core.observation_space

@@ -49,9 +49,9 @@ import torch
 from stable_baselines3.common.vec_env import VecEnv
 
 import persim_gym
-from persim_agent.sim_env import DISAGREEMENT_CAP, _load, _torch_threads, check_reward, check_sim_options
+from persim_agent.sim_env import (DISAGREEMENT_CAP, _load, _torch_threads, check_num_envs_memory,
+                                  check_reward, check_sim_options)
 from persim_agent.simulator import PersonalizedSimulator, members_disagreement
-from persim_core.files import check_memory
 
 
 #: how sub-envs get their unit: in turn over ``units``, or drawn anew at each episode start
@@ -97,8 +97,7 @@ class SimVecEnv(VecEnv):
         sim.check_units(units)
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
-        # SB3's VecEnv keeps per-env lists, and each env its batched states: ~2 KiB + members' rows
-        check_memory("num_envs", num_envs, num_envs * (2048 + 16 * (sim.members + 2) * (sim.state_dim + 8)))
+        check_num_envs_memory(sim, num_envs)   # SB3's per-env lists and each env's batched states
         if assign not in ASSIGN_MODES:
             raise ValueError(f"assign must be one of {', '.join(ASSIGN_MODES)}, got {assign!r}")
         if isinstance(start_pool, bool) or not isinstance(start_pool, int) or not 1 <= start_pool <= 10**5:

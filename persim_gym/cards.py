@@ -18,10 +18,10 @@ from persim_core.tables import format_table
 DATASETS_DIR = Path("datasets")  # the repository's, relative to where the command runs
 
 
-def check_cardable(dataset_id: str) -> None:
-    """Refuse, from its metadata alone, a dataset that cannot have a card (a combined dataset's
-    policy is none of persim's): before any card of a command is written."""
-    policy = persim_metadata(load_dataset(dataset_id))["policy"]
+def check_cardable(dataset_id: str, policy: str | None = None) -> None:
+    """Refuse a dataset that cannot have a card (a combined dataset's policy is none of
+    persim's), from ``policy`` or its metadata alone: before any card of a command is written."""
+    policy = persim_metadata(load_dataset(dataset_id))["policy"] if policy is None else policy
     if policy not in POLICY_NAMES:  # a card's name and rebuild command come from it
         raise ValueError(f"dataset {dataset_id!r} records policy {policy!r}, not one of "
                          f"{', '.join(POLICY_NAMES)}; refusing to write its card")
@@ -33,8 +33,8 @@ def write_card(dataset_id: str, out_dir: Path | None = None, force: bool = False
     path. A card already there that records other arrays (another SHA-256: the dataset was
     rebuilt or damaged) is replaced only with ``force``, and then kept beside as
     ``<card>.replaced-<time>``."""
-    check_cardable(dataset_id)
     st = statistics(dataset_id)
+    check_cardable(dataset_id, st["policy"])
     out_dir = Path(out_dir or DATASETS_DIR / "cards")
     # the published datasets' cards are <env>-<policy>; any other id is named by itself, so that
     # two datasets of one env and policy never share (and silently replace) one card

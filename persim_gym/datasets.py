@@ -557,14 +557,13 @@ def load_dataset(dataset_id: str) -> minari.MinariDataset:
                                 f"{', '.join(local) or 'none'})")
     meta = path / "data" / "metadata.json"
     try:
-        for f in (path / "data", *(path / "data").iterdir()):   # the folder's own files, no link out
+        for f in (path / "data", *(path / "data").iterdir()):   # the folder's own regular files
             if f.is_symlink():
                 raise ValueError(f"{f} is a symbolic link; a dataset's files are its folder's own "
                                  f"(persim never links them), so remove the link")
-        raw = read_json_file(meta, "dataset file")      # a FIFO there is refused, not waited on
-        for f in (path / "data").iterdir():            # nor is one in place of the data file
-            if not f.is_file():
+            if f != path / "data" and not f.is_file():   # a FIFO is refused, never waited on
                 raise ValueError(f"dataset file {f} is not a regular file (a FIFO, device or directory)")
+        raw = read_json_file(meta, "dataset file")
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ValueError(f"dataset {dataset_id!r}: {meta} is missing or malformed "
                          f"({type(e).__name__}); rebuild it with `persim data build ... --force`") from None

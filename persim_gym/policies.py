@@ -524,8 +524,8 @@ def same_bytes_zip(path: Path) -> None:
     """Rewrite SB3's saved ``path`` so that the same policy gives the same bytes: every member
     dated 1980-01-01 (SB3 dates some with the wall clock), the ``data`` member's ``start_time``
     zeroed, its episode-info buffers (wall-clock times) left out and the object addresses in its
-    descriptive reprs (``<function f at 0x7f..>``) blanked;
-    tensors, settings and the serialised classes stay as they are, so ``PPO.load`` reads it."""
+    descriptive reprs (``<function f at 0x7f..>``) blanked; tensors, settings and the serialised
+    classes stay as they are, so ``PPO.load`` reads it."""
     import re
     import zipfile
 
