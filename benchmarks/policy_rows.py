@@ -88,7 +88,7 @@ def true_env_baseline(sim: PersonalizedSimulator, args: argparse.Namespace) -> N
     from stable_baselines3.common.env_util import make_vec_env
 
     from persim_agent.policy_training import evaluate_on_real_env, recipe_for
-    from persim_gym.policies import _algo_class
+    from persim_gym.policies import _algo_class, quiet_logger
 
     import gymnasium as gym
 
@@ -99,7 +99,7 @@ def true_env_baseline(sim: PersonalizedSimulator, args: argparse.Namespace) -> N
                         seed=args.seed)
     agent = _algo_class(rec.algo)("MlpPolicy", venv, seed=args.seed, device="cpu", verbose=0, **hp)
     t0 = time.perf_counter()
-    agent.learn(args.steps, progress_bar=True)
+    quiet_logger(agent).learn(args.steps, progress_bar=True)
     seconds = time.perf_counter() - t0
     row = evaluate_on_real_env(agent, sim, [unit], args.episodes)[0]
     result = {"command": "python benchmarks/policy_rows.py " + " ".join(_argv()),

@@ -467,7 +467,7 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
     if tensorboard is not None:
         check_tensorboard("--tensorboard")
 
-    from persim_gym.policies import _algo_class, check_sb3_steps
+    from persim_gym.policies import _algo_class, check_sb3_steps, quiet_logger
 
     name, rec = recipe_for(recipe, algo)
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
@@ -511,6 +511,8 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
                                       tensorboard_log=None if tensorboard is None else str(tensorboard), **hp)
     except TypeError as e:
         raise ValueError(f"hyperparameters: {e}") from None
+    if tensorboard is None:
+        quiet_logger(agent)
     done = _load_checkpoint(agent, out, settings) if resume else 0
     every = checkpoint_every or max(steps // 20, venv.num_envs)
 

@@ -359,7 +359,7 @@ def train_policy(env_id: str, which: int | str, out: str | Path, seed: int = 0,
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    model.learn(total_timesteps=max(budget - model.num_timesteps, 1),
+    quiet_logger(model).learn(total_timesteps=max(budget - model.num_timesteps, 1),
                 callback=StopAtTarget(model.num_timesteps), reset_num_timesteps=False, progress_bar=False)
     seconds = time.perf_counter() - t0
     returns = evaluate(model, env_id, agent, 20, seed=20_000)
@@ -492,6 +492,14 @@ def _restore_checkpoint(model: Any, out: Path, state: dict[str, Any]) -> None:
     except Exception as e:  # torch, numpy, SB3 and the shape checks raise several types
         raise ValueError(f"{_state_file(out)}: its checkpoint files are missing, damaged or do not fit "
                          f"the model ({type(e).__name__}); delete them to train from the start") from None
+
+
+def quiet_logger(model: Any) -> Any:
+    """Give ``model`` a logger with no outputs: SB3's own default for ``verbose=0`` creates an empty
+    ``SB3-<time>`` folder in the system's temporary directory at every ``learn``."""
+    from stable_baselines3.common.logger import Logger
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    return model
 
 
 def check_sb3_steps(algo: str, hp: Mapping[str, Any], n_envs: int, steps: int) -> None:

@@ -914,13 +914,29 @@ def test_behaviour_training_refuses_a_linked_env_folder_and_steps_that_make_no_u
     assert not list((tmp_path / "new").rglob("*.zip"))
 
 
-def test_two_behaviour_trainings_with_the_same_inputs_write_the_same_zip(tmp_path, capsys):
-    """The sixteenth hostile run: the zip's `data` kept SB3's episode buffer with wall-clock times."""
+def test_two_behaviour_trainings_with_the_same_inputs_write_the_same_zip(tmp_path, monkeypatch, capsys):
+    """The sixteenth hostile run: the zip's `data` kept SB3's episode buffer with wall-clock times.
+    Neither training leaves anything in the temporary directory (SB3's default logger made an empty
+    ``SB3-<time>`` folder there at every ``learn``)."""
+    import tempfile
+    (tmp_path / "tmp").mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
     for out in ("a", "b"):
         assert main(["behaviour", "train", "--env", "HeteroCartPole-v0", "--which", "test", "--steps", "2048",
                      "--out", str(tmp_path / out)]) == 0
     a, b = (tmp_path / out / "cartpole" / "test-policy.zip" for out in ("a", "b"))
     assert a.read_bytes() == b.read_bytes()
+    assert not list((tmp_path / "tmp").iterdir())
+
+
+def test_a_policy_trained_in_a_simulator_leaves_nothing_in_the_temporary_directory(
+        cartpole_model, tmp_path, monkeypatch):
+    import tempfile
+    (tmp_path / "tmp").mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    policy_training.train_in_simulator(cartpole_model, 0, "ppo", 64, tmp_path / "p.zip", eval_episodes=1,
+                                       hyperparameters={"n_steps": 64})
+    assert not list((tmp_path / "tmp").iterdir())
 
 
 def test_a_card_of_a_dataset_with_fewer_than_five_units_names_those_it_has(tmp_path, monkeypatch, capsys):
