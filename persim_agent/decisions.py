@@ -7,6 +7,7 @@ import dataclasses
 import json
 import time
 import uuid
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -151,6 +152,16 @@ def _check_reward_memory(sim: PersonalizedSimulator, settings: RewardSettings, u
         check_memory("candidates", plan.candidates, need, label=_plan_size(plan))
 
 
+def _warn_long_horizon(sim: PersonalizedSimulator, settings: RewardSettings) -> None:
+    """A plan longer than a whole episode is allowed (its tail lies past the episode's end) but costs
+    work in proportion to its length: said once, after every refusal."""
+    steps = persim_gym.family(sim.env_id).max_episode_steps
+    if settings.planner != "sb3" and settings.plan.horizon > steps:
+        warnings.warn(f"--horizon {settings.plan.horizon} is longer than {sim.env_id}'s episodes "
+                      f"({steps} steps): every plan looks past the episode's end, at "
+                      f"{settings.plan.horizon / steps:.3g}x the work of a {steps}-step horizon")
+
+
 def _plan_size(plan: Any) -> str:
     """The two flags that size a plan, as given (either may be the one to lower)."""
     return f"--candidates {plan.candidates} with --horizon {plan.horizon}"
@@ -285,6 +296,7 @@ def evaluate_reward(sim: PersonalizedSimulator, settings: RewardSettings | None 
     shared = {"sim": sim if backend == "serial" else sim.to_bytes(), "token": uuid.uuid4().hex,
               "settings": settings, "progress": progress and backend == "serial"}
     _actor(shared, sim, units[0])  # bad settings fail here, before any task starts
+    _warn_long_horizon(sim, settings)
     tasks = [(u, ep) for u in units for ep in range(settings.episodes)]
     try:
         if settings.lockstep == 1:

@@ -258,6 +258,19 @@ def test_sizes_that_cannot_fit_in_memory_are_refused_before_allocation(cartpole_
     assert f"GiB, more than 50% of this machine's {total:.1f} GiB; use a smaller value" in err
 
 
+def test_a_plan_longer_than_an_episode_is_said_after_every_check_and_before_the_work(cartpole_model, capsys):
+    """The seventeenth hostile run: `--horizon 10000` on CartPole (episodes of 200 steps) ran
+    without a word. A horizon too large for memory stays a one-line refusal (above)."""
+    argv = ["eval", "reward", "--model", str(cartpole_model), "--units", "0", "--episodes", "1",
+            "--candidates", "2", "--horizon", "400"]
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    assert ("persim: warning: --horizon 400 is longer than HeteroCartPole-v0's episodes (200 steps): every "
+            "plan looks past the episode's end, at 2x the work of a 200-step horizon") in err
+    assert main([*argv[:-1], "200"]) == 0
+    assert "warning" not in capsys.readouterr().err
+
+
 def test_a_training_estimate_counts_a_batchs_activations_not_only_the_weights(cartpole_model):
     """The tenth hostile run: --ensemble 100000 passed (weights: about 5 GiB), then asked the
     allocator for 26 GB of one layer's outputs."""
