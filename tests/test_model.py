@@ -390,6 +390,18 @@ def test_bf16_presets_train_in_bf16_only_where_it_is_native_and_say_which(cartpo
     assert same is not native
 
 
+def test_a_cpu_with_avx512_bf16_and_no_amx_counts_as_native_only_where_bf16_is_timed_faster(monkeypatch):
+    """This session's AMD EPYC (AVX512-BF16, no AMX) runs bf16 matmuls about 4x faster than
+    float32, an earlier AVX-512-BF16 CPU ran them slower: the flag alone does not decide."""
+    from persim_agent import hardware
+
+    for amx, avx512_bf16, expected in ((True, False, True), (False, False, False),
+                                       (False, True, hardware._cpu_bf16_measured())):
+        monkeypatch.setattr(hardware, "_cpu_has", lambda f, a=amx, b=avx512_bf16: a if f == "amx_tile" else b)
+        assert hardware.fast_bf16("cpu") is expected
+        assert (hardware.why_not_bf16("cpu") is None) is expected
+
+
 def test_explicit_bf16_is_honoured_and_warned_about_where_it_is_emulated(cartpole_data):
     import warnings
 
