@@ -114,7 +114,9 @@ def check_ensemble_memory(dataset_id: str, kind: str = "persim", **overrides: An
     if overrides.get("batch_size") is not None and p.batch_size > batch:
         warnings.warn(f"--batch-size {p.batch_size} is more than the dataset's {batch} transitions: "
                       f"each gradient step takes all of them", stacklevel=2)
-    need = p.ensemble * (16 * params + 2 * 4 * batch * widths)
+    need = p.ensemble * (16 * params + 2 * 4 * batch * widths * p.loss_steps)   # a K-step rollout keeps K
+    if overrides.get("loss_steps") is not None and overrides.get("ensemble") is None:
+        check_memory("loss_steps", f"{p.loss_steps} ({p.ensemble} members, batch {batch})", need)
     if overrides.get("rank") is not None and overrides.get("ensemble") is None:   # the rank asked for
         check_memory("rank", f"{p.rank} ({p.ensemble} members, {units} units)", need)
     check_memory("ensemble", f"{p.ensemble} (members of rank {p.rank}, batch {batch}, {units} units)", need)

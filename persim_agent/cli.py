@@ -63,7 +63,8 @@ PARAMS_HELP = ("an agent that contributed no data, e.g. gravity=0.004 (repeatabl
 
 DEVICE_HELP = "cpu, cuda or cuda:N (default cpu)"
 #: persim train's flags generated from ModelPreset's fields (its --gradient-steps is the field steps)
-TRAIN_FIELDS = ["rank", "epochs", "ensemble", "batch_size", "lr", "lr_schedule", "val_fraction", "patience"]
+TRAIN_FIELDS = ["rank", "epochs", "ensemble", "batch_size", "lr", "lr_schedule", "val_fraction", "patience",
+                "loss_steps"]
 SEED_HELP = "random seed (default 0)"
 ENV_HELP = "environment id, e.g. HeteroCartPole-v0 (`persim envs` lists them)"
 DATASET_HELP = "Minari dataset id, e.g. persim/cartpole/random-v0 (`persim data list`)"
@@ -596,7 +597,7 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
     if args.json:   # before the table: a reader of stdout that leaves early loses no work
         write_json_atomic(args.json, {
             "env_id": sim.env_id, "model": str(args.model), "settings": settings.record(),
-            "training": sim.training_summary(), "preset": dataclasses.asdict(sim.preset),
+            "training": sim.training_summary(), "preset": sim.preset.record(),
             "units": [{**experiment.reward_record(r), "returns": r.returns} for r in res]})
     print(f"{sim.env_id}, planner {settings.planner}, model {args.model}, {settings.episodes} episodes "
           f"per unit" + (f", {settings.lockstep} in lockstep (ms/action: the batch's time per decision)"
@@ -762,7 +763,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "the preset's, 30,000-40,000, so that small datasets are not under-trained)")
     add_fields(t, [ModelPreset], only=TRAIN_FIELDS, defaults="the environment's preset, persim_agent.PRESETS",
                types_={"rank": POSITIVE, "epochs": POSITIVE, "ensemble": POSITIVE, "batch_size": POSITIVE,
-                       "patience": NON_NEGATIVE}, choices={"lr_schedule": LR_SCHEDULES})
+                       "patience": NON_NEGATIVE, "loss_steps": POSITIVE},
+               choices={"lr_schedule": LR_SCHEDULES})
     t.add_argument("--width", type=_int_at_least(1, 65536), help="units in every hidden layer of the "
                    "state and action factors, their depths kept (default the preset's widths, the paper's)")
     t.add_argument("--seed", type=SEED, default=0, help=SEED_HELP)

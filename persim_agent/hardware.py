@@ -158,4 +158,5 @@ def describe() -> dict[str, Any]:
     """The machine a benchmark ran on, for its result file."""
     return {"cpu": cpu_name(), "cores": os.cpu_count(), "isa": torch.backends.cpu.get_cpu_capability(),
             "amx": _cpu_has("amx_tile"), "avx512_bf16": _cpu_has("avx512_bf16"),
-            "native_bf16": fast_bf16("cpu"), "torch": torch.__version__, "torch_threads": torch.get_num_threads()}
+            "native_bf16": fast_bf16("cpu"), "torch": torch.__version__,
+            "torch_threads": torch.get_num_threads()}

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import persim_gym
@@ -50,6 +50,10 @@ class ModelPreset:
     """hold-out fraction for choosing the best epoch (0 trains on everything for the whole schedule)"""
     patience: int | None = None
     """stop after this many epochs without validation improvement (unset: never)"""
+    loss_steps: int = 1
+    """open-loop steps per training sample: the loss averages the errors of a K-step rollout from a
+    data state, each step fed the model's own prediction (1: the paper's one-step loss; K costs K
+    times the arithmetic of a one-step epoch)"""
     bf16: bool = False            # bf16 autocast where fast (hardware.training_bf16); validation fp32
     known_constraints: bool = True  # the family's known rule: kept out of training, applied to predictions
     wrap_angles: bool = True      # the networks see the family's free angles wrapped into [-pi, pi)
@@ -58,7 +62,7 @@ class ModelPreset:
     def override(self, **changes: Any) -> "ModelPreset":
         """A copy with the given fields changed (``None`` values are ignored)."""
         new = checked_replace(self, changes, "preset field",
-                              ("rank", "batch_size", "steps", "ensemble", "epochs"))
+                              ("rank", "batch_size", "steps", "ensemble", "epochs", "loss_steps"))
         if new.patience is not None and (isinstance(new.patience, bool)
                                          or not isinstance(new.patience, int) or new.patience < 0):
             raise ValueError(f"patience must be a non-negative integer (0 or None: never stop "
@@ -75,6 +79,15 @@ class ModelPreset:
             raise ValueError(f"--patience {new.patience} stops on the validation error, and val_fraction 0 "
                              f"holds no validation set out; give --val-fraction > 0 or no --patience")
         return new
+
+    def record(self) -> dict[str, Any]:
+        """The fields as a model's files record them; a field newer than saved models
+        (:data:`LATER_FIELDS`) is left out at its default, so that their records stay true."""
+        out = asdict(self)
+        for name, default in LATER_FIELDS.items():
+            if out[name] == default:
+                del out[name]
+        return out
 
     def planned_epochs(self, batches_per_epoch: int) -> int:
         """Epochs of the schedule for a training set of ``batches_per_epoch`` batches."""
@@ -94,6 +107,10 @@ class ModelPreset:
         if self.val_fraction == 0 or not self.patience:
             return None
         return self.patience
+
+
+#: preset fields added after models were first saved, with the default an older model trained under
+LATER_FIELDS: dict[str, Any] = {"loss_steps": 1}
 
 
 def checked_replace(preset: Any, changes: dict[str, Any], what: str, positive: tuple[str, ...]) -> Any:

@@ -302,7 +302,7 @@ class PersonalizedSimulator:
             "env_id": self.env_id, "kind": self.kind, "dataset_id": self.dataset_id,
             "state_dim": self.state_dim, "action_shape": list(self.action_shape),
             "num_actions": self.num_actions, "units": self.units,
-            "preset": dataclasses.asdict(self.preset),
+            "preset": self.preset.record(),
             "normaliser": {k: v.tolist() for k, v in dataclasses.asdict(self.normaliser).items()}}
 
     def summary(self, sha256: str) -> dict[str, Any]:

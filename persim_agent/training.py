@@ -159,7 +159,11 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
     u_all = torch.as_tensor(data.unit, dtype=torch.long, device=dev)
 
     model = build_model(data, preset, pooled, seed, num_actions).to(dev)
-    m, bs = preset.ensemble, preset.batch_size
+    m, bs, k_steps = preset.ensemble, preset.batch_size, preset.loss_steps
+    nobs = torch.as_tensor(data.next_obs, dtype=torch.float32, device=dev)
+    wrap = fam.wrap_angles if preset.wrap_angles else (lambda s: s)
+    if k_steps > 1:   # samples are the first steps of K-step stretches of training transitions
+        train_idx = rollout_starts(data, train_idx, k_steps)
     tr = torch.as_tensor(train_idx, device=dev)
     va = torch.as_tensor(val_idx, device=dev)
     n_batches = max(1, math.ceil(len(tr) / bs))
@@ -199,9 +203,13 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
             total = 0.0
             for b in range(n_batches):
                 idx = tr[order[:, b * bs:(b + 1) * bs]]  # (M, B)
-                with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=hist.bf16):
-                    pred = model(u_all[idx], x_all[idx], a_all[idx])
-                loss = (pred.float() - y_all[idx]).pow(2).mean()
+                if k_steps == 1:
+                    with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=hist.bf16):
+                        pred = model(u_all[idx], x_all[idx], a_all[idx])
+                    loss = (pred.float() - y_all[idx]).pow(2).mean()
+                else:
+                    loss = _rollout_loss(model, idx, k_steps, u_all, a_all, obs, nobs, wrap,
+                                         (mean, std, dstd), hist.bf16)
                 if not torch.isfinite(loss):
                     raise TrainingDiverged(
                         f"training loss became {loss.item()} at epoch {epoch}, batch {b}; lower the "
@@ -252,6 +260,45 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
     return model, norm, hist
 
 
+def rollout_starts(data: Transitions, train_idx: np.ndarray, k: int) -> np.ndarray:
+    """The transitions of ``train_idx`` that begin ``k`` consecutive training transitions of one
+    episode (each one's ``next_obs`` the following one's ``obs``, no termination or truncation
+    before the last); refused where there are none."""
+    n = len(data)
+    if k > n:
+        raise ValueError(f"loss_steps={k} is more than the dataset's {n} transitions; use a smaller one")
+    train = np.zeros(n, bool)
+    train[train_idx] = True
+    link = ((data.unit[1:] == data.unit[:-1]) & ~np.asarray(data.terminated[:-1], bool)
+            & ~np.asarray(data.truncated[:-1], bool) & (data.next_obs[:-1] == data.obs[1:]).all(axis=1))
+    ok = train.copy()
+    for j in range(1, k):
+        ok[:n - j] &= link[j - 1:n - 1] & train[j:]
+        ok[n - j:] = False
+    starts = np.flatnonzero(ok)
+    if not len(starts):
+        raise ValueError(f"loss_steps={k}: the dataset holds no {k} consecutive training transitions of "
+                         f"one episode; use a smaller one")
+    return starts
+
+
+def _rollout_loss(model: TensorDynamicsModel, idx: torch.Tensor, k: int, unit: torch.Tensor,
+                  action: torch.Tensor, obs: torch.Tensor, next_obs: torch.Tensor, wrap,
+                  norm: tuple[torch.Tensor, ...], bf16: bool) -> torch.Tensor:
+    """Mean over ``k`` open-loop steps from the data states ``obs[idx]`` of the normalised error of
+    each predicted next state, the model's own prediction fed to the next step (gradients through
+    the whole rollout); its first step is the one-step loss."""
+    mean, std, dstd = norm
+    state = obs[idx]
+    total = 0.0
+    for j in range(k):
+        with torch.autocast(idx.device.type, dtype=torch.bfloat16, enabled=bf16):
+            delta = model(unit[idx], (wrap(state) - mean) / std, action[idx + j]).float()
+        total = total + (delta - (next_obs[idx + j] - state) / dstd).pow(2).mean()
+        state = state + delta * dstd
+    return total / k
+
+
 def _tensorboard_logger(directory: str | Path | None):
     """SB3's logger writing TensorBoard event files under ``directory`` (``None``: no log)."""
     if directory is None:
@@ -270,7 +317,7 @@ def check_tensorboard(flag: str) -> None:
 
 def _fingerprint(data: Transitions, preset: ModelPreset, pooled: bool, seed: int) -> str:
     """What a checkpoint must have been trained on to be resumed: data, settings, seed."""
-    h = hashlib.sha256(repr((dataclasses.asdict(preset), pooled, seed, data.env_id)).encode())
+    h = hashlib.sha256(repr((preset.record(), pooled, seed, data.env_id)).encode())
     for arr in (data.obs, data.action, data.next_obs, data.unit):
         h.update(np.ascontiguousarray(arr).tobytes())
     return h.hexdigest()

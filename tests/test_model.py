@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+import persim_gym
 from persim_agent import api
 from persim_agent.cli import main
 from persim_agent.model import TensorDynamicsModel, relu_
@@ -453,3 +454,40 @@ def test_patience_without_a_hold_out_is_refused_when_asked_but_a_saved_preset_st
         preset("HeteroCartPole-v0", patience=3, val_fraction=0.0)
     saved = replace(preset("HeteroCartPole-v0"), patience=3, val_fraction=0.0)   # an older model's
     assert saved.override() == saved
+
+
+def test_a_multi_step_loss_trains_on_stretches_of_one_episode_and_its_first_step_is_the_one_step_loss(
+        cartpole_data, tmp_path):
+    from persim_agent import training
+
+    data = cartpole_data
+    starts = training.rollout_starts(data, np.arange(len(data)), 4)
+    assert len(starts) and len(starts) < len(data)
+    for j in range(1, 4):   # every start's next three transitions continue its episode
+        assert (data.unit[starts + j] == data.unit[starts]).all()
+        assert (data.next_obs[starts + j - 1] == data.obs[starts + j]).all()
+        assert not data.terminated[starts + j - 1].any() and not data.truncated[starts + j - 1].any()
+    # a hole in the training set (a held-out transition) ends a stretch
+    held = np.setdiff1d(np.arange(len(data)), [starts[0] + 2])
+    assert starts[0] not in training.rollout_starts(data, held, 4)
+    with pytest.raises(ValueError, match="loss_steps=100000: the dataset holds no 100000 consecutive"
+                                         "|is more than the dataset's"):
+        training.rollout_starts(data, np.arange(len(data)), 100000)
+    # one step of the rollout loss is exactly the paper's one-step loss
+    sim = api.fit(data, progress=False, epochs=1, ensemble=2)
+    mean, std, dstd = sim.normaliser.tensors("cpu")
+    obs, nobs = (torch.as_tensor(a, dtype=torch.float32) for a in (data.obs, data.next_obs))
+    unit, action = torch.as_tensor(data.unit), torch.as_tensor(data.action).long()
+    idx = torch.as_tensor(starts[:64]).expand(2, -1)
+    fam = persim_gym.family(data.env_id)
+    one = training._rollout_loss(sim.model, idx, 1, unit, action, obs, nobs, fam.wrap_angles,
+                                 (mean, std, dstd), False)
+    pred = sim.model(unit[idx], (fam.wrap_angles(obs[idx]) - mean) / std, action[idx])
+    assert torch.allclose(one, (pred - (nobs[idx] - obs[idx]) / dstd).pow(2).mean())
+    # a K-step training runs, records K and a model trained so loads back with it
+    multi = api.fit(data, progress=False, epochs=2, ensemble=2, loss_steps=3)
+    assert multi.preset.loss_steps == 3
+    multi.save(tmp_path / "m")
+    assert PersonalizedSimulator.load(tmp_path / "m").preset.loss_steps == 3
+    # the paper's one-step loss leaves the field out of the record, as models saved before it
+    assert "loss_steps" not in sim.preset.record()
