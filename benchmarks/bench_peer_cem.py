@@ -117,7 +117,8 @@ def main() -> None:
         "preset's network sizes), one decision from a cold start; ours timed before and after "
         "mbrl-lib in the same run (medians). 'matmul rate' compares each rollout's FLOPs per "
         "second with the same dtype's 2048² matmul measured by the peer script.", "",
-        f"Machine: {m['cpu']} ({m['isa']}, {m['cores']} cores, AMX: {m['amx']}, native bf16: {m.get('native_bf16', m['amx'])}), torch {m['torch']}.",
+        f"Machine: {m['cpu']} ({m['isa']}, {m['cores']} cores, AMX: {m['amx']}, native bf16: "
+        f"{m.get('native_bf16', m['amx'])}), torch {m['torch']}.",
         "", table, ""]))
 
 

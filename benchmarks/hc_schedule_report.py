@@ -49,13 +49,14 @@ def _mean(xs: list) -> float:
 
 
 def training_flops(training: dict, network: dict | None = None) -> float:
-    """FLOPs of a training run from its summary; ``network``: the cell's ``preset`` (widths and
-    rank; a cell without one trained the HalfCheetah preset's network)."""
+    """FLOPs of a training run from its summary; ``network``: the cell's ``preset`` (widths, rank
+    and ``loss_steps``, K model steps per sample; a cell without one trained the HalfCheetah
+    preset's network on the one-step loss)."""
     keys = ("state_hidden", "action_hidden", "rank")
     p = preset(ENV, **{k: tuple(v) if isinstance(v, list) else v for k, v in (network or {}).items()
                        if k in keys})
     return 3.0 * training["gradient_steps"] * training["batch_size"] * training["members"] * \
-        flops_per_step(p, 18, 6)
+        flops_per_step(p, 18, 6) * (network or {}).get("loss_steps", 1)
 
 
 def main() -> None:

@@ -1,6 +1,6 @@
 """Issue 31, the choice among short HalfCheetah schedules, from committed cells: every candidate
 has at most 1/6 of the 150-epoch simulators' training arithmetic (members x epochs x FLOPs per
-sample, against their 5 x 150 of the paper's network) and is scored by iCEM return on training
+sample x loss steps, against their 5 x 150 of the paper's network) and is scored by iCEM return on training
 units 10-14 only (one episode each, the five planned in lockstep); the test agents never choose.
 
     python benchmarks/hc_schedule_select.py --data pure   # results/hc-schedule/select-pure.{md,json}
@@ -47,6 +47,7 @@ def main() -> None:
         share = training_flops(t, net) / training_flops(full)
         width = "x".join(str(w) for w in net.get("state_hidden", (256,) * 4))
         out[name] = {"state_hidden": width, "members": t["members"], "epochs": t["epochs_trained"],
+                     "loss_steps": net.get("loss_steps", 1),
                      "lr_schedule": t["lr_schedule"], "batch_size": t["batch_size"],
                      "arithmetic_share": share, "training_pflop": training_flops(t, net) / 1e15,
                      "units": [u["unit"] for u in d["units"]],
@@ -54,7 +55,8 @@ def main() -> None:
                      "ms_per_decision": 1e3 * float(np.mean([u["seconds_per_action"] for u in d["units"]])),
                      "model": d["model"]}
         c = out[name]
-        rows.append([name, width, c["members"], c["epochs"], f"{share:.3f}", f"{c['training_pflop']:.2f}",
+        rows.append([name, width, c["members"], c["epochs"], c["loss_steps"], f"{share:.3f}",
+                     f"{c['training_pflop']:.2f}",
                      " ".join(f"{r:.0f}" for r in returns), f"{c['mean_return']:.0f}"])
     best = max(out, key=lambda k: out[k]["mean_return"])
     text = (f"# Short HalfCheetah schedules on `{args.data}`: the choice on units 10-14\n\n"
@@ -62,7 +64,7 @@ def main() -> None:
             f"`select-{args.data}-*.json` cells here. iCEM at its authors' settings, one 1000-step "
             f"episode per unit (seed 0). Every candidate is at most 1/6 of the 150-epoch arithmetic "
             f"(share column).\n\n"
-            + format_table(["candidate", "state factor", "members", "epochs", "share of 150 ep",
+            + format_table(["candidate", "state factor", "members", "epochs", "loss steps", "share of 150 ep",
                             "training PFLOP", "iCEM return, units 10-14", "mean"], rows)
             + f"\n\nChosen (highest mean on units 10-14): **{best}**.\n")
     write_json_atomic(RESULTS / f"select-{args.data}.json", {"chosen": best, "candidates": out})

@@ -261,10 +261,12 @@ def header(cells: Cells) -> list[str]:
     for rel in cells.glob("**/*.json"):
         m = json.loads((cells.root / rel).read_text()).get("machine")
         if m:   # a dict, or a sentence starting with the CPU's name (the quickstarts' timing)
-            cpu = f"{m['cpu']} {m['isa']}" if isinstance(m, dict) else m.split(",")[0]
-            if isinstance(m, dict):   # one CPU name, several kinds (AMD EPYC: AVX2 and AVX-512 seen)
+            cpu = (f"{m['cpu']} {m['isa']}{' bf16' if m.get('native_bf16') else ''}" if isinstance(m, dict)
+                   else m.split(",")[0])
+            if isinstance(m, dict):   # one CPU name, several kinds (AMD EPYC: AVX2, AVX-512, AVX-512 + bf16)
                 amx = "AMX" if m.get("amx") else "no AMX"
-                names[cpu] = f"{m['cpu']}, {m['cores']} cores ({m['isa']}, {amx})"
+                bf16 = ", native bf16" if m.get("native_bf16") and not m.get("amx") else ""
+                names[cpu] = f"{m['cpu']}, {m['cores']} cores ({m['isa']}, {amx}{bf16})"
             machines.setdefault(cpu, set()).add(rel.rsplit("/", 1)[0] + "/" if "/" in rel else rel)
     recorded = "; ".join(f"{names.get(cpu, cpu)}: {', '.join(f'`{d}`' for d in sorted(dirs))}"
                          for cpu, dirs in machines.items())
