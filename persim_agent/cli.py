@@ -938,6 +938,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         set_threads(args.threads)  # before any work or worker fork
         _check_datasets_root(args)
+        if hasattr(args, "backend"):   # a cluster that does not answer, before any work
+            from persim_core.backend import resolve_backend
+            resolve_backend(args.backend, getattr(args, "address", None))
     except ValueError as e:
         print(f"persim: error: {_escaped(str(e))}", file=sys.stderr)   # a path with a newline
         return 2

@@ -15,6 +15,9 @@ builds and evaluations on Ray without a flag of its own.
 from __future__ import annotations
 
 import os
+import signal
+import socket
+import threading
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -30,13 +33,15 @@ _CACHE_SIZE = 8
 
 def resolve_backend(backend: str | None, address: str | None = None) -> tuple[str, str | None]:
     """``(backend, address)`` with the environment's defaults filled in, checked."""
-    given = backend
+    given, given_address = backend, address
     backend = backend or os.environ.get("PERSIM_BACKEND") or "serial"
     if address is None and backend == "ray":
         address = os.environ.get("PERSIM_RAY_ADDRESS") or None
     try:
         check_backend(backend, address)
     except ValueError as e:
+        if given_address is None and address is not None and str(e).startswith("--address"):
+            raise ValueError(f"$PERSIM_RAY_ADDRESS: {e}") from None
         if given is None and os.environ.get("PERSIM_BACKEND"):
             raise ValueError(f"$PERSIM_BACKEND: {e}") from None
         raise
@@ -54,13 +59,49 @@ def check_backend(backend: str, address: str | None = None) -> None:
             import ray  # noqa: F401
         except ImportError:
             raise ValueError('backend "ray" needs Ray: pip install "persim[ray]"') from None
+        if address is not None:
+            check_reachable(address)
+
+
+#: seconds a cluster's address has to answer before the work (Ray itself retries for minutes)
+CONNECT_TIMEOUT = 5.0
+
+
+def check_reachable(address: str) -> None:
+    """Refuse, in one line, a cluster address that is malformed or where nothing answers a TCP
+    connection within :data:`CONNECT_TIMEOUT` (``auto`` is Ray's own lookup and is left to it)."""
+    if address == "auto":
+        return
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not (port.isascii() and port.isdigit()) or not 1 <= int(port) <= 65535:
+        raise ValueError(f"--address must be HOST:PORT (a Ray cluster's head, e.g. 10.0.0.1:6379) or "
+                         f"auto, got {address!r}")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT).close()
+    except OSError as e:
+        raise ValueError(f"--address {address}: no Ray cluster answers there "
+                         f"({e.strerror or e or 'timed out'}); start one (ray start --head) or leave "
+                         f"--address out for a local cluster on this machine") from None
 
 
 def _ray(address: str | None):
     import ray
 
     if not ray.is_initialized():  # workers run the installed persim; no dashboard, no log spam
-        ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        main = threading.current_thread() is threading.main_thread()
+        handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)} if main else {}
+        try:
+            ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        except SystemExit as e:   # Ray's own SIGTERM handler while it starts: sys.exit(15)
+            if e.code == signal.SIGTERM:
+                raise KeyboardInterrupt from None
+            raise
+        finally:
+            # Ray's core worker installs a C++ handler that aborts on SIGTERM (a stack dump, exit
+            # 134): the caller's handlers come back, so SIGTERM ends a command in one line
+            for sig, handler in handlers.items():
+                if handler is not None:
+                    signal.signal(sig, handler)
     return ray
 
 

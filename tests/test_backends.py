@@ -144,3 +144,52 @@ def test_a_tasks_error_on_ray_is_its_own_one_line_error(cluster):
     with pytest.raises(ZeroDivisionError) as e:
         run_tasks(operator.truediv, [(1,), (0,)], shared=1, backend="ray", progress=False)
     assert str(e.value) == "division by zero"
+
+
+def test_sigterm_once_ray_has_started_is_one_line_and_exit_130(tmp_path):
+    """The eighteenth hostile run: Ray's core worker installs a C++ SIGTERM handler, and SIGTERM
+    during `train --select-rank --backend ray` aborted with a stack dump (exit 134)."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "term.py"
+    script.write_text(
+        "import os, signal, sys, time\n"
+        "from persim_agent.cli import _terminated\n"
+        "from persim_core import backend\n"
+        "signal.signal(signal.SIGTERM, _terminated)\n"
+        "backend._ray(None)\n"
+        "try:\n"
+        "    os.kill(os.getpid(), signal.SIGTERM)\n"
+        "    time.sleep(30)\n"
+        "except KeyboardInterrupt:\n"
+        "    print('persim: interrupted', file=sys.stderr)\n"
+        "    sys.exit(130)\n")
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300,
+                         cwd=tmp_path)
+    assert run.returncode == 130, run.stderr[-800:]
+    assert "SIGTERM received" not in run.stderr
+
+
+def test_a_cluster_address_where_nothing_answers_is_refused_before_any_work(tmp_path, monkeypatch, capsys):
+    """The eighteenth hostile run: `reproduce --backend ray --address nosuchhost:1` trained its
+    first model in-process, then hung on Ray's connection retries for minutes."""
+    import socket
+
+    with socket.socket() as s:   # a port on this machine that nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "rp"
+    assert main(["reproduce", "--env", "HeteroCartPole-v0", "--out", str(out), "--backend", "ray",
+                 "--address", f"127.0.0.1:{port}"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"persim: error: --address 127.0.0.1:{port}: no Ray cluster answers there "
+                          f"(Connection refused)") and err.count("\n") == 1
+    assert not out.exists()
+    assert main(["train", "--dataset", "persim/cartpole/random-v0", "--out", str(out), "--backend", "ray",
+                 "--address", "head"]) == 2
+    assert "--address must be HOST:PORT" in capsys.readouterr().err
+    monkeypatch.setenv("PERSIM_BACKEND", "ray")
+    monkeypatch.setenv("PERSIM_RAY_ADDRESS", f"127.0.0.1:{port}")
+    assert main(["train", "--dataset", "persim/cartpole/random-v0", "--out", str(out)]) == 2
+    assert capsys.readouterr().err.startswith("persim: error: $PERSIM_RAY_ADDRESS: --address")
