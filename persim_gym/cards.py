@@ -9,6 +9,7 @@ import re
 from pathlib import Path
 
 from persim_core import paper
+from persim_gym import family
 from persim_gym.datasets import default_dataset_id, load_dataset, persim_metadata, statistics
 from persim_core.files import (atomic_target, check_output_name, keep_as_evidence, read_json_file,
                                write_text_atomic)
@@ -49,12 +50,8 @@ def write_card(dataset_id: str, out_dir: Path | None = None, force: bool = False
     ref = paper.lookup("dataset_stats", st["env_id"], st["policy"])
     n = len(st["test_agent_returns"])   # fewer than 5 in a dataset built from a short --agents-file
     rows = [[k, v] for k, v in st.items() if k != "test_agent_returns"]
-    text = (f"# {dataset_id}\n\n"
-            f"{st['units']} agents of {st['env_id']} (units 0-4: the family's test agents, the "
-            f"rest uniform over the training ranges), one trajectory each, behaviour policy "
-            f"`{st['policy']}`.\n\nRebuild: `persim data build --env {st['env_id']} --policy "
-            f"{st['policy']} --agents {st['units']} --seed {st['seed']}`; the same `sha256` proves "
-            f"the same arrays.\n\n" + format_table(["field", "value"], rows) + "\n\n"
+    text = (f"# {dataset_id}\n\n" + _provenance(dataset_id, st, published) + "\n\n"
+            + format_table(["field", "value"], rows) + "\n\n"
             + ("Return of the five test agents (units 0-4):\n\n" if n == 5 else
                f"Return of its {n} test agents (units 0-{n - 1}):\n\n")
             + format_table(["", *(f"unit {i}" for i in range(n))],
@@ -66,6 +63,28 @@ def write_card(dataset_id: str, out_dir: Path | None = None, force: bool = False
         for name, content in ((f"{stem}.json", json.dumps(st, indent=2) + "\n"), (f"{stem}.md", text)):
             stack.enter_context(atomic_target(out_dir / name)).write_text(content)
     return out_dir / f"{stem}.md"
+
+
+def _provenance(dataset_id: str, st: dict, published: bool) -> str:
+    """Who the agents are and the command that rebuilds the same arrays: ``--agents N --seed S``
+    where the units are the family's draw for that seed, else an agents file of the units the
+    metadata lists."""
+    fam = family(st["env_id"])
+    units = persim_metadata(load_dataset(dataset_id))["units"]
+    sampled = (isinstance(st["seed"], int) and len(units) >= len(fam.test_agents)
+               and [{k: float(v) for k, v in a.items()} for a in fam.sample_agents(len(units), st["seed"])]
+               == units)
+    named = "" if published else f" --dataset {dataset_id}"
+    base = f"persim data build --env {st['env_id']} --policy {st['policy']}"
+    if sampled:
+        return (f"{st['units']} agents of {st['env_id']} (units 0-4: the family's test agents, the rest "
+                f"uniform over the training ranges), one trajectory each, behaviour policy "
+                f"`{st['policy']}`.\n\nRebuild: `{base} --agents {st['units']} --seed {st['seed']}{named}`; "
+                f"the same `sha256` proves the same arrays.")
+    return (f"{st['units']} agents of {st['env_id']} given by an agents file (the list `persim.units` of "
+            f"the dataset's `metadata.json`, in unit order), one trajectory each, behaviour policy "
+            f"`{st['policy']}`.\n\nRebuild: write that list to `agents.json`, then `{base} --agents-file "
+            f"agents.json --seed {st['seed']}{named}`; the same `sha256` proves the same arrays.")
 
 
 def _check_card_is_ours(card: Path, dataset_id: str, sha256: str, force: bool) -> None:

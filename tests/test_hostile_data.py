@@ -980,3 +980,36 @@ def test_a_dataset_folder_copied_under_another_id_is_refused(cartpole_data):
     with pytest.raises(ValueError, match=f"records the dataset '{DS}'; a dataset is read only under its "
                                          f"own id"):
         datasets.load_transitions("persim/cartpole/copy-v0")
+
+
+def test_a_cards_rebuild_command_gives_the_same_arrays_for_an_agents_file_and_a_named_id(
+        tmp_path, monkeypatch, capsys):
+    """The eighteenth hostile run: the card of an --agents-file dataset said units 0-4 were the test
+    agents and gave `--agents 6 --seed 0`, which builds other arrays; no card named --dataset."""
+    import shlex
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    agents = tmp_path / "given.json"
+    agents.write_text(json.dumps([{"force": 5 + 2 * i, "length": 0.3 + 0.1 * i} for i in range(6)]))
+    for argv in (["--agents-file", str(agents), "--dataset", "persim/cartpole/af-v0"],
+                 ["--agents", "6", "--seed", "3", "--dataset", "persim/cartpole/six-v0"]):
+        assert main(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", *argv]) == 0
+        dataset_id = argv[-1]
+        card = tmp_path / "c" / "cards" / f"{dataset_id.replace('/', '-')}.md"
+        assert main(["data", "card", "--dataset", dataset_id, "--out", str(tmp_path / "c")]) == 0
+        text = card.read_text()
+        from_file = argv[0] == "--agents-file"
+        assert ("given by an agents file" in text) is from_file
+        assert ("units 0-4: the family's test agents" in text) is not from_file
+        command = shlex.split(text.split("Rebuild: ")[1].split("`")[3 if from_file else 1])
+        meta = json.loads(next((tmp_path / "minari").glob(f"{dataset_id}/data/metadata.json")).read_text())
+        (tmp_path / "agents.json").write_text(json.dumps(meta["persim"]["units"]))
+        monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "again"))
+        monkeypatch.chdir(tmp_path)
+        assert command[:3] == ["persim", "data", "build"] and main(command[1:]) == 0
+        capsys.readouterr()
+        assert main(["data", "info", "--dataset", dataset_id]) == 0
+        again = capsys.readouterr().out
+        sha = json.loads(card.with_suffix(".json").read_text())["sha256"]
+        assert sha in again
+        monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
