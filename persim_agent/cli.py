@@ -327,6 +327,10 @@ def _widths(args: argparse.Namespace) -> dict[str, tuple[int, ...]]:
             "action_hidden": (args.width,) * len(p.action_hidden)}
 
 
+#: a decimal number in ASCII, as --params takes it
+DECIMAL = re.compile(r"\s*[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?\s*", re.ASCII)
+
+
 def _parse_params(text: str) -> dict[str, float]:
     """``"force=2,length=0.3"`` -> dict; a clear error names the argument."""
     out = {}
@@ -334,12 +338,18 @@ def _parse_params(text: str) -> dict[str, float]:
         name, eq, value = item.partition("=")
         if name.strip() in out:
             raise ValueError(f"--params names {name.strip()!r} twice in {text!r}; give each once")
-        try:
-            out[name.strip()] = float(value)
-        except ValueError:
-            eq = ""
-        if not eq or not name.strip():
-            raise ValueError(f"--params must look like NAME=VALUE[,NAME=VALUE...], got {text!r}")
+        # a decimal number in ASCII: Python's float() also takes 1_0, other scripts' digits, inf
+        if not eq or not name.strip() or not DECIMAL.fullmatch(value):
+            raise ValueError(f"--params must look like NAME=VALUE[,NAME=VALUE...] with decimal numbers "
+                             f"(e.g. force=10,length=0.5), got {text!r}")
+        number = float(value)
+        if number == 0 and re.search(r"[1-9]", value.split("e")[0].split("E")[0]):
+            raise ValueError(f"--params {name.strip()}={value.strip()} is too small for a float (it would "
+                             f"be 0); give a value in the parameter's range")
+        if not math.isfinite(number):
+            raise ValueError(f"--params {name.strip()}={value.strip()} is too large for a float; give a "
+                             f"value in the parameter's range")
+        out[name.strip()] = number
     return out
 
 
@@ -356,6 +366,11 @@ def _eval_units(sim, args: argparse.Namespace) -> list[int] | None:
 
         agents = [_parse_params(p) for p in args.params]   # bad input before the map is read
         cmap = CovariateMap.load(args.model, sim)
+        for p in agents:
+            if ignored := [k for k in p if k not in cmap.covariates]:
+                warnings.warn(f"--params {', '.join(f'{k}={p[k]:g}' for k in ignored)}: latent.pt maps "
+                              f"{', '.join(cmap.covariates)} only, so the agent's factor ignores "
+                              f"{', '.join(ignored)} (the real env uses it)")
         return [add_agent(sim, p, cmap(p)) for p in agents]
     return args.units
 
@@ -925,10 +940,17 @@ def _escaped(text: str) -> str:
 def _warning_line(message: Warning | str, category: type, filename: str, lineno: int,
                   file: Any = None, line: str | None = None) -> None:
     """``warnings.showwarning`` for the command line: one line, as errors are, above any
-    progress bar."""
+    progress bar; a line already said in this command is not said again."""
     from tqdm import tqdm
 
-    tqdm.write(f"persim: warning: {_escaped(str(message).strip())}", file=sys.stderr)
+    text = f"persim: warning: {_escaped(str(message).strip())}"
+    if text not in _SAID:
+        _SAID.add(text)
+        tqdm.write(text, file=sys.stderr)
+
+
+#: the warning lines one command has printed (cleared as each begins)
+_SAID: set[str] = set()
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -947,6 +969,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _terminated) if main_thread else None
     show, warnings.showwarning = warnings.showwarning, _warning_line
+    _SAID.clear()
     unraisable, sys.unraisablehook = sys.unraisablehook, _swallowed_interrupt(sys.unraisablehook)
     try:
         return int(args.func(args) or 0)

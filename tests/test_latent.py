@@ -88,11 +88,26 @@ def test_cli_fits_the_covariate_map_and_evaluates_unseen_agents(tmp_path, monkey
     assert [u["unit"] for u in units] == [30, 31]
     assert units[0]["params"] == {"force": 7.5, "length": 0.4} and units[1]["params"]["force"] == 19
     assert all(np.isfinite(u["rmse"]) for u in units)
+    capsys.readouterr()
     for bad, msg in ((["--params", "force"], "NAME=VALUE"),
                      (["--params", "force=1", "--units", "0"], "not both"),
-                     (["--params", "force=-3"], "force")):
+                     (["--params", "force=-3"], "force"),
+                     # the eighteenth hostile run: Python's float() spellings were force=10
+                     (["--params", "force=1_0"], "with decimal numbers"),
+                     (["--params", "force=\u0661\u0660"], "with decimal numbers"),
+                     (["--params", "force=inf"], "with decimal numbers"),
+                     (["--params", "force=1e-400"], "force=1e-400 is too small for a float (it would be 0)"),
+                     (["--params", "force=1e400"], "force=1e400 is too large for a float")):
         assert main(["eval", "predict", "--model", str(m), "--episodes", "2", *bad]) == 2
-        assert msg in capsys.readouterr().err
+        err = capsys.readouterr().err
+        assert msg in err and err.count("\n") == 1
+    # a parameter the map was not fitted on is said, once; an out-of-range one once, not twice
+    assert main(["eval", "predict", "--model", str(m), "--episodes", "2", "--params",
+                 "force=0.5,masspole=0.5"]) == 0
+    err = capsys.readouterr().err
+    assert ("persim: warning: --params masspole=0.5: latent.pt maps force, length only, so the agent's "
+            "factor ignores masspole (the real env uses it)") in err
+    assert err.count("parameter 'force' of HeteroCartPole-v0 = 0.5 is outside the training range") == 1
     with pytest.raises(SystemExit):   # refused by the parser, before the model is read
         main(["latent", "fit", "--model", str(m), "--fraction", "0"])
     assert "argument --fraction: must be a number in (0, 1]" in capsys.readouterr().err
