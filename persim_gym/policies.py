@@ -319,11 +319,11 @@ def train_policy(env_id: str, which: int | str, out: str | Path, seed: int = 0,
     agent = {k: v for k, v in agent.items() if k in fam.covariates}
     target = preset.test_target if which == "test" else preset.pure_target
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     run = {"env_id": fam.env_id, "which": str(which), "algo": preset.algo}
     state = _checkpoint_state(out, run)
     budget = max_steps or preset.max_steps
-    check_sb3_steps(preset.algo, preset.kwargs, 1, budget)
+    check_sb3_steps(preset.algo, preset.kwargs, 1, budget, settable=False)
+    out.parent.mkdir(parents=True, exist_ok=True)   # after the checks: a refusal leaves no folder
     cls = _algo_class(preset.algo)
     env = gym.make(env_id, **agent)
     kwargs = dict(preset.kwargs)
@@ -360,7 +360,8 @@ def train_policy(env_id: str, which: int | str, out: str | Path, seed: int = 0,
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     quiet_logger(model).learn(total_timesteps=max(budget - model.num_timesteps, 1),
-                callback=StopAtTarget(model.num_timesteps), reset_num_timesteps=False, progress_bar=False)
+                              callback=StopAtTarget(model.num_timesteps), reset_num_timesteps=False,
+                              progress_bar=False)
     seconds = time.perf_counter() - t0
     returns = evaluate(model, env_id, agent, 20, seed=20_000)
     with atomic_target(out) as tmp:
@@ -502,11 +503,12 @@ def quiet_logger(model: Any) -> Any:
     return model
 
 
-def check_sb3_steps(algo: str, hp: Mapping[str, Any], n_envs: int, steps: int) -> None:
+def check_sb3_steps(algo: str, hp: Mapping[str, Any], n_envs: int, steps: int, settable: bool = True) -> None:
     """What SB3 would make of ``--steps``, said before the work: it collects whole rollouts
     (PPO's ``n_steps``, an off-policy ``train_freq`` in steps, times ``n_envs``), so more than
     asked is a warning; an off-policy algorithm makes no update before ``learning_starts``, so no
-    update at all is refused (the policy written would be the untrained network)."""
+    update at all is refused (the policy written would be the untrained network). ``settable``:
+    the command takes ``--set`` (behaviour policies' settings are their preset's)."""
     import inspect
     import warnings
 
@@ -518,7 +520,8 @@ def check_sb3_steps(algo: str, hp: Mapping[str, Any], n_envs: int, steps: int) -
         if steps <= starts:
             raise ValueError(f"--steps {steps} ends before {algo.upper()}'s learning_starts {starts}: "
                              f"no gradient update would be made, and the policy written would be the "
-                             f"untrained network; give --steps above {starts} or --set learning_starts=...")
+                             f"untrained network; give --steps above {starts}"
+                             + (" or --set learning_starts=..." if settable else ""))
         freq = hp.get("train_freq", default["train_freq"].default)
         rollout = freq if isinstance(freq, int) else freq[0] if tuple(freq)[1:] == ("step",) else 1
     rollout *= n_envs

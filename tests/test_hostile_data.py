@@ -909,9 +909,11 @@ def test_behaviour_training_refuses_a_linked_env_folder_and_steps_that_make_no_u
     assert f"--init {policy.with_suffix('.json')} is the card of the policy {policy}; give that zip" \
         in capsys.readouterr().err
     assert main([*base, "--steps", "100", "--out", str(tmp_path / "new")]) == 2
-    assert ("--steps 100 ends before DQN's learning_starts 1000: no gradient update would be made"
-            in capsys.readouterr().err)
-    assert not list((tmp_path / "new").rglob("*.zip"))
+    err = capsys.readouterr().err
+    assert "--steps 100 ends before DQN's learning_starts 1000: no gradient update would be made" in err
+    # the eighteenth hostile run: the advice named --set, which behaviour train does not take, and
+    # the refusal left an empty <out>/cartpole/
+    assert err.rstrip().endswith("give --steps above 1000") and not (tmp_path / "new").exists()
 
 
 def test_two_behaviour_trainings_with_the_same_inputs_write_the_same_zip(tmp_path, monkeypatch, capsys):
