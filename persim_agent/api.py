@@ -98,6 +98,10 @@ def check_ensemble_memory(dataset_id: str, kind: str = "persim", **overrides: An
     space = gym.make(meta["env_id"]).action_space
     discrete = isinstance(space, gym.spaces.Discrete)
     state_dim = len(persim_gym.family(meta["env_id"]).state_names)
+    asked = overrides.get("batch_size")
+    if asked is not None and asked > int(ds.total_steps):   # every kind: the batch is never larger
+        warnings.warn(f"--batch-size {asked} is more than the dataset's {int(ds.total_steps)} transitions: "
+                      f"each gradient step takes all of them", stacklevel=2)
     if MODEL_KINDS[check_kind(kind)] is cadm.CaDMSimulator:
         cadm.check_members_memory(state_dim, int(space.n) if discrete else int(np.prod(space.shape)),
                                   cadm.preset(kind, **overrides))
@@ -111,9 +115,6 @@ def check_ensemble_memory(dataset_id: str, kind: str = "persim", **overrides: An
     # per sample: every layer's output and its gradient (float32), the inputs and the deltas
     widths = sum(p.state_hidden) + state_dim * p.rank + sum(p.action_hidden) + p.rank + 4 * state_dim
     batch = min(p.batch_size, int(ds.total_steps))    # the batch is never larger than the data
-    if overrides.get("batch_size") is not None and p.batch_size > batch:
-        warnings.warn(f"--batch-size {p.batch_size} is more than the dataset's {batch} transitions: "
-                      f"each gradient step takes all of them", stacklevel=2)
     need = p.ensemble * (16 * params + 2 * 4 * batch * widths * p.loss_steps)   # a K-step rollout keeps K
     if overrides.get("loss_steps") is not None and overrides.get("ensemble") is None:
         check_memory("loss_steps", f"{p.loss_steps} ({p.ensemble} members, batch {batch})", need)

@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -68,6 +68,10 @@ class CaDMPreset:
     bf16: bool = True             # bf16 autocast where fast (hardware.training_bf16; bench_cadm_precision)
     known_constraints: bool = True
     wrap_angles: bool = False     # the authors' CaDM sees raw states
+
+    def record(self) -> dict[str, Any]:
+        """The fields as a model's files record them."""
+        return asdict(self)
 
     def override(self, **changes: Any) -> "CaDMPreset":
         """A copy with the given fields changed (``None`` values are ignored), checked."""

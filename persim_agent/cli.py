@@ -970,7 +970,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _terminated) if main_thread else None
-    show, warnings.showwarning = warnings.showwarning, _warning_line
+    # persim's own warnings are said once per command (not once per process and line, Python's
+    # default, which hid a second command's warning in one process); the filters come back after
+    caught = warnings.catch_warnings()
+    caught.__enter__()
+    warnings.filterwarnings("always", module=r"persim_(agent|gym|core)\b")
+    warnings.showwarning = _warning_line
     _SAID.clear()
     unraisable, sys.unraisablehook = sys.unraisablehook, _swallowed_interrupt(sys.unraisablehook)
     try:
@@ -1012,7 +1017,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"persim: {str(e) or 'interrupted'}", file=sys.stderr)
         return 130
     finally:
-        warnings.showwarning, sys.unraisablehook = show, unraisable
+        caught.__exit__(None, None, None)
+        sys.unraisablehook = unraisable
         if main_thread:
             signal.signal(signal.SIGTERM, previous)
 

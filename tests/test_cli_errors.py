@@ -818,6 +818,11 @@ def test_a_batch_larger_than_the_dataset_is_named_not_clamped_silently(cartpole_
     err = capsys.readouterr().err
     assert "persim: warning: --batch-size 1000000000 is more than the dataset's" in err
     assert "transitions: each gradient step takes all of them" in err
+    # the eighteenth hostile run: the CaDM kinds said nothing
+    for kind in ("cadm", "cadm-pets"):
+        assert main(["train", "--dataset", "persim/cartpole/random-v0", "--out", str(tmp_path / kind),
+                     "--kind", kind, "--epochs", "1", "--batch-size", "1000000000"]) == 0
+        assert "persim: warning: --batch-size 1000000000 is more than the dataset's" in capsys.readouterr().err
 
 
 def test_repair_waits_for_no_training_it_refuses_one_in_progress(cartpole_model, tmp_path, capsys):
