@@ -436,6 +436,8 @@ def _cmd_eval_predict(args: argparse.Namespace) -> int:
     from persim_core.files import write_json_atomic
 
     _check_writable("--json", args.json, directory=False)
+    if args.plot is not None and args.plot.endswith(os.sep) and not Path(args.plot).is_dir():
+        raise ValueError(f"--plot {args.plot}: no such folder; create it, or give a file name ending in .png")
     if args.plot is not None and Path(args.plot).is_dir():
         args.plot = str(Path(args.plot) / "prediction.png")   # --plot DIR: the file it writes there
     _check_writable("--plot", args.plot, directory=False, parent_must_exist=True)

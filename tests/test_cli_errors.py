@@ -494,8 +494,15 @@ def test_policy_train_refuses_a_model_folder_as_out_and_unknown_eval_units_befor
     assert main(["policy", "train", "--model", str(m), "--units", "0", "--algo", "ppo", "--steps", "64",
                  "--eval-units", "999", "--out", str(out)]) == 2
     err = capsys.readouterr().err
-    assert "eval_units: " in err and "999" in err and err.count("\n") == 1
+    assert "eval_units (--eval-units): " in err and "999" in err and err.count("\n") == 1
     assert not out.exists()
+    # the eighteenth hostile run: --units 999 was named eval_units, a flag not given
+    assert main(["policy", "train", "--model", str(m), "--units", "999", "--algo", "ppo", "--steps", "64",
+                 "--out", str(out)]) == 2
+    assert "persim: error: units (--units): " in capsys.readouterr().err
+    # ... and --plot DIR/ of a missing folder asked for a name ending in .png
+    assert main(["eval", "predict", "--model", str(m), "--plot", str(tmp_path / "nowhere") + "/"]) == 2
+    assert "nowhere/: no such folder; create it" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("flag", ["--json", "--plot"])
@@ -822,7 +829,8 @@ def test_a_batch_larger_than_the_dataset_is_named_not_clamped_silently(cartpole_
     for kind in ("cadm", "cadm-pets"):
         assert main(["train", "--dataset", "persim/cartpole/random-v0", "--out", str(tmp_path / kind),
                      "--kind", kind, "--epochs", "1", "--batch-size", "1000000000"]) == 0
-        assert "persim: warning: --batch-size 1000000000 is more than the dataset's" in capsys.readouterr().err
+        err = capsys.readouterr().err
+        assert "persim: warning: --batch-size 1000000000 is more than the dataset's" in err
 
 
 def test_repair_waits_for_no_training_it_refuses_one_in_progress(cartpole_model, tmp_path, capsys):
