@@ -377,7 +377,12 @@ class PersonalizedSimulator:
                 raise CheckpointError(f"{summary_file} is a directory, FIFO or device, not a summary "
                                       f"--repair may replace; remove it, then run --repair again")
             sim.replaced_summary = keep_as_evidence(summary_file)   # None: there was none
-            sim._write_files(file, sha)
+            try:
+                sim._write_files(file, sha)
+            except BaseException:   # the summary is still there, unreplaced: no second copy of it
+                if sim.replaced_summary is not None:
+                    sim.replaced_summary.unlink(missing_ok=True)
+                raise
         else:  # the wall time, which the weights file does not hold
             seconds = (recorded.get("training") or {}).get("train_seconds")
             sim.history.seconds = float(seconds) if isinstance(seconds, (int, float)) else None

@@ -1185,3 +1185,23 @@ def test_a_dataset_rebuilt_under_its_model_is_refused_for_starts_and_scales(root
     with pytest.raises(ValueError, match=other):
         morel.train_morel(tmp_path / "m", 6, "ppo", 64, tmp_path / "p", kappa=3.0)
     gym.make("PersonalizedSim-v0", model=str(tmp_path / "m"), unit=6).reset(seed=0)   # start="env": no data
+
+
+def test_a_repair_that_cannot_write_leaves_no_copy_of_the_old_summary(root, tmp_path):
+    """The eighteenth hostile run: each `check --repair` that failed under `ulimit -f` left one
+    more simulator.json.replaced-<time> link beside the summary it had not replaced."""
+    path, model = root
+    a = tmp_path / "a"
+    shutil.copytree(model, a)
+    summary = json.loads((a / "simulator.json").read_text())
+    summary["training"]["epochs_trained"] += 1
+    (a / "simulator.json").write_text(json.dumps(summary))
+    before = (a / "simulator.json").read_bytes()
+    script = ("import resource, sys; resource.setrlimit(resource.RLIMIT_FSIZE, (1000, 1000)); "
+              "from persim_cli import main; sys.exit(main())")
+    for _ in range(2):
+        p = subprocess.run([sys.executable, "-c", script, "check", "--model", str(a), "--repair"],
+                           env=_env(path), capture_output=True, text=True, timeout=300)
+        assert p.returncode == 1 and p.stderr.count("\n") == 1, p.stderr[-500:]
+    assert sorted(f.name for f in a.iterdir() if "simulator.json" in f.name) == ["simulator.json"]
+    assert (a / "simulator.json").read_bytes() == before
