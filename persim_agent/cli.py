@@ -165,7 +165,10 @@ def _cmd_behaviour_train(args: argparse.Namespace) -> int:
             raise ValueError(f"{folder} is a symbolic link; persim writes its policies only in folders it "
                              f"made, so remove the link")
     preset = policies.PRESETS[fam.env_id]   # steps that would train nothing: refused before --out is made
-    policies.check_sb3_steps(preset.algo, preset.kwargs, 1, args.steps or preset.max_steps, settable=False)
+    with warnings.catch_warnings():        # (its rollout warning comes with the training, after the checks)
+        warnings.simplefilter("ignore")
+        policies.check_sb3_steps(preset.algo, preset.kwargs, 1, args.steps or preset.max_steps,
+                                 settable=False)
     with exclusive_lock(Path(out) / TRAINING_LOCK, f"--out {out} (a training writing there)"):
         held = [p for p in targets.values() if p.exists()]
         if held and not args.force:   # an interrupted one (its checkpoint, no policy yet) resumes
