@@ -487,12 +487,12 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
     if (problem := hyperparameter_problem(rec.algo, hp, num_envs)) is not None:
         raise ValueError(f"hyperparameters: {problem}")
     sim = _load(model, options.get("device", "cpu"))
-    for name, given in (("units", unit_list), ("eval_units", eval_units)):   # before the training
+    for arg, given in (("units", unit_list), ("eval_units", eval_units)):   # before the training
         try:
             if given is not None:
                 sim.check_units([int(u) for u in given])
         except ValueError as e:
-            raise ValueError(f"{name} (--{name.replace('_', '-')}): {e}") from None
+            raise ValueError(f"{arg} (--{arg.replace('_', '-')}): {e}") from None
     eval_units = unit_list if eval_units is None else [int(u) for u in eval_units]
     _check_training_memory(sim, rec.algo, hp, num_envs, n_envs is not None)
     venv = SimVecEnv(sim, unit_list, num_envs=num_envs, agent_features=agent_features,

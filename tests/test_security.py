@@ -150,7 +150,7 @@ def test_old_format_checkpoint_under_persim_policy_dir_is_a_one_line_cli_error(
     out = policy_path("HeteroCartPole-v0", 1, tmp_path / "policies")
     out.parent.mkdir(parents=True)
     crafted_zip(out.with_name(out.stem + ".ckpt.zip"), marker)
-    assert main(["behaviour", "train", "--env", "HeteroCartPole-v0", "--which", "1", "--steps", "1"]) == 2
+    assert main(["behaviour", "train", "--env", "HeteroCartPole-v0", "--which", "1", "--steps", "1024"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "train-agent-1.ckpt.zip" in err and "unpickle" in err
     assert not marker.exists()
