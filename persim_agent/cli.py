@@ -318,7 +318,11 @@ def _not_a_policy_card(flag: str, given: str | None, instead: str = "that zip") 
 
 def _widths(args: argparse.Namespace) -> dict[str, tuple[int, ...]]:
     """``--width N``: every hidden layer of the preset's state and action factors N wide (the
-    depths kept); nothing without it."""
+    depths kept); nothing without it. Both it and ``--loss-steps`` are the tensor model's, refused
+    for the CaDM kinds."""
+    if args.loss_steps is not None and args.kind not in ("persim", "pooled"):
+        raise ValueError(f"--loss-steps {args.loss_steps} sets the tensor model's training loss (--kind "
+                         f"persim or pooled); --kind {args.kind} trains on CaDM's own loss")
     if args.width is None:
         return {}
     if args.kind not in ("persim", "pooled"):

@@ -790,7 +790,10 @@ def test_a_reader_that_leaves_early_gets_no_traceback_and_the_files_are_written(
     (["--kind", "cadm", "--select-rank"], "--select-rank chooses the tensor rank of persim and pooled "
                                           "models; a cadm model has none"),
     (["--kind", "cadm", "--width", "64"], "--width 64 sets the tensor model's factor networks (--kind "
-                                          "persim or pooled); --kind cadm has CaDM's networks")])
+                                          "persim or pooled); --kind cadm has CaDM's networks"),
+    (["--kind", "cadm-pets", "--loss-steps", "2"], "--loss-steps 2 sets the tensor model's training loss "
+                                                   "(--kind persim or pooled); --kind cadm-pets trains on "
+                                                   "CaDM's own loss")])
 def test_train_flags_that_would_be_ignored_are_refused_before_the_work(cartpole_model, tmp_path, capsys,
                                                                        flags, message):
     """The tenth hostile run: each trained with exit 0 (or named a --rank never given, late)."""
