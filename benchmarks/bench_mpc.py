@@ -12,7 +12,8 @@
   real MuJoCo env;
 - the iCEM decision and the vector env again with torch on all of the machine's cores (the other
   rows run on ``--threads`` threads), in the machine's fast dtype: bf16 where it is native
-  (``persim_agent.hardware.fast_bf16``: AMX), float32 elsewhere;
+  (``persim_agent.hardware.fast_bf16``: AMX, or AVX512-BF16 timed faster), float32 elsewhere;
+  there, the bf16 rows' FLOP rates also against the same run's dense bf16 matmul rate;
 - the iCEM decision of 25 agents planned together (``plan_together``, as ``persim eval reward
   --lockstep 25`` plans episodes), fast dtype: ms per agent's decision, on ``--threads`` and all
   cores.
@@ -212,6 +213,11 @@ def main() -> None:
     # batches is the ceiling of (a)) and the planner's own sampling, sorting and refitting
     profile = {"rollouts_ms": rollouts_ms, "planner_ms": icem_ms - rollouts_ms,
                "rollouts_share": rollouts_ms / icem_ms}
+    # where bf16 is native, the bf16 rows against the same run's dense bf16 matmul rate
+    bf16_peak = matmul_flops(dtype=torch.bfloat16) if native else None
+    bf16_ratios = ({"icem_decision": icem_flops / (icem_bf16_ms / 1000) / bf16_peak,
+                    "learned_env_1000": hc_rates["own member, bf16"] * fwd / bf16_peak,
+                    "cem_decision": flops / (hc_bf16_ms / 1000) / bf16_peak} if native else None)
 
     res = {"machine": machine, "fast_dtype": fast,
            "torch_threads": torch.get_num_threads(), "cartpole_ms_per_action": cp_ms,
@@ -227,7 +233,8 @@ def main() -> None:
            "fp32_matmul_flops_per_s": peak, "halfcheetah_fraction_of_matmul_peak": achieved / peak,
            "personalized_sim_vector_steps_per_s": sim_sps, "real_vector_steps_per_s": real_sps,
            "halfcheetah_flops_per_member_step": fwd, "halfcheetah_icem_flops_per_decision": icem_flops,
-           "fraction_of_fp32_matmul": ratios, "icem_profile": profile}
+           "fraction_of_fp32_matmul": ratios, "icem_profile": profile,
+           "bf16_matmul_flops_per_s": bf16_peak, "bf16_fraction_of_bf16_matmul": bf16_ratios}
     print(format_table(["what", "value"], [
         ["CartPole random shooting 1000 x 50, 5 members: ms/action", f"{cp_ms:.1f}"],
         ["HalfCheetah CEM 200 x 30 x 6 rounds, 5 members: ms/action", f"{hc_ms:.0f}"],
@@ -247,13 +254,18 @@ def main() -> None:
          f"{ratios['icem_rollouts_alone']:.2f}"],
         ["(b) learned HalfCheetah env, 1000 envs, own member / fp32 matmul's (goal >= 0.85)",
          f"{ratios['learned_env_1000']:.2f}"],
+        *([["bf16 2048^2 matmul GFLOP/s (same run)", f"{bf16_peak / 1e9:.1f}"],
+           ["(a) bf16 iCEM decision FLOP/s / bf16 matmul's", f"{bf16_ratios['icem_decision']:.2f}"],
+           ["(b) bf16 learned env, 1000 envs / bf16 matmul's", f"{bf16_ratios['learned_env_1000']:.2f}"]]
+          if native else []),
         ["PersonalizedSim-v0 vector (CartPole), 1000 envs: steps/s", f"{sim_sps:,.0f}"],
         ["HeteroCartPole-v0 vector, 1000 envs: steps/s", f"{real_sps:,.0f}"],
         *[[f"PersonalizedSim-v0 vector (HalfCheetah, {k}), 1000 envs: steps/s", f"{v:,.0f}"]
           for k, v in hc_rates.items()],
         ["HeteroHalfCheetah-v0 (MuJoCo) single env: steps/s", f"{mujoco_sps:,.0f}"],
         ["torch threads", res["torch_threads"]],
-        ["machine", f"{machine['cpu']} ({machine['isa']}, {cores} cores, AMX: {native})"]]))
+        ["machine", f"{machine['cpu']} ({machine['isa']}, {cores} cores, AMX: {machine['amx']}, "
+                    f"native bf16: {native})"]]))
     if args.json:
         write_json_atomic(args.json, res)
 

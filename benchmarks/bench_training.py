@@ -1,7 +1,8 @@
 """Training throughput: the batched 5-member ensemble against 5 members trained one after
 another (the obvious baseline), in the same run, through the real ``train_ensemble``; and the
 time of one HalfCheetah-sized epoch (500 agents x 1000 steps, batch 512) and its FLOP rate
-as a fraction of the same run's dense fp32 matmul rate (``_speed``).
+as a fraction of the same run's dense fp32 matmul rate (``_speed``), and of its bf16 rate where the
+preset trains in bf16 (bf16 native: ``persim_agent.hardware.fast_bf16``).
 
     python benchmarks/bench_training.py [--json benchmarks/results/training.json]
 """
@@ -88,6 +89,8 @@ def main() -> None:
                    * (3 * n_train + (len(hc_data) - n_train)))
     full_epoch_batches = int(np.ceil(500 * 1000 * 0.8 / hc.batch_size))
     hc_bf16 = training_bf16(hc.bf16, "cpu")
+    # a bf16 epoch (the preset's where bf16 is native) also against the same run's bf16 matmul
+    bf16_peak = matmul_flops(dtype=torch.bfloat16) if hc_bf16 else None
     results = {
         "machine": describe(), "halfcheetah_bf16_autocast": hc_bf16,
         "torch_threads": torch.get_num_threads(),
@@ -98,6 +101,8 @@ def main() -> None:
         "halfcheetah_epoch_seconds_500_units": per_batch * full_epoch_batches,
         "fp32_matmul_flops_per_s": peak,
         "halfcheetah_epoch_fraction_of_fp32_matmul": epoch_flops / seconds / peak,
+        "bf16_matmul_flops_per_s": bf16_peak,
+        "halfcheetah_epoch_fraction_of_bf16_matmul": epoch_flops / seconds / bf16_peak if hc_bf16 else None,
     }
     print(format_table(["what", "value"], [
         ["CartPole-sized, 5 members batched (member-transitions/s)", f"{max(batched):,.0f}"],
@@ -109,6 +114,8 @@ def main() -> None:
          f"{results['halfcheetah_epoch_seconds_500_units']:.0f}"],
         ["(c) HalfCheetah epoch FLOP/s / fp32 matmul's (goal >= 0.80)",
          f"{results['halfcheetah_epoch_fraction_of_fp32_matmul']:.2f}"],
+        *([["(c) the bf16 epoch's FLOP/s / bf16 matmul's",
+            f"{results['halfcheetah_epoch_fraction_of_bf16_matmul']:.2f}"]] if hc_bf16 else []),
         ["torch threads", results["torch_threads"]]]))
     if args.json:
         write_json_atomic(args.json, results, indent=2)
