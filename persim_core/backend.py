@@ -65,23 +65,52 @@ def check_backend(backend: str, address: str | None = None) -> None:
 
 #: seconds a cluster's address has to answer before the work (Ray itself retries for minutes)
 CONNECT_TIMEOUT = 5.0
+#: an HTTP/2 client's opening and an empty SETTINGS frame: a gRPC server (Ray's GCS, its client
+#: server) answers with its own SETTINGS frame
+_HTTP2_HELLO = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])
 
 
 def check_reachable(address: str) -> None:
-    """Refuse, in one line, a cluster address that is malformed or where nothing answers a TCP
-    connection within :data:`CONNECT_TIMEOUT` (``auto`` is Ray's own lookup and is left to it)."""
+    """Refuse, in one line, a cluster address that is malformed, where nothing answers within
+    :data:`CONNECT_TIMEOUT`, or where what answers speaks no gRPC (a web server, say: Ray would
+    retry it for minutes); ``auto`` is first resolved as Ray resolves it (``RAY_ADDRESS``, or a
+    cluster ``ray start`` began on this machine)."""
+    given = address
     if address == "auto":
-        return
+        address = _auto_address()
     host, _, port = address.removeprefix("ray://").rpartition(":")
     if not host or not (port.isascii() and port.isdigit()) or not 1 <= int(port) <= 65535:
         raise ValueError(f"--address must be HOST:PORT (a Ray cluster's head, e.g. 10.0.0.1:6379) or "
-                         f"auto, got {address!r}")
+                         f"auto, got {given!r}")
     try:
-        socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT).close()
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT) as conn:
+            conn.sendall(_HTTP2_HELLO)
+            reply = b""
+            while len(reply) < 9 and (part := conn.recv(9 - len(reply))):
+                reply += part
     except OSError as e:
-        raise ValueError(f"--address {address}: no Ray cluster answers there "
+        raise ValueError(f"--address {given}: no Ray cluster answers there "
                          f"({e.strerror or e or 'timed out'}); start one (ray start --head) or leave "
                          f"--address out for a local cluster on this machine") from None
+    if len(reply) < 9 or reply[3] != 4:   # byte 3: the frame's type, 4 = SETTINGS
+        raise ValueError(f"--address {given}: something answers at {host}:{port}, but not a Ray cluster "
+                         f"(no gRPC); give the head's GCS port (6379 by default) or a Ray Client "
+                         f"address ray://HOST:10001")
+
+
+def _auto_address() -> str:
+    """The cluster ``address="auto"`` joins, as Ray finds it; a one-line error where there is none."""
+    from ray._private import services
+
+    try:
+        found = services.canonicalize_bootstrap_address("auto")
+    except ConnectionError:
+        found = None
+    if not found:
+        raise ValueError("--address auto: no running Ray cluster found ($RAY_ADDRESS unset, none started "
+                         "with `ray start` on this machine); start one, or leave --address out for a "
+                         "local cluster")
+    return found
 
 
 def _ray(address: str | None):
@@ -96,6 +125,9 @@ def _ray(address: str | None):
             if e.code == signal.SIGTERM:
                 raise KeyboardInterrupt from None
             raise
+        except ConnectionError as e:   # the cluster went away since the check, say
+            raise ValueError(f"--address {address}: Ray could not connect "
+                             f"({str(e).splitlines()[0]})") from None
         finally:
             # Ray's core worker installs a C++ handler that aborts on SIGTERM (a stack dump, exit
             # 134): the caller's handlers come back, so SIGTERM ends a command in one line

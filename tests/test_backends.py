@@ -193,3 +193,41 @@ def test_a_cluster_address_where_nothing_answers_is_refused_before_any_work(tmp_
     monkeypatch.setenv("PERSIM_RAY_ADDRESS", f"127.0.0.1:{port}")
     assert main(["train", "--dataset", "persim/cartpole/random-v0", "--out", str(out)]) == 2
     assert capsys.readouterr().err.startswith("persim: error: $PERSIM_RAY_ADDRESS: --address")
+
+
+def test_an_address_that_answers_without_grpc_or_auto_without_a_cluster_is_one_line(monkeypatch, capsys):
+    """The nineteenth hostile run: a web server's port passed the connection check and hung on
+    Ray's retries; `--address auto` with no cluster and a ray:// address ended in tracebacks."""
+    import socket
+
+    server = socket.create_server(("127.0.0.1", 0))
+    port = server.getsockname()[1]
+
+    def answer():   # a web server: it answers, in HTTP/1
+        while True:
+            try:
+                conn, _ = server.accept()
+            except OSError:
+                return
+            with conn:
+                conn.recv(64)
+                conn.sendall(b"HTTP/1.0 400 Bad Request\r\n\r\n")
+    threading.Thread(target=answer, daemon=True).start()
+    try:
+        for address in (f"127.0.0.1:{port}", f"ray://127.0.0.1:{port}"):
+            assert main(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "6",
+                         "--dataset", "persim/cartpole/x-v0", "--backend", "ray", "--address", address]) == 2
+            err = capsys.readouterr().err
+            assert err == (f"persim: error: --address {address}: something answers at 127.0.0.1:{port}, but "
+                           f"not a Ray cluster (no gRPC); give the head's GCS port (6379 by default) or a Ray "
+                           f"Client address ray://HOST:10001\n")
+    finally:
+        server.close()
+    # auto is resolved as Ray resolves it ($RAY_ADDRESS first), then checked like any address
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        free = s.getsockname()[1]
+    monkeypatch.setenv("RAY_ADDRESS", f"127.0.0.1:{free}")
+    assert main(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "6",
+                 "--dataset", "persim/cartpole/x-v0", "--backend", "ray", "--address", "auto"]) == 2
+    assert capsys.readouterr().err.startswith("persim: error: --address auto: no Ray cluster answers there")
