@@ -47,12 +47,18 @@ def write_card(dataset_id: str, out_dir: Path | None = None, force: bool = False
     no_link(out_dir)
     check_output_name(out_dir / f"{stem}.json", out_dir / f"{stem}.md", out_dir.parent / "README.md")
     _check_card_is_ours(out_dir / f"{stem}.json", dataset_id, st["sha256"], force)
-    ref = paper.lookup("dataset_stats", st["env_id"], st["policy"])
+    units = persim_metadata(load_dataset(dataset_id))["units"]
+    fam = family(st["env_id"])
     n = len(st["test_agent_returns"])   # fewer than 5 in a dataset built from a short --agents-file
+    tested = [{k: float(v) for k, v in a.items()} for a in fam.test_agents[:n]] == units[:n]
+    # the paper's returns are its test agents': beside units 0-4 only where they are those agents
+    ref = paper.lookup("dataset_stats", st["env_id"], st["policy"]) if tested else None
     rows = [[k, v] for k, v in st.items() if k != "test_agent_returns"]
-    text = (f"# {dataset_id}\n\n" + _provenance(dataset_id, st, published) + "\n\n"
+    text = (f"# {dataset_id}\n\n" + _provenance(st, units, published, dataset_id) + "\n\n"
             + format_table(["field", "value"], rows) + "\n\n"
-            + ("Return of the five test agents (units 0-4):\n\n" if n == 5 else
+            + (f"Return of units 0-{n - 1} (the agents file's first {n}, not the family's test agents: no "
+               f"paper row):\n\n" if not tested else
+               "Return of the five test agents (units 0-4):\n\n" if n == 5 else
                f"Return of its {n} test agents (units 0-{n - 1}):\n\n")
             + format_table(["", *(f"unit {i}" for i in range(n))],
                            [["ours"] + st["test_agent_returns"]]
@@ -65,12 +71,11 @@ def write_card(dataset_id: str, out_dir: Path | None = None, force: bool = False
     return out_dir / f"{stem}.md"
 
 
-def _provenance(dataset_id: str, st: dict, published: bool) -> str:
+def _provenance(st: dict, units: list[dict], published: bool, dataset_id: str) -> str:
     """Who the agents are and the command that rebuilds the same arrays: ``--agents N --seed S``
-    where the units are the family's draw for that seed, else an agents file of the units the
-    metadata lists."""
+    where ``units`` (the metadata's) are the family's draw for that seed, else an agents file of
+    them."""
     fam = family(st["env_id"])
-    units = persim_metadata(load_dataset(dataset_id))["units"]
     sampled = (isinstance(st["seed"], int) and len(units) >= len(fam.test_agents)
                and [{k: float(v) for k, v in a.items()} for a in fam.sample_agents(len(units), st["seed"])]
                == units)

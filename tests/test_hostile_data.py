@@ -951,7 +951,8 @@ def test_a_card_of_a_dataset_with_fewer_than_five_units_names_those_it_has(tmp_p
                  str(agents), "--dataset", "persim/cartpole/one-v0"]) == 0
     assert main(["data", "card", "--dataset", "persim/cartpole/one-v0", "--out", str(tmp_path / "c")]) == 0
     text = (tmp_path / "c" / "cards" / "persim-cartpole-one-v0.md").read_text()
-    assert "Return of its 1 test agents (units 0-0)" in text and "| unit 0 |" in text
+    assert "Return of units 0-0 (the agents file's first 1, not the family's test agents" in text
+    assert "| unit 0 |" in text
 
 
 def test_a_card_architecture_larger_than_its_weights_is_refused_before_it_is_built(trained_policy):
@@ -1003,6 +1004,9 @@ def test_a_cards_rebuild_command_gives_the_same_arrays_for_an_agents_file_and_a_
         from_file = argv[0] == "--agents-file"
         assert ("given by an agents file" in text) is from_file
         assert ("units 0-4: the family's test agents" in text) is not from_file
+        # the nineteenth hostile run: the paper's test-agent returns stood under the file's first five
+        assert ("paper (Table 5)" in text) is not from_file
+        assert ("the agents file's first 5, not the family's test agents" in text) is from_file
         command = shlex.split(text.split("Rebuild: ")[1].split("`")[3 if from_file else 1])
         meta = json.loads(next((tmp_path / "minari").glob(f"{dataset_id}/data/metadata.json")).read_text())
         (tmp_path / "agents.json").write_text(json.dumps(meta["persim"]["units"]))
