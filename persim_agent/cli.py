@@ -20,7 +20,8 @@ import persim_gym
 from persim_core.files import WriteFailed, check_output_name
 from persim_core.tables import format_return, format_table
 from persim_agent.decisions import PLANNERS, RewardSettings
-from persim_agent.flags import Deprecated, add_fields, flag_name, from_args, warn_deprecated
+from persim_agent.flags import (Deprecated, add_fields, ascii_float, ascii_int, flag_name, from_args,
+                                warn_deprecated)
 from persim_agent.kinds import MODEL_KINDS, load_model
 from persim_agent.planning import PLANNER_SETTINGS, planner_settings
 from persim_agent.presets import LR_SCHEDULES, ModelPreset
@@ -31,7 +32,7 @@ def _int_at_least(low: int, high: int | None = None):
     allowed."""
     def parse(text: str) -> int:
         try:
-            value = int(text)
+            value = ascii_int(text)
         except ValueError:
             value = None
         if value is None or value < low or (high is not None and value > high):
@@ -47,7 +48,7 @@ POSITIVE, NON_NEGATIVE = _int_at_least(1), _int_at_least(0)
 def _fraction(text: str) -> float:
     """An argparse type: a number in (0, 1]."""
     try:
-        value = float(text)
+        value = ascii_float(text)
     except ValueError:
         value = math.nan
     if not 0 < value <= 1:
@@ -376,6 +377,7 @@ def _eval_units(sim, args: argparse.Namespace) -> list[int] | None:
         agents = [_parse_params(p) for p in args.params]   # bad input before the map is read
         cmap = CovariateMap.load(args.model, sim)
         for p in agents:
+            persim_gym.family(sim.env_id).validate(p)   # an unknown name is refused, not warned about
             if ignored := [k for k in p if k not in cmap.covariates]:
                 warnings.warn(f"--params {', '.join(f'{k}={p[k]:g}' for k in ignored)}: latent.pt maps "
                               f"{', '.join(cmap.covariates)} only, so the agent's factor ignores "
@@ -825,7 +827,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="paper: as the published code measured (its DQN test policies acted at "
                     "random 90%% of the time; 51 scored steps from step 10); clean: the test policy "
                     "as trained, 50 steps from step 10 (default paper)")
-    pr.add_argument("--test-epsilon", type=float, help="probability that a test action is replaced "
+    pr.add_argument("--test-epsilon", type=ascii_float, help="probability that a test action is replaced "
                     "by a uniform random one (default: the protocol's)")
     pr.add_argument("--episodes", type=POSITIVE, default=200, help="episodes per unit scored (default 200)")
     pr.add_argument("--scored-steps", type=POSITIVE, help="steps scored per episode (default: the "
@@ -893,7 +895,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "the recipe's)")
     pt.add_argument("--agent-features", action="store_true", help="append the agent's learned factor "
                     "to the observation (one policy for many agents)")
-    pt.add_argument("--shaping", type=float, help="weight of the family's potential-based reward "
+    pt.add_argument("--shaping", type=ascii_float, help="weight of the family's potential-based reward "
                     "shaping while training (MountainCar: height plus speed squared; the optimal "
                     "policy is unchanged; reported returns are the real env's)")
     pt.add_argument("--standardise", action=argparse.BooleanOptionalAction, help="give the policy "
@@ -912,13 +914,13 @@ def build_parser() -> argparse.ArgumentParser:
     pt.add_argument("--rollout-horizon", type=POSITIVE, help="cut simulated episodes after this many "
                     "steps (MBPO-style short rollouts; 5-20 with --start unit or all; default: the "
                     "real env's limit)")
-    pt.add_argument("--max-disagreement", type=float, help="halt an episode once the members disagree "
+    pt.add_argument("--max-disagreement", type=ascii_float, help="halt an episode once the members disagree "
                     "by more than this (MOReL-style)")
-    pt.add_argument("--uncertainty-penalty", type=float, help="subtract this x disagreement from the "
+    pt.add_argument("--uncertainty-penalty", type=ascii_float, help="subtract this x disagreement from the "
                     "reward (MOPO-style)")
-    pt.add_argument("--morel-kappa", type=float, help="MOReL: halt once the disagreement exceeds this "
+    pt.add_argument("--morel-kappa", type=ascii_float, help="MOReL: halt once the disagreement exceeds this "
                     "x its largest value on the model's dataset (mjrl: 3); replaces --max-disagreement")
-    pt.add_argument("--halt-penalty", type=float, help="subtracted from the reward of the step an "
+    pt.add_argument("--halt-penalty", type=ascii_float, help="subtracted from the reward of the step an "
                     "episode halts on (with --max-disagreement or --morel-kappa; default 0)")
     pt.add_argument("--bf16", action="store_true", help="simulate with bfloat16 network weights "
                     "(fast on CPUs with AMX and on GPUs only; a warning says so elsewhere)")

@@ -15,6 +15,7 @@ import argparse
 import ast
 import dataclasses
 import inspect
+import re
 import sys
 import textwrap
 import types
@@ -77,6 +78,7 @@ def add_fields(parser: argparse.ArgumentParser, classes: Sequence[type], only: S
         if kind is bool:
             parser.add_argument(flag_name(name), action="store_true", default=None, help=help_)
         else:
+            kind = {int: ascii_int, float: ascii_float}.get(kind, kind)
             parser.add_argument(flag_name(name), type=(types_ or {}).get(name, kind), default=None,
                                 choices=(choices or {}).get(name), help=help_.replace("%", "%%"))
 
@@ -86,6 +88,24 @@ def from_args(cls: type, args: argparse.Namespace, **values: Any) -> Any:
     given = {f.name: getattr(args, f.name) for f in dataclasses.fields(cls)
              if f.init and getattr(args, f.name, None) is not None}
     return cls(**{**given, **values})
+
+
+def ascii_int(text: str) -> int:
+    """``int`` for a flag: ASCII digits only (``int`` also takes ``1_0`` and other scripts' digits)."""
+    if not re.fullmatch(r"\s*[+-]?[0-9]+\s*", text):
+        raise ValueError(text)
+    return int(text)
+
+
+def ascii_float(text: str) -> float:
+    """``float`` for a flag: ASCII only, no digit separators (``float`` also takes ``1_0`` and
+    other scripts' digits)."""
+    if not text.isascii() or "_" in text:
+        raise ValueError(text)
+    return float(text)
+
+
+ascii_int.__name__, ascii_float.__name__ = "int", "float"   # argparse's "invalid int value: ..."
 
 
 class Deprecated(argparse.Action):

@@ -218,9 +218,9 @@ def test_an_address_that_answers_without_grpc_or_auto_without_a_cluster_is_one_l
             assert main(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "6",
                          "--dataset", "persim/cartpole/x-v0", "--backend", "ray", "--address", address]) == 2
             err = capsys.readouterr().err
-            assert err == (f"persim: error: --address {address}: something answers at 127.0.0.1:{port}, but "
-                           f"not a Ray cluster (no gRPC); give the head's GCS port (6379 by default) or a Ray "
-                           f"Client address ray://HOST:10001\n")
+            assert err == (f"persim: error: --address {address}: something answers at 127.0.0.1:{port}, "
+                           f"but not a Ray cluster (no gRPC); give the head's GCS port (6379 by default) "
+                           f"or a Ray Client address ray://HOST:10001\n")
     finally:
         server.close()
     # auto is resolved as Ray resolves it ($RAY_ADDRESS first), then checked like any address

@@ -24,6 +24,12 @@ CASES = [
     (["--threads", "0", "envs"], "argument --threads: must be an integer >= 1, got '0'"),
     (["eval", "reward", "--model", "m", "--units", "a,b"],
      "argument --units: must be comma-separated unit ids"),
+    # the nineteenth hostile run: int() and float() took other scripts' digits and 1_0
+    (["train", "--dataset", "d", "--out", "o", "--epochs", "\uff12"],
+     "argument --epochs: must be an integer >= 1"),
+    (["train", "--dataset", "d", "--out", "o", "--loss-steps", "1_0"],
+     "argument --loss-steps: must be an integer >= 1"),
+    (["train", "--dataset", "d", "--out", "o", "--lr", "1_0"], "argument --lr: invalid float value: '1_0'"),
     # a range is bounded before it is expanded (0-1000000000 filled memory)
     (["eval", "predict", "--model", "m", "--units", "0-1000000000"],
      "argument --units: unit ids go up to 9,999,999, got '0-1000000000'"),

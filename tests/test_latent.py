@@ -108,6 +108,10 @@ def test_cli_fits_the_covariate_map_and_evaluates_unseen_agents(tmp_path, monkey
     assert ("persim: warning: --params masspole=0.5: latent.pt maps force, length only, so the agent's "
             "factor ignores masspole (the real env uses it)") in err
     assert err.count("parameter 'force' of HeteroCartPole-v0 = 0.5 is outside the training range") == 1
+    # the nineteenth hostile run: a misspelt name was first warned about as ignored, then refused
+    assert main(["eval", "predict", "--model", str(m), "--episodes", "2", "--params", "force=5,Force=6"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("persim: error: unknown parameter 'Force'") and err.count("\n") == 1
     with pytest.raises(SystemExit):   # refused by the parser, before the model is read
         main(["latent", "fit", "--model", str(m), "--fraction", "0"])
     assert "argument --fraction: must be a number in (0, 1]" in capsys.readouterr().err
