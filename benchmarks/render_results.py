@@ -649,6 +649,10 @@ def speed(cells: Cells) -> list[str]:
          ("fraction_of_fp32_matmul/icem_rollouts_alone",)),
         ("(b) learned HalfCheetah env, 1000 envs, own member: the same", "{:.2f}", "≥ 0.85",
          ("fraction_of_fp32_matmul/learned_env_1000",)),
+        ("(a) in bf16 (where native): its FLOP/s / the same run's dense bf16 matmul's", "{:.2f}", "",
+         ("bf16_fraction_of_bf16_matmul/icem_decision",)),
+        ("(b) in bf16 (where native): the same", "{:.2f}", "",
+         ("bf16_fraction_of_bf16_matmul/learned_env_1000",)),
         ("learned HalfCheetah env, own member: env-steps/s", "{:,.0f}", "",
          ("halfcheetah_sim_vector_steps_per_s/own member",)),
         ("the same, fastest dtype, both cores", "{:,.0f}", f"≥ {GOALS['env_steps']:,}",
@@ -679,7 +683,7 @@ def speed(cells: Cells) -> list[str]:
             *table(["cell", "CPU", "dtype", "ours: ms", "mbrl-lib: ms", "ours as fast (x)",
                     "fraction of a dense matmul's rate, ours / mbrl-lib"], rows)]
     names, got = _col(cells, ["training.json", *cells.glob("epyc-*/training*.json")])
-    rows = [[label, goal] + [fmt.format(d[key]) if key in d else "-" for d in got]
+    rows = [[label, goal] + [fmt.format(d[key]) if d.get(key) is not None else "-" for d in got]
             for label, fmt, goal, key in (
         ("torch threads", "{}", "", "torch_threads"),
         ("CartPole-sized ensemble, members batched: member-transitions/s", "{:,.0f}", "",
@@ -689,7 +693,9 @@ def speed(cells: Cells) -> list[str]:
         ("ratio", "{:.2f}", f"≥ {GOALS['batched']:g}", "batched_vs_separate_ratio"),
         ("HalfCheetah-sized: s per epoch", "{:.0f}", "", "halfcheetah_epoch_seconds_500_units"),
         ("(c) its FLOP/s / the same run's dense fp32 matmul's", "{:.2f}", "≥ 0.80",
-         "halfcheetah_epoch_fraction_of_fp32_matmul"))]
+         "halfcheetah_epoch_fraction_of_fp32_matmul"),
+        ("(c) a bf16 epoch (where native): its FLOP/s / the same run's dense bf16 matmul's", "{:.2f}", "",
+         "halfcheetah_epoch_fraction_of_bf16_matmul"))]
     out += ["## Training speed", "", *table(["what", "goal", *names], rows)]
     e, k = cells("envs.json"), cells("backends.json")
     rows = [[f"HeteroCartPole vector ({e['num_envs']} envs, per-env params): env-steps/s",
