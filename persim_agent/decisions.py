@@ -179,8 +179,10 @@ def make_actor(sim: PersonalizedSimulator, unit: int, settings: RewardSettings
         if card and settings.trust_policy_file:
             raise ValueError(f"trust_policy_file (--trust-policy-file) is for a bare SB3 zip; "
                              f"{policy_file} has a card, so only its weights are read: drop the flag")
-        if card.get("recipe"):   # written by persim policy train: its observations and settings
-            from persim_agent.policy_training import policy_actor
+        from persim_agent.policy_training import policy_actor, trained_in_simulator
+
+        if card.get("recipe") or (card and trained_in_simulator(policy_file)):
+            # written by persim policy train: its observations and settings, its card checked whole
 
             act = policy_actor(policy_file, card, sim, unit)
             return (lambda obs, state: act(obs)), (lambda seed=None: None)
@@ -189,10 +191,10 @@ def make_actor(sim: PersonalizedSimulator, unit: int, settings: RewardSettings
     plan = settings.plan.build(settings.seed)
     guide = None
     if settings.guide_policy_file:
-        from persim_agent.policy_training import policy_actor
+        from persim_agent.policy_training import policy_actor, trained_in_simulator
 
         card = _card_of(settings.guide_policy_file)
-        if not card.get("recipe"):
+        if not card.get("recipe") and not trained_in_simulator(settings.guide_policy_file):
             raise ValueError(f"guide_policy_file {settings.guide_policy_file} has no card from "
                              f"persim policy train beside it")
         guide = policy_guide(sim, unit, policy_actor(settings.guide_policy_file, card, sim, unit),

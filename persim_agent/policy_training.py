@@ -283,6 +283,17 @@ def _shaping(card: Mapping[str, Any]) -> dict[str, Any]:
             "standardise": card["simulator_options"].get("standardise", False)}
 
 
+def trained_in_simulator(path: str | Path) -> bool:
+    """Whether the zip at ``path`` holds the settings entry :func:`train_in_simulator` writes:
+    such a policy is read only through its full card (a card with its ``recipe`` emptied sent it
+    to the plain loader, which skips the settings it was trained with)."""
+    try:
+        with zipfile.ZipFile(io.BytesIO(read_regular_file(path, "policy file"))) as z:
+            return SHAPING_ENTRY in z.namelist()
+    except (OSError, zipfile.BadZipFile):
+        return False
+
+
 def _check_card_matches(path: str | Path, card: Mapping[str, Any]) -> None:
     """Refuse a card that records another zip (its SHA-256) or whose shaping fields differ from
     those the zip recorded (a zip written before that entry existed has none to compare)."""

@@ -1019,3 +1019,21 @@ def test_a_cards_rebuild_command_gives_the_same_arrays_for_an_agents_file_and_a_
         sha = json.loads(card.with_suffix(".json").read_text())["sha256"]
         assert sha in again
         monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+
+
+@pytest.mark.parametrize("recipe", ["", None, "delete"])
+def test_a_policy_card_with_its_recipe_removed_is_refused_not_read_as_a_plain_policy(
+        cartpole_model, trained_policy, tmp_path, capsys, recipe):
+    """The twentieth hostile run: a card whose recipe was emptied or deleted sent an in-simulator
+    policy to the plain loader, which skipped its recorded settings (standardised observations)."""
+    def edit(card, value):
+        if value == "delete":
+            del card["recipe"]
+        else:
+            card["recipe"] = value
+    out, _ = _edited_copy(trained_policy, tmp_path, edit, recipe)
+    assert main(["eval", "reward", "--model", str(cartpole_model), "--units", "0", "--episodes", "1",
+                 "--planner", "sb3", "--policy-file", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"persim: error: policy card {out.with_suffix('.json')}: ") and "recipe" in err
+    assert err.count("\n") == 1
