@@ -537,7 +537,14 @@ class Transitions:
 def local_datasets() -> dict[str, dict[str, Any]]:
     """``minari.list_local_datasets()``, once every ``metadata.json`` under the root is known to
     be a regular file (minari reads each, and a FIFO in its place would block the listing)."""
-    for meta in get_dataset_path().rglob("metadata.json"):
+    root = get_dataset_path()
+    for folder, dirs, names in os.walk(root):   # minari's listing follows links; this walk does not
+        for name in dirs + names:
+            if (Path(folder) / name).is_symlink():
+                raise ValueError(f"{Path(folder) / name} is a symbolic link inside the datasets root "
+                                 f"{root}; persim lists and reads datasets only in their own folders, so "
+                                 f"remove the link")
+    for meta in root.rglob("metadata.json"):
         if not meta.is_file():
             raise ValueError(f"{meta} is not a regular file (a FIFO, device or directory); remove "
                              f"it or rebuild that dataset")

@@ -1037,3 +1037,23 @@ def test_a_policy_card_with_its_recipe_removed_is_refused_not_read_as_a_plain_po
     err = capsys.readouterr().err
     assert err.startswith(f"persim: error: policy card {out.with_suffix('.json')}: ") and "recipe" in err
     assert err.count("\n") == 1
+
+
+def test_a_linked_namespace_is_refused_by_the_listing_too_and_a_fifo_behind_it_blocks_nothing(
+        tmp_path, monkeypatch, capsys):
+    """The twentieth hostile run: `data list` followed a namespace linked out of the root (which
+    `data info` refuses), and a FIFO behind it hung `data list`, a misspelt `--dataset` and
+    `train`."""
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    assert main(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "5"]) == 0
+    outside = tmp_path / "outside" / "evil" / "ds-v0" / "data"
+    outside.mkdir(parents=True)
+    os.mkfifo(outside / "metadata.json")
+    (tmp_path / "minari" / "persim" / "evil").symlink_to(tmp_path / "outside" / "evil")
+    capsys.readouterr()
+    for argv in (["data", "list"], ["data", "info", "--dataset", "persim/nothere-v0"],
+                 ["train", "--dataset", "persim/nothere-v0", "--out", str(tmp_path / "m"), "--epochs", "1"]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"persim: error: {tmp_path / 'minari' / 'persim' / 'evil'} is a symbolic link "
+                              f"inside the datasets root") and err.count("\n") == 1, err
