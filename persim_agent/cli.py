@@ -419,6 +419,9 @@ def _cmd_latent_fit(args: argparse.Namespace) -> int:
     file = latent.latent_file(args.model)            # beside the weights
     _check_writable("--model", file.parent)
     with exclusive_lock(file.parent / TRAINING_LOCK, f"--model {args.model} (a training writing there)"):
+        if file.exists() and not file.is_file():   # --force replaces a map, never a folder or FIFO
+            raise ValueError(f"{file} is not a regular file (a directory, FIFO or device), so not a "
+                             f"covariate map --force may replace; remove it, then fit again")
         if file.exists() and not args.force:
             raise FileExistsError(f"--model {args.model} already holds a covariate map ({file.name}); "
                                   f"pass --force to replace it")

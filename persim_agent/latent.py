@@ -44,7 +44,7 @@ def latent_file(path: str | Path) -> Path:
     """Where a model's covariate map lives: ``latent.pt`` in the model's folder, given as the
     folder or as its ``simulator.pt`` (never that file itself); any other file name as given."""
     path = Path(path)
-    if path.is_dir():
+    if path.is_dir() and path.name != LATENT_NAME:   # a folder named latent.pt is never descended into
         return path / LATENT_NAME
     return path.with_name(LATENT_NAME) if path.name == CHECKPOINT_NAME else path
 

@@ -1,5 +1,7 @@
 """Unseen agents: agent factors from covariates or from a few steps of experience."""
 
+import shutil
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -108,6 +110,15 @@ def test_cli_fits_the_covariate_map_and_evaluates_unseen_agents(tmp_path, monkey
     assert ("persim: warning: --params masspole=0.5: latent.pt maps force, length only, so the agent's "
             "factor ignores masspole (the real env uses it)") in err
     assert err.count("parameter 'force' of HeteroCartPole-v0 = 0.5 is outside the training range") == 1
+    # the twentieth hostile run: --force wrote into a directory planted at latent.pt
+    planted = tmp_path / "planted"
+    shutil.copytree(m, planted)
+    (planted / "latent.pt").unlink()
+    (planted / "latent.pt").mkdir()
+    assert main(["latent", "fit", "--model", str(planted), "--force"]) == 2
+    assert (f"persim: error: {planted / 'latent.pt'} is not a regular file (a directory, FIFO or device)"
+            in capsys.readouterr().err)
+    assert not list((planted / "latent.pt").iterdir())
     # the nineteenth hostile run: a misspelt name was first warned about as ignored, then refused
     assert main(["eval", "predict", "--model", str(m), "--episodes", "2", "--params", "force=5,Force=6"]) == 2
     err = capsys.readouterr().err
