@@ -706,7 +706,8 @@ class _Parser(argparse.ArgumentParser):
 
 
 #: the flags that name a file or folder
-PATH_FLAGS = ("out", "model", "json", "plot", "agents_file", "policy_file", "init", "tensorboard")
+PATH_FLAGS = ("out", "model", "json", "plot", "agents_file", "policy_file", "guide_policy_file", "init",
+              "tensorboard")
 
 
 def build_parser() -> argparse.ArgumentParser:

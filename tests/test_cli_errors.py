@@ -140,7 +140,9 @@ def test_a_value_the_parser_refuses_is_one_line_without_the_usage_block(argv, ca
     ["train", "--dataset", "persim/cartpole/random-v0", "--out", ""],
     ["eval", "reward", "--model", "m", "--json", ""],
     ["eval", "predict", "--model", "", "--units", "0"],
-    ["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents-file", ""]])
+    ["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents-file", ""],
+    # the twentieth hostile run: an empty guide was silently no guide
+    ["eval", "reward", "--model", "m", "--guide-policy-file", ""]])
 def test_an_empty_path_is_refused_not_taken_for_the_current_directory(argv, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(SystemExit) as e:
