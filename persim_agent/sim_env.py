@@ -398,9 +398,18 @@ class PersonalizedSimVectorEnv(VectorEnv):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer (sub-envs stepped as one batch), "
                              f"got {num_envs!r}")
+        limit = horizon   # as gym.make's TimeLimit does for the single env: the shorter limit ends it
+        if max_episode_steps is not None:
+            if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, (int, np.integer)) \
+                    or max_episode_steps < 1:
+                raise ValueError(f"max_episode_steps must be a positive integer or None, got "
+                                 f"{max_episode_steps!r}")
+            if horizon is None:
+                limit = int(max_episode_steps)
+            elif isinstance(horizon, (int, np.integer)) and not isinstance(horizon, bool):
+                limit = min(int(horizon), int(max_episode_steps))
         self.core = _SimCore(model, unit, member, start, uncertainty_penalty, max_disagreement, device,
-                             env_id, params, bf16, horizon or max_episode_steps, render_mode, threads,
-                             halt_penalty)
+                             env_id, params, bf16, limit, render_mode, threads, halt_penalty)
         check_num_envs_memory(self.core.sim, num_envs, 2**20 if render_mode else 0)   # a real env each
         self.num_envs = int(num_envs)
         self.render_mode = render_mode

@@ -215,3 +215,16 @@ def test_personalized_sim_pickles_and_runs_in_forked_workers(cartpole_model):
 def test_a_num_envs_beyond_memory_is_refused_before_allocating(cartpole_model):
     with pytest.raises(ValueError, match=r"num_envs=10000000000 would need about \d+\.\d GiB"):
         SimVecEnv(cartpole_model, [0], num_envs=10**10)
+
+
+def test_the_learned_vector_env_ends_episodes_at_the_shorter_of_horizon_and_max_episode_steps(cartpole_model):
+    """The twentieth hostile run: `make_vec(..., horizon=50, max_episode_steps=10)` never truncated at
+    step 10 (it took `horizon or max_episode_steps`), while the single env did."""
+    for horizon, limit, ends in ((50, 10, 10), (10, 50, 10), (None, 7, 7)):
+        env = gym.make_vec("PersonalizedSim-v0", num_envs=2, model=str(cartpole_model), unit=0, member="mean",
+                           start="unit", horizon=horizon, max_episode_steps=limit)
+        env.reset(seed=0)
+        truncated = [bool(env.step(np.array([0, 1]))[3].any()) for _ in range(ends)]
+        assert truncated == [False] * (ends - 1) + [True], (horizon, limit, truncated)
+    with pytest.raises(ValueError, match="max_episode_steps must be a positive integer or None, got 0"):
+        gym.make_vec("PersonalizedSim-v0", num_envs=2, model=str(cartpole_model), unit=0, max_episode_steps=0)
