@@ -129,6 +129,10 @@ _ABOVE_LOWEST = ("learning_rate", "tau", "clip_range", "max_grad_norm", "clip_ra
 _BOOLEANS = ("use_sde", "normalize_advantage", "optimize_memory_usage", "use_sde_at_warmup")
 
 
+#: a decimal number in ASCII (the initial value of SAC's ``ent_coef="auto_<x>"``)
+DECIMAL_TEXT = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?", re.ASCII)
+
+
 def hyperparameter_problem(algo: str, hp: Mapping[str, Any], n_envs: int = 1) -> str | None:
     """What is wrong with the SB3 settings ``hp`` of ``algo`` on ``n_envs`` envs (``None``:
     nothing): each setting the recipes use by type and range, SB3's own asserts (PPO's rollout and
@@ -147,14 +151,21 @@ def hyperparameter_problem(algo: str, hp: Mapping[str, Any], n_envs: int = 1) ->
         if key not in known:
             return (f"{key} is not a setting of {cls.__name__}; its settings: {', '.join(sorted(known))}")
         if key == "policy_kwargs":
-            if (problem := check_policy_kwargs(value)) is not None:
+            if (problem := check_policy_kwargs(value, algo)) is not None:
                 return problem
         elif key in _BOOLEANS:
             if not isinstance(value, bool):
                 return f"{key} must be true or false, got {json.dumps(value)[:80]}"
         elif key == "ent_coef" and algo == "sac" and isinstance(value, str):
-            if not (value == "auto" or value.startswith("auto_")):
-                return f"ent_coef must be a number, 'auto' or 'auto_<initial value>', got {value[:80]!r}"
+            initial = value.removeprefix("auto_") if value.startswith("auto_") else None
+            try:
+                ok = value == "auto" or (initial is not None and DECIMAL_TEXT.fullmatch(initial) is not None
+                                         and 0 < float(initial) <= 1e3)
+            except ValueError:
+                ok = False
+            if not ok:
+                return (f"ent_coef must be a number, 'auto' or 'auto_<initial value>' with an initial "
+                        f"value in (0, 1e3], got {value[:80]!r}")
         elif key in _NULLABLE and value is None:
             continue
         elif key in _HYPERPARAMETERS:

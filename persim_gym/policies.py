@@ -113,10 +113,16 @@ def _layers(value: Any) -> bool:
         type(n) is int and 0 < n <= MAX_LAYER_WIDTH for n in value)
 
 
-def check_policy_kwargs(value: Any) -> str | None:
+#: the networks a ``net_arch`` dict names, per algorithm (DQN takes a list only); SB3 gives a
+#: network a dict leaves out no hidden layer at all, and asserts on a missing actor mid-build
+_NET_ARCH_DICT = {"ppo": ("pi", "vf"), "sac": ("pi", "qf"), "td3": ("pi", "qf")}
+
+
+def check_policy_kwargs(value: Any, algo: str | None = None) -> str | None:
     """What is wrong with a card's ``policy_kwargs`` (``None``: nothing). Only what persim writes
     is allowed: absent, or ``{"net_arch": ...}`` with a list of positive layer widths or a dict of
-    such lists under ``pi``/``vf``/``qf``; nothing that names a class or callable for SB3 to use."""
+    such lists under ``pi``/``vf``/``qf``; nothing that names a class or callable for SB3 to use.
+    With ``algo`` a dict must name exactly that algorithm's networks (:data:`_NET_ARCH_DICT`)."""
     if value is None:
         return None
     if not isinstance(value, dict) or set(value) - {"net_arch"}:
@@ -127,6 +133,11 @@ def check_policy_kwargs(value: Any) -> str | None:
                               and all(map(_layers, arch.values())))):
         return (f"policy_kwargs net_arch must be a list of at most 16 layer widths in 1..{MAX_LAYER_WIDTH}, "
                 f"or a dict of such lists under {'/'.join(_NET_ARCH_KEYS)}, got {json.dumps(arch)[:80]}")
+    if algo is not None and isinstance(arch, dict) and set(arch) != set(_NET_ARCH_DICT.get(algo, ())):
+        wanted = _NET_ARCH_DICT.get(algo)
+        return (f"policy_kwargs net_arch for {algo.upper()} must be a list of layer widths"
+                + (f" or a dict naming exactly {' and '.join(wanted)}" if wanted else "")
+                + f", got {json.dumps(arch)[:80]}")
     return None
 
 

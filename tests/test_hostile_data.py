@@ -58,13 +58,36 @@ def test_policy_train_empty_out_and_refused_runs_leave_no_output(cartpole_model,
     ("clip_range_vf=-5", "clip_range_vf must be null"), ("target_kl=NaN", "target_kl must be null"),
     ("target_kl=-1", "target_kl must be null"), ('target_kl="0.1"', "target_kl must be null"),
     ("stats_window_size=0", "stats_window_size must be an integer in 1..10**6"),
-    ("rollout_buffer_kwargs={}", "rollout_buffer_kwargs is a setting of PPO persim does not check")])
+    ("rollout_buffer_kwargs={}", "rollout_buffer_kwargs is a setting of PPO persim does not check"),
+    # the twentieth run: a net_arch dict without one of PPO's networks gave it no hidden layer
+    ('policy_kwargs={"net_arch": {"qf": [8]}}', "net_arch for PPO must be a list of layer widths or a dict "
+                                                "naming exactly pi and vf"),
+    ('policy_kwargs={"net_arch": {"pi": [8]}}', "naming exactly pi and vf")])
 def test_policy_train_hyperparameters_are_checked_before_sb3_builds_its_model(
         cartpole_model, tmp_path, capsys, setting, field):
     assert main(_policy_train(cartpole_model, str(tmp_path / "p"), "--algo", "ppo", "--set", setting)) == 2
     err = capsys.readouterr().err
     assert err.startswith("persim: error: hyperparameters: ") and field in err and err.count("\n") == 1
     assert "Traceback" not in err and not (tmp_path / "p").exists()
+
+
+@pytest.mark.parametrize("algo, hp, problem", [
+    ("sac", {"ent_coef": "auto_-1"}, "with an initial value in (0, 1e3]"),
+    ("sac", {"ent_coef": "auto_0"}, "with an initial value in (0, 1e3]"),
+    ("sac", {"ent_coef": "auto_nan"}, "with an initial value in (0, 1e3]"),
+    ("sac", {"ent_coef": "auto_inf"}, "with an initial value in (0, 1e3]"),
+    ("sac", {"ent_coef": "auto_1e400"}, "with an initial value in (0, 1e3]"),
+    ("sac", {"ent_coef": "auto_foo"}, "ent_coef must be a number, 'auto' or 'auto_<initial value>'"),
+    ("sac", {"policy_kwargs": {"net_arch": {"vf": [8]}}}, "naming exactly pi and qf"),
+    ("dqn", {"policy_kwargs": {"net_arch": {"pi": [8]}}}, "net_arch for DQN must be a list of layer widths,"),
+    ("sac", {"ent_coef": "auto_0.1", "policy_kwargs": {"net_arch": {"pi": [8], "qf": [8]}}}, None),
+    ("ppo", {"policy_kwargs": {"net_arch": {"pi": [8], "vf": [8]}}}, None)])
+def test_sb3_settings_that_assert_or_crash_mid_build_are_named_before_it(algo, hp, problem):
+    """The twentieth hostile run: `ent_coef=auto_-1` was an AssertionError traceback, `auto_foo` a
+    float() message naming neither, `auto_inf` diverged mid-training; a SAC net_arch dict without
+    pi and any DQN dict crashed in SB3."""
+    got = policy_training.hyperparameter_problem(algo, hp)
+    assert (got is None) if problem is None else (problem in got), got
 
 
 def test_policy_train_n_envs_beyond_memory_is_refused_before_allocating(cartpole_model, tmp_path, capsys):
