@@ -519,3 +519,11 @@ def test_state_before_reset_is_refused_in_one_sentence(env_id):
     for call, name in ((single.get_state, "get_state"), (step, "step"), (vector.get_state, "get_state")):
         with pytest.raises(RuntimeError, match=rf"call reset\(\) before {name}\(\)"):
             call()
+
+
+@pytest.mark.parametrize("env_id", ["HeteroCartPole-v0", "HeteroMountainCar-v0", "HeteroPendulum-v0"])
+def test_a_vector_env_too_large_for_memory_is_refused_before_it_allocates(env_id):
+    """The twentieth hostile run: `make_vec(..., num_envs=10**9)` asked numpy for 15 GiB and ended
+    in a MemoryError traceback (PersonalizedSim-v0 refused it up front)."""
+    with pytest.raises(ValueError, match=r"num_envs=1000000000 would need about [0-9.]+ GiB"):
+        gym.make_vec(env_id, num_envs=10**9, vectorization_mode="vector_entry_point")

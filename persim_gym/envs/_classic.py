@@ -135,6 +135,12 @@ class HeteroClassicVectorEnv(VectorEnv):
     def __init__(self, num_envs: int = 1, max_episode_steps: int | None = None, **params: Any):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        from persim_core.files import check_memory
+
+        # per env, a low estimate: the state, the parameters, the batched spaces' bounds and the
+        # step's buffers, float64 (10**9 envs asked numpy for 15 GiB before failing)
+        per_env = 8 * (4 * len(self.family.state_names) + 2 * len(self.family.params) + 8)
+        check_memory("num_envs", int(num_envs), int(num_envs) * per_env)
         self.num_envs = int(num_envs)
         self.max_episode_steps = self.family.episode_limit(max_episode_steps)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
