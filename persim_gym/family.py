@@ -133,6 +133,9 @@ class Family:
                              f"{', '.join(['params', *allowed])}")
         if not options or options.get("params") is None:
             return None
+        if not isinstance(options["params"], Mapping):
+            raise ValueError(f"reset option params must be a dict of parameter values (e.g. "
+                             f"{{'params': {{'force': 10.0}}}}), got {options['params']!r}"[:300])
         merged = {**made_with, **options["params"]}
         return self.validate(merged) if num_envs is None else self.validate_batch(merged, num_envs)
 

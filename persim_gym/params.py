@@ -57,12 +57,15 @@ class Param:
                 f"parameter {self.name!r}{where} must be a real number in "
                 f"{self.valid_range_str()}, got {value!r} of type {type(value).__name__}"
             )
-        x = float(value)
+        try:
+            x = float(value)
+        except OverflowError:   # an int beyond float's range, 10**400 say
+            x = math.inf
         too_low = x <= self.valid_low if self.low_exclusive else x < self.valid_low
         if not math.isfinite(x) or too_low or x > self.valid_high:
             raise ValueError(
                 f"parameter {self.name!r}{where} must be finite and in the physically valid range "
-                f"{self.valid_range_str()}, got {value!r}"
+                f"{self.valid_range_str()}, got {repr(value)[:40]}{'...' if len(repr(value)) > 40 else ''}"
             )
         if not self.train_low <= x <= self.train_high:
             warnings.warn(

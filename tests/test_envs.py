@@ -527,3 +527,14 @@ def test_a_vector_env_too_large_for_memory_is_refused_before_it_allocates(env_id
     in a MemoryError traceback (PersonalizedSim-v0 refused it up front)."""
     with pytest.raises(ValueError, match=r"num_envs=1000000000 would need about [0-9.]+ GiB"):
         gym.make_vec(env_id, num_envs=10**9, vectorization_mode="vector_entry_point")
+
+
+def test_an_int_beyond_floats_range_and_params_that_are_no_dict_are_one_line_errors():
+    """The twentieth hostile run: `force=10**400` was an OverflowError, `reset(options={"params":
+    [1]})` a TypeError ('list' object is not a mapping)."""
+    with pytest.raises(ValueError, match=r"parameter 'force' of HeteroCartPole-v0 must be finite .* "
+                                         r"got 1000+\.\.\.$"):
+        gym.make("HeteroCartPole-v0", force=10**400)
+    env = gym.make("HeteroCartPole-v0")
+    with pytest.raises(ValueError, match=r"reset option params must be a dict of parameter values"):
+        env.reset(options={"params": [1]})
