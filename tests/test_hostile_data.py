@@ -588,7 +588,9 @@ def test_a_card_without_its_recipe_still_refuses_a_swapped_zip(cartpole_model, t
     assert main(["eval", "reward", "--model", str(cartpole_model), "--planner", "sb3", "--policy-file",
                  str(out), "--units", "0", "--episodes", "1"]) == 2
     err = capsys.readouterr().err
-    assert "is not the one its card policy.json records (its SHA-256 differs)" in err and err.count("\n") == 1
+    # refused for the card itself now (the twentieth run: a zip trained in a simulator is read only
+    # through a full card), before its SHA-256 is compared
+    assert err.startswith("persim: error: policy card ") and "recipe" in err and err.count("\n") == 1
 
 
 def test_a_policy_zip_swapped_after_its_check_is_refused_not_loaded(cartpole_model, trained_policy,
