@@ -125,6 +125,7 @@ def write_index(out_dir: Path | None = None) -> Path:
             ref = paper.lookup("dataset_stats", env_id, policy)
             paper_cols = ([_fmt(ref["test_agent_return"]), ref["avg_return"], ref["avg_length"]]
                           if ref else ["-", "-", "-"])
+            no_link(card)   # an index of the cards in this folder, never of a file a link reaches
             if not card.exists():
                 rows.append([short_id(env_id, policy), "not built", "", "", "",
                              *paper_cols])

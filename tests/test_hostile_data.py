@@ -1082,3 +1082,24 @@ def test_a_linked_namespace_is_refused_by_the_listing_too_and_a_fifo_behind_it_b
         err = capsys.readouterr().err
         assert err.startswith(f"persim: error: {tmp_path / 'minari' / 'persim' / 'evil'} is a symbolic link "
                               f"inside the datasets root") and err.count("\n") == 1, err
+
+
+def test_a_card_linked_into_the_cards_folder_is_refused_before_any_card_is_written(
+        tmp_path, monkeypatch, capsys):
+    """The twenty-first hostile run: `data card` built README.md's index from a card file that a
+    planted link reached outside --out."""
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    assert main(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "5"]) == 0
+    out = tmp_path / "c"
+    assert main(["data", "card", "--dataset", "persim/cartpole/random-v0", "--out", str(out)]) == 0
+    fake = tmp_path / "outside.json"
+    fake.write_text('{"dataset_id": "persim/pendulum/random-v0", "units": 1, "test_agent_returns": [1], '
+                    '"return_mean": 1, "length_mean": 1}')
+    (out / "cards" / "pendulum-random.json").symlink_to(fake)
+    before = (out / "README.md").read_bytes(), (out / "cards" / "cartpole-random.md").stat().st_mtime_ns
+    capsys.readouterr()
+    assert main(["data", "card", "--dataset", "persim/cartpole/random-v0", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"persim: error: {out / 'cards' / 'pendulum-random.json'} is a symbolic link")
+    after = (out / "README.md").read_bytes(), (out / "cards" / "cartpole-random.md").stat().st_mtime_ns
+    assert after == before
