@@ -39,6 +39,8 @@ def resolve_backend(backend: str | None, address: str | None = None) -> tuple[st
         address = os.environ.get("PERSIM_RAY_ADDRESS") or None
     try:
         check_backend(backend, address)
+        if backend == "ray" and address is None and os.environ.get("RAY_ADDRESS"):
+            check_reachable(os.environ["RAY_ADDRESS"], "$RAY_ADDRESS")   # Ray joins it when given none
     except ValueError as e:
         if given_address is None and address is not None and str(e).startswith("--address"):
             raise ValueError(f"$PERSIM_RAY_ADDRESS: {e}") from None
@@ -70,17 +72,17 @@ CONNECT_TIMEOUT = 5.0
 _HTTP2_HELLO = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])
 
 
-def check_reachable(address: str) -> None:
+def check_reachable(address: str, name: str = "--address") -> None:
     """Refuse, in one line, a cluster address that is malformed, where nothing answers within
     :data:`CONNECT_TIMEOUT`, or where what answers speaks no gRPC (a web server, say: Ray would
     retry it for minutes); ``auto`` is first resolved as Ray resolves it (``RAY_ADDRESS``, or a
     cluster ``ray start`` began on this machine)."""
     given = address
     if address == "auto":
-        address = _auto_address()
+        address = _auto_address(name)
     host, _, port = address.removeprefix("ray://").rpartition(":")
     if not host or not (port.isascii() and port.isdigit()) or not 1 <= int(port) <= 65535:
-        raise ValueError(f"--address must be HOST:PORT (a Ray cluster's head, e.g. 10.0.0.1:6379) or "
+        raise ValueError(f"{name} must be HOST:PORT (a Ray cluster's head, e.g. 10.0.0.1:6379) or "
                          f"auto, got {given!r}")
     try:
         with socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT) as conn:
@@ -88,17 +90,20 @@ def check_reachable(address: str) -> None:
             reply = b""
             while len(reply) < 9 and (part := conn.recv(9 - len(reply))):
                 reply += part
+    except UnicodeError:   # a host name no resolver takes (an empty or 64-character label)
+        raise ValueError(f"{name} {given}: {host!r} is not a host name") from None
     except OSError as e:
-        raise ValueError(f"--address {given}: no Ray cluster answers there "
-                         f"({e.strerror or e or 'timed out'}); start one (ray start --head) or leave "
-                         f"--address out for a local cluster on this machine") from None
+        leave = "leave --address out" if name == "--address" else f"unset {name}"
+        raise ValueError(f"{name} {given}: no Ray cluster answers there "
+                         f"({e.strerror or e or 'timed out'}); start one (ray start --head) or {leave} "
+                         f"for a local cluster on this machine") from None
     if len(reply) < 9 or reply[3] != 4:   # byte 3: the frame's type, 4 = SETTINGS
-        raise ValueError(f"--address {given}: something answers at {host}:{port}, but not a Ray cluster "
+        raise ValueError(f"{name} {given}: something answers at {host}:{port}, but not a Ray cluster "
                          f"(no gRPC); give the head's GCS port (6379 by default) or a Ray Client "
                          f"address ray://HOST:10001")
 
 
-def _auto_address() -> str:
+def _auto_address(name: str = "--address") -> str:
     """The cluster ``address="auto"`` joins, as Ray finds it; a one-line error where there is none."""
     from ray._private import services
 
@@ -106,10 +111,13 @@ def _auto_address() -> str:
         found = services.canonicalize_bootstrap_address("auto")
     except ConnectionError:
         found = None
+    except ValueError as e:   # $RAY_ADDRESS malformed
+        raise ValueError(f"{name} auto: $RAY_ADDRESS {os.environ.get('RAY_ADDRESS', '')!r} is not a "
+                         f"cluster address ({e})") from None
     if not found:
-        raise ValueError("--address auto: no running Ray cluster found ($RAY_ADDRESS unset, none started "
-                         "with `ray start` on this machine); start one, or leave --address out for a "
-                         "local cluster")
+        raise ValueError(f"{name} auto: no running Ray cluster found ($RAY_ADDRESS unset, none started "
+                         f"with `ray start` on this machine); start one, or leave --address out for a "
+                         f"local cluster")
     return found
 
 

@@ -231,3 +231,25 @@ def test_an_address_that_answers_without_grpc_or_auto_without_a_cluster_is_one_l
     assert main(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "6",
                  "--dataset", "persim/cartpole/x-v0", "--backend", "ray", "--address", "auto"]) == 2
     assert capsys.readouterr().err.startswith("persim: error: --address auto: no Ray cluster answers there")
+
+
+def test_a_stale_ray_address_variable_and_malformed_hosts_are_one_line(monkeypatch, capsys):
+    """The twenty-first hostile run: with no --address Ray joins $RAY_ADDRESS itself, and a stale
+    one hung on its retries; `a..b:6379` and a malformed $RAY_ADDRESS gave messages naming neither."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        free = s.getsockname()[1]
+    build = ["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "6",
+             "--dataset", "persim/cartpole/x-v0", "--backend", "ray"]
+    monkeypatch.setenv("RAY_ADDRESS", f"127.0.0.1:{free}")
+    assert main(build) == 2
+    assert capsys.readouterr().err.startswith(f"persim: error: $RAY_ADDRESS 127.0.0.1:{free}: no Ray "
+                                              f"cluster answers there")
+    monkeypatch.setenv("RAY_ADDRESS", "garbage")
+    assert main([*build, "--address", "auto"]) == 2
+    assert "--address auto: $RAY_ADDRESS 'garbage' is not a cluster address" in capsys.readouterr().err
+    monkeypatch.delenv("RAY_ADDRESS")
+    assert main([*build, "--address", "a..b:6379"]) == 2
+    assert capsys.readouterr().err == "persim: error: --address a..b:6379: 'a..b' is not a host name\n"
