@@ -239,12 +239,18 @@ def _load_sb3(path: str | Path, env_id: str, trust: bool = False):
         from persim_gym.policies import check_policy_kwargs
 
         c = _card_of(path)
-        problem = check_policy_kwargs(c.get("policy_kwargs")) if c.get("policy_kwargs") is not None else None
+        # a behaviour policy's card (persim behaviour train) keeps them among its hyperparameters
+        hp = c.get("hyperparameters") if isinstance(c.get("hyperparameters"), dict) else {}
+        kwargs = c["policy_kwargs"] if "policy_kwargs" in c else hp.get("policy_kwargs")
+        problem = check_policy_kwargs(kwargs) if kwargs is not None else None
         if not isinstance(c.get("algo"), str) or not isinstance(c.get("policy_sha256"), str) or problem:
             raise ValueError(f"{card} is not a policy card naming an algorithm ('algo'), its zip's "
                              f"SHA-256 ('policy_sha256') and sound "
                              f"policy_kwargs{f' ({problem})' if problem else ''}")
-        return load_weights(path, env_id, c["algo"], c.get("policy_kwargs"), sha256=c["policy_sha256"])
+        if "env_id" in c and c["env_id"] != env_id:
+            raise ValueError(f"policy {path} was trained for {str(c['env_id'])[:80]!r} (its card "
+                             f"{card.name}), not for the model's {env_id}")
+        return load_weights(path, env_id, c["algo"], kwargs, sha256=c["policy_sha256"])
     if not trust:
         raise ValueError(f"{path} has no card {card.name} naming its algorithm, so only SB3's own "
                          f"loader could read it, and that unpickles the file's 'data' entry, which "

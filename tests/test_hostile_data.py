@@ -1103,3 +1103,20 @@ def test_a_card_linked_into_the_cards_folder_is_refused_before_any_card_is_writt
     assert err.startswith(f"persim: error: {out / 'cards' / 'pendulum-random.json'} is a symbolic link")
     after = (out / "README.md").read_bytes(), (out / "cards" / "cartpole-random.md").stat().st_mtime_ns
     assert after == before
+
+
+def test_a_behaviour_policy_plays_with_the_sb3_planner_and_one_of_another_env_is_refused(cartpole_model,
+                                                                                          capsys):
+    """The twenty-first hostile run: a behaviour policy's card keeps policy_kwargs among its
+    hyperparameters, so `--planner sb3` built the default network and called the zip damaged; one
+    for another environment was an AssertionError traceback from SB3."""
+    shipped = Path(__file__).resolve().parents[1] / "persim_gym" / "data" / "policies"
+    argv = ["eval", "reward", "--model", str(cartpole_model), "--units", "0", "--episodes", "1", "--planner",
+            "sb3", "--policy-file"]
+    assert main([*argv, str(shipped / "cartpole" / "train-agent-1.zip")]) == 0
+    capsys.readouterr()
+    other = shipped / "halfcheetah" / "test-policy.zip"
+    assert main([*argv, str(other)]) == 2
+    assert capsys.readouterr().err == (f"persim: error: policy {other} was trained for "
+                                       f"'HeteroHalfCheetah-v0' (its card test-policy.json), not for the "
+                                       f"model's HeteroCartPole-v0\n")
