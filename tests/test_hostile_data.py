@@ -1105,8 +1105,8 @@ def test_a_card_linked_into_the_cards_folder_is_refused_before_any_card_is_writt
     assert after == before
 
 
-def test_a_behaviour_policy_plays_with_the_sb3_planner_and_one_of_another_env_is_refused(cartpole_model,
-                                                                                          capsys):
+def test_a_behaviour_policy_plays_with_the_sb3_planner_and_one_of_another_env_is_refused(
+        cartpole_model, capsys):
     """The twenty-first hostile run: a behaviour policy's card keeps policy_kwargs among its
     hyperparameters, so `--planner sb3` built the default network and called the zip damaged; one
     for another environment was an AssertionError traceback from SB3."""
