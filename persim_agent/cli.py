@@ -532,6 +532,9 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
     if args.units is None:
         raise ValueError("--units is required: one unit (a policy for that agent) or several")
     units = args.units[0] if len(args.units) == 1 else args.units
+    names = [k for k, _ in args.set or []]
+    if twice := sorted({k for k in names if names.count(k) > 1}):   # the later one would win silently
+        raise ValueError(f"--set {twice[0]} is given {names.count(twice[0])} times; give each setting once")
     common = dict(recipe=args.recipe, n_envs=args.n_envs, hyperparameters=dict(args.set or []),
                   agent_features=args.agent_features, seed=args.seed, eval_units=args.eval_units,
                   eval_episodes=args.episodes, progress=True, resume=args.resume,

@@ -90,6 +90,15 @@ def test_sb3_settings_that_assert_or_crash_mid_build_are_named_before_it(algo, h
     assert (got is None) if problem is None else (problem in got), got
 
 
+def test_a_setting_given_twice_to_policy_train_is_refused(cartpole_model, tmp_path, capsys):
+    """The twenty-first hostile run: `--set n_steps=32 --set n_steps=64` kept the later silently."""
+    assert main(_policy_train(cartpole_model, str(tmp_path / "p"), "--algo", "ppo", "--set", "n_steps=32",
+                              "--set", "n_steps=64")) == 2
+    err = capsys.readouterr().err
+    assert err == "persim: error: --set n_steps is given 2 times; give each setting once\n"
+    assert not (tmp_path / "p").exists()
+
+
 def test_policy_train_n_envs_beyond_memory_is_refused_before_allocating(cartpole_model, tmp_path, capsys):
     assert main(_policy_train(cartpole_model, str(tmp_path / "p"), "--algo", "ppo",
                               "--n-envs", str(10**9))) == 2
