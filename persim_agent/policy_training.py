@@ -388,6 +388,17 @@ def _check_training_memory(sim, algo: str, hp: Mapping[str, Any], n_envs: int, g
         buffer = value * 4 * (2 * obs + act + 3)
     check_memory("n_envs", n_envs, n_envs * per_env)
     check_memory(f"n_envs={n_envs}, {name}" if given else name, value, n_envs * per_env + buffer)
+    # the networks (actor and critics, off-policy with their targets: weights, gradients, Adam's
+    # moments, a checkpoint's copy) and one batch's activations: net_arch 16 x 4096 and
+    # batch_size 10**7 passed the checks above and failed mid-training
+    arch = (hp.get("policy_kwargs") or {}).get("net_arch", [256, 256] if algo != "ppo" else [64, 64])
+    layers = [list(v) for v in arch.values()] if isinstance(arch, dict) else [list(arch)]
+    copies = 2 if algo == "ppo" else 6   # ppo: actor + value; sac/td3: actor, two critics, targets
+    params = sum(sum(a * b for a, b in zip([obs + act, *w], [*w, 1])) for w in layers) * copies
+    widths = sum(sum(w) for w in layers) * copies
+    batch = hp.get("batch_size", 64 if algo == "ppo" else 256)
+    check_memory("batch_size", batch, params * 4 * 5 + batch * widths * 4 * 3,
+                 label=f"batch_size {batch} with net_arch {json.dumps(arch)[:60]}")
 
 
 def _checkpoint_paths(out: Path) -> tuple[Path, Path]:

@@ -90,6 +90,21 @@ def test_sb3_settings_that_assert_or_crash_mid_build_are_named_before_it(algo, h
     assert (got is None) if problem is None else (problem in got), got
 
 
+@pytest.mark.parametrize("setting, named", [
+    ("batch_size=10000000", "batch_size 10000000 with net_arch [256, 256] would need about"),
+    ('policy_kwargs={"net_arch": [4096, 4096, 4096, 4096, 4096, 4096, 4096, 4096, 4096, 4096, 4096, 4096]}',
+     "batch_size 256 with net_arch [4096, 4096, 4096")])
+def test_networks_and_batches_beyond_memory_are_refused_before_training(cartpole_model, tmp_path, capsys,
+                                                                        setting, named):
+    """The twenty-first hostile run: a DQN/TD3 batch of 10**7 and 16 layers of 4096 passed the
+    memory check (buffer and envs only) and failed mid-training, one with a traceback."""
+    assert main(_policy_train(cartpole_model, str(tmp_path / "p"), "--algo", "dqn", "--set",
+                              "learning_starts=10", "--set", setting)) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"persim: error: {named}") and err.count("\n") == 1
+    assert not (tmp_path / "p").exists()
+
+
 def test_a_setting_given_twice_to_policy_train_is_refused(cartpole_model, tmp_path, capsys):
     """The twenty-first hostile run: `--set n_steps=32 --set n_steps=64` kept the later silently."""
     assert main(_policy_train(cartpole_model, str(tmp_path / "p"), "--algo", "ppo", "--set", "n_steps=32",
