@@ -20,8 +20,8 @@ import persim_gym
 from persim_core.files import WriteFailed, check_output_name
 from persim_core.tables import format_return, format_table
 from persim_agent.decisions import PLANNERS, RewardSettings
-from persim_agent.flags import (Deprecated, add_fields, ascii_float, ascii_int, flag_name, from_args,
-                                warn_deprecated)
+from persim_agent.flags import (DECIMAL, Deprecated, add_fields, ascii_float, ascii_int, flag_name,
+                                from_args, warn_deprecated)
 from persim_agent.kinds import MODEL_KINDS, load_model
 from persim_agent.planning import PLANNER_SETTINGS, planner_settings
 from persim_agent.presets import LR_SCHEDULES, ModelPreset
@@ -339,10 +339,6 @@ def _widths(args: argparse.Namespace) -> dict[str, tuple[int, ...]]:
             "action_hidden": (args.width,) * len(p.action_hidden)}
 
 
-#: a decimal number in ASCII, as --params takes it
-DECIMAL = re.compile(r"\s*[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?\s*", re.ASCII)
-
-
 def _parse_params(text: str) -> dict[str, float]:
     """``"force=2,length=0.3"`` -> dict; a clear error names the argument."""
     out = {}
@@ -351,7 +347,7 @@ def _parse_params(text: str) -> dict[str, float]:
         if name.strip() in out:
             raise ValueError(f"--params names {name.strip()!r} twice in {text!r}; give each once")
         # a decimal number in ASCII: Python's float() also takes 1_0, other scripts' digits, inf
-        if not eq or not name.strip() or not DECIMAL.fullmatch(value):
+        if not eq or not name.strip() or not DECIMAL.fullmatch(value.strip()):
             raise ValueError(f"--params must look like NAME=VALUE[,NAME=VALUE...] with decimal numbers "
                              f"(e.g. force=10,length=0.5), got {text!r}")
         number = float(value)

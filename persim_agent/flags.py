@@ -90,6 +90,10 @@ def from_args(cls: type, args: argparse.Namespace, **values: Any) -> Any:
     return cls(**{**given, **values})
 
 
+#: a decimal number in ASCII (``--params`` values, SAC's ``ent_coef="auto_<x>"``)
+DECIMAL = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?", re.ASCII)
+
+
 def ascii_int(text: str) -> int:
     """``int`` for a flag: ASCII digits only (``int`` also takes ``1_0`` and other scripts' digits)."""
     if not re.fullmatch(r"\s*[+-]?[0-9]+\s*", text):

@@ -41,6 +41,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from persim_agent.flags import DECIMAL
 from persim_agent.sim_env import _load
 from persim_agent.vec_env import SimVecEnv, agent_feature_table, policy_observation
 from persim_core.files import (DeferredSignals, atomic_target, digest_matches, load_weights, parse_json,
@@ -129,10 +130,6 @@ _ABOVE_LOWEST = ("learning_rate", "tau", "clip_range", "max_grad_norm", "clip_ra
 _BOOLEANS = ("use_sde", "normalize_advantage", "optimize_memory_usage", "use_sde_at_warmup")
 
 
-#: a decimal number in ASCII (the initial value of SAC's ``ent_coef="auto_<x>"``)
-DECIMAL_TEXT = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?", re.ASCII)
-
-
 def hyperparameter_problem(algo: str, hp: Mapping[str, Any], n_envs: int = 1) -> str | None:
     """What is wrong with the SB3 settings ``hp`` of ``algo`` on ``n_envs`` envs (``None``:
     nothing): each setting the recipes use by type and range, SB3's own asserts (PPO's rollout and
@@ -159,7 +156,7 @@ def hyperparameter_problem(algo: str, hp: Mapping[str, Any], n_envs: int = 1) ->
         elif key == "ent_coef" and algo == "sac" and isinstance(value, str):
             initial = value.removeprefix("auto_") if value.startswith("auto_") else None
             try:
-                ok = value == "auto" or (initial is not None and DECIMAL_TEXT.fullmatch(initial) is not None
+                ok = value == "auto" or (initial is not None and DECIMAL.fullmatch(initial) is not None
                                          and 0 < float(initial) <= 1e3)
             except ValueError:
                 ok = False
