@@ -244,9 +244,7 @@ def _cmd_data_card(args: argparse.Namespace) -> int:
     from persim_gym import cards
 
     _check_writable("--out", Path(args.out) / "cards")
-    cards.no_link(Path(args.out) / "README.md")   # before any card is written: the index's files too
-    for card in (Path(args.out) / "cards").glob("*.json"):
-        cards.no_link(card)
+    cards.check_index_links(Path(args.out))   # before any card is written
     ids = _renamed_positional(args, "dataset_id", "--dataset", "dataset")
     for dataset_id in ids:
         cards.check_cardable(dataset_id)

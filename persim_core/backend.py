@@ -77,6 +77,8 @@ def check_reachable(address: str, name: str = "--address") -> None:
     :data:`CONNECT_TIMEOUT`, or where what answers speaks no gRPC (a web server, say: Ray would
     retry it for minutes); ``auto`` is first resolved as Ray resolves it (``RAY_ADDRESS``, or a
     cluster ``ray start`` began on this machine)."""
+    if address in _ANSWERED:   # once per process: every build, fit and evaluation resolves its backend
+        return
     given = address
     if address == "auto":
         address = _auto_address(name)
@@ -101,6 +103,11 @@ def check_reachable(address: str, name: str = "--address") -> None:
         raise ValueError(f"{name} {given}: something answers at {host}:{port}, but not a Ray cluster "
                          f"(no gRPC); give the head's GCS port (6379 by default) or a Ray Client "
                          f"address ray://HOST:10001")
+    _ANSWERED.add(given)
+
+
+#: the cluster addresses that answered :func:`check_reachable` in this process
+_ANSWERED: set[str] = set()
 
 
 def _auto_address(name: str = "--address") -> str:

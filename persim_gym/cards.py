@@ -115,9 +115,19 @@ def _check_card_is_ours(card: Path, dataset_id: str, sha256: str, force: bool) -
             keep_as_evidence(f)
 
 
+def check_index_links(out_dir: Path) -> None:
+    """Refuse a symbolic link at the index ``README.md`` or at a card file it is built from: an
+    index of the cards in this folder, never of a file a link reaches (checked before a command
+    writes any card, and by :func:`write_index`)."""
+    no_link(out_dir / "README.md")
+    for card in (out_dir / "cards").glob("*.json"):
+        no_link(card)
+
+
 def write_index(out_dir: Path | None = None) -> Path:
     """Regenerate the statistics table of ``datasets/README.md`` from the cards present."""
     out_dir = Path(out_dir or DATASETS_DIR)
+    check_index_links(out_dir)
     rows = []
     for env_id, short in SHORT_NAMES.items():
         for policy in POLICY_NAMES:
@@ -125,7 +135,6 @@ def write_index(out_dir: Path | None = None) -> Path:
             ref = paper.lookup("dataset_stats", env_id, policy)
             paper_cols = ([_fmt(ref["test_agent_return"]), ref["avg_return"], ref["avg_length"]]
                           if ref else ["-", "-", "-"])
-            no_link(card)   # an index of the cards in this folder, never of a file a link reaches
             if not card.exists():
                 rows.append([short_id(env_id, policy), "not built", "", "", "",
                              *paper_cols])
@@ -143,7 +152,6 @@ def write_index(out_dir: Path | None = None) -> Path:
                           "avg length (ours)", "test-agent returns (paper)", "avg return (paper)",
                           "avg length (paper)"], rows)
     readme = out_dir / "README.md"
-    no_link(readme)
     check_output_name(readme)
     head = readme.read_text().split("<!-- stats -->")[0] if readme.exists() else "# Datasets\n\n"
     write_text_atomic(readme, head + "<!-- stats -->\n" + table + "\n")
