@@ -13,7 +13,7 @@ from persim_gym import family
 from persim_gym.datasets import default_dataset_id, load_dataset, persim_metadata, statistics
 from persim_core.files import (atomic_target, check_output_name, keep_as_evidence, read_json_file,
                                write_text_atomic)
-from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
+from persim_gym.policies import POLICY_NAMES, SHIPPED_POLICIES, SHORT_NAMES, policy_sha256
 from persim_core.tables import format_table
 
 DATASETS_DIR = Path("datasets")  # the repository's, relative to where the command runs
@@ -47,14 +47,16 @@ def write_card(dataset_id: str, out_dir: Path | None = None, force: bool = False
     no_link(out_dir)
     check_output_name(out_dir / f"{stem}.json", out_dir / f"{stem}.md", out_dir.parent / "README.md")
     _check_card_is_ours(out_dir / f"{stem}.json", dataset_id, st["sha256"], force)
-    units = persim_metadata(load_dataset(dataset_id))["units"]
+    meta = persim_metadata(load_dataset(dataset_id))
+    units = meta["units"]
     fam = family(st["env_id"])
     n = len(st["test_agent_returns"])   # fewer than 5 in a dataset built from a short --agents-file
     tested = [{k: float(v) for k, v in a.items()} for a in fam.test_agents[:n]] == units[:n]
     # the paper's returns are its test agents': beside units 0-4 only where they are those agents
     ref = paper.lookup("dataset_stats", st["env_id"], st["policy"]) if tested else None
     rows = [[k, v] for k, v in st.items() if k != "test_agent_returns"]
-    text = (f"# {dataset_id}\n\n" + _provenance(st, units, published, dataset_id) + "\n\n"
+    origin = _provenance(st, units, published, dataset_id, meta.get("behaviour_policies"))
+    text = (f"# {dataset_id}\n\n" + origin + "\n\n"
             + format_table(["field", "value"], rows) + "\n\n"
             + (f"Return of units 0-{n - 1} (the agents file's first {n}, not the family's test agents: no "
                f"paper row):\n\n" if not tested else
@@ -71,25 +73,40 @@ def write_card(dataset_id: str, out_dir: Path | None = None, force: bool = False
     return out_dir / f"{stem}.md"
 
 
-def _provenance(st: dict, units: list[dict], published: bool, dataset_id: str) -> str:
+def _provenance(st: dict, units: list[dict], published: bool, dataset_id: str,
+                used: dict[str, str] | None) -> str:
     """Who the agents are and the command that rebuilds the same arrays: ``--agents N --seed S``
     where ``units`` (the metadata's) are the family's draw for that seed, else an agents file of
-    them."""
+    them; prefixed by ``PERSIM_POLICY_DIR=DIR`` where the behaviour policies the build ``used``
+    (names to SHA-256) are not the shipped ones."""
     fam = family(st["env_id"])
     sampled = (isinstance(st["seed"], int) and len(units) >= len(fam.test_agents)
                and [{k: float(v) for k, v in a.items()} for a in fam.sample_agents(len(units), st["seed"])]
                == units)
     named = "" if published else f" --dataset {dataset_id}"
-    base = f"persim data build --env {st['env_id']} --policy {st['policy']}"
+    own = sorted(k for k, h in (used or {}).items() if _shipped_sha256(fam.env_id, k) != h)
+    env = "PERSIM_POLICY_DIR=DIR " if own else ""
+    base = f"{env}persim data build --env {st['env_id']} --policy {st['policy']}"
+    where = (f"\n\nIts behaviour policies {', '.join(own[:3])}{' ...' if len(own) > 3 else ''} are not the "
+             f"shipped ones: DIR must be a `persim behaviour train --out` folder holding policies of the "
+             f"SHA-256 the dataset's `metadata.json` records (`persim.behaviour_policies`)." if own else "")
     if sampled:
         return (f"{st['units']} agents of {st['env_id']} (units 0-4: the family's test agents, the rest "
                 f"uniform over the training ranges), one trajectory each, behaviour policy "
                 f"`{st['policy']}`.\n\nRebuild: `{base} --agents {st['units']} --seed {st['seed']}{named}`; "
-                f"the same `sha256` proves the same arrays.")
+                f"the same `sha256` proves the same arrays.{where}")
     return (f"{st['units']} agents of {st['env_id']} given by an agents file (the list `persim.units` of "
             f"the dataset's `metadata.json`, in unit order), one trajectory each, behaviour policy "
             f"`{st['policy']}`.\n\nRebuild: write that list to `agents.json`, then `{base} --agents-file "
-            f"agents.json --seed {st['seed']}{named}`; the same `sha256` proves the same arrays.")
+            f"agents.json --seed {st['seed']}{named}`; the same `sha256` proves the same arrays.{where}")
+
+
+def _shipped_sha256(env_id: str, name: str) -> str | None:
+    """The SHA-256 of the shipped behaviour policy ``name`` (``train-agent-N``), None if none ships."""
+    try:
+        return policy_sha256(env_id, int(name.removeprefix("train-agent-")), SHIPPED_POLICIES)
+    except (ValueError, OSError):
+        return None
 
 
 def _check_card_is_ours(card: Path, dataset_id: str, sha256: str, force: bool) -> None:

@@ -158,22 +158,34 @@ CHUNK_UNITS = 25
 
 
 def _collect(env_id: str, policy: str, agents: Sequence[Mapping[str, float]], seed: int,
-             progress: bool, backend: str | None = None, address: str | None = None
-             ) -> list[EpisodeBuffer]:
+             progress: bool, backend: str | None = None, address: str | None = None,
+             used: Mapping[str, str] | None = None) -> list[EpisodeBuffer]:
     """One episode buffer per unit, collected in chunks of units on ``backend``; each unit's
-    episode depends only on (seed, unit), so every backend gives the same buffers."""
+    episode depends only on (seed, unit), so every backend gives the same buffers. ``used``: the
+    behaviour policies' SHA-256 by name (``train-agent-N``) that every worker must find."""
     chunks = [(i, min(i + CHUNK_UNITS, len(agents))) for i in range(0, len(agents), CHUNK_UNITS)]
-    parts = run_tasks(_collect_chunk, chunks, (env_id, policy, [dict(a) for a in agents], seed),
-                      backend, address, desc=f"{env_id} {policy}", progress=progress)
+    shared = (env_id, policy, [dict(a) for a in agents], seed, dict(used or {}))
+    parts = run_tasks(_collect_chunk, chunks, shared, backend, address, desc=f"{env_id} {policy}",
+                      progress=progress)
     return [b for part in parts for b in part]
 
 
 def _collect_chunk(shared: tuple, start: int, stop: int) -> list[EpisodeBuffer]:
     import torch
 
-    env_id, policy, agents, seed = shared
+    from persim_gym.policies import policy_sha256
+
+    env_id, policy, agents, seed, used = shared
     env = worker_cached(("env", env_id), lambda: gym.make(env_id))
-    models = worker_cached(("policies", env_id), dict)
+    # policies loaded once per worker and set of files: a later build with other files never
+    # reuses them, and a worker that finds other files than the build checked is refused
+    models = worker_cached(("policies", env_id, tuple(sorted(used.items()))), dict)
+    if not models:
+        for name, sha in used.items():
+            if (found := policy_sha256(env_id, int(name.removeprefix("train-agent-")))) != sha:
+                raise ValueError(f"behaviour policy {name} of {env_id} is not the one the build checked "
+                                 f"(SHA-256 {found[:12]}..., checked {sha[:12]}...): its file changed "
+                                 f"during the build, or a worker sees another $PERSIM_POLICY_DIR")
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # one observation at a time: extra threads only cost (10x here)
     try:
@@ -460,10 +472,13 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
                                  f"folder must be; remove it or choose another id")
         with exclusive_lock(root / COMMIT_LOCK, "the datasets root's commit lock", wait=True):
             pass   # a directory or link at the commit lock: refused now, not after collecting
+        from persim_gym.policies import behaviour_sources, load_policy, policy_path, policy_sha256
+
+        used: dict[str, str] = {}   # the behaviour policies' hashes: what a rebuild must find
         if policy != "random":  # fail before collecting if a policy file is missing
-            for src in {fam.nearest(a, fam.policy_training_agents) for a in units}:
+            for src in behaviour_sources(fam.env_id, units):
                 BehaviourPolicy(fam.env_id, policy, fam.policy_training_agents[src])
-        from persim_gym.policies import load_policy, policy_path
+                used[f"train-agent-{src}"] = policy_sha256(fam.env_id, src)
 
         if policy_path(fam.env_id, "test").exists():   # the reference scores' policy, too
             load_policy(fam.env_id, "test")
@@ -472,7 +487,7 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
         tmp = Path(tempfile.mkdtemp(prefix=f"{_BUILD_PREFIX}{_safe(dataset_id)}.", dir=root))
         try:
             t0 = time.perf_counter()
-            buffers = _collect(fam.env_id, policy, units, seed, progress, backend, address)
+            buffers = _collect(fam.env_id, policy, units, seed, progress, backend, address, used)
             with _datasets_root(tmp), warnings.catch_warnings():
                 warnings.filterwarnings("ignore", message=".*author_email.*", category=UserWarning)
                 ds = minari.create_dataset_from_buffers(
@@ -491,6 +506,7 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
                     "package_version": persim_gym.__version__,
                     "reference_returns": list(reference_returns(fam.env_id)),
                     "build_seconds": round(time.perf_counter() - t0, 2),
+                    **({"behaviour_policies": used} if used else {}),
                 }})
                 built = get_dataset_path(dataset_id)
             dataset_path(dataset_id)   # no link planted on the way while the build ran
@@ -763,6 +779,11 @@ _BUILD_FACTS = {
     "seed": ("an int or null", lambda v: v is None or type(v) is int),
     "package_version": ("a string or null", lambda v: v is None or isinstance(v, str)),
     "build_seconds": ("a number or null", lambda v: v is None or type(v) in (int, float)),
+    "behaviour_policies": ("an object of policy names (train-agent-N) to SHA-256 hex strings",
+                           lambda v: isinstance(v, dict) and all(
+                               isinstance(k, str) and re.fullmatch(r"train-agent-\d{1,6}", k)
+                               and isinstance(h, str) and re.fullmatch(r"[0-9a-f]{64}", h)
+                               for k, h in v.items())),
 }
 
 

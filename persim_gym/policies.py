@@ -82,6 +82,18 @@ def load_policy(env_id: str, which: int | str):
                         card["hyperparameters"].get("policy_kwargs"), sha256=card["policy_sha256"])
 
 
+def policy_sha256(env_id: str, which: int | str, root: str | Path | None = None) -> str:
+    """The SHA-256 its card records for the policy :func:`policy_path` finds (under ``root``
+    if given), which :func:`load_weights` checks against the file."""
+    return read_card(policy_path(env_id, which, root).with_suffix(".json"))["policy_sha256"]
+
+
+def behaviour_sources(env_id: str, units: list[Mapping[str, float]]) -> list[int]:
+    """The policy-training agents whose policies act for ``units`` (the nearest to each)."""
+    fam = family(env_id)
+    return sorted({fam.nearest(a, fam.policy_training_agents) for a in units})
+
+
 ALGOS = ("dqn", "td3", "sac", "ppo")
 _TEXT, _OBJECT, _NUMBER, _INT, _TEXT_OR_NULL = ("a string", "a JSON object", "a finite number",
                                                 "an integer", "a string or null")

@@ -1144,3 +1144,54 @@ def test_a_behaviour_policy_plays_with_the_sb3_planner_and_one_of_another_env_is
     assert capsys.readouterr().err == (f"persim: error: policy {other} was trained for "
                                        f"'HeteroHalfCheetah-v0' (its card test-policy.json), not for the "
                                        f"model's HeteroCartPole-v0\n")
+
+
+def test_a_card_of_a_dataset_built_with_own_behaviour_policies_names_them_and_rebuilds_it(
+        tmp_path, monkeypatch, capsys):
+    """The twenty-first hostile run: a `pure` dataset built with $PERSIM_POLICY_DIR policies got
+    the shipped rebuild command, which builds other arrays; nothing recorded which policies acted."""
+    import hashlib
+    import shlex
+
+    from persim_gym import policies
+
+    root = tmp_path / "policies"
+    shutil.copytree(policies.SHIPPED_POLICIES / "cartpole", root / "cartpole")
+    for name in ("train-agent-0", "train-agent-1"):   # every policy of a 6-unit build acts otherwise
+        zipf = _reweighted(policies.SHIPPED_POLICIES / "cartpole" / f"{name}.zip",
+                           root / "cartpole" / f"{name}.zip")
+        card = json.loads((root / "cartpole" / f"{name}.json").read_text())
+        card["policy_sha256"] = hashlib.sha256(zipf.read_bytes()).hexdigest()
+        (root / "cartpole" / f"{name}.json").write_text(json.dumps(card))
+    monkeypatch.chdir(tmp_path)
+
+    def build(minari_dir, policy_dir, argv):
+        monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / minari_dir))
+        if policy_dir:
+            monkeypatch.setenv("PERSIM_POLICY_DIR", str(policy_dir))
+        else:
+            monkeypatch.delenv("PERSIM_POLICY_DIR", raising=False)
+        assert main(argv) == 0
+        capsys.readouterr()
+        assert main(["data", "info", "--dataset", "persim/cartpole/own-v0"]) == 0
+        return capsys.readouterr().out
+
+    first = ["data", "build", "--env", "HeteroCartPole-v0", "--policy", "pure", "--agents", "6",
+             "--dataset", "persim/cartpole/own-v0"]
+    build("minari", root, first)
+    meta = json.loads((tmp_path / "minari/persim/cartpole/own-v0/data/metadata.json").read_text())
+    used = meta["persim"]["behaviour_policies"]
+    assert used and all(h == policies.policy_sha256("HeteroCartPole-v0", int(k.split("-")[-1]), root)
+                        for k, h in used.items())
+    assert main(["data", "card", "--dataset", "persim/cartpole/own-v0", "--out", str(tmp_path / "c")]) == 0
+    text = (tmp_path / "c" / "cards" / "persim-cartpole-own-v0.md").read_text()
+    sha = json.loads((tmp_path / "c" / "cards" / "persim-cartpole-own-v0.json").read_text())["sha256"]
+    assert "are not the shipped ones" in text and "persim.behaviour_policies" in text
+    command = shlex.split(text.split("Rebuild: ")[1].split("`")[1])
+    assert command[0] == "PERSIM_POLICY_DIR=DIR" and command[1:4] == ["persim", "data", "build"]
+    assert sha in build("again", root, command[2:])             # with DIR: the same arrays
+    assert sha not in build("shipped", None, command[2:])       # the shipped policies build others
+    # a dataset of the shipped policies gets the plain command
+    capsys.readouterr()
+    assert main(["data", "card", "--dataset", "persim/cartpole/own-v0", "--out", str(tmp_path / "d")]) == 0
+    assert "PERSIM_POLICY_DIR" not in (tmp_path / "d" / "cards" / "persim-cartpole-own-v0.md").read_text()
