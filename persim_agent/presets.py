@@ -24,8 +24,8 @@ class ModelPreset:
     to :meth:`override` fixes the epoch count (``steps`` becomes 1). ``lr_schedule="step"`` halves
     the learning rate at the schedule's midpoint (the paper's 150 of 300 epochs); ``"cosine"``
     warms up linearly over the first 2 % of the steps, then decays to zero on a cosine.
-    Validation runs after every epoch on a ``val_fraction`` hold-out and the best epoch's weights
-    are kept; with ``patience`` training also stops once validation has not improved for that
+    Validation runs after every epoch on a ``val_fraction`` hold-out (``val_steps``: its
+    open-loop horizon) and the best epoch's weights are kept; with ``patience`` training also stops once validation has not improved for that
     many epochs (default ``None``: never; the hold-out of small datasets is noisy, and rollouts
     kept improving after it plateaued).
     ``val_fraction=0`` trains on every transition for the whole schedule and keeps the last weights.
@@ -54,6 +54,10 @@ class ModelPreset:
     """open-loop steps per training sample: the loss averages the errors of a K-step rollout from a
     data state, each step fed the model's own prediction (1: the paper's one-step loss; K costs K
     times the arithmetic of a one-step epoch)"""
+    val_steps: int = 1
+    """open-loop steps of the validation error: with K > 1 the hold-out is whole stretches of K
+    consecutive transitions of an episode, scored by the error of the state each member predicts
+    K steps open-loop (the quantity planning depends on); 1: one-step error on random transitions"""
     bf16: bool = False            # bf16 autocast where fast (hardware.training_bf16); validation fp32
     known_constraints: bool = True  # the family's known rule: kept out of training, applied to predictions
     wrap_angles: bool = True      # the networks see the family's free angles wrapped into [-pi, pi)
@@ -62,7 +66,7 @@ class ModelPreset:
     def override(self, **changes: Any) -> "ModelPreset":
         """A copy with the given fields changed (``None`` values are ignored)."""
         new = checked_replace(self, changes, "preset field",
-                              ("rank", "batch_size", "steps", "ensemble", "epochs", "loss_steps"))
+                              ("rank", "batch_size", "steps", "ensemble", "epochs", "loss_steps", "val_steps"))
         if new.patience is not None and (isinstance(new.patience, bool)
                                          or not isinstance(new.patience, int) or new.patience < 0):
             raise ValueError(f"patience must be a non-negative integer (0 or None: never stop "
@@ -78,6 +82,9 @@ class ModelPreset:
         if new.patience and new.val_fraction == 0 and {"patience", "val_fraction"} & asked:
             raise ValueError(f"--patience {new.patience} stops on the validation error, and val_fraction 0 "
                              f"holds no validation set out; give --val-fraction > 0 or no --patience")
+        if new.val_steps > 1 and new.val_fraction == 0 and {"val_steps", "val_fraction"} & asked:
+            raise ValueError(f"--val-steps {new.val_steps} sets the validation error, and val_fraction 0 "
+                             f"holds no validation set out; give --val-fraction > 0 or no --val-steps")
         return new
 
     def record(self) -> dict[str, Any]:
@@ -110,7 +117,7 @@ class ModelPreset:
 
 
 #: preset fields added after models were first saved, with the default an older model trained under
-LATER_FIELDS: dict[str, Any] = {"loss_steps": 1}
+LATER_FIELDS: dict[str, Any] = {"loss_steps": 1, "val_steps": 1}
 
 
 def checked_replace(preset: Any, changes: dict[str, Any], what: str, positive: tuple[str, ...]) -> Any:

@@ -98,6 +98,30 @@ def split_indices(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, n
     return np.sort(perm[n_val:]), np.sort(perm[:n_val])
 
 
+def split_windows(data: Transitions, val_fraction: float, k: int, seed: int
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Episodes cut into consecutive stretches of ``k`` transitions (each one's ``next_obs`` the
+    next one's ``obs``); a random ``val_fraction`` of the stretches held out. Returns the training
+    transitions and the held-out stretches' first transitions (each begins ``k`` held out)."""
+    n = len(data)
+    ends = np.append(np.asarray(data.episode_start)[1:], n)
+    starts = np.concatenate([np.arange(s, e - k + 1, k) for s, e in zip(data.episode_start, ends)]
+                            or [np.arange(0)]).astype(int)
+    link = np.append((data.next_obs[:-1] == data.obs[1:]).all(axis=1)
+                     & ~np.asarray(data.terminated[:-1], bool), False)
+    whole = np.array([link[s:s + k - 1].all() for s in starts], bool) if len(starts) else starts.astype(bool)
+    starts = starts[whole]
+    if not len(starts):
+        raise ValueError(f"val_steps={k}: the dataset's episodes hold no {k} consecutive transitions; use "
+                         f"a smaller one")
+    rng = np.random.default_rng(seed)
+    val = np.sort(rng.choice(starts, max(1, int(round(val_fraction * n / k))), replace=False)
+                  if val_fraction * n / k < len(starts) else starts)
+    held = np.zeros(n, bool)
+    held[(val[:, None] + np.arange(k)).ravel()] = True
+    return np.flatnonzero(~held), val
+
+
 def build_model(data: Transitions, preset: ModelPreset, pooled: bool, seed: int,
                 num_actions: int | None) -> TensorDynamicsModel:
     return TensorDynamicsModel(
@@ -133,7 +157,10 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
                              f"{row}); clean the data before training")
     torch.manual_seed(seed)
     dev = torch.device(device)
-    if preset.val_fraction > 0:
+    k_val = preset.val_steps
+    if preset.val_fraction > 0 and k_val > 1:   # held-out stretches, val_idx their first transitions
+        train_idx, val_idx = split_windows(data, preset.val_fraction, k_val, seed)
+    elif preset.val_fraction > 0:
         train_idx, val_idx = split_indices(len(data), preset.val_fraction, seed)
         if len(train_idx) == 0:
             raise ValueError(f"val_fraction={preset.val_fraction:g} leaves none of the dataset's "
@@ -144,7 +171,11 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
     hit = fam.constraint_hit
     if preset.known_constraints and hit is not None:  # transitions a known rule shaped
         shaped = np.asarray(hit(data.obs, data.next_obs), dtype=bool)
-        train_idx, val_idx = train_idx[~shaped[train_idx]], val_idx[~shaped[val_idx]]
+        train_idx = train_idx[~shaped[train_idx]]
+        # a held-out stretch is scored open-loop through its steps: one a rule shaped is left out
+        keep = (~shaped[val_idx] if k_val == 1 or not len(val_idx) else
+                ~shaped[val_idx[:, None] + np.arange(k_val)].any(axis=1))
+        val_idx = val_idx[keep]
         excluded = int(shaped.sum())
     else:
         excluded = 0
@@ -225,7 +256,9 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
                 hist.best_epoch = epoch
                 bar.set_postfix(train=f"{hist.train_loss[-1]:.4g}")
             else:
-                val = validation_loss(model, u_all[va], x_all[va], a_all[va], y_all[va])
+                val = (validation_loss(model, u_all[va], x_all[va], a_all[va], y_all[va]) if k_val == 1
+                       else open_loop_validation(model, va, k_val, u_all, a_all, obs, nobs, wrap,
+                                                 (mean, std, dstd)))
                 if not np.isfinite(val).all():
                     raise TrainingDiverged(f"validation loss became non-finite at epoch {epoch}: {val}")
                 hist.val_loss.append(float(val.mean()))
@@ -525,6 +558,28 @@ def _check_state(file: Path, st: dict, epochs: int) -> None:
     if not all(torch.isfinite(v).all() for w in (st["model"], st["best_state"] or {})
                for v in w.values() if torch.is_tensor(v) and v.is_floating_point()):
         raise ValueError(f"--resume: {file} holds non-finite weights; train without --resume")
+
+
+@torch.no_grad()
+def open_loop_validation(model: TensorDynamicsModel, starts: torch.Tensor, k: int, unit: torch.Tensor,
+                         action: torch.Tensor, obs: torch.Tensor, next_obs: torch.Tensor, wrap,
+                         norm: tuple[torch.Tensor, ...], chunk: int = 8192) -> np.ndarray:
+    """Per-member mean squared error, in units of the data's state spread, of the states each
+    member predicts along ``k``-step open-loop rollouts from the held-out stretches' first states
+    ``obs[starts]`` (each step fed the member's own prediction, in float32)."""
+    model.eval()
+    mean, std, dstd = norm
+    m = model.members
+    sums = torch.zeros(m, device=obs.device)
+    spread = next_obs.std(0).clamp_min(1e-6)
+    for i in range(0, len(starts), chunk):
+        idx = starts[i:i + chunk].unsqueeze(0).expand(m, -1)   # (M, W)
+        state = obs[idx]
+        for j in range(k):
+            state = state + model(unit[idx], (wrap(state) - mean) / std, action[idx + j]) * dstd
+            sums += ((state - next_obs[idx + j]) / spread).pow(2).mean(-1).sum(-1)
+    model.train()
+    return (sums / (len(starts) * k)).cpu().numpy()
 
 
 @torch.no_grad()

@@ -801,7 +801,13 @@ def test_a_reader_that_leaves_early_gets_no_traceback_and_the_files_are_written(
                                           "persim or pooled); --kind cadm has CaDM's networks"),
     (["--kind", "cadm-pets", "--loss-steps", "2"], "--loss-steps 2 sets the tensor model's training loss "
                                                    "(--kind persim or pooled); --kind cadm-pets trains on "
-                                                   "CaDM's own loss")])
+                                                   "CaDM's own loss"),
+    (["--kind", "cadm", "--val-steps", "30"], "--val-steps 30 sets the tensor model's validation error "
+                                              "(--kind persim or pooled); --kind cadm trains on CaDM's own"),
+    (["--val-fraction", "0", "--val-steps", "30"],
+     "--val-steps 30 sets the validation error, and val_fraction 0 holds no validation set out"),
+    (["--val-fraction", "0.2", "--val-steps", "100000"],
+     "val_steps=100000: the dataset's episodes hold no 100000 consecutive transitions")])
 def test_train_flags_that_would_be_ignored_are_refused_before_the_work(cartpole_model, tmp_path, capsys,
                                                                        flags, message):
     """The tenth hostile run: each trained with exit 0 (or named a --rank never given, late)."""

@@ -491,3 +491,47 @@ def test_a_multi_step_loss_trains_on_stretches_of_one_episode_and_its_first_step
     assert PersonalizedSimulator.load(tmp_path / "m").preset.loss_steps == 3
     # the paper's one-step loss leaves the field out of the record, as models saved before it
     assert "loss_steps" not in sim.preset.record()
+
+
+def test_an_open_loop_validation_holds_out_whole_stretches_and_scores_the_rollout(cartpole_data, tmp_path):
+    """``val_steps`` K > 1: the hold-out is stretches of K consecutive transitions of one episode,
+    none of them trained on, and the error is of the K-step open-loop rollout, whose first step is
+    the one-step error of the predicted state."""
+    from persim_agent import training
+
+    data, k = cartpole_data, 5
+    train, starts = training.split_windows(data, 0.2, k, seed=0)
+    held = (starts[:, None] + np.arange(k)).ravel()
+    assert len(np.intersect1d(train, held)) == 0 and len(train) + len(held) == len(data)
+    assert abs(len(held) / len(data) - 0.2) < 0.02
+    for j in range(1, k):   # each stretch continues its episode
+        assert (data.unit[starts + j] == data.unit[starts]).all()
+        assert (data.next_obs[starts + j - 1] == data.obs[starts + j]).all()
+    assert (training.split_windows(data, 0.2, k, seed=0)[1] == starts).all()   # seeded
+    with pytest.raises(ValueError, match="val_steps=100000: the dataset's episodes hold no 100000"):
+        training.split_windows(data, 0.2, 100000, seed=0)
+    sim = api.fit(data, progress=False, epochs=1, ensemble=2)
+    mean, std, dstd = sim.normaliser.tensors("cpu")
+    obs, nobs = (torch.as_tensor(a, dtype=torch.float32) for a in (data.obs, data.next_obs))
+    unit, action = torch.as_tensor(data.unit), torch.as_tensor(data.action).long()
+    fam = persim_gym.family(data.env_id)
+    va = torch.as_tensor(starts)
+    one = training.open_loop_validation(sim.model, va, 1, unit, action, obs, nobs, fam.wrap_angles,
+                                        (mean, std, dstd))
+    idx = va.expand(2, -1)
+    with torch.no_grad():
+        pred = obs[idx] + sim.model(unit[idx], (fam.wrap_angles(obs[idx]) - mean) / std, action[idx]) * dstd
+    want = ((pred - nobs[idx]) / nobs.std(0)).pow(2).mean(-1).mean(-1).numpy()
+    assert np.allclose(one, want, rtol=1e-5)
+    five = training.open_loop_validation(sim.model, va, k, unit, action, obs, nobs, fam.wrap_angles,
+                                         (mean, std, dstd))
+    assert (five > one).all()          # errors compound along an open-loop rollout
+    # a training keeps its best epoch by it, records it, and loads back with it
+    multi = api.fit(data, progress=False, epochs=3, ensemble=2, val_fraction=0.2, val_steps=k)
+    assert multi.preset.val_steps == k and len(multi.history.val_loss) == 3
+    assert multi.history.best_epoch == int(np.argmin(multi.history.val_loss))
+    multi.save(tmp_path / "m")
+    assert PersonalizedSimulator.load(tmp_path / "m").preset.val_steps == k
+    assert "val_steps" not in sim.preset.record()
+    with pytest.raises(ValueError, match="--val-steps 5 sets the validation error, and val_fraction 0"):
+        api.fit(data, progress=False, epochs=1, val_fraction=0, val_steps=k)
