@@ -43,7 +43,9 @@ def main() -> None:
         returns = [u["returns"][0] for u in d["units"]]
         name = path.stem.removeprefix(f"select-{args.data}-")
         net = d.get("preset") or {}
-        full = {**t, "members": FULL_MEMBERS, "gradient_steps": FULL_EPOCHS * t["batches_per_epoch"]}
+        # the 150-epoch schedule trained on every transition (a candidate's hold-out included)
+        whole = round(t["batches_per_epoch"] / (1 - (t.get("val_fraction") or 0.0)))
+        full = {**t, "members": FULL_MEMBERS, "gradient_steps": FULL_EPOCHS * whole, "val_fraction": 0.0}
         share = training_flops(t, net) / training_flops(full)
         width = "x".join(str(w) for w in net.get("state_hidden", (256,) * 4))
         out[name] = {"state_hidden": width, "members": t["members"], "epochs": t["epochs_trained"],
@@ -55,16 +57,20 @@ def main() -> None:
                      "ms_per_decision": 1e3 * float(np.mean([u["seconds_per_action"] for u in d["units"]])),
                      "model": d["model"]}
         c = out[name]
-        rows.append([name, width, c["members"], c["epochs"], c["loss_steps"], f"{share:.3f}",
+        c["lr"], c["kept"] = t["lr"], ("last" if not t.get("val_fraction") else
+                                       f"{t['best_epoch'] + 1}, by {net.get('val_steps', 1)}-step val")
+        rows.append([name, width, c["members"], c["epochs"], c["kept"], c["loss_steps"], f"{c['lr']:g}",
+                     f"{share:.3f}",
                      f"{c['training_pflop']:.2f}",
                      " ".join(f"{r:.0f}" for r in returns), f"{c['mean_return']:.0f}"])
     best = max(out, key=lambda k: out[k]["mean_return"])
     text = (f"# Short HalfCheetah schedules on `{args.data}`: the choice on units 10-14\n\n"
             f"`python benchmarks/hc_schedule_select.py --data {args.data}`, from the "
             f"`select-{args.data}-*.json` cells here. iCEM at its authors' settings, one 1000-step "
-            f"episode per unit (seed 0). Every candidate is at most 1/6 of the 150-epoch arithmetic "
-            f"(share column).\n\n"
-            + format_table(["candidate", "state factor", "members", "epochs", "loss steps", "share of 150 ep",
+            f"episode per unit (seed 0). The share column is a candidate's training arithmetic against the "
+            f"150-epoch schedule's (1/6 is 0.167; a hold-out's forward steps counted).\n\n"
+            + format_table(["candidate", "state factor", "members", "epochs", "epoch kept", "loss steps", "lr",
+                            "share of 150 ep",
                             "training PFLOP", "iCEM return, units 10-14", "mean"], rows)
             + f"\n\nChosen (highest mean on units 10-14): **{best}**.\n")
     write_json_atomic(RESULTS / f"select-{args.data}.json", {"chosen": best, "candidates": out})
