@@ -63,17 +63,29 @@ def main() -> None:
                      f"{share:.3f}",
                      f"{c['training_pflop']:.2f}",
                      " ".join(f"{r:.0f}" for r in returns), f"{c['mean_return']:.0f}"])
-    best = max(out, key=lambda k: out[k]["mean_return"])
+    # trainings of one schedule (another seed or precision) are one candidate: their cells' mean
+    schedules: dict[tuple, list[str]] = {}
+    for name, c in out.items():
+        key = (c["state_hidden"], c["members"], c["epochs"], c["kept"], c["loss_steps"], c["lr"],
+               c["lr_schedule"], c["batch_size"])
+        schedules.setdefault(key, []).append(name)
+    score = {min(names, key=len): float(np.mean([out[n]["mean_return"] for n in names]))
+             for names in schedules.values()}
+    best = max(score, key=score.get)
+    runs = next(names for names in schedules.values() if best in names)
     text = (f"# Short HalfCheetah schedules on `{args.data}`: the choice on units 10-14\n\n"
             f"`python benchmarks/hc_schedule_select.py --data {args.data}`, from the "
             f"`select-{args.data}-*.json` cells here. iCEM at its authors' settings, one 1000-step "
             f"episode per unit (seed 0). The share column is a candidate's training arithmetic against the "
             f"150-epoch schedule's (1/6 is 0.167; a hold-out's forward steps counted).\n\n"
-            + format_table(["candidate", "state factor", "members", "epochs", "epoch kept", "loss steps", "lr",
-                            "share of 150 ep",
-                            "training PFLOP", "iCEM return, units 10-14", "mean"], rows)
-            + f"\n\nChosen (highest mean on units 10-14): **{best}**.\n")
-    write_json_atomic(RESULTS / f"select-{args.data}.json", {"chosen": best, "candidates": out})
+            + format_table(["candidate", "state factor", "members", "epochs", "epoch kept", "loss steps",
+                            "lr", "share of 150 ep", "training PFLOP", "iCEM return, units 10-14", "mean"],
+                           rows)
+            + f"\n\nChosen (highest mean on units 10-14, a schedule's trainings averaged): **{best}**"
+            + (f" ({len(runs)} trainings: {', '.join(sorted(runs))}; mean {score[best]:.0f})" if len(runs) > 1
+               else "") + ".\n")
+    write_json_atomic(RESULTS / f"select-{args.data}.json",
+                      {"chosen": best, "chosen_trainings": sorted(runs), "candidates": out})
     write_text_atomic(RESULTS / f"select-{args.data}.md", text)
     print(text)
 
