@@ -17,7 +17,7 @@ from typing import Any
 from pathlib import Path
 
 import persim_gym
-from persim_core.files import WriteFailed, check_output_name
+from persim_core.files import TRAINING_LOCK, WriteFailed, check_output_name
 from persim_core.tables import format_return, format_table
 from persim_agent.decisions import PLANNERS, RewardSettings
 from persim_agent.flags import (DECIMAL, Deprecated, add_fields, ascii_float, ascii_int, flag_name,
@@ -1116,7 +1116,6 @@ def _exists(path: Path) -> bool:
 
 
 #: the lock every training holds on its output folder (a model's, a policy's, behaviour policies')
-TRAINING_LOCK = ".persim-train.lock"
 #: what a report flag writes; it replaces no other kind of file
 REPORT_SUFFIX = {"--json": ".json", "--plot": ".png"}
 

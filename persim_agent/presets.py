@@ -25,9 +25,9 @@ class ModelPreset:
     the learning rate at the schedule's midpoint (the paper's 150 of 300 epochs); ``"cosine"``
     warms up linearly over the first 2 % of the steps, then decays to zero on a cosine.
     Validation runs after every epoch on a ``val_fraction`` hold-out (``val_steps``: its
-    open-loop horizon) and the best epoch's weights are kept; with ``patience`` training also stops once validation has not improved for that
-    many epochs (default ``None``: never; the hold-out of small datasets is noisy, and rollouts
-    kept improving after it plateaued).
+    open-loop horizon) and the best epoch's weights are kept; with ``patience`` training also
+    stops once validation has not improved for that many epochs (default ``None``: never; the
+    hold-out of small datasets is noisy, and rollouts kept improving after it plateaued).
     ``val_fraction=0`` trains on every transition for the whole schedule and keeps the last weights.
     """
 
@@ -66,7 +66,8 @@ class ModelPreset:
     def override(self, **changes: Any) -> "ModelPreset":
         """A copy with the given fields changed (``None`` values are ignored)."""
         new = checked_replace(self, changes, "preset field",
-                              ("rank", "batch_size", "steps", "ensemble", "epochs", "loss_steps", "val_steps"))
+                              ("rank", "batch_size", "steps", "ensemble", "epochs", "loss_steps",
+                               "val_steps"))
         if new.patience is not None and (isinstance(new.patience, bool)
                                          or not isinstance(new.patience, int) or new.patience < 0):
             raise ValueError(f"patience must be a non-negative integer (0 or None: never stop "

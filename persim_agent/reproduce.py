@@ -9,6 +9,7 @@ values. ``quick`` is a CPU budget that finishes in minutes; ``full`` follows the
 from __future__ import annotations
 
 import base64
+import contextlib
 import dataclasses
 import re
 import time
@@ -27,7 +28,8 @@ from persim_agent.presets import PAPER_EPOCHS
 from persim_agent.simulator import PersonalizedSimulator
 import persim_gym
 from persim_gym import datasets, family
-from persim_core.files import refuse_links_below, save_figure_atomic, write_json_atomic, write_text_atomic
+from persim_core.files import (TRAINING_LOCK, exclusive_lock, refuse_links_below, save_figure_atomic,
+                               write_json_atomic, write_text_atomic)
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
 from persim_core.tables import format_return, format_table
 
@@ -96,6 +98,15 @@ def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, s
                        *(f"{n}-{p}.png" for p in budget.policies for n in ("prediction", "agent-factors")),
                        "persim-vs-pooled.png", "results.json", "report.md", "report.html")
     out.mkdir(parents=True, exist_ok=True)
+    with contextlib.ExitStack() as locks:   # no training writes into a model folder while this runs
+        for folder in (out / "models" / f"{p}-{k}" for p in budget.policies for k in ("persim", "pooled")):
+            locks.enter_context(exclusive_lock(folder / TRAINING_LOCK,
+                                               f"{folder} (a training writing there)"))
+        return _reproduce(env_id, mode, budget, out, seed, progress, backend, address)
+
+
+def _reproduce(env_id: str, mode: str, budget: Budget, out: Path, seed: int, progress: bool,
+               backend: str | None, address: str | None) -> Path:
     where = {"backend": backend, "address": address}
     episodes = budget.reward_episodes * budget.reward_repetitions
 

@@ -350,6 +350,10 @@ class LockedError(FileExistsError):
     """Another live process holds the lock."""
 
 
+#: the lock a model folder's writer holds (persim train --out, reproduce's models, latent fit, ...)
+TRAINING_LOCK = ".persim-train.lock"
+
+
 @contextmanager
 def exclusive_lock(path: str | Path, what: str, wait: bool = False) -> Iterator[None]:
     """Hold an advisory lock on ``path`` (created, with the holder's pid) for the block, or raise

@@ -694,6 +694,30 @@ def test_reproduce_refuses_a_link_inside_its_out_and_a_second_run(tmp_path, caps
     assert not list(elsewhere.iterdir())
 
 
+def test_reproduce_and_a_training_never_write_one_model_folder_together(tmp_path, capsys, monkeypatch):
+    """The twenty-second hostile run: reproduce locked only its --out, so a `persim train --out
+    OUT/models/random-persim` ran beside it, both exit 0, each replacing the other's model."""
+    from persim_agent import reproduce
+    from persim_core.files import exclusive_lock
+
+    out = tmp_path / "R"
+    folder = out / "models" / "random-persim"
+    with exclusive_lock(folder / ".persim-train.lock", "held"):     # a training writing there
+        _one_line_refusal(["reproduce", "--env", "HeteroCartPole-v0", "--out", str(out)],
+                          f"{folder} (a training writing there) is in use by another process", capsys)
+    assert not (out / "results.json").exists()
+    during = []
+
+    def run_a_training_meanwhile(*args):   # reproduce's work, its model folders held
+        during.append(main(["train", "--dataset", "persim/cartpole/random-v0", "--out", str(folder),
+                            "--epochs", "1", "--force"]))
+        return out / "report.md"
+    monkeypatch.setattr(reproduce, "_reproduce", run_a_training_meanwhile)
+    reproduce.reproduce("HeteroCartPole-v0", "quick", out, progress=False)
+    assert during == [2] and "is in use by another process" in capsys.readouterr().err
+    assert not (folder / "simulator.pt").exists()
+
+
 def test_latent_fit_replaces_a_map_only_with_force_and_checks_its_flags_first(
         cartpole_model, tmp_path, capsys):
     import shutil
