@@ -873,6 +873,7 @@ def _check_episodes(episodes: list[dict[str, Any]], env_id: str, source: str) ->
             bad = arrays["actions"][(arrays["actions"] < 0) | (arrays["actions"] >= space.n)][0]
             raise ValueError(f"{where}: actions must be in 0..{space.n - 1}, got {bad}; rebuild it "
                              f"with `persim data build ... --force`")
+        _check_episode_end(arrays, family(env_id), discrete, where)
         # every family's reward is a function of the step (the real envs compute it so): a reward
         # it cannot give is damage (float32 observations round Pendulum's by ~1e-7)
         obs, rewards = arrays["observations"].astype(np.float64), arrays["rewards"].astype(np.float64)
@@ -884,6 +885,32 @@ def _check_episodes(episodes: list[dict[str, Any]], env_id: str, source: str) ->
             raise ValueError(f"{where}: step {k}'s reward is {rewards[k]:g}, which {env_id} gives as "
                              f"{expected[k]:g} for that step; the file is damaged, rebuild it with "
                              f"`persim data build ... --force`")
+
+
+def _check_episode_end(arrays: dict[str, np.ndarray], fam: Family, discrete: bool, where: str) -> None:
+    """An episode ends at its last step and only there: no termination or truncation flag before
+    it; a shorter episode than the time limit ends terminated, one of the limit's length truncated,
+    and terminated there exactly where the family's rule says (a flag moved or flipped would cut
+    training's rollouts where the agent never stopped)."""
+    term, trunc = arrays["terminations"].astype(bool), arrays["truncations"].astype(bool)
+    n, limit = len(term), fam.max_episode_steps
+    rebuild = "the file is damaged, rebuild it with `persim data build ... --force`"
+    early = np.flatnonzero(term[:-1] | trunc[:-1])
+    if len(early):
+        raise ValueError(f"{where}: step {early[0]} of {n} is flagged terminated or truncated, but the "
+                         f"episode goes on; {rebuild}")
+    if n > limit:
+        raise ValueError(f"{where}: {n} steps, beyond {fam.env_id}'s time limit of {limit}; {rebuild}")
+    if n < limit:
+        want_term, want_trunc = True, False
+    else:
+        obs = arrays["observations"][-2:].astype(np.float64)
+        act = arrays["actions"][-1:] if discrete else arrays["actions"][-1:].astype(np.float64)
+        want_term, want_trunc = bool(np.asarray(fam.terminated(obs[:1], act, obs[1:])).reshape(-1)[0]), True
+    if (bool(term[-1]), bool(trunc[-1])) != (want_term, want_trunc):
+        raise ValueError(f"{where}: its last step (of {n}) is flagged terminated={bool(term[-1])}, "
+                         f"truncated={bool(trunc[-1])}; {fam.env_id} ends such an episode with "
+                         f"terminated={want_term}, truncated={want_trunc}; {rebuild}")
 
 
 def _check_episode_units(episodes: list[dict[str, Any]], units: list[dict[str, float]], source: str,
@@ -901,9 +928,13 @@ def _check_episode_units(episodes: list[dict[str, Any]], units: list[dict[str, f
             if name not in infos:
                 raise ValueError(f"{source}: episode {i} records no {name} in its infos (a build writes "
                                  f"it at every step); {rebuild}")
-            got = _first_info(infos[name])
-            if got is None or not np.isclose(got, value, rtol=1e-6, atol=0.0):
-                shown = "nothing" if got is None else f"{got:g}"
+            a = np.asarray(infos[name])   # every step's record (the first alone was checked once)
+            off = (~np.isclose(a, value, rtol=1e-6, atol=0.0) if a.size and a.dtype.kind in "biuf"
+                   else np.ones(1, bool))
+            if off.any():
+                k = int(np.argmax(off))
+                shown = (f"{a.flat[k].item():g} at step {k}" if a.size and a.dtype.kind in "biuf"
+                         else "nothing")
                 raise ValueError(f"{source}: episode {i} records {name}={shown} in its infos, but the "
                                  f"unit table gives {value:g}; {rebuild}")
 

@@ -315,7 +315,15 @@ def _replace(name, make):
     (_replace("observations", lambda o: o[:5]), "episode 1: observations must be numbers of shape"),
     (_replace("observations", lambda o: np.zeros((len(o), 7), np.float32)), "episode 1: observations"),
     (_replace("observations", lambda o: o.astype("S8")), "episode 1: observations must be numbers"),
-    (_replace("rewards", lambda r: r * np.nan), "episode 1: rewards hold non-finite values")])
+    (_replace("rewards", lambda r: r * np.nan), "episode 1: rewards hold non-finite values"),
+    # the twenty-second hostile run: flags moved or flipped were read, and cut K-step training rollouts
+    (lambda f: f["episode_1/terminations"].__setitem__(3, True),
+     "episode 1: step 3 of "),
+    (lambda f: f["episode_1/truncations"].__setitem__(5, True),
+     "is flagged terminated or truncated, but the episode goes on; the file is damaged"),
+    (lambda f: f["episode_1/terminations"].__setitem__(-1, False),
+     "is flagged terminated=False, truncated=False; HeteroCartPole-v0 ends such an episode with "
+     "terminated=True, truncated=False")])
 def test_episode_arrays_are_checked_against_the_env_spaces(cartpole_data, edit, message):
     import h5py
 
@@ -363,10 +371,12 @@ def test_a_combined_datasets_field_that_is_not_a_list_of_ids_is_named(cartpole_d
 
 
 @pytest.mark.parametrize("damage, message", [
-    ("infos", "episode 3 records force=99 in its infos, but the unit table gives"),
+    ("infos", "episode 3 records force=99 at step 0 in its infos, but the unit table gives"),
+    # the twenty-second hostile run: only the first step's record was checked
+    ("later", "episode 3 records unit=1 at step 2 in its infos, but the unit table gives 3"),
     # the eighth hostile run: episodes 0 and 2 swapped, their physics deleted, unit 0 trained on
     # unit 2's trajectory (exit 0); their recorded unit numbers give them away
-    ("swap", "episode 0 records unit=2 in its infos, but the unit table gives 0"),
+    ("swap", "episode 0 records unit=2 at step 0 in its infos, but the unit table gives 0"),
     ("drop", r"episode 3 records no length in its infos \(a build writes it at every step\)"),
     ("id", None)])
 def test_episodes_that_contradict_the_unit_table_are_refused(cartpole_data, damage, message):
@@ -390,6 +400,8 @@ def test_episodes_that_contradict_the_unit_table_are_refused(cartpole_data, dama
                 del f[f"{name}/infos/force"], f[f"{name}/infos/length"]
         elif damage == "drop":
             del ep["infos/length"]
+        elif damage == "later":
+            ep["infos/unit"][2] = 1
         else:
             ep.attrs["id"] = 1000
     if message is None:
