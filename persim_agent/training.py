@@ -243,8 +243,8 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
                                          (mean, std, dstd), hist.bf16)
                 if not torch.isfinite(loss):
                     raise TrainingDiverged(
-                        f"training loss became {loss.item()} at epoch {epoch}, batch {b}; lower the "
-                        f"learning rate (lr={preset.lr:g}) or check the dataset for non-finite values")
+                        f"training loss became {loss.item()} at epoch {epoch + 1}, batch {b + 1}; lower "
+                        f"the learning rate (lr={preset.lr:g}) or check the dataset for non-finite values")
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
@@ -260,7 +260,7 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
                        else open_loop_validation(model, va, k_val, u_all, a_all, obs, nobs, wrap,
                                                  (mean, std, dstd)))
                 if not np.isfinite(val).all():
-                    raise TrainingDiverged(f"validation loss became non-finite at epoch {epoch}: {val}")
+                    raise TrainingDiverged(f"validation loss became non-finite at epoch {epoch + 1}: {val}")
                 hist.val_loss.append(float(val.mean()))
                 hist.val_loss_members.append([float(v) for v in val])
                 bar.set_postfix(train=f"{hist.train_loss[-1]:.4g}", val=f"{hist.val_loss[-1]:.4g}")

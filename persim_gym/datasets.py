@@ -448,11 +448,15 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
     try:
         minari.dataset.minari_dataset.parse_dataset_id(dataset_id)
     except (ValueError, TypeError):  # minari raises TypeError when the version is missing
-        raise ValueError(f"dataset_id must look like namespace/name-vN (e.g. persim/cartpole/"
+        raise ValueError(f"dataset_id must look like [namespace/]name-vN (e.g. persim/cartpole/"
                          f"random-v0), got {dataset_id!r}") from None
     if any(part in ("", ".", "..") for part in dataset_id.split("/")):   # one folder, one spelling
         raise ValueError(f"dataset_id {dataset_id!r} has an empty, '.' or '..' part; write it as "
                          f"{'/'.join(p for p in dataset_id.split('/') if p not in ('', '.', '..'))!r}")
+    if not all(re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", part) for part in dataset_id.split("/")):
+        # its card is named by it (persim data card), as are its folders
+        raise ValueError(f"dataset_id {dataset_id!r}: each part must be ASCII letters, digits, '.', '_' "
+                         f"and '-', beginning with a letter or digit (e.g. persim/cartpole/random-v0)")
     root = get_dataset_path()
     _check_id_length(dataset_id, root)
     final = dataset_path(dataset_id)
