@@ -282,19 +282,24 @@ def dataset_path(dataset_id: str) -> Path:
     return get_dataset_path(dataset_id)
 
 
+#: what the longest names made from a dataset id add to it: its build directory
+#: (``.persim-build-<id>.<8 random>``) and its card's kept copy (``<id>.json.replaced-<time>-NN``)
+_ID_NAME_EXTRA = max(len(_BUILD_PREFIX) + 9, len(".json.replaced-20261225T000000-99"))
+
+
 def _check_id_length(dataset_id: str, root: Path) -> None:
-    """Refuse an id whose build directory (``.persim-build-<id>.<8 random>``, the longest name a
-    build makes) would be a name longer than the file system under ``root`` takes."""
+    """Refuse an id whose longest derived name (:data:`_ID_NAME_EXTRA`) would be longer than the
+    file system under ``root`` takes."""
     try:
         limit = os.pathconf(root if root.exists() else root.parent, "PC_NAME_MAX")
     except (OSError, ValueError):
         limit = 255
-    extra = len(_BUILD_PREFIX) + 9
+    extra = _ID_NAME_EXTRA
     size = len(_safe(dataset_id).encode(errors="surrogateescape"))
     if size + extra > limit:
         raise ValueError(f"dataset_id {dataset_id[:30]!r}... is {size} bytes; at most {limit - extra} "
-                         f"are allowed (the build's directory name adds {extra} to it and the file "
-                         f"system takes {limit})")
+                         f"are allowed (its build directory and its card's kept copy add up to {extra} "
+                         f"to it and the file system takes {limit})")
 
 
 def _overlapping_dataset(dataset_id: str, root: Path) -> str | None:

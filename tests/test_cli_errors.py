@@ -381,12 +381,16 @@ def test_a_fifo_in_place_of_a_file_persim_reads_is_one_line_not_a_wait(tmp_path,
         assert "metadata.json is not a regular file" in err and len(err.strip().splitlines()) == 1
 
 
-def test_a_dataset_id_too_long_for_its_build_directory_is_refused_first(tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("name", ["a" * 300, "a" * 211])
+def test_a_dataset_id_too_long_for_its_build_directory_is_refused_first(tmp_path, monkeypatch, capsys, name):
+    """211: the twenty-second hostile run, an id whose build fitted and whose card's kept copy
+    (`data card --force`) did not."""
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
     assert main(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "5",
-                 "--dataset", f"persim/cartpole/{'a' * 300}-v0"]) == 2
+                 "--dataset", f"persim/cartpole/{name}-v0"]) == 2
     err = capsys.readouterr().err
-    assert "is 319 bytes; at most 232 are allowed (the build's directory name adds 23" in err
+    assert (f"is {len(name) + 19} bytes; at most 222 are allowed (its build directory and its card's kept "
+            f"copy add up to 33") in err
     assert list(tmp_path.iterdir()) in ([], [tmp_path / ".persim-lock-none"]) or not any(
         p.name.startswith(".persim-build") for p in tmp_path.iterdir())
 
