@@ -403,9 +403,9 @@ def paper_reward(env_id: str, dataset_policy: str | None, params: dict[str, floa
                  kind: str = "persim") -> tuple[dict | None, dict | None]:
     """(the method of model ``kind``, True env + MPC) cells of Tables 9-11 when ``params`` is a
     published test agent (``kind``: see ``persim_core.paper.METHODS``)."""
-    for i, agent in enumerate(paper.lookup("test_agents", env_id) or ()):
-        if all(abs(params.get(k, np.nan) - v) < 1e-12 for k, v in agent.items()):
-            method = paper.lookup("reward", env_id, dataset_policy or "", paper.METHODS.get(kind, ""))
-            true_env = paper.lookup("true_env_mpc", env_id)
-            return (method[i] if method else None), (true_env[i] if true_env else None)
-    return None, None
+    i = paper.test_agent_index(env_id, params, dict(persim_gym.family(env_id).defaults))
+    if i is None:
+        return None, None
+    method = paper.lookup("reward", env_id, dataset_policy or "", paper.METHODS.get(kind, ""))
+    true_env = paper.lookup("true_env_mpc", env_id)
+    return (method[i] if method else None), (true_env[i] if true_env else None)

@@ -217,11 +217,11 @@ def paper_prediction(env_id: str, dataset_policy: str | None, params: dict[str, 
     CaDM variant; see ``persim_core.paper.METHODS``) when ``params`` is a published test agent."""
     if dataset_policy is None or kind not in paper.METHODS:
         return None
-    for i, agent in enumerate(paper.lookup("test_agents", env_id) or ()):
-        if all(abs(params.get(k, np.nan) - v) < 1e-12 for k, v in agent.items()):
-            cell = paper.lookup("prediction", env_id, dataset_policy, paper.METHODS[kind])
-            return cell[i] if cell else None
-    return None
+    i = paper.test_agent_index(env_id, params, dict(family(env_id).defaults))
+    if i is None:
+        return None
+    cell = paper.lookup("prediction", env_id, dataset_policy, paper.METHODS[kind])
+    return cell[i] if cell else None
 
 
 def plot_predictions(results: Sequence[UnitPrediction], env_id: str, file: str | Path,

@@ -32,3 +32,14 @@ def lookup(table: str, env_id: str, *keys: str) -> Any:
             return None
         node = node.get(k)
     return node
+
+
+def test_agent_index(env_id: str, params: dict[str, float], defaults: dict[str, float]) -> int | None:
+    """Which published test agent ``params`` is (its index in Tables 6-11), or ``None``: equal on
+    the parameters the paper gives for it, and every other parameter at the family's default."""
+    for i, agent in enumerate(lookup("test_agents", env_id) or ()):
+        want = {**defaults, **agent}
+        if all(k in params and abs(params[k] - v) < 1e-12 for k, v in agent.items()) and all(
+                abs(v - want[k]) < 1e-12 for k, v in params.items() if k in want):
+            return i
+    return None

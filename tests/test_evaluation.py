@@ -1,6 +1,7 @@
 """The prediction metric and protocols, the paper's tables as data, and MPC inside a trained
 simulator reaching a return."""
 
+import persim_gym
 import numpy as np
 import pytest
 
@@ -105,3 +106,18 @@ def test_every_family_names_each_observation_dimension():
     for fam in persim_gym.families():
         dims = gym.make(fam.env_id).observation_space.shape[0]
         assert len(fam.state_names) == dims == len(set(fam.state_names)), fam.env_id
+
+
+def test_paper_cells_belong_to_a_published_agent_only_with_its_other_parameters_at_their_defaults():
+    """The twenty-third hostile run: `--params force=2,masscart=5` got test agent 0's published
+    returns (masscart 1), as the paper's agent names only force and length."""
+    from persim_agent.decisions import paper_reward
+    from persim_agent.evaluation import paper_prediction
+
+    fam = persim_gym.family("HeteroCartPole-v0")
+    agent = {**fam.defaults, **fam.test_agents[0]}
+    assert paper_reward(fam.env_id, "random", agent)[0] is not None
+    assert paper_prediction(fam.env_id, "random", agent) is not None
+    for other in ({**agent, "masscart": 5.0}, {**agent, "masspole": 0.5}):
+        assert paper_reward(fam.env_id, "random", other) == (None, None)
+        assert paper_prediction(fam.env_id, "random", other) is None
