@@ -937,8 +937,8 @@ def build_parser() -> argparse.ArgumentParser:
     pt.add_argument("--device", type=_device, default="cpu", help="where the learned simulator runs: "
                     + DEVICE_HELP + "; SB3's networks stay on the CPU")
     pt.add_argument("--seed", type=SEED, default=0, help=SEED_HELP)
-    pt.add_argument("--episodes", type=POSITIVE, default=20, help="real episodes per unit scored after "
-                    "training (default 20)")
+    pt.add_argument("--episodes", type=_int_at_least(1, 100_000), default=20, help="real episodes per "
+                    "unit scored after training, at most 100,000 (default 20)")
     pt.set_defaults(func=_cmd_policy_train)
     return parser
 

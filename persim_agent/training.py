@@ -104,6 +104,8 @@ def split_windows(data: Transitions, val_fraction: float, k: int, seed: int
     next one's ``obs``); a random ``val_fraction`` of the stretches held out. Returns the training
     transitions and the held-out stretches' first transitions (each begins ``k`` held out)."""
     n = len(data)
+    if k > n:
+        raise ValueError(f"val_steps={k} is more than the dataset's {n} transitions; use a smaller one")
     ends = np.append(np.asarray(data.episode_start)[1:], n)
     starts = np.concatenate([np.arange(s, e - k + 1, k) for s, e in zip(data.episode_start, ends)]
                             or [np.arange(0)]).astype(int)

@@ -29,6 +29,9 @@ CASES = [
      "argument --epochs: must be an integer >= 1"),
     (["train", "--dataset", "d", "--out", "o", "--loss-steps", "1_0"],
      "argument --loss-steps: must be an integer >= 1"),
+    # the twenty-third hostile run: trained the whole policy, then an OverflowError traceback
+    (["policy", "train", "--model", "m", "--units", "0", "--algo", "ppo", "--episodes",
+      "9223372036854775808"], "argument --episodes: must be an integer in 1..100000"),
     (["train", "--dataset", "d", "--out", "o", "--lr", "1_0"], "argument --lr: invalid float value: '1_0'"),
     # a range is bounded before it is expanded (0-1000000000 filled memory)
     (["eval", "predict", "--model", "m", "--units", "0-1000000000"],
@@ -64,7 +67,7 @@ CASES = [
     (["eval", "predict", "--model", "m", "--protocol", "strict"],
      "argument --protocol: invalid choice: 'strict'"),
     (["policy", "train", "--model", "m", "--units", "0", "--algo", "ppo", "--steps", "8", "--out", "o",
-      "--episodes", "0"], "argument --episodes: must be an integer >= 1, got '0'"),
+      "--episodes", "0"], "argument --episodes: must be an integer in 1..100000, got '0'"),
     (["behaviour", "train", "--env", "HeteroCartPole-v0", "--steps", "-5"],
      "argument --steps: must be an integer >= 1"),
     (["eval", "reward", "--model", "m", "--iterations", "-1"],
@@ -834,8 +837,12 @@ def test_a_reader_that_leaves_early_gets_no_traceback_and_the_files_are_written(
                                               "(--kind persim or pooled); --kind cadm trains on CaDM's own"),
     (["--val-fraction", "0", "--val-steps", "30"],
      "--val-steps 30 sets the validation error, and val_fraction 0 holds no validation set out"),
-    (["--val-fraction", "0.2", "--val-steps", "100000"],
-     "val_steps=100000: the dataset's episodes hold no 100000 consecutive transitions")])
+    (["--val-fraction", "0.2", "--val-steps", "100000"], "val_steps=100000 is more than the dataset's"),
+    (["--val-fraction", "0.2", "--val-steps", "200"],
+     "val_steps=200: the dataset's episodes hold no 200 consecutive transitions"),
+    # the twenty-third hostile run: an OverflowError traceback
+    (["--val-fraction", "0.2", "--val-steps", "9223372036854775808"],
+     "val_steps=9223372036854775808 is more than the dataset's")])
 def test_train_flags_that_would_be_ignored_are_refused_before_the_work(cartpole_model, tmp_path, capsys,
                                                                        flags, message):
     """The tenth hostile run: each trained with exit 0 (or named a --rank never given, late)."""
