@@ -898,9 +898,9 @@ def _check_episodes(episodes: list[dict[str, Any]], env_id: str, source: str) ->
 
 def _check_episode_end(arrays: dict[str, np.ndarray], fam: Family, discrete: bool, where: str) -> None:
     """An episode ends at its last step and only there: no termination or truncation flag before
-    it; a shorter episode than the time limit ends terminated, one of the limit's length truncated,
-    and terminated there exactly where the family's rule says (a flag moved or flipped would cut
-    training's rollouts where the agent never stopped)."""
+    it, nor a step the family's rule ends; its last step terminated exactly where that rule says,
+    and truncated exactly at the time limit (a flag moved or flipped would cut training's
+    rollouts where the agent never stopped)."""
     term, trunc = arrays["terminations"].astype(bool), arrays["truncations"].astype(bool)
     n, limit = len(term), fam.max_episode_steps
     rebuild = "the file is damaged, rebuild it with `persim data build ... --force`"
@@ -910,12 +910,17 @@ def _check_episode_end(arrays: dict[str, np.ndarray], fam: Family, discrete: boo
                          f"episode goes on; {rebuild}")
     if n > limit:
         raise ValueError(f"{where}: {n} steps, beyond {fam.env_id}'s time limit of {limit}; {rebuild}")
-    if n < limit:
-        want_term, want_trunc = True, False
-    else:
-        obs = arrays["observations"][-2:].astype(np.float64)
-        act = arrays["actions"][-1:] if discrete else arrays["actions"][-1:].astype(np.float64)
-        want_term, want_trunc = bool(np.asarray(fam.terminated(obs[:1], act, obs[1:])).reshape(-1)[0]), True
+    obs = arrays["observations"].astype(np.float64)
+    act = arrays["actions"] if discrete else arrays["actions"].astype(np.float64)
+    ends = np.broadcast_to(np.asarray(fam.terminated(obs[:-1], act, obs[1:]), dtype=bool), (n,))
+    if ends[:-1].any():   # the family's rule ends the episode at a step it goes on after
+        k = int(np.argmax(ends[:-1]))
+        raise ValueError(f"{where}: step {k} of {n} ends the episode by {fam.env_id}'s rule, but the "
+                         f"episode goes on; {rebuild}")
+    want_term, want_trunc = bool(ends[-1]), n == limit
+    if not (want_term or want_trunc):
+        raise ValueError(f"{where}: it ends after {n} steps, where neither {fam.env_id}'s rule ends an "
+                         f"episode nor its time limit ({limit}) is reached; {rebuild}")
     if (bool(term[-1]), bool(trunc[-1])) != (want_term, want_trunc):
         raise ValueError(f"{where}: its last step (of {n}) is flagged terminated={bool(term[-1])}, "
                          f"truncated={bool(trunc[-1])}; {fam.env_id} ends such an episode with "

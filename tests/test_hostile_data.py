@@ -321,6 +321,11 @@ def _replace(name, make):
      "episode 1: step 3 of "),
     (lambda f: f["episode_1/truncations"].__setitem__(5, True),
      "is flagged terminated or truncated, but the episode goes on; the file is damaged"),
+    # the twenty-third: the family's rule was evaluated only for episodes of the time limit's length
+    (lambda f: f["episode_1/observations"].__setitem__((-1, 2), 0.1),
+     "episode 1: it ends after"),
+    (lambda f: f["episode_1/observations"].__setitem__((3, 0), 100.0),
+     "episode 1: step 2 of "),
     (lambda f: f["episode_1/terminations"].__setitem__(-1, False),
      "is flagged terminated=False, truncated=False; HeteroCartPole-v0 ends such an episode with "
      "terminated=True, truncated=False")])
