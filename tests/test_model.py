@@ -508,7 +508,7 @@ def test_an_open_loop_validation_holds_out_whole_stretches_and_scores_the_rollou
         assert (data.unit[starts + j] == data.unit[starts]).all()
         assert (data.next_obs[starts + j - 1] == data.obs[starts + j]).all()
     assert (training.split_windows(data, 0.2, k, seed=0)[1] == starts).all()   # seeded
-    with pytest.raises(ValueError, match="val_steps=100000: the dataset's episodes hold no 100000"):
+    with pytest.raises(ValueError, match="val_steps=100000 is more than the dataset.s"):
         training.split_windows(data, 0.2, 100000, seed=0)
     sim = api.fit(data, progress=False, epochs=1, ensemble=2)
     mean, std, dstd = sim.normaliser.tensors("cpu")
