@@ -109,8 +109,7 @@ def split_windows(data: Transitions, val_fraction: float, k: int, seed: int
     ends = np.append(np.asarray(data.episode_start)[1:], n)
     starts = np.concatenate([np.arange(s, e - k + 1, k) for s, e in zip(data.episode_start, ends)]
                             or [np.arange(0)]).astype(int)
-    link = np.append((data.next_obs[:-1] == data.obs[1:]).all(axis=1)
-                     & ~np.asarray(data.terminated[:-1], bool), False)
+    link = np.append(_continues(data), False)
     whole = np.array([link[s:s + k - 1].all() for s in starts], bool) if len(starts) else starts.astype(bool)
     starts = starts[whole]
     if not len(starts):
@@ -295,6 +294,13 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
     return model, norm, hist
 
 
+def _continues(data: Transitions) -> np.ndarray:
+    """For each transition but the last, whether the next one continues it: the same unit's
+    episode, not ended, its ``next_obs`` the next one's ``obs``."""
+    return ((data.unit[1:] == data.unit[:-1]) & ~np.asarray(data.terminated[:-1], bool)
+            & ~np.asarray(data.truncated[:-1], bool) & (data.next_obs[:-1] == data.obs[1:]).all(axis=1))
+
+
 def rollout_starts(data: Transitions, train_idx: np.ndarray, k: int) -> np.ndarray:
     """The transitions of ``train_idx`` that begin ``k`` consecutive training transitions of one
     episode (each one's ``next_obs`` the following one's ``obs``, no termination or truncation
@@ -304,8 +310,7 @@ def rollout_starts(data: Transitions, train_idx: np.ndarray, k: int) -> np.ndarr
         raise ValueError(f"loss_steps={k} is more than the dataset's {n} transitions; use a smaller one")
     train = np.zeros(n, bool)
     train[train_idx] = True
-    link = ((data.unit[1:] == data.unit[:-1]) & ~np.asarray(data.terminated[:-1], bool)
-            & ~np.asarray(data.truncated[:-1], bool) & (data.next_obs[:-1] == data.obs[1:]).all(axis=1))
+    link = _continues(data)
     ok = train.copy()
     for j in range(1, k):
         ok[:n - j] &= link[j - 1:n - 1] & train[j:]
