@@ -1115,7 +1115,6 @@ def _exists(path: Path) -> bool:
         return False
 
 
-#: the lock every training holds on its output folder (a model's, a policy's, behaviour policies')
 #: what a report flag writes; it replaces no other kind of file
 REPORT_SUFFIX = {"--json": ".json", "--plot": ".png"}
 

@@ -155,12 +155,8 @@ def hyperparameter_problem(algo: str, hp: Mapping[str, Any], n_envs: int = 1) ->
                 return f"{key} must be true or false, got {json.dumps(value)[:80]}"
         elif key == "ent_coef" and algo == "sac" and isinstance(value, str):
             initial = value.removeprefix("auto_") if value.startswith("auto_") else None
-            try:
-                ok = value == "auto" or (initial is not None and DECIMAL.fullmatch(initial) is not None
-                                         and 0 < float(initial) <= 1e3)
-            except ValueError:
-                ok = False
-            if not ok:
+            if not (value == "auto" or (initial is not None and DECIMAL.fullmatch(initial) is not None
+                                        and 0 < float(initial) <= 1e3)):
                 return (f"ent_coef must be a number, 'auto' or 'auto_<initial value>' with an initial "
                         f"value in (0, 1e3], got {value[:80]!r}")
         elif key in _NULLABLE and value is None:

@@ -350,7 +350,8 @@ class LockedError(FileExistsError):
     """Another live process holds the lock."""
 
 
-#: the lock a model folder's writer holds (persim train --out, reproduce's models, latent fit, ...)
+#: the lock every training holds on its output folder (a model's, a policy's, behaviour policies',
+#: each of reproduce's models)
 TRAINING_LOCK = ".persim-train.lock"
 
 

@@ -5,12 +5,11 @@ from __future__ import annotations
 
 import contextlib
 import json
-import re
 from pathlib import Path
 
 from persim_core import paper
 from persim_gym import family
-from persim_gym.datasets import default_dataset_id, load_dataset, persim_metadata, statistics
+from persim_gym.datasets import PLAIN_NAME, default_dataset_id, load_dataset, persim_metadata, statistics
 from persim_core.files import (atomic_target, check_output_name, keep_as_evidence, read_json_file,
                                write_text_atomic)
 from persim_gym.policies import POLICY_NAMES, SHIPPED_POLICIES, SHORT_NAMES, policy_sha256
@@ -41,7 +40,7 @@ def write_card(dataset_id: str, out_dir: Path | None = None, force: bool = False
     # two datasets of one env and policy never share (and silently replace) one card
     published = dataset_id == default_dataset_id(st["env_id"], st["policy"])
     stem = f"{SHORT_NAMES[st['env_id']]}-{st['policy']}" if published else dataset_id.replace("/", "-")
-    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", stem):  # names read from data stay in out_dir
+    if not PLAIN_NAME.fullmatch(stem):  # names read from data stay in out_dir
         raise ValueError(f"dataset {dataset_id!r} would name the card {stem!r} (not a plain file name "
                          f"inside {out_dir}); refusing")
     no_link(out_dir)

@@ -282,6 +282,8 @@ def dataset_path(dataset_id: str) -> Path:
     return get_dataset_path(dataset_id)
 
 
+#: a dataset id's part, and a file name made from data: ASCII, no separator, not hidden
+PLAIN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 #: what the longest names made from a dataset id add to it: its build directory
 #: (``.persim-build-<id>.<8 random>``) and its card's kept copy (``<id>.json.replaced-<time>-NN``)
 _ID_NAME_EXTRA = max(len(_BUILD_PREFIX) + 9, len(".json.replaced-20261225T000000-99"))
@@ -458,7 +460,7 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
     if any(part in ("", ".", "..") for part in dataset_id.split("/")):   # one folder, one spelling
         raise ValueError(f"dataset_id {dataset_id!r} has an empty, '.' or '..' part; write it as "
                          f"{'/'.join(p for p in dataset_id.split('/') if p not in ('', '.', '..'))!r}")
-    if not all(re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", part) for part in dataset_id.split("/")):
+    if not all(PLAIN_NAME.fullmatch(part) for part in dataset_id.split("/")):
         # its card is named by it (persim data card), as are its folders
         raise ValueError(f"dataset_id {dataset_id!r}: each part must be ASCII letters, digits, '.', '_' "
                          f"and '-', beginning with a letter or digit (e.g. persim/cartpole/random-v0)")
