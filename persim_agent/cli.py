@@ -443,7 +443,7 @@ def _fit_latent_locked(args: argparse.Namespace, sim, file: Path) -> int:
 
 def _cmd_eval_predict(args: argparse.Namespace) -> int:
     from persim_agent import evaluation, experiment
-    from persim_core.files import write_json_atomic
+    from persim_core.files import figure_writer, json_text, write_together
 
     _check_writable("--json", args.json, directory=False)
     if args.plot is not None and args.plot.endswith(os.sep) and not Path(args.plot).is_dir():
@@ -467,21 +467,24 @@ def _cmd_eval_predict(args: argparse.Namespace) -> int:
         rows.append([r.unit, ", ".join(f"{k}={v:g}" for k, v in r.params.items()), f"{r.rmse:.4f}",
                      f"{r.r2_median:.3f}", r.episodes, f"{ref['rmse']:.3f}" if ref else "-",
                      f"{ref['r2']:.3f}" if ref else "-"])
-    if args.json:   # the files first: a reader of stdout that leaves early loses no work
-        write_json_atomic(args.json, {
+    files = {}   # the files first, renamed together: a reader of stdout that leaves early loses no work
+    if args.json:
+        files[args.json] = json_text({
             "env_id": sim.env_id, "model": str(args.model), "kind": sim.kind,
             "dataset_id": sim.dataset_id, "protocol": dataclasses.asdict(proto),
             "episodes": args.episodes, "seed": args.seed,
             "units": [{"unit": r.unit, "params": r.params, **experiment.prediction_record(r)}
                       for r in res]})
-    plot = evaluation.plot_predictions(res[:2], sim.env_id, args.plot) if args.plot and res else None
+    if args.plot and res:
+        files[args.plot] = figure_writer(evaluation.prediction_figure(res[:2], sim.env_id))
+    write_together(files)
     print(f"{sim.env_id}, {sim.kind} model {args.model}, protocol {proto.name} (test epsilon "
           f"{proto.test_epsilon:g}, warm-up {proto.warmup}, {proto.horizon} scored steps), "
           f"{args.episodes} episodes per unit")
     print(format_table(["unit", "params", "RMSE", "median R2", "episodes scored", "paper RMSE",
                         "paper R2"], rows))
-    if plot:
-        print(f"wrote {plot}")
+    if args.plot and res:
+        print(f"wrote {args.plot}")
     return 0
 
 

@@ -227,6 +227,17 @@ def paper_prediction(env_id: str, dataset_policy: str | None, params: dict[str, 
 def plot_predictions(results: Sequence[UnitPrediction], env_id: str, file: str | Path,
                      episode: int = 0, max_dims: int = 6, title: str = "") -> Path:
     """Figure-4-style picture: predicted vs true state per dimension for each unit given."""
+    import matplotlib.pyplot as plt
+
+    fig = prediction_figure(results, env_id, episode, max_dims, title)
+    file = save_figure_atomic(fig, file)
+    plt.close(fig)
+    return file
+
+
+def prediction_figure(results: Sequence[UnitPrediction], env_id: str, episode: int = 0, max_dims: int = 6,
+                      title: str = "") -> Any:
+    """The matplotlib figure :func:`plot_predictions` saves."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -246,9 +257,7 @@ def plot_predictions(results: Sequence[UnitPrediction], env_id: str, file: str |
     fig.suptitle(title or f"{env_id}: 50-step open-loop prediction vs truth", fontsize=9)
     fig.supxlabel("steps after the start state", fontsize=8)
     fig.tight_layout()
-    file = save_figure_atomic(fig, file)
-    plt.close(fig)
-    return file
+    return fig
 
 
 def dataset_policy_of(sim: PersonalizedSimulator) -> str | None:

@@ -44,8 +44,9 @@ import torch
 from persim_agent.flags import DECIMAL
 from persim_agent.sim_env import _load
 from persim_agent.vec_env import SimVecEnv, agent_feature_table, policy_observation
-from persim_core.files import (DeferredSignals, atomic_target, digest_matches, load_weights, parse_json,
-                               read_json_file, read_regular_file, save_with_digest, write_json_atomic)
+from persim_core.files import (DeferredSignals, atomic_target, digest_matches, json_text, load_weights,
+                               parse_json, read_json_file, read_regular_file, save_with_digest,
+                               write_json_atomic)
 
 
 @dataclass(frozen=True)
@@ -570,7 +571,7 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
         card = _evaluate_and_describe(agent, tmp, sim, settings, hp, seconds, eval_units, eval_episodes,
                                       agent_features, options)
         stack.enter_context(atomic_target(out.with_suffix(".json"))).write_text(
-            json.dumps(card, indent=1, default=str) + "\n")
+            json_text(card))
         deferred.begin()   # the two renames that follow are not parted by Ctrl-C or SIGTERM
     for f in _checkpoint_paths(out):
         f.unlink(missing_ok=True)   # finished: the policy file replaces its checkpoint

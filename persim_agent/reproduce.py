@@ -28,8 +28,8 @@ from persim_agent.presets import PAPER_EPOCHS
 from persim_agent.simulator import PersonalizedSimulator
 import persim_gym
 from persim_gym import datasets, family
-from persim_core.files import (TRAINING_LOCK, exclusive_lock, refuse_links_below, save_figure_atomic,
-                               write_json_atomic, write_text_atomic)
+from persim_core.files import (TRAINING_LOCK, exclusive_lock, json_text, refuse_links_below,
+                               save_figure_atomic, write_together)
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
 from persim_core.tables import format_return, format_table
 
@@ -156,9 +156,7 @@ def _reproduce(env_id: str, mode: str, budget: Budget, out: Path, seed: int, pro
     results["provenance"] = provenance()
     pictures.insert(0, ("PerSim against the pooled model: prediction error per test agent",
                         plot_persim_vs_pooled(results, out / "persim-vs-pooled.png")))
-    write_json_atomic(out / "results.json", results)
-    report = _write_report(results, pictures, out)
-    return report
+    return _write_report(results, pictures, out)
 
 
 def provenance() -> dict[str, Any]:
@@ -238,6 +236,8 @@ def _verdict(env_id: str, policy: str, cell: dict[str, Any]) -> str:
 
 
 def _write_report(results: dict[str, Any], pictures: list[tuple[str, Path]], out: Path) -> Path:
+    """``results.json``, ``report.md`` and ``report.html`` (the pictures embedded), renamed into
+    ``out`` together."""
     env_id, budget, prov = results["env_id"], results["budget"], results["provenance"]
     reps = budget.get("reward_repetitions", 1)
     m = prov["machine"]
@@ -292,10 +292,10 @@ def _write_report(results: dict[str, Any], pictures: list[tuple[str, Path]], out
                                 "paper true env + MPC"], rows), "",
                   _verdict(env_id, policy, cell), ""]
     lines += [f"![{title}]({path.name})" for title, path in pictures]
-    md = out / "report.md"
-    write_text_atomic(md, "\n".join(lines) + "\n")
-    write_text_atomic(out / "report.html", markdown_to_html(md.read_text(), out))
-    return md
+    text = "\n".join(lines) + "\n"
+    write_together({out / "results.json": json_text(results),
+                    out / "report.md": text, out / "report.html": markdown_to_html(text, out)})
+    return out / "report.md"
 
 
 def _schedule(budget: dict[str, Any]) -> str:

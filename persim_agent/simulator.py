@@ -3,7 +3,6 @@ one-step prediction and open-loop rollouts for any units, and checked, atomic ch
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import hashlib
 import io
@@ -24,8 +23,8 @@ from persim_agent.hardware import warn_slow_bf16
 from persim_agent.model import TensorDynamicsModel
 from persim_agent.presets import ModelPreset
 from persim_agent.training import Normaliser, TrainingHistory, history_problem
-from persim_core.files import (DeferredSignals, atomic_target, keep_as_evidence, load_weights,
-                               read_json_file, read_regular_file, torch_bytes)
+from persim_core.files import (json_text, keep_as_evidence, load_weights, read_json_file, read_regular_file,
+                               torch_bytes, write_together)
 
 FORMAT_VERSION = 1
 #: the largest weight magnitude a simulator may hold (training's stay below 10)
@@ -320,15 +319,8 @@ class PersonalizedSimulator:
         val = h.val_loss or [float("nan")] * len(h.train_loss)
         texts = {file.parent / LOSSES_NAME: "epoch,train_loss,val_loss\n" + "".join(
                      f"{i + 1},{t:.6g},{v:.6g}\n" for i, (t, v) in enumerate(zip(h.train_loss, val))),
-                 file.parent / SUMMARY_NAME: json.dumps(self.summary(sha256), indent=1, default=str) + "\n"}
-        deferred = DeferredSignals()
-        with contextlib.ExitStack() as stack:
-            stack.callback(deferred.end)
-            if weights is not None:
-                stack.enter_context(atomic_target(file)).write_bytes(weights)
-            for target, text in texts.items():
-                stack.enter_context(atomic_target(target)).write_text(text)
-            deferred.begin()   # the renames that follow are not parted by Ctrl-C or SIGTERM
+                 file.parent / SUMMARY_NAME: json_text(self.summary(sha256))}
+        write_together({**({file: weights} if weights is not None else {}), **texts})
 
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu", env_id: str | None = None,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import itertools
 import json
@@ -9,7 +10,7 @@ import os
 import shutil
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -327,6 +328,25 @@ class DeferredSignals:
                 signal.raise_signal(self._got[0])
 
 
+def write_together(files: Mapping[str | Path, str | bytes | Callable[[Path], Any]]) -> None:
+    """Write each of ``files`` (path -> text, bytes, or a function writing the temporary path it
+    is given) through :func:`atomic_target`, and rename them into place only once all are
+    written, the renames not parted by Ctrl-C or SIGTERM: a failure leaves every old file as it
+    was (a model's weights and summary, a card's two files, a report and its picture)."""
+    deferred = DeferredSignals()
+    with contextlib.ExitStack() as stack:
+        stack.callback(deferred.end)
+        for path, content in files.items():
+            tmp = stack.enter_context(atomic_target(path))
+            if isinstance(content, str):
+                tmp.write_text(content)
+            elif isinstance(content, bytes):
+                tmp.write_bytes(content)
+            else:
+                content(tmp)
+        deferred.begin()
+
+
 def write_text_atomic(path: str | Path, text: str) -> Path:
     """Write ``text`` to ``path`` (parents created) so that no reader sees a partial file."""
     with atomic_target(path) as tmp:
@@ -335,15 +355,24 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
 
 
 def write_json_atomic(path: str | Path, obj: Any, indent: int = 1) -> Path:
-    """:func:`write_text_atomic` of ``obj`` as JSON (non-JSON values via ``str``)."""
-    return write_text_atomic(path, json.dumps(obj, indent=indent, default=str) + "\n")
+    """:func:`write_text_atomic` of :func:`json_text` of ``obj``."""
+    return write_text_atomic(path, json_text(obj, indent))
+
+
+def json_text(obj: Any, indent: int = 1) -> str:
+    """``obj`` as the JSON persim writes (non-JSON values via ``str``, a final newline)."""
+    return json.dumps(obj, indent=indent, default=str) + "\n"
 
 
 def save_figure_atomic(fig: Any, path: str | Path, dpi: int = 110) -> Path:
     """``fig.savefig`` (a matplotlib figure, PNG) through :func:`atomic_target`."""
-    with atomic_target(path) as tmp:
-        fig.savefig(tmp, dpi=dpi, format="png")
+    write_together({path: figure_writer(fig, dpi)})
     return Path(path)
+
+
+def figure_writer(fig: Any, dpi: int = 110) -> Callable[[Path], None]:
+    """A :func:`write_together` writer of ``fig`` (a matplotlib figure) as PNG."""
+    return lambda tmp: fig.savefig(tmp, dpi=dpi, format="png")
 
 
 class LockedError(FileExistsError):

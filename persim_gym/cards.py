@@ -3,15 +3,14 @@ table of ``datasets/README.md`` beside the appendix's Table 5."""
 
 from __future__ import annotations
 
-import contextlib
 import json
 from pathlib import Path
 
 from persim_core import paper
 from persim_gym import family
 from persim_gym.datasets import PLAIN_NAME, default_dataset_id, load_dataset, persim_metadata, statistics
-from persim_core.files import (atomic_target, check_output_name, keep_as_evidence, read_json_file,
-                               write_text_atomic)
+from persim_core.files import (check_output_name, keep_as_evidence, read_json_file, write_text_atomic,
+                               write_together)
 from persim_gym.policies import POLICY_NAMES, SHIPPED_POLICIES, SHORT_NAMES, policy_sha256
 from persim_core.tables import format_table
 
@@ -66,9 +65,7 @@ def write_card(dataset_id: str, out_dir: Path | None = None, force: bool = False
                            + ([["paper (Table 5)"] + ref["test_agent_return"][:n]] if ref else []))
             + "\n")
     out_dir.mkdir(parents=True, exist_ok=True)   # once the card is made: a refusal leaves no folder
-    with contextlib.ExitStack() as stack:
-        for name, content in ((f"{stem}.json", json.dumps(st, indent=2) + "\n"), (f"{stem}.md", text)):
-            stack.enter_context(atomic_target(out_dir / name)).write_text(content)
+    write_together({out_dir / f"{stem}.json": json.dumps(st, indent=2) + "\n", out_dir / f"{stem}.md": text})
     return out_dir / f"{stem}.md"
 
 

@@ -201,6 +201,23 @@ r = {"small": persim(*build, "full/small-v0", "--agents", "5"),
      "mid_write": persim(*build, "full/small-v0", "--agents", "40", "--force", fill=".persim-build-*"),
      "train": persim("train", "--dataset", "full/small-v0", "--out", str(disk / "m"), "--epochs", "2",
                      fill="../m/.persim-train.lock")}
+model, reports = disk.parent / "model", disk / "reports"
+r["model"] = persim("train", "--dataset", "full/small-v0", "--out", str(model), "--epochs", "1")
+reports.mkdir()
+(reports / "p.json").write_text("old")
+with open(disk / "filler", "wb", buffering=0) as f:  # room for the JSON, not for the picture
+    try:
+        while True:
+            f.write(b"x" * 4096)
+    except OSError:
+        pass
+    f.truncate(max(0, f.tell() - 24 * 1024))
+p = subprocess.run([sys.executable, "-m", "persim_agent", "--threads", "1", "eval", "predict", "--model",
+                    str(model), "--units", "0,1", "--episodes", "1", "--json", str(reports / "p.json"),
+                    "--plot", str(reports / "p.png")], env=env, capture_output=True, text=True)
+(disk / "filler").unlink()
+r["pair"] = {"rc": p.returncode, "err": [x for x in p.stderr.splitlines() if x.startswith("persim:")],
+             "left": {f.name: f.read_text() if f.suffix == ".json" else "" for f in reports.iterdir()}}
 import minari
 r["kept_episodes"] = minari.load_dataset("full/small-v0").total_episodes
 r["left"] = sorted(p.name for p in (disk / "minari").iterdir()) + (
@@ -213,7 +230,7 @@ print(json.dumps(r))
 def test_a_full_disk_is_one_line_and_keeps_what_was_there(tmp_path):
     """On a real 3 MiB tmpfs (a private mount namespace): a build that cannot fit is refused before
     the work; a build or a training that fills the device says so in one line, leaves no partial
-    file, and the old dataset stays."""
+    file, and the old dataset stays; a report whose picture does not fit keeps the old report."""
     import shutil
     if shutil.which("unshare") is None:
         pytest.skip("no unshare(1) to mount a private tmpfs")
@@ -238,6 +255,12 @@ def test_a_full_disk_is_one_line_and_keeps_what_was_there(tmp_path):
     assert r["train"]["err"][0].startswith("persim: error: No space left on device writing ")
     assert r["left"] == ["full"]                      # no build directory, lock, or partial file
     assert not r["out_kept"]                          # nor the --out the refused training made
+    # a report and its picture are renamed together: no room for the PNG keeps the old JSON
+    assert r["model"]["rc"] == 0
+    assert r["pair"]["rc"] == 1 and len(r["pair"]["err"]) == 1, r["pair"]
+    assert r["pair"]["err"][0].startswith(
+        f"persim: error: No space left on device writing {disk}/reports/p.png")
+    assert r["pair"]["left"] == {"p.json": "old"}
 
 
 def test_a_build_killed_midway_leaves_no_dataset_and_its_directory_is_cleaned(root):
