@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 from persim_core import paper
 from persim_gym import family
@@ -44,7 +45,7 @@ def write_card(dataset_id: str, out_dir: Path | None = None, force: bool = False
                          f"inside {out_dir}); refusing")
     no_link(out_dir)
     check_output_name(out_dir / f"{stem}.json", out_dir / f"{stem}.md", out_dir.parent / "README.md")
-    _check_card_is_ours(out_dir / f"{stem}.json", dataset_id, st["sha256"], force)
+    _check_card_is_ours(out_dir / f"{stem}.json", dataset_id, st, force)
     meta = persim_metadata(load_dataset(dataset_id))
     units = meta["units"]
     fam = family(st["env_id"])
@@ -90,11 +91,12 @@ def _provenance(st: dict, units: list[dict], published: bool, dataset_id: str,
         return (f"{st['units']} agents of {st['env_id']} (units 0-4: the family's test agents, the rest "
                 f"uniform over the training ranges), one trajectory each, behaviour policy "
                 f"`{st['policy']}`.\n\nRebuild: `{base} --agents {st['units']} --seed {st['seed']}{named}`; "
-                f"the same `sha256` proves the same arrays.{where}")
+                f"the same `sha256` proves the same arrays, the same `units_sha256` the same physics.{where}")
     return (f"{st['units']} agents of {st['env_id']} given by an agents file (the list `persim.units` of "
             f"the dataset's `metadata.json`, in unit order), one trajectory each, behaviour policy "
             f"`{st['policy']}`.\n\nRebuild: write that list to `agents.json`, then `{base} --agents-file "
-            f"agents.json --seed {st['seed']}{named}`; the same `sha256` proves the same arrays.{where}")
+            f"agents.json --seed {st['seed']}{named}`; the same `sha256` proves the same arrays, the same "
+            f"`units_sha256` the same physics.{where}")
 
 
 def _shipped_sha256(env_id: str, name: str) -> str | None:
@@ -105,27 +107,31 @@ def _shipped_sha256(env_id: str, name: str) -> str | None:
         return None
 
 
-def _check_card_is_ours(card: Path, dataset_id: str, sha256: str, force: bool) -> None:
+def _check_card_is_ours(card: Path, dataset_id: str, st: dict[str, Any], force: bool) -> None:
     """Refuse to replace the card of another dataset (``a/b-v0`` and ``a-b-v0`` name one file),
-    or, without ``force``, one recording other arrays than the dataset's now (kept beside with
-    ``force``); an unreadable one is replaced (a card is derived from its dataset)."""
+    or, without ``force``, one recording other arrays or another unit table than the dataset's
+    statistics ``st`` now (kept beside with ``force``); an unreadable one is replaced (a card is
+    derived from its dataset)."""
     if not card.exists():
         return
     try:
         old = read_json_file(card, "dataset card")
-        other, recorded = old.get("dataset_id"), old.get("sha256")
+        other = old.get("dataset_id")
+        recorded = {key: old.get(key) for key in ("sha256", "units_sha256")}
     except (OSError, ValueError, AttributeError):
         return
     if isinstance(other, str) and other != dataset_id:
         raise ValueError(f"{card} is the card of dataset {other!r}, not of {dataset_id!r}; give another "
                          f"--out or remove that card")
-    if isinstance(recorded, str) and recorded != sha256:
-        if not force:
-            raise ValueError(f"dataset {dataset_id!r} is not the one its card {card} records (sha256 "
-                             f"{sha256[:12]}..., the card {recorded[:12]}...): rebuilt or damaged; pass "
-                             f"--force to replace the card (the old one is kept beside it)")
-        for f in (card, card.with_suffix(".md")):
-            keep_as_evidence(f)
+    for key, was in recorded.items():
+        if isinstance(was, str) and was != st[key]:
+            if not force:
+                raise ValueError(f"dataset {dataset_id!r} is not the one its card {card} records ({key} "
+                                 f"{st[key][:12]}..., the card {was[:12]}...): rebuilt or damaged; pass "
+                                 f"--force to replace the card (the old one is kept beside it)")
+            for f in (card, card.with_suffix(".md")):
+                keep_as_evidence(f)
+            return
 
 
 def check_index_links(out_dir: Path) -> None:

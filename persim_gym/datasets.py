@@ -988,9 +988,18 @@ def load_transitions(dataset_id: str) -> Transitions:
     )
 
 
+def units_sha256(units: list[dict[str, float]]) -> str:
+    """SHA-256 of a unit table (each unit's physics) as canonical JSON: keys sorted, no spaces,
+    floats as Python writes them (exact)."""
+    text = json.dumps([{k: float(v) for k, v in u.items()} for u in units], sort_keys=True,
+                      separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
 def statistics(dataset_id: str) -> dict[str, Any]:
-    """Units, episodes, transitions, return and length statistics, the test agents' returns,
-    and a content hash (SHA-256 over all arrays in episode order)."""
+    """Units, episodes, transitions, return and length statistics, the test agents' returns, and
+    two content hashes: ``sha256`` over all arrays in episode order, ``units_sha256`` over the
+    unit table (:func:`units_sha256`; the episodes' infos are checked against it)."""
     ds = load_dataset(dataset_id)
     meta = persim_metadata(ds)
     h = hashlib.sha256()
@@ -1010,6 +1019,7 @@ def statistics(dataset_id: str) -> dict[str, Any]:
         "length_mean": float(n.mean()), "length_min": int(n.min()), "length_max": int(n.max()),
         "test_agent_returns": [float(x) for x in r[:5]],
         "build_seconds": meta.get("build_seconds"), "sha256": h.hexdigest(),
+        "units_sha256": units_sha256(meta["units"]),
     }
 
 

@@ -62,6 +62,28 @@ def test_recorded_physics_produced_the_data():
     assert not np.array_equal(other, ep.observations[1:6])
 
 
+def test_a_built_datasets_units_sha256_is_that_of_its_unit_table_and_every_committed_card_records_its_draw():
+    """``units_sha256`` hashes the physics of every unit: a build's is the hash of the family's draw,
+    so the committed cards (whose rebuild command is ``--agents N --seed S``) can be checked
+    without their datasets."""
+    from pathlib import Path
+
+    from persim_gym import family
+
+    datasets.build("HeteroCartPole-v0", "random", 6, seed=3, progress=False)
+    st = datasets.statistics("persim/cartpole/random-v0")
+    draw = family("HeteroCartPole-v0").sample_agents(6, 3)
+    assert st["units_sha256"] == datasets.units_sha256(draw) != datasets.units_sha256(draw[::-1])
+    cards = sorted((Path(__file__).parents[1] / "datasets" / "cards").glob("*.json"))
+    assert len(cards) == 16
+    for file in cards:
+        card = json.loads(file.read_text())
+        assert f"--agents {card['units']} --seed {card['seed']}" in file.with_suffix(".md").read_text()
+        want = datasets.units_sha256(family(card["env_id"]).sample_agents(card["units"], card["seed"]))
+        assert card["units_sha256"] == want, file.name
+        assert f"| units_sha256    | {want} |" in file.with_suffix(".md").read_text(), file.name
+
+
 def test_recover_environment_gives_the_agent_asked_for():
     ds = datasets.build("HeteroMountainCar-v0", "random", 5, seed=0, progress=False)
     assert ds.recover_environment().unwrapped.params == {"gravity": 0.0025}

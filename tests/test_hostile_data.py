@@ -416,6 +416,30 @@ def test_episodes_that_contradict_the_unit_table_are_refused(cartpole_data, dama
         datasets.load_transitions(DS)
 
 
+def test_physics_edited_in_every_place_a_build_writes_it_changes_units_sha256(cartpole_data, tmp_path, capsys):
+    """The twenty-third hostile run (F2): unit 3's length edited consistently in the unit table, the
+    episode's options and its infos passed every check, and the arrays' ``sha256`` (hence the card)
+    stayed the same. ``units_sha256`` names the change, and the card refuses to be replaced by it."""
+    import h5py
+
+    from persim_gym import cards, datasets
+
+    before = datasets.statistics(DS)
+    card = cards.write_card(DS, tmp_path / "cards").with_suffix(".json")   # as `data card --out tmp_path`
+    _edit_metadata(cartpole_data, lambda m: m["persim"]["units"][3].update(length=0.5))
+    with h5py.File(cartpole_data / "main_data.hdf5", "r+") as f:
+        ep = f["episode_3"]
+        ep.attrs["options/params/length"] = 0.5
+        ep["infos/length"][:] = 0.5
+    assert datasets.load_transitions(DS).units[3]["length"] == 0.5   # consistent: it still loads
+    after = datasets.statistics(DS)
+    assert after["sha256"] == before["sha256"] and after["units_sha256"] != before["units_sha256"]
+    assert json.loads(card.read_text())["units_sha256"] == before["units_sha256"]
+    assert main(["data", "card", DS, "--out", str(tmp_path)]) == 2
+    assert (f"is not the one its card {card} records (units_sha256 {after['units_sha256'][:12]}..., the card "
+            f"{before['units_sha256'][:12]}...)") in capsys.readouterr().err
+
+
 def test_data_list_skips_a_dataset_with_a_malformed_persim_field(cartpole_data, capsys):
     bad = cartpole_data.parent.parent / "bad-v0"
     shutil.copytree(cartpole_data.parent, bad)
