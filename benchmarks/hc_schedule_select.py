@@ -36,33 +36,15 @@ def main() -> None:
     cells = sorted(RESULTS.glob(f"select-{args.data}-*.json"))
     if not cells:
         raise SystemExit(f"no {RESULTS}/select-{args.data}-*.json cell to report")
-    rows, out = [], {}
+    rows, out, reference = [], {}, {}
     for path in cells:
-        d = json.loads(path.read_text())
-        t = d["training"]
-        returns = [u["returns"][0] for u in d["units"]]
         name = path.stem.removeprefix(f"select-{args.data}-")
-        net = d.get("preset") or {}
-        # the 150-epoch schedule trained on every transition (a candidate's hold-out included)
-        whole = round(t["batches_per_epoch"] / (1 - (t.get("val_fraction") or 0.0)))
-        full = {**t, "members": FULL_MEMBERS, "gradient_steps": FULL_EPOCHS * whole, "val_fraction": 0.0}
-        share = training_flops(t, net) / training_flops(full)
-        width = "x".join(str(w) for w in net.get("state_hidden", (256,) * 4))
-        out[name] = {"state_hidden": width, "members": t["members"], "epochs": t["epochs_trained"],
-                     "loss_steps": net.get("loss_steps", 1),
-                     "lr_schedule": t["lr_schedule"], "batch_size": t["batch_size"],
-                     "arithmetic_share": share, "training_pflop": training_flops(t, net) / 1e15,
-                     "units": [u["unit"] for u in d["units"]],
-                     "returns": returns, "mean_return": float(np.mean(returns)),
-                     "ms_per_decision": 1e3 * float(np.mean([u["seconds_per_action"] for u in d["units"]])),
-                     "model": d["model"]}
-        c = out[name]
-        c["lr"], c["kept"] = t["lr"], ("last" if not t.get("val_fraction") else
-                                       f"{t['best_epoch'] + 1}, by {net.get('val_steps', 1)}-step val")
-        rows.append([name, width, c["members"], c["epochs"], c["kept"], c["loss_steps"], f"{c['lr']:g}",
-                     f"{share:.3f}",
-                     f"{c['training_pflop']:.2f}",
-                     " ".join(f"{r:.0f}" for r in returns), f"{c['mean_return']:.0f}"])
+        out[name] = _cell(json.loads(path.read_text()))
+        rows.append(_row(name, out[name]))
+    for path in sorted(RESULTS.glob(f"reference-{args.data}-*.json")):  # scored, never chosen
+        name = path.stem.removeprefix(f"reference-{args.data}-")
+        reference[name] = _cell(json.loads(path.read_text()))
+        rows.append(_row(f"{name} (reference)", reference[name]))
     # trainings of one schedule (another seed or precision) are one candidate: their cells' mean
     schedules: dict[tuple, list[str]] = {}
     for name, c in out.items():
@@ -77,17 +59,49 @@ def main() -> None:
             f"`python benchmarks/hc_schedule_select.py --data {args.data}`, from the "
             f"`select-{args.data}-*.json` cells here. iCEM at its authors' settings, one 1000-step "
             f"episode per unit (seed 0). The share column is a candidate's training arithmetic against the "
-            f"150-epoch schedule's (1/6 is 0.167; a hold-out's forward steps counted).\n\n"
+            f"150-epoch schedule's (1/6 is 0.167; a hold-out's forward steps counted). A reference row "
+            f"(`reference-{args.data}-*.json`) is scored the same way and never chosen.\n\n"
             + format_table(["candidate", "state factor", "members", "epochs", "epoch kept", "loss steps",
-                            "lr", "share of 150 ep", "training PFLOP", "iCEM return, units 10-14", "mean"],
-                           rows)
+                            "lr, schedule", "share of 150 ep", "training PFLOP", "iCEM return, units 10-14",
+                            "mean"], rows)
             + f"\n\nChosen (highest mean on units 10-14, a schedule's trainings averaged): **{best}**"
             + (f" ({len(runs)} trainings: {', '.join(sorted(runs))}; mean {score[best]:.0f})" if len(runs) > 1
                else "") + ".\n")
     write_json_atomic(RESULTS / f"select-{args.data}.json",
-                      {"chosen": best, "chosen_trainings": sorted(runs), "candidates": out})
+                      {"chosen": best, "chosen_trainings": sorted(runs), "candidates": out,
+                       "references": reference})
     write_text_atomic(RESULTS / f"select-{args.data}.md", text)
     print(text)
+
+
+def _cell(d: dict) -> dict:
+    """One ``persim eval reward --json`` cell: its schedule, its share of the 150-epoch schedule's
+    arithmetic, and its returns."""
+    t = d["training"]
+    returns = [u["returns"][0] for u in d["units"]]
+    net = d.get("preset") or {}
+    # the 150-epoch schedule trained on every transition (a candidate's hold-out included)
+    whole = round(t["batches_per_epoch"] / (1 - (t.get("val_fraction") or 0.0)))
+    full = {**t, "members": FULL_MEMBERS, "gradient_steps": FULL_EPOCHS * whole, "val_fraction": 0.0}
+    width = "x".join(str(w) for w in net.get("state_hidden", (256,) * 4))
+    return {"state_hidden": width, "members": t["members"], "epochs": t["epochs_trained"],
+            "loss_steps": net.get("loss_steps", 1), "lr_schedule": t["lr_schedule"],
+            "batch_size": t["batch_size"], "lr": t["lr"],
+            "kept": ("last" if not t.get("val_fraction") else
+                     f"{t['best_epoch'] + 1}, by {net.get('val_steps', 1)}-step val"),
+            "arithmetic_share": training_flops(t, net) / training_flops(full),
+            "training_pflop": training_flops(t, net) / 1e15,
+            "units": [u["unit"] for u in d["units"]], "returns": returns,
+            "mean_return": float(np.mean(returns)),
+            "ms_per_decision": 1e3 * float(np.mean([u["seconds_per_action"] for u in d["units"]])),
+            "model": d["model"]}
+
+
+def _row(name: str, c: dict) -> list:
+    return [name, c["state_hidden"], c["members"], c["epochs"], c["kept"], c["loss_steps"],
+            f"{c['lr']:g} {c['lr_schedule']}",
+            f"{c['arithmetic_share']:.3f}", f"{c['training_pflop']:.2f}",
+            " ".join(f"{r:.0f}" for r in c["returns"]), f"{c['mean_return']:.0f}"]
 
 
 if __name__ == "__main__":

@@ -65,7 +65,7 @@ PARAMS_HELP = ("an agent that contributed no data, e.g. gravity=0.004 (repeatabl
 DEVICE_HELP = "cpu, cuda or cuda:N (default cpu)"
 #: persim train's flags generated from ModelPreset's fields (its --gradient-steps is the field steps)
 TRAIN_FIELDS = ["rank", "epochs", "ensemble", "batch_size", "lr", "lr_schedule", "val_fraction", "patience",
-                "loss_steps", "val_steps"]
+                "loss_steps", "val_steps", "snapshots"]
 SEED_HELP = "random seed (default 0)"
 ENV_HELP = "environment id, e.g. HeteroCartPole-v0 (`persim envs` lists them)"
 DATASET_HELP = "Minari dataset id, e.g. persim/cartpole/random-v0 (`persim data list`)"
@@ -319,10 +319,11 @@ def _not_a_policy_card(flag: str, given: str | None, instead: str = "that zip") 
 
 def _widths(args: argparse.Namespace) -> dict[str, tuple[int, ...]]:
     """``--width N``: every hidden layer of the preset's state and action factors N wide (the
-    depths kept); nothing without it. It, ``--loss-steps`` and ``--val-steps`` are the tensor
-    model's, refused for the CaDM kinds."""
+    depths kept); nothing without it. It, ``--loss-steps``, ``--val-steps`` and ``--snapshots`` are
+    the tensor model's, refused for the CaDM kinds."""
     for flag, value, what in (("--loss-steps", args.loss_steps, "training loss"),
-                              ("--val-steps", args.val_steps, "validation error")):
+                              ("--val-steps", args.val_steps, "validation error"),
+                              ("--snapshots", args.snapshots, "members")):
         if value is not None and args.kind not in ("persim", "pooled"):
             raise ValueError(f"{flag} {value} sets the tensor model's {what} (--kind persim or pooled); "
                              f"--kind {args.kind} trains on CaDM's own loss")
@@ -799,7 +800,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "the preset's, 30,000-40,000, so that small datasets are not under-trained)")
     add_fields(t, [ModelPreset], only=TRAIN_FIELDS, defaults="the environment's preset, persim_agent.PRESETS",
                types_={"rank": POSITIVE, "epochs": POSITIVE, "ensemble": POSITIVE, "batch_size": POSITIVE,
-                       "patience": NON_NEGATIVE, "loss_steps": POSITIVE, "val_steps": POSITIVE},
+                       "patience": NON_NEGATIVE, "loss_steps": POSITIVE, "val_steps": POSITIVE,
+                       "snapshots": POSITIVE},
                choices={"lr_schedule": LR_SCHEDULES})
     t.add_argument("--width", type=_int_at_least(1, 65536), help="units in every hidden layer of the "
                    "state and action factors, their depths kept (default the preset's widths, the paper's)")

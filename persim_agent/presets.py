@@ -58,6 +58,10 @@ class ModelPreset:
     """open-loop steps of the validation error: with K > 1 the hold-out is whole stretches of K
     consecutive transitions of an episode, scored by the error of the state each member predicts
     K steps open-loop (the quantity planning depends on); 1: one-step error on random transitions"""
+    snapshots: int = 1
+    """cosine cycles of the schedule, each member's weights kept at the end of every cycle as a
+    member of the simulator (a snapshot ensemble: ensemble x snapshots members for the
+    arithmetic of ensemble; needs the cosine schedule, no hold-out, and epochs a multiple)"""
     bf16: bool = False            # bf16 autocast where fast (hardware.training_bf16); validation fp32
     known_constraints: bool = True  # the family's known rule: kept out of training, applied to predictions
     wrap_angles: bool = True      # the networks see the family's free angles wrapped into [-pi, pi)
@@ -67,7 +71,7 @@ class ModelPreset:
         """A copy with the given fields changed (``None`` values are ignored)."""
         new = checked_replace(self, changes, "preset field",
                               ("rank", "batch_size", "steps", "ensemble", "epochs", "loss_steps",
-                               "val_steps"))
+                               "val_steps", "snapshots"))
         if new.patience is not None and (isinstance(new.patience, bool)
                                          or not isinstance(new.patience, int) or new.patience < 0):
             raise ValueError(f"patience must be a non-negative integer (0 or None: never stop "
@@ -86,7 +90,17 @@ class ModelPreset:
         if new.val_steps > 1 and new.val_fraction == 0 and {"val_steps", "val_fraction"} & asked:
             raise ValueError(f"--val-steps {new.val_steps} sets the validation error, and val_fraction 0 "
                              f"holds no validation set out; give --val-fraction > 0 or no --val-steps")
+        if new.snapshots > 1 and (new.lr_schedule != "cosine" or new.val_fraction > 0) \
+                and {"snapshots", "lr_schedule", "val_fraction"} & asked:
+            raise ValueError(f"--snapshots {new.snapshots} keeps each cosine cycle's last weights: give "
+                             f"--lr-schedule cosine and --val-fraction 0 (got {new.lr_schedule}, "
+                             f"{new.val_fraction:g})")
         return new
+
+    @property
+    def members(self) -> int:
+        """Members of the trained simulator: ``ensemble`` trained, each kept ``snapshots`` times."""
+        return self.ensemble * self.snapshots
 
     def record(self) -> dict[str, Any]:
         """The fields as a model's files record them; a field newer than saved models
@@ -105,6 +119,9 @@ class ModelPreset:
         """The learning rate's multiplier at gradient step ``step`` of ``total_steps``."""
         if self.lr_schedule == "step":
             return 1.0 if step < total_steps // 2 else 0.5
+        if self.snapshots > 1:   # the same cosine in every cycle (whole epochs: train_ensemble)
+            cycle = max(1, total_steps // self.snapshots)
+            step, total_steps = step % cycle, cycle
         warm = max(1, total_steps // 50)
         if step < warm:
             return (step + 1) / warm
@@ -118,7 +135,7 @@ class ModelPreset:
 
 
 #: preset fields added after models were first saved, with the default an older model trained under
-LATER_FIELDS: dict[str, Any] = {"loss_steps": 1, "val_steps": 1}
+LATER_FIELDS: dict[str, Any] = {"loss_steps": 1, "val_steps": 1, "snapshots": 1}
 
 
 def checked_replace(preset: Any, changes: dict[str, Any], what: str, positive: tuple[str, ...]) -> Any:

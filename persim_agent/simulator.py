@@ -448,7 +448,7 @@ class PersonalizedSimulator:
             num_units=len(payload["units"]), state_dim=payload["state_dim"], rank=preset.rank,
             state_hidden=preset.state_hidden, num_actions=payload["num_actions"],
             action_dim=None if payload["num_actions"] else payload["action_shape"][0],
-            action_hidden=preset.action_hidden, members=preset.ensemble,
+            action_hidden=preset.action_hidden, members=preset.members,
             pooled=payload["kind"] == "pooled")
         model.load_state_dict(payload["state_dict"])
         model.eval()

@@ -200,6 +200,11 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
     va = torch.as_tensor(val_idx, device=dev)
     n_batches = max(1, math.ceil(len(tr) / bs))
     epochs = preset.planned_epochs(n_batches)
+    if epochs % preset.snapshots:
+        fit = preset.snapshots * max(1, epochs // preset.snapshots)
+        raise ValueError(f"snapshots={preset.snapshots} cycles need a whole number of epochs each, and "
+                         f"epochs={epochs} is not a multiple of {preset.snapshots} (give --epochs {fit})")
+    cycle_epochs = epochs // preset.snapshots
     patience = preset.planned_patience(epochs)
     total_steps = epochs * n_batches
     opt = torch.optim.Adam(model.parameters(), lr=preset.lr, fused=True)
@@ -208,13 +213,14 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
     hist = TrainingHistory(planned_epochs=epochs, batches_per_epoch=n_batches, excluded=excluded,
                            bf16=training_bf16(preset.bf16, dev))
     best, best_state, since_best = math.inf, None, 0
+    snaps: list[dict[str, torch.Tensor]] = []   # each finished cycle's weights (snapshots > 1)
 
     checkpoint = Path(checkpoint) if checkpoint is not None else None
     fingerprint = _fingerprint(data, preset, pooled, seed) if checkpoint is not None else ""
     start = 0
     if resume:
-        start, best, best_state, since_best, seconds = _restore(
-            checkpoint, fingerprint, model, opt, sched, gen, hist)
+        start, best, best_state, since_best, seconds, snaps = _restore(
+            checkpoint, fingerprint, model, opt, sched, gen, hist, preset.snapshots, cycle_epochs)
         t0 -= seconds
         idx = tr[:min(len(tr), bs)].unsqueeze(0).expand(m, -1)
         _check_resumed_predicts(checkpoint, model, best_state, (u_all[idx], x_all[idx], a_all[idx]))
@@ -276,9 +282,11 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
                     log.record("val/loss", hist.val_loss[-1])
                 log.record("train/learning_rate", sched.get_last_lr()[0])
                 log.dump(hist.steps)
+            if preset.snapshots > 1 and (epoch + 1) % cycle_epochs == 0 and epoch + 1 < epochs:
+                snaps.append({k: v.detach().clone() for k, v in model.state_dict().items()})
             if checkpoint is not None:
                 _save_state(checkpoint, fingerprint, epoch + 1, model, opt, sched, gen, hist, best,
-                            best_state, since_best, time.perf_counter() - t0)
+                            best_state, since_best, time.perf_counter() - t0, snaps)
             if patience is not None and since_best >= patience:
                 hist.stopped_early = True
                 break
@@ -289,9 +297,22 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
             log.close()
     if best_state is not None:
         model.load_state_dict(best_state)
+    if snaps:
+        model = _snapshot_ensemble(data, preset, pooled, seed, num_actions,
+                                   [*snaps, model.state_dict()]).to(dev)
     model.eval()
     hist.seconds = time.perf_counter() - t0
     return model, norm, hist
+
+
+def _snapshot_ensemble(data: Transitions, preset: ModelPreset, pooled: bool, seed: int,
+                       num_actions: int | None, states: list[dict[str, torch.Tensor]]) -> TensorDynamicsModel:
+    """One model of ``preset.members`` members: the trained members' weights at the end of each
+    cycle, cycle by cycle (every weight holds its members along its first dimension)."""
+    model = build_model(data, dataclasses.replace(preset, ensemble=preset.members, snapshots=1), pooled, seed,
+                        num_actions)
+    model.load_state_dict({k: torch.cat([st[k] for st in states]) for k in states[0]})
+    return model
 
 
 def _continues(data: Transitions) -> np.ndarray:
@@ -364,12 +385,12 @@ def _fingerprint(data: Transitions, preset: ModelPreset, pooled: bool, seed: int
 
 
 def _save_state(file: Path, fingerprint: str, epochs_done: int, model, opt, sched, gen, hist,
-                best, best_state, since_best, seconds) -> None:
+                best, best_state, since_best, seconds, snapshots) -> None:
     state = {"fingerprint": fingerprint, "epochs_done": epochs_done,
              "model": model.state_dict(), "optimizer": opt.state_dict(),
              "scheduler": sched.state_dict(), "generator": gen.get_state(),
              "history": dataclasses.asdict(hist), "best": best, "best_state": best_state,
-             "since_best": since_best, "seconds": seconds}
+             "since_best": since_best, "seconds": seconds, "snapshots": snapshots}
     save_with_digest(file, state)
 
 
@@ -408,7 +429,8 @@ def _adam_settings_possible(group: dict) -> bool:
             and _finite(eps) and eps > 0)
 
 
-def _restore(file: Path | None, fingerprint: str, model, opt, sched, gen, hist):
+def _restore(file: Path | None, fingerprint: str, model, opt, sched, gen, hist, snapshots: int = 1,
+             cycle_epochs: int = 1):
     if file is None or not file.exists():
         raise FileNotFoundError(f"--resume: no training checkpoint at {file}; train without --resume")
     data = read_regular_file(file, "--resume: training checkpoint")
@@ -430,6 +452,15 @@ def _restore(file: Path | None, fingerprint: str, model, opt, sched, gen, hist):
                     "optimizer.param_groups")
         _check_like(file, st["scheduler"], sched.state_dict(), "scheduler")
         _check_scheduler(file, st, sched, hist.batches_per_epoch)
+        snaps = st.get("snapshots", [])   # absent from checkpoints older than snapshot ensembles
+        own = model.state_dict()
+        kept = min(st["epochs_done"] // cycle_epochs, snapshots - 1)
+        if not (isinstance(snaps, list) and len(snaps) == kept and all(
+                isinstance(w, dict) and set(w) == set(own) and all(
+                    torch.is_tensor(w[k]) and w[k].shape == v.shape and w[k].dtype == v.dtype
+                    and bool(torch.isfinite(w[k]).all()) for k, v in own.items()) for w in snaps)):
+            raise ValueError(f"--resume: {file} holds snapshots that {st['epochs_done']} epochs of this "
+                             f"training cannot have kept; train without --resume")
         model.load_state_dict(st["model"])
         opt.load_state_dict(st["optimizer"])
         sched.load_state_dict(st["scheduler"])
@@ -442,7 +473,7 @@ def _restore(file: Path | None, fingerprint: str, model, opt, sched, gen, hist):
     hist.bf16 = None   # unless the checkpoint records it (older ones do not)
     for k, v in st["history"].items():
         setattr(hist, k, v)
-    return st["epochs_done"], st["best"], st["best_state"], st["since_best"], st["seconds"]
+    return st["epochs_done"], st["best"], st["best_state"], st["since_best"], st["seconds"], snaps
 
 
 def _check_scheduler(file: Path, st: dict, sched, batches_per_epoch: int) -> None:

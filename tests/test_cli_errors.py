@@ -837,6 +837,11 @@ def test_a_reader_that_leaves_early_gets_no_traceback_and_the_files_are_written(
                                               "(--kind persim or pooled); --kind cadm trains on CaDM's own"),
     (["--val-fraction", "0", "--val-steps", "30"],
      "--val-steps 30 sets the validation error, and val_fraction 0 holds no validation set out"),
+    (["--kind", "cadm", "--snapshots", "2"], "--snapshots 2 sets the tensor model's members"),
+    (["--snapshots", "2", "--lr-schedule", "step", "--val-fraction", "0"],
+     "--snapshots 2 keeps each cosine cycle's last weights: give --lr-schedule cosine and --val-fraction 0"),
+    (["--snapshots", "2", "--lr-schedule", "cosine", "--val-fraction", "0"],   # --epochs 1
+     "snapshots=2 cycles need a whole number of epochs each, and epochs=1 is not a multiple of 2"),
     (["--val-fraction", "0.2", "--val-steps", "100000"], "val_steps=100000 is more than the dataset's"),
     (["--val-fraction", "0.2", "--val-steps", "200"],
      "val_steps=200: the dataset's episodes hold no 200 consecutive transitions"),

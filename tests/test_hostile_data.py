@@ -416,7 +416,8 @@ def test_episodes_that_contradict_the_unit_table_are_refused(cartpole_data, dama
         datasets.load_transitions(DS)
 
 
-def test_physics_edited_in_every_place_a_build_writes_it_changes_units_sha256(cartpole_data, tmp_path, capsys):
+def test_physics_edited_in_every_place_a_build_writes_it_changes_units_sha256(cartpole_data, tmp_path,
+                                                                              capsys):
     """The twenty-third hostile run (F2): unit 3's length edited consistently in the unit table, the
     episode's options and its infos passed every check, and the arrays' ``sha256`` (hence the card)
     stayed the same. ``units_sha256`` names the change, and the card refuses to be replaced by it."""

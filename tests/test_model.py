@@ -493,6 +493,36 @@ def test_a_multi_step_loss_trains_on_stretches_of_one_episode_and_its_first_step
     assert "loss_steps" not in sim.preset.record()
 
 
+def test_a_snapshot_ensemble_keeps_each_cosine_cycles_weights_as_members(cartpole_data, tmp_path):
+    """``snapshots`` K: K cosine cycles, each member's weights at every cycle's end a member of the
+    simulator. The first cycle is exactly a training of its epochs alone (the same shuffles and
+    rates); an interrupted training resumes with the snapshots it had kept."""
+    from persim_agent import training
+
+    data = cartpole_data
+    cosine = {"lr_schedule": "cosine", "val_fraction": 0.0, "ensemble": 2}
+    first = api.fit(data, progress=False, epochs=2, **cosine)
+    snap = api.fit(data, progress=False, epochs=4, snapshots=2, **cosine)
+    assert snap.members == 4 and snap.preset.members == 4 and snap.preset.ensemble == 2
+    for key, w in snap.model.state_dict().items():
+        assert torch.equal(w[:2], first.model.state_dict()[key]), key
+    assert not torch.equal(snap.model.g_v.layers[0].weight[:2], snap.model.g_v.layers[0].weight[2:])
+    snap.save(tmp_path / "m")
+    back = PersonalizedSimulator.load(tmp_path / "m")
+    assert back.members == 4 and back.preset.snapshots == 2 and "snapshots" not in first.preset.record()
+    # a checkpointed run, resumed from its last state, gives the same members
+    p = preset(data.env_id).override(epochs=4, snapshots=2, **cosine)
+    ckpt = tmp_path / "training-checkpoint.pt"
+    model, _, _ = training.train_ensemble(data, p, num_actions=2, progress=False, checkpoint=ckpt)
+    again, _, _ = training.train_ensemble(data, p, num_actions=2, progress=False, checkpoint=ckpt,
+                                          resume=True)
+    assert all(torch.equal(v, again.state_dict()[k]) for k, v in model.state_dict().items())
+    with pytest.raises(ValueError, match="give --lr-schedule cosine and --val-fraction 0"):
+        preset(data.env_id).override(snapshots=2, lr_schedule="step", val_fraction=0.0)
+    with pytest.raises(ValueError, match="epochs=5 is not a multiple of 2"):
+        api.fit(data, progress=False, epochs=5, snapshots=2, **cosine)
+
+
 def test_an_open_loop_validation_holds_out_whole_stretches_and_scores_the_rollout(cartpole_data, tmp_path):
     """``val_steps`` K > 1: the hold-out is stretches of K consecutive transitions of one episode,
     none of them trained on, and the error is of the K-step open-loop rollout, whose first step is
