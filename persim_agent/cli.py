@@ -1169,8 +1169,8 @@ def _check_writable(flag: str, path: str | Path | None, directory: bool = True,
     if not directory and path.is_dir():
         raise ValueError(f"{flag} {path} is a directory; give a file name")
     if not directory:
-        try:
-            check_output_name(path)
+        try:   # the files written beside it too: a directory or FIFO there fails after the work
+            check_output_name(path, *(path.parent / n for n in names or []))
         except FileExistsError as e:
             raise ValueError(f"{flag}: {e}") from None
         if flag in REPORT_SUFFIX:

@@ -265,11 +265,12 @@ class PersonalizedSimulator:
 
     # ------------------------------------------------------------------ files
     def save(self, path: str | Path) -> Path:
-        """Write ``path/simulator.pt`` (a directory is created), ``simulator.json`` and
+        """Write ``path/simulator.pt`` (a directory is created; ``path`` may instead name the
+        ``.pt`` file, unless a directory of that name is there), ``simulator.json`` and
         ``training.csv`` beside it, all or none: each goes to a temporary name, and the three are
         renamed only once all are written. Returns the checkpoint's path."""
         path = Path(path)
-        file = path / CHECKPOINT_NAME if path.suffix != ".pt" else path
+        file = path / CHECKPOINT_NAME if path.suffix != ".pt" or path.is_dir() else path
         file.parent.mkdir(parents=True, exist_ok=True)
         # simulator.pt is the record; simulator.json its readable summary with the weights'
         # SHA-256, which load() checks field by field

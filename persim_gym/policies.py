@@ -13,6 +13,7 @@ plus a JSON card). ``persim behaviour train --env ENV_ID --out DIR`` retrains th
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
@@ -342,8 +343,12 @@ def train_policy(env_id: str, which: int | str, out: str | Path, seed: int = 0,
     agent = {k: v for k, v in agent.items() if k in fam.covariates}
     target = preset.test_target if which == "test" else preset.pure_target
     out = Path(out)
+    files.check_output_name(out, out.with_suffix(".json"))   # before the work, not after it
     run = {"env_id": fam.env_id, "which": str(which), "algo": preset.algo}
-    state = _checkpoint_state(out, run)
+    # a checkpoint resumes only the training that wrote it: the same seed and starting weights
+    settings = {"seed": seed,
+                "init_sha256": _sha256(files.read_regular_file(init, "--init")) if init else None}
+    state = _checkpoint_state(out, run, settings)
     budget = max_steps or preset.max_steps
     check_sb3_steps(preset.algo, preset.kwargs, 1, budget, settable=False)
     out.parent.mkdir(parents=True, exist_ok=True)   # after the checks: a refusal leaves no folder
@@ -377,7 +382,7 @@ def train_policy(env_id: str, which: int | str, out: str | Path, seed: int = 0,
             if progress:
                 print(f"[{SHORT_NAMES[fam.env_id]} {which}] step {self.num_timesteps}: "
                       f"return {mean:.1f} (target {target:g})", flush=True)
-            _save_checkpoint(self.model, out, run)
+            _save_checkpoint(self.model, out, {**run, **settings})
             return mean < target
 
     torch.set_num_threads(1)
@@ -387,17 +392,22 @@ def train_policy(env_id: str, which: int | str, out: str | Path, seed: int = 0,
                               progress_bar=False)
     seconds = time.perf_counter() - t0
     returns = evaluate(model, env_id, agent, 20, seed=20_000)
-    with atomic_target(out) as tmp:
+    deferred = files.DeferredSignals()   # the zip and its card replace an old pair together
+    with contextlib.ExitStack() as stack:
+        stack.callback(deferred.end)
+        tmp = stack.enter_context(atomic_target(out))
         model.save(tmp)
         same_bytes_zip(tmp)
-        digest = _sha256(files.read_regular_file(tmp, "policy file"))
-    card = PolicyCard(env_id=fam.env_id, which=str(which), agent=agent, algo=preset.algo,
-                      steps=int(model.num_timesteps), seed=seed, target=target,
-                      train_seconds=round(seconds, 1), eval_episodes=20,
-                      return_mean=float(returns.mean()), return_std=float(returns.std()),
-                      init=str(init) if init else None,
-                      hyperparameters={k: v for k, v in preset.kwargs.items()}, policy_sha256=digest)
-    write_json_atomic(out.with_suffix(".json"), asdict(card), indent=2)
+        card = PolicyCard(env_id=fam.env_id, which=str(which), agent=agent, algo=preset.algo,
+                          steps=int(model.num_timesteps), seed=seed, target=target,
+                          train_seconds=round(seconds, 1), eval_episodes=20,
+                          return_mean=float(returns.mean()), return_std=float(returns.std()),
+                          init=str(init) if init else None,
+                          hyperparameters={k: v for k, v in preset.kwargs.items()},
+                          policy_sha256=_sha256(files.read_regular_file(tmp, "policy file")))
+        stack.enter_context(atomic_target(out.with_suffix(".json"))).write_text(
+            files.json_text(asdict(card), indent=2))
+        deferred.begin()
     _remove_checkpoint(out)
     return card
 
@@ -459,9 +469,10 @@ def _save_checkpoint(model: Any, out: Path, run: dict[str, str]) -> None:
     _remove_checkpoint(out, keep=(weights, buffer))
 
 
-def _checkpoint_state(out: Path, run: dict[str, str]) -> dict[str, Any] | None:
+def _checkpoint_state(out: Path, run: dict[str, str], settings: dict[str, Any]) -> dict[str, Any] | None:
     """The JSON state of the checkpoint beside ``out`` (``None``: none there). A checkpoint of
-    an older persim (an SB3 zip or pickled buffer) is refused, as is a damaged or foreign one."""
+    an older persim (an SB3 zip or pickled buffer) is refused, as is a damaged or foreign one, or
+    one a training of other ``settings`` (seed, starting weights) wrote."""
     for old in (out.with_name(out.stem + suffix) for suffix in _OLD_CHECKPOINTS):
         if old.exists():
             raise ValueError(f"{old} is a training checkpoint of an older persim and is not read: "
@@ -480,6 +491,12 @@ def _checkpoint_state(out: Path, run: dict[str, str]) -> dict[str, Any] | None:
     if not ok:
         raise ValueError(f"{file} is damaged or not a training checkpoint of {run['env_id']} "
                          f"{run['which']} ({run['algo']}); delete it to train from the start")
+    other = {k: state.get(k) for k, v in settings.items() if state.get(k) != v}
+    if other:
+        raise ValueError(f"{file} is the checkpoint of a training with other settings "
+                         f"({', '.join(f'{k} {v!r:.20}' for k, v in other.items())}; this one has "
+                         f"{', '.join(f'{k} {settings[k]!r:.20}' for k in other)}); rerun with its "
+                         f"settings, or delete it to train from the start")
     return state
 
 

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from persim_agent.cli import main
+from persim_agent.simulator import PersonalizedSimulator
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -903,3 +904,34 @@ def test_repair_waits_for_no_training_it_refuses_one_in_progress(cartpole_model,
     assert "is in use by another process" in capsys.readouterr().err
     assert not (model / "simulator.json").exists()
     assert main(["check", "--model", str(model), "--repair"]) == 0
+
+
+# ------------------------------------------------------------------ twenty-fourth hostile run
+def test_train_out_named_like_a_weights_file_is_the_folder_that_holds_them(cartpole_model, tmp_path, capsys):
+    """F1: ``--out m.pt`` trained every epoch, then refused: the folder it made was taken for the
+    weights file."""
+    out = tmp_path / "m_x.pt"
+    assert main(["train", "--dataset", "persim/cartpole/random-v0", "--out", str(out), "--epochs", "1"]) == 0
+    assert (out / "simulator.pt").is_file() and PersonalizedSimulator.load(out).members == 5
+
+
+@pytest.mark.parametrize("node", ["dir", "fifo"])
+def test_a_behaviour_policys_card_place_is_checked_before_it_trains(tmp_path, capsys, node):
+    """F2: a directory or FIFO at the card's name was refused after the training, leaving a zip
+    without its card."""
+    folder = tmp_path / "bp" / "cartpole"
+    folder.mkdir(parents=True)
+    card = folder / "train-agent-0.json"
+    card.mkdir() if node == "dir" else os.mkfifo(card)
+    _one_line_refusal(["behaviour", "train", "--env", "HeteroCartPole-v0", "--which", "0", "--steps", "2000",
+                       "--out", str(tmp_path / "bp")], f"{card} is a ", capsys)
+    assert sorted(p.name for p in folder.iterdir()) == ["train-agent-0.json"]
+
+
+def test_a_policys_card_place_is_checked_before_it_trains(cartpole_model, tmp_path, capsys):
+    """F3: a directory at ``--out DIR``'s policy.json was refused after training and evaluation."""
+    (tmp_path / "pt" / "policy.json").mkdir(parents=True)
+    _one_line_refusal(["policy", "train", "--model", str(cartpole_model), "--units", "0", "--algo", "ppo",
+                       "--steps", "512", "--episodes", "2", "--out", str(tmp_path / "pt")],
+                      "policy.json is a directory", capsys)
+    assert [p.name for p in (tmp_path / "pt").iterdir()] == ["policy.json"]

@@ -191,10 +191,15 @@ def test_interrupted_policy_training_resumes_from_its_weights_only_checkpoint(
     model = policies._algo_class("dqn")("MlpPolicy", gym.make("HeteroCartPole-v0"), device="cpu",
                                         **policies.PRESETS["HeteroCartPole-v0"].kwargs)
     run = {"env_id": "HeteroCartPole-v0", "which": "0", "algo": "dqn"}
-    policies._restore_checkpoint(model, out, policies._checkpoint_state(out, run))
+    settings = {"seed": 0, "init_sha256": None}
+    policies._restore_checkpoint(model, out, policies._checkpoint_state(out, run, settings))
     assert (model.num_timesteps, model._n_calls, model.replay_buffer.pos) == (2_500, seen["calls"], 2_499)
     assert np.array_equal(model.replay_buffer.observations, seen["obs"])
     assert all(torch.equal(v, seen["weights"][k]) for k, v in model.policy.state_dict().items())
+    # the twenty-fourth hostile run: a rerun of other settings continued it (its card recording them)
+    with pytest.raises(ValueError, match=r"is the checkpoint of a training with other settings \(seed 0; "
+                                         r"this one has seed 5\)"):
+        policies.train_policy("HeteroCartPole-v0", 0, out, seed=5, max_steps=5_000, progress=False)
     # the rerun continues to the budget, evaluating where an uncut run would, and cleans up
     card = policies.train_policy("HeteroCartPole-v0", 0, out, max_steps=5_000, progress=True)
     printed = [line.split(": ")[0] for line in capsys.readouterr().out.splitlines()]
@@ -317,7 +322,7 @@ def test_a_sac_checkpoint_keeps_its_entropy_coefficient_and_replay_buffer(tmp_pa
     trained.learn(200)
     policies._save_checkpoint(trained, out, run)
     fresh = _small_sac()
-    policies._restore_checkpoint(fresh, out, policies._checkpoint_state(out, run))
+    policies._restore_checkpoint(fresh, out, policies._checkpoint_state(out, run, {}))
     assert torch.equal(fresh.log_ent_coef, trained.log_ent_coef) and fresh.num_timesteps == 200
     assert np.array_equal(fresh.replay_buffer.actions, trained.replay_buffer.actions)
     assert all(torch.equal(v, trained.policy.state_dict()[k]) for k, v in fresh.policy.state_dict().items())
@@ -351,7 +356,7 @@ def test_a_damaged_behaviour_checkpoint_is_refused_at_resume(tmp_path, damage):
         data[len(data) // 2] ^= 0x01
         target.write_bytes(bytes(data))
     with pytest.raises(ValueError, match="checkpoint files are missing, damaged or do not fit"):
-        policies._restore_checkpoint(_small_sac(), out, policies._checkpoint_state(out, run))
+        policies._restore_checkpoint(_small_sac(), out, policies._checkpoint_state(out, run, {}))
 
 
 def test_a_name_read_from_a_dataset_never_steers_a_path_outside_out(tmp_path, cartpole_dataset, capsys):
