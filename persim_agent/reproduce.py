@@ -12,6 +12,7 @@ import base64
 import contextlib
 import dataclasses
 import re
+import tempfile
 import time
 import warnings
 from dataclasses import asdict, dataclass, field
@@ -28,8 +29,8 @@ from persim_agent.presets import PAPER_EPOCHS
 from persim_agent.simulator import PersonalizedSimulator
 import persim_gym
 from persim_gym import datasets, family
-from persim_core.files import (TRAINING_LOCK, exclusive_lock, json_text, refuse_links_below,
-                               save_figure_atomic, write_together)
+from persim_core.files import (TRAINING_LOCK, check_output_name, exclusive_lock, json_text,
+                               refuse_links_below, save_figure_atomic, write_together)
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES
 from persim_core.tables import format_return, format_table
 
@@ -93,19 +94,23 @@ def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, s
     budget = budget or BUDGETS[mode][env_id]
     out = Path(out or default_out(env_id, mode))
     # every folder and file written below --out: a link planted there would take them elsewhere
+    files = (*(f"{n}-{p}.png" for p in budget.policies for n in ("prediction", "agent-factors")),
+             "persim-vs-pooled.png", "results.json", "report.md", "report.html")
     refuse_links_below(out, *(Path("models") / f"{p}-{k}" for p in budget.policies
-                              for k in ("persim", "pooled")),
-                       *(f"{n}-{p}.png" for p in budget.policies for n in ("prediction", "agent-factors")),
-                       "persim-vs-pooled.png", "results.json", "report.md", "report.html")
+                              for k in ("persim", "pooled")), *files)
+    check_output_name(*(out / f for f in files))   # a directory or FIFO there: refused before the work
     out.mkdir(parents=True, exist_ok=True)
     with contextlib.ExitStack() as locks:   # no training writes into a model folder while this runs
         for folder in (out / "models" / f"{p}-{k}" for p in budget.policies for k in ("persim", "pooled")):
             locks.enter_context(exclusive_lock(folder / TRAINING_LOCK,
                                                f"{folder} (a training writing there)"))
-        return _reproduce(env_id, mode, budget, out, seed, progress, backend, address)
+        # the pictures are drawn into a private folder and renamed into --out with the report
+        # that shows them, so an interrupted run leaves the old report and its pictures
+        staged = locks.enter_context(tempfile.TemporaryDirectory(dir=out, prefix=".persim-pictures-"))
+        return _reproduce(env_id, mode, budget, out, Path(staged), seed, progress, backend, address)
 
 
-def _reproduce(env_id: str, mode: str, budget: Budget, out: Path, seed: int, progress: bool,
+def _reproduce(env_id: str, mode: str, budget: Budget, out: Path, staged: Path, seed: int, progress: bool,
                backend: str | None, address: str | None) -> Path:
     where = {"backend": backend, "address": address}
     episodes = budget.reward_episodes * budget.reward_repetitions
@@ -143,19 +148,19 @@ def _reproduce(env_id: str, mode: str, budget: Budget, out: Path, seed: int, pro
             if kind == "persim":
                 pictures.append((f"{policy} data: PerSim prediction vs truth (paper protocol)",
                                  plot_predictions(pred["paper"][:2], env_id,
-                                                  out / f"prediction-{policy}.png")))
+                                                  staged / f"prediction-{policy}.png")))
         mpc = RewardSettings("mpc", plan_of(sims["persim"]), episodes, seed)
         true = evaluate_reward(sims["persim"], dataclasses.replace(mpc, planner="true-mpc"),
                                progress=progress, **where)
         cell["planner"] = mpc.record()
         cell["true_env_mpc"] = [experiment.reward_record(r, budget.reward_repetitions) for r in true]
         pictures.append((f"{policy} data: learned agent factors",
-                         plot_agent_factors(sims["persim"], out / f"agent-factors-{policy}.png")[0]))
+                         plot_agent_factors(sims["persim"], staged / f"agent-factors-{policy}.png")[0]))
         results["datasets"][policy] = cell
     results["seconds"] = round(time.perf_counter() - t0, 1)
     results["provenance"] = provenance()
     pictures.insert(0, ("PerSim against the pooled model: prediction error per test agent",
-                        plot_persim_vs_pooled(results, out / "persim-vs-pooled.png")))
+                        plot_persim_vs_pooled(results, staged / "persim-vs-pooled.png")))
     return _write_report(results, pictures, out)
 
 
@@ -236,8 +241,8 @@ def _verdict(env_id: str, policy: str, cell: dict[str, Any]) -> str:
 
 
 def _write_report(results: dict[str, Any], pictures: list[tuple[str, Path]], out: Path) -> Path:
-    """``results.json``, ``report.md`` and ``report.html`` (the pictures embedded), renamed into
-    ``out`` together."""
+    """``results.json``, ``report.md``, ``report.html`` (the pictures embedded) and the pictures
+    (drawn elsewhere, taken by name), renamed into ``out`` together."""
     env_id, budget, prov = results["env_id"], results["budget"], results["provenance"]
     reps = budget.get("reward_repetitions", 1)
     m = prov["machine"]
@@ -293,8 +298,10 @@ def _write_report(results: dict[str, Any], pictures: list[tuple[str, Path]], out
                   _verdict(env_id, policy, cell), ""]
     lines += [f"![{title}]({path.name})" for title, path in pictures]
     text = "\n".join(lines) + "\n"
-    write_together({out / "results.json": json_text(results),
-                    out / "report.md": text, out / "report.html": markdown_to_html(text, out)})
+    staged = {path.name: path for _, path in pictures}
+    write_together({**{out / name: path.read_bytes() for name, path in staged.items()},
+                    out / "results.json": json_text(results), out / "report.md": text,
+                    out / "report.html": markdown_to_html(text, pictures[0][1].parent if pictures else out)})
     return out / "report.md"
 
 

@@ -38,6 +38,26 @@ def test_reproduce_writes_a_report_with_tables_and_pictures(tmp_path, monkeypatc
     assert len(main) == 11 and all(len(r) == 13 for r in main) and main[0][4] == "paper RMSE"
     assert (tmp_path / "out" / "models" / "random-persim" / "simulator.pt").exists()
     _check_in_a_browser(tmp_path / "out" / "report.html", tables, tmp_path)
+    # the twenty-fourth hostile run (F5): an interrupted rerun left the old report beside its new
+    # pictures; the report, its pictures and results are replaced together or not at all
+    from persim_agent import reproduce as module
+
+    files = ["report.md", "report.html", "results.json", "prediction-random.png", "agent-factors-random.png",
+             "persim-vs-pooled.png"]
+    before = {f: (tmp_path / "out" / f).read_bytes() for f in files}
+
+    def interrupted(*args):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(module, "plot_persim_vs_pooled", interrupted)   # the last picture drawn
+    with pytest.raises(KeyboardInterrupt):
+        reproduce("HeteroCartPole-v0", out=tmp_path / "out", progress=False, budget=tiny, seed=1)
+    assert {f: (tmp_path / "out" / f).read_bytes() for f in files} == before
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == sorted([*files, "models"])
+    # F4: a directory where a report goes is refused before the work
+    (tmp_path / "out2" / "report.md").mkdir(parents=True)
+    with pytest.raises(FileExistsError, match="report.md is a directory, where persim writes a file"):
+        reproduce("HeteroCartPole-v0", out=tmp_path / "out2", progress=False, budget=tiny)
+    assert [p.name for p in (tmp_path / "out2").iterdir()] == ["report.md"]
 
 
 def _check_in_a_browser(page, tables, tmp_path):
