@@ -248,8 +248,7 @@ def _cmd_data_card(args: argparse.Namespace) -> int:
     ids = _renamed_positional(args, "dataset_id", "--dataset", "dataset")
     for dataset_id in ids:
         cards.check_cardable(dataset_id)
-    written = [cards.write_card(dataset_id, Path(args.out) / "cards", args.force) for dataset_id in ids]
-    written.append(cards.write_index(Path(args.out)))
+    written = cards.write_cards(ids, Path(args.out), args.force)
     for path in written:   # after the files: a reader of stdout that leaves early loses none
         print(f"wrote {path}")
     return 0

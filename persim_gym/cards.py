@@ -10,8 +10,7 @@ from typing import Any
 from persim_core import paper
 from persim_gym import family
 from persim_gym.datasets import PLAIN_NAME, default_dataset_id, load_dataset, persim_metadata, statistics
-from persim_core.files import (check_output_name, keep_as_evidence, read_json_file, write_text_atomic,
-                               write_together)
+from persim_core.files import check_output_name, keep_as_evidence, read_json_file, write_together
 from persim_gym.policies import POLICY_NAMES, SHIPPED_POLICIES, SHORT_NAMES, policy_sha256
 from persim_core.tables import format_table
 
@@ -27,15 +26,38 @@ def check_cardable(dataset_id: str, policy: str | None = None) -> None:
                          f"{', '.join(POLICY_NAMES)}; refusing to write its card")
 
 
+def write_cards(dataset_ids: list[str], out: Path | None = None, force: bool = False) -> list[Path]:
+    """Write the cards of local datasets into ``out/cards`` and the index ``out/README.md``
+    (default ``datasets/``): every card is made and checked first, then all files are renamed
+    into place together once all are written (a refusal or a failed write leaves every one as it
+    was); returns the Markdown cards' paths and the index's. A card already there that records
+    other arrays or physics (another ``sha256`` or ``units_sha256``: the dataset was rebuilt or
+    damaged) is replaced only with ``force``, and then kept beside as ``<card>.replaced-<time>``."""
+    out = Path(out or DATASETS_DIR)
+    made = [_card(dataset_id, out / "cards", force) for dataset_id in dataset_ids]
+    files = {path: text for card, _ in made for path, text in card.items()}
+    readme, index = _index(out, {path: json.loads(text) for path, text in files.items()
+                                 if path.suffix == ".json"})
+    for _, replaced in made:
+        for f in replaced:
+            keep_as_evidence(f)
+    (out / "cards").mkdir(parents=True, exist_ok=True)   # once the cards are made: a refusal leaves no folder
+    write_together({**files, readme: index})
+    return [*(path for path in files if path.suffix == ".md"), readme]
+
+
 def write_card(dataset_id: str, out_dir: Path | None = None, force: bool = False) -> Path:
-    """Write the card of a local dataset, its ``.json`` and ``.md`` renamed into place together
-    once both are written (a failed write leaves neither changed); returns the Markdown file's
-    path. A card already there that records other arrays (another SHA-256: the dataset was
-    rebuilt or damaged) is replaced only with ``force``, and then kept beside as
-    ``<card>.replaced-<time>``."""
+    """:func:`write_cards` of one dataset into ``out_dir`` (default ``datasets/cards``), the index
+    beside it; returns the card's Markdown file."""
+    out_dir = Path(out_dir or DATASETS_DIR / "cards")
+    return write_cards([dataset_id], out_dir.parent, force)[0]
+
+
+def _card(dataset_id: str, out_dir: Path, force: bool) -> tuple[dict[Path, str], list[Path]]:
+    """The card of a local dataset (its ``.json`` and ``.md`` texts by path), and the old card
+    files to keep as evidence before they are replaced."""
     st = statistics(dataset_id)
     check_cardable(dataset_id, st["policy"])
-    out_dir = Path(out_dir or DATASETS_DIR / "cards")
     # the published datasets' cards are <env>-<policy>; any other id is named by itself, so that
     # two datasets of one env and policy never share (and silently replace) one card
     published = dataset_id == default_dataset_id(st["env_id"], st["policy"])
@@ -45,7 +67,7 @@ def write_card(dataset_id: str, out_dir: Path | None = None, force: bool = False
                          f"inside {out_dir}); refusing")
     no_link(out_dir)
     check_output_name(out_dir / f"{stem}.json", out_dir / f"{stem}.md", out_dir.parent / "README.md")
-    _check_card_is_ours(out_dir / f"{stem}.json", dataset_id, st, force)
+    replaced = _check_card_is_ours(out_dir / f"{stem}.json", dataset_id, st, force)
     meta = persim_metadata(load_dataset(dataset_id))
     units = meta["units"]
     fam = family(st["env_id"])
@@ -65,9 +87,7 @@ def write_card(dataset_id: str, out_dir: Path | None = None, force: bool = False
                            [["ours"] + st["test_agent_returns"]]
                            + ([["paper (Table 5)"] + ref["test_agent_return"][:n]] if ref else []))
             + "\n")
-    out_dir.mkdir(parents=True, exist_ok=True)   # once the card is made: a refusal leaves no folder
-    write_together({out_dir / f"{stem}.json": json.dumps(st, indent=2) + "\n", out_dir / f"{stem}.md": text})
-    return out_dir / f"{stem}.md"
+    return {out_dir / f"{stem}.json": json.dumps(st, indent=2) + "\n", out_dir / f"{stem}.md": text}, replaced
 
 
 def _provenance(st: dict, units: list[dict], published: bool, dataset_id: str,
@@ -107,19 +127,19 @@ def _shipped_sha256(env_id: str, name: str) -> str | None:
         return None
 
 
-def _check_card_is_ours(card: Path, dataset_id: str, st: dict[str, Any], force: bool) -> None:
+def _check_card_is_ours(card: Path, dataset_id: str, st: dict[str, Any], force: bool) -> list[Path]:
     """Refuse to replace the card of another dataset (``a/b-v0`` and ``a-b-v0`` name one file),
     or, without ``force``, one recording other arrays or another unit table than the dataset's
-    statistics ``st`` now (kept beside with ``force``); an unreadable one is replaced (a card is
-    derived from its dataset)."""
+    statistics ``st`` now; returns the files to keep beside as evidence (with ``force``). An
+    unreadable card is replaced (a card is derived from its dataset)."""
     if not card.exists():
-        return
+        return []
     try:
         old = read_json_file(card, "dataset card")
         other = old.get("dataset_id")
         recorded = {key: old.get(key) for key in ("sha256", "units_sha256")}
     except (OSError, ValueError, AttributeError):
-        return
+        return []
     if isinstance(other, str) and other != dataset_id:
         raise ValueError(f"{card} is the card of dataset {other!r}, not of {dataset_id!r}; give another "
                          f"--out or remove that card")
@@ -129,23 +149,22 @@ def _check_card_is_ours(card: Path, dataset_id: str, st: dict[str, Any], force: 
                 raise ValueError(f"dataset {dataset_id!r} is not the one its card {card} records ({key} "
                                  f"{st[key][:12]}..., the card {was[:12]}...): rebuilt or damaged; pass "
                                  f"--force to replace the card (the old one is kept beside it)")
-            for f in (card, card.with_suffix(".md")):
-                keep_as_evidence(f)
-            return
+            return [card, card.with_suffix(".md")]
+    return []
 
 
 def check_index_links(out_dir: Path) -> None:
     """Refuse a symbolic link at the index ``README.md`` or at a card file it is built from: an
     index of the cards in this folder, never of a file a link reaches (checked before a command
-    writes any card, and by :func:`write_index`)."""
+    writes any card, and by :func:`write_cards`)."""
     no_link(out_dir / "README.md")
     for card in (out_dir / "cards").glob("*.json"):
         no_link(card)
 
 
-def write_index(out_dir: Path | None = None) -> Path:
-    """Regenerate the statistics table of ``datasets/README.md`` from the cards present."""
-    out_dir = Path(out_dir or DATASETS_DIR)
+def _index(out_dir: Path, pending: dict[Path, dict[str, Any]]) -> tuple[Path, str]:
+    """The index ``out_dir/README.md`` and its text: the statistics table of the cards present,
+    or about to be written (``pending``: card path to its fields)."""
     check_index_links(out_dir)
     rows = []
     for env_id, short in SHORT_NAMES.items():
@@ -154,12 +173,12 @@ def write_index(out_dir: Path | None = None) -> Path:
             ref = paper.lookup("dataset_stats", env_id, policy)
             paper_cols = ([_fmt(ref["test_agent_return"]), ref["avg_return"], ref["avg_length"]]
                           if ref else ["-", "-", "-"])
-            if not card.exists():
+            if not card.exists() and card not in pending:
                 rows.append([short_id(env_id, policy), "not built", "", "", "",
                              *paper_cols])
                 continue
             try:
-                st = read_json_file(card, "dataset card")   # never a read that blocks
+                st = pending.get(card) or read_json_file(card, "dataset card")   # never a read that blocks
                 rows.append([st["dataset_id"], st["units"], _fmt(st["test_agent_returns"]),
                              round(st["return_mean"], 2), round(st["length_mean"], 2),
                              *paper_cols])
@@ -173,8 +192,7 @@ def write_index(out_dir: Path | None = None) -> Path:
     readme = out_dir / "README.md"
     check_output_name(readme)
     head = readme.read_text().split("<!-- stats -->")[0] if readme.exists() else "# Datasets\n\n"
-    write_text_atomic(readme, head + "<!-- stats -->\n" + table + "\n")
-    return readme
+    return readme, head + "<!-- stats -->\n" + table + "\n"
 
 
 def no_link(path: Path) -> None:

@@ -441,6 +441,28 @@ def test_physics_edited_in_every_place_a_build_writes_it_changes_units_sha256(ca
             f"{before['units_sha256'][:12]}...)") in capsys.readouterr().err
 
 
+def test_data_card_of_several_datasets_checks_them_all_before_writing_any(cartpole_data, tmp_path,
+                                                                          capsys):
+    """The twenty-fourth hostile run (F7): ``data card A B`` wrote A's card, then refused B's (a
+    rebuilt dataset), leaving an index that did not list A."""
+    from persim_gym import datasets
+
+    assert main(["data", "card", DS, "--out", str(tmp_path)]) == 0
+    def files():
+        return {p.name: p.read_bytes() for p in [tmp_path / "README.md", *(tmp_path / "cards").iterdir()]}
+    before = files()
+    datasets.build("HeteroCartPole-v0", "random", 5, seed=7, progress=False, force=True)
+    datasets.build("HeteroMountainCar-v0", "random", 5, seed=0, progress=False)
+    capsys.readouterr()
+    assert main(["data", "card", "persim/mountaincar/random-v0", DS, "--out", str(tmp_path)]) == 2
+    assert "is not the one its card" in capsys.readouterr().err
+    assert files() == before
+    assert main(["data", "card", "persim/mountaincar/random-v0", DS, "--out", str(tmp_path), "--force"]) == 0
+    rows = {r.split("|")[1].strip(): r.split("|")[2].strip() for r in (tmp_path / "README.md").read_text()
+            .splitlines() if r.startswith("| persim/")}
+    assert rows["persim/mountaincar/random-v0"] == rows["persim/cartpole/random-v0"] == "5"
+
+
 def test_data_list_skips_a_dataset_with_a_malformed_persim_field(cartpole_data, capsys):
     bad = cartpole_data.parent.parent / "bad-v0"
     shutil.copytree(cartpole_data.parent, bad)
