@@ -448,6 +448,7 @@ def test_data_card_of_several_datasets_checks_them_all_before_writing_any(cartpo
     from persim_gym import datasets
 
     assert main(["data", "card", DS, "--out", str(tmp_path)]) == 0
+
     def files():
         return {p.name: p.read_bytes() for p in [tmp_path / "README.md", *(tmp_path / "cards").iterdir()]}
     before = files()
