@@ -43,13 +43,14 @@ def main() -> None:
             seconds = time.perf_counter() - t0
             st = datasets.statistics(ds.spec.dataset_id)
             want = json.loads(card.read_text())
-            # a card older than units_sha256 records the arrays' hash only
-            match = all(st[k] == want[k] for k in ("sha256", "units_sha256") if k in want)
+            # a card older than recipe_sha256 records the arrays' hash only
+            match = all(st[k] == want[k] for k in ("sha256", "recipe_sha256") if k in want)
             cells.append({"dataset_id": ds.spec.dataset_id, "seconds": round(seconds, 1),
                           "sha256": st["sha256"], "card_sha256": want["sha256"],
-                          "units_sha256": st["units_sha256"], "card_units_sha256": want.get("units_sha256"),
+                          "recipe_sha256": st["recipe_sha256"],
+                          "card_recipe_sha256": want.get("recipe_sha256"),
                           "same": match})
-            rows.append([ds.spec.dataset_id, f"{seconds:.0f}", st["sha256"][:16], st["units_sha256"][:16],
+            rows.append([ds.spec.dataset_id, f"{seconds:.0f}", st["sha256"][:16], st["recipe_sha256"][:16],
                          "yes" if match else "**no**"])
             print(rows[-1], flush=True)
     same = sum(c["same"] for c in cells)
@@ -57,7 +58,7 @@ def main() -> None:
     text = (f"# Rebuilt datasets against their cards (`python benchmarks/rebuild_datasets.py "
             f"{' '.join(sys.argv[1:])}`)\n\n{same} of {len(cells)} rebuilt datasets have their card's "
             f"SHA-256s, on {machine['cpu']} ({machine['isa']}).\n\n"
-            + format_table(["dataset", "build s", "sha256", "units_sha256", "same as card"], rows) + "\n")
+            + format_table(["dataset", "build s", "sha256", "recipe_sha256", "same as card"], rows) + "\n")
     print(text)
     write_json_atomic(args.out + ".json", {"backend": args.backend, "machine": machine, "datasets": cells})
     write_text_atomic(args.out + ".md", text)

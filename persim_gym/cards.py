@@ -31,7 +31,7 @@ def write_cards(dataset_ids: list[str], out: Path | None = None, force: bool = F
     (default ``datasets/``): every card is made and checked first, then all files are renamed
     into place together once all are written (a refusal or a failed write leaves every one as it
     was); returns the Markdown cards' paths and the index's. A card already there that records
-    other arrays or physics (another ``sha256`` or ``units_sha256``: the dataset was rebuilt or
+    other arrays or another recipe (``sha256``, ``recipe_sha256``: the dataset was rebuilt or
     damaged) is replaced only with ``force``, and then kept beside as ``<card>.replaced-<time>``."""
     out = Path(out or DATASETS_DIR)
     made = [_card(dataset_id, out / "cards", force) for dataset_id in dataset_ids]
@@ -111,12 +111,13 @@ def _provenance(st: dict, units: list[dict], published: bool, dataset_id: str,
         return (f"{st['units']} agents of {st['env_id']} (units 0-4: the family's test agents, the rest "
                 f"uniform over the training ranges), one trajectory each, behaviour policy "
                 f"`{st['policy']}`.\n\nRebuild: `{base} --agents {st['units']} --seed {st['seed']}{named}`; "
-                f"the same `sha256` proves the same arrays, the same `units_sha256` the same physics.{where}")
+                f"the same `sha256` proves the same arrays, the same `recipe_sha256` the same env, policy, "
+                f"seed and physics.{where}")
     return (f"{st['units']} agents of {st['env_id']} given by an agents file (the list `persim.units` of "
             f"the dataset's `metadata.json`, in unit order), one trajectory each, behaviour policy "
             f"`{st['policy']}`.\n\nRebuild: write that list to `agents.json`, then `{base} --agents-file "
             f"agents.json --seed {st['seed']}{named}`; the same `sha256` proves the same arrays, the same "
-            f"`units_sha256` the same physics.{where}")
+            f"`recipe_sha256` the same env, policy, seed and physics.{where}")
 
 
 def _shipped_sha256(env_id: str, name: str) -> str | None:
@@ -137,7 +138,7 @@ def _check_card_is_ours(card: Path, dataset_id: str, st: dict[str, Any], force: 
     try:
         old = read_json_file(card, "dataset card")
         other = old.get("dataset_id")
-        recorded = {key: old.get(key) for key in ("sha256", "units_sha256")}
+        recorded = {key: old.get(key) for key in ("sha256", "recipe_sha256")}
     except (OSError, ValueError, AttributeError):
         return []
     if isinstance(other, str) and other != dataset_id:

@@ -504,7 +504,7 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
                 ds = minari.create_dataset_from_buffers(
                     dataset_id=dataset_id, buffer=buffers, env=gym.make(fam.env_id),
                     eval_env=gym.make(fam.env_id, **fam.test_agents[eval_unit(fam.env_id)]),
-                    algorithm_name=f"persim behaviour policy {policy!r}",
+                    algorithm_name=f"{_ALGORITHM}{policy!r}",
                     author={"persim developers"}, code_permalink=code_permalink(),
                     description=f"{fam.env_id}: one trajectory for each of {len(units)} agents with "
                                 f"their own physics, behaviour policy {policy!r}, seed {seed}.",
@@ -961,7 +961,47 @@ def _checked_episodes(ds: minari.MinariDataset, meta: dict[str, Any]) -> list[di
     episodes = _episodes(ds)
     _check_episodes(episodes, meta["env_id"], source)
     _check_episode_units(episodes, meta["units"], source, "combined_from" not in meta)
+    if "combined_from" not in meta:
+        _check_episode_starts(ds, meta, source)
     return episodes
+
+
+#: minari's ``algorithm_name`` of a build, before the policy's quoted name
+_ALGORITHM = "persim behaviour policy "
+
+
+def _check_episode_starts(ds: minari.MinariDataset, meta: dict[str, Any], source: str) -> None:
+    """Each episode of a build records how it was reset: its unit's physics (``options``) and the
+    seed drawn from the build's seed and its unit (``SeedSequence([seed, unit])``); minari's
+    metadata names the build's policy. An edited seed or policy in persim's metadata, or an
+    episode's reset edited in the file, is refused."""
+    import h5py
+
+    rebuild = "rebuild it with `persim data build ... --force`"
+    algorithm = ds.storage.metadata.get("algorithm_name")   # minari's record of the build's policy
+    if isinstance(algorithm, str) and algorithm.startswith(_ALGORITHM) \
+            and algorithm != f"{_ALGORITHM}{meta['policy']!r}":
+        raise ValueError(f"{source}: its metadata records behaviour policy {meta['policy']!r}, but it was "
+                         f"built by {algorithm.removeprefix(_ALGORITHM)}; {rebuild}")
+    seed = meta["seed"]
+    try:
+        with h5py.File(ds.storage._file_path, "r") as f:   # the pinned file load_dataset checked
+            for i, unit in enumerate(meta["units"]):
+                attrs = f[f"episode_{i}"].attrs
+                params = {k.removeprefix("options/params/"): float(attrs[k]) for k in attrs
+                          if k.startswith("options/params/")}
+                if set(params) != set(unit) or any(float(params[k]) != v for k, v in unit.items()):
+                    raise ValueError(f"{source}: episode {i} was reset with {params or 'no physics'}, but "
+                                     f"the unit table gives {unit}; {rebuild}")
+                want = int(np.random.SeedSequence([seed, i]).generate_state(1)[0]) \
+                    if isinstance(seed, int) and not isinstance(seed, bool) and seed >= 0 else None
+                got = attrs.get("seed")
+                if want is None or got is None or int(got) != want:
+                    raise ValueError(f"{source}: episode {i} was reset with seed {got}, not the one the "
+                                     f"build's seed {seed!r} gives ({want}); {rebuild}")
+    except (KeyError, TypeError, OSError) as e:   # a group or attribute h5py cannot give
+        raise ValueError(f"{source}: its episodes do not record how they were reset ({type(e).__name__}); "
+                         f"{rebuild}") from None
 
 
 def load_transitions(dataset_id: str) -> Transitions:
@@ -988,18 +1028,21 @@ def load_transitions(dataset_id: str) -> Transitions:
     )
 
 
-def units_sha256(units: list[dict[str, float]]) -> str:
-    """SHA-256 of a unit table (each unit's physics) as canonical JSON: keys sorted, no spaces,
-    floats as Python writes them (exact)."""
-    text = json.dumps([{k: float(v) for k, v in u.items()} for u in units], sort_keys=True,
-                      separators=(",", ":"))
+def recipe_sha256(env_id: str, policy: str, seed: Any, units: list[dict[str, float]]) -> str:
+    """SHA-256 of what a build was asked for (env id, behaviour policy, seed and the unit table:
+    every unit's physics) as canonical JSON: keys sorted, no spaces, floats as Python writes them
+    (exact). Rebuilt on any CPU, a dataset has the same one."""
+    text = json.dumps({"env_id": env_id, "policy": policy, "seed": seed,
+                       "units": [{k: float(v) for k, v in u.items()} for u in units]},
+                      sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()
 
 
 def statistics(dataset_id: str) -> dict[str, Any]:
     """Units, episodes, transitions, return and length statistics, the test agents' returns, and
-    two content hashes: ``sha256`` over all arrays in episode order, ``units_sha256`` over the
-    unit table (:func:`units_sha256`; the episodes' infos are checked against it)."""
+    two content hashes: ``sha256`` over all arrays in episode order, ``recipe_sha256`` over what
+    the build was asked for (:func:`recipe_sha256`; the episodes' infos, options and seeds are
+    checked against it)."""
     ds = load_dataset(dataset_id)
     meta = persim_metadata(ds)
     h = hashlib.sha256()
@@ -1019,7 +1062,7 @@ def statistics(dataset_id: str) -> dict[str, Any]:
         "length_mean": float(n.mean()), "length_min": int(n.min()), "length_max": int(n.max()),
         "test_agent_returns": [float(x) for x in r[:5]],
         "build_seconds": meta.get("build_seconds"), "sha256": h.hexdigest(),
-        "units_sha256": units_sha256(meta["units"]),
+        "recipe_sha256": recipe_sha256(meta["env_id"], meta["policy"], meta["seed"], meta["units"]),
     }
 
 

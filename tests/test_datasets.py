@@ -62,10 +62,10 @@ def test_recorded_physics_produced_the_data():
     assert not np.array_equal(other, ep.observations[1:6])
 
 
-def test_a_built_datasets_units_sha256_is_that_of_its_unit_table_and_every_committed_card_records_its_draw():
-    """``units_sha256`` hashes the physics of every unit: a build's is the hash of the family's draw,
-    so the committed cards (whose rebuild command is ``--agents N --seed S``) can be checked
-    without their datasets."""
+def test_a_built_datasets_recipe_sha256_is_that_of_its_recipe_and_every_committed_card_records_its_own():
+    """``recipe_sha256`` hashes env, policy, seed and the physics of every unit: a build's is the
+    hash of the family's draw, so the committed cards (whose rebuild command is ``--agents N --seed
+    S``) can be checked without their datasets."""
     from pathlib import Path
 
     from persim_gym import family
@@ -73,15 +73,19 @@ def test_a_built_datasets_units_sha256_is_that_of_its_unit_table_and_every_commi
     datasets.build("HeteroCartPole-v0", "random", 6, seed=3, progress=False)
     st = datasets.statistics("persim/cartpole/random-v0")
     draw = family("HeteroCartPole-v0").sample_agents(6, 3)
-    assert st["units_sha256"] == datasets.units_sha256(draw) != datasets.units_sha256(draw[::-1])
+    want = datasets.recipe_sha256("HeteroCartPole-v0", "random", 3, draw)
+    assert st["recipe_sha256"] == want != datasets.recipe_sha256("HeteroCartPole-v0", "random", 3, draw[::-1])
+    assert want != datasets.recipe_sha256("HeteroCartPole-v0", "random", 4, draw)
+    assert want != datasets.recipe_sha256("HeteroCartPole-v0", "pure", 3, draw)
     cards = sorted((Path(__file__).parents[1] / "datasets" / "cards").glob("*.json"))
     assert len(cards) == 16
     for file in cards:
         card = json.loads(file.read_text())
         assert f"--agents {card['units']} --seed {card['seed']}" in file.with_suffix(".md").read_text()
-        want = datasets.units_sha256(family(card["env_id"]).sample_agents(card["units"], card["seed"]))
-        assert card["units_sha256"] == want, file.name
-        assert f"| units_sha256    | {want} |" in file.with_suffix(".md").read_text(), file.name
+        draw = family(card["env_id"]).sample_agents(card["units"], card["seed"])
+        want = datasets.recipe_sha256(card["env_id"], card["policy"], card["seed"], draw)
+        assert card["recipe_sha256"] == want, file.name
+        assert f"| recipe_sha256   | {want} |" in file.with_suffix(".md").read_text(), file.name
 
 
 def test_recover_environment_gives_the_agent_asked_for():

@@ -416,11 +416,11 @@ def test_episodes_that_contradict_the_unit_table_are_refused(cartpole_data, dama
         datasets.load_transitions(DS)
 
 
-def test_physics_edited_in_every_place_a_build_writes_it_changes_units_sha256(cartpole_data, tmp_path,
-                                                                              capsys):
+def test_physics_edited_in_every_place_a_build_writes_it_changes_recipe_sha256(cartpole_data, tmp_path,
+                                                                               capsys):
     """The twenty-third hostile run (F2): unit 3's length edited consistently in the unit table, the
     episode's options and its infos passed every check, and the arrays' ``sha256`` (hence the card)
-    stayed the same. ``units_sha256`` names the change, and the card refuses to be replaced by it."""
+    stayed the same. ``recipe_sha256`` names the change, and the card refuses to be replaced by it."""
     import h5py
 
     from persim_gym import cards, datasets
@@ -434,11 +434,49 @@ def test_physics_edited_in_every_place_a_build_writes_it_changes_units_sha256(ca
         ep["infos/length"][:] = 0.5
     assert datasets.load_transitions(DS).units[3]["length"] == 0.5   # consistent: it still loads
     after = datasets.statistics(DS)
-    assert after["sha256"] == before["sha256"] and after["units_sha256"] != before["units_sha256"]
-    assert json.loads(card.read_text())["units_sha256"] == before["units_sha256"]
+    assert after["sha256"] == before["sha256"] and after["recipe_sha256"] != before["recipe_sha256"]
+    assert json.loads(card.read_text())["recipe_sha256"] == before["recipe_sha256"]
     assert main(["data", "card", DS, "--out", str(tmp_path)]) == 2
-    assert (f"is not the one its card {card} records (units_sha256 {after['units_sha256'][:12]}..., the card "
-            f"{before['units_sha256'][:12]}...)") in capsys.readouterr().err
+    assert (f"is not the one its card {card} records (recipe_sha256 {after['recipe_sha256'][:12]}..., "
+            f"the card {before['recipe_sha256'][:12]}...)") in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("edit, message", [
+    ("meta seed", r"episode 0 was reset with seed \d+, not the one the build's seed 1 gives"),
+    ("options", r"episode 2 was reset with \{.*'force': 14\.0.*\}, but the unit table gives"),
+    ("episode seed", r"episode 3 was reset with seed 7, not the one the build's seed 0 gives")])
+def test_an_edited_build_seed_or_episode_reset_is_refused(cartpole_data, edit, message):
+    """The twenty-fourth hostile run (F8): the metadata's seed (the card's rebuild command then built
+    other arrays), one episode's physics in its reset options, or its reset seed, edited alone,
+    were accepted by `data info`, `data card` and `train`."""
+    import h5py
+
+    from persim_gym import datasets
+
+    if edit == "meta seed":
+        _edit_metadata(cartpole_data, lambda m: m["persim"].update(seed=1))
+    else:
+        with h5py.File(cartpole_data / "main_data.hdf5", "r+") as f:
+            if edit == "options":
+                f["episode_2"].attrs["options/params/force"] = 14.0
+            else:
+                f["episode_3"].attrs["seed"] = 7
+    with pytest.raises(ValueError, match=message):
+        datasets.load_transitions(DS)
+
+
+def test_a_relabelled_policy_is_refused_and_changes_the_recipe(cartpole_data):
+    """F8: ``persim.policy`` edited from random to pure-eps40 was accepted, and carded."""
+    from persim_gym import datasets
+
+    before = datasets.statistics(DS)["recipe_sha256"]
+    _edit_metadata(cartpole_data, lambda m: m["persim"].update(policy="pure-eps40"))
+    with pytest.raises(ValueError, match="records behaviour policy 'pure-eps40', but it was built by "
+                                         "'random'"):
+        datasets.load_transitions(DS)
+    _edit_metadata(cartpole_data, lambda m: m.update(algorithm_name="persim behaviour policy 'pure-eps40'"))
+    # edited consistently it loads; its recipe_sha256 (a card's) tells
+    assert datasets.statistics(DS)["recipe_sha256"] != before
 
 
 def test_data_card_of_several_datasets_checks_them_all_before_writing_any(cartpole_data, tmp_path,
