@@ -53,11 +53,13 @@ def training_flops(training: dict, network: dict | None = None) -> float:
     and ``loss_steps``, K model steps per sample; a cell without one trained the HalfCheetah
     preset's network on the one-step loss). A hold-out adds one forward step per held-out
     transition and epoch (its size from ``val_fraction``, the training set about a whole number
-    of batches)."""
+    of batches). Members: the preset's ``ensemble``, those trained."""
     keys = ("state_hidden", "action_hidden", "rank")
     p = preset(ENV, **{k: tuple(v) if isinstance(v, list) else v for k, v in (network or {}).items()
                        if k in keys})
-    per_sample = training["members"] * flops_per_step(p, 18, 6)
+    # members trained (a snapshot ensemble's extra members cost nothing)
+    trained = (network or {}).get("ensemble", training["members"])
+    per_sample = trained * flops_per_step(p, 18, 6)
     vf = training.get("val_fraction") or 0.0
     held_out = training["batches_per_epoch"] * training["batch_size"] * vf / (1 - vf)
     return (3.0 * training["gradient_steps"] * training["batch_size"] * per_sample

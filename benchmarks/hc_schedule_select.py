@@ -48,8 +48,8 @@ def main() -> None:
     # trainings of one schedule (another seed or precision) are one candidate: their cells' mean
     schedules: dict[tuple, list[str]] = {}
     for name, c in out.items():
-        key = (c["state_hidden"], c["members"], c["epochs"], c["kept"], c["loss_steps"], c["lr"],
-               c["lr_schedule"], c["batch_size"])
+        key = (c["state_hidden"], c["members"], c["snapshots"], c["epochs"], c["kept"], c["loss_steps"],
+               c["lr"], c["lr_schedule"], c["batch_size"])
         schedules.setdefault(key, []).append(name)
     score = {min(names, key=len): float(np.mean([out[n]["mean_return"] for n in names]))
              for names in schedules.values()}
@@ -61,7 +61,8 @@ def main() -> None:
             f"episode per unit (seed 0). The share column is a candidate's training arithmetic against the "
             f"150-epoch schedule's (1/6 is 0.167; a hold-out's forward steps counted). A reference row "
             f"(`reference-{args.data}-*.json`) is scored the same way and never chosen.\n\n"
-            + format_table(["candidate", "state factor", "members", "epochs", "epoch kept", "loss steps",
+            + format_table(["candidate", "state factor", "members (x snapshots)", "epochs", "epoch kept",
+                            "loss steps",
                             "lr, schedule", "share of 150 ep", "training PFLOP", "iCEM return, units 10-14",
                             "mean"], rows)
             + f"\n\nChosen (highest mean on units 10-14, a schedule's trainings averaged): **{best}**"
@@ -84,7 +85,8 @@ def _cell(d: dict) -> dict:
     whole = round(t["batches_per_epoch"] / (1 - (t.get("val_fraction") or 0.0)))
     full = {**t, "members": FULL_MEMBERS, "gradient_steps": FULL_EPOCHS * whole, "val_fraction": 0.0}
     width = "x".join(str(w) for w in net.get("state_hidden", (256,) * 4))
-    return {"state_hidden": width, "members": t["members"], "epochs": t["epochs_trained"],
+    return {"state_hidden": width, "members": t["members"], "snapshots": net.get("snapshots", 1),
+            "epochs": t["epochs_trained"],
             "loss_steps": net.get("loss_steps", 1), "lr_schedule": t["lr_schedule"],
             "batch_size": t["batch_size"], "lr": t["lr"],
             "kept": ("last" if not t.get("val_fraction") else
@@ -98,7 +100,8 @@ def _cell(d: dict) -> dict:
 
 
 def _row(name: str, c: dict) -> list:
-    return [name, c["state_hidden"], c["members"], c["epochs"], c["kept"], c["loss_steps"],
+    members = f"{c['members'] // c['snapshots']} x {c['snapshots']}" if c["snapshots"] > 1 else c["members"]
+    return [name, c["state_hidden"], members, c["epochs"], c["kept"], c["loss_steps"],
             f"{c['lr']:g} {c['lr_schedule']}",
             f"{c['arithmetic_share']:.3f}", f"{c['training_pflop']:.2f}",
             " ".join(f"{r:.0f}" for r in c["returns"]), f"{c['mean_return']:.0f}"]
