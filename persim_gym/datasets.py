@@ -284,6 +284,8 @@ def dataset_path(dataset_id: str) -> Path:
 
 #: a dataset id's part, and a file name made from data: ASCII, no separator, not hidden
 PLAIN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+#: minari's ``algorithm_name`` of a build, before the policy's quoted name
+_ALGORITHM = "persim behaviour policy "
 #: what the longest names made from a dataset id add to it: its build directory
 #: (``.persim-build-<id>.<8 random>``) and its card's kept copy (``<id>.json.replaced-<time>-NN``)
 _ID_NAME_EXTRA = max(len(_BUILD_PREFIX) + 9, len(".json.replaced-20261225T000000-99"))
@@ -966,10 +968,6 @@ def _checked_episodes(ds: minari.MinariDataset, meta: dict[str, Any]) -> list[di
     return episodes
 
 
-#: minari's ``algorithm_name`` of a build, before the policy's quoted name
-_ALGORITHM = "persim behaviour policy "
-
-
 def _check_episode_starts(ds: minari.MinariDataset, meta: dict[str, Any], source: str) -> None:
     """Each episode of a build records how it was reset: its unit's physics (``options``) and the
     seed drawn from the build's seed and its unit (``SeedSequence([seed, unit])``); minari's
@@ -984,17 +982,17 @@ def _check_episode_starts(ds: minari.MinariDataset, meta: dict[str, Any], source
         raise ValueError(f"{source}: its metadata records behaviour policy {meta['policy']!r}, but it was "
                          f"built by {algorithm.removeprefix(_ALGORITHM)}; {rebuild}")
     seed = meta["seed"]
+    seeded = isinstance(seed, int) and not isinstance(seed, bool) and seed >= 0
     try:
         with h5py.File(ds.storage._file_path, "r") as f:   # the pinned file load_dataset checked
             for i, unit in enumerate(meta["units"]):
                 attrs = f[f"episode_{i}"].attrs
                 params = {k.removeprefix("options/params/"): float(attrs[k]) for k in attrs
                           if k.startswith("options/params/")}
-                if set(params) != set(unit) or any(float(params[k]) != v for k, v in unit.items()):
+                if params != unit:
                     raise ValueError(f"{source}: episode {i} was reset with {params or 'no physics'}, but "
                                      f"the unit table gives {unit}; {rebuild}")
-                want = int(np.random.SeedSequence([seed, i]).generate_state(1)[0]) \
-                    if isinstance(seed, int) and not isinstance(seed, bool) and seed >= 0 else None
+                want = int(np.random.SeedSequence([seed, i]).generate_state(1)[0]) if seeded else None
                 got = attrs.get("seed")
                 if want is None or got is None or int(got) != want:
                     raise ValueError(f"{source}: episode {i} was reset with seed {got}, not the one the "
