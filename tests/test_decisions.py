@@ -13,6 +13,7 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import persim_agent  # noqa: F401  (registers PersonalizedSim-v0)
 import persim_gym
+from persim_gym.policies import quiet_logger
 from persim_agent import api
 from persim_agent.cli import main
 from persim_agent.decisions import RewardSettings
@@ -193,7 +194,7 @@ def test_vector_personalized_sim_env_steps_a_batch(cartpole_model):
 
 def test_sb3_trains_inside_the_learned_simulator(cartpole_model, tmp_path, capsys):
     env = gym.make("PersonalizedSim-v0", model=str(cartpole_model), unit=1)
-    PPO("MlpPolicy", env, n_steps=128, batch_size=64, seed=0, device="cpu").learn(256)
+    quiet_logger(PPO("MlpPolicy", env, n_steps=128, batch_size=64, seed=0, device="cpu")).learn(256)
     out = tmp_path / "ppo.zip"
     assert main(["policy", "train", "--model", str(cartpole_model), "--units", "1", "--algo", "ppo",
                  "--steps", "256", "--out", str(out), "--episodes", "2"]) == 0

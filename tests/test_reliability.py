@@ -1047,7 +1047,7 @@ def test_two_saves_of_a_behaviour_policy_checkpoint_are_the_same_bytes(tmp_path)
 
     agent = sb3.SAC("MlpPolicy", gym.make("HeteroPendulum-v0"), learning_starts=50, buffer_size=1_000,
                     policy_kwargs=dict(net_arch=[16]), seed=0, device="cpu")
-    agent.learn(100)
+    policies.quiet_logger(agent).learn(100)
     run = {"env_id": "HeteroPendulum-v0"}
     saved = []
     for name in ("a", "b"):

@@ -319,7 +319,7 @@ def test_a_sac_checkpoint_keeps_its_entropy_coefficient_and_replay_buffer(tmp_pa
     import torch
 
     trained, out, run = _small_sac(), tmp_path / "train-agent-0.zip", {"env_id": "HeteroPendulum-v0"}
-    trained.learn(200)
+    policies.quiet_logger(trained).learn(200)
     policies._save_checkpoint(trained, out, run)
     fresh = _small_sac()
     policies._restore_checkpoint(fresh, out, policies._checkpoint_state(out, run, {}))
@@ -339,7 +339,7 @@ def test_a_damaged_behaviour_checkpoint_is_refused_at_resume(tmp_path, damage):
     import torch
 
     trained, out, run = _small_sac(), tmp_path / "train-agent-0.zip", {"env_id": "HeteroPendulum-v0"}
-    trained.learn(100)
+    policies.quiet_logger(trained).learn(100)
     policies._save_checkpoint(trained, out, run)
     weights, buffer = policies._checkpoint_files(out, 100)
     state_file = policies._state_file(out)

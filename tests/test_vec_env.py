@@ -18,6 +18,7 @@ from persim_agent.cli import build_parser, main
 from persim_agent.hardware import resolve_threads
 from persim_agent.simulator import PersonalizedSimulator
 from persim_agent.vec_env import SimVecEnv, agent_feature_table
+from persim_gym.policies import quiet_logger
 
 
 def test_each_sub_env_steps_its_own_unit_and_member(cartpole_model):
@@ -89,7 +90,7 @@ def test_bad_options_are_refused_in_one_line(cartpole_model):
 def test_sb3_trains_on_it_with_its_wrappers(cartpole_model):
     venv = VecMonitor(VecNormalize(SimVecEnv(cartpole_model, units=range(10), num_envs=64, seed=0)))
     agent = PPO("MlpPolicy", venv, n_steps=8, batch_size=128, n_epochs=1, seed=0, device="cpu")
-    agent.learn(1024)
+    quiet_logger(agent).learn(1024)
     assert agent.num_timesteps >= 1024 and len(agent.ep_info_buffer) > 0
 
 
