@@ -15,7 +15,7 @@ from persim_agent import cadm
 from persim_agent.kinds import MODEL_KINDS, check_kind
 from persim_agent.presets import RANK_CHOICES, preset
 from persim_agent.simulator import PersonalizedSimulator, check_device
-from persim_agent.training import train_ensemble
+from persim_agent.training import TrainingInterrupted, train_ensemble
 from persim_core.backend import resolve_backend, run_tasks
 from persim_gym.datasets import Transitions, load_transitions
 
@@ -162,8 +162,14 @@ def train(dataset_id: str, out: str | Path, kind: str = "persim", seed: int = 0,
         print("validation MSE by rank: " + ", ".join(f"r={r}: {v:.4g}" for r, v in scores.items())
               + f" -> rank {rank}")
         overrides["rank"] = rank
-    sim = fit(data, kind, seed, device, progress, dataset_id, checkpoint, resume, tensorboard,
-              **overrides)
+    try:
+        sim = fit(data, kind, seed, device, progress, dataset_id, checkpoint, resume, tensorboard,
+                  **overrides)
+    except TrainingInterrupted as e:   # the rank is chosen: resuming names it
+        if not select_rank:
+            raise
+        raise TrainingInterrupted(e.epoch, e.checkpoint, f"the same command with --rank {overrides['rank']} "
+                                  f"--resume in place of --select-rank") from None
     sim.save(out)
     checkpoint.unlink(missing_ok=True)
     return sim

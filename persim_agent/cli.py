@@ -171,8 +171,9 @@ def _cmd_behaviour_train(args: argparse.Namespace) -> int:
         policies.check_sb3_steps(preset.algo, preset.kwargs, 1, args.steps or preset.max_steps,
                                  settable=False)
     with exclusive_lock(Path(out) / TRAINING_LOCK, f"--out {out} (a training writing there)"):
-        held = [p for p in targets.values() if p.exists()]
-        if held and not args.force:   # an interrupted one (its checkpoint, no policy yet) resumes
+        # a policy or a file at its card's name; an interrupted one (its checkpoint, no policy yet) resumes
+        held = [p for t in targets.values() for p in (t, t.with_suffix(".json")) if p.is_file()]
+        if held and not args.force:
             raise FileExistsError(f"--out {out} already holds the policy {held[0]}; pass --force to "
                                   f"replace it")
         for w, target in targets.items():
@@ -546,9 +547,13 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
     recipe_for(args.recipe, args.algo)   # refused before --out is made
     if args.resume:
         check_checkpoint(out)
-    elif out.exists() and not args.force:
+    card = out.with_suffix(".json")
+    if out.exists() and not args.resume and not args.force:
         raise FileExistsError(f"--out {out.parent} already holds a policy ({out.name}); pass --force to "
                               f"replace it")
+    if card.is_file() and not out.exists() and not args.force:   # no policy's card: a report, notes
+        raise FileExistsError(f"--out {out.parent} already holds {card.name}, which the policy's card "
+                              f"would replace; pass --force to replace it")
     made = not out.parent.exists()
     try:
         # the lock a model's training takes too: neither writes while the other does
@@ -1002,7 +1007,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except (ValueError, TypeError, FileNotFoundError, FileExistsError, FloatingPointError) as e:
         _close_progress_bars()   # the message on a line of its own
-        print(f"persim: error: {_one_line(e)}", file=sys.stderr)
+        why = ("; none of them takes a file (a full disk, or a file-size limit: ulimit -f)"
+               if "No usable temporary directory" in str(e) else "")   # tempfile's words (torch asks)
+        print(f"persim: error: {_one_line(e)}{why}", file=sys.stderr)
         return 2
     except MemoryError:
         print("persim: error: out of memory (a size beyond what this process may allocate); use "
@@ -1184,9 +1191,10 @@ def _check_writable(flag: str, path: str | Path | None, directory: bool = True,
         raise ValueError(f"{flag} {path}: the directory {start} does not exist; create it or give "
                          f"a path in an existing directory")
     parent = next((p for p in (start, *start.parents) if p.exists()), Path("."))
-    try:
-        with tempfile.TemporaryFile(dir=parent):
-            pass
+    try:   # one byte written: a full disk still makes an empty file
+        with tempfile.TemporaryFile(dir=parent) as f:
+            f.write(b"\0")
+            f.flush()
     except OSError as e:
         raise ValueError(f"{flag} {path}: cannot write under {parent} ({e.strerror})") from None
 

@@ -201,7 +201,7 @@ def fit_covariate_map(sim: PersonalizedSimulator, fraction: float = 1.0, seed: i
                          f"to fit on ({n} units{f', {n - len(pool)} excluded' if n > len(pool) else ''})")
     if round(fraction * len(pool)) < 2:   # was quietly 2 units, and the map recorded the fraction
         raise ValueError(f"fraction {fraction:g} of {len(pool)} units leaves fewer than the 2 a covariate "
-                         f"map is fitted on; give at least {2 / len(pool):.3g}")
+                         f"map is fitted on; give at least {math.ceil(1.5e4 / len(pool)) / 1e4:g}")
     train = np.sort(rng.choice(pool, size=int(round(fraction * len(pool))), replace=False))
     torch.manual_seed(seed)
     cmap = CovariateMap(fam.env_id, fam.covariates, _mlp(len(fam.covariates), m * r), m, r,

@@ -490,7 +490,7 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
     ``tensorboard`` package, ``pip install persim[tensorboard]``). Returns the card."""
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from persim_agent.training import check_tensorboard
+    from persim_agent.training import check_tensorboard, tensorboard_logger
     if tensorboard is not None:
         check_tensorboard("--tensorboard")
 
@@ -536,12 +536,17 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
                 # the very simulator: a --resume after the model was retrained in place is refused
                 "simulator_sha256": sim.weights_sha256}
     try:
-        agent = _algo_class(rec.algo)("MlpPolicy", venv, seed=seed, device="cpu", verbose=0,
-                                      tensorboard_log=None if tensorboard is None else str(tensorboard), **hp)
+        agent = _algo_class(rec.algo)("MlpPolicy", venv, seed=seed, device="cpu", verbose=0, **hp)
     except TypeError as e:
         raise ValueError(f"hyperparameters: {e}") from None
+    log = None
     if tensorboard is None:
         quiet_logger(agent)
+    else:   # SB3's own run folders, <out's stem>_<N>: a new N per training, the last on --resume
+        from stable_baselines3.common.utils import get_latest_run_id
+        run = get_latest_run_id(str(tensorboard), out.stem) + (0 if resume else 1)
+        log = tensorboard_logger(Path(tensorboard) / f"{out.stem}_{max(run, 1)}")
+        agent.set_logger(log)
     done = _load_checkpoint(agent, out, settings) if resume else 0
     every = checkpoint_every or max(steps // 20, venv.num_envs)
 
@@ -558,9 +563,13 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
 
     out.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    if steps > done:
-        agent.learn(total_timesteps=steps - done, progress_bar=progress, callback=Checkpoint(),
-                    reset_num_timesteps=not resume, tb_log_name=out.stem)
+    try:
+        if steps > done:
+            agent.learn(total_timesteps=steps - done, progress_bar=progress, callback=Checkpoint(),
+                        reset_num_timesteps=not resume)
+    finally:
+        if log is not None:
+            log.close()
     seconds = time.perf_counter() - t0
     # the zip and its card replace an old pair together, after the evaluation (an interrupted one
     # keeps the old pair); the card records the zip's SHA-256, so no other pair is ever read

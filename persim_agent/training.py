@@ -3,12 +3,14 @@ each member with its own initialisation and its own shuffling of the training tr
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import hashlib
 import io
 import math
 import time
+from typing import Any
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -31,11 +33,10 @@ class TrainingDiverged(FloatingPointError):
 class TrainingInterrupted(KeyboardInterrupt):
     """Ctrl-C or SIGTERM during training; the last finished epoch is saved in ``checkpoint``."""
 
-    def __init__(self, epoch: int, checkpoint: Path | None):
+    def __init__(self, epoch: int, checkpoint: Path | None, resume: str = "the same command with --resume"):
         self.epoch, self.checkpoint = epoch, checkpoint
         super().__init__(f"training interrupted in epoch {epoch + 1}" + (
-            f"; epochs 1-{epoch} are saved in {checkpoint}: run the same command with --resume"
-            if checkpoint and epoch else ""))
+            f"; epochs 1-{epoch} are saved in {checkpoint}: run {resume}" if checkpoint and epoch else ""))
 
 
 @dataclass
@@ -229,7 +230,7 @@ def train_ensemble(data: Transitions, preset: ModelPreset, *, pooled: bool = Fal
         hist.bf16 = hist.used_bf16(preset.bf16)
         if hist.bf16:
             warn_slow_bf16(dev)
-    log = _tensorboard_logger(tensorboard)
+    log = tensorboard_logger(tensorboard)
     bar = tqdm(range(start, epochs), desc=f"train {'pooled' if pooled else 'persim'}",
                unit="epoch", disable=not progress, initial=start, total=epochs)
     epoch = start
@@ -360,13 +361,50 @@ def _rollout_loss(model: TensorDynamicsModel, idx: torch.Tensor, k: int, unit: t
     return total / k
 
 
-def _tensorboard_logger(directory: str | Path | None):
-    """SB3's logger writing TensorBoard event files under ``directory`` (``None``: no log)."""
+def tensorboard_logger(directory: str | Path | None) -> Any:
+    """SB3's logger writing TensorBoard event files under ``directory`` (``None``: no log). A
+    write the operating system refuses (a full disk) is one error naming ``directory``, at the
+    next record, dump or close; the writer thread's own traceback is not printed."""
     if directory is None:
         return None
     check_tensorboard("--tensorboard")
-    from stable_baselines3.common.logger import configure
-    return configure(str(directory), ["tensorboard"])
+    import threading
+
+    from stable_baselines3.common.logger import Logger, TensorBoardOutputFormat
+
+    from persim_core.files import WriteFailed
+
+    directory = Path(directory)
+
+    @contextlib.contextmanager
+    def named():
+        try:
+            yield
+        except OSError as e:
+            raise WriteFailed(f"could not write the TensorBoard log in {directory} "
+                              f"({e.strerror or e})") from None
+
+    class Output(TensorBoardOutputFormat):
+        def write(self, *args: Any, **kwargs: Any) -> None:
+            with named():
+                super().write(*args, **kwargs)
+
+        def close(self) -> None:
+            with named():
+                super().close()
+
+    if not getattr(threading.excepthook, "persim", False):
+        previous = threading.excepthook
+
+        def hook(args: Any) -> None:   # tensorboard raises it again in the caller's thread
+            writer = type(args.thread).__name__ == "_AsyncWriterThread"
+            if not (writer and isinstance(args.exc_value, OSError)):
+                previous(args)
+        hook.persim = True
+        threading.excepthook = hook
+    with named():
+        directory.mkdir(parents=True, exist_ok=True)
+        return Logger(str(directory), [Output(str(directory))])
 
 
 def check_tensorboard(flag: str) -> None:

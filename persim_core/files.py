@@ -429,8 +429,11 @@ def exclusive_lock(path: str | Path, what: str, wait: bool = False) -> Iterator[
             break
         os.close(fd)   # the previous holder removed the file as we opened it: lock the new one
     try:
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, str(os.getpid()).encode(), 0)
+        except OSError as e:   # a full disk or a file-size limit: the error names no file
+            raise (_write_error(e, path) or e) from None
         yield
     finally:
         try:

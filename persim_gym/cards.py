@@ -10,11 +10,13 @@ from typing import Any
 from persim_core import paper
 from persim_gym import family
 from persim_gym.datasets import PLAIN_NAME, default_dataset_id, load_dataset, persim_metadata, statistics
-from persim_core.files import check_output_name, keep_as_evidence, read_json_file, write_together
+from persim_core.files import (check_output_name, exclusive_lock, keep_as_evidence, read_json_file,
+                               write_together)
 from persim_gym.policies import POLICY_NAMES, SHIPPED_POLICIES, SHORT_NAMES, policy_sha256
 from persim_core.tables import format_table
 
 DATASETS_DIR = Path("datasets")  # the repository's, relative to where the command runs
+CARDS_LOCK = ".persim-cards.lock"   # held in the output folder while cards and index are written
 
 
 def check_cardable(dataset_id: str, policy: str | None = None) -> None:
@@ -34,15 +36,23 @@ def write_cards(dataset_ids: list[str], out: Path | None = None, force: bool = F
     other arrays or another recipe (``sha256``, ``recipe_sha256``: the dataset was rebuilt or
     damaged) is replaced only with ``force``, and then kept beside as ``<card>.replaced-<time>``."""
     out = Path(out or DATASETS_DIR)
-    made = [_card(dataset_id, out / "cards", force) for dataset_id in dataset_ids]
-    files = {path: text for card, _ in made for path, text in card.items()}
-    readme, index = _index(out, {path: json.loads(text) for path, text in files.items()
-                                 if path.suffix == ".json"})
-    for _, replaced in made:
-        for f in replaced:
-            keep_as_evidence(f)
-    (out / "cards").mkdir(parents=True, exist_ok=True)   # once the cards are made: a refusal leaves no folder
-    write_together({**files, readme: index})
+    made_out, made_cards = not out.exists(), not (out / "cards").exists()
+    try:   # one writer at a time: the index lists the cards present, and another's would be missing
+        with exclusive_lock(out / CARDS_LOCK, f"--out {out} (a data card writing there)"):
+            made = [_card(dataset_id, out / "cards", force) for dataset_id in dataset_ids]
+            files = {path: text for card, _ in made for path, text in card.items()}
+            readme, index = _index(out, {path: json.loads(text) for path, text in files.items()
+                                         if path.suffix == ".json"})
+            for _, replaced in made:
+                for f in replaced:
+                    keep_as_evidence(f)
+            (out / "cards").mkdir(parents=True, exist_ok=True)
+            write_together({**files, readme: index})
+    except BaseException:   # a refusal or a failed write leaves no folder it made
+        for folder, fresh in ((out / "cards", made_cards), (out, made_out)):
+            if fresh and folder.is_dir() and not any(folder.iterdir()):
+                folder.rmdir()
+        raise
     return [*(path for path in files if path.suffix == ".md"), readme]
 
 
@@ -131,21 +141,27 @@ def _shipped_sha256(env_id: str, name: str) -> str | None:
 def _check_card_is_ours(card: Path, dataset_id: str, st: dict[str, Any], force: bool) -> list[Path]:
     """Refuse to replace the card of another dataset (``a/b-v0`` and ``a-b-v0`` name one file),
     or, without ``force``, one recording other arrays or another unit table than the dataset's
-    statistics ``st`` now; returns the files to keep beside as evidence (with ``force``). An
-    unreadable card is replaced (a card is derived from its dataset)."""
+    statistics ``st`` now; returns the files to keep beside as evidence (with ``force``). A card
+    that cannot be read, or records its hashes as no string, is damaged: replaced only with
+    ``force``, and kept beside too (it may be the only record of the arrays it described)."""
     if not card.exists():
         return []
     try:
         old = read_json_file(card, "dataset card")
         other = old.get("dataset_id")
         recorded = {key: old.get(key) for key in ("sha256", "recipe_sha256")}
-    except (OSError, ValueError, AttributeError):
-        return []
+        if not all(isinstance(v, str) or v is None and k == "recipe_sha256" for k, v in recorded.items()):
+            raise ValueError(f"its hashes are {recorded}, not SHA-256 strings")
+    except (OSError, ValueError, AttributeError) as e:
+        if not force:
+            raise ValueError(f"dataset card {card} is damaged ({_one_line(e)}); pass --force to replace "
+                             f"it with the card of {dataset_id!r} (the old one is kept beside it)") from None
+        return [card, card.with_suffix(".md")]
     if isinstance(other, str) and other != dataset_id:
         raise ValueError(f"{card} is the card of dataset {other!r}, not of {dataset_id!r}; give another "
                          f"--out or remove that card")
     for key, was in recorded.items():
-        if isinstance(was, str) and was != st[key]:
+        if was is not None and was != st[key]:
             if not force:
                 raise ValueError(f"dataset {dataset_id!r} is not the one its card {card} records ({key} "
                                  f"{st[key][:12]}..., the card {was[:12]}...): rebuilt or damaged; pass "
@@ -186,7 +202,7 @@ def _index(out_dir: Path, pending: dict[Path, dict[str, Any]]) -> tuple[Path, st
             except (OSError, ValueError, KeyError, TypeError) as e:
                 raise ValueError(f"dataset card {card} is damaged ({type(e).__name__}: {e}); "
                                  f"rewrite it with `persim data card --dataset "
-                                 f"{short_id(env_id, policy)}`") from None
+                                 f"{short_id(env_id, policy)} --force`") from None
     table = format_table(["dataset", "units", "test-agent returns (ours)", "avg return (ours)",
                           "avg length (ours)", "test-agent returns (paper)", "avg return (paper)",
                           "avg length (paper)"], rows)
@@ -209,3 +225,7 @@ def short_id(env_id: str, policy: str) -> str:
 
 def _fmt(xs: list[float]) -> str:
     return ", ".join(f"{x:.4g}" for x in xs)
+
+
+def _one_line(error: BaseException) -> str:
+    return " ".join(str(error).split())[:200]

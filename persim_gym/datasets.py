@@ -74,6 +74,8 @@ def read_agents_file(path: str | Path, fam: Family) -> list[dict[str, float]]:
     if not isinstance(data, list) or not data or not all(isinstance(a, dict) for a in data):
         raise ValueError(f"agents file {str(path)!r} must hold a non-empty JSON list of parameter "
                          f"dicts like {json.dumps(dict(fam.test_agents[0]))}")
+    check_memory("agents", len(data), len(data) * _bytes_per_episode(fam.env_id),   # before the checks
+                 label=f"agents file {str(path)!r} ({len(data)} units)")
     agents = []
     for i, a in enumerate(data):
         try:

@@ -369,6 +369,23 @@ def test_a_summary_that_is_a_fifo_or_a_device_is_refused_not_read(cartpole_model
         assert "simulator.json is not a regular file" in err and len(err.strip().splitlines()) == 1
 
 
+def test_an_agents_file_too_large_to_build_is_refused_before_its_units_are_checked(tmp_path, capsys):
+    """The twenty-fifth hostile run: a 60 MB agents file had every unit checked (a minute, more than
+    1 GiB) before the memory refusal its size alone decides; the last unit here is invalid, and the
+    size is what is refused."""
+    from persim_gym import datasets
+
+    memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    n = int(0.5 * memory / datasets._bytes_per_episode("HeteroCartPole-v0")) + 1
+    if n > 1_500_000:   # the file would pass the 64 MiB cap on JSON files
+        pytest.skip(f"{memory / 2**30:.0f} GiB of memory: the file that overfills it is too large")
+    agents = tmp_path / "agents.json"
+    agents.write_text("[" + '{"force": 3.0, "length": 0.5}, ' * (n - 1) + '{"force": "x"}]')
+    _one_line_refusal(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents-file",
+                       str(agents), "--dataset", "persim/cartpole/big-v0"],
+                      f"agents file {str(agents)!r} ({n} units) would need about", capsys)
+
+
 def test_a_fifo_in_place_of_a_file_persim_reads_is_one_line_not_a_wait(tmp_path, monkeypatch, capsys):
     """An agents file or a dataset's metadata.json that is a FIFO blocked forever."""
     os.mkfifo(tmp_path / "agents.json")
@@ -781,6 +798,11 @@ def test_the_python_api_refuses_non_finite_states_and_names_a_count_mismatch(car
     with pytest.raises(ValueError, match="a covariate map is fitted on at least 2 units; this simulator "
                                          "has 1"):
         latent.fit_covariate_map(sim, exclude=tuple(range(1, len(sim.units))))
+    keep = tuple(range(8, len(sim.units)))   # 8 units to fit on: the least fraction said is accepted
+    with pytest.raises(ValueError, match="fraction 0.18 of 8 units leaves fewer than the 2 .* give at least "
+                                         "0.1875$"):
+        latent.fit_covariate_map(sim, fraction=0.18, exclude=keep)
+    assert len(latent.fit_covariate_map(sim, fraction=0.1875, exclude=keep).train_units) == 2
 
 
 def test_params_on_a_model_without_agent_factors_says_so(tmp_path, monkeypatch, capsys):
@@ -926,6 +948,28 @@ def test_a_behaviour_policys_card_place_is_checked_before_it_trains(tmp_path, ca
     _one_line_refusal(["behaviour", "train", "--env", "HeteroCartPole-v0", "--which", "0", "--steps", "2000",
                        "--out", str(tmp_path / "bp")], f"{card} is a ", capsys)
     assert sorted(p.name for p in folder.iterdir()) == ["train-agent-0.json"]
+
+
+def test_a_users_file_at_a_policys_card_name_is_kept_without_force(cartpole_model, tmp_path, capsys):
+    """The twenty-fifth hostile run: a report at ``DIR/policy.json`` or ``X.json`` beside
+    ``--out X.zip``, and notes at a behaviour policy's card, were replaced by the policy's card."""
+    for out, card in ((tmp_path / "pt", tmp_path / "pt" / "policy.json"),
+                      (tmp_path / "exp" / "run1.zip", tmp_path / "exp" / "run1.json")):
+        card.parent.mkdir(parents=True)
+        card.write_text('{"my": "report"}')
+        assert main(["policy", "train", "--model", str(cartpole_model), "--units", "0", "--algo", "ppo",
+                     "--steps", "512", "--episodes", "2", "--out", str(out)]) == 2
+        out_text, err = capsys.readouterr()   # (and --out X.zip's deprecation warning)
+        assert out_text == "" and "persim: error: " in err and err.count("persim: error") == 1
+        assert f"already holds {card.name}, which the policy's card would replace; pass --force" in err
+        assert [p.name for p in card.parent.iterdir()] == [card.name] and "report" in card.read_text()
+    notes = tmp_path / "bp" / "cartpole" / "train-agent-0.json"
+    notes.parent.mkdir(parents=True)
+    notes.write_text('{"my": "notes"}')
+    _one_line_refusal(["behaviour", "train", "--env", "HeteroCartPole-v0", "--which", "0", "--steps", "2000",
+                       "--out", str(tmp_path / "bp")], f"already holds the policy {notes}; pass --force",
+                      capsys)
+    assert [p.name for p in notes.parent.iterdir()] == [notes.name] and "notes" in notes.read_text()
 
 
 def test_a_policys_card_place_is_checked_before_it_trains(cartpole_model, tmp_path, capsys):

@@ -30,7 +30,7 @@ from persim_agent.cli import main
 from persim_agent.model import TensorDynamicsModel
 from persim_agent.reproduce import _check_protocol_dataset
 from persim_agent.simulator import CheckpointError, PersonalizedSimulator
-from persim_gym import datasets
+from persim_gym import cards, datasets
 from persim_core.files import LockedError, exclusive_lock
 
 DS = "persim/cartpole/random-v0"
@@ -218,6 +218,18 @@ p = subprocess.run([sys.executable, "-m", "persim_agent", "--threads", "1", "eva
 (disk / "filler").unlink()
 r["pair"] = {"rc": p.returncode, "err": [x for x in p.stderr.splitlines() if x.startswith("persim:")],
              "left": {f.name: f.read_text() if f.suffix == ".json" else "" for f in reports.iterdir()}}
+with open(disk / "stuffing", "wb", buffering=0) as f:  # the device full: an empty file still fits
+    try:
+        while True:
+            f.write(b"x" * 4096)
+    except OSError:
+        pass
+r["full_out"] = persim("train", "--dataset", "full/small-v0", "--out", str(disk / "m2"), "--epochs", "1")
+r["full_tb"] = persim("train", "--dataset", "full/small-v0", "--out", str(disk.parent / "m3"),
+                      "--epochs", "1", "--tensorboard", str(disk / "tb"))
+(disk / "stuffing").unlink()
+r["tb_mid"] = persim("train", "--dataset", "full/small-v0", "--out", str(disk.parent / "m4"), "--epochs",
+                     "300", "--tensorboard", str(disk / "tb2"), fill="../tb2/events.out.tfevents.*")
 import minari
 r["kept_episodes"] = minari.load_dataset("full/small-v0").total_episodes
 r["left"] = sorted(p.name for p in (disk / "minari").iterdir()) + (
@@ -261,6 +273,14 @@ def test_a_full_disk_is_one_line_and_keeps_what_was_there(tmp_path):
     assert r["pair"]["err"][0].startswith(
         f"persim: error: No space left on device writing {disk}/reports/p.png")
     assert r["pair"]["left"] == {"p.json": "old"}
+    # a full device where an empty file still fits: refused before the work, naming the flag
+    # (the lock's pid was the first byte written); a TensorBoard log that fills it is one line
+    for case, flag in (("full_out", "--out"), ("full_tb", "--tensorboard")):
+        assert r[case]["rc"] == 2 and len(r[case]["err"]) == 1, r[case]
+        said = r[case]["err"][0]
+        assert said.startswith(f"persim: error: {flag} ") and "No space left" in said
+    assert r["tb_mid"] == {"rc": 1, "err": [
+        f"persim: error: could not write the TensorBoard log in {disk}/tb2 (No space left on device)"]}
 
 
 def test_a_build_killed_midway_leaves_no_dataset_and_its_directory_is_cleaned(root):
@@ -414,6 +434,24 @@ def test_sigterm_during_training_saves_a_checkpoint_and_resume_gives_the_same_we
     assert all(torch.equal(w1[k], w2[k]) for k in w1)
     wrong = _persim([*args[:-1], "3", "--out", str(tmp_path / "cut2"), "--resume"], path)
     assert wrong.wait(timeout=120) == 2 and "no training checkpoint" in wrong.stderr.read()
+
+
+def test_an_interrupted_select_rank_names_the_command_that_resumes_it(root, tmp_path):
+    """The twenty-fifth hostile run: after Ctrl-C in --select-rank's final fit the advice was the
+    same command with --resume, which that command refuses."""
+    path, _ = root
+    args = ["--threads", "1", "train", "--dataset", DS, "--epochs", "400", "--ensemble", "1",
+            "--out", str(tmp_path / "m")]
+    cut = _persim([*args, "--select-rank"], path)
+    _wait_for(lambda: (tmp_path / "m" / "training-checkpoint.pt").exists(), timeout=600)
+    cut.send_signal(signal.SIGINT)
+    out, err = cut.communicate(timeout=120)
+    rank = re.search(r"-> rank (\d+)", out)[1]
+    assert cut.returncode == 130 and err.strip().splitlines()[-1].endswith(
+        f"run the same command with --rank {rank} --resume in place of --select-rank"), err
+    resumed = _persim([*args, "--rank", rank, "--resume"], path)
+    resumed.communicate(timeout=900)
+    assert resumed.returncode == 0 and (tmp_path / "m" / "simulator.pt").exists()
 
 
 # --------------------------------------------------------------------------- one-line refusals
@@ -855,7 +893,8 @@ def test_card_outputs_follow_no_planted_link_and_a_damaged_card_is_one_line(root
     (out / "cards" / "mountaincar-random.json").write_text("{}")
     assert main(["data", "card", "--dataset", DS, "--out", str(out)]) == 2
     err = capsys.readouterr().err
-    assert "mountaincar-random.json is damaged (KeyError" in err and err.count("\n") == 1
+    assert "mountaincar-random.json is damaged (KeyError" in err and "--force`" in err
+    assert err.count("\n") == 1
 
 
 def test_a_directory_at_an_output_name_is_one_line_and_changes_nothing(root, tmp_path, capsys):
@@ -943,15 +982,17 @@ def test_a_card_under_a_file_size_limit_writes_both_of_its_files_or_neither(root
     assert (whole / "cards" / "cartpole-random.md").stat().st_size > json_size + 100
     out = tmp_path / "out"
     (out / "cards").mkdir(parents=True)
-    for name in ("cartpole-random.json", "cartpole-random.md"):
-        (out / "cards" / name).write_text("the old card\n")
+    old = {"cartpole-random.json": (whole / "cards" / "cartpole-random.json").read_text().replace(
+        '"return_mean": ', '"return_mean": 1'), "cartpole-random.md": "the old card\n"}   # an older card
+    for name, text in old.items():
+        (out / "cards" / name).write_text(text)
     script = (f"import resource, sys; resource.setrlimit(resource.RLIMIT_FSIZE, ({json_size + 50},) * 2); "
               "from persim_cli import main; sys.exit(main())")     # room for the .json, not the .md
     p = subprocess.run([sys.executable, "-c", script, "data", "card", "--dataset", DS, "--out", str(out)],
                        env=_env(path), capture_output=True, text=True, timeout=300)
     assert p.returncode == 1 and p.stderr.count("\n") == 1, p.stderr
     assert p.stderr.startswith("persim: error: could not write ") and "cartpole-random.md" in p.stderr
-    assert sorted(f.read_text() for f in (out / "cards").iterdir()) == ["the old card\n"] * 2
+    assert {f.name: f.read_text() for f in (out / "cards").iterdir()} == old
 
 
 @pytest.mark.parametrize("field, value, allowed", [
@@ -1174,6 +1215,37 @@ def test_a_card_of_other_arrays_is_replaced_only_with_force_and_kept(root, tmp_p
     assert main(["data", "card", "--dataset", other, "--out", str(tmp_path), "--force"]) == 0
     kept = sorted(p.name for p in card.parent.glob("*.replaced-*"))
     assert len(kept) == 2 and (card.parent / kept[0]).read_bytes() == before and card.read_bytes() != before
+
+
+@pytest.mark.parametrize("damage", ["truncated", "a key twice", "no string"])
+def test_a_damaged_card_is_replaced_only_with_force_and_kept(root, tmp_path, capsys, damage):
+    """The twenty-fifth hostile run: a card truncated, with a key given twice or its hash edited to
+    a number was replaced without --force and no copy kept (the only record of the old arrays)."""
+    assert main(["data", "card", "--dataset", DS, "--out", str(tmp_path)]) == 0
+    card = tmp_path / "cards" / "cartpole-random.json"
+    text = card.read_text()
+    damaged = {"truncated": text[:300], "a key twice": '{"units": 8, ' + text.lstrip()[1:],
+               "no string": text.replace('"sha256": "', '"sha256": 1, "x": "')}[damage]
+    card.write_text(damaged)
+    capsys.readouterr()
+    assert main(["data", "card", "--dataset", DS, "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert f"dataset card {card} is damaged (" in err and "pass --force" in err and err.count("\n") == 1
+    assert card.read_text() == damaged
+    assert main(["data", "card", "--dataset", DS, "--out", str(tmp_path), "--force"]) == 0
+    kept = sorted(card.parent.glob("cartpole-random.json.replaced-*"))
+    assert len(kept) == 1 and kept[0].read_text() == damaged and json.loads(card.read_text())["sha256"]
+
+
+def test_data_card_takes_a_lock_on_its_folder(root, tmp_path, capsys):
+    """The twenty-fifth hostile run: two `data card` into one --out both succeeded, and the index
+    written last called the other's dataset "not built" beside its card."""
+    with exclusive_lock(tmp_path / "out" / cards.CARDS_LOCK, "held"):
+        assert main(["data", "card", "--dataset", DS, "--out", str(tmp_path / "out")]) == 2
+    assert "(a data card writing there) is in use by another process" in capsys.readouterr().err
+    assert not list((tmp_path / "out").iterdir())          # nothing written
+    assert main(["data", "card", "--dataset", DS, "--out", str(tmp_path / "out")]) == 0
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["README.md", "cards"]
 
 
 def test_data_card_refuses_a_combined_dataset_before_any_card_and_writes_before_printing(root, tmp_path):
