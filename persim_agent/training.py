@@ -10,9 +10,9 @@ import hashlib
 import io
 import math
 import time
-from typing import Any
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch

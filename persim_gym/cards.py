@@ -154,7 +154,7 @@ def _check_card_is_ours(card: Path, dataset_id: str, st: dict[str, Any], force: 
             raise ValueError(f"its hashes are {recorded}, not SHA-256 strings")
     except (OSError, ValueError, AttributeError) as e:
         if not force:
-            raise ValueError(f"dataset card {card} is damaged ({_one_line(e)}); pass --force to replace "
+            raise ValueError(f"dataset card {card} is damaged ({e}); pass --force to replace "
                              f"it with the card of {dataset_id!r} (the old one is kept beside it)") from None
         return [card, card.with_suffix(".md")]
     if isinstance(other, str) and other != dataset_id:
@@ -225,7 +225,3 @@ def short_id(env_id: str, policy: str) -> str:
 
 def _fmt(xs: list[float]) -> str:
     return ", ".join(f"{x:.4g}" for x in xs)
-
-
-def _one_line(error: BaseException) -> str:
-    return " ".join(str(error).split())[:200]
