@@ -69,7 +69,7 @@ def training_flops(training: dict, network: dict | None = None) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--schedule", default="e25-cos", help="the short schedule's cell name: e25-cos (5 "
-                    "members x 25 epochs) or m2-e62-cos (2 x 62)")
+                    "members x 25 epochs), m2-e62-cos (2 x 62) or m2-e62-s2-cos (2 x 62, 2 snapshots)")
     sched = ap.parse_args().schedule
     short, long_ = RESULTS / "hc-schedule", RESULTS / "hc150"
     suffix = "" if sched == "e25-cos" else f"-{sched}"
@@ -89,7 +89,9 @@ def main() -> None:
         at150_first = sum(ret150[u][0] >= paper_ret[u] for u in range(5)) if ret150 else None
         at150 = sum(np.mean(ret150[u]) >= paper_ret[u] for u in range(5)) if ret150 else None
         cells[data] = {
-            "members": r25["training"]["members"], "epochs": r25["training"]["epochs_trained"],
+            "members": (r25.get("preset") or {}).get("ensemble", r25["training"]["members"]),
+            "snapshots": (r25.get("preset") or {}).get("snapshots", 1),
+            "epochs": r25["training"]["epochs_trained"],
             "flops_25": training_flops(r25["training"], r25.get("preset")),
             "flops_150": training_flops(r150["training"]) if r150 else None,
             "rmse_25": [rm25.get(u) for u in range(10)], "rmse_150": [rm150.get(u) for u in range(5)],
@@ -118,6 +120,8 @@ def main() -> None:
     total150 = sum(c["at_paper_150_mean"] or 0 for c in cells.values())
     t = next(iter(cells.values()))
     short_name = f"{t['members']} x {t['epochs']} ep"
+    if t["snapshots"] > 1:   # members trained x epochs, each kept at the end of every cycle
+        short_name += f", {t['snapshots']} snapshots"
     text = (f"# {short_name} (cosine) against 5 x 150 epochs (HalfCheetah, issue 31)\n\n"
             f"`python benchmarks/hc_schedule_report.py --schedule {sched}`, from the cells in this folder "
             f"and `../hc150/` (the commands are in [README.md](README.md)). Return: iCEM at its authors' "

@@ -553,11 +553,13 @@ def short_schedule(cells: Cells) -> list[str]:
     """hc_schedule_report.py's summaries: each short schedule (1/6 of the arithmetic) against 5
     members x 150 epochs on each HalfCheetah dataset."""
     rows = []
-    for rel in ("hc-schedule/summary.json", "hc-schedule/summary-m2-e62-cos.json"):
+    for rel in ("hc-schedule/summary.json", "hc-schedule/summary-m2-e62-cos.json",
+                "hc-schedule/summary-m2-e62-s2-cos.json"):
         if not cells.has(rel):
             continue
         for d, c in cells(rel).items():
-            name = f"{c.get('members', 5)} x {c.get('epochs', 25)}"
+            name = f"{c.get('members', 5)} x {c.get('epochs', 25)}" + (
+                f" x {c['snapshots']} snapshots" if c.get("snapshots", 1) > 1 else "")
             rows.append([d, name, f"{c['flops_25'] / 1e15:.2f} / {c['flops_150'] / 1e15:.2f}",
                          " / ".join(nums([sum(r) / 5 if None not in r else None], 3)
                                     for r in (c["rmse_25"][:5], c["rmse_150"])),
@@ -565,8 +567,10 @@ def short_schedule(cells: Cells) -> list[str]:
                          f"{c['at_paper_150_mean']}/5"])
     return ["", "### HalfCheetah: short schedules against 150 epochs, per dataset", "",
             "Cells `hc-schedule/summary*.json` (`python benchmarks/hc_schedule_report.py [--schedule "
-            "m2-e62-cos]`; per agent: [`summary.md`](../benchmarks/results/hc-schedule/summary.md), "
-            "[`summary-m2-e62-cos.md`](../benchmarks/results/hc-schedule/summary-m2-e62-cos.md); the "
+            "m2-e62-cos|m2-e62-s2-cos]`; per agent: [`summary.md`](../benchmarks/results/hc-schedule/"
+            "summary.md), [`summary-m2-e62-cos.md`](../benchmarks/results/hc-schedule/"
+            "summary-m2-e62-cos.md), "
+            "[`summary-m2-e62-s2-cos.md`](../benchmarks/results/hc-schedule/summary-m2-e62-s2-cos.md); the "
             "choice of 2 x 62 on units 10-14: [`select-pure.md`](../benchmarks/results/hc-schedule/"
             "select-pure.md)). Return: iCEM at the authors' settings, one episode per test agent for the "
             "short schedule; for the long one its first episode (the same start) and its mean of ten.", "",
