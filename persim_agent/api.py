@@ -116,6 +116,9 @@ def check_ensemble_memory(dataset_id: str, kind: str = "persim", **overrides: An
     widths = sum(p.state_hidden) + state_dim * p.rank + sum(p.action_hidden) + p.rank + 4 * state_dim
     batch = min(p.batch_size, int(ds.total_steps))    # the batch is never larger than the data
     need = p.ensemble * (16 * params + 2 * 4 * batch * widths * p.loss_steps)   # a K-step rollout keeps K
+    need += 2 * 4 * params * p.ensemble * (p.snapshots - 1)   # each cycle's weights, kept and then joined
+    if overrides.get("snapshots") is not None:
+        check_memory("snapshots", f"{p.snapshots} ({p.ensemble} members each, {p.members} in all)", need)
     if overrides.get("loss_steps") is not None and overrides.get("ensemble") is None:
         check_memory("loss_steps", f"{p.loss_steps} ({p.ensemble} members, batch {batch})", need)
     if overrides.get("rank") is not None and overrides.get("ensemble") is None:   # the rank asked for

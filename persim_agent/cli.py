@@ -267,6 +267,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
     _check_writable("--out", out)
     _check_writable("--tensorboard", args.tensorboard)
     check_output_name(*(out / name for name in _model_files()))   # before the epochs, not at the end
+    policies = [z for z in (*out.glob("*.zip"), *out.glob("*/*.zip")) if z.with_suffix(".json").is_file()]
+    if policies:   # as a policy is refused in a model's folder
+        raise ValueError(f"--out {out} holds the policy {policies[0]} (a zip and its card); give a model "
+                         f"a directory of its own (e.g. {out / 'model'})")
     made = not out.exists()
     try:
         with exclusive_lock(out / TRAINING_LOCK, f"--out {out} (a training writing there)"):

@@ -89,6 +89,7 @@ class PersonalizedSimulator:
                  device: str = "cpu"):
         self.env_id = persim_gym.family(env_id).env_id
         self.model, self.normaliser, self.units = model, normaliser, units
+        self.trained_units = len(units)   # the dataset's; persim_agent.latent may add agents after
         self.preset, self.kind, self.dataset_id = preset, kind, dataset_id
         self.history = history or TrainingHistory()
         probe = gym.make(self.env_id)
@@ -232,14 +233,15 @@ class PersonalizedSimulator:
     def training_transitions(self):
         """The transitions of the dataset this model was trained on (``dataset_id``), for starts
         and disagreement scales; refused when that dataset's agents are no longer the model's
-        (rebuilt under it with another seed or count: its unit numbers name other agents)."""
+        (rebuilt under it with another count or unit table: its unit numbers name other agents; a
+        rebuild with the same units and another seed is not detected)."""
         from persim_gym.datasets import load_transitions
 
         if self.dataset_id is None:
             raise ValueError("the model names no dataset; pass the transitions it was trained on")
         data = load_transitions(self.dataset_id)
         n = len(data.units)
-        if n > len(self.units) or [dict(u) for u in data.units] != [dict(u) for u in self.units[:n]]:
+        if n != self.trained_units or [dict(u) for u in data.units] != [dict(u) for u in self.units[:n]]:
             raise ValueError(f"dataset {self.dataset_id!r} holds other agents than this model was trained "
                              f"on (rebuilt after the training?); retrain the model on it, or rebuild it "
                              f"as it was")

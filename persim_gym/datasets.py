@@ -476,6 +476,10 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
         if (other := _overlapping_dataset(dataset_id, root)) is not None:
             raise ValueError(f"dataset_id {dataset_id!r}: {other}; ids whose folders nest are not "
                              f"allowed, choose another id")
+        if final.is_dir() and not (final / "data" / "metadata.json").is_file():   # --force deletes it
+            raise FileExistsError(f"dataset_id {dataset_id!r}: {final} holds no dataset (no "
+                                  f"data/metadata.json), and persim replaces only a dataset; move it "
+                                  f"away or choose another id")
         if final.exists() and not force:
             raise FileExistsError(f"dataset {dataset_id!r} already exists at {final}; pass --force "
                                   f"(force=True) to replace it")

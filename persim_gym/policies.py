@@ -333,6 +333,10 @@ def train_policy(env_id: str, which: int | str, out: str | Path, seed: int = 0,
     preset = PRESETS[fam.env_id]
     if init is not None and not Path(init).is_file():
         raise FileNotFoundError(f"--init {init}: no such policy file")
+    init_card = read_card(Path(init).with_suffix(".json")) if init else None
+    if init_card is not None and init_card.get("env_id") != fam.env_id:   # before torch's own words
+        raise ValueError(f"--init {init}: its card records a policy of {init_card.get('env_id')!r}, not of "
+                         f"{fam.env_id}; give a policy of {fam.env_id}")
     n = len(fam.policy_training_agents)
     if which != "test" and not (str(which).isdigit() and int(which) < n):
         raise ValueError(f"which must be 'test' or a policy-training agent index 0..{n - 1} of "
@@ -361,7 +365,7 @@ def train_policy(env_id: str, which: int | str, out: str | Path, seed: int = 0,
         kwargs["action_noise"] = NormalActionNoise(np.zeros(6), 0.1 * np.ones(6))
     if init and state is None:  # fine-tuning: the same architecture and settings, the init's weights
         model = load_weights(init, fam.env_id, preset.algo, kwargs.get("policy_kwargs"),
-                             sha256=read_card(Path(init).with_suffix(".json"))["policy_sha256"],
+                             sha256=init_card["policy_sha256"],
                              **{k: v for k, v in kwargs.items() if k != "policy_kwargs"}, seed=seed)
         model.set_env(env)
     else:

@@ -1298,3 +1298,38 @@ def test_a_card_of_a_dataset_built_with_own_behaviour_policies_names_them_and_re
     capsys.readouterr()
     assert main(["data", "card", "--dataset", "persim/cartpole/own-v0", "--out", str(tmp_path / "d")]) == 0
     assert "PERSIM_POLICY_DIR" not in (tmp_path / "d" / "cards" / "persim-cartpole-own-v0.md").read_text()
+
+
+def test_the_twenty_sixth_runs_places_and_sizes_are_refused_before_the_work(
+        cartpole_data, cartpole_model, trained_policy, tmp_path, capsys):
+    """A folder at a dataset's place holding no dataset was deleted by `data build --force`; a
+    model was written into a policy's folder; --snapshots was left out of the memory estimate
+    (refused after every epoch); an --init policy of another env failed in torch's words."""
+    from persim_agent import api
+
+    mine = cartpole_data.parent.parent / "mine-v0"
+    shutil.copytree(cartpole_model, mine)
+    before = sorted(p.name for p in mine.iterdir())
+    assert main(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "5",
+                 "--dataset", "persim/cartpole/mine-v0", "--force"]) == 2
+    assert f"{mine} holds no dataset (no data/metadata.json)" in capsys.readouterr().err
+    assert sorted(p.name for p in mine.iterdir()) == before
+    folder = tmp_path / "policy-folder"
+    shutil.copytree(trained_policy.parent, folder)
+    assert main(["train", "--dataset", DS, "--out", str(folder), "--epochs", "1"]) == 2
+    said = capsys.readouterr().err
+    assert f"--out {folder} holds the policy {folder / 'policy.zip'} (a zip and its card)" in said
+    assert not (folder / "simulator.pt").exists() and not (folder / "training-checkpoint.pt").exists()
+    with pytest.raises(ValueError, match=r"snapshots=1000000 \(2 members each, 2000000 in all\) would need"):
+        api.check_ensemble_memory(DS, "persim", ensemble=2, epochs=10**6, snapshots=10**6,
+                                  lr_schedule="cosine", val_fraction=0.0)
+    mc = tmp_path / "mc"
+    mc.mkdir()
+    shipped = Path(__file__).parents[1] / "persim_gym" / "data" / "policies" / "mountaincar"
+    for suffix in (".zip", ".json"):
+        shutil.copy(shipped / f"train-agent-0{suffix}", mc / f"p{suffix}")
+    assert main(["behaviour", "train", "--env", "HeteroCartPole-v0", "--which", "2", "--steps", "2000",
+                 "--out", str(tmp_path / "bt"), "--init", str(mc / "p.zip")]) == 2
+    err = capsys.readouterr().err
+    assert "its card records a policy of 'HeteroMountainCar-v0', not of HeteroCartPole-v0" in err
+    assert err.count("\n") == 1 and not (tmp_path / "bt" / "cartpole").exists()

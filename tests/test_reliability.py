@@ -1283,6 +1283,10 @@ def test_a_dataset_rebuilt_under_its_model_is_refused_for_starts_and_scales(root
     with pytest.raises(ValueError, match=other):
         morel.train_morel(tmp_path / "m", 6, "ppo", 64, tmp_path / "p", kappa=3.0)
     gym.make("PersonalizedSim-v0", model=str(tmp_path / "m"), unit=6).reset(seed=0)   # start="env": no data
+    # the twenty-sixth run: fewer units of the same draw passed (the model's units began with them)
+    datasets.build("HeteroCartPole-v0", "random", 6, seed=1, dataset_id=rebuilt, force=True, progress=False)
+    with pytest.raises(ValueError, match=other):
+        gym.make("PersonalizedSim-v0", model=str(tmp_path / "m"), unit=3, start="unit").reset(seed=0)
 
 
 def test_a_repair_that_cannot_write_leaves_no_copy_of_the_old_summary(root, tmp_path):
