@@ -194,6 +194,10 @@ def make_actor(sim: PersonalizedSimulator, unit: int, settings: RewardSettings
         from persim_agent.policy_training import policy_actor, trained_in_simulator
 
         card = _card_of(settings.guide_policy_file)
+        if not card:   # (a zip of persim policy train alone: its card was not copied with it)
+            raise ValueError(f"guide_policy_file {settings.guide_policy_file} has no card "
+                             f"{Path(settings.guide_policy_file).with_suffix('.json').name} beside it; "
+                             f"persim policy train writes the zip and its card together")
         if not card.get("recipe") and not trained_in_simulator(settings.guide_policy_file):
             raise ValueError(f"guide_policy_file {settings.guide_policy_file} has no card from "
                              f"persim policy train beside it")

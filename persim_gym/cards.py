@@ -202,7 +202,8 @@ def _index(out_dir: Path, pending: dict[Path, dict[str, Any]]) -> tuple[Path, st
             except (OSError, ValueError, KeyError, TypeError) as e:
                 raise ValueError(f"dataset card {card} is damaged ({type(e).__name__}: {e}); "
                                  f"rewrite it with `persim data card --dataset "
-                                 f"{short_id(env_id, policy)} --force`") from None
+                                 f"{short_id(env_id, policy)} --force` where that dataset is built, "
+                                 f"or remove the card") from None
     table = format_table(["dataset", "units", "test-agent returns (ours)", "avg return (ours)",
                           "avg length (ours)", "test-agent returns (paper)", "avg return (paper)",
                           "avg length (paper)"], rows)

@@ -890,6 +890,11 @@ def test_a_guide_policy_folder_is_read_as_its_policy_zip(tmp_path, monkeypatch, 
     assert main(["eval", "reward", "--model", model, "--optimizer", "icem", "--guide-policy-file", policy,
                  "--units", "0", "--episodes", "1", "--candidates", "8", "--horizon", "3",
                  "--iterations", "1"]) == 0, capsys.readouterr().err
+    alone = tmp_path / "g.zip"   # the twenty-seventh run: the zip alone blamed a card that is not there
+    shutil.copy(Path(policy) / "policy.zip", alone)
+    assert main(["eval", "reward", "--model", model, "--optimizer", "icem", "--guide-policy-file", str(alone),
+                 "--units", "0", "--episodes", "1", "--candidates", "8", "--horizon", "3"]) == 2
+    assert f"guide_policy_file {alone} has no card g.json beside it" in capsys.readouterr().err
 
 
 def _external(kind: str, target: Path):

@@ -893,7 +893,8 @@ def test_card_outputs_follow_no_planted_link_and_a_damaged_card_is_one_line(root
     (out / "cards" / "mountaincar-random.json").write_text("{}")
     assert main(["data", "card", "--dataset", DS, "--out", str(out)]) == 2
     err = capsys.readouterr().err
-    assert "mountaincar-random.json is damaged (KeyError" in err and "--force`" in err
+    assert "mountaincar-random.json is damaged (KeyError" in err   # the 27th run: its dataset may be absent
+    assert "--force` where that dataset is built, or remove the card" in err
     assert err.count("\n") == 1
 
 
