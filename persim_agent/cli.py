@@ -152,6 +152,8 @@ def _cmd_behaviour_train(args: argparse.Namespace) -> int:
     _check_writable("--out" if args.out else "$PERSIM_POLICY_DIR", Path(out))
     known = [str(i) for i in range(len(fam.policy_training_agents))] + ["test"]
     which = args.which or known
+    if twice := sorted({w for w in which if which.count(w) > 1}):   # it would train twice in a row
+        raise ValueError(f"--which {twice[0]} is given {which.count(twice[0])} times; give each policy once")
     bad = [w for w in which if w not in known]
     if bad:
         raise ValueError(f"--which {bad[0]!r}: not a policy of {fam.env_id}; give agent indices "

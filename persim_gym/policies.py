@@ -333,7 +333,17 @@ def train_policy(env_id: str, which: int | str, out: str | Path, seed: int = 0,
     preset = PRESETS[fam.env_id]
     if init is not None and not Path(init).is_file():
         raise FileNotFoundError(f"--init {init}: no such policy file")
-    init_card = read_card(Path(init).with_suffix(".json")) if init else None
+    try:
+        init_card = read_card(Path(init).with_suffix(".json")) if init else None
+    except ValueError:
+        try:   # persim policy train's card (a policy trained in a learned simulator) lacks "which"
+            simulated = "recipe" in files.read_json_file(Path(init).with_suffix(".json"), "policy card")
+        except (OSError, ValueError, TypeError):
+            simulated = False
+        if simulated:
+            raise ValueError(f"--init {init} is a policy trained in a learned simulator (persim policy "
+                             f"train), not a behaviour policy; give a behaviour policy's zip") from None
+        raise
     if init_card is not None and init_card.get("env_id") != fam.env_id:   # before torch's own words
         raise ValueError(f"--init {init}: its card records a policy of {init_card.get('env_id')!r}, not of "
                          f"{fam.env_id}; give a policy of {fam.env_id}")

@@ -1338,3 +1338,12 @@ def test_the_twenty_sixth_runs_places_and_sizes_are_refused_before_the_work(
     err = capsys.readouterr().err
     assert "its card records a policy of 'HeteroMountainCar-v0', not of HeteroCartPole-v0" in err
     assert err.count("\n") == 1 and not (tmp_path / "bt" / "cartpole").exists()
+    # the twenty-seventh run's notes: persim policy train's zip as --init, and a policy named twice
+    base = ["behaviour", "train", "--env", "HeteroCartPole-v0", "--steps", "2000",
+            "--out", str(tmp_path / "bt")]
+    assert main([*base, "--which", "2", "--init", str(trained_policy)]) == 2
+    assert "is a policy trained in a learned simulator (persim policy train), not a behaviour policy" \
+        in capsys.readouterr().err
+    assert main([*base, "--which", "0", "0"]) == 2
+    assert "--which 0 is given 2 times; give each policy once" in capsys.readouterr().err
+    assert not (tmp_path / "bt" / "cartpole").exists()
