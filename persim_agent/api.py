@@ -39,7 +39,7 @@ def fit(data: Transitions, kind: str = "persim", seed: int = 0, device: str = "c
         if resume or tensorboard:
             raise ValueError(f"--{'resume' if resume else 'tensorboard'} applies to persim and "
                              f"pooled training, not CaDM")
-        return cadm.fit(data, kind, seed, device, progress, dataset_id, **overrides)
+        return _recorded(cadm.fit(data, kind, seed, device, progress, dataset_id, **overrides), data)
     space = gym.make(data.env_id).action_space
     num_actions = int(space.n) if isinstance(space, gym.spaces.Discrete) else None
     check_device(device)
@@ -48,8 +48,14 @@ def fit(data: Transitions, kind: str = "persim", seed: int = 0, device: str = "c
                                        num_actions=num_actions, device=device, progress=progress,
                                        checkpoint=checkpoint, resume=resume,
                                        tensorboard=tensorboard)
-    return PersonalizedSimulator(data.env_id, model, norm, data.units, p, kind, dataset_id, hist,
-                                 device)
+    return _recorded(PersonalizedSimulator(data.env_id, model, norm, data.units, p, kind, dataset_id,
+                                           hist, device), data)
+
+
+def _recorded(sim: PersonalizedSimulator, data: Transitions) -> PersonalizedSimulator:
+    """``sim`` recording the recipe of the dataset it names (a rebuild under it is then refused)."""
+    sim.dataset_recipe = data.recipe_sha256 if sim.dataset_id is not None else None
+    return sim
 
 
 def fit_all(jobs: Sequence[dict[str, Any]], data: Transitions | None = None,

@@ -9,6 +9,7 @@ import io
 import json
 import math
 import os
+import re
 import warnings
 from pathlib import Path
 from collections.abc import Callable, Mapping
@@ -82,6 +83,9 @@ class PersonalizedSimulator:
     #: real transitions of the agent's recent past its predictions condition on: none here (the
     #: unit's factor says who the agent is); CaDM (``persim_agent.cadm``) reads 10
     context_steps = 0
+    #: the ``recipe_sha256`` of the dataset it was trained on (``persim_agent.api.fit`` sets it;
+    #: None for a model of older persim or of combined transitions): a rebuild under it is refused
+    dataset_recipe: str | None = None
 
     def __init__(self, env_id: str, model: TensorDynamicsModel, normaliser: Normaliser,
                  units: list[dict[str, float]], preset: ModelPreset, kind: str = "persim",
@@ -233,8 +237,9 @@ class PersonalizedSimulator:
     def training_transitions(self):
         """The transitions of the dataset this model was trained on (``dataset_id``), for starts
         and disagreement scales; refused when that dataset's agents are no longer the model's
-        (rebuilt under it with another count or unit table: its unit numbers name other agents; a
-        rebuild with the same units and another seed is not detected)."""
+        (rebuilt under it with another count, unit table, policy or seed: its unit numbers name
+        other agents, or its transitions are others; a model that records no dataset recipe, of an
+        older persim, is checked by its units alone)."""
         from persim_gym.datasets import load_transitions
 
         if self.dataset_id is None:
@@ -245,6 +250,11 @@ class PersonalizedSimulator:
             raise ValueError(f"dataset {self.dataset_id!r} holds other agents than this model was trained "
                              f"on (rebuilt after the training?); retrain the model on it, or rebuild it "
                              f"as it was")
+        if self.dataset_recipe is not None and data.recipe_sha256 != self.dataset_recipe:
+            raise ValueError(f"dataset {self.dataset_id!r} was rebuilt after this model was trained on "
+                             f"it (its recipe_sha256 is {str(data.recipe_sha256)[:12]}…, the model's "
+                             f"{self.dataset_recipe[:12]}…: another policy or seed); retrain the model "
+                             f"on it, or rebuild it as it was")
         return data
 
     def training_summary(self) -> dict[str, Any]:
@@ -304,6 +314,7 @@ class PersonalizedSimulator:
             "env_id": self.env_id, "kind": self.kind, "dataset_id": self.dataset_id,
             "state_dim": self.state_dim, "action_shape": list(self.action_shape),
             "num_actions": self.num_actions, "units": self.units,
+            **({"dataset_recipe_sha256": self.dataset_recipe} if self.dataset_recipe else {}),
             "preset": self.preset.record(),
             "normaliser": {k: v.tolist() for k, v in dataclasses.asdict(self.normaliser).items()}}
 
@@ -429,6 +440,7 @@ class PersonalizedSimulator:
                                   f"{', '.join(classes)}; load it with persim_agent.load_model")
         try:
             sim = _written_by(classes[payload["kind"]].from_payload(payload, device), payload)
+            sim.dataset_recipe = payload.get("dataset_recipe_sha256")
             sim._weights_sha256 = hashlib.sha256(data).hexdigest()
             _check_predicts(file, sim, payload)
             return sim
@@ -481,13 +493,13 @@ def summary_differences(expected: Any, recorded: Any, where: str = "") -> list[s
         return []
     if isinstance(expected, dict) and isinstance(recorded, dict):
         at = f"{where}." if where else ""
-        out = [f"{at}{k}: not in the weights' summary" for k in recorded if k not in expected]
-        for k in expected:
+        out = []
+        for k in expected:   # in the summary's order: the weights' SHA-256 first
             if k in recorded:
                 out += summary_differences(expected[k], recorded[k], f"{at}{k}")
             elif f"{at}{k}" not in _UNCHECKED:
                 out.append(f"{at}{k}: missing")
-        return out
+        return out + [f"{at}{k}: not in the weights' summary" for k in recorded if k not in expected]
     if isinstance(expected, (list, tuple)) and isinstance(recorded, list):
         same = len(expected) == len(recorded) and all(
             not summary_differences(e, r, where) for e, r in zip(expected, recorded))
@@ -511,6 +523,8 @@ _PAYLOAD_FIELDS: dict[str, tuple[str, Callable[[Any], bool]]] = {
     "package_version": ("a string", lambda v: isinstance(v, str)),
     "kind": ("a string", lambda v: isinstance(v, str)),
     "dataset_id": ("a string or None", lambda v: v is None or isinstance(v, str)),
+    "dataset_recipe_sha256": ("a SHA-256 hex string", lambda v: isinstance(v, str)
+                              and re.fullmatch(r"[0-9a-f]{64}", v) is not None),
     "state_dim": ("an int > 0", lambda v: type(v) is int and v > 0),
     "action_shape": ("a list of ints > 0", lambda v: isinstance(v, list) and all(
         type(x) is int and x > 0 for x in v)),
@@ -525,11 +539,15 @@ _PAYLOAD_FIELDS: dict[str, tuple[str, Callable[[Any], bool]]] = {
 }
 
 
+#: payload fields an older persim did not write
+_OPTIONAL = ("package_version", "dataset_recipe_sha256")
+
+
 def _check_types(file: Path | str, payload: dict[str, Any]) -> None:
     """Each payload field of the type :meth:`PersonalizedSimulator.to_bytes` writes, the
     history's fields included; else one :class:`CheckpointError` naming the file and the field."""
     for k, (allowed, ok) in _PAYLOAD_FIELDS.items():
-        if (k in payload or k != "package_version") and not ok(payload.get(k)):
+        if (k in payload or k not in _OPTIONAL) and not ok(payload.get(k)):
             v = payload.get(k)
             raise CheckpointError(f"{file}: field {k} = {v!r:.40} ({type(v).__name__}); it must be "
                                   f"{allowed}; retrain or restore it")

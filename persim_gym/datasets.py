@@ -527,6 +527,9 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
                     "build_seconds": round(time.perf_counter() - t0, 2),
                     **({"behaviour_policies": used} if used else {}),
                 }})
+                # the arrays as the file gives them back, checked at every load
+                ds.storage.update_metadata({"persim": {**ds.storage.metadata["persim"],
+                                                       "arrays_sha256": arrays_sha256(_episodes(ds))}})
                 built = get_dataset_path(dataset_id)
             dataset_path(dataset_id)   # no link planted on the way while the build ran
             # builds of other ids commit one at a time, the overlap checked again: a nested id
@@ -564,6 +567,9 @@ class Transitions:
     unit: np.ndarray
     units: list[dict[str, float]]
     episode_start: np.ndarray  # index of each unit's first transition
+    #: what the build was asked for (:func:`recipe_sha256`; None for a combined dataset): a model
+    #: trained on these transitions records it, so a rebuild under it is noticed
+    recipe_sha256: str | None = None
 
     def __len__(self) -> int:
         return len(self.reward)
@@ -798,6 +804,8 @@ _BUILD_FACTS = {
     "seed": ("an int or null", lambda v: v is None or type(v) is int),
     "package_version": ("a string or null", lambda v: v is None or isinstance(v, str)),
     "build_seconds": ("a number or null", lambda v: v is None or type(v) in (int, float)),
+    "arrays_sha256": ("a SHA-256 hex string (of the episodes' arrays, written at the build)",
+                      lambda v: isinstance(v, str) and re.fullmatch(r"[0-9a-f]{64}", v) is not None),
     "behaviour_policies": ("an object of policy names (train-agent-N) to SHA-256 hex strings",
                            lambda v: isinstance(v, dict) and all(
                                isinstance(k, str) and re.fullmatch(r"train-agent-\d{1,6}", k)
@@ -971,7 +979,23 @@ def _checked_episodes(ds: minari.MinariDataset, meta: dict[str, Any]) -> list[di
     _check_episode_units(episodes, meta["units"], source, "combined_from" not in meta)
     if "combined_from" not in meta:
         _check_episode_starts(ds, meta, source)
+    # last: the checks above name what is wrong; this one finds a change they cannot see (a value
+    # moved within its bounds). A dataset built before persim recorded the hash has none to check
+    if "arrays_sha256" in meta and (got := arrays_sha256(episodes)) != meta["arrays_sha256"]:
+        raise ValueError(f"{source}: its arrays hash to {got[:12]}…, not the arrays_sha256 "
+                         f"{meta['arrays_sha256'][:12]}… its metadata records from the build; the "
+                         f"file is damaged, rebuild it with `persim data build ... --force`")
     return episodes
+
+
+def arrays_sha256(episodes: list[dict[str, Any]]) -> str:
+    """SHA-256 over every episode's observations, actions, rewards, terminations and truncations,
+    in episode order, as the file gives them: a dataset's ``sha256`` (its card's)."""
+    h = hashlib.sha256()
+    for ep in episodes:
+        for key in ("observations", "actions", "rewards", "terminations", "truncations"):
+            h.update(np.ascontiguousarray(ep[key]).tobytes())
+    return h.hexdigest()
 
 
 def _check_episode_starts(ds: minari.MinariDataset, meta: dict[str, Any], source: str) -> None:
@@ -1029,6 +1053,8 @@ def load_transitions(dataset_id: str) -> Transitions:
         unit=np.repeat(np.array([int(ep["id"]) for ep in episodes]), lengths),
         units=meta["units"],
         episode_start=np.concatenate([[0], np.cumsum(lengths)[:-1]]),
+        recipe_sha256=None if "combined_from" in meta else recipe_sha256(
+            meta["env_id"], meta["policy"], meta["seed"], meta["units"]),
     )
 
 
@@ -1049,13 +1075,10 @@ def statistics(dataset_id: str) -> dict[str, Any]:
     checked against it)."""
     ds = load_dataset(dataset_id)
     meta = persim_metadata(ds)
-    h = hashlib.sha256()
-    returns, lengths = [], []
-    for ep in _checked_episodes(ds, meta):   # as training reads them
-        for key in ("observations", "actions", "rewards", "terminations", "truncations"):
-            h.update(np.ascontiguousarray(ep[key]).tobytes())
-        returns.append(float(np.sum(ep["rewards"])))
-        lengths.append(len(ep["rewards"]))
+    episodes = _checked_episodes(ds, meta)   # as training reads them; a recorded hash checked
+    sha = meta.get("arrays_sha256") or arrays_sha256(episodes)
+    returns = [float(np.sum(ep["rewards"])) for ep in episodes]
+    lengths = [len(ep["rewards"]) for ep in episodes]
     r, n = np.array(returns), np.array(lengths)
     return {
         "dataset_id": dataset_id, "env_id": meta["env_id"], "policy": meta["policy"],
@@ -1065,7 +1088,7 @@ def statistics(dataset_id: str) -> dict[str, Any]:
         "return_min": float(r.min()), "return_max": float(r.max()),
         "length_mean": float(n.mean()), "length_min": int(n.min()), "length_max": int(n.max()),
         "test_agent_returns": [float(x) for x in r[:5]],
-        "build_seconds": meta.get("build_seconds"), "sha256": h.hexdigest(),
+        "build_seconds": meta.get("build_seconds"), "sha256": sha,
         "recipe_sha256": recipe_sha256(meta["env_id"], meta["policy"], meta["seed"], meta["units"]),
     }
 

@@ -342,6 +342,42 @@ def test_episode_arrays_are_checked_against_the_env_spaces(cartpole_data, edit, 
     assert "\n" not in str(e.value)
 
 
+@pytest.mark.parametrize("edit", [
+    lambda f: f["episode_1/actions"].__setitem__(4, 1 - f["episode_1/actions"][4]),
+    lambda f: f["episode_2/observations"].__setitem__((3, 0), f["episode_2/observations"][3, 0] + 1e-3)])
+def test_a_value_moved_within_its_bounds_is_refused_by_the_arrays_hash(cartpole_data, edit):
+    """The twenty-sixth hostile run's F4: an action flipped, or an observation moved a little,
+    passed every check (the value in range, the reward and the episode's end unchanged) and
+    trained. A build records its arrays' SHA-256 (the card's ``sha256``), checked at each load."""
+    import h5py
+
+    from persim_gym import datasets
+
+    meta = json.loads((cartpole_data / "metadata.json").read_text())["persim"]
+    assert meta["arrays_sha256"] == datasets.statistics(DS)["sha256"]
+    with h5py.File(cartpole_data / "main_data.hdf5", "r+") as f:
+        edit(f)
+    with pytest.raises(ValueError) as e:
+        datasets.load_transitions(DS)
+    assert str(e.value).startswith(f"dataset '{DS}': its arrays hash to ") and \
+        f"not the arrays_sha256 {meta['arrays_sha256'][:12]}" in str(e.value)
+    assert "the file is damaged, rebuild it with `persim data build ... --force`" in str(e.value)
+    with pytest.raises(ValueError, match="its arrays hash to"):
+        datasets.statistics(DS)
+    # a dataset built before the hash was recorded is read, checked by the rest alone
+    _edit_metadata(cartpole_data, lambda m: m["persim"].pop("arrays_sha256"))
+    assert len(datasets.load_transitions(DS)) > 0
+
+
+@pytest.mark.parametrize("value", [5, "ab" * 31, "AB" * 32, None])
+def test_an_arrays_hash_that_is_not_one_is_named(cartpole_data, value):
+    from persim_gym import datasets
+
+    _edit_metadata(cartpole_data, lambda m: m["persim"].__setitem__("arrays_sha256", value))
+    with pytest.raises(ValueError, match="its metadata field persim.arrays_sha256 must be a SHA-256 hex"):
+        datasets.load_transitions(DS)
+
+
 @pytest.mark.parametrize("infos, got", [(np.array([np.nan]), '"force": NaN'),
                                         (np.zeros(0), '"force": null')])
 def test_units_read_from_a_combined_dataset_infos_are_checked(cartpole_data, infos, got):

@@ -1210,6 +1210,13 @@ def test_a_card_of_other_arrays_is_replaced_only_with_force_and_kept(root, tmp_p
         f["episode_3"]["rewards"][0] = 1.0
         f["episode_3"]["observations"][1, 0] += 1e-3
     assert main(["data", "card", "--dataset", other, "--out", str(tmp_path)]) == 2
+    assert "its arrays hash to" in capsys.readouterr().err    # the build's own record refuses it
+    assert card.read_bytes() == before
+    meta_file = datasets.dataset_path(other) / "data" / "metadata.json"   # a dataset of an older
+    meta = json.loads(meta_file.read_text())                              # persim records no hash:
+    del meta["persim"]["arrays_sha256"]                                   # its card still tells
+    meta_file.write_text(json.dumps(meta))
+    assert main(["data", "card", "--dataset", other, "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert f"dataset {other!r} is not the one its card {card} records" in err and err.count("\n") == 1
     assert card.read_bytes() == before
@@ -1288,6 +1295,21 @@ def test_a_dataset_rebuilt_under_its_model_is_refused_for_starts_and_scales(root
     datasets.build("HeteroCartPole-v0", "random", 6, seed=1, dataset_id=rebuilt, force=True, progress=False)
     with pytest.raises(ValueError, match=other):
         gym.make("PersonalizedSim-v0", model=str(tmp_path / "m"), unit=3, start="unit").reset(seed=0)
+    # the twenty-sixth run's F3: the same units with another seed passed (other transitions);
+    # the model now records its dataset's recipe_sha256, in its summary too
+    units = datasets.load_transitions("persim/cartpole/rebuilt-v0").units
+    datasets.build("HeteroCartPole-v0", "random", units, seed=1, dataset_id=rebuilt, force=True, progress=False)
+    api.train(rebuilt, tmp_path / "m2", epochs=1, ensemble=2, progress=False)
+    recipe = datasets.statistics(rebuilt)["recipe_sha256"]
+    assert json.loads((tmp_path / "m2" / "simulator.json").read_text())["dataset_recipe_sha256"] == recipe
+    gym.make("PersonalizedSim-v0", model=str(tmp_path / "m2"), unit=3, start="unit").reset(seed=0)
+    datasets.build("HeteroCartPole-v0", "random", units, seed=2, dataset_id=rebuilt, force=True, progress=False)
+    assert datasets.load_transitions(rebuilt).units == units
+    rebuilt_since = "was rebuilt after this model was trained on it"
+    with pytest.raises(ValueError, match=rebuilt_since):
+        gym.make("PersonalizedSim-v0", model=str(tmp_path / "m2"), unit=3, start="unit").reset(seed=0)
+    with pytest.raises(ValueError, match=rebuilt_since):
+        SimVecEnv(tmp_path / "m2", units=[3], num_envs=2, start="dataset", seed=0).reset()
 
 
 def test_a_repair_that_cannot_write_leaves_no_copy_of_the_old_summary(root, tmp_path):
