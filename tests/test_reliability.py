@@ -1297,13 +1297,15 @@ def test_a_dataset_rebuilt_under_its_model_is_refused_for_starts_and_scales(root
         gym.make("PersonalizedSim-v0", model=str(tmp_path / "m"), unit=3, start="unit").reset(seed=0)
     # the twenty-sixth run's F3: the same units with another seed passed (other transitions);
     # the model now records its dataset's recipe_sha256, in its summary too
-    units = datasets.load_transitions("persim/cartpole/rebuilt-v0").units
-    datasets.build("HeteroCartPole-v0", "random", units, seed=1, dataset_id=rebuilt, force=True, progress=False)
+    units = datasets.load_transitions(rebuilt).units
+    datasets.build("HeteroCartPole-v0", "random", units, seed=1, dataset_id=rebuilt, force=True,
+                   progress=False)
     api.train(rebuilt, tmp_path / "m2", epochs=1, ensemble=2, progress=False)
     recipe = datasets.statistics(rebuilt)["recipe_sha256"]
     assert json.loads((tmp_path / "m2" / "simulator.json").read_text())["dataset_recipe_sha256"] == recipe
     gym.make("PersonalizedSim-v0", model=str(tmp_path / "m2"), unit=3, start="unit").reset(seed=0)
-    datasets.build("HeteroCartPole-v0", "random", units, seed=2, dataset_id=rebuilt, force=True, progress=False)
+    datasets.build("HeteroCartPole-v0", "random", units, seed=2, dataset_id=rebuilt, force=True,
+                   progress=False)
     assert datasets.load_transitions(rebuilt).units == units
     rebuilt_since = "was rebuilt after this model was trained on it"
     with pytest.raises(ValueError, match=rebuilt_since):
