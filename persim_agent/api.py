@@ -53,8 +53,10 @@ def fit(data: Transitions, kind: str = "persim", seed: int = 0, device: str = "c
 
 
 def _recorded(sim: PersonalizedSimulator, data: Transitions) -> PersonalizedSimulator:
-    """``sim`` recording the recipe of the dataset it names (a rebuild under it is then refused)."""
-    sim.dataset_recipe = data.recipe_sha256 if sim.dataset_id is not None else None
+    """``sim`` recording the recipe and arrays' hash of the dataset it names (a rebuild or an edit
+    under it is then refused for starts and scales)."""
+    if sim.dataset_id is not None:
+        sim.dataset_recipe, sim.dataset_sha256 = data.recipe_sha256, data.sha256
     return sim
 
 

@@ -167,6 +167,8 @@ def _cmd_behaviour_train(args: argparse.Namespace) -> int:
         if folder.is_symlink():   # the policies would be written where the link points
             raise ValueError(f"{folder} is a symbolic link; persim writes its policies only in folders it "
                              f"made, so remove the link")
+    for target in targets.values():
+        _check_no_model_in(str(out), target, "--out" if args.out else "$PERSIM_POLICY_DIR")
     preset = policies.PRESETS[fam.env_id]   # steps that would train nothing: refused before --out is made
     with warnings.catch_warnings():        # (its rollout warning comes with the training, after the checks)
         warnings.simplefilter("ignore")
@@ -592,14 +594,27 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _check_no_model_in(flag_value: str, out: Path) -> None:
-    """Refuse a policy ``out`` in a folder holding a simulator (its files could replace the model's)."""
+def _check_no_model_in(flag_value: str, out: Path, flag: str = "--out") -> None:
+    """Refuse a policy file ``out`` in a folder holding a simulator, or one level below it (its
+    files could replace the model's, and ``persim train --force`` there refuses a folder holding
+    a policy): the advice names a folder beside the model's."""
     from persim_agent.simulator import CHECKPOINT_NAME
 
-    if (out.parent / CHECKPOINT_NAME).exists():   # its card would be simulator.json for simulator.zip
-        raise ValueError(f"--out {flag_value}: {out.parent} holds a simulator ({CHECKPOINT_NAME}); a "
-                         f"policy's files there could replace the model's, so give a directory of "
-                         f"its own (e.g. {out.parent / 'policy'})")
+    for model in (out.parent, out.parent.parent):   # a card simulator.json for simulator.zip, ...
+        if (model / CHECKPOINT_NAME).exists():
+            raise ValueError(f"{flag} {flag_value}: {model} holds a simulator ({CHECKPOINT_NAME}); a "
+                             f"policy's files {'there' if model == out.parent else 'below it'} could "
+                             f"replace the model's or stop its retraining, so give a directory of its "
+                             f"own (e.g. {_beside(model, Path(flag_value))})")
+
+
+def _beside(model: Path, given: Path) -> Path:
+    """``given`` (a path in or below the folder ``model``) moved to a folder beside it, ``<model>-policy``."""
+    try:
+        rest = given.relative_to(model)
+    except ValueError:
+        rest = Path(given.name)
+    return model.parent / (model.name + "-policy") / rest
 
 
 def _span(units: list[int]) -> str:

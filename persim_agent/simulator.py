@@ -83,9 +83,11 @@ class PersonalizedSimulator:
     #: real transitions of the agent's recent past its predictions condition on: none here (the
     #: unit's factor says who the agent is); CaDM (``persim_agent.cadm``) reads 10
     context_steps = 0
-    #: the ``recipe_sha256`` of the dataset it was trained on (``persim_agent.api.fit`` sets it;
-    #: None for a model of older persim or of combined transitions): a rebuild under it is refused
+    #: the ``recipe_sha256`` and arrays' ``sha256`` of the dataset it was trained on
+    #: (``persim_agent.api.fit`` sets them; None for a model of an older persim, and the recipe for
+    #: combined transitions): a dataset rebuilt or edited under it is refused for starts and scales
     dataset_recipe: str | None = None
+    dataset_sha256: str | None = None
 
     def __init__(self, env_id: str, model: TensorDynamicsModel, normaliser: Normaliser,
                  units: list[dict[str, float]], preset: ModelPreset, kind: str = "persim",
@@ -237,9 +239,10 @@ class PersonalizedSimulator:
     def training_transitions(self):
         """The transitions of the dataset this model was trained on (``dataset_id``), for starts
         and disagreement scales; refused when that dataset's agents are no longer the model's
-        (rebuilt under it with another count, unit table, policy or seed: its unit numbers name
-        other agents, or its transitions are others; a model that records no dataset recipe, of an
-        older persim, is checked by its units alone)."""
+        (rebuilt under it with another count, unit table, policy, seed or behaviour-policy files,
+        or on another kind of CPU: its unit numbers name other agents, or its transitions are
+        others; a model of an older persim, which records neither hash, is checked by its units
+        alone)."""
         from persim_gym.datasets import load_transitions
 
         if self.dataset_id is None:
@@ -255,6 +258,11 @@ class PersonalizedSimulator:
                              f"it (its recipe_sha256 is {str(data.recipe_sha256)[:12]}…, the model's "
                              f"{self.dataset_recipe[:12]}…: another policy or seed); retrain the model "
                              f"on it, or rebuild it as it was")
+        if self.dataset_sha256 is not None and data.sha256 != self.dataset_sha256:
+            raise ValueError(f"dataset {self.dataset_id!r} holds other transitions than this model was "
+                             f"trained on (its arrays' sha256 is {str(data.sha256)[:12]}…, the model's "
+                             f"{self.dataset_sha256[:12]}…: rebuilt with other behaviour-policy files or "
+                             f"on another kind of CPU); retrain the model on it, or restore the dataset")
         return data
 
     def training_summary(self) -> dict[str, Any]:
@@ -315,6 +323,7 @@ class PersonalizedSimulator:
             "state_dim": self.state_dim, "action_shape": list(self.action_shape),
             "num_actions": self.num_actions, "units": self.units,
             **({"dataset_recipe_sha256": self.dataset_recipe} if self.dataset_recipe else {}),
+            **({"dataset_sha256": self.dataset_sha256} if self.dataset_sha256 else {}),
             "preset": self.preset.record(),
             "normaliser": {k: v.tolist() for k, v in dataclasses.asdict(self.normaliser).items()}}
 
@@ -441,6 +450,7 @@ class PersonalizedSimulator:
         try:
             sim = _written_by(classes[payload["kind"]].from_payload(payload, device), payload)
             sim.dataset_recipe = payload.get("dataset_recipe_sha256")
+            sim.dataset_sha256 = payload.get("dataset_sha256")
             sim._weights_sha256 = hashlib.sha256(data).hexdigest()
             _check_predicts(file, sim, payload)
             return sim
@@ -514,6 +524,10 @@ def summary_differences(expected: Any, recorded: Any, where: str = "") -> list[s
     return [f"{where}: recorded {show(recorded)}, weights say {show(expected)}"]
 
 
+def _is_sha256(v: object) -> bool:
+    return isinstance(v, str) and re.fullmatch(r"[0-9a-f]{64}", v) is not None
+
+
 def _is_dict(v: object) -> bool:
     return isinstance(v, dict) and all(isinstance(k, str) for k in v)
 
@@ -523,8 +537,8 @@ _PAYLOAD_FIELDS: dict[str, tuple[str, Callable[[Any], bool]]] = {
     "package_version": ("a string", lambda v: isinstance(v, str)),
     "kind": ("a string", lambda v: isinstance(v, str)),
     "dataset_id": ("a string or None", lambda v: v is None or isinstance(v, str)),
-    "dataset_recipe_sha256": ("a SHA-256 hex string", lambda v: isinstance(v, str)
-                              and re.fullmatch(r"[0-9a-f]{64}", v) is not None),
+    "dataset_recipe_sha256": ("a SHA-256 hex string", lambda v: _is_sha256(v)),
+    "dataset_sha256": ("a SHA-256 hex string", lambda v: _is_sha256(v)),
     "state_dim": ("an int > 0", lambda v: type(v) is int and v > 0),
     "action_shape": ("a list of ints > 0", lambda v: isinstance(v, list) and all(
         type(x) is int and x > 0 for x in v)),
@@ -540,7 +554,7 @@ _PAYLOAD_FIELDS: dict[str, tuple[str, Callable[[Any], bool]]] = {
 
 
 #: payload fields an older persim did not write
-_OPTIONAL = ("package_version", "dataset_recipe_sha256")
+_OPTIONAL = ("package_version", "dataset_recipe_sha256", "dataset_sha256")
 
 
 def _check_types(file: Path | str, payload: dict[str, Any]) -> None:

@@ -40,6 +40,14 @@ def is_disk_full(error: BaseException, directory: str | Path) -> bool:
         return False
 
 
+def is_file_too_large(error: BaseException) -> bool:
+    """Whether ``error`` came from a file-size limit (``ulimit -f``): EFBIG, or HDF5's own error
+    naming it (errno 27 inside a RuntimeError or OSError text)."""
+    return (isinstance(error, OSError) and error.errno == errno.EFBIG) or (
+        isinstance(error, (OSError, RuntimeError)) and (
+            "File too large" in str(error) or "file too large" in str(error)))
+
+
 def _write_error(error: BaseException, path: Path) -> WriteFailed | None:
     """The one-line error for a failed write of ``path``, or ``None`` if ``error`` is no write error."""
     if isinstance(error, WriteFailed):

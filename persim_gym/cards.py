@@ -3,6 +3,7 @@ table of ``datasets/README.md`` beside the appendix's Table 5."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 from typing import Any
@@ -97,7 +98,27 @@ def _card(dataset_id: str, out_dir: Path, force: bool) -> tuple[dict[Path, str],
                            [["ours"] + st["test_agent_returns"]]
                            + ([["paper (Table 5)"] + ref["test_agent_return"][:n]] if ref else []))
             + "\n")
-    return {out_dir / f"{stem}.json": json.dumps(st, indent=2) + "\n", out_dir / f"{stem}.md": text}, replaced
+    fields = {**st, "card_sha256": card_digest(json.loads(json.dumps(st)))}   # as it reads back
+    return ({out_dir / f"{stem}.json": json.dumps(fields, indent=2) + "\n", out_dir / f"{stem}.md": text},
+            replaced)
+
+
+def card_digest(fields: dict[str, Any]) -> str:
+    """SHA-256 of a card's fields but its own ``card_sha256``, as canonical JSON (keys sorted, no
+    spaces): a card whose numbers were edited after it was written no longer matches it."""
+    body = {k: v for k, v in fields.items() if k != "card_sha256"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def read_card(card: Path) -> dict[str, Any]:
+    """A card's fields, checked against its ``card_sha256`` (a card of an older persim has none);
+    ValueError where it is no JSON object or was edited after it was written."""
+    fields = read_json_file(card, "dataset card")
+    if not isinstance(fields, dict):
+        raise ValueError("not a JSON object")
+    if "card_sha256" in fields and fields["card_sha256"] != card_digest(fields):
+        raise ValueError("its fields were edited after it was written: they do not hash to its card_sha256")
+    return fields
 
 
 def _provenance(st: dict, units: list[dict], published: bool, dataset_id: str,
@@ -147,12 +168,12 @@ def _check_card_is_ours(card: Path, dataset_id: str, st: dict[str, Any], force: 
     if not card.exists():
         return []
     try:
-        old = read_json_file(card, "dataset card")
+        old = read_card(card)
         other = old.get("dataset_id")
         recorded = {key: old.get(key) for key in ("sha256", "recipe_sha256")}
         if not all(isinstance(v, str) or v is None and k == "recipe_sha256" for k, v in recorded.items()):
             raise ValueError(f"its hashes are {recorded}, not SHA-256 strings")
-    except (OSError, ValueError, AttributeError) as e:
+    except (OSError, ValueError) as e:
         if not force:
             raise ValueError(f"dataset card {card} is damaged ({e}); pass --force to replace "
                              f"it with the card of {dataset_id!r} (the old one is kept beside it)") from None
@@ -195,7 +216,7 @@ def _index(out_dir: Path, pending: dict[Path, dict[str, Any]]) -> tuple[Path, st
                              *paper_cols])
                 continue
             try:
-                st = pending.get(card) or read_json_file(card, "dataset card")   # never a read that blocks
+                st = pending.get(card) or read_card(card)   # never a read that blocks
                 rows.append([st["dataset_id"], st["units"], _fmt(st["test_agent_returns"]),
                              round(st["return_mean"], 2), round(st["length_mean"], 2),
                              *paper_cols])

@@ -39,8 +39,8 @@ from minari.storage import get_dataset_path
 import persim_gym
 from persim_gym.family import Family, checked_env_id, family
 from persim_core.backend import resolve_backend, run_tasks, worker_cached
-from persim_core.files import (DiskFull, check_disk, check_memory, exclusive_lock, is_disk_full,
-                               read_json_file)
+from persim_core.files import (DiskFull, WriteFailed, check_disk, check_memory, exclusive_lock,
+                               is_disk_full, is_file_too_large, read_json_file)
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES, BehaviourPolicy
 
 REFERENCE_EPISODES = 5
@@ -140,6 +140,10 @@ def check_outside_datasets_root(flag: str, out: str | Path) -> None:
     if here == root or root in here.parents:
         raise ValueError(f"{flag} {out} is inside the Minari datasets root {root}, where a dataset "
                          f"rebuild (--force) would delete it; choose a directory outside it")
+    for folder in (here, *here.parents):   # a dataset's folder under another root
+        if (folder / "data" / "metadata.json").is_file():
+            raise ValueError(f"{flag} {out} is inside the dataset folder {folder}, where a dataset "
+                             f"rebuild (--force) would delete it; choose a directory outside it")
 
 
 @contextlib.contextmanager
@@ -257,6 +261,13 @@ def _bytes_per_episode(env_id: str) -> int:
     return 3 * 8 * width * (env.spec.max_episode_steps or 1000)
 
 
+def _file_bytes(env_id: str, episodes: int) -> int:
+    """An upper bound of a built dataset's HDF5 file: one copy of each trajectory's arrays (a third
+    of :func:`_bytes_per_episode`), HDF5's own records of each episode's groups, arrays and infos
+    (22-33 KiB measured) and the file's."""
+    return episodes * (_bytes_per_episode(env_id) // 3 + 48 * 2**10) + 2**20
+
+
 def _safe(dataset_id: str) -> str:
     return dataset_id.replace("/", "~")
 
@@ -291,6 +302,17 @@ _ALGORITHM = "persim behaviour policy "
 #: what the longest names made from a dataset id add to it: its build directory
 #: (``.persim-build-<id>.<8 random>``) and its card's kept copy (``<id>.json.replaced-<time>-NN``)
 _ID_NAME_EXTRA = max(len(_BUILD_PREFIX) + 9, len(".json.replaced-20261225T000000-99"))
+
+
+def _not_dataset_files(folder: Path) -> str:
+    """What ``folder`` (a dataset's) holds besides the dataset's two files, named (at most three),
+    or ``""``: a model or notes put there would be deleted with the old dataset."""
+    data = folder / "data"
+    found = [p.name for p in sorted(folder.iterdir()) if p.name != "data" or not p.is_dir() or p.is_symlink()]
+    if data.is_dir() and not data.is_symlink():
+        found += [f"data/{p.name}" for p in sorted(data.iterdir())
+                  if p.name not in ("metadata.json", "main_data.hdf5")]
+    return ", ".join(found[:3]) + (f" and {len(found) - 3} more" if len(found) > 3 else "")
 
 
 def _check_id_length(dataset_id: str, root: Path) -> None:
@@ -450,9 +472,9 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
         raise ValueError(f"agents must be a number of units or a non-empty list of parameter "
                          f"dicts, got {agents!r}")
     check_memory("agents", len(units), len(units) * _bytes_per_episode(fam.env_id))
-    # on disk: about a third of the build's memory (one copy, no buffers); HDF5 crashes rather
-    # than fail cleanly on some full disks, so the space is checked before
-    check_disk("agents", len(units), get_dataset_path(), len(units) * _bytes_per_episode(fam.env_id) / 3)
+    # HDF5 crashes rather than fail cleanly on some full disks and file-size limits, so the space
+    # is checked before, against an upper bound of the file
+    check_disk("agents", len(units), get_dataset_path(), _file_bytes(fam.env_id, len(units)))
     if not units:
         raise ValueError("agents must be at least 1 unit")
     dataset_id = default_dataset_id(fam.env_id, policy) if dataset_id is None else dataset_id
@@ -483,6 +505,11 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
         if final.exists() and not force:
             raise FileExistsError(f"dataset {dataset_id!r} already exists at {final}; pass --force "
                                   f"(force=True) to replace it")
+        if final.is_dir() and (others := _not_dataset_files(final)):   # --force replaces all of it
+            raise FileExistsError(f"dataset_id {dataset_id!r}: {final} holds {others} besides the "
+                                  f"dataset (data/metadata.json and data/main_data.hdf5), and persim "
+                                  f"replaces only a dataset; move {'it' if ',' not in others else 'them'} "
+                                  f"away first")
         for folder in [final, *final.parents]:    # a file in a folder's place, found only at the end
             if folder == root:
                 break
@@ -543,10 +570,14 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
                     os.replace(final, tmp / _REPLACED)
                 os.replace(built, final)  # ... until the new one is in place
         except Exception as e:
+            kept = ", the old dataset is kept" if final.exists() else ""
             if is_disk_full(e, root):
                 raise DiskFull(f"No space left on device writing dataset {dataset_id!r} under "
-                               f"{root}; nothing was written"
-                               + (", the old dataset is kept" if final.exists() else "")) from None
+                               f"{root}; nothing was written{kept}") from None
+            if is_file_too_large(e):
+                raise WriteFailed(f"could not write dataset {dataset_id!r} under {root} (File too "
+                                  f"large: a file-size limit, ulimit -f); nothing was "
+                                  f"written{kept}") from None
             raise
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -567,9 +598,11 @@ class Transitions:
     unit: np.ndarray
     units: list[dict[str, float]]
     episode_start: np.ndarray  # index of each unit's first transition
-    #: what the build was asked for (:func:`recipe_sha256`; None for a combined dataset): a model
-    #: trained on these transitions records it, so a rebuild under it is noticed
+    #: what the build was asked for (:func:`recipe_sha256`; None for a combined dataset) and the
+    #: arrays it gave (:func:`arrays_sha256`): a model trained on these transitions records both,
+    #: so a rebuild under it is noticed
     recipe_sha256: str | None = None
+    sha256: str | None = None
 
     def __len__(self) -> int:
         return len(self.reward)
@@ -760,7 +793,7 @@ def _check_sizes(ds: minari.MinariDataset) -> None:
             for group in f.values():
                 arrays = {k: v for k, v in group.items() if isinstance(v, h5py.Dataset)} \
                     if isinstance(group, h5py.Group) else {}
-                size += sum(a.size * a.dtype.itemsize for a in arrays.values())
+                size += sum(a.size * a.dtype.itemsize for a in _arrays_below(group))
                 rewards = arrays.get("rewards")
                 steps += rewards.shape[0] if rewards is not None and rewards.shape else 0
     except Exception as e:   # h5py raises several types for a damaged file
@@ -771,6 +804,17 @@ def _check_sizes(ds: minari.MinariDataset) -> None:
                          f"records {ds.storage.total_steps:,}; rebuild it with `persim data build ... "
                          f"--force`")
     check_memory("dataset", f"{dataset_id} ({steps:,} steps)", 2 * size)
+
+
+def _arrays_below(group: Any) -> Iterator[Any]:
+    """Every HDF5 array in ``group`` and its subgroups (an episode's ``infos`` are read whole)."""
+    import h5py
+
+    if isinstance(group, h5py.Dataset):
+        yield group
+    elif isinstance(group, h5py.Group):
+        for item in group.values():
+            yield from _arrays_below(item)
 
 
 def _check_units(units: Any, fam: Family, episodes: int, source: str,
@@ -971,8 +1015,9 @@ def _check_episode_units(episodes: list[dict[str, Any]], units: list[dict[str, f
                                  f"unit table gives {value:g}; {rebuild}")
 
 
-def _checked_episodes(ds: minari.MinariDataset, meta: dict[str, Any]) -> list[dict[str, Any]]:
-    """Every episode of ``ds``, checked against the env's spaces and the unit table."""
+def _checked_episodes(ds: minari.MinariDataset, meta: dict[str, Any]) -> tuple[list[dict[str, Any]], str]:
+    """Every episode of ``ds``, checked against the env's spaces, the unit table and the arrays'
+    recorded SHA-256, and that SHA-256 (computed where the dataset records none)."""
     source = f"dataset {ds.spec.dataset_id!r}"
     episodes = _episodes(ds)
     _check_episodes(episodes, meta["env_id"], source)
@@ -981,11 +1026,12 @@ def _checked_episodes(ds: minari.MinariDataset, meta: dict[str, Any]) -> list[di
         _check_episode_starts(ds, meta, source)
     # last: the checks above name what is wrong; this one finds a change they cannot see (a value
     # moved within its bounds). A dataset built before persim recorded the hash has none to check
-    if "arrays_sha256" in meta and (got := arrays_sha256(episodes)) != meta["arrays_sha256"]:
+    got = arrays_sha256(episodes)
+    if "arrays_sha256" in meta and got != meta["arrays_sha256"]:
         raise ValueError(f"{source}: its arrays hash to {got[:12]}…, not the arrays_sha256 "
                          f"{meta['arrays_sha256'][:12]}… its metadata records from the build; the "
                          f"file is damaged, rebuild it with `persim data build ... --force`")
-    return episodes
+    return episodes, got
 
 
 def arrays_sha256(episodes: list[dict[str, Any]]) -> str:
@@ -1037,7 +1083,7 @@ def load_transitions(dataset_id: str) -> Transitions:
     episode checked against the env's spaces first."""
     ds = load_dataset(dataset_id)
     meta = persim_metadata(ds)
-    episodes = _checked_episodes(ds, meta)
+    episodes, sha = _checked_episodes(ds, meta)
     lengths = np.array([len(ep["rewards"]) for ep in episodes])
 
     def cat(key: str, sl: slice = slice(None)) -> np.ndarray:
@@ -1055,6 +1101,7 @@ def load_transitions(dataset_id: str) -> Transitions:
         episode_start=np.concatenate([[0], np.cumsum(lengths)[:-1]]),
         recipe_sha256=None if "combined_from" in meta else recipe_sha256(
             meta["env_id"], meta["policy"], meta["seed"], meta["units"]),
+        sha256=sha,
     )
 
 
@@ -1075,8 +1122,7 @@ def statistics(dataset_id: str) -> dict[str, Any]:
     checked against it)."""
     ds = load_dataset(dataset_id)
     meta = persim_metadata(ds)
-    episodes = _checked_episodes(ds, meta)   # as training reads them; a recorded hash checked
-    sha = meta.get("arrays_sha256") or arrays_sha256(episodes)
+    episodes, sha = _checked_episodes(ds, meta)   # as training reads them
     returns = [float(np.sum(ep["rewards"])) for ep in episodes]
     lengths = [len(ep["rewards"]) for ep in episodes]
     r, n = np.array(returns), np.array(lengths)

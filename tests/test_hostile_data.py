@@ -708,6 +708,22 @@ def test_an_episode_declaring_more_steps_than_recorded_is_refused_unread(cartpol
         datasets.load_transitions(DS)
 
 
+def test_an_array_declared_in_an_episodes_infos_counts_in_the_size_check(cartpole_data):
+    """The twenty-eighth hostile run's F2: arrays nested in an episode's infos group were left out
+    of the size check; 2e9 float64 of unwritten chunks there (a 190 KB file) read 15 GiB."""
+    import h5py
+
+    from persim_gym import datasets
+
+    with h5py.File(cartpole_data / "main_data.hdf5", "r+") as f:
+        f["episode_0/infos"].create_dataset("extra", shape=(20_000_000_000,), dtype="f8",
+                                            chunks=(1_000_000,), compression="gzip")
+    assert (cartpole_data / "main_data.hdf5").stat().st_size < 10**6
+    with pytest.raises(ValueError, match=r"dataset=persim/cartpole/random-v0 \(\d+ steps\) would need "
+                                         r"about 298.0 GiB"):
+        datasets.load_transitions(DS)
+
+
 def test_a_policy_zip_that_would_inflate_beyond_any_policy_is_refused_before_inflating(tmp_path):
     import zipfile
 
@@ -1383,3 +1399,35 @@ def test_the_twenty_sixth_runs_places_and_sizes_are_refused_before_the_work(
     assert main([*base, "--which", "0", "0"]) == 2
     assert "--which 0 is given 2 times; give each policy once" in capsys.readouterr().err
     assert not (tmp_path / "bt" / "cartpole").exists()
+
+
+def test_the_twenty_eighth_runs_places_are_refused_before_the_work(
+        cartpole_data, cartpole_model, tmp_path, capsys, monkeypatch):
+    """`data build --force` deleted whatever else a dataset's folder held (a model, notes); an
+    output was refused only inside the current datasets root, not in a dataset's folder under
+    another; `policy train` advised a folder one level inside the model, where `train --force`
+    then refused to retrain, and `behaviour train --out MODEL` wrote its policies there."""
+    folder = cartpole_data.parent
+    shutil.copytree(cartpole_model, folder / "mymodel")
+    (folder / "NOTES.txt").write_text("mine")
+    assert main(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "5",
+                 "--force"]) == 2
+    err = capsys.readouterr().err
+    assert f"{folder} holds NOTES.txt, mymodel besides the dataset" in err and err.count("\n") == 1
+    assert (folder / "NOTES.txt").read_text() == "mine" and (folder / "mymodel" / "simulator.pt").is_file()
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "another-root"))
+    assert main(["policy", "train", "--model", str(cartpole_model), "--units", "0", "--algo", "ppo",
+                 "--steps", "64", "--out", str(folder / "pol" / "p.zip")]) == 2
+    assert f"is inside the dataset folder {folder}, where a dataset rebuild" in capsys.readouterr().err
+    model = tmp_path / "m"
+    shutil.copytree(cartpole_model, model)
+    for argv, advice in (
+            (["policy", "train", "--model", str(model), "--units", "0", "--algo", "ppo", "--steps", "64",
+              "--out", str(model / "policy")], tmp_path / "m-policy" / "policy"),
+            (["behaviour", "train", "--env", "HeteroCartPole-v0", "--which", "0", "--steps", "1100",
+              "--out", str(model)], tmp_path / "m-policy")):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert f"{model} holds a simulator (simulator.pt); a policy's files below it" in err
+        assert f"(e.g. {advice})" in err and err.count("\n") == 1
+    assert sorted(p.name for p in model.iterdir()) == sorted(p.name for p in cartpole_model.iterdir())

@@ -77,6 +77,7 @@ def _history(key, value):
     (_set("kind", {"a": 1}), "kind"), (_set("state_dim", "4"), "state_dim"),
     (_set("dataset_id", 5), "dataset_id"), (_set("dataset_recipe_sha256", "ab"), "dataset_recipe_sha256"),
     (_set("dataset_recipe_sha256", None), "dataset_recipe_sha256"),
+    (_set("dataset_sha256", 5), "dataset_sha256"),
     (_history("best_epoch", "x"), "history.best_epoch"),
     (_history("best_epoch", 99), "history.best_epoch"), (_history("train_loss", "abc"), "history.train_loss"),
     (lambda p: p["normaliser"].__setitem__("state_mean", "abcd"), "normaliser state_mean")])

@@ -198,7 +198,7 @@ def persim(*args, fill=None):
 build = ["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--dataset"]
 r = {"small": persim(*build, "full/small-v0", "--agents", "5"),
      "too_big": persim(*build, "full/big-v0", "--agents", "3000"),
-     "mid_write": persim(*build, "full/small-v0", "--agents", "40", "--force", fill=".persim-build-*"),
+     "mid_write": persim(*build, "full/small-v0", "--agents", "12", "--force", fill=".persim-build-*"),
      "train": persim("train", "--dataset", "full/small-v0", "--out", str(disk / "m"), "--epochs", "2",
                      fill="../m/.persim-train.lock")}
 model, reports = disk.parent / "model", disk / "reports"
@@ -955,6 +955,26 @@ def test_a_second_hostile_runs_cases_are_one_line(root, tmp_path, capsys):
     assert not (path / "rel" / "fsize-v0").exists() and not list(path.glob(".persim-build-rel~fsize*"))
 
 
+@pytest.mark.parametrize("env_id", ["HeteroCartPole-v0", "HeteroPendulum-v0", "HeteroMountainCar-v0"])
+def test_the_disk_estimate_bounds_the_file_and_a_size_limit_past_it_is_one_line(root, tmp_path, env_id):
+    """The twenty-eighth hostile run's F4: the estimate (a third of the build's memory) was below
+    the file HDF5 writes for short episodes (Pendulum, 8 agents: 150 KiB against 310 KB), so a
+    `ulimit -f` between the two passed the check, and HDF5 crashed (SIGSEGV) or raised EFBIG as a
+    traceback. The estimate now bounds the file, so a limit at the file's own size is refused first."""
+    path, _ = root
+    name = f"size/{env_id.lower()}-v0"
+    datasets.build(env_id, "random", 8, seed=3, dataset_id=name, progress=False)
+    real = (datasets.dataset_path(name) / "data" / "main_data.hdf5").stat().st_size
+    assert datasets._file_bytes(env_id, 8) >= real
+    script = ("import resource, sys; "
+              f"resource.setrlimit(resource.RLIMIT_FSIZE, ({real},) * 2); "
+              "from persim_cli import main; sys.exit(main())")
+    p = subprocess.run([sys.executable, "-c", script, "data", "build", "--env", env_id, "--policy", "random",
+                        "--agents", "8", "--seed", "3", "--dataset", "size/limited-v0"],
+                       env=_env(path), capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2 and "(ulimit -f)" in p.stderr and p.stderr.count("\n") == 1, p.stderr[-500:]
+
+
 def test_a_forged_training_state_with_impossible_fields_is_refused(root, tmp_path):
     from persim_agent.presets import preset
     from persim_agent.training import train_ensemble
@@ -983,8 +1003,10 @@ def test_a_card_under_a_file_size_limit_writes_both_of_its_files_or_neither(root
     assert (whole / "cards" / "cartpole-random.md").stat().st_size > json_size + 100
     out = tmp_path / "out"
     (out / "cards").mkdir(parents=True)
-    old = {"cartpole-random.json": (whole / "cards" / "cartpole-random.json").read_text().replace(
-        '"return_mean": ', '"return_mean": 1'), "cartpole-random.md": "the old card\n"}   # an older card
+    older = json.loads((whole / "cards" / "cartpole-random.json").read_text())   # an older persim's
+    del older["card_sha256"]                                                     # card: no digest
+    older["return_mean"] += 1
+    old = {"cartpole-random.json": json.dumps(older, indent=2) + "\n", "cartpole-random.md": "the old card\n"}
     for name, text in old.items():
         (out / "cards" / name).write_text(text)
     script = (f"import resource, sys; resource.setrlimit(resource.RLIMIT_FSIZE, ({json_size + 50},) * 2); "
@@ -1225,15 +1247,18 @@ def test_a_card_of_other_arrays_is_replaced_only_with_force_and_kept(root, tmp_p
     assert len(kept) == 2 and (card.parent / kept[0]).read_bytes() == before and card.read_bytes() != before
 
 
-@pytest.mark.parametrize("damage", ["truncated", "a key twice", "no string"])
+@pytest.mark.parametrize("damage", ["truncated", "a key twice", "no string", "numbers edited"])
 def test_a_damaged_card_is_replaced_only_with_force_and_kept(root, tmp_path, capsys, damage):
     """The twenty-fifth hostile run: a card truncated, with a key given twice or its hash edited to
-    a number was replaced without --force and no copy kept (the only record of the old arrays)."""
+    a number was replaced without --force and no copy kept (the only record of the old arrays);
+    the twenty-eighth's N3: a card whose numbers were edited, its hashes kept, likewise (a card
+    records the SHA-256 of its own fields, ``card_sha256``)."""
     assert main(["data", "card", "--dataset", DS, "--out", str(tmp_path)]) == 0
     card = tmp_path / "cards" / "cartpole-random.json"
     text = card.read_text()
     damaged = {"truncated": text[:300], "a key twice": '{"units": 8, ' + text.lstrip()[1:],
-               "no string": text.replace('"sha256": "', '"sha256": 1, "x": "')}[damage]
+               "no string": text.replace('"sha256": "', '"sha256": 1, "x": "'),
+               "numbers edited": json.dumps({**json.loads(text), "return_mean": 99.0}, indent=2)}[damage]
     card.write_text(damaged)
     capsys.readouterr()
     assert main(["data", "card", "--dataset", DS, "--out", str(tmp_path)]) == 2
@@ -1243,6 +1268,25 @@ def test_a_damaged_card_is_replaced_only_with_force_and_kept(root, tmp_path, cap
     assert main(["data", "card", "--dataset", DS, "--out", str(tmp_path), "--force"]) == 0
     kept = sorted(card.parent.glob("cartpole-random.json.replaced-*"))
     assert len(kept) == 1 and kept[0].read_text() == damaged and json.loads(card.read_text())["sha256"]
+
+
+def test_an_edited_card_is_not_copied_into_the_index(root, tmp_path, capsys):
+    """The twenty-eighth hostile run's F6: a card's numbers edited (its hashes kept) went into the
+    index that the next `data card` of another dataset wrote, the card's own .md still right."""
+    assert main(["data", "card", "--dataset", DS, "--out", str(tmp_path)]) == 0
+    card = tmp_path / "cards" / "cartpole-random.json"
+    fields = json.loads(card.read_text())
+    assert fields["card_sha256"] == cards.card_digest(fields)
+    card.write_text(json.dumps({**fields, "return_mean": 99.0, "test_agent_returns": [200.0] * 5}, indent=2))
+    index = (tmp_path / "README.md").read_bytes()
+    other = "persim/cartpole/index-v0"
+    datasets.build("HeteroCartPole-v0", "random", 6, seed=8, dataset_id=other, progress=False)
+    capsys.readouterr()
+    assert main(["data", "card", "--dataset", other, "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert f"dataset card {card} is damaged (ValueError: its fields were edited after it was written" in err
+    assert err.count("\n") == 1 and (tmp_path / "README.md").read_bytes() == index
+    assert not (tmp_path / "cards" / "persim-cartpole-index-v0.json").exists()
 
 
 def test_data_card_takes_a_lock_on_its_folder(root, tmp_path, capsys):
@@ -1301,8 +1345,10 @@ def test_a_dataset_rebuilt_under_its_model_is_refused_for_starts_and_scales(root
     datasets.build("HeteroCartPole-v0", "random", units, seed=1, dataset_id=rebuilt, force=True,
                    progress=False)
     api.train(rebuilt, tmp_path / "m2", epochs=1, ensemble=2, progress=False)
-    recipe = datasets.statistics(rebuilt)["recipe_sha256"]
-    assert json.loads((tmp_path / "m2" / "simulator.json").read_text())["dataset_recipe_sha256"] == recipe
+    stats = datasets.statistics(rebuilt)
+    summary = json.loads((tmp_path / "m2" / "simulator.json").read_text())
+    assert summary["dataset_recipe_sha256"] == stats["recipe_sha256"]
+    assert summary["dataset_sha256"] == stats["sha256"]
     gym.make("PersonalizedSim-v0", model=str(tmp_path / "m2"), unit=3, start="unit").reset(seed=0)
     datasets.build("HeteroCartPole-v0", "random", units, seed=2, dataset_id=rebuilt, force=True,
                    progress=False)
@@ -1312,6 +1358,21 @@ def test_a_dataset_rebuilt_under_its_model_is_refused_for_starts_and_scales(root
         gym.make("PersonalizedSim-v0", model=str(tmp_path / "m2"), unit=3, start="unit").reset(seed=0)
     with pytest.raises(ValueError, match=rebuilt_since):
         SimVecEnv(tmp_path / "m2", units=[3], num_envs=2, start="dataset", seed=0).reset()
+    # the twenty-eighth run's F1: the same recipe with other behaviour-policy files gave other
+    # arrays, and passed; the model records its dataset's arrays' sha256 too. The same recipe
+    # rebuilt here gives the same arrays (accepted); other arrays under it (here: a dataset of an
+    # older persim, without its own hash, edited) are refused
+    datasets.build("HeteroCartPole-v0", "random", units, seed=1, dataset_id=rebuilt, force=True,
+                   progress=False)
+    gym.make("PersonalizedSim-v0", model=str(tmp_path / "m2"), unit=3, start="unit").reset(seed=0)
+    data = datasets.dataset_path(rebuilt) / "data"
+    meta = json.loads((data / "metadata.json").read_text())
+    del meta["persim"]["arrays_sha256"]
+    (data / "metadata.json").write_text(json.dumps(meta))
+    with h5py.File(data / "main_data.hdf5", "r+") as f:
+        f["episode_3"]["observations"][1, 0] += 1e-3
+    with pytest.raises(ValueError, match="holds other transitions than this model was trained on"):
+        gym.make("PersonalizedSim-v0", model=str(tmp_path / "m2"), unit=3, start="unit").reset(seed=0)
 
 
 def test_a_repair_that_cannot_write_leaves_no_copy_of_the_old_summary(root, tmp_path):
