@@ -960,7 +960,8 @@ def test_the_disk_estimate_bounds_the_file_and_a_size_limit_past_it_is_one_line(
     """The twenty-eighth hostile run's F4: the estimate (a third of the build's memory) was below
     the file HDF5 writes for short episodes (Pendulum, 8 agents: 150 KiB against 310 KB), so a
     `ulimit -f` between the two passed the check, and HDF5 crashed (SIGSEGV) or raised EFBIG as a
-    traceback. The estimate now bounds the file, so a limit at the file's own size is refused first."""
+    traceback. The estimate now bounds the file, so a limit at the file's own size is refused first;
+    EFBIG raised by HDF5 is one line."""
     path, _ = root
     name = f"size/{env_id.lower()}-v0"
     datasets.build(env_id, "random", 8, seed=3, dataset_id=name, progress=False)
@@ -973,6 +974,20 @@ def test_the_disk_estimate_bounds_the_file_and_a_size_limit_past_it_is_one_line(
                         "--agents", "8", "--seed", "3", "--dataset", "size/limited-v0"],
                        env=_env(path), capture_output=True, text=True, timeout=300)
     assert p.returncode == 2 and "(ulimit -f)" in p.stderr and p.stderr.count("\n") == 1, p.stderr[-500:]
+    if env_id != "HeteroCartPole-v0":
+        return
+    # a limit met in HDF5's last writes (the check switched off: it refuses this limit) raises
+    # EFBIG: one line, exit 1, nothing left (met earlier, HDF5 itself crashes: what the check is for)
+    script = ("import resource, sys; import persim_gym.datasets as d; d.check_disk = lambda *a: None; "
+              f"resource.setrlimit(resource.RLIMIT_FSIZE, ({real - 2000},) * 2); "
+              "from persim_cli import main; sys.exit(main())")
+    p = subprocess.run([sys.executable, "-c", script, "data", "build", "--env", env_id, "--policy", "random",
+                        "--agents", "8", "--seed", "3", "--dataset", "size/limited-v0"],
+                       env=_env(path), capture_output=True, text=True, timeout=300)
+    assert p.returncode == 1 and p.stderr.endswith(
+        f"persim: error: could not write dataset 'size/limited-v0' under {path} (File too large: a "
+        f"file-size limit, ulimit -f); nothing was written\n") and "Trace" not in p.stderr, p.stderr[-800:]
+    assert not (path / "size" / "limited-v0").exists() and not list(path.glob(".persim-build-size~limited*"))
 
 
 def test_a_forged_training_state_with_impossible_fields_is_refused(root, tmp_path):
