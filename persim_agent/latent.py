@@ -17,7 +17,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 import io
 import math
-import re
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +25,7 @@ from torch import nn
 
 import persim_gym
 from persim_agent.simulator import CHECKPOINT_NAME, PersonalizedSimulator
-from persim_core.files import digest_matches, load_weights, read_regular_file, save_with_digest
+from persim_core.files import digest_matches, is_sha256, load_weights, read_regular_file, save_with_digest
 
 LATENT_NAME = "latent.pt"
 #: how far beyond the learned units' largest factor an added agent's may reach
@@ -139,7 +138,7 @@ _FIELDS = {
     "train_units": ("a list of distinct unit ids (ints >= 0)", lambda v: isinstance(v, list) and all(
         type(u) is int and u >= 0 for u in v) and len(set(v)) == len(v)),
     "simulator_sha256": ("the SHA-256 of the simulator it was fitted to (64 hex digits)",
-                         lambda v: isinstance(v, str) and re.fullmatch("[0-9a-f]{64}", v) is not None),
+                         is_sha256),
     "state_dict": ("a dict of tensors", lambda v: isinstance(v, dict) and all(
         map(torch.is_tensor, v.values()))),
 }

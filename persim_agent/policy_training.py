@@ -29,7 +29,6 @@ import hashlib
 import inspect
 import io
 import json
-import re
 import time
 import zipfile
 from collections.abc import Callable, Mapping, Sequence
@@ -44,9 +43,9 @@ import torch
 from persim_agent.flags import DECIMAL
 from persim_agent.sim_env import _load
 from persim_agent.vec_env import SimVecEnv, agent_feature_table, policy_observation
-from persim_core.files import (DeferredSignals, atomic_target, digest_matches, json_text, load_weights,
-                               parse_json, read_json_file, read_regular_file, save_with_digest,
-                               write_json_atomic)
+from persim_core.files import (DeferredSignals, atomic_target, digest_matches, is_sha256, json_text,
+                               load_weights, parse_json, read_json_file, read_regular_file,
+                               save_with_digest, write_json_atomic)
 
 
 @dataclass(frozen=True)
@@ -259,7 +258,7 @@ def _card_problem(card: Any, env_id: str | None) -> str | None:
         "n_envs": (lambda v: count(v) and v > 0, "a positive integer"),
         "seed": (count, "a non-negative integer"), "steps": (count, "a non-negative integer"),
         "num_timesteps": (count, "a non-negative integer"),
-        "policy_sha256": (lambda v: isinstance(v, str) and re.fullmatch("[0-9a-f]{64}", v) is not None,
+        "policy_sha256": (is_sha256,
                           "the SHA-256 of its zip (64 hex digits; cards before it: retrain)")}
     for key, (ok, allowed) in fields.items():
         if key not in card:

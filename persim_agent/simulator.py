@@ -9,7 +9,6 @@ import io
 import json
 import math
 import os
-import re
 import warnings
 from pathlib import Path
 from collections.abc import Callable, Mapping
@@ -24,8 +23,8 @@ from persim_agent.hardware import warn_slow_bf16
 from persim_agent.model import TensorDynamicsModel
 from persim_agent.presets import ModelPreset
 from persim_agent.training import Normaliser, TrainingHistory, history_problem
-from persim_core.files import (json_text, keep_as_evidence, load_weights, read_json_file, read_regular_file,
-                               torch_bytes, write_together)
+from persim_core.files import (is_sha256, json_text, keep_as_evidence, load_weights, read_json_file,
+                               read_regular_file, torch_bytes, write_together)
 
 FORMAT_VERSION = 1
 #: the largest weight magnitude a simulator may hold (training's stay below 10)
@@ -524,10 +523,6 @@ def summary_differences(expected: Any, recorded: Any, where: str = "") -> list[s
     return [f"{where}: recorded {show(recorded)}, weights say {show(expected)}"]
 
 
-def _is_sha256(v: object) -> bool:
-    return isinstance(v, str) and re.fullmatch(r"[0-9a-f]{64}", v) is not None
-
-
 def _is_dict(v: object) -> bool:
     return isinstance(v, dict) and all(isinstance(k, str) for k in v)
 
@@ -537,8 +532,8 @@ _PAYLOAD_FIELDS: dict[str, tuple[str, Callable[[Any], bool]]] = {
     "package_version": ("a string", lambda v: isinstance(v, str)),
     "kind": ("a string", lambda v: isinstance(v, str)),
     "dataset_id": ("a string or None", lambda v: v is None or isinstance(v, str)),
-    "dataset_recipe_sha256": ("a SHA-256 hex string", lambda v: _is_sha256(v)),
-    "dataset_sha256": ("a SHA-256 hex string", lambda v: _is_sha256(v)),
+    "dataset_recipe_sha256": ("a SHA-256 hex string", is_sha256),
+    "dataset_sha256": ("a SHA-256 hex string", is_sha256),
     "state_dim": ("an int > 0", lambda v: type(v) is int and v > 0),
     "action_shape": ("a list of ints > 0", lambda v: isinstance(v, list) and all(
         type(x) is int and x > 0 for x in v)),

@@ -40,6 +40,11 @@ def is_disk_full(error: BaseException, directory: str | Path) -> bool:
         return False
 
 
+def is_sha256(value: object) -> bool:
+    """Whether ``value`` is a SHA-256 as persim records them: 64 lowercase hex digits."""
+    return isinstance(value, str) and len(value) == 64 and all(c in "0123456789abcdef" for c in value)
+
+
 def is_file_too_large(error: BaseException) -> bool:
     """Whether ``error`` came from a file-size limit (``ulimit -f``): EFBIG, or HDF5's own error
     naming it (errno 27 inside a RuntimeError or OSError text)."""

@@ -40,7 +40,7 @@ import persim_gym
 from persim_gym.family import Family, checked_env_id, family
 from persim_core.backend import resolve_backend, run_tasks, worker_cached
 from persim_core.files import (DiskFull, WriteFailed, check_disk, check_memory, exclusive_lock,
-                               is_disk_full, is_file_too_large, read_json_file)
+                               is_disk_full, is_file_too_large, is_sha256, read_json_file)
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES, BehaviourPolicy
 
 REFERENCE_EPISODES = 5
@@ -849,11 +849,11 @@ _BUILD_FACTS = {
     "package_version": ("a string or null", lambda v: v is None or isinstance(v, str)),
     "build_seconds": ("a number or null", lambda v: v is None or type(v) in (int, float)),
     "arrays_sha256": ("a SHA-256 hex string (of the episodes' arrays, written at the build)",
-                      lambda v: isinstance(v, str) and re.fullmatch(r"[0-9a-f]{64}", v) is not None),
+                      is_sha256),
     "behaviour_policies": ("an object of policy names (train-agent-N) to SHA-256 hex strings",
                            lambda v: isinstance(v, dict) and all(
                                isinstance(k, str) and re.fullmatch(r"train-agent-\d{1,6}", k)
-                               and isinstance(h, str) and re.fullmatch(r"[0-9a-f]{64}", h)
+                               and is_sha256(h)
                                for k, h in v.items())),
 }
 
