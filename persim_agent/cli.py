@@ -609,12 +609,15 @@ def _check_no_model_in(flag_value: str, out: Path, flag: str = "--out") -> None:
 
 
 def _beside(model: Path, given: Path) -> Path:
-    """``given`` (a path in or below the folder ``model``) moved to a folder beside it, ``<model>-policy``."""
+    """``given`` (a path in or below the folder ``model``) moved to a folder beside it,
+    ``<model>-policy`` (relative to here where ``given`` is)."""
     try:
         rest = given.relative_to(model)
     except ValueError:
         rest = Path(given.name)
-    return model.parent / (model.name + "-policy") / rest
+    folder = model.absolute().resolve()      # "." has no name of its own
+    there = folder.parent / (folder.name + "-policy") / rest
+    return there if given.is_absolute() else Path(os.path.relpath(there))
 
 
 def _span(units: list[int]) -> str:
@@ -1124,6 +1127,11 @@ def _check_names(flag: str, path: str | Path, names: Sequence[str] = ()) -> None
     from persim_core.files import TEMPORARY_NAME_EXTRA
 
     path = Path(path)
+    parts = path.parts
+    if any(b == ".." and a != ".." for a, b in zip(parts, parts[1:])):
+        # "X/new/..": X's checks would look at a folder that is not there yet, then the writes land in X
+        raise ValueError(f"{flag} {_short(str(path))}: a '..' after a folder's name names another folder "
+                         f"than its checks see; write it as {os.path.normpath(path)}")
     here = next((p for p in path.parents if _exists(p)), Path("."))
     try:
         limit = os.pathconf(here, "PC_NAME_MAX")

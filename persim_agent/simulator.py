@@ -260,8 +260,9 @@ class PersonalizedSimulator:
         if self.dataset_sha256 is not None and data.sha256 != self.dataset_sha256:
             raise ValueError(f"dataset {self.dataset_id!r} holds other transitions than this model was "
                              f"trained on (its arrays' sha256 is {str(data.sha256)[:12]}…, the model's "
-                             f"{self.dataset_sha256[:12]}…: rebuilt with other behaviour-policy files or "
-                             f"on another kind of CPU); retrain the model on it, or restore the dataset")
+                             f"{self.dataset_sha256[:12]}…: rebuilt with other behaviour-policy files, "
+                             f"on another kind of CPU, or edited); retrain the model on it, or restore "
+                             f"the dataset")
         return data
 
     def training_summary(self) -> dict[str, Any]:

@@ -41,6 +41,12 @@ def write_cards(dataset_ids: list[str], out: Path | None = None, force: bool = F
     try:   # one writer at a time: the index lists the cards present, and another's would be missing
         with exclusive_lock(out / CARDS_LOCK, f"--out {out} (a data card writing there)"):
             made = [_card(dataset_id, out / "cards", force) for dataset_id in dataset_ids]
+            owner: dict[Path, str] = {}   # `a/b-v0` and `a-b-v0` name one card: neither may replace the other
+            for dataset_id, (card, _) in zip(dataset_ids, made):
+                for path in card:
+                    if owner.setdefault(path, dataset_id) != dataset_id:
+                        raise ValueError(f"datasets {owner[path]!r} and {dataset_id!r} would both be carded "
+                                         f"as {path}; card them into different --out folders")
             files = {path: text for card, _ in made for path, text in card.items()}
             readme, index = _index(out, {path: json.loads(text) for path, text in files.items()
                                          if path.suffix == ".json"})

@@ -309,9 +309,11 @@ def _not_dataset_files(folder: Path) -> str:
     or ``""``: a model or notes put there would be deleted with the old dataset."""
     data = folder / "data"
     found = [p.name for p in sorted(folder.iterdir()) if p.name != "data" or not p.is_dir() or p.is_symlink()]
-    if data.is_dir() and not data.is_symlink():
-        found += [f"data/{p.name}" for p in sorted(data.iterdir())
-                  if p.name not in ("metadata.json", "main_data.hdf5")]
+    if data.is_dir() and not data.is_symlink():   # the two files, each a regular file of its own
+        found += [f"data/{p.name}" + ("" if p.name not in ("metadata.json", "main_data.hdf5") else
+                                      " (a link)" if p.is_symlink() else " (a directory)")
+                  for p in sorted(data.iterdir()) if p.name not in ("metadata.json", "main_data.hdf5")
+                  or p.is_symlink() or not p.is_file()]
     return ", ".join(found[:3]) + (f" and {len(found) - 3} more" if len(found) > 3 else "")
 
 

@@ -1431,3 +1431,42 @@ def test_the_twenty_eighth_runs_places_are_refused_before_the_work(
         assert f"{model} holds a simulator (simulator.pt); a policy's files below it" in err
         assert f"(e.g. {advice})" in err and err.count("\n") == 1
     assert sorted(p.name for p in model.iterdir()) == sorted(p.name for p in cartpole_model.iterdir())
+
+
+def test_the_twenty_ninth_runs_cases_are_refused_before_the_work(cartpole_data, cartpole_model, tmp_path,
+                                                                 capsys, monkeypatch):
+    """F1: `data card a/b-v0 a-b-v0` made both cards under one name, the second silently replacing
+    the first; F2: a directory named data/main_data.hdf5 (a user's results in it) was deleted by
+    `data build --force`; F3: `--out X/new/..` passed the checks made on X/new (not there yet),
+    then wrote into X (a model beside a policy, policies below a model); F4: inside a model's
+    folder the advice named `-policy`."""
+    from persim_gym import datasets
+
+    for name, agents in (("foo/bar-v0", 5), ("foo-bar-v0", 6)):
+        datasets.build("HeteroCartPole-v0", "random", agents, seed=1, dataset_id=name, progress=False)
+    assert main(["data", "card", "--dataset", "foo/bar-v0", "foo-bar-v0", "--out", str(tmp_path / "c")]) == 2
+    err = capsys.readouterr().err
+    assert "datasets 'foo/bar-v0' and 'foo-bar-v0' would both be carded as" in err and err.count("\n") == 1
+    assert not (tmp_path / "c").exists()
+    hdf5 = cartpole_data / "main_data.hdf5"
+    hdf5.unlink()
+    hdf5.mkdir()
+    (hdf5 / "results.csv").write_text("a week of results")
+    assert main(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "5",
+                 "--force"]) == 2
+    assert "holds data/main_data.hdf5 (a directory) besides the dataset" in capsys.readouterr().err
+    assert (hdf5 / "results.csv").read_text() == "a week of results"
+    model = tmp_path / "m"
+    shutil.copytree(cartpole_model, model)
+    for argv in (["train", "--dataset", "foo/bar-v0", "--epochs", "1", "--out", f"{model}/new/.."],
+                 ["behaviour", "train", "--env", "HeteroCartPole-v0", "--which", "0", "--steps", "1100",
+                  "--out", f"{model}/new/.."]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert f"a '..' after a folder's name names another folder than its checks see; write it as {model}" \
+            in err and err.count("\n") == 1
+    assert sorted(p.name for p in model.iterdir()) == sorted(p.name for p in cartpole_model.iterdir())
+    monkeypatch.chdir(model)
+    assert main(["policy", "train", "--model", ".", "--units", "0", "--algo", "ppo", "--steps", "64",
+                 "--out", "."]) == 2
+    assert "(e.g. ../m-policy)" in capsys.readouterr().err
