@@ -295,6 +295,13 @@ def _train_locked(args: argparse.Namespace, out: Path) -> int:
         raise FileExistsError(f"--out {out} holds a simulator.json but no simulator.pt (another "
                               f"tool's file, e.g. the card of a policy saved as simulator.zip); "
                               f"choose another directory")
+    from persim_agent.simulator import LOSSES_NAME
+
+    if ((out / LOSSES_NAME).exists() and not (out / "simulator.pt").exists()
+            and not (out / TRAINING_CHECKPOINT).exists() and not args.force):   # a user's own CSV
+        raise FileExistsError(f"--out {out} holds a {LOSSES_NAME} but no simulator.pt (not a model's "
+                              f"folder, and training would replace it); pass --force to replace it, "
+                              f"or choose another directory")
     if (out / TRAINING_CHECKPOINT).exists() and not (args.resume or args.force):
         raise FileExistsError(f"--out {out} holds an interrupted training ({TRAINING_CHECKPOINT}); "
                               f"pass --resume to continue it or --force to start over")

@@ -463,11 +463,11 @@ def env_bytes(entry_point: str, state_dim: int) -> int:
 
 
 def check_memory(name: str, value: object, needed_bytes: float, share: float = 0.5, *,
-                 label: str | None = None) -> None:
+                 label: str | None = None, advice: str = "use a smaller value") -> None:
     """Refuse ``name=value`` (or ``label``, where the size comes from several settings) before
     allocating when it would need more than ``share`` of this machine's memory, or more than this
     process may still map under its address-space limit (``ulimit -v``), ``needed_bytes`` being
-    the caller's estimate."""
+    the caller's estimate; ``advice`` ends the message."""
     try:
         total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     except (ValueError, OSError, AttributeError):
@@ -478,7 +478,7 @@ def check_memory(name: str, value: object, needed_bytes: float, share: float = 0
         limit, what = left, f"the {max(left, 0) / 2**30:.1f} GiB this process may still map (ulimit -v)"
     if needed_bytes > limit:
         raise ValueError(f"{label or f'{name}={value}'} would need about {needed_bytes / 2**30:.1f} GiB, "
-                         f"more than {what}; use a smaller value")
+                         f"more than {what}; {advice}")
 
 
 def _address_space_left() -> float | None:

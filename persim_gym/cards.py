@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -12,7 +13,7 @@ from persim_core import paper
 from persim_gym import family
 from persim_gym.datasets import PLAIN_NAME, default_dataset_id, load_dataset, persim_metadata, statistics
 from persim_core.files import (check_output_name, exclusive_lock, keep_as_evidence, read_json_file,
-                               write_together)
+                               read_regular_file, write_together)
 from persim_gym.policies import POLICY_NAMES, SHIPPED_POLICIES, SHORT_NAMES, policy_sha256
 from persim_core.tables import format_table
 
@@ -104,7 +105,8 @@ def _card(dataset_id: str, out_dir: Path, force: bool) -> tuple[dict[Path, str],
                            [["ours"] + st["test_agent_returns"]]
                            + ([["paper (Table 5)"] + ref["test_agent_return"][:n]] if ref else []))
             + "\n")
-    fields = {**st, "card_sha256": card_digest(json.loads(json.dumps(st)))}   # as it reads back
+    fields = {**st, "md_sha256": hashlib.sha256(text.encode()).hexdigest()}
+    fields["card_sha256"] = card_digest(json.loads(json.dumps(fields)))   # as it reads back
     return ({out_dir / f"{stem}.json": json.dumps(fields, indent=2) + "\n", out_dir / f"{stem}.md": text},
             replaced)
 
@@ -117,13 +119,23 @@ def card_digest(fields: dict[str, Any]) -> str:
 
 
 def read_card(card: Path) -> dict[str, Any]:
-    """A card's fields, checked against its ``card_sha256`` (a card of an older persim has none);
-    ValueError where it is no JSON object or was edited after it was written."""
+    """A card's fields, checked against its ``card_sha256`` and its ``.md`` against ``md_sha256``
+    (a card of an older persim has neither); ValueError where it is no JSON object or either
+    file was edited after it was written."""
     fields = read_json_file(card, "dataset card")
     if not isinstance(fields, dict):
         raise ValueError("not a JSON object")
     if "card_sha256" in fields and fields["card_sha256"] != card_digest(fields):
         raise ValueError("its fields were edited after it was written: they do not hash to its card_sha256")
+    if "md_sha256" in fields:
+        md = card.with_suffix(".md")
+        try:
+            text = read_regular_file(md, "dataset card", max_bytes=2**24)
+        except FileNotFoundError:
+            raise ValueError(f"its {md.name} was removed after it was written") from None
+        if hashlib.sha256(text).hexdigest() != fields["md_sha256"]:
+            raise ValueError(f"its {md.name} was edited after it was written: it does not hash to its "
+                             f"md_sha256")
     return fields
 
 
@@ -172,7 +184,12 @@ def _check_card_is_ours(card: Path, dataset_id: str, st: dict[str, Any], force: 
     that cannot be read, or records its hashes as no string, is damaged: replaced only with
     ``force``, and kept beside too (it may be the only record of the arrays it described)."""
     if not card.exists():
-        return []
+        md = card.with_suffix(".md")
+        if os.path.lexists(md) and not force:   # a user's notes at the card's name
+            raise ValueError(f"{md} is at the name of the card of {dataset_id!r}, but no card {card.name} "
+                             f"is beside it (not a card persim wrote); pass --force to replace it (it is "
+                             f"kept beside), or give another --out")
+        return [md] if os.path.lexists(md) else []
     try:
         old = read_card(card)
         other = old.get("dataset_id")

@@ -789,23 +789,35 @@ def _check_sizes(ds: minari.MinariDataset) -> None:
 
     from persim_core.files import check_memory
 
-    dataset_id, steps, size = ds.spec.dataset_id, 0, 0
+    dataset_id, steps, size, long = ds.spec.dataset_id, 0, 0, ""
     try:
         with h5py.File(ds.storage._file_path, "r") as f:   # the pinned file load_dataset checked
-            for group in f.values():
+            for name, group in f.items():
                 arrays = {k: v for k, v in group.items() if isinstance(v, h5py.Dataset)} \
                     if isinstance(group, h5py.Group) else {}
-                size += sum(a.size * a.dtype.itemsize for a in _arrays_below(group))
                 rewards = arrays.get("rewards")
-                steps += rewards.shape[0] if rewards is not None and rewards.shape else 0
+                n = rewards.shape[0] if rewards is not None and rewards.shape else 0
+                steps += n
+                for a in _arrays_below(group):   # a step's record each, the first state's too
+                    if a.shape and a.shape[0] > n + 1:
+                        long = (f"{name}: its array {a.name.removeprefix(f'/{name}/')} declares "
+                                f"{a.shape[0]:,} rows, more than its {n:,} steps")
+                        break
+                    size += a.size * a.dtype.itemsize
+                if long:
+                    break
     except Exception as e:   # h5py raises several types for a damaged file
         raise ValueError(f"dataset {dataset_id!r}: its data file is truncated or corrupt "
                          f"({type(e).__name__}); rebuild it with `persim data build ... --force`") from None
+    rebuild = "the file is damaged, rebuild it with `persim data build ... --force`"
+    if long:
+        raise ValueError(f"dataset {dataset_id!r}: {long} (+1); {rebuild}")
     if steps != ds.storage.total_steps:
         raise ValueError(f"dataset {dataset_id!r}: its episodes hold {steps:,} steps, but its metadata "
                          f"records {ds.storage.total_steps:,}; rebuild it with `persim data build ... "
                          f"--force`")
-    check_memory("dataset", f"{dataset_id} ({steps:,} steps)", 2 * size)
+    check_memory("dataset", dataset_id, 2 * size, label=f"dataset {dataset_id!r} ({steps:,} steps)",
+                 advice=f"read it on a machine with more memory, or, if {rebuild}")
 
 
 def _arrays_below(group: Any) -> Iterator[Any]:

@@ -710,17 +710,29 @@ def test_an_episode_declaring_more_steps_than_recorded_is_refused_unread(cartpol
 
 def test_an_array_declared_in_an_episodes_infos_counts_in_the_size_check(cartpole_data):
     """The twenty-eighth hostile run's F2: arrays nested in an episode's infos group were left out
-    of the size check; 2e9 float64 of unwritten chunks there (a 190 KB file) read 15 GiB."""
+    of the size check; 2e9 float64 of unwritten chunks there (a 190 KB file) read 15 GiB. The
+    thirtieth's F2: refused, it was told to "use a smaller value": an array longer than its
+    episode is damage, and one too large for memory names both readings."""
     import h5py
 
     from persim_gym import datasets
 
     with h5py.File(cartpole_data / "main_data.hdf5", "r+") as f:
+        n = f["episode_0/rewards"].shape[0]
         f["episode_0/infos"].create_dataset("extra", shape=(20_000_000_000,), dtype="f8",
                                             chunks=(1_000_000,), compression="gzip")
     assert (cartpole_data / "main_data.hdf5").stat().st_size < 10**6
-    with pytest.raises(ValueError, match=r"dataset=persim/cartpole/random-v0 \(\d+ steps\) would need "
-                                         r"about 298.0 GiB"):
+    with pytest.raises(ValueError, match=rf"'{DS}': episode_0: its array infos/extra declares "
+                                         rf"20,000,000,000 rows, more than its {n} steps \(\+1\); the file "
+                                         r"is damaged, rebuild it"):
+        datasets.load_transitions(DS)
+    with h5py.File(cartpole_data / "main_data.hdf5", "r+") as f:
+        del f["episode_0/infos/extra"]
+        f["episode_0/infos"].create_dataset("extra", shape=(n + 1, 2 * 10**10 // (n + 1)), dtype="f8",
+                                            chunks=(1, 1_000_000), compression="gzip")
+    with pytest.raises(ValueError, match=rf"dataset '{DS}' \(\d+ steps\) would need about \d+\.\d GiB, "
+                                         r".*; read it on a machine with more memory, or, if the file is "
+                                         r"damaged, rebuild it"):
         datasets.load_transitions(DS)
 
 
@@ -1470,3 +1482,35 @@ def test_the_twenty_ninth_runs_cases_are_refused_before_the_work(cartpole_data, 
     assert main(["policy", "train", "--model", ".", "--units", "0", "--algo", "ppo", "--steps", "64",
                  "--out", "."]) == 2
     assert "(e.g. ../m-policy)" in capsys.readouterr().err
+
+
+def test_the_thirtieth_runs_user_files_are_kept_without_force(cartpole_data, tmp_path, capsys):
+    """F1: a user's notes at a card's .md name (no card beside), or appended to a card's .md, were
+    replaced by `data card` without --force and nothing kept; F3: `train --out DIR` replaced a
+    user's DIR/training.csv where no model was."""
+    cards_dir = tmp_path / "c" / "cards"
+    cards_dir.mkdir(parents=True)
+    notes = cards_dir / "cartpole-random.md"
+    notes.write_text("MY IMPORTANT NOTES\n")
+    assert main(["data", "card", "--dataset", DS, "--out", str(tmp_path / "c")]) == 2
+    err = capsys.readouterr().err
+    assert f"{notes} is at the name of the card of '{DS}', but no card cartpole-random.json" in err
+    assert err.count("\n") == 1 and notes.read_text() == "MY IMPORTANT NOTES\n"
+    assert main(["data", "card", "--dataset", DS, "--out", str(tmp_path / "c"), "--force"]) == 0
+    kept = list(cards_dir.glob("cartpole-random.md.replaced-*"))
+    assert len(kept) == 1 and kept[0].read_text() == "MY IMPORTANT NOTES\n"
+    card = cards_dir / "cartpole-random.json"
+    assert json.loads(card.read_text())["md_sha256"] == hashlib.sha256(notes.read_bytes()).hexdigest()
+    with notes.open("a") as f:
+        f.write("## my appended review\n")
+    edited = notes.read_text()
+    assert main(["data", "card", "--dataset", DS, "--out", str(tmp_path / "c")]) == 2
+    err = capsys.readouterr().err
+    assert "is damaged (its cartpole-random.md was edited after it was written" in err
+    assert notes.read_text() == edited
+    proj = tmp_path / "proj"
+    proj.mkdir()
+    (proj / "training.csv").write_text("id,value\n1,42\n")
+    assert main(["train", "--dataset", DS, "--out", str(proj), "--epochs", "1"]) == 2
+    assert "holds a training.csv but no simulator.pt (not a model's folder" in capsys.readouterr().err
+    assert (proj / "training.csv").read_text() == "id,value\n1,42\n" and not (proj / "simulator.pt").exists()

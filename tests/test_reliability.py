@@ -1019,7 +1019,7 @@ def test_a_card_under_a_file_size_limit_writes_both_of_its_files_or_neither(root
     out = tmp_path / "out"
     (out / "cards").mkdir(parents=True)
     older = json.loads((whole / "cards" / "cartpole-random.json").read_text())   # an older persim's
-    del older["card_sha256"]                                                     # card: no digest
+    del older["card_sha256"], older["md_sha256"]                                 # card: no digests
     older["return_mean"] += 1
     old = {"cartpole-random.json": json.dumps(older, indent=2) + "\n", "cartpole-random.md": "the old card\n"}
     for name, text in old.items():
