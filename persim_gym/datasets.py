@@ -304,6 +304,23 @@ _ALGORITHM = "persim behaviour policy "
 _ID_NAME_EXTRA = max(len(_BUILD_PREFIX) + 9, len(".json.replaced-20261225T000000-99"))
 
 
+def _check_replaceable(dataset_id: str, final: Path, force: bool, when: str = "") -> None:
+    """Refuse a build whose commit would replace, at the dataset's place ``final``, anything but a
+    dataset of its own two files, or a dataset without ``force``; ``when`` ends the message."""
+    if final.is_dir() and not (final / "data" / "metadata.json").is_file():   # --force deletes it
+        raise FileExistsError(f"dataset_id {dataset_id!r}: {final} holds no dataset (no "
+                              f"data/metadata.json){when}, and persim replaces only a dataset; move "
+                              f"it away or choose another id")
+    if final.exists() and not force:
+        raise FileExistsError(f"dataset {dataset_id!r} already exists at {final}{when}; pass --force "
+                              f"(force=True) to replace it")
+    if final.is_dir() and (others := _not_dataset_files(final)):   # --force replaces all of it
+        raise FileExistsError(f"dataset_id {dataset_id!r}: {final} holds {others} besides the "
+                              f"dataset (data/metadata.json and data/main_data.hdf5){when}, and "
+                              f"persim replaces only a dataset; move {'it' if ',' not in others else 'them'} "
+                              f"away first")
+
+
 def _not_dataset_files(folder: Path) -> str:
     """What ``folder`` (a dataset's) holds besides the dataset's two files, named (at most three),
     or ``""``: a model or notes put there would be deleted with the old dataset."""
@@ -500,18 +517,7 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
         if (other := _overlapping_dataset(dataset_id, root)) is not None:
             raise ValueError(f"dataset_id {dataset_id!r}: {other}; ids whose folders nest are not "
                              f"allowed, choose another id")
-        if final.is_dir() and not (final / "data" / "metadata.json").is_file():   # --force deletes it
-            raise FileExistsError(f"dataset_id {dataset_id!r}: {final} holds no dataset (no "
-                                  f"data/metadata.json), and persim replaces only a dataset; move it "
-                                  f"away or choose another id")
-        if final.exists() and not force:
-            raise FileExistsError(f"dataset {dataset_id!r} already exists at {final}; pass --force "
-                                  f"(force=True) to replace it")
-        if final.is_dir() and (others := _not_dataset_files(final)):   # --force replaces all of it
-            raise FileExistsError(f"dataset_id {dataset_id!r}: {final} holds {others} besides the "
-                                  f"dataset (data/metadata.json and data/main_data.hdf5), and persim "
-                                  f"replaces only a dataset; move {'it' if ',' not in others else 'them'} "
-                                  f"away first")
+        _check_replaceable(dataset_id, final, force)
         for folder in [final, *final.parents]:    # a file in a folder's place, found only at the end
             if folder == root:
                 break
@@ -568,6 +574,9 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
                     raise ValueError(f"dataset_id {dataset_id!r}: {other} (built while this one "
                                      f"ran); ids whose folders nest are not allowed, choose another id")
                 final.parent.mkdir(parents=True, exist_ok=True)
+                # again: something may have been put there while this build collected
+                _check_replaceable(dataset_id, final, force, " (it appeared while this build ran; "
+                                   "the collected episodes are discarded)")
                 if final.exists():  # --force: the old dataset waits inside the build directory ...
                     os.replace(final, tmp / _REPLACED)
                 os.replace(built, final)  # ... until the new one is in place

@@ -1514,3 +1514,32 @@ def test_the_thirtieth_runs_user_files_are_kept_without_force(cartpole_data, tmp
     assert main(["train", "--dataset", DS, "--out", str(proj), "--epochs", "1"]) == 2
     assert "holds a training.csv but no simulator.pt (not a model's folder" in capsys.readouterr().err
     assert (proj / "training.csv").read_text() == "id,value\n1,42\n" and not (proj / "simulator.pt").exists()
+
+
+def test_a_folder_put_at_a_datasets_place_while_it_is_built_is_kept(cartpole_data, tmp_path, monkeypatch):
+    """The thirty-first hostile run's F1: a build's commit deleted whatever appeared at the
+    dataset's place while it collected (a user's notes, a model from a command under another
+    datasets root), with or without --force, both commands exit 0. The commit checks again."""
+    from persim_gym import datasets
+
+    collect = datasets._collect
+    final = datasets.dataset_path("persim/cartpole/meanwhile-v0")
+
+    def meanwhile(*args, **kwargs):   # another process writes there while this build collects
+        (final / "model").mkdir(parents=True)
+        (final / "model" / "notes.txt").write_text("mine")
+        return collect(*args, **kwargs)
+    monkeypatch.setattr(datasets, "_collect", meanwhile)
+    appeared = r"\(it appeared while this build ran; the collected episodes are discarded\)"
+    with pytest.raises(FileExistsError, match=r"holds no dataset \(no data/metadata.json\) " + appeared):
+        datasets.build("HeteroCartPole-v0", "random", 5, dataset_id="persim/cartpole/meanwhile-v0",
+                       progress=False)
+    assert (final / "model" / "notes.txt").read_text() == "mine"
+    assert not list(final.parent.parent.parent.glob(".persim-build-*"))
+    # an old dataset given --force, with a user's file put beside it meanwhile
+    monkeypatch.setattr(datasets, "_collect", lambda *a, **k: (
+        (cartpole_data.parent / "NOTES.txt").write_text("mine"), collect(*a, **k))[1])
+    with pytest.raises(FileExistsError, match=r"holds NOTES.txt besides the dataset .* \(it appeared while"):
+        datasets.build("HeteroCartPole-v0", "random", 5, force=True, progress=False)
+    assert (cartpole_data.parent / "NOTES.txt").read_text() == "mine"
+    assert len(datasets.load_transitions(DS)) > 0                  # the old dataset is kept
