@@ -168,7 +168,7 @@ def _cmd_behaviour_train(args: argparse.Namespace) -> int:
             raise ValueError(f"{folder} is a symbolic link; persim writes its policies only in folders it "
                              f"made, so remove the link")
     for target in targets.values():
-        _check_no_model_in(str(out), target, "--out" if args.out else "$PERSIM_POLICY_DIR")
+        _check_no_model_in(str(out), target, "--out" if args.out else "$PERSIM_POLICY_DIR", Path(out))
     preset = policies.PRESETS[fam.env_id]   # steps that would train nothing: refused before --out is made
     with warnings.catch_warnings():        # (its rollout warning comes with the training, after the checks)
         warnings.simplefilter("ignore")
@@ -272,9 +272,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
     _check_writable("--tensorboard", args.tensorboard)
     check_output_name(*(out / name for name in _model_files()))   # before the epochs, not at the end
     policies = [z for z in (*out.glob("*.zip"), *out.glob("*/*.zip")) if z.with_suffix(".json").is_file()]
+    policies += [*out.glob("*.ckpt.json"), *out.glob("*/*.ckpt.json")]   # an interrupted policy training
     if policies:   # as a policy is refused in a model's folder
-        raise ValueError(f"--out {out} holds the policy {policies[0]} (a zip and its card); give a model "
-                         f"a directory of its own (e.g. {out / 'model'})")
+        what = ("a zip and its card" if policies[0].suffix == ".zip"
+                else "an interrupted policy training's state")
+        raise ValueError(f"--out {out} holds the policy {policies[0]} ({what}); move it away, or give a "
+                         f"model a directory of its own (e.g. {out / 'model'})")
     made = not out.exists()
     try:
         with exclusive_lock(out / TRAINING_LOCK, f"--out {out} (a training writing there)"):
@@ -601,18 +604,38 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _check_no_model_in(flag_value: str, out: Path, flag: str = "--out") -> None:
+def _check_no_model_in(flag_value: str, out: Path, flag: str = "--out", locked: Path | None = None) -> None:
     """Refuse a policy file ``out`` in a folder holding a simulator, or one level below it (its
     files could replace the model's, and ``persim train --force`` there refuses a folder holding
-    a policy): the advice names a folder beside the model's."""
+    a policy): the advice names a folder beside the model's. An interrupted training's checkpoint
+    counts, and so does a training running one folder up (``locked``, default ``out``'s folder, is
+    the folder whose lock the command takes itself: a training there is refused by that lock)."""
+    from persim_agent.api import TRAINING_CHECKPOINT
     from persim_agent.simulator import CHECKPOINT_NAME
 
     for model in (out.parent, out.parent.parent):   # a card simulator.json for simulator.zip, ...
-        if (model / CHECKPOINT_NAME).exists():
-            raise ValueError(f"{flag} {flag_value}: {model} holds a simulator ({CHECKPOINT_NAME}); a "
+        held = next((n for n in (CHECKPOINT_NAME, TRAINING_CHECKPOINT) if (model / n).exists()), None)
+        if held is None and model != (locked or out.parent) and _training_there(model):
+            held = "a training writing there now"
+        if held:
+            raise ValueError(f"{flag} {flag_value}: {model} holds a simulator ({held}); a "
                              f"policy's files {'there' if model == out.parent else 'below it'} could "
                              f"replace the model's or stop its retraining, so give a directory of its "
                              f"own (e.g. {_beside(model, Path(flag_value))})")
+
+
+def _training_there(folder: Path) -> bool:
+    """Whether a training holds ``folder``'s training lock now (a lock file left by a killed
+    process is no training: it is taken and removed)."""
+    from persim_core.files import LockedError, exclusive_lock
+
+    if not (folder / TRAINING_LOCK).is_file() or (folder / TRAINING_LOCK).is_symlink():
+        return False
+    try:
+        with exclusive_lock(folder / TRAINING_LOCK, str(folder)):
+            return False
+    except LockedError:
+        return True
 
 
 def _beside(model: Path, given: Path) -> Path:

@@ -1543,3 +1543,37 @@ def test_a_folder_put_at_a_datasets_place_while_it_is_built_is_kept(cartpole_dat
         datasets.build("HeteroCartPole-v0", "random", 5, force=True, progress=False)
     assert (cartpole_data.parent / "NOTES.txt").read_text() == "mine"
     assert len(datasets.load_transitions(DS)) > 0                  # the old dataset is kept
+
+
+def test_a_policy_is_refused_beside_an_interrupted_or_running_model_training(cartpole_data, cartpole_model,
+                                                                             tmp_path, capsys):
+    """The thirty-first hostile run's F2: a folder with an interrupted training (its checkpoint, no
+    simulator.pt yet) or a training running in it took a policy one folder below, and that
+    training's --resume was then refused; and `train` took a folder holding an interrupted policy
+    training's state. The training state here is a real one (train_ensemble's checkpoint)."""
+    from persim_agent.api import TRAINING_CHECKPOINT
+    from persim_agent.presets import preset
+    from persim_agent.training import train_ensemble
+    from persim_core.files import TRAINING_LOCK, exclusive_lock
+    from persim_gym import datasets
+
+    mi = tmp_path / "mi"
+    train_ensemble(datasets.load_transitions(DS), preset("HeteroCartPole-v0", epochs=1, ensemble=1),
+                   checkpoint=mi / TRAINING_CHECKPOINT, progress=False, num_actions=2)
+    assert (mi / TRAINING_CHECKPOINT).is_file() and not (mi / "simulator.pt").exists()
+    policy = ["policy", "train", "--model", str(cartpole_model), "--units", "0", "--algo", "ppo",
+              "--steps", "64"]
+    assert main([*policy, "--out", str(mi / "sub")]) == 2
+    err = capsys.readouterr().err
+    assert f"{mi} holds a simulator ({TRAINING_CHECKPOINT}); a policy's files below it" in err
+    running = tmp_path / "mr"
+    with exclusive_lock(running / TRAINING_LOCK, "a training"):          # as `persim train` holds it
+        assert main([*policy, "--out", str(running / "sub")]) == 2
+        assert "holds a simulator (a training writing there now)" in capsys.readouterr().err
+    assert not (running / "sub").exists()
+    pj = tmp_path / "pj" / "sub"
+    pj.mkdir(parents=True)
+    (pj / "policy.ckpt.json").write_text("{}")   # the name is what the check reads
+    assert main(["train", "--dataset", DS, "--out", str(pj.parent), "--epochs", "1"]) == 2
+    assert "(an interrupted policy training's state); move it away" in capsys.readouterr().err
+    assert not (pj.parent / "simulator.pt").exists()
