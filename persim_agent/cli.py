@@ -588,9 +588,14 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
                       f"({m['data_disagreement']:.4g})")
             else:
                 res = train_in_simulator(args.model, units, args.algo, args.steps, out, **common)
-    except BaseException:
+    except BaseException as e:
         if made and out.parent.is_dir() and not any(out.parent.iterdir()):
             out.parent.rmdir()   # a refused run leaves no empty --out behind
+        state = out.with_suffix(".ckpt.json")
+        if isinstance(e, KeyboardInterrupt) and not str(e) and state.is_file():   # say how to go on
+            raise KeyboardInterrupt(f"policy training interrupted; its last checkpoint is saved in "
+                                    f"{state.with_suffix('.pt')}: run the same command with "
+                                    f"--resume") from None
         raise
     print(f"wrote {out}: {res['algo']} ({res['recipe']}, {res['n_envs']} envs) trained "
           f"{res['num_timesteps']} simulated steps, {res['gradient_updates']} updates, inside the "

@@ -1577,3 +1577,19 @@ def test_a_policy_is_refused_beside_an_interrupted_or_running_model_training(car
     assert main(["train", "--dataset", DS, "--out", str(pj.parent), "--epochs", "1"]) == 2
     assert "(an interrupted policy training's state); move it away" in capsys.readouterr().err
     assert not (pj.parent / "simulator.pt").exists()
+
+
+def test_an_interrupted_policy_training_says_how_to_resume(cartpole_model, tmp_path, capsys, monkeypatch):
+    """The thirty-first hostile run's note: Ctrl-C in `policy train` said only "persim:
+    interrupted", though its checkpoint was saved and --resume continues it."""
+    def stop(*args, **kwargs):   # Ctrl-C once training is done, during the evaluation
+        raise KeyboardInterrupt
+    argv = ["policy", "train", "--model", str(cartpole_model), "--units", "0", "--algo", "ppo",
+            "--steps", "64", "--set", "n_steps=32", "--set", "batch_size=32", "--out", str(tmp_path / "p")]
+    with monkeypatch.context() as m:
+        m.setattr(policy_training, "evaluate_on_real_env", stop)
+        assert main(argv) == 130
+    assert capsys.readouterr().err.endswith(
+        f"persim: policy training interrupted; its last checkpoint is saved in "
+        f"{tmp_path / 'p' / 'policy.ckpt.pt'}: run the same command with --resume\n")
+    assert main([*argv, "--resume"]) == 0
