@@ -248,6 +248,7 @@ def _cmd_data_info(args: argparse.Namespace) -> int:
 def _cmd_data_card(args: argparse.Namespace) -> int:
     from persim_gym import cards
 
+    _check_names("--out", args.out)   # the value as given is named, not the cards folder below it
     _check_writable("--out", Path(args.out) / "cards")
     cards.check_index_links(Path(args.out))   # before any card is written
     ids = _renamed_positional(args, "dataset_id", "--dataset", "dataset")
@@ -473,7 +474,8 @@ def _cmd_eval_predict(args: argparse.Namespace) -> int:
     sim = load_model(args.model, device=args.device)
     if args.plot is None:   # the default, beside the model just found
         model = Path(args.model)            # the folder, or its simulator.pt
-        args.plot = str((model if model.is_dir() else model.parent) / "prediction.png")
+        folder = model.resolve() if model.is_dir() else model.resolve().parent   # "M/x/.." is M
+        args.plot = str(folder / "prediction.png")
         _check_writable("--plot", args.plot, directory=False)
     proto = evaluation.protocol(args.protocol, sim.env_id, args.test_epsilon, args.scored_steps)
     units = _eval_units(sim, args)

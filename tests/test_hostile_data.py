@@ -1593,3 +1593,19 @@ def test_an_interrupted_policy_training_says_how_to_resume(cartpole_model, tmp_p
         f"persim: policy training interrupted; its last checkpoint is saved in "
         f"{tmp_path / 'p' / 'policy.ckpt.pt'}: run the same command with --resume\n")
     assert main([*argv, "--resume"]) == 0
+
+
+def test_a_path_persim_derives_is_not_blamed_on_a_flag(cartpole_data, cartpole_model, tmp_path, capsys):
+    """The thirty-second hostile run: `data card --out X/y/..` was refused as `--out X/y/../cards`
+    with the advice X/cards (which then wrote into X/cards/cards); `eval predict --model M/x/..`
+    was refused about --plot, a flag not given, after loading the model."""
+    assert main(["data", "card", "--dataset", DS, "--out", str(tmp_path / "c" / "y" / "..")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("persim: error: --out ") and "/c/y/..: a '..' after a folder's name" in err
+    assert f"write it as {tmp_path / 'c'}\n" in err
+    model = tmp_path / "m"
+    shutil.copytree(cartpole_model, model)
+    (model / "x").mkdir()
+    assert main(["eval", "predict", "--model", str(model / "x" / ".."), "--units", "0",
+                 "--episodes", "2"]) == 0
+    assert (model / "prediction.png").is_file() and not (model / "x" / "prediction.png").exists()
