@@ -967,23 +967,20 @@ def test_the_disk_estimate_bounds_the_file_and_a_size_limit_past_it_is_one_line(
     datasets.build(env_id, "random", 8, seed=3, dataset_id=name, progress=False)
     real = (datasets.dataset_path(name) / "data" / "main_data.hdf5").stat().st_size
     assert datasets._file_bytes(env_id, 8) >= real
-    script = ("import resource, sys; "
-              f"resource.setrlimit(resource.RLIMIT_FSIZE, ({real},) * 2); "
-              "from persim_cli import main; sys.exit(main())")
-    p = subprocess.run([sys.executable, "-c", script, "data", "build", "--env", env_id, "--policy", "random",
-                        "--agents", "8", "--seed", "3", "--dataset", "size/limited-v0"],
-                       env=_env(path), capture_output=True, text=True, timeout=300)
+
+    def build_under(limit, before=""):   # the same build in a process with a file-size limit
+        script = (f"import resource, sys; {before}resource.setrlimit(resource.RLIMIT_FSIZE, ({limit},) * 2); "
+                  "from persim_cli import main; sys.exit(main())")
+        return subprocess.run([sys.executable, "-c", script, "data", "build", "--env", env_id, "--policy",
+                               "random", "--agents", "8", "--seed", "3", "--dataset", "size/limited-v0"],
+                              env=_env(path), capture_output=True, text=True, timeout=300)
+    p = build_under(real)
     assert p.returncode == 2 and "(ulimit -f)" in p.stderr and p.stderr.count("\n") == 1, p.stderr[-500:]
     if env_id != "HeteroCartPole-v0":
         return
     # a limit met in HDF5's last writes (the check switched off: it refuses this limit) raises
     # EFBIG: one line, exit 1, nothing left (met earlier, HDF5 itself crashes: what the check is for)
-    script = ("import resource, sys; import persim_gym.datasets as d; d.check_disk = lambda *a: None; "
-              f"resource.setrlimit(resource.RLIMIT_FSIZE, ({real - 2000},) * 2); "
-              "from persim_cli import main; sys.exit(main())")
-    p = subprocess.run([sys.executable, "-c", script, "data", "build", "--env", env_id, "--policy", "random",
-                        "--agents", "8", "--seed", "3", "--dataset", "size/limited-v0"],
-                       env=_env(path), capture_output=True, text=True, timeout=300)
+    p = build_under(real - 2000, "import persim_gym.datasets as d; d.check_disk = lambda *a: None; ")
     assert p.returncode == 1 and p.stderr.endswith(
         f"persim: error: could not write dataset 'size/limited-v0' under {path} (File too large: a "
         f"file-size limit, ulimit -f); nothing was written\n") and "Trace" not in p.stderr, p.stderr[-800:]
