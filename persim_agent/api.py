@@ -134,6 +134,23 @@ def check_ensemble_memory(dataset_id: str, kind: str = "persim", **overrides: An
     check_memory("ensemble", f"{p.ensemble} (members of rank {p.rank}, batch {batch}, {units} units)", need)
 
 
+def check_model_place(flag: str, out: Path, advice: str | None = None) -> None:
+    """Refuse a model's folder ``out`` holding a policy, there or one folder below (a zip with its
+    card, or an interrupted policy training's state), or another tool's ``simulator.json``: a
+    policy is refused in a model's folder, and this is the same rule from the model's side.
+    ``advice`` replaces the default "give a model a directory of its own (...)"."""
+    found = [z for z in (*out.glob("*.zip"), *out.glob("*/*.zip")) if z.with_suffix(".json").is_file()]
+    found += [*out.glob("*.ckpt.json"), *out.glob("*/*.ckpt.json")]   # an interrupted policy training
+    if found:
+        what = "a zip and its card" if found[0].suffix == ".zip" else "an interrupted policy training's state"
+        advice = advice or f"give a model a directory of its own (e.g. {out / 'model'})"
+        raise ValueError(f"{flag} {out} holds the policy {found[0]} ({what}); move it away, or {advice}")
+    if (out / "simulator.json").exists() and not (out / "simulator.pt").exists():
+        raise FileExistsError(f"{flag} {out} holds a simulator.json but no simulator.pt (another "
+                              f"tool's file, e.g. the card of a policy saved as simulator.zip); "
+                              f"choose another directory")
+
+
 def train(dataset_id: str, out: str | Path, kind: str = "persim", seed: int = 0,
           device: str = "cpu", select_rank: bool = False, progress: bool = True,
           resume: bool = False, backend: str | None = None, address: str | None = None,

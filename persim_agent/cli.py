@@ -261,6 +261,7 @@ def _cmd_data_card(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    from persim_agent.api import check_model_place
     from persim_core.files import check_output_name, exclusive_lock
     from persim_gym.datasets import check_outside_datasets_root
 
@@ -272,13 +273,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     _check_writable("--out", out)
     _check_writable("--tensorboard", args.tensorboard)
     check_output_name(*(out / name for name in _model_files()))   # before the epochs, not at the end
-    policies = [z for z in (*out.glob("*.zip"), *out.glob("*/*.zip")) if z.with_suffix(".json").is_file()]
-    policies += [*out.glob("*.ckpt.json"), *out.glob("*/*.ckpt.json")]   # an interrupted policy training
-    if policies:   # as a policy is refused in a model's folder
-        what = ("a zip and its card" if policies[0].suffix == ".zip"
-                else "an interrupted policy training's state")
-        raise ValueError(f"--out {out} holds the policy {policies[0]} ({what}); move it away, or give a "
-                         f"model a directory of its own (e.g. {out / 'model'})")
+    check_model_place("--out", out)
     made = not out.exists()
     try:
         with exclusive_lock(out / TRAINING_LOCK, f"--out {out} (a training writing there)"):
@@ -295,10 +290,6 @@ def _train_locked(args: argparse.Namespace, out: Path) -> int:
 
     if (out / "simulator.pt").exists() and not args.force:
         raise FileExistsError(f"--out {out} already holds a simulator; pass --force to replace it")
-    if (out / "simulator.json").exists() and not (out / "simulator.pt").exists():
-        raise FileExistsError(f"--out {out} holds a simulator.json but no simulator.pt (another "
-                              f"tool's file, e.g. the card of a policy saved as simulator.zip); "
-                              f"choose another directory")
     from persim_agent.simulator import LOSSES_NAME
 
     if ((out / LOSSES_NAME).exists() and not (out / "simulator.pt").exists()
@@ -1224,6 +1215,24 @@ def _check_report_name(flag: str, path: Path) -> None:
                 raise ValueError(f"{flag} {path}: it is {kind} {path.with_suffix(suffix)}; give another name")
 
 
+def _check_outside_packages(flag: str, out: Path) -> None:
+    """Refuse an output folder inside persim's own packages: the shipped behaviour policies and
+    the code live there, and a reinstall would replace what was written."""
+    import persim_agent
+    import persim_core
+
+    try:
+        here = out.resolve()
+    except (OSError, RuntimeError):   # a link loop: the write check names it
+        return
+    for package in (persim_agent, persim_core, persim_gym):
+        folder = Path(package.__file__).resolve().parent
+        if here == folder or folder in here.parents:
+            raise ValueError(f"{flag} {out} is inside persim's package folder {folder} (the shipped "
+                             f"behaviour policies and code, which persim never writes); choose a "
+                             f"directory outside it")
+
+
 def _check_writable(flag: str, path: str | Path | None, directory: bool = True,
                     names: Sequence[str] | None = None, parent_must_exist: bool = False) -> None:
     """Refuse an output path that cannot be written, before any work is done: ``path`` (a
@@ -1248,6 +1257,7 @@ def _check_writable(flag: str, path: str | Path | None, directory: bool = True,
         if flag in REPORT_SUFFIX:
             _check_report_name(flag, path)
     check_outside_datasets_root(flag, path if directory else path.parent)
+    _check_outside_packages(flag, path if directory else path.parent)
     start = path if directory else path.parent
     for p in (start, *start.parents):
         if p.is_symlink() and not p.exists():   # mkdir would fail on it after the work

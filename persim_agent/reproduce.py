@@ -21,6 +21,7 @@ from typing import Any
 
 
 from persim_agent import experiment
+from persim_agent.api import check_model_place
 from persim_agent.decisions import RewardSettings, evaluate_reward, paper_reward
 from persim_agent.planning import PlannerSettings, planner_settings
 from persim_agent.evaluation import (PROTOCOLS, evaluate_prediction, paper_prediction,
@@ -99,11 +100,15 @@ def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, s
     refuse_links_below(out, *(Path("models") / f"{p}-{k}" for p in budget.policies
                               for k in ("persim", "pooled")), *files)
     check_output_name(*(out / f for f in files))   # a directory or FIFO there: refused before the work
+    models = [out / "models" / f"{p}-{k}" for p in budget.policies for k in ("persim", "pooled")]
+    for folder in models:   # as persim train refuses a policy's folder (checked again once locked)
+        check_model_place(f"--out {out}:", folder, advice="give reproduce another --out")
     out.mkdir(parents=True, exist_ok=True)
     with contextlib.ExitStack() as locks:   # no training writes into a model folder while this runs
-        for folder in (out / "models" / f"{p}-{k}" for p in budget.policies for k in ("persim", "pooled")):
+        for folder in models:
             locks.enter_context(exclusive_lock(folder / TRAINING_LOCK,
                                                f"{folder} (a training writing there)"))
+            check_model_place(f"--out {out}:", folder, advice="give reproduce another --out")
         # the pictures are drawn into a private folder and renamed into --out with the report
         # that shows them, so an interrupted run leaves the old report and its pictures
         staged = locks.enter_context(tempfile.TemporaryDirectory(dir=out, prefix=".persim-pictures-"))

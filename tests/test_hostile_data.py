@@ -1609,3 +1609,33 @@ def test_a_path_persim_derives_is_not_blamed_on_a_flag(cartpole_data, cartpole_m
     assert main(["eval", "predict", "--model", str(model / "x" / ".."), "--units", "0",
                  "--episodes", "2"]) == 0
     assert (model / "prediction.png").is_file() and not (model / "x" / "prediction.png").exists()
+
+
+def test_the_shipped_policies_and_a_policys_folder_under_reproduce_are_never_written(
+        trained_policy, tmp_path, capsys, monkeypatch):
+    """The thirty-third hostile run: `behaviour train --out <package>/data/policies --force` (or
+    $PERSIM_POLICY_DIR there) replaced the shipped policies, no copy kept; `persim reproduce` trained
+    its models into a folder holding a policy, there or one folder below (`train` refuses that)."""
+    from persim_gym.policies import SHIPPED_POLICIES
+
+    shipped = {p: p.read_bytes() for p in SHIPPED_POLICIES.glob("cartpole/*")}
+    command = ["behaviour", "train", "--env", "HeteroCartPole-v0", "--which", "0", "--steps", "1200",
+               "--force"]
+    for out in (SHIPPED_POLICIES, SHIPPED_POLICIES / "cartpole", SHIPPED_POLICIES.parent / "new"):
+        assert main([*command, "--out", str(out)]) == 2
+        assert (f"--out {out} is inside persim's package folder {SHIPPED_POLICIES.parent.parent} "
+                f"(the shipped behaviour policies and code") in capsys.readouterr().err
+    monkeypatch.setenv("PERSIM_POLICY_DIR", str(SHIPPED_POLICIES))
+    assert main(command) == 2
+    assert f"$PERSIM_POLICY_DIR {SHIPPED_POLICIES} is inside persim's package" in capsys.readouterr().err
+    monkeypatch.setenv("PERSIM_POLICY_DIR", "")
+    assert {p: p.read_bytes() for p in SHIPPED_POLICIES.glob("cartpole/*")} == shipped
+    assert not (SHIPPED_POLICIES.parent / "new").exists()
+    for below in ("", "pol"):
+        out = tmp_path / f"R{below}"
+        folder = out / "models" / "random-persim"
+        shutil.copytree(trained_policy.parent, folder / below)
+        assert main(["reproduce", "--env", "HeteroCartPole-v0", "--out", str(out)]) == 2
+        assert (f"--out {out}: {folder} holds the policy {folder / below / 'policy.zip'} (a zip and its "
+                f"card); move it away, or give reproduce another --out") in capsys.readouterr().err
+        assert not list(out.rglob("simulator.pt")) and not (out / "results.json").exists()
