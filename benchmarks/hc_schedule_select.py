@@ -62,9 +62,8 @@ def main() -> None:
             f"150-epoch schedule's (1/6 is 0.167; a hold-out's forward steps counted). A reference row "
             f"(`reference-{args.data}-*.json`) is scored the same way and never chosen.\n\n"
             + format_table(["candidate", "state factor", "members (x snapshots)", "epochs", "epoch kept",
-                            "loss steps",
-                            "lr, schedule", "share of 150 ep", "training PFLOP", "iCEM return, units 10-14",
-                            "mean"], rows)
+                            "loss steps", "batch", "lr, schedule", "share of 150 ep", "training PFLOP",
+                            "iCEM return, units 10-14", "mean"], rows)
             + f"\n\nChosen (highest mean on units 10-14, a schedule's trainings averaged): **{best}**"
             + (f" ({len(runs)} trainings: {', '.join(sorted(runs))}; mean {score[best]:.0f})" if len(runs) > 1
                else "") + ".\n")
@@ -101,7 +100,7 @@ def _cell(d: dict) -> dict:
 
 def _row(name: str, c: dict) -> list:
     members = f"{c['members'] // c['snapshots']} x {c['snapshots']}" if c["snapshots"] > 1 else c["members"]
-    return [name, c["state_hidden"], members, c["epochs"], c["kept"], c["loss_steps"],
+    return [name, c["state_hidden"], members, c["epochs"], c["kept"], c["loss_steps"], c["batch_size"],
             f"{c['lr']:g} {c['lr_schedule']}",
             f"{c['arithmetic_share']:.3f}", f"{c['training_pflop']:.2f}",
             " ".join(f"{r:.0f}" for r in c["returns"]), f"{c['mean_return']:.0f}"]
