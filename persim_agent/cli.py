@@ -533,6 +533,9 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
                     names=[out.name, *(out.with_suffix(x).name for x in (".json", ".ckpt.pt", ".ckpt.json"))])
     check_outside_datasets_root("--out", out.parent)
     _check_no_model_in(args.out, out)
+    if out.with_suffix(".md").exists():   # X.json beside X.md is a dataset card's name: never replaced
+        raise ValueError(f"--out {args.out}: the policy's card {out.with_suffix('.json')} would take the "
+                         f"name of the dataset card beside {out.with_suffix('.md')}; give another name")
     _check_writable("--tensorboard", args.tensorboard)
     options = {"start": args.start, "horizon": args.rollout_horizon,
                "max_disagreement": args.max_disagreement,
@@ -702,15 +705,12 @@ def _cmd_eval_reward(args: argparse.Namespace) -> int:
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
-    from persim_agent.reproduce import reproduce
-
-    from persim_agent.reproduce import default_out
+    from persim_agent.reproduce import default_out, reproduce
     from persim_core.files import exclusive_lock
 
     env = _renamed_positional(args, "env_id", "--env", "env")
-    _check_writable("--out", args.out)
-    out = Path(args.out) if args.out else None
-    out = out or default_out(env, "full" if args.full else "quick")
+    out = Path(args.out) if args.out else default_out(env, "full" if args.full else "quick")
+    _check_writable("--out" if args.out else "--out (default)", out)   # the default checked as given
     with exclusive_lock(out / TRAINING_LOCK, f"--out {out} (a reproduction writing there)"):
         report = reproduce(env, "full" if args.full else "quick", out, seed=args.seed,
                            backend=args.backend, address=args.address)

@@ -1639,3 +1639,33 @@ def test_the_shipped_policies_and_a_policys_folder_under_reproduce_are_never_wri
         assert (f"--out {out}: {folder} holds the policy {folder / below / 'policy.zip'} (a zip and its "
                 f"card); move it away, or give reproduce another --out") in capsys.readouterr().err
         assert not list(out.rglob("simulator.pt")) and not (out / "results.json").exists()
+
+
+def test_reproduces_default_place_is_checked_and_a_dataset_card_is_no_policys_card(
+        cartpole_model, tmp_path, capsys, monkeypatch):
+    """The thirty-fourth hostile run: `persim reproduce` without --out checked nothing about its
+    default runs/reproduce-<env>-quick (it trained into the package folder or a dataset's folder;
+    a dangling `runs` link gave "[Errno 17] File exists"); `policy train --out CARDS/X.zip --force`
+    replaced the dataset card X.json beside X.md, no copy kept."""
+    import persim_gym
+
+    package = Path(persim_gym.__file__).resolve().parent
+    monkeypatch.chdir(package / "data")
+    assert main(["reproduce", "--env", "HeteroCartPole-v0"]) == 2
+    assert (f"--out (default) runs/reproduce-cartpole-quick is inside persim's package folder {package}"
+            in capsys.readouterr().err)
+    assert not (package / "data" / "runs").exists()
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "runs").symlink_to(tmp_path / "nowhere")
+    assert main(["reproduce", "--env", "HeteroCartPole-v0"]) == 2
+    assert ("--out (default) runs/reproduce-cartpole-quick: runs is a link to "
+            f"{tmp_path / 'nowhere'}, which does not exist") in capsys.readouterr().err
+    assert main(["data", "card", "--dataset", DS, "--out", str(tmp_path / "c")]) == 0
+    card = tmp_path / "c" / "cards" / "cartpole-random.json"
+    kept = card.read_bytes()
+    capsys.readouterr()
+    assert main(["policy", "train", "--model", str(cartpole_model), "--units", "0", "--algo", "ppo",
+                 "--steps", "64", "--out", str(card.with_suffix(".zip")), "--force"]) == 2
+    assert (f"the policy's card {card} would take the name of the dataset card beside "
+            f"{card.with_suffix('.md')}; give another name") in capsys.readouterr().err
+    assert card.read_bytes() == kept and not card.with_suffix(".zip").exists()
