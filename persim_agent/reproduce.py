@@ -97,10 +97,9 @@ def reproduce(env_id: str, mode: str = "quick", out: str | Path | None = None, s
     # every folder and file written below --out: a link planted there would take them elsewhere
     files = (*(f"{n}-{p}.png" for p in budget.policies for n in ("prediction", "agent-factors")),
              "persim-vs-pooled.png", "results.json", "report.md", "report.html")
-    refuse_links_below(out, *(Path("models") / f"{p}-{k}" for p in budget.policies
-                              for k in ("persim", "pooled")), *files)
-    check_output_name(*(out / f for f in files))   # a directory or FIFO there: refused before the work
     models = [out / "models" / f"{p}-{k}" for p in budget.policies for k in ("persim", "pooled")]
+    refuse_links_below(out, *(m.relative_to(out) for m in models), *files)
+    check_output_name(*(out / f for f in files))   # a directory or FIFO there: refused before the work
     for folder in models:   # as persim train refuses a policy's folder (checked again once locked)
         check_model_place(f"--out {out}:", folder, advice="give reproduce another --out")
     out.mkdir(parents=True, exist_ok=True)
