@@ -17,7 +17,7 @@ from typing import Any
 from pathlib import Path
 
 import persim_gym
-from persim_core.files import TRAINING_LOCK, WriteFailed, check_output_name
+from persim_core.files import TRAINING_LOCK, WriteFailed, check_outside_packages, check_output_name
 from persim_core.tables import format_return, format_table
 from persim_agent.decisions import PLANNERS, RewardSettings
 from persim_agent.flags import (DECIMAL, Deprecated, add_fields, ascii_float, ascii_int, flag_name,
@@ -568,6 +568,11 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
     if card.is_file() and not out.exists() and not args.force:   # no policy's card: a report, notes
         raise FileExistsError(f"--out {out.parent} already holds {card.name}, which the policy's card "
                               f"would replace; pass --force to replace it")
+    state = out.with_suffix(".ckpt.json")
+    if not args.resume and not args.force and (state.exists() or state.with_suffix(".pt").exists()):
+        raise FileExistsError(f"--out {out.parent} holds an interrupted policy training "
+                              f"({state.with_suffix('.pt').name}); pass --resume to continue it or "
+                              f"--force to start over")
     made = not out.parent.exists()
     try:
         # the lock a model's training takes too: neither writes while the other does
@@ -587,7 +592,6 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
     except BaseException as e:
         if made and out.parent.is_dir() and not any(out.parent.iterdir()):
             out.parent.rmdir()   # a refused run leaves no empty --out behind
-        state = out.with_suffix(".ckpt.json")
         if isinstance(e, KeyboardInterrupt) and not str(e) and state.is_file():   # say how to go on
             raise KeyboardInterrupt(f"policy training interrupted; its last checkpoint is saved in "
                                     f"{state.with_suffix('.pt')}: run the same command with "
@@ -1215,24 +1219,6 @@ def _check_report_name(flag: str, path: Path) -> None:
                 raise ValueError(f"{flag} {path}: it is {kind} {path.with_suffix(suffix)}; give another name")
 
 
-def _check_outside_packages(flag: str, out: Path) -> None:
-    """Refuse an output folder inside persim's own packages: the shipped behaviour policies and
-    the code live there, and a reinstall would replace what was written."""
-    import persim_agent
-    import persim_core
-
-    try:
-        here = out.resolve()
-    except (OSError, RuntimeError):   # a link loop: the write check names it
-        return
-    for package in (persim_agent, persim_core, persim_gym):
-        folder = Path(package.__file__).resolve().parent
-        if here == folder or folder in here.parents:
-            raise ValueError(f"{flag} {out} is inside persim's package folder {folder} (the shipped "
-                             f"behaviour policies and code, which persim never writes); choose a "
-                             f"directory outside it")
-
-
 def _check_writable(flag: str, path: str | Path | None, directory: bool = True,
                     names: Sequence[str] | None = None, parent_must_exist: bool = False) -> None:
     """Refuse an output path that cannot be written, before any work is done: ``path`` (a
@@ -1257,7 +1243,7 @@ def _check_writable(flag: str, path: str | Path | None, directory: bool = True,
         if flag in REPORT_SUFFIX:
             _check_report_name(flag, path)
     check_outside_datasets_root(flag, path if directory else path.parent)
-    _check_outside_packages(flag, path if directory else path.parent)
+    check_outside_packages(flag, path if directory else path.parent)
     start = path if directory else path.parent
     for p in (start, *start.parents):
         if p.is_symlink() and not p.exists():   # mkdir would fail on it after the work

@@ -141,6 +141,27 @@ def check_disk(name: str, value: object, directory: str | Path, needed_bytes: fl
                          f"this process may write files of at most {limit / 2**20:,.1f} MiB (ulimit -f)")
 
 
+#: persim's own packages, siblings of this one: the shipped behaviour policies and the code live
+#: there, and a reinstall would replace whatever was written into them
+PACKAGES = ("persim_agent", "persim_core", "persim_gym")
+
+
+def check_outside_packages(flag: str, out: str | Path) -> None:
+    """Refuse an output place ``out`` (a folder, or a file's) inside one of persim's packages
+    (:data:`PACKAGES`) with one ValueError naming ``flag``; a link loop is left to the write
+    check, which names it."""
+    try:
+        here = Path(out).resolve()
+    except (OSError, RuntimeError):
+        return
+    for name in PACKAGES:
+        folder = Path(__file__).resolve().parent.parent / name
+        if here == folder or folder in here.parents:
+            raise ValueError(f"{flag} {out} is inside persim's package folder {folder} (the shipped "
+                             f"behaviour policies and code, which persim never writes); choose a "
+                             f"directory outside it")
+
+
 def refuse_links_below(root: str | Path, *relative: str | Path) -> None:
     """Refuse a symbolic link at any folder or file between ``root`` (itself not checked: the
     caller named it) and each ``relative`` path below it, before anything is written there: a

@@ -19,6 +19,7 @@ from persim_core.tables import format_table
 
 DATASETS_DIR = Path("datasets")  # the repository's, relative to where the command runs
 CARDS_LOCK = ".persim-cards.lock"   # held in the output folder while cards and index are written
+STATS_MARK = "<!-- stats -->"   # the index's statistics table follows this line
 
 
 def check_cardable(dataset_id: str, policy: str | None = None) -> None:
@@ -39,6 +40,7 @@ def write_cards(dataset_ids: list[str], out: Path | None = None, force: bool = F
     damaged) is replaced only with ``force``, and then kept beside as ``<card>.replaced-<time>``."""
     out = Path(out or DATASETS_DIR)
     made_out, made_cards = not out.exists(), not (out / "cards").exists()
+    kept: list[Path] = []   # the replaced files' evidence copies: removed again if the write fails
     try:   # one writer at a time: the index lists the cards present, and another's would be missing
         with exclusive_lock(out / CARDS_LOCK, f"--out {out} (a data card writing there)"):
             made = [_card(dataset_id, out / "cards", force) for dataset_id in dataset_ids]
@@ -49,14 +51,16 @@ def write_cards(dataset_ids: list[str], out: Path | None = None, force: bool = F
                         raise ValueError(f"datasets {owner[path]!r} and {dataset_id!r} would both be carded "
                                          f"as {path}; card them into different --out folders")
             files = {path: text for card, _ in made for path, text in card.items()}
-            readme, index = _index(out, {path: json.loads(text) for path, text in files.items()
-                                         if path.suffix == ".json"})
-            for _, replaced in made:
-                for f in replaced:
-                    keep_as_evidence(f)
+            pending = {path: json.loads(text) for path, text in files.items() if path.suffix == ".json"}
+            readme, index, replaced_index = _index(out, pending, force)
+            for f in [*(f for _, replaced in made for f in replaced), *([readme] if replaced_index else [])]:
+                kept.append(keep_as_evidence(f))
             (out / "cards").mkdir(parents=True, exist_ok=True)
             write_together({**files, readme: index})
-    except BaseException:   # a refusal or a failed write leaves no folder it made
+    except BaseException:   # a refusal or a failed write leaves no folder it made, no copy it kept
+        for copy in kept:
+            if copy is not None:
+                copy.unlink(missing_ok=True)
         for folder, fresh in ((out / "cards", made_cards), (out, made_out)):
             if fresh and folder.is_dir() and not any(folder.iterdir()):
                 folder.rmdir()
@@ -223,9 +227,13 @@ def check_index_links(out_dir: Path) -> None:
         no_link(card)
 
 
-def _index(out_dir: Path, pending: dict[Path, dict[str, Any]]) -> tuple[Path, str]:
-    """The index ``out_dir/README.md`` and its text: the statistics table of the cards present,
-    or about to be written (``pending``: card path to its fields)."""
+def _index(out_dir: Path, pending: dict[Path, dict[str, Any]],
+           force: bool = False) -> tuple[Path, str, bool]:
+    """The index ``out_dir/README.md``, its text and whether the old file is to be kept beside:
+    the statistics table of the cards present, or about to be written (``pending``: card path to
+    its fields), after the line ``<!-- stats -->``. Only that table is replaced: the text before
+    the line and after the table is kept. A README.md without the line (or not UTF-8 text) is no
+    index persim wrote: refused, or with ``force`` kept beside and given the table at its end."""
     check_index_links(out_dir)
     rows = []
     for env_id, short in SHORT_NAMES.items():
@@ -253,8 +261,28 @@ def _index(out_dir: Path, pending: dict[Path, dict[str, Any]]) -> tuple[Path, st
                           "avg length (paper)"], rows)
     readme = out_dir / "README.md"
     check_output_name(readme)
-    head = readme.read_text().split("<!-- stats -->")[0] if readme.exists() else "# Datasets\n\n"
-    return readme, head + "<!-- stats -->\n" + table + "\n"
+    if not readme.exists():
+        return readme, f"# Datasets\n\n{STATS_MARK}\n{table}\n", False
+    try:
+        text = read_regular_file(readme, "dataset index").decode("utf-8")
+    except UnicodeDecodeError:
+        text = None
+    if text is None or STATS_MARK not in text:
+        what = "is not UTF-8 text" if text is None else f"has no line {STATS_MARK}"
+        if not force:
+            raise ValueError(f"{readme} {what}: not a dataset index persim wrote; pass --force to "
+                             f"give it the statistics table (the old file is kept beside), or give "
+                             f"another --out")
+        return readme, (text or "# Datasets\n").rstrip("\n") + f"\n\n{STATS_MARK}\n{table}\n", True
+    head, after = text.split(STATS_MARK, 1)
+    lines = after.split("\n")
+    end = 1
+    while end < len(lines) and lines[end].startswith("|"):   # the old table
+        end += 1
+    tail = "\n".join(lines[end:])
+    if tail.strip() and not tail.startswith("\n"):   # a blank line ends the table in Markdown
+        tail = "\n" + tail
+    return readme, f"{head}{STATS_MARK}\n{table}\n{tail}", False
 
 
 def no_link(path: Path) -> None:

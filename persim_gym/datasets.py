@@ -39,8 +39,8 @@ from minari.storage import get_dataset_path
 import persim_gym
 from persim_gym.family import Family, checked_env_id, family
 from persim_core.backend import resolve_backend, run_tasks, worker_cached
-from persim_core.files import (DiskFull, WriteFailed, check_disk, check_memory, exclusive_lock,
-                               is_disk_full, is_file_too_large, is_sha256, read_json_file)
+from persim_core.files import (DiskFull, WriteFailed, check_disk, check_memory, check_outside_packages,
+                               exclusive_lock, is_disk_full, is_file_too_large, is_sha256, read_json_file)
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES, BehaviourPolicy
 
 REFERENCE_EPISODES = 5
@@ -473,7 +473,8 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
     id is refused unless ``force``. ``backend="ray"`` collects chunks of units on a Ray cluster
     (:mod:`persim_core.backend`); the dataset is the same, byte for byte.
     """
-    check_datasets_root(write=True)
+    root = check_datasets_root(write=True)
+    check_outside_packages(f"${ROOT_VARIABLE}", root)   # the shipped policies' folder is no root
     backend, address = resolve_backend(backend, address)
     fam = family(env_id)
     if policy not in POLICY_NAMES:
@@ -509,6 +510,7 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
         # its card is named by it (persim data card), as are its folders
         raise ValueError(f"dataset_id {dataset_id!r}: each part must be ASCII letters, digits, '.', '_' "
                          f"and '-', beginning with a letter or digit (e.g. persim/cartpole/random-v0)")
+    check_outside_packages(f"dataset_id {dataset_id!r}: its folder", root / dataset_id)
     root = get_dataset_path()
     _check_id_length(dataset_id, root)
     final = dataset_path(dataset_id)

@@ -1592,6 +1592,12 @@ def test_an_interrupted_policy_training_says_how_to_resume(cartpole_model, tmp_p
     assert capsys.readouterr().err.endswith(
         f"persim: policy training interrupted; its last checkpoint is saved in "
         f"{tmp_path / 'p' / 'policy.ckpt.pt'}: run the same command with --resume\n")
+    kept = (tmp_path / "p" / "policy.ckpt.pt").read_bytes()
+    # the thirty-fifth hostile run: a rerun without --resume or --force deleted the checkpoint
+    assert main([*argv[:-2], "--units", "1", "--out", str(tmp_path / "p")]) == 2
+    assert (f"--out {tmp_path / 'p'} holds an interrupted policy training (policy.ckpt.pt); pass "
+            f"--resume to continue it or --force to start over") in capsys.readouterr().err
+    assert (tmp_path / "p" / "policy.ckpt.pt").read_bytes() == kept
     assert main([*argv, "--resume"]) == 0
 
 
@@ -1669,3 +1675,71 @@ def test_reproduces_default_place_is_checked_and_a_dataset_card_is_no_policys_ca
     assert (f"the policy's card {card} would take the name of the dataset card beside "
             f"{card.with_suffix('.md')}; give another name") in capsys.readouterr().err
     assert card.read_bytes() == kept and not card.with_suffix(".zip").exists()
+
+
+def test_no_dataset_goes_into_the_packages_and_a_dataset_index_keeps_what_persim_did_not_write(
+        cartpole_model, tmp_path, capsys, monkeypatch):
+    """The thirty-fifth hostile run: `data build` wrote datasets inside persim's package folders
+    when $MINARI_DATASETS_PATH (or a dataset id under it) led there; `data card` dropped a user's
+    text after the index's `<!-- stats -->` line, appended to a README.md of the user's without
+    asking, blamed no file for one that is not UTF-8, and a card --force that could not be
+    written (file-size limit) left `.replaced-<time>` copies of cards it had not replaced."""
+    import subprocess
+    import sys
+
+    import persim_gym
+
+    package = Path(persim_gym.__file__).resolve().parent
+    policies = package / "data" / "policies"
+    before = sorted(p.name for p in policies.iterdir())
+    build = ["data", "build", "--env", "HeteroCartPole-v0", "--policy", "random", "--agents", "8"]
+    with monkeypatch.context() as m:
+        m.setenv("MINARI_DATASETS_PATH", str(policies))
+        assert main([*build, "--dataset", "cartpole/random-v0"]) == 2
+        assert (f"$MINARI_DATASETS_PATH {policies} is inside persim's package folder {package}"
+                in capsys.readouterr().err)
+        m.setenv("MINARI_DATASETS_PATH", str(package.parent))
+        assert main([*build, "--dataset", f"{package.name}/x/random-v0"]) == 2
+        assert (f"dataset_id '{package.name}/x/random-v0': its folder {package / 'x' / 'random-v0'} is "
+                f"inside persim's package folder {package}") in capsys.readouterr().err
+    assert sorted(p.name for p in policies.iterdir()) == before and not (package / "x").exists()
+
+    card = ["data", "card", "--dataset", DS, "--out"]
+    notes = tmp_path / "notes"
+    assert main([*card, str(notes)]) == 0
+    index = notes / "README.md"
+    index.write_text(index.read_text() + "results I typed by hand: run 1 = 42\n")
+    assert main([*card, str(notes)]) == 0 and main([*card, str(notes)]) == 0
+    text = index.read_text()
+    assert text.endswith("\n\nresults I typed by hand: run 1 = 42\n") and text.count("<!-- stats -->") == 1
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "README.md").write_text("# My notes\n")
+    capsys.readouterr()
+    assert main([*card, str(mine)]) == 2
+    assert (f"{mine / 'README.md'} has no line <!-- stats -->: not a dataset index persim wrote; pass "
+            f"--force") in capsys.readouterr().err
+    assert (mine / "README.md").read_text() == "# My notes\n" and not (mine / "cards").exists()
+    assert main([*card, str(mine), "--force"]) == 0
+    kept = [f for f in mine.iterdir() if f.name.startswith("README.md.replaced-")]
+    assert len(kept) == 1 and kept[0].read_text() == "# My notes\n"
+    assert (mine / "README.md").read_text().startswith("# My notes\n\n<!-- stats -->\n| dataset")
+    binary = tmp_path / "binary"
+    binary.mkdir()
+    (binary / "README.md").write_bytes(b"\x9b\xff" * 50)
+    assert main([*card, str(binary)]) == 2
+    assert (f"{binary / 'README.md'} is not UTF-8 text: not a dataset index persim wrote"
+            in capsys.readouterr().err)
+
+    json_card = notes / "cards" / "cartpole-random.json"
+    fields = json.loads(json_card.read_text())
+    fields["units"] += 1   # damaged: replaced only with --force, the old one kept beside
+    json_card.write_text(json.dumps(fields))
+    was = {f.name: f.read_bytes() for f in (notes / "cards").iterdir()}
+    script = ("import resource, sys; resource.setrlimit(resource.RLIMIT_FSIZE, (600, 600)); "
+              "from persim_cli import main; sys.argv[0] = 'persim'; sys.exit(main())")
+    for _ in range(2):
+        p = subprocess.run([sys.executable, "-c", script, *card, str(notes), "--force"],
+                           capture_output=True, text=True, timeout=300)
+        assert p.returncode == 1 and p.stderr.count("\n") == 1, p.stderr[-500:]
+    assert {f.name: f.read_bytes() for f in (notes / "cards").iterdir()} == was
