@@ -20,6 +20,7 @@ import persim_gym
 from persim_agent.planning import (PLANNER_SETTINGS, ICEMSettings, MPCAgent, PlannerSettings,
                                    RandomShootingSettings, TrueEnvEvaluator, plan_together,
                                    planner_settings, policy_guide)
+from persim_agent.sim_env import check_disagreement_used
 from persim_agent.simulator import PersonalizedSimulator
 from persim_core import paper
 from persim_core.backend import forget, resolve_backend, run_tasks, worker_cached
@@ -107,6 +108,7 @@ class RewardSettings:
         if discrete != isinstance(plan, RandomShootingSettings):
             raise ValueError(f"{sim.env_id} has {'discrete' if discrete else 'box'} actions, planned "
                              f"by {'random-shooting' if discrete else 'cem or icem'}, not {plan.name}")
+        check_disagreement_used(sim.members, self.uncertainty_penalty)
         if self.lockstep > 1 and sim.context_steps:
             raise ValueError(f"lockstep plans episodes together in a PerSim or pooled simulator, "
                              f"not a {sim.kind} model; use lockstep 1")
@@ -240,13 +242,14 @@ def _load_sb3(path: str | Path, env_id: str, trust: bool = False):
 
     card = Path(path).with_suffix(".json")
     if card.exists():
-        from persim_gym.policies import check_policy_kwargs
+        from persim_gym.policies import ALGOS, check_policy_kwargs
 
         c = _card_of(path)
         # a behaviour policy's card (persim behaviour train) keeps them among its hyperparameters
         hp = c.get("hyperparameters") if isinstance(c.get("hyperparameters"), dict) else {}
         kwargs = c["policy_kwargs"] if "policy_kwargs" in c else hp.get("policy_kwargs")
-        problem = check_policy_kwargs(kwargs) if kwargs is not None else None
+        algo = c.get("algo") if c.get("algo") in ALGOS else None
+        problem = check_policy_kwargs(kwargs, algo) if kwargs is not None else None
         if not isinstance(c.get("algo"), str) or not isinstance(c.get("policy_sha256"), str) or problem:
             raise ValueError(f"{card} is not a policy card naming an algorithm ('algo'), its zip's "
                              f"SHA-256 ('policy_sha256') and sound "

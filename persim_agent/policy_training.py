@@ -272,7 +272,7 @@ def _card_problem(card: Any, env_id: str | None) -> str | None:
         return f"simulator_options standardise must be true or false, got {json.dumps(standardise)[:80]}"
     if (problem := hyperparameter_problem(card["algo"], card["hyperparameters"], card["n_envs"])) is not None:
         return f"hyperparameters: {problem}"
-    return check_policy_kwargs(card.get("policy_kwargs"))
+    return check_policy_kwargs(card.get("policy_kwargs"), card["algo"])
 
 
 #: the zip entry of a policy from :func:`train_in_simulator` recording what its card must say

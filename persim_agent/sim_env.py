@@ -94,6 +94,17 @@ def _number_in(value: Any, low: float, high: float) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and low <= value <= high
 
 
+def check_disagreement_used(members: int, uncertainty_penalty: float = 0.0,
+                            max_disagreement: float | None = None) -> None:
+    """Refuse a penalty or a halting threshold on the members' disagreement for a model of one
+    member, whose disagreement is always 0: the option would silently do nothing."""
+    for name, value in (("uncertainty_penalty", uncertainty_penalty), ("max_disagreement", max_disagreement)):
+        if value and members < 2:
+            raise ValueError(f"{name} {value:g} acts on the ensemble members' disagreement, and this "
+                             f"model has {members} member (its disagreement is always 0); train one "
+                             f"with --ensemble 2 or more, or leave {name} out")
+
+
 def check_sim_options(member: str, start: str, horizon: int | None, uncertainty_penalty: float,
                       max_disagreement: float | None, halt_penalty: float, threads: int | None) -> None:
     """The options every learned env shares (this module's and ``persim_agent.vec_env``'s),
@@ -157,6 +168,7 @@ class _SimCore:
         if params is not None:
             unit = self._unseen_unit(params)
         self.sim.check_units([unit])
+        check_disagreement_used(self.sim.members, uncertainty_penalty, max_disagreement)
         if params is not None and start != "env":
             raise ValueError(f"start={start!r} needs dataset states; an unseen agent has none, "
                              f"use start='env'")

@@ -49,8 +49,8 @@ import torch
 from stable_baselines3.common.vec_env import VecEnv
 
 import persim_gym
-from persim_agent.sim_env import (DISAGREEMENT_CAP, _load, _torch_threads, check_num_envs_memory,
-                                  check_reward, check_sim_options)
+from persim_agent.sim_env import (DISAGREEMENT_CAP, _load, _torch_threads, check_disagreement_used,
+                                  check_num_envs_memory, check_reward, check_sim_options)
 from persim_agent.simulator import PersonalizedSimulator, members_disagreement
 
 
@@ -108,6 +108,7 @@ class SimVecEnv(VecEnv):
                 raise ValueError(f"{name} must be True or False, got {value!r}")
         check_sim_options(member, start, horizon, uncertainty_penalty, max_disagreement, halt_penalty,
                           threads)
+        check_disagreement_used(sim.members, uncertainty_penalty, max_disagreement)
         if isinstance(shaping, bool) or not (isinstance(shaping, (int, float)) and 0 <= shaping < 1e6):
             raise ValueError(f"shaping must be a number in [0, 1e6), got {shaping!r}")
         if not (isinstance(shaping_gamma, (int, float)) and 0 < shaping_gamma <= 1):

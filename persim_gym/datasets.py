@@ -473,6 +473,8 @@ def build(env_id: str, policy: str, agents: int | Sequence[Mapping[str, float]] 
     id is refused unless ``force``. ``backend="ray"`` collects chunks of units on a Ray cluster
     (:mod:`persim_core.backend`); the dataset is the same, byte for byte.
     """
+    if type(seed) is not int or seed < 0:   # a numpy integer would fail only at the metadata's write
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     root = check_datasets_root(write=True)
     check_outside_packages(f"${ROOT_VARIABLE}", root)   # the shipped policies' folder is no root
     backend, address = resolve_backend(backend, address)

@@ -182,7 +182,8 @@ def read_card(path: str | Path) -> dict[str, Any]:
     if not all(isinstance(k, str) and _is(v, _NUMBER) for k, v in agent.items()):
         raise ValueError(f"policy card {path}: agent must map parameter names to finite numbers, "
                          f"got {json.dumps(agent)[:80]}")
-    if (problem := check_policy_kwargs(card["hyperparameters"].get("policy_kwargs"))) is not None:
+    problem = check_policy_kwargs(card["hyperparameters"].get("policy_kwargs"), card["algo"])
+    if problem is not None:
         raise ValueError(f"policy card {path}: {problem}")
     # in a policy folder (<env>/test-policy, <env>/train-agent-N) the card names the policy of its
     # file name: a pair swapped whole with another's is refused (an --init file is named freely)
@@ -234,9 +235,9 @@ def load_weights(path: str | Path, env_id: str, algo: str, policy_kwargs: dict |
         raise ValueError(f"{path} holds no {algo} MlpPolicy weights for {env_id} "
                          f"({type(e).__name__}: {str(e).splitlines()[0][:120] if str(e) else ''})") from None
     _check_architecture_fits(path, policy_kwargs, env, state)
-    model = cls("MlpPolicy", env, policy_kwargs=policy_kwargs or None, device="cpu", verbose=0,
-                **model_kwargs)
-    try:
+    try:   # an edited card's algo may not act in this env (SB3 asserts), its net_arch not build
+        model = cls("MlpPolicy", env, policy_kwargs=policy_kwargs or None, device="cpu", verbose=0,
+                    **model_kwargs)
         model.policy.load_state_dict(state)
         bad = next((k for k, v in state.items()
                     if v.is_floating_point() and not torch.isfinite(v).all()), None)

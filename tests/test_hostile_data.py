@@ -1743,3 +1743,60 @@ def test_no_dataset_goes_into_the_packages_and_a_dataset_index_keeps_what_persim
                            capture_output=True, text=True, timeout=300)
         assert p.returncode == 1 and p.stderr.count("\n") == 1, p.stderr[-500:]
     assert {f.name: f.read_bytes() for f in (notes / "cards").iterdir()} == was
+
+
+def test_an_edited_behaviour_card_a_one_member_models_disagreement_and_a_numpy_seed_are_refused(
+        cartpole_model, tmp_path, capsys, monkeypatch):
+    """The thirty-sixth hostile run: a behaviour policy's card edited to another algo (SAC for
+    CartPole) or to a net_arch dict DQN does not take gave a traceback in `data build` and `eval
+    reward`; --uncertainty-penalty and --max-disagreement on a one-member model (disagreement
+    always 0) were accepted and did nothing; `datasets.build(seed=np.int64(3))` collected the
+    whole dataset before failing with words that never named seed."""
+    import persim_gym
+    from persim_gym import datasets
+
+    shipped = Path(persim_gym.__file__).parent / "data" / "policies" / "cartpole"
+    model = ["--model", str(cartpole_model), "--units", "0"]
+    for name, edit, message in [
+            ("sac", lambda c: c.update(algo="sac"), "holds no sac MlpPolicy weights for HeteroCartPole-v0 "
+             "(AssertionError: The algorithm only supports"),
+            ("dict", lambda c: c["hyperparameters"].update(
+                policy_kwargs={"net_arch": {"pi": [256], "qf": [256]}}),
+             "policy_kwargs net_arch for DQN must be a list of layer widths")]:
+        folder = tmp_path / name / "cartpole"
+        folder.mkdir(parents=True)
+        for f in shipped.iterdir():
+            shutil.copy(f, folder / f.name)
+        card = json.loads((folder / "train-agent-0.json").read_text())
+        edit(card)
+        (folder / "train-agent-0.json").write_text(json.dumps(card))
+        assert main(["eval", "reward", *model, "--planner", "sb3", "--episodes", "1",
+                     "--policy-file", str(folder / "train-agent-0.zip")]) == 2
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, err
+        with monkeypatch.context() as m:
+            m.setenv("PERSIM_POLICY_DIR", str(tmp_path / name))
+            assert main(["data", "build", "--env", "HeteroCartPole-v0", "--policy", "pure", "--agents", "8",
+                         "--dataset", f"persim/cartpole/{name}-v0"]) == 2
+            err = capsys.readouterr().err
+            assert message in err and err.count("\n") == 1, err
+
+    one = tmp_path / "one"
+    assert main(["train", "--dataset", DS, "--out", str(one), "--epochs", "1", "--ensemble", "1"]) == 0
+    capsys.readouterr()
+    assert main(["eval", "reward", "--model", str(one), "--units", "0", "--episodes", "1",
+                 "--uncertainty-penalty", "1000"]) == 2
+    assert ("uncertainty_penalty 1000 acts on the ensemble members' disagreement, and this model has 1 "
+            "member (its disagreement is always 0)") in capsys.readouterr().err
+    policy = ["policy", "train", "--model", str(one), "--units", "0", "--algo", "ppo", "--steps", "64",
+              "--out", str(tmp_path / "p")]
+    for flag, name in (("--max-disagreement", "max_disagreement"),
+                       ("--uncertainty-penalty", "uncertainty_penalty")):
+        assert main([*policy, flag, "0.5"]) == 2
+        assert f"{name} 0.5 acts on the ensemble members' disagreement" in capsys.readouterr().err
+    assert not (tmp_path / "p").exists()
+
+    with pytest.raises(ValueError, match=r"seed must be a non-negative integer, got np.int64\(3\)"):
+        datasets.build("HeteroCartPole-v0", "random", 6, seed=np.int64(3), dataset_id="persim/cartpole/np-v0")
+    with pytest.raises(ValueError, match="seed must be a non-negative integer, got -1"):
+        datasets.build("HeteroCartPole-v0", "random", 6, seed=-1, dataset_id="persim/cartpole/np-v0")
