@@ -318,7 +318,8 @@ def _check_card_matches(path: str | Path, card: Mapping[str, Any]) -> None:
     own = _shaping(card)
     diff = [k for k in own if not isinstance(saved, dict) or saved.get(k) != own[k]]
     if diff:
-        raise ValueError(f"policy card {Path(path).with_suffix('.json')}: {', '.join(diff)} differ from "
+        raise ValueError(f"policy card {Path(path).with_suffix('.json')}: {', '.join(diff)} "
+                         f"{'differs' if len(diff) == 1 else 'differ'} from "
                          f"what {Path(path).name} was trained with; restore the card or retrain")
 
 

@@ -560,7 +560,7 @@ def test_a_card_edit_the_policy_zip_disagrees_with_is_refused(cartpole_model, tr
     from persim_agent.kinds import load_model
 
     out, card = _edited_copy(trained_policy, tmp_path, edit, value)
-    with pytest.raises(ValueError, match=f"policy card .*policy.json: {field} differ from what policy.zip"):
+    with pytest.raises(ValueError, match=f"policy card .*policy.json: {field} differs? from what policy.zip"):
         policy_training.read_policy_card(out)
     with pytest.raises(ValueError, match=f"{field} differ"):
         policy_training.policy_actor(out, card, load_model(cartpole_model), 0)
