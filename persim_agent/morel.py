@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from persim_agent.policy_training import train_in_simulator
+from persim_agent.policy_training import sealed, train_in_simulator
 from persim_agent.simulator import PersonalizedSimulator, members_disagreement
 from persim_gym.datasets import Transitions
 from persim_core.files import write_json_atomic
@@ -82,5 +82,6 @@ def train_morel(model: str | Path, unit: int, algo: str, steps: int, out: str | 
     card["morel"] = {"kappa": kappa, "data_disagreement": scale, "threshold": threshold,
                      "halt_penalty": halt_penalty,
                      "data_transitions": None if data is None else len(data)}
+    card = sealed(card)   # the threshold is a field of the card like the others
     write_json_atomic(Path(out).with_suffix(".json"), card)
     return card

@@ -43,8 +43,8 @@ import torch
 from persim_agent.flags import DECIMAL
 from persim_agent.sim_env import _load
 from persim_agent.vec_env import SimVecEnv, agent_feature_table, policy_observation
-from persim_core.files import (DeferredSignals, atomic_target, digest_matches, is_sha256, json_text,
-                               load_weights, parse_json, read_json_file, read_regular_file,
+from persim_core.files import (DeferredSignals, atomic_target, card_digest, digest_matches, is_sha256,
+                               json_text, load_weights, parse_json, read_json_file, read_regular_file,
                                save_with_digest, write_json_atomic)
 
 
@@ -323,6 +323,25 @@ def _check_card_matches(path: str | Path, card: Mapping[str, Any]) -> None:
                          f"what {Path(path).name} was trained with; restore the card or retrain")
 
 
+def sealed(card: dict[str, Any]) -> dict[str, Any]:
+    """``card`` with its ``card_sha256``: the digest of its other fields as they read back, so
+    that a field edited afterwards (say ``simulator_sha256``, to use a standardised policy in
+    another simulator) is refused at every read."""
+    return {**card, "card_sha256": card_digest(json.loads(json_text(card)))}
+
+
+def _check_card_digest(path: str | Path, card: Mapping[str, Any]) -> None:
+    """Refuse a card without its ``card_sha256`` or whose fields no longer hash to it (checked
+    after the field-by-field checks, whose messages say more)."""
+    recorded = card.get("card_sha256")
+    if not is_sha256(recorded):
+        raise ValueError(f"policy card {Path(path).with_suffix('.json')} has no card_sha256 (the digest of "
+                         f"its fields; cards of persim before it: retrain the policy)")
+    if recorded != card_digest(dict(card)):
+        raise ValueError(f"policy card {Path(path).with_suffix('.json')}: its fields were edited after it "
+                         f"was written (they do not hash to its card_sha256); restore the card or retrain")
+
+
 def read_policy_card(path: str | Path, env_id: str | None = None) -> dict[str, Any]:
     """The card (``.json`` beside the ``.zip``) of a policy written by :func:`train_in_simulator`,
     every field it is read for checked by type and value (``env_id``: the model's, which it must
@@ -335,6 +354,7 @@ def read_policy_card(path: str | Path, env_id: str | None = None) -> dict[str, A
     if (problem := _card_problem(card, env_id)) is not None:
         raise ValueError(f"policy card {card_path}: {problem}")
     _check_card_matches(path, card)
+    _check_card_digest(path, card)
     return card
 
 
@@ -351,6 +371,7 @@ def policy_actor(path: str | Path, card: Mapping[str, Any], sim, unit: int,
     if (problem := _card_problem(card, sim.env_id)) is not None:
         raise ValueError(f"policy card {Path(path).with_suffix('.json')}: {problem}")
     _check_card_matches(path, card)
+    _check_card_digest(path, card)
     standardise = card["simulator_options"].get("standardise", False)
     if (standardise or card["agent_features"]) and card.get("simulator_sha256") != sim.weights_sha256:
         sees = "standardised by" if standardise else "with agent features from"
@@ -577,8 +598,8 @@ def train_in_simulator(model: str | Path, units: int | Sequence[int], algo: str 
     with contextlib.ExitStack() as stack:
         stack.callback(deferred.end)
         tmp = stack.enter_context(atomic_target(out))
-        card = _evaluate_and_describe(agent, tmp, sim, settings, hp, seconds, eval_units, eval_episodes,
-                                      agent_features, options)
+        card = sealed(_evaluate_and_describe(agent, tmp, sim, settings, hp, seconds, eval_units,
+                                             eval_episodes, agent_features, options))
         stack.enter_context(atomic_target(out.with_suffix(".json"))).write_text(
             json_text(card))
         deferred.begin()   # the two renames that follow are not parted by Ctrl-C or SIGTERM

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import hashlib
 import itertools
 import json
 import os
@@ -391,6 +392,13 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
 def write_json_atomic(path: str | Path, obj: Any, indent: int = 1) -> Path:
     """:func:`write_text_atomic` of :func:`json_text` of ``obj``."""
     return write_text_atomic(path, json_text(obj, indent))
+
+
+def card_digest(fields: dict[str, Any]) -> str:
+    """SHA-256 of a card's fields but its own ``card_sha256``, as canonical JSON (keys sorted, no
+    spaces): a card whose numbers were edited after it was written no longer matches it."""
+    body = {k: v for k, v in fields.items() if k != "card_sha256"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
 def json_text(obj: Any, indent: int = 1) -> str:

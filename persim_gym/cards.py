@@ -12,8 +12,8 @@ from typing import Any
 from persim_core import paper
 from persim_gym import family
 from persim_gym.datasets import PLAIN_NAME, default_dataset_id, load_dataset, persim_metadata, statistics
-from persim_core.files import (check_output_name, exclusive_lock, keep_as_evidence, read_json_file,
-                               read_regular_file, write_together)
+from persim_core.files import (card_digest, check_output_name, exclusive_lock, keep_as_evidence,
+                               read_json_file, read_regular_file, write_together)
 from persim_gym.policies import POLICY_NAMES, SHIPPED_POLICIES, SHORT_NAMES, policy_sha256
 from persim_core.tables import format_table
 
@@ -113,13 +113,6 @@ def _card(dataset_id: str, out_dir: Path, force: bool) -> tuple[dict[Path, str],
     fields["card_sha256"] = card_digest(json.loads(json.dumps(fields)))   # as it reads back
     return ({out_dir / f"{stem}.json": json.dumps(fields, indent=2) + "\n", out_dir / f"{stem}.md": text},
             replaced)
-
-
-def card_digest(fields: dict[str, Any]) -> str:
-    """SHA-256 of a card's fields but its own ``card_sha256``, as canonical JSON (keys sorted, no
-    spaces): a card whose numbers were edited after it was written no longer matches it."""
-    body = {k: v for k, v in fields.items() if k != "card_sha256"}
-    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
 def read_card(card: Path) -> dict[str, Any]:

@@ -1800,3 +1800,41 @@ def test_an_edited_behaviour_card_a_one_member_models_disagreement_and_a_numpy_s
         datasets.build("HeteroCartPole-v0", "random", 6, seed=np.int64(3), dataset_id="persim/cartpole/np-v0")
     with pytest.raises(ValueError, match="seed must be a non-negative integer, got -1"):
         datasets.build("HeteroCartPole-v0", "random", 6, seed=-1, dataset_id="persim/cartpole/np-v0")
+
+
+def test_a_policy_card_edited_in_any_field_is_refused(cartpole_model, tmp_path, capsys):
+    """The thirty-seventh hostile run: a `policy train` card carried no digest of its own fields,
+    so `simulator_sha256` edited to another model's let a standardised policy act in that model
+    (refused as promised while unedited), and n_envs, units, results or a device were accepted
+    as edited; a card now carries card_sha256, checked after the field-by-field checks."""
+    from persim_agent.simulator import PersonalizedSimulator
+
+    other = tmp_path / "other"
+    assert main(["train", "--dataset", DS, "--out", str(other), "--epochs", "1", "--ensemble", "2",
+                 "--seed", "1"]) == 0
+    out = tmp_path / "ps"
+    assert main(["policy", "train", "--model", str(cartpole_model), "--units", "0", "--algo", "ppo",
+                 "--set", "n_steps=32", "--set", "batch_size=32", "--steps", "64", "--episodes", "1",
+                 "--standardise", "--out", str(out)]) == 0
+    reward = ["eval", "reward", "--model", str(other), "--units", "0", "--episodes", "1", "--planner", "sb3"]
+    assert main([*reward, "--policy-file", str(out)]) == 2
+    assert "sees observations standardised by the simulator it was trained in" in capsys.readouterr().err
+    card = json.loads((out / "policy.json").read_text())
+    forged = PersonalizedSimulator.load(other).weights_sha256
+    for name, edit in [("forged", lambda c: c.update(simulator_sha256=forged)),
+                       ("results", lambda c: c["results"][0].update(mean_return=500.0)),
+                       ("units", lambda c: c.update(units=[999]))]:
+        copy = tmp_path / name
+        shutil.copytree(out, copy)
+        edited = json.loads(json.dumps(card))
+        edit(edited)
+        (copy / "policy.json").write_text(json.dumps(edited))
+        assert main([*reward, "--policy-file", str(copy)]) == 2
+        assert (f"policy card {copy / 'policy.json'}: its fields were edited after it was written (they do "
+                f"not hash to its card_sha256)") in capsys.readouterr().err
+    unsealed = tmp_path / "unsealed"
+    shutil.copytree(out, unsealed)
+    (unsealed / "policy.json").write_text(json.dumps({k: v for k, v in card.items() if k != "card_sha256"}))
+    assert main([*reward[:3], str(cartpole_model), *reward[4:], "--policy-file", str(unsealed)]) == 2
+    assert f"policy card {unsealed / 'policy.json'} has no card_sha256" in capsys.readouterr().err
+    assert main([*reward[:3], str(cartpole_model), *reward[4:], "--policy-file", str(out)]) == 0
