@@ -17,7 +17,8 @@ from typing import Any
 from pathlib import Path
 
 import persim_gym
-from persim_core.files import TRAINING_LOCK, WriteFailed, check_outside_packages, check_output_name
+from persim_core.files import (TRAINING_LOCK, WriteFailed, check_outside_packages, check_output_name,
+                               raise_if_interrupted)
 from persim_core.tables import format_return, format_table
 from persim_agent.decisions import PLANNERS, RewardSettings
 from persim_agent.flags import (DECIMAL, Deprecated, add_fields, ascii_float, ascii_int, flag_name,
@@ -1062,6 +1063,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except (ValueError, TypeError, FileNotFoundError, FileExistsError, FloatingPointError) as e:
+        raise_if_interrupted(e)   # a signal inside C code, reported as damage by a wrapper
         _close_progress_bars()   # the message on a line of its own
         why = ("; none of them takes a file (a full disk, or a file-size limit: ulimit -f)"
                if "No usable temporary directory" in str(e) else "")   # tempfile's words (torch asks)

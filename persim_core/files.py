@@ -394,6 +394,17 @@ def write_json_atomic(path: str | Path, obj: Any, indent: int = 1) -> Path:
     return write_text_atomic(path, json_text(obj, indent))
 
 
+def raise_if_interrupted(e: BaseException) -> None:
+    """Raise ``KeyboardInterrupt`` where ``e`` was caused by one (Ctrl-C or SIGTERM, persim's
+    handler raises it): one that reached Python inside C code (h5py's visitors) comes back as a
+    ``SystemError`` caused by it, and an error wrapping that is an interruption, not damage."""
+    seen = e
+    while seen is not None:
+        if isinstance(seen, KeyboardInterrupt):
+            raise KeyboardInterrupt from None
+        seen = seen.__cause__ or seen.__context__
+
+
 def card_digest(fields: dict[str, Any]) -> str:
     """SHA-256 of a card's fields but its own ``card_sha256``, as canonical JSON (keys sorted, no
     spaces): a card whose numbers were edited after it was written no longer matches it."""

@@ -40,7 +40,8 @@ import persim_gym
 from persim_gym.family import Family, checked_env_id, family
 from persim_core.backend import resolve_backend, run_tasks, worker_cached
 from persim_core.files import (DiskFull, WriteFailed, check_disk, check_memory, check_outside_packages,
-                               exclusive_lock, is_disk_full, is_file_too_large, is_sha256, read_json_file)
+                               exclusive_lock, is_disk_full, is_file_too_large, is_sha256,
+                               raise_if_interrupted, read_json_file)
 from persim_gym.policies import POLICY_NAMES, SHORT_NAMES, BehaviourPolicy
 
 REFERENCE_EPISODES = 5
@@ -689,6 +690,7 @@ def load_dataset(dataset_id: str) -> minari.MinariDataset:
             ds = minari.MinariDataset(storage)
             ds.storage.get_episodes([0])  # opens the data file
         except Exception as e:  # h5py, minari and json raise several types for damaged files
+            raise_if_interrupted(e)
             raise ValueError(f"dataset {dataset_id!r}: its data under {path / 'data'} is truncated or "
                              f"corrupt ({type(e).__name__}: {str(e)[:100]}); rebuild it with "
                              f"`persim data build ... --force`") from None
@@ -759,6 +761,7 @@ def _check_self_contained(file: io.BufferedReader, dataset_id: str, where: Path)
         with h5py.File(file, "r") as f:
             problem = f.id.links.visit(link, info=True) or h5o.visit(f.id, array, info=True)
     except Exception as e:   # h5py raises several types for a damaged file
+        raise_if_interrupted(e)
         raise ValueError(f"dataset {dataset_id!r}: its data file {where} is truncated or corrupt "
                          f"({type(e).__name__}); rebuild it with `persim data build ... --force`") from None
     if problem:
@@ -786,6 +789,7 @@ def _episodes(ds: minari.MinariDataset) -> list[dict[str, Any]]:
     try:
         episodes = list(ds.storage.get_episodes(range(ds.total_episodes)))
     except Exception as e:
+        raise_if_interrupted(e)
         raise ValueError(f"dataset {ds.spec.dataset_id!r}: its data under "
                          f"{get_dataset_path(ds.spec.dataset_id) / 'data'} is truncated or corrupt "
                          f"({type(e).__name__}: {str(e)[:100]}); rebuild it with "
@@ -820,6 +824,7 @@ def _check_sizes(ds: minari.MinariDataset) -> None:
                 if long:
                     break
     except Exception as e:   # h5py raises several types for a damaged file
+        raise_if_interrupted(e)
         raise ValueError(f"dataset {dataset_id!r}: its data file is truncated or corrupt "
                          f"({type(e).__name__}); rebuild it with `persim data build ... --force`") from None
     rebuild = "the file is damaged, rebuild it with `persim data build ... --force`"

@@ -1838,3 +1838,25 @@ def test_a_policy_card_edited_in_any_field_is_refused(cartpole_model, tmp_path, 
     assert main([*reward[:3], str(cartpole_model), *reward[4:], "--policy-file", str(unsealed)]) == 2
     assert f"policy card {unsealed / 'policy.json'} has no card_sha256" in capsys.readouterr().err
     assert main([*reward[:3], str(cartpole_model), *reward[4:], "--policy-file", str(out)]) == 0
+
+
+def test_a_signal_inside_hdf5s_c_code_is_an_interruption_not_damage(cartpole_data, capsys, monkeypatch):
+    """The thirty-eighth hostile run: SIGTERM while `data card` walked a dataset's HDF5 file gave
+    "its data file ... is truncated or corrupt (SystemError)" and exit 2, advising a rebuild of a
+    sound dataset. A KeyboardInterrupt raised by persim's handler inside C code comes back as a
+    SystemError caused by it (CPython's chaining); that is what h5py.h5d.open raises here, at
+    the moment the file's arrays are walked (the real window is a few milliseconds wide)."""
+    import h5py
+    from persim_gym import datasets
+
+    def interrupted(*args, **kwargs):
+        raise SystemError("<built-in function open> returned a result with an exception set") \
+            from KeyboardInterrupt()
+    with monkeypatch.context() as m:
+        m.setattr(h5py.h5d, "open", interrupted)
+        with pytest.raises(KeyboardInterrupt):
+            datasets.load_dataset(DS)
+        capsys.readouterr()
+        assert main(["data", "info", "--dataset", DS]) == 130
+        assert capsys.readouterr().err == "persim: interrupted\n"
+    assert datasets.load_dataset(DS).total_episodes == 5
