@@ -275,7 +275,7 @@ def _index(out_dir: Path, pending: dict[Path, dict[str, Any]],
     tail = "\n".join(lines[end:])
     if tail.strip() and not tail.startswith("\n"):   # a blank line ends the table in Markdown
         tail = "\n" + tail
-    return readme, f"{head}{STATS_MARK}\n{table}\n{tail}", False
+    return readme, f"{head}{STATS_MARK}{lines[0]}\n{table}\n{tail}", False   # the mark's line kept whole
 
 
 def no_link(path: Path) -> None:
